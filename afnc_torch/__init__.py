@@ -1,0 +1,18 @@
+"""afnc-torch: G-FNN online identification and adaptive fuzzy neural control (AFNC) in PyTorch.
+
+The public API. Everything else in the package is an implementation detail.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .gfnn import GFNN
+
+try:
+    __version__ = version("afnc-torch")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree without install
+    __version__ = "0.0.0"
+
+__all__ = [
+    "GFNN",
+    "__version__",
+]

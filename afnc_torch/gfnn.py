@@ -1,0 +1,442 @@
+"""The G-FNN network: ellipsoidal Gaussian rules with TSK consequents (paper eq. 3, spec §1).
+
+Rule ``j`` has a centre ``c_j`` and per-input widths ``sigma_j`` (both in the network's *scaled* input
+space, see :meth:`GFNN.set_input_range`)::
+
+    md_j(x)^2 = sum_i ((x_i - c_ij) / sigma_ij)^2          (no factor 1/2)
+    phi_j(x)  = exp(-md_j(x)^2)                            (firing strength)
+    y_o(x)    = sum_j phi_j(x) * (a_j0,o + sum_i a_ji,o x_i) = W^T Phi(x)      (eq. 3)
+
+The output is *not* normalised by default (GD-FNN); ``normalize=True`` divides the firing strengths by
+their sum (D-FNN). Rules are added and pruned at run time; all tensors are resized in place and the
+``weight`` Parameter keeps its identity, so an optimiser or adaptive law holding it keeps working.
+
+This module imports nothing else from the package.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor, nn
+from torch.utils.hooks import RemovableHandle
+
+__all__ = ["GFNN", "ResizeEvent", "gfnn_forward"]
+
+FORMAT_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class ResizeEvent:
+    """What a structure edit did; passed to every resize hook after the edit.
+
+    Attributes:
+        kind: ``"add"`` (rules appended at the end), ``"remove"`` (rules dropped) or ``"load"``
+            (a state dict replaced every rule; dependents should reset).
+        old_num_rules, new_num_rules: rule counts before and after.
+        num_added: for ``"add"``, how many rules were appended (they are the last ones).
+        keep: for ``"remove"``, a bool tensor of shape (old_num_rules,) that is True for kept rules.
+    """
+
+    kind: str
+    old_num_rules: int
+    new_num_rules: int
+    num_added: int = 0
+    keep: Tensor | None = None
+
+
+def _firing(xn: Tensor, centers: Tensor, widths: Tensor, normalize: bool) -> Tensor:
+    """phi (..., u) from scaled inputs xn (..., r), centers and widths (u, r)."""
+    d = (xn.unsqueeze(-2) - centers) / widths
+    phi = torch.exp(-(d * d).sum(-1))
+    if normalize:
+        phi = phi / phi.sum(-1, keepdim=True).clamp_min(torch.finfo(phi.dtype).tiny)
+    return phi
+
+
+def _terms(xn: Tensor, order: int) -> Tensor:
+    """Consequent terms (..., p): [1, x_1..x_r] for order 1, [1] for order 0."""
+    one = torch.ones(xn.shape[:-1] + (1,), dtype=xn.dtype, device=xn.device)
+    return torch.cat([one, xn], dim=-1) if order == 1 else one
+
+
+def gfnn_forward(
+    xn: Tensor, centers: Tensor, widths: Tensor, weight: Tensor, *, order: int = 1, normalize: bool = False
+) -> Tensor:
+    """The network's output as a pure function of its tensors (eq. 3); differentiable in all of them.
+
+    Args:
+        xn: scaled inputs (..., r).
+        centers, widths: (u, r).
+        weight: (u, p, s) with p = r + 1 (order 1) or 1 (order 0).
+    Returns:
+        y: (..., s).
+    """
+    u, p, s = weight.shape
+    if u == 0:
+        return xn.new_zeros(xn.shape[:-1] + (s,))
+    phi = _firing(xn, centers, widths, normalize)  # (..., u)
+    terms = _terms(xn, order)  # (..., p)
+    rule_out = (terms @ weight.permute(1, 0, 2).reshape(p, u * s)).unflatten(-1, (u, s))  # (..., u, s)
+    return (phi.unsqueeze(-2) @ rule_out).squeeze(-2)
+
+
+class GFNN(nn.Module):
+    """Generalised fuzzy neural network with a run-time rule base (paper eq. 3, spec §1).
+
+    Args:
+        in_features: r, the number of inputs.
+        out_features: s, the number of outputs.
+        order: 1 for first-order TSK consequents (p = r + 1 terms per rule), 0 for constants (p = 1).
+        normalize: divide firing strengths by their sum (D-FNN style). Default False (GD-FNN).
+        dtype, device: of every tensor; default ``torch.get_default_dtype()`` and CPU.
+
+    State (all registered, so ``.to()``, ``state_dict`` and ``deepcopy`` work):
+        centers: buffer (u, r), rule centres in the scaled input space.
+        widths: buffer (u, r), per-input widths, all > 0.
+        weight: Parameter (u, p, s); ``weight[j, 0]`` is rule j's constant term, ``weight[j, 1 + i]``
+            the coefficient of input i. ``weight.reshape(u * p, s)`` is the W of eq. (3).
+        input_offset, input_scale: buffers (r,); the network sees ``(x - offset) / scale``
+            (identity by default, see :meth:`set_input_range`).
+
+    The network starts with zero rules; its output is then zeros.
+    """
+
+    _version = FORMAT_VERSION
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        *,
+        order: int = 1,
+        normalize: bool = False,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(in_features, int) or in_features < 1:
+            raise ValueError(f"in_features must be a positive int, got {in_features!r}")
+        if not isinstance(out_features, int) or out_features < 1:
+            raise ValueError(f"out_features must be a positive int, got {out_features!r}")
+        if order not in (0, 1):
+            raise ValueError(f"order must be 0 or 1, got {order!r}")
+        dtype = torch.get_default_dtype() if dtype is None else dtype
+        if not dtype.is_floating_point:
+            raise TypeError(f"dtype must be a floating-point dtype, got {dtype}")
+        self.in_features = in_features
+        self.out_features = out_features
+        self.order = order
+        self.normalize = bool(normalize)
+        r, p, s = in_features, self.num_terms, out_features
+        kw = {"dtype": dtype, "device": device}
+        self.register_buffer("centers", torch.empty(0, r, **kw))
+        self.register_buffer("widths", torch.empty(0, r, **kw))
+        self.register_buffer("input_offset", torch.zeros(r, **kw))
+        self.register_buffer("input_scale", torch.ones(r, **kw))
+        self.weight = nn.Parameter(torch.empty(0, p, s, **kw))
+        self._resize_hooks: collections.OrderedDict[int, Callable] = collections.OrderedDict()
+
+    # ------------------------------------------------------------------ shapes and helpers
+    @property
+    def num_rules(self) -> int:
+        """u, the current number of rules."""
+        return self.centers.shape[0]
+
+    @property
+    def num_terms(self) -> int:
+        """p, consequent terms per rule: r + 1 for order 1, 1 for order 0."""
+        return self.in_features + 1 if self.order == 1 else 1
+
+    @staticmethod
+    def term_major_permutation(u: int, p: int, device: torch.device | str | None = None) -> Tensor:
+        """Index ``perm`` (u*p,) such that ``Phi[..., perm]`` is in the spec's term-major order.
+
+        The regressor is stored rule-major (column ``j*p + t``); term-major (spec §1, used by the error
+        reduction ratio) is ``[phi_1..phi_u, x_1 phi_1..x_1 phi_u, ...]``, i.e. column ``t*u + j``.
+        """
+        return torch.arange(u * p, device=device).view(u, p).t().reshape(-1)
+
+    def extra_repr(self) -> str:
+        return (
+            f"in_features={self.in_features}, out_features={self.out_features}, order={self.order}, "
+            f"normalize={self.normalize}, num_rules={self.num_rules}"
+        )
+
+    def _check_input(self, x: Tensor, name: str = "x") -> None:
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+        if x.dtype != self.centers.dtype:
+            raise TypeError(f"{name} has dtype {x.dtype} but the network is {self.centers.dtype}")
+        if x.ndim == 0 or x.shape[-1] != self.in_features:
+            raise ValueError(
+                f"{name} must have shape (..., {self.in_features}), got {tuple(x.shape)}"
+            )
+        if not torch.compiler.is_compiling() and not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+
+    # ------------------------------------------------------------------ evaluation
+    def scale_input(self, x: Tensor) -> Tensor:
+        """The network's view of raw inputs: ``(x - input_offset) / input_scale``, (..., r)."""
+        return (x - self.input_offset) / self.input_scale
+
+    def set_input_range(self, mins: Sequence[float] | Tensor | None, maxs: Sequence[float] | Tensor | None):
+        """Map each input's range [min_i, max_i] affinely onto [-1, 1] inside the network (spec §2.0).
+
+        ``None`` restores the identity. Only allowed while the network has no rules, since centres and
+        widths live in the scaled space.
+        """
+        if self.num_rules:
+            raise ValueError("set_input_range is only allowed on a network with zero rules")
+        kw = {"dtype": self.centers.dtype, "device": self.centers.device}
+        if mins is None and maxs is None:
+            self.input_offset.zero_()
+            self.input_scale.fill_(1.0)
+            return self
+        lo = torch.as_tensor(mins, **kw).reshape(-1)
+        hi = torch.as_tensor(maxs, **kw).reshape(-1)
+        if lo.shape != (self.in_features,) or hi.shape != (self.in_features,):
+            raise ValueError(f"mins and maxs must each hold {self.in_features} values")
+        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+            raise ValueError("input range contains NaN or inf")
+        if not bool((hi > lo).all()):
+            raise ValueError("every input range needs max > min")
+        self.input_offset.copy_((hi + lo) / 2)
+        self.input_scale.copy_((hi - lo) / 2)
+        return self
+
+    def distances(self, x: Tensor) -> Tensor:
+        """Mahalanobis-like distances md_j(x) (..., u) of raw inputs x (..., r) to every rule (spec §1)."""
+        self._check_input(x)
+        d = (self.scale_input(x).unsqueeze(-2) - self.centers) / self.widths
+        return (d * d).sum(-1).sqrt()
+
+    def firing(self, x: Tensor) -> Tensor:
+        """Firing strengths phi_j(x) (..., u) of raw inputs x (..., r) (normalised if ``normalize``)."""
+        self._check_input(x)
+        return _firing(self.scale_input(x), self.centers, self.widths, self.normalize)
+
+    def regressor(self, x: Tensor) -> Tensor:
+        """Phi(x) of eq. (3), (..., u*p), rule-major: column ``j*p + t`` is ``phi_j * [1, x_1..x_r][t]``.
+
+        ``x`` are raw inputs (..., r); the x terms are the scaled inputs. Use
+        :meth:`term_major_permutation` for the spec's term-major order.
+        """
+        self._check_input(x)
+        xn = self.scale_input(x)
+        phi = _firing(xn, self.centers, self.widths, self.normalize)
+        return (phi.unsqueeze(-1) * _terms(xn, self.order).unsqueeze(-2)).flatten(-2)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """y = W^T Phi(x) (eq. 3): raw inputs x (..., r) -> outputs (..., s)."""
+        self._check_input(x)
+        return gfnn_forward(
+            self.scale_input(x), self.centers, self.widths, self.weight, order=self.order,
+            normalize=self.normalize,
+        )
+
+    # ------------------------------------------------------------------ structure edits
+    def register_resize_hook(self, hook: Callable[[GFNN, ResizeEvent], None]) -> RemovableHandle:
+        """Call ``hook(module, event)`` after every structure edit (add, remove, load).
+
+        Dependents (an RLS covariance, the adaptive law's bounds) resize their own state there, so that
+        structure and state change in the same call. Hooks are not copied by ``deepcopy`` or pickling:
+        a copy of the network has no dependents.
+        """
+        handle = RemovableHandle(self._resize_hooks)
+        self._resize_hooks[handle.id] = hook
+        return handle
+
+    def _emit(self, event: ResizeEvent) -> None:
+        for hook in list(self._resize_hooks.values()):
+            hook(self, event)
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        state = dict(state)
+        state["_resize_hooks"] = collections.OrderedDict()
+        return state
+
+    def _as_rule_tensor(self, value, shape: tuple[int, ...], name: str) -> Tensor:
+        if not isinstance(value, Tensor):
+            value = torch.as_tensor(value, dtype=self.centers.dtype, device=self.centers.device)
+        if value.dtype != self.centers.dtype:
+            raise TypeError(f"{name} has dtype {value.dtype} but the network is {self.centers.dtype}")
+        if value.ndim == len(shape) - 1:
+            value = value.unsqueeze(0)
+        if value.ndim != len(shape) or tuple(value.shape[1:]) != shape[1:] or (
+            shape[0] >= 0 and value.shape[0] != shape[0]
+        ):
+            want = ("k",) + shape[1:] if shape[0] < 0 else shape
+            raise ValueError(f"{name} must have shape {want}, got {tuple(value.shape)}")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+        return value.to(self.centers.device)
+
+    @torch.no_grad()
+    def add_rules(self, centers: Tensor, widths: Tensor, weight: Tensor | None = None) -> Tensor:
+        """Append k rules in place.
+
+        Args:
+            centers: (k, r) or (r,), in the scaled input space.
+            widths: same shape as centers, all > 0.
+            weight: (k, p, s) or (p, s) consequents; zeros when None.
+        Returns:
+            the indices (k,) of the new rules (the last k).
+        """
+        r, p, s = self.in_features, self.num_terms, self.out_features
+        c = self._as_rule_tensor(centers, (-1, r), "centers")
+        k = c.shape[0]
+        w = self._as_rule_tensor(widths, (k, r), "widths")
+        if not bool((w > 0).all()):
+            raise ValueError("widths must all be > 0")
+        if weight is None:
+            a = c.new_zeros(k, p, s)
+        else:
+            a = self._as_rule_tensor(weight, (k, p, s), "weight")
+        u = self.num_rules
+        self.centers = torch.cat([self.centers, c])
+        self.widths = torch.cat([self.widths, w])
+        self.weight.data = torch.cat([self.weight.data, a])
+        self._emit(ResizeEvent("add", u, u + k, num_added=k))
+        return torch.arange(u, u + k, device=self.centers.device)
+
+    def _keep_mask(self, index_or_mask) -> Tensor:
+        u = self.num_rules
+        idx = torch.as_tensor(index_or_mask, device=self.centers.device)
+        if idx.dtype == torch.bool:
+            if idx.shape != (u,):
+                raise ValueError(f"a rule mask must have shape ({u},), got {tuple(idx.shape)}")
+            return ~idx
+        if idx.dtype.is_floating_point or idx.dtype.is_complex:
+            raise TypeError("rule indices must be integers or a bool mask")
+        idx = idx.reshape(-1).long()
+        if idx.numel() and (int(idx.min()) < -u or int(idx.max()) >= u):
+            raise ValueError(f"rule index out of range for {u} rules: {idx.tolist()}")
+        keep = torch.ones(u, dtype=torch.bool, device=self.centers.device)
+        keep[idx % max(u, 1)] = False
+        return keep
+
+    @torch.no_grad()
+    def remove_rules(self, index_or_mask) -> int:
+        """Remove rules in place, keeping the order of the rest.
+
+        Args:
+            index_or_mask: an int, a sequence or LongTensor of indices (negative allowed), or a bool
+                mask (u,) that is True for the rules to remove.
+        Returns:
+            the number of rules removed.
+        """
+        keep = self._keep_mask(index_or_mask)
+        u = self.num_rules
+        self.centers = self.centers[keep]
+        self.widths = self.widths[keep]
+        self.weight.data = self.weight.data[keep]
+        self._emit(ResizeEvent("remove", u, self.num_rules, keep=keep))
+        return u - self.num_rules
+
+    # ------------------------------------------------------------------ checkpoints
+    def get_extra_state(self):
+        return {"format_version": FORMAT_VERSION, "order": self.order, "normalize": self.normalize}
+
+    def set_extra_state(self, state) -> None:
+        pass  # validated in _load_from_state_dict before anything is copied
+
+    def _validate_state(self, state_dict, prefix: str) -> int | None:
+        """Check a state dict's GFNN entries; return its rule count (None when its tensors are absent)."""
+        extra = state_dict.get(prefix + "_extra_state")
+        if extra is not None:
+            if not isinstance(extra, dict) or "format_version" not in extra:
+                raise ValueError("corrupt GFNN extra state in checkpoint")
+            if int(extra["format_version"]) > FORMAT_VERSION:
+                raise ValueError(
+                    f"checkpoint format version {extra['format_version']} is newer than this "
+                    f"library's ({FORMAT_VERSION})"
+                )
+            for key in ("order", "normalize"):
+                if key in extra and extra[key] != getattr(self, key):
+                    ours = getattr(self, key)
+                    raise ValueError(f"checkpoint has {key}={extra[key]!r}, the network has {ours!r}")
+        names = ("centers", "widths", "weight")
+        if not all(prefix + n in state_dict for n in names):
+            return None
+        c, w, a = (state_dict[prefix + n] for n in names)
+        r, p, s = self.in_features, self.num_terms, self.out_features
+        for name, t in zip(names, (c, w, a)):
+            if not isinstance(t, Tensor):
+                raise ValueError(f"checkpoint entry {prefix + name} is not a tensor")
+            if not t.dtype.is_floating_point:
+                raise ValueError(f"checkpoint entry {prefix + name} is not floating point")
+        if c.ndim != 2 or c.shape[1] != r:
+            raise ValueError(f"checkpoint centers have shape {tuple(c.shape)}, expected (u, {r})")
+        u = c.shape[0]
+        if tuple(w.shape) != (u, r):
+            raise ValueError(f"checkpoint widths have shape {tuple(w.shape)}, expected ({u}, {r})")
+        if tuple(a.shape) != (u, p, s):
+            raise ValueError(f"checkpoint weight has shape {tuple(a.shape)}, expected ({u}, {p}, {s})")
+        for name, t in zip(names, (c, w, a)):
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"checkpoint entry {prefix + name} contains NaN or inf")
+        if not bool((w > 0).all()):
+            raise ValueError("checkpoint widths must all be > 0")
+        for name in ("input_offset", "input_scale"):
+            t = state_dict.get(prefix + name)
+            if t is not None and (not isinstance(t, Tensor) or tuple(t.shape) != (r,)):
+                raise ValueError(f"checkpoint entry {prefix + name} must have shape ({r},)")
+            if t is not None and not bool(torch.isfinite(t).all()):
+                raise ValueError(f"checkpoint entry {prefix + name} contains NaN or inf")
+        scale = state_dict.get(prefix + "input_scale")
+        if scale is not None and not bool((scale != 0).all()):
+            raise ValueError("checkpoint input_scale must be non-zero")
+        return u
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs):
+        u = self._validate_state(state_dict, prefix)
+        old_u = self.num_rules
+        if u is not None and u != self.num_rules:
+            # resize before the copy (as lazy modules materialise), keeping the Parameter object
+            r, p, s = self.in_features, self.num_terms, self.out_features
+            kw = {"dtype": self.centers.dtype, "device": self.centers.device}
+            self.centers = torch.empty(u, r, **kw)
+            self.widths = torch.empty(u, r, **kw)
+            self.weight.data = torch.empty(u, p, s, **kw)
+        n_missing = len(missing_keys)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
+        # the extra state (format version) is optional: tensor-only exports (safetensors) omit it
+        extra_key = prefix + "_extra_state"
+        if extra_key in missing_keys[n_missing:]:
+            missing_keys.remove(extra_key)
+        if u is not None:
+            self._emit(ResizeEvent("load", old_u, u))
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Load a state dict of any rule count; a rejected one leaves the network unchanged.
+
+        Raises:
+            ValueError: inconsistent rule counts between tensors, wrong r or s, widths <= 0, NaN or inf,
+                a newer format version, or a different ``order``/``normalize``.
+            RuntimeError: missing or unexpected keys (with ``strict``), as ``nn.Module`` does.
+        """
+        snapshot = {k: v.detach().clone() for k, v in self.state_dict(keep_vars=True).items()
+                    if isinstance(v, Tensor)}
+        try:
+            return super().load_state_dict(state_dict, strict=strict, assign=assign)
+        except Exception:
+            u = self.num_rules
+            self._restore(snapshot)
+            if u != self.num_rules:
+                self._emit(ResizeEvent("load", u, self.num_rules))
+            raise
+
+    @torch.no_grad()
+    def _restore(self, snapshot: dict[str, Tensor]) -> None:
+        self.centers = snapshot["centers"]
+        self.widths = snapshot["widths"]
+        self.weight.data = snapshot["weight"]
+        self.input_offset = snapshot["input_offset"]
+        self.input_scale = snapshot["input_scale"]
