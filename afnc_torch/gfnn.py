@@ -306,6 +306,8 @@ class GFNN(nn.Module):
 
     def _keep_mask(self, index_or_mask) -> Tensor:
         u = self.num_rules
+        if isinstance(index_or_mask, (list, tuple)) and len(index_or_mask) == 0:
+            index_or_mask = torch.empty(0, dtype=torch.long)
         idx = torch.as_tensor(index_or_mask, device=self.centers.device)
         if idx.dtype == torch.bool:
             if idx.shape != (u,):
@@ -332,6 +334,8 @@ class GFNN(nn.Module):
         """
         keep = self._keep_mask(index_or_mask)
         u = self.num_rules
+        if bool(keep.all()):
+            return 0
         self.centers = self.centers[keep]
         self.widths = self.widths[keep]
         self.weight.data = self.weight.data[keep]
