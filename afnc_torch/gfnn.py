@@ -48,10 +48,28 @@ class ResizeEvent:
     keep: Tensor | None = None
 
 
+# Above this many (sample, rule) pairs the squared distances are computed by one matrix product
+# instead of the (..., u, r) difference tensor: ~10x faster for large batches, at a rounding error of
+# about eps * (|x| / sigma)^2 in md^2 (negligible for inputs scaled to [-1, 1] and in float64).
+_MATMUL_PAIRS = 1 << 15
+
+
+def _sq_distances(xn: Tensor, centers: Tensor, widths: Tensor) -> Tensor:
+    """md_j(x)^2 (..., u) = sum_i ((x_i - c_ij) / sigma_ij)^2 (spec §1) from xn (..., r), (u, r)."""
+    u = centers.shape[0]
+    if xn.numel() // max(xn.shape[-1], 1) * u < _MATMUL_PAIRS:
+        d = (xn.unsqueeze(-2) - centers) / widths
+        return (d * d).sum(-1)
+    iw2 = widths.reciprocal().square()  # (u, r)
+    # [x^2, x, 1] @ [1/sigma^2; -2 c/sigma^2; sum c^2/sigma^2] in one product
+    xa = torch.cat([xn * xn, xn, torch.ones_like(xn[..., :1])], dim=-1)
+    m = torch.cat([iw2, -2 * centers * iw2, (centers * centers * iw2).sum(-1, keepdim=True)], dim=-1)
+    return (xa @ m.t()).clamp_min(0)
+
+
 def _firing(xn: Tensor, centers: Tensor, widths: Tensor, normalize: bool) -> Tensor:
     """phi (..., u) from scaled inputs xn (..., r), centers and widths (u, r)."""
-    d = (xn.unsqueeze(-2) - centers) / widths
-    phi = torch.exp(-(d * d).sum(-1))
+    phi = torch.exp(-_sq_distances(xn, centers, widths))
     if normalize:
         phi = phi / phi.sum(-1, keepdim=True).clamp_min(torch.finfo(phi.dtype).tiny)
     return phi
@@ -211,8 +229,7 @@ class GFNN(nn.Module):
     def distances(self, x: Tensor) -> Tensor:
         """Mahalanobis-like distances md_j(x) (..., u) of raw inputs x (..., r) to every rule (spec §1)."""
         self._check_input(x)
-        d = (self.scale_input(x).unsqueeze(-2) - self.centers) / self.widths
-        return (d * d).sum(-1).sqrt()
+        return _sq_distances(self.scale_input(x), self.centers, self.widths).sqrt()
 
     def firing(self, x: Tensor) -> Tensor:
         """Firing strengths phi_j(x) (..., u) of raw inputs x (..., r) (normalised if ``normalize``)."""
