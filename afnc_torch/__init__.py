@@ -6,6 +6,7 @@ The public API. Everything else in the package is an implementation detail.
 from importlib.metadata import PackageNotFoundError, version
 
 from .gfnn import GFNN
+from .learning import GFNNConfig, GFNNLearner, StepRecord
 
 try:
     __version__ = version("afnc-torch")
@@ -14,5 +15,8 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree wi
 
 __all__ = [
     "GFNN",
+    "GFNNConfig",
+    "GFNNLearner",
+    "StepRecord",
     "__version__",
 ]

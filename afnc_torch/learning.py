@@ -1,0 +1,747 @@
+"""The G-FNN learning algorithm: online structure and parameter learning (spec section 2).
+
+:class:`GFNNLearner` takes one sample (x_k, t_k) at a time (:meth:`GFNNLearner.observe`) and edits a
+:class:`~afnc_torch.gfnn.GFNN` in place: it adds rules (case A, §2.3), removes duplicate centres and
+insignificant rules (§2.5, by the error reduction ratio), shrinks widths (case C, §2.4) and updates the
+consequents after every sample (§2.6) by least squares over all samples seen (``consequents="batch"``,
+the reference semantics) or by recursive least squares with a forgetting factor and a sliding ERR
+window (``consequents="recursive"``, bounded cost per sample for online control).
+
+Everything is configured by :class:`GFNNConfig`; the threshold schedules (§2.2 step 3) and the width
+rules of new rules (§2.3) are small registries, :data:`SCHEDULES` and :data:`WIDTH_RULES`.
+
+Structure learning works in the network's scaled input space (identity unless ``scale_inputs``, which
+maps ``input_range`` onto [-1, 1] inside the network, spec §2.0): centres, widths, ``k_mf`` and
+``k_overlap`` are in those units. The defaults reproduce the reference results of spec §4.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .gfnn import GFNN, ResizeEvent
+from .linalg import LSTSQ, err_gram_schmidt, rls_grow, rls_shrink, rls_update_
+
+__all__ = [
+    "CASES",
+    "GFNNConfig",
+    "GFNNLearner",
+    "SCHEDULES",
+    "StepRecord",
+    "WIDTH_RULES",
+    "case_counts",
+]
+
+STATE_VERSION = 1
+CASES = ("A", "B", "C", "D")
+CONSEQUENTS = ("batch", "recursive")
+FIRST_RULE_REGRESSORS = ("reference", "standard")
+
+
+# ---------------------------------------------------------------------------------------------- schedules
+def _three_phase(cfg: GFNNConfig, k: int, n: int | None) -> tuple[float, float, float]:
+    """GD-FNN thresholds (spec §2.2 step 3): coarse, decaying, fine over thirds of n samples."""
+    if n is None:
+        raise ValueError('schedule "three_phase" needs n_samples (fit() takes it from the data)')
+    d_max, d_min = cfg.d_max, cfg.d_min
+    if k <= n / 3:
+        return cfg.e_max, d_max, 0.8
+    if k < 2 * n / 3:
+        beta = (cfg.e_min / cfg.e_max) ** (3 / n)
+        gamma = (d_min / d_max) ** (3 / n)
+        return max(cfg.e_max * beta ** (k - n / 3), cfg.e_min), max(d_max * gamma ** (k - n / 3), d_min), 0.9
+    return cfg.e_min, d_min, 0.95
+
+
+def _exponential(cfg: GFNNConfig, k: int, n: int | None) -> tuple[float, float, float]:
+    """G-FNN thresholds for open-ended streams: k_e = max(e_max β^k, e_min), k_d = max(d_max γ^k, d_min)."""
+    return (
+        max(cfg.e_max * cfg.beta**k, cfg.e_min),
+        max(cfg.d_max * cfg.gamma**k, cfg.d_min),
+        cfg.k_w,
+    )
+
+
+SCHEDULES: dict[str, Callable[[GFNNConfig, int, int | None], tuple[float, float, float]]] = {
+    "three_phase": _three_phase,
+    "exponential": _exponential,
+}
+
+
+# ---------------------------------------------------------------------------------------------- width rules
+def _overlap_width(cfg: GFNNConfig, x: float, cand: list[float], d: float) -> float:
+    """σ = k·d_i, d_i the distance to the nearest candidate centre, boundaries included (spec §2.3)."""
+    return cfg.k_overlap * d
+
+
+def _neighbour_width(cfg: GFNNConfig, x: float, cand: list[float], d: float) -> float:
+    """σ = max(distance to the left and right neighbouring centres) / sqrt(ln(1/ε_min)) (spec §2.3)."""
+    left = [x - c for c in cand if c < x]
+    right = [c - x for c in cand if c > x]
+    dist = max(min(left) if left else 0.0, min(right) if right else 0.0)
+    return (dist if dist > 0 else d) / cfg.d_max
+
+
+WIDTH_RULES: dict[str, Callable[[GFNNConfig, float, list[float], float], float]] = {
+    "overlap": _overlap_width,
+    "neighbour": _neighbour_width,
+}
+
+
+# ---------------------------------------------------------------------------------------------- config
+def _pos(name: str, v: Any, *, allow_zero: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number, got {v!r}")
+    if v < 0 or (v == 0 and not allow_zero):
+        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {v!r}")
+    return float(v)
+
+
+@dataclasses.dataclass
+class GFNNConfig:
+    """Parameters of the G-FNN learning algorithm (spec sections 2 and 3); save with ``asdict``.
+
+    The defaults are the nonlinear-system-identification set of spec §3 in the reference semantics.
+
+    Attributes:
+        e_max, e_min: error thresholds, e_max >= e_min > 0 (§2.2).
+        eps_min, eps_max: ε-completeness levels, 0 < ε_min < ε_max < 1; d_max = sqrt(ln(1/ε_min)),
+            d_min = sqrt(ln(1/ε_max)).
+        k_overlap: the overlap factor k of new widths (§2.3). k_mf: reuse distance of membership
+            functions (§2.1, §2.3). k_err: significance threshold of pruning (§2.5).
+        schedule: "three_phase" (needs ``n_samples``; ``fit`` takes len(data)) or "exponential" (uses
+            ``beta``, ``gamma``, ``k_w``).
+        width_rule: "overlap" (σ = k·d) or "neighbour" (§2.3).
+        consequents: "batch" (least squares over all samples after every sample) or "recursive" (RLS
+            with ``forgetting`` and an ERR window of ``window`` samples).
+        lstsq: "minnorm" or "basic" (§2.6); used by the batch mode and the first rule's fit.
+        input_range: (mins, maxs), r floats each, or None (``fit`` takes them from its data; ``observe``
+            needs them).
+        scale_inputs: map input_range onto [-1, 1] inside the network (§2.0); k_mf, k_overlap are then
+            in scaled units. Off by default (the reference works in raw units).
+        rls_p0: covariance of a new unknown in recursive mode (P block p0·I).
+        rls_trace_max: bound on trace(P) under forgetting (None: p0 times the number of unknowns).
+        max_rules: budget; when full, case A adds no rule (the record says ``budget_full``) but pruning
+            still runs. None: no budget.
+        prune_underdetermined: also prune when u(r+1) exceeds the samples (or the window); the ERR of
+            dependent columns then counts as zero. Off by default (the reference never does).
+        first_rule_regressor: "reference" fits the first rule on [φ_1, x_1..x_r] (the reference's
+            quirk, §2.1); "standard" on its own regressor φ_1·[1, x].
+        first_width_divisor: the first rule's width is max(|x - min|, |x - max|) / this (0.8, the
+            reference's rounding of sqrt(ln(1/ε_min)) = 0.8326).
+        err_tol: relative tolerance under which a Gram-Schmidt column counts as dependent (0: exactly zero).
+        min_width: floor on every width (safety for long streams; never reached in the references).
+    """
+
+    e_max: float = 1.0
+    e_min: float = 0.03
+    eps_min: float = 0.5
+    eps_max: float = 0.8
+    k_overlap: float = 1.35
+    k_mf: float = 0.8
+    k_err: float = 0.01
+    schedule: str = "three_phase"
+    n_samples: int | None = None
+    beta: float = 0.99
+    gamma: float = 0.99
+    k_w: float = 0.9
+    width_rule: str = "overlap"
+    consequents: str = "batch"
+    forgetting: float = 1.0
+    window: int = 200
+    lstsq: str = "minnorm"
+    input_range: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    scale_inputs: bool = False
+    rls_p0: float = 1e4
+    rls_trace_max: float | None = None
+    max_rules: int | None = None
+    prune_underdetermined: bool = False
+    first_rule_regressor: str = "reference"
+    first_width_divisor: float = 0.8
+    err_tol: float = 0.0
+    min_width: float = 1e-12
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError (TypeError for wrong types) naming the first invalid field."""
+        for name in ("e_max", "e_min", "k_overlap", "first_width_divisor", "rls_p0", "min_width"):
+            setattr(self, name, _pos(name, getattr(self, name)))
+        for name in ("k_mf", "k_err", "err_tol"):
+            setattr(self, name, _pos(name, getattr(self, name), allow_zero=True))
+        if self.e_min > self.e_max:
+            raise ValueError(f"need e_min <= e_max, got e_min={self.e_min}, e_max={self.e_max}")
+        for name in ("eps_min", "eps_max"):
+            v = _pos(name, getattr(self, name))
+            if not v < 1:
+                raise ValueError(f"{name} must be in (0, 1), got {v}")
+            setattr(self, name, v)
+        if not self.eps_min < self.eps_max:
+            raise ValueError(f"need eps_min < eps_max, got {self.eps_min}, {self.eps_max}")
+        for name in ("beta", "gamma", "k_w"):
+            v = _pos(name, getattr(self, name))
+            if not (v < 1 or (name == "k_w" and v == 1)):
+                raise ValueError(f"{name} must be in (0, 1){' or 1' if name == 'k_w' else ''}, got {v}")
+            setattr(self, name, v)
+        v = _pos("forgetting", self.forgetting)
+        if v > 1:
+            raise ValueError(f"forgetting must be in (0, 1], got {v}")
+        self.forgetting = v
+        for name, choices in (
+            ("schedule", SCHEDULES),
+            ("width_rule", WIDTH_RULES),
+            ("consequents", CONSEQUENTS),
+            ("lstsq", LSTSQ),
+            ("first_rule_regressor", FIRST_RULE_REGRESSORS),
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, str) or value not in choices:
+                raise ValueError(f"unknown {name} {value!r}; choose one of {sorted(choices)}")
+        for name in ("n_samples", "max_rules", "window"):
+            value = getattr(self, name)
+            if value is None and name != "window":
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int{' or None' if name != 'window' else ''}, "
+                                 f"got {value!r}")
+        if self.rls_trace_max is not None:
+            self.rls_trace_max = _pos("rls_trace_max", self.rls_trace_max)
+        for name in ("scale_inputs", "prune_underdetermined"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        if self.input_range is not None:
+            self.input_range = _check_range(self.input_range)
+
+    @property
+    def d_max(self) -> float:
+        """sqrt(ln(1/ε_min)), the coarse distance threshold."""
+        return math.sqrt(math.log(1 / self.eps_min))
+
+    @property
+    def d_min(self) -> float:
+        """sqrt(ln(1/ε_max)), the fine distance threshold."""
+        return math.sqrt(math.log(1 / self.eps_max))
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> GFNNConfig:
+        """The config saved by ``dataclasses.asdict``; unknown keys are rejected with ValueError."""
+        if not isinstance(d, dict):
+            raise TypeError(f"a config must be a dict, got {type(d).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown GFNNConfig field(s) {unknown}; known: {sorted(names)}")
+        return cls(**d)
+
+
+def _check_range(rng: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    if isinstance(rng, Tensor):
+        rng = rng.tolist()
+    try:
+        mins, maxs = rng
+        mins = tuple(float(v) for v in (mins.tolist() if isinstance(mins, Tensor) else mins))
+        maxs = tuple(float(v) for v in (maxs.tolist() if isinstance(maxs, Tensor) else maxs))
+    except (TypeError, ValueError):
+        raise ValueError(f"input_range must be a pair (mins, maxs) of float sequences, got {rng!r}") from None
+    if len(mins) != len(maxs) or not mins:
+        raise ValueError(f"input_range mins and maxs must have the same positive length, got {len(mins)}, "
+                         f"{len(maxs)}")
+    if not all(math.isfinite(v) for v in mins + maxs):
+        raise ValueError("input_range contains NaN or inf")
+    if not all(hi > lo for lo, hi in zip(mins, maxs)):
+        raise ValueError(f"input_range needs max > min for every input, got {mins}, {maxs}")
+    return mins, maxs
+
+
+# ---------------------------------------------------------------------------------------------- records
+@dataclasses.dataclass
+class StepRecord:
+    """What one :meth:`GFNNLearner.observe` call saw and did (never NaN).
+
+    Attributes:
+        k: 1-based index of the sample (N, samples seen including this one).
+        case: "A", "B", "C" or "D" (spec §2.2), or "first" for the sample that created the first rule.
+        error: e_k, the a-priori RMS error over outputs of this sample.
+        md_min: the distance to the nearest rule before any edit (inf with no rules).
+        nearest: index J of that rule before any edit (-1 with no rules).
+        k_e, k_d, k_w: the thresholds and width factor in force.
+        num_rules: u after the step.
+        added: rules added (0 or 1). removed: rules removed (duplicate centre and pruned).
+        widths_changed: whether case C changed any width of rule J.
+        budget_full: case A found the rule budget (``max_rules``) full and added no rule.
+    """
+
+    k: int
+    case: str
+    error: float
+    md_min: float
+    nearest: int
+    k_e: float
+    k_d: float
+    k_w: float
+    num_rules: int
+    added: int = 0
+    removed: int = 0
+    widths_changed: bool = False
+    budget_full: bool = False
+
+    @property
+    def structure_changed(self) -> bool:
+        """A rule was added, removed or reshaped (the AFNC's cue to re-take W(0))."""
+        return bool(self.added or self.removed or self.widths_changed)
+
+
+def case_counts(history: Sequence[StepRecord]) -> dict[str, int]:
+    """How many samples of a history fell in each case A-D (the first sample counts in none)."""
+    counts = dict.fromkeys(CASES, 0)
+    for rec in history:
+        if rec.case in counts:
+            counts[rec.case] += 1
+    return counts
+
+
+# ---------------------------------------------------------------------------------------------- learner
+class GFNNLearner:
+    """Online structure and parameter learning of a :class:`GFNN` (spec section 2).
+
+    Args:
+        model: the network to edit in place (any rule count, typically zero).
+        config: a :class:`GFNNConfig`.
+
+    The learner registers a resize hook on the network, so the RLS covariance follows every structure
+    edit, its own and anyone else's. Its state (samples seen, data or window, covariance, the resolved
+    input range and n_samples) is in :meth:`state_dict`; load the network's state first, then the
+    learner's, to resume bit-identically.
+    """
+
+    def __init__(self, model: GFNN, config: GFNNConfig | None = None) -> None:
+        if not isinstance(model, GFNN):
+            raise TypeError(f"model must be a GFNN, got {type(model).__name__}")
+        config = GFNNConfig() if config is None else config
+        if not isinstance(config, GFNNConfig):
+            raise TypeError(f"config must be a GFNNConfig, got {type(config).__name__}")
+        config.validate()
+        self.model = model
+        self.config = dataclasses.replace(config)
+        r, s = model.in_features, model.out_features
+        if config.input_range is not None and len(config.input_range[0]) != r:
+            raise ValueError(f"input_range has {len(config.input_range[0])} inputs, the model {r}")
+        self.num_seen = 0
+        self.n_samples = config.n_samples
+        self.input_min: Tensor | None = None
+        self.input_max: Tensor | None = None
+        kw = self._kw()
+        self._x = torch.empty(0, r, **kw)  # batch: all samples (capacity grows); recursive: ring window
+        self._t = torch.empty(0, s, **kw)
+        self._count = 0  # rows of _x in use
+        self._pos = 0  # recursive: next ring slot
+        self.P: Tensor | None = None
+        if config.consequents == "recursive":
+            self._x = torch.zeros(config.window, r, **kw)
+            self._t = torch.zeros(config.window, s, **kw)
+            self.P = self._fresh_cov(model.num_rules)
+        if config.input_range is not None:
+            lo, hi = config.input_range
+            self._set_range(torch.tensor(lo, **kw), torch.tensor(hi, **kw))
+        self._hook = model.register_resize_hook(self._on_resize)
+
+    # ------------------------------------------------------------------ helpers
+    def _kw(self) -> dict[str, Any]:
+        return {"dtype": self.model.centers.dtype, "device": self.model.centers.device}
+
+    def _fresh_cov(self, u: int) -> Tensor:
+        M = u * self.model.num_terms
+        P = torch.zeros(M, M, **self._kw())
+        P.diagonal().fill_(self.config.rls_p0)
+        return P
+
+    def _on_resize(self, model: GFNN, event: ResizeEvent) -> None:
+        if self.P is None:
+            return
+        p = model.num_terms
+        if event.kind == "add":
+            self.P = rls_grow(self.P, event.num_added * p, self.config.rls_p0)
+        elif event.kind == "remove":
+            self.P = rls_shrink(self.P, event.keep.repeat_interleave(p).to(self.P.device))
+        else:  # "load": every rule replaced; a learner state loaded afterwards brings its own P
+            self.P = self._fresh_cov(event.new_num_rules)
+
+    def close(self) -> None:
+        """Detach from the network (remove the resize hook)."""
+        self._hook.remove()
+
+    def _set_range(self, lo: Tensor, hi: Tensor) -> None:
+        self.input_min, self.input_max = lo, hi
+        if self.config.scale_inputs and self.model.num_rules == 0:
+            self.model.set_input_range(lo, hi)
+
+    def _boundaries(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Boundary MFs in the network's space: centres at the scaled mins and maxs, widths half the range."""
+        lo = self.model.scale_input(self.input_min)
+        hi = self.model.scale_input(self.input_max)
+        return lo, hi, (hi - lo) / 2
+
+    def _as_sample(self, value: Any, n: int, name: str) -> Tensor:
+        kw = self._kw()
+        if isinstance(value, Tensor):
+            v = value.detach().to(**kw)
+        else:
+            try:
+                v = torch.as_tensor(value, **kw)
+            except (TypeError, ValueError, RuntimeError) as exc:
+                raise ValueError(f"{name} is not numeric: {exc}") from None
+        if v.dim() == 0 and n == 1:
+            v = v.reshape(1)
+        if v.shape != (n,):
+            raise ValueError(f"{name} must have shape ({n},), got {tuple(v.shape)}")
+        if not bool(torch.isfinite(v).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+        return v
+
+    def thresholds(self, k: int) -> tuple[float, float, float]:
+        """(k_e, k_d, k_w) in force at sample k under the configured schedule (spec §2.2 step 3)."""
+        return SCHEDULES[self.config.schedule](self.config, k, self.n_samples)
+
+    # ------------------------------------------------------------------ data store
+    def _store(self, x: Tensor, t: Tensor) -> None:
+        if self.config.consequents == "recursive":
+            self._x[self._pos] = x
+            self._t[self._pos] = t
+            self._pos = (self._pos + 1) % self.config.window
+            self._count = min(self._count + 1, self.config.window)
+            return
+        if self._count == self._x.shape[0]:
+            cap = max(64, 2 * self._count)
+            nx = self._x.new_empty(cap, self._x.shape[1])
+            nt = self._t.new_empty(cap, self._t.shape[1])
+            nx[: self._count] = self._x[: self._count]
+            nt[: self._count] = self._t[: self._count]
+            self._x, self._t = nx, nt
+        self._x[self._count] = x
+        self._t[self._count] = t
+        self._count += 1
+
+    def _data(self) -> tuple[Tensor, Tensor]:
+        """The stored samples (all seen, or the window), (n, r) and (n, s)."""
+        return self._x[: self._count], self._t[: self._count]
+
+    # ------------------------------------------------------------------ the algorithm
+    def _evaluate(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """md_j^2 (u,) and the rule-major regressor Phi(x) (u*p,) of one raw sample, as GFNN.regressor."""
+        m = self.model
+        xn = (x - m.input_offset) / m.input_scale
+        d = (xn - m.centers) / m.widths
+        md2 = (d * d).sum(1)
+        phi = torch.exp(-md2)
+        if m.normalize:
+            phi = phi / phi.sum().clamp_min(torch.finfo(phi.dtype).tiny)
+        if m.order == 1:
+            terms = torch.cat([xn.new_ones(1), xn])
+            return md2, torch.outer(phi, terms).view(-1)
+        return md2, phi
+
+    def _first_rule(self, x: Tensor, t: Tensor) -> None:
+        """Spec §2.1: the first rule from the boundaries, then its consequent by least squares."""
+        cfg, m = self.config, self.model
+        lo, hi, bw = self._boundaries()
+        xn = m.scale_input(x)
+        dl, dr = (xn - lo).abs(), (xn - hi).abs()
+        snap = torch.minimum(dl, dr) <= cfg.k_mf
+        left = dl <= dr
+        c = torch.where(snap, torch.where(left, lo, hi), xn)
+        w = torch.where(snap, bw, torch.maximum(dl, dr) / cfg.first_width_divisor).clamp_min(cfg.min_width)
+        m.add_rules(c.unsqueeze(0), w.unsqueeze(0))
+        phi = m.firing(x.unsqueeze(0))  # (1, 1)
+        if cfg.first_rule_regressor == "reference" and m.order == 1:
+            A = torch.cat([phi, xn.unsqueeze(0)], dim=1)
+        else:
+            A = m.regressor(x.unsqueeze(0))
+        W = LSTSQ[cfg.lstsq](A, t.unsqueeze(0))
+        m.weight.data.copy_(W.view(1, m.num_terms, m.out_features))
+
+    def _new_rule(self, xn: Tensor) -> tuple[Tensor, Tensor]:
+        """Spec §2.3: centre and widths of a new rule at scaled input xn (r,)."""
+        cfg, m = self.config, self.model
+        lo, hi, bw = self._boundaries()
+        C = m.centers.tolist()
+        S = m.widths.tolist()
+        lo, hi, bw, xs = lo.tolist(), hi.tolist(), bw.tolist(), xn.tolist()
+        width_rule = WIDTH_RULES[cfg.width_rule]
+        c_new, w_new = [], []
+        for i, xi in enumerate(xs):
+            cand = [row[i] for row in C] + [lo[i], hi[i]]
+            cw = [row[i] for row in S] + [bw[i], bw[i]]
+            dist = [abs(xi - c) for c in cand]
+            j = min(range(len(cand)), key=dist.__getitem__)  # first minimum: ties to the first
+            if dist[j] <= cfg.k_mf:
+                c_new.append(cand[j])
+                w_new.append(cw[j])
+            else:
+                c_new.append(xi)
+                w_new.append(max(width_rule(cfg, xi, cand, dist[j]), cfg.min_width))
+        kw = self._kw()
+        return torch.tensor(c_new, **kw), torch.tensor(w_new, **kw)
+
+    def _err(self, *, underdetermined: bool) -> Tensor:
+        """ERR (u, p, s) of every rule, term and output over the stored samples (spec §2.5)."""
+        m = self.model
+        X, T = self._data()
+        u, p = m.num_rules, m.num_terms
+        H = m.regressor(X)[:, GFNN.term_major_permutation(u, p, device=X.device)]
+        tol = self.config.err_tol
+        if underdetermined:
+            tol = max(tol, math.sqrt(torch.finfo(H.dtype).eps))
+        err = err_gram_schmidt(H, T, tol=tol)  # (p*u, s), row t*u + j
+        err = err.view(p, u, -1).transpose(0, 1)
+        if underdetermined:
+            err = torch.nan_to_num(err, nan=0.0)
+        return err
+
+    def _prune(self) -> int:
+        """Spec §2.5: remove every rule with η_j < k_err, gated by u(r+1) <= N; none if all would go."""
+        cfg, m = self.config, self.model
+        u, p, s = m.num_rules, m.num_terms, m.out_features
+        under = u * p > self._count
+        if u == 0 or (under and not cfg.prune_underdetermined):
+            return 0
+        err = self._err(underdetermined=under)
+        eta = err.reshape(u, p * s).square().sum(1).div(s * p).sqrt()  # NaN stays NaN: never pruned
+        remove = eta < cfg.k_err
+        if bool(remove.all()) or not bool(remove.any()):
+            return 0
+        return m.remove_rules(remove)
+
+    def _adjust_widths(self, J: int, k_w: float) -> bool:
+        """Spec §2.4: shrink rule J's widths where the ERR share B_iJ <= 1/r (all when too few samples)."""
+        cfg, m = self.config, self.model
+        u, p, r = m.num_rules, m.num_terms, m.in_features
+        if u * p <= self._count and m.order == 1:
+            E = self._err(underdetermined=False)[J].abs().sum(1)  # (p,) E_t, t = 0..r
+            B = E[1:] / E[1:].sum()
+            mask = B <= 1.0 / r  # NaN compares False: no change
+        else:
+            mask = torch.ones(r, dtype=torch.bool, device=m.centers.device)
+        if not bool(mask.any()):
+            return False
+        w = m.widths[J].clone()
+        m.widths[J] = torch.where(mask, (w * k_w).clamp_min(cfg.min_width), w)
+        return bool((m.widths[J] != w).any())
+
+    def _fit_batch(self) -> None:
+        m = self.model
+        X, T = self._data()
+        W = LSTSQ[self.config.lstsq](m.regressor(X), T)
+        m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
+
+    def _fit_recursive(self, x: Tensor, t: Tensor, Phi: Tensor | None) -> None:
+        m = self.model
+        if Phi is None:
+            _, Phi = self._evaluate(x)
+        W = m.weight.data.view(-1, m.out_features)
+        cfg = self.config
+        tmax = cfg.rls_trace_max if cfg.rls_trace_max is not None else cfg.rls_p0 * Phi.shape[0]
+        rls_update_(W, self.P, Phi, t, cfg.forgetting, tmax)
+
+    @torch.no_grad()
+    def observe(self, x: Any, t: Any) -> StepRecord:
+        """Learn from one sample (spec §2.1-2.6) and return what happened.
+
+        Args:
+            x: raw inputs (r,) (tensor, array or sequence). t: targets (s,) (a scalar when s = 1).
+
+        Returns:
+            A :class:`StepRecord`.
+
+        Raises:
+            ValueError: NaN, inf or a wrong shape in x or t; no input range known; "three_phase" without
+                n_samples. Nothing is changed then.
+        """
+        x = self._as_sample(x, self.model.in_features, "x")
+        t = self._as_sample(t, self.model.out_features, "t")
+        if self.input_min is None:
+            raise ValueError("the learner needs input_range (config) before observe(); fit() takes it "
+                             "from its data")
+        self.thresholds(self.num_seen + 1)  # raises before any change if the schedule cannot run
+        return self._observe(x, t)
+
+    def _observe(self, x: Tensor, t: Tensor) -> StepRecord:
+        self._sync()
+        cfg, m = self.config, self.model
+        k = self.num_seen + 1
+        k_e, k_d, k_w = self.thresholds(k)
+        if m.num_rules == 0:
+            err = float(t.square().mean().sqrt())
+            self.num_seen = k
+            self._store(x, t)
+            self._first_rule(x, t)
+            return StepRecord(k, "first", err, math.inf, -1, k_e, k_d, k_w, m.num_rules, added=1)
+        self.num_seen = k
+        self._store(x, t)
+        md2, Phi = self._evaluate(x)
+        J = int(md2.argmin())
+        md_min = math.sqrt(float(md2[J]))
+        y = Phi @ m.weight.view(-1, m.out_features)
+        e = float((t - y).square().mean().sqrt())
+        far, big = md_min > k_d, e > k_e
+        added = removed = 0
+        reshaped = budget_full = False
+        if far and big:
+            case = "A"
+            if cfg.max_rules is not None and m.num_rules >= cfg.max_rules:
+                budget_full = True
+            else:
+                c_new, w_new = self._new_rule((x - m.input_offset) / m.input_scale)
+                dup = (m.centers == c_new).all(1)
+                m.add_rules(c_new.unsqueeze(0), w_new.unsqueeze(0))
+                added = 1
+                if bool(dup.any()):  # the older rule with the same centre goes (spec §2.3)
+                    removed += m.remove_rules(torch.cat([dup, dup.new_zeros(1)]))
+            removed += self._prune()
+            Phi = None
+        elif far:
+            case = "B"
+        elif big:
+            case = "C"
+            reshaped = self._adjust_widths(J, k_w)
+            Phi = None if reshaped else Phi
+        else:
+            case = "D"
+        if cfg.consequents == "batch":
+            self._fit_batch()
+        else:
+            self._fit_recursive(x, t, Phi)
+        return StepRecord(k, case, e, md_min, J, k_e, k_d, k_w, m.num_rules, added, removed, reshaped,
+                          budget_full)
+
+    def _sync(self) -> None:
+        """Follow the network to a new dtype or device (after ``model.to(...)``)."""
+        kw = self._kw()
+        if self._x.dtype != kw["dtype"] or self._x.device != kw["device"]:
+            self._x, self._t = self._x.to(**kw), self._t.to(**kw)
+            if self.P is not None:
+                self.P = self.P.to(**kw)
+            if self.input_min is not None:
+                self.input_min, self.input_max = self.input_min.to(**kw), self.input_max.to(**kw)
+
+    @torch.no_grad()
+    def fit(
+        self,
+        X: Any,
+        T: Any,
+        *,
+        progress: bool | Callable[[int, int, StepRecord], None] = False,
+    ) -> list[StepRecord]:
+        """Learn from a data set in order, one pass (spec §2), and return the per-sample records.
+
+        Args:
+            X: inputs (n, r). T: targets (n, s) (or (n,) when s = 1).
+            progress: a callable ``progress(i, n, record)`` called after every sample, or True for a
+                plain text line on stderr every 10 %.
+
+        If ``input_range`` is unknown it is taken from X (per input min and max; a constant input gets
+        a range of ±0.5 around its value); if "three_phase" has no n_samples, n = len(X).
+        """
+        kw = self._kw()
+        r, s = self.model.in_features, self.model.out_features
+        X = torch.as_tensor(X.detach() if isinstance(X, Tensor) else X, **kw)
+        T = torch.as_tensor(T.detach() if isinstance(T, Tensor) else T, **kw)
+        if T.dim() == 1 and s == 1:
+            T = T.unsqueeze(1)
+        if X.dim() != 2 or X.shape[1] != r:
+            raise ValueError(f"X must have shape (n, {r}), got {tuple(X.shape)}")
+        if T.shape != (X.shape[0], s):
+            raise ValueError(f"T must have shape ({X.shape[0]}, {s}), got {tuple(T.shape)}")
+        if not (bool(torch.isfinite(X).all()) and bool(torch.isfinite(T).all())):
+            raise ValueError("X or T contains NaN or inf")
+        n = X.shape[0]
+        if self.input_min is None:
+            if n == 0:
+                raise ValueError("fit() needs data or an input_range")
+            lo, hi = X.amin(0), X.amax(0)
+            flat = hi <= lo
+            self._set_range(torch.where(flat, lo - 0.5, lo), torch.where(flat, hi + 0.5, hi))
+        if self.n_samples is None and self.config.schedule == "three_phase":
+            self.n_samples = n
+        if progress is True:
+            import sys
+
+            step = max(1, n // 10)
+
+            def progress(i, n, rec):
+                if i % step == 0 or i == n:
+                    print(f"fit: {i}/{n} samples, {rec.num_rules} rules", file=sys.stderr)
+
+        history = []
+        for i in range(n):
+            rec = self._observe(X[i], T[i])
+            history.append(rec)
+            if progress:
+                progress(i + 1, n, rec)
+        return history
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """The learner's state: config, samples seen, stored data or window, covariance (tensors cloned)."""
+        X, T = (self._x, self._t) if self.config.consequents == "recursive" else self._data()
+        return {
+            "format_version": STATE_VERSION,
+            "config": dataclasses.asdict(self.config),
+            "num_seen": self.num_seen,
+            "n_samples": self.n_samples,
+            "input_min": None if self.input_min is None else self.input_min.clone(),
+            "input_max": None if self.input_max is None else self.input_max.clone(),
+            "data_x": X.clone(),
+            "data_t": T.clone(),
+            "count": self._count,
+            "pos": self._pos,
+            "P": None if self.P is None else self.P.clone(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` output. Load the network's state first (its rule count is checked).
+
+        Raises:
+            ValueError: another config, a newer format, or tensors that do not fit the network.
+        """
+        if not isinstance(state, dict) or "format_version" not in state:
+            raise ValueError("not a GFNNLearner state dict")
+        if int(state["format_version"]) > STATE_VERSION:
+            raise ValueError(f"learner state format {state['format_version']} is newer than {STATE_VERSION}")
+        saved = GFNNConfig.from_dict(dict(state["config"]))
+        if saved != self.config:
+            raise ValueError("the state was saved with another GFNNConfig; build the learner with "
+                             "GFNNConfig.from_dict(state['config'])")
+        kw = self._kw()
+        m = self.model
+        r, s = m.in_features, m.out_features
+        X = torch.as_tensor(state["data_x"]).to(**kw)
+        T = torch.as_tensor(state["data_t"]).to(**kw)
+        count, pos = int(state["count"]), int(state["pos"])
+        if X.dim() != 2 or X.shape[1] != r or T.shape != (X.shape[0], s):
+            raise ValueError(f"stored data have shapes {tuple(X.shape)}, {tuple(T.shape)}; the network has "
+                             f"r={r}, s={s}")
+        recursive = self.config.consequents == "recursive"
+        if not 0 <= count <= X.shape[0] or (recursive and X.shape[0] != self.config.window):
+            raise ValueError("stored data do not match the learner's window or count")
+        P = state["P"]
+        if self.config.consequents == "recursive":
+            M = m.num_rules * m.num_terms
+            if P is None or tuple(P.shape) != (M, M):
+                raise ValueError(f"covariance has shape {None if P is None else tuple(P.shape)}, the network "
+                                 f"needs ({M}, {M}); load the network's state first")
+            P = P.to(**kw).clone()
+        lo, hi = state["input_min"], state["input_max"]
+        self.num_seen = int(state["num_seen"])
+        self.n_samples = state["n_samples"]
+        self.input_min = None if lo is None else lo.to(**kw).clone()
+        self.input_max = None if hi is None else hi.to(**kw).clone()
+        self._x, self._t = X.clone(), T.clone()
+        self._count, self._pos = count, pos
+        self.P = P if self.config.consequents == "recursive" else None
