@@ -197,8 +197,9 @@ def load_checkpoint(
 ) -> dict[str, Any]:
     """Load a resume file into an existing network (any rule count), learner and optimiser.
 
-    All or nothing: if any part is rejected, the network, learner and optimiser are restored to their
-    state before the call and :class:`CheckpointError` is raised.
+    All or nothing: if any part is rejected (a learner built with another config, say), the network,
+    learner and optimiser are restored to their state before the call and :class:`CheckpointError` is
+    raised.
 
     Returns:
         the checkpoint's ``meta`` dict.
@@ -211,13 +212,6 @@ def load_checkpoint(
         raise CheckpointError(f"{where}: checkpoint holds no learner state")
     if optimizer is not None and payload.get("optimizer") is None:
         raise CheckpointError(f"{where}: checkpoint holds no optimizer state")
-    if learner is not None:
-        ours = _config_dict(getattr(learner, "config", None))
-        theirs = payload.get("learner_config")
-        if ours is not None and theirs is not None and _jsonish(ours) != _jsonish(theirs):
-            keys = set(ours) | set(theirs)
-            diff = sorted(k for k in keys if _jsonish(ours.get(k)) != _jsonish(theirs.get(k)))
-            raise CheckpointError(f"{where}: learner config differs from the checkpoint's in {diff}")
     dtype = model.centers.dtype
     state = {k: (v.to(dtype) if isinstance(v, Tensor) and v.is_floating_point() else v)
              for k, v in payload["model"].items()}
@@ -238,15 +232,6 @@ def load_checkpoint(
             optimizer.load_state_dict(optimizer_snapshot)
         raise CheckpointError(f"{where}: checkpoint rejected, nothing changed: {exc}") from exc
     return dict(payload.get("meta") or {})
-
-
-def _jsonish(value):
-    """Normalise tuples to lists (asdict keeps tuples, a round trip through torch/JSON may not)."""
-    if isinstance(value, dict):
-        return {k: _jsonish(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonish(v) for v in value]
-    return value
 
 
 def resume(path: str | os.PathLike, *, dtype: torch.dtype | None = None, device=None):
@@ -271,25 +256,13 @@ def resume(path: str | os.PathLike, *, dtype: torch.dtype | None = None, device=
         cfg = payload.get("learner_config")
         if not isinstance(cfg, dict):
             raise CheckpointError(f"{path}: checkpoint holds learner state but no learner config")
-        learner = GFNNLearner(model, _config_from_dict(GFNNConfig, cfg))
+        try:
+            config = GFNNConfig.from_dict(cfg)
+        except (TypeError, ValueError) as exc:
+            raise CheckpointError(f"{path}: invalid learner config: {exc}") from None
+        learner = GFNNLearner(model, config)
     meta = load_checkpoint(path, model, learner)
     return model, learner, meta
-
-
-def _config_from_dict(cls, cfg: Mapping[str, Any]):
-    """Build a config dataclass from ``asdict`` output, turning lists back into tuples where the field's
-    default is a tuple."""
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(cfg) - set(fields))
-    if unknown:
-        raise CheckpointError(f"config has unknown fields {unknown} for {cls.__name__}")
-    kwargs = {}
-    for k, v in cfg.items():
-        default = fields[k].default
-        if isinstance(v, list) and isinstance(default, tuple):
-            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
-        kwargs[k] = v
-    return cls(**kwargs)
 
 
 # ---------------------------------------------------------------------------------------------- export

@@ -326,3 +326,89 @@ def test_checkpoint_mismatched_network(tmp_path):
         load_checkpoint(path, make_model(), learner=object())
     with pytest.raises(TypeError, match="GFNN"):
         save_checkpoint(tmp_path / "d.pt", torch.nn.Linear(1, 1))
+
+
+# ---------------------------------------------------------------------------------------------- learner
+def _stream(n, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.rand(n, 2, generator=g, dtype=dtype) * 4 - 2
+    T = torch.stack([torch.sin(X[:, 0]) * X[:, 1], torch.cos(X[:, 1])], 1)
+    return X, T
+
+
+def _learner(consequents, dtype=torch.float64):
+    from afnc_torch.learning import GFNNConfig, GFNNLearner
+
+    cfg = GFNNConfig(schedule="exponential", e_max=0.5, e_min=0.05, k_mf=0.3, k_overlap=1.5, k_err=0.002,
+                     consequents=consequents, window=60, forgetting=0.999, input_range=((-2, -2), (2, 2)),
+                     scale_inputs=True, max_rules=12)
+    model = GFNN(2, 2, dtype=dtype)
+    return model, GFNNLearner(model, cfg)
+
+
+@pytest.mark.parametrize("consequents", ["recursive", "batch"])
+def test_resume_continues_identically(tmp_path, consequents):
+    """Save mid-stream, resume from the file alone, and the next samples give the identical model."""
+    from afnc_torch.checkpoints import resume
+
+    X, T = _stream(80)
+    model, learner = _learner(consequents)
+    learner.fit(X[:50], T[:50])
+    save_checkpoint(tmp_path / "c.pt", model, learner, meta={"seen": 50})
+    learner.fit(X[50:], T[50:])
+    model2, learner2, meta = resume(tmp_path / "c.pt")
+    assert meta == {"seen": 50} and learner2.num_seen == 50
+    learner2.fit(X[50:], T[50:])
+    assert model2.num_rules == model.num_rules
+    assert_same_state(model2, state(model))
+
+
+def test_load_learner_into_existing_objects_of_another_rule_count(tmp_path):
+    X, T = _stream(60)
+    model, learner = _learner("recursive")
+    learner.fit(X, T)
+    save_checkpoint(tmp_path / "c.pt", model, learner)
+    model2, learner2 = _learner("recursive")
+    learner2.fit(X[:5], T[:5])
+    assert model2.num_rules != model.num_rules
+    load_checkpoint(tmp_path / "c.pt", model2, learner2)
+    assert_same_state(model2, state(model))
+    torch.testing.assert_close(learner2.P, learner.P, rtol=0, atol=0)
+
+
+def test_learner_of_another_config_rejected_and_nothing_changes(tmp_path):
+    """The network loads first; when the learner then refuses, both are rolled back."""
+    X, T = _stream(60)
+    model, learner = _learner("recursive")
+    learner.fit(X, T)
+    save_checkpoint(tmp_path / "c.pt", model, learner)
+    model2, learner2 = _learner("batch")
+    learner2.fit(X[:7], T[:7])
+    before, seen = state(model2), learner2.num_seen
+    with pytest.raises(CheckpointError, match="nothing changed"):
+        load_checkpoint(tmp_path / "c.pt", model2, learner2)
+    assert_same_state(model2, before)
+    assert learner2.num_seen == seen
+    learner2.fit(X[7:9], T[7:9])  # still usable
+
+
+def test_resume_rejects_bad_learner_config(tmp_path):
+    from afnc_torch.checkpoints import resume
+
+    model, learner = _learner("recursive")
+    X, T = _stream(10)
+    learner.fit(X, T)
+    path = save_checkpoint(tmp_path / "c.pt", model, learner)
+    payload = torch.load(path, weights_only=True)
+    payload["learner_config"]["no_such_field"] = 1
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="invalid learner config"):
+        resume(path)
+    payload["learner_config"] = None
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="no learner config"):
+        resume(path)
+    payload["model_spec"]["out_features"] = "two"
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="invalid model description"):
+        resume(path)
