@@ -7,6 +7,8 @@ from importlib.metadata import PackageNotFoundError, version
 
 from .gfnn import GFNN
 from .learning import GFNNConfig, GFNNLearner, StepRecord
+from .plants import INTEGRATORS, CompanionSystem, TwoLinkArm
+from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 try:
     __version__ = version("afnc-torch")
@@ -18,5 +20,11 @@ __all__ = [
     "GFNNConfig",
     "GFNNLearner",
     "StepRecord",
+    "CompanionSystem",
+    "INTEGRATORS",
+    "TwoLinkArm",
+    "Disturbance",
+    "EllipseTrajectory",
+    "SumOfSines",
     "__version__",
 ]

@@ -1,0 +1,16 @@
+"""Plants: companion-form systems of eq. (1) and the two-link manipulator of eq. (25)."""
+
+from .base import INTEGRATORS, CompanionSystem, rk4_step, semi_implicit_euler_step
+from .two_link import DEFAULT_URDF, ArmParameters, TwoLinkArm, arm_coefficients, read_two_link_urdf
+
+__all__ = [
+    "INTEGRATORS",
+    "CompanionSystem",
+    "rk4_step",
+    "semi_implicit_euler_step",
+    "DEFAULT_URDF",
+    "ArmParameters",
+    "TwoLinkArm",
+    "arm_coefficients",
+    "read_two_link_urdf",
+]
