@@ -1,0 +1,341 @@
+"""The adaptive law of the paper's eqs. (14)-(17): gradient adaptation of the G-FNN consequents with
+projection onto the constraint set Gamma = {||w_i|| <= ||w_i(0)||} (eq. 16, Theorem 4.1).
+
+Two layers, as torch.optim does (``SGD`` + ``sgd()``):
+
+* :func:`adaptive_law_step` / :func:`projected_step`: pure functional kernels, batched over any leading
+  dimensions (e.g. ``(B, u*p, s)`` for B plants evaluated at once). No autograd, no Python branching on
+  data, so one implementation serves the single controller and batched evaluations.
+* :class:`AdaptiveLaw`: a ``torch.optim.Optimizer`` over a G-FNN's ``weight`` Parameter (u, p, s), whose
+  rule-major reshape (u*p, s) is the W of eq. (3). Its state (``w0``, ``bound``) follows the network's
+  rule edits through the network's resize hook, and ``state_dict`` round trips (with shape checks).
+
+Discrete projection. Over a step of length dt the rate of eq. (14), g_i = kappa Phi e^T P b_i, is first
+projected as in eq. (17) (its radial component is removed when w_i is on the boundary and g_i points
+outward), then the Euler step is taken and the result is projected back onto the ball (radially). The
+second projection is what makes Theorem 4.1 hold after every discrete step: Euler along the tangent of a
+sphere leaves the sphere by O(dt^2), and a step from the interior can cross the boundary.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Iterable
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+from torch.optim import Optimizer
+
+__all__ = [
+    "AdaptiveLaw",
+    "LawStep",
+    "adaptive_law_rate",
+    "adaptive_law_step",
+    "projected_step",
+    "CASE_NAMES",
+]
+
+# the cases of eq. (17), as returned per output column by the kernels
+CASE_NAMES = ("interior", "boundary_inward", "boundary_projected", "clipped")
+INTERIOR, BOUNDARY_INWARD, BOUNDARY_PROJECTED, CLIPPED = range(4)
+
+
+class LawStep(NamedTuple):
+    """Result of one discrete step of the law.
+
+    Attributes:
+        weight: the new W (..., N, s).
+        case: (..., s) int64, which case of eq. (17) applied to each column ``w_i``:
+            0 interior (first line of 17), 1 on the boundary moving inward (first line), 2 on the boundary
+            with the outward component removed (second line), 3 a step from the interior that crossed the
+            boundary and was projected back onto it.
+    """
+
+    weight: Tensor
+    case: Tensor
+
+
+def _boundary_tol(dtype: torch.dtype) -> float:
+    return 64 * torch.finfo(dtype).eps
+
+
+def adaptive_law_rate(phi: Tensor, error: Tensor, PB: Tensor, kappa: float | Tensor) -> Tensor:
+    """The unprojected rate of eq. (14): G[..., :, i] = kappa * Phi * (e^T P b_i).
+
+    Args:
+        phi: regressor Phi(z_d) (..., N), N = u*p, rule-major as :meth:`GFNN.regressor` returns it.
+        error: the tracking error vector e = [e; e'; ...; e^(n-1)] (..., m*n) (eq. 6), e = z_d - z.
+        PB: P @ B (..., m*n, s) with P from eq. (15) and B = [0; G] (eq. 12); broadcast over the batch.
+        kappa: the adaptation gain (> 0), a float or a tensor broadcastable to (..., 1, 1).
+    Returns:
+        G: (..., N, s).
+    """
+    r = (error.unsqueeze(-2) @ PB).squeeze(-2)  # (..., s): e^T P b_i
+    if isinstance(kappa, Tensor) and kappa.ndim:
+        kappa = kappa.reshape(kappa.shape + (1, 1))
+    return (kappa * phi.unsqueeze(-1)) * r.unsqueeze(-2)
+
+
+def projected_step(W: Tensor, bound: Tensor, G: Tensor, dt: float | Tensor) -> LawStep:
+    """One discrete step of the projection algorithm (eq. 17) for a given unprojected rate G.
+
+    Args:
+        W: current weights (..., N, s); each column w_i is projected separately.
+        bound: the radii (..., s), ``||w_i(0)||`` (times a margin); >= 0.
+        G: the rate of eq. (14) (..., N, s) (see :func:`adaptive_law_rate`).
+        dt: the step length (> 0), a float or a tensor broadcastable to (..., 1, 1).
+    Returns:
+        :class:`LawStep` with the new W (||w_i|| <= bound_i after the step whenever it held before, and
+        also when it did not: the result is always inside the ball) and the case per column.
+    """
+    if isinstance(dt, Tensor) and dt.ndim:
+        dt = dt.reshape(dt.shape + (1, 1))
+    tol = _boundary_tol(W.dtype)
+    wn2 = (W * W).sum(-2)  # (..., s)
+    wg = (W * G).sum(-2)
+    b2 = bound * bound
+    on = wn2 >= b2 * (1 - tol)
+    outward = on & (wg > 0)
+    coef = torch.where(outward, wg / wn2.clamp_min(torch.finfo(W.dtype).tiny), torch.zeros_like(wg))
+    W_new = W + dt * (G - coef.unsqueeze(-2) * W)
+    nn2 = (W_new * W_new).sum(-2)
+    over = nn2 > b2
+    # radial projection; the (1 - 4 eps) keeps rounding of the product from leaving the ball
+    shrink = bound * (1 - 4 * torch.finfo(W.dtype).eps) / nn2.clamp_min(torch.finfo(W.dtype).tiny).sqrt()
+    scale = torch.where(over, shrink, torch.ones_like(nn2))
+    W_new = W_new * scale.unsqueeze(-2)
+    case = torch.where(
+        outward,
+        BOUNDARY_PROJECTED,
+        torch.where(on, BOUNDARY_INWARD, torch.where(over, CLIPPED, INTERIOR)),
+    )
+    return LawStep(W_new, case)
+
+
+def adaptive_law_step(
+    W: Tensor,
+    bound: Tensor,
+    phi: Tensor,
+    error: Tensor,
+    PB: Tensor,
+    kappa: float | Tensor,
+    dt: float | Tensor,
+) -> LawStep:
+    """One discrete step of the adaptive law with projection, eqs. (14) and (17), batched.
+
+    Shapes: W (..., N, s), bound (..., s), phi (..., N), error (..., m*n), PB (..., m*n, s) (broadcast),
+    kappa and dt scalars or tensors broadcastable to the batch. See :func:`projected_step`.
+    """
+    return projected_step(W, bound, adaptive_law_rate(phi, error, PB, kappa), dt)
+
+
+def _check_float(name: str, value, *, positive: bool = True) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    value = float(value)
+    if not (value == value) or value in (float("inf"), float("-inf")):
+        raise ValueError(f"{name} must be finite, got {value}")
+    if positive and value <= 0:
+        raise ValueError(f"{name} must be > 0, got {value}")
+    return value
+
+
+class AdaptiveLaw(Optimizer):
+    """The adaptive law (14) with projection (17) as an optimiser over G-FNN consequents. No autograd.
+
+    Args:
+        params: a :class:`~afnc_torch.GFNN` (its ``weight`` is adapted and its rule edits are followed),
+            or an iterable of weight Parameters of shape (u, p, s) (then call :meth:`attach` for each
+            network whose rules may change).
+        kappa: the adaptation gain kappa > 0 of eq. (14).
+        PB: P @ B (m*n, s): P from eq. (15) (see :func:`~afnc_torch.lyap`), B = [0; G_hat] (eq. 12).
+        margin: the radius is ``margin * ||w_i(0)||``; 1 is the paper's (eq. 16), > 1 gives the law room
+            to grow the weights.
+
+    State per parameter: ``w0`` (u, p, s), the weights recorded by :meth:`reset_bounds`; ``bound`` (s,),
+    the radii; ``step`` (number of steps); ``case_counts`` (4, s), how often each case of (17) applied.
+    The first :meth:`step` records W(0) if :meth:`reset_bounds` was never called.
+
+    On a rule edit of an attached network: added rules append their weights to ``w0`` and grow the
+    radius to ``sqrt(bound^2 + margin^2 ||new rows||^2)`` (so the ball still holds the current W);
+    removed rules drop their rows of ``w0`` and keep the radius (removing rows cannot leave the ball);
+    a ``load`` resets the bounds from the loaded weights.
+    """
+
+    def __init__(self, params, *, kappa: float, PB: Tensor, margin: float = 1.0) -> None:
+        kappa = _check_float("kappa", kappa)
+        margin = _check_float("margin", margin)
+        if margin < 1:
+            raise ValueError(f"margin must be >= 1 (the paper's radius is ||w_i(0)||), got {margin}")
+        networks = []
+        if isinstance(params, nn.Module):
+            if not hasattr(params, "register_resize_hook"):
+                raise TypeError("AdaptiveLaw needs a GFNN (with register_resize_hook) or parameters")
+            networks.append(params)
+            params = [params.weight]
+        elif isinstance(params, Tensor):
+            raise TypeError("params must be a GFNN or an iterable of Parameters, not a single tensor")
+        params = list(params) if isinstance(params, Iterable) else params
+        for p in params:
+            if isinstance(p, dict):
+                continue
+            if not isinstance(p, Tensor) or p.ndim != 3:
+                raise ValueError("AdaptiveLaw adapts G-FNN weights of shape (u, p, s)")
+        PB = self._check_PB(PB, params)
+        super().__init__(params, {"kappa": kappa, "PB": PB, "margin": margin})
+        self._handles = []
+        for net in networks:
+            self.attach(net)
+
+    @staticmethod
+    def _check_PB(PB, params) -> Tensor:
+        if not isinstance(PB, Tensor):
+            raise TypeError(f"PB must be a torch.Tensor, got {type(PB).__name__}")
+        if PB.ndim != 2:
+            raise ValueError(f"PB must have shape (m*n, s), got {tuple(PB.shape)}")
+        if not bool(torch.isfinite(PB).all()):
+            raise ValueError("PB contains NaN or inf")
+        for p in params:
+            if isinstance(p, Tensor) and p.shape[-1] != PB.shape[-1]:
+                raise ValueError(f"PB has {PB.shape[-1]} columns but the weights have s = {p.shape[-1]}")
+        return PB.detach().clone()
+
+    # ------------------------------------------------------------------ structure following
+    def attach(self, network) -> None:
+        """Follow ``network``'s rule edits (its ``weight`` must be one of this law's parameters)."""
+        if not any(p is network.weight for g in self.param_groups for p in g["params"]):
+            raise ValueError("the network's weight is not a parameter of this AdaptiveLaw")
+        self._handles.append(network.register_resize_hook(self._on_resize))
+
+    @torch.no_grad()
+    def _on_resize(self, network, event) -> None:
+        p = network.weight
+        st = self.state.get(p)
+        if not st:
+            return
+        margin = self._group_of(p)["margin"]
+        if event.kind == "add":
+            new = p[-event.num_added:] if event.num_added else p[:0]
+            st["w0"] = torch.cat([st["w0"], new.detach().clone()])
+            add2 = (new * new).sum((0, 1))
+            st["bound"] = (st["bound"] ** 2 + margin**2 * add2).sqrt()
+        elif event.kind == "remove":
+            st["w0"] = st["w0"][event.keep.to(st["w0"].device)]
+        else:  # "load": every rule replaced
+            self._reset(p, margin)
+
+    def _group_of(self, p: Tensor) -> dict:
+        for g in self.param_groups:
+            if any(q is p for q in g["params"]):
+                return g
+        raise ValueError("tensor is not a parameter of this AdaptiveLaw")  # pragma: no cover
+
+    @torch.no_grad()
+    def _reset(self, p: Tensor, margin: float) -> None:
+        st = self.state[p]
+        st["w0"] = p.detach().clone()
+        st["bound"] = margin * p.detach().flatten(0, 1).norm(dim=0)
+        st.setdefault("step", 0)
+        st.setdefault("case_counts", torch.zeros(4, p.shape[-1], dtype=torch.long, device=p.device))
+
+    @torch.no_grad()
+    def reset_bounds(self) -> None:
+        """Record W(0) = the current weights and the radii ``margin * ||w_i(0)||`` (eq. 16).
+
+        Call it when the learner has refitted W (the moments the controller's W(0) policy names).
+        """
+        for g in self.param_groups:
+            for p in g["params"]:
+                self._reset(p, g["margin"])
+
+    def bounds(self, p: Tensor | None = None) -> Tensor:
+        """The radii (s,) of a parameter (default: the first)."""
+        p = self.param_groups[0]["params"][0] if p is None else p
+        st = self.state.get(p)
+        if not st:
+            raise ValueError("no bounds recorded yet: call reset_bounds() or step() first")
+        return st["bound"]
+
+    # ------------------------------------------------------------------ the law
+    @torch.no_grad()
+    def step(self, regressor: Tensor, error: Tensor, dt: float, *, rate: Tensor | None = None) -> Tensor:
+        """Integrate the law (17) over ``dt`` for every parameter.
+
+        Args:
+            regressor: Phi(z_d) (u*p,), rule-major (``GFNN.regressor``), for the current rule base.
+            error: the tracking error vector (m*n,), e = z_d - z stacked as [e; e'; ...].
+            dt: step length (> 0).
+            rate: optional precomputed unprojected rate (u*p, s) (e.g. the law's rate averaged over a
+                block of control steps); then ``regressor`` and ``error`` are ignored (may be None).
+        Returns:
+            the cases (s,) of eq. (17) for the last parameter (see :class:`LawStep`).
+        """
+        dt = _check_float("dt", dt)
+        case = None
+        for g in self.param_groups:
+            for p in g["params"]:
+                u, pp, s = p.shape
+                if rate is None:
+                    self._check_step_inputs(regressor, error, u * pp, g["PB"])
+                    G = adaptive_law_rate(regressor, error, g["PB"], g["kappa"])
+                else:
+                    if not isinstance(rate, Tensor) or tuple(rate.shape) != (u * pp, s):
+                        raise ValueError(f"rate must have shape ({u * pp}, {s})")
+                    G = rate
+                st = self.state[p]
+                if not st:
+                    self._reset(p, g["margin"])
+                if st["w0"].shape != p.shape:
+                    raise ValueError(
+                        f"law state has w0 of shape {tuple(st['w0'].shape)} but the weight is "
+                        f"{tuple(p.shape)}: attach() the network so the law follows its rule edits"
+                    )
+                res = projected_step(p.detach().reshape(u * pp, s), st["bound"], G, dt)
+                p.copy_(res.weight.view(u, pp, s))
+                st["step"] += 1
+                one = torch.ones_like(res.case).unsqueeze(0)
+                st["case_counts"].scatter_add_(0, res.case.unsqueeze(0), one)
+                case = res.case
+        return case
+
+    @staticmethod
+    def _check_step_inputs(regressor, error, N: int, PB: Tensor) -> None:
+        if not isinstance(regressor, Tensor) or not isinstance(error, Tensor):
+            raise TypeError("regressor and error must be torch.Tensors")
+        if regressor.shape != (N,):
+            raise ValueError(
+                f"regressor must have shape ({N},) for the current rules, got {tuple(regressor.shape)}"
+            )
+        if error.shape != (PB.shape[0],):
+            raise ValueError(f"error must have shape ({PB.shape[0]},), got {tuple(error.shape)}")
+        if not (bool(torch.isfinite(regressor).all()) and bool(torch.isfinite(error).all())):
+            raise ValueError("regressor or error contains NaN or inf")
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self):
+        sd = super().state_dict()
+        return copy.deepcopy(sd)
+
+    def load_state_dict(self, state_dict) -> None:
+        """Load a state dict; shapes of ``w0``/``bound`` must match the current weights (else ValueError)."""
+        groups = self.param_groups
+        saved = state_dict.get("state", {})
+        params = [p for g in groups for p in g["params"]]
+        for idx, st in saved.items():
+            if not isinstance(idx, int) or not 0 <= idx < len(params):
+                raise ValueError(f"state for unknown parameter index {idx!r}")
+            p = params[idx]
+            if "w0" in st and tuple(st["w0"].shape) != tuple(p.shape):
+                raise ValueError(
+                    f"saved law state has w0 {tuple(st['w0'].shape)}, the weight is {tuple(p.shape)}"
+                )
+            if "bound" in st and tuple(st["bound"].shape) != (p.shape[-1],):
+                raise ValueError(f"saved law bound has shape {tuple(st['bound'].shape)}")
+        for g in state_dict.get("param_groups", []):
+            if "PB" in g:
+                self._check_PB(g["PB"], params)
+        super().load_state_dict(state_dict)
+        for st in self.state.values():  # Optimizer casts every non-"step" entry to the weight dtype
+            if "case_counts" in st:
+                st["case_counts"] = st["case_counts"].long()

@@ -1,0 +1,500 @@
+"""The adaptive fuzzy neural controller (AFNC, eq. 11) and the baseline controllers, behind one interface.
+
+Every controller is driven by :func:`afnc_torch.simulate` through three calls per control step k:
+
+    tau = controller.act(k, state)                 # (B, m) torque from the state (B, m*n)
+    if controller.needs_acceleration(k): qdd = plant acceleration at (state, tau, t_k)
+    controller.update(k, state, tau, qdd)          # learning and adaptation (qdd may be None)
+
+after ``controller.start(times, desired, dt)`` has handed over the whole desired trajectory: ``desired``
+(T, 3m) = [z_d, z_d', z_d''] for the two-link arm (the G-FNN input z_bar_d of eq. 2, n = 2). Work that
+depends only on the desired trajectory (the regressor Phi(z_bar_d) and the feed-forward W^T Phi) is done
+once per block of ``update_every`` steps, so the per-step cost is a few tensor operations.
+
+The PD-like term (spec §5): ``pd="torque"`` adds K e_vec to the torque as eq. (11) writes it;
+``pd="inverse_gain"`` adds G_hat^-1 K e_vec as eqs. (7)-(10) do, with a constant nominal input gain G_hat
+(for the arm G = M(q)^-1, and G_hat = M(q_nominal)^-1). The Lyapunov equation (15) is solved for
+A = companion(K, G_hat) (eq. 13) with ``torque`` and A = companion(K) (eq. 12's Lambda, since
+G G_hat^-1 ~ I) with ``inverse_gain``; b_i are the columns of B = [0; G_hat] in both.
+
+Controllers: :class:`PDController` (the PD-like term alone), :class:`InverseDynamicsController` (exact
+inverse-dynamics feed-forward at the desired state, which knows M, Q and tau_d, plus the PD term),
+:class:`RBFController` (a fixed grid of Gaussian rules with the same adaptive law) and :class:`AFNC`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .adaptive import AdaptiveLaw
+from .gfnn import GFNN
+from .learning import GFNNConfig, GFNNLearner
+from .lyapunov import companion_matrix, input_matrix, lyap
+
+__all__ = [
+    "AFNC",
+    "AFNCConfig",
+    "Controller",
+    "InverseDynamicsController",
+    "PDController",
+    "PD_READINGS",
+    "RBFController",
+    "W0_POLICIES",
+    "pd_gain_matrix",
+]
+
+PD_READINGS = ("torque", "inverse_gain")
+W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
+ACCELERATIONS = ("plant", "finite_difference")
+
+
+def pd_gain_matrix(K2, K1, dtype=torch.float64, device=None) -> Tensor:
+    """K = [K_2 K_1] (m, 2m) of eq. (7) from diagonal gains (sequences of m floats) or (m, m) matrices."""
+    def mat(x):
+        x = torch.as_tensor(x, dtype=dtype, device=device)
+        return torch.diag(x) if x.ndim == 1 else x
+    K2m, K1m = mat(K2), mat(K1)
+    if K2m.ndim != 2 or K2m.shape != K1m.shape or K2m.shape[0] != K2m.shape[1]:
+        raise ValueError(f"K2 and K1 must be m gains or (m, m) matrices of one size, got {tuple(K2m.shape)}, "
+                         f"{tuple(K1m.shape)}")
+    return torch.cat([K2m, K1m], dim=1)
+
+
+def _check_state(state: Tensor, mn: int) -> None:
+    if not isinstance(state, Tensor) or state.ndim != 2 or state.shape[1] != mn:
+        shape = tuple(state.shape) if isinstance(state, Tensor) else type(state).__name__
+        raise ValueError(f"state must have shape (B, {mn}), got {shape}")
+
+
+class Controller(nn.Module):
+    """The interface :func:`~afnc_torch.simulate` drives (see the module doc).
+
+    Args:
+        K: (m, m*n) gains [K_n ... K_1] of the PD-like term (for n = 2: [K_2 K_1]).
+        pd: "torque" (eq. 11) or "inverse_gain" (eqs. 7-10, through ``G_hat``).
+        G_hat: nominal input gain (m, m); needed for ``inverse_gain`` (identity when None).
+    """
+
+    name = "controller"
+
+    def __init__(self, K: Tensor, *, pd: str = "inverse_gain", G_hat: Tensor | None = None) -> None:
+        super().__init__()
+        if pd not in PD_READINGS:
+            raise ValueError(f"unknown pd reading {pd!r}; choose one of {list(PD_READINGS)}")
+        if not isinstance(K, Tensor) or K.ndim != 2 or K.shape[1] % K.shape[0]:
+            raise ValueError("K must be a tensor of shape (m, m*n)")
+        m, mn = K.shape
+        if G_hat is None:
+            G_hat = torch.eye(m, dtype=K.dtype, device=K.device)
+        if not isinstance(G_hat, Tensor) or G_hat.shape != (m, m):
+            raise ValueError(f"G_hat must be a ({m}, {m}) tensor")
+        G_hat = G_hat.to(K.dtype)
+        if not bool(torch.isfinite(G_hat).all()) or abs(float(torch.linalg.det(G_hat))) < 1e-12:
+            raise ValueError("G_hat must be finite and invertible")
+        self.m, self.n = m, mn // m
+        self.pd = pd
+        A = companion_matrix(K, G_hat if pd == "torque" else None)
+        lam = torch.linalg.eigvals(A).real.max()
+        if not bool(lam < 0):
+            raise ValueError(
+                f"the PD-like gains K give a non-Hurwitz error matrix A (max Re(eig) = {float(lam):.4g}); "
+                "choose K with s^n + K_1 s^(n-1) + ... + K_n Hurwitz"
+            )
+        gain = K if pd == "torque" else torch.linalg.solve(G_hat, K)  # G_hat^-1 K
+        self.register_buffer("K", K.clone())
+        self.register_buffer("G_hat", G_hat.clone())
+        self.register_buffer("A", A)
+        self.register_buffer("pd_gain_T", gain.t().contiguous())  # (mn, m): tau_pd = e_vec @ pd_gain_T
+        self._times: Tensor | None = None
+        self._xd: Tensor | None = None
+        self._zd: Tensor | None = None
+        self.dt = 0.0
+
+    def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
+        """Hand over the desired signals: times (T,), desired (T, (n+1) m) = [z_d, ..., z_d^(n)]."""
+        mn = self.m * self.n
+        if desired.ndim != 2 or desired.shape[1] != mn + self.m or desired.shape[0] != times.shape[0]:
+            raise ValueError(f"desired must have shape (T, {mn + self.m}), got {tuple(desired.shape)}")
+        self._times = times
+        self._zd = desired
+        self._xd = desired[:, :mn]
+        self.dt = float(dt)
+
+    def error(self, k: int, state: Tensor) -> Tensor:
+        """e_vec = x_d - x (B, m*n) of eq. (6) at step k."""
+        return self._xd[k] - state
+
+    def act(self, k: int, state: Tensor) -> Tensor:
+        """The torque (B, m) at step k."""
+        return self.error(k, state) @ self.pd_gain_T
+
+    def needs_acceleration(self, k: int) -> bool:
+        """Whether :meth:`update` at step k wants the plant's actual z^(n)."""
+        return False
+
+    def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
+        """Learning and adaptation after step k's torque (nothing for fixed controllers)."""
+
+    def stats(self) -> dict[str, Any]:
+        """Scalars for the record at the current block (rule count, weight norms, ...)."""
+        return {}
+
+    def num_parameters(self) -> int:
+        """Adjustable parameters (0 for fixed controllers)."""
+        return 0
+
+
+class PDController(Controller):
+    """The PD-like term alone: tau = K e_vec (``torque``) or G_hat^-1 K e_vec (``inverse_gain``)."""
+
+    name = "pd"
+
+
+class InverseDynamicsController(Controller):
+    """PD plus the exact inverse-dynamics feed-forward at the desired state (knows M, Q and tau_d):
+
+        tau = M(q_d) q_d'' + Q(q_d, q_d') + tau_d(t) + PD term.
+
+    Args:
+        inverse_dynamics: callable ``(q, qd, qdd, t) -> tau`` on (T, m) tensors and times (T,), e.g.
+            built from ``TwoLinkArm.inverse_dynamics`` and the disturbance model.
+        K, pd, G_hat: as :class:`Controller`.
+    """
+
+    name = "pd_exact_ff"
+
+    def __init__(self, inverse_dynamics: Callable, K: Tensor, *, pd: str = "inverse_gain",
+                 G_hat: Tensor | None = None) -> None:
+        super().__init__(K, pd=pd, G_hat=G_hat)
+        self.inverse_dynamics = inverse_dynamics
+        self._ff: Tensor | None = None
+
+    def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
+        super().start(times, desired, dt)
+        m = self.m
+        self._ff = self.inverse_dynamics(desired[:, :m], desired[:, m:2 * m], desired[:, 2 * m:], times)
+
+    def act(self, k: int, state: Tensor) -> Tensor:
+        return self._ff[k] + self.error(k, state) @ self.pd_gain_T
+
+
+class _AdaptiveNetworkController(Controller):
+    """Shared machinery: tau = W^T Phi(z_bar_d) + PD, W adapted by the law (17) once per block."""
+
+    def __init__(self, K: Tensor, *, pd: str, G_hat: Tensor | None, kappa: float, Q: Tensor | None,
+                 margin: float, update_every: int, adapt: bool) -> None:
+        super().__init__(K, pd=pd, G_hat=G_hat)
+        if isinstance(update_every, bool) or not isinstance(update_every, int) or update_every < 1:
+            raise ValueError(f"update_every must be a positive int, got {update_every!r}")
+        mn = self.m * self.n
+        Q = torch.eye(mn, dtype=K.dtype, device=K.device) if Q is None else Q.to(K.dtype)
+        if Q.shape != (mn, mn):
+            raise ValueError(f"Q must be ({mn}, {mn}), got {tuple(Q.shape)}")
+        if not bool((torch.linalg.eigvalsh(0.5 * (Q + Q.t())) > 0).all()):
+            raise ValueError("Q must be symmetric positive definite")
+        P = lyap(self.A, Q)
+        self.register_buffer("P", P)
+        self.register_buffer("PB", P @ input_matrix(self.G_hat, self.n))
+        self.kappa = float(kappa)
+        self.margin = float(margin)
+        self.update_every = update_every
+        self.adapt = bool(adapt)
+        self._k0 = -1
+        self._phi: Tensor | None = None
+        self._ff: Tensor | None = None
+        self._R: Tensor | None = None
+        self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
+
+    # the network the controller evaluates (its weight is adapted by self.law)
+    policy: GFNN
+    law: AdaptiveLaw
+
+    def _block(self, k: int) -> None:
+        """Regressor and feed-forward for the block starting at step k (one batched call each)."""
+        L = self.update_every
+        self._k0 = k
+        zd = self._zd[k:k + L]
+        net = self.policy
+        if net.num_rules:
+            W = net.weight.detach().view(-1, self.m)
+            phi = net.regressor(zd)  # (L, N)
+            # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
+            self._phi = phi.masked_fill(phi.abs() < 1e-150, 0.0)
+            self._ff = self._phi @ W  # (L, m)
+        else:
+            self._phi = None
+            self._ff = zd.new_zeros(zd.shape[0], self.m)
+        self._R = zd.new_zeros(zd.shape[0], self.m)
+
+    def act(self, k: int, state: Tensor) -> Tensor:
+        if k - self._k0 >= self.update_every or k < self._k0 or self._k0 < 0:
+            self._block(k)
+        i = k - self._k0
+        e = self._xd[k] - state
+        if self.adapt and self._phi is not None:
+            self._R[i] = (e @ self.PB)[0]  # e^T P b_i, for the law at the block's end
+        return self._ff[i] + e @ self.pd_gain_T
+
+    def _adapt_block(self, k: int) -> None:
+        """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
+        if not self.adapt or self._phi is None:
+            return
+        n = k - self._k0 + 1
+        rate = (self.kappa / n) * (self._phi[:n].t() @ self._R[:n])  # (N, m): mean of kappa Phi e^T P b_i
+        case = self.law.step(None, None, n * self.dt, rate=rate)
+        self.law_cases[case, torch.arange(self.m)] += 1
+
+    def _block_end(self, k: int) -> bool:
+        return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
+
+    def weight_norms(self) -> Tensor:
+        """||w_i|| (m,) of the controller's W."""
+        return self.policy.weight.detach().flatten(0, 1).norm(dim=0)
+
+    def stats(self) -> dict[str, Any]:
+        st = self.law.state.get(self.policy.weight)
+        bound = st["bound"] if st else torch.full((self.m,), float("nan"))
+        return {"rules": self.policy.num_rules, "w_norm": self.weight_norms().clone(), "bound": bound.clone()}
+
+    def num_parameters(self) -> int:
+        return self.policy.weight.numel()
+
+
+class RBFController(_AdaptiveNetworkController):
+    """Baseline: a fixed grid of Gaussian rules with the same adaptive law (14)-(17).
+
+    The rules sit on a regular grid over chosen inputs of z_bar (default the joint angles) and are
+    flat (width ``1e6`` scaled units) along the others; their consequents are first order in all inputs
+    (or constants with ``order=0``). W(0) = 0, so the radius of eq. (16) cannot be ||w_i(0)||: a fixed
+    ``radius`` is used instead (Wang's projection with a user bound).
+
+    Args:
+        input_range: (mins, maxs) of the (n+1) m inputs; the network maps them onto [-1, 1].
+        grid: points per gridded input; grid_inputs: their indices.
+        width: Gaussian width on the grid in scaled units (default: the grid spacing).
+        radius: bound on every ||w_i||.
+    """
+
+    name = "rbf_grid"
+
+    def __init__(self, K: Tensor, input_range, *, grid: int = 5, grid_inputs=(0, 1),
+                 width: float | None = None, order: int = 1, radius: float = 2000.0, pd: str = "inverse_gain",
+                 G_hat: Tensor | None = None, kappa: float = 1000.0, Q: Tensor | None = None,
+                 update_every: int = 10) -> None:
+        super().__init__(K, pd=pd, G_hat=G_hat, kappa=kappa, Q=Q, margin=1.0, update_every=update_every,
+                         adapt=True)
+        r = (self.n + 1) * self.m
+        if isinstance(grid, bool) or not isinstance(grid, int) or grid < 2:
+            raise ValueError(f"grid must be an int >= 2, got {grid!r}")
+        if radius <= 0:
+            raise ValueError("radius must be > 0")
+        dtype = K.dtype
+        self.policy = GFNN(r, self.m, order=order, dtype=dtype, device=K.device)
+        self.policy.set_input_range(*input_range)
+        pts = torch.linspace(-1, 1, grid, dtype=dtype)
+        mesh = torch.cartesian_prod(*[pts] * len(grid_inputs)).reshape(-1, len(grid_inputs))
+        centers = torch.zeros(mesh.shape[0], r, dtype=dtype)
+        widths = torch.full((mesh.shape[0], r), 1e6, dtype=dtype)
+        w = float(2 / (grid - 1)) if width is None else float(width)
+        for j, i in enumerate(grid_inputs):
+            centers[:, i] = mesh[:, j]
+            widths[:, i] = w
+        self.policy.add_rules(centers, widths)
+        self.law = AdaptiveLaw(self.policy, kappa=self.kappa, PB=self.PB, margin=1.0)
+        self.law.reset_bounds()
+        self.law.state[self.policy.weight]["bound"].fill_(float(radius))
+
+    def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
+        if self._block_end(k):
+            self._adapt_block(k)
+
+
+@dataclasses.dataclass
+class AFNCConfig:
+    """Settings of :class:`AFNC` (spec §5); the G-FNN learner's own settings are a nested GFNNConfig.
+
+    Attributes:
+        pd: "torque" or "inverse_gain" (the two readings of the PD-like term).
+        kappa: adaptation gain of eq. (14). margin: radius factor on ||w_i(0)|| (1 = the paper's).
+        Q_scale: Q = Q_scale * I in eq. (15).
+        w0_policy: when the controller's W takes the learner's estimate as a new W(0) (and the radius is
+            re-recorded): "on_structure_change" (a rule added, removed or reshaped), "every_sample" (at
+            every learner sample: the law has no room to act) or "learning_phase" (as
+            on_structure_change for the first ``learning_phase_s`` seconds, then the learner stops and the
+            law alone adapts).
+        learning_phase_s: length of the learning phase (only for "learning_phase").
+        update_every: control steps per learner sample and per adaptive-law step (the learner and the
+            law run at 1 / (update_every dt)).
+        learn, adapt: switch the G-FNN learning and the adaptive law on or off (ablations).
+        acceleration: "plant" (the actual z^(n) from the plant model) or "finite_difference" (backward
+            difference of the measured velocity, what a real arm gives).
+        learn_gate: learn only while max |e| (rad) is below this (inf: always).
+        order: G-FNN consequent order (1: first-order TSK, the spec's default).
+        gfnn: the learner's GFNNConfig as a dict (see :class:`~afnc_torch.GFNNConfig`).
+    """
+
+    pd: str = "inverse_gain"
+    kappa: float = 100.0
+    margin: float = 1.0
+    Q_scale: float = 1.0
+    w0_policy: str = "on_structure_change"
+    learning_phase_s: float = 3.0
+    update_every: int = 10
+    learn: bool = True
+    adapt: bool = True
+    acceleration: str = "plant"
+    learn_gate: float = math.inf
+    order: int = 1
+    gfnn: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        if self.pd not in PD_READINGS:
+            raise ValueError(f"unknown pd reading {self.pd!r}; choose one of {list(PD_READINGS)}")
+        if self.w0_policy not in W0_POLICIES:
+            raise ValueError(f"unknown w0_policy {self.w0_policy!r}; choose one of {list(W0_POLICIES)}")
+        if self.acceleration not in ACCELERATIONS:
+            raise ValueError(
+                f"unknown acceleration {self.acceleration!r}; choose one of {list(ACCELERATIONS)}"
+            )
+        for name in ("kappa", "Q_scale", "margin", "learning_phase_s", "learn_gate"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or v <= 0:
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if self.margin < 1:
+            raise ValueError(f"margin must be >= 1, got {self.margin}")
+        ue = self.update_every
+        if isinstance(ue, bool) or not isinstance(ue, int) or ue < 1:
+            raise ValueError(f"update_every must be a positive int, got {self.update_every!r}")
+        for name in ("learn", "adapt"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name} must be a bool")
+        if self.order not in (0, 1):
+            raise ValueError(f"order must be 0 or 1, got {self.order!r}")
+        if not isinstance(self.gfnn, dict):
+            raise TypeError("gfnn must be a dict of GFNNConfig fields")
+        GFNNConfig.from_dict(dict(self.gfnn))  # validates the learner settings (unknown keys rejected)
+
+
+class AFNC(_AdaptiveNetworkController):
+    """The adaptive fuzzy neural controller of eq. (11): tau = W^T Phi(z_bar_d) + K e (or G_hat^-1 K e).
+
+    A G-FNN learner (:class:`~afnc_torch.GFNNLearner`, recursive least squares) learns the inverse map
+    z_bar -> u online from what the plant does: the actual (z, z', z'') and the torque applied, one sample
+    every ``update_every`` control steps. The controller evaluates its own copy of the network at the
+    desired z_bar_d; its weights W follow the adaptive law (17) between the moments the W(0) policy
+    names, when they take the learner's estimate (and the law re-records its radii ||w_i(0)||).
+
+    Args:
+        K: (m, 2m) = [K_2 K_1]. G_hat: nominal input gain (m, m) (for the arm, M(q_nominal)^-1).
+        config: :class:`AFNCConfig`. input_range: (mins, maxs) of the 3m inputs (the learner's range,
+            used for scaling when ``gfnn["scale_inputs"]``).
+        model: optional initial network (warm start); copied into the learner's network.
+
+    Only one plant (B = 1) per controller: the learner is sequential.
+    """
+
+    name = "afnc"
+
+    def __init__(self, K: Tensor, G_hat: Tensor | None, config: AFNCConfig | None = None, *,
+                 input_range=None, model: GFNN | None = None) -> None:
+        config = AFNCConfig() if config is None else config
+        if not isinstance(config, AFNCConfig):
+            raise TypeError(f"config must be an AFNCConfig, got {type(config).__name__}")
+        config.validate()
+        super().__init__(K, pd=config.pd, G_hat=G_hat, kappa=config.kappa,
+                         Q=config.Q_scale * torch.eye(K.shape[1], dtype=K.dtype, device=K.device),
+                         margin=config.margin, update_every=config.update_every, adapt=config.adapt)
+        self.config = config
+        r = (self.n + 1) * self.m
+        gcfg = dict(config.gfnn)
+        if input_range is not None:
+            lo, hi = input_range
+            gcfg["input_range"] = (tuple(float(v) for v in lo), tuple(float(v) for v in hi))
+        gcfg.setdefault("consequents", "recursive")
+        self.gfnn_config = GFNNConfig.from_dict(gcfg)
+        if self.gfnn_config.input_range is None:
+            raise ValueError("the AFNC's learner needs an input_range (gfnn.input_range or input_range=)")
+        dtype, device = K.dtype, K.device
+        self.model = GFNN(r, self.m, order=config.order, dtype=dtype, device=device)
+        self.policy = GFNN(r, self.m, order=config.order, dtype=dtype, device=device)
+        self.learner = GFNNLearner(self.model, self.gfnn_config)
+        if model is not None:
+            if not isinstance(model, GFNN) or model.in_features != r or model.out_features != self.m:
+                raise ValueError(f"model must be a GFNN with {r} inputs and {self.m} outputs")
+            self.model.load_state_dict(model.state_dict())
+        self.law = AdaptiveLaw(self.policy, kappa=config.kappa, PB=self.PB, margin=config.margin)
+        self._sync_policy()
+        self.learner_cases = {"first": 0, "A": 0, "B": 0, "C": 0, "D": 0}
+        self.syncs = 0
+        self._prev_state: Tensor | None = None
+        self._prev_tau: Tensor | None = None
+        self._last_record = None
+
+    @torch.no_grad()
+    def _sync_policy(self) -> None:
+        """W(0) := the learner's estimate (structure and weights); the law records its radii."""
+        self.policy.load_state_dict(self.model.state_dict())  # a "load" event: the law resets its bounds
+        self.law.reset_bounds()
+        self._k0 = -1  # the block cache is stale
+
+    def needs_acceleration(self, k: int) -> bool:
+        return self._learning(k) and self.config.acceleration == "plant" and self._block_end(k)
+
+    def _learning(self, k: int) -> bool:
+        cfg = self.config
+        if not cfg.learn:
+            return False
+        return not (cfg.w0_policy == "learning_phase" and k * self.dt >= cfg.learning_phase_s)
+
+    def act(self, k: int, state: Tensor) -> Tensor:
+        if state.shape[0] != 1:
+            raise ValueError(f"the AFNC controls one plant (B = 1), got a state of batch {state.shape[0]}")
+        return super().act(k, state)
+
+    @torch.no_grad()
+    def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
+        cfg = self.config
+        fd = cfg.acceleration == "finite_difference"
+        if not self._block_end(k):
+            if fd:
+                self._prev_state, self._prev_tau = state, tau
+            return
+        self._adapt_block(k)  # the law on the structure the block used
+        if self._learning(k):
+            e = self._xd[k] - state
+            if float(e[0, : self.m].abs().max()) < cfg.learn_gate:
+                n = self.n * self.m
+                if fd:
+                    if self._prev_state is not None:
+                        prev = self._prev_state
+                        acc = (state[0, n - self.m:n] - prev[0, n - self.m:n]) / self.dt
+                        self._observe(torch.cat([prev[0], acc]), self._prev_tau[0])
+                else:
+                    if qdd is None:
+                        raise ValueError("AFNC.update needs the plant's acceleration (qdd) at this step")
+                    self._observe(torch.cat([state[0], qdd.reshape(-1)]), tau[0])
+        if fd:
+            self._prev_state, self._prev_tau = state, tau
+
+    def _observe(self, x: Tensor, t: Tensor) -> None:
+        rec = self.learner.observe(x, t)
+        self._last_record = rec
+        self.learner_cases[rec.case] = self.learner_cases.get(rec.case, 0) + 1
+        policy = self.config.w0_policy
+        if policy == "every_sample" or rec.structure_changed or self.policy.num_rules != self.model.num_rules:
+            self._sync_policy()
+            self.syncs += 1
+
+    def stats(self) -> dict[str, Any]:
+        out = super().stats()
+        out["learner_rules"] = self.model.num_rules
+        return out

@@ -1,0 +1,235 @@
+"""The closed loop of the paper's section 5 and its per-trial metrics. Returns records; logs nothing.
+
+``simulate(plant, controller, trajectory, duration, dt)`` integrates
+
+    tau_k = controller.act(k, x_k);  [z''_k = plant acceleration, if the controller asks];
+    controller.update(k, x_k, tau_k, z''_k);  x_{k+1} = plant.step(x_k, tau_k, t_k, dt)
+
+from ``initial_state`` (default zeros: the paper's q = q' = 0), with the torque held over each step
+(zero-order hold) and the plant's own disturbance model (e.g. the paper's tau_d) evaluated inside its
+integrator. A trial is one period of the desired trajectory (1 s for the paper's ellipse).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from .control import Controller
+
+__all__ = ["SimulationRecord", "simulate", "trial_metrics", "desired_signals"]
+
+
+@dataclasses.dataclass
+class SimulationRecord:
+    """Time series and metrics of one closed-loop run (B plants; B = 1 for the AFNC).
+
+    Attributes:
+        times: (T,) the control instants t_k = k dt.
+        state: (T, B, m*n) x_k = [z, z'] at t_k (before the step's torque acts).
+        error: (T, B, m*n) e_vec = x_d - x (eq. 6).
+        torque: (T, B, m) the torque applied over [t_k, t_k + dt).
+        desired: (T, (n+1) m) the desired [z_d, z_d', z_d''].
+        block_times: (K,) times at the end of each learner/law block; rules (K,), w_norm (K, m) and
+            bound (K, m) are the controller's rule count, ||w_i|| and radii there (empty for fixed
+            controllers).
+        trial_rmse, trial_max: (trials, B, m) per-trial RMSE and max |e| of the joint positions.
+        trial_length: seconds per trial. wall_time: seconds. diverged_at: time of a non-finite state
+            (None when the run stayed finite; the series then stop there).
+        info: controller counters (law cases, learner cases, syncs).
+    """
+
+    times: Tensor
+    state: Tensor
+    error: Tensor
+    torque: Tensor
+    desired: Tensor
+    block_times: Tensor
+    rules: Tensor
+    w_norm: Tensor
+    bound: Tensor
+    trial_rmse: Tensor
+    trial_max: Tensor
+    trial_length: float
+    wall_time: float
+    diverged_at: float | None = None
+    info: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return int(self.times.shape[0])
+
+    def max_norm_ratio(self) -> float:
+        """max over blocks and outputs of ||w_i|| / bound_i (<= 1 means the projection held)."""
+        if self.w_norm.numel() == 0:
+            return float("nan")
+        ratio = self.w_norm / self.bound.clamp_min(torch.finfo(self.bound.dtype).tiny)
+        ratio = torch.where(self.bound > 0, ratio, torch.where(self.w_norm > 0, math.inf, 0.0))
+        return float(ratio.max())
+
+
+def desired_signals(trajectory, times: Tensor) -> Tensor:
+    """[z_d, z_d', z_d''] (T, 3m) of a trajectory callable ``trajectory(t) -> (q, qd, qdd)``."""
+    out = trajectory(times)
+    if not isinstance(out, (tuple, list)) or len(out) < 3:
+        raise TypeError("trajectory(t) must return (z_d, z_d', z_d'')")
+    q, qd, qdd = (torch.as_tensor(x) for x in out[:3])
+    return torch.cat([q, qd, qdd], dim=-1).to(times.dtype).reshape(times.shape[0], -1)
+
+
+def trial_metrics(times: Tensor, error: Tensor, m: int, trial_length: float) -> tuple[Tensor, Tensor]:
+    """Per-trial RMSE and max |e| of the positions: error (T, B, >= m) -> two (trials, B, m) tensors.
+
+    Trials are consecutive windows of ``trial_length`` seconds from t = 0; a last partial trial counts
+    when it covers at least half a trial (a run shorter than one trial gives one partial trial).
+    """
+    if trial_length <= 0:
+        raise ValueError("trial_length must be > 0")
+    T = times.shape[0]
+    if T == 0:
+        z = error.new_zeros(0, error.shape[1] if error.ndim > 1 else 1, m)
+        return z, z
+    dt = float(times[1] - times[0]) if T > 1 else 1.0
+    per = max(1, int(round(trial_length / dt)))
+    n_full, rest = divmod(T, per)
+    bounds = [(i * per, (i + 1) * per) for i in range(n_full)]
+    if rest and (rest >= per / 2 or n_full == 0):
+        bounds.append((n_full * per, T))
+    e = error[..., :m]
+    rmse = torch.stack([e[a:b].square().mean(0).sqrt() for a, b in bounds])
+    emax = torch.stack([e[a:b].abs().amax(0) for a, b in bounds])
+    return rmse, emax
+
+
+@torch.no_grad()
+def simulate(
+    plant,
+    controller: Controller,
+    trajectory,
+    duration: float,
+    dt: float,
+    *,
+    initial_state: Tensor | None = None,
+    trial_length: float = 1.0,
+    callback: Callable[[int, int], None] | None = None,
+    callback_every: int = 100,
+    num_threads: int | None = 1,
+) -> SimulationRecord:
+    """Run the closed loop for ``duration`` seconds at control step ``dt`` (see the module doc).
+
+    Args:
+        plant: a :class:`~afnc_torch.plants.CompanionSystem` (e.g. ``TwoLinkArm(disturbance=...)``) with
+            ``step(state, tau, t, dt)``, ``acceleration(q, qd, tau, tau_d)`` and ``disturbance_input``.
+        controller: a :class:`~afnc_torch.control.Controller`.
+        trajectory: callable ``t (T,) -> (z_d, z_d', z_d'')``, each (T, m) (e.g. ``EllipseTrajectory``).
+        duration, dt: seconds (> 0); T = round(duration / dt) control steps.
+        initial_state: (B, m*n) (default zeros, B = 1), in the plant's dtype (float64).
+        trial_length: seconds per trial for the metrics.
+        callback: ``callback(k, T)`` every ``callback_every`` steps (a progress bar).
+        num_threads: intra-op threads during the run (restored afterwards). The loop's tensors are tiny;
+            with several threads a (10, 175) @ (175, 2) matmul took 24 ms instead of 4 us on a busy
+            2-core machine (thread spin-up), so the default is 1. None leaves torch's setting.
+
+    Returns:
+        :class:`SimulationRecord`.
+
+    Raises:
+        ValueError: non-positive duration or dt, an initial state of the wrong shape or with NaN/inf.
+    """
+    for name, v in (("duration", duration), ("dt", dt)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+    if not isinstance(controller, Controller):
+        raise TypeError(f"controller must be an afnc_torch Controller, got {type(controller).__name__}")
+    mn = plant.state_dim
+    dtype = controller.K.dtype
+    if initial_state is None:
+        initial_state = torch.zeros(1, mn, dtype=dtype)
+    if not isinstance(initial_state, Tensor) or initial_state.ndim != 2 or initial_state.shape[1] != mn:
+        raise ValueError(f"initial_state must have shape (B, {mn})")
+    if not bool(torch.isfinite(initial_state).all()):
+        raise ValueError("initial_state contains NaN or inf")
+    T = int(round(duration / dt))
+    if T < 1:
+        raise ValueError(f"duration {duration} is shorter than one step of {dt}")
+    threads = torch.get_num_threads()
+    if num_threads is not None:
+        torch.set_num_threads(int(num_threads))
+    try:
+        return _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback,
+                    callback_every)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback, callback_every):
+    mn, m, dtype = plant.state_dim, plant.m, controller.K.dtype
+    state = initial_state.to(dtype).clone()
+    B = state.shape[0]
+    times = torch.arange(T, dtype=dtype) * dt
+    desired = desired_signals(trajectory, times)
+    controller.start(times, desired, dt)
+    states = torch.empty(T, B, mn, dtype=dtype)
+    torques = torch.empty(T, B, m, dtype=dtype)
+    block_t, rules, wn, bd = [], [], [], []
+    wants_stats = hasattr(controller, "policy")
+    t0 = time.perf_counter()
+    diverged = None
+    k_end = T
+    L = getattr(controller, "update_every", 100)
+    for k in range(T):
+        t = k * dt
+        tau = controller.act(k, state)
+        qdd = None
+        if controller.needs_acceleration(k):
+            tau_d = plant.disturbance_input(t, state)
+            qdd = plant.acceleration(state[:, : mn - m], state[:, mn - m:], tau, tau_d)
+        controller.update(k, state, tau, qdd)
+        states[k] = state
+        torques[k] = tau
+        state = plant.step(state, tau, t, dt)
+        if (k + 1) % L == 0 or k + 1 == T:
+            if not bool(torch.isfinite(state).all()) or float(state.abs().max()) > 1e6:
+                diverged = (k + 1) * dt
+                k_end = k + 1
+                break
+            if wants_stats:
+                s = controller.stats()
+                block_t.append((k + 1) * dt)
+                rules.append(s["rules"])
+                wn.append(s["w_norm"])
+                bd.append(s["bound"])
+        if callback is not None and (k + 1) % callback_every == 0:
+            callback(k + 1, T)
+    wall = time.perf_counter() - t0
+    times, states, torques, desired = times[:k_end], states[:k_end], torques[:k_end], desired[:k_end]
+    error = desired[:, None, :mn] - states
+    rmse, emax = trial_metrics(times, error, m, trial_length)
+    info = {}
+    if hasattr(controller, "law_cases"):
+        info["law_cases"] = controller.law_cases.clone()
+    if hasattr(controller, "learner_cases"):
+        info["learner_cases"] = dict(controller.learner_cases)
+        info["syncs"] = controller.syncs
+    return SimulationRecord(
+        times=times,
+        state=states,
+        error=error,
+        torque=torques,
+        desired=desired,
+        block_times=torch.tensor(block_t, dtype=dtype),
+        rules=torch.tensor(rules, dtype=torch.long),
+        w_norm=torch.stack(wn) if wn else torch.zeros(0, m, dtype=dtype),
+        bound=torch.stack(bd) if bd else torch.zeros(0, m, dtype=dtype),
+        trial_rmse=rmse,
+        trial_max=emax,
+        trial_length=float(trial_length),
+        wall_time=wall,
+        diverged_at=diverged,
+        info=info,
+    )
