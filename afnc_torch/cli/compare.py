@@ -1,0 +1,83 @@
+"""``afnc compare``: PD alone, PD + exact inverse-dynamics feed-forward, a fixed RBF grid with the same
+adaptive law, and the AFNC, on the same task and harness. Prints and writes a table (per-trial RMSE,
+control effort, parameters, wall time) and overlays all four in one TensorBoard run (tags prefixed by
+the controller's name)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from ..experiment import run
+from .reproduce import add_common_arguments, load_config, summarize
+
+__all__ = ["add_parser", "run_command", "BASELINES"]
+
+BASELINES = ("pd", "pd_exact_ff", "rbf_grid", "afnc")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "compare",
+        help="AFNC beside PD, PD + exact feed-forward and a fixed RBF grid",
+        description="Run the baselines and the AFNC on the paper's task; write table.md, table.json and "
+        "one TensorBoard run under LOGDIR/compare/<timestamp>/.",
+    )
+    add_common_arguments(p)
+    p.add_argument("--controllers", default=",".join(BASELINES),
+                   help=f"comma-separated subset of {','.join(BASELINES)}")
+    p.set_defaults(func=run_command)
+    return p
+
+
+def _table(rows: list[dict]) -> str:
+    n = max(len(r["trial_rmse"]["q1"]) for r in rows)
+    show = sorted({0, 1, 2, 4, n - 1} & set(range(n)))
+    head = ["controller"] + [f"q1 t{i + 1}" for i in show] + [f"q2 t{i + 1}" for i in show] + [
+        "effort rms (Nm)", "params", "wall (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        q1, q2 = r["trial_rmse"]["q1"], r["trial_rmse"]["q2"]
+        cells = [r["controller"]] + [f"{q1[i]:.4f}" if i < len(q1) else "-" for i in show] + [
+            f"{q2[i]:.4f}" if i < len(q2) else "-" for i in show]
+        eff = r["control_effort_rms"]
+        cells += [f"{eff[0]:.1f} / {eff[1]:.1f}", str(r["parameters"]), f"{r['loop_wall_time_s']:.2f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def run_command(args) -> int:
+    from torch.utils.tensorboard import SummaryWriter
+
+    from .. import viz
+
+    cfg = load_config(args)
+    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    bad = [c for c in names if c not in BASELINES]
+    if bad or not names:
+        raise ValueError(f"unknown controller(s) {bad}; choose from {list(BASELINES)}")
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path(args.logdir) / "compare" / (stamp + (f"_{args.tag}" if args.tag else ""))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    rows = []
+    writer = SummaryWriter(log_dir=str(out))
+    try:
+        for name in names:
+            t0 = time.perf_counter()
+            with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc=name) as bar:
+                rec, ctrl = run(cfg, name, callback=bar.callback)
+            row = summarize(rec, ctrl, time.perf_counter() - t0)
+            row["controller"] = name
+            rows.append(row)
+            viz.write_scalars(writer, rec, prefix=f"{name}/")
+    finally:
+        writer.close()
+    table = _table(rows)
+    (out / "table.md").write_text(table + "\n")
+    (out / "table.json").write_text(json.dumps(rows, indent=2))
+    print(table)
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,125 @@
+"""``afnc reproduce``: the paper's section 5 (two-link arm, ellipse, disturbances) in one command.
+
+Writes ``<logdir>/reproduce/<timestamp>/``: TensorBoard events (rules, errors, torques, weight norms and
+bounds, case counts, figures, hparams), the PNG figures of Figs. 4-7, ``config.json`` (reusable with
+``--config``) and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from ..experiment import ReproduceConfig, apply_override, run
+
+__all__ = ["add_parser", "run_command", "load_config", "summarize"]
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "reproduce",
+        help="the paper's simulation (sec. 5): AFNC on the two-link arm",
+        description="Run the AFNC on the paper's two-link arm task and write TensorBoard logs, Figs. 4-7, "
+        "config.json and summary.json under LOGDIR/reproduce/<timestamp>/.",
+    )
+    add_common_arguments(p)
+    p.set_defaults(func=run_command)
+    return p
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=None, help="seconds to simulate (default 10)")
+    p.add_argument("--dt", type=float, default=None, help="control and integration step (default 0.001)")
+    p.add_argument("--logdir", default="runs", help="root of the run directories (default runs)")
+    p.add_argument("--seed", type=int, default=None, help="torch seed (default 0)")
+    p.add_argument("--config", default=None, help="a config.json written by an earlier run")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config field, e.g. plant.me=3 or afnc.kappa=300 (repeatable)")
+    p.add_argument("--tag", default="", help="suffix of the run directory name")
+
+
+def load_config(args) -> ReproduceConfig:
+    """The config from --config, then --duration/--dt/--seed, then every --set (in order)."""
+    if args.config:
+        path = Path(args.config)
+        if not path.is_file():
+            raise FileNotFoundError(f"config file {path} not found")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path} is not valid JSON: {exc}") from None
+        cfg = ReproduceConfig.from_dict(data)
+    else:
+        cfg = ReproduceConfig()
+    for name in ("duration", "dt", "seed"):
+        v = getattr(args, name)
+        if v is not None:
+            cfg = apply_override(cfg, f"{name}={json.dumps(v)}")
+    for s in args.set:
+        cfg = apply_override(cfg, s)
+    return cfg
+
+
+def summarize(rec, ctrl, wall: float) -> dict:
+    """summary.json content: per-trial RMSE per joint, final rule count, max ||w_i||/bound, wall time."""
+    rmse = rec.trial_rmse[:, 0]
+    out = {
+        "controller": getattr(ctrl, "name", type(ctrl).__name__),
+        "trial_rmse": {"q1": rmse[:, 0].tolist(), "q2": rmse[:, 1].tolist()},
+        "trial_max_error": {"q1": rec.trial_max[:, 0, 0].tolist(), "q2": rec.trial_max[:, 0, 1].tolist()},
+        "final_rules": int(rec.rules[-1]) if rec.rules.numel() else 0,
+        "max_rules": int(rec.rules.max()) if rec.rules.numel() else 0,
+        "max_norm_over_bound": rec.max_norm_ratio() if rec.w_norm.numel() else None,
+        "parameters": ctrl.num_parameters(),
+        "control_effort_rms": rec.torque[:, 0].square().mean(0).sqrt().tolist(),
+        "diverged_at": rec.diverged_at,
+        "steps": rec.steps,
+        "loop_wall_time_s": rec.wall_time,
+        "wall_time_s": wall,
+    }
+    if "law_cases" in rec.info:
+        from ..adaptive import CASE_NAMES
+
+        lc = rec.info["law_cases"]
+        out["law_cases"] = {name: lc[i].tolist() for i, name in enumerate(CASE_NAMES)}
+    if "learner_cases" in rec.info:
+        out["learner_cases"] = rec.info["learner_cases"]
+        out["w0_syncs"] = rec.info["syncs"]
+    return out
+
+
+def run_command(args) -> int:
+    from .. import viz
+
+    cfg = load_config(args)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    name = stamp + (f"_{args.tag}" if args.tag else "")
+    out = Path(args.logdir) / "reproduce" / name
+    k = 1
+    while out.exists():
+        k += 1
+        out = Path(args.logdir) / "reproduce" / f"{name}-{k}"
+    out.mkdir(parents=True)
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    t0 = time.perf_counter()
+    with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc="reproduce") as bar:
+        rec, ctrl = run(cfg, callback=bar.callback)
+    wall = time.perf_counter() - t0
+    summary = summarize(rec, ctrl, wall)
+    viz.write_reproduction(out, cfg, rec, ctrl, summary)
+    summary["wall_time_s"] = time.perf_counter() - t0
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    r = summary["trial_rmse"]
+    print(f"wrote {out}")
+    print("trial  " + " ".join(f"{i + 1:>7d}" for i in range(len(r["q1"]))))
+    print("q1 rms " + " ".join(f"{v:7.4f}" for v in r["q1"]))
+    print("q2 rms " + " ".join(f"{v:7.4f}" for v in r["q2"]))
+    ratio = summary["max_norm_over_bound"]
+    ratio_text = "n/a" if ratio is None else f"{ratio:.4f}"
+    print(f"rules: final {summary['final_rules']}, max {summary['max_rules']}; "
+          f"max ||w_i||/bound {ratio_text}; wall {summary['wall_time_s']:.1f} s")
+    if rec.diverged_at is not None:
+        print(f"warning: the state became non-finite or exceeded 1e6 at t = {rec.diverged_at:.3f} s")
+    return 0

@@ -1,0 +1,299 @@
+"""The paper's section-5 experiment as one configuration: plant, trajectory, disturbance, gains, controller.
+
+:class:`ReproduceConfig` holds every setting of ``afnc reproduce`` (nested dataclasses, saved with
+``asdict`` as ``config.json`` and reloadable with :meth:`ReproduceConfig.from_dict`, which rejects unknown
+keys); :func:`apply_override` implements ``--set a.b=value``. :func:`build` turns a config into the plant,
+the trajectory and a controller, and :func:`run` simulates it. No logging here (see ``afnc_torch/cli``).
+
+Fixed by the paper (defaults; changing them is not a way to meet a target): the two-link arm from
+``models/two_link.urdf`` from zero initial state, q_d1 = 1.5 sin(2 pi t), q_d2 = 0.7 cos(2 pi t),
+tau_d = (100, 50) sin(2 pi t) N m, K2 = diag(25, 25), K1 = diag(7, 7).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+import torch
+
+from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController, pd_gain_matrix
+from .plants import TwoLinkArm
+from .simulate import SimulationRecord, simulate
+from .trajectories import Disturbance, EllipseTrajectory
+
+__all__ = [
+    "CONTROLLERS",
+    "DEFAULT_GFNN",
+    "ReproduceConfig",
+    "apply_override",
+    "build",
+    "run",
+]
+
+#: the G-FNN learner settings chosen for the closed loop (documented in docs/reproduce.md)
+DEFAULT_GFNN: dict[str, Any] = {
+    "e_max": 100.0,
+    "e_min": 15.0,
+    "eps_min": 0.5,
+    "eps_max": 0.6,
+    "k_overlap": 2.0,
+    "k_mf": 0.3,
+    "k_err": 0.01,
+    "schedule": "exponential",
+    "beta": 0.99,
+    "gamma": 0.99,
+    "k_w": 0.95,
+    "consequents": "recursive",
+    "forgetting": 0.99,
+    "window": 300,
+    "scale_inputs": True,
+    "rls_p0": 1e4,
+    "max_rules": 12,
+    "prune_underdetermined": True,
+    "first_rule_regressor": "standard",
+}
+
+
+@dataclasses.dataclass
+class PlantConfig:
+    """The arm (eq. 25). Overrides of the URDF's parameters (None: the URDF value); ``me`` is link 2 plus
+    payload. ``initial_state`` [q1, q2, qd1, qd2] (the paper's zeros)."""
+
+    m1: float | None = None
+    lc1: float | None = None
+    I1: float | None = None  # noqa: N815 - the paper's name
+    me: float | None = None
+    lce: float | None = None
+    delta_e: float | None = None
+    Ie: float | None = None  # noqa: N815 - the paper's name
+    integrator: str = "rk4"
+    initial_state: list = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+
+
+@dataclasses.dataclass
+class TrajectoryConfig:
+    """The desired ellipse: q_d1 = A1 sin(2 pi f t), q_d2 = A2 cos(2 pi f t)."""
+
+    amplitude: list = dataclasses.field(default_factory=lambda: [1.5, 0.7])
+    frequency: float = 1.0
+
+
+@dataclasses.dataclass
+class DisturbanceConfig:
+    """tau_d = scale * amplitude * sin(2 pi f t) N m."""
+
+    amplitude: list = dataclasses.field(default_factory=lambda: [100.0, 50.0])
+    frequency: float = 1.0
+    scale: float = 1.0
+
+
+@dataclasses.dataclass
+class GainsConfig:
+    """The PD-like gains K = [K2 K1] (diagonals) and the nominal input gain G_hat.
+
+    ``nominal_gain``: "nominal" (G_hat = M(q_nominal)^-1 of the URDF arm, q2 = ``nominal_q2``) or
+    "identity"."""
+
+    K2: list = dataclasses.field(default_factory=lambda: [25.0, 25.0])  # noqa: N815
+    K1: list = dataclasses.field(default_factory=lambda: [7.0, 7.0])  # noqa: N815
+    nominal_gain: str = "nominal"
+    nominal_q2: float = math.pi / 2
+
+
+@dataclasses.dataclass
+class RBFConfig:
+    """The fixed-grid Gaussian baseline of ``afnc compare`` (same adaptive law)."""
+
+    grid: int = 5
+    grid_inputs: list = dataclasses.field(default_factory=lambda: [0, 1])
+    order: int = 1
+    radius: float = 2000.0
+    kappa: float = 1000.0
+
+
+@dataclasses.dataclass
+class ReproduceConfig:
+    """Every setting of ``afnc reproduce`` (see the module doc).
+
+    Attributes:
+        duration, dt: seconds; the control (and integration) step. trial_length: seconds per trial.
+        seed: torch's seed (the run is deterministic; kept for reruns with randomised settings).
+        input_range_factor: the learner's input range is +-factor times the desired trajectory's peak
+            angle, velocity and acceleration per joint.
+        controller: "afnc", "pd", "pd_exact_ff" or "rbf_grid".
+    """
+
+    duration: float = 10.0
+    dt: float = 0.001
+    trial_length: float = 1.0
+    seed: int = 0
+    input_range_factor: float = 1.3
+    controller: str = "afnc"
+    plant: PlantConfig = dataclasses.field(default_factory=PlantConfig)
+    trajectory: TrajectoryConfig = dataclasses.field(default_factory=TrajectoryConfig)
+    disturbance: DisturbanceConfig = dataclasses.field(default_factory=DisturbanceConfig)
+    gains: GainsConfig = dataclasses.field(default_factory=GainsConfig)
+    afnc: AFNCConfig = dataclasses.field(
+        default_factory=lambda: AFNCConfig(kappa=1000.0, margin=1.5, gfnn=dict(DEFAULT_GFNN))
+    )
+    rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        for name in ("duration", "dt", "trial_length", "input_range_factor"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"unknown controller {self.controller!r}; choose one of {sorted(CONTROLLERS)}")
+        if len(self.plant.initial_state) != 4 or not all(
+            isinstance(v, (int, float)) and math.isfinite(v) for v in self.plant.initial_state
+        ):
+            raise ValueError(f"plant.initial_state must be 4 finite numbers, got {self.plant.initial_state}")
+        if self.gains.nominal_gain not in ("nominal", "identity"):
+            raise ValueError(f"gains.nominal_gain must be nominal or identity, got {self.gains.nominal_gain}")
+        self.afnc.validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ReproduceConfig:
+        """Inverse of :meth:`to_dict`; unknown keys (at any level) raise ValueError."""
+        return _from_dict(cls, d, "")
+
+
+def _from_dict(cls, d, path: str):
+    if not isinstance(d, dict):
+        raise TypeError(f"config section {path or '<root>'} must be a dict, got {type(d).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        where = f" in {path}" if path else ""
+        raise ValueError(f"unknown config key(s){where}: {unknown}; known: {sorted(fields)}")
+    kwargs = {}
+    for name, value in d.items():
+        sub = _SECTIONS.get((cls, name))
+        kwargs[name] = _from_dict(sub, value, f"{path}{name}.") if sub is not None else value
+    return cls(**kwargs)
+
+
+_SECTIONS: dict = {}
+
+
+def _register_sections() -> None:
+    for f in ("plant", "trajectory", "disturbance", "gains", "afnc", "rbf"):
+        _SECTIONS[(ReproduceConfig, f)] = {
+            "plant": PlantConfig, "trajectory": TrajectoryConfig, "disturbance": DisturbanceConfig,
+            "gains": GainsConfig, "afnc": AFNCConfig, "rbf": RBFConfig,
+        }[f]
+
+
+_register_sections()
+
+
+def _parse_value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        low = text.strip().lower()
+        if low in ("inf", "+inf", "infinity"):
+            return math.inf
+        if low in ("true", "false"):
+            return low == "true"
+        if low in ("none", "null"):
+            return None
+        return text
+
+
+def apply_override(config: ReproduceConfig, assignment: str) -> ReproduceConfig:
+    """A new config with one ``key.path=value`` applied (value parsed as JSON, else a string).
+
+    Nested dataclass fields and dict entries (``afnc.gfnn.e_min=10``) are reachable; an unknown key
+    raises ValueError naming it. The result is validated.
+    """
+    if "=" not in assignment:
+        raise ValueError(f"--set expects key=value, got {assignment!r}")
+    key, text = assignment.split("=", 1)
+    parts = key.strip().split(".")
+    if not all(parts):
+        raise ValueError(f"bad key {key!r}")
+    d = config.to_dict()
+    node = d
+    for i, p in enumerate(parts[:-1]):
+        if not isinstance(node, dict) or p not in node:
+            raise ValueError(f"unknown config key {'.'.join(parts[: i + 1])!r}")
+        node = node[p]
+    last = parts[-1]
+    if not isinstance(node, dict):
+        raise ValueError(f"config key {'.'.join(parts[:-1])!r} is not a section")
+    is_gfnn = parts[:-1] == ["afnc", "gfnn"]
+    if last not in node and not is_gfnn:
+        raise ValueError(f"unknown config key {key!r}")
+    node[last] = _parse_value(text)
+    return ReproduceConfig.from_dict(d)
+
+
+CONTROLLERS = ("afnc", "pd", "pd_exact_ff", "rbf_grid")
+
+
+def _input_range(cfg: ReproduceConfig, dtype=torch.float64):
+    amp = torch.tensor([float(a) for a in cfg.trajectory.amplitude], dtype=dtype)
+    w = 2 * math.pi * float(cfg.trajectory.frequency)
+    peak = torch.cat([amp, amp * w, amp * w * w]) * cfg.input_range_factor
+    return (-peak).tolist(), peak.tolist()
+
+
+def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None):
+    """(plant, trajectory, controller) for a config; ``controller`` overrides ``cfg.controller``."""
+    cfg.validate()
+    name = cfg.controller if controller is None else controller
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}")
+    dtype = torch.float64
+    p = cfg.plant
+    overrides = {k: getattr(p, k) for k in ("m1", "lc1", "I1", "me", "lce", "delta_e", "Ie")
+                 if getattr(p, k) is not None}
+    dist = Disturbance(cfg.disturbance.amplitude, cfg.disturbance.frequency, scale=cfg.disturbance.scale)
+    plant = TwoLinkArm(disturbance=dist, integrator=p.integrator, **overrides)
+    traj = EllipseTrajectory(cfg.trajectory.amplitude, cfg.trajectory.frequency)
+    K = pd_gain_matrix(cfg.gains.K2, cfg.gains.K1, dtype=dtype)
+    if cfg.gains.nominal_gain == "identity":
+        G_hat = torch.eye(2, dtype=dtype)
+    else:
+        # the nominal arm is the URDF's (no payload override): the controller does not know the true plant
+        nominal = TwoLinkArm()
+        qn = torch.tensor([[0.0, float(cfg.gains.nominal_q2)]], dtype=dtype)
+        G_hat = torch.linalg.inv(nominal.mass_matrix(qn)[0])
+    pd = cfg.afnc.pd
+    if name == "pd":
+        ctrl = PDController(K, pd=pd, G_hat=G_hat)
+    elif name == "pd_exact_ff":
+        def inverse_dynamics(q, qd, qdd, t):
+            return plant.inverse_dynamics(q, qd, qdd, dist(t))
+        ctrl = InverseDynamicsController(inverse_dynamics, K, pd=pd, G_hat=G_hat)
+    elif name == "rbf_grid":
+        r = cfg.rbf
+        ctrl = RBFController(K, _input_range(cfg), grid=r.grid, grid_inputs=tuple(r.grid_inputs),
+                             order=r.order, radius=r.radius, pd=pd, G_hat=G_hat, kappa=r.kappa,
+                             Q=cfg.afnc.Q_scale * torch.eye(4, dtype=dtype),
+                             update_every=cfg.afnc.update_every)
+    else:
+        ctrl = AFNC(K, G_hat, cfg.afnc, input_range=_input_range(cfg), model=model)
+    return plant, traj, ctrl
+
+
+def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, model=None
+        ) -> tuple[SimulationRecord, Any]:
+    """Build and simulate; returns (record, controller)."""
+    torch.manual_seed(int(cfg.seed))
+    plant, traj, ctrl = build(cfg, controller, model=model)
+    x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
+    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0, trial_length=cfg.trial_length,
+                   callback=callback)
+    return rec, ctrl
