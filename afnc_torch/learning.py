@@ -20,13 +20,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from .gfnn import GFNN, ResizeEvent
-from .linalg import LSTSQ, err_gram_schmidt, rls_grow, rls_shrink, rls_update_
+from .linalg import ERR_METHODS, LSTSQ, rls_grow, rls_shrink, rls_update_
 
 __all__ = [
     "CASES",
@@ -136,6 +137,8 @@ class GFNNConfig:
         first_width_divisor: the first rule's width is max(|x - min|, |x - max|) / this (0.8, the
             reference's rounding of sqrt(ln(1/ε_min)) = 0.8326).
         err_tol: relative tolerance under which a Gram-Schmidt column counts as dependent (0: exactly zero).
+        err_method: "gram_schmidt" (classical GS, the reference) or "householder" (LAPACK QR; the same
+            ratios up to rounding, faster for wide windows).
         min_width: floor on every width (safety for long streams; never reached in the references).
     """
 
@@ -165,6 +168,7 @@ class GFNNConfig:
     first_rule_regressor: str = "reference"
     first_width_divisor: float = 0.8
     err_tol: float = 0.0
+    err_method: str = "gram_schmidt"
     min_width: float = 1e-12
 
     def __post_init__(self) -> None:
@@ -200,6 +204,7 @@ class GFNNConfig:
             ("consequents", CONSEQUENTS),
             ("lstsq", LSTSQ),
             ("first_rule_regressor", FIRST_RULE_REGRESSORS),
+            ("err_method", ERR_METHODS),
         ):
             value = getattr(self, name)
             if not isinstance(value, str) or value not in choices:
@@ -308,6 +313,20 @@ def case_counts(history: Sequence[StepRecord]) -> dict[str, int]:
 
 
 # ---------------------------------------------------------------------------------------------- learner
+class _Arrays(NamedTuple):
+    key: tuple
+    xp: Any  # numpy (views of CPU tensors) or torch
+    off: Any
+    sc: Any
+    C: Any
+    S: Any
+    W: Any  # (u*p, s) view of the weight
+    P: Any
+    Xw: Any
+    Tw: Any
+    terms: Any  # buffer [1, x_1..x_r]
+
+
 class GFNNLearner:
     """Online structure and parameter learning of a :class:`GFNN` (spec section 2).
 
@@ -343,6 +362,7 @@ class GFNNLearner:
         self._count = 0  # rows of _x in use
         self._pos = 0  # recursive: next ring slot
         self.P: Tensor | None = None
+        self._arrays_cache: _Arrays | None = None
         if config.consequents == "recursive":
             self._x = torch.zeros(config.window, r, **kw)
             self._t = torch.zeros(config.window, s, **kw)
@@ -389,19 +409,25 @@ class GFNNLearner:
         return lo, hi, (hi - lo) / 2
 
     def _as_sample(self, value: Any, n: int, name: str) -> Tensor:
-        kw = self._kw()
+        """One validated sample as a tensor (n,) of the network's dtype and device (a copy or a view)."""
+        m = self.model
+        dtype, device = m.centers.dtype, m.centers.device
         if isinstance(value, Tensor):
-            v = value.detach().to(**kw)
+            v = value.detach()
+            if v.dtype != dtype or v.device != device:
+                v = v.to(dtype=dtype, device=device)
         else:
             try:
-                v = torch.as_tensor(value, **kw)
-            except (TypeError, ValueError, RuntimeError) as exc:
+                arr = np.asarray(value, dtype=torch.empty(0, dtype=dtype).numpy().dtype)
+            except (TypeError, ValueError) as exc:
                 raise ValueError(f"{name} is not numeric: {exc}") from None
+            v = torch.from_numpy(arr.copy()).to(device)
         if v.dim() == 0 and n == 1:
             v = v.reshape(1)
         if v.shape != (n,):
             raise ValueError(f"{name} must have shape ({n},), got {tuple(v.shape)}")
-        if not bool(torch.isfinite(v).all()):
+        finite = np.isfinite(v.numpy()).all() if v.device.type == "cpu" else torch.isfinite(v).all()
+        if not bool(finite):
             raise ValueError(f"{name} contains NaN or inf")
         return v
 
@@ -410,10 +436,14 @@ class GFNNLearner:
         return SCHEDULES[self.config.schedule](self.config, k, self.n_samples)
 
     # ------------------------------------------------------------------ data store
-    def _store(self, x: Tensor, t: Tensor) -> None:
+    def _store(self, x: Tensor, t: Tensor, A: _Arrays | None = None) -> None:
         if self.config.consequents == "recursive":
-            self._x[self._pos] = x
-            self._t[self._pos] = t
+            if A is not None:  # numpy views of the window on the CPU (the fast path)
+                A.Xw[self._pos] = x.numpy()
+                A.Tw[self._pos] = t.numpy()
+            else:
+                self._x[self._pos] = x
+                self._t[self._pos] = t
             self._pos = (self._pos + 1) % self.config.window
             self._count = min(self._count + 1, self.config.window)
             return
@@ -433,18 +463,43 @@ class GFNNLearner:
         return self._x[: self._count], self._t[: self._count]
 
     # ------------------------------------------------------------------ the algorithm
-    def _evaluate(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """md_j^2 (u,) and the rule-major regressor Phi(x) (u*p,) of one raw sample, as GFNN.regressor."""
+    def _arrays(self) -> _Arrays:
+        """The per-sample state as arrays: numpy views of the tensors on the CPU (cheap small ops), else the
+        tensors themselves. Cached until a tensor is replaced (structure edits, loads, ``.to()``)."""
         m = self.model
-        xn = (x - m.input_offset) / m.input_scale
-        d = (xn - m.centers) / m.widths
+        P = self.P
+        # direct dict access: nn.Module.__getattr__ is slow for a 1 kHz loop. Structure edits replace the
+        # tensors (new pointers; the cached views keep the old storage alive, so no pointer is reused)
+        key = (
+            m._buffers["centers"].data_ptr(), m._buffers["widths"].data_ptr(),
+            m._parameters["weight"].data_ptr(), self._x.data_ptr(), None if P is None else P.data_ptr(),
+        )
+        A = self._arrays_cache
+        if A is not None and A.key == key:
+            return A
+        tensors = (m.input_offset, m.input_scale, m.centers, m.widths,
+                   m.weight.data.view(-1, m.out_features), P, self._x, self._t)
+        if m.centers.device.type == "cpu":
+            views = [None if v is None else v.detach().numpy() for v in tensors]
+            A = _Arrays(key, np, *views, np.ones(m.num_terms, dtype=views[0].dtype))
+        else:
+            A = _Arrays(key, torch, *tensors, tensors[0].new_ones(m.num_terms))
+        self._arrays_cache = A
+        return A
+
+    def _evaluate(self, x, A: _Arrays):
+        """md_j^2 (u,) and the rule-major regressor Phi(x) (u*p,) of one raw sample x (r,), as
+        GFNN.regressor computes them, in the arrays of A (numpy on the CPU)."""
+        m = self.model
+        xn = (x - A.off) / A.sc
+        d = (xn - A.C) / A.S
         md2 = (d * d).sum(1)
-        phi = torch.exp(-md2)
+        phi = A.xp.exp(-md2)
         if m.normalize:
-            phi = phi / phi.sum().clamp_min(torch.finfo(phi.dtype).tiny)
+            phi = phi / max(float(phi.sum()), torch.finfo(m.centers.dtype).tiny)
         if m.order == 1:
-            terms = torch.cat([xn.new_ones(1), xn])
-            return md2, torch.outer(phi, terms).view(-1)
+            A.terms[1:] = xn
+            return md2, (phi[:, None] * A.terms[None, :]).reshape(-1)
         return md2, phi
 
     def _first_rule(self, x: Tensor, t: Tensor) -> None:
@@ -498,7 +553,7 @@ class GFNNLearner:
         tol = self.config.err_tol
         if underdetermined:
             tol = max(tol, math.sqrt(torch.finfo(H.dtype).eps))
-        err = err_gram_schmidt(H, T, tol=tol)  # (p*u, s), row t*u + j
+        err = ERR_METHODS[self.config.err_method](H, T, tol=tol)  # (p*u, s), row t*u + j
         err = err.view(p, u, -1).transpose(0, 1)
         if underdetermined:
             err = torch.nan_to_num(err, nan=0.0)
@@ -540,16 +595,14 @@ class GFNNLearner:
         W = LSTSQ[self.config.lstsq](m.regressor(X), T)
         m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
 
-    def _fit_recursive(self, x: Tensor, t: Tensor, Phi: Tensor | None) -> None:
-        m = self.model
+    def _fit_recursive(self, xa, ta, Phi, A: _Arrays) -> None:
         if Phi is None:
-            _, Phi = self._evaluate(x)
-        W = m.weight.data.view(-1, m.out_features)
+            A = self._arrays()
+            _, Phi = self._evaluate(xa, A)
         cfg = self.config
         tmax = cfg.rls_trace_max if cfg.rls_trace_max is not None else cfg.rls_p0 * Phi.shape[0]
-        rls_update_(W, self.P, Phi, t, cfg.forgetting, tmax)
+        rls_update_(A.W, A.P, Phi, ta, cfg.forgetting, tmax)
 
-    @torch.no_grad()
     def observe(self, x: Any, t: Any) -> StepRecord:
         """Learn from one sample (spec §2.1-2.6) and return what happened.
 
@@ -568,7 +621,8 @@ class GFNNLearner:
         if self.input_min is None:
             raise ValueError("the learner needs input_range (config) before observe(); fit() takes it "
                              "from its data")
-        self.thresholds(self.num_seen + 1)  # raises before any change if the schedule cannot run
+        if self.n_samples is None and self.config.schedule == "three_phase":
+            raise ValueError('schedule "three_phase" needs n_samples (fit() takes it from the data)')
         return self._observe(x, t)
 
     def _observe(self, x: Tensor, t: Tensor) -> StepRecord:
@@ -583,12 +637,15 @@ class GFNNLearner:
             self._first_rule(x, t)
             return StepRecord(k, "first", err, math.inf, -1, k_e, k_d, k_w, m.num_rules, added=1)
         self.num_seen = k
-        self._store(x, t)
-        md2, Phi = self._evaluate(x)
+        A = self._arrays()
+        fast = A.xp is np
+        xa, ta = (x.numpy(), t.numpy()) if fast else (x, t)
+        self._store(x, t, A if fast else None)
+        md2, Phi = self._evaluate(xa, A)
         J = int(md2.argmin())
         md_min = math.sqrt(float(md2[J]))
-        y = Phi @ m.weight.view(-1, m.out_features)
-        e = float((t - y).square().mean().sqrt())
+        res = ta - Phi @ A.W
+        e = math.sqrt(float(res @ res) / m.out_features)
         far, big = md_min > k_d, e > k_e
         added = removed = 0
         reshaped = budget_full = False
@@ -616,7 +673,7 @@ class GFNNLearner:
         if cfg.consequents == "batch":
             self._fit_batch()
         else:
-            self._fit_recursive(x, t, Phi)
+            self._fit_recursive(xa, ta, Phi, A)
         return StepRecord(k, case, e, md_min, J, k_e, k_d, k_w, m.num_rules, added, removed, reshaped,
                           budget_full)
 

@@ -13,13 +13,17 @@ rules: callers reorder columns (term-major for the ERR) and expand rule masks to
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import Tensor
 
 __all__ = [
+    "ERR_METHODS",
     "LSTSQ",
+    "err_householder",
     "err_gram_schmidt",
     "lstsq",
     "lstsq_basic",
@@ -61,33 +65,36 @@ def qr_pivoted(A: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         raise ValueError(f"A must be a floating matrix (m, n), got shape {tuple(A.shape)}, {A.dtype}")
     m, n = A.shape
     p = min(m, n)
-    R = A.clone()
-    perm = torch.arange(n, device=A.device)
+    cpu = A.device.type == "cpu"
+    xp = np if cpu else torch
+    R = A.numpy().copy() if cpu else A.clone()  # small ops: numpy on the CPU
+    perm = list(range(n))
     vs = []
     for k in range(p):
-        norms = R[k:, k:].square().sum(dim=0)
-        j = k + int(torch.argmax(norms))  # argmax returns the first maximum: ties to the first column
+        sub = R[k:, k:]
+        j = k + int((sub * sub).sum(0).argmax())  # the first maximum: ties to the first column
         if j != k:
             R[:, [k, j]] = R[:, [j, k]]
-            perm[[k, j]] = perm[[j, k]]
+            perm[k], perm[j] = perm[j], perm[k]
         x = R[k:, k]
-        nx = torch.linalg.vector_norm(x)
-        v = x.clone()
+        nx = math.sqrt(float(x @ x))
         if nx == 0:
             vs.append(None)
             continue
-        sign = 1.0 if float(x[0]) >= 0 else -1.0
-        v[0] = v[0] + sign * nx
-        v = v / torch.linalg.vector_norm(v)
-        R[k:, k:] -= 2.0 * torch.outer(v, v @ R[k:, k:])
+        v = x.copy() if cpu else x.clone()
+        v[0] = v[0] + (nx if float(x[0]) >= 0 else -nx)
+        v = v / math.sqrt(float(v @ v))
+        R[k:, k:] -= 2.0 * (v[:, None] * (v @ R[k:, k:])[None, :])
         R[k + 1 :, k] = 0.0
         vs.append(v)
-    Q = torch.eye(m, p, dtype=A.dtype, device=A.device)
+    Q = xp.eye(m, p, dtype=R.dtype) if cpu else torch.eye(m, p, dtype=A.dtype, device=A.device)
     for k in range(p - 1, -1, -1):  # Q = H_0 H_1 ... H_{p-1} I[:, :p]
         v = vs[k]
         if v is not None:
-            Q[k:, :] -= 2.0 * torch.outer(v, v @ Q[k:, :])
-    return Q, torch.triu(R[:p]), perm
+            Q[k:, :] -= 2.0 * (v[:, None] * (v @ Q[k:, :])[None, :])
+    if cpu:
+        Q, R = torch.from_numpy(Q), torch.from_numpy(R)
+    return Q, torch.triu(R[:p]), torch.tensor(perm, device=A.device)
 
 
 def _default_tol(A: Tensor, top: Tensor) -> Tensor:
@@ -171,6 +178,14 @@ def lstsq(A: Tensor, B: Tensor, mode: str = "minnorm") -> Tensor:
     return fn(A, B)
 
 
+def _err_check(H: Tensor, T: Tensor, tol: float) -> tuple[Tensor, bool]:
+    _check_matrices(H, T)
+    if tol < 0:
+        raise ValueError(f"tol must be >= 0, got {tol}")
+    vec = T.dim() == 1
+    return (T.unsqueeze(1) if vec else T), vec
+
+
 def err_gram_schmidt(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     """Error reduction ratios of the columns of H for each target column (spec section 2.5).
 
@@ -181,7 +196,7 @@ def err_gram_schmidt(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     A column that depends linearly on the earlier ones (q_kᵀq_k ≤ tol²·h_kᵀh_k; exactly zero with the
     default tol = 0) has no defined ERR: its entries are NaN, and it is left out of the later projections.
     A target column that is all zero gives NaN for every column. Callers decide what NaN means (the G-FNN
-    never prunes a rule because of it).
+    never prunes a rule because of it). CPU tensors are processed in numpy (small-op speed).
 
     Args:
         H: (N, M) regressor matrix, columns in the order to orthogonalise (term-major for the G-FNN).
@@ -190,54 +205,86 @@ def err_gram_schmidt(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     Returns:
         err: (M, s) (or (M,) for 1-D T), values in [0, 1] or NaN.
     """
-    _check_matrices(H, T)
-    if tol < 0:
-        raise ValueError(f"tol must be >= 0, got {tol}")
-    vec = T.dim() == 1
-    Tm = T.unsqueeze(1) if vec else T
+    Tm, vec = _err_check(H, T, tol)
     N, M = H.shape
-    Q = torch.empty_like(H)
-    qq = torch.empty(M, dtype=H.dtype, device=H.device)
-    hh = H.square().sum(dim=0)
+    cpu = H.device.type == "cpu"
+    xp = np if cpu else torch
+    Hx = H.numpy() if cpu else H
+    Q = Hx.copy() if cpu else H.clone()  # column k becomes q_k
+    Ql = xp.zeros_like(Hx)  # the independent q's so far, packed
+    hh = (Hx * Hx).sum(0)
+    ql = xp.zeros_like(hh)
+    dead = [False] * M
+    qq = [0.0] * M
+    nl = 0
     for k in range(M):
-        h = H[:, k]
-        if k == 0:
+        h = Hx[:, k]
+        if nl:
+            q = h - Ql[:, :nl] @ ((Ql[:, :nl].T @ h) / ql[:nl])
+            Q[:, k] = q
+        else:
             q = h
+        qk = float(q @ q)
+        qq[k] = qk
+        if qk > (tol * tol) * float(hh[k]) and qk > 0:
+            Ql[:, nl] = q
+            ql[nl] = qk
+            nl += 1
         else:
-            a = (Q[:, :k].T @ h) / qq[:k]
-            q = h - Q[:, :k] @ a
-        Q[:, k] = q
-        qk = q @ q
-        if qk <= (tol * tol) * hh[k] or qk == 0:
-            # dependent column: NaN marks it, inf in qq zeroes its coefficient in later projections
-            qq[k] = float("inf")
-        else:
-            qq[k] = qk
-    num = (Q.T @ Tm).square()
-    den = qq.unsqueeze(1) * Tm.square().sum(dim=0).unsqueeze(0)
-    err = num / den
-    err[torch.isinf(qq)] = float("nan")
-    err[:, Tm.square().sum(dim=0) == 0] = float("nan")
+            dead[k] = True
+    Qt = torch.from_numpy(Q) if cpu else Q
+    qqt = torch.tensor(qq, dtype=H.dtype, device=H.device)
+    tt = Tm.square().sum(dim=0)
+    err = (Qt.T @ Tm).square() / (qqt.unsqueeze(1) * tt.unsqueeze(0))
+    err[torch.tensor(dead, dtype=torch.bool, device=H.device)] = float("nan")
+    err[:, tt == 0] = float("nan")
     return err.squeeze(1) if vec else err
 
 
-def rls_update_(
-    W: Tensor,
-    P: Tensor,
-    phi: Tensor,
-    t: Tensor,
-    lam: float = 1.0,
-    max_trace: float | None = None,
-) -> Tensor:
-    """One recursive least-squares step with forgetting factor λ, in place.
+def err_householder(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
+    """The error reduction ratios of :func:`err_gram_schmidt` from a Householder QR (LAPACK), faster.
 
-    e = t − Wᵀφ (a-priori error); g = Pφ / (λ + φᵀPφ); W ← W + g eᵀ; P ← (P − Pφ φᵀP / (λ + φᵀPφ)) / λ.
-    P stays exactly symmetric (the update is a symmetric outer product). When ``max_trace`` is given and
-    dividing by λ would take trace(P) above it, the division is skipped for this step (no covariance
-    wind-up in directions the data do not excite).
+    Equal in exact arithmetic (q_kᵀq_k = R_kk²); rounding differs, and a dependent column is one with
+    R_kk² ≤ tol²·h_kᵀh_k (tol = 0: R_kk exactly zero), or any column beyond the N-th.
 
     Args:
-        W: (M, s) weights, updated in place. P: (M, M) covariance, updated in place.
+        H: (N, M). T: (N, s) or (N,).
+
+    Returns:
+        err: (M, s) (or (M,)), in [0, 1] or NaN.
+    """
+    Tm, vec = _err_check(H, T, tol)
+    N, M = H.shape
+    Q, R = torch.linalg.qr(H)  # Q (N, K), R (K, M), K = min(N, M)
+    K = Q.shape[1]
+    tt = Tm.square().sum(dim=0)
+    err = torch.full((M, Tm.shape[1]), float("nan"), dtype=H.dtype, device=H.device)
+    err[:K] = (Q.T @ Tm).square() / tt.unsqueeze(0)
+    rkk = R.diagonal().square()
+    dead = (rkk <= (tol * tol) * H[:, :K].square().sum(0)) | (rkk == 0)
+    err[:K][dead] = float("nan")
+    err[:, tt == 0] = float("nan")
+    return err.squeeze(1) if vec else err
+
+
+ERR_METHODS: dict[str, Callable[..., Tensor]] = {
+    "gram_schmidt": err_gram_schmidt,
+    "householder": err_householder,
+}
+
+
+def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None):
+    """One recursive least-squares step with forgetting factor λ, in place.
+
+    e = t − Wᵀφ (a-priori error); W ← W + Pφ eᵀ / (λ + φᵀPφ); P ← (P − Pφ φᵀP / (λ + φᵀPφ)) / λ.
+    P stays exactly symmetric (the update is the outer product v vᵀ with v = Pφ / sqrt(λ + φᵀPφ)). When
+    ``max_trace`` is given and dividing by λ would take trace(P) above it, the division is skipped for
+    this step (no covariance wind-up in directions the data do not excite).
+
+    Works on torch tensors and, for the learner's CPU fast path, on numpy arrays (views of tensors).
+
+    Args:
+        W: (M, s) weights, updated in place. P: (M, M) symmetric covariance, updated in place.
         phi: (M,) regressor. t: (s,) target.
 
     Returns:
@@ -246,11 +293,13 @@ def rls_update_(
     Pf = P @ phi
     denom = lam + float(phi @ Pf)
     e = t - phi @ W
-    W.addr_(Pf, e, alpha=1.0 / denom)
-    P.addr_(Pf, Pf, alpha=-1.0 / denom)
+    root = math.sqrt(denom)
+    v = Pf / root
+    W += v[:, None] * (e / root)[None, :]
+    P -= v[:, None] * v[None, :]
     if lam != 1.0:
-        if max_trace is None or float(P.diagonal().sum()) / lam <= max_trace:
-            P.div_(lam)
+        if max_trace is None or float(P.trace()) / lam <= max_trace:
+            P *= 1.0 / lam
     return e
 
 
