@@ -289,19 +289,20 @@ class Disturbance(nn.Module):
         arg = (self.frequency.to(like.dtype) * _TWO_PI) * tt.unsqueeze(-1) + self.phase.to(like.dtype)
         return amp * torch.sin(arg)
 
-    def evaluate_float(self, t: float) -> list[float]:
-        """tau_d(t) for one arm in Python floats (the arm's single-arm fast path); needs B in (None, 1)."""
+    def evaluate_float(self, *times: float) -> list[list[float]]:
+        """tau_d at each of ``times`` for one arm, in Python floats (the arm's single-arm fast path).
+
+        Returns one list of m floats per time. Needs an unbatched disturbance (B in (None, 1)).
+        """
         if self.batch_size not in (None, 1):
             raise ValueError(
                 f"evaluate_float needs an unbatched disturbance, this one has B = {self.batch_size}"
             )
-        key = (
-            self.amplitude.data_ptr(),
-            self.amplitude._version,
-            self.frequency._version,
-            self.phase._version,
-        )
+        amp, freq, phase = self.amplitude, self.frequency, self.phase
+        key = (amp.data_ptr(), amp._version, freq.data_ptr(), freq._version, phase.data_ptr(), phase._version)
         if self._floats is None or self._floats[0] != key:
-            rows = [x.reshape(-1).tolist() for x in (self.amplitude, self.frequency, self.phase)]
-            self._floats = (key, list(zip(*rows)))
-        return [a * math.sin(_TWO_PI * f * t + p) for a, f, p in self._floats[1]]
+            rows = [x.reshape(-1).tolist() for x in (amp, freq, phase)]
+            self._floats = (key, [(a, _TWO_PI * f, p) for a, f, p in zip(*rows)])
+        terms = self._floats[1]
+        sin = math.sin
+        return [[a * sin(w * t + p) for a, w, p in terms] for t in times]

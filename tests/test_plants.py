@@ -297,6 +297,35 @@ def test_fused_step_equals_generic_rk4(dtype, batch, case):
     assert fused.dtype == dtype and fused.shape == (batch, 4)
 
 
+class _PlainModel:
+    """A state-independent disturbance model without ``evaluate_float`` (the tensor fallback)."""
+
+    depends_on_state = False
+
+    def __call__(self, t, state):
+        return Disturbance(amplitude=(30.0, -20.0), frequency=2.0)(t, state)
+
+
+@pytest.mark.parametrize("batch", [1, 2500])
+def test_fused_step_in_chunks_and_generic_models(monkeypatch, dtype, batch):
+    import afnc_torch.plants.two_link as two_link
+
+    monkeypatch.setattr(two_link, "_CHUNK_BYTES", 4096)  # chunks of 1024 arms: 3 chunks for B = 2500
+    params = per_arm(batch, seed=21)
+    arm = TwoLinkArm(disturbance=_PlainModel(), **params)
+    q, qd = random_state(batch, dtype, seed=22)
+    state = torch.cat([q, qd], -1)
+    tau = torch.randn(batch, 2, dtype=dtype)
+    dt = torch.linspace(0.001, 0.01, batch, dtype=dtype)
+    fused = arm.step(state, tau, 0.2, dt)
+    generic = rk4_step(arm, state, tau, 0.2, dt.unsqueeze(-1))
+    rtol, atol = tol(dtype)
+    assert_close(fused, generic, rtol=10 * rtol, atol=10 * atol)
+    # a column-major state (what the fused kernel returns) enters the next step without copies: same result
+    again = arm.step(fused, tau, 0.2, dt)
+    assert_close(again, arm.step(fused.contiguous(), tau, 0.2, dt), rtol=0, atol=0)
+
+
 def test_batch_equals_loop(dtype):
     batch = 5
     params = per_arm(batch)

@@ -112,7 +112,8 @@ def test_disturbance_defaults_are_the_papers(dtype):
     assert d.depends_on_state is False and d.m == 2 and d.batch_size is None
     state = torch.zeros(11, 4, dtype=dtype)
     assert d(0.1, state).dtype == dtype
-    assert d.evaluate_float(0.1) == pytest.approx(d(0.1).tolist(), rel=1e-14, abs=1e-12)
+    floats = torch.tensor(d.evaluate_float(0.1, 0.3), dtype=torch.float64)
+    assert_close(floats, torch.stack([d(0.1), d(0.3)]).double(), rtol=1e-14, atol=1e-12)
 
 
 def test_disturbance_configurable_and_none():

@@ -142,7 +142,10 @@ class CompanionSystem(nn.Module):
         return w.to(state.dtype).expand(state.shape[0], self.m)
 
     # ---- time stepping -------------------------------------------------------------------------------
-    def _check_inputs(self, state: Tensor, u: Tensor, w: Tensor | None, wname: str = "w"):
+    def _check_inputs(
+        self, state: Tensor, u: Tensor, w: Tensor | None, wname: str = "w", finite: bool = True
+    ):
+        """Shapes, dtypes and devices (and, with ``finite``, NaN/inf) of step inputs; returns (B, u, w)."""
         if not isinstance(state, Tensor):
             raise TypeError(
                 f"state must be a tensor of shape (B, {self.state_dim}), got {type(state).__name__}"
@@ -154,13 +157,14 @@ class CompanionSystem(nn.Module):
                 f"state must have shape (B, {self.state_dim}) = [z, ..., z^(n-1)], got {tuple(state.shape)}"
             )
         batch = state.shape[0]
-        u = self._check_input(u, "u", state)
+        u = self._check_input(u, "u", state, finite)
         if w is not None:
-            w = self._check_input(w, wname, state)
-        _check_finite(state, "state")
+            w = self._check_input(w, wname, state, finite)
+        if finite:
+            _check_finite(state, "state")
         return batch, u, w
 
-    def _check_input(self, x, name: str, state: Tensor) -> Tensor:
+    def _check_input(self, x, name: str, state: Tensor, finite: bool = True) -> Tensor:
         batch = state.shape[0]
         if not isinstance(x, Tensor):
             raise TypeError(f"{name} must be a tensor of shape (B, {self.m}), got {type(x).__name__}")
@@ -176,7 +180,8 @@ class CompanionSystem(nn.Module):
             )
         elif x.shape[0] != batch:
             x = x.expand(batch, self.m)
-        _check_finite(x, name)
+        if finite:
+            _check_finite(x, name)
         return x
 
     def step(

@@ -23,10 +23,16 @@ read from the parsed URDF object of the same parser. End-effector position and J
 pytorch-kinematics chain of the same file (built lazily; importing pytorch-kinematics costs about 1 s).
 
 ``step`` advances the arm with the integrator registry of ``base.py``. For ``"rk4"`` without autograd it
-runs a fused kernel: for one arm a scalar Python path (tens of microseconds per step), for many arms
-in-place operations on preallocated contiguous buffers (the scratch space ``_workspace``, not state). Both
-compute the same RK4 as ``rk4_step`` (tested equal); with gradients enabled and a tensor requiring grad, or
-a state-dependent disturbance model, ``step`` uses the generic, differentiable ``rk4_step``.
+runs a fused kernel: for one arm a scalar Python path (about 15-30 microseconds per step), for many arms
+in-place operations on preallocated contiguous buffers (the scratch space ``_workspace``, not state) in
+cache-sized chunks, with the closed-form 2x2 solve. Both compute the same RK4 as ``rk4_step`` (tested
+equal); with gradients enabled and a tensor requiring grad, or a state-dependent disturbance model,
+``step`` uses the generic, differentiable ``rk4_step``.
+
+Memory layout: for B > 1 the fused ``step`` returns the (B, 4) state as the transpose of a (4, B) block
+(column-major, ``state.stride() == (1, B)``): the shape and indexing are batch first as everywhere, but
+``.view`` needs ``.contiguous()`` first (``.reshape`` works). Feeding it back into ``step`` saves the column
+copies; row-major states are accepted as well.
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 from torch import Tensor
@@ -210,40 +217,22 @@ def _axpy(out: Tensor, y: Tensor, x: Tensor, a) -> Tensor:
 
 
 class _Workspace:
-    """Preallocated contiguous (B,) buffers for the fused RK4 kernel (scratch, not state)."""
+    """Preallocated contiguous rows of ``size`` elements for the fused RK4 kernel (scratch, not state)."""
 
-    NAMES = (
-        "q1",
-        "q2",
-        "w1",
-        "w2",
-        "q2s",
-        "w1s",
-        "w2s",
-        "c",
-        "s",
-        "g",
-        "m11",
-        "h",
-        "tmp",
-        "b1",
-        "b2",
-        "nd",
-        "ka",
-        "kb",
-        "sqa",
-        "sqb",
-        "swa",
-        "swb",
-        "r1",
-        "r2",
-    )
+    NAMES = ("q1", "q2", "w1", "w2", "psi", "psis", "w1s", "w2s", "g", "h", "m12", "tmp", "b1", "b2", "nd",
+             "ka", "kb", "sqa", "sqb", "swa", "swb")  # fmt: skip
 
-    def __init__(self, batch: int, dtype: torch.dtype, device: torch.device) -> None:
-        self.key = (batch, dtype, device)
-        block = torch.empty(len(self.NAMES), batch, dtype=dtype, device=device)
-        for name, row in zip(self.NAMES, block.unbind(0)):
-            setattr(self, name, row)
+    def __init__(self, size: int, dtype: torch.dtype, device: torch.device) -> None:
+        self.key = (size, dtype, device)
+        self.block = torch.empty(len(self.NAMES), size, dtype=dtype, device=device)
+
+    def rows(self, n: int) -> SimpleNamespace:
+        """Views of the first n elements of each row."""
+        return SimpleNamespace(**{name: row[:n] for name, row in zip(self.NAMES, self.block.unbind(0))})
+
+
+#: elements per chunk of the fused kernel, by element size: its ~21 work rows stay in the L3 cache
+_CHUNK_BYTES = 256 * 1024
 
 
 class TwoLinkArm(CompanionSystem):
@@ -384,21 +373,17 @@ class TwoLinkArm(CompanionSystem):
         if hit is not None and hit[0] == key:
             values = hit[1]
         else:
+            # fused-kernel constants: a3 cos q2 + a4 sin q2 = R cos(q2 - delta), a3 sin q2 - a4 cos q2 =
+            # R sin(q2 - delta), det M = a2 (a1 - a2) - (R cos(q2 - delta))^2
             if co.dim() == 1:
                 a1, a2, a3, a4 = (float(v) for v in co.tolist())
-                values = (a1, a2, a3, a4, a1 - 2.0 * a2, -a2, -a4)
+                radius, delta = math.hypot(a3, a4), math.atan2(a4, a3)
+                values = (a1, a2, a3, a4, radius, delta, a2 * (a1 - a2), -a2, 1.0 / a2)
             else:
                 c = co.to(dtype=like.dtype, device=like.device)
                 a1, a2, a3, a4 = c.unbind(0)
-                values = (
-                    a1,
-                    a2,
-                    a3,
-                    a4,
-                    (a1 - 2.0 * a2).contiguous(),
-                    (-a2).contiguous(),
-                    (-a4).contiguous(),
-                )
+                extra = (torch.hypot(a3, a4), torch.atan2(a4, a3), a2 * (a1 - a2), -a2, 1.0 / a2)
+                values = (a1, a2, a3, a4) + tuple(x.contiguous() for x in extra)
             self._cache["coeffs"] = (key, values)
         if co.dim() == 2 and co.shape[1] != batch:
             raise ValueError(
@@ -539,7 +524,8 @@ class TwoLinkArm(CompanionSystem):
         *,
         method: str | None = None,
     ) -> Tensor:
-        """Advance B arms by one step: (B, 4) -> (B, 4) (a new tensor).
+        """Advance B arms by one step: (B, 4) -> (B, 4) (a new tensor; column-major memory for B > 1 on the
+        fused path, see the module notes).
 
         Args:
             state: (B, 4) = [q1, q2, qd1, qd2].
@@ -552,10 +538,6 @@ class TwoLinkArm(CompanionSystem):
         """
         name = self.integrator if method is None else method
         fn = self._integrator(name)
-        batch, u, tau_d = self._check_inputs(state, u, tau_d, "tau_d")
-        t = _as_time(t, "t", batch, state)
-        dt = _as_time(dt, "dt", batch, state, positive=True)
-        self._coeffs(state, batch)  # batch-size check before any work
         model = self.disturbance if tau_d is None else None
         fused = (
             name == "rk4"
@@ -565,9 +547,15 @@ class TwoLinkArm(CompanionSystem):
             )
             and (model is None or getattr(model, "depends_on_state", True) is False)
         )
+        scalar = fused and isinstance(state, Tensor) and state.dim() == 2 and state.shape[0] == 1
+        # the scalar path checks NaN/inf on its Python floats (tensor reductions cost more than its step)
+        batch, u, tau_d = self._check_inputs(state, u, tau_d, "tau_d", finite=not scalar)
+        t = _as_time(t, "t", batch, state)
+        dt = _as_time(dt, "dt", batch, state, positive=True)
+        self._coeffs(state, batch)  # batch-size check before any work
         if not fused:
             return fn(self, state, u, t, dt, tau_d)
-        if batch == 1:
+        if scalar:
             return self._rk4_scalar(state, u, t, dt, tau_d, model)
         return self._rk4_fused(state, u, t, dt, tau_d, model)
 
@@ -575,23 +563,30 @@ class TwoLinkArm(CompanionSystem):
         """RK4 for one arm in Python floats (the same arithmetic as ``rk4_step``, in float64)."""
         co = self.coefficients
         a1, a2, a3, a4 = (co if co.dim() == 1 else co[:, 0]).tolist()
-        q1, q2, w1, w2 = state.tolist()[0]
+        values = state.tolist()[0]
+        if not all(map(math.isfinite, values)):
+            raise ValueError("state contains NaN or infinite values")
+        q1, q2, w1, w2 = values
         u1, u2 = u.tolist()[0]
+        if not (math.isfinite(u1) and math.isfinite(u2)):
+            raise ValueError("u contains NaN or infinite values")
         t = float(t) if not isinstance(t, Tensor) else float(t.reshape(()))
         dt = float(dt) if not isinstance(dt, Tensor) else float(dt.reshape(()))
         h2 = 0.5 * dt
         if tau_d is not None:
             d1, d2 = tau_d.tolist()[0]
+            if not (math.isfinite(d1) and math.isfinite(d2)):
+                raise ValueError("tau_d contains NaN or infinite values")
             r = [(u1 - d1, u2 - d2)] * 3
         elif model is not None:
+            times = (t, t + h2, t + dt)
             evaluate = getattr(model, "evaluate_float", None)
-            r = []
-            for tt in (t, t + h2, t + dt):
-                if evaluate is not None:
-                    d1, d2 = evaluate(tt)
-                else:
-                    d1, d2 = model(torch.tensor([tt], dtype=state.dtype), state).reshape(-1, 2)[0].tolist()
-                r.append((u1 - d1, u2 - d2))
+            if evaluate is not None:
+                values = evaluate(*times)
+            else:
+                tt = torch.tensor(times, dtype=state.dtype, device=state.device)
+                values = model(tt, state.expand(3, 4)).reshape(3, 2).tolist()
+            r = [(u1 - d1, u2 - d2) for d1, d2 in values]
         else:
             r = [(u1, u2)] * 3
         cos, sin = math.cos, math.sin
@@ -624,106 +619,129 @@ class TwoLinkArm(CompanionSystem):
         return torch.tensor([out], dtype=state.dtype, device=state.device)
 
     def _rk4_fused(self, state, u, t, dt, tau_d, model) -> Tensor:
-        """RK4 for many arms: in-place operations on preallocated contiguous (B,) buffers."""
+        """RK4 for many arms: in-place operations on preallocated contiguous buffers, in cache-sized chunks.
+
+        Returns the (B, 4) transpose of a fresh (4, B) block (column-major memory): interleaving the columns
+        into row-major memory costs more than a whole RK4 stage on CPU; a column-major state also enters
+        the next step without copies.
+        """
         batch = state.shape[0]
-        key = (batch, state.dtype, state.device)
-        ws = self._workspace
-        if ws is None or ws.key != key:
-            ws = self._workspace = _Workspace(batch, state.dtype, state.device)
         co = self._coeffs(state, batch)
-        if isinstance(dt, Tensor):
-            dt = dt.reshape(batch)
-            if isinstance(t, Tensor):
-                t = t.reshape(batch)
-        elif isinstance(t, Tensor):
-            t = t.reshape(batch)
-        h2 = dt * 0.5
-        for i, name in enumerate(("q1", "q2", "w1", "w2")):
-            getattr(ws, name).copy_(state[:, i])
-        q2, w1, w2 = ws.q2, ws.w1, ws.w2
-
-        def set_r(tt) -> None:
-            if tau_d is not None:
-                torch.sub(u[:, 0], tau_d[:, 0], out=ws.r1)
-                torch.sub(u[:, 1], tau_d[:, 1], out=ws.r2)
-            elif model is not None:
+        dt = dt.reshape(batch) if isinstance(dt, Tensor) else dt
+        t = t.reshape(batch) if isinstance(t, Tensor) else t
+        # r = tau - tau_d at the stage times (one (2, B) block, or three for a time-varying model)
+        if model is not None:
+            times = (t, t + dt * 0.5, t + dt)
+            r = torch.empty(3, 2, batch, dtype=state.dtype, device=state.device)
+            for i, tt in enumerate(times):
                 d = model(tt, state).to(state.dtype).expand(batch, 2)
-                torch.sub(u[:, 0], d[:, 0], out=ws.r1)
-                torch.sub(u[:, 1], d[:, 1], out=ws.r2)
+                torch.sub(u.t(), d.t(), out=r[i])
+        else:
+            r = torch.empty(1, 2, batch, dtype=state.dtype, device=state.device)
+            if tau_d is not None:
+                torch.sub(u.t(), tau_d.t(), out=r[0])
             else:
-                ws.r1.copy_(u[:, 0])
-                ws.r2.copy_(u[:, 1])
+                r[0].copy_(u.t())
+        out = torch.empty(4, batch, dtype=state.dtype, device=state.device)
+        chunk = max(1024, _CHUNK_BYTES // state.element_size())
+        size = min(batch, chunk)
+        ws = self._workspace
+        if ws is None or ws.key != (size, state.dtype, state.device):
+            ws = self._workspace = _Workspace(size, state.dtype, state.device)
+        contiguous_columns = state.stride(0) == 1
+        for lo in range(0, batch, chunk):
+            hi = min(batch, lo + chunk)
 
-        def accel(q2s, w1s, w2s, out1, out2) -> None:
-            a1, a2, a3, a4, k, na2, na4 = co
-            c, s, g, m11, h, tmp, b1, b2, nd = ws.c, ws.s, ws.g, ws.m11, ws.h, ws.tmp, ws.b1, ws.b2, ws.nd
-            torch.cos(q2s, out=c)
-            torch.sin(q2s, out=s)
-            torch.mul(c, a3, out=g)
-            _axpy_(g, s, a4)  # g = a3 c + a4 s
-            torch.mul(s, a3, out=h)
-            _axpy_(h, c, na4)  # h = a3 s - a4 c
-            g.add_(a2)  # g = M12
-            torch.mul(g, 2.0, out=m11)
-            m11.add_(k)  # M11 = 2 M12 + a1 - 2 a2
+            def part(x, lo=lo, hi=hi):
+                return x[..., lo:hi] if isinstance(x, Tensor) and x.dim() > 0 else x
+
+            self._rk4_chunk(
+                ws.rows(hi - lo),
+                state[lo:hi],
+                contiguous_columns,
+                [part(ri) for ri in r],
+                tuple(part(c) for c in co),
+                part(dt),
+                out[:, lo:hi],
+            )
+        return out.t()
+
+    @staticmethod
+    def _rk4_chunk(ws, state, contiguous_columns, r, co, dt, out) -> None:
+        """One RK4 step of eq. (25) for a chunk, written into ``out`` (4, n).
+
+        ``r`` holds 1 or 3 (2, n) blocks of tau - tau_d (at t, t + dt/2, t + dt); ``co`` the constants of
+        ``_coeffs`` (floats or (n,) tensors).
+        """
+        if contiguous_columns:
+            q1, q2, w1, w2 = state.unbind(1)
+        else:
+            q1, q2, w1, w2 = ws.q1, ws.q2, ws.w1, ws.w2
+            for src, dst in zip(state.unbind(1), (q1, q2, w1, w2)):
+                dst.copy_(src)
+        a2 = co[1]
+        radius, delta, kdet, na2, ia2 = co[4:]
+        h2 = dt * 0.5
+        r0, r_mid, r_end = (r[0], r[0], r[0]) if len(r) == 1 else r
+
+        def accel(psis, w1s, w2s, rr, out1, out2) -> None:
+            """(out1, out2) = M^-1 (r - Q) at q2 = psis + delta: 2 transcendental + 15 in-place ops."""
+            g, h, m12, tmp, b1, b2, nd = ws.g, ws.h, ws.m12, ws.tmp, ws.b1, ws.b2, ws.nd
+            torch.cos(psis, out=g)
+            g.mul_(radius)  # g = a3 cos q2 + a4 sin q2
+            torch.sin(psis, out=h)
+            h.mul_(radius)  # h = a3 sin q2 - a4 cos q2
+            torch.mul(g, g, out=nd)
+            nd.sub_(kdet)  # nd = g^2 - a2 (a1 - a2) = -det M
+            torch.add(g, a2, out=m12)  # M12 = a2 + g
             torch.add(w2s, w1s, alpha=2.0, out=tmp)
             tmp.mul_(w2s)
-            torch.addcmul(ws.r1, h, tmp, out=b1)  # b1 = r1 - Q1
+            torch.addcmul(rr[0], h, tmp, out=b1)  # b1 = r1 - Q1 = r1 + h w2 (2 w1 + w2)
             torch.mul(w1s, w1s, out=tmp)
-            torch.addcmul(ws.r2, h, tmp, value=-1.0, out=b2)  # b2 = r2 - Q2
-            torch.mul(g, g, out=nd)
-            _axpy_(nd, m11, na2)  # nd = M12^2 - a2 M11 = -det M
-            torch.mul(g, b2, out=out1)
+            torch.addcmul(rr[1], h, tmp, value=-1.0, out=b2)  # b2 = r2 - Q2 = r2 - h w1^2
+            torch.mul(m12, b2, out=out1)
             _axpy_(out1, b1, na2)
-            out1.div_(nd)  # (a2 b1 - M12 b2) / det
-            torch.mul(g, b1, out=out2)
-            out2.addcmul_(m11, b2, value=-1.0)
-            out2.div_(nd)  # (M11 b2 - M12 b1) / det
+            out1.div_(nd)  # qdd1 = (a2 b1 - M12 b2) / det M
+            torch.addcmul(b2, m12, out1, value=-1.0, out=out2)
+            out2.mul_(ia2)  # qdd2 = (b2 - M12 qdd1) / a2 (second row of M qdd = b)
 
-        t_mid = None if model is None else t + h2
+        psi = ws.psi
+        torch.sub(q2, delta, out=psi)  # psi = q2 - delta; the stages advance psi like q2
         # stage 1: k1 -> (sqa, sqb)
-        set_r(t)
-        accel(q2, w1, w2, ws.sqa, ws.sqb)
+        accel(psi, w1, w2, r0, ws.sqa, ws.sqb)
         # stage 2: q2 + h w2, w + h k1 -> (ka, kb); sw = k1 + 2 k2; sq = k1 + k2
-        if model is not None:
-            set_r(t_mid)
-        _axpy(ws.q2s, q2, w2, h2)
+        _axpy(ws.psis, psi, w2, h2)
         _axpy(ws.w1s, w1, ws.sqa, h2)
         _axpy(ws.w2s, w2, ws.sqb, h2)
-        accel(ws.q2s, ws.w1s, ws.w2s, ws.ka, ws.kb)
+        accel(ws.psis, ws.w1s, ws.w2s, r_mid, ws.ka, ws.kb)
         torch.add(ws.sqa, ws.ka, alpha=2.0, out=ws.swa)
         torch.add(ws.sqb, ws.kb, alpha=2.0, out=ws.swb)
         ws.sqa.add_(ws.ka)
         ws.sqb.add_(ws.kb)
         # stage 3: q2 + h w2_stage2, w + h k2
-        _axpy(ws.q2s, q2, ws.w2s, h2)
+        _axpy(ws.psis, psi, ws.w2s, h2)
         _axpy(ws.w1s, w1, ws.ka, h2)
         _axpy(ws.w2s, w2, ws.kb, h2)
-        accel(ws.q2s, ws.w1s, ws.w2s, ws.ka, ws.kb)
+        accel(ws.psis, ws.w1s, ws.w2s, r_mid, ws.ka, ws.kb)
         _axpy_(ws.swa, ws.ka, 2.0)
         _axpy_(ws.swb, ws.kb, 2.0)
         ws.sqa.add_(ws.ka)
         ws.sqb.add_(ws.kb)
         # stage 4: q2 + dt w2_stage3, w + dt k3
-        if model is not None:
-            set_r(t + dt)
-        _axpy(ws.q2s, q2, ws.w2s, dt)
+        _axpy(ws.psis, psi, ws.w2s, dt)
         _axpy(ws.w1s, w1, ws.ka, dt)
         _axpy(ws.w2s, w2, ws.kb, dt)
-        accel(ws.q2s, ws.w1s, ws.w2s, ws.ka, ws.kb)
+        accel(ws.psis, ws.w1s, ws.w2s, r_end, ws.ka, ws.kb)
         ws.swa.add_(ws.ka)
         ws.swb.add_(ws.kb)
         # q+ = q + dt w + dt^2/6 (k1 + k2 + k3);  w+ = w + dt/6 (k1 + 2 k2 + 2 k3 + k4)
         dt2_6 = dt * dt / 6.0
         dt_6 = dt / 6.0
-        _axpy_(ws.q1, w1, dt)
-        _axpy_(ws.q1, ws.sqa, dt2_6)
-        _axpy_(ws.q2, w2, dt)
-        _axpy_(ws.q2, ws.sqb, dt2_6)
-        _axpy_(ws.w1, ws.swa, dt_6)
-        _axpy_(ws.w2, ws.swb, dt_6)
-        out = torch.stack((ws.q1, ws.q2, ws.w1, ws.w2), dim=1)
-        return out
+        o1, o2, o3, o4 = out.unbind(0)
+        _axpy_(_axpy(o1, q1, w1, dt), ws.sqa, dt2_6)
+        _axpy_(_axpy(o2, q2, w2, dt), ws.sqb, dt2_6)
+        _axpy(o3, w1, ws.swa, dt_6)
+        _axpy(o4, w2, ws.swb, dt_6)
 
     # ---- kinematics (pytorch-kinematics chain of the same URDF) -------------------------------------------
     def chain(self, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"):
