@@ -25,6 +25,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "config.json and summary.json under LOGDIR/reproduce/<timestamp>/.",
     )
     add_common_arguments(p)
+    p.add_argument("--init", default=None, metavar="MODEL",
+                   help="warm start: an exported G-FNN (models/NAME, from afnc train-inverse) as W(0) "
+                   "and its rules")
     p.set_defaults(func=run_command)
     return p
 
@@ -104,10 +107,18 @@ def run_command(args) -> int:
     out.mkdir(parents=True)
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     t0 = time.perf_counter()
+    model = None
+    if getattr(args, "init", None):
+        import torch
+
+        from ..checkpoints import load_model
+
+        model = load_model(args.init, dtype=torch.float64)[0]
     with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc="reproduce") as bar:
-        rec, ctrl = run(cfg, callback=bar.callback)
+        rec, ctrl = run(cfg, callback=bar.callback, model=model)
     wall = time.perf_counter() - t0
     summary = summarize(rec, ctrl, wall)
+    summary["init"] = getattr(args, "init", None)
     viz.write_reproduction(out, cfg, rec, ctrl, summary)
     summary["wall_time_s"] = time.perf_counter() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

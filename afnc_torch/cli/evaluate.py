@@ -1,0 +1,130 @@
+"""`afnc evaluate`: a frozen-structure AFNC over B plants at once, per-plant per-trial RMSE summarised.
+
+Each plant draws its payload mass m_e in 1-4 kg, delta_e in 0-60 degrees and a disturbance amplitude of
+0-150% of the paper's; all follow the paper's ellipse from rest under the AFNC of eq. (11) with the
+trained model's rules (frozen) and W(0), one W per plant adapted by the law (17). Prints a quantile
+table, the share of plants that meet 0.05 rad in every trial from trial 3 on, and writes summary.json and
+a TensorBoard run (histograms of the per-plant RMSE) under ``--logdir/evaluate/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import sys
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="frozen-structure AFNC over B plants with random payloads and disturbances",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--arms", type=int, default=1024, help="plants evaluated at once (default 1024)")
+    p.add_argument("--model", default="models/two_link_inverse",
+                   help="exported model stem (default models/two_link_inverse); 'none' for no rules (PD)")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds (default 10: ten trials)")
+    p.add_argument("--dt", type=float, default=1e-3, help="control and integration step (default 1e-3)")
+    p.add_argument("--seed", type=int, default=0, help="population draw (default 0)")
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--group", type=int, default=8192, help="plants simulated together (memory)")
+    p.add_argument("--kappa", type=float, default=None, help="adaptation gain (default AFNCConfig's)")
+    p.add_argument("--pd", choices=["torque", "inverse_gain"], default=None, help="PD-like term reading")
+    p.add_argument("--no-adapt", action="store_true", help="adaptive law off (the trained model alone)")
+    p.add_argument("--threshold", type=float, default=0.05, help="RMSE target in rad (default 0.05)")
+    p.add_argument("--from-trial", type=int, default=3, help="first trial that must meet it (default 3)")
+    p.add_argument("--logdir", default="runs", help="TensorBoard root (default runs)")
+    p.add_argument("--tag", default="", help="suffix of the run directory name")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from ..checkpoints import load_model
+    from ..control import AFNCConfig
+    from ..evaluate import PopulationConfig, evaluate_population, summarize
+    from ..gfnn import GFNN
+
+    if args.arms < 1 or args.duration <= 0 or args.dt <= 0 or args.from_trial < 1:
+        raise ValueError("--arms, --duration, --dt and --from-trial must be positive")
+    if str(args.model).lower() == "none":
+        model, card = GFNN(6, 2, dtype=torch.float64), None
+    else:
+        model, card = load_model(args.model)
+    kw = {}
+    if args.kappa is not None:
+        kw["kappa"] = args.kappa
+    if args.pd is not None:
+        kw["pd"] = args.pd
+    ctrl_cfg = AFNCConfig(learn=False, adapt=not args.no_adapt, **kw)
+    G_hat = _nominal_gain(ctrl_cfg)
+    pop = PopulationConfig(arms=args.arms, seed=args.seed)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    run_dir = Path(args.logdir) / "evaluate" / (stamp + (f"_{args.tag}" if args.tag else ""))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config = {"model": str(args.model), "population": dataclasses.asdict(pop),
+              "controller": dataclasses.asdict(ctrl_cfg), "duration": args.duration, "dt": args.dt,
+              "dtype": args.dtype, "group": args.group, "G_hat": None if G_hat is None else G_hat.tolist()}
+    (run_dir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    bar = tqdm(total=args.arms * int(round(args.duration / args.dt)), desc="arm-steps", unit_scale=True,
+               disable=None, file=sys.stderr, leave=False)
+    result = evaluate_population(
+        model, pop, config=ctrl_cfg, G_hat=G_hat, duration=args.duration, dt=args.dt,
+        dtype=getattr(torch, args.dtype), group=args.group, callback=lambda d, t: bar.update(d - bar.n),
+    )
+    bar.close()
+    summary = summarize(result, threshold=args.threshold, from_trial=args.from_trial)
+    summary.update({"arm_steps_per_s": result.arm_steps_per_s, "wall_time_s": result.wall_time,
+                    "rules": model.num_rules, "max_norm_ratio": float(result.max_norm_ratio.max())})
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _log(run_dir, result, summary)
+    _print_table(summary)
+    print(f"share of plants with RMSE <= {args.threshold} rad in every trial from trial {args.from_trial}: "
+          f"{100 * summary['share_meeting']:.1f}% of {summary['plants']} ({summary['diverged']} diverged)")
+    print(f"{result.arm_steps_per_s:.3g} controlled arm-steps/s ({result.wall_time:.1f} s); "
+          f"max ||w_i||/bound {summary['max_norm_ratio']:.4f}; run: {run_dir}")
+    return 0
+
+
+def _nominal_gain(cfg):
+    """The nominal input gain of the reproduce command, when it defines one (else identity)."""
+    try:
+        from . import reproduce
+    except ImportError:
+        return None
+    fn = getattr(reproduce, "nominal_gain", None)
+    return fn(cfg) if callable(fn) else None
+
+
+def _print_table(summary) -> None:
+    qs = summary["quantiles"]
+    head = "".join(f"{f'q{round(100 * q)}':>8}" for q in qs)
+    print(f"per-trial RMSE (rad) over plants, quantiles\n{'trial':>5} {'joint':>5}{head}")
+    for i, per_joint in enumerate(summary["trial_quantiles"]):
+        for j, row in enumerate(per_joint):
+            print(f"{i + 1:>5} {j + 1:>5}" + "".join(f"{v:8.4f}" for v in row))
+
+
+def _log(run_dir, result, summary) -> None:
+    import torch
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run_dir))
+    rmse = result.trial_rmse
+    for i in range(rmse.shape[1]):
+        for j in range(rmse.shape[2]):
+            v = rmse[:, i, j]
+            v = v[torch.isfinite(v)]
+            if v.numel():
+                writer.add_histogram(f"trial_rmse/joint{j + 1}", v, i + 1)
+            for q, val in zip(summary["quantiles"], summary["trial_quantiles"][i][j]):
+                writer.add_scalar(f"quantiles_joint{j + 1}/q{round(100 * q)}", val, i + 1)
+    writer.add_scalar("summary/share_meeting", summary["share_meeting"], 0)
+    writer.add_scalar("summary/arm_steps_per_s", summary["arm_steps_per_s"], 0)
+    writer.close()

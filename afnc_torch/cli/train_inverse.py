@@ -1,0 +1,203 @@
+"""`afnc train-inverse`: learn a G-FNN inverse model offline from many simulated arms, export it.
+
+Simulates B arms at once under random sums of sines (PD-stabilised), learns the G-FNN structure over a
+stream of the data, fits the consequents by least squares over all of it (in chunks), evaluates on
+held-out trajectories and the paper's ellipse, fine-tunes the same structure by gradient descent for
+comparison, and writes ``NAME.safetensors`` + ``NAME.json`` (the card) and a resume file
+(``checkpoint.pt`` in the run directory). TensorBoard run under ``--logdir/train_inverse/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import sys
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train-inverse",
+        help="train a G-FNN inverse model offline from B simulated arms and export it",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--arms", type=int, default=None, help="arms simulated at once (default 512)")
+    p.add_argument("--duration", type=float, default=None, help="seconds simulated per arm (default 4)")
+    p.add_argument("--logdir", default="runs", help="TensorBoard root (default runs)")
+    p.add_argument("--out", default="models/two_link_inverse",
+                   help="export stem: writes OUT.safetensors and OUT.json (default models/two_link_inverse)")
+    p.add_argument("--checkpoint", default=None,
+                   help="resume file to write (default RUN_DIR/checkpoint.pt)")
+    p.add_argument("--config", default=None,
+                   help="a TrainConfig as JSON, or a model card (its 'config' is used); flags override it")
+    p.add_argument("--seed", type=int, default=None, help="excitation seed (default 0)")
+    p.add_argument("--structure-samples", type=int, default=None,
+                   help="pairs streamed through structure learning (default 3000)")
+    p.add_argument("--max-rules", type=int, default=None, help="rule budget of the learner")
+    p.add_argument("--disturbance", type=float, default=None,
+                   help="paper's tau_d in the training data, as a fraction (default 0: none)")
+    p.add_argument("--finetune", choices=["none", "weights", "all"], default=None,
+                   help="gradient fine-tune of the consequents or of everything (default all)")
+    p.add_argument("--finetune-epochs", type=int, default=None, help="fine-tune passes over the data")
+    p.add_argument("--export-finetuned", action="store_true",
+                   help="also export the fine-tuned model as OUT_gd.safetensors/.json")
+    p.add_argument("--tag", default="", help="suffix of the run directory name")
+    p.set_defaults(func=run)
+
+
+def build_config(args: argparse.Namespace):
+    from ..checkpoints import MODEL_KIND
+    from ..offline import ExcitationConfig, FineTuneConfig, TrainConfig
+
+    base: dict = {}
+    if args.config:
+        base = json.loads(Path(args.config).read_text())
+        if isinstance(base, dict) and base.get("format") == MODEL_KIND:  # a model card: its config
+            base = base.get("config") or {}
+        if not isinstance(base, dict):
+            raise ValueError(f"{args.config}: a TrainConfig must be a JSON object")
+    cfg = TrainConfig(**base)
+    exc = dataclasses.asdict(cfg.excitation)
+    for key, value in (("arms", args.arms), ("duration", args.duration), ("seed", args.seed),
+                       ("disturbance", args.disturbance)):
+        if value is not None:
+            exc[key] = value
+    cfg.excitation = ExcitationConfig(**exc)
+    if args.disturbance is not None:
+        cfg.heldout = ExcitationConfig(**{**dataclasses.asdict(cfg.heldout), "disturbance": args.disturbance})
+    if args.structure_samples is not None:
+        cfg.structure_samples = args.structure_samples
+    if args.max_rules is not None:
+        cfg.gfnn = {**(cfg.gfnn or {}), "max_rules": args.max_rules}
+    if args.finetune == "none":
+        cfg.finetune = None
+    elif args.finetune is not None or args.finetune_epochs is not None:
+        ft = dataclasses.asdict(cfg.finetune) if cfg.finetune is not None else {}
+        if args.finetune is not None:
+            ft["params"] = args.finetune
+        if args.finetune_epochs is not None:
+            ft["epochs"] = args.finetune_epochs
+        cfg.finetune = FineTuneConfig(**ft)
+    cfg.__post_init__()  # validate the edited config
+    return cfg
+
+
+def _data_description(cfg) -> dict:
+    exc = cfg.excitation
+    return {
+        "plant": "TwoLinkArm, paper's parameters (models/two_link.urdf)",
+        "inputs": ["q1", "q2", "qd1", "qd2", "qdd1", "qdd2"],
+        "outputs": ["tau1", "tau2"],
+        "units": {"inputs": ["rad", "rad", "rad/s", "rad/s", "rad/s^2", "rad/s^2"], "outputs": "N m"},
+        "excitation": "random sums of sines within the position, velocity and acceleration bounds, "
+                      + ("PD + nominal inverse-dynamics feedforward" if exc.feedforward else "PD alone"),
+        "disturbance": exc.disturbance,
+        "arms": exc.arms,
+        "seconds_per_arm": exc.duration,
+        "samples": exc.num_samples,
+        "heldout": {"arms": cfg.heldout.arms, "seconds_per_arm": cfg.heldout.duration,
+                    "seed": cfg.heldout.seed},
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from ..checkpoints import export_model, save_checkpoint
+    from ..offline import train_inverse
+
+    cfg = build_config(args)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    name = stamp + (f"_{args.tag}" if args.tag else "")
+    run_dir = Path(args.logdir) / "train_inverse" / name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run_dir))
+    bars: dict = {}
+
+    def callback(stage, done, total, info):
+        bar = bars.get(stage)
+        if bar is None:
+            for b in bars.values():
+                b.close()
+            bar = bars[stage] = tqdm(total=total if total > 0 else None, desc=stage, disable=None,
+                                     file=sys.stderr, leave=False)
+        bar.update(done - bar.n)
+        if stage == "structure":
+            bar.set_postfix(rules=info["rules"])
+            writer.add_scalar("structure/rules", info["rules"], done)
+            writer.add_scalar("structure/a_priori_error", info["error"], done)
+        elif stage == "finetune":
+            bar.set_postfix(loss=f"{info['loss']:.4g}")
+            writer.add_scalar("finetune/loss", info["loss"], done)
+
+    result = train_inverse(cfg, callback=callback)
+    for b in bars.values():
+        b.close()
+    m = result.metrics
+    for model_name in ("least_squares", "finetune"):
+        if model_name not in m:
+            continue
+        for split in ("train_rmse", "heldout_rmse", "ellipse_rmse"):
+            for j, v in enumerate(m[model_name][split]):
+                writer.add_scalar(f"{model_name}/{split}_joint{j + 1}", v, 0)
+    for i, n in enumerate(result.structure["rules_over_samples"]):
+        if i % 10 == 0:
+            writer.add_scalar("structure/rules_over_samples", n, i)
+    _figures(writer, result)
+    writer.close()
+    ckpt = Path(args.checkpoint) if args.checkpoint else run_dir / "checkpoint.pt"
+    save_checkpoint(ckpt, result.model, result.learner, meta={"train_config": dataclasses.asdict(cfg),
+                                                             "metrics": m})
+    card = {"config": dataclasses.asdict(cfg), "data": _data_description(cfg), "metrics": m}
+    extra = {"gfnn_config": dataclasses.asdict(cfg.gfnn_config()),
+             "reproduce": f"afnc train-inverse --config {Path(args.out).name}.json --out {args.out}"}
+    st, card_path = export_model(args.out, result.model, **card, extra=extra)
+    if args.export_finetuned and result.finetuned is not None:
+        export_model(str(args.out) + "_gd", result.finetuned, **card, extra=extra)
+    ls = m["least_squares"]
+    print(f"rules {m['rules']}, {m['train_samples']} training pairs")
+    print(f"{'model':<16}{'train RMSE (Nm)':>20}{'held-out RMSE':>20}{'ellipse RMSE':>20}")
+
+    def row(label, d):
+        f = lambda v: " / ".join(f"{x:.2f}" for x in v)  # noqa: E731
+        print(f"{label:<16}{f(d['train_rmse']):>20}{f(d['heldout_rmse']):>20}{f(d['ellipse_rmse']):>20}")
+
+    row("least squares", ls)
+    if "finetune" in m:
+        row(f"GD ({m['finetune']['params']})", m["finetune"])
+    print(f"wrote {st} ({st.stat().st_size} bytes), {card_path}, {ckpt}; TensorBoard: {run_dir}")
+    return 0
+
+
+def _figures(writer, result) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from ..offline import ellipse_data
+
+    x, t = ellipse_data(dtype=result.model.centers.dtype)
+    with torch.no_grad():
+        y = result.model(x)
+        y_gd = result.finetuned(x) if result.finetuned is not None else None
+    time = torch.arange(x.shape[0]) * 1e-3
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    for j, ax in enumerate(axes):
+        ax.plot(time, t[:, j], "k", label="nominal arm")
+        ax.plot(time, y[:, j], label="G-FNN (least squares)")
+        if y_gd is not None:
+            ax.plot(time, y_gd[:, j], "--", label="G-FNN (GD fine-tune)")
+        ax.set_ylabel(f"tau{j + 1} (N m)")
+    axes[0].legend(fontsize=8)
+    axes[1].set_xlabel("t (s), one period of the ellipse")
+    fig.tight_layout()
+    writer.add_figure("ellipse/torque", fig, 0)
+    plt.close(fig)

@@ -1,0 +1,375 @@
+"""Batched evaluation: a frozen-structure AFNC over a population of plants, in one run.
+
+Each of B two-link arms (eq. 25) gets its own payload mass m_e, payload angle delta_e and disturbance
+amplitude (a fraction of the paper's tau_d), and its own copy of the G-FNN consequents W, adapted by the
+law (17) with the projection radius ||w_i(0)|| from the shared starting model. The structure (rules,
+centres, widths) is frozen: no structure learning, so every plant runs the same controller as
+:class:`~afnc_torch.control.AFNC` with ``learn=False`` would, and the desired trajectory (the paper's
+ellipse) is shared, so the regressor Phi(z_bar_d) is computed once for all plants.
+
+The controller :class:`FrozenAFNCBatch` follows the AFNC's block scheme exactly (the feed-forward
+W^T Phi of a block of ``update_every`` steps in one matmul, the law integrated once per block with the
+block's mean rate, via the project's kernel :func:`afnc_torch.adaptive.projected_step`), batched over the
+plants. :func:`evaluate_population` runs the closed loop in groups of plants and streams the per-trial
+error sums, so memory is O(B) whatever the duration. Library code: returns records, logs nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .adaptive import projected_step
+from .control import AFNCConfig, _AdaptiveNetworkController, pd_gain_matrix
+from .gfnn import GFNN
+from .simulate import desired_signals
+
+__all__ = [
+    "PopulationConfig",
+    "FrozenAFNCBatch",
+    "EvaluationResult",
+    "sample_population",
+    "population_plant",
+    "evaluate_population",
+    "summarize",
+    "QUANTILES",
+]
+
+QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
+
+
+@dataclasses.dataclass
+class PopulationConfig:
+    """The plant population of :func:`evaluate_population` (uniform draws); saved with ``asdict``.
+
+    Attributes:
+        arms: B, plants evaluated.
+        me_range: mass of link 2 with its payload, kg (the paper's 2).
+        delta_e_range_deg: payload angle delta_e, degrees (the paper's 30).
+        disturbance_range: amplitude of tau_d as a fraction of the paper's 100 / 50 Nm.
+        seed: the draws.
+    """
+
+    arms: int = 1024
+    me_range: tuple[float, float] = (1.0, 4.0)
+    delta_e_range_deg: tuple[float, float] = (0.0, 60.0)
+    disturbance_range: tuple[float, float] = (0.0, 1.5)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.arms, bool) or not isinstance(self.arms, int) or self.arms < 1:
+            raise ValueError(f"PopulationConfig.arms must be a positive int, got {self.arms!r}")
+        for name in ("me_range", "delta_e_range_deg", "disturbance_range"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) != 2 or not (math.isfinite(v[0]) and math.isfinite(v[1])) or v[0] > v[1]:
+                raise ValueError(f"PopulationConfig.{name} must be a range (low, high), got {v!r}")
+            setattr(self, name, v)
+        if self.me_range[0] <= 0 or self.disturbance_range[0] < 0:
+            raise ValueError("payload masses must be > 0 and disturbance fractions >= 0")
+
+
+def sample_population(cfg: PopulationConfig) -> dict[str, Tensor]:
+    """Draw the per-plant parameters: {"me", "delta_e" (rad), "disturbance"}, each (B,) float64."""
+    g = torch.Generator().manual_seed(cfg.seed)
+
+    def draw(lo, hi):
+        return lo + (hi - lo) * torch.rand(cfg.arms, generator=g, dtype=torch.float64)
+
+    return {
+        "me": draw(*cfg.me_range),
+        "delta_e": torch.deg2rad(draw(*cfg.delta_e_range_deg)),
+        "disturbance": draw(*cfg.disturbance_range),
+    }
+
+
+def population_plant(params: dict[str, Tensor], *, dtype: torch.dtype = torch.float64, device=None):
+    """A batched :class:`~afnc_torch.plants.TwoLinkArm` with per-arm m_e, delta_e and disturbance scale."""
+    from .plants import TwoLinkArm
+    from .trajectories import Disturbance
+
+    dist = Disturbance(scale=params["disturbance"], dtype=dtype, device=device)
+    return TwoLinkArm(me=params["me"], delta_e=params["delta_e"], disturbance=dist).to(device=device)
+
+
+class FrozenAFNCBatch(_AdaptiveNetworkController):
+    """The AFNC (eq. 11) with frozen structure over B plants, one W per plant (eqs. 11, 14-17).
+
+    tau_b = W_b^T Phi(z_bar_d) + PD term, and each W_b follows the law (17) with its own radii
+    ``margin * ||w_i(0)||``. Driven like every controller (``start``, ``act``, ``update``), so
+    :func:`afnc_torch.simulate` can run it too.
+
+    Args:
+        model: the G-FNN whose rules and W(0) every plant starts from (not modified).
+        batch: B.
+        K, G_hat: as :class:`~afnc_torch.control.AFNC`.
+        config: an :class:`~afnc_torch.control.AFNCConfig`; its pd, kappa, Q_scale, margin,
+            update_every and adapt are used (learning is off by construction).
+    State: ``weight`` (B, N, m) with N = u*p (rule-major, eq. 3), ``bound`` (B, m). The weights are stored
+    as ``weight_nbm`` (N, B, m) (``weight`` is a permuted view), so the feed-forward of a block and the
+    law's rate are each one matrix product over all plants, (L, N) @ (N, B*m) and (N, L) @ (L, B*m).
+    """
+
+    name = "afnc_frozen_batch"
+
+    def __init__(self, model: GFNN, batch: int, K: Tensor, G_hat: Tensor | None,
+                 config: AFNCConfig | None = None) -> None:
+        config = AFNCConfig() if config is None else config
+        if not isinstance(config, AFNCConfig):
+            raise TypeError(f"config must be an AFNCConfig, got {type(config).__name__}")
+        if not isinstance(model, GFNN):
+            raise TypeError(f"model must be a GFNN, got {type(model).__name__}")
+        super().__init__(K, pd=config.pd, G_hat=G_hat, kappa=config.kappa,
+                         Q=config.Q_scale * torch.eye(K.shape[1], dtype=K.dtype, device=K.device),
+                         margin=config.margin, update_every=config.update_every, adapt=config.adapt)
+        r = (self.n + 1) * self.m
+        if model.in_features != r or model.out_features != self.m:
+            raise ValueError(f"model must be a GFNN with {r} inputs and {self.m} outputs")
+        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+            raise ValueError(f"batch must be a positive int, got {batch!r}")
+        self.config = config
+        self.batch = batch
+        self.policy = GFNN(r, self.m, order=model.order, normalize=model.normalize, dtype=K.dtype,
+                           device=K.device)
+        self.policy.load_state_dict({k: v.to(K.dtype) for k, v in model.state_dict().items()
+                                     if isinstance(v, Tensor)})
+        self.policy.requires_grad_(False)
+        W0 = self.policy.weight.detach().reshape(-1, self.m)
+        self.register_buffer("weight_nbm", W0.unsqueeze(1).expand(-1, batch, -1).clone())
+        self.register_buffer("bound", (config.margin * W0.norm(dim=0)).expand(batch, -1).clone())
+        self.law_cases = torch.zeros(4, self.m, dtype=torch.long, device=K.device)
+        # phi below this is flushed to zero, as the AFNC does (1e-150 in float64); in float32 a
+        # subnormal-free margin: subnormal operands slow every product by orders of magnitude
+        self._flush = 1e-150 if K.dtype == torch.float64 else 1e-30
+
+    @property
+    def weight(self) -> Tensor:
+        """W per plant, (B, N, m) (a view of ``weight_nbm``)."""
+        return self.weight_nbm.permute(1, 0, 2)
+
+    @weight.setter
+    def weight(self, value: Tensor) -> None:
+        self.weight_nbm = value.permute(1, 0, 2).contiguous()
+
+    def _block(self, k: int) -> None:
+        """Regressor (L, N), shared by every plant, and the feed-forward (B, L, m) of the block at k."""
+        L = self.update_every
+        self._k0 = k
+        zd = self._zd[k:k + L]
+        if self.policy.num_rules:
+            phi = self.policy.regressor(zd)
+            self._phi = phi.masked_fill(phi.abs() < self._flush, 0.0)
+            N = self._phi.shape[1]
+            self._ff = (self._phi @ self.weight_nbm.view(N, -1)).view(-1, self.batch, self.m)  # (L, B, m)
+        else:
+            self._phi = None
+            self._ff = zd.new_zeros(zd.shape[0], self.batch, self.m)
+        self._R = zd.new_zeros(zd.shape[0], self.batch, self.m)
+
+    def act(self, k: int, state: Tensor) -> Tensor:
+        """tau (B, m) at step k from the states (B, m*n)."""
+        if state.shape[0] != self.batch:
+            raise ValueError(f"state has batch {state.shape[0]}, the controller {self.batch}")
+        if k - self._k0 >= self.update_every or k < self._k0 or self._k0 < 0:
+            self._block(k)
+        i = k - self._k0
+        e = self._xd[k] - state
+        if self.adapt and self._phi is not None:
+            self._R[i] = e @ self.PB  # e^T P b_i per plant
+        return self._ff[i] + e @ self.pd_gain_T
+
+    def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
+        """The law (17) over the block just finished, for every plant (nothing between block ends)."""
+        if not self._block_end(k) or not self.adapt or self._phi is None:
+            return
+        n = k - self._k0 + 1
+        N = self._phi.shape[1]
+        rate = (self._phi[:n].t() @ self._R[:n].view(n, -1)).view(N, self.batch, self.m)
+        rate *= self.kappa / n  # the block's mean of kappa Phi e^T P b_i, (N, B, m)
+        res = projected_step(self.weight, self.bound, rate.permute(1, 0, 2), n * self.dt)
+        self.weight_nbm = res.weight.permute(1, 0, 2)  # elementwise results keep the (N, B, m) layout
+        self.law_cases += torch.nn.functional.one_hot(res.case, 4).sum(0).t()
+
+    def weight_norms(self) -> Tensor:
+        """||w_i|| (B, m) per plant."""
+        return self.weight_nbm.norm(dim=0)
+
+    def stats(self) -> dict[str, Any]:
+        return {"rules": self.policy.num_rules, "w_norm": self.weight_norms().amax(0),
+                "bound": self.bound.amax(0)}
+
+    def num_parameters(self) -> int:
+        return self.weight[0].numel()
+
+
+@dataclasses.dataclass
+class EvaluationResult:
+    """What :func:`evaluate_population` returns.
+
+    Attributes:
+        trial_rmse: (B, trials, m) per-plant per-trial RMSE of the joint positions (rad); inf for a plant
+            whose state diverged (non-finite or |x| > 1e6) in or before that trial.
+        params: the per-plant parameters (see :func:`sample_population`).
+        max_norm_ratio: (B, m) max over blocks of ||w_i|| / bound_i (<= 1: the projection held).
+        diverged: (B,) bool.
+        steps: control steps per plant. wall_time: seconds of the closed loop (all groups).
+        arm_steps_per_s: B * steps / wall_time.
+    """
+
+    trial_rmse: Tensor
+    params: dict[str, Tensor]
+    max_norm_ratio: Tensor
+    diverged: Tensor
+    steps: int
+    wall_time: float
+    arm_steps_per_s: float
+
+
+def _trial_bounds(T: int, per: int) -> list[tuple[int, int]]:
+    """Trial windows as :func:`afnc_torch.simulate.trial_metrics` cuts them."""
+    n_full, rest = divmod(T, per)
+    bounds = [(i * per, (i + 1) * per) for i in range(n_full)]
+    if rest and (rest >= per / 2 or n_full == 0):
+        bounds.append((n_full * per, T))
+    return bounds
+
+
+@torch.no_grad()
+def evaluate_population(
+    model: GFNN,
+    population: PopulationConfig | dict[str, Tensor],
+    *,
+    config: AFNCConfig | None = None,
+    K2=(25.0, 25.0),
+    K1=(7.0, 7.0),
+    G_hat: Tensor | None = None,
+    duration: float = 10.0,
+    dt: float = 1e-3,
+    trajectory=None,
+    dtype: torch.dtype = torch.float32,
+    device=None,
+    group: int = 8192,
+    callback: Callable[[int, int], None] | None = None,
+) -> EvaluationResult:
+    """Run the frozen-structure AFNC over a population of plants (see the module doc).
+
+    Args:
+        model: the trained G-FNN (rules and W(0)).
+        population: a :class:`PopulationConfig`, or the per-plant parameters themselves (dict of (B,)
+            tensors "me", "delta_e" (rad), "disturbance").
+        config: the controller settings (:class:`~afnc_torch.control.AFNCConfig`; ``learn`` ignored).
+        K2, K1: PD-like gains (the paper's diag(25, 25), diag(7, 7)). G_hat: nominal input gain (m, m)
+            in float64 (identity when None; see :class:`~afnc_torch.control.Controller`).
+        duration, dt: seconds, control and integration step. trajectory: callable t -> (q, qd, qdd)
+            (default the paper's ellipse). dtype: of the closed loop (float32 for throughput).
+        group: plants simulated at once (memory and cache); the result does not depend on it.
+        callback: ``callback(done_arm_steps, total_arm_steps)`` once per block.
+    Returns:
+        :class:`EvaluationResult`.
+    """
+    from .trajectories import EllipseTrajectory
+
+    params = sample_population(population) if isinstance(population, PopulationConfig) else population
+    B = int(params["me"].shape[0])
+    for name in ("me", "delta_e", "disturbance"):
+        if name not in params or tuple(params[name].shape) != (B,):
+            raise ValueError(f"population parameter {name!r} must have shape ({B},)")
+    for name, v in (("duration", duration), ("dt", dt)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+    if isinstance(group, bool) or not isinstance(group, int) or group < 1:
+        raise ValueError(f"group must be a positive int, got {group!r}")
+    config = AFNCConfig() if config is None else config
+    trajectory = EllipseTrajectory(dtype=torch.float64) if trajectory is None else trajectory
+    T = int(round(duration / dt))
+    if T < 1:
+        raise ValueError(f"duration {duration} is shorter than one step of {dt}")
+    K = pd_gain_matrix(K2, K1, dtype=torch.float64).to(dtype)
+    G_hat = None if G_hat is None else G_hat.to(dtype)
+    times = torch.arange(T, dtype=torch.float64) * dt
+    desired = desired_signals(trajectory, times).to(dtype=dtype, device=device)
+    times = times.to(dtype=dtype, device=device)
+    per = max(1, int(round(1.0 / dt)))
+    bounds = _trial_bounds(T, per)
+    trial_of = torch.full((T,), -1, dtype=torch.long)
+    for i, (a, b) in enumerate(bounds):
+        trial_of[a:b] = i
+    counts = torch.tensor([b - a for a, b in bounds], dtype=torch.float64)
+    m = 2
+    sq = torch.zeros(B, len(bounds), m, dtype=torch.float64)
+    ratio = torch.zeros(B, m, dtype=torch.float64)
+    diverged = torch.zeros(B, dtype=torch.bool)
+    wall = 0.0
+    for g0 in range(0, B, group):
+        idx = slice(g0, min(B, g0 + group))
+        nb = idx.stop - idx.start
+        plant = population_plant({k: v[idx] for k, v in params.items()}, dtype=dtype, device=device)
+        ctrl = FrozenAFNCBatch(model, nb, K.to(device), G_hat, config).to(device)
+        ctrl.start(times, desired, dt)
+        state = torch.zeros(nb, 4, dtype=dtype, device=device)
+        acc = torch.zeros(len(bounds), nb, m, dtype=dtype, device=device)
+        alive = torch.ones(nb, dtype=torch.bool, device=device)
+        r_max = torch.zeros(nb, m, dtype=dtype, device=device)
+        t0 = time.perf_counter()
+        L = ctrl.update_every
+        for k in range(T):
+            tau = ctrl.act(k, state)
+            ctrl.update(k, state, tau, None)
+            j = int(trial_of[k])
+            if j >= 0:
+                e = desired[k, :m] - state[:, :m]
+                acc[j] += e * e
+            state = plant.step(state, tau, float(times[k]), dt)
+            block_end = (k + 1) % L == 0 or k + 1 == T
+            if block_end or not bool(torch.isfinite(state.sum())):
+                bad = ~torch.isfinite(state).all(1) | (state.abs().amax(1) > 1e6)
+                if bool(bad.any()):  # freeze a diverged plant at rest; its metrics become inf
+                    alive &= ~bad
+                    state = torch.where(bad.unsqueeze(1), torch.zeros_like(state), state)
+                    ctrl.weight_nbm = ctrl.weight_nbm.masked_fill(bad.view(1, -1, 1), 0.0)
+            if block_end:
+                tiny = torch.finfo(dtype).tiny
+                r_max = torch.maximum(r_max, ctrl.weight_norms() / ctrl.bound.clamp_min(tiny))
+                if callback is not None:
+                    callback(g0 * T + nb * (k + 1), B * T)
+        wall += time.perf_counter() - t0
+        sq[idx] = acc.permute(1, 0, 2).double().cpu()
+        ratio[idx] = r_max.double().cpu()
+        diverged[idx] = ~alive.cpu()
+    rmse = (sq / counts.view(1, -1, 1)).sqrt()
+    rmse[diverged] = math.inf
+    return EvaluationResult(rmse, params, ratio, diverged, T, wall, B * T / max(wall, 1e-12))
+
+
+def summarize(result: EvaluationResult, *, threshold: float = 0.05, from_trial: int = 3,
+              quantiles=QUANTILES) -> dict[str, Any]:
+    """Quantiles of the per-trial RMSE and the share of plants that meet ``threshold`` (rad) in every
+    trial from ``from_trial`` (1-based) on, for both joints.
+
+    Returns:
+        {"quantiles": list of q, "trial_quantiles": [trial][joint][q] (rad), "share_meeting": float,
+        "threshold", "from_trial", "plants", "diverged"}.
+    """
+    rmse = result.trial_rmse  # (B, trials, m)
+    q = torch.tensor(quantiles, dtype=torch.float64)
+    finite = torch.where(torch.isfinite(rmse), rmse, torch.full_like(rmse, float("inf")))
+    tq = torch.quantile(finite.permute(1, 2, 0), q, dim=-1).permute(1, 2, 0)  # (trials, m, nq)
+    later = rmse[:, from_trial - 1:]
+    if later.shape[1]:
+        meets = (later <= threshold).flatten(1).all(1)
+    else:
+        meets = torch.zeros(rmse.shape[0], dtype=torch.bool)
+    return {
+        "quantiles": list(quantiles),
+        "trial_quantiles": tq.tolist(),
+        "share_meeting": float(meets.double().mean()),
+        "threshold": threshold,
+        "from_trial": from_trial,
+        "plants": int(rmse.shape[0]),
+        "diverged": int(result.diverged.sum()),
+    }

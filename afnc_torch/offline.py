@@ -1,0 +1,599 @@
+"""Offline inverse-model training from many simulated arms (paper eq. 2: z_bar -> u).
+
+The G-FNN learns the arm's inverse dynamics u = Omega(z_bar), z_bar = [q; q'; q''] (paper eq. 2, spec §5),
+from what simulated plants do under exciting motions. Everything streams in chunks, so memory stays
+bounded whatever the number of arms and the duration:
+
+1. **Data** (:func:`excitation_chunks`): B arms at once (the batched plant, RK4), each following its own
+   random sum of sines within joint, velocity and acceleration bounds, stabilised by a PD law (plus the
+   nominal inverse-dynamics feedforward by default), with or without the paper's disturbance. Every
+   ``record_every`` steps each arm gives one pair (z_bar, tau): its actual q, q' and q'' (from the plant's
+   own acceleration, eq. 25) and the torque applied. The generator is a pure function of the config (its
+   seed), so a second pass re-simulates the same data instead of storing it.
+2. **Structure** (:func:`learn_structure`): the G-FNN algorithm (spec §2, :class:`GFNNLearner`) runs over a
+   stream of ``structure_samples`` pairs drawn uniformly from all chunks.
+3. **Consequents** (:class:`ChunkedLeastSquares`): least squares over *all* data, the regressor of each
+   chunk folded into a running QR factor, then solved once by the project's solver
+   (:func:`afnc_torch.linalg.lstsq`).
+4. **Evaluation** (:func:`torque_rmse`): torque RMSE per joint on held-out trajectories (another seed) and
+   on the paper's ellipse (desired z_bar_d and the torque the nominal arm needs there, no disturbance).
+5. **Fine-tune** (:func:`finetune`): the same structure trained by gradient descent (a torch optimiser
+   through autograd, :func:`afnc_torch.gfnn.gfnn_forward`) on the same batched data, for comparison with
+   least squares; either the consequents alone or centres, widths and consequents.
+
+Library code: returns records, logs nothing. A ``callback(stage, done, total, info)`` reports progress.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .gfnn import GFNN, gfnn_forward
+from .learning import GFNNConfig, GFNNLearner
+from .linalg import lstsq
+
+__all__ = [
+    "ExcitationConfig",
+    "FineTuneConfig",
+    "TrainConfig",
+    "TrainResult",
+    "ChunkedLeastSquares",
+    "excitation_chunks",
+    "learn_structure",
+    "fit_consequents",
+    "torque_rmse",
+    "ellipse_data",
+    "finetune",
+    "train_inverse",
+    "default_gfnn_config",
+]
+
+Callback = Callable[[str, int, int, dict], None]
+
+
+# ---------------------------------------------------------------------------------------------- configs
+@dataclasses.dataclass
+class ExcitationConfig:
+    """How the training (or held-out) data are simulated; saved with ``asdict``.
+
+    Attributes:
+        arms: B, arms simulated at once.
+        duration: seconds simulated per arm.
+        dt: integration and control step (s).
+        record_every: one (z_bar, tau) pair per arm every this many steps.
+        chunk_steps: steps simulated per chunk (memory: arms * chunk_steps / record_every pairs).
+        q_max, qd_max, qdd_max: per-joint bounds (rad, rad/s, rad/s^2) of the desired motions; the
+            defaults cover the paper's ellipse (|q''_d1| <= 1.5 (2 pi)^2 = 59 rad/s^2).
+        num_sines: sines per joint in each random sum.
+        f_min, f_max: their frequency band (Hz).
+        kp, kd: the stabilising PD gains (per joint).
+        feedforward: add the nominal arm's inverse dynamics at the desired motion (computed torque) to
+            the PD torque, so the arms move close to the desired (bounded) motions.
+        disturbance: amplitude of the paper's tau_d as a fraction (0: none, 1: the paper's 100 / 50 Nm).
+        seed: the random sums of sines (and nothing else: the simulation is deterministic).
+    """
+
+    arms: int = 512
+    duration: float = 4.0
+    dt: float = 1e-3
+    record_every: int = 10
+    chunk_steps: int = 500
+    q_max: tuple[float, float] = (2.0, 1.2)
+    qd_max: tuple[float, float] = (10.0, 5.0)
+    qdd_max: tuple[float, float] = (65.0, 32.0)
+    num_sines: int = 3
+    f_min: float = 0.2
+    f_max: float = 2.0
+    kp: tuple[float, float] = (400.0, 400.0)
+    kd: tuple[float, float] = (40.0, 40.0)
+    feedforward: bool = True
+    disturbance: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("arms", "record_every", "chunk_steps", "num_sines"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"ExcitationConfig.{name} must be a positive int, got {v!r}")
+        for name in ("duration", "dt", "f_min", "f_max"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or not math.isfinite(v):
+                raise ValueError(f"ExcitationConfig.{name} must be a positive number, got {v!r}")
+        if self.f_min > self.f_max:
+            raise ValueError(f"ExcitationConfig needs f_min <= f_max, got {self.f_min}, {self.f_max}")
+        for name in ("q_max", "qd_max", "qdd_max", "kp", "kd"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) != 2 or not all(x > 0 and math.isfinite(x) for x in v):
+                raise ValueError(f"ExcitationConfig.{name} must be two positive numbers, got {v!r}")
+            setattr(self, name, v)
+        if not (isinstance(self.disturbance, (int, float)) and self.disturbance >= 0):
+            raise ValueError(f"ExcitationConfig.disturbance must be >= 0, got {self.disturbance!r}")
+        if self.chunk_steps % self.record_every:
+            raise ValueError("ExcitationConfig.chunk_steps must be a multiple of record_every")
+
+    @property
+    def num_steps(self) -> int:
+        steps = int(round(self.duration / self.dt)) // self.record_every * self.record_every
+        return max(self.record_every, steps)
+
+    @property
+    def num_samples(self) -> int:
+        """Pairs (z_bar, tau) the config yields: arms * num_steps / record_every."""
+        return self.arms * (self.num_steps // self.record_every)
+
+    def input_range(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The bounds as the G-FNN's input range over z_bar = [q1, q2, q1', q2', q1'', q2'']."""
+        hi = self.q_max + self.qd_max + self.qdd_max
+        return tuple(-x for x in hi), hi
+
+
+@dataclasses.dataclass
+class FineTuneConfig:
+    """Gradient-descent fine-tune of a fixed structure (:func:`finetune`).
+
+    Attributes:
+        params: "weights" (consequents only: the least-squares problem, solved by gradients) or "all"
+            (centres, log-widths and consequents).
+        init: "ls" (start from the least-squares consequents) or "zeros".
+        optimizer: a key of :data:`OPTIMIZERS`.
+        lr: learning rate. epochs: passes over the data. batch_size: samples per step.
+        seed: minibatch shuffling.
+    """
+
+    params: str = "all"
+    init: str = "ls"
+    optimizer: str = "adam"
+    lr: float = 3e-3
+    epochs: int = 3
+    batch_size: int = 4096
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.params not in ("weights", "all"):
+            raise ValueError(f"FineTuneConfig.params must be 'weights' or 'all', got {self.params!r}")
+        if self.init not in ("ls", "zeros"):
+            raise ValueError(f"FineTuneConfig.init must be 'ls' or 'zeros', got {self.init!r}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"unknown optimizer {self.optimizer!r}; choose from {sorted(OPTIMIZERS)}")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
+            raise ValueError(f"FineTuneConfig.lr must be > 0, got {self.lr!r}")
+        for name in ("epochs", "batch_size"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"FineTuneConfig.{name} must be a positive int, got {v!r}")
+
+
+OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
+    "adam": torch.optim.Adam,
+    "sgd": torch.optim.SGD,
+    "lbfgs": torch.optim.LBFGS,
+}
+
+
+def default_gfnn_config(excitation: ExcitationConfig, **overrides) -> GFNNConfig:
+    """G-FNN parameters for the arm's inverse model (inputs scaled to [-1, 1], thresholds in Nm)."""
+    kw: dict[str, Any] = dict(
+        schedule="exponential", e_max=20.0, e_min=2.0, beta=0.998, gamma=0.998, k_w=0.95,
+        eps_min=0.5, eps_max=0.8, k_overlap=1.6, k_mf=0.25, k_err=1e-3,
+        consequents="recursive", window=400, forgetting=1.0, lstsq="minnorm",
+        input_range=excitation.input_range(), scale_inputs=True, max_rules=24,
+        prune_underdetermined=True, first_rule_regressor="standard",
+    )
+    kw.update(overrides)
+    return GFNNConfig(**kw)
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Everything :func:`train_inverse` does; saved with ``asdict`` into the model card.
+
+    Attributes:
+        excitation: the training data. heldout: the held-out data (another seed).
+        gfnn: :class:`GFNNConfig` fields as a dict (None: :func:`default_gfnn_config`).
+        structure_samples: pairs streamed through the structure learning.
+        lstsq: "minnorm" or "basic" for the final least squares. ridge: Tikhonov term (>= 0) on the
+            consequents, in the units of Phi^T Phi.
+        finetune: None for no gradient fine-tune.
+        normalize: the G-FNN's output normalisation (spec §1; must match the network it warm-starts).
+        dtype: "float32" or "float64" for learning (the export keeps it).
+    """
+
+    excitation: ExcitationConfig = dataclasses.field(default_factory=ExcitationConfig)
+    heldout: ExcitationConfig = dataclasses.field(
+        default_factory=lambda: ExcitationConfig(arms=64, duration=4.0, seed=12345)
+    )
+    gfnn: dict[str, Any] | None = None
+    structure_samples: int = 3000
+    lstsq: str = "minnorm"
+    ridge: float = 1e-6
+    finetune: FineTuneConfig | None = dataclasses.field(default_factory=FineTuneConfig)
+    normalize: bool = False
+    dtype: str = "float64"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.excitation, dict):
+            self.excitation = ExcitationConfig(**self.excitation)
+        if isinstance(self.heldout, dict):
+            self.heldout = ExcitationConfig(**self.heldout)
+        if isinstance(self.finetune, dict):
+            self.finetune = FineTuneConfig(**self.finetune)
+        if isinstance(self.structure_samples, bool) or not isinstance(self.structure_samples, int) \
+                or self.structure_samples < 1:
+            raise ValueError(f"structure_samples must be a positive int, got {self.structure_samples!r}")
+        if not (isinstance(self.ridge, (int, float)) and self.ridge >= 0):
+            raise ValueError(f"ridge must be >= 0, got {self.ridge!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        self.gfnn_config()  # validates
+
+    def gfnn_config(self) -> GFNNConfig:
+        base = dataclasses.asdict(default_gfnn_config(self.excitation))
+        base.update(self.gfnn or {})
+        return GFNNConfig.from_dict(base)
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return getattr(torch, self.dtype)
+
+
+# ---------------------------------------------------------------------------------------------- data
+def _excitation_signal(cfg: ExcitationConfig, dtype, device):
+    from .trajectories import SumOfSines
+
+    g = torch.Generator().manual_seed(cfg.seed)
+    return SumOfSines.random(
+        cfg.arms, 2, terms=cfg.num_sines, position=cfg.q_max, velocity=cfg.qd_max, acceleration=cfg.qdd_max,
+        frequency=(cfg.f_min, cfg.f_max), generator=g, dtype=dtype,
+    ).to(device)
+
+
+def _disturbance(scale, dtype, device):
+    from .trajectories import Disturbance
+
+    return Disturbance(scale=scale, dtype=dtype, device=device)
+
+
+def _plant(device, plant=None):
+    from .plants import TwoLinkArm
+
+    return (TwoLinkArm() if plant is None else plant).to(device=device)
+
+
+def excitation_chunks(
+    cfg: ExcitationConfig, *, plant=None, dtype: torch.dtype = torch.float64, device=None
+) -> Iterator[tuple[Tensor, Tensor]]:
+    """Simulate ``cfg.arms`` arms and yield the recorded pairs chunk by chunk.
+
+    Args:
+        cfg: the excitation.
+        plant: a :class:`~afnc_torch.plants.TwoLinkArm` (possibly with per-arm parameters for
+            ``cfg.arms`` arms); default the paper's arm.
+    Yields:
+        (x, tau): x (n, 6) = [q1, q2, q1', q2', q1'', q2''] actual, tau (n, 2) applied torque, n =
+        arms * chunk_steps / record_every (less in the last chunk). Arm-major within a chunk.
+    """
+    dist = _disturbance(cfg.disturbance, dtype, device) if cfg.disturbance > 0 else None
+    arm = _plant(device, plant)
+    traj = _excitation_signal(cfg, dtype, device)
+    kp = torch.tensor(cfg.kp, dtype=dtype, device=device)
+    kd = torch.tensor(cfg.kd, dtype=dtype, device=device)
+    dt = cfg.dt
+    # start on the desired motion: q(0) = q_d(0), q'(0) = q'_d(0)
+    q0, qd0, _ = traj(0.0)
+    state = torch.cat([q0, qd0], -1).to(dtype)
+    total = cfg.num_steps
+    k = 0
+    while k < total:
+        steps = min(cfg.chunk_steps, total - k)
+        # the desired motions, their feedforward and the disturbance of the whole chunk at once: (T, B, 2)
+        t = (k + torch.arange(steps, dtype=dtype, device=device)) * dt
+        q_d, qd_d, qdd_d = traj(t.unsqueeze(-1))
+        ff = None
+        if cfg.feedforward:
+            ff = arm.inverse_dynamics(q_d.flatten(0, 1), qd_d.flatten(0, 1), qdd_d.flatten(0, 1))
+            ff = ff.view(q_d.shape)
+        tau_d = None if dist is None else dist(t).unsqueeze(1).expand(q_d.shape)
+        xs, taus = [], []
+        for j in range(steps):
+            q, qdot = state[:, :2], state[:, 2:]
+            tau = kp * (q_d[j] - q) + kd * (qd_d[j] - qdot)
+            if ff is not None:
+                tau = tau + ff[j]
+            w = None if tau_d is None else tau_d[j]
+            if j % cfg.record_every == 0:
+                qdd = arm.acceleration(q, qdot, tau, w)
+                xs.append(torch.cat([q, qdot, qdd], -1))
+                taus.append(tau)
+            state = arm.step(state, tau, float(t[j]), dt, w)  # tau and tau_d held over the step
+        k += steps
+        yield torch.stack(xs, 1).reshape(-1, 6), torch.stack(taus, 1).reshape(-1, 2)
+
+
+def ellipse_data(
+    duration: float = 1.0, dt: float = 1e-3, *, plant=None, dtype: torch.dtype = torch.float64, device=None
+) -> tuple[Tensor, Tensor]:
+    """The paper's ellipse as inverse-model data: z_bar_d (n, 6) and the nominal torque (n, 2) there
+    (eq. 25 with tau_d = 0), n = duration / dt."""
+    from .trajectories import EllipseTrajectory
+
+    arm = _plant(device, plant)
+    t = torch.arange(int(round(duration / dt)), dtype=dtype, device=device) * dt
+    q, qd, qdd = EllipseTrajectory(dtype=dtype, device=device)(t)
+    return torch.cat([q, qd, qdd], -1), arm.inverse_dynamics(q, qd, qdd)
+
+
+# ---------------------------------------------------------------------------------------------- least squares
+class ChunkedLeastSquares:
+    """Least squares over data that arrive in chunks, in bounded memory (a running QR factor).
+
+    For chunks (A_k, B_k) the problem min ||A X - B|| over the stacked rows is the same as
+    min ||R X - C|| with R (n, n) upper triangular and C (n, s) from the QR factorisation of the stack;
+    :meth:`add` folds each chunk into (R, C) by one QR of [R; A_k] (better conditioned than accumulating
+    the normal equations A^T A). :meth:`solve` hands (R, C) to :func:`afnc_torch.linalg.lstsq`, whose
+    minimum-norm or basic solution of the small system equals that of the full one.
+
+    Args:
+        num_unknowns: n, columns of A. num_outputs: s, columns of B.
+        ridge: optional Tikhonov term lambda >= 0: minimises ||A X - B||^2 + lambda ||X||^2.
+    """
+
+    def __init__(self, num_unknowns: int, num_outputs: int, *, ridge: float = 0.0,
+                 dtype: torch.dtype = torch.float64, device=None) -> None:
+        if num_unknowns < 0 or num_outputs < 1:
+            raise ValueError("ChunkedLeastSquares needs num_unknowns >= 0 and num_outputs >= 1")
+        if not ridge >= 0:
+            raise ValueError(f"ridge must be >= 0, got {ridge}")
+        self.n, self.s, self.ridge = num_unknowns, num_outputs, float(ridge)
+        kw = {"dtype": dtype, "device": device}
+        self.R = torch.zeros(0, num_unknowns, **kw)
+        self.C = torch.zeros(0, num_outputs, **kw)
+        self.num_rows = 0
+        self.target_sq = torch.zeros(num_outputs, **kw)
+
+    def add(self, A: Tensor, B: Tensor) -> None:
+        """Fold rows A (m, n), B (m, s) in."""
+        if A.ndim != 2 or A.shape[1] != self.n or B.shape != (A.shape[0], self.s):
+            raise ValueError(f"chunk shapes {tuple(A.shape)}, {tuple(B.shape)}; expected (m, {self.n}), "
+                             f"(m, {self.s})")
+        if not (bool(torch.isfinite(A).all()) and bool(torch.isfinite(B).all())):
+            raise ValueError("chunk contains NaN or inf")
+        A = A.to(self.R.dtype)
+        B = B.to(self.R.dtype)
+        Q, R = torch.linalg.qr(torch.cat([self.R, A]), mode="reduced")
+        self.C = Q.mT @ torch.cat([self.C, B])
+        self.R = R
+        self.num_rows += A.shape[0]
+        self.target_sq += B.square().sum(0)
+
+    def solve(self, mode: str = "minnorm") -> Tensor:
+        """X (n, s), the least-squares solution over every row added (``mode`` as in ``linalg.lstsq``)."""
+        R, C = self.R, self.C
+        if self.ridge > 0:
+            R = torch.cat([R, math.sqrt(self.ridge) * torch.eye(self.n, dtype=R.dtype, device=R.device)])
+            C = torch.cat([C, C.new_zeros(self.n, self.s)])
+        return lstsq(R, C, mode)
+
+    def residual_rms(self, X: Tensor) -> Tensor:
+        """RMS (s,) of A X - B over the rows added, from the factor alone:
+        ||AX - B||^2 = ||RX - C||^2 + (||B||^2 - ||C||^2)."""
+        res = (self.R @ X - self.C).square().sum(0) + (self.target_sq - self.C.square().sum(0)).clamp_min(0)
+        return (res / max(self.num_rows, 1)).sqrt()
+
+
+def fit_consequents(model: GFNN, chunks, *, mode: str = "minnorm", ridge: float = 0.0,
+                    callback: Callback | None = None) -> dict:
+    """Least squares of the consequents W (eq. 3) over all chunks, the structure fixed; sets
+    ``model.weight``. Returns {"rows", "train_rmse" (s,) list}."""
+    u, p, s = model.weight.shape
+    ls = ChunkedLeastSquares(u * p, s, ridge=ridge, dtype=torch.float64, device=model.centers.device)
+    with torch.no_grad():
+        for i, (x, t) in enumerate(chunks):
+            ls.add(model.regressor(x.to(model.centers.dtype)).double(), t.double())
+            if callback:
+                callback("least_squares", i + 1, -1, {"rows": ls.num_rows})
+        W = ls.solve(mode)
+        model.weight.copy_(W.view(u, p, s).to(model.weight.dtype))
+    return {"rows": ls.num_rows, "train_rmse": ls.residual_rms(W).tolist()}
+
+
+# ---------------------------------------------------------------------------------------------- structure
+def learn_structure(
+    model: GFNN,
+    config: GFNNConfig,
+    chunks,
+    num_samples: int,
+    total_samples: int,
+    *,
+    seed: int = 0,
+    callback: Callback | None = None,
+) -> tuple[GFNNLearner, dict]:
+    """Run the G-FNN algorithm (spec §2) over ``num_samples`` pairs drawn uniformly from the chunks.
+
+    Args:
+        chunks: an iterable of (x, t) chunks holding ``total_samples`` pairs in all.
+    Returns:
+        (learner, info) with info = {"samples", "rules", "cases", "rules_over_samples"}.
+    """
+    g = torch.Generator().manual_seed(seed)
+    keep = max(1, min(num_samples, total_samples))
+    chosen = torch.randperm(total_samples, generator=g)[:keep].sort().values
+    picked_x, picked_t, start = [], [], 0
+    for x, t in chunks:
+        n = x.shape[0]
+        lo, hi = torch.searchsorted(chosen, torch.tensor([start, start + n]))
+        idx = chosen[lo:hi] - start
+        picked_x.append(x[idx])
+        picked_t.append(t[idx])
+        start += n
+    X, T = torch.cat(picked_x), torch.cat(picked_t)
+    order = torch.randperm(X.shape[0], generator=g)  # interleave arms and times
+    X, T = X[order].to(model.centers.dtype), T[order].to(model.centers.dtype)
+    learner = GFNNLearner(model, config)
+
+    def progress(i, n, rec):
+        if callback and (i % 50 == 0 or i == n):
+            callback("structure", i, n, {"rules": rec.num_rules, "error": rec.error})
+
+    history = learner.fit(X, T, progress=progress)
+    cases = {c: 0 for c in "ABCD"}
+    for rec in history:
+        if rec.case in cases:
+            cases[rec.case] += 1
+    rules = [rec.num_rules for rec in history]
+    return learner, {"samples": len(history), "rules": model.num_rules, "cases": cases,
+                     "rules_over_samples": rules}
+
+
+# ---------------------------------------------------------------------------------------------- metrics
+def torque_rmse(model: GFNN, chunks) -> list[float]:
+    """Torque RMSE per joint (Nm) of the model over (x, tau) chunks (or one (x, tau) pair)."""
+    if isinstance(chunks, tuple) and len(chunks) == 2 and isinstance(chunks[0], Tensor):
+        chunks = [chunks]
+    sq, n = None, 0
+    with torch.no_grad():
+        for x, t in chunks:
+            e = (model(x.to(model.centers.dtype)) - t.to(model.centers.dtype)).double().square().sum(0)
+            sq = e if sq is None else sq + e
+            n += x.shape[0]
+    return (sq / max(n, 1)).sqrt().tolist()
+
+
+# ---------------------------------------------------------------------------------------------- fine-tune
+def finetune(
+    model: GFNN,
+    chunks_fn: Callable[[], Any],
+    config: FineTuneConfig,
+    *,
+    callback: Callback | None = None,
+) -> dict:
+    """Gradient-descent training of a fixed structure on streamed data; edits ``model`` in place.
+
+    The loss is the mean squared torque error (Nm^2) over a minibatch; the graph runs through
+    :func:`~afnc_torch.gfnn.gfnn_forward`, so with ``params="all"`` centres and widths (as log-widths, so
+    they stay positive) move too. ``chunks_fn()`` must return a fresh iterable of (x, tau) chunks (one
+    epoch); each chunk is shuffled and cut into minibatches.
+
+    Returns:
+        {"steps", "loss" (per-step list), "seconds"}.
+    """
+    if config.init == "zeros":
+        with torch.no_grad():
+            model.weight.zero_()
+    centers = model.centers.detach().clone().requires_grad_(config.params == "all")
+    log_w = model.widths.detach().log().requires_grad_(config.params == "all")
+    weight = model.weight.detach().clone().requires_grad_(True)
+    params = [weight] + ([centers, log_w] if config.params == "all" else [])
+    opt = OPTIMIZERS[config.optimizer](params, lr=config.lr)
+    g = torch.Generator().manual_seed(config.seed)
+    losses: list[float] = []
+    t0 = time.perf_counter()
+    step = 0
+    for epoch in range(config.epochs):
+        for x, t in chunks_fn():
+            x = model.scale_input(x.to(model.centers.dtype))
+            t = t.to(model.centers.dtype)
+            perm = torch.randperm(x.shape[0], generator=g)
+            for b in range(0, x.shape[0], config.batch_size):
+                idx = perm[b : b + config.batch_size]
+                xb, tb = x[idx], t[idx]
+
+                def closure(xb=xb, tb=tb):
+                    opt.zero_grad()
+                    y = gfnn_forward(xb, centers, log_w.exp(), weight, order=model.order,
+                                     normalize=model.normalize)
+                    loss = (y - tb).square().sum(-1).mean()
+                    loss.backward()
+                    return loss
+
+                loss = opt.step(closure)
+                losses.append(float(loss.detach()))
+                step += 1
+                if callback and step % 20 == 0:
+                    callback("finetune", step, -1, {"loss": losses[-1], "epoch": epoch})
+    with torch.no_grad():
+        model.weight.copy_(weight)
+        if config.params == "all":
+            model.centers.copy_(centers)
+            model.widths.copy_(log_w.exp())
+    return {"steps": step, "loss": losses, "seconds": time.perf_counter() - t0}
+
+
+# ---------------------------------------------------------------------------------------------- pipeline
+@dataclasses.dataclass
+class TrainResult:
+    """What :func:`train_inverse` returns.
+
+    Attributes:
+        model: the least-squares model (structure from the G-FNN algorithm, consequents by LS).
+        learner: the learner after structure learning (its state goes into a resume file).
+        finetuned: a copy of the model fine-tuned by gradient descent (None without fine-tune).
+        metrics: torque RMSE per joint (Nm) for each model on training, held-out and ellipse data,
+            rule count, sample counts and timings.
+        structure: the structure-learning record (rules over samples, case counts).
+        finetune_history: the fine-tune's loss per step.
+    """
+
+    model: GFNN
+    learner: GFNNLearner
+    finetuned: GFNN | None
+    metrics: dict[str, Any]
+    structure: dict[str, Any]
+    finetune_history: dict[str, Any] | None
+
+
+def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None = None) -> TrainResult:
+    """The offline pipeline: simulate, learn the structure, least squares over all data, evaluate,
+    optionally fine-tune by gradient descent (see the module docstring)."""
+    dtype = config.torch_dtype
+    exc, held = config.excitation, config.heldout
+    gcfg = config.gfnn_config()
+    timings = {}
+
+    def chunks(cfg=exc):
+        return excitation_chunks(cfg, plant=plant, dtype=dtype)
+
+    model = GFNN(6, 2, normalize=config.normalize, dtype=dtype)
+    t0 = time.perf_counter()
+    learner, structure = learn_structure(model, gcfg, chunks(), config.structure_samples, exc.num_samples,
+                                         seed=exc.seed, callback=callback)
+    timings["structure_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ls = fit_consequents(model, chunks(), mode=config.lstsq, ridge=config.ridge, callback=callback)
+    timings["least_squares_s"] = time.perf_counter() - t0
+    held_data = list(excitation_chunks(held, plant=None, dtype=dtype))
+    ellipse = ellipse_data(dtype=dtype)
+    metrics: dict[str, Any] = {
+        "rules": model.num_rules,
+        "train_samples": ls["rows"],
+        "heldout_samples": sum(x.shape[0] for x, _ in held_data),
+        "least_squares": {
+            "train_rmse": ls["train_rmse"],
+            "heldout_rmse": torque_rmse(model, held_data),
+            "ellipse_rmse": torque_rmse(model, ellipse),
+        },
+    }
+    finetuned, ft_hist = None, None
+    if config.finetune is not None:
+        import copy
+
+        finetuned = copy.deepcopy(model)
+        t0 = time.perf_counter()
+        ft_hist = finetune(finetuned, chunks, config.finetune, callback=callback)
+        timings["finetune_s"] = time.perf_counter() - t0
+        metrics["finetune"] = {
+            "params": config.finetune.params,
+            "init": config.finetune.init,
+            "steps": ft_hist["steps"],
+            "train_rmse": torque_rmse(finetuned, chunks()),
+            "heldout_rmse": torque_rmse(finetuned, held_data),
+            "ellipse_rmse": torque_rmse(finetuned, ellipse),
+        }
+    metrics["timings"] = timings
+    return TrainResult(model, learner, finetuned, metrics, structure, ft_hist)

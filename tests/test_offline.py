@@ -1,0 +1,243 @@
+"""Offline inverse-model training: data generation, chunked least squares, fine-tune, the CLI."""
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from afnc_torch.checkpoints import load_model, read_model_card, resume
+from afnc_torch.cli import main
+from afnc_torch.linalg import lstsq
+from afnc_torch.offline import (
+    ChunkedLeastSquares,
+    ExcitationConfig,
+    FineTuneConfig,
+    TrainConfig,
+    excitation_chunks,
+    finetune,
+    fit_consequents,
+    torque_rmse,
+    train_inverse,
+)
+from afnc_torch.plants import TwoLinkArm
+from afnc_torch.trajectories import Disturbance
+
+
+def tiny(**kw):
+    base = dict(arms=4, duration=0.3, chunk_steps=100, record_every=10)
+    base.update(kw)
+    return ExcitationConfig(**base)
+
+
+def tiny_train(**kw):
+    base = dict(
+        excitation=tiny(), heldout=tiny(arms=2, seed=7), structure_samples=60,
+        gfnn={"max_rules": 6, "window": 40},
+        finetune=FineTuneConfig(params="all", epochs=1, batch_size=64, lr=1e-3),
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+# ---------------------------------------------------------------------------------------------- least squares
+@pytest.mark.parametrize("rank_deficient", [False, True])
+@pytest.mark.parametrize("mode", ["minnorm", "basic"])
+def test_chunked_least_squares_equals_one_solve(rank_deficient, mode):
+    g = torch.Generator().manual_seed(1)
+    A = torch.randn(300, 8, generator=g, dtype=torch.float64)
+    if rank_deficient:
+        A[:, 7] = A[:, 0] - 2 * A[:, 3]
+    B = torch.randn(300, 2, generator=g, dtype=torch.float64)
+    ls = ChunkedLeastSquares(8, 2)
+    for a in range(0, 300, 70):  # uneven chunks, one shorter than the unknowns
+        ls.add(A[a:a + 70], B[a:a + 70])
+    X = ls.solve(mode)
+    ref = lstsq(A, B, mode)
+    if mode == "minnorm" or not rank_deficient:
+        torch.testing.assert_close(X, ref, rtol=1e-8, atol=1e-10)
+    # the residual is the optimum's either way, and residual_rms computes it from the factor alone
+    res = (A @ X - B).square().mean(0).sqrt()
+    torch.testing.assert_close(res, (A @ ref - B).square().mean(0).sqrt(), rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(ls.residual_rms(X), res, rtol=1e-8, atol=1e-10)
+    assert ls.num_rows == 300
+
+
+def test_chunked_least_squares_ridge_matches_normal_equations():
+    g = torch.Generator().manual_seed(2)
+    A = torch.randn(50, 5, generator=g, dtype=torch.float64)
+    B = torch.randn(50, 1, generator=g, dtype=torch.float64)
+    ls = ChunkedLeastSquares(5, 1, ridge=0.7)
+    ls.add(A[:20], B[:20])
+    ls.add(A[20:], B[20:])
+    ref = torch.linalg.solve(A.T @ A + 0.7 * torch.eye(5, dtype=torch.float64), A.T @ B)
+    torch.testing.assert_close(ls.solve(), ref, rtol=1e-9, atol=1e-12)
+
+
+def test_chunked_least_squares_rejects_bad_input():
+    with pytest.raises(ValueError):
+        ChunkedLeastSquares(3, 0)
+    with pytest.raises(ValueError, match="ridge"):
+        ChunkedLeastSquares(3, 1, ridge=-1.0)
+    ls = ChunkedLeastSquares(3, 1)
+    with pytest.raises(ValueError, match="shapes"):
+        ls.add(torch.zeros(4, 2, dtype=torch.float64), torch.zeros(4, 1, dtype=torch.float64))
+    with pytest.raises(ValueError, match="NaN"):
+        ls.add(torch.full((4, 3), float("nan"), dtype=torch.float64), torch.zeros(4, 1, dtype=torch.float64))
+    assert ls.num_rows == 0
+
+
+# ---------------------------------------------------------------------------------------------- data
+def test_excitation_pairs_are_the_arms_inverse_dynamics():
+    """Every recorded pair satisfies tau = M(q) q'' + Q(q, q') + tau_d(t) (eq. 25), disturbance included."""
+    cfg = tiny(disturbance=0.8)
+    arm = TwoLinkArm()
+    dist = Disturbance(scale=0.8)
+    rec_dt = cfg.dt * cfg.record_every
+    t_rec = torch.arange(cfg.num_steps // cfg.record_every, dtype=torch.float64) * rec_dt
+    chunks = list(excitation_chunks(cfg))
+    n_per_chunk = cfg.chunk_steps // cfg.record_every
+    for c, (x, tau) in enumerate(chunks):
+        times = t_rec[c * n_per_chunk:(c + 1) * n_per_chunk].repeat(cfg.arms)  # arm-major
+        ref = arm.inverse_dynamics(x[:, :2], x[:, 2:4], x[:, 4:], dist(times))
+        torch.testing.assert_close(tau, ref, rtol=1e-9, atol=1e-8)
+    assert sum(x.shape[0] for x, _ in chunks) == cfg.num_samples
+
+
+def test_excitation_is_deterministic_and_chunking_invariant():
+    a = list(excitation_chunks(tiny(chunk_steps=100)))
+    b = list(excitation_chunks(tiny(chunk_steps=300)))
+    xa = torch.cat([x.view(4, -1, 6) for x, _ in a], 1)
+    xb = torch.cat([x.view(4, -1, 6) for x, _ in b], 1)
+    torch.testing.assert_close(xa, xb, rtol=0, atol=0)
+    c = list(excitation_chunks(tiny(seed=5)))
+    assert not torch.equal(c[0][0], a[0][0])
+
+
+def test_excitation_tracks_within_bounds():
+    cfg = tiny(arms=8, duration=1.0)
+    x = torch.cat([x for x, _ in excitation_chunks(cfg)])
+    bounds = torch.tensor(cfg.q_max + cfg.qd_max + cfg.qdd_max, dtype=torch.float64)
+    assert bool((x.abs() <= 1.1 * bounds).all())  # desired motions obey the bounds; tracking is tight
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [{"arms": 0}, {"dt": -1.0}, {"f_min": 3.0, "f_max": 1.0}, {"q_max": (1.0,)}, {"kp": (1.0, -1.0)},
+     {"disturbance": -0.1}, {"chunk_steps": 105}],
+)
+def test_excitation_config_rejects(kw):
+    with pytest.raises(ValueError):
+        ExcitationConfig(**kw)
+
+
+@pytest.mark.parametrize(
+    "kw", [{"params": "centres"}, {"init": "random"}, {"optimizer": "adagrad"}, {"lr": 0.0}, {"epochs": 0}]
+)
+def test_finetune_config_rejects(kw):
+    with pytest.raises(ValueError):
+        FineTuneConfig(**kw)
+
+
+@pytest.mark.parametrize("kw", [{"structure_samples": 0}, {"ridge": -1.0}, {"dtype": "float16"},
+                                {"gfnn": {"no_such_field": 1}}])
+def test_train_config_rejects(kw):
+    with pytest.raises(ValueError):
+        TrainConfig(**kw)
+
+
+# ---------------------------------------------------------------------------------------------- training
+@pytest.fixture(scope="module")
+def trained():
+    return train_inverse(tiny_train())
+
+
+def test_train_tiny_end_to_end(trained):
+    m = trained.metrics
+    assert trained.model.num_rules == m["rules"] >= 1
+    for name in ("least_squares", "finetune"):
+        for split in ("train_rmse", "heldout_rmse", "ellipse_rmse"):
+            v = m[name][split]
+            assert len(v) == 2 and all(torch.isfinite(torch.tensor(v)))
+    # the least-squares residual (from the QR factor) is the model's RMSE over the same data
+    cfg = tiny_train()
+    ref = torque_rmse(trained.model, excitation_chunks(cfg.excitation))
+    torch.testing.assert_close(torch.tensor(m["least_squares"]["train_rmse"]), torch.tensor(ref), rtol=1e-4,
+                               atol=1e-6)
+    assert m["train_samples"] == cfg.excitation.num_samples
+    assert trained.structure["samples"] == cfg.structure_samples
+
+
+def test_least_squares_is_optimal_for_the_structure(trained):
+    """Gradient descent on the consequents alone cannot beat least squares on the training data."""
+    import copy
+
+    cfg = tiny_train()
+    gd = copy.deepcopy(trained.model)
+    ft = FineTuneConfig(params="weights", init="ls", lr=1e-2, epochs=2, batch_size=32)
+    finetune(gd, lambda: excitation_chunks(cfg.excitation), ft)
+    ls_err = torch.tensor(torque_rmse(trained.model, excitation_chunks(cfg.excitation))).square().sum()
+    gd_err = torch.tensor(torque_rmse(gd, excitation_chunks(cfg.excitation))).square().sum()
+    assert float(gd_err) >= float(ls_err) * (1 - 1e-6)
+    # and with the structure fixed, least squares again from the GD model's rules reproduces the LS model
+    fit_consequents(gd, excitation_chunks(cfg.excitation), ridge=cfg.ridge)
+    torch.testing.assert_close(gd.weight, trained.model.weight, rtol=1e-6, atol=1e-6)
+
+
+def test_finetune_all_lowers_the_loss_and_keeps_widths_positive(trained):
+    import copy
+
+    cfg = tiny_train()
+    model = copy.deepcopy(trained.model)
+    model.weight.data.mul_(0.5)  # start away from the optimum
+    hist = finetune(model, lambda: excitation_chunks(cfg.excitation),
+                    FineTuneConfig(params="all", init="ls", lr=1e-2, epochs=3, batch_size=64))
+    assert hist["steps"] == len(hist["loss"]) > 3
+    assert sum(hist["loss"][-2:]) < sum(hist["loss"][:2])
+    assert bool((model.widths > 0).all())
+    zero = copy.deepcopy(trained.model)
+    finetune(zero, lambda: [], FineTuneConfig(init="zeros"))
+    assert bool((zero.weight == 0).all())
+
+
+def test_export_round_trip_after_training(tmp_path, trained):
+    from afnc_torch.checkpoints import export_model
+
+    export_model(tmp_path / "m", trained.model, config=tiny_train(), metrics=trained.metrics)
+    loaded, card = load_model(tmp_path / "m")
+    x = torch.cat([x for x, _ in excitation_chunks(tiny(arms=2))])
+    torch.testing.assert_close(loaded(x), trained.model(x), rtol=0, atol=0)
+    assert card["config"]["excitation"]["arms"] == 4
+
+
+def test_cli_train_inverse(tmp_path):
+    out = tmp_path / "models" / "tiny"
+    cfg = dataclasses.asdict(tiny_train())
+    (tmp_path / "cfg.json").write_text(json.dumps(cfg))
+    argv = ["train-inverse", "--config", str(tmp_path / "cfg.json"), "--arms", "3", "--duration", "0.2",
+            "--logdir", str(tmp_path / "runs"), "--out", str(out), "--finetune-epochs", "1",
+            "--export-finetuned"]
+    assert main(argv) == 0
+    card = read_model_card(out)
+    assert card["config"]["excitation"]["arms"] == 3 and card["data"]["arms"] == 3
+    assert {"least_squares", "finetune"} <= set(card["metrics"])
+    load_model(out)
+    load_model(str(out) + "_gd")
+    run_dirs = list((tmp_path / "runs" / "train_inverse").iterdir())
+    assert len(run_dirs) == 1 and (run_dirs[0] / "config.json").is_file()
+    assert any(p.name.startswith("events.out.tfevents") for p in run_dirs[0].iterdir())
+    model, learner, meta = resume(run_dirs[0] / "checkpoint.pt")
+    assert model.num_rules == card["num_rules"] and learner.num_seen > 0
+    # the card's config reproduces the model (same command, same numbers)
+    out2 = tmp_path / "models" / "again"
+    assert main(["train-inverse", "--config", str(out) + ".json", "--logdir", str(tmp_path / "runs"),
+                 "--out", str(out2), "--finetune", "none"]) == 0
+    again, _ = load_model(out2)
+    torch.testing.assert_close(again.weight, model.weight, rtol=0, atol=0)
+
+
+def test_cli_train_inverse_bad_config(tmp_path, capsys):
+    (tmp_path / "c.json").write_text("[1, 2]")
+    assert main(["train-inverse", "--config", str(tmp_path / "c.json"), "--logdir", str(tmp_path)]) == 2
+    assert "JSON object" in capsys.readouterr().err
+    assert main(["train-inverse", "--arms", "0", "--logdir", str(tmp_path)]) == 2
