@@ -133,7 +133,8 @@ class GFNNConfig:
         prune_underdetermined: also prune when u(r+1) exceeds the samples (or the window); the ERR of
             dependent columns then counts as zero. Off by default (the reference never does).
         first_rule_regressor: "reference" fits the first rule on [φ_1, x_1..x_r] (the reference's
-            quirk, §2.1); "standard" on its own regressor φ_1·[1, x].
+            quirk, §2.1); "standard" on its own regressor φ_1·[1, x]. Batch mode only: the recursive
+            mode starts RLS from W = 0, P = p0·I at the first sample.
         first_width_divisor: the first rule's width is max(|x - min|, |x - max|) / this (0.8, the
             reference's rounding of sqrt(ln(1/ε_min)) = 0.8326).
         err_tol: relative tolerance under which a Gram-Schmidt column counts as dependent (0: exactly zero).
@@ -363,6 +364,7 @@ class GFNNLearner:
         self._pos = 0  # recursive: next ring slot
         self.P: Tensor | None = None
         self._arrays_cache: _Arrays | None = None
+        self._use_numpy = True  # the CPU fast path; tests switch it off to compare with the torch path
         if config.consequents == "recursive":
             self._x = torch.zeros(config.window, r, **kw)
             self._t = torch.zeros(config.window, s, **kw)
@@ -473,13 +475,14 @@ class GFNNLearner:
         key = (
             m._buffers["centers"].data_ptr(), m._buffers["widths"].data_ptr(),
             m._parameters["weight"].data_ptr(), self._x.data_ptr(), None if P is None else P.data_ptr(),
+            self._use_numpy,
         )
         A = self._arrays_cache
         if A is not None and A.key == key:
             return A
         tensors = (m.input_offset, m.input_scale, m.centers, m.widths,
                    m.weight.data.view(-1, m.out_features), P, self._x, self._t)
-        if m.centers.device.type == "cpu":
+        if m.centers.device.type == "cpu" and self._use_numpy:
             views = [None if v is None else v.detach().numpy() for v in tensors]
             A = _Arrays(key, np, *views, np.ones(m.num_terms, dtype=views[0].dtype))
         else:
@@ -513,6 +516,9 @@ class GFNNLearner:
         c = torch.where(snap, torch.where(left, lo, hi), xn)
         w = torch.where(snap, bw, torch.maximum(dl, dr) / cfg.first_width_divisor).clamp_min(cfg.min_width)
         m.add_rules(c.unsqueeze(0), w.unsqueeze(0))
+        if cfg.consequents == "recursive":  # RLS from W = 0, P = p0·I: LS over every sample seen, regularised
+            self._fit_recursive(x, t, None, None)
+            return
         phi = m.firing(x.unsqueeze(0))  # (1, 1)
         if cfg.first_rule_regressor == "reference" and m.order == 1:
             A = torch.cat([phi, xn.unsqueeze(0)], dim=1)
@@ -595,9 +601,11 @@ class GFNNLearner:
         W = LSTSQ[self.config.lstsq](m.regressor(X), T)
         m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
 
-    def _fit_recursive(self, xa, ta, Phi, A: _Arrays) -> None:
+    def _fit_recursive(self, xa, ta, Phi, A: _Arrays | None) -> None:
         if Phi is None:
             A = self._arrays()
+            if A.xp is np and isinstance(xa, Tensor):
+                xa, ta = xa.numpy(), ta.numpy()
             _, Phi = self._evaluate(xa, A)
         cfg = self.config
         tmax = cfg.rls_trace_max if cfg.rls_trace_max is not None else cfg.rls_p0 * Phi.shape[0]
