@@ -64,8 +64,6 @@ class SumOfSines(nn.Module):
     Buffers: ``amplitude``, ``frequency``, ``phase`` (all the shape of ``amplitude``), ``offset`` ([B,] m).
     """
 
-    depends_on_state = False
-
     def __init__(self, amplitude, frequency, phase=0.0, offset=0.0, *, dtype=torch.float64, device=None):
         super().__init__()
         amp = _tensor(amplitude, "amplitude", dtype, device)

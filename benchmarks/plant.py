@@ -1,13 +1,14 @@
 """Two-link arm RK4 throughput (arm-steps/s) beside the obvious batched torch implementation, same run.
 
-    python benchmarks/plant.py [--quick] [--sizes 1 1024 65536 262144] [--out benchmarks/results/plant.json]
+    python benchmarks/plant.py [--quick] [--threads N] [--sizes 1 1024 65536 262144] [--out FILE.json]
 
 For each batch size B and dtype (float32, float64), one RK4 step of eq. (25) for B arms with torques and a
 disturbance torque held over the step. ``TwoLinkArm.step`` (fused kernels: a scalar path for B = 1,
 in-place ops on preallocated buffers otherwise) against the baseline written here: per stage, M(q) and
 Q built with torch.stack, q'' from torch.linalg.solve, the derivative joined with torch.cat.
 Timings interleave baseline and ours, best of several repeats (robust to other load on the machine);
-the JSON also keeps the medians and the load average.
+the JSON also keeps the medians and the load average. Under load from other processes two-thread timings
+suffer most (each parallel op waits for both threads); ``--threads 1`` gives steadier figures.
 """
 
 from __future__ import annotations
@@ -69,8 +70,11 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="shorter timings")
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 1024, 65536, 262144])
     ap.add_argument("--repeats", type=int, default=None, help="timing repeats per case (best is reported)")
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--out", default="benchmarks/results/plant.json")
     args = ap.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     min_time = 0.05 if args.quick else 0.15
     repeats = args.repeats or (3 if args.quick else 11)
     arm = TwoLinkArm()

@@ -590,8 +590,12 @@ def test_bad_parameters_are_rejected_and_leave_the_arm_unchanged():
     with pytest.raises(ValueError, match="per-arm parameters for B = 3"):
         arm.mass_matrix(x[:, :2])
     bad = {**arm.state_dict(), "me": torch.tensor([1.0, -1.0, 2.0], dtype=torch.float64)}
+    fresh = TwoLinkArm()
     with pytest.raises(RuntimeError, match="me must be positive"):
-        TwoLinkArm().load_state_dict(bad)
+        fresh.load_state_dict(bad)
+    assert fresh.me.shape == () and fresh.batch_size is None  # the failed load changed nothing
+    with pytest.raises(RuntimeError, match="l1 must be positive"):
+        fresh.load_state_dict({**fresh.state_dict(), "l1": torch.tensor(0.0, dtype=torch.float64)})
 
 
 URDF_OK = DEFAULT_URDF.read_text()

@@ -338,25 +338,25 @@ class TwoLinkArm(CompanionSystem):
     def _load_from_state_dict(
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
     ):
-        # parameters may change between shared () and per-arm (B,): resize before the copy, then re-derive
+        # parameters may change between shared () and per-arm (B,): check the values, resize the buffers
+        # before the copy, then re-derive the coefficients; invalid values change nothing
         incoming = {}
         for name in _PARAM_NAMES:
-            key = prefix + name
-            if key in state_dict:
-                value = state_dict[key]
-                if isinstance(value, Tensor) and value.shape != getattr(self, name).shape:
-                    setattr(
-                        self,
-                        name,
-                        torch.empty(value.shape, dtype=torch.float64, device=getattr(self, name).device),
-                    )
+            value = state_dict.get(prefix + name)
+            if isinstance(value, Tensor):
                 incoming[name] = value
-        if incoming:
-            check = {k: v for k, v in incoming.items() if k in OVERRIDABLE}
-            try:
-                self._validated(check, {name: getattr(self, name) for name in _PARAM_NAMES})
-            except (ValueError, TypeError) as exc:
-                error_msgs.append(f"TwoLinkArm: {exc}")
+        check = {k: v for k, v in incoming.items() if k in OVERRIDABLE}
+        try:
+            self._validated(check, {name: getattr(self, name) for name in _PARAM_NAMES})
+            if "l1" in incoming and not bool((incoming["l1"] > 0).all()):
+                raise ValueError("l1 must be positive")
+        except (ValueError, TypeError) as exc:
+            error_msgs.append(f"TwoLinkArm: {exc}")
+            return
+        for name, value in incoming.items():
+            if value.shape != getattr(self, name).shape:
+                device = getattr(self, name).device
+                setattr(self, name, torch.empty(value.shape, dtype=getattr(self, name).dtype, device=device))
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
@@ -466,6 +466,7 @@ class TwoLinkArm(CompanionSystem):
 
     def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor, tau_d: Tensor | None = None) -> Tensor:
         """tau = M(q) qdd + Q(q, qd) + tau_d, the inverse of ``acceleration``: (B, 2) each -> (B, 2)."""
+        self._check_pair("q", q)
         self._check_pair("qdd", qdd, q)
         tau = (self.mass_matrix(q) @ qdd.unsqueeze(-1)).squeeze(-1) + self.bias(q, qd)
         if tau_d is not None:
@@ -475,6 +476,7 @@ class TwoLinkArm(CompanionSystem):
 
     def kinetic_energy(self, q: Tensor, qd: Tensor) -> Tensor:
         """T = 1/2 qd^T M(q) qd: (B, 2), (B, 2) -> (B,)."""
+        self._check_pair("q", q)
         self._check_pair("qd", qd, q)
         return 0.5 * torch.einsum("bi,bij,bj->b", qd, self.mass_matrix(q), qd)
 
