@@ -501,6 +501,19 @@ def test_step_rejects_bad_state_and_torque(arm, make, exc, match):
         arm.step(x, u, 0.0, 0.01)
 
 
+def test_single_arm_path_rejects_non_finite_input(arm):
+    x, u = _state(1)
+    nan = float("nan")
+    with pytest.raises(ValueError, match="state contains NaN"):
+        arm.step(torch.tensor([[0.0, 0.0, nan, 0.0]], dtype=torch.float64), u, 0.0, 0.01)
+    with pytest.raises(ValueError, match="u contains NaN"):
+        arm.step(x, torch.tensor([[0.0, float("inf")]], dtype=torch.float64), 0.0, 0.01)
+    with pytest.raises(ValueError, match="tau_d contains NaN"):
+        arm.step(x, u, 0.0, 0.01, torch.tensor([[nan, 0.0]], dtype=torch.float64))
+    with pytest.raises(ValueError, match="u is on meta"):
+        arm.step(x, torch.zeros(1, 2, dtype=torch.float64, device="meta"), 0.0, 0.01)
+
+
 def test_step_rejects_bad_times_methods_and_disturbances(arm):
     x, u = _state()
     for t, dt, match in [
