@@ -23,6 +23,8 @@ __all__ = [
     "figure_membership",
     "figure_weight_norms",
     "figure_tracking",
+    "plot_membership_functions",
+    "write_fit_run",
     "write_reproduction",
     "write_scalars",
 ]
@@ -193,3 +195,72 @@ def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict) -> list[Path]:
     finally:
         writer.close()
     return paths
+
+
+def plot_membership_functions(model, input_min, input_max, names=None):
+    """The membership functions of every rule along each input, in raw input units (``afnc fit``).
+
+    Args:
+        model: a GFNN. input_min, input_max: (r,) the inputs' ranges (the x axes, plus 10 % margins).
+        names: optional input names.
+    """
+    r = model.in_features
+    cols = min(r, 3)
+    rows = math.ceil(r / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.6 * rows), squeeze=False)
+    lo = torch.as_tensor(input_min, dtype=torch.float64).cpu()
+    hi = torch.as_tensor(input_max, dtype=torch.float64).cpu()
+    c = model.centers.detach().double().cpu()
+    w = model.widths.detach().double().cpu()
+    off = model.input_offset.detach().double().cpu()
+    sc = model.input_scale.detach().double().cpu()
+    for i in range(r):
+        ax = axes[i // cols][i % cols]
+        pad = 0.1 * float(hi[i] - lo[i])
+        x = torch.linspace(float(lo[i]) - pad, float(hi[i]) + pad, 301, dtype=torch.float64)
+        xn = (x - off[i]) / sc[i]
+        for j in range(model.num_rules):
+            ax.plot(x.numpy(), torch.exp(-(((xn - c[j, i]) / w[j, i]) ** 2)).numpy(), lw=1)
+        for b in (lo[i], hi[i]):
+            ax.axvline(float(b), color="gray", ls=":", lw=0.8)
+        ax.set_title(names[i] if names and i < len(names) else f"x{i + 1}")
+        ax.set_ylim(0, 1.05)
+    for k in range(r, rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    fig.suptitle(f"membership functions ({model.num_rules} rules)")
+    fig.tight_layout()
+    return fig
+
+
+def write_fit_run(logdir, tag: str, config: dict, history, model, input_min, input_max, summary: dict,
+                  names=None) -> Path:
+    """A TensorBoard run of ``afnc fit`` under ``logdir/<timestamp>_<tag>/`` with its config.json.
+
+    Scalars per sample: rules/num_rules, errors/e_k, thresholds/k_e, thresholds/k_d, thresholds/md_min;
+    the summary's numbers under metrics/; the membership-function figure under figures/membership.
+    """
+    import json
+    import time
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    run = Path(logdir) / f"{time.strftime('%Y%m%d-%H%M%S')}_{tag}"
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps(config, indent=2, default=str))
+    writer = SummaryWriter(str(run))
+    try:
+        for rec in history:
+            writer.add_scalar("rules/num_rules", rec.num_rules, rec.k)
+            writer.add_scalar("errors/e_k", rec.error, rec.k)
+            writer.add_scalar("thresholds/k_e", rec.k_e, rec.k)
+            writer.add_scalar("thresholds/k_d", rec.k_d, rec.k)
+            if math.isfinite(rec.md_min):
+                writer.add_scalar("thresholds/md_min", rec.md_min, rec.k)
+        for key, value in summary.items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+                writer.add_scalar(f"metrics/{key}", value, 0)
+        writer.add_figure("figures/membership", plot_membership_functions(model, input_min, input_max, names))
+    finally:
+        writer.close()
+    return run
+

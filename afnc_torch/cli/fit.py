@@ -1,0 +1,175 @@
+"""`afnc fit`: run the G-FNN learning algorithm (spec §2) over a data set, one pass, and report.
+
+DATA is a CSV file (a header row of column names), an .npz file, or the name of a built-in reference
+data set (``dsi``, ``dsi_plant``, ``jang``, ``mackey_glass_discrete``, ``mackey_glass``; their test parts
+are used unless --test is given). Prints and writes rules, train and test RMSE (and APE), case counts and
+time per sample; ``--logdir`` writes a TensorBoard run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fit", help="G-FNN learning over a data set (CSV, .npz or a built-in reference set)")
+    p.add_argument("data", metavar="DATA", help="CSV or .npz file, or a built-in data set name")
+    p.add_argument("--config", metavar="CONFIG.json", help="GFNNConfig fields as JSON (default: defaults)")
+    p.add_argument("--test", metavar="TEST", help="test data, same format as DATA")
+    p.add_argument("--out", metavar="RESULT.json", help="write the result here")
+    p.add_argument("--logdir", metavar="DIR", help="write a TensorBoard run under DIR/<timestamp>_<tag>/")
+    p.add_argument("--tag", default="fit", help="run tag for --logdir (default 'fit')")
+    p.add_argument("--inputs", default=None,
+                   help="CSV: comma-separated input columns (names or 0-based indices; default all but the "
+                        "targets); .npz: the inputs array's key (default 'x')")
+    p.add_argument("--targets", default=None,
+                   help="CSV: comma-separated target columns (default the last); .npz: key (default 't')")
+    p.add_argument("--order", type=int, default=1, choices=(0, 1), help="consequent order (default 1)")
+    p.add_argument("--normalize", action="store_true", help="normalised output (D-FNN style)")
+    p.add_argument("--dtype", default="float64", choices=("float32", "float64"))
+    p.add_argument("--save", metavar="MODEL.pt", help="save network and learner state (torch.save)")
+    p.set_defaults(func=run)
+
+
+def _columns(spec: str, header: list[str]) -> list[int]:
+    out = []
+    for item in spec.split(","):
+        item = item.strip()
+        if item in header:
+            out.append(header.index(item))
+        elif item.lstrip("-").isdigit() and -len(header) <= int(item) < len(header):
+            out.append(int(item) % len(header))
+        else:
+            raise ValueError(f"unknown column {item!r}; columns are {header}")
+    return out
+
+
+def load_table(path: str, inputs: str | None, targets: str | None, dtype) -> tuple[torch.Tensor, ...]:
+    """Inputs (n, r) and targets (n, s) from a CSV (with header) or .npz file."""
+    import numpy as np
+
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"no such data file: {path}")
+    if p.suffix == ".npz":
+        with np.load(p) as z:
+            kx, kt = inputs or "x", targets or "t"
+            for k in (kx, kt):
+                if k not in z:
+                    raise ValueError(f"{path} has no array {k!r}; it has {sorted(z.files)}")
+            x, t = np.asarray(z[kx], dtype=float), np.asarray(z[kt], dtype=float)
+    elif p.suffix == ".csv":
+        with p.open() as f:
+            header = [h.strip() for h in f.readline().strip().split(",")]
+        data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
+        if data.shape[1] != len(header):
+            raise ValueError(f"{path}: {len(header)} header names but {data.shape[1]} columns")
+        ti = _columns(targets, header) if targets else [len(header) - 1]
+        xi = _columns(inputs, header) if inputs else [i for i in range(len(header)) if i not in ti]
+        if not xi:
+            raise ValueError(f"{path}: no input columns")
+        x, t = data[:, xi], data[:, ti]
+    else:
+        raise ValueError(f"{path}: data must be .csv or .npz")
+    if x.ndim == 1:
+        x = x[:, None]
+    if t.ndim == 1:
+        t = t[:, None]
+    if x.ndim != 2 or t.ndim != 2 or x.shape[0] != t.shape[0]:
+        raise ValueError(f"{path}: inputs {x.shape} and targets {t.shape} do not pair up")
+    return torch.as_tensor(x, dtype=dtype), torch.as_tensor(t, dtype=dtype)
+
+
+def _load(name: str, args, dtype, *, test: bool = False):
+    from ..datasets import DATASETS
+
+    if not Path(name).exists() and name in DATASETS:
+        ds = DATASETS[name](dtype=dtype)
+        return (ds.x_test, ds.t_test) if test else (ds.x_train, ds.t_train, ds.x_test, ds.t_test)
+    x, t = load_table(name, args.inputs, args.targets, dtype)
+    return (x, t) if test else (x, t, None, None)
+
+
+def _metrics(model, x, t) -> dict[str, float]:
+    with torch.no_grad():
+        y = model(x)
+    out = {"rmse": float((y - t).square().mean().sqrt())}
+    if bool((t != 0).all()):
+        out["ape_percent"] = float(((t - y).abs() / t.abs()).mean() * 100)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from .. import GFNN, GFNNConfig, GFNNLearner
+    from ..learning import case_counts
+
+    dtype = getattr(torch, args.dtype)
+    cfg_dict = {}
+    if args.config:
+        cfg_path = Path(args.config)
+        if not cfg_path.exists():
+            raise FileNotFoundError(f"no such config file: {args.config}")
+        try:
+            cfg_dict = json.loads(cfg_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{args.config} is not valid JSON: {exc}") from None
+    cfg = GFNNConfig.from_dict(cfg_dict)
+    x, t, x_te, t_te = _load(args.data, args, dtype)
+    if args.test:
+        x_te, t_te = _load(args.test, args, dtype, test=True)
+    if x_te is not None and x_te.shape[1] != x.shape[1]:
+        raise ValueError(f"test inputs have {x_te.shape[1]} columns, training inputs {x.shape[1]}")
+    model = GFNN(x.shape[1], t.shape[1], order=args.order, normalize=args.normalize, dtype=dtype)
+    learner = GFNNLearner(model, cfg)
+
+    from tqdm import tqdm
+
+    with tqdm(total=x.shape[0], desc="fit", unit="sample", disable=None, leave=False) as bar:
+        t0 = time.perf_counter()
+        history = learner.fit(x, t, progress=lambda i, n, rec: bar.update(1))
+        elapsed = time.perf_counter() - t0
+    summary = {
+        "rules": model.num_rules,
+        "samples": int(x.shape[0]),
+        "ms_per_sample": 1e3 * elapsed / max(1, x.shape[0]),
+        **{f"train_{k}": v for k, v in _metrics(model, x, t).items()},
+        **({f"test_{k}": v for k, v in _metrics(model, x_te, t_te).items()} if x_te is not None else {}),
+        "cases": case_counts(history),
+    }
+    print(f"G-FNN: {summary['rules']} rules after {summary['samples']} samples "
+          f"({summary['ms_per_sample']:.3f} ms per sample, {cfg.consequents}, lstsq={cfg.lstsq})")
+    for key in ("train_rmse", "train_ape_percent", "test_rmse", "test_ape_percent"):
+        if key in summary:
+            print(f"  {key:18s} {summary[key]:.6g}")
+    print("  cases A/B/C/D      " + "/".join(str(summary["cases"][c]) for c in "ABCD"))
+    result = {
+        "data": args.data,
+        "test": args.test,
+        "config": dataclasses.asdict(cfg),
+        "summary": summary,
+        "rules_over_samples": [rec.num_rules for rec in history],
+        "centers": model.centers.tolist(),
+        "widths": model.widths.tolist(),
+    }
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2, default=lambda v: None))
+        print(f"  result written to {args.out}")
+    if args.save:
+        torch.save({"model": model.state_dict(), "learner": learner.state_dict()}, args.save)
+    if args.logdir:
+        from ..viz import write_fit_run
+
+        flat = {k: v for k, v in summary.items() if not isinstance(v, dict)}
+        flat.update({f"case_{c}": n for c, n in summary["cases"].items()})
+        run_dir = write_fit_run(args.logdir, args.tag, {"gfnn": result["config"], "data": args.data},
+                                history, model, learner.input_min, learner.input_max, flat)
+        print(f"  TensorBoard run in {run_dir}")
+    return 0 if all(math.isfinite(v) for v in summary.values() if isinstance(v, float)) else 1
