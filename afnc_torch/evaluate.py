@@ -348,8 +348,8 @@ def evaluate_population(
 
 def summarize(result: EvaluationResult, *, threshold: float = 0.05, from_trial: int = 3,
               quantiles=QUANTILES) -> dict[str, Any]:
-    """Quantiles of the per-trial RMSE and the share of plants that meet ``threshold`` (rad) in every
-    trial from ``from_trial`` (1-based) on, for both joints.
+    """Quantiles (nearest rank) of the per-trial RMSE and the share of plants that meet ``threshold``
+    (rad) in every trial from ``from_trial`` (1-based) on, for both joints.
 
     Returns:
         {"quantiles": list of q, "trial_quantiles": [trial][joint][q] (rad), "share_meeting": float,
@@ -357,8 +357,8 @@ def summarize(result: EvaluationResult, *, threshold: float = 0.05, from_trial: 
     """
     rmse = result.trial_rmse  # (B, trials, m)
     q = torch.tensor(quantiles, dtype=torch.float64)
-    finite = torch.where(torch.isfinite(rmse), rmse, torch.full_like(rmse, float("inf")))
-    tq = torch.quantile(finite.permute(1, 2, 0), q, dim=-1).permute(1, 2, 0)  # (trials, m, nq)
+    # nearest-rank quantiles: no interpolation, so diverged plants (inf) never turn a quantile into NaN
+    tq = torch.quantile(rmse.permute(1, 2, 0), q, dim=-1, interpolation="nearest").permute(1, 2, 0)
     later = rmse[:, from_trial - 1:]
     if later.shape[1]:
         meets = (later <= threshold).flatten(1).all(1)
