@@ -110,6 +110,8 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         K, G_hat: as :class:`~afnc_torch.control.AFNC`.
         config: an :class:`~afnc_torch.control.AFNCConfig`; its pd, kappa, Q_scale, margin,
             update_every and adapt are used (learning is off by construction).
+        compile: run the law's kernel through ``torch.compile`` (one fused loop instead of a dozen
+            passes over W; same arithmetic up to rounding; the first call compiles, tens of seconds).
     State: ``weight`` (B, N, m) with N = u*p (rule-major, eq. 3), ``bound`` (B, m). The weights are stored
     as ``weight_nbm`` (N, B, m) (``weight`` is a permuted view), so the feed-forward of a block and the
     law's rate are each one matrix product over all plants, (L, N) @ (N, B*m) and (N, L) @ (L, B*m).
@@ -118,7 +120,7 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
     name = "afnc_frozen_batch"
 
     def __init__(self, model: GFNN, batch: int, K: Tensor, G_hat: Tensor | None,
-                 config: AFNCConfig | None = None) -> None:
+                 config: AFNCConfig | None = None, *, compile: bool = False) -> None:
         config = AFNCConfig() if config is None else config
         if not isinstance(config, AFNCConfig):
             raise TypeError(f"config must be an AFNCConfig, got {type(config).__name__}")
@@ -146,6 +148,7 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         # phi below this is flushed to zero, as the AFNC does (1e-150 in float64); in float32 a
         # subnormal-free margin: subnormal operands slow every product by orders of magnitude
         self._flush = 1e-150 if K.dtype == torch.float64 else 1e-30
+        self._law = _compiled_projected_step() if compile else projected_step
 
     @property
     def weight(self) -> Tensor:
@@ -191,7 +194,7 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         N = self._phi.shape[1]
         rate = (self._phi[:n].t() @ self._R[:n].view(n, -1)).view(N, self.batch, self.m)
         rate *= self.kappa / n  # the block's mean of kappa Phi e^T P b_i, (N, B, m)
-        res = projected_step(self.weight, self.bound, rate.permute(1, 0, 2), n * self.dt)
+        res = self._law(self.weight, self.bound, rate.permute(1, 0, 2), n * self.dt)
         self.weight_nbm = res.weight.permute(1, 0, 2)  # elementwise results keep the (N, B, m) layout
         self.law_cases += torch.nn.functional.one_hot(res.case, 4).sum(0).t()
 
@@ -205,6 +208,16 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
 
     def num_parameters(self) -> int:
         return self.weight[0].numel()
+
+
+_COMPILED: dict = {}
+
+
+def _compiled_projected_step():
+    """``torch.compile`` of the project's law kernel, built once per process."""
+    if "law" not in _COMPILED:
+        _COMPILED["law"] = torch.compile(projected_step, dynamic=False)
+    return _COMPILED["law"]
 
 
 @dataclasses.dataclass
@@ -254,6 +267,7 @@ def evaluate_population(
     dtype: torch.dtype = torch.float32,
     device=None,
     group: int = 8192,
+    compile: bool = False,
     callback: Callable[[int, int], None] | None = None,
 ) -> EvaluationResult:
     """Run the frozen-structure AFNC over a population of plants (see the module doc).
@@ -268,6 +282,7 @@ def evaluate_population(
         duration, dt: seconds, control and integration step. trajectory: callable t -> (q, qd, qdd)
             (default the paper's ellipse). dtype: of the closed loop (float32 for throughput).
         group: plants simulated at once (memory and cache); the result does not depend on it.
+        compile: compile the law's kernel (see :class:`FrozenAFNCBatch`).
         callback: ``callback(done_arm_steps, total_arm_steps)`` once per block.
     Returns:
         :class:`EvaluationResult`.
@@ -309,7 +324,7 @@ def evaluate_population(
         idx = slice(g0, min(B, g0 + group))
         nb = idx.stop - idx.start
         plant = population_plant({k: v[idx] for k, v in params.items()}, dtype=dtype, device=device)
-        ctrl = FrozenAFNCBatch(model, nb, K.to(device), G_hat, config).to(device)
+        ctrl = FrozenAFNCBatch(model, nb, K.to(device), G_hat, config, compile=compile).to(device)
         ctrl.start(times, desired, dt)
         state = torch.zeros(nb, 4, dtype=dtype, device=device)
         acc = torch.zeros(len(bounds), nb, m, dtype=dtype, device=device)

@@ -88,9 +88,9 @@ class ExcitationConfig:
     q_max: tuple[float, float] = (2.0, 1.2)
     qd_max: tuple[float, float] = (10.0, 5.0)
     qdd_max: tuple[float, float] = (65.0, 32.0)
-    num_sines: int = 3
-    f_min: float = 0.2
-    f_max: float = 2.0
+    num_sines: int = 2
+    f_min: float = 0.3
+    f_max: float = 1.5
     kp: tuple[float, float] = (400.0, 400.0)
     kd: tuple[float, float] = (40.0, 40.0)
     feedforward: bool = True
@@ -180,10 +180,10 @@ OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
 def default_gfnn_config(excitation: ExcitationConfig, **overrides) -> GFNNConfig:
     """G-FNN parameters for the arm's inverse model (inputs scaled to [-1, 1], thresholds in Nm)."""
     kw: dict[str, Any] = dict(
-        schedule="exponential", e_max=20.0, e_min=2.0, beta=0.998, gamma=0.998, k_w=0.95,
-        eps_min=0.5, eps_max=0.8, k_overlap=1.6, k_mf=0.25, k_err=1e-3,
-        consequents="recursive", window=400, forgetting=1.0, lstsq="minnorm",
-        input_range=excitation.input_range(), scale_inputs=True, max_rules=24,
+        schedule="exponential", e_max=60.0, e_min=6.0, beta=0.998, gamma=0.998, k_w=0.95,
+        eps_min=0.5, eps_max=0.8, k_overlap=6.0, k_mf=0.3, k_err=1e-3,
+        consequents="recursive", window=150, forgetting=1.0, lstsq="minnorm",
+        input_range=excitation.input_range(), scale_inputs=True, max_rules=20,
         prune_underdetermined=True, first_rule_regressor="standard",
     )
     kw.update(overrides)
@@ -210,7 +210,7 @@ class TrainConfig:
         default_factory=lambda: ExcitationConfig(arms=64, duration=4.0, seed=12345)
     )
     gfnn: dict[str, Any] | None = None
-    structure_samples: int = 3000
+    structure_samples: int = 2000
     lstsq: str = "minnorm"
     ridge: float = 1e-6
     finetune: FineTuneConfig | None = dataclasses.field(default_factory=FineTuneConfig)

@@ -35,7 +35,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="a TrainConfig as JSON, or a model card (its 'config' is used); flags override it")
     p.add_argument("--seed", type=int, default=None, help="excitation seed (default 0)")
     p.add_argument("--structure-samples", type=int, default=None,
-                   help="pairs streamed through structure learning (default 3000)")
+                   help="pairs streamed through structure learning (default 2000)")
     p.add_argument("--max-rules", type=int, default=None, help="rule budget of the learner")
     p.add_argument("--disturbance", type=float, default=None,
                    help="paper's tau_d in the training data, as a fraction (default 0: none)")
@@ -156,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
                                                              "metrics": m})
     card = {"config": dataclasses.asdict(cfg), "data": _data_description(cfg), "metrics": m}
     extra = {"gfnn_config": dataclasses.asdict(cfg.gfnn_config()),
-             "reproduce": f"afnc train-inverse --config {Path(args.out).name}.json --out {args.out}"}
+             "reproduce": f"afnc train-inverse --config {args.out}.json --out {args.out}"}
     st, card_path = export_model(args.out, result.model, **card, extra=extra)
     if args.export_finetuned and result.finetuned is not None:
         export_model(str(args.out) + "_gd", result.finetuned, **card, extra=extra)

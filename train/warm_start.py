@@ -1,0 +1,114 @@
+"""Cold start vs warm start of ``afnc reproduce`` (docs/offline.md's warm-start table).
+
+Runs the paper's task (the default ReproduceConfig, or ``--config``) four ways and prints the per-trial
+RMSE of both joints side by side:
+
+* ``cold``: the AFNC as ``afnc reproduce`` runs it (no rules at t = 0);
+* ``warm``: the same with ``--init MODEL`` (the trained model as W(0) and its rules; learning and
+  adaptation on, as ``afnc reproduce --init MODEL``);
+* ``warm_frozen``: warm, structure learning off, adaptive law on (the controller ``afnc evaluate``
+  runs on every plant);
+* ``warm_alone``: warm, learning and adaptation off (the trained model alone, plus the PD-like term).
+
+It also reports the first trial from which each run meets 0.05 rad on both joints in every later trial,
+and writes everything as JSON (``--out``).
+
+    python train/warm_start.py --init models/two_link_inverse --out runs/warm_start.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+VARIANTS = {
+    "cold": (None, []),
+    "warm": ("init", []),
+    "warm_frozen": ("init", ["afnc.learn=false"]),
+    "warm_alone": ("init", ["afnc.learn=false", "afnc.adapt=false"]),
+}
+
+
+def first_trial_meeting(rmse, threshold: float) -> int | None:
+    """1-based first trial from which every later trial has RMSE <= threshold on both joints."""
+    n = len(rmse)
+    for i in range(n):
+        if all(max(row) <= threshold for row in rmse[i:]):
+            return i + 1
+    return None
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--init", default="models/two_link_inverse", help="exported model stem")
+    p.add_argument("--config", default=None, help="a reproduce config.json")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="reproduce overrides")
+    p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--threshold", type=float, default=0.05)
+    p.add_argument("--variants", default=",".join(VARIANTS),
+                   help="comma-separated subset of " + ",".join(VARIANTS))
+    p.add_argument("--out", default=None, help="JSON file for the results")
+    args = p.parse_args(argv)
+
+    import torch
+
+    from afnc_torch.checkpoints import load_model
+    from afnc_torch.experiment import ReproduceConfig, apply_override, run
+
+    if args.config:
+        base = ReproduceConfig.from_dict(json.loads(Path(args.config).read_text()))
+    else:
+        base = ReproduceConfig()
+    if args.duration is not None:
+        base = apply_override(base, f"duration={args.duration}")
+    for s in args.set:
+        base = apply_override(base, s)
+    model = load_model(args.init, dtype=torch.float64)[0]
+    results = {}
+    for name in args.variants.split(","):
+        init, sets = VARIANTS[name]
+        cfg = base
+        for s in sets:
+            cfg = apply_override(cfg, s)
+        t0 = time.perf_counter()
+        rec, ctrl = run(cfg, model=model if init else None)
+        rmse = rec.trial_rmse[:, 0].tolist()  # (trials, 2)
+        results[name] = {
+            "trial_rmse": rmse,
+            "first_trial_meeting": first_trial_meeting(rmse, args.threshold),
+            "final_rules": int(rec.rules[-1]) if rec.rules.numel() else 0,
+            "max_norm_over_bound": rec.max_norm_ratio() if rec.w_norm.numel() else None,
+            "wall_s": time.perf_counter() - t0,
+        }
+        print(f"{name}: done in {results[name]['wall_s']:.1f} s", file=sys.stderr)
+    names = list(results)
+    trials = len(next(iter(results.values()))["trial_rmse"])
+    print("per-trial RMSE (rad), q1 / q2")
+    print(f"{'trial':>5} " + " ".join(f"{n:>17}" for n in names))
+    for i in range(trials):
+        cells = ["{:.4f} / {:.4f}".format(*results[n]["trial_rmse"][i]) for n in names]
+        print(f"{i + 1:>5} " + " ".join(f"{c:>17}" for c in cells))
+    print(f"{'meets':>5} " + " ".join(f"{str(results[n]['first_trial_meeting']):>17}" for n in names)
+          + f"   (first trial from which both joints stay <= {args.threshold} rad)")
+    print(f"{'rules':>5} " + " ".join(f"{results[n]['final_rules']:>17}" for n in names))
+    if "cold" in results and "warm" in results:
+        c, w = results["cold"], results["warm"]
+        lower = all(max(wr) < max(cr) for wr, cr in zip(w["trial_rmse"], c["trial_rmse"]))
+        lower_each = all(wr[j] < cr[j] for wr, cr in zip(w["trial_rmse"], c["trial_rmse"]) for j in range(2))
+        fw, fc = w["first_trial_meeting"], c["first_trial_meeting"]
+        earlier = fw is not None and (fc is None or fw < fc)
+        print(f"warm meets {args.threshold} rad at least one trial earlier than cold: {earlier}; "
+              f"lower RMSE in every trial (both joints): {lower_each} (worse joint: {lower})")
+        results["targets"] = {"earlier": earlier, "lower_every_trial_both_joints": lower_each,
+                              "lower_every_trial_worse_joint": lower}
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps({"init": args.init, "results": results}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
