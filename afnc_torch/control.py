@@ -329,8 +329,9 @@ class AFNCConfig:
             on_structure_change for the first ``learning_phase_s`` seconds, then the learner stops and the
             law alone adapts).
         learning_phase_s: length of the learning phase (only for "learning_phase").
-        update_every: control steps per learner sample and per adaptive-law step (the learner and the
-            law run at 1 / (update_every dt)).
+        update_every: control steps per adaptive-law step (and per feed-forward block).
+        learn_every: control steps per learner sample, a multiple of ``update_every`` (the learner is
+            the costly part of the loop: about 2 ms per sample on the project machine).
         learn, adapt: switch the G-FNN learning and the adaptive law on or off (ablations).
         acceleration: "plant" (the actual z^(n) from the plant model) or "finite_difference" (backward
             difference of the measured velocity, what a real arm gives).
@@ -346,6 +347,7 @@ class AFNCConfig:
     w0_policy: str = "on_structure_change"
     learning_phase_s: float = 3.0
     update_every: int = 10
+    learn_every: int = 10
     learn: bool = True
     adapt: bool = True
     acceleration: str = "plant"
@@ -374,6 +376,9 @@ class AFNCConfig:
         ue = self.update_every
         if isinstance(ue, bool) or not isinstance(ue, int) or ue < 1:
             raise ValueError(f"update_every must be a positive int, got {self.update_every!r}")
+        le = self.learn_every
+        if isinstance(le, bool) or not isinstance(le, int) or le < 1 or le % ue:
+            raise ValueError(f"learn_every must be a positive multiple of update_every ({ue}), got {le!r}")
         for name in ("learn", "adapt"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool")
@@ -447,7 +452,10 @@ class AFNC(_AdaptiveNetworkController):
         self._k0 = -1  # the block cache is stale
 
     def needs_acceleration(self, k: int) -> bool:
-        return self._learning(k) and self.config.acceleration == "plant" and self._block_end(k)
+        return self._learning(k) and self.config.acceleration == "plant" and self._learn_now(k)
+
+    def _learn_now(self, k: int) -> bool:
+        return self._block_end(k) and (k + 1) % self.config.learn_every == 0
 
     def _learning(self, k: int) -> bool:
         cfg = self.config
@@ -469,7 +477,7 @@ class AFNC(_AdaptiveNetworkController):
                 self._prev_state, self._prev_tau = state, tau
             return
         self._adapt_block(k)  # the law on the structure the block used
-        if self._learning(k):
+        if self._learning(k) and self._learn_now(k):
             e = self._xd[k] - state
             if float(e[0, : self.m].abs().max()) < cfg.learn_gate:
                 n = self.n * self.m

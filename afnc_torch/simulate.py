@@ -192,7 +192,13 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
         controller.update(k, state, tau, qdd)
         states[k] = state
         torques[k] = tau
-        state = plant.step(state, tau, t, dt)
+        try:
+            state = plant.step(state, tau, t, dt)
+        except ValueError:
+            if bool(torch.isfinite(state).all()) and bool(torch.isfinite(tau).all()):
+                raise
+            diverged, k_end = k * dt, k + 1
+            break
         if (k + 1) % L == 0 or k + 1 == T:
             if not bool(torch.isfinite(state).all()) or float(state.abs().max()) > 1e6:
                 diverged = (k + 1) * dt

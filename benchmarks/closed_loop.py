@@ -1,0 +1,112 @@
+"""Closed-loop wall time per 1 ms control step (learner + law + controller + plant), and ``afnc reproduce``.
+
+    python benchmarks/closed_loop.py [--duration 3] [--threads 1] [--skip-reproduce] [--out FILE.json]
+
+Rows, each the same ``simulate`` harness on the paper's task (dt = 1 ms, float64, one arm):
+``plant only`` (the arm's RK4 step with a constant torque, the baseline measured in the same process),
+``pd`` (PD-like term + plant), ``pd_exact_ff``, ``rbf_grid`` (25 rules, the law every 10 steps),
+``afnc, law only`` (warm network from the desired path, learning off), ``afnc`` (the default: learner
+and law every 10 steps, controller and plant every step) and ``afnc, learner every 50 steps``. The
+target of issue 5 is >= 10x faster than real time, i.e. <= 100 us per control step; ``x real time`` is
+1 ms / (time per step). The last row times ``afnc reproduce --duration 10`` end to end (simulation,
+TensorBoard, figures; target <= 30 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from afnc_torch.experiment import ReproduceConfig, apply_override, build
+from afnc_torch.simulate import simulate
+
+
+def _plant_only(duration: float, dt: float) -> float:
+    cfg = ReproduceConfig()
+    plant, _, _ = build(cfg, "pd")
+    state = torch.zeros(1, 4, dtype=torch.float64)
+    tau = torch.tensor([[1.0, 0.5]], dtype=torch.float64)
+    n = int(round(duration / dt))
+    t0 = time.perf_counter()
+    for k in range(n):
+        state = plant.step(state, tau, k * dt, dt)
+    return (time.perf_counter() - t0) / n
+
+
+def _loop(name: str, sets: list[str], duration: float, model=None) -> tuple[float, dict]:
+    cfg = ReproduceConfig()
+    for s in sets + [f"duration={duration}"]:
+        cfg = apply_override(cfg, s)
+    plant, traj, ctrl = build(cfg, name, model=model)
+    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+    info = {"steps": rec.steps, "final_rules": int(rec.rules[-1]) if rec.rules.numel() else 0}
+    if hasattr(ctrl, "learner"):
+        info["learner_samples"] = ctrl.learner.num_seen
+        info["learner_cases"] = dict(ctrl.learner_cases)
+    return rec.wall_time / rec.steps, info
+
+
+def _warm_model():
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+    from sensitivity import warm_model
+
+    return warm_model(ReproduceConfig())
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--duration", type=float, default=3.0, help="simulated seconds per row")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--skip-reproduce", action="store_true")
+    p.add_argument("--out", default="benchmarks/results/closed_loop.json")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    dt = 1e-3
+    rows = []
+    base = _plant_only(args.duration, dt)
+    rows.append({"name": "plant only (baseline)", "us_per_step": base * 1e6})
+    for name, ctrl, sets, model in (
+        ("pd", "pd", [], None),
+        ("pd_exact_ff", "pd_exact_ff", [], None),
+        ("rbf_grid", "rbf_grid", [], None),
+        ("afnc, law only (warm, learn off)", "afnc", ["afnc.learn=false"], "warm"),
+        ("afnc (default)", "afnc", [], None),
+        ("afnc, learner every 50 steps", "afnc", ["afnc.learn_every=50"], None),
+    ):
+        m = _warm_model() if model == "warm" else None
+        per, info = _loop(ctrl, sets, args.duration, model=m)
+        rows.append({"name": name, "us_per_step": per * 1e6, **info})
+    if not args.skip_reproduce:
+        from afnc_torch.cli import main as cli
+
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            cli(["reproduce", "--duration", "10", "--logdir", tmp])
+            rows.append({"name": "afnc reproduce --duration 10 (s, end to end)",
+                         "seconds": time.perf_counter() - t0})
+    print(f"{'row':44s} {'us/step':>9s} {'x real time':>11s} {'x plant':>8s}")
+    for r in rows:
+        if "us_per_step" in r:
+            us = r["us_per_step"]
+            print(f"{r['name']:44s} {us:9.1f} {1000.0 / us:11.1f} {us / rows[0]['us_per_step']:8.2f}")
+        else:
+            print(f"{r['name']:44s} {r['seconds']:9.2f} s")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"torch": torch.__version__, "threads": args.threads, "machine": platform.machine(),
+            "cpus": os.cpu_count(), "load": os.getloadavg(), "duration": args.duration}
+    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

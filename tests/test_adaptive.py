@@ -1,0 +1,279 @@
+"""The adaptive law (eqs. 14-17): the projection bound is never broken, the cases of (17), batch equals
+loop, the law's state follows rule edits, state_dict round trip, every raise."""
+
+import copy
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from afnc_torch.adaptive import (
+    BOUNDARY_INWARD,
+    BOUNDARY_PROJECTED,
+    CLIPPED,
+    INTERIOR,
+    AdaptiveLaw,
+    adaptive_law_rate,
+    adaptive_law_step,
+    projected_step,
+)
+from afnc_torch.gfnn import GFNN
+from afnc_torch.lyapunov import companion_matrix, input_matrix, lyap
+
+
+def _PB(dtype=torch.float64):
+    K = torch.tensor([[25.0, 0, 7, 0], [0, 25, 0, 7]], dtype=dtype)
+    A = companion_matrix(K)
+    P = lyap(A, torch.eye(4, dtype=dtype))
+    return P @ input_matrix(torch.eye(2, dtype=dtype), 2)
+
+
+def _net(u=3, dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    net = GFNN(6, 2, dtype=dtype)
+    net.add_rules(
+        torch.randn(u, 6, generator=g, dtype=dtype),
+        torch.rand(u, 6, generator=g, dtype=dtype) + 0.5,
+        torch.randn(u, 7, 2, generator=g, dtype=dtype),
+    )
+    return net
+
+
+def test_rate_is_equation_14(dtype):
+    g = torch.Generator().manual_seed(0)
+    phi = torch.randn(21, generator=g, dtype=torch.float64).to(dtype)
+    e = torch.randn(4, generator=g, dtype=torch.float64).to(dtype)
+    PB = _PB(dtype)
+    G = adaptive_law_rate(phi, e, PB, 7.0)
+    for i in range(2):
+        torch.testing.assert_close(G[:, i], 7.0 * phi * (e @ PB[:, i]))
+
+
+def test_interior_step_is_euler():
+    W = torch.full((5, 2), 0.1, dtype=torch.float64)
+    bound = torch.tensor([10.0, 10.0], dtype=torch.float64)
+    G = torch.ones(5, 2, dtype=torch.float64)
+    res = projected_step(W, bound, G, 0.01)
+    torch.testing.assert_close(res.weight, W + 0.01 * G)
+    assert res.case.tolist() == [INTERIOR, INTERIOR]
+
+
+def test_boundary_cases():
+    # w on the sphere; one column pushed outward (projected: norm kept), one pushed inward (free)
+    W = torch.tensor([[3.0, 3.0], [4.0, 4.0]], dtype=torch.float64)
+    bound = torch.tensor([5.0, 5.0], dtype=torch.float64)
+    G = torch.tensor([[1.0, -3.0], [0.0, -4.0]], dtype=torch.float64)
+    res = projected_step(W, bound, G, 1e-3)
+    assert res.case.tolist() == [BOUNDARY_PROJECTED, BOUNDARY_INWARD]
+    n = res.weight.norm(dim=0)
+    assert float(n[0]) <= 5.0
+    assert float(n[0]) > 5.0 - 1e-6  # tangent move: stays on the sphere to O(dt^2)
+    torch.testing.assert_close(res.weight[:, 1], W[:, 1] + 1e-3 * G[:, 1])
+    # the tangential rate of (17): (I - w w^T / |w|^2) g
+    w, g = W[:, 0], G[:, 0]
+    tang = g - (w @ g) / (w @ w) * w
+    direction = (res.weight[:, 0] - w) / 1e-3
+    assert float((direction - tang).norm()) < 1e-3
+    # from the interior across the boundary: clipped onto it
+    res = projected_step(
+        torch.tensor([[4.9], [0.0]], dtype=torch.float64),
+        torch.tensor([5.0], dtype=torch.float64),
+        torch.tensor([[100.0], [0.0]], dtype=torch.float64),
+        1.0,
+    )
+    assert res.case.tolist() == [CLIPPED]
+    assert float(res.weight.norm()) <= 5.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    n=st.integers(1, 30),
+    s=st.integers(1, 3),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.floats(1e-3, 1e6),
+    dt=st.floats(1e-6, 10.0),
+    kappa=st.floats(1e-3, 1e6),
+    on_boundary=st.booleans(),
+    zero_bound=st.booleans(),
+    f32=st.booleans(),
+)
+def test_projection_bound_never_broken(n, s, seed, scale, dt, kappa, on_boundary, zero_bound, f32):
+    dtype = torch.float32 if f32 else torch.float64
+    g = torch.Generator().manual_seed(seed)
+    W = (torch.randn(n, s, generator=g, dtype=torch.float64) * scale).to(dtype)
+    norms = W.norm(dim=0)
+    if zero_bound:
+        bound = torch.zeros(s, dtype=dtype)
+        W = torch.zeros_like(W)
+    elif on_boundary:
+        bound = norms.clone()
+    else:
+        bound = norms * (1 + torch.rand(s, generator=g, dtype=torch.float64).to(dtype))
+    phi = (torch.randn(n, generator=g, dtype=torch.float64) * scale).to(dtype)
+    e = torch.randn(4, generator=g, dtype=torch.float64).to(dtype)
+    PB = torch.randn(4, s, generator=g, dtype=torch.float64).to(dtype)
+    for _ in range(3):
+        res = adaptive_law_step(W, bound, phi, e, PB, kappa, dt)
+        assert bool(torch.isfinite(res.weight).all())
+        assert bool((res.weight.norm(dim=0) <= bound).all()), (res.weight.norm(dim=0), bound)
+        W = res.weight
+
+
+def test_batch_equals_loop(dtype):
+    g = torch.Generator().manual_seed(3)
+    B, N, s = 4, 14, 2
+    W = torch.randn(B, N, s, generator=g, dtype=torch.float64).to(dtype)
+    bound = W.norm(dim=-2) * torch.tensor([[1.0], [1.0], [1.2], [3.0]], dtype=dtype)
+    phi = torch.randn(B, N, generator=g, dtype=torch.float64).to(dtype)
+    e = torch.randn(B, 4, generator=g, dtype=torch.float64).to(dtype)
+    PB = _PB(dtype)
+    kappa = torch.tensor([1.0, 10.0, 100.0, 1000.0], dtype=dtype)
+    res = adaptive_law_step(W, bound, phi, e, PB, kappa, 0.01)
+    for b in range(B):
+        one = adaptive_law_step(W[b], bound[b], phi[b], e[b], PB, float(kappa[b]), 0.01)
+        torch.testing.assert_close(res.weight[b], one.weight)
+        assert res.case[b].tolist() == one.case.tolist()
+
+
+def test_optimizer_matches_kernel_and_holds_bound():
+    net = _net()
+    PB = _PB()
+    law = AdaptiveLaw(net, kappa=50.0, PB=PB)
+    law.reset_bounds()
+    bound0 = net.weight.detach().flatten(0, 1).norm(dim=0)
+    torch.testing.assert_close(law.bounds(), bound0)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(50):
+        phi = torch.randn(21, generator=g, dtype=torch.float64)
+        e = torch.randn(4, generator=g, dtype=torch.float64)
+        W = net.weight.detach().flatten(0, 1).clone()
+        expect = adaptive_law_step(W, law.bounds(), phi, e, PB, 50.0, 0.01).weight
+        law.step(phi, e, 0.01)
+        torch.testing.assert_close(net.weight.detach().flatten(0, 1), expect)
+        assert bool((net.weight.detach().flatten(0, 1).norm(dim=0) <= bound0).all())
+    counts = law.state[net.weight]["case_counts"]
+    assert int(counts.sum()) == 100 and law.state[net.weight]["step"] == 50
+
+
+def test_margin_and_lazy_reset():
+    net = _net()
+    law = AdaptiveLaw(net, kappa=1.0, PB=_PB(), margin=2.0)
+    law.step(torch.zeros(21, dtype=torch.float64), torch.zeros(4, dtype=torch.float64), 0.1)  # records W(0)
+    torch.testing.assert_close(law.bounds(), 2.0 * net.weight.detach().flatten(0, 1).norm(dim=0))
+
+
+def test_state_follows_rule_edits():
+    net = _net(u=3)
+    law = AdaptiveLaw(net, kappa=1.0, PB=_PB(), margin=1.5)
+    law.reset_bounds()
+    b0 = law.bounds().clone()
+    w0 = law.state[net.weight]["w0"].clone()
+    new = torch.randn(2, 7, 2, dtype=torch.float64)
+    net.add_rules(torch.zeros(2, 6, dtype=torch.float64), torch.ones(2, 6, dtype=torch.float64), new)
+    st_ = law.state[net.weight]
+    assert st_["w0"].shape == (5, 7, 2)
+    torch.testing.assert_close(st_["w0"][:3], w0)
+    torch.testing.assert_close(st_["w0"][3:], new)
+    torch.testing.assert_close(law.bounds(), (b0**2 + 1.5**2 * new.square().sum((0, 1))).sqrt())
+    # the current W is still inside the ball, and a step works on the new shape
+    assert bool((net.weight.detach().flatten(0, 1).norm(dim=0) <= law.bounds()).all())
+    law.step(torch.ones(35, dtype=torch.float64), torch.ones(4, dtype=torch.float64), 0.01)
+    b1 = law.bounds().clone()
+    net.remove_rules([0, 3])
+    assert st_["w0"].shape == (3, 7, 2)
+    torch.testing.assert_close(st_["w0"], torch.cat([w0[1:3], new[1:]]))
+    torch.testing.assert_close(law.bounds(), b1)  # removing rows cannot leave the ball
+    law.step(torch.ones(21, dtype=torch.float64), torch.ones(4, dtype=torch.float64), 0.01)
+    # a load replaces every rule: the bounds are re-recorded
+    other = _net(u=4, seed=5)
+    net.load_state_dict(other.state_dict())
+    torch.testing.assert_close(law.bounds(), 1.5 * other.weight.detach().flatten(0, 1).norm(dim=0))
+
+
+def test_state_dict_round_trip_identical_next_step():
+    net = _net()
+    law = AdaptiveLaw(net, kappa=30.0, PB=_PB(), margin=1.2)
+    law.reset_bounds()
+    g = torch.Generator().manual_seed(2)
+    for _ in range(5):
+        law.step(
+            torch.randn(21, generator=g, dtype=torch.float64),
+            torch.randn(4, generator=g, dtype=torch.float64),
+            0.05,
+        )
+    sd = law.state_dict()
+    net2 = copy.deepcopy(net)
+    law2 = AdaptiveLaw(net2, kappa=1.0, PB=torch.zeros(4, 2, dtype=torch.float64))
+    law2.load_state_dict(sd)
+    assert law2.state[net2.weight]["case_counts"].dtype == torch.long
+    phi, e = (
+        torch.randn(21, generator=g, dtype=torch.float64),
+        torch.randn(4, generator=g, dtype=torch.float64),
+    )
+    law.step(phi, e, 0.05)
+    law2.step(phi, e, 0.05)
+    torch.testing.assert_close(net.weight, net2.weight, rtol=0, atol=0)
+    # a state saved for another rule count is refused
+    net3 = _net(u=2)
+    law3 = AdaptiveLaw(net3, kappa=1.0, PB=_PB())
+    with pytest.raises(ValueError, match="w0"):
+        law3.load_state_dict(sd)
+
+
+def test_raises():
+    net = _net()
+    PB = _PB()
+    with pytest.raises(ValueError, match="kappa"):
+        AdaptiveLaw(net, kappa=0.0, PB=PB)
+    with pytest.raises(TypeError, match="kappa"):
+        AdaptiveLaw(net, kappa="1", PB=PB)
+    with pytest.raises(ValueError, match="finite"):
+        AdaptiveLaw(net, kappa=float("nan"), PB=PB)
+    with pytest.raises(ValueError, match="margin"):
+        AdaptiveLaw(net, kappa=1.0, PB=PB, margin=0.5)
+    with pytest.raises(TypeError):
+        AdaptiveLaw(net.weight, kappa=1.0, PB=PB)
+    with pytest.raises(TypeError):
+        AdaptiveLaw(torch.nn.Linear(2, 2), kappa=1.0, PB=PB)
+    with pytest.raises(ValueError, match="u, p, s"):
+        AdaptiveLaw([torch.nn.Parameter(torch.zeros(3, 2))], kappa=1.0, PB=PB)
+    with pytest.raises(TypeError, match="PB"):
+        AdaptiveLaw(net, kappa=1.0, PB=[[1.0]])
+    with pytest.raises(ValueError, match="PB"):
+        AdaptiveLaw(net, kappa=1.0, PB=torch.zeros(4, dtype=torch.float64))
+    with pytest.raises(ValueError, match="columns"):
+        AdaptiveLaw(net, kappa=1.0, PB=torch.zeros(4, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="NaN"):
+        AdaptiveLaw(net, kappa=1.0, PB=torch.full((4, 2), float("nan"), dtype=torch.float64))
+    law = AdaptiveLaw(net, kappa=1.0, PB=PB)
+    with pytest.raises(ValueError, match="no bounds"):
+        law.bounds()
+    before = net.weight.detach().clone()
+    with pytest.raises(ValueError, match="regressor"):
+        law.step(torch.zeros(5, dtype=torch.float64), torch.zeros(4, dtype=torch.float64), 0.1)
+    with pytest.raises(ValueError, match="error"):
+        law.step(torch.zeros(21, dtype=torch.float64), torch.zeros(3, dtype=torch.float64), 0.1)
+    with pytest.raises(ValueError, match="NaN"):
+        law.step(
+            torch.full((21,), float("nan"), dtype=torch.float64), torch.zeros(4, dtype=torch.float64), 0.1
+        )
+    with pytest.raises(TypeError):
+        law.step([0.0] * 21, torch.zeros(4, dtype=torch.float64), 0.1)
+    with pytest.raises(ValueError, match="dt"):
+        law.step(torch.zeros(21, dtype=torch.float64), torch.zeros(4, dtype=torch.float64), -1.0)
+    with pytest.raises(ValueError, match="rate"):
+        law.step(None, None, 0.1, rate=torch.zeros(3, 2, dtype=torch.float64))
+    torch.testing.assert_close(net.weight.detach(), before)  # failed calls change nothing
+    other = _net()
+    with pytest.raises(ValueError, match="not a parameter"):
+        law.attach(other)
+    # a law not attached to the network cannot follow its edits: a clear error on the next step
+    lone = _net()
+    law2 = AdaptiveLaw([lone.weight], kappa=1.0, PB=PB)
+    law2.reset_bounds()
+    lone.add_rules(torch.zeros(1, 6, dtype=torch.float64), torch.ones(1, 6, dtype=torch.float64))
+    with pytest.raises(ValueError, match="attach"):
+        law2.step(torch.zeros(28, dtype=torch.float64), torch.zeros(4, dtype=torch.float64), 0.1)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        law2.load_state_dict({"state": {5: {}}, "param_groups": law2.state_dict()["param_groups"]})

@@ -1,0 +1,90 @@
+"""`afnc reproduce` and `afnc compare` write every file they promise; configs round trip; bad input."""
+
+import json
+
+import pytest
+
+from afnc_torch.cli import main
+from afnc_torch.experiment import ReproduceConfig, apply_override
+
+
+def test_reproduce_writes_every_file(tmp_path, capsys):
+    rc = main(["reproduce", "--duration", "1", "--logdir", str(tmp_path), "--set", "afnc.kappa=500"])
+    assert rc == 0
+    runs = list((tmp_path / "reproduce").iterdir())
+    assert len(runs) == 1
+    run = runs[0]
+    names = {p.name for p in run.iterdir()}
+    for f in (
+        "config.json",
+        "summary.json",
+        "fig4_rules.png",
+        "fig5_membership.png",
+        "fig6_weight_norms.png",
+        "fig7_tracking.png",
+    ):
+        assert f in names, f
+    assert any(n.startswith("events.out.tfevents") for n in names)
+    summary = json.loads((run / "summary.json").read_text())
+    assert len(summary["trial_rmse"]["q1"]) == 1 and len(summary["trial_rmse"]["q2"]) == 1
+    assert summary["final_rules"] >= 1
+    assert summary["max_norm_over_bound"] <= 1.0
+    assert summary["wall_time_s"] > 0
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["afnc"]["kappa"] == 500 and cfg["duration"] == 1
+    # the written config is reusable
+    again = ReproduceConfig.from_dict(cfg)
+    assert again.to_dict() == cfg
+    assert "q1 rms" in capsys.readouterr().out
+
+
+def test_compare_table(tmp_path, capsys):
+    rc = main(["compare", "--duration", "0.5", "--logdir", str(tmp_path), "--controllers", "pd,pd_exact_ff"])
+    assert rc == 0
+    run = next((tmp_path / "compare").iterdir())
+    rows = json.loads((run / "table.json").read_text())
+    assert [r["controller"] for r in rows] == ["pd", "pd_exact_ff"]
+    assert (run / "table.md").read_text().startswith("| controller")
+    assert any(p.name.startswith("events.out.tfevents") for p in run.iterdir())
+    assert "pd_exact_ff" in capsys.readouterr().out
+
+
+def test_overrides_and_unknown_keys(tmp_path, capsys):
+    cfg = apply_override(ReproduceConfig(), "plant.me=3.5")
+    assert cfg.plant.me == 3.5
+    cfg = apply_override(cfg, "afnc.gfnn.e_min=7")
+    assert cfg.afnc.gfnn["e_min"] == 7
+    cfg = apply_override(cfg, "afnc.learn_gate=inf")
+    assert cfg.afnc.learn_gate == float("inf")
+    cfg = apply_override(cfg, "trajectory.amplitude=[1.0, 0.5]")
+    assert cfg.trajectory.amplitude == [1.0, 0.5]
+    for bad in ("nokey=1", "afnc.nokey=1", "plant.me.x=1", "afnc.gfnn.bogus=1", "afnc.pd=velocity", "kappa"):
+        with pytest.raises(ValueError):
+            apply_override(ReproduceConfig(), bad)
+    with pytest.raises(ValueError, match="unknown config key"):
+        ReproduceConfig.from_dict({"afnc": {"kapa": 1.0}})
+    with pytest.raises(TypeError):
+        ReproduceConfig.from_dict({"afnc": 3})
+    # through the CLI: a clear error and exit code 2, nothing run
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"durration": 1}))
+    assert main(["reproduce", "--config", str(bad), "--logdir", str(tmp_path)]) == 2
+    assert "durration" in capsys.readouterr().err
+    assert main(["reproduce", "--config", str(tmp_path / "missing.json"), "--logdir", str(tmp_path)]) == 2
+    assert (
+        main(["reproduce", "--set", "gains.K2=[-25, 25]", "--duration", "0.1", "--logdir", str(tmp_path)])
+        == 2
+    )
+    assert "Hurwitz" in capsys.readouterr().err
+    notjson = tmp_path / "x.json"
+    notjson.write_text("{")
+    assert main(["reproduce", "--config", str(notjson), "--logdir", str(tmp_path)]) == 2
+    assert main(["compare", "--controllers", "pd,foo", "--logdir", str(tmp_path)]) == 2
+    for bad_cfg in (
+        {"duration": -1},
+        {"controller": "x"},
+        {"plant": {"initial_state": [0, 0]}},
+        {"gains": {"nominal_gain": "x"}},
+    ):
+        with pytest.raises(ValueError):
+            ReproduceConfig.from_dict(bad_cfg)

@@ -1,0 +1,187 @@
+"""Controllers (eq. 11 and the baselines): the PD readings, the Lyapunov design, the W(0) policies, the
+law following the learner's rule edits, and bad input."""
+
+import math
+
+import pytest
+import torch
+
+from afnc_torch.control import (
+    AFNC,
+    AFNCConfig,
+    InverseDynamicsController,
+    PDController,
+    RBFController,
+    pd_gain_matrix,
+)
+from afnc_torch.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, build
+
+K = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])
+M_NOM = torch.tensor([[4.54, 1.57], [1.57, 0.97]], dtype=torch.float64)
+G_HAT = torch.linalg.inv(M_NOM)
+RANGE = _input_range(ReproduceConfig())
+
+
+def _start(ctrl, T=20, dt=1e-3):
+    times = torch.arange(T, dtype=torch.float64) * dt
+    desired = torch.randn(T, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    ctrl.start(times, desired, dt)
+    return desired
+
+
+@pytest.mark.parametrize("pd", ["torque", "inverse_gain"])
+def test_pd_readings(pd):
+    ctrl = PDController(K, pd=pd, G_hat=G_HAT)
+    desired = _start(ctrl)
+    state = torch.tensor([[0.1, -0.2, 0.3, 0.4]], dtype=torch.float64)
+    e = desired[3, :4] - state[0]
+    Ke = K @ e
+    expect = Ke if pd == "torque" else M_NOM @ Ke
+    torch.testing.assert_close(ctrl.act(3, state)[0], expect)
+    # the Lyapunov design: A = companion(K, G_hat) for torque, Lambda for inverse_gain
+    A = ctrl.A
+    last = -(G_HAT @ K) if pd == "torque" else -K
+    torch.testing.assert_close(A[2:], last)
+
+
+def test_exact_feedforward():
+    ff = lambda q, qd, qdd, t: q + 2 * qd + 3 * qdd + t[:, None]  # noqa: E731
+    ctrl = InverseDynamicsController(ff, K, pd="torque")
+    desired = _start(ctrl)
+    state = desired[5:6, :4].clone()  # on the path: only the feed-forward acts
+    expect = desired[5, :2] + 2 * desired[5, 2:4] + 3 * desired[5, 4:] + 0.005
+    torch.testing.assert_close(ctrl.act(5, state)[0], expect)
+
+
+def test_law_in_controller_is_lyapunov_design():
+    cfg = AFNCConfig(gfnn=dict(DEFAULT_GFNN))
+    ctrl = AFNC(K, G_HAT, cfg, input_range=RANGE)
+    res = ctrl.P @ ctrl.A + ctrl.A.T @ ctrl.P + torch.eye(4, dtype=torch.float64)
+    assert float(res.abs().max()) < 1e-10
+    torch.testing.assert_close(ctrl.PB, ctrl.P @ torch.cat([torch.zeros(2, 2, dtype=torch.float64), G_HAT]))
+
+
+def _drive(ctrl, plant, traj, steps, dt=1e-3):
+    times = torch.arange(steps, dtype=torch.float64) * dt
+    q, qd, qdd = traj(times)
+    ctrl.start(times, torch.cat([q, qd, qdd], -1), dt)
+    state = torch.zeros(1, 4, dtype=torch.float64)
+    for k in range(steps):
+        tau = ctrl.act(k, state)
+        qdd_a = None
+        if ctrl.needs_acceleration(k):
+            qdd_a = plant.acceleration(
+                state[:, :2], state[:, 2:], tau, plant.disturbance_input(k * dt, state)
+            )
+        ctrl.update(k, state, tau, qdd_a)
+        state = plant.step(state, tau, k * dt, dt)
+    return state
+
+
+@pytest.mark.parametrize("policy", ["on_structure_change", "every_sample", "learning_phase"])
+def test_w0_policies_and_structure_following(policy):
+    cfg = ReproduceConfig()
+    cfg.afnc.w0_policy = policy
+    cfg.afnc.learning_phase_s = 0.1
+    plant, traj, ctrl = build(cfg)
+    _drive(ctrl, plant, traj, 200)
+    # the controller's network mirrors the learner's structure (at the last sync) and the law's state
+    # has the policy network's shape
+    law_state = ctrl.law.state[ctrl.policy.weight]
+    assert law_state["w0"].shape == ctrl.policy.weight.shape
+    assert ctrl.policy.num_rules >= 1
+    w = ctrl.policy.weight.detach().flatten(0, 1).norm(dim=0)
+    assert bool((w <= law_state["bound"]).all())
+    # one learner sample per 10-step block; learning_phase stops after 0.1 s
+    assert ctrl.learner.num_seen == (10 if policy == "learning_phase" else 20)
+    if policy == "every_sample":
+        assert ctrl.syncs == ctrl.learner.num_seen
+
+
+def test_finite_difference_acceleration():
+    cfg = ReproduceConfig()
+    cfg.afnc.acceleration = "finite_difference"
+    plant, traj, ctrl = build(cfg)
+    assert not ctrl.needs_acceleration(9)
+    _drive(ctrl, plant, traj, 100)
+    assert ctrl.learner.num_seen == 10  # one sample per block, from the previous step's state
+
+
+def test_learning_and_adaptation_switches():
+    cfg = ReproduceConfig()
+    cfg.afnc.learn = False
+    plant, traj, ctrl = build(cfg)
+    _drive(ctrl, plant, traj, 50)
+    assert ctrl.learner.num_seen == 0 and ctrl.policy.num_rules == 0
+    cfg = ReproduceConfig()
+    cfg.afnc.adapt = False
+    plant, traj, ctrl = build(cfg)
+    _drive(ctrl, plant, traj, 100)
+    assert int(ctrl.law_cases.sum()) == 0 and ctrl.learner.num_seen == 10
+
+
+def test_rbf_grid():
+    ctrl = RBFController(K, RANGE, grid=3, G_hat=G_HAT, radius=10.0)
+    assert ctrl.policy.num_rules == 9
+    assert ctrl.num_parameters() == 9 * 7 * 2
+    torch.testing.assert_close(ctrl.law.bounds(), torch.full((2,), 10.0, dtype=torch.float64))
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="non-Hurwitz"):
+        PDController(pd_gain_matrix([-25.0, 25.0], [7.0, 7.0]))
+    with pytest.raises(ValueError, match="non-Hurwitz"):
+        PDController(pd_gain_matrix([25.0, 25.0], [-7.0, 7.0]), pd="torque")
+    with pytest.raises(ValueError, match="pd reading"):
+        PDController(K, pd="velocity")
+    with pytest.raises(ValueError, match="invertible"):
+        PDController(K, G_hat=torch.zeros(2, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="G_hat"):
+        PDController(K, G_hat=torch.eye(3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="K must"):
+        PDController(torch.zeros(2, 3, dtype=torch.float64))
+    with pytest.raises(ValueError):
+        pd_gain_matrix([1.0, 2.0], [1.0])
+    with pytest.raises(ValueError, match="desired"):
+        PDController(K).start(
+            torch.zeros(3, dtype=torch.float64), torch.zeros(3, 5, dtype=torch.float64), 0.1
+        )
+    for bad in (
+        dict(pd="x"),
+        dict(w0_policy="x"),
+        dict(acceleration="x"),
+        dict(kappa=0.0),
+        dict(margin=0.5),
+        dict(kappa=math.nan),
+        dict(update_every=0),
+        dict(order=2),
+        dict(gfnn={"bogus": 1}),
+    ):
+        with pytest.raises(ValueError):
+            AFNCConfig(**bad)
+    with pytest.raises(TypeError):
+        AFNCConfig(learn="yes")
+    with pytest.raises(TypeError):
+        AFNCConfig(gfnn=[1])
+    with pytest.raises(TypeError):
+        AFNC(K, G_HAT, config={"kappa": 1.0}, input_range=RANGE)
+    with pytest.raises(ValueError, match="input_range"):
+        AFNC(K, G_HAT, AFNCConfig())
+    ctrl = AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN)), input_range=RANGE)
+    _start(ctrl)
+    with pytest.raises(ValueError, match="one plant"):
+        ctrl.act(0, torch.zeros(2, 4, dtype=torch.float64))
+    with pytest.raises(ValueError, match="acceleration"):
+        ctrl.update(9, torch.zeros(1, 4, dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64), None)
+    with pytest.raises(ValueError, match="Q must"):
+        RBFController(K, RANGE, Q=torch.eye(3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="positive definite"):
+        RBFController(K, RANGE, Q=-torch.eye(4, dtype=torch.float64))
+    with pytest.raises(ValueError, match="update_every"):
+        RBFController(K, RANGE, update_every=0)
+    with pytest.raises(ValueError, match="grid"):
+        RBFController(K, RANGE, grid=1)
+    with pytest.raises(ValueError, match="radius"):
+        RBFController(K, RANGE, radius=0.0)
+    with pytest.raises(ValueError, match="GFNN"):
+        AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN)), input_range=RANGE, model=torch.nn.Linear(2, 2))

@@ -1,0 +1,134 @@
+"""The closed loop: metrics against a direct computation, a 2 s loop whose error falls, determinism,
+the projection bound along a run, and bad input."""
+
+import math
+
+import pytest
+import torch
+
+from afnc_torch.control import AFNC, AFNCConfig, InverseDynamicsController, PDController, pd_gain_matrix
+from afnc_torch.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, build
+from afnc_torch.gfnn import GFNN
+from afnc_torch.plants import TwoLinkArm
+from afnc_torch.simulate import simulate, trial_metrics
+from afnc_torch.trajectories import Disturbance, EllipseTrajectory
+
+K = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])
+
+
+def _arm():
+    return TwoLinkArm(disturbance=Disturbance()), EllipseTrajectory()
+
+
+def test_trial_metrics_direct():
+    times = torch.arange(250, dtype=torch.float64) * 0.01
+    err = torch.randn(250, 1, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    rmse, emax = trial_metrics(times, err, 2, 1.0)
+    assert rmse.shape == (3, 1, 2)  # two full trials and a half one
+    torch.testing.assert_close(rmse[1, 0], err[100:200, 0, :2].pow(2).mean(0).sqrt())
+    torch.testing.assert_close(emax[2, 0], err[200:, 0, :2].abs().amax(0))
+    with pytest.raises(ValueError):
+        trial_metrics(times, err, 2, 0.0)
+
+
+def test_pd_alone_matches_the_numbers_of_the_issue():
+    plant, traj = _arm()
+    ctrl = PDController(K, pd="torque")
+    rec = simulate(plant, ctrl, traj, 3.0, 1e-3)
+    # "PD alone stays near 0.69 / 0.30 rad per trial"
+    assert abs(float(rec.trial_rmse[2, 0, 0]) - 0.69) < 0.06
+    assert abs(float(rec.trial_rmse[2, 0, 1]) - 0.30) < 0.05
+    assert rec.state.shape == (3000, 1, 4) and rec.torque.shape == (3000, 1, 2)
+    torch.testing.assert_close(rec.error, rec.desired[:, None, :4] - rec.state)
+
+
+def _path_model(plant, traj, rules=6):
+    """Six rules on the desired path holding the least-squares inverse model (the spec's idealised test)."""
+    cfg = ReproduceConfig()
+    lo, hi = _input_range(cfg)
+    net = GFNN(6, 2, dtype=torch.float64)
+    net.set_input_range(lo, hi)
+    t = torch.arange(rules, dtype=torch.float64) / rules
+    q, qd, qdd = traj(t)
+    c = net.scale_input(torch.cat([q, qd, qdd], -1))
+    spacing = float((c[1] - c[0]).norm())  # neighbours meet at phi = 1/2
+    net.add_rules(c, torch.full_like(c, spacing / (2 * math.sqrt(math.log(2)))))
+    ts = torch.arange(500, dtype=torch.float64) / 500
+    q, qd, qdd = traj(ts)
+    X = torch.cat([q, qd, qdd], -1)
+    Y = plant.inverse_dynamics(q, qd, qdd, plant.disturbance(ts))
+    W = torch.linalg.lstsq(net.regressor(X).detach(), Y, driver="gelsd").solution  # rank-deficient on a path
+    with torch.no_grad():
+        net.weight.copy_(W.view(rules, 7, 2))
+    return net
+
+
+def test_short_closed_loop_error_falls():
+    plant, traj = _arm()
+    net = _path_model(plant, traj)
+    # warm start (the spec's idealised W(0)), adaptation on, structure learning off: see docs/reproduce.md
+    # for why online learning from zero does not reach this
+    cfg = AFNCConfig(kappa=10.0, learn=False, gfnn=dict(DEFAULT_GFNN))
+    G_hat = torch.linalg.inv(
+        TwoLinkArm().mass_matrix(torch.tensor([[0.0, math.pi / 2]], dtype=torch.float64))[0]
+    )
+    ctrl = AFNC(K, G_hat, cfg, input_range=_input_range(ReproduceConfig()), model=net)
+    rec = simulate(plant, ctrl, traj, 2.0, 1e-3)
+    r = rec.trial_rmse[:, 0]
+    assert bool((r[1] < 0.5 * r[0]).all()), r
+    assert bool((r[1] < 0.15).all()), r
+    assert rec.max_norm_ratio() <= 1.0
+    assert rec.rules.shape[0] == 200 and int(rec.rules[-1]) == 6
+    assert int(rec.info["law_cases"].sum()) == 400  # 200 law steps x 2 outputs
+
+
+def test_exact_feedforward_tracks_and_is_deterministic():
+    plant, traj = _arm()
+    dist = Disturbance()
+    ctrl = InverseDynamicsController(
+        lambda q, qd, qdd, t: plant.inverse_dynamics(q, qd, qdd, dist(t)),
+        K,
+        pd="inverse_gain",
+        G_hat=torch.linalg.inv(plant.mass_matrix(torch.tensor([[0, 1.5708]], dtype=torch.float64))[0]),
+    )
+    r1 = simulate(plant, ctrl, traj, 2.0, 1e-3)
+    r2 = simulate(plant, ctrl, traj, 2.0, 1e-3)
+    torch.testing.assert_close(r1.state, r2.state, rtol=0, atol=0)
+    assert float(r1.trial_rmse[1, 0].max()) < 0.1
+
+
+def test_projection_bound_along_the_default_run():
+    cfg = ReproduceConfig(duration=1.0)
+    plant, traj, ctrl = build(cfg)
+    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+    assert rec.max_norm_ratio() <= 1.0
+    assert bool((rec.w_norm <= rec.bound).all())
+
+
+def test_bad_input():
+    plant, traj = _arm()
+    ctrl = PDController(K)
+    with pytest.raises(ValueError, match="NaN"):
+        simulate(
+            plant, ctrl, traj, 1.0, 1e-3, initial_state=torch.full((1, 4), float("nan"), dtype=torch.float64)
+        )
+    with pytest.raises(ValueError, match="initial_state"):
+        simulate(plant, ctrl, traj, 1.0, 1e-3, initial_state=torch.zeros(1, 3, dtype=torch.float64))
+    for d, dt in ((0.0, 1e-3), (1.0, -1e-3), (float("inf"), 1e-3), (1.0, float("nan"))):
+        with pytest.raises(ValueError):
+            simulate(plant, ctrl, traj, d, dt)
+    with pytest.raises(ValueError, match="shorter"):
+        simulate(plant, ctrl, traj, 1e-4, 1e-3)
+    with pytest.raises(TypeError):
+        simulate(plant, object(), traj, 1.0, 1e-3)
+    with pytest.raises(TypeError):
+        simulate(plant, ctrl, lambda t: t, 1.0, 1e-3)
+
+
+def test_divergence_is_recorded():
+    plant, traj = _arm()
+    K_bad = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])
+    ctrl = PDController(K_bad, pd="torque")
+    ctrl.pd_gain_T.mul_(-50.0)  # a destabilising gain sneaked past the constructor's check
+    rec = simulate(plant, ctrl, traj, 5.0, 1e-3)
+    assert rec.diverged_at is not None and rec.steps < 5000
