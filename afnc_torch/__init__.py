@@ -5,12 +5,17 @@ The public API. Everything else in the package is an implementation detail.
 
 from importlib.metadata import PackageNotFoundError, version
 
+from .adaptive import AdaptiveLaw, adaptive_law_step, projected_step
 from .checkpoints import CheckpointError, export_model, load_checkpoint, load_model, resume, save_checkpoint
+from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
 from .evaluate import PopulationConfig, evaluate_population
+from .experiment import ReproduceConfig
 from .gfnn import GFNN
 from .learning import GFNNConfig, GFNNLearner, StepRecord
+from .lyapunov import lyap
 from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
 from .plants import INTEGRATORS, CompanionSystem, TwoLinkArm
+from .simulate import SimulationRecord, simulate
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 try:
@@ -41,5 +46,17 @@ __all__ = [
     "train_inverse",
     "PopulationConfig",
     "evaluate_population",
+    "AdaptiveLaw",
+    "adaptive_law_step",
+    "projected_step",
+    "lyap",
+    "AFNC",
+    "AFNCConfig",
+    "PDController",
+    "InverseDynamicsController",
+    "RBFController",
+    "simulate",
+    "SimulationRecord",
+    "ReproduceConfig",
     "__version__",
 ]
