@@ -128,6 +128,8 @@ class GFNNConfig:
             in scaled units. Off by default (the reference works in raw units).
         rls_p0: covariance of a new unknown in recursive mode (P block p0·I).
         rls_trace_max: bound on trace(P) under forgetting (None: p0 times the number of unknowns).
+        rls_refit: after a structure edit, re-solve W and P by regularised least squares over the window
+            (plain RLS keeps the old W and P of the old regressor; off by default).
         max_rules: budget; when full, case A adds no rule (the record says ``budget_full``) but pruning
             still runs. None: no budget.
         prune_underdetermined: also prune when u(r+1) exceeds the samples (or the window); the ERR of
@@ -164,6 +166,7 @@ class GFNNConfig:
     scale_inputs: bool = False
     rls_p0: float = 1e4
     rls_trace_max: float | None = None
+    rls_refit: bool = False
     max_rules: int | None = None
     prune_underdetermined: bool = False
     first_rule_regressor: str = "reference"
@@ -219,7 +222,7 @@ class GFNNConfig:
                                  f"got {value!r}")
         if self.rls_trace_max is not None:
             self.rls_trace_max = _pos("rls_trace_max", self.rls_trace_max)
-        for name in ("scale_inputs", "prune_underdetermined"):
+        for name in ("scale_inputs", "prune_underdetermined", "rls_refit"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if self.input_range is not None:
@@ -601,6 +604,19 @@ class GFNNLearner:
         W = LSTSQ[self.config.lstsq](m.regressor(X), T)
         m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
 
+    def _refit_window(self) -> None:
+        """After a structure edit (``rls_refit``): W and P from the regularised least squares over the window,
+        W = (ΦᵀΦ + I/p0)⁻¹ ΦᵀT, P = (ΦᵀΦ + I/p0)⁻¹, as RLS from W = 0, P = p0·I over the window gives."""
+        m = self.model
+        X, T = self._data()
+        Phi = m.regressor(X)
+        G = Phi.T @ Phi
+        G.diagonal().add_(1.0 / self.config.rls_p0)
+        L = torch.linalg.cholesky(G)
+        P = torch.cholesky_inverse(L)
+        self.P = (P + P.T) / 2
+        m.weight.data.copy_(torch.cholesky_solve(Phi.T @ T, L).view(m.num_rules, m.num_terms, m.out_features))
+
     def _fit_recursive(self, xa, ta, Phi, A: _Arrays | None) -> None:
         if Phi is None:
             A = self._arrays()
@@ -680,6 +696,8 @@ class GFNNLearner:
             case = "D"
         if cfg.consequents == "batch":
             self._fit_batch()
+        elif cfg.rls_refit and (added or removed or reshaped):
+            self._refit_window()
         else:
             self._fit_recursive(xa, ta, Phi, A)
         return StepRecord(k, case, e, md_min, J, k_e, k_d, k_w, m.num_rules, added, removed, reshaped,

@@ -1,0 +1,196 @@
+"""G-FNN beside its peers on the same data: linear least squares, evolving fuzzy systems, ANFIS.
+
+    pip install -e '.[bench]'          # evolvingfuzzysystems (needs numpy < 2.4), anfis-toolbox
+    python benchmarks/peers.py         # a few minutes; peers that are not installed are skipped
+    python benchmarks/peers.py --sweep # + G-FNN's dependence on k_mf, k_err and e_min (Mackey-Glass)
+
+Data (afnc_torch.datasets):
+* Mackey-Glass from the delay equation (RK4, h = 0.01), inputs x(t-18), x(t-12), x(t-6), x(t) -> x(t+6),
+  t = 118..1117, first 500 train, last 500 test, min-max scaled with training statistics;
+* the plant of spec §4.1 from y(0) = y(1) = 0: 200 training samples from t = 1, 200 test samples after.
+
+Every method sees the training set once, in order (G-FNN, exTS, ePL-KRLS-DISCO: online, one pass), except
+linear least squares (one solve) and ANFIS (offline, epochs). Time per sample = training time / n.
+Writes benchmarks/results/peers.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from afnc_torch import GFNN, GFNNConfig, GFNNLearner  # noqa: E402
+from afnc_torch.datasets import dsi_plant, mackey_glass_delay  # noqa: E402
+
+torch.set_num_threads(1)
+F64 = torch.float64
+
+# G-FNN settings per data set (chosen by the --sweep below on Mackey-Glass; spec §3 for the plant)
+GFNN_SETTINGS = {
+    "mackey_glass": dict(
+        e_max=0.5, e_min=0.005, k_mf=0.2, k_err=0.001, k_overlap=2.0, input_range=([0.0] * 4, [1.0] * 4)
+    ),
+    "dsi_plant": dict(e_max=1.0, e_min=0.03, k_mf=0.8, k_err=0.01, k_overlap=1.35),
+}
+
+
+def rmse(y, t) -> float:
+    return float(np.sqrt(np.mean((np.asarray(y).reshape(-1) - np.asarray(t).reshape(-1)) ** 2)))
+
+
+def run_gfnn(ds, settings, consequents="batch", **extra):
+    model = GFNN(ds.x_train.shape[1], 1, dtype=F64)
+    cfg = GFNNConfig(**{**settings, "consequents": consequents, **extra})
+    learner = GFNNLearner(model, cfg)
+    a = time.perf_counter()
+    learner.fit(ds.x_train, ds.t_train)
+    dt = time.perf_counter() - a
+    with torch.no_grad():
+        return {
+            "rules": model.num_rules,
+            "train_rmse": rmse(model(ds.x_train), ds.t_train),
+            "test_rmse": rmse(model(ds.x_test), ds.t_test),
+            "ms_per_sample": 1e3 * dt / len(ds.x_train),
+        }
+
+
+def run_linear(ds):
+    X, T = ds.x_train.numpy(), ds.t_train.numpy()
+    a = time.perf_counter()
+    A = np.c_[np.ones(len(X)), X]
+    w = np.linalg.lstsq(A, T, rcond=None)[0]
+    dt = time.perf_counter() - a
+    pred = lambda Z: np.c_[np.ones(len(Z)), Z] @ w  # noqa: E731
+    return {
+        "rules": 1,
+        "train_rmse": rmse(pred(X), T),
+        "test_rmse": rmse(pred(ds.x_test.numpy()), ds.t_test),
+        "ms_per_sample": 1e3 * dt / len(X),
+    }
+
+
+def run_evolving(cls, ds, **params):
+    X, T = ds.x_train.numpy(), ds.t_train.numpy().ravel()
+    model = cls(**params)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a = time.perf_counter()
+        model.fit(X, T)
+        dt = time.perf_counter() - a
+        test = model.predict(ds.x_test.numpy())
+        train = model.predict(X)
+    return {
+        "rules": int(model.n_rules()),
+        "train_rmse": rmse(train, T),
+        "test_rmse": rmse(test, ds.t_test),
+        "ms_per_sample": 1e3 * dt / len(X),
+    }
+
+
+def run_anfis(ds, n_mfs=2, epochs=100):
+    from anfis_toolbox import ANFISRegressor
+
+    X, T = ds.x_train.numpy(), ds.t_train.numpy().ravel()
+    model = ANFISRegressor(n_mfs=n_mfs, epochs=epochs, random_state=0, verbose=False)
+    a = time.perf_counter()
+    model.fit(X, T)
+    dt = time.perf_counter() - a
+    return {
+        "rules": n_mfs ** X.shape[1],
+        "train_rmse": rmse(model.predict(X), T),
+        "test_rmse": rmse(model.predict(ds.x_test.numpy()), ds.t_test),
+        "ms_per_sample": 1e3 * dt / len(X),
+        "note": f"offline, {epochs} epochs",
+    }
+
+
+def peers(ds, name):
+    rows = {}
+    rows["G-FNN batch (minnorm)"] = run_gfnn(ds, GFNN_SETTINGS[name], "batch")
+    rows["G-FNN batch (basic)"] = run_gfnn(ds, GFNN_SETTINGS[name], "batch", lstsq="basic")
+    rows["G-FNN recursive"] = run_gfnn(ds, GFNN_SETTINGS[name], "recursive", window=500, rls_p0=1e4)
+    rows["linear least squares"] = run_linear(ds)
+    skipped = []
+    try:
+        from evolvingfuzzysystems.eFS import ePL_KRLS_DISCO, exTS
+    except Exception as exc:  # noqa: BLE001 - any import failure means "not installed here"
+        skipped.append(
+            f"evolvingfuzzysystems not importable ({type(exc).__name__}: {exc}); install the bench "
+            "extra (needs numpy < 2.4)"
+        )
+    else:
+        for label, cls in (("exTS", exTS), ("ePL-KRLS-DISCO", ePL_KRLS_DISCO)):
+            try:
+                rows[label] = run_evolving(cls, ds)
+            except Exception as exc:  # noqa: BLE001 - a peer's own failure is reported, not fatal
+                skipped.append(f"{label} failed: {type(exc).__name__}: {exc}")
+    try:
+        import anfis_toolbox  # noqa: F401
+    except Exception as exc:  # noqa: BLE001
+        skipped.append(f"anfis-toolbox not importable ({type(exc).__name__}: {exc})")
+    else:
+        try:
+            rows["ANFIS (anfis-toolbox)"] = run_anfis(ds)
+        except Exception as exc:  # noqa: BLE001
+            skipped.append(f"anfis-toolbox failed: {type(exc).__name__}: {exc}")
+    return rows, skipped
+
+
+def sweep(ds):
+    out = []
+    for e_min, k_mf, k_err in itertools.product(
+        [0.002, 0.005, 0.01], [0.1, 0.2, 0.3], [0.0005, 0.001, 0.005]
+    ):
+        s = {**GFNN_SETTINGS["mackey_glass"], "e_min": e_min, "k_mf": k_mf, "k_err": k_err}
+        out.append({"e_min": e_min, "k_mf": k_mf, "k_err": k_err, **run_gfnn(ds, s, "batch")})
+        r = out[-1]
+        print(
+            f"  e_min={e_min:<6} k_mf={k_mf:<4} k_err={k_err:<7} rules={r['rules']:3d} "
+            f"train={r['train_rmse']:.5f} test={r['test_rmse']:.5f} {r['ms_per_sample']:.3f} ms/sample"
+        )
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sweep", action="store_true", help="G-FNN's dependence on e_min, k_mf, k_err")
+    args = ap.parse_args(argv)
+    out = {"torch": torch.__version__, "numpy": np.__version__, "loadavg_start": os.getloadavg()}
+    for name, ds in (("mackey_glass", mackey_glass_delay()), ("dsi_plant", dsi_plant(200, 200))):
+        rows, skipped = peers(ds, name)
+        out[name] = {"rows": rows, "skipped": skipped, "gfnn_settings": GFNN_SETTINGS[name]}
+        print(f"\n{name}: {len(ds.x_train)} training, {len(ds.x_test)} test samples")
+        print(f"{'method':24s} {'rules':>5s} {'train RMSE':>10s} {'test RMSE':>10s} {'ms/sample':>10s}")
+        for label, r in rows.items():
+            print(
+                f"{label:24s} {r['rules']:5d} {r['train_rmse']:10.5f} {r['test_rmse']:10.5f} "
+                f"{r['ms_per_sample']:10.3f} {r.get('note', '')}"
+            )
+        for line in skipped:
+            print(f"  skipped: {line}")
+    if args.sweep:
+        print("\nG-FNN (batch, minnorm) on Mackey-Glass: dependence on e_min, k_mf, k_err")
+        out["sweep"] = sweep(mackey_glass_delay())
+    out["loadavg_end"] = os.getloadavg()
+    path = Path(__file__).resolve().parent / "results" / "peers.json"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
+    print(f"\nwritten {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
