@@ -102,24 +102,29 @@ def time_observe(learner, x, t) -> list[float]:
     return out
 
 
-def bench_per_sample(marks=(1_000, 10_000, 50_000), window=2000, batch_reps=5):
+def bench_per_sample(marks=(1_000, 10_000, 50_000), block=300, reps=7, batch_reps=5):
+    """Recursive: one stream; at each mark, `reps` blocks of `block` samples are timed and the best block
+    mean is reported (robust to other load on a shared machine) beside the median sample. Batch: a learner
+    state with N samples seen is loaded and a few samples are timed."""
     rows = []
-    # recursive: one stream, time the `window` samples that end at each mark
-    x, t = stream(max(marks), seed=2)
+    x, t = stream(max(marks) + reps * block, seed=2)
     model, lrn = fixed_structure("recursive")
-    times = time_observe(lrn, x, t)
+    done = 0
     for n in marks:
-        w = times[max(0, n - window) : n]
+        for i in range(done, n):
+            lrn.observe(x[i], t[i])
+        times = time_observe(lrn, x[n : n + reps * block], t[n : n + reps * block])
+        done = n + reps * block
+        blocks = [statistics.fmean(times[j * block : (j + 1) * block]) for j in range(reps)]
         rows.append(
             {
                 "mode": "recursive",
                 "N": n,
                 "rules": model.num_rules,
-                "mean_ms": 1e3 * statistics.fmean(w),
-                "median_ms": 1e3 * statistics.median(w),
+                "mean_ms": 1e3 * min(blocks),
+                "median_ms": 1e3 * statistics.median(times),
             }
         )
-    # batch: load a learner state with N samples seen, then time a few samples
     for lstsq in ("minnorm", "basic"):
         for n in marks:
             model, lrn = fixed_structure("batch", lstsq)
@@ -141,7 +146,7 @@ def bench_per_sample(marks=(1_000, 10_000, 50_000), window=2000, batch_reps=5):
                     "mode": f"batch ({lstsq})",
                     "N": n,
                     "rules": model.num_rules,
-                    "mean_ms": 1e3 * statistics.fmean(w),
+                    "mean_ms": 1e3 * min(w),
                     "median_ms": 1e3 * statistics.median(w),
                 }
             )
@@ -391,48 +396,51 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--stream", type=int, default=0, help="also run a recursive stream of this many samples")
     ap.add_argument("--quick", action="store_true", help="smaller sizes (smoke run)")
+    ap.add_argument("--only", choices=("per_sample", "all"), default="all", help="run only part 1")
     args = ap.parse_args(argv)
     out = {"torch": torch.__version__, "threads": torch.get_num_threads(), "loadavg_start": os.getloadavg()}
     marks = (1_000, 2_000, 5_000) if args.quick else (1_000, 10_000, 50_000)
-    out["per_sample"] = bench_per_sample(marks, window=500 if args.quick else 2000)
+    out["per_sample"] = bench_per_sample(marks)
     print(f"\n1. per-sample time, u = {U}, r = {R}, s = {S}, fixed structure (cases B/D)")
-    print(f"{'mode':18s} {'N':>7s} {'rules':>5s} {'mean ms':>9s} {'median ms':>10s}")
+    print("(recursive: best mean of 7 blocks of 300 samples; batch: best of 5 samples)")
+    print(f"{'mode':18s} {'N':>7s} {'rules':>5s} {'best ms':>9s} {'median ms':>10s}")
     for row in out["per_sample"]:
         print(
             f"{row['mode']:18s} {row['N']:7d} {row['rules']:5d} {row['mean_ms']:9.4f} "
             f"{row['median_ms']:10.4f}"
         )
-    rec = [r["median_ms"] for r in out["per_sample"] if r["mode"] == "recursive"]
-    out["recursive_median_ratio_last_first"] = rec[-1] / rec[0]
-    print(f"recursive: {marks[-1]}/{marks[0]} ratio of median times {rec[-1] / rec[0]:.3f}")
+    rec = [r["mean_ms"] for r in out["per_sample"] if r["mode"] == "recursive"]
+    out["recursive_ratio_last_first"] = rec[-1] / rec[0]
+    print(f"recursive: {marks[-1]}/{marks[0]} ratio of best block means {rec[-1] / rec[0]:.3f}")
 
-    out["learning_stream"] = bench_learning_stream(5_000 if args.quick else 20_000)
-    print("\n2. learning stream (recursive, structure learning on)")
-    print(
-        f"{'ERR':13s} {'refit':>5s} {'window':>6s} {'samples':>7s} {'rules':>5s} {'A/B/C/D':>18s} "
-        f"{'test RMSE':>9s} {'mean ms':>8s} "
-        f"{'median':>7s} {'p99':>7s} {'max':>7s}"
-    )
-    for row in out["learning_stream"]:
-        c = "/".join(str(row["cases"][k]) for k in "ABCD")
+    if args.only == "all":
+        out["learning_stream"] = bench_learning_stream(5_000 if args.quick else 20_000)
+        print("\n2. learning stream (recursive, structure learning on)")
         print(
-            f"{row['err_method']:13s} {row['rls_refit']!s:>5s} {row['window']:6d} {row['samples']:7d} "
-            f"{row['rules']:5d} {c:>18s} "
-            f"{row['test_rmse']:9.4f} {row['mean_ms']:8.4f} {row['median_ms']:7.4f} {row['p99_ms']:7.3f} "
-            f"{row['max_ms']:7.2f}"
+            f"{'ERR':13s} {'refit':>5s} {'window':>6s} {'samples':>7s} {'rules':>5s} {'A/B/C/D':>18s} "
+            f"{'test RMSE':>9s} {'mean ms':>8s} "
+            f"{'median':>7s} {'p99':>7s} {'max':>7s}"
         )
+        for row in out["learning_stream"]:
+            c = "/".join(str(row["cases"][k]) for k in "ABCD")
+            print(
+                f"{row['err_method']:13s} {row['rls_refit']!s:>5s} {row['window']:6d} {row['samples']:7d} "
+                f"{row['rules']:5d} {c:>18s} "
+                f"{row['test_rmse']:9.4f} {row['mean_ms']:8.4f} {row['median_ms']:7.4f} {row['p99_ms']:7.3f} "
+                f"{row['max_ms']:7.2f}"
+            )
 
-    out["dsi_batch"] = bench_dsi()
-    print("\n3. DSI reference data (spec §4.1), batch mode, beside plain NumPy (same run)")
-    print(
-        f"{'lstsq':8s} {'rules':>5s} {'RMSE':>8s} {'ms/sample':>9s} | {'numpy rules':>11s} {'RMSE':>8s} "
-        f"{'ms/sample':>9s}"
-    )
-    for row in out["dsi_batch"]:
+        out["dsi_batch"] = bench_dsi()
+        print("\n3. DSI reference data (spec §4.1), batch mode, beside plain NumPy (same run)")
         print(
-            f"{row['lstsq']:8s} {row['rules']:5d} {row['rmse']:8.5f} {row['ms_per_sample']:9.3f} | "
-            f"{row['numpy_rules']:11d} {row['numpy_rmse']:8.5f} {row['numpy_ms_per_sample']:9.3f}"
+            f"{'lstsq':8s} {'rules':>5s} {'RMSE':>8s} {'ms/sample':>9s} | {'numpy rules':>11s} {'RMSE':>8s} "
+            f"{'ms/sample':>9s}"
         )
+        for row in out["dsi_batch"]:
+            print(
+                f"{row['lstsq']:8s} {row['rules']:5d} {row['rmse']:8.5f} {row['ms_per_sample']:9.3f} | "
+                f"{row['numpy_rules']:11d} {row['numpy_rmse']:8.5f} {row['numpy_ms_per_sample']:9.3f}"
+            )
 
     if args.stream:
         out["long_stream"] = s = bench_long_stream(args.stream)

@@ -543,3 +543,57 @@ def test_rls_refit_solves_ridge_least_squares_over_the_window_after_an_edit():
     torch.testing.assert_close(model2.weight.detach().reshape(-1, 1), W, rtol=1e-8, atol=1e-10)
     torch.testing.assert_close(lrn2.P, torch.linalg.inv(G), rtol=1e-8, atol=1e-10)
     assert bool(torch.isfinite(model.weight).all())
+
+
+@pytest.mark.slow
+def test_long_recursive_stream_has_flat_memory_and_no_nan():
+    """300k samples along a periodic path in recursive mode (benchmarks/learner.py --stream runs 1M)."""
+    import os
+
+    def rss_mb():
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    r, s = 6, 2
+    model = GFNN(r, s, dtype=F64)
+    cfg = GFNNConfig(
+        schedule="exponential",
+        e_max=0.5,
+        e_min=0.05,
+        beta=0.995,
+        gamma=0.995,
+        k_w=0.95,
+        k_overlap=1.35,
+        k_mf=0.3,
+        k_err=0.005,
+        consequents="recursive",
+        forgetting=0.999,
+        window=1200,
+        max_rules=16,
+        rls_refit=True,
+        input_range=([-1.0] * r, [1.0] * r),
+    )
+    lrn = GFNNLearner(model, cfg)
+    rss = []
+    for chunk in range(30):
+        th = 2 * math.pi * torch.arange(chunk * 10_000, (chunk + 1) * 10_000, dtype=F64) / 1000
+        x = torch.stack(
+            [
+                torch.sin(th),
+                torch.cos(th),
+                torch.sin(2 * th),
+                torch.cos(2 * th),
+                0.5 * torch.sin(3 * th),
+                0.5 * torch.cos(3 * th),
+            ],
+            1,
+        )
+        t = torch.stack([x[:, 0] * x[:, 1] + x[:, 2], torch.cos(x[:, 3] + x[:, 4])], 1)
+        for i in range(x.shape[0]):
+            rec = lrn.observe(x[i], t[i])
+            assert math.isfinite(rec.error)
+        rss.append(rss_mb())
+    assert max(rss[3:]) - rss[2] < 20.0, rss  # flat: no growth beyond noise after warm-up
+    for v in (model.centers, model.widths, model.weight, lrn.P):
+        assert bool(torch.isfinite(v).all())
+    assert 1 <= model.num_rules <= 16
