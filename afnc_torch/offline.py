@@ -16,7 +16,8 @@ bounded whatever the number of arms and the duration:
    chunk folded into a running QR factor, then solved once by the project's solver
    (:func:`afnc_torch.linalg.lstsq`).
 4. **Evaluation** (:func:`torque_rmse`): torque RMSE per joint on held-out trajectories (another seed) and
-   on the paper's ellipse (desired z_bar_d and the torque the nominal arm needs there, no disturbance).
+   on the paper's ellipse (desired z_bar_d and the torque the arm needs there, with the training data's
+   disturbance).
 5. **Fine-tune** (:func:`finetune`): the same structure trained by gradient descent (a torch optimiser
    through autograd, :func:`afnc_torch.gfnn.gfnn_forward`) on the same batched data, for comparison with
    least squares; either the consequents alone or centres, widths and consequents.
@@ -74,9 +75,18 @@ class ExcitationConfig:
         num_sines: sines per joint in each random sum.
         f_min, f_max: their frequency band (Hz).
         kp, kd: the stabilising PD gains (per joint).
-        feedforward: add the nominal arm's inverse dynamics at the desired motion (computed torque) to
-            the PD torque, so the arms move close to the desired (bounded) motions.
+        feedforward: add the simulated arm's inverse dynamics at the desired motion (computed torque,
+            the disturbance included) to the PD torque, so the arms move close to the desired (bounded)
+            motions; the PD term corrects the rest. The recorded pairs are the actual motion and the
+            torque applied either way.
         disturbance: amplitude of the paper's tau_d as a fraction (0: none, 1: the paper's 100 / 50 Nm).
+        task_arms: fraction of the arms that follow the paper's ellipse plus a random sum of sines within
+            ``task_perturbation`` times the bounds (0: all arms generic). With the disturbance on, these
+            arms show the model the disturbance as the AFNC meets it on the path (phase-locked with
+            the ellipse, so a function of z_bar there).
+        task_perturbation: scale of those arms' perturbation, relative to the bounds.
+        disturbance_arms: "all" (every arm feels the disturbance) or "task" (the task arms only: the
+            generic arms then show the disturbance-free dynamics over the whole box).
         seed: the random sums of sines (and nothing else: the simulation is deterministic).
     """
 
@@ -95,6 +105,9 @@ class ExcitationConfig:
     kd: tuple[float, float] = (40.0, 40.0)
     feedforward: bool = True
     disturbance: float = 0.0
+    task_arms: float = 0.0
+    task_perturbation: float = 0.1
+    disturbance_arms: str = "all"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -115,6 +128,13 @@ class ExcitationConfig:
             setattr(self, name, v)
         if not (isinstance(self.disturbance, (int, float)) and self.disturbance >= 0):
             raise ValueError(f"ExcitationConfig.disturbance must be >= 0, got {self.disturbance!r}")
+        if not (isinstance(self.task_arms, (int, float)) and 0 <= self.task_arms <= 1):
+            raise ValueError(f"ExcitationConfig.task_arms must be in [0, 1], got {self.task_arms!r}")
+        if not (isinstance(self.task_perturbation, (int, float)) and self.task_perturbation > 0):
+            raise ValueError(f"ExcitationConfig.task_perturbation must be > 0, got {self.task_perturbation}")
+        if self.disturbance_arms not in ("all", "task"):
+            raise ValueError(f"ExcitationConfig.disturbance_arms must be 'all' or 'task', got "
+                             f"{self.disturbance_arms!r}")
         if self.chunk_steps % self.record_every:
             raise ValueError("ExcitationConfig.chunk_steps must be a multiple of record_every")
 
@@ -245,13 +265,39 @@ class TrainConfig:
 
 # ---------------------------------------------------------------------------------------------- data
 def _excitation_signal(cfg: ExcitationConfig, dtype, device):
-    from .trajectories import SumOfSines
+    """The desired motions of the B arms, a callable t (T, 1) or float -> (q, q', q''), each (T, B, 2).
+
+    The first B - n_task arms follow random sums of sines within the bounds; the last n_task =
+    round(task_arms * B) follow the paper's ellipse plus a random sum of sines within
+    ``task_perturbation`` times the bounds (the task's trajectory, perturbed).
+    """
+    from .trajectories import EllipseTrajectory, SumOfSines
 
     g = torch.Generator().manual_seed(cfg.seed)
-    return SumOfSines.random(
-        cfg.arms, 2, terms=cfg.num_sines, position=cfg.q_max, velocity=cfg.qd_max, acceleration=cfg.qdd_max,
-        frequency=(cfg.f_min, cfg.f_max), generator=g, dtype=dtype,
-    ).to(device)
+    n_task = int(round(cfg.task_arms * cfg.arms))
+
+    def sines(n, scale):
+        return SumOfSines.random(
+            n, 2, terms=cfg.num_sines, position=[scale * v for v in cfg.q_max],
+            velocity=[scale * v for v in cfg.qd_max], acceleration=[scale * v for v in cfg.qdd_max],
+            frequency=(cfg.f_min, cfg.f_max), generator=g, dtype=dtype,
+        ).to(device)
+
+    generic = sines(cfg.arms - n_task, 1.0) if n_task < cfg.arms else None
+    if n_task == 0:
+        return generic
+    perturb = sines(n_task, cfg.task_perturbation)
+    ellipse = EllipseTrajectory(dtype=dtype, device=device)
+
+    def traj(t):
+        parts = []
+        if generic is not None:
+            parts.append(generic(t))
+        e = ellipse(t)  # (..., 1, 2) for t (..., 1)
+        parts.append(tuple(a + b for a, b in zip(e, perturb(t))))
+        return tuple(torch.cat(x, -2) for x in zip(*parts))
+
+    return traj
 
 
 def _disturbance(scale, dtype, device):
@@ -280,14 +326,19 @@ def excitation_chunks(
         arms * chunk_steps / record_every (less in the last chunk). Arm-major within a chunk.
     """
     dist = _disturbance(cfg.disturbance, dtype, device) if cfg.disturbance > 0 else None
+    n_task = int(round(cfg.task_arms * cfg.arms))
+    # which arms feel the disturbance: (B, 1) mask, all arms or the task arms only
+    felt = torch.ones(cfg.arms, 1, dtype=dtype, device=device)
+    if cfg.disturbance_arms == "task":
+        felt[: cfg.arms - n_task] = 0.0
     arm = _plant(device, plant)
     traj = _excitation_signal(cfg, dtype, device)
     kp = torch.tensor(cfg.kp, dtype=dtype, device=device)
     kd = torch.tensor(cfg.kd, dtype=dtype, device=device)
     dt = cfg.dt
     # start on the desired motion: q(0) = q_d(0), q'(0) = q'_d(0)
-    q0, qd0, _ = traj(0.0)
-    state = torch.cat([q0, qd0], -1).to(dtype)
+    q0, qd0, _ = traj(torch.zeros(1, dtype=dtype, device=device).unsqueeze(-1))
+    state = torch.cat([q0[0], qd0[0]], -1).to(dtype)
     total = cfg.num_steps
     k = 0
     while k < total:
@@ -295,11 +346,17 @@ def excitation_chunks(
         # the desired motions, their feedforward and the disturbance of the whole chunk at once: (T, B, 2)
         t = (k + torch.arange(steps, dtype=dtype, device=device)) * dt
         q_d, qd_d, qdd_d = traj(t.unsqueeze(-1))
+        tau_d = None if dist is None else dist(t).unsqueeze(1) * felt  # (T, B, 2)
         ff = None
-        if cfg.feedforward:
-            ff = arm.inverse_dynamics(q_d.flatten(0, 1), qd_d.flatten(0, 1), qdd_d.flatten(0, 1))
-            ff = ff.view(q_d.shape)
-        tau_d = None if dist is None else dist(t).unsqueeze(1).expand(q_d.shape)
+        if cfg.feedforward:  # the simulated arm's exact computed torque at the desired motion
+            w = None if tau_d is None else tau_d.flatten(0, 1)
+            if getattr(arm, "batch_size", None) is None:
+                ff = arm.inverse_dynamics(q_d.flatten(0, 1), qd_d.flatten(0, 1), qdd_d.flatten(0, 1), w)
+                ff = ff.view(q_d.shape)
+            else:  # per-arm parameters: one step at a time
+                ff = torch.stack([arm.inverse_dynamics(q_d[j], qd_d[j], qdd_d[j],
+                                                       None if tau_d is None else tau_d[j])
+                                  for j in range(steps)])
         xs, taus = [], []
         for j in range(steps):
             q, qdot = state[:, :2], state[:, 2:]
@@ -317,16 +374,18 @@ def excitation_chunks(
 
 
 def ellipse_data(
-    duration: float = 1.0, dt: float = 1e-3, *, plant=None, dtype: torch.dtype = torch.float64, device=None
+    duration: float = 1.0, dt: float = 1e-3, *, disturbance: float = 0.0, plant=None,
+    dtype: torch.dtype = torch.float64, device=None,
 ) -> tuple[Tensor, Tensor]:
-    """The paper's ellipse as inverse-model data: z_bar_d (n, 6) and the nominal torque (n, 2) there
-    (eq. 25 with tau_d = 0), n = duration / dt."""
+    """The paper's ellipse as inverse-model data: z_bar_d (n, 6) and the torque (n, 2) the arm needs
+    there (eq. 25), with ``disturbance`` times the paper's tau_d(t) (0: none); n = duration / dt."""
     from .trajectories import EllipseTrajectory
 
     arm = _plant(device, plant)
     t = torch.arange(int(round(duration / dt)), dtype=dtype, device=device) * dt
     q, qd, qdd = EllipseTrajectory(dtype=dtype, device=device)(t)
-    return torch.cat([q, qd, qdd], -1), arm.inverse_dynamics(q, qd, qdd)
+    tau_d = _disturbance(disturbance, dtype, device)(t) if disturbance > 0 else None
+    return torch.cat([q, qd, qdd], -1), arm.inverse_dynamics(q, qd, qdd, tau_d)
 
 
 # ---------------------------------------------------------------------------------------------- least squares
@@ -534,7 +593,8 @@ class TrainResult:
         model: the least-squares model (structure from the G-FNN algorithm, consequents by LS).
         learner: the learner after structure learning (its state goes into a resume file).
         finetuned: a copy of the model fine-tuned by gradient descent (None without fine-tune).
-        metrics: torque RMSE per joint (Nm) for each model on training, held-out and ellipse data,
+        metrics: torque RMSE per joint (Nm) for each model on training, held-out and ellipse data (the
+            ellipse with the training data's disturbance),
             rule count, sample counts and timings.
         structure: the structure-learning record (rules over samples, case counts).
         finetune_history: the fine-tune's loss per step.
@@ -568,11 +628,12 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
     ls = fit_consequents(model, chunks(), mode=config.lstsq, ridge=config.ridge, callback=callback)
     timings["least_squares_s"] = time.perf_counter() - t0
     held_data = list(excitation_chunks(held, plant=None, dtype=dtype))
-    ellipse = ellipse_data(dtype=dtype)
+    ellipse = ellipse_data(disturbance=exc.disturbance, dtype=dtype)
     metrics: dict[str, Any] = {
         "rules": model.num_rules,
         "train_samples": ls["rows"],
         "heldout_samples": sum(x.shape[0] for x, _ in held_data),
+        "ellipse_disturbance": exc.disturbance,
         "least_squares": {
             "train_rmse": ls["train_rmse"],
             "heldout_rmse": torque_rmse(model, held_data),

@@ -88,9 +88,11 @@ def test_chunked_least_squares_rejects_bad_input():
 
 
 # ---------------------------------------------------------------------------------------------- data
-def test_excitation_pairs_are_the_arms_inverse_dynamics():
-    """Every recorded pair satisfies tau = M(q) q'' + Q(q, q') + tau_d(t) (eq. 25), disturbance included."""
-    cfg = tiny(disturbance=0.8)
+@pytest.mark.parametrize("disturbance_arms", ["all", "task"])
+def test_excitation_pairs_are_the_arms_inverse_dynamics(disturbance_arms):
+    """Every recorded pair satisfies tau = M(q) q'' + Q(q, q') + tau_d(t) (eq. 25), disturbance included
+    (on the arms that feel it: all, or only the task arms, the last half here)."""
+    cfg = tiny(disturbance=0.8, task_arms=0.5, disturbance_arms=disturbance_arms)
     arm = TwoLinkArm()
     dist = Disturbance(scale=0.8)
     rec_dt = cfg.dt * cfg.record_every
@@ -99,7 +101,11 @@ def test_excitation_pairs_are_the_arms_inverse_dynamics():
     n_per_chunk = cfg.chunk_steps // cfg.record_every
     for c, (x, tau) in enumerate(chunks):
         times = t_rec[c * n_per_chunk:(c + 1) * n_per_chunk].repeat(cfg.arms)  # arm-major
-        ref = arm.inverse_dynamics(x[:, :2], x[:, 2:4], x[:, 4:], dist(times))
+        felt = torch.ones(cfg.arms, 1, dtype=torch.float64)
+        if disturbance_arms == "task":
+            felt[:2] = 0.0
+        tau_d = dist(times) * felt.repeat_interleave(n_per_chunk, 0)
+        ref = arm.inverse_dynamics(x[:, :2], x[:, 2:4], x[:, 4:], tau_d)
         torch.testing.assert_close(tau, ref, rtol=1e-9, atol=1e-8)
     assert sum(x.shape[0] for x, _ in chunks) == cfg.num_samples
 
@@ -114,6 +120,18 @@ def test_excitation_is_deterministic_and_chunking_invariant():
     assert not torch.equal(c[0][0], a[0][0])
 
 
+def test_task_arms_follow_the_perturbed_ellipse():
+    from afnc_torch.trajectories import EllipseTrajectory
+
+    cfg = tiny(arms=4, duration=1.0, task_arms=0.5, task_perturbation=1e-3)
+    x = torch.cat([x.view(4, -1, 6) for x, _ in excitation_chunks(cfg)], 1)  # (arms, T, 6)
+    t = torch.arange(x.shape[1], dtype=torch.float64) * cfg.dt * cfg.record_every
+    q = EllipseTrajectory()(t)[0]
+    for arm in (2, 3):  # the last round(0.5 * 4) arms
+        torch.testing.assert_close(x[arm, :, :2], q, rtol=0, atol=0.02)
+    assert float((x[0, :, :2] - q).abs().max()) > 0.1  # a generic arm does not
+
+
 def test_excitation_tracks_within_bounds():
     cfg = tiny(arms=8, duration=1.0)
     x = torch.cat([x for x, _ in excitation_chunks(cfg)])
@@ -124,7 +142,8 @@ def test_excitation_tracks_within_bounds():
 @pytest.mark.parametrize(
     "kw",
     [{"arms": 0}, {"dt": -1.0}, {"f_min": 3.0, "f_max": 1.0}, {"q_max": (1.0,)}, {"kp": (1.0, -1.0)},
-     {"disturbance": -0.1}, {"chunk_steps": 105}],
+     {"disturbance": -0.1}, {"chunk_steps": 105}, {"task_arms": 1.5}, {"task_perturbation": 0.0},
+     {"disturbance_arms": "some"}],
 )
 def test_excitation_config_rejects(kw):
     with pytest.raises(ValueError):

@@ -39,6 +39,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-rules", type=int, default=None, help="rule budget of the learner")
     p.add_argument("--disturbance", type=float, default=None,
                    help="paper's tau_d in the training data, as a fraction (default 0: none)")
+    p.add_argument("--task-arms", type=float, default=None,
+                   help="fraction of arms on the paper's ellipse plus small random sines (default 0)")
+    p.add_argument("--task-perturbation", type=float, default=None,
+                   help="those arms' perturbation, relative to the bounds (default 0.1)")
+    p.add_argument("--disturbance-arms", choices=["all", "task"], default=None,
+                   help="arms that feel the disturbance: all (default) or the task arms only")
     p.add_argument("--finetune", choices=["none", "weights", "all"], default=None,
                    help="gradient fine-tune of the consequents or of everything (default all)")
     p.add_argument("--finetune-epochs", type=int, default=None, help="fine-tune passes over the data")
@@ -61,13 +67,14 @@ def build_config(args: argparse.Namespace):
             raise ValueError(f"{args.config}: a TrainConfig must be a JSON object")
     cfg = TrainConfig(**base)
     exc = dataclasses.asdict(cfg.excitation)
-    for key, value in (("arms", args.arms), ("duration", args.duration), ("seed", args.seed),
-                       ("disturbance", args.disturbance)):
+    shared = {"disturbance": args.disturbance, "task_arms": args.task_arms,
+              "task_perturbation": args.task_perturbation, "disturbance_arms": args.disturbance_arms}
+    shared = {k: v for k, v in shared.items() if v is not None}
+    for key, value in (("arms", args.arms), ("duration", args.duration), ("seed", args.seed)):
         if value is not None:
             exc[key] = value
-    cfg.excitation = ExcitationConfig(**exc)
-    if args.disturbance is not None:
-        cfg.heldout = ExcitationConfig(**{**dataclasses.asdict(cfg.heldout), "disturbance": args.disturbance})
+    cfg.excitation = ExcitationConfig(**{**exc, **shared})
+    cfg.heldout = ExcitationConfig(**{**dataclasses.asdict(cfg.heldout), **shared})
     if args.structure_samples is not None:
         cfg.structure_samples = args.structure_samples
     if args.max_rules is not None:
@@ -93,8 +100,11 @@ def _data_description(cfg) -> dict:
         "outputs": ["tau1", "tau2"],
         "units": {"inputs": ["rad", "rad", "rad/s", "rad/s", "rad/s^2", "rad/s^2"], "outputs": "N m"},
         "excitation": "random sums of sines within the position, velocity and acceleration bounds, "
-                      + ("PD + nominal inverse-dynamics feedforward" if exc.feedforward else "PD alone"),
+                      + ("PD + computed-torque feedforward" if exc.feedforward else "PD alone"),
         "disturbance": exc.disturbance,
+        "task_arms": exc.task_arms,
+        "task_perturbation": exc.task_perturbation,
+        "disturbance_arms": exc.disturbance_arms,
         "arms": exc.arms,
         "seconds_per_arm": exc.duration,
         "samples": exc.num_samples,
@@ -184,14 +194,15 @@ def _figures(writer, result) -> None:
 
     from ..offline import ellipse_data
 
-    x, t = ellipse_data(dtype=result.model.centers.dtype)
+    x, t = ellipse_data(disturbance=result.metrics.get("ellipse_disturbance", 0.0),
+                        dtype=result.model.centers.dtype)
     with torch.no_grad():
         y = result.model(x)
         y_gd = result.finetuned(x) if result.finetuned is not None else None
     time = torch.arange(x.shape[0]) * 1e-3
     fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     for j, ax in enumerate(axes):
-        ax.plot(time, t[:, j], "k", label="nominal arm")
+        ax.plot(time, t[:, j], "k", label="arm (eq. 25)")
         ax.plot(time, y[:, j], label="G-FNN (least squares)")
         if y_gd is not None:
             ax.plot(time, y_gd[:, j], "--", label="G-FNN (GD fine-tune)")
