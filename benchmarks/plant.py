@@ -6,7 +6,8 @@ For each batch size B and dtype (float32, float64), one RK4 step of eq. (25) for
 disturbance torque held over the step. ``TwoLinkArm.step`` (fused kernels: a scalar path for B = 1,
 in-place ops on preallocated buffers otherwise) against the baseline written here: per stage, M(q) and
 Q built with torch.stack, q'' from torch.linalg.solve, the derivative joined with torch.cat.
-Timings interleave baseline and ours, best of several repeats (robust to other load on the machine);
+Timings interleave baseline and ours in many short samples (about 20 ms each) and report the best
+sample, the least disturbed by other load on the machine;
 the JSON also keeps the medians and the load average. Under load from other processes two-thread timings
 suffer most (each parallel op waits for both threads); ``--threads 1`` gives steadier figures.
 """
@@ -75,8 +76,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    min_time = 0.05 if args.quick else 0.15
-    repeats = args.repeats or (3 if args.quick else 11)
+    min_time = 0.01 if args.quick else 0.02
+    repeats = args.repeats or (5 if args.quick else 40)
     arm = TwoLinkArm()
     dt = 1e-3
     rows = []
