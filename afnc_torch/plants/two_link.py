@@ -32,8 +32,9 @@ equal); with gradients enabled and a tensor requiring grad, or a state-dependent
 Memory layout: for B > 1 the fused ``step`` returns the (B, 4) state as the transpose of a (4, B) block
 (column-major, ``state.stride() == (1, B)``): the shape and indexing are batch first as everywhere, but
 ``.view`` needs ``.contiguous()`` first (``.reshape`` works). Feeding it back into ``step`` saves the column
-copies; row-major states are accepted as well. The scratch buffers make concurrent ``step`` calls on one
-instance from several threads unsafe (use one arm per thread).
+copies; row-major states are accepted as well. To record states cheaply, store ``state.t()`` (a contiguous
+(4, B) view) rather than copying into a row-major (B, 4) buffer. The scratch buffers make concurrent
+``step`` calls on one instance from several threads unsafe (use one arm per thread).
 """
 
 from __future__ import annotations
