@@ -15,7 +15,9 @@ Prints a table and writes benchmarks/results/evaluate.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import platform
 import sys
 import time
@@ -32,21 +34,26 @@ def main(argv=None) -> int:
     p.add_argument("--loop-plants", type=int, default=4, help="single plants in the baseline loop")
     p.add_argument("--loop-steps", type=int, default=500)
     p.add_argument("--compile", action="store_true", help="also time the law compiled (torch.compile)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default torch's)")
     p.add_argument("--out", default="benchmarks/results/evaluate.json")
     args = p.parse_args(argv)
 
     import torch
 
     from afnc_torch.checkpoints import load_model
-    from afnc_torch.control import AFNC, AFNCConfig, pd_gain_matrix
+    from afnc_torch.control import AFNC, pd_gain_matrix
     from afnc_torch.evaluate import PopulationConfig, evaluate_population, population_plant, sample_population
-    from afnc_torch.experiment import ReproduceConfig, _input_range
+    from afnc_torch.experiment import ReproduceConfig, _input_range, build
     from afnc_torch.simulate import simulate
     from afnc_torch.trajectories import EllipseTrajectory
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     model, card = load_model(args.model, dtype=torch.float64)
     dtype = getattr(torch, args.dtype)
-    cfg = AFNCConfig(learn=False, adapt=True, kappa=1000.0, margin=1.5)
+    rcfg = ReproduceConfig()  # the controller of afnc reproduce, structure learning off
+    cfg = dataclasses.replace(rcfg.afnc, learn=False)
+    G_hat = build(rcfg, "pd")[2].G_hat
     dt = 1e-3
     rows = []
 
@@ -57,7 +64,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     for b in range(args.loop_plants):
         plant = population_plant({k: v[b:b + 1] for k, v in params.items()})
-        ctrl = AFNC(K, None, cfg, input_range=rng, model=model)
+        ctrl = AFNC(K, G_hat, cfg, input_range=rng, model=model)
         simulate(plant, ctrl, EllipseTrajectory(), args.loop_steps * dt, dt)
     loop_rate = args.loop_plants * args.loop_steps / (time.perf_counter() - t0)
     rows.append({"method": "loop over single plants (AFNC + simulate, float64)", "B": 1,
@@ -67,8 +74,8 @@ def main(argv=None) -> int:
     for B in args.arms:
         for label, compiled in variants:
             pop = PopulationConfig(arms=B, seed=0)
-            kw = dict(config=cfg, duration=args.steps * dt, dt=dt, dtype=dtype, group=args.group or B,
-                      compile=compiled)
+            kw = dict(config=cfg, G_hat=G_hat, duration=args.steps * dt, dt=dt, dtype=dtype,
+                      group=args.group or B, compile=compiled)
             if compiled:  # compile once outside the timing
                 evaluate_population(model, PopulationConfig(arms=B, seed=1), **{**kw, "duration": 20 * dt})
             res = evaluate_population(model, pop, **kw)
@@ -77,7 +84,7 @@ def main(argv=None) -> int:
             print(f"B={B} {label}: {res.arm_steps_per_s:.3g} arm-steps/s", file=sys.stderr)
 
     print(f"model {args.model}: {model.num_rules} rules; torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads")
+          f"{torch.get_num_threads()} threads; load average {os.getloadavg()[0]:.1f}")
     print(f"{'method':<58}{'B':>8}{'arm-steps/s':>14}{'x loop':>9}")
     for r in rows:
         rate = r["arm_steps_per_s"]
@@ -89,6 +96,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"rows": rows, "rules": model.num_rules, "torch": torch.__version__,
+                               "load_average": os.getloadavg(),
                                "threads": torch.get_num_threads(), "machine": platform.machine(),
                                "steps": args.steps, "dtype": args.dtype}, indent=2) + "\n")
     return 0

@@ -2,7 +2,9 @@
 
 Each plant draws its payload mass m_e in 1-4 kg, delta_e in 0-60 degrees and a disturbance amplitude of
 0-150% of the paper's; all follow the paper's ellipse from rest under the AFNC of eq. (11) with the
-trained model's rules (frozen) and W(0), one W per plant adapted by the law (17). Prints a quantile
+trained model's rules (frozen) and W(0), one W per plant adapted by the law (17). The controller's
+settings (gains, nominal G_hat, kappa, margin, PD reading, update_every) are those of ``afnc reproduce``
+(its default config, ``--config`` and ``--set``), with structure learning off. Prints a quantile
 table, the share of plants that meet 0.05 rad in every trial from trial 3 on, and writes summary.json and
 a TensorBoard run (histograms of the per-plant RMSE) under ``--logdir/evaluate/``.
 """
@@ -32,11 +34,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="population draw (default 0)")
     p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     p.add_argument("--group", type=int, default=8192, help="plants simulated together (memory)")
-    p.add_argument("--kappa", type=float, default=None, help="adaptation gain (default AFNCConfig's)")
-    p.add_argument("--pd", choices=["torque", "inverse_gain"], default=None, help="PD-like term reading")
+    p.add_argument("--config", default=None,
+                   help="a reproduce config.json: its gains, nominal G_hat and afnc settings are used")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a reproduce config field, e.g. afnc.kappa=300 (repeatable)")
     p.add_argument("--no-adapt", action="store_true", help="adaptive law off (the trained model alone)")
     p.add_argument("--threshold", type=float, default=0.05, help="RMSE target in rad (default 0.05)")
     p.add_argument("--from-trial", type=int, default=3, help="first trial that must meet it (default 3)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads (default torch's); 1 avoids thread stalls on a busy machine")
+    p.add_argument("--compile", action="store_true", help="compile the law's kernel (torch.compile)")
     p.add_argument("--logdir", default="runs", help="TensorBoard root (default runs)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
     p.set_defaults(func=run)
@@ -47,36 +54,37 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ..checkpoints import load_model
-    from ..control import AFNCConfig
     from ..evaluate import PopulationConfig, evaluate_population, summarize
     from ..gfnn import GFNN
 
     if args.arms < 1 or args.duration <= 0 or args.dt <= 0 or args.from_trial < 1:
         raise ValueError("--arms, --duration, --dt and --from-trial must be positive")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError("--threads must be >= 1")
+        torch.set_num_threads(args.threads)
     if str(args.model).lower() == "none":
         model, card = GFNN(6, 2, dtype=torch.float64), None
     else:
         model, card = load_model(args.model)
-    kw = {}
-    if args.kappa is not None:
-        kw["kappa"] = args.kappa
-    if args.pd is not None:
-        kw["pd"] = args.pd
-    ctrl_cfg = AFNCConfig(learn=False, adapt=not args.no_adapt, **kw)
-    G_hat = _nominal_gain(ctrl_cfg)
+    rcfg, G_hat = _controller_settings(args)
+    ctrl_cfg = dataclasses.replace(rcfg.afnc, learn=False, adapt=rcfg.afnc.adapt and not args.no_adapt)
     pop = PopulationConfig(arms=args.arms, seed=args.seed)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     run_dir = Path(args.logdir) / "evaluate" / (stamp + (f"_{args.tag}" if args.tag else ""))
     run_dir.mkdir(parents=True, exist_ok=True)
     config = {"model": str(args.model), "population": dataclasses.asdict(pop),
-              "controller": dataclasses.asdict(ctrl_cfg), "duration": args.duration, "dt": args.dt,
-              "dtype": args.dtype, "group": args.group, "G_hat": None if G_hat is None else G_hat.tolist()}
+              "controller": dataclasses.asdict(ctrl_cfg), "gains": dataclasses.asdict(rcfg.gains),
+              "duration": args.duration, "dt": args.dt, "dtype": args.dtype, "group": args.group,
+              "threads": torch.get_num_threads(), "compile": args.compile, "G_hat": G_hat.tolist()}
     (run_dir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     bar = tqdm(total=args.arms * int(round(args.duration / args.dt)), desc="arm-steps", unit_scale=True,
                disable=None, file=sys.stderr, leave=False)
     result = evaluate_population(
-        model, pop, config=ctrl_cfg, G_hat=G_hat, duration=args.duration, dt=args.dt,
-        dtype=getattr(torch, args.dtype), group=args.group, callback=lambda d, t: bar.update(d - bar.n),
+        model, pop, config=ctrl_cfg, K2=rcfg.gains.K2, K1=rcfg.gains.K1, G_hat=G_hat,
+        duration=args.duration, dt=args.dt,
+        dtype=getattr(torch, args.dtype), group=args.group, compile=args.compile,
+        callback=lambda d, t: bar.update(d - bar.n),
     )
     bar.close()
     summary = summarize(result, threshold=args.threshold, from_trial=args.from_trial)
@@ -92,14 +100,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _nominal_gain(cfg):
-    """The nominal input gain of the reproduce command, when it defines one (else identity)."""
-    try:
-        from . import reproduce
-    except ImportError:
-        return None
-    fn = getattr(reproduce, "nominal_gain", None)
-    return fn(cfg) if callable(fn) else None
+def _controller_settings(args):
+    """The reproduce config (default, ``--config``, ``--set``) and the nominal G_hat it builds."""
+    from ..experiment import build
+    from .reproduce import load_config
+
+    ns = argparse.Namespace(config=args.config, set=args.set, duration=None, dt=None, seed=None)
+    rcfg = load_config(ns)
+    _, _, ctrl = build(rcfg, "pd")  # the same G_hat as afnc reproduce's controller
+    return rcfg, ctrl.G_hat
 
 
 def _print_table(summary) -> None:
