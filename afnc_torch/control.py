@@ -49,7 +49,7 @@ __all__ = [
     "pd_gain_matrix",
 ]
 
-PD_READINGS = ("torque", "inverse_gain")
+PD_READINGS = ("torque", "inverse_gain", "model")
 W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
 ACCELERATIONS = ("plant", "finite_difference")
 
@@ -106,11 +106,13 @@ class Controller(nn.Module):
                 f"the PD-like gains K give a non-Hurwitz error matrix A (max Re(eig) = {float(lam):.4g}); "
                 "choose K with s^n + K_1 s^(n-1) + ... + K_n Hurwitz"
             )
+        # tau_pd = e_vec @ pd_gain_T; for "model" the fallback while the network has no rules
         gain = K if pd == "torque" else torch.linalg.solve(G_hat, K)  # G_hat^-1 K
         self.register_buffer("K", K.clone())
         self.register_buffer("G_hat", G_hat.clone())
         self.register_buffer("A", A)
         self.register_buffer("pd_gain_T", gain.t().contiguous())  # (mn, m): tau_pd = e_vec @ pd_gain_T
+        self.register_buffer("K_T", K.t().contiguous())  # (mn, m): K e_vec = e_vec @ K_T
         self._times: Tensor | None = None
         self._xd: Tensor | None = None
         self._zd: Tensor | None = None
@@ -181,7 +183,12 @@ class InverseDynamicsController(Controller):
         self._ff = self.inverse_dynamics(desired[:, :m], desired[:, m:2 * m], desired[:, 2 * m:], times)
 
     def act(self, k: int, state: Tensor) -> Tensor:
-        return self._ff[k] + self.error(k, state) @ self.pd_gain_T
+        e = self.error(k, state)
+        if self.pd == "model":  # eq. (7): computed torque, the exact inverse model at (z, z_d'' + K e)
+            m, mn = self.m, self.m * self.n
+            v = self._zd[k, mn:] + e @ self.K_T
+            return self.inverse_dynamics(state[:, :m], state[:, m:mn], v, self._times[k:k + 1])
+        return self._ff[k] + e @ self.pd_gain_T
 
 
 class _AdaptiveNetworkController(Controller):
@@ -221,7 +228,10 @@ class _AdaptiveNetworkController(Controller):
         self._k0 = k
         zd = self._zd[k:k + L]
         net = self.policy
-        if net.num_rules:
+        if net.num_rules and self.pd == "model":  # filled step by step in act (state dependent)
+            self._phi = zd.new_zeros(zd.shape[0], net.num_rules * net.num_terms)
+            self._ff = None
+        elif net.num_rules:
             W = net.weight.detach().view(-1, self.m)
             phi = net.regressor(zd)  # (L, N)
             # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
@@ -237,6 +247,15 @@ class _AdaptiveNetworkController(Controller):
             self._block(k)
         i = k - self._k0
         e = self._xd[k] - state
+        if self.pd == "model" and self._phi is not None:
+            # eq. (7) with the learned inverse model: u = W^T Phi([z; z_d^(n) + K e]) (no separate PD term)
+            mn = self.m * self.n
+            x = torch.cat([state, self._zd[k:k + 1, mn:] + e @ self.K_T], dim=-1)
+            phi = self.policy.regressor(x)
+            self._phi[i] = phi[0]
+            if self.adapt:
+                self._R[i] = (e @ self.PB)[0]
+            return phi @ self.policy.weight.detach().view(-1, self.m)
         if self.adapt and self._phi is not None:
             self._R[i] = (e @ self.PB)[0]  # e^T P b_i, for the law at the block's end
         return self._ff[i] + e @ self.pd_gain_T

@@ -111,7 +111,7 @@ class RBFConfig:
     grid_inputs: list = dataclasses.field(default_factory=lambda: [0, 1])
     order: int = 1
     radius: float = 2000.0
-    kappa: float = 1000.0
+    kappa: float = 300.0
 
 
 @dataclasses.dataclass
@@ -137,7 +137,7 @@ class ReproduceConfig:
     disturbance: DisturbanceConfig = dataclasses.field(default_factory=DisturbanceConfig)
     gains: GainsConfig = dataclasses.field(default_factory=GainsConfig)
     afnc: AFNCConfig = dataclasses.field(
-        default_factory=lambda: AFNCConfig(kappa=1000.0, margin=1.5, gfnn=dict(DEFAULT_GFNN))
+        default_factory=lambda: AFNCConfig(kappa=10.0, margin=1.0, gfnn=dict(DEFAULT_GFNN))
     )
     rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)
 

@@ -185,3 +185,14 @@ def test_bad_input():
         RBFController(K, RANGE, radius=0.0)
     with pytest.raises(ValueError, match="GFNN"):
         AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN)), input_range=RANGE, model=torch.nn.Linear(2, 2))
+
+
+def test_model_reading_is_computed_torque():
+    """pd="model" evaluates the inverse model at (z, z_d'' + K e), eq. (7): with the exact model the
+    error obeys e'' + K1 e' + K2 e = 0, so trial 3 is at the ZOH floor."""
+    cfg = ReproduceConfig(duration=3.0)
+    cfg.afnc.pd = "model"
+    from afnc_torch.experiment import run
+
+    rec, _ = run(cfg, "pd_exact_ff")
+    assert float(rec.trial_rmse[2, 0].max()) < 0.01

@@ -11,7 +11,8 @@ time) to ``--out`` and prints a row. Runs go in parallel processes (``--jobs``),
 Named sweeps: ``ablation`` (learning only, adaptation only, both, neither), ``pd`` (the two readings of
 the PD-like term), ``policy`` (the W(0) policies), ``kappa``, ``learner`` (the G-FNN thresholds and RLS).
 ``--warm`` starts every run from a G-FNN fitted offline on one period of the desired path (what the
-faithful online design lacks; see docs/reproduce.md).
+faithful online design lacks; see docs/reproduce.md); ``--warm-nominal`` fits it on the nominal task
+and runs the variant (e.g. a heavier payload), where the adaptive law has something to correct.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ SWEEPS = {
         ["afnc.gfnn.forgetting=0.999"],
         ["afnc.gfnn.rls_p0=100"],
         ["afnc.gfnn.max_rules=6"],
-        ["afnc.update_every=50"],
+        ["afnc.learn_every=50", "afnc.update_every=50"],
         ["afnc.gfnn.e_min=30"],
     ],
 }
@@ -82,10 +83,17 @@ def run_variant(job) -> dict:
     torch.set_num_threads(1)
     from afnc_torch.experiment import ReproduceConfig, apply_override, run
 
-    cfg = ReproduceConfig.from_dict(base) if base else ReproduceConfig()
-    for s in overrides:
-        cfg = apply_override(cfg, s)
-    model = warm_model(cfg) if warm else None
+    try:
+        cfg = ReproduceConfig.from_dict(base) if base else ReproduceConfig()
+        for s in overrides:
+            cfg = apply_override(cfg, s)
+    except (ValueError, TypeError) as exc:
+        return {"overrides": overrides, "warm": warm, "error": f"{type(exc).__name__}: {exc}"}
+    model = None
+    if warm == "nominal":  # fitted on the nominal task, then run on the variant (payload, disturbance...)
+        model = warm_model(ReproduceConfig())
+    elif warm:
+        model = warm_model(cfg)
     t0 = time.perf_counter()
     try:
         rec, ctrl = run(cfg, model=model)
@@ -127,6 +135,8 @@ def main(argv=None) -> int:
     p.add_argument("--base", action="append", default=[], help="overrides applied to every variant")
     p.add_argument("--config", default=None, help="base config.json")
     p.add_argument("--warm", action="store_true", help="start from the offline desired-path model")
+    p.add_argument("--warm-nominal", action="store_true",
+                   help="start from the desired-path model of the nominal task (not the variant's)")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--out", default="runs/sweeps/sensitivity.jsonl")
     args = p.parse_args(argv)
@@ -146,7 +156,8 @@ def main(argv=None) -> int:
     base = json.loads(Path(args.config).read_text()) if args.config else None
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    jobs = [(base, v, args.warm) for v in variants]
+    warm = "nominal" if args.warm_nominal else args.warm
+    jobs = [(base, v, warm) for v in variants]
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, args.jobs)) as pool, out.open("a") as f:
         for row in pool.imap(run_variant, jobs):

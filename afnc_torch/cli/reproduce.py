@@ -68,6 +68,13 @@ def load_config(args) -> ReproduceConfig:
 def summarize(rec, ctrl, wall: float) -> dict:
     """summary.json content: per-trial RMSE per joint, final rule count, max ||w_i||/bound, wall time."""
     rmse = rec.trial_rmse[:, 0]
+    # q2 starts 100 % off (e2(0) = q_d2(0) = 0.7 rad): overshoot = how far q2 passes q_d2 in trial 1,
+    # i.e. the largest error of the opposite sign to e2(0) before the end of the first trial
+    step = float(rec.times[1] - rec.times[0]) if rec.steps > 1 else 1.0
+    per = max(1, int(round(rec.trial_length / step)))
+    e2 = rec.error[:per, 0, 1]
+    sign = 1.0 if float(e2[0]) >= 0 else -1.0
+    overshoot = float((-sign * e2).clamp_min(0).max()) if e2.numel() else 0.0
     out = {
         "controller": getattr(ctrl, "name", type(ctrl).__name__),
         "trial_rmse": {"q1": rmse[:, 0].tolist(), "q2": rmse[:, 1].tolist()},
@@ -75,6 +82,7 @@ def summarize(rec, ctrl, wall: float) -> dict:
         "final_rules": int(rec.rules[-1]) if rec.rules.numel() else 0,
         "max_rules": int(rec.rules.max()) if rec.rules.numel() else 0,
         "max_norm_over_bound": rec.max_norm_ratio() if rec.w_norm.numel() else None,
+        "q2_overshoot_trial1_rad": overshoot,
         "parameters": ctrl.num_parameters(),
         "control_effort_rms": rec.torque[:, 0].square().mean(0).sqrt().tolist(),
         "diverged_at": rec.diverged_at,
