@@ -260,3 +260,23 @@ def test_cli_train_inverse_bad_config(tmp_path, capsys):
     assert main(["train-inverse", "--config", str(tmp_path / "c.json"), "--logdir", str(tmp_path)]) == 2
     assert "JSON object" in capsys.readouterr().err
     assert main(["train-inverse", "--arms", "0", "--logdir", str(tmp_path)]) == 2
+
+
+def test_reproduce_init_warm_starts_from_an_export(tmp_path, trained, capsys):
+    """`afnc reproduce --init MODEL`: the controller starts from the model's rules and W(0); a corrupt
+    file is refused with a clear error (exit 2) before anything runs."""
+    from afnc_torch.checkpoints import export_model, model_paths
+
+    export_model(tmp_path / "m", trained.model)
+    argv = ["reproduce", "--duration", "0.05", "--init", str(tmp_path / "m"), "--logdir", str(tmp_path / "r"),
+            "--set", "afnc.learn=false"]
+    assert main(argv) == 0
+    run = next((tmp_path / "r" / "reproduce").iterdir())
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["init"] == str(tmp_path / "m")
+    assert summary["final_rules"] == trained.model.num_rules  # learning off: the model's rules, kept
+    st, _ = model_paths(tmp_path / "m")
+    st.write_bytes(st.read_bytes()[:-8])
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert "truncated" in capsys.readouterr().err
