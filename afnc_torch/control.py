@@ -217,6 +217,7 @@ class _AdaptiveNetworkController(Controller):
         self._ff: Tensor | None = None
         self._R: Tensor | None = None
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
+        self._last_case: Tensor | None = None  # case of eq. (17) per output at the last law step
 
     # the network the controller evaluates (its weight is adapted by self.law)
     policy: GFNN
@@ -268,6 +269,7 @@ class _AdaptiveNetworkController(Controller):
         rate = (self.kappa / n) * (self._phi[:n].t() @ self._R[:n])  # (N, m): mean of kappa Phi e^T P b_i
         case = self.law.step(None, None, n * self.dt, rate=rate)
         self.law_cases[case, torch.arange(self.m)] += 1
+        self._last_case = case
 
     def _block_end(self, k: int) -> bool:
         return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
@@ -279,7 +281,10 @@ class _AdaptiveNetworkController(Controller):
     def stats(self) -> dict[str, Any]:
         st = self.law.state.get(self.policy.weight)
         bound = st["bound"] if st else torch.full((self.m,), float("nan"))
-        return {"rules": self.policy.num_rules, "w_norm": self.weight_norms().clone(), "bound": bound.clone()}
+        case = self._last_case if self._last_case is not None else torch.full((self.m,), -1, dtype=torch.long)
+        self._last_case = None
+        return {"rules": self.policy.num_rules, "w_norm": self.weight_norms().clone(), "bound": bound.clone(),
+                "law_case": case}
 
     def num_parameters(self) -> int:
         return self.policy.weight.numel()
@@ -524,4 +529,6 @@ class AFNC(_AdaptiveNetworkController):
     def stats(self) -> dict[str, Any]:
         out = super().stats()
         out["learner_rules"] = self.model.num_rules
+        rec, self._last_record = self._last_record, None
+        out["learner_case"] = rec.case if rec is not None else ""
         return out

@@ -37,7 +37,9 @@ class SimulationRecord:
         desired: (T, (n+1) m) the desired [z_d, z_d', z_d''].
         block_times: (K,) times at the end of each learner/law block; rules (K,), w_norm (K, m) and
             bound (K, m) are the controller's rule count, ||w_i|| and radii there (empty for fixed
-            controllers).
+            controllers); law_case (K, m) the case of eq. (17) of each output's law step in the block
+            (0 interior, 1 boundary inward, 2 boundary projected, 3 clipped, -1 no step);
+            learner_case (K,) the learner's case (A-D, "first") of the block's sample ("" for none).
         trial_rmse, trial_max: (trials, B, m) per-trial RMSE and max |e| of the joint positions.
         trial_length: seconds per trial. wall_time: seconds. diverged_at: time of a non-finite state
             (None when the run stayed finite; the series then stop there).
@@ -59,6 +61,8 @@ class SimulationRecord:
     wall_time: float
     diverged_at: float | None = None
     info: dict = dataclasses.field(default_factory=dict)
+    law_case: Tensor | None = None
+    learner_case: list = dataclasses.field(default_factory=list)
 
     @property
     def steps(self) -> int:
@@ -176,7 +180,7 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
     controller.start(times, desired, dt)
     states = torch.empty(T, B, mn, dtype=dtype)
     torques = torch.empty(T, B, m, dtype=dtype)
-    block_t, rules, wn, bd = [], [], [], []
+    block_t, rules, wn, bd, lc, lrc = [], [], [], [], [], []
     wants_stats = hasattr(controller, "policy")
     t0 = time.perf_counter()
     diverged = None
@@ -210,6 +214,8 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
                 rules.append(s["rules"])
                 wn.append(s["w_norm"])
                 bd.append(s["bound"])
+                lc.append(s.get("law_case", torch.full((m,), -1, dtype=torch.long)))
+                lrc.append(s.get("learner_case", ""))
         if callback is not None and (k + 1) % callback_every == 0:
             callback(k + 1, T)
     wall = time.perf_counter() - t0
@@ -234,6 +240,8 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
         bound=torch.stack(bd) if bd else torch.zeros(0, m, dtype=dtype),
         trial_rmse=rmse,
         trial_max=emax,
+        law_case=torch.stack(lc) if lc else torch.zeros(0, m, dtype=torch.long),
+        learner_case=lrc,
         trial_length=float(trial_length),
         wall_time=wall,
         diverged_at=diverged,

@@ -17,6 +17,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
+from .adaptive import CASE_NAMES  # noqa: E402
+
 __all__ = [
     "progress",
     "figure_rules",
@@ -131,9 +133,20 @@ def write_scalars(writer, rec, prefix: str = "", every: int = 10) -> None:
         for i in range(rec.error.shape[-1] // 2):
             writer.add_scalar(f"{prefix}error/e{i + 1}", float(rec.error[k, 0, i]), ms)
             writer.add_scalar(f"{prefix}torque/tau{i + 1}", float(rec.torque[k, 0, i]), ms)
+    law_counts = [[0] * 4 for _ in range(rec.w_norm.shape[1])] if rec.w_norm.ndim == 2 else []
+    learner_counts = dict.fromkeys("ABCD", 0)
     for b in range(rec.block_times.shape[0]):
         ms = int(round(float(rec.block_times[b]) * 1000))
         writer.add_scalar(f"{prefix}rules/count", int(rec.rules[b]), ms)
+        if rec.law_case is not None and rec.law_case.shape[0] > b:  # cumulative case counts over time
+            for i, c in enumerate(rec.law_case[b].tolist()):
+                if c >= 0:
+                    law_counts[i][c] += 1
+                    writer.add_scalar(f"{prefix}cases/law_{CASE_NAMES[c]}_w{i + 1}", law_counts[i][c], ms)
+        if len(rec.learner_case) > b and rec.learner_case[b] in learner_counts:
+            c = rec.learner_case[b]
+            learner_counts[c] += 1
+            writer.add_scalar(f"{prefix}cases/learner_{c}", learner_counts[c], ms)
         for i in range(rec.w_norm.shape[1]):
             writer.add_scalar(f"{prefix}weights/norm_w{i + 1}", float(rec.w_norm[b, i]), ms)
             writer.add_scalar(f"{prefix}weights/bound_w{i + 1}", float(rec.bound[b, i]), ms)
@@ -165,11 +178,6 @@ def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict) -> list[Path]:
     writer = SummaryWriter(log_dir=str(out))
     try:
         write_scalars(writer, rec)
-        for name, counts in summary.get("law_cases", {}).items():
-            for i, c in enumerate(counts):
-                writer.add_scalar(f"cases/law_{name}_w{i + 1}", c, 0)
-        for name, c in summary.get("learner_cases", {}).items():
-            writer.add_scalar(f"cases/learner_{name}", c, 0)
         figs = {"fig4_rules": figure_rules(rec), "fig6_weight_norms": figure_weight_norms(rec),
                 "fig7_tracking": figure_tracking(rec)}
         net = getattr(ctrl, "policy", None)

@@ -103,6 +103,13 @@ def test_projection_bound_along_the_default_run():
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
     assert rec.max_norm_ratio() <= 1.0
     assert bool((rec.w_norm <= rec.bound).all())
+    # the per-block case series adds up to the controller's totals
+    assert rec.law_case.shape == (100, 2)
+    for c in range(4):
+        assert (rec.law_case == c).sum(0).tolist() == rec.info["law_cases"][c].tolist()
+    learner = rec.info["learner_cases"]
+    assert sum(rec.learner_case.count(c) for c in "ABCD") == sum(learner[c] for c in "ABCD")
+    assert rec.learner_case[0] == "first"
 
 
 def test_bad_input():
