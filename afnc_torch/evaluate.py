@@ -126,6 +126,9 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
             raise TypeError(f"config must be an AFNCConfig, got {type(config).__name__}")
         if not isinstance(model, GFNN):
             raise TypeError(f"model must be a GFNN, got {type(model).__name__}")
+        if config.pd not in ("torque", "inverse_gain"):
+            raise ValueError(f"FrozenAFNCBatch supports pd='torque' or 'inverse_gain' (a regressor at the "
+                             f"desired z_bar_d shared by all plants), not {config.pd!r}")
         super().__init__(K, pd=config.pd, G_hat=G_hat, kappa=config.kappa,
                          Q=config.Q_scale * torch.eye(K.shape[1], dtype=K.dtype, device=K.device),
                          margin=config.margin, update_every=config.update_every, adapt=config.adapt)

@@ -160,6 +160,8 @@ def test_bad_arguments():
         FrozenAFNCBatch(model, 2, K, None, config={"kappa": 1.0})
     with pytest.raises(ValueError, match="batch"):
         FrozenAFNCBatch(model, 0, K, None)
+    with pytest.raises(ValueError, match="supports pd"):
+        FrozenAFNCBatch(model, 2, K, None, AFNCConfig(pd="model"))
     ctrl = FrozenAFNCBatch(model, 2, K, None)
     times = torch.arange(5, dtype=torch.float64) * 1e-3
     from afnc_torch.simulate import desired_signals
