@@ -13,9 +13,10 @@ once per block of ``update_every`` steps, so the per-step cost is a few tensor o
 
 The PD-like term (spec §5): ``pd="torque"`` adds K e_vec to the torque as eq. (11) writes it;
 ``pd="inverse_gain"`` adds G_hat^-1 K e_vec as eqs. (7)-(10) do, with a constant nominal input gain G_hat
-(for the arm G = M(q)^-1, and G_hat = M(q_nominal)^-1). The Lyapunov equation (15) is solved for
-A = companion(K, G_hat) (eq. 13) with ``torque`` and A = companion(K) (eq. 12's Lambda, since
-G G_hat^-1 ~ I) with ``inverse_gain``; b_i are the columns of B = [0; G_hat] in both.
+(for the arm G = M(q)^-1, and G_hat = M(q_nominal)^-1); ``pd="model"`` is eq. (7) itself, the inverse
+model evaluated at the actual state and the commanded acceleration z_d^(n) + K e_vec. The Lyapunov
+equation (15) is solved for A = companion(K, G_hat) (eq. 13) with ``torque`` and A = companion(K)
+(eq. 12's Lambda, since G G_hat^-1 ~ I) otherwise; b_i are the columns of B = [0; G_hat].
 
 Controllers: :class:`PDController` (the PD-like term alone), :class:`InverseDynamicsController` (exact
 inverse-dynamics feed-forward at the desired state, which knows M, Q and tau_d, plus the PD term),
@@ -77,7 +78,8 @@ class Controller(nn.Module):
 
     Args:
         K: (m, m*n) gains [K_n ... K_1] of the PD-like term (for n = 2: [K_2 K_1]).
-        pd: "torque" (eq. 11) or "inverse_gain" (eqs. 7-10, through ``G_hat``).
+        pd: "torque" (eq. 11), "inverse_gain" (eqs. 7-10, through ``G_hat``) or "model" (eq. 7 with the
+            inverse model evaluated at (z, z_d^(n) + K e); fixed controllers fall back to inverse_gain).
         G_hat: nominal input gain (m, m); needed for ``inverse_gain`` (identity when None).
     """
 
@@ -161,7 +163,9 @@ class PDController(Controller):
 class InverseDynamicsController(Controller):
     """PD plus the exact inverse-dynamics feed-forward at the desired state (knows M, Q and tau_d):
 
-        tau = M(q_d) q_d'' + Q(q_d, q_d') + tau_d(t) + PD term.
+        tau = M(q_d) q_d'' + Q(q_d, q_d') + tau_d(t) + PD term;
+
+    with ``pd="model"`` computed torque, eq. (7): tau = M(q) (q_d'' + K e) + Q(q, q') + tau_d(t).
 
     Args:
         inverse_dynamics: callable ``(q, qd, qdd, t) -> tau`` on (T, m) tensors and times (T,), e.g.
@@ -344,7 +348,9 @@ class AFNCConfig:
     """Settings of :class:`AFNC` (spec §5); the G-FNN learner's own settings are a nested GFNNConfig.
 
     Attributes:
-        pd: "torque" or "inverse_gain" (the two readings of the PD-like term).
+        pd: "torque" or "inverse_gain" (the two readings of the PD-like term of spec §5), or "model"
+            (eq. 7 itself: u = W^T Phi([z; z_d'' + K e]), no separate PD term; measured to diverge when
+            learned online, see docs/reproduce.md).
         kappa: adaptation gain of eq. (14). margin: radius factor on ||w_i(0)|| (1 = the paper's).
         Q_scale: Q = Q_scale * I in eq. (15).
         w0_policy: when the controller's W takes the learner's estimate as a new W(0) (and the radius is
