@@ -51,6 +51,7 @@ DEFAULT_GFNN: dict[str, Any] = {
     "window": 300,
     "scale_inputs": True,
     "rls_p0": 1e4,
+    "rls_refit": True,
     "max_rules": 12,
     "prune_underdetermined": True,
     "first_rule_regressor": "standard",
