@@ -152,6 +152,7 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         # subnormal-free margin: subnormal operands slow every product by orders of magnitude
         self._flush = 1e-150 if K.dtype == torch.float64 else 1e-30
         self._law = _compiled_projected_step() if compile else projected_step
+        self.register_buffer("_pb_pd", torch.cat([self.PB, self.pd_gain_T], 1), persistent=False)
 
     @property
     def weight(self) -> Tensor:
@@ -186,7 +187,9 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         i = k - self._k0
         e = self._xd[k] - state
         if self.adapt and self._phi is not None:
-            self._R[i] = e @ self.PB  # e^T P b_i per plant
+            both = e @ self._pb_pd  # [e^T P b_i, PD term] per plant in one product
+            self._R[i] = both[:, :self.m]
+            return self._ff[i] + both[:, self.m:]
         return self._ff[i] + e @ self.pd_gain_T
 
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
@@ -202,8 +205,13 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         self.law_cases += torch.nn.functional.one_hot(res.case, 4).sum(0).t()
 
     def weight_norms(self) -> Tensor:
-        """||w_i|| (B, m) per plant."""
-        return self.weight_nbm.norm(dim=0)
+        """||w_i|| (B, m) per plant (the sum over the N rows as one matrix product: an outer-dimension
+        reduction with torch's norm is ten times slower on CPU)."""
+        W = self.weight_nbm
+        if W.shape[0] == 0:
+            return W.new_zeros(self.batch, self.m)
+        ones = W.new_ones(1, W.shape[0])
+        return (ones @ (W * W).view(W.shape[0], -1)).view(self.batch, self.m).sqrt()
 
     def stats(self) -> dict[str, Any]:
         return {"rules": self.policy.num_rules, "w_norm": self.weight_norms().amax(0),

@@ -41,8 +41,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-adapt", action="store_true", help="adaptive law off (the trained model alone)")
     p.add_argument("--threshold", type=float, default=0.05, help="RMSE target in rad (default 0.05)")
     p.add_argument("--from-trial", type=int, default=3, help="first trial that must meet it (default 3)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch threads (default torch's); 1 avoids thread stalls on a busy machine")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: on a busy 2-core machine two threads stall each small "
+                   "matrix product for a scheduler slice)")
     p.add_argument("--compile", action="store_true", help="compile the law's kernel (torch.compile)")
     p.add_argument("--logdir", default="runs", help="TensorBoard root (default runs)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
@@ -59,10 +60,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.arms < 1 or args.duration <= 0 or args.dt <= 0 or args.from_trial < 1:
         raise ValueError("--arms, --duration, --dt and --from-trial must be positive")
-    if args.threads is not None:
-        if args.threads < 1:
-            raise ValueError("--threads must be >= 1")
-        torch.set_num_threads(args.threads)
+    if args.threads < 1:
+        raise ValueError("--threads must be >= 1")
+    torch.set_num_threads(args.threads)
     if str(args.model).lower() == "none":
         model, card = GFNN(6, 2, dtype=torch.float64), None
     else:
