@@ -415,8 +415,8 @@ class GFNNLearner:
 
     def _as_sample(self, value: Any, n: int, name: str) -> Tensor:
         """One validated sample as a tensor (n,) of the network's dtype and device (a copy or a view)."""
-        m = self.model
-        dtype, device = m.centers.dtype, m.centers.device
+        c = self.model._buffers["centers"]  # direct access: Module.__getattr__ is slow in a 1 kHz loop
+        dtype, device = c.dtype, c.device
         if isinstance(value, Tensor):
             v = value.detach()
             if v.dtype != dtype or v.device != device:
@@ -443,9 +443,9 @@ class GFNNLearner:
     # ------------------------------------------------------------------ data store
     def _store(self, x: Tensor, t: Tensor, A: _Arrays | None = None) -> None:
         if self.config.consequents == "recursive":
-            if A is not None:  # numpy views of the window on the CPU (the fast path)
-                A.Xw[self._pos] = x.numpy()
-                A.Tw[self._pos] = t.numpy()
+            if A is not None:  # numpy views of the window on the CPU (the fast path); x, t numpy too
+                A.Xw[self._pos] = x
+                A.Tw[self._pos] = t
             else:
                 self._x[self._pos] = x
                 self._t[self._pos] = t
@@ -654,7 +654,7 @@ class GFNNLearner:
         cfg, m = self.config, self.model
         k = self.num_seen + 1
         k_e, k_d, k_w = self.thresholds(k)
-        if m.num_rules == 0:
+        if m._buffers["centers"].shape[0] == 0:
             err = float(t.square().mean().sqrt())
             self.num_seen = k
             self._store(x, t)
@@ -664,7 +664,10 @@ class GFNNLearner:
         A = self._arrays()
         fast = A.xp is np
         xa, ta = (x.numpy(), t.numpy()) if fast else (x, t)
-        self._store(x, t, A if fast else None)
+        if fast and cfg.consequents == "recursive":
+            self._store(xa, ta, A)
+        else:
+            self._store(x, t)
         md2, Phi = self._evaluate(xa, A)
         J = int(md2.argmin())
         md_min = math.sqrt(float(md2[J]))
@@ -675,7 +678,7 @@ class GFNNLearner:
         reshaped = budget_full = False
         if far and big:
             case = "A"
-            if cfg.max_rules is not None and m.num_rules >= cfg.max_rules:
+            if cfg.max_rules is not None and A.C.shape[0] >= cfg.max_rules:
                 budget_full = True
             else:
                 c_new, w_new = self._new_rule((x - m.input_offset) / m.input_scale)
@@ -705,13 +708,15 @@ class GFNNLearner:
 
     def _sync(self) -> None:
         """Follow the network to a new dtype or device (after ``model.to(...)``)."""
+        c = self.model._buffers["centers"]
+        if self._x.dtype is c.dtype and self._x.device == c.device:
+            return
         kw = self._kw()
-        if self._x.dtype != kw["dtype"] or self._x.device != kw["device"]:
-            self._x, self._t = self._x.to(**kw), self._t.to(**kw)
-            if self.P is not None:
-                self.P = self.P.to(**kw)
-            if self.input_min is not None:
-                self.input_min, self.input_max = self.input_min.to(**kw), self.input_max.to(**kw)
+        self._x, self._t = self._x.to(**kw), self._t.to(**kw)
+        if self.P is not None:
+            self.P = self.P.to(**kw)
+        if self.input_min is not None:
+            self.input_min, self.input_max = self.input_min.to(**kw), self.input_max.to(**kw)
 
     @torch.no_grad()
     def fit(

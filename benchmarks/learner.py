@@ -18,6 +18,7 @@ Writes benchmarks/results/learner.json. Torch and NumPy run single-threaded (the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -361,7 +362,8 @@ def bench_dsi():
 
 def bench_long_stream(n: int):
     model = GFNN(R, S, dtype=F64)
-    lrn = GFNNLearner(model, learning_config("householder", True, 1200))
+    # e_min = 0.1: the structure settles (9 rules) instead of churning; see the learning-stream table
+    lrn = GFNNLearner(model, dataclasses.replace(learning_config("gram_schmidt", True, 1200), e_min=0.1))
     chunk = 10_000
     rss, rules = [], []
     nan = False
@@ -374,6 +376,11 @@ def bench_long_stream(n: int):
             nan |= not math.isfinite(rec.error)
         rss.append(rss_mb())
         rules.append(model.num_rules)
+        if (start // chunk) % 10 == 9:
+            print(
+                f"  stream: {start + m} samples, {model.num_rules} rules, RSS {rss[-1]:.1f} MB",
+                file=sys.stderr,
+            )
     elapsed = time.perf_counter() - a
     finite = all(bool(torch.isfinite(v).all()) for v in (model.centers, model.widths, model.weight, lrn.P))
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -396,7 +403,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--stream", type=int, default=0, help="also run a recursive stream of this many samples")
     ap.add_argument("--quick", action="store_true", help="smaller sizes (smoke run)")
-    ap.add_argument("--only", choices=("per_sample", "all"), default="all", help="run only part 1")
+    ap.add_argument("--only", choices=("per_sample", "all"), default="all", help="part 1 only (and --stream)")
     args = ap.parse_args(argv)
     out = {"torch": torch.__version__, "threads": torch.get_num_threads(), "loadavg_start": os.getloadavg()}
     marks = (1_000, 2_000, 5_000) if args.quick else (1_000, 10_000, 50_000)
