@@ -198,11 +198,13 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
             return
         n = k - self._k0 + 1
         N = self._phi.shape[1]
-        rate = (self._phi[:n].t() @ self._R[:n].view(n, -1)).view(N, self.batch, self.m)
-        rate *= self.kappa / n  # the block's mean of kappa Phi e^T P b_i, (N, B, m)
-        res = self._law(self.weight, self.bound, rate.permute(1, 0, 2), n * self.dt)
-        self.weight_nbm = res.weight.permute(1, 0, 2)  # elementwise results keep the (N, B, m) layout
-        self.law_cases += torch.nn.functional.one_hot(res.case, 4).sum(0).t()
+        rate = self._phi[:n].t() @ self._R[:n].view(n, -1)  # (N, B*m)
+        rate *= self.kappa / n  # the block's mean of kappa Phi e^T P b_i
+        # the kernel projects every column w_i separately, so all B*m columns go as one (N, B*m) matrix:
+        # contiguous, reduced over its rows
+        res = self._law(self.weight_nbm.view(N, -1), self.bound.view(-1), rate, n * self.dt)
+        self.weight_nbm = res.weight.view(N, self.batch, self.m)
+        self.law_cases += torch.nn.functional.one_hot(res.case.view(self.batch, self.m), 4).sum(0).t()
 
     def weight_norms(self) -> Tensor:
         """||w_i|| (B, m) per plant (the sum over the N rows as one matrix product: an outer-dimension
