@@ -6,8 +6,8 @@ the arm (eq. 25) with its own payload and disturbance. Measured for ``afnc_torch
 at several B, beside the baseline in the same process: a Python loop over single plants, each run by
 the single-plant ``AFNC`` (learning off, adaptation on) under ``afnc_torch.simulate``.
 
-    python benchmarks/evaluate.py                   # B in 1024, 8192, 65536; float32; the shipped model
-    python benchmarks/evaluate.py --arms 65536 --steps 300 --compile
+    python benchmarks/evaluate.py --threads 1 --compile     # B in 1024, 8192, 65536; float32; shipped model
+    python benchmarks/evaluate.py --arms 65536 --group 65536     # all plants in one group
 
 Prints a table and writes benchmarks/results/evaluate.json.
 """
@@ -29,7 +29,8 @@ def main(argv=None) -> int:
     p.add_argument("--model", default="models/two_link_inverse")
     p.add_argument("--arms", type=int, nargs="+", default=[1024, 8192, 65536])
     p.add_argument("--steps", type=int, default=200, help="control steps per batched run")
-    p.add_argument("--group", type=int, default=None, help="plants per group (default: all at once)")
+    p.add_argument("--group", type=int, default=8192,
+                   help="plants simulated together (default 8192, evaluate_population's; cache-sized)")
     p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     p.add_argument("--loop-plants", type=int, default=4, help="single plants in the baseline loop")
     p.add_argument("--loop-steps", type=int, default=500)
@@ -75,7 +76,7 @@ def main(argv=None) -> int:
         for label, compiled in variants:
             pop = PopulationConfig(arms=B, seed=0)
             kw = dict(config=cfg, G_hat=G_hat, duration=args.steps * dt, dt=dt, dtype=dtype,
-                      group=args.group or B, compile=compiled)
+                      group=args.group, compile=compiled)
             if compiled:  # compile once outside the timing
                 evaluate_population(model, PopulationConfig(arms=B, seed=1), **{**kw, "duration": 20 * dt})
             res = evaluate_population(model, pop, **kw)
