@@ -27,8 +27,12 @@ import torch
 from afnc_torch import TwoLinkArm
 
 
-def baseline_factory(arm: TwoLinkArm):
-    """The obvious batched implementation of one RK4 step of eq. (25) (stack/cat per stage)."""
+def baseline_factory(arm: TwoLinkArm, closed_form: bool = False):
+    """The obvious batched implementation of one RK4 step of eq. (25) (stack/cat per stage).
+
+    ``closed_form``: a second reference, the same code with the 2x2 solve written out (Cramer's rule)
+    instead of torch.linalg.solve, to show how much of the gap the solve alone explains.
+    """
     a1, a2, a3, a4 = (float(v) for v in arm.coefficients)
 
     def derivative(x, tau, tau_d):
@@ -42,7 +46,14 @@ def baseline_factory(arm: TwoLinkArm):
         bias = torch.stack(
             [-h * qd[:, 0] * qd[:, 1] - h * (qd[:, 0] + qd[:, 1]) * qd[:, 1], h * qd[:, 0] ** 2], -1
         )
-        qdd = torch.linalg.solve(mass, (tau - bias - tau_d).unsqueeze(-1)).squeeze(-1)
+        rhs = tau - bias - tau_d
+        if closed_form:
+            det = m11 * m22 - m12 * m12
+            qdd = torch.stack(
+                [(m22 * rhs[:, 0] - m12 * rhs[:, 1]) / det, (m11 * rhs[:, 1] - m12 * rhs[:, 0]) / det], -1
+            )
+        else:
+            qdd = torch.linalg.solve(mass, rhs.unsqueeze(-1)).squeeze(-1)
         return torch.cat([qd, qdd], -1)
 
     def step(x, tau, tau_d, dt):
@@ -89,13 +100,17 @@ def main(argv=None) -> int:
                 tau = (torch.randn(batch, 2, generator=g, dtype=torch.float64) * 20).to(dtype)
                 tau_d = (torch.randn(batch, 2, generator=g, dtype=torch.float64) * 10).to(dtype)
                 base = baseline_factory(arm)
+                closed = baseline_factory(arm, closed_form=True)
                 err = (
                     (arm.step(x, tau, 0.0, dt, tau_d).double() - base(x, tau, tau_d, dt).double()).abs().max()
                 )
-                ours_t, base_t = [], []
+                ours_t, base_t, closed_t = [], [], []
 
                 def run_base(x=x, tau=tau, tau_d=tau_d, base=base):
                     return base(x, tau, tau_d, dt)
+
+                def run_closed(x=x, tau=tau, tau_d=tau_d, closed=closed):
+                    return closed(x, tau, tau_d, dt)
 
                 def run_ours(x=x, tau=tau, tau_d=tau_d):
                     return arm.step(x, tau, 0.0, dt, tau_d)
@@ -103,6 +118,7 @@ def main(argv=None) -> int:
                 for _ in range(repeats):
                     base_t.append(time_per_call(run_base, min_time))
                     ours_t.append(time_per_call(run_ours, min_time))
+                    closed_t.append(time_per_call(run_closed, min_time))
                 row = dict(
                     dtype=str(dtype).removeprefix("torch."),
                     batch=batch,
@@ -113,6 +129,8 @@ def main(argv=None) -> int:
                     ours_steps_per_s=batch / min(ours_t),
                     baseline_steps_per_s=batch / min(base_t),
                     speedup=min(base_t) / min(ours_t),
+                    closed_form_baseline_us=min(closed_t) * 1e6,
+                    speedup_vs_closed_form=min(closed_t) / min(ours_t),
                     max_abs_diff=float(err),
                 )
                 rows.append(row)
@@ -120,19 +138,21 @@ def main(argv=None) -> int:
                     f"{row['dtype']:>8} B={batch:>7}  ours {row['ours_us']:10.1f} us"
                     f" ({row['ours_steps_per_s']:9.3g}/s)"
                     f"  baseline {row['baseline_us']:10.1f} us ({row['baseline_steps_per_s']:9.3g}/s)"
-                    f"  x{row['speedup']:5.2f}  |diff| {row['max_abs_diff']:.1e}",
+                    f"  x{row['speedup']:5.2f}  closed-form {row['closed_form_baseline_us']:10.1f} us"
+                    f" x{row['speedup_vs_closed_form']:5.2f}  |diff| {row['max_abs_diff']:.1e}",
                     flush=True,
                 )
     print()
     print(
         "| dtype | B | ours: µs/step | ours: arm-steps/s | baseline: µs/step | baseline: arm-steps/s"
-        " | speed-up |"
+        " | speed-up | closed-form baseline: µs/step | speed-up |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(
             f"| {r['dtype']} | {r['batch']:,} | {r['ours_us']:.1f} | {r['ours_steps_per_s']:.3g} | "
-            f"{r['baseline_us']:.1f} | {r['baseline_steps_per_s']:.3g} | {r['speedup']:.2f}× |"
+            f"{r['baseline_us']:.1f} | {r['baseline_steps_per_s']:.3g} | {r['speedup']:.2f}× | "
+            f"{r['closed_form_baseline_us']:.1f} | {r['speedup_vs_closed_form']:.2f}× |"
         )
     meta = dict(
         torch=torch.__version__,
