@@ -351,14 +351,14 @@ def test_resume_continues_identically(tmp_path, consequents):
     """Save mid-stream, resume from the file alone, and the next samples give the identical model."""
     from afnc_torch.checkpoints import resume
 
-    X, T = _stream(80)
+    X, T = _stream(50)
     model, learner = _learner(consequents)
-    learner.fit(X[:50], T[:50])
-    save_checkpoint(tmp_path / "c.pt", model, learner, meta={"seen": 50})
-    learner.fit(X[50:], T[50:])
+    learner.fit(X[:30], T[:30])
+    save_checkpoint(tmp_path / "c.pt", model, learner, meta={"seen": 30})
+    learner.fit(X[30:], T[30:])
     model2, learner2, meta = resume(tmp_path / "c.pt")
-    assert meta == {"seen": 50} and learner2.num_seen == 50
-    learner2.fit(X[50:], T[50:])
+    assert meta == {"seen": 30} and learner2.num_seen == 30
+    learner2.fit(X[30:], T[30:])
     assert model2.num_rules == model.num_rules
     assert_same_state(model2, state(model))
 

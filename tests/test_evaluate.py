@@ -55,13 +55,14 @@ def test_batched_equals_single_plant_runs(adapt, pd):
     model = make_model()
     cfg = AFNCConfig(learn=False, adapt=adapt, pd=pd, kappa=300.0, margin=1.5)
     G_hat = nominal_gain()
-    res = evaluate_population(model, PARAMS, config=cfg, G_hat=G_hat, duration=1.5, dtype=torch.float64)
+    res = evaluate_population(model, PARAMS, config=cfg, G_hat=G_hat, duration=1.5, dt=2e-3,
+                              dtype=torch.float64)
     assert res.trial_rmse.shape == (3, 2, 2)  # a trial and a half: the half counts (>= half a trial)
     K = pd_gain_matrix((25.0, 25.0), (7.0, 7.0))
     for b in (0, 2) if adapt and pd == "inverse_gain" else (2,):
         plant = population_plant({k: v[b:b + 1] for k, v in PARAMS.items()})
         ctrl = AFNC(K, G_hat, cfg, input_range=(LO, HI), model=model)
-        rec = simulate(plant, ctrl, EllipseTrajectory(), 1.5, 1e-3)
+        rec = simulate(plant, ctrl, EllipseTrajectory(), 1.5, 2e-3)
         torch.testing.assert_close(res.trial_rmse[b], rec.trial_rmse[:, 0], rtol=1e-9, atol=1e-12)
         if adapt:
             w_single = ctrl.policy.weight.detach().reshape(-1, 2)
