@@ -412,3 +412,15 @@ def test_resume_rejects_bad_learner_config(tmp_path):
     torch.save(payload, path)
     with pytest.raises(CheckpointError, match="invalid model description"):
         resume(path)
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    import os
+    import stat
+
+    umask = os.umask(0)
+    os.umask(umask)
+    st, card = export_model(tmp_path / "m", make_model())
+    ck = save_checkpoint(tmp_path / "c.pt", make_model())
+    for p in (st, card, ck):
+        assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~umask
