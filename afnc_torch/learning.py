@@ -583,7 +583,8 @@ class GFNNLearner:
         return m.remove_rules(remove)
 
     def _adjust_widths(self, J: int, k_w: float) -> bool:
-        """Spec §2.4: shrink rule J's widths where the ERR share B_iJ <= 1/r (all when too few samples)."""
+        """Spec §2.4: shrink rule J's widths where the ERR share B_iJ <= 1/r (all of them when u(r+1) > N,
+        or for zero-order consequents, which have no per-input terms)."""
         cfg, m = self.config, self.model
         u, p, r = m.num_rules, m.num_terms, m.in_features
         if u * p <= self._count and m.order == 1:
@@ -612,10 +613,15 @@ class GFNNLearner:
         Phi = m.regressor(X)
         G = Phi.T @ Phi
         G.diagonal().add_(1.0 / self.config.rls_p0)
-        L = torch.linalg.cholesky(G)
-        P = torch.cholesky_inverse(L)
-        self.P = (P + P.T) / 2
-        m.weight.data.copy_(torch.cholesky_solve(Phi.T @ T, L).view(m.num_rules, m.num_terms, m.out_features))
+        L, info = torch.linalg.cholesky_ex(G)
+        if int(info) == 0:
+            P = torch.cholesky_inverse(L)
+        else:  # numerically indefinite (huge raw inputs): the pseudo-inverse
+            P = torch.linalg.pinv(G, hermitian=True)
+        P = (P + P.T) / 2
+        W = P @ (Phi.T @ T)
+        self.P = P
+        m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
 
     def _fit_recursive(self, xa, ta, Phi, A: _Arrays | None) -> None:
         if Phi is None:
