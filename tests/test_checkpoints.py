@@ -130,40 +130,30 @@ def corruptions():
         c["num_rules"] = 5
         card.write_text(json.dumps(c))
 
-    def garbage_with_matching_hash(st, card):
+    def rewrite(st, card, blob):
+        """Replace the tensor file and make the card's hash and size agree with it."""
         import hashlib
 
-        blob = b"\x00" * 64
         st.write_bytes(blob)
         c = json.loads(card.read_text())
         c["weights_sha256"], c["weights_bytes"] = hashlib.sha256(blob).hexdigest(), len(blob)
         card.write_text(json.dumps(c))
+
+    def edit_tensors(st, card, fn):
+        import safetensors.torch
+
+        t = safetensors.torch.load(st.read_bytes())
+        fn(t)
+        rewrite(st, card, safetensors.torch.save(t))
+
+    def garbage_with_matching_hash(st, card):
+        rewrite(st, card, b"\x00" * 64)
 
     def extra_tensor(st, card):
-        import hashlib
-
-        import safetensors.torch
-
-        t = safetensors.torch.load(st.read_bytes())
-        t["bogus"] = torch.zeros(1)
-        blob = safetensors.torch.save(t)
-        st.write_bytes(blob)
-        c = json.loads(card.read_text())
-        c["weights_sha256"], c["weights_bytes"] = hashlib.sha256(blob).hexdigest(), len(blob)
-        card.write_text(json.dumps(c))
+        edit_tensors(st, card, lambda t: t.update(bogus=torch.zeros(1)))
 
     def negative_widths(st, card):
-        import hashlib
-
-        import safetensors.torch
-
-        t = safetensors.torch.load(st.read_bytes())
-        t["widths"] = -t["widths"]
-        blob = safetensors.torch.save(t)
-        st.write_bytes(blob)
-        c = json.loads(card.read_text())
-        c["weights_sha256"], c["weights_bytes"] = hashlib.sha256(blob).hexdigest(), len(blob)
-        card.write_text(json.dumps(c))
+        edit_tensors(st, card, lambda t: t.update(widths=-t["widths"]))
 
     return [flip_byte, truncate, truncate_card, newer_version, bad_version, foreign_card, card_lacks_hash,
             card_lacks_model, wrong_rule_count_in_card, garbage_with_matching_hash, extra_tensor,
