@@ -368,7 +368,7 @@ def excitation_chunks(
                 qdd = arm.acceleration(q, qdot, tau, w)
                 xs.append(torch.cat([q, qdot, qdd], -1))
                 taus.append(tau)
-            state = arm.step(state, tau, float(t[j]), dt, w)  # tau and tau_d held over the step
+            state = arm.step(state, tau, (k + j) * dt, dt, w)  # tau and tau_d held over the step
         k += steps
         yield torch.stack(xs, 1).reshape(-1, 6), torch.stack(taus, 1).reshape(-1, 2)
 

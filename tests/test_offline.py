@@ -110,6 +110,18 @@ def test_excitation_pairs_are_the_arms_inverse_dynamics(disturbance_arms):
     assert sum(x.shape[0] for x, _ in chunks) == cfg.num_samples
 
 
+def test_excitation_with_per_arm_parameters():
+    """A plant with per-arm payloads: each arm's pairs are its own inverse dynamics."""
+    cfg = tiny(arms=3)
+    me = torch.tensor([1.0, 2.5, 4.0], dtype=torch.float64)
+    arm = TwoLinkArm(me=me)
+    for x, tau in excitation_chunks(cfg, plant=arm):
+        for b in range(3):
+            rows = slice(b * (x.shape[0] // 3), (b + 1) * (x.shape[0] // 3))
+            ref = TwoLinkArm(me=float(me[b])).inverse_dynamics(x[rows, :2], x[rows, 2:4], x[rows, 4:])
+            torch.testing.assert_close(tau[rows], ref, rtol=1e-9, atol=1e-8)
+
+
 def test_excitation_is_deterministic_and_chunking_invariant():
     a = list(excitation_chunks(tiny(chunk_steps=100)))
     b = list(excitation_chunks(tiny(chunk_steps=300)))
