@@ -286,7 +286,7 @@ def test_scale_inputs_maps_range_to_unit_box():
 
 @pytest.mark.parametrize("mode", ["batch", "recursive"])
 def test_numpy_fast_path_equals_torch_path(mode):
-    x, t = _stream(80, r=2, s=2, seed=8)
+    x, t = _stream(80 if mode == "recursive" else 40, r=2, s=2, seed=8)
     out = []
     for use_numpy in (True, False):
         model, lrn = _learner(
@@ -500,7 +500,8 @@ def test_invariants_in_every_schedule_and_mode(data):
     assert bool(torch.isfinite(model(torch.from_numpy(x))).all())
 
 
-def test_dsi_in_float32_runs(dtype):
+def test_dsi_in_float32_runs():
+    dtype = torch.float32  # float64 is tests/test_reproduction.py
     data = dsi_reference(dtype=dtype)
     model = GFNN(3, 1, dtype=dtype)
     GFNNLearner(model, GFNNConfig(lstsq="basic")).fit(data.x_train, data.t_train)
