@@ -307,9 +307,9 @@ def export_model(
     _check_model_type(model)
     st_path, card_path = model_paths(stem)
     tensors = {k: getattr(model, k).detach().to("cpu").contiguous().clone() for k in _MODEL_TENSORS}
-    blob = safetensors.torch.save(
-        tensors, metadata={"format": MODEL_KIND, "format_version": str(FORMAT_VERSION)}
-    )
+    # one metadata entry: safetensors writes several in no fixed order, and exports should be
+    # byte-reproducible
+    blob = safetensors.torch.save(tensors, metadata={"format": f"{MODEL_KIND} v{FORMAT_VERSION}"})
     lo = (model.input_offset - model.input_scale).tolist()
     hi = (model.input_offset + model.input_scale).tolist()
     card = {

@@ -414,3 +414,10 @@ def test_written_files_get_the_usual_permissions(tmp_path):
     ck = save_checkpoint(tmp_path / "c.pt", make_model())
     for p in (st, card, ck):
         assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~umask
+
+
+def test_export_is_byte_reproducible(tmp_path):
+    model = make_model()
+    a, _ = export_model(tmp_path / "a", model)
+    b, _ = export_model(tmp_path / "b", model)
+    assert a.read_bytes() == b.read_bytes()
