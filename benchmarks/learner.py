@@ -18,6 +18,7 @@ Writes benchmarks/results/learner.json. Torch and NumPy run single-threaded (the
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -104,26 +105,43 @@ def time_observe(learner, x, t) -> list[float]:
 
 
 def bench_per_sample(marks=(1_000, 10_000, 50_000), block=300, reps=7, batch_reps=5):
-    """Recursive: one stream; at each mark, `reps` blocks of `block` samples are timed and the best block
-    mean is reported (robust to other load on a shared machine) beside the median sample. Batch: a learner
-    state with N samples seen is loaded and a few samples are timed."""
+    """Recursive: one stream is run to each mark and the learner saved there; the saved learners are then
+    timed in interleaved blocks of `block` samples (round robin, `reps` rounds), so that load from other
+    processes hits every N alike; the best block mean is reported beside the median sample. Batch: a
+    learner state with N samples seen is loaded and a few samples are timed."""
     rows = []
-    x, t = stream(max(marks) + reps * block, seed=2)
+    x, t = stream(max(marks), seed=2)
     model, lrn = fixed_structure("recursive")
+    saved = []
     done = 0
     for n in marks:
         for i in range(done, n):
             lrn.observe(x[i], t[i])
-        times = time_observe(lrn, x[n : n + reps * block], t[n : n + reps * block])
-        done = n + reps * block
-        blocks = [statistics.fmean(times[j * block : (j + 1) * block]) for j in range(reps)]
+        done = n
+        saved.append((copy.deepcopy(model.state_dict()), copy.deepcopy(lrn.state_dict())))
+    learners = []
+    for msd, lsd in saved:
+        m2, l2 = fixed_structure("recursive")
+        m2.load_state_dict(msd)
+        l2.load_state_dict(lsd)
+        learners.append(l2)
+    xs, ts = stream(reps * block, seed=7)
+    blocks = [[] for _ in marks]
+    samples = [[] for _ in marks]
+    for rep in range(reps):
+        sl = slice(rep * block, (rep + 1) * block)
+        for j, l2 in enumerate(learners):
+            w = time_observe(l2, xs[sl], ts[sl])
+            blocks[j].append(statistics.fmean(w))
+            samples[j].extend(w)
+    for j, n in enumerate(marks):
         rows.append(
             {
                 "mode": "recursive",
                 "N": n,
                 "rules": model.num_rules,
-                "mean_ms": 1e3 * min(blocks),
-                "median_ms": 1e3 * statistics.median(times),
+                "mean_ms": 1e3 * min(blocks[j]),
+                "median_ms": 1e3 * statistics.median(samples[j]),
             }
         )
     for lstsq in ("minnorm", "basic"):
@@ -140,8 +158,8 @@ def bench_per_sample(marks=(1_000, 10_000, 50_000), block=300, reps=7, batch_rep
                 input_max=ones,
             )
             lrn.load_state_dict(state)
-            xs, ts = stream(batch_reps, seed=3)
-            w = time_observe(lrn, xs, ts)
+            xb, tb = stream(batch_reps, seed=3)
+            w = time_observe(lrn, xb, tb)
             rows.append(
                 {
                     "mode": f"batch ({lstsq})",
@@ -409,7 +427,7 @@ def main(argv=None) -> int:
     marks = (1_000, 2_000, 5_000) if args.quick else (1_000, 10_000, 50_000)
     out["per_sample"] = bench_per_sample(marks)
     print(f"\n1. per-sample time, u = {U}, r = {R}, s = {S}, fixed structure (cases B/D)")
-    print("(recursive: best mean of 7 blocks of 300 samples; batch: best of 5 samples)")
+    print("(recursive: best mean of 7 interleaved blocks of 300 samples; batch: best of 5 samples)")
     print(f"{'mode':18s} {'N':>7s} {'rules':>5s} {'best ms':>9s} {'median ms':>10s}")
     for row in out["per_sample"]:
         print(
