@@ -1,6 +1,6 @@
 """GFNN forward and regressor throughput (samples/s) beside a plain per-rule Python loop, same run.
 
-    python benchmarks/gfnn_forward.py [--quick] [--out benchmarks/results/gfnn_forward.json]
+    python benchmarks/gfnn_forward.py [--quick] [--threads N] [--out benchmarks/results/gfnn_forward.json]
 
 u in {6, 50, 200}, r = 6, s = 2, batch 1 and 65,536, float32. The baseline evaluates each rule in a
 Python loop over torch ops (the "one module per rule" pattern of weaker fuzzy repositories).
@@ -52,7 +52,10 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="shorter timings")
     ap.add_argument("--out", default="benchmarks/results/gfnn_forward.json")
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     min_time = 0.2 if args.quick else 1.0
     torch.manual_seed(0)
     r, s = 6, 2
