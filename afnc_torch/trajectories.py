@@ -41,6 +41,22 @@ def _tensor(value, name: str, dtype, device) -> Tensor:
     return t.detach().clone()
 
 
+def _frequency_and_phase(frequency, phase, amp: Tensor, dtype, device) -> tuple[Tensor, Tensor]:
+    """Frequency and phase as tensors broadcast to the amplitude's shape (copies); frequency >= 0."""
+    freq, ph = _tensor(frequency, "frequency", dtype, device), _tensor(phase, "phase", dtype, device)
+    try:
+        freq = torch.broadcast_to(freq, amp.shape).clone()
+        ph = torch.broadcast_to(ph, amp.shape).clone()
+    except RuntimeError:
+        raise ValueError(
+            f"frequency {tuple(freq.shape)} and phase {tuple(ph.shape)} must broadcast to amplitude "
+            f"{tuple(amp.shape)}"
+        ) from None
+    if bool((freq < 0).any()):
+        raise ValueError("frequency must be non-negative")
+    return freq, ph
+
+
 def _time(t, like: Tensor) -> Tensor:
     if isinstance(t, bool) or not isinstance(t, (int, float, Tensor)):
         raise TypeError(f"t must be a float or a tensor, got {type(t).__name__}")
@@ -69,17 +85,7 @@ class SumOfSines(nn.Module):
         amp = _tensor(amplitude, "amplitude", dtype, device)
         if amp.dim() not in (2, 3) or amp.shape[-1] < 1 or amp.shape[-2] < 1:
             raise ValueError(f"amplitude must have shape (K, m) or (B, K, m), got {tuple(amp.shape)}")
-        freq, ph = _tensor(frequency, "frequency", dtype, device), _tensor(phase, "phase", dtype, device)
-        try:
-            freq = torch.broadcast_to(freq, amp.shape).clone()
-            ph = torch.broadcast_to(ph, amp.shape).clone()
-        except RuntimeError:
-            raise ValueError(
-                f"frequency {tuple(freq.shape)} and phase {tuple(ph.shape)} must broadcast to amplitude "
-                f"{tuple(amp.shape)}"
-            ) from None
-        if bool((freq < 0).any()):
-            raise ValueError("frequency must be non-negative")
+        freq, ph = _frequency_and_phase(frequency, phase, amp, dtype, device)
         off = _tensor(offset, "offset", dtype, device)
         out_shape = amp.shape[:-2] + amp.shape[-1:]
         try:
@@ -245,17 +251,7 @@ class Disturbance(nn.Module):
             amp = amp * sc.unsqueeze(-1)
         else:
             amp = amp * sc
-        freq, ph = _tensor(frequency, "frequency", dtype, device), _tensor(phase, "phase", dtype, device)
-        try:
-            freq = torch.broadcast_to(freq, amp.shape).clone()
-            ph = torch.broadcast_to(ph, amp.shape).clone()
-        except RuntimeError:
-            raise ValueError(
-                f"frequency {tuple(freq.shape)} and phase {tuple(ph.shape)} must broadcast to amplitude "
-                f"{tuple(amp.shape)}"
-            ) from None
-        if bool((freq < 0).any()):
-            raise ValueError("frequency must be non-negative")
+        freq, ph = _frequency_and_phase(frequency, phase, amp, dtype, device)
         self.register_buffer("amplitude", amp.contiguous())
         self.register_buffer("frequency", freq)
         self.register_buffer("phase", ph)
