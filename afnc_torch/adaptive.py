@@ -15,6 +15,14 @@ projected as in eq. (17) (its radial component is removed when w_i is on the bou
 outward), then the Euler step is taken and the result is projected back onto the ball (radially). The
 second projection is what makes Theorem 4.1 hold after every discrete step: Euler along the tangent of a
 sphere leaves the sphere by O(dt^2), and a step from the interior can cross the boundary.
+
+Factored rate. When the rate has the form G = Phi^T R, as the mean rate of a block of L control steps
+does (Phi (L, N) the block's regressors, R (L, s) the steps' kappa e^T P b_i / L), the step needs W only
+through ||w_i||^2, w_i^T G_i = sum_l (Phi W)_li R_li and ||G_i||^2 = R_i^T (Phi Phi^T) R_i, and the new W
+is a per-column scale of W plus Phi^T (R times a per-column factor). :func:`projected_step_factored` is
+that specialisation of :func:`projected_step` (the same cases, the same arithmetic up to rounding, tested
+equal): given Phi W (which a controller computes anyway for its feed-forward) it makes one scale-and-add
+pass over W instead of the generic kernel's passes for G, the reductions, the step and the rescaling.
 """
 
 from __future__ import annotations
@@ -33,6 +41,8 @@ __all__ = [
     "adaptive_law_rate",
     "adaptive_law_step",
     "projected_step",
+    "projected_step_factored",
+    "FactoredLawStep",
     "CASE_NAMES",
 ]
 
@@ -111,6 +121,100 @@ def projected_step(W: Tensor, bound: Tensor, G: Tensor, dt: float | Tensor) -> L
         torch.where(on, BOUNDARY_INWARD, torch.where(over, CLIPPED, INTERIOR)),
     )
     return LawStep(W_new, case)
+
+
+class FactoredLawStep(NamedTuple):
+    """Result of :func:`projected_step_factored`: ``weight`` and ``case`` as :class:`LawStep`, and
+    ``norm2`` (..., s), ||w_i||^2 of the new weight as the step computes it (equal to the norm of
+    ``weight`` up to rounding: a caller may carry it to the next step instead of a pass over W)."""
+
+    weight: Tensor
+    case: Tensor
+    norm2: Tensor
+
+
+def projected_step_factored(
+    W: Tensor,
+    bound: Tensor,
+    phi: Tensor,
+    R: Tensor,
+    dt: float | Tensor,
+    *,
+    ff: Tensor | None = None,
+    norm2: Tensor | None = None,
+    gram: Tensor | None = None,
+    out: Tensor | None = None,
+) -> FactoredLawStep:
+    """:func:`projected_step` (eq. 17) for a rate of the form G = Phi^T R, without forming G.
+
+    The cases and the formulas are those of :func:`projected_step`; only the per-column quantities come
+    from small factors: with wn2 = ||w_i||^2, wg = w_i^T G_i = sum_l (Phi W)_li R_li, gg = ||G_i||^2 =
+    R_i^T (Phi Phi^T) R_i, coef = wg / wn2 on an outward boundary column (else 0) and a = 1 - dt coef,
+    the Euler step is a W + dt G, of squared norm a^2 wn2 + 2 a dt wg + dt^2 gg, and the radial
+    projection multiplies it by ``scale``; so the new W = (scale a) W + Phi^T (R scale dt), one pass.
+
+    Args:
+        W: current weights (..., N, s).
+        bound: the radii (..., s), >= 0.
+        phi: the factor Phi (..., L, N) (e.g. the regressors of a block of L steps, shared by a batch).
+        R: the factor R (..., L, s); the rate is G = Phi^T R (..., N, s) (for a block's mean rate of
+            eq. 14, R_li = kappa e_l^T P b_i / L).
+        dt: the step length (> 0), a float or a tensor broadcastable to (..., 1).
+        ff: optional Phi @ W (..., L, s) (a controller's feed-forward of the block); computed if None.
+        norm2: optional ||w_i||^2 (..., s) (e.g. the previous step's ``norm2``); computed if None.
+        gram: optional Phi @ Phi^T (..., L, L); computed if None.
+        out: optional tensor for the new W (may be ``W`` itself: updated in place; ``ff`` and ``norm2``
+            must then describe W before the call, as they do).
+    Returns:
+        :class:`FactoredLawStep` (weight, case, norm2).
+    """
+    if W.ndim < 2 or phi.ndim < 2 or R.ndim < 2:
+        raise ValueError("W, phi and R must have at least two dimensions: (..., N, s), (..., L, N), "
+                         "(..., L, s)")
+    N, s, L = W.shape[-2], W.shape[-1], phi.shape[-2]
+    if phi.shape[-1] != N or R.shape[-2:] != (L, s):
+        raise ValueError(f"phi must be (..., L, {N}) and R (..., L, {s}) for W (..., {N}, {s}); got "
+                         f"phi {tuple(phi.shape)}, R {tuple(R.shape)}")
+    if ff is not None and ff.shape[-2:] != (L, s):
+        raise ValueError(f"ff must be phi @ W of shape (..., {L}, {s}), got {tuple(ff.shape)}")
+    if out is not None and out.shape != W.shape:
+        raise ValueError(f"out must have the shape of W {tuple(W.shape)}, got {tuple(out.shape)}")
+    if isinstance(dt, Tensor) and dt.ndim:
+        dt = dt.reshape(dt.shape + (1,))
+    tiny = torch.finfo(W.dtype).tiny
+    tol = _boundary_tol(W.dtype)
+    ff = phi @ W if ff is None else ff
+    gram = phi @ phi.mT if gram is None else gram
+    wn2 = (W * W).sum(-2) if norm2 is None else norm2
+    wg = (ff * R).sum(-2)  # (..., s)
+    gg = (R * (gram @ R)).sum(-2)
+    b2 = bound * bound
+    on = wn2 >= b2 * (1 - tol)
+    outward = on & (wg > 0)
+    coef = torch.where(outward, wg / wn2.clamp_min(tiny), torch.zeros_like(wg))
+    a = 1 - dt * coef
+    nn2 = (a * a * wn2 + 2 * dt * a * wg + dt * dt * gg).clamp_min(0)
+    over = nn2 > b2
+    shrink = bound * (1 - 4 * torch.finfo(W.dtype).eps) / nn2.clamp_min(tiny).sqrt()
+    scale = torch.where(over, shrink, torch.ones_like(nn2))
+    Rs = R * (scale * dt).unsqueeze(-2)
+    alpha = (scale * a).unsqueeze(-2)
+    phi_t = phi.mT
+    if W.ndim == 2 and phi.ndim == 2:  # one pass: scale in place, then a rank-L update in place
+        if out is W:
+            out.mul_(alpha)  # (torch.mul with out=W aliasing its input is several times slower)
+        else:
+            out = torch.mul(W, alpha, out=out) if out is not None else W * alpha
+        out.addmm_(phi_t.contiguous(), Rs)
+    else:
+        new = W * alpha + phi_t @ Rs
+        out = new if out is None else out.copy_(new)
+    case = torch.where(
+        outward,
+        BOUNDARY_PROJECTED,
+        torch.where(on, BOUNDARY_INWARD, torch.where(over, CLIPPED, INTERIOR)),
+    )
+    return FactoredLawStep(out, case, scale * scale * nn2)
 
 
 def adaptive_law_step(

@@ -9,9 +9,12 @@ ellipse) is shared, so the regressor Phi(z_bar_d) is computed once for all plant
 
 The controller :class:`FrozenAFNCBatch` follows the AFNC's block scheme exactly (the feed-forward
 W^T Phi of a block of ``update_every`` steps in one matmul, the law integrated once per block with the
-block's mean rate, via the project's kernel :func:`afnc_torch.adaptive.projected_step`), batched over the
-plants. :func:`evaluate_population` runs the closed loop in groups of plants and streams the per-trial
-error sums, so memory is O(B) whatever the duration. Library code: returns records, logs nothing.
+block's mean rate), batched over the plants. The block's mean rate is Phi^T R with Phi (L, N) shared by
+all plants, so the law runs through the project's factored kernel
+:func:`afnc_torch.adaptive.projected_step_factored` (eq. 17 from the feed-forward Phi W, R and the small
+Gram matrix Phi Phi^T; one in-place scale-and-add pass over W, tested equal to ``projected_step``).
+:func:`evaluate_population` runs the closed loop in groups of plants and streams the per-trial error
+sums, so memory is O(B) whatever the duration. Library code: returns records, logs nothing.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .adaptive import projected_step
+from .adaptive import projected_step_factored
 from .control import AFNCConfig, _AdaptiveNetworkController, pd_gain_matrix
 from .gfnn import GFNN
 from .simulate import desired_signals
@@ -110,11 +113,15 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         K, G_hat: as :class:`~afnc_torch.control.AFNC`.
         config: an :class:`~afnc_torch.control.AFNCConfig`; its pd, kappa, Q_scale, margin,
             update_every and adapt are used (learning is off by construction).
-        compile: run the law's kernel through ``torch.compile`` (one fused loop instead of a dozen
-            passes over W; same arithmetic up to rounding; the first call compiles, tens of seconds).
+        compile: run the law's per-column arithmetic through ``torch.compile`` (the pass over W stays
+            the same in-place matrix update; the first call compiles, seconds).
     State: ``weight`` (B, N, m) with N = u*p (rule-major, eq. 3), ``bound`` (B, m). The weights are stored
-    as ``weight_nbm`` (N, B, m) (``weight`` is a permuted view), so the feed-forward of a block and the
-    law's rate are each one matrix product over all plants, (L, N) @ (N, B*m) and (N, L) @ (L, B*m).
+    as ``weight_nbm`` (N, B, m) (``weight`` is a permuted view), so the feed-forward of a block is one
+    matrix product over all plants, (L, N) @ (N, B*m), and the law's step one rank-L in-place update
+    of that (N, B*m) matrix, W <- W diag(alpha) + Phi^T R'
+    (:func:`~afnc_torch.adaptive.projected_step_factored`).
+    ||w_i||^2 is computed exactly once per block, after the law's step (it also serves
+    :meth:`weight_norms`), and cached until ``weight_nbm`` changes.
     """
 
     name = "afnc_frozen_batch"
@@ -151,7 +158,8 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         # phi below this is flushed to zero, as the AFNC does (1e-150 in float64); in float32 a
         # subnormal-free margin: subnormal operands slow every product by orders of magnitude
         self._flush = 1e-150 if K.dtype == torch.float64 else 1e-30
-        self._law = _compiled_projected_step() if compile else projected_step
+        self._law = _compiled_projected_step() if compile else projected_step_factored
+        self._norm2_cache: tuple | None = None  # (weight tensor, its _version, ||w_i||^2 (B*m,))
         self.register_buffer("_pb_pd", torch.cat([self.PB, self.pd_gain_T], 1), persistent=False)
 
     @property
@@ -173,6 +181,7 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
             self._phi = phi.masked_fill(phi.abs() < self._flush, 0.0)
             N = self._phi.shape[1]
             self._ff = (self._phi @ self.weight_nbm.view(N, -1)).view(-1, self.batch, self.m)  # (L, B, m)
+            self._gram = self._phi @ self._phi.t()  # (L, L)
         else:
             self._phi = None
             self._ff = zd.new_zeros(zd.shape[0], self.batch, self.m)
@@ -198,22 +207,36 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
             return
         n = k - self._k0 + 1
         N = self._phi.shape[1]
-        rate = self._phi[:n].t() @ self._R[:n].view(n, -1)  # (N, B*m)
-        rate *= self.kappa / n  # the block's mean of kappa Phi e^T P b_i
-        # the kernel projects every column w_i separately, so all B*m columns go as one (N, B*m) matrix:
-        # contiguous, reduced over its rows
-        res = self._law(self.weight_nbm.view(N, -1), self.bound.view(-1), rate, n * self.dt)
-        self.weight_nbm = res.weight.view(N, self.batch, self.m)
-        self.law_cases += torch.nn.functional.one_hot(res.case.view(self.batch, self.m), 4).sum(0).t()
+        # the block's mean rate of kappa Phi e^T P b_i is Phi^T R with R = kappa / n * [e_l^T P b_i];
+        # every column w_i is projected separately, so all B*m columns go as one (N, B*m) matrix
+        R = self._R[:n].view(n, -1) * (self.kappa / n)
+        W = self.weight_nbm.view(N, -1)
+        norm2 = self._norm2()
+        res = self._law(W, self.bound.view(-1), self._phi[:n], R, n * self.dt,
+                        ff=self._ff[:n].view(n, -1), norm2=norm2, gram=self._gram[:n, :n], out=W)
+        cols = torch.arange(self.m, device=res.case.device).repeat(self.batch)
+        self.law_cases += torch.bincount(res.case * self.m + cols, minlength=4 * self.m).view(4, self.m)
+        self._norm2_cache = None
+        self._norm2()  # exact, from the new W (the next step's ||w_i||^2 and weight_norms')
+
+    def _norm2(self) -> Tensor:
+        """||w_i||^2 (B*m,) of the current W, exact (the sum over the N rows as one matrix product: an
+        outer-dimension reduction with torch's norm is ten times slower on CPU); cached per W version."""
+        W = self.weight_nbm
+        c = self._norm2_cache
+        if c is not None and c[0] is W and c[1] == W._version:
+            return c[2]
+        if W.shape[0] == 0:
+            out = W.new_zeros(self.batch * self.m)
+        else:
+            flat = W.view(W.shape[0], -1)
+            out = (W.new_ones(1, W.shape[0]) @ (flat * flat)).view(-1)
+        self._norm2_cache = (W, W._version, out)
+        return out
 
     def weight_norms(self) -> Tensor:
-        """||w_i|| (B, m) per plant (the sum over the N rows as one matrix product: an outer-dimension
-        reduction with torch's norm is ten times slower on CPU)."""
-        W = self.weight_nbm
-        if W.shape[0] == 0:
-            return W.new_zeros(self.batch, self.m)
-        ones = W.new_ones(1, W.shape[0])
-        return (ones @ (W * W).view(W.shape[0], -1)).view(self.batch, self.m).sqrt()
+        """||w_i|| (B, m) per plant (exact; cached between changes of W, see ``_norm2``)."""
+        return self._norm2().view(self.batch, self.m).sqrt()
 
     def stats(self) -> dict[str, Any]:
         return {"rules": self.policy.num_rules, "w_norm": self.weight_norms().amax(0),
@@ -227,9 +250,9 @@ _COMPILED: dict = {}
 
 
 def _compiled_projected_step():
-    """``torch.compile`` of the project's law kernel, built once per process."""
+    """``torch.compile`` of the project's factored law kernel, built once per process."""
     if "law" not in _COMPILED:
-        _COMPILED["law"] = torch.compile(projected_step, dynamic=False)
+        _COMPILED["law"] = torch.compile(projected_step_factored, dynamic=False)
     return _COMPILED["law"]
 
 

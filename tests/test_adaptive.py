@@ -17,6 +17,7 @@ from afnc_torch.adaptive import (
     adaptive_law_rate,
     adaptive_law_step,
     projected_step,
+    projected_step_factored,
 )
 from afnc_torch.gfnn import GFNN
 from afnc_torch.lyapunov import companion_matrix, input_matrix, lyap
@@ -134,6 +135,82 @@ def test_batch_equals_loop(dtype):
         one = adaptive_law_step(W[b], bound[b], phi[b], e[b], PB, float(kappa[b]), 0.01)
         torch.testing.assert_close(res.weight[b], one.weight)
         assert res.case[b].tolist() == one.case.tolist()
+
+
+def _factored_case(seed, batch, dtype=torch.float64):
+    """W, bound, Phi, R, dt with every case of (17) among the columns: interior (small steps), a step
+    from the interior that crosses the sphere (large ones), columns on the sphere pushed out and in,
+    and zero radii with zero weights."""
+    g = torch.Generator().manual_seed(seed)
+    N, s, L = 3 + seed % 11, 1 + seed % 4, 1 + seed % 10
+    scale = 10.0 ** float(torch.randint(-2, 3, (), generator=g))
+
+    def randn(*shape):
+        return torch.randn(*batch, *shape, generator=g, dtype=torch.float64) * scale
+
+    W = randn(N, s)
+    phi = randn(L, N) / scale
+    R = randn(L, s) / scale * 10.0 ** float(torch.randint(-3, 2, (), generator=g))
+    kind = torch.randint(0, 4, (*batch, s), generator=g)  # 0 on the sphere, 1 inside, 2 far inside, 3 zero
+    margin = torch.where(kind == 0, 1.0, torch.where(kind == 1, 1.05, 3.0)).to(torch.float64)
+    bound = W.norm(dim=-2) * margin
+    W = W.masked_fill((kind == 3).unsqueeze(-2), 0.0)
+    bound = bound.masked_fill(kind == 3, 0.0)
+    dt = 10.0 ** float(torch.randint(-3, 1, (), generator=g))
+    return W.to(dtype), bound.to(dtype), phi.to(dtype), R.to(dtype), dt
+
+
+@pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
+def test_factored_step_equals_generic(batch):
+    """projected_step_factored(W, bound, Phi, R) is projected_step(W, bound, Phi^T R) to rounding,
+    over a seeded sweep of sizes, scales and step lengths covering every case of (17)."""
+    seen = set()
+    for seed in range(60):
+        W, bound, phi, R, dt = _factored_case(seed, batch)
+        ref = projected_step(W, bound, phi.mT @ R, dt)
+        seen.update(ref.case.flatten().tolist())
+        variants = [
+            projected_step_factored(W, bound, phi, R, dt),
+            projected_step_factored(W, bound, phi, R, dt, ff=phi @ W, norm2=(W * W).sum(-2),
+                                    gram=phi @ phi.mT),
+            projected_step_factored(W.clone(), bound, phi, R, torch.tensor(dt, dtype=W.dtype)),
+        ]
+        Wc = W.clone()
+        variants.append(projected_step_factored(Wc, bound, phi, R, dt, ff=phi @ W, out=Wc))  # in place
+        assert variants[-1].weight.data_ptr() == Wc.data_ptr()
+        tol = dict(rtol=1e-12, atol=1e-13 * float(bound.max().clamp_min(1e-300)))
+        for res in variants:
+            torch.testing.assert_close(res.weight, ref.weight, **tol)
+            assert torch.equal(res.case, ref.case), (seed, res.case, ref.case)
+            torch.testing.assert_close(res.norm2, (res.weight * res.weight).sum(-2), rtol=1e-12, atol=1e-300)
+            assert bool((res.weight.norm(dim=-2) <= bound).all())
+    assert seen == {INTERIOR, BOUNDARY_INWARD, BOUNDARY_PROJECTED, CLIPPED}
+
+
+def test_factored_step_tensor_dt_float32_and_raises():
+    W, bound, phi, R, _ = _factored_case(5, (4,))
+    dt = torch.tensor([1e-3, 1e-2, 1e-1, 1.0], dtype=torch.float64)
+    ref = projected_step(W, bound, phi.mT @ R, dt)
+    res = projected_step_factored(W, bound, phi, R, dt)
+    torch.testing.assert_close(res.weight, ref.weight, rtol=1e-12, atol=1e-12)
+    assert torch.equal(res.case, ref.case)
+    # float32: the same to float32 rounding, and the ball holds
+    args32 = [x.float() for x in (W, bound, phi, R)]
+    res32 = projected_step_factored(*args32, dt.float())
+    torch.testing.assert_close(res32.weight.double(), ref.weight, rtol=1e-4, atol=1e-4 * float(bound.max()))
+    assert bool((res32.weight.norm(dim=-2) <= args32[1] * (1 + 1e-6)).all())
+    with pytest.raises(ValueError, match="at least two"):
+        projected_step_factored(W[0, :, 0], bound[0], phi[0], R[0], 0.1)
+    with pytest.raises(ValueError, match="phi must be"):
+        projected_step_factored(W, bound, phi[..., :-1], R, 0.1)
+    with pytest.raises(ValueError, match="phi must be"):
+        projected_step_factored(W, bound, phi, R[..., :-1, :], 0.1)
+    with pytest.raises(ValueError, match="ff must be"):
+        projected_step_factored(W, bound, phi, R, 0.1, ff=R[..., :-1, :])
+    before = W.clone()
+    with pytest.raises(ValueError, match="out must"):
+        projected_step_factored(W, bound, phi, R, 0.1, out=W[:1])
+    assert torch.equal(W, before)
 
 
 def test_optimizer_matches_kernel_and_holds_bound():
