@@ -368,6 +368,9 @@ class AFNCConfig:
         learn_gate: learn only while max |e| (rad) is below this (inf: always).
         order: G-FNN consequent order (1: first-order TSK, the spec's default).
         gfnn: the learner's GFNNConfig as a dict (see :class:`~afnc_torch.GFNNConfig`).
+        warm_p0: warm start only (a ``model`` given to :class:`AFNC`): the RLS covariance of the loaded
+            rules' unknowns, P = warm_p0 * I (None: the learner's ``rls_p0``, as for new rules). A small
+            value says "confidence in the trained W": the first samples refine it instead of replacing it.
     """
 
     pd: str = "inverse_gain"
@@ -384,6 +387,7 @@ class AFNCConfig:
     learn_gate: float = math.inf
     order: int = 1
     gfnn: dict = dataclasses.field(default_factory=dict)
+    warm_p0: float | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -397,8 +401,10 @@ class AFNCConfig:
             raise ValueError(
                 f"unknown acceleration {self.acceleration!r}; choose one of {list(ACCELERATIONS)}"
             )
-        for name in ("kappa", "Q_scale", "margin", "learning_phase_s", "learn_gate"):
+        for name in ("kappa", "Q_scale", "margin", "learning_phase_s", "learn_gate", "warm_p0"):
             v = getattr(self, name)
+            if v is None and name == "warm_p0":
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or v <= 0:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if self.margin < 1:
@@ -432,7 +438,12 @@ class AFNC(_AdaptiveNetworkController):
         K: (m, 2m) = [K_2 K_1]. G_hat: nominal input gain (m, m) (for the arm, M(q_nominal)^-1).
         config: :class:`AFNCConfig`. input_range: (mins, maxs) of the 3m inputs (the learner's range,
             used for scaling when ``gfnn["scale_inputs"]``).
-        model: optional initial network (warm start); copied into the learner's network.
+        model: optional initial network (warm start); copied into the learner's network, whose RLS
+            covariance for the loaded rules is ``config.warm_p0 * I`` when that is set.
+        learner_state: optional ``GFNNLearner.state_dict()`` saved with ``model`` (a ``.pt`` resume file,
+            :func:`~afnc_torch.checkpoints.save_checkpoint`): the learner continues from its covariance,
+            its window of recent samples (the most recent ``window`` of them) and its sample count, under
+            this controller's learner settings (``config.gfnn``) and input range. Needs ``model``.
 
     Only one plant (B = 1) per controller: the learner is sequential.
     """
@@ -440,7 +451,7 @@ class AFNC(_AdaptiveNetworkController):
     name = "afnc"
 
     def __init__(self, K: Tensor, G_hat: Tensor | None, config: AFNCConfig | None = None, *,
-                 input_range=None, model: GFNN | None = None) -> None:
+                 input_range=None, model: GFNN | None = None, learner_state: dict | None = None) -> None:
         config = AFNCConfig() if config is None else config
         if not isinstance(config, AFNCConfig):
             raise TypeError(f"config must be an AFNCConfig, got {type(config).__name__}")
@@ -466,6 +477,14 @@ class AFNC(_AdaptiveNetworkController):
             if not isinstance(model, GFNN) or model.in_features != r or model.out_features != self.m:
                 raise ValueError(f"model must be a GFNN with {r} inputs and {self.m} outputs")
             self.model.load_state_dict(model.state_dict())
+            if learner_state is not None:
+                self.learner.load_state_dict(_adopt_learner_state(self.learner, learner_state))
+            elif config.warm_p0 is not None and self.learner.P is not None:
+                P = torch.zeros_like(self.learner.P)
+                P.diagonal().fill_(config.warm_p0)
+                self.learner.P = P
+        elif learner_state is not None:
+            raise ValueError("learner_state needs the model it was saved with (model=)")
         self.law = AdaptiveLaw(self.policy, kappa=config.kappa, PB=self.PB, margin=config.margin)
         self._sync_policy()
         self.learner_cases = {"first": 0, "A": 0, "B": 0, "C": 0, "D": 0}
@@ -538,3 +557,41 @@ class AFNC(_AdaptiveNetworkController):
         rec, self._last_record = self._last_record, None
         out["learner_case"] = rec.case if rec is not None else ""
         return out
+
+
+def _adopt_learner_state(learner: GFNNLearner, state: dict) -> dict:
+    """A saved learner state re-packed for ``learner`` (its own config, window size and input range):
+    the covariance and the sample count as saved, the most recent samples of the saved window in order.
+
+    Raises:
+        ValueError: not a learner state, or a covariance that does not fit the learner's network.
+    """
+    if not isinstance(state, dict) or not {"data_x", "data_t", "count", "pos", "P", "num_seen"} <= set(state):
+        raise ValueError("learner_state is not a GFNNLearner state dict")
+    if learner.config.consequents != "recursive":
+        raise ValueError("learner_state needs the recursive learner (gfnn.consequents='recursive')")
+    own = learner.state_dict()
+    X, T = torch.as_tensor(state["data_x"]), torch.as_tensor(state["data_t"])
+    count, pos = int(state["count"]), int(state["pos"])
+    if X.ndim != 2 or X.shape[1] != own["data_x"].shape[1] or T.shape != (X.shape[0], own["data_t"].shape[1]):
+        raise ValueError(f"learner_state holds samples of shape {tuple(X.shape)}, {tuple(T.shape)}; the "
+                         f"learner needs (n, {own['data_x'].shape[1]}), (n, {own['data_t'].shape[1]})")
+    if not 0 <= count <= X.shape[0]:
+        raise ValueError(f"learner_state count {count} does not fit its {X.shape[0]} stored samples")
+    saved_recursive = dict(state.get("config") or {}).get("consequents", "recursive") == "recursive"
+    if saved_recursive and count == X.shape[0]:  # a full ring: oldest sample at pos
+        order = torch.arange(count).add(pos).remainder(count)
+    else:
+        order = torch.arange(count)
+    X, T = X[order], T[order]
+    window = learner.config.window
+    n = min(count, window)
+    out = dict(own)
+    out["data_x"] = own["data_x"].new_zeros(own["data_x"].shape)
+    out["data_t"] = own["data_t"].new_zeros(own["data_t"].shape)
+    out["data_x"][:n] = X[count - n:].to(out["data_x"])
+    out["data_t"][:n] = T[count - n:].to(out["data_t"])
+    out["count"], out["pos"] = n, n % window
+    out["num_seen"] = int(state["num_seen"])
+    out["P"] = None if state["P"] is None else torch.as_tensor(state["P"])
+    return out

@@ -27,6 +27,7 @@ from .trajectories import Disturbance, EllipseTrajectory
 __all__ = [
     "CONTROLLERS",
     "DEFAULT_GFNN",
+    "WARM_START",
     "ReproduceConfig",
     "apply_override",
     "build",
@@ -56,6 +57,19 @@ DEFAULT_GFNN: dict[str, Any] = {
     "prune_underdetermined": True,
     "first_rule_regressor": "standard",
 }
+
+
+#: what ``afnc reproduce --init MODEL`` adds to the config before the user's ``--set`` (which overrides
+#: them): the loaded model is kept and refined, not relearned (measured in docs/offline.md, "Warm start")
+WARM_START: tuple[str, ...] = (
+    "afnc.warm_p0=0.03",  # RLS covariance of the loaded rules: confidence in the trained W
+    "afnc.learn_gate=0.05",  # learn only from an arm that tracks (docs/reproduce.md, "Why", items 2-3)
+    "afnc.w0_policy=every_sample",  # the controller's W follows the learner's refined estimate
+    "afnc.gfnn.forgetting=1.0",  # no covariance wind-up along the directions the path does not excite
+    "afnc.gfnn.k_err=0",  # no pruning: the window holds path data only, on which ERR misjudges the rules
+    "afnc.gfnn.k_w=1.0",  # keep the trained widths (case C reshaping breaks the trained model)
+    "afnc.gfnn.rls_refit=false",  # a refit over the window would restart W from zero
+)
 
 
 @dataclasses.dataclass
@@ -250,8 +264,11 @@ def _input_range(cfg: ReproduceConfig, dtype=torch.float64):
     return (-peak).tolist(), peak.tolist()
 
 
-def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None):
-    """(plant, trajectory, controller) for a config; ``controller`` overrides ``cfg.controller``."""
+def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, learner_state=None):
+    """(plant, trajectory, controller) for a config; ``controller`` overrides ``cfg.controller``.
+
+    ``model`` (a GFNN) and ``learner_state`` (its learner's ``state_dict``) warm-start the AFNC (see
+    :class:`~afnc_torch.AFNC`); :data:`WARM_START` lists the settings ``afnc reproduce --init`` adds."""
     cfg.validate()
     name = cfg.controller if controller is None else controller
     if name not in CONTROLLERS:
@@ -285,15 +302,16 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None):
                              Q=cfg.afnc.Q_scale * torch.eye(4, dtype=dtype),
                              update_every=cfg.afnc.update_every)
     else:
-        ctrl = AFNC(K, G_hat, cfg.afnc, input_range=_input_range(cfg), model=model)
+        ctrl = AFNC(K, G_hat, cfg.afnc, input_range=_input_range(cfg), model=model,
+                    learner_state=learner_state)
     return plant, traj, ctrl
 
 
-def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, model=None
-        ) -> tuple[SimulationRecord, Any]:
+def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, model=None,
+        learner_state=None) -> tuple[SimulationRecord, Any]:
     """Build and simulate; returns (record, controller)."""
     torch.manual_seed(int(cfg.seed))
-    plant, traj, ctrl = build(cfg, controller, model=model)
+    plant, traj, ctrl = build(cfg, controller, model=model, learner_state=learner_state)
     x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0, trial_length=cfg.trial_length,
                    callback=callback)

@@ -1,11 +1,12 @@
 """`afnc reproduce` and `afnc compare` write every file they promise; configs round trip; bad input."""
 
 import json
+from pathlib import Path
 
 import pytest
 
 from afnc_torch.cli import main
-from afnc_torch.experiment import ReproduceConfig, apply_override
+from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override
 
 
 def test_reproduce_writes_every_file(tmp_path, capsys):
@@ -88,3 +89,72 @@ def test_overrides_and_unknown_keys(tmp_path, capsys):
     ):
         with pytest.raises(ValueError):
             ReproduceConfig.from_dict(bad_cfg)
+
+
+SHIPPED = Path(__file__).resolve().parents[1] / "models" / "two_link_inverse"
+
+
+def _run_dir(logdir):
+    runs = sorted((logdir / "reproduce").iterdir())
+    assert len(runs) == 1
+    return runs[0]
+
+
+def test_init_adds_the_warm_start_settings(tmp_path, capsys):
+    """--init adds experiment.WARM_START before the user's --set (which overrides them); a config.json
+    given with --config is taken as it is; without --init nothing is added (the cold start)."""
+    argv = ["reproduce", "--duration", "0.05", "--init", str(SHIPPED), "--set", "afnc.learn_gate=0.1"]
+    assert main(argv + ["--logdir", str(tmp_path / "a")]) == 0
+    run = _run_dir(tmp_path / "a")
+    cfg = json.loads((run / "config.json").read_text())
+    expect = ReproduceConfig()
+    for s in WARM_START:
+        expect = apply_override(expect, s)
+    expect = apply_override(apply_override(expect, "duration=0.05"), "afnc.learn_gate=0.1")
+    assert cfg == expect.to_dict()
+    assert cfg["afnc"]["warm_p0"] == 0.03 and cfg["afnc"]["w0_policy"] == "every_sample"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["final_rules"] == 16 and summary["init"] == str(SHIPPED)
+    # rerun from that config.json with another value: --config is not overwritten by WARM_START
+    cfg["afnc"]["warm_p0"] = 0.5
+    (tmp_path / "c.json").write_text(json.dumps(cfg))
+    argv = ["reproduce", "--config", str(tmp_path / "c.json"), "--init", str(SHIPPED)]
+    assert main(argv + ["--logdir", str(tmp_path / "b")]) == 0
+    assert json.loads((_run_dir(tmp_path / "b") / "config.json").read_text())["afnc"]["warm_p0"] == 0.5
+    # the cold start is unchanged
+    assert main(["reproduce", "--duration", "0.05", "--logdir", str(tmp_path / "c")]) == 0
+    assert json.loads((_run_dir(tmp_path / "c") / "config.json").read_text()) == apply_override(
+        ReproduceConfig(), "duration=0.05").to_dict()
+    capsys.readouterr()
+
+
+def test_init_from_a_resume_file(tmp_path, capsys):
+    """--init FILE.pt: the network and its learner's state (covariance, window, sample count) continue."""
+    import torch
+
+    from afnc_torch.checkpoints import load_model, save_checkpoint
+    from afnc_torch.cli.reproduce import load_init
+    from afnc_torch.experiment import DEFAULT_GFNN, _input_range
+    from afnc_torch.learning import GFNNConfig, GFNNLearner
+
+    model = load_model(SHIPPED, dtype=torch.float64)[0]
+    learner = GFNNLearner(model, GFNNConfig.from_dict(dict(DEFAULT_GFNN, input_range=_input_range(
+        ReproduceConfig()))))
+    learner.P = 0.5 * torch.eye(learner.P.shape[0], dtype=torch.float64)
+    learner.num_seen = 1234
+    save_checkpoint(tmp_path / "w.pt", model, learner)
+    loaded, state = load_init(tmp_path / "w.pt")
+    torch.testing.assert_close(loaded.weight, model.weight)
+    torch.testing.assert_close(state["P"], learner.P)
+    argv = ["reproduce", "--duration", "0.05", "--init", str(tmp_path / "w.pt"), "--logdir", str(tmp_path)]
+    assert main(argv) == 0
+    summary = json.loads((_run_dir(tmp_path) / "summary.json").read_text())
+    assert summary["final_rules"] == 16
+    # an export gives no learner state; a resume file without a learner neither
+    assert load_init(SHIPPED)[1] is None
+    save_checkpoint(tmp_path / "n.pt", model)
+    assert load_init(tmp_path / "n.pt")[1] is None
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    assert main(["reproduce", "--init", str(tmp_path / "bad.pt"), "--logdir", str(tmp_path / "x")]) == 2
+    assert "not a readable checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()  # refused before any run directory was made

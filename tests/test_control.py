@@ -2,6 +2,7 @@
 law following the learner's rule edits, and bad input."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -14,7 +15,14 @@ from afnc_torch.control import (
     RBFController,
     pd_gain_matrix,
 )
-from afnc_torch.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, build
+from afnc_torch.experiment import (
+    DEFAULT_GFNN,
+    WARM_START,
+    ReproduceConfig,
+    _input_range,
+    apply_override,
+    build,
+)
 
 K = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])
 M_NOM = torch.tensor([[4.54, 1.57], [1.57, 0.97]], dtype=torch.float64)
@@ -156,6 +164,9 @@ def test_bad_input():
         dict(update_every=0),
         dict(order=2),
         dict(gfnn={"bogus": 1}),
+        dict(warm_p0=0.0),
+        dict(warm_p0=-1.0),
+        dict(warm_p0=math.nan),
     ):
         with pytest.raises(ValueError):
             AFNCConfig(**bad)
@@ -196,3 +207,104 @@ def test_model_reading_is_computed_torque():
 
     rec, _ = run(cfg, "pd_exact_ff")
     assert float(rec.trial_rmse[2, 0].max()) < 0.01
+
+
+# ---------------------------------------------------------------------------------------------- warm start
+SHIPPED = Path(__file__).resolve().parents[1] / "models" / "two_link_inverse"
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    from afnc_torch.checkpoints import load_model
+
+    return load_model(SHIPPED, dtype=torch.float64)[0]
+
+
+def _warm_config(**kw):
+    cfg = ReproduceConfig(**kw)
+    for s in WARM_START:
+        cfg = apply_override(cfg, s)
+    return cfg
+
+
+def test_warm_p0_sets_the_loaded_rules_covariance(shipped):
+    """The learner's RLS covariance of the loaded rules: warm_p0 * I when set, else rls_p0 * I (a new
+    rule's, the cold learner's); the learner's network holds the loaded model."""
+    M = shipped.num_rules * shipped.num_terms
+    for warm_p0, expect in ((None, DEFAULT_GFNN["rls_p0"]), (0.03, 0.03)):
+        ctrl = AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN), warm_p0=warm_p0), input_range=RANGE,
+                    model=shipped)
+        torch.testing.assert_close(ctrl.learner.P, expect * torch.eye(M, dtype=torch.float64))
+        torch.testing.assert_close(ctrl.model.weight, shipped.weight)
+        torch.testing.assert_close(ctrl.policy.weight, shipped.weight)
+    # a cold start has no loaded rules: warm_p0 changes nothing
+    ctrl = AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN), warm_p0=0.03), input_range=RANGE)
+    assert ctrl.learner.P.shape == (0, 0)
+
+
+def test_warm_start_keeps_and_refines_the_loaded_model(shipped):
+    """`afnc reproduce --init`'s settings (WARM_START), learning on: the loaded rules stay (count within
+    the budget max(max_rules, loaded rules), centres and widths unchanged), the learner refines W from
+    the samples of the tracking arm and the controller follows it, and the arm tracks far better than
+    the cold start over 2 s (trial 2: 0.10 / 0.09 rad against the cold start's 2.05 / 0.52)."""
+    from afnc_torch.experiment import run
+
+    cfg = _warm_config(duration=2.0)
+    warm, ctrl = run(cfg, model=shipped)
+    cold, _ = run(ReproduceConfig(duration=2.0))
+    u = shipped.num_rules
+    budget = max(cfg.afnc.gfnn["max_rules"], u)
+    assert int(warm.rules.min()) == u and int(warm.rules.max()) <= budget
+    torch.testing.assert_close(ctrl.model.centers, shipped.centers, rtol=0, atol=0)
+    torch.testing.assert_close(ctrl.model.widths, shipped.widths, rtol=0, atol=0)
+    assert ctrl.learner.num_seen > 0 and ctrl.syncs == ctrl.learner.num_seen  # every sample re-taken
+    assert not torch.equal(ctrl.model.weight, shipped.weight)  # refined
+    # the gate: no sample from the start-up transient (every learned sample had max |e| < 0.05)
+    assert ctrl.learner.num_seen < 100
+    assert bool((warm.trial_rmse[1, 0] < cold.trial_rmse[1, 0]).all())
+    assert float(warm.trial_rmse[1, 0].max()) < 0.15
+
+
+def test_warm_start_from_a_learner_state(shipped):
+    """A saved learner state (a .pt resume file) continues: its covariance and sample count as saved, the
+    most recent samples of its window (in order) re-packed into this learner's window."""
+    from afnc_torch.learning import GFNNConfig, GFNNLearner
+
+    g = torch.Generator().manual_seed(3)
+    cfg = dict(DEFAULT_GFNN, input_range=RANGE, window=5)
+    net = shipped.__class__(6, 2, dtype=torch.float64)
+    net.load_state_dict(shipped.state_dict())
+    saved = GFNNLearner(net, GFNNConfig.from_dict(cfg))
+    lo, hi = torch.tensor(RANGE[0], dtype=torch.float64), torch.tensor(RANGE[1], dtype=torch.float64)
+    X = lo + (hi - lo) * torch.rand(8, 6, generator=g, dtype=torch.float64)  # 8 samples: the ring wraps
+    T = 10 * torch.randn(8, 2, generator=g, dtype=torch.float64)
+    for x, t in zip(X, T):
+        saved.observe(x, t)
+    state = saved.state_dict()
+    acfg = AFNCConfig(gfnn=dict(DEFAULT_GFNN, window=3, k_err=0.0, k_w=1.0), warm_p0=0.03)
+    ctrl = AFNC(K, G_HAT, acfg, input_range=RANGE, model=net, learner_state=state)
+    own = ctrl.learner.state_dict()
+    torch.testing.assert_close(own["P"], saved.P)
+    assert own["num_seen"] == 8 and own["count"] == 3
+    torch.testing.assert_close(own["data_x"], X[5:])
+    torch.testing.assert_close(own["data_t"], T[5:])
+    # a larger window keeps all five of the saved window's samples, oldest first
+    acfg = AFNCConfig(gfnn=dict(DEFAULT_GFNN, window=10, k_err=0.0, k_w=1.0))
+    own = AFNC(K, G_HAT, acfg, input_range=RANGE, model=net, learner_state=state).learner.state_dict()
+    assert own["count"] == 5 and own["pos"] == 5
+    torch.testing.assert_close(own["data_x"][:5], X[3:])
+    # bad input: no model, not a state, samples of another width, a covariance of another size
+    with pytest.raises(ValueError, match="needs the model"):
+        AFNC(K, G_HAT, acfg, input_range=RANGE, learner_state=state)
+    with pytest.raises(ValueError, match="not a GFNNLearner state"):
+        AFNC(K, G_HAT, acfg, input_range=RANGE, model=net, learner_state={"P": None})
+    with pytest.raises(ValueError, match="samples of shape"):
+        AFNC(K, G_HAT, acfg, input_range=RANGE, model=net,
+             learner_state=dict(state, data_x=state["data_x"][:, :5]))
+    with pytest.raises(ValueError, match="count"):
+        AFNC(K, G_HAT, acfg, input_range=RANGE, model=net, learner_state=dict(state, count=9))
+    with pytest.raises(ValueError, match="covariance"):
+        AFNC(K, G_HAT, acfg, input_range=RANGE, model=net, learner_state=dict(state, P=state["P"][:7, :7]))
+    batch = AFNCConfig(gfnn=dict(DEFAULT_GFNN, consequents="batch"))
+    with pytest.raises(ValueError, match="recursive"):
+        AFNC(K, G_HAT, batch, input_range=RANGE, model=net, learner_state=state)

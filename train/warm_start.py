@@ -4,8 +4,10 @@ Runs the paper's task (the default ReproduceConfig, or ``--config``) four ways a
 RMSE of both joints side by side:
 
 * ``cold``: the AFNC as ``afnc reproduce`` runs it (no rules at t = 0);
-* ``warm``: the same with ``--init MODEL`` (the trained model as W(0) and its rules; learning and
-  adaptation on, as ``afnc reproduce --init MODEL``);
+* ``warm``: ``afnc reproduce --init MODEL``: the trained model as W(0) and its rules, learning and
+  adaptation on, with the warm-start settings ``experiment.WARM_START`` that ``--init`` adds;
+* ``warm_cold_learner``: as ``warm`` without those settings (the learner of a cold start on the loaded
+  network; only with ``--variants``);
 * ``warm_frozen``: warm, structure learning off, adaptive law on (the controller ``afnc evaluate``
   runs on every plant);
 * ``warm_alone``: warm, learning and adaptation off (the trained model alone, plus the PD-like term).
@@ -27,6 +29,7 @@ from pathlib import Path
 VARIANTS = {
     "cold": (None, []),
     "warm": ("init", []),
+    "warm_cold_learner": ("raw", []),
     "warm_frozen": ("init", ["afnc.learn=false"]),
     "warm_alone": ("init", ["afnc.learn=false", "afnc.adapt=false"]),
 }
@@ -43,20 +46,20 @@ def first_trial_meeting(rmse, threshold: float) -> int | None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--init", default="models/two_link_inverse", help="exported model stem")
+    p.add_argument("--init", default="models/two_link_inverse",
+                   help="exported model stem, or a resume file (.pt: the learner's state too)")
     p.add_argument("--config", default=None, help="a reproduce config.json")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="reproduce overrides")
     p.add_argument("--duration", type=float, default=None)
     p.add_argument("--threshold", type=float, default=0.05)
-    p.add_argument("--variants", default=",".join(VARIANTS),
+    p.add_argument("--variants", default="cold,warm,warm_frozen,warm_alone",
                    help="comma-separated subset of " + ",".join(VARIANTS))
     p.add_argument("--out", default=None, help="JSON file for the results")
     args = p.parse_args(argv)
 
-    import torch
 
-    from afnc_torch.checkpoints import load_model
-    from afnc_torch.experiment import ReproduceConfig, apply_override, run
+    from afnc_torch.cli.reproduce import load_init
+    from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override, run
 
     if args.config:
         base = ReproduceConfig.from_dict(json.loads(Path(args.config).read_text()))
@@ -66,20 +69,23 @@ def main(argv=None) -> int:
         base = apply_override(base, f"duration={args.duration}")
     for s in args.set:
         base = apply_override(base, s)
-    model = load_model(args.init, dtype=torch.float64)[0]
+    model, learner_state = load_init(args.init)
     results = {}
     for name in args.variants.split(","):
         init, sets = VARIANTS[name]
         cfg = base
-        for s in sets:
+        # as afnc reproduce --init: the warm-start settings first, the user's --set over them
+        for s in (list(WARM_START) + args.set if init == "init" else []) + sets:
             cfg = apply_override(cfg, s)
         t0 = time.perf_counter()
-        rec, ctrl = run(cfg, model=model if init else None)
+        rec, ctrl = run(cfg, model=model if init else None, learner_state=learner_state if init else None)
         rmse = rec.trial_rmse[:, 0].tolist()  # (trials, 2)
         results[name] = {
             "trial_rmse": rmse,
             "first_trial_meeting": first_trial_meeting(rmse, args.threshold),
             "final_rules": int(rec.rules[-1]) if rec.rules.numel() else 0,
+            "min_rules": int(rec.rules.min()) if rec.rules.numel() else 0,
+            "max_rules": int(rec.rules.max()) if rec.rules.numel() else 0,
             "max_norm_over_bound": rec.max_norm_ratio() if rec.w_norm.numel() else None,
             "wall_s": time.perf_counter() - t0,
         }

@@ -12,9 +12,9 @@ import json
 import time
 from pathlib import Path
 
-from ..experiment import ReproduceConfig, apply_override, run
+from ..experiment import WARM_START, ReproduceConfig, apply_override, run
 
-__all__ = ["add_parser", "run_command", "load_config", "summarize"]
+__all__ = ["add_parser", "run_command", "load_config", "load_init", "summarize"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -27,7 +27,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     add_common_arguments(p)
     p.add_argument("--init", default=None, metavar="MODEL",
                    help="warm start: an exported G-FNN (models/NAME, from afnc train-inverse) as W(0) "
-                   "and its rules")
+                   "and its rules, or a resume file (.pt, the learner's state too); adds the warm-start "
+                   "settings (experiment.WARM_START, overridable with --set) unless --config is given")
     p.set_defaults(func=run_command)
     return p
 
@@ -44,7 +45,8 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_config(args) -> ReproduceConfig:
-    """The config from --config, then --duration/--dt/--seed, then every --set (in order)."""
+    """The config from --config, then --duration/--dt/--seed, then (with --init and no --config) the
+    warm-start settings ``experiment.WARM_START``, then every --set (in order)."""
     if args.config:
         path = Path(args.config)
         if not path.is_file():
@@ -60,9 +62,25 @@ def load_config(args) -> ReproduceConfig:
         v = getattr(args, name)
         if v is not None:
             cfg = apply_override(cfg, f"{name}={json.dumps(v)}")
+    if getattr(args, "init", None) and not args.config:  # a config.json of a warm run already holds them
+        for s in WARM_START:
+            cfg = apply_override(cfg, s)
     for s in args.set:
         cfg = apply_override(cfg, s)
     return cfg
+
+
+def load_init(path) -> tuple:
+    """(model, learner_state) for ``--init``: an export (models/NAME) gives (GFNN, None); a resume file
+    (``.pt``, ``checkpoints.save_checkpoint``) gives its network and its learner's state (None if none)."""
+    import torch
+
+    from ..checkpoints import load_model, resume
+
+    if str(path).endswith(".pt"):
+        model, learner, _ = resume(path, dtype=torch.float64)
+        return model, None if learner is None else learner.state_dict()
+    return load_model(path, dtype=torch.float64)[0], None
 
 
 def summarize(rec, ctrl, wall: float) -> dict:
@@ -105,6 +123,10 @@ def run_command(args) -> int:
     from .. import viz
 
     cfg = load_config(args)
+    t0 = time.perf_counter()
+    model = learner_state = None
+    if getattr(args, "init", None):  # before the run directory exists: a bad file leaves nothing behind
+        model, learner_state = load_init(args.init)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     name = stamp + (f"_{args.tag}" if args.tag else "")
     out = Path(args.logdir) / "reproduce" / name
@@ -114,16 +136,8 @@ def run_command(args) -> int:
         out = Path(args.logdir) / "reproduce" / f"{name}-{k}"
     out.mkdir(parents=True)
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-    t0 = time.perf_counter()
-    model = None
-    if getattr(args, "init", None):
-        import torch
-
-        from ..checkpoints import load_model
-
-        model = load_model(args.init, dtype=torch.float64)[0]
     with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc="reproduce") as bar:
-        rec, ctrl = run(cfg, callback=bar.callback, model=model)
+        rec, ctrl = run(cfg, callback=bar.callback, model=model, learner_state=learner_state)
     wall = time.perf_counter() - t0
     summary = summarize(rec, ctrl, wall)
     summary["init"] = getattr(args, "init", None)
