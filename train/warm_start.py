@@ -12,6 +12,11 @@ RMSE of both joints side by side:
   runs on every plant);
 * ``warm_alone``: warm, learning and adaptation off (the trained model alone, plus the PD-like term).
 
+With ``--transient`` it measures instead what shapes trial 1 (the start-up transient: the arm at rest,
+the ellipse already moving), over the first 2 s: the PD-like term alone, the exact inverse dynamics and
+the trained model as feed-forward at the desired state (eq. 11's reading, the AFNC's), at the actual
+state with the desired acceleration, and as computed torque (eq. 7, ``afnc.pd=model``).
+
 It also reports the first trial from which each run meets 0.05 rad on both joints in every later trial,
 and writes everything as JSON (``--out``).
 
@@ -44,6 +49,69 @@ def first_trial_meeting(rmse, threshold: float) -> int | None:
     return None
 
 
+def transient(model, base) -> dict:
+    """Trial-1 and trial-2 RMSE (q1, q2) of the feed-forward forms of the start-up transient check."""
+    import torch
+
+    from afnc_torch.control import Controller
+    from afnc_torch.experiment import apply_override, build
+    from afnc_torch.simulate import simulate
+
+    cfg = apply_override(base, "duration=2.0")
+    plant, traj, pd = build(cfg, "pd")
+    dist = plant.disturbance
+
+    class AtActualState(Controller):
+        """tau = f(q, q', q_d'') + G_hat^-1 K e: a model evaluated at the actual state, the desired q''."""
+
+        name = "at_actual_state"
+
+        def __init__(self, f):
+            super().__init__(pd.K, pd="inverse_gain", G_hat=pd.G_hat)
+            self.f = f
+
+        def act(self, k, state):
+            x = torch.cat([state, self._zd[k:k + 1, 2 * self.m:]], -1)
+            return self.f(x, self._times[k:k + 1]) + self.error(k, state) @ self.pd_gain_T
+
+    def exact(x, t):
+        return plant.inverse_dynamics(x[:, :2], x[:, 2:4], x[:, 4:], dist(t))
+
+    def trained(x, t):
+        return model(x).detach()
+
+    x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
+    rows = {}
+
+    def record(name, rec):
+        rows[name] = rec.trial_rmse[:2, 0].tolist()
+
+    alone = ["afnc.learn=false", "afnc.adapt=false"]
+    for name, ctrl_name, sets, m in (
+        ("cold AFNC (afnc reproduce)", None, [], None),
+        ("PD-like term alone", "pd", [], None),
+        ("exact model at z_d (eq. 11)", "pd_exact_ff", [], None),
+        ("trained model at z_d (eq. 11, warm_alone)", None, alone, model),
+        ("exact model, computed torque (eq. 7)", "pd_exact_ff", ["afnc.pd=model"], None),
+        ("trained model, computed torque (eq. 7)", None, alone + ["afnc.pd=model"], model),
+    ):
+        c = cfg
+        for s in sets:
+            c = apply_override(c, s)
+        rec, _ = run_variant(c, ctrl_name, m)
+        record(name, rec)
+    for name, f in (("exact model at (q, q', q_d'')", exact), ("trained model at (q, q', q_d'')", trained)):
+        record(name, simulate(plant, AtActualState(f), traj, cfg.duration, cfg.dt, initial_state=x0,
+                              trial_length=cfg.trial_length))
+    return rows
+
+
+def run_variant(cfg, controller, model):
+    from afnc_torch.experiment import run
+
+    return run(cfg, controller, model=model)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--init", default="models/two_link_inverse",
@@ -55,6 +123,7 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default="cold,warm,warm_frozen,warm_alone",
                    help="comma-separated subset of " + ",".join(VARIANTS))
     p.add_argument("--out", default=None, help="JSON file for the results")
+    p.add_argument("--transient", action="store_true", help="the start-up transient check (trial 1) instead")
     args = p.parse_args(argv)
 
 
@@ -70,6 +139,15 @@ def main(argv=None) -> int:
     for s in args.set:
         base = apply_override(base, s)
     model, learner_state = load_init(args.init)
+    if args.transient:
+        rows = transient(model, base)
+        print("start-up transient: RMSE (rad) q1 / q2 in trials 1 and 2")
+        for name, r in rows.items():
+            print(f"{name:45s} {r[0][0]:.3f} / {r[0][1]:.3f}   {r[1][0]:.3f} / {r[1][1]:.3f}")
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps({"init": args.init, "transient": rows}, indent=2) + "\n")
+        return 0
     results = {}
     for name in args.variants.split(","):
         init, sets = VARIANTS[name]
