@@ -45,6 +45,8 @@ __all__ = [
 ]
 
 QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
+#: blocks between exact recomputations of ||w_i||^2 in :class:`FrozenAFNCBatch` (carried in between)
+NORM_REFRESH = 16
 
 
 @dataclasses.dataclass
@@ -120,8 +122,9 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
     matrix product over all plants, (L, N) @ (N, B*m), and the law's step one rank-L in-place update
     of that (N, B*m) matrix, W <- W diag(alpha) + Phi^T R'
     (:func:`~afnc_torch.adaptive.projected_step_factored`).
-    ||w_i||^2 is computed exactly once per block, after the law's step (it also serves
-    :meth:`weight_norms`), and cached until ``weight_nbm`` changes.
+    ||w_i||^2 (the law's and :meth:`weight_norms`') is the kernel's own ``norm2`` of the new W, carried
+    from block to block and computed exactly from W every ``NORM_REFRESH`` blocks and whenever
+    ``weight_nbm`` is changed from outside (cached per tensor version).
     """
 
     name = "afnc_frozen_batch"
@@ -160,6 +163,8 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         self._flush = 1e-150 if K.dtype == torch.float64 else 1e-30
         self._law = _compiled_projected_step() if compile else projected_step_factored
         self._norm2_cache: tuple | None = None  # (weight tensor, its _version, ||w_i||^2 (B*m,))
+        self._blocks = 0
+        self._case_cols: Tensor | None = None
         self.register_buffer("_pb_pd", torch.cat([self.PB, self.pd_gain_T], 1), persistent=False)
 
     @property
@@ -214,10 +219,18 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         norm2 = self._norm2()
         res = self._law(W, self.bound.view(-1), self._phi[:n], R, n * self.dt,
                         ff=self._ff[:n].view(n, -1), norm2=norm2, gram=self._gram[:n, :n], out=W)
-        cols = torch.arange(self.m, device=res.case.device).repeat(self.batch)
-        self.law_cases += torch.bincount(res.case * self.m + cols, minlength=4 * self.m).view(4, self.m)
-        self._norm2_cache = None
-        self._norm2()  # exact, from the new W (the next step's ||w_i||^2 and weight_norms')
+        if self._case_cols is None:  # bin of (case, output) per column
+            self._case_cols = torch.arange(self.m, device=res.case.device).repeat(self.batch)
+        self.law_cases += torch.bincount(res.case * self.m + self._case_cols,
+                                         minlength=4 * self.m).view(4, self.m)
+        # carry the kernel's ||w_i||^2 of the new W (equal to the exact one to rounding) to the next
+        # block and to weight_norms; recompute it exactly every NORM_REFRESH blocks so that rounding
+        # does not accumulate (the carried value enters the boundary test of eq. 17)
+        self._blocks += 1
+        if self._blocks % NORM_REFRESH:
+            self._norm2_cache = (self.weight_nbm, self.weight_nbm._version, res.norm2)
+        else:
+            self._norm2_cache = None
 
     def _norm2(self) -> Tensor:
         """||w_i||^2 (B*m,) of the current W, exact (the sum over the N rows as one matrix product: an
@@ -351,6 +364,7 @@ def evaluate_population(
     for i, (a, b) in enumerate(bounds):
         trial_of[a:b] = i
     counts = torch.tensor([b - a for a, b in bounds], dtype=torch.float64)
+    trial_list, time_list = trial_of.tolist(), times.tolist()  # Python scalars for the step loop
     m = 2
     sq = torch.zeros(B, len(bounds), m, dtype=torch.float64)
     ratio = torch.zeros(B, m, dtype=torch.float64)
@@ -371,11 +385,11 @@ def evaluate_population(
         for k in range(T):
             tau = ctrl.act(k, state)
             ctrl.update(k, state, tau, None)
-            j = int(trial_of[k])
+            j = trial_list[k]
             if j >= 0:
                 e = desired[k, :m] - state[:, :m]
-                acc[j] += e * e
-            state = plant.step(state, tau, float(times[k]), dt)
+                acc[j].addcmul_(e, e)
+            state = plant.step(state, tau, time_list[k], dt)
             block_end = (k + 1) % L == 0 or k + 1 == T
             if block_end or not bool(torch.isfinite(state.sum())):
                 bad = ~torch.isfinite(state).all(1) | (state.abs().amax(1) > 1e6)

@@ -6,8 +6,11 @@ the arm (eq. 25) with its own payload and disturbance. Measured for ``afnc_torch
 at several B, beside the baseline in the same process: a Python loop over single plants, each run by
 the single-plant ``AFNC`` (learning off, adaptation on) under ``afnc_torch.simulate``.
 
-    python benchmarks/evaluate.py --threads 1 --compile     # B in 1024, 8192, 65536; float32; shipped model
-    python benchmarks/evaluate.py --arms 65536 --group 65536     # all plants in one group
+    python benchmarks/evaluate.py --threads 1                # B in 1024, 8192, 65536; float32; shipped model
+    python benchmarks/evaluate.py --threads 1 --arms 65536 --group 16384 --compile
+
+Each measurement (the loop included) is repeated ``--repeat`` times, interleaved; the table gives the
+best and the median rate (the machine may be shared: compare rows of one run, and quote the load).
 
 Prints a table and writes benchmarks/results/evaluate.json.
 """
@@ -36,6 +39,7 @@ def main(argv=None) -> int:
     p.add_argument("--loop-steps", type=int, default=500)
     p.add_argument("--compile", action="store_true", help="also time the law compiled (torch.compile)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default torch's)")
+    p.add_argument("--repeat", type=int, default=3, help="runs of each measurement (best and median kept)")
     p.add_argument("--out", default="benchmarks/results/evaluate.json")
     args = p.parse_args(argv)
 
@@ -62,44 +66,62 @@ def main(argv=None) -> int:
     params = sample_population(PopulationConfig(arms=args.loop_plants, seed=0))
     K = pd_gain_matrix((25.0, 25.0), (7.0, 7.0))
     rng = _input_range(ReproduceConfig())
-    t0 = time.perf_counter()
-    for b in range(args.loop_plants):
-        plant = population_plant({k: v[b:b + 1] for k, v in params.items()})
-        ctrl = AFNC(K, G_hat, cfg, input_range=rng, model=model)
-        simulate(plant, ctrl, EllipseTrajectory(), args.loop_steps * dt, dt)
-    loop_rate = args.loop_plants * args.loop_steps / (time.perf_counter() - t0)
-    rows.append({"method": "loop over single plants (AFNC + simulate, float64)", "B": 1,
-                 "arm_steps_per_s": loop_rate})
+    def loop() -> float:
+        t0 = time.perf_counter()
+        for b in range(args.loop_plants):
+            plant = population_plant({k: v[b:b + 1] for k, v in params.items()})
+            ctrl = AFNC(K, G_hat, cfg, input_range=rng, model=model)
+            simulate(plant, ctrl, EllipseTrajectory(), args.loop_steps * dt, dt)
+        return args.loop_plants * args.loop_steps / (time.perf_counter() - t0)
 
     variants = [("eager", False)] + ([("compiled law", True)] if args.compile else [])
-    for B in args.arms:
-        for label, compiled in variants:
-            pop = PopulationConfig(arms=B, seed=0)
-            kw = dict(config=cfg, G_hat=G_hat, duration=args.steps * dt, dt=dt, dtype=dtype,
-                      group=args.group, compile=compiled)
-            if compiled:  # compile once outside the timing
-                evaluate_population(model, PopulationConfig(arms=B, seed=1), **{**kw, "duration": 20 * dt})
-            res = evaluate_population(model, pop, **kw)
-            rows.append({"method": f"evaluate_population ({label}, {args.dtype})", "B": B,
-                         "arm_steps_per_s": res.arm_steps_per_s, "wall_s": res.wall_time})
-            print(f"B={B} {label}: {res.arm_steps_per_s:.3g} arm-steps/s", file=sys.stderr)
+    jobs = [("loop", 1, False)] + [(label, B, c) for B in args.arms for label, c in variants]
+    kws = {}
+    for label, B, compiled in jobs[1:]:
+        kws[label, B] = dict(config=cfg, G_hat=G_hat, duration=args.steps * dt, dt=dt, dtype=dtype,
+                             group=args.group, compile=compiled)
+        if compiled:  # compile once outside the timing
+            evaluate_population(model, PopulationConfig(arms=min(B, args.group), seed=1),
+                                **{**kws[label, B], "duration": 20 * dt})
+    rates: dict = {(label, B): [] for label, B, _ in jobs}
+    for rep in range(args.repeat):  # interleaved, so a burst of load hits every row alike
+        for label, B, _ in jobs:
+            if label == "loop":
+                rate = loop()
+            else:
+                pop = PopulationConfig(arms=B, seed=0)
+                rate = evaluate_population(model, pop, **kws[label, B]).arm_steps_per_s
+            rates[label, B].append(rate)
+            print(f"run {rep + 1}: B={B} {label}: {rate:.3g} arm-steps/s", file=sys.stderr)
+    for label, B, _ in jobs:
+        r = sorted(rates[label, B])
+        method = ("loop over single plants (AFNC + simulate, float64)" if label == "loop"
+                  else f"evaluate_population ({label}, {args.dtype})")
+        rows.append({"method": method, "B": B, "group": None if label == "loop" else min(B, args.group),
+                     "arm_steps_per_s": r[-1], "median": r[len(r) // 2], "runs": r})
+    loop_rate = rows[0]["arm_steps_per_s"]
 
     print(f"model {args.model}: {model.num_rules} rules; torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads; load average {os.getloadavg()[0]:.1f}")
-    print(f"{'method':<58}{'B':>8}{'arm-steps/s':>14}{'x loop':>9}")
+    print(f"{'method':<54}{'B':>7}{'group':>7}{'best/s':>10}{'median/s':>10}{'x loop':>8}")
     for r in rows:
         rate = r["arm_steps_per_s"]
-        print(f"{r['method']:<58}{r['B']:>8}{rate:>14.3g}{rate / loop_rate:>9.1f}")
+        print(f"{r['method']:<54}{r['B']:>7}{r['group'] or '-':>7}{rate:>10.3g}{r['median']:>10.3g}"
+              f"{rate / loop_rate:>8.0f}")
     target = [r for r in rows if r["B"] == 65536]
     if target:
         best = max(r["arm_steps_per_s"] for r in target)
-        print(f"target >= 5e6 arm-steps/s at B = 65536: {'met' if best >= 5e6 else 'NOT met'} ({best:.3g})")
+        med = max(r["median"] for r in target)
+        verdict = {True: "met", False: "NOT met"}
+        print(f"target >= 5e6 arm-steps/s at B = 65536: best {verdict[best >= 5e6]} ({best:.3g}), "
+              f"median {verdict[med >= 5e6]} ({med:.3g})")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"rows": rows, "rules": model.num_rules, "torch": torch.__version__,
                                "load_average": os.getloadavg(),
                                "threads": torch.get_num_threads(), "machine": platform.machine(),
-                               "steps": args.steps, "dtype": args.dtype}, indent=2) + "\n")
+                               "steps": args.steps, "dtype": args.dtype, "group": args.group,
+                               "repeat": args.repeat}, indent=2) + "\n")
     return 0
 
 
