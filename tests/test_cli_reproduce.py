@@ -1,5 +1,6 @@
 """`afnc reproduce` and `afnc compare` write every file they promise; configs round trip; bad input."""
 
+import argparse
 import json
 from pathlib import Path
 
@@ -115,17 +116,18 @@ def test_init_adds_the_warm_start_settings(tmp_path, capsys):
     assert cfg["afnc"]["warm_p0"] == 0.03 and cfg["afnc"]["w0_policy"] == "every_sample"
     summary = json.loads((run / "summary.json").read_text())
     assert summary["final_rules"] == 16 and summary["init"] == str(SHIPPED)
-    # rerun from that config.json with another value: --config is not overwritten by WARM_START
+    capsys.readouterr()
+    # a config.json with another value, given with --config: not overwritten by WARM_START
+    from afnc_torch.cli.reproduce import load_config
+
     cfg["afnc"]["warm_p0"] = 0.5
     (tmp_path / "c.json").write_text(json.dumps(cfg))
-    argv = ["reproduce", "--config", str(tmp_path / "c.json"), "--init", str(SHIPPED)]
-    assert main(argv + ["--logdir", str(tmp_path / "b")]) == 0
-    assert json.loads((_run_dir(tmp_path / "b") / "config.json").read_text())["afnc"]["warm_p0"] == 0.5
+    ns = argparse.Namespace(config=str(tmp_path / "c.json"), init=str(SHIPPED), set=[], duration=None,
+                            dt=None, seed=None)
+    assert load_config(ns).to_dict() == cfg
     # the cold start is unchanged
-    assert main(["reproduce", "--duration", "0.05", "--logdir", str(tmp_path / "c")]) == 0
-    assert json.loads((_run_dir(tmp_path / "c") / "config.json").read_text()) == apply_override(
-        ReproduceConfig(), "duration=0.05").to_dict()
-    capsys.readouterr()
+    ns = argparse.Namespace(config=None, init=None, set=[], duration=None, dt=None, seed=None)
+    assert load_config(ns).to_dict() == ReproduceConfig().to_dict()
 
 
 def test_init_from_a_resume_file(tmp_path, capsys):
