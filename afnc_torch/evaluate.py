@@ -315,7 +315,7 @@ def evaluate_population(
     trajectory=None,
     dtype: torch.dtype = torch.float32,
     device=None,
-    group: int = 8192,
+    group: int = 16384,
     compile: bool = False,
     callback: Callable[[int, int], None] | None = None,
 ) -> EvaluationResult:
@@ -330,7 +330,8 @@ def evaluate_population(
             in float64 (identity when None; see :class:`~afnc_torch.control.Controller`).
         duration, dt: seconds, control and integration step. trajectory: callable t -> (q, qd, qdd)
             (default the paper's ellipse). dtype: of the closed loop (float32 for throughput).
-        group: plants simulated at once (memory and cache); the result does not depend on it.
+        group: plants simulated at once (memory and cache; 16384 was the fastest on a 2-core machine with
+            32 MiB of L3, ahead of 8192); the result does not depend on it.
         compile: compile the law's kernel (see :class:`FrozenAFNCBatch`).
         callback: ``callback(done_arm_steps, total_arm_steps)`` once per block.
     Returns:

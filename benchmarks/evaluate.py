@@ -7,7 +7,7 @@ at several B, beside the baseline in the same process: a Python loop over single
 the single-plant ``AFNC`` (learning off, adaptation on) under ``afnc_torch.simulate``.
 
     python benchmarks/evaluate.py --threads 1                # B in 1024, 8192, 65536; float32; shipped model
-    python benchmarks/evaluate.py --threads 1 --arms 65536 --group 16384 --compile
+    python benchmarks/evaluate.py --threads 1 --arms 65536 --group 8192 --compile
 
 Each measurement (the loop included) is repeated ``--repeat`` times, interleaved; the table gives the
 best and the median rate (the machine may be shared: compare rows of one run, and quote the load).
@@ -32,8 +32,8 @@ def main(argv=None) -> int:
     p.add_argument("--model", default="models/two_link_inverse")
     p.add_argument("--arms", type=int, nargs="+", default=[1024, 8192, 65536])
     p.add_argument("--steps", type=int, default=200, help="control steps per batched run")
-    p.add_argument("--group", type=int, default=8192,
-                   help="plants simulated together (default 8192, evaluate_population's; cache-sized)")
+    p.add_argument("--group", type=int, default=16384,
+                   help="plants simulated together (default 16384, evaluate_population's)")
     p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     p.add_argument("--loop-plants", type=int, default=4, help="single plants in the baseline loop")
     p.add_argument("--loop-steps", type=int, default=500)
@@ -66,13 +66,19 @@ def main(argv=None) -> int:
     params = sample_population(PopulationConfig(arms=args.loop_plants, seed=0))
     K = pd_gain_matrix((25.0, 25.0), (7.0, 7.0))
     rng = _input_range(ReproduceConfig())
-    def loop() -> float:
+    def loop(plants: int = args.loop_plants, steps: int = args.loop_steps) -> float:
         t0 = time.perf_counter()
-        for b in range(args.loop_plants):
+        for b in range(plants):
             plant = population_plant({k: v[b:b + 1] for k, v in params.items()})
             ctrl = AFNC(K, G_hat, cfg, input_range=rng, model=model)
-            simulate(plant, ctrl, EllipseTrajectory(), args.loop_steps * dt, dt)
-        return args.loop_plants * args.loop_steps / (time.perf_counter() - t0)
+            simulate(plant, ctrl, EllipseTrajectory(), steps * dt, dt)
+        return plants * steps / (time.perf_counter() - t0)
+
+    # warm-up outside the timing (lazy imports and first-call costs: about 1 s, which a timed first
+    # loop would otherwise count)
+    loop(1, 20)
+    evaluate_population(model, PopulationConfig(arms=min(args.arms), seed=1), config=cfg, G_hat=G_hat,
+                        duration=20 * dt, dt=dt, dtype=dtype, group=args.group)
 
     variants = [("eager", False)] + ([("compiled law", True)] if args.compile else [])
     jobs = [("loop", 1, False)] + [(label, B, c) for B in args.arms for label, c in variants]

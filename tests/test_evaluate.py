@@ -185,3 +185,26 @@ def test_cli_evaluate(tmp_path, capsys):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["plants"] == 4 and len(summary["trial_quantiles"]) == 1
     assert main(["evaluate", "--arms", "0", "--model", "none", "--logdir", str(tmp_path)]) == 2
+
+
+def test_carried_weight_norms_equal_exact_norms():
+    """The law's ||w_i||^2 carried from block to block (the factored kernel's) is the exact norm of W."""
+    model = make_model()
+    cfg = AFNCConfig(learn=False, kappa=3000.0, margin=1.0)
+    ctrl = FrozenAFNCBatch(model, 3, pd_gain_matrix((25.0, 25.0), (7.0, 7.0)), nominal_gain(), cfg)
+    from afnc_torch.simulate import desired_signals
+
+    T = 250
+    times = torch.arange(T, dtype=torch.float64) * 1e-3
+    ctrl.start(times, desired_signals(EllipseTrajectory(), times), 1e-3)
+    plant = population_plant(PARAMS)
+    x = torch.zeros(3, 4, dtype=torch.float64)
+    for k in range(T):
+        tau = ctrl.act(k, x)
+        ctrl.update(k, x, tau, None)
+        x = plant.step(x, tau, float(times[k]), 1e-3)
+        if (k + 1) % 10 == 0:
+            exact = ctrl.weight.norm(dim=1)
+            torch.testing.assert_close(ctrl.weight_norms(), exact, rtol=1e-12, atol=0)
+            assert bool((exact <= ctrl.bound * (1 + 1e-12)).all())
+    assert int(ctrl.law_cases[1:].sum()) > 0  # the boundary was reached: the carried norm mattered
