@@ -165,7 +165,9 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         self._norm2_cache: tuple | None = None  # (weight tensor, its _version, ||w_i||^2 (B*m,))
         self._blocks = 0
         self._case_cols: Tensor | None = None
-        self.register_buffer("_pb_pd", torch.cat([self.PB, self.pd_gain_T], 1), persistent=False)
+        self.register_buffer("_pb_pd_t", torch.cat([self.PB, self.pd_gain_T], 1).t().contiguous(),
+                             persistent=False)
+        self.register_buffer("_pd_t", self.pd_gain_T.t().contiguous(), persistent=False)
 
     @property
     def weight(self) -> Tensor:
@@ -200,11 +202,13 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
             self._block(k)
         i = k - self._k0
         e = self._xd[k] - state
+        # products as (4, 4) @ (4, B), transposed: for a (B, 4) e (column-major, as the plant returns the
+        # state) seven times faster than e @ (4, 4) with torch's CPU matmul; the same sums
         if self.adapt and self._phi is not None:
-            both = e @ self._pb_pd  # [e^T P b_i, PD term] per plant in one product
+            both = (self._pb_pd_t @ e.t()).t()  # [e^T P b_i, PD term] per plant in one product
             self._R[i] = both[:, :self.m]
             return self._ff[i] + both[:, self.m:]
-        return self._ff[i] + e @ self.pd_gain_T
+        return self._ff[i] + (self._pd_t @ e.t()).t()
 
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         """The law (17) over the block just finished, for every plant (nothing between block ends)."""
