@@ -37,7 +37,7 @@ __all__ = [
 #: the G-FNN learner settings chosen for the closed loop (documented in docs/reproduce.md)
 DEFAULT_GFNN: dict[str, Any] = {
     "e_max": 100.0,
-    "e_min": 15.0,
+    "e_min": 5.0,
     "eps_min": 0.5,
     "eps_max": 0.6,
     "k_overlap": 2.0,
@@ -138,6 +138,13 @@ class ReproduceConfig:
         seed: torch's seed (the run is deterministic; kept for reruns with randomised settings).
         input_range_factor: the learner's input range is +-factor times the desired trajectory's peak
             angle, velocity and acceleration per joint.
+        input_range_weights: per-input multipliers on the AFNC learner's range, in the order [q1, q2,
+            q1', q2', q1'', q2''] (None: all 1). The default [1, 10, 1, 10, 10, 10] de-emphasises joint 2
+            and the accelerations in the G-FNN's distance metric and its min-norm consequent fits, so the
+            disturbance (a function of the trajectory's phase) is attributed to the phase carried by
+            (q1, q1') rather than to q2, whose learning iteration does not contract (a single-frequency
+            fixed-point analysis gives |lambda| 0.61 with all weights 1, 0.31 with joint 2 at 1/1;
+            docs/reproduce.md, "Input metric"). The RBF baseline's grid does not use them.
         controller: "afnc", "pd", "pd_exact_ff" or "rbf_grid".
     """
 
@@ -146,6 +153,9 @@ class ReproduceConfig:
     trial_length: float = 1.0
     seed: int = 0
     input_range_factor: float = 1.3
+    input_range_weights: list | None = dataclasses.field(
+        default_factory=lambda: [1.0, 10.0, 1.0, 10.0, 10.0, 10.0]
+    )
     controller: str = "afnc"
     plant: PlantConfig = dataclasses.field(default_factory=PlantConfig)
     trajectory: TrajectoryConfig = dataclasses.field(default_factory=TrajectoryConfig)
@@ -172,6 +182,14 @@ class ReproduceConfig:
             raise ValueError(f"plant.initial_state must be 4 finite numbers, got {self.plant.initial_state}")
         if self.gains.nominal_gain not in ("nominal", "identity"):
             raise ValueError(f"gains.nominal_gain must be nominal or identity, got {self.gains.nominal_gain}")
+        wts = self.input_range_weights
+        n_in = 3 * len(self.trajectory.amplitude)
+        def positive(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+
+        if wts is not None and (not isinstance(wts, (list, tuple)) or len(wts) != n_in
+                                or not all(positive(v) for v in wts)):
+            raise ValueError(f"input_range_weights must be {n_in} positive numbers (or null), got {wts!r}")
         self.afnc.validate()
 
     def to_dict(self) -> dict[str, Any]:
@@ -257,10 +275,12 @@ def apply_override(config: ReproduceConfig, assignment: str) -> ReproduceConfig:
 CONTROLLERS = ("afnc", "pd", "pd_exact_ff", "rbf_grid")
 
 
-def _input_range(cfg: ReproduceConfig, dtype=torch.float64):
+def _input_range(cfg: ReproduceConfig, dtype=torch.float64, *, weighted: bool = False):
     amp = torch.tensor([float(a) for a in cfg.trajectory.amplitude], dtype=dtype)
     w = 2 * math.pi * float(cfg.trajectory.frequency)
     peak = torch.cat([amp, amp * w, amp * w * w]) * cfg.input_range_factor
+    if weighted and cfg.input_range_weights is not None:
+        peak = peak * torch.as_tensor([float(v) for v in cfg.input_range_weights], dtype=dtype)
     return (-peak).tolist(), peak.tolist()
 
 
@@ -302,7 +322,7 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
                              Q=cfg.afnc.Q_scale * torch.eye(4, dtype=dtype),
                              update_every=cfg.afnc.update_every)
     else:
-        ctrl = AFNC(K, G_hat, cfg.afnc, input_range=_input_range(cfg), model=model,
+        ctrl = AFNC(K, G_hat, cfg.afnc, input_range=_input_range(cfg, weighted=True), model=model,
                     learner_state=learner_state)
     return plant, traj, ctrl
 
