@@ -144,6 +144,7 @@ def projected_step_factored(
     norm2: Tensor | None = None,
     gram: Tensor | None = None,
     out: Tensor | None = None,
+    compiled: bool = False,
 ) -> FactoredLawStep:
     """:func:`projected_step` (eq. 17) for a rate of the form G = Phi^T R, without forming G.
 
@@ -165,6 +166,9 @@ def projected_step_factored(
         gram: optional Phi @ Phi^T (..., L, L); computed if None.
         out: optional tensor for the new W (may be ``W`` itself: updated in place; ``ff`` and ``norm2``
             must then describe W before the call, as they do).
+        compiled: run the per-column arithmetic (a dozen small operations on (..., s) and (..., L, s)
+            tensors) through ``torch.compile`` as one fused loop; the passes over W stay eager. The first
+            call compiles (seconds).
     Returns:
         :class:`FactoredLawStep` (weight, case, norm2).
     """
@@ -181,24 +185,12 @@ def projected_step_factored(
         raise ValueError(f"out must have the shape of W {tuple(W.shape)}, got {tuple(out.shape)}")
     if isinstance(dt, Tensor) and dt.ndim:
         dt = dt.reshape(dt.shape + (1,))
-    tiny = torch.finfo(W.dtype).tiny
-    tol = _boundary_tol(W.dtype)
     ff = phi @ W if ff is None else ff
     gram = phi @ phi.mT if gram is None else gram
     wn2 = (W * W).sum(-2) if norm2 is None else norm2
-    wg = (ff * R).sum(-2)  # (..., s)
-    gg = (R * (gram @ R)).sum(-2)
-    b2 = bound * bound
-    on = wn2 >= b2 * (1 - tol)
-    outward = on & (wg > 0)
-    coef = torch.where(outward, wg / wn2.clamp_min(tiny), torch.zeros_like(wg))
-    a = 1 - dt * coef
-    nn2 = (a * a * wn2 + 2 * dt * a * wg + dt * dt * gg).clamp_min(0)
-    over = nn2 > b2
-    shrink = bound * (1 - 4 * torch.finfo(W.dtype).eps) / nn2.clamp_min(tiny).sqrt()
-    scale = torch.where(over, shrink, torch.ones_like(nn2))
-    Rs = R * (scale * dt).unsqueeze(-2)
-    alpha = (scale * a).unsqueeze(-2)
+    columns = _compiled_factored_columns() if compiled else _factored_columns
+    alpha, Rs, case, new_norm2 = columns(ff, R, gram, wn2, bound, dt)
+    alpha = alpha.unsqueeze(-2)
     phi_t = phi.mT
     if W.ndim == 2 and phi.ndim == 2:  # one pass: scale in place, then a rank-L update in place
         if out is W:
@@ -209,12 +201,43 @@ def projected_step_factored(
     else:
         new = W * alpha + phi_t @ Rs
         out = new if out is None else out.copy_(new)
+    return FactoredLawStep(out, case, new_norm2)
+
+
+def _factored_columns(ff: Tensor, R: Tensor, gram: Tensor, wn2: Tensor, bound: Tensor, dt):
+    """The per-column arithmetic of :func:`projected_step_factored` (eq. 17's cases and factors).
+
+    Returns (alpha (..., s), R * scale dt (..., L, s), case (..., s), ||w_new||^2 (..., s)).
+    """
+    tiny = torch.finfo(wn2.dtype).tiny
+    tol = _boundary_tol(wn2.dtype)
+    wg = (ff * R).sum(-2)  # (..., s): w_i^T G_i
+    gg = (R * (gram @ R)).sum(-2)  # ||G_i||^2
+    b2 = bound * bound
+    on = wn2 >= b2 * (1 - tol)
+    outward = on & (wg > 0)
+    coef = torch.where(outward, wg / wn2.clamp_min(tiny), torch.zeros_like(wg))
+    a = 1 - dt * coef
+    nn2 = (a * a * wn2 + 2 * dt * a * wg + dt * dt * gg).clamp_min(0)
+    over = nn2 > b2
+    shrink = bound * (1 - 4 * torch.finfo(wn2.dtype).eps) / nn2.clamp_min(tiny).sqrt()
+    scale = torch.where(over, shrink, torch.ones_like(nn2))
     case = torch.where(
         outward,
         BOUNDARY_PROJECTED,
         torch.where(on, BOUNDARY_INWARD, torch.where(over, CLIPPED, INTERIOR)),
     )
-    return FactoredLawStep(out, case, scale * scale * nn2)
+    return scale * a, R * (scale * dt).unsqueeze(-2), case, scale * scale * nn2
+
+
+_COMPILED: dict = {}
+
+
+def _compiled_factored_columns():
+    """``torch.compile`` of :func:`_factored_columns` (one fused loop over the columns), once per process."""
+    if "columns" not in _COMPILED:
+        _COMPILED["columns"] = torch.compile(_factored_columns, dynamic=False)
+    return _COMPILED["columns"]
 
 
 def adaptive_law_step(

@@ -115,8 +115,8 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         K, G_hat: as :class:`~afnc_torch.control.AFNC`.
         config: an :class:`~afnc_torch.control.AFNCConfig`; its pd, kappa, Q_scale, margin,
             update_every and adapt are used (learning is off by construction).
-        compile: run the law's per-column arithmetic through ``torch.compile`` (the pass over W stays
-            the same in-place matrix update; the first call compiles, seconds).
+        compile: run the law's per-column arithmetic through ``torch.compile`` (``compiled=True`` of
+            :func:`~afnc_torch.adaptive.projected_step_factored`; the passes over W are the same).
     State: ``weight`` (B, N, m) with N = u*p (rule-major, eq. 3), ``bound`` (B, m). The weights are stored
     as ``weight_nbm`` (N, B, m) (``weight`` is a permuted view), so the feed-forward of a block is one
     matrix product over all plants, (L, N) @ (N, B*m), and the law's step one rank-L in-place update
@@ -161,7 +161,7 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         # phi below this is flushed to zero, as the AFNC does (1e-150 in float64); in float32 a
         # subnormal-free margin: subnormal operands slow every product by orders of magnitude
         self._flush = 1e-150 if K.dtype == torch.float64 else 1e-30
-        self._law = _compiled_projected_step() if compile else projected_step_factored
+        self._compile = bool(compile)
         self._norm2_cache: tuple | None = None  # (weight tensor, its _version, ||w_i||^2 (B*m,))
         self._blocks = 0
         self._case_cols: Tensor | None = None
@@ -221,8 +221,9 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
         R = self._R[:n].view(n, -1) * (self.kappa / n)
         W = self.weight_nbm.view(N, -1)
         norm2 = self._norm2()
-        res = self._law(W, self.bound.view(-1), self._phi[:n], R, n * self.dt,
-                        ff=self._ff[:n].view(n, -1), norm2=norm2, gram=self._gram[:n, :n], out=W)
+        res = projected_step_factored(W, self.bound.view(-1), self._phi[:n], R, n * self.dt,
+                                      ff=self._ff[:n].view(n, -1), norm2=norm2, gram=self._gram[:n, :n],
+                                      out=W, compiled=self._compile)
         if self._case_cols is None:  # bin of (case, output) per column
             self._case_cols = torch.arange(self.m, device=res.case.device).repeat(self.batch)
         self.law_cases += torch.bincount(res.case * self.m + self._case_cols,
@@ -261,16 +262,6 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
 
     def num_parameters(self) -> int:
         return self.weight[0].numel()
-
-
-_COMPILED: dict = {}
-
-
-def _compiled_projected_step():
-    """``torch.compile`` of the project's factored law kernel, built once per process."""
-    if "law" not in _COMPILED:
-        _COMPILED["law"] = torch.compile(projected_step_factored, dynamic=False)
-    return _COMPILED["law"]
 
 
 @dataclasses.dataclass

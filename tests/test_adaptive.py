@@ -354,3 +354,15 @@ def test_raises():
         law2.step(torch.zeros(28, dtype=torch.float64), torch.zeros(4, dtype=torch.float64), 0.1)
     with pytest.raises(ValueError, match="unknown parameter"):
         law2.load_state_dict({"state": {5: {}}, "param_groups": law2.state_dict()["param_groups"]})
+
+
+def test_factored_step_compiled_matches_eager():
+    W, bound, phi, R, dt = _factored_case(7, ())
+    ref = projected_step_factored(W, bound, phi, R, dt)
+    try:
+        res = projected_step_factored(W, bound, phi, R, dt, compiled=True)
+    except Exception as exc:  # pragma: no cover - no compiler toolchain here
+        pytest.skip(f"torch.compile unavailable here: {exc}")
+    torch.testing.assert_close(res.weight, ref.weight, rtol=1e-12, atol=1e-12 * float(bound.max()))
+    assert torch.equal(res.case, ref.case)
+    torch.testing.assert_close(res.norm2, ref.norm2, rtol=1e-12, atol=0)
