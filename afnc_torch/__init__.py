@@ -5,7 +5,7 @@ The public API. Everything else in the package is an implementation detail.
 
 from importlib.metadata import PackageNotFoundError, version
 
-from .adaptive import AdaptiveLaw, adaptive_law_step, projected_step
+from .adaptive import AdaptiveLaw, adaptive_law_step, projected_step, projected_step_factored
 from .checkpoints import CheckpointError, export_model, load_checkpoint, load_model, resume, save_checkpoint
 from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
 from .evaluate import PopulationConfig, evaluate_population
@@ -49,6 +49,7 @@ __all__ = [
     "AdaptiveLaw",
     "adaptive_law_step",
     "projected_step",
+    "projected_step_factored",
     "lyap",
     "AFNC",
     "AFNCConfig",
