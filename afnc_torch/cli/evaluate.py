@@ -33,7 +33,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dt", type=float, default=1e-3, help="control and integration step (default 1e-3)")
     p.add_argument("--seed", type=int, default=0, help="population draw (default 0)")
     p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
-    p.add_argument("--group", type=int, default=8192, help="plants simulated together (memory)")
+    p.add_argument("--group", type=int, default=16384,
+                   help="plants simulated together (memory and cache; default 16384)")
     p.add_argument("--config", default=None,
                    help="a reproduce config.json: its gains, nominal G_hat and afnc settings are used")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -44,7 +45,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1: on a busy 2-core machine two threads stall each small "
                    "matrix product for a scheduler slice)")
-    p.add_argument("--compile", action="store_true", help="compile the law's kernel (torch.compile)")
+    p.add_argument("--compile", action="store_true",
+                   help="compile the law kernel's per-column arithmetic (torch.compile)")
     p.add_argument("--logdir", default="runs", help="TensorBoard root (default runs)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
     p.set_defaults(func=run)
