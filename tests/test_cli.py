@@ -29,3 +29,26 @@ def test_demo_learns(capsys):
 def test_demo_bad_args(capsys):
     assert main(["demo", "--rules", "0"]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_config_inline_json_equals_file(tmp_path, capsys):
+    """--config takes a JSON file or inline JSON; both give the spec §4.1 basic-LS reference result."""
+    import json
+
+    cfg = tmp_path / "basic.json"
+    cfg.write_text('{"lstsq": "basic"}')
+    outs = []
+    for value in (str(cfg), '{"lstsq": "basic"}'):
+        out = tmp_path / f"r{len(outs)}.json"
+        assert main(["fit", "dsi", "--config", value, "--out", str(out)]) == 0
+        outs.append(json.loads(out.read_text()))
+    capsys.readouterr()
+    for out in outs:
+        assert out["summary"]["rules"] == 6
+        assert abs(out["summary"]["train_rmse"] - 0.0170) <= 0.0002
+    assert outs[0]["summary"]["train_rmse"] == outs[1]["summary"]["train_rmse"]
+
+
+def test_config_inline_json_errors(capsys):
+    assert main(["fit", "dsi", "--config", "{not json"]) == 2
+    assert "inline JSON is not valid JSON" in capsys.readouterr().err

@@ -17,11 +17,14 @@ from pathlib import Path
 
 import torch
 
+from ._common import read_json
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fit", help="G-FNN learning over a data set (CSV, .npz or a built-in reference set)")
     p.add_argument("data", metavar="DATA", help="CSV or .npz file, or a built-in data set name")
-    p.add_argument("--config", metavar="CONFIG.json", help="GFNNConfig fields as JSON (default: defaults)")
+    p.add_argument("--config", metavar="CONFIG.json",
+                   help="GFNNConfig fields: a JSON file, or inline JSON '{...}' (default: defaults)")
     p.add_argument("--test", metavar="TEST", help="test data, same format as DATA")
     p.add_argument("--out", metavar="RESULT.json", help="write the result here")
     p.add_argument("--logdir", metavar="DIR", help="write a TensorBoard run under DIR/<timestamp>_<tag>/")
@@ -111,15 +114,7 @@ def run(args: argparse.Namespace) -> int:
     from ..learning import case_counts
 
     dtype = getattr(torch, args.dtype)
-    cfg_dict = {}
-    if args.config:
-        cfg_path = Path(args.config)
-        if not cfg_path.exists():
-            raise FileNotFoundError(f"no such config file: {args.config}")
-        try:
-            cfg_dict = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{args.config} is not valid JSON: {exc}") from None
+    cfg_dict = read_json(args.config) if args.config else {}
     cfg = GFNNConfig.from_dict(cfg_dict)
     x, t, x_te, t_te = _load(args.data, args, dtype)
     if args.test:

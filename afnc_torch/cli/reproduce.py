@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from ..experiment import WARM_START, ReproduceConfig, apply_override, run
+from ._common import read_json
 
 __all__ = ["add_parser", "run_command", "load_config", "load_init", "summarize"]
 
@@ -48,14 +49,7 @@ def load_config(args) -> ReproduceConfig:
     """The config from --config, then --duration/--dt/--seed, then (with --init and no --config) the
     warm-start settings ``experiment.WARM_START``, then every --set (in order)."""
     if args.config:
-        path = Path(args.config)
-        if not path.is_file():
-            raise FileNotFoundError(f"config file {path} not found")
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path} is not valid JSON: {exc}") from None
-        cfg = ReproduceConfig.from_dict(data)
+        cfg = ReproduceConfig.from_dict(read_json(args.config))
     else:
         cfg = ReproduceConfig()
     for name in ("duration", "dt", "seed"):

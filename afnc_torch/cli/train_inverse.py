@@ -16,6 +16,8 @@ import json
 import sys
 from pathlib import Path
 
+from ._common import read_json
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -60,7 +62,7 @@ def build_config(args: argparse.Namespace):
 
     base: dict = {}
     if args.config:
-        base = json.loads(Path(args.config).read_text())
+        base = read_json(args.config)
         if isinstance(base, dict) and base.get("format") == MODEL_KIND:  # a model card: its config
             base = base.get("config") or {}
         if not isinstance(base, dict):
