@@ -54,7 +54,11 @@ from .base import CompanionSystem, TimeLike, _as_time, _check_finite
 
 __all__ = ["TwoLinkArm", "ArmParameters", "read_two_link_urdf", "arm_coefficients", "DEFAULT_URDF"]
 
-DEFAULT_URDF = Path(__file__).resolve().parents[2] / "models" / "two_link.urdf"
+# models/two_link.urdf is the one source; afnc_torch/_models/two_link.urdf is a symbolic link to it, so
+# that a wheel (non-editable install) ships the same file inside the package.
+_REPO_URDF = Path(__file__).resolve().parents[2] / "models" / "two_link.urdf"
+_PACKAGE_URDF = Path(__file__).resolve().parents[1] / "_models" / "two_link.urdf"
+DEFAULT_URDF = _REPO_URDF if _REPO_URDF.is_file() else _PACKAGE_URDF
 
 #: the link names the URDF must contain (base -> joint1 -> link1 -> joint2 -> link2 -> tool -> end_effector)
 LINK_NAMES = ("base_link", "link1", "link2", "end_effector")
