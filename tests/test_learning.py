@@ -510,32 +510,14 @@ def test_dsi_in_float32_runs():
 
 def test_rls_refit_solves_ridge_least_squares_over_the_window_after_an_edit():
     x, t = _stream(60, r=2, seed=11)
-    model, lrn = _learner(
-        r=2,
-        consequents="recursive",
-        rls_refit=True,
-        window=25,
-        rls_p0=50.0,
-        n_samples=60,
-        e_max=0.05,
-        e_min=0.01,
-        k_mf=0.1,
-    )
+    settings = dict(r=2, consequents="recursive", rls_refit=True, window=25, rls_p0=50.0, n_samples=60,
+                    e_max=0.05, e_min=0.01, k_mf=0.1)
+    model, lrn = _learner(**settings)
     hist = lrn.fit(x, t)
     last = max(i for i, rec in enumerate(hist) if rec.structure_changed)
     assert last > 0
     # replay: the state right after that edit is ridge LS over the window of the 25 samples up to it
-    model2, lrn2 = _learner(
-        r=2,
-        consequents="recursive",
-        rls_refit=True,
-        window=25,
-        rls_p0=50.0,
-        n_samples=60,
-        e_max=0.05,
-        e_min=0.01,
-        k_mf=0.1,
-    )
+    model2, lrn2 = _learner(**settings)
     lrn2.fit(x[: last + 1], t[: last + 1])
     lo = max(0, last + 1 - 25)
     Phi = model2.regressor(x[lo : last + 1])
