@@ -28,9 +28,11 @@ pass over W instead of the generic kernel's passes for G, the reductions, the st
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Iterable
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
@@ -121,6 +123,42 @@ def projected_step(W: Tensor, bound: Tensor, G: Tensor, dt: float | Tensor) -> L
         torch.where(on, BOUNDARY_INWARD, torch.where(over, CLIPPED, INTERIOR)),
     )
     return LawStep(W_new, case)
+
+
+def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: float):
+    """:func:`projected_step` for one (N, s) weight in NumPy, the per-column logic in Python floats (the
+    same formulas and cases; the column sums may round differently by an ulp). Used by
+    :meth:`AdaptiveLaw.step` for CPU tensors: a NumPy operation on a few hundred values costs ~1 us
+    against ~4 us for a torch operation, and the law runs once per control block.
+    Returns (new W, cases as a list of s ints)."""
+    finfo = _FINFO[W.dtype.type]
+    eps, tiny = finfo
+    tol = 64 * eps
+    wn2 = np.einsum("ns,ns->s", W, W).tolist()
+    wg = np.einsum("ns,ns->s", W, G).tolist()
+    b2 = [b * b for b in bound.tolist()]
+    on = [x >= y * (1 - tol) for x, y in zip(wn2, b2)]
+    outward = [o and g > 0 for o, g in zip(on, wg)]
+    coef = np.array([g / max(x, tiny) if o else 0.0 for g, x, o in zip(wg, wn2, outward)], dtype=W.dtype)
+    W_new = W + dt * (G - coef * W)
+    nn2 = np.einsum("ns,ns->s", W_new, W_new).tolist()
+    over = [x > y for x, y in zip(nn2, b2)]
+    if any(over):
+        scale = [b * (1 - 4 * eps) / math.sqrt(max(x, tiny)) if o else 1.0
+                 for x, b, o in zip(nn2, bound.tolist(), over)]
+        W_new *= np.array(scale, dtype=W.dtype)
+    case = [BOUNDARY_PROJECTED if w else BOUNDARY_INWARD if o else CLIPPED if v else INTERIOR
+            for w, o, v in zip(outward, on, over)]
+    return W_new, case
+
+
+_FINFO = {t: (float(np.finfo(t).eps), float(np.finfo(t).tiny)) for t in (np.float32, np.float64)}
+
+
+def _numpy_ok(W: Tensor, G: Tensor, bound: Tensor, counts: Tensor) -> bool:
+    return (all(t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64) and not t.requires_grad
+                for t in (W, G, bound))
+            and counts.device.type == "cpu" and counts.dtype == torch.long)
 
 
 class FactoredLawStep(NamedTuple):
@@ -385,7 +423,6 @@ class AdaptiveLaw(Optimizer):
         return st["bound"]
 
     # ------------------------------------------------------------------ the law
-    @torch.no_grad()
     def step(self, regressor: Tensor, error: Tensor, dt: float, *, rate: Tensor | None = None) -> Tensor:
         """Integrate the law (17) over ``dt`` for every parameter.
 
@@ -398,6 +435,13 @@ class AdaptiveLaw(Optimizer):
         Returns:
             the cases (s,) of eq. (17) for the last parameter (see :class:`LawStep`).
         """
+        with torch.no_grad():
+            return self._step(regressor, error, dt, rate)
+
+    def _step(self, regressor: Tensor | None, error: Tensor | None, dt: float, rate: Tensor | None) -> Tensor:
+        """:meth:`step` without ``Optimizer.step``'s profiling and hook wrapper (about 30 us), for a
+        controller that steps the law once per control block. Writes through ``p.detach()``, so it runs
+        with or without grad mode."""
         dt = _check_float("dt", dt)
         case = None
         for g in self.param_groups:
@@ -418,12 +462,22 @@ class AdaptiveLaw(Optimizer):
                         f"law state has w0 of shape {tuple(st['w0'].shape)} but the weight is "
                         f"{tuple(p.shape)}: attach() the network so the law follows its rule edits"
                     )
-                res = projected_step(p.detach().reshape(u * pp, s), st["bound"], G, dt)
-                p.copy_(res.weight.view(u, pp, s))
+                W = p.detach().reshape(u * pp, s)
+                G = G.to(W.dtype)
+                counts = st["case_counts"]
+                if _numpy_ok(W, G, st["bound"], counts):
+                    W_new, cases = _projected_step_numpy(W.numpy(), st["bound"].numpy(), G.numpy(), dt)
+                    p.detach().copy_(torch.from_numpy(W_new).view(u, pp, s))
+                    cn = counts.numpy()
+                    for j, c in enumerate(cases):
+                        cn[c, j] += 1
+                    case = torch.tensor(cases, dtype=torch.long)
+                else:
+                    res = projected_step(W, st["bound"], G.detach(), dt)
+                    p.detach().copy_(res.weight.view(u, pp, s))
+                    case = res.case
+                    counts[case.to(counts.device), torch.arange(s, device=counts.device)] += 1
                 st["step"] += 1
-                one = torch.ones_like(res.case).unsqueeze(0)
-                st["case_counts"].scatter_add_(0, res.case.unsqueeze(0), one)
-                case = res.case
         return case
 
     @staticmethod

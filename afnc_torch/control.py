@@ -67,6 +67,14 @@ def pd_gain_matrix(K2, K1, dtype=torch.float64, device=None) -> Tensor:
     return torch.cat([K2m, K1m], dim=1)
 
 
+def _defined_in(cls: type, name: str) -> type | None:
+    """The class of ``cls``'s MRO whose body defines attribute ``name``."""
+    for c in cls.__mro__:
+        if name in vars(c):
+            return c
+    return None
+
+
 def _check_state(state: Tensor, mn: int) -> None:
     if not isinstance(state, Tensor) or state.ndim != 2 or state.shape[1] != mn:
         shape = tuple(state.shape) if isinstance(state, Tensor) else type(state).__name__
@@ -129,6 +137,8 @@ class Controller(nn.Module):
         self._zd = desired
         self._xd = desired[:, :mn]
         self.dt = float(dt)
+        self._xd_rows = None  # Python-float copies for the single-plant float path (built on first use)
+        self._gain_rows = None
 
     def error(self, k: int, state: Tensor) -> Tensor:
         """e_vec = x_d - x (B, m*n) of eq. (6) at step k."""
@@ -141,6 +151,40 @@ class Controller(nn.Module):
     def needs_acceleration(self, k: int) -> bool:
         """Whether :meth:`update` at step k wants the plant's actual z^(n)."""
         return False
+
+    # ---- single-plant float path ----------------------------------------------------------------------
+    # For one plant on the CPU in float64, :func:`~afnc_torch.simulate` runs the per-step work in Python
+    # floats (a few microseconds instead of a few tensor operations of ~5 us each): ``act_float`` gives the
+    # torque, and ``update`` is called (with tensors) only at the steps ``needs_update`` names.
+
+    def supports_float_path(self) -> bool:
+        """Whether ``simulate`` may drive this controller through :meth:`act_float` and
+        :meth:`needs_update`: float64 on the CPU, a PD reading other than "model", and ``act_float`` /
+        ``needs_update`` defined by the same classes as ``act`` / ``update`` (a subclass that overrides
+        ``act`` or ``update`` alone falls back to the tensor path)."""
+        cls = type(self)
+        return (
+            self.pd != "model"
+            and self.K.dtype == torch.float64
+            and self.K.device.type == "cpu"
+            and _defined_in(cls, "act") is _defined_in(cls, "act_float")
+            and _defined_in(cls, "update") is _defined_in(cls, "needs_update")
+        )
+
+    def needs_update(self, k: int) -> bool:
+        """Whether :meth:`update` at step k does anything (the float path skips the other calls)."""
+        return False
+
+    def _float_rows(self) -> None:
+        if self._xd_rows is None:
+            self._xd_rows = self._xd.tolist()
+            self._gain_rows = self.pd_gain_T.t().tolist()  # (m, m*n)
+
+    def act_float(self, k: int, state: list[float]) -> list[float]:
+        """:meth:`act` for one plant in Python floats: ``state`` (m*n floats) -> the torque (m floats)."""
+        self._float_rows()
+        e = [a - b for a, b in zip(self._xd_rows[k], state)]
+        return [sum(g * v for g, v in zip(row, e)) for row in self._gain_rows]
 
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         """Learning and adaptation after step k's torque (nothing for fixed controllers)."""
@@ -185,6 +229,14 @@ class InverseDynamicsController(Controller):
         super().start(times, desired, dt)
         m = self.m
         self._ff = self.inverse_dynamics(desired[:, :m], desired[:, m:2 * m], desired[:, 2 * m:], times)
+        self._ff_rows = None
+
+    def act_float(self, k: int, state: list[float]) -> list[float]:
+        self._float_rows()
+        if self._ff_rows is None:
+            self._ff_rows = self._ff.tolist()
+        e = [a - b for a, b in zip(self._xd_rows[k], state)]
+        return [f + sum(g * v for g, v in zip(row, e)) for f, row in zip(self._ff_rows[k], self._gain_rows)]
 
     def act(self, k: int, state: Tensor) -> Tensor:
         e = self.error(k, state)
@@ -220,6 +272,12 @@ class _AdaptiveNetworkController(Controller):
         self._phi: Tensor | None = None
         self._ff: Tensor | None = None
         self._R: Tensor | None = None
+        self._R_rows: list | None = None  # the float path's e^T P b_i rows of the block
+        self._phi_cache: Tensor | None = None
+        self._phi_c0 = 0
+        self._phi_key: tuple = ()
+        self._ff_rows: list | None = None
+        self._PB_cols: list | None = None
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
         self._last_case: Tensor | None = None  # case of eq. (17) per output at the last law step
 
@@ -238,14 +296,37 @@ class _AdaptiveNetworkController(Controller):
             self._ff = None
         elif net.num_rules:
             W = net.weight.detach().view(-1, self.m)
-            phi = net.regressor(zd)  # (L, N)
-            # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
-            self._phi = phi.masked_fill(phi.abs() < 1e-150, 0.0)
+            self._phi = self._regressor_rows(k, zd.shape[0])  # (L, N)
             self._ff = self._phi @ W  # (L, m)
         else:
             self._phi = None
             self._ff = zd.new_zeros(zd.shape[0], self.m)
         self._R = zd.new_zeros(zd.shape[0], self.m)
+        self._R_rows = None
+        self._ff_rows = None
+
+    def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
+        super().start(times, desired, dt)
+        self._phi_cache = None  # a new desired trajectory
+        self._k0 = -1
+
+    #: control steps of Phi(z_bar_d) computed at once (the regressor depends only on the desired
+    #: trajectory and the rules; recomputed when the rules or the input scaling change)
+    regressor_chunk = 250
+
+    def _regressor_rows(self, k: int, n: int) -> Tensor:
+        """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps."""
+        net = self.policy
+        key = tuple((t, t._version) for t in (net.centers, net.widths, net.input_offset, net.input_scale))
+        c = self._phi_cache
+        if (c is None or k < self._phi_c0 or k + n > self._phi_c0 + c.shape[0]
+                or any(a is not b or u != v for (a, u), (b, v) in zip(key, self._phi_key))):
+            phi = net.regressor(self._zd[k:k + max(n, self.regressor_chunk)])
+            # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
+            self._phi_cache = c = phi.masked_fill(phi.abs() < 1e-150, 0.0)
+            self._phi_c0, self._phi_key = k, key
+        i = k - self._phi_c0
+        return c[i:i + n]
 
     def act(self, k: int, state: Tensor) -> Tensor:
         if k - self._k0 >= self.update_every or k < self._k0 or self._k0 < 0:
@@ -265,14 +346,35 @@ class _AdaptiveNetworkController(Controller):
             self._R[i] = (e @ self.PB)[0]  # e^T P b_i, for the law at the block's end
         return self._ff[i] + e @ self.pd_gain_T
 
+    def act_float(self, k: int, state: list[float]) -> list[float]:
+        if k - self._k0 >= self.update_every or k < self._k0 or self._k0 < 0:
+            self._block(k)
+        self._float_rows()
+        i = k - self._k0
+        e = [a - b for a, b in zip(self._xd_rows[k], state)]
+        if self.adapt and self._phi is not None:
+            if self._R_rows is None:
+                self._R_rows = []
+                self._PB_cols = self.PB.t().tolist()  # (m, m*n)
+            self._R_rows.append([sum(p * v for p, v in zip(col, e)) for col in self._PB_cols])
+        if self._ff_rows is None:
+            self._ff_rows = self._ff.tolist()
+        return [f + sum(g * v for g, v in zip(row, e)) for f, row in zip(self._ff_rows[i], self._gain_rows)]
+
     def _adapt_block(self, k: int) -> None:
         """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
         if not self.adapt or self._phi is None:
             return
         n = k - self._k0 + 1
-        rate = (self.kappa / n) * (self._phi[:n].t() @ self._R[:n])  # (N, m): mean of kappa Phi e^T P b_i
-        case = self.law.step(None, None, n * self.dt, rate=rate)
-        self.law_cases[case, torch.arange(self.m)] += 1
+        if self._R_rows is not None:  # the float path filled the block's rows
+            R = torch.tensor(self._R_rows[:n], dtype=self._phi.dtype, device=self._phi.device)
+        else:
+            R = self._R[:n]
+        rate = (self.kappa / n) * (self._phi[:n].t() @ R)  # (N, m): mean of kappa Phi e^T P b_i
+        case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
+        counts = self.law_cases.numpy()  # (a CPU tensor: one NumPy increment per output)
+        for j, c in enumerate(case.tolist()):
+            counts[c, j] += 1
         self._last_case = case
 
     def _block_end(self, k: int) -> bool:
@@ -337,6 +439,9 @@ class RBFController(_AdaptiveNetworkController):
         self.law = AdaptiveLaw(self.policy, kappa=self.kappa, PB=self.PB, margin=1.0)
         self.law.reset_bounds()
         self.law.state[self.policy.weight]["bound"].fill_(float(radius))
+
+    def needs_update(self, k: int) -> bool:
+        return self._block_end(k)
 
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         if self._block_end(k):
@@ -496,7 +601,7 @@ class AFNC(_AdaptiveNetworkController):
     @torch.no_grad()
     def _sync_policy(self) -> None:
         """W(0) := the learner's estimate (structure and weights); the law records its radii."""
-        self.policy.load_state_dict(self.model.state_dict())  # a "load" event: the law resets its bounds
+        self.policy.copy_from(self.model)  # a "load" event: the law resets its bounds
         self.law.reset_bounds()
         self._k0 = -1  # the block cache is stale
 
@@ -516,6 +621,13 @@ class AFNC(_AdaptiveNetworkController):
         if state.shape[0] != 1:
             raise ValueError(f"the AFNC controls one plant (B = 1), got a state of batch {state.shape[0]}")
         return super().act(k, state)
+
+    def act_float(self, k: int, state: list[float]) -> list[float]:
+        return super().act_float(k, state)
+
+    def needs_update(self, k: int) -> bool:
+        # the finite-difference reading keeps the previous step's state: every step then
+        return self._block_end(k) or self.config.acceleration == "finite_difference"
 
     @torch.no_grad()
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:

@@ -56,6 +56,9 @@ DEFAULT_GFNN: dict[str, Any] = {
     "max_rules": 12,
     "prune_underdetermined": True,
     "first_rule_regressor": "standard",
+    # the ERR by one LAPACK QR instead of the reference's column-by-column Gram-Schmidt: the same pruning
+    # and width decisions on this task (identical RMSE to 1e-9) at a third of the cost per structure edit
+    "err_method": "householder",
 }
 
 

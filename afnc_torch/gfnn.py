@@ -359,6 +359,32 @@ class GFNN(nn.Module):
         self._emit(ResizeEvent("remove", u, self.num_rules, keep=keep))
         return u - self.num_rules
 
+    @torch.no_grad()
+    def copy_from(self, other: GFNN) -> None:
+        """Make this network a copy of ``other`` in place: rules (centres, widths), weights and input
+        scaling, in this network's dtype and device; the ``weight`` Parameter object is kept and a "load"
+        resize event fires (as :meth:`load_state_dict` does). ``other`` must have the same r, s, order
+        and normalisation. For copies between live networks (a controller taking its learner's estimate
+        every few samples), without the checkpoint validation and snapshot of ``load_state_dict``.
+
+        Raises:
+            ValueError: ``other`` is not a GFNN of the same kind.
+        """
+        if not isinstance(other, GFNN):
+            raise ValueError(f"copy_from needs a GFNN, got {type(other).__name__}")
+        mine = (self.in_features, self.out_features, self.order, self.normalize)
+        theirs = (other.in_features, other.out_features, other.order, other.normalize)
+        if mine != theirs:
+            raise ValueError(f"copy_from: (r, s, order, normalize) {theirs} does not match {mine}")
+        old_u = self.num_rules
+        kw = {"dtype": self.centers.dtype, "device": self.centers.device}
+        self.centers = other.centers.detach().to(**kw, copy=True)
+        self.widths = other.widths.detach().to(**kw, copy=True)
+        self.input_offset = other.input_offset.detach().to(**kw, copy=True)
+        self.input_scale = other.input_scale.detach().to(**kw, copy=True)
+        self.weight.data = other.weight.detach().to(**kw, copy=True)
+        self._emit(ResizeEvent("load", old_u, self.num_rules))
+
     # ------------------------------------------------------------------ checkpoints
     def get_extra_state(self):
         return {"format_version": FORMAT_VERSION, "order": self.order, "normalize": self.normalize}

@@ -123,6 +123,7 @@ def simulate(
     callback: Callable[[int, int], None] | None = None,
     callback_every: int = 100,
     num_threads: int | None = 1,
+    float_path: bool | None = None,
 ) -> SimulationRecord:
     """Run the closed loop for ``duration`` seconds at control step ``dt`` (see the module doc).
 
@@ -138,12 +139,19 @@ def simulate(
         num_threads: intra-op threads during the run (restored afterwards). The loop's tensors are tiny;
             with several threads a (10, 175) @ (175, 2) matmul took 24 ms instead of 4 us on a busy
             2-core machine (thread spin-up), so the default is 1. None leaves torch's setting.
+        float_path: run the per-step work of one plant in Python floats (``controller.act_float``,
+            ``plant.float_functions()``; the controller's ``update`` only at the steps it
+            ``needs_update``, with tensors): the same arithmetic in float64 without a dozen tensor
+            operations per step. None (default): whenever B = 1, float64 on the CPU, and both plant and
+            controller ``supports_float_path()``; False: always tensors; True: the float path or
+            ValueError.
 
     Returns:
         :class:`SimulationRecord`.
 
     Raises:
-        ValueError: non-positive duration or dt, an initial state of the wrong shape or with NaN/inf.
+        ValueError: non-positive duration or dt, an initial state of the wrong shape or with NaN/inf,
+            ``float_path=True`` where the float path does not apply.
     """
     for name, v in (("duration", duration), ("dt", dt)):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
@@ -161,17 +169,29 @@ def simulate(
     T = int(round(duration / dt))
     if T < 1:
         raise ValueError(f"duration {duration} is shorter than one step of {dt}")
+    can_float = (
+        initial_state.shape[0] == 1
+        and dtype == torch.float64
+        and initial_state.device.type == "cpu"
+        and bool(getattr(plant, "supports_float_path", lambda: False)())
+        and bool(getattr(controller, "supports_float_path", lambda: False)())
+    )
+    if float_path and not can_float:
+        raise ValueError("float_path=True needs one plant (B = 1) in float64 on the CPU, and a plant and "
+                         "controller that support it (supports_float_path())")
+    use_float = can_float if float_path is None else bool(float_path)
     threads = torch.get_num_threads()
     if num_threads is not None:
         torch.set_num_threads(int(num_threads))
     try:
         return _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback,
-                    callback_every)
+                    callback_every, use_float)
     finally:
         torch.set_num_threads(threads)
 
 
-def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback, callback_every):
+def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback, callback_every,
+         use_float=False):
     mn, m, dtype = plant.state_dim, plant.m, controller.K.dtype
     state = initial_state.to(dtype).clone()
     B = state.shape[0]
@@ -186,38 +206,46 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
     diverged = None
     k_end = T
     L = getattr(controller, "update_every", 100)
-    for k in range(T):
-        t = k * dt
-        tau = controller.act(k, state)
-        qdd = None
-        if controller.needs_acceleration(k):
-            tau_d = plant.disturbance_input(t, state)
-            qdd = plant.acceleration(state[:, : mn - m], state[:, mn - m:], tau, tau_d)
-        controller.update(k, state, tau, qdd)
-        states[k] = state
-        torques[k] = tau
-        try:
-            state = plant.step(state, tau, t, dt)
-        except ValueError:
-            if bool(torch.isfinite(state).all()) and bool(torch.isfinite(tau).all()):
-                raise
-            diverged, k_end = k * dt, k + 1
-            break
-        if (k + 1) % L == 0 or k + 1 == T:
-            if not bool(torch.isfinite(state).all()) or float(state.abs().max()) > 1e6:
-                diverged = (k + 1) * dt
-                k_end = k + 1
+
+    def record_block(k1: int) -> None:
+        s = controller.stats()
+        block_t.append(k1 * dt)
+        rules.append(s["rules"])
+        wn.append(s["w_norm"])
+        bd.append(s["bound"])
+        lc.append(s.get("law_case", torch.full((m,), -1, dtype=torch.long)))
+        lrc.append(s.get("learner_case", ""))
+
+    if use_float:
+        k_end, diverged = _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
+                                     record_block, callback, callback_every)
+    else:
+        for k in range(T):
+            t = k * dt
+            tau = controller.act(k, state)
+            qdd = None
+            if controller.needs_acceleration(k):
+                tau_d = plant.disturbance_input(t, state)
+                qdd = plant.acceleration(state[:, : mn - m], state[:, mn - m:], tau, tau_d)
+            controller.update(k, state, tau, qdd)
+            states[k] = state
+            torques[k] = tau
+            try:
+                state = plant.step(state, tau, t, dt)
+            except ValueError:
+                if bool(torch.isfinite(state).all()) and bool(torch.isfinite(tau).all()):
+                    raise
+                diverged, k_end = k * dt, k + 1
                 break
-            if wants_stats:
-                s = controller.stats()
-                block_t.append((k + 1) * dt)
-                rules.append(s["rules"])
-                wn.append(s["w_norm"])
-                bd.append(s["bound"])
-                lc.append(s.get("law_case", torch.full((m,), -1, dtype=torch.long)))
-                lrc.append(s.get("learner_case", ""))
-        if callback is not None and (k + 1) % callback_every == 0:
-            callback(k + 1, T)
+            if (k + 1) % L == 0 or k + 1 == T:
+                if not bool(torch.isfinite(state).all()) or float(state.abs().max()) > 1e6:
+                    diverged = (k + 1) * dt
+                    k_end = k + 1
+                    break
+                if wants_stats:
+                    record_block(k + 1)
+            if callback is not None and (k + 1) % callback_every == 0:
+                callback(k + 1, T)
     wall = time.perf_counter() - t0
     times, states, torques, desired = times[:k_end], states[:k_end], torques[:k_end], desired[:k_end]
     error = desired[:, None, :mn] - states
@@ -247,3 +275,46 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
         diverged_at=diverged,
         info=info,
     )
+
+
+def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats, record_block, callback,
+               callback_every):
+    """The loop of :func:`_run` for one plant in Python floats (see ``simulate(float_path=...)``): fills
+    ``states``/``torques`` (T, 1, ...) and returns (k_end, diverged_at)."""
+    dtype = states.dtype
+    x = state[0].tolist()
+    xs, us = [], []
+    k_end, diverged = T, None
+    act, needs_update = controller.act_float, controller.needs_update
+    step, acceleration = plant.float_functions()
+    isfinite = math.isfinite
+    for k in range(T):
+        t = k * dt
+        tau = act(k, x)
+        if needs_update(k):
+            qdd = None  # (tensors only where the controller learns or adapts)
+            if controller.needs_acceleration(k):
+                qdd = torch.tensor([acceleration(x, tau, t)], dtype=dtype)
+            controller.update(k, torch.tensor([x], dtype=dtype), torch.tensor([tau], dtype=dtype), qdd)
+        xs.extend(x)  # flat lists: one object for the garbage collector to scan, not one per step
+        us.extend(tau)
+        try:
+            x = step(x, tau, t, dt)
+        except ValueError:
+            if all(map(isfinite, x)) and all(map(isfinite, tau)):
+                raise
+            diverged, k_end = k * dt, k + 1
+            break
+        if (k + 1) % L == 0 or k + 1 == T:
+            if not all(map(isfinite, x)) or max(map(abs, x)) > 1e6:
+                diverged, k_end = (k + 1) * dt, k + 1
+                break
+            if wants_stats:
+                record_block(k + 1)
+        if callback is not None and (k + 1) % callback_every == 0:
+            callback(k + 1, T)
+    n = len(xs) // states.shape[-1]
+    if n:
+        states[:n, 0] = torch.tensor(xs, dtype=dtype).view(n, -1)
+        torques[:n, 0] = torch.tensor(us, dtype=dtype).view(n, -1)
+    return k_end, diverged

@@ -283,20 +283,31 @@ class Disturbance(nn.Module):
         arg = (self.frequency.to(like.dtype) * _TWO_PI) * tt.unsqueeze(-1) + self.phase.to(like.dtype)
         return amp * torch.sin(arg)
 
-    def evaluate_float(self, *times: float) -> list[list[float]]:
-        """tau_d at each of ``times`` for one arm, in Python floats (the arm's single-arm fast path).
-
-        Returns one list of m floats per time. Needs an unbatched disturbance (B in (None, 1)).
-        """
+    def float_terms(self) -> list[tuple[float, float, float]]:
+        """The model as Python floats, one (amplitude, 2 pi frequency, phase) per output: tau_d_i(t) =
+        a_i sin(w_i t + p_i). Needs an unbatched disturbance (B in (None, 1))."""
         if self.batch_size not in (None, 1):
             raise ValueError(
                 f"evaluate_float needs an unbatched disturbance, this one has B = {self.batch_size}"
             )
         amp, freq, phase = self.amplitude, self.frequency, self.phase
-        key = (amp.data_ptr(), amp._version, freq.data_ptr(), freq._version, phase.data_ptr(), phase._version)
-        if self._floats is None or self._floats[0] != key:
+        # cached while the buffers are the same objects at the same versions (the cache holds them, so an
+        # address cannot be reused by a new tensor)
+        key = (amp, amp._version, freq, freq._version, phase, phase._version)
+        cached = self._floats
+        stale = cached is None or any(
+            a is not b if isinstance(a, Tensor) else a != b for a, b in zip(cached[0], key)
+        )
+        if stale:
             rows = [x.reshape(-1).tolist() for x in (amp, freq, phase)]
-            self._floats = (key, [(a, _TWO_PI * f, p) for a, f, p in zip(*rows)])
-        terms = self._floats[1]
+            self._floats = cached = (key, [(a, _TWO_PI * f, p) for a, f, p in zip(*rows)])
+        return cached[1]
+
+    def evaluate_float(self, *times: float) -> list[list[float]]:
+        """tau_d at each of ``times`` for one arm, in Python floats (the arm's single-arm fast path).
+
+        Returns one list of m floats per time. Needs an unbatched disturbance (B in (None, 1)).
+        """
+        terms = self.float_terms()
         sin = math.sin
         return [[a * sin(w * t + p) for a, w, p in terms] for t in times]

@@ -366,3 +366,57 @@ def test_factored_step_compiled_matches_eager():
     torch.testing.assert_close(res.weight, ref.weight, rtol=1e-12, atol=1e-12 * float(bound.max()))
     assert torch.equal(res.case, ref.case)
     torch.testing.assert_close(res.norm2, ref.norm2, rtol=1e-12, atol=0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    n=st.integers(1, 40),
+    s=st.integers(1, 3),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.floats(1e-3, 1e6),
+    dt=st.floats(1e-6, 10.0),
+    on_boundary=st.booleans(),
+    zero_bound=st.booleans(),
+    f32=st.booleans(),
+)
+def test_numpy_kernel_equals_torch_kernel_and_holds_the_bound(n, s, seed, scale, dt, on_boundary, zero_bound,
+                                                              f32):
+    """AdaptiveLaw.step on CPU runs eq. (17) in NumPy: the same cases and weights as projected_step."""
+    from afnc_torch.adaptive import _projected_step_numpy
+
+    dtype = torch.float32 if f32 else torch.float64
+    g = torch.Generator().manual_seed(seed)
+    W = (torch.randn(n, s, generator=g, dtype=torch.float64) * scale).to(dtype)
+    if zero_bound:
+        bound, W = torch.zeros(s, dtype=dtype), torch.zeros_like(W)
+    elif on_boundary:
+        bound = W.norm(dim=0)
+    else:
+        bound = W.norm(dim=0) * (1 + torch.rand(s, generator=g, dtype=torch.float64).to(dtype))
+    G = (torch.randn(n, s, generator=g, dtype=torch.float64) * scale).to(dtype)
+    for _ in range(3):
+        ref = projected_step(W, bound, G, dt)
+        W_np, cases = _projected_step_numpy(W.numpy(), bound.numpy(), G.numpy(), dt)
+        W_new = torch.from_numpy(W_np)
+        assert W_new.dtype == dtype and cases == ref.case.tolist()
+        rt = 1e-5 if f32 else 1e-12
+        torch.testing.assert_close(W_new, ref.weight, rtol=rt, atol=rt * float(bound.max().clamp_min(1)))
+        assert bool((W_new.norm(dim=0) <= bound).all())
+        W = W_new
+
+
+def test_law_takes_the_torch_kernel_off_numpy(monkeypatch):
+    """Tensors NumPy cannot take (here: requires_grad rates) go through projected_step, same result."""
+    import afnc_torch.adaptive as adaptive
+
+    nets = [_net(seed=4), _net(seed=4)]
+    laws = [AdaptiveLaw(net, kappa=5.0, PB=_PB()) for net in nets]
+    for law in laws:
+        law.reset_bounds()
+    rate = torch.randn(21, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    laws[0].step(None, None, 0.01, rate=rate)
+    monkeypatch.setattr(adaptive, "_numpy_ok", lambda *a: False)
+    laws[1].step(None, None, 0.01, rate=rate)
+    torch.testing.assert_close(nets[0].weight, nets[1].weight, rtol=1e-13, atol=1e-13)
+    for law, net in zip(laws, nets):
+        assert law.state[net.weight]["case_counts"].sum().item() == 2

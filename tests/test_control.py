@@ -308,3 +308,34 @@ def test_warm_start_from_a_learner_state(shipped):
     batch = AFNCConfig(gfnn=dict(DEFAULT_GFNN, consequents="batch"))
     with pytest.raises(ValueError, match="recursive"):
         AFNC(K, G_HAT, batch, input_range=RANGE, model=net, learner_state=state)
+
+
+@pytest.mark.parametrize("path", ["tensor", "float"])
+def test_feedforward_is_eq_11_at_every_step_and_follows_rule_edits(path):
+    """tau = W^T Phi(z_bar_d) + G_hat^-1 K e at every step, from the cached block regressor, also after the
+    rules are edited in place (the cache must notice) and after a new W(0) is copied in."""
+    ctrl = RBFController(K, RANGE, G_hat=G_HAT, kappa=1.0)
+    with torch.no_grad():
+        ctrl.policy.weight.normal_(generator=torch.Generator().manual_seed(3))
+    desired = _start(ctrl, T=600)
+    state = torch.tensor([[0.1, -0.2, 0.3, 0.4]], dtype=torch.float64)
+
+    def expect(k):
+        e = desired[k, :4] - state[0]
+        return ctrl.policy(desired[k:k + 1])[0] + M_NOM @ (K @ e)
+
+    def act(k):
+        if path == "float":
+            return torch.tensor(ctrl.act_float(k, state[0].tolist()), dtype=torch.float64)
+        return ctrl.act(k, state)[0]
+
+    for k in (0, 5, 9):
+        torch.testing.assert_close(act(k), expect(k))
+    with torch.no_grad():
+        ctrl.policy.centers.add_(0.25)  # an in-place edit of the rules
+    torch.testing.assert_close(act(10), expect(10))
+    torch.testing.assert_close(act(251), expect(251))  # beyond the first cached chunk
+    other = RBFController(K, RANGE, G_hat=G_HAT, grid=3)
+    ctrl.policy.copy_from(other.policy)  # new tensors, another rule count (seen from the next block on)
+    assert ctrl.policy.num_rules == 9
+    torch.testing.assert_close(act(275), expect(275))

@@ -344,3 +344,32 @@ def test_torch_compile_matches_eager():
     except Exception as exc:  # pragma: no cover - a missing C++ toolchain on the machine
         pytest.skip(f"torch.compile unavailable here: {exc}")
     torch.testing.assert_close(out, eager)
+
+
+def test_copy_from_equals_load_state_dict_and_fires_load():
+    g = torch.Generator().manual_seed(7)
+    src = GFNN(3, 2, dtype=torch.float64)
+    src.set_input_range([-2.0, 0.0, 1.0], [2.0, 5.0, 3.0])
+    src.add_rules(torch.randn(4, 3, generator=g, dtype=torch.float64), torch.rand(4, 3, generator=g,
+                  dtype=torch.float64) + 0.2, torch.randn(4, 4, 2, generator=g, dtype=torch.float64))
+    dst, ref = GFNN(3, 2, dtype=torch.float64), GFNN(3, 2, dtype=torch.float64)
+    ref.load_state_dict(src.state_dict())
+    param = dst.weight
+    events = []
+    dst.register_resize_hook(lambda net, ev: events.append((ev.kind, ev.old_num_rules, ev.new_num_rules)))
+    dst.copy_from(src)
+    assert dst.weight is param and events == [("load", 0, 4)]
+    for name, value in ref.state_dict().items():
+        if isinstance(value, torch.Tensor):
+            torch.testing.assert_close(dst.state_dict()[name], value, rtol=0, atol=0)
+    x = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(dst(x), src(x), rtol=0, atol=0)
+    src.weight.data.add_(1.0)  # a copy, not a view
+    assert not torch.equal(dst.weight, src.weight)
+    f32 = GFNN(3, 2)  # dtype follows the destination
+    f32.copy_from(src)
+    assert f32.centers.dtype == torch.float32 and f32.num_rules == 4
+    for bad in (GFNN(3, 1), GFNN(2, 2), GFNN(3, 2, order=0), GFNN(3, 2, normalize=True), torch.zeros(3)):
+        with pytest.raises(ValueError, match="copy_from"):
+            dst.copy_from(bad)
+    assert dst.num_rules == 4

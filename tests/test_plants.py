@@ -688,3 +688,48 @@ def test_bad_urdf_is_rejected(tmp_path, edit, match):
 def test_missing_urdf_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="URDF file not found"):
         read_two_link_urdf(tmp_path / "none.urdf")
+
+
+# ---- the single-arm float path (simulate's per-step kernel) ----
+@pytest.mark.parametrize("disturbance", [None, "paper"])
+def test_float_functions_equal_step_and_acceleration(disturbance):
+    model = Disturbance() if disturbance else None
+    arm = TwoLinkArm(disturbance=model)
+    assert arm.supports_float_path()
+    step, acceleration = arm.float_functions()
+    g = torch.Generator().manual_seed(3)
+    for i in range(20):
+        q, qd = random_state(1, torch.float64, seed=i)
+        x = torch.cat([q, qd], 1)
+        tau = torch.randn(1, 2, generator=g, dtype=torch.float64) * 50
+        t, dt = 0.37 * i, 1e-3 * (1 + i % 3)
+        # the generic, differentiable RK4 of base.py is the independent reference
+        f64 = torch.float64
+        ref = rk4_step(arm, x, tau, torch.tensor([t], dtype=f64), torch.tensor([dt], dtype=f64), None)
+        assert_close(torch.tensor([step(x[0].tolist(), tau[0].tolist(), t, dt)], dtype=torch.float64), ref,
+                     rtol=1e-13, atol=1e-13)
+        w = arm.disturbance_input(t, x)
+        assert_close(torch.tensor([acceleration(x[0].tolist(), tau[0].tolist(), t)], dtype=torch.float64),
+                     arm.acceleration(q, qd, tau, w), rtol=1e-13, atol=1e-13)
+
+
+def test_float_path_reads_parameters_and_rejects_what_it_cannot_do():
+    arm = TwoLinkArm(disturbance=Disturbance())
+    x, u = [0.1, -0.2, 0.3, 0.4], [1.0, 2.0]
+    before = arm.float_functions()[0](x, u, 0.0, 1e-3)
+    arm.set_parameters(me=3.0)  # new coefficients: new functions see them, the cache is refreshed
+    after = arm.float_functions()[0](x, u, 0.0, 1e-3)
+    ref = arm.step(torch.tensor([x], dtype=torch.float64), torch.tensor([u], dtype=torch.float64), 0.0, 1e-3)
+    assert before != after
+    assert_close(torch.tensor([after], dtype=torch.float64), ref, rtol=1e-14, atol=1e-14)
+    step, _ = arm.float_functions()
+    with pytest.raises(ValueError, match="state"):
+        step([math.nan, 0.0, 0.0, 0.0], u, 0.0, 1e-3)
+    with pytest.raises(ValueError, match="u contains"):
+        step(x, [math.inf, 0.0], 0.0, 1e-3)
+    batched = TwoLinkArm()
+    batched.set_parameters(me=torch.tensor([1.0, 2.0]))
+    for plant in (batched, TwoLinkArm(integrator="semi_implicit_euler")):
+        assert not plant.supports_float_path()
+        with pytest.raises(ValueError, match="float path"):
+            plant.float_functions()

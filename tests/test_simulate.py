@@ -139,3 +139,55 @@ def test_divergence_is_recorded():
     ctrl.pd_gain_T.mul_(-50.0)  # a destabilising gain sneaked past the constructor's check
     rec = simulate(plant, ctrl, traj, 5.0, 1e-3)
     assert rec.diverged_at is not None and rec.steps < 5000
+
+
+# ---- the single-plant float path equals the tensor path ----
+@pytest.mark.parametrize("name", ["pd", "pd_exact_ff", "rbf_grid", "afnc"])
+def test_float_path_equals_tensor_path(name):
+    records = []
+    for float_path in (False, True):
+        cfg = ReproduceConfig(duration=1.5)
+        plant, traj, ctrl = build(cfg, name)
+        assert ctrl.supports_float_path() and plant.supports_float_path()
+        records.append(simulate(plant, ctrl, traj, cfg.duration, cfg.dt, float_path=float_path))
+    a, b = records
+    # the same float64 arithmetic; the PD sums may associate differently (an ulp), nothing more
+    torch.testing.assert_close(b.state, a.state, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(b.torque, a.torque, rtol=1e-10, atol=1e-8)
+    torch.testing.assert_close(b.trial_rmse, a.trial_rmse, rtol=1e-9, atol=1e-12)
+    assert b.rules.tolist() == a.rules.tolist() and b.learner_case == a.learner_case
+    torch.testing.assert_close(b.w_norm, a.w_norm, rtol=1e-9, atol=1e-12)
+    if "law_cases" in a.info:
+        assert a.info["law_cases"].tolist() == b.info["law_cases"].tolist()
+
+
+def test_float_path_falls_back_or_refuses_where_it_does_not_apply():
+    plant, traj = _arm()
+
+    class Custom(PDController):  # overrides act only: its act_float would be PDController's
+        def act(self, k, state):
+            return super().act(k, state) * 0.5
+
+    custom = Custom(K)
+    assert not custom.supports_float_path()
+    half = simulate(plant, custom, traj, 0.5, 1e-3)  # auto: the tensor path, with the override
+    full = simulate(plant, PDController(K), traj, 0.5, 1e-3)
+    torch.testing.assert_close(half.torque[0], full.torque[0] * 0.5)
+    with pytest.raises(ValueError, match="float_path=True"):
+        simulate(plant, custom, traj, 0.5, 1e-3, float_path=True)
+    with pytest.raises(ValueError, match="float_path=True"):  # two plants
+        two = torch.zeros(2, 4, dtype=torch.float64)
+        simulate(plant, PDController(K), traj, 0.5, 1e-3, initial_state=two, float_path=True)
+    assert not PDController(K, pd="model").supports_float_path()
+    assert not PDController(K.float()).supports_float_path()
+
+
+def test_divergence_is_recorded_alike_on_both_paths():
+    recs = []
+    for float_path in (False, True):
+        plant, traj = _arm()
+        ctrl = PDController(K, pd="torque")
+        ctrl.pd_gain_T.mul_(-50.0)
+        recs.append(simulate(plant, ctrl, traj, 5.0, 1e-3, float_path=float_path))
+    a, b = recs
+    assert a.diverged_at is not None and a.diverged_at == b.diverged_at and a.steps == b.steps

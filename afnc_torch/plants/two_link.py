@@ -208,6 +208,41 @@ def _read_urdf_cached(path: str, _mtime: int) -> ArmParameters:
     return ArmParameters(m1=m1, l1=l1, lc1=lc1, I1=I1, me=me, lce=lce, delta_e=delta_e, Ie=Ie, l2=l2)
 
 
+def _acc_floats(a1, a2, a3, a4, q2, w1, w2, r1, r2):
+    """Closed-form q'' = M^-1 (r - Q) of eq. (25) for one arm in Python floats (r = tau - tau_d)."""
+    c, s = math.cos(q2), math.sin(q2)
+    g = a3 * c + a4 * s
+    h = a3 * s - a4 * c
+    m12 = a2 + g
+    m11 = a1 + 2.0 * g
+    b1 = r1 + h * w2 * (2.0 * w1 + w2)
+    b2 = r2 - h * w1 * w1
+    det = m11 * a2 - m12 * m12
+    return (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
+
+
+def _rk4_floats(co, values, r, dt: float) -> list[float]:
+    """One RK4 step of eq. (25) for one arm in Python floats: coefficients a1..a4, state [q1, q2, qd1,
+    qd2], r = tau - tau_d at the stage times (t, t + dt/2, t + dt) as three pairs."""
+    a1, a2, a3, a4 = co
+    q1, q2, w1, w2 = values
+    h2 = 0.5 * dt
+    k1a, k1b = _acc_floats(a1, a2, a3, a4, q2, w1, w2, *r[0])
+    v2a, v2b = w1 + h2 * k1a, w2 + h2 * k1b
+    k2a, k2b = _acc_floats(a1, a2, a3, a4, q2 + h2 * w2, v2a, v2b, *r[1])
+    v3a, v3b = w1 + h2 * k2a, w2 + h2 * k2b
+    k3a, k3b = _acc_floats(a1, a2, a3, a4, q2 + h2 * v2b, v3a, v3b, *r[1])
+    v4a, v4b = w1 + dt * k3a, w2 + dt * k3b
+    k4a, k4b = _acc_floats(a1, a2, a3, a4, q2 + dt * v3b, v4a, v4b, *r[2])
+    s6 = dt / 6.0
+    return [
+        q1 + s6 * (w1 + 2.0 * v2a + 2.0 * v3a + v4a),
+        q2 + s6 * (w2 + 2.0 * v2b + 2.0 * v3b + v4b),
+        w1 + s6 * (k1a + 2.0 * k2a + 2.0 * k3a + k4a),
+        w2 + s6 * (k1b + 2.0 * k2b + 2.0 * k3b + k4b),
+    ]
+
+
 def _axpy_(y: Tensor, x: Tensor, a) -> Tensor:
     """y += a * x in place, a a float or a tensor broadcastable to x."""
     if isinstance(a, Tensor):
@@ -569,62 +604,94 @@ class TwoLinkArm(CompanionSystem):
 
     def _rk4_scalar(self, state, u, t, dt, tau_d, model) -> Tensor:
         """RK4 for one arm in Python floats (the same arithmetic as ``rk4_step``, in float64)."""
-        co = self.coefficients
-        a1, a2, a3, a4 = (co if co.dim() == 1 else co[:, 0]).tolist()
-        values = state.tolist()[0]
-        if not all(map(math.isfinite, values)):
-            raise ValueError("state contains NaN or infinite values")
-        q1, q2, w1, w2 = values
-        u1, u2 = u.tolist()[0]
-        if not (math.isfinite(u1) and math.isfinite(u2)):
-            raise ValueError("u contains NaN or infinite values")
         t = float(t) if not isinstance(t, Tensor) else float(t.reshape(()))
         dt = float(dt) if not isinstance(dt, Tensor) else float(dt.reshape(()))
-        h2 = 0.5 * dt
+        values, (u1, u2) = state.tolist()[0], u.tolist()[0]
+        if not all(map(math.isfinite, values)):
+            raise ValueError("state contains NaN or infinite values")
+        if not (math.isfinite(u1) and math.isfinite(u2)):
+            raise ValueError("u contains NaN or infinite values")
         if tau_d is not None:
             d1, d2 = tau_d.tolist()[0]
             if not (math.isfinite(d1) and math.isfinite(d2)):
                 raise ValueError("tau_d contains NaN or infinite values")
             r = [(u1 - d1, u2 - d2)] * 3
         elif model is not None:
-            times = (t, t + h2, t + dt)
-            evaluate = getattr(model, "evaluate_float", None)
-            if evaluate is not None:
-                values = evaluate(*times)
+            times = (t, t + 0.5 * dt, t + dt)
+            if hasattr(model, "evaluate_float"):
+                dist = model.evaluate_float(*times)
             else:
                 tt = torch.tensor(times, dtype=state.dtype, device=state.device)
-                values = model(tt, state.expand(3, 4)).reshape(3, 2).tolist()
-            r = [(u1 - d1, u2 - d2) for d1, d2 in values]
+                dist = model(tt, state.expand(3, 4)).reshape(3, 2).tolist()
+            r = [(u1 - d1, u2 - d2) for d1, d2 in dist]
         else:
             r = [(u1, u2)] * 3
-        cos, sin = math.cos, math.sin
-
-        def acc(q2, w1, w2, r1, r2):
-            c, s = cos(q2), sin(q2)
-            g = a3 * c + a4 * s
-            h = a3 * s - a4 * c
-            m12 = a2 + g
-            m11 = a1 + 2.0 * g
-            b1 = r1 + h * w2 * (2.0 * w1 + w2)
-            b2 = r2 - h * w1 * w1
-            det = m11 * a2 - m12 * m12
-            return (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
-
-        k1a, k1b = acc(q2, w1, w2, *r[0])
-        v2a, v2b = w1 + h2 * k1a, w2 + h2 * k1b
-        k2a, k2b = acc(q2 + h2 * w2, v2a, v2b, *r[1])
-        v3a, v3b = w1 + h2 * k2a, w2 + h2 * k2b
-        k3a, k3b = acc(q2 + h2 * v2b, v3a, v3b, *r[1])
-        v4a, v4b = w1 + dt * k3a, w2 + dt * k3b
-        k4a, k4b = acc(q2 + dt * v3b, v4a, v4b, *r[2])
-        s6 = dt / 6.0
-        out = [
-            q1 + s6 * (w1 + 2.0 * v2a + 2.0 * v3a + v4a),
-            q2 + s6 * (w2 + 2.0 * v2b + 2.0 * v3b + v4b),
-            w1 + s6 * (k1a + 2.0 * k2a + 2.0 * k3a + k4a),
-            w2 + s6 * (k1b + 2.0 * k2b + 2.0 * k3b + k4b),
-        ]
+        out = _rk4_floats(self._float_coefficients(), values, r, dt)
         return torch.tensor([out], dtype=state.dtype, device=state.device)
+
+    # ---- single-arm float path (used by ``simulate`` for one arm on the CPU) ------------------------------
+    def supports_float_path(self) -> bool:
+        """Whether :meth:`float_functions` applies: RK4, one set of parameters (unbatched or B = 1), and
+        no disturbance model or a state-independent one with ``float_terms`` (a :class:`Disturbance`)."""
+        model = self.disturbance
+        return (
+            self.integrator == "rk4"
+            and self.batch_size in (None, 1)
+            and (model is None or (getattr(model, "depends_on_state", True) is False
+                                   and hasattr(model, "float_terms")))
+        )
+
+    def _float_coefficients(self) -> tuple[float, float, float, float]:
+        co = self.coefficients  # cached while the buffer is the same object at the same version
+        cached = self.__dict__.get("_float_co")
+        if cached is None or cached[0] is not co or cached[1] != co._version:
+            cached = (co, co._version, tuple((co if co.dim() == 1 else co[:, 0]).tolist()))
+            self.__dict__["_float_co"] = cached
+        return cached[2]
+
+    def float_functions(self) -> tuple[Callable, Callable]:
+        """``(step, acceleration)`` for one arm in Python floats, the arithmetic of :meth:`step` (RK4)
+        and :meth:`acceleration` (with the ``disturbance`` model) in float64 without tensors:
+
+            step(state, u, t, dt) -> state'      state [q1, q2, qd1, qd2], u [tau1, tau2] held over the step
+            acceleration(state, u, t) -> [qdd1, qdd2]
+
+        The arm's parameters and the disturbance model are read now (a simulation's plant is fixed);
+        ``step`` raises ValueError on NaN or inf in ``state`` or ``u``.
+
+        Raises:
+            ValueError: a plant without the float path (see :meth:`supports_float_path`).
+        """
+        if not self.supports_float_path():
+            raise ValueError("the float path needs RK4, unbatched parameters and no disturbance or a "
+                             "state-independent Disturbance")
+        co = self._float_coefficients()
+        terms = None if self.disturbance is None else list(self.disturbance.float_terms())
+        sin, isfinite = math.sin, math.isfinite
+        a1, a2, a3, a4 = co
+
+        def step(state, u, t, dt):
+            if not all(map(isfinite, state)):
+                raise ValueError("state contains NaN or infinite values")
+            u1, u2 = u
+            if not (isfinite(u1) and isfinite(u2)):
+                raise ValueError("u contains NaN or infinite values")
+            if terms is None:
+                r = [(u1, u2)] * 3
+            else:
+                (ea, wa, pa), (eb, wb, pb) = terms
+                r = [(u1 - ea * sin(wa * s + pa), u2 - eb * sin(wb * s + pb))
+                     for s in (t, t + 0.5 * dt, t + dt)]
+            return _rk4_floats(co, state, r, dt)
+
+        def acceleration(state, u, t):
+            r1, r2 = u
+            if terms is not None:
+                (ea, wa, pa), (eb, wb, pb) = terms
+                r1, r2 = r1 - ea * sin(wa * t + pa), r2 - eb * sin(wb * t + pb)
+            return list(_acc_floats(a1, a2, a3, a4, state[1], state[2], state[3], r1, r2))
+
+        return step, acceleration
 
     def _rk4_fused(self, state, u, t, dt, tau_d, model) -> Tensor:
         """RK4 for many arms: in-place operations on preallocated contiguous buffers, in cache-sized chunks.
