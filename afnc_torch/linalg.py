@@ -255,12 +255,13 @@ def err_householder(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     """
     Tm, vec = _err_check(H, T, tol)
     N, M = H.shape
-    Q, R = torch.linalg.qr(H)  # Q (N, K), R (K, M), K = min(N, M)
-    K = Q.shape[1]
+    # R of [H T] only: its block R[:K, M:] is Q_Hᵀ T (Q not formed), K = min(N, M)
+    R = torch.linalg.qr(torch.cat([H, Tm.to(H.dtype)], dim=1), mode="r").R
+    K = min(N, M)
     tt = Tm.square().sum(dim=0)
     err = torch.full((M, Tm.shape[1]), float("nan"), dtype=H.dtype, device=H.device)
-    err[:K] = (Q.T @ Tm).square() / tt.unsqueeze(0)
-    rkk = R.diagonal().square()
+    err[:K] = R[:K, M:].square() / tt.unsqueeze(0)
+    rkk = R.diagonal()[:K].square()
     dead = (rkk <= (tol * tol) * H[:, :K].square().sum(0)) | (rkk == 0)
     err[:K][dead] = float("nan")
     err[:, tt == 0] = float("nan")
