@@ -30,6 +30,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -382,7 +383,10 @@ class _AdaptiveNetworkController(Controller):
 
     def weight_norms(self) -> Tensor:
         """||w_i|| (m,) of the controller's W."""
-        return self.policy.weight.detach().flatten(0, 1).norm(dim=0)
+        W = self.policy.weight.detach()
+        if W.device.type == "cpu":  # once per block: NumPy's small-array call is ~4x cheaper than torch's
+            return torch.from_numpy(np.sqrt(np.einsum("ns,ns->s", *(W.numpy().reshape(-1, self.m),) * 2)))
+        return W.flatten(0, 1).norm(dim=0)
 
     def stats(self) -> dict[str, Any]:
         st = self.law.state.get(self.policy.weight)
@@ -639,8 +643,8 @@ class AFNC(_AdaptiveNetworkController):
             return
         self._adapt_block(k)  # the law on the structure the block used
         if self._learning(k) and self._learn_now(k):
-            e = self._xd[k] - state
-            if float(e[0, : self.m].abs().max()) < cfg.learn_gate:
+            gate = cfg.learn_gate
+            if gate == math.inf or float((self._xd[k, : self.m] - state[0, : self.m]).abs().max()) < gate:
                 n = self.n * self.m
                 if fd:
                     if self._prev_state is not None:

@@ -4,9 +4,12 @@
 
 Rows, each the same ``simulate`` harness on the paper's task (dt = 1 ms, float64, one arm):
 ``plant only`` (the arm's RK4 step with a constant torque, the baseline measured in the same process),
-``pd`` (PD-like term + plant), ``pd_exact_ff``, ``rbf_grid`` (25 rules, the law every 10 steps),
+``plant only, float step`` (the single-arm float kernel ``simulate`` uses), ``pd`` (PD-like term +
+plant), ``pd_exact_ff``, ``rbf_grid`` (25 rules, the law every 10 steps),
 ``afnc, law only`` (warm network from the desired path, learning off), ``afnc`` (the default: learner
-and law every 10 steps, controller and plant every step) and ``afnc, learner every 50 steps``. The
+and law every 10 steps, controller and plant every step), the same through the tensor path
+(``simulate(float_path=False)``, the baseline of the float path) and ``afnc, learner every 50 steps``.
+``cpu us`` is the process CPU time per step (steadier than wall time on a shared machine). The
 target of issue 5 is >= 10x faster than real time, i.e. <= 100 us per control step; ``x real time`` is
 1 ms / (time per step). The last row times ``afnc reproduce --duration 10`` end to end (simulation,
 TensorBoard, figures; target <= 30 s).
@@ -40,13 +43,29 @@ def _plant_only(duration: float, dt: float) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def _loop(name: str, sets: list[str], duration: float, model=None) -> tuple[float, dict]:
+def _plant_only_float(duration: float, dt: float) -> float:
+    cfg = ReproduceConfig()
+    plant, _, _ = build(cfg, "pd")
+    step, _ = plant.float_functions()
+    x, u = [0.0, 0.0, 0.0, 0.0], [1.0, 0.5]
+    n = int(round(duration / dt))
+    t0 = time.perf_counter()
+    for k in range(n):
+        x = step(x, u, k * dt, dt)
+    return (time.perf_counter() - t0) / n
+
+
+def _loop(name: str, sets: list[str], duration: float, model=None, float_path=None) -> tuple[float, dict]:
     cfg = ReproduceConfig()
     for s in sets + [f"duration={duration}"]:
         cfg = apply_override(cfg, s)
     plant, traj, ctrl = build(cfg, name, model=model)
-    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
-    info = {"steps": rec.steps, "final_rules": int(rec.rules[-1]) if rec.rules.numel() else 0}
+    c0 = time.process_time()
+    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, float_path=float_path)
+    cpu = time.process_time() - c0
+    info = {"steps": rec.steps, "final_rules": int(rec.rules[-1]) if rec.rules.numel() else 0,
+            "cpu_us_per_step": cpu / rec.steps * 1e6,
+            "trial_rmse_last": rec.trial_rmse[-1, 0].tolist()}
     if hasattr(ctrl, "learner"):
         info["learner_samples"] = ctrl.learner.num_seen
         info["learner_cases"] = dict(ctrl.learner_cases)
@@ -73,17 +92,21 @@ def main(argv=None) -> int:
     dt = 1e-3
     rows = []
     base = _plant_only(args.duration, dt)
-    rows.append({"name": "plant only (baseline)", "us_per_step": base * 1e6})
-    for name, ctrl, sets, model in (
-        ("pd", "pd", [], None),
-        ("pd_exact_ff", "pd_exact_ff", [], None),
-        ("rbf_grid", "rbf_grid", [], None),
-        ("afnc, law only (warm, learn off)", "afnc", ["afnc.learn=false"], "warm"),
-        ("afnc (default)", "afnc", [], None),
-        ("afnc, learner every 50 steps", "afnc", ["afnc.learn_every=50"], None),
+    rows.append({"name": "plant only (baseline, tensor step)", "us_per_step": base * 1e6})
+    rows.append({"name": "plant only, float step", "us_per_step": _plant_only_float(args.duration, dt) * 1e6})
+    # each controller through simulate's default (the single-plant float path), and the AFNC once more
+    # through the tensor path (float_path=False): the same arithmetic, the baseline of the float path
+    for name, ctrl, sets, model, fp in (
+        ("pd", "pd", [], None, None),
+        ("pd_exact_ff", "pd_exact_ff", [], None, None),
+        ("rbf_grid", "rbf_grid", [], None, None),
+        ("afnc, law only (warm, learn off)", "afnc", ["afnc.learn=false"], "warm", None),
+        ("afnc (default)", "afnc", [], None, None),
+        ("afnc (default), tensor path", "afnc", [], None, False),
+        ("afnc, learner every 50 steps", "afnc", ["afnc.learn_every=50"], None, None),
     ):
         m = _warm_model() if model == "warm" else None
-        per, info = _loop(ctrl, sets, args.duration, model=m)
+        per, info = _loop(ctrl, sets, args.duration, model=m, float_path=fp)
         rows.append({"name": name, "us_per_step": per * 1e6, **info})
     if not args.skip_reproduce:
         from afnc_torch.cli import main as cli
@@ -93,11 +116,12 @@ def main(argv=None) -> int:
             cli(["reproduce", "--duration", "10", "--logdir", tmp])
             rows.append({"name": "afnc reproduce --duration 10 (s, end to end)",
                          "seconds": time.perf_counter() - t0})
-    print(f"{'row':44s} {'us/step':>9s} {'x real time':>11s} {'x plant':>8s}")
+    print(f"{'row':44s} {'us/step':>9s} {'cpu us':>7s} {'x real time':>11s} {'x plant':>8s}")
     for r in rows:
         if "us_per_step" in r:
             us = r["us_per_step"]
-            print(f"{r['name']:44s} {us:9.1f} {1000.0 / us:11.1f} {us / rows[0]['us_per_step']:8.2f}")
+            cpu = f"{r['cpu_us_per_step']:7.1f}" if "cpu_us_per_step" in r else f"{'-':>7s}"
+            print(f"{r['name']:44s} {us:9.1f} {cpu} {1000.0 / us:11.1f} {us / rows[0]['us_per_step']:8.2f}")
         else:
             print(f"{r['name']:44s} {r['seconds']:9.2f} s")
     out = Path(args.out)
