@@ -313,7 +313,7 @@ class _AdaptiveNetworkController(Controller):
 
     #: control steps of Phi(z_bar_d) computed at once (the regressor depends only on the desired
     #: trajectory and the rules; recomputed when the rules or the input scaling change)
-    regressor_chunk = 250
+    regressor_chunk = 50
 
     def _regressor_rows(self, k: int, n: int) -> Tensor:
         """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps."""

@@ -36,20 +36,20 @@ __all__ = [
 
 #: the G-FNN learner settings chosen for the closed loop (documented in docs/reproduce.md)
 DEFAULT_GFNN: dict[str, Any] = {
-    "e_max": 100.0,
-    "e_min": 5.0,
+    "e_max": 110.0,
+    "e_min": 1.6,
     "eps_min": 0.5,
     "eps_max": 0.6,
     "k_overlap": 2.0,
     "k_mf": 0.3,
-    "k_err": 0.01,
+    "k_err": 0.0015,
     "schedule": "exponential",
-    "beta": 0.99,
+    "beta": 0.95,
     "gamma": 0.99,
     "k_w": 0.95,
     "consequents": "recursive",
-    "forgetting": 0.99,
-    "window": 300,
+    "forgetting": 1.0,
+    "window": 350,
     "scale_inputs": True,
     "rls_p0": 1e4,
     "rls_refit": True,
@@ -155,7 +155,7 @@ class ReproduceConfig:
     dt: float = 0.001
     trial_length: float = 1.0
     seed: int = 0
-    input_range_factor: float = 1.3
+    input_range_factor: float = 1.2
     input_range_weights: list | None = dataclasses.field(
         default_factory=lambda: [1.0, 10.0, 1.0, 10.0, 10.0, 10.0]
     )
@@ -165,7 +165,7 @@ class ReproduceConfig:
     disturbance: DisturbanceConfig = dataclasses.field(default_factory=DisturbanceConfig)
     gains: GainsConfig = dataclasses.field(default_factory=GainsConfig)
     afnc: AFNCConfig = dataclasses.field(
-        default_factory=lambda: AFNCConfig(kappa=10.0, margin=1.0, gfnn=dict(DEFAULT_GFNN))
+        default_factory=lambda: AFNCConfig(kappa=14.0, margin=1.0, gfnn=dict(DEFAULT_GFNN))
     )
     rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)
 

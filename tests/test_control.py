@@ -246,12 +246,12 @@ def test_warm_start_keeps_and_refines_the_loaded_model(shipped):
     """`afnc reproduce --init`'s settings (WARM_START), learning on: the loaded rules stay (count within
     the budget max(max_rules, loaded rules), centres and widths unchanged), the learner refines W from
     the samples of the tracking arm and the controller follows it, and the arm tracks far better than
-    the cold start over 2 s (trial 2: 0.10 / 0.09 rad against the cold start's 2.05 / 0.52)."""
+    under the PD-like term alone (trial 2: 0.11 / 0.12 rad against 0.62 / 0.57)."""
     from afnc_torch.experiment import run
 
     cfg = _warm_config(duration=2.0)
     warm, ctrl = run(cfg, model=shipped)
-    cold, _ = run(ReproduceConfig(duration=2.0))
+    pd_alone, _ = run(ReproduceConfig(duration=2.0, controller="pd"))
     u = shipped.num_rules
     budget = max(cfg.afnc.gfnn["max_rules"], u)
     assert int(warm.rules.min()) == u and int(warm.rules.max()) <= budget
@@ -261,7 +261,7 @@ def test_warm_start_keeps_and_refines_the_loaded_model(shipped):
     assert not torch.equal(ctrl.model.weight, shipped.weight)  # refined
     # the gate: no sample from the start-up transient (every learned sample had max |e| < 0.05)
     assert ctrl.learner.num_seen < 100
-    assert bool((warm.trial_rmse[1, 0] < cold.trial_rmse[1, 0]).all())
+    assert bool((warm.trial_rmse[1, 0] < 0.3 * pd_alone.trial_rmse[1, 0]).all())
     assert float(warm.trial_rmse[1, 0].max()) < 0.15
 
 
@@ -334,7 +334,7 @@ def test_feedforward_is_eq_11_at_every_step_and_follows_rule_edits(path):
     with torch.no_grad():
         ctrl.policy.centers.add_(0.25)  # an in-place edit of the rules
     torch.testing.assert_close(act(10), expect(10))
-    torch.testing.assert_close(act(251), expect(251))  # beyond the first cached chunk
+    torch.testing.assert_close(act(251), expect(251))  # beyond the first cached chunks
     other = RBFController(K, RANGE, G_hat=G_HAT, grid=3)
     ctrl.policy.copy_from(other.policy)  # new tensors, another rule count (seen from the next block on)
     assert ctrl.policy.num_rules == 9
