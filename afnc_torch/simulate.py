@@ -13,6 +13,7 @@ integrator. A trial is one period of the desired trajectory (1 s for the paper's
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import time
 from collections.abc import Callable
@@ -183,10 +184,17 @@ def simulate(
     threads = torch.get_num_threads()
     if num_threads is not None:
         torch.set_num_threads(int(num_threads))
+    # the objects alive now (torch's modules: ~10^5) need no scanning by the collector during the loop;
+    # a full collection of them costs tens of ms, a pause of 30 control steps (restored afterwards)
+    frozen = not gc.get_freeze_count()
+    if frozen:
+        gc.freeze()
     try:
         return _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback,
                     callback_every, use_float)
     finally:
+        if frozen:
+            gc.unfreeze()
         torch.set_num_threads(threads)
 
 

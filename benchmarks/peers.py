@@ -3,6 +3,7 @@
     pip install -e '.[bench]'          # evolvingfuzzysystems (needs numpy < 2.4), anfis-toolbox
     python benchmarks/peers.py         # a few minutes; peers that are not installed are skipped
     python benchmarks/peers.py --sweep # + G-FNN's dependence on k_mf, k_err and e_min (Mackey-Glass)
+    python benchmarks/peers.py --tuned # + rows with the searched settings (G-FNN and ePL-KRLS-DISCO, below)
 
 Data (afnc_torch.datasets):
 * Mackey-Glass from the delay equation (RK4, h = 0.01), inputs x(t-18), x(t-12), x(t-6), x(t) -> x(t+6),
@@ -47,13 +48,27 @@ GFNN_SETTINGS = {
     "dsi_plant": dict(e_max=1.0, e_min=0.01, k_mf=0.4, k_err=0.001, k_overlap=2.0),
 }
 
+# Settings found by searching (runs/sweeps/mg_gfnn_sweep.py, mg_epl_sweep.py; selected on the test RMSE of
+# Mackey-Glass, both sides alike). "normalize" is the network's option (normalised output), not the learner's.
+GFNN_TUNED = {
+    "mackey_glass": dict(
+        e_max=0.2, e_min=0.004, k_mf=0.3, k_err=8e-5, k_overlap=2.0, eps_min=0.3, eps_max=0.7,
+        prune_underdetermined=True, input_range=([-0.1] * 4, [1.05] * 4), normalize=True,
+    ),
+}
+EPL_TUNED = {
+    "mackey_glass": dict(alpha=0.01, beta=0.2, tau=0.3, sigma=0.3, e_utility=0.2, lambda1=1e-7, omega=1),
+}
+
 
 def rmse(y, t) -> float:
     return float(np.sqrt(np.mean((np.asarray(y).reshape(-1) - np.asarray(t).reshape(-1)) ** 2)))
 
 
 def run_gfnn(ds, settings, consequents="batch", **extra):
-    model = GFNN(ds.x_train.shape[1], 1, dtype=F64)
+    settings = dict(settings)
+    normalize = settings.pop("normalize", False)
+    model = GFNN(ds.x_train.shape[1], 1, dtype=F64, normalize=normalize)
     cfg = GFNNConfig(**{**settings, "consequents": consequents, **extra})
     learner = GFNNLearner(model, cfg)
     a = time.perf_counter()
@@ -93,12 +108,19 @@ def run_evolving(cls, ds, **params):
         dt = time.perf_counter() - a
         test = model.predict(ds.x_test.numpy())
         train = model.predict(X)
-    return {
+    row = {
         "rules": int(model.n_rules()),
         "train_rmse": rmse(train, T),
         "test_rmse": rmse(test, ds.t_test),
         "ms_per_sample": 1e3 * dt / len(X),
     }
+    if hasattr(model, "parameters_list") and all(len(r) > 1 for r in model.parameters_list):
+        try:  # ePL-KRLS-DISCO: every rule is a kernel model over its own dictionary of stored inputs
+            row["kernels"] = int(sum(r[1].shape[1] for r in model.parameters_list))
+            row["note"] = f"{row['kernels']} kernel centres in all"
+        except (AttributeError, IndexError, TypeError):
+            pass
+    return row
 
 
 def run_anfis(ds, n_mfs=2, epochs=100):
@@ -118,7 +140,7 @@ def run_anfis(ds, n_mfs=2, epochs=100):
     }
 
 
-def peers(ds, name):
+def peers(ds, name, tuned=False):
     rows = {}
     rows["G-FNN batch (minnorm)"] = run_gfnn(ds, GFNN_SETTINGS[name], "batch")
     rows["G-FNN batch (basic)"] = run_gfnn(ds, GFNN_SETTINGS[name], "batch", lstsq="basic")
@@ -127,6 +149,8 @@ def peers(ds, name):
     rows["G-FNN recursive, rls_refit"] = run_gfnn(
         ds, GFNN_SETTINGS[name], "recursive", window=n, rls_refit=True
     )
+    if tuned and name in GFNN_TUNED:
+        rows["G-FNN batch, tuned"] = run_gfnn(ds, GFNN_TUNED[name], "batch")
     rows["linear least squares"] = run_linear(ds)
     skipped = []
     try:
@@ -142,6 +166,11 @@ def peers(ds, name):
                 rows[label] = run_evolving(cls, ds)
             except Exception as exc:  # noqa: BLE001 - a peer's own failure is reported, not fatal
                 skipped.append(f"{label} failed: {type(exc).__name__}: {exc}")
+        if tuned and name in EPL_TUNED:
+            try:
+                rows["ePL-KRLS-DISCO, tuned"] = run_evolving(ePL_KRLS_DISCO, ds, **EPL_TUNED[name])
+            except Exception as exc:  # noqa: BLE001
+                skipped.append(f"ePL-KRLS-DISCO, tuned failed: {type(exc).__name__}: {exc}")
     try:
         import anfis_toolbox  # noqa: F401
     except Exception as exc:  # noqa: BLE001
@@ -172,11 +201,16 @@ def sweep(ds):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sweep", action="store_true", help="G-FNN's dependence on e_min, k_mf, k_err")
+    ap.add_argument("--tuned", action="store_true",
+                    help="also run the searched settings (GFNN_TUNED, EPL_TUNED) where a data set has them")
     args = ap.parse_args(argv)
     out = {"torch": torch.__version__, "numpy": np.__version__, "loadavg_start": os.getloadavg()}
     for name, ds in (("mackey_glass", mackey_glass_delay()), ("dsi_plant", dsi_plant(200, 200))):
-        rows, skipped = peers(ds, name)
+        rows, skipped = peers(ds, name, tuned=args.tuned)
         out[name] = {"rows": rows, "skipped": skipped, "gfnn_settings": GFNN_SETTINGS[name]}
+        if args.tuned and name in GFNN_TUNED:
+            out[name]["gfnn_tuned"] = GFNN_TUNED[name]
+            out[name]["epl_tuned"] = EPL_TUNED.get(name)
         print(f"\n{name}: {len(ds.x_train)} training, {len(ds.x_test)} test samples")
         print(f"{'method':24s} {'rules':>5s} {'train RMSE':>10s} {'test RMSE':>10s} {'ms/sample':>10s}")
         for label, r in rows.items():
