@@ -208,9 +208,9 @@ def _read_urdf_cached(path: str, _mtime: int) -> ArmParameters:
     return ArmParameters(m1=m1, l1=l1, lc1=lc1, I1=I1, me=me, lce=lce, delta_e=delta_e, Ie=Ie, l2=l2)
 
 
-def _acc_floats(a1, a2, a3, a4, q2, w1, w2, r1, r2):
-    """Closed-form q'' = M^-1 (r - Q) of eq. (25) for one arm in Python floats (r = tau - tau_d)."""
-    c, s = math.cos(q2), math.sin(q2)
+def _accel_trig(a1, a2, a3, a4, c, s, w1, w2, r1, r2):
+    """Closed-form q'' = M^-1 (r - Q) of eq. (25), r = tau - tau_d, from c = cos q2 and s = sin q2: the one
+    formula of the arm's acceleration, for Python floats and for tensors alike."""
     g = a3 * c + a4 * s
     h = a3 * s - a4 * c
     m12 = a2 + g
@@ -219,6 +219,11 @@ def _acc_floats(a1, a2, a3, a4, q2, w1, w2, r1, r2):
     b2 = r2 - h * w1 * w1
     det = m11 * a2 - m12 * m12
     return (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
+
+
+def _acc_floats(a1, a2, a3, a4, q2, w1, w2, r1, r2):
+    """:func:`_accel_trig` for one arm in Python floats."""
+    return _accel_trig(a1, a2, a3, a4, math.cos(q2), math.sin(q2), w1, w2, r1, r2)
 
 
 def _rk4_floats(co, values, r, dt: float) -> list[float]:
@@ -483,15 +488,7 @@ class TwoLinkArm(CompanionSystem):
     def _accel(self, q2: Tensor, w1: Tensor, w2: Tensor, r1: Tensor, r2: Tensor, co) -> tuple[Tensor, Tensor]:
         """Closed-form q'' = M^-1 (r - Q) with r = tau - tau_d, columns (B,) (differentiable)."""
         a1, a2, a3, a4 = co[:4]
-        c, s = torch.cos(q2), torch.sin(q2)
-        g = a3 * c + a4 * s
-        h = a3 * s - a4 * c
-        m12 = a2 + g
-        m11 = a1 + 2.0 * g
-        b1 = r1 + h * w2 * (2.0 * w1 + w2)
-        b2 = r2 - h * w1 * w1
-        det = m11 * a2 - m12 * m12
-        return (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
+        return _accel_trig(a1, a2, a3, a4, torch.cos(q2), torch.sin(q2), w1, w2, r1, r2)
 
     def acceleration(self, q: Tensor, qd: Tensor, tau: Tensor, tau_d: Tensor | None = None) -> Tensor:
         """q'' of eq. (25) = M^-1 (tau - Q - tau_d), closed-form 2x2 solve: (B, 2) each -> (B, 2)."""
