@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .gfnn import GFNN, ResizeEvent
+from .gfnn import GFNN, ResizeEvent, _sq_distances, _terms
 from .linalg import ERR_METHODS, LSTSQ, rls_grow, rls_shrink, rls_update_
 
 __all__ = [
@@ -367,6 +367,7 @@ class GFNNLearner:
         self._pos = 0  # recursive: next ring slot
         self.P: Tensor | None = None
         self._arrays_cache: _Arrays | None = None
+        self._phi_window: tuple | None = None  # (key, Phi of the stored samples): see _window_regressor
         self._use_numpy = True  # the CPU fast path; tests switch it off to compare with the torch path
         if config.consequents == "recursive":
             self._x = torch.zeros(config.window, r, **kw)
@@ -553,12 +554,55 @@ class GFNNLearner:
         kw = self._kw()
         return torch.tensor(c_new, **kw), torch.tensor(w_new, **kw)
 
+    def _window_key(self) -> tuple:
+        m = self.model
+        tensors = [m._buffers[n] for n in ("centers", "widths", "input_offset", "input_scale")] + [self._x]
+        return (self.num_seen, self._count, self._pos) + tuple((t, t._version) for t in tensors)
+
+    def _window_valid(self) -> bool:
+        c = self._phi_window
+        if c is None:
+            return False
+        key = self._window_key()
+        return len(c[0]) == len(key) and all(
+            (a[0] is b[0] and a[1] == b[1]) if isinstance(a, tuple) else a == b for a, b in zip(c[0], key)
+        )
+
+    def _window_regressor(self) -> Tensor:
+        """Phi (n, u*p) of the stored samples for the current rules, rule-major. Kept for the rest of this
+        sample's step (the ERR and the refit after a structure edit read it; a width change updates the
+        changed rule's columns only), recomputed when the rules, the scaling or the data change."""
+        if self._window_valid():
+            return self._phi_window[1]
+        Phi = self.model.regressor(self._data()[0])
+        self._phi_window = (self._window_key(), Phi)
+        return Phi
+
+    def _update_window_rule(self, J: int) -> None:
+        """After rule J's widths changed: its columns of the cached window regressor, recomputed (the same
+        arithmetic as GFNN.regressor, so the result equals a full recomputation bit for bit)."""
+        c = self._phi_window
+        if c is None:
+            return
+        m = self.model
+        p = m.num_terms
+        X = self._data()[0]
+        xn = m.scale_input(X)
+        phi = torch.exp(-_sq_distances(xn, m.centers[J:J + 1], m.widths[J:J + 1]))  # (n, 1)
+        if m.normalize:  # every column depends on every rule: recompute all
+            self._phi_window = None
+            return
+        Phi = c[1].clone()
+        Phi[:, J * p:(J + 1) * p] = phi * _terms(xn, m.order)
+        self._phi_window = (self._window_key(), Phi)
+
     def _err(self, *, underdetermined: bool) -> Tensor:
         """ERR (u, p, s) of every rule, term and output over the stored samples (spec §2.5)."""
         m = self.model
         X, T = self._data()
         u, p = m.num_rules, m.num_terms
-        H = m.regressor(X)[:, GFNN.term_major_permutation(u, p, device=X.device)]
+        # term-major columns t*u + j (GFNN.term_major_permutation), as a transposed copy of the cache
+        H = self._window_regressor().view(-1, u, p).transpose(1, 2).reshape(-1, p * u)
         tol = self.config.err_tol
         if underdetermined:
             tol = max(tol, math.sqrt(torch.finfo(H.dtype).eps))
@@ -596,8 +640,12 @@ class GFNNLearner:
         if not bool(mask.any()):
             return False
         w = m.widths[J].clone()
+        valid = self._window_valid()
         m.widths[J] = torch.where(mask, (w * k_w).clamp_min(cfg.min_width), w)
-        return bool((m.widths[J] != w).any())
+        changed = bool((m.widths[J] != w).any())
+        if changed and valid:
+            self._update_window_rule(J)
+        return changed
 
     def _fit_batch(self) -> None:
         m = self.model
@@ -610,7 +658,7 @@ class GFNNLearner:
         W = (ΦᵀΦ + I/p0)⁻¹ ΦᵀT, P = (ΦᵀΦ + I/p0)⁻¹, as RLS from W = 0, P = p0·I over the window gives."""
         m = self.model
         X, T = self._data()
-        Phi = m.regressor(X)
+        Phi = self._window_regressor()
         G = Phi.T @ Phi
         G.diagonal().add_(1.0 / self.config.rls_p0)
         L, info = torch.linalg.cholesky_ex(G)

@@ -580,3 +580,28 @@ def test_long_recursive_stream_has_flat_memory_and_no_nan():
     for v in (model.centers, model.widths, model.weight, lrn.P):
         assert bool(torch.isfinite(v).all())
     assert 1 <= model.num_rules <= 16
+
+
+@pytest.mark.parametrize("consequents", ["recursive", "batch"])
+def test_window_regressor_cache_changes_nothing(consequents, monkeypatch):
+    """The learner keeps Phi of its stored samples within a step (the ERR, a width change and the refit
+    share it): the same records and the bit-identical network as recomputing Phi every time."""
+    g = torch.Generator().manual_seed(5)
+    X = torch.rand(150, 3, generator=g, dtype=torch.float64) * 2 - 1
+    T = torch.stack([torch.sin(3 * X[:, 0]) * X[:, 1], torch.cos(2 * X[:, 2]) + X[:, 0] ** 2], 1)
+    cfg = GFNNConfig(e_max=0.5, e_min=0.02, k_err=0.002, schedule="exponential", consequents=consequents,
+                     window=60, rls_refit=True, input_range=((-1.0,) * 3, (1.0,) * 3))
+    runs = []
+    for cached in (True, False):
+        net = GFNN(3, 2, dtype=torch.float64)
+        learner = GFNNLearner(net, cfg)
+        if not cached:
+            monkeypatch.setattr(learner, "_window_valid", lambda: False)
+        runs.append((learner.fit(X, T), net))
+    (h1, n1), (h2, n2) = runs
+    assert [(r.case, r.num_rules, r.widths_changed) for r in h1] == [(r.case, r.num_rules, r.widths_changed)
+                                                                     for r in h2]
+    assert sum(r.case == "C" and r.widths_changed for r in h1) > 0 and sum(r.added for r in h1) > 2
+    for a, b in zip(n1.state_dict().values(), n2.state_dict().values()):
+        if isinstance(a, torch.Tensor):
+            assert torch.equal(a, b)
