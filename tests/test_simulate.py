@@ -191,3 +191,18 @@ def test_divergence_is_recorded_alike_on_both_paths():
         recs.append(simulate(plant, ctrl, traj, 5.0, 1e-3, float_path=float_path))
     a, b = recs
     assert a.diverged_at is not None and a.diverged_at == b.diverged_at and a.steps == b.steps
+
+
+def test_default_reproduce_meets_the_papers_claims():
+    """The paper's section 5 from rest with the defaults of `afnc reproduce`: per-trial RMSE <= 0.05 rad
+    on both joints from trial 3, <= 0.01 rad in trial 10, 6 +- 3 rules at the end, the bound held. (A
+    tuned point of a chaotic loop: this guards it against regressions of the learner, law or plant.)"""
+    from afnc_torch.experiment import run
+
+    rec, ctrl = run(ReproduceConfig())
+    rmse = rec.trial_rmse[:, 0]
+    assert rec.diverged_at is None and rmse.shape == (10, 2)
+    assert bool((rmse[2:] <= 0.05).all()), rmse
+    assert bool((rmse[9] <= 0.01).all()), rmse[9]
+    assert 3 <= int(rec.rules[-1]) <= 9
+    assert rec.max_norm_ratio() <= 1.0 + 1e-12
