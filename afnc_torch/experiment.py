@@ -56,9 +56,10 @@ DEFAULT_GFNN: dict[str, Any] = {
     "max_rules": 12,
     "prune_underdetermined": True,
     "first_rule_regressor": "standard",
-    # the ERR by one LAPACK QR instead of the reference's column-by-column Gram-Schmidt: the same pruning
-    # and width decisions on this task (identical RMSE to 1e-9) at a third of the cost per structure edit
-    "err_method": "householder",
+    # the ERR from the Cholesky factor of the window's Gram matrix (Householder QR where that is
+    # ill-conditioned) instead of the reference's column-by-column Gram-Schmidt: the same pruning and
+    # width decisions on this task (identical per-trial RMSE) at a fraction of the cost per structure edit
+    "err_method": "cholesky",
 }
 
 

@@ -140,8 +140,9 @@ class GFNNConfig:
         first_width_divisor: the first rule's width is max(|x - min|, |x - max|) / this (0.8, the
             reference's rounding of sqrt(ln(1/ε_min)) = 0.8326).
         err_tol: relative tolerance under which a Gram-Schmidt column counts as dependent (0: exactly zero).
-        err_method: "gram_schmidt" (classical GS, the reference) or "householder" (LAPACK QR; the same
-            ratios up to rounding, faster for wide windows).
+        err_method: "gram_schmidt" (classical GS, the reference), "householder" (LAPACK QR; the same
+            ratios up to rounding, faster for wide windows) or "cholesky" (from the Gram matrix of
+            [H T]; about half the QR's cost, Householder where the Gram matrix is ill-conditioned).
         min_width: floor on every width (safety for long streams; never reached in the references).
     """
 

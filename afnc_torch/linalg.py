@@ -23,6 +23,7 @@ from torch import Tensor
 __all__ = [
     "ERR_METHODS",
     "LSTSQ",
+    "err_cholesky",
     "err_householder",
     "err_gram_schmidt",
     "lstsq",
@@ -268,9 +269,46 @@ def err_householder(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     return err.squeeze(1) if vec else err
 
 
+def err_cholesky(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
+    """The error reduction ratios of :func:`err_householder` from the Cholesky factor of the Gram matrix
+    of [H T] (its R, up to row signs, is the QR's R): one matrix product and a small factorisation instead
+    of a QR of the tall matrix, about half the cost for a window of a few hundred samples.
+
+    The Gram matrix squares the condition number, so this is used only where it is accurate: when the
+    factorisation succeeds and every pivot keeps at least 1e-8 of its column's norm (R_kk² ≥ 1e-8 h_kᵀh_k,
+    i.e. no column within ~1e-4 of the span of the earlier ones, where the ERR's rounding stays below
+    ~1e-8); otherwise, and with fewer samples than columns, it returns :func:`err_householder`'s result.
+
+    Args:
+        H: (N, M). T: (N, s) or (N,).
+
+    Returns:
+        err: (M, s) (or (M,)), in [0, 1] or NaN.
+    """
+    Tm, vec = _err_check(H, T, tol)
+    N, M = H.shape
+    s = Tm.shape[1]
+    if N < M + s:
+        return err_householder(H, T, tol=tol)
+    A = torch.cat([H, Tm.to(H.dtype)], dim=1)
+    G = A.T @ A
+    L, info = torch.linalg.cholesky_ex(G)
+    hh = G.diagonal()[:M]
+    rkk = L.diagonal()[:M].square()
+    if int(info) != 0 or not bool((rkk >= 1e-8 * hh).all()):
+        return err_householder(H, T, tol=tol)
+    tt = Tm.square().sum(dim=0)
+    err = L[M:, :M].T.square() / tt.unsqueeze(0)  # R[:M, M:] = L[M:, :M]^T
+    dead = (rkk <= (tol * tol) * hh) | (rkk == 0)
+    err[dead] = float("nan")
+    err[:, tt == 0] = float("nan")
+    return err.squeeze(1) if vec else err
+
+
 ERR_METHODS: dict[str, Callable[..., Tensor]] = {
     "gram_schmidt": err_gram_schmidt,
     "householder": err_householder,
+    "cholesky": err_cholesky,
 }
 
 

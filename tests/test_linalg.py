@@ -204,3 +204,25 @@ def test_rls_grow_and_shrink():
         rls_grow(P, 1, 0.0)
     with pytest.raises(ValueError, match="bool mask"):
         rls_shrink(P, torch.tensor([0, 1, 2]))
+
+
+def test_err_cholesky_equals_householder_and_falls_back():
+    from afnc_torch.linalg import err_cholesky, err_householder
+
+    g = torch.Generator().manual_seed(11)
+    H = torch.randn(300, 40, generator=g, dtype=torch.float64)
+    T = torch.randn(300, 2, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(err_cholesky(H, T), err_householder(H, T), rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(err_cholesky(H, T[:, 0]), err_householder(H, T[:, 0]), rtol=1e-9, atol=1e-12)
+    # a dependent column (and a nearly dependent one): the Gram matrix is not trusted, Householder's answer
+    for eps in (0.0, 1e-7):
+        Hd = H.clone()
+        Hd[:, 7] = Hd[:, 3] + 2 * Hd[:, 5] + eps * Hd[:, 9]
+        a, b = err_cholesky(Hd, T), err_householder(Hd, T)
+        assert torch.equal(torch.isnan(a), torch.isnan(b))
+        torch.testing.assert_close(torch.nan_to_num(a), torch.nan_to_num(b), rtol=0, atol=0)
+    # fewer samples than columns: Householder's
+    torch.testing.assert_close(err_cholesky(H[:30], T[:30]), err_householder(H[:30], T[:30]), rtol=0, atol=0,
+                               equal_nan=True)
+    with pytest.raises(ValueError):
+        err_cholesky(H, T, tol=-1.0)
