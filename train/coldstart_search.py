@@ -13,7 +13,6 @@ disturbance.scale=0.95/1.05). One JSON line per run in --out.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import sys
 import time
@@ -24,6 +23,9 @@ import torch
 torch.set_num_threads(1)
 
 from afnc_torch.experiment import ReproduceConfig, apply_override, run  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sensitivity import grid_variants  # noqa: E402
 
 PERTURB = [["plant.me=1.9"], ["plant.me=2.1"], ["disturbance.scale=0.95"], ["disturbance.scale=1.05"]]
 
@@ -105,12 +107,7 @@ def main(argv=None):
         diag(a.diag.split())
         return 0
     variants = [v.split() for v in a.variant]
-    if a.grid:
-        axes = []
-        for g in a.grid:
-            key, values = g.split("=", 1)
-            axes.append([f"{key}={v}" for v in values.split(",")])
-        variants += [list(c) for c in itertools.product(*axes)]
+    variants += grid_variants(a.grid)
     if not variants:
         variants = [[]]
     base = [s for b in a.base for s in b.split()]

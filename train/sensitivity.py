@@ -52,6 +52,18 @@ SWEEPS = {
 }
 
 
+def grid_variants(grid: list[str]) -> list[list[str]]:
+    """``["a=1,2", "b=x,y"]`` -> the cartesian product as override lists ``[["a=1", "b=x"], ...]`` ([] if
+    no grid)."""
+    if not grid:
+        return []
+    axes = []
+    for g in grid:
+        key, values = g.split("=", 1)
+        axes.append([f"{key}={v}" for v in values.split(",")])
+    return [list(c) for c in itertools.product(*axes)]
+
+
 def warm_model(cfg, samples: int = 200):
     """A G-FNN fitted offline (batch least squares, three-phase thresholds) on one period of the desired
     path with the exact inverse-dynamics targets (M q_d'' + Q + tau_d): the 'perfect W(0)' reference."""
@@ -144,12 +156,7 @@ def main(argv=None) -> int:
     for name in args.sweep:
         variants += SWEEPS[name]
     variants += [v.split() for v in args.variant]
-    if args.grid:
-        axes = []
-        for g in args.grid:
-            key, values = g.split("=", 1)
-            axes.append([f"{key}={v}" for v in values.split(",")])
-        variants += [list(c) for c in itertools.product(*axes)]
+    variants += grid_variants(args.grid)
     if not variants:
         variants = [[]]
     variants = [args.base + v for v in variants]
