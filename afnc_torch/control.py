@@ -11,6 +11,11 @@ after ``controller.start(times, desired, dt)`` has handed over the whole desired
 depends only on the desired trajectory (the regressor Phi(z_bar_d) and the feed-forward W^T Phi) is done
 once per block of ``update_every`` steps, so the per-step cost is a few tensor operations.
 
+For one plant in float64 on the CPU, ``simulate`` drives the controllers through a float path instead:
+``act_float(k, state_list) -> torque_list`` (the same arithmetic in Python floats) every step, and
+``update`` (with tensors) only at the steps ``needs_update(k)`` names; ``supports_float_path()`` says
+whether a controller offers it (a subclass overriding ``act`` or ``update`` alone does not).
+
 The PD-like term (spec §5): ``pd="torque"`` adds K e_vec to the torque as eq. (11) writes it;
 ``pd="inverse_gain"`` adds G_hat^-1 K e_vec as eqs. (7)-(10) do, with a constant nominal input gain G_hat
 (for the arm G = M(q)^-1, and G_hat = M(q_nominal)^-1); ``pd="model"`` is eq. (7) itself, the inverse

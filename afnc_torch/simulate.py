@@ -7,7 +7,9 @@
 
 from ``initial_state`` (default zeros: the paper's q = q' = 0), with the torque held over each step
 (zero-order hold) and the plant's own disturbance model (e.g. the paper's tau_d) evaluated inside its
-integrator. A trial is one period of the desired trajectory (1 s for the paper's ellipse).
+integrator. A trial is one period of the desired trajectory (1 s for the paper's ellipse). For one plant
+in float64 on the CPU the same loop runs in Python floats (``float_path``; the plant's
+``float_functions()`` and the controller's ``act_float``), several times cheaper per step.
 """
 
 from __future__ import annotations
