@@ -27,7 +27,9 @@ runs a fused kernel: for one arm a scalar Python path (about 15-30 microseconds 
 in-place operations on preallocated contiguous buffers (the scratch space ``_workspace``, not state) in
 cache-sized chunks, with the closed-form 2x2 solve. Both compute the same RK4 as ``rk4_step`` (tested
 equal); with gradients enabled and a tensor requiring grad, or a state-dependent disturbance model,
-``step`` uses the generic, differentiable ``rk4_step``.
+``step`` uses the generic, differentiable ``rk4_step``. ``float_functions()`` returns the same RK4 step
+and acceleration for one arm on Python floats (no tensors in or out, ~4 us per step), which
+``simulate``'s single-plant float path uses.
 
 Memory layout: for B > 1 the fused ``step`` returns the (B, 4) state as the transpose of a (4, B) block
 (column-major, ``state.stride() == (1, B)``): the shape and indexing are batch first as everywhere, but
