@@ -181,16 +181,21 @@ class Controller(nn.Module):
         """Whether :meth:`update` at step k does anything (the float path skips the other calls)."""
         return False
 
-    def _float_rows(self) -> None:
+    def _float_error(self, k: int, state: list[float]) -> list[float]:
+        """e_vec = x_d - x at step k in Python floats (the float copies are built on first use)."""
         if self._xd_rows is None:
             self._xd_rows = self._xd.tolist()
             self._gain_rows = self.pd_gain_T.t().tolist()  # (m, m*n)
+        return [a - b for a, b in zip(self._xd_rows[k], state)]
+
+    def _float_torque(self, e: list[float], ff: list[float] | None = None) -> list[float]:
+        """The PD-like term of e (plus the feed-forward ``ff``, m floats) in Python floats."""
+        pd = [sum(g * v for g, v in zip(row, e)) for row in self._gain_rows]
+        return pd if ff is None else [f + t for f, t in zip(ff, pd)]
 
     def act_float(self, k: int, state: list[float]) -> list[float]:
         """:meth:`act` for one plant in Python floats: ``state`` (m*n floats) -> the torque (m floats)."""
-        self._float_rows()
-        e = [a - b for a, b in zip(self._xd_rows[k], state)]
-        return [sum(g * v for g, v in zip(row, e)) for row in self._gain_rows]
+        return self._float_torque(self._float_error(k, state))
 
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         """Learning and adaptation after step k's torque (nothing for fixed controllers)."""
@@ -238,11 +243,9 @@ class InverseDynamicsController(Controller):
         self._ff_rows = None
 
     def act_float(self, k: int, state: list[float]) -> list[float]:
-        self._float_rows()
         if self._ff_rows is None:
             self._ff_rows = self._ff.tolist()
-        e = [a - b for a, b in zip(self._xd_rows[k], state)]
-        return [f + sum(g * v for g, v in zip(row, e)) for f, row in zip(self._ff_rows[k], self._gain_rows)]
+        return self._float_torque(self._float_error(k, state), self._ff_rows[k])
 
     def act(self, k: int, state: Tensor) -> Tensor:
         e = self.error(k, state)
@@ -314,6 +317,7 @@ class _AdaptiveNetworkController(Controller):
     def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
         super().start(times, desired, dt)
         self._phi_cache = None  # a new desired trajectory
+        self._PB_cols = None
         self._k0 = -1
 
     #: control steps of Phi(z_bar_d) computed at once (the regressor depends only on the desired
@@ -355,17 +359,16 @@ class _AdaptiveNetworkController(Controller):
     def act_float(self, k: int, state: list[float]) -> list[float]:
         if k - self._k0 >= self.update_every or k < self._k0 or self._k0 < 0:
             self._block(k)
-        self._float_rows()
-        i = k - self._k0
-        e = [a - b for a, b in zip(self._xd_rows[k], state)]
+        e = self._float_error(k, state)
         if self.adapt and self._phi is not None:
             if self._R_rows is None:
                 self._R_rows = []
-                self._PB_cols = self.PB.t().tolist()  # (m, m*n)
+            if self._PB_cols is None:
+                self._PB_cols = self.PB.t().tolist()  # (m, m*n), once per run
             self._R_rows.append([sum(p * v for p, v in zip(col, e)) for col in self._PB_cols])
         if self._ff_rows is None:
             self._ff_rows = self._ff.tolist()
-        return [f + sum(g * v for g, v in zip(row, e)) for f, row in zip(self._ff_rows[i], self._gain_rows)]
+        return self._float_torque(e, self._ff_rows[k - self._k0])
 
     def _adapt_block(self, k: int) -> None:
         """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
@@ -390,7 +393,8 @@ class _AdaptiveNetworkController(Controller):
         """||w_i|| (m,) of the controller's W."""
         W = self.policy.weight.detach()
         if W.device.type == "cpu":  # once per block: NumPy's small-array call is ~4x cheaper than torch's
-            return torch.from_numpy(np.sqrt(np.einsum("ns,ns->s", *(W.numpy().reshape(-1, self.m),) * 2)))
+            w = W.numpy().reshape(-1, self.m)
+            return torch.from_numpy(np.sqrt(np.einsum("ns,ns->s", w, w)))
         return W.flatten(0, 1).norm(dim=0)
 
     def stats(self) -> dict[str, Any]:
@@ -632,6 +636,7 @@ class AFNC(_AdaptiveNetworkController):
         return super().act(k, state)
 
     def act_float(self, k: int, state: list[float]) -> list[float]:
+        # defined here because act is (the B = 1 check): supports_float_path pairs the two by class
         return super().act_float(k, state)
 
     def needs_update(self, k: int) -> bool:
