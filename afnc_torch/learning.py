@@ -583,17 +583,14 @@ class GFNNLearner:
         """After rule J's widths changed: its columns of the cached window regressor, recomputed (the same
         arithmetic as GFNN.regressor, so the result equals a full recomputation bit for bit)."""
         c = self._phi_window
-        if c is None:
-            return
         m = self.model
-        p = m.num_terms
-        X = self._data()[0]
-        xn = m.scale_input(X)
-        phi = torch.exp(-_sq_distances(xn, m.centers[J:J + 1], m.widths[J:J + 1]))  # (n, 1)
-        if m.normalize:  # every column depends on every rule: recompute all
+        if c is None or m.normalize:  # normalised: every column depends on every rule, recompute all
             self._phi_window = None
             return
-        Phi = c[1].clone()
+        p = m.num_terms
+        xn = m.scale_input(self._data()[0])
+        phi = torch.exp(-_sq_distances(xn, m.centers[J:J + 1], m.widths[J:J + 1]))  # (n, 1)
+        Phi = c[1]  # in place: no one else holds it (the ERR took a transposed copy)
         Phi[:, J * p:(J + 1) * p] = phi * _terms(xn, m.order)
         self._phi_window = (self._window_key(), Phi)
 
