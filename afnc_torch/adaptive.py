@@ -16,13 +16,21 @@ outward), then the Euler step is taken and the result is projected back onto the
 second projection is what makes Theorem 4.1 hold after every discrete step: Euler along the tangent of a
 sphere leaves the sphere by O(dt^2), and a step from the interior can cross the boundary.
 
+In floating point. "||w_i|| <= ||w_i(0)|| after every step" holds exactly, in float32 and float64, on
+every path (the generic kernel, the NumPy kernel of :class:`AdaptiveLaw`, the factored and the compiled
+kernels), for the norm computed in any order of summation: a column whose computed ||w_i||^2 lies within
+a few rounding errors of bound^2 (or beyond) is scaled onto the radius bound (1 - 2 gamma), with gamma =
+(N + 8) eps a bound on the relative rounding of a sum of N squares (:func:`_ball_guard`); before this
+guard, a boundary step could end one ulp outside. The columns it moves move by ~1e-14 relative (float64).
+
 Factored rate. When the rate has the form G = Phi^T R, as the mean rate of a block of L control steps
 does (Phi (L, N) the block's regressors, R (L, s) the steps' kappa e^T P b_i / L), the step needs W only
 through ||w_i||^2, w_i^T G_i = sum_l (Phi W)_li R_li and ||G_i||^2 = R_i^T (Phi Phi^T) R_i, and the new W
 is a per-column scale of W plus Phi^T (R times a per-column factor). :func:`projected_step_factored` is
 that specialisation of :func:`projected_step` (the same cases, the same arithmetic up to rounding, tested
 equal): given Phi W (which a controller computes anyway for its feed-forward) it makes one scale-and-add
-pass over W instead of the generic kernel's passes for G, the reductions, the step and the rescaling.
+pass over W and one pass for the norms of the result (which the guard checks), instead of the generic
+kernel's passes for G, the reductions, the step and the rescaling.
 """
 
 from __future__ import annotations
@@ -68,8 +76,37 @@ class LawStep(NamedTuple):
     case: Tensor
 
 
-def _boundary_tol(dtype: torch.dtype) -> float:
-    return 64 * torch.finfo(dtype).eps
+def _ball_gamma(n: int, eps: float) -> float:
+    """A bound on the relative rounding error of a computed ||w||^2 of ``n`` terms, whatever the order of
+    summation (recursive, pairwise or blocked: at most (n - 1) eps for the sums and eps for the squares),
+    with room to spare: (n + 8) eps."""
+    return (n + 8) * eps
+
+
+def _boundary_tol(dtype: torch.dtype, n: int = 1) -> float:
+    """Relative band of ||w_i||^2 around bound^2 that counts as "on the boundary" in eq. (17): wide enough
+    to hold a column that the radial guard put at bound (1 - 2 gamma) (see :func:`_ball_guard`)."""
+    eps = torch.finfo(dtype).eps
+    return max(64 * eps, 8 * _ball_gamma(n, eps))
+
+
+def _ball_guard(nn2, bound, b2, n: int, eps: float, tiny: float):
+    """The radial guard that makes Theorem 4.1 hold exactly in floating point.
+
+    ``nn2`` is the computed ||w_i||^2 of the new column (n terms). Columns whose computed squared norm is
+    within 3 gamma of bound^2 or beyond (``guard``) are scaled onto the radius bound (1 - 2 gamma), where
+    gamma = :func:`_ball_gamma`. Then ||w_i|| <= bound holds for the true norm *and* for any other way of
+    computing it (torch.linalg.norm, NumPy, another summation order), not only for this ``nn2``: a column
+    left alone is inside by at least 3 gamma, a scaled one by at least gamma after the rounding of the
+    scaling itself (the error analysis is in docs/reproduce.md, "The projection bound in floating point").
+    Works on tensors and on Python floats. Returns (guard, scale) with scale < 1 where guard holds.
+    """
+    gam = _ball_gamma(n, eps)
+    guard = nn2 > b2 * (1 - 3 * gam)
+    if isinstance(nn2, Tensor):
+        shrink = bound * (1 - 2 * gam) / nn2.clamp_min(tiny).sqrt()
+        return guard, torch.where(guard, shrink, torch.ones_like(nn2))
+    return guard, (bound * (1 - 2 * gam) / math.sqrt(max(nn2, tiny)) if guard else 1.0)
 
 
 def adaptive_law_rate(phi: Tensor, error: Tensor, PB: Tensor, kappa: float | Tensor) -> Tensor:
@@ -103,19 +140,20 @@ def projected_step(W: Tensor, bound: Tensor, G: Tensor, dt: float | Tensor) -> L
     """
     if isinstance(dt, Tensor) and dt.ndim:
         dt = dt.reshape(dt.shape + (1, 1))
-    tol = _boundary_tol(W.dtype)
+    n = W.shape[-2]
+    finfo = torch.finfo(W.dtype)
+    tol = _boundary_tol(W.dtype, n)
     wn2 = (W * W).sum(-2)  # (..., s)
     wg = (W * G).sum(-2)
     b2 = bound * bound
     on = wn2 >= b2 * (1 - tol)
     outward = on & (wg > 0)
-    coef = torch.where(outward, wg / wn2.clamp_min(torch.finfo(W.dtype).tiny), torch.zeros_like(wg))
+    coef = torch.where(outward, wg / wn2.clamp_min(finfo.tiny), torch.zeros_like(wg))
     W_new = W + dt * (G - coef.unsqueeze(-2) * W)
     nn2 = (W_new * W_new).sum(-2)
     over = nn2 > b2
-    # radial projection; the (1 - 4 eps) keeps rounding of the product from leaving the ball
-    shrink = bound * (1 - 4 * torch.finfo(W.dtype).eps) / nn2.clamp_min(torch.finfo(W.dtype).tiny).sqrt()
-    scale = torch.where(over, shrink, torch.ones_like(nn2))
+    # radial projection of the columns that left the ball or lie within rounding of its sphere
+    _, scale = _ball_guard(nn2, bound, b2, n, finfo.eps, finfo.tiny)
     W_new = W_new * scale.unsqueeze(-2)
     case = torch.where(
         outward,
@@ -133,7 +171,8 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: f
     Returns (new W, cases as a list of s ints)."""
     finfo = _FINFO[W.dtype.type]
     eps, tiny = finfo
-    tol = 64 * eps
+    n = W.shape[0]
+    tol = max(64 * eps, 8 * _ball_gamma(n, eps))
     wn2 = np.einsum("ns,ns->s", W, W).tolist()
     wg = np.einsum("ns,ns->s", W, G).tolist()
     b2 = [b * b for b in bound.tolist()]
@@ -143,9 +182,8 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: f
     W_new = W + dt * (G - coef * W)
     nn2 = np.einsum("ns,ns->s", W_new, W_new).tolist()
     over = [x > y for x, y in zip(nn2, b2)]
-    if any(over):
-        scale = [b * (1 - 4 * eps) / math.sqrt(max(x, tiny)) if o else 1.0
-                 for x, b, o in zip(nn2, bound.tolist(), over)]
+    scale = [_ball_guard(x, b, y, n, eps, tiny)[1] for x, b, y in zip(nn2, bound.tolist(), b2)]
+    if any(c != 1.0 for c in scale):
         W_new *= np.array(scale, dtype=W.dtype)
     case = [BOUNDARY_PROJECTED if w else BOUNDARY_INWARD if o else CLIPPED if v else INTERIOR
             for w, o, v in zip(outward, on, over)]
@@ -163,8 +201,8 @@ def _numpy_ok(W: Tensor, G: Tensor, bound: Tensor, counts: Tensor) -> bool:
 
 class FactoredLawStep(NamedTuple):
     """Result of :func:`projected_step_factored`: ``weight`` and ``case`` as :class:`LawStep`, and
-    ``norm2`` (..., s), ||w_i||^2 of the new weight as the step computes it (equal to the norm of
-    ``weight`` up to rounding: a caller may carry it to the next step instead of a pass over W)."""
+    ``norm2`` (..., s), ||w_i||^2 of the new weight, summed over the formed ``weight`` (a caller may
+    carry it to the next step instead of another pass over W)."""
 
     weight: Tensor
     case: Tensor
@@ -227,7 +265,7 @@ def projected_step_factored(
     gram = phi @ phi.mT if gram is None else gram
     wn2 = (W * W).sum(-2) if norm2 is None else norm2
     columns = _compiled_factored_columns() if compiled else _factored_columns
-    alpha, Rs, case, new_norm2 = columns(ff, R, gram, wn2, bound, dt)
+    alpha, Rs, case, _ = columns(ff, R, gram, wn2, bound, dt, N)
     alpha = alpha.unsqueeze(-2)
     phi_t = phi.mT
     if W.ndim == 2 and phi.ndim == 2:  # one pass: scale in place, then a rank-L update in place
@@ -239,16 +277,27 @@ def projected_step_factored(
     else:
         new = W * alpha + phi_t @ Rs
         out = new if out is None else out.copy_(new)
-    return FactoredLawStep(out, case, new_norm2)
+    # The factored ||w_new||^2 can differ from the formed W's by more than rounding of a sum of squares
+    # (the two terms of the update may cancel), so the ball is checked on the formed W: one pass over W,
+    # 1/L of the rank-L update's work. Columns within rounding of the sphere get the radial guard.
+    finfo = torch.finfo(out.dtype)
+    norm2 = (out * out).sum(-2)
+    guard, fix = _ball_guard(norm2, bound, bound * bound, N, finfo.eps, finfo.tiny)
+    if bool(guard.any()):
+        out.mul_(fix.unsqueeze(-2))
+        norm2 = norm2 * (fix * fix)
+    return FactoredLawStep(out, case, norm2)
 
 
-def _factored_columns(ff: Tensor, R: Tensor, gram: Tensor, wn2: Tensor, bound: Tensor, dt):
-    """The per-column arithmetic of :func:`projected_step_factored` (eq. 17's cases and factors).
+def _factored_columns(ff: Tensor, R: Tensor, gram: Tensor, wn2: Tensor, bound: Tensor, dt, n: int):
+    """The per-column arithmetic of :func:`projected_step_factored` (eq. 17's cases and factors); ``n`` is
+    the row count N of W (for the rounding bounds of :func:`_ball_guard`).
 
-    Returns (alpha (..., s), R * scale dt (..., L, s), case (..., s), ||w_new||^2 (..., s)).
+    Returns (alpha (..., s), R * scale dt (..., L, s), case (..., s), ||w_new||^2 (..., s) from the factors).
     """
-    tiny = torch.finfo(wn2.dtype).tiny
-    tol = _boundary_tol(wn2.dtype)
+    finfo = torch.finfo(wn2.dtype)
+    tiny = finfo.tiny
+    tol = _boundary_tol(wn2.dtype, n)
     wg = (ff * R).sum(-2)  # (..., s): w_i^T G_i
     gg = (R * (gram @ R)).sum(-2)  # ||G_i||^2
     b2 = bound * bound
@@ -258,8 +307,7 @@ def _factored_columns(ff: Tensor, R: Tensor, gram: Tensor, wn2: Tensor, bound: T
     a = 1 - dt * coef
     nn2 = (a * a * wn2 + 2 * dt * a * wg + dt * dt * gg).clamp_min(0)
     over = nn2 > b2
-    shrink = bound * (1 - 4 * torch.finfo(wn2.dtype).eps) / nn2.clamp_min(tiny).sqrt()
-    scale = torch.where(over, shrink, torch.ones_like(nn2))
+    _, scale = _ball_guard(nn2, bound, b2, n, finfo.eps, tiny)
     case = torch.where(
         outward,
         BOUNDARY_PROJECTED,
@@ -384,7 +432,10 @@ class AdaptiveLaw(Optimizer):
             new = p[-event.num_added:] if event.num_added else p[:0]
             st["w0"] = torch.cat([st["w0"], new.detach().clone()])
             add2 = (new * new).sum((0, 1))
-            st["bound"] = (st["bound"] ** 2 + margin**2 * add2).sqrt()
+            grown = (st["bound"] ** 2 + margin**2 * add2).sqrt()
+            # the ball must hold the current W as computed, not only in exact arithmetic: a W on the
+            # sphere whose grown radius rounds below its norm keeps the radius of its norm (an ulp more)
+            st["bound"] = torch.maximum(grown, p.detach().flatten(0, 1).norm(dim=0))
         elif event.kind == "remove":
             st["w0"] = st["w0"][event.keep.to(st["w0"].device)]
         else:  # "load": every rule replaced

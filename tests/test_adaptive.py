@@ -2,10 +2,13 @@
 loop, the law's state follows rule edits, state_dict round trip, every raise."""
 
 import copy
+import shutil
+from fractions import Fraction
 
+import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from afnc_torch.adaptive import (
@@ -21,6 +24,22 @@ from afnc_torch.adaptive import (
 )
 from afnc_torch.gfnn import GFNN
 from afnc_torch.lyapunov import companion_matrix, input_matrix, lyap
+
+
+def assert_in_ball(W, bound):
+    """||w_i|| <= bound_i for every column of W (..., N, s), exactly: in rational arithmetic (no rounding
+    at all) and as torch.norm, torch.linalg.vector_norm and NumPy compute the norm (each in its own
+    order of summation), in W's own dtype."""
+    N, s = W.shape[-2], W.shape[-1]
+    Wf = W.detach().double().reshape(-1, N, s)
+    bf = bound.detach().double().reshape(-1, s)
+    for Wb, bb in zip(Wf.tolist(), bf.tolist()):
+        for i, b in enumerate(bb):
+            excess = sum(Fraction(row[i]) ** 2 for row in Wb) - Fraction(b) ** 2
+            assert excess <= 0, f"column {i}: ||w||^2 - bound^2 = {float(excess)}"
+    for norm in (W.norm(dim=-2), torch.linalg.vector_norm(W, dim=-2),
+                 torch.from_numpy(np.asarray(np.linalg.norm(W.detach().numpy(), axis=-2)))):
+        assert bool((norm <= bound).all()), (norm - bound)
 
 
 def _PB(dtype=torch.float64):
@@ -99,6 +118,12 @@ def test_boundary_cases():
     zero_bound=st.booleans(),
     f32=st.booleans(),
 )
+# cases that once broke the bound by one ulp after a boundary-projected step (float64 +4.4e-16; float32
+# +0.25 and +0.5 at norms of ~1e6 and ~4e6), before the radial guard of adaptive._ball_guard
+@example(n=3, s=1, seed=0, scale=1.0, dt=1e-6, kappa=0.125, on_boundary=True, zero_bound=False, f32=False)
+@example(n=10, s=2, seed=8, scale=1e6, dt=1e-3, kappa=1.0, on_boundary=True, zero_bound=False, f32=True)
+@example(n=30, s=2, seed=30, scale=1e6, dt=1e-3, kappa=1.0, on_boundary=True, zero_bound=False, f32=True)
+@example(n=30, s=2, seed=31, scale=1e3, dt=1e-3, kappa=1.0, on_boundary=True, zero_bound=False, f32=True)
 def test_projection_bound_never_broken(n, s, seed, scale, dt, kappa, on_boundary, zero_bound, f32):
     dtype = torch.float32 if f32 else torch.float64
     g = torch.Generator().manual_seed(seed)
@@ -117,7 +142,7 @@ def test_projection_bound_never_broken(n, s, seed, scale, dt, kappa, on_boundary
     for _ in range(3):
         res = adaptive_law_step(W, bound, phi, e, PB, kappa, dt)
         assert bool(torch.isfinite(res.weight).all())
-        assert bool((res.weight.norm(dim=0) <= bound).all()), (res.weight.norm(dim=0), bound)
+        assert_in_ball(res.weight, bound)
         W = res.weight
 
 
@@ -183,7 +208,7 @@ def test_factored_step_equals_generic(batch):
             torch.testing.assert_close(res.weight, ref.weight, **tol)
             assert torch.equal(res.case, ref.case), (seed, res.case, ref.case)
             torch.testing.assert_close(res.norm2, (res.weight * res.weight).sum(-2), rtol=1e-12, atol=1e-300)
-            assert bool((res.weight.norm(dim=-2) <= bound).all())
+            assert_in_ball(res.weight, bound)
     assert seen == {INTERIOR, BOUNDARY_INWARD, BOUNDARY_PROJECTED, CLIPPED}
 
 
@@ -198,7 +223,7 @@ def test_factored_step_tensor_dt_float32_and_raises():
     args32 = [x.float() for x in (W, bound, phi, R)]
     res32 = projected_step_factored(*args32, dt.float())
     torch.testing.assert_close(res32.weight.double(), ref.weight, rtol=1e-4, atol=1e-4 * float(bound.max()))
-    assert bool((res32.weight.norm(dim=-2) <= args32[1] * (1 + 1e-6)).all())
+    assert_in_ball(res32.weight, args32[1])
     with pytest.raises(ValueError, match="at least two"):
         projected_step_factored(W[0, :, 0], bound[0], phi[0], R[0], 0.1)
     with pytest.raises(ValueError, match="phi must be"):
@@ -356,16 +381,61 @@ def test_raises():
         law2.load_state_dict({"state": {5: {}}, "param_groups": law2.state_dict()["param_groups"]})
 
 
+def _compiler_available() -> bool:
+    """torch.compile's CPU backend (inductor) needs a C++ compiler; the project's machines have one."""
+    return shutil.which("c++") is not None or shutil.which("g++") is not None
+
+
+@pytest.mark.skipif(not _compiler_available(), reason="torch.compile's CPU backend needs a C++ compiler")
 def test_factored_step_compiled_matches_eager():
     W, bound, phi, R, dt = _factored_case(7, ())
     ref = projected_step_factored(W, bound, phi, R, dt)
-    try:
-        res = projected_step_factored(W, bound, phi, R, dt, compiled=True)
-    except Exception as exc:  # pragma: no cover - no compiler toolchain here
-        pytest.skip(f"torch.compile unavailable here: {exc}")
+    res = projected_step_factored(W, bound, phi, R, dt, compiled=True)  # an error here is a failure
     torch.testing.assert_close(res.weight, ref.weight, rtol=1e-12, atol=1e-12 * float(bound.max()))
     assert torch.equal(res.case, ref.case)
     torch.testing.assert_close(res.norm2, ref.norm2, rtol=1e-12, atol=0)
+    assert_in_ball(res.weight, bound)
+    # on the sphere, pushed outward (the case that once ended an ulp outside), float32 and float64
+    for dtype in (torch.float64, torch.float32):
+        g = torch.Generator().manual_seed(8)
+        W = (torch.randn(10, 2, generator=g, dtype=torch.float64) * 1e6).to(dtype)
+        phi = torch.randn(5, 10, generator=g, dtype=torch.float64).to(dtype)
+        R = (torch.randn(5, 2, generator=g, dtype=torch.float64) * 1e6).to(dtype)
+        bound = W.norm(dim=0)
+        res = projected_step_factored(W, bound, phi, R, 1e-3, compiled=True)
+        ref = projected_step_factored(W, bound, phi, R, 1e-3)
+        assert torch.equal(res.case, ref.case)
+        assert_in_ball(res.weight, bound)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    n=st.integers(1, 40),
+    s=st.integers(1, 3),
+    L=st.integers(1, 12),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.floats(1e-3, 1e6),
+    dt=st.floats(1e-6, 10.0),
+    on_boundary=st.booleans(),
+    f32=st.booleans(),
+)
+@example(n=3, s=1, L=1, seed=0, scale=1.0, dt=1e-6, on_boundary=True, f32=False)
+@example(n=10, s=2, L=5, seed=8, scale=1e6, dt=1e-3, on_boundary=True, f32=True)
+def test_factored_step_holds_the_bound_exactly(n, s, L, seed, scale, dt, on_boundary, f32):
+    """The factored kernel (the batched evaluator's law) keeps ||w_i|| <= bound_i exactly, step after
+    step, although its ||w_new||^2 comes from factors whose terms may cancel."""
+    dtype = torch.float32 if f32 else torch.float64
+    g = torch.Generator().manual_seed(seed)
+    W = (torch.randn(n, s, generator=g, dtype=torch.float64) * scale).to(dtype)
+    bound = W.norm(dim=0) * (1.0 if on_boundary else 1.5)
+    phi = torch.randn(L, n, generator=g, dtype=torch.float64).to(dtype)
+    R = (torch.randn(L, s, generator=g, dtype=torch.float64) * scale).to(dtype)
+    norm2 = None
+    for _ in range(3):
+        res = projected_step_factored(W, bound, phi, R, dt, norm2=norm2)
+        assert bool(torch.isfinite(res.weight).all())
+        assert_in_ball(res.weight, bound)
+        W, norm2 = res.weight, res.norm2
 
 
 @settings(max_examples=200, deadline=None)
@@ -379,6 +449,9 @@ def test_factored_step_compiled_matches_eager():
     zero_bound=st.booleans(),
     f32=st.booleans(),
 )
+@example(n=3, s=1, seed=0, scale=1.0, dt=1e-6, on_boundary=True, zero_bound=False, f32=False)
+@example(n=10, s=2, seed=8, scale=1e6, dt=1e-3, on_boundary=True, zero_bound=False, f32=True)
+@example(n=30, s=2, seed=30, scale=1e6, dt=1e-3, on_boundary=True, zero_bound=False, f32=True)
 def test_numpy_kernel_equals_torch_kernel_and_holds_the_bound(n, s, seed, scale, dt, on_boundary, zero_bound,
                                                               f32):
     """AdaptiveLaw.step on CPU runs eq. (17) in NumPy: the same cases and weights as projected_step."""
@@ -401,7 +474,8 @@ def test_numpy_kernel_equals_torch_kernel_and_holds_the_bound(n, s, seed, scale,
         assert W_new.dtype == dtype and cases == ref.case.tolist()
         rt = 1e-5 if f32 else 1e-12
         torch.testing.assert_close(W_new, ref.weight, rtol=rt, atol=rt * float(bound.max().clamp_min(1)))
-        assert bool((W_new.norm(dim=0) <= bound).all())
+        assert_in_ball(W_new, bound)
+        assert_in_ball(ref.weight, bound)
         W = W_new
 
 
