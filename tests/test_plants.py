@@ -248,6 +248,65 @@ def test_rk4_conserves_kinetic_energy_to_fourth_order(arm):
     assert errors[-1] < 1e-6
 
 
+def _single_arm_stepper(arm, path):
+    """One arm's step as a function of Python-float lists, through the path under test."""
+    if path == "float_functions":
+        return arm.float_functions()[0]
+
+    def step(x, u, t, dt):  # step() at B = 1: the scalar RK4 kernel
+        out = arm.step(torch.tensor([x], dtype=torch.float64), torch.tensor([u], dtype=torch.float64), t, dt)
+        return out[0].tolist()
+
+    return step
+
+
+@pytest.mark.parametrize("path", ["float_functions", "step_B1"])
+def test_single_arm_rk4_is_fourth_order(path):
+    """The single-arm RK4 kernel (simulate's float path and step() at B = 1) against properties no other
+    kernel supplies: with zero torque the kinetic energy is conserved, and its worst drift over the run
+    falls like dt^4; under torque and the paper's disturbance (stage times matter), the end-state error
+    of step halving falls like dt^4 (Richardson: |x_dt - x_dt/2| ~ dt^4). Wrong RK4 weights or stage times
+    give slopes near 2."""
+    arm0 = TwoLinkArm()
+    x0 = [0.4, -1.1, 3.0, -2.5]
+    step = _single_arm_stepper(arm0, path)
+
+    def energy(x):
+        q = torch.tensor([x[:2]], dtype=torch.float64)
+        qd = torch.tensor([x[2:]], dtype=torch.float64)
+        return float(arm0.kinetic_energy(q, qd)[0])
+
+    def drift(dt, horizon=1.0):
+        x, e0, worst = x0, energy(x0), 0.0
+        for k in range(round(horizon / dt)):
+            x = step(x, [0.0, 0.0], k * dt, dt)
+            worst = max(worst, abs(energy(x) - e0))
+        return worst
+
+    dts = [0.02, 0.01, 0.005]
+    errs = [drift(dt) for dt in dts]
+    slopes = [math.log2(errs[i] / errs[i + 1]) for i in range(2)]
+    assert all(3.5 <= sl <= 4.6 for sl in slopes), (slopes, errs)
+
+    arm = TwoLinkArm(disturbance=Disturbance())
+    step = _single_arm_stepper(arm, path)
+
+    # the torque is a zero-order hold of period 0.008 s, so that every grid (each dt divides the period)
+    # holds the same piecewise-constant torque and the comparison is of the integrator alone
+    def end_state(dt, hold=0.008, horizon=0.4):
+        x = x0
+        per = round(hold / dt)
+        for k in range(round(horizon / dt)):
+            t0 = (k // per) * hold
+            x = step(x, [40.0 * math.cos(3.0 * t0), -25.0], k * dt, dt)
+        return torch.tensor(x, dtype=torch.float64)
+
+    xs = [end_state(dt) for dt in (0.002, 0.001, 0.0005, 0.00025)]
+    diffs = [float((xs[i] - xs[i + 1]).abs().max()) for i in range(3)]
+    slopes = [math.log2(diffs[i] / diffs[i + 1]) for i in range(2)]
+    assert all(3.5 <= sl <= 4.6 for sl in slopes), (slopes, diffs)
+
+
 def test_energy_conserved_in_float32(arm):
     q, qd = random_state(4, torch.float32, seed=6, speed=2.0)
     err, e0 = _energy_error(arm, torch.cat([q, qd], -1), 0.01, horizon=0.5)
@@ -703,14 +762,20 @@ def test_float_functions_equal_step_and_acceleration(disturbance):
         x = torch.cat([q, qd], 1)
         tau = torch.randn(1, 2, generator=g, dtype=torch.float64) * 50
         t, dt = 0.37 * i, 1e-3 * (1 + i % 3)
-        # the generic, differentiable RK4 of base.py is the independent reference
+        # the generic, differentiable RK4 of base.py (tensors) is the reference, per step, to a few ulp: the
+        # step's rounding is relative to |x| + dt |x'| (measured: <= 1 ulp of that over 2000 random
+        # states), the acceleration's to its own size (measured: <= 36 ulp; the closed form divides by
+        # det M, whose two products cancel in part)
         f64 = torch.float64
+        eps = torch.finfo(f64).eps
         ref = rk4_step(arm, x, tau, torch.tensor([t], dtype=f64), torch.tensor([dt], dtype=f64), None)
-        assert_close(torch.tensor([step(x[0].tolist(), tau[0].tolist(), t, dt)], dtype=torch.float64), ref,
-                     rtol=1e-13, atol=1e-13)
         w = arm.disturbance_input(t, x)
-        assert_close(torch.tensor([acceleration(x[0].tolist(), tau[0].tolist(), t)], dtype=torch.float64),
-                     arm.acceleration(q, qd, tau, w), rtol=1e-13, atol=1e-13)
+        a = arm.acceleration(q, qd, tau, w)
+        scale = x.abs() + dt * torch.cat([qd, a], 1).abs()
+        got = torch.tensor([step(x[0].tolist(), tau[0].tolist(), t, dt)], dtype=torch.float64)
+        assert bool(((got - ref).abs() <= 8 * eps * scale).all()), (got - ref) / scale / eps
+        got_a = torch.tensor([acceleration(x[0].tolist(), tau[0].tolist(), t)], dtype=torch.float64)
+        assert bool(((got_a - a).abs() <= 128 * eps * a.abs().max()).all()), (got_a - a) / a / eps
 
 
 def test_float_path_reads_parameters_and_rejects_what_it_cannot_do():

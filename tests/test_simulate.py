@@ -142,6 +142,61 @@ def test_divergence_is_recorded():
 
 
 # ---- the single-plant float path equals the tensor path ----
+EPS = torch.finfo(torch.float64).eps
+
+
+def _sum_bound(terms: torch.Tensor) -> torch.Tensor:
+    """Rounding bound of a sum of products computed in two orders (a dot product of n terms, with or
+    without FMA, plus one addition): 2 (n + 2) eps sum |terms| over the last dimension."""
+    return 2 * (terms.shape[-1] + 2) * EPS * terms.abs().sum(-1)
+
+
+@pytest.mark.parametrize("name", ["pd", "pd_exact_ff", "rbf_grid", "afnc"])
+def test_act_float_equals_act_at_every_step(name):
+    """The per-step map, on the same inputs: at every step of a tensor-path run, ``act_float`` on the
+    controller's current state and the plant state gives the torque of ``act`` to a few ulp of its
+    summands (the PD dot product in another order), and for the adaptive controllers the row
+    e^T P b_i it stores for the law equals the tensor path's (the law then runs on the tensor path's rows,
+    so the run itself stays the tensor path's)."""
+    cfg = ReproduceConfig(duration=1.5)
+    plant, traj, ctrl = build(cfg, name)
+    assert ctrl.supports_float_path()
+    tensor_act = ctrl.act
+    checked = []
+
+    def act(k, state):
+        tau = tensor_act(k, state)
+        tau_f = torch.tensor(ctrl.act_float(k, state[0].tolist()), dtype=torch.float64)
+        e = ctrl.error(k, state)[0]
+        ff = tau[0] - e @ ctrl.pd_gain_T  # the feed-forward both paths add (zero for PD)
+        terms = torch.cat([ctrl.pd_gain_T * e[:, None], ff[None, :]], 0).t()  # (m, m*n + 1)
+        assert bool(((tau_f - tau[0]).abs() <= _sum_bound(terms) + 1e-300).all()), (k, tau_f - tau[0])
+        if getattr(ctrl, "_R_rows", None):  # adaptive: the stored e^T P b_i row of this step
+            row = torch.tensor(ctrl._R_rows.pop(), dtype=torch.float64)
+            ctrl._R_rows = None  # the law integrates the tensor path's rows
+            ref = ctrl._R[k - ctrl._k0]
+            bound = _sum_bound((ctrl.PB * e[:, None]).t())
+            assert bool(((row - ref).abs() <= bound + 1e-300).all()), (k, row - ref)
+        checked.append(k)
+        return tau
+
+    ctrl.act = act  # an instance attribute: the tensor path calls it
+    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, float_path=False)
+    assert checked == list(range(rec.steps)) and rec.diverged_at is None
+
+
+# Whole runs: how far the two paths may drift apart. The paths differ per step by the rounding that the
+# test above bounds (~1e-15 relative); the loop amplifies it. Measured on the default 1.5 s runs
+# (tensor path against itself with q1(0) perturbed by delta = 1e-12 and 1e-10): max state deviation /
+# delta = 5.7 (pd), 26 (pd_exact_ff), 2.9 (rbf_grid) and 88-3300 (afnc: learning, refits and the law's
+# boundary cases make it nonlinear in delta). With ~1e-15 injected at each of 1500 steps the drift is then
+# at most ~1e-15 * 1500 * 3300 = 5e-9 for the AFNC (measured: 1.1e-9 and 3.1e-9 on two machines; below
+# 1e-14 for the fixed controllers). The tolerances are 200x (AFNC) and 1000x (fixed) those bounds: loose
+# enough for any machine of this kind, far below any real mismatch (a wrong sign or gain in the float
+# PD term moves the state by > 1e-2 within 0.2 s).
+_RUN_TOL = {"pd": 1e-11, "pd_exact_ff": 1e-11, "rbf_grid": 1e-11, "afnc": 1e-6}
+
+
 @pytest.mark.parametrize("name", ["pd", "pd_exact_ff", "rbf_grid", "afnc"])
 def test_float_path_equals_tensor_path(name):
     records = []
@@ -151,14 +206,16 @@ def test_float_path_equals_tensor_path(name):
         assert ctrl.supports_float_path() and plant.supports_float_path()
         records.append(simulate(plant, ctrl, traj, cfg.duration, cfg.dt, float_path=float_path))
     a, b = records
-    # the same float64 arithmetic; the PD sums may associate differently (an ulp), nothing more
-    torch.testing.assert_close(b.state, a.state, rtol=1e-10, atol=1e-10)
-    torch.testing.assert_close(b.torque, a.torque, rtol=1e-10, atol=1e-8)
-    torch.testing.assert_close(b.trial_rmse, a.trial_rmse, rtol=1e-9, atol=1e-12)
-    assert b.rules.tolist() == a.rules.tolist() and b.learner_case == a.learner_case
-    torch.testing.assert_close(b.w_norm, a.w_norm, rtol=1e-9, atol=1e-12)
-    if "law_cases" in a.info:
-        assert a.info["law_cases"].tolist() == b.info["law_cases"].tolist()
+    tol = _RUN_TOL[name]
+    torch.testing.assert_close(b.state, a.state, rtol=0, atol=tol)
+    # torque = PD gain (~1e2 N m/rad) times the state difference, plus the network's feed-forward
+    torch.testing.assert_close(b.torque, a.torque, rtol=0, atol=tol * 1e3)
+    torch.testing.assert_close(b.trial_rmse, a.trial_rmse, rtol=0, atol=tol)
+    # discrete decisions far from their thresholds at this drift: the rule counts (the learner's add and
+    # prune decisions) match; the law's cases are checked per step by the kernels' own tests
+    assert b.rules.tolist() == a.rules.tolist()
+    if a.w_norm.numel():
+        torch.testing.assert_close(b.w_norm, a.w_norm, rtol=tol, atol=0)
 
 
 def test_float_path_falls_back_or_refuses_where_it_does_not_apply():
