@@ -1,5 +1,7 @@
 """The `afnc` console script's top level."""
 
+import re
+
 import pytest
 
 from afnc_torch import __version__
@@ -14,9 +16,19 @@ def test_version(capsys):
 
 
 def test_help_lists_subcommands(capsys):
+    from afnc_torch.cli import _SUBCOMMANDS
+
     assert main([]) == 0
     out = capsys.readouterr().out
-    assert "demo" in out
+    # the COMMAND section lists each subcommand at a 4-space indent, in _SUBCOMMANDS order, with its help
+    listed = re.findall(r"^    ([a-z][a-z-]*)(?:\s+\S|$)", out.split("options:")[0], flags=re.M)
+    names = [n.replace("_", "-") for n in _SUBCOMMANDS]
+    assert listed == names, out
+    for name in names:  # each one's own help parses and names its command
+        with pytest.raises(SystemExit) as exc:
+            main([name, "--help"])
+        assert exc.value.code == 0
+        assert f"usage: afnc {name}" in capsys.readouterr().out
 
 
 def test_demo_learns(capsys):

@@ -2,6 +2,7 @@
 
 import copy
 import math
+import shutil
 
 import pytest
 import torch
@@ -12,9 +13,11 @@ from afnc_torch.gfnn import gfnn_forward
 from .conftest import tol
 
 
-def random_net(u=4, r=3, s=2, order=1, normalize=False, dtype=torch.float64, seed=0):
+def random_net(u=4, r=3, s=2, order=1, normalize=False, dtype=torch.float64, seed=0, input_range=None):
     g = torch.Generator().manual_seed(seed)
     net = GFNN(r, s, order=order, normalize=normalize, dtype=dtype)
+    if input_range is not None:
+        net.set_input_range(*input_range)
     p = r + 1 if order == 1 else 1
     net.add_rules(
         torch.randn(u, r, generator=g, dtype=dtype),
@@ -44,11 +47,13 @@ def loop_reference(net, x):
     return Phi, y
 
 
+@pytest.mark.parametrize("scaled", [False, True])
 @pytest.mark.parametrize("order", [0, 1])
 @pytest.mark.parametrize("normalize", [False, True])
-def test_matches_loop(dtype, order, normalize):
-    net = random_net(order=order, normalize=normalize, dtype=dtype)
-    net.set_input_range  # noqa: B018 - exists
+def test_matches_loop(dtype, order, normalize, scaled):
+    # scaled: inputs of mixed units mapped onto [-1, 1] inside the network (the loop divides by hand)
+    rng = ([-3.0, 0.0, 10.0], [1.0, 0.5, 30.0]) if scaled else None
+    net = random_net(order=order, normalize=normalize, dtype=dtype, input_range=rng)
     x = torch.randn(9, 3, dtype=dtype, generator=torch.Generator().manual_seed(1))
     Phi, y = net.regressor(x), net(x)
     rtol, atol = tol(dtype)
@@ -333,16 +338,13 @@ def test_extra_repr():
     assert "num_rules=4" in repr(random_net())
 
 
+@pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
+                    reason="torch.compile's CPU backend needs a C++ compiler")
 def test_torch_compile_matches_eager():
-    pytest.importorskip("torch._dynamo")
     net = random_net(u=5, dtype=torch.float32)
     x = torch.randn(16, 3)
     eager = net(x)
-    try:
-        compiled = torch.compile(net)
-        out = compiled(x)
-    except Exception as exc:  # pragma: no cover - a missing C++ toolchain on the machine
-        pytest.skip(f"torch.compile unavailable here: {exc}")
+    out = torch.compile(net)(x)  # an error here is a failure, not a skip
     torch.testing.assert_close(out, eager)
 
 

@@ -109,17 +109,22 @@ def test_config_type_errors_and_unknown_fields():
 
 # ---------------------------------------------------------------------------------------------- schedules
 def test_three_phase_schedule_matches_spec():
-    cfg = GFNNConfig(e_max=1.0, e_min=0.03)
+    # e_max != 1 and d_max != 1, so that a dropped factor of either shows (spec §2.2 step 3)
+    cfg = GFNNConfig(e_max=2.5, e_min=0.03)
     n = 199
     f = SCHEDULES["three_phase"]
-    assert f(cfg, 66, n) == (1.0, cfg.d_max, 0.8)
+    assert f(cfg, 66, n) == (2.5, cfg.d_max, 0.8)
     assert f(cfg, 133, n) == (0.03, cfg.d_min, 0.95)
-    k = 100
-    beta = (0.03 / 1.0) ** (3 / n)
+    beta = (0.03 / 2.5) ** (3 / n)
     gamma = (cfg.d_min / cfg.d_max) ** (3 / n)
-    ke, kd, kw = f(cfg, k, n)
-    assert math.isclose(ke, beta ** (k - n / 3)) and math.isclose(kd, cfg.d_max * gamma ** (k - n / 3))
-    assert kw == 0.9
+    for k in (67, 100, 132):
+        ke, kd, kw = f(cfg, k, n)
+        assert math.isclose(ke, max(2.5 * beta ** (k - n / 3), 0.03), rel_tol=1e-12), k
+        assert math.isclose(kd, max(cfg.d_max * gamma ** (k - n / 3), cfg.d_min), rel_tol=1e-12), k
+        assert kw == 0.9
+    # continuous into the last phase: at k -> 2n/3 the decay reaches e_min and d_min
+    ke, kd, _ = f(cfg, 132, n)
+    assert 0.03 <= ke < 0.03 * 1.1 and cfg.d_min <= kd < cfg.d_min * 1.05
     with pytest.raises(ValueError, match="needs n_samples"):
         f(cfg, 1, None)
 
@@ -505,7 +510,13 @@ def test_dsi_in_float32_runs():
     data = dsi_reference(dtype=dtype)
     model = GFNN(3, 1, dtype=dtype)
     GFNNLearner(model, GFNNConfig(lstsq="basic")).fit(data.x_train, data.t_train)
-    assert model.weight.dtype == dtype and 4 <= model.num_rules <= 8
+    assert model.weight.dtype == dtype
+    # float32 follows the float64 reference (6 rules, RMSE 0.016993, tests/test_reproduction.py): the
+    # same structure and an accuracy within float32's effect on the least-squares solutions
+    assert model.num_rules == 6
+    with torch.no_grad():
+        rmse = float((model(data.x_train) - data.t_train).double().square().mean().sqrt())
+    assert abs(rmse - 0.016993) < 2e-4, rmse
 
 
 def test_rls_refit_solves_ridge_least_squares_over_the_window_after_an_edit():

@@ -1,22 +1,52 @@
-"""The README's Python examples run as written (so the API tour stays true)."""
+"""The README's Python examples run as written and give what their comments say (so the API tour stays
+true): each block has a checker below, keyed by a name it defines, and a new block without one fails."""
 
 import re
 from pathlib import Path
 
 import pytest
+import torch
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
 
 
-def test_readme_has_examples():
-    assert len(BLOCKS) >= 2
+def _check_api_tour(ns, out):
+    # the comments: phi (128, u), Phi (128, u*(r+1)) rule-major, y (128, 2) = W^T Phi, one rule removed
+    net, x = ns["net"], ns["x"]
+    assert ns["phi"].shape == (128, 1) and ns["Phi"].shape == (128, 4) and ns["y"].shape == (128, 2)
+    c = torch.zeros(3, dtype=torch.float64)
+    torch.testing.assert_close(ns["phi"][:, 0], torch.exp(-((x - c) ** 2).sum(-1)))  # widths 1, centre 0
+    torch.testing.assert_close(ns["y"], torch.zeros(128, 2, dtype=torch.float64))  # W defaults to zeros
+    assert net.num_rules == 0  # remove_rules([0]) in place
+
+
+def _check_learner_plant_loop(ns, out):
+    # "print(net.num_rules, rmse)  # 6 0.016992..." (spec §4.1 with basic least squares)
+    rules, rmse = out.split("\n")[0].split()
+    assert int(rules) == 6 and abs(float(rmse) - 0.016992) < 1e-5
+    assert ns["state"].shape == (4096, 4)
+    rec = ns["record"]
+    assert rec.trial_rmse.squeeze(1).shape == (2, 2)  # two 1 s trials of two joints
+    assert rec.diverged_at is None and bool((rec.trial_rmse[1] < rec.trial_rmse[0]).all())
+
+
+CHECKS = {"phi": _check_api_tour, "record": _check_learner_plant_loop}
+
+
+def test_every_readme_example_has_a_check():
+    assert BLOCKS, "README has no Python examples"
+    for i, block in enumerate(BLOCKS):
+        assert any(re.search(rf"^{name}\b", block, flags=re.M) for name in CHECKS), f"block {i + 1} unchecked"
 
 
 @pytest.mark.parametrize("index", range(len(BLOCKS)))
 def test_readme_example_runs(index, capsys):
-    exec(compile(BLOCKS[index], f"README.md example {index + 1}", "exec"), {})
+    ns: dict = {}
+    exec(compile(BLOCKS[index], f"README.md example {index + 1}", "exec"), ns)
     out = capsys.readouterr().out
-    if "dsi_reference" in BLOCKS[index]:
-        rules, rmse = out.split("\n")[0].split()
-        assert int(rules) == 6 and abs(float(rmse) - 0.0170) <= 0.0002
+    for name, check in CHECKS.items():
+        if re.search(rf"^{name}\b", BLOCKS[index], flags=re.M):
+            check(ns, out)
+            return
+    pytest.fail(f"README example {index + 1} has no check")
