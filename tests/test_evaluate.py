@@ -63,6 +63,9 @@ def test_batched_equals_single_plant_runs(adapt, pd):
         plant = population_plant({k: v[b:b + 1] for k, v in PARAMS.items()})
         ctrl = AFNC(K, G_hat, cfg, input_range=(LO, HI), model=model)
         rec = simulate(plant, ctrl, EllipseTrajectory(), 1.5, 2e-3)
+        # a different arithmetic (the factored law, batched products) over a 1.5 s loop without learning:
+        # measured relative differences <= 3.6e-15 (the loop amplifies rounding little without structure
+        # learning); the tolerance leaves 1e5 of room for other machines and stays far below any real bug
         torch.testing.assert_close(res.trial_rmse[b], rec.trial_rmse[:, 0], rtol=1e-9, atol=1e-12)
         if adapt:
             w_single = ctrl.policy.weight.detach().reshape(-1, 2)
@@ -76,6 +79,7 @@ def test_group_size_does_not_change_the_result():
     pop = PopulationConfig(arms=5, seed=3)
     a = evaluate_population(model, pop, duration=0.5, dtype=torch.float64, group=5)
     b = evaluate_population(model, pop, duration=0.5, dtype=torch.float64, group=2)
+    # groups of 5 and 2 plants: other matrix shapes, other rounding; measured <= 7e-16 relative over 0.5 s
     torch.testing.assert_close(a.trial_rmse, b.trial_rmse, rtol=1e-12, atol=1e-14)
 
 
