@@ -42,6 +42,23 @@ def assert_in_ball(W, bound):
         assert bool((norm <= bound).all()), (norm - bound)
 
 
+def assert_within_law_rounding(A, B, W, G, dt, case):
+    """Two results A, B of eq. (17)'s step from (W, G, dt) agree to the rounding of the step's formulas."""
+    eps = torch.finfo(W.dtype).eps
+    Wd, Gd = W.double(), G.double()
+    gam = (W.shape[-2] + 8) * eps
+    wn2, wg = (Wd * Wd).sum(-2), (Wd * Gd).sum(-2)
+    coef = torch.where(case == BOUNDARY_PROJECTED, wg / wn2.clamp_min(1e-300), torch.zeros_like(wg))
+    terms = Wd.abs() + dt * Gd.abs() + dt * (coef.abs().unsqueeze(-2) * Wd.abs())
+    pre = Wd + dt * (Gd - coef.unsqueeze(-2) * Wd)
+    scale = (B.double().norm(dim=-2) / pre.norm(dim=-2).clamp_min(1e-300)).clamp_max(1.0).unsqueeze(-2)
+    moved = 2 * gam * dt * coef.abs().unsqueeze(-2) * Wd.abs()  # coef's relative move times its term
+    bound = scale * (4 * eps * terms + moved) + 2 * gam * B.double().abs()
+    diff = (A.double() - B.double()).abs()
+    tiny = torch.finfo(W.dtype).tiny
+    assert bool((diff <= bound + tiny).all()), float(((diff - bound) / terms.clamp_min(tiny)).max())
+
+
 def _PB(dtype=torch.float64):
     K = torch.tensor([[25.0, 0, 7, 0], [0, 25, 0, 7]], dtype=dtype)
     A = companion_matrix(K)
@@ -472,8 +489,11 @@ def test_numpy_kernel_equals_torch_kernel_and_holds_the_bound(n, s, seed, scale,
         W_np, cases = _projected_step_numpy(W.numpy(), bound.numpy(), G.numpy(), dt)
         W_new = torch.from_numpy(W_np)
         assert W_new.dtype == dtype and cases == ref.case.tolist()
-        rt = 1e-5 if f32 else 1e-12
-        torch.testing.assert_close(W_new, ref.weight, rtol=rt, atol=rt * float(bound.max().clamp_min(1)))
+        # a few ulp: the kernels share every formula and differ only in the order of the column sums
+        # ||w||^2, w^T g, ||w_new||^2 (each <= gamma = (N + 8) eps relative), which move coef by 2 gamma and
+        # the radial scale by gamma; elementwise, |dW| <= a few eps of the terms of W + dt (G - coef W),
+        # plus those relative moves
+        assert_within_law_rounding(W_new, ref.weight, W, G, dt, ref.case)
         assert_in_ball(W_new, bound)
         assert_in_ball(ref.weight, bound)
         W = W_new
