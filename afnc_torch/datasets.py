@@ -8,11 +8,15 @@ and targets (n, s), in the order the learner must see them.
 * :func:`jang_grid` — Jang's three-input function on the grid (§4.2).
 * :func:`mackey_glass_discrete` — the discrete Mackey-Glass map of the reference scripts (§4.3).
 * :func:`mackey_glass_delay` — the Mackey-Glass delay equation integrated by RK4 (peers benchmark).
+
+:func:`load_table` reads a user's data file (CSV with a header row, or .npz), as ``afnc fit`` does.
 """
 
 from __future__ import annotations
 
+import csv
 import math
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
@@ -24,6 +28,7 @@ __all__ = [
     "dsi_plant",
     "dsi_reference",
     "jang_grid",
+    "load_table",
     "mackey_glass_delay",
     "mackey_glass_discrete",
     "mackey_glass_series",
@@ -210,3 +215,134 @@ DATASETS = {
     "mackey_glass_discrete": mackey_glass_discrete,
     "mackey_glass": mackey_glass_delay,
 }
+
+
+#: the fewest data rows :func:`load_table` accepts (one sample defines no input range to learn over)
+MIN_ROWS = 2
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _columns(spec: str, header: list[str], flag: str) -> list[int]:
+    out = []
+    for item in spec.split(","):
+        item = item.strip()
+        if item in header:
+            out.append(header.index(item))
+        elif item.lstrip("-").isdigit() and -len(header) <= int(item) < len(header):
+            out.append(int(item) % len(header))
+        else:
+            raise ValueError(f"{flag}: unknown column {item!r}; columns are {header} "
+                             "(names or 0-based indices)")
+    return out
+
+
+def _read_csv(path: Path) -> tuple[list[str], list[list[float]], list[int]]:
+    """Header names, rows of floats and each row's line number (1-based) of a CSV file, validated."""
+    with path.open(newline="") as f:
+        reader = csv.reader(f)
+        header, rows, lines = None, [], []
+        for cells in reader:
+            if not cells or all(not c.strip() for c in cells):
+                continue  # blank line
+            cells = [c.strip() for c in cells]
+            if header is None:
+                if all(_is_number(c) for c in cells):
+                    example = ",".join([f"x{i + 1}" for i in range(len(cells) - 1)] + ["y"])
+                    raise ValueError(
+                        f"{path}: line {reader.line_num} is all numbers ({','.join(cells)}); the first row "
+                        f"must be a header of column names, e.g. {example}"
+                    )
+                if any(not c for c in cells) or len(set(cells)) != len(cells):
+                    raise ValueError(f"{path}: line {reader.line_num}: header names must be non-empty and "
+                                     f"distinct, got {cells}")
+                header = cells
+                continue
+            if len(cells) != len(header):
+                raise ValueError(f"{path}: line {reader.line_num} has {len(cells)} values, the header has "
+                                 f"{len(header)} columns ({','.join(header)})")
+            row = []
+            for name, c in zip(header, cells):
+                try:
+                    v = float(c)
+                except ValueError:
+                    raise ValueError(f"{path}: line {reader.line_num}, column {name!r}: {c!r} is not a "
+                                     "number") from None
+                if not math.isfinite(v):
+                    raise ValueError(f"{path}: line {reader.line_num}, column {name!r}: {c!r} is not a "
+                                     "finite number (NaN and inf cannot be learned from)")
+                row.append(v)
+            rows.append(row)
+            lines.append(reader.line_num)
+    if header is None:
+        raise ValueError(f"{path}: the file is empty (expected a header row of column names, then data rows)")
+    if not rows:
+        raise ValueError(f"{path}: a header row ({','.join(header)}) but no data rows")
+    return header, rows, lines
+
+
+def load_table(path, inputs: str | None = None, targets: str | None = None,
+               dtype: torch.dtype = torch.float64) -> tuple[Tensor, Tensor, list[str], list[str]]:
+    """Inputs (n, r), targets (n, s) and their column names from a data file.
+
+    * CSV (``.csv``): a header row of distinct column names, then one row of numbers per sample (blank
+      lines skipped). ``inputs`` / ``targets``: comma-separated column names or 0-based indices (default:
+      the last column is the target, all others inputs).
+    * ``.npz``: arrays ``inputs`` (default key ``x``, (n, r) or (n,)) and ``targets`` (default ``t``).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: another suffix; a CSV without a header row (its first row all numbers), an empty
+            file, a header without data rows, fewer than :data:`MIN_ROWS` rows, a row with too few or
+            too many values, a cell that is not a finite number (each named by its line and column),
+            an unknown column, inputs and targets that do not pair up, NaN or inf in an .npz array
+            (named by its row).
+    """
+    import numpy as np
+
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"no such data file: {path}")
+    if p.suffix == ".npz":
+        with np.load(p) as z:
+            kx, kt = inputs or "x", targets or "t"
+            for k in (kx, kt):
+                if k not in z:
+                    raise ValueError(f"{path} has no array {k!r}; it has {sorted(z.files)} (choose with "
+                                     f"--inputs/--targets)")
+            x, t = np.asarray(z[kx], dtype=float), np.asarray(z[kt], dtype=float)
+        x = x[:, None] if x.ndim == 1 else x
+        t = t[:, None] if t.ndim == 1 else t
+        if x.ndim != 2 or t.ndim != 2 or x.shape[0] != t.shape[0]:
+            raise ValueError(f"{path}: inputs {x.shape} and targets {t.shape} do not pair up")
+        for key, a in ((kx, x), (kt, t)):
+            bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
+            if bad.size:
+                raise ValueError(f"{path}: array {key!r} row {int(bad[0])} (0-based) holds NaN or inf "
+                                 f"({bad.size} such rows)")
+        x_names = [f"{kx}[{i}]" for i in range(x.shape[1])]
+        t_names = [f"{kt}[{i}]" for i in range(t.shape[1])]
+    elif p.suffix == ".csv":
+        header, rows, _ = _read_csv(p)
+        data = np.asarray(rows, dtype=float)
+        ti = _columns(targets, header, "--targets") if targets else [len(header) - 1]
+        if inputs:
+            xi = _columns(inputs, header, "--inputs")
+        else:
+            xi = [i for i in range(len(header)) if i not in ti]
+        if not xi:
+            raise ValueError(f"{path}: no input columns (columns {header}, targets "
+                             f"{[header[i] for i in ti]})")
+        x, t = data[:, xi], data[:, ti]
+        x_names, t_names = [header[i] for i in xi], [header[i] for i in ti]
+    else:
+        raise ValueError(f"{path}: data must be .csv or .npz")
+    if x.shape[0] < MIN_ROWS:
+        raise ValueError(f"{path}: {x.shape[0]} data row(s); learning needs at least {MIN_ROWS}")
+    return torch.as_tensor(x, dtype=dtype), torch.as_tensor(t, dtype=dtype), x_names, t_names

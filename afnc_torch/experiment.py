@@ -178,6 +178,10 @@ class ReproduceConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if int(round(self.duration / self.dt)) < 1:  # as simulate counts its steps
+            raise ValueError(f"duration {self.duration} is shorter than one step of dt = {self.dt}")
+        if int(round(self.trial_length / self.dt)) < 1:
+            raise ValueError(f"trial_length {self.trial_length} is shorter than one step of dt = {self.dt}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {self.controller!r}; choose one of {sorted(CONTROLLERS)}")
         if len(self.plant.initial_state) != 4 or not all(
@@ -279,6 +283,13 @@ def apply_override(config: ReproduceConfig, assignment: str) -> ReproduceConfig:
 CONTROLLERS = ("afnc", "pd", "pd_exact_ff", "rbf_grid")
 
 
+def input_range(cfg: ReproduceConfig, *, weighted: bool = False) -> tuple[list, list]:
+    """(mins, maxs) of the G-FNN's inputs [q, q', q''] in rad, rad/s, rad/s^2: +-``input_range_factor``
+    times the desired trajectory's peaks (times ``input_range_weights`` when ``weighted``, the range
+    the AFNC's learner scales by)."""
+    return _input_range(cfg, weighted=weighted)
+
+
 def _input_range(cfg: ReproduceConfig, dtype=torch.float64, *, weighted: bool = False):
     amp = torch.tensor([float(a) for a in cfg.trajectory.amplitude], dtype=dtype)
     w = 2 * math.pi * float(cfg.trajectory.frequency)
@@ -332,10 +343,15 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
 
 
 def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, model=None,
-        learner_state=None) -> tuple[SimulationRecord, Any]:
-    """Build and simulate; returns (record, controller)."""
+        learner_state=None, on_build=None) -> tuple[SimulationRecord, Any]:
+    """Build and simulate; returns (record, controller).
+
+    ``callback(k, total)`` is simulate's progress callback; ``on_build(controller)``, if given, is called
+    once the controller is built, before the first step (e.g. to watch its network)."""
     torch.manual_seed(int(cfg.seed))
     plant, traj, ctrl = build(cfg, controller, model=model, learner_state=learner_state)
+    if on_build is not None:
+        on_build(ctrl)
     x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0, trial_length=cfg.trial_length,
                    callback=callback)

@@ -32,6 +32,7 @@ __all__ = [
 ]
 
 INPUT_NAMES = ("q1", "q2", "qd1", "qd2", "qdd1", "qdd2")
+INPUT_UNITS = ("rad", "rad", "rad/s", "rad/s", "rad/s²", "rad/s²")
 
 
 class _Bar:
@@ -70,40 +71,46 @@ def figure_rules(rec):
     return fig
 
 
-def figure_membership(network, names=INPUT_NAMES):
-    """Fig. 5: the Gaussian membership functions of every rule along each input (scaled units)."""
-    r = network.in_features
-    cols = 3
-    rows = math.ceil(r / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(10, 2.6 * rows), squeeze=False)
-    x = torch.linspace(-1.5, 1.5, 301, dtype=torch.float64)
-    c, w = network.centers.detach().cpu(), network.widths.detach().cpu()
-    for i in range(r):
-        ax = axes[i // cols][i % cols]
-        for j in range(network.num_rules):
-            ax.plot(x.numpy(), torch.exp(-(((x - c[j, i]) / w[j, i]) ** 2)).numpy(), lw=1)
-        ax.set_title(names[i] if i < len(names) else f"x{i + 1}")
-        ax.set_ylim(0, 1.05)
-        ax.set_xlabel("scaled input")
-    for k in range(r, rows * cols):
-        axes[k // cols][k % cols].axis("off")
-    fig.suptitle(f"Fig. 5: membership functions ({network.num_rules} rules)")
-    fig.tight_layout()
-    return fig
+def figure_membership(network, input_min=None, input_max=None, names=INPUT_NAMES, units=INPUT_UNITS):
+    """Fig. 5: the Gaussian membership functions of every rule along each input, in the inputs' units.
+
+    Args:
+        network: a GFNN. input_min, input_max: (r,) the range to draw per input, raw units (default the
+            network's scaling range ``input_offset -+ input_scale``). names, units: per input.
+    """
+    if input_min is None or input_max is None:
+        off = network.input_offset.detach().double().cpu()
+        sc = network.input_scale.detach().double().cpu()
+        input_min, input_max = off - sc, off + sc
+    return plot_membership_functions(network, input_min, input_max, names=names, units=units,
+                                     title=f"Fig. 5: membership functions ({network.num_rules} rules)")
 
 
 def figure_weight_norms(rec):
-    """Fig. 6: ||w_1||, ||w_2|| and their bounds over time."""
-    fig, ax = plt.subplots(figsize=(6, 3))
+    """Fig. 6: ||w_i|| / bound_i over time (top; 1.0 = on the projection bound of eq. 17) and ||w_i||
+    with the bounds (bottom; a bound that equals the norm is drawn as a wide pale band under it)."""
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(6.4, 5.2), sharex=True)
     t = rec.block_times.numpy()
     for i in range(rec.w_norm.shape[1] if rec.w_norm.ndim == 2 else 0):
-        line = ax.plot(t, rec.w_norm[:, i].numpy(), label=f"||w_{i + 1}||")[0]
-        ax.plot(t, rec.bound[:, i].numpy(), ls="--", color=line.get_color(), label=f"bound {i + 1}")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("norm")
-    ax.legend(fontsize=7)
-    ax.set_title("Fig. 6: weight norms and projection bounds")
-    fig.tight_layout()
+        norm, bound = rec.w_norm[:, i].double(), rec.bound[:, i].double()
+        ratio = torch.where(bound > 0, norm / bound.clamp_min(1e-300), torch.full_like(norm, float("nan")))
+        line = ax.plot(t, ratio.numpy(), lw=1.2, label=f"||w_{i + 1}|| / bound {i + 1}")[0]
+        col = line.get_color()
+        ax2.plot(t, bound.numpy(), color=col, lw=6, alpha=0.25, solid_capstyle="butt", label=f"bound {i + 1}")
+        ax2.plot(t, norm.numpy(), color=col, lw=1, label=f"||w_{i + 1}||")
+    ax.axhline(1.0, color="gray", ls="--", lw=0.8)
+    lo = float(ax.get_ylim()[0]) if rec.w_norm.numel() else 0.0
+    ax.set_ylim(min(0.9, lo), 1.05)  # no offset notation: a ratio within 1e-6 of 1 reads as 1.0
+    ax.ticklabel_format(axis="y", useOffset=False)
+    ax.set_ylabel("||w_i|| / bound")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title("Fig. 6: weight norms relative to the projection bounds")
+    ax2.set_xlabel("time (s)")
+    ax2.set_ylabel("norm")
+    ax2.legend(fontsize=7, ncol=2, loc="best")
+    fig.text(0.01, 0.005, "1.0 = ||w_i|| on its bound, margin x ||w_i(0)|| (eq. 16), where the law (17) "
+             "projects; below 1 = inside the ball", fontsize=7, ha="left", va="bottom")
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     return fig
 
 
@@ -126,11 +133,20 @@ def figure_tracking(rec, every: int = 5):
 
 
 def write_scalars(writer, rec, prefix: str = "", every: int = 10) -> None:
-    """Time series of one record as scalars (tags ``section/metric``), one point every ``every`` steps."""
+    """Time series of one record as scalars (tags ``section/metric``; step = time in ms).
+
+    Every ``every`` control steps: ``tracking/q{i}``, ``tracking/q_d{i}`` (rad; Fig. 7),
+    ``error/e{i}`` = q_d{i} - q{i} (rad), ``torque/tau{i}`` (N m). Per learner/law block:
+    ``rules/count`` (Fig. 4), ``weights/norm_w{i}``, ``weights/bound_w{i}`` and
+    ``weights/norm_over_bound_w{i}`` (Fig. 6; 1.0 = on the projection bound), cumulative
+    ``cases/law_*`` and ``cases/learner_*``. Per trial: ``trial/rmse_q{i}``, ``trial/max_q{i}``.
+    """
     steps = range(0, rec.steps, every)
     for k in steps:
         ms = int(round(float(rec.times[k]) * 1000))
         for i in range(rec.error.shape[-1] // 2):
+            writer.add_scalar(f"{prefix}tracking/q{i + 1}", float(rec.state[k, 0, i]), ms)
+            writer.add_scalar(f"{prefix}tracking/q_d{i + 1}", float(rec.desired[k, i]), ms)
             writer.add_scalar(f"{prefix}error/e{i + 1}", float(rec.error[k, 0, i]), ms)
             writer.add_scalar(f"{prefix}torque/tau{i + 1}", float(rec.torque[k, 0, i]), ms)
     law_counts = [[0] * 4 for _ in range(rec.w_norm.shape[1])] if rec.w_norm.ndim == 2 else []
@@ -150,39 +166,165 @@ def write_scalars(writer, rec, prefix: str = "", every: int = 10) -> None:
         for i in range(rec.w_norm.shape[1]):
             writer.add_scalar(f"{prefix}weights/norm_w{i + 1}", float(rec.w_norm[b, i]), ms)
             writer.add_scalar(f"{prefix}weights/bound_w{i + 1}", float(rec.bound[b, i]), ms)
+            if float(rec.bound[b, i]) > 0:
+                writer.add_scalar(f"{prefix}weights/norm_over_bound_w{i + 1}",
+                                  float(rec.w_norm[b, i]) / float(rec.bound[b, i]), ms)
     for n in range(rec.trial_rmse.shape[0]):
         for i in range(rec.trial_rmse.shape[-1]):
             writer.add_scalar(f"{prefix}trial/rmse_q{i + 1}", float(rec.trial_rmse[n, 0, i]), n + 1)
             writer.add_scalar(f"{prefix}trial/max_q{i + 1}", float(rec.trial_max[n, 0, i]), n + 1)
 
 
+class StructureSnapshots:
+    """The network's parameters (W, centres, widths) at its structure changes, for TensorBoard histograms.
+
+    ``watch(net)`` (or ``watch_controller(ctrl)``: its ``policy`` network, if any) takes a first
+    snapshot; ``take(k)`` takes one when the rule count, the centres or the widths differ from the last
+    snapshot; ``chain(callback)`` wraps a progress callback ``callback(k, total)`` (simulate calls it
+    every 100 steps) so that every call checks; ``final(k)`` always takes one (W at the end).
+    ``step_scale`` turns k into the TensorBoard step (``dt * 1000`` for the ms of the scalars).
+    """
+
+    def __init__(self, dt: float | None = None, step_scale: float | None = None) -> None:
+        self.step_scale = step_scale if step_scale is not None else (1.0 if dt is None else 1000.0 * dt)
+        self.net = None
+        self.items: list[tuple[int, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+
+    def watch(self, net) -> None:
+        self.net = net
+        self.take(0)
+
+    def watch_controller(self, ctrl) -> None:
+        net = getattr(ctrl, "policy", None)
+        if net is not None:
+            self.watch(net)
+
+    def take(self, k: int, force: bool = False) -> None:
+        net = self.net
+        if net is None:
+            return
+        c, w = net.centers.detach(), net.widths.detach()
+        if not force and self.items:
+            _, _, c0, w0 = self.items[-1]
+            if c0.shape == c.shape and torch.equal(c0, c.cpu()) and torch.equal(w0, w.cpu()):
+                return
+        self.items.append((int(k), net.weight.detach().cpu().clone(), c.cpu().clone(), w.cpu().clone()))
+
+    def chain(self, callback=None):
+        def cb(k, total):
+            self.take(k)
+            if callback is not None:
+                callback(k, total)
+        return cb
+
+    def final(self, k: int) -> None:
+        self.take(k, force=True)
+
+    def write(self, writer, prefix: str = "") -> int:
+        """Histograms ``network/weight``, ``network/centers``, ``network/widths`` (centres and widths in
+        the network's scaled units) and scalar ``network/rules`` at each snapshot; returns how many."""
+        n = 0
+        for k, W, c, w in self.items:
+            step = int(round(k * self.step_scale))
+            writer.add_scalar(f"{prefix}network/rules", c.shape[0], step)
+            if c.numel() == 0:
+                continue
+            writer.add_histogram(f"{prefix}network/weight", W.double(), step)
+            writer.add_histogram(f"{prefix}network/centers", c.double(), step)
+            writer.add_histogram(f"{prefix}network/widths", w.double(), step)
+            n += 1
+        return n
+
+
+def config_text(config) -> str:
+    """The whole config as Markdown (a JSON code block) for TensorBoard's text tab."""
+    from . import jsonio
+
+    return "\n".join("    " + line for line in jsonio.dumps(config).splitlines())
+
+
 def _flat(d, prefix=""):
+    """Nested dicts as dotted keys; lists as key[i]; None entries dropped (HParams take no None)."""
     out = {}
     for k, v in d.items():
+        key = f"{prefix}{k}"
         if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        elif isinstance(v, (int, float, str, bool)):
-            out[f"{prefix}{k}"] = v
-        elif v is None:
-            out[f"{prefix}{k}"] = "None"
-        else:
-            out[f"{prefix}{k}"] = str(v)
+            out.update(_flat(v, f"{key}."))
+        elif isinstance(v, (list, tuple)):
+            for i, item in enumerate(v):
+                if isinstance(item, (dict, list, tuple)):
+                    out.update(_flat({f"{k}[{i}]": item}, prefix))
+                elif item is not None:
+                    out[f"{key}[{i}]"] = item
+        elif v is not None:
+            out[key] = v
     return out
 
 
-def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict) -> list[Path]:
-    """TensorBoard events, figures and hparams of one ``afnc reproduce`` run into ``out``; the PNG paths."""
+def _hparam_value(v):
+    """bool, int, str and finite floats as they are; a non-finite float as float (HParams hold it)."""
+    if isinstance(v, (bool, int, float, str)):
+        return v
+    return str(v)
+
+
+def _applies(key: str, prefix: str) -> bool:
+    return key == prefix or (prefix.endswith(".") and key.startswith(prefix)) or key.startswith(prefix + "[")
+
+
+#: per controller, the config sections (dotted prefixes) that apply to it
+_APPLIES = {
+    "afnc": ("duration", "dt", "trial_length", "seed", "input_range_factor", "input_range_weights",
+             "controller", "plant.", "trajectory.", "disturbance.", "gains.", "afnc."),
+    "rbf_grid": ("duration", "dt", "trial_length", "seed", "input_range_factor", "controller", "plant.",
+                 "trajectory.", "disturbance.", "gains.", "rbf.", "afnc.pd", "afnc.Q_scale",
+                 "afnc.update_every"),
+    "pd": ("duration", "dt", "trial_length", "seed", "controller", "plant.", "trajectory.", "disturbance.",
+           "gains.", "afnc.pd"),
+}
+_APPLIES["pd_exact_ff"] = _APPLIES["pd"]
+
+
+def reproduce_hparams(cfg, controller: str | None = None) -> dict:
+    """HParams of one ``afnc reproduce``/``compare`` run: the settings that apply to ``controller``
+    (default ``cfg.controller``), with their real types; the plant parameters left to the URDF get
+    the URDF's values, settings that are None (unused) are left out."""
+    from .plants import TwoLinkArm
+
+    d = cfg.to_dict()
+    urdf = TwoLinkArm()
+    for name, v in list(d["plant"].items()):
+        if v is None and hasattr(urdf, name):
+            d["plant"][name] = float(getattr(urdf, name))
+    keep = _APPLIES[controller or cfg.controller]
+    flat = _flat(d)
+    return {k: _hparam_value(v) for k, v in flat.items() if any(_applies(k, p) for p in keep)}
+
+
+def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict, snapshots=None) -> list[Path]:
+    """TensorBoard events, figures and hparams of one ``afnc reproduce`` run into ``out``; the PNG paths.
+
+    Writes :func:`write_scalars`' scalars, the network's parameters at its structure changes
+    (``snapshots``, a :class:`StructureSnapshots`; histograms ``network/*``), the whole config as text
+    (``config``), Figs. 4-7 (``figures/*`` and PNG files) and HParams (:func:`reproduce_hparams`).
+    """
     from torch.utils.tensorboard import SummaryWriter
+
+    from .experiment import input_range
 
     out = Path(out)
     writer = SummaryWriter(log_dir=str(out))
     try:
         write_scalars(writer, rec)
+        if snapshots is not None:
+            snapshots.write(writer)
+        writer.add_text("config", config_text(cfg.to_dict()), 0)
         figs = {"fig4_rules": figure_rules(rec), "fig6_weight_norms": figure_weight_norms(rec),
                 "fig7_tracking": figure_tracking(rec)}
         net = getattr(ctrl, "policy", None)
         if net is not None:
-            figs["fig5_membership"] = figure_membership(net)
+            lo, hi = input_range(cfg)
+            figs["fig5_membership"] = figure_membership(net, lo, hi)
         paths = []
         for name, fig in figs.items():
             path = out / f"{name}.png"
@@ -198,63 +340,81 @@ def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict) -> list[Path]:
         if rmse.shape[0] >= 3:
             metrics["hparam/rmse_q1_trial3"] = float(rmse[2, 0])
             metrics["hparam/rmse_q2_trial3"] = float(rmse[2, 1])
-        hp = {k: v for k, v in _flat(cfg.to_dict()).items()}
-        writer.add_hparams(hp, metrics, run_name=".")
+        writer.add_hparams(reproduce_hparams(cfg), metrics, run_name=".")
     finally:
         writer.close()
     return paths
 
 
-def plot_membership_functions(model, input_min, input_max, names=None):
-    """The membership functions of every rule along each input, in raw input units (``afnc fit``).
+def plot_membership_functions(model, input_min, input_max, names=None, units=None, title=None):
+    """The membership functions of every rule along each input, in raw input units (Fig. 5, ``afnc fit``).
 
     Args:
-        model: a GFNN. input_min, input_max: (r,) the inputs' ranges (the x axes, plus 10 % margins).
-        names: optional input names.
+        model: a GFNN. input_min, input_max: (r,) the inputs' ranges (the x axes, plus 10 % margins;
+            dotted lines mark them). names, units: optional per-input names and units (x-axis labels).
+        title: the figure's title (default "membership functions (u rules)").
+
+    One colour per rule in every panel, named in the figure's legend; y axis: the membership grade
+    exp(-((x - c_ij) / sigma_ij)^2) in [0, 1].
     """
     r = model.in_features
     cols = min(r, 3)
     rows = math.ceil(r / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.6 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols + 1.4, 2.6 * rows), squeeze=False)
     lo = torch.as_tensor(input_min, dtype=torch.float64).cpu()
     hi = torch.as_tensor(input_max, dtype=torch.float64).cpu()
     c = model.centers.detach().double().cpu()
     w = model.widths.detach().double().cpu()
     off = model.input_offset.detach().double().cpu()
     sc = model.input_scale.detach().double().cpu()
+    u = model.num_rules
+    cmap = plt.get_cmap("tab10" if u <= 10 else "tab20")
+    colours = [cmap(j % cmap.N) for j in range(u)]
+    handles = []
     for i in range(r):
         ax = axes[i // cols][i % cols]
         pad = 0.1 * float(hi[i] - lo[i])
         x = torch.linspace(float(lo[i]) - pad, float(hi[i]) + pad, 301, dtype=torch.float64)
         xn = (x - off[i]) / sc[i]
-        for j in range(model.num_rules):
-            ax.plot(x.numpy(), torch.exp(-(((xn - c[j, i]) / w[j, i]) ** 2)).numpy(), lw=1)
+        for j in range(u):
+            line = ax.plot(x.numpy(), torch.exp(-(((xn - c[j, i]) / w[j, i]) ** 2)).numpy(), lw=1,
+                           color=colours[j], label=f"rule {j + 1}")[0]
+            if i == 0:
+                handles.append(line)
         for b in (lo[i], hi[i]):
             ax.axvline(float(b), color="gray", ls=":", lw=0.8)
-        ax.set_title(names[i] if names and i < len(names) else f"x{i + 1}")
+        name = names[i] if names and i < len(names) else f"x{i + 1}"
+        unit = units[i] if units and i < len(units) else None
+        ax.set_title(name)
+        ax.set_xlabel(f"{name} ({unit})" if unit else name)
+        if i % cols == 0:
+            ax.set_ylabel("membership grade")
         ax.set_ylim(0, 1.05)
     for k in range(r, rows * cols):
         axes[k // cols][k % cols].axis("off")
-    fig.suptitle(f"membership functions ({model.num_rules} rules)")
-    fig.tight_layout()
+    fig.suptitle(title or f"membership functions ({u} rules)")
+    fig.tight_layout(rect=(0, 0, (3.6 * cols) / (3.6 * cols + 1.4), 1))
+    if handles:
+        fig.legend(handles=handles, loc="center right", fontsize=7, ncol=1 if u <= 16 else 2,
+                   title="rule", title_fontsize=7)
     return fig
 
 
-def write_fit_run(logdir, tag: str, config: dict, history, model, input_min, input_max, summary: dict,
-                  names=None) -> Path:
-    """A TensorBoard run of ``afnc fit`` under ``logdir/<timestamp>_<tag>/`` with its config.json.
+def write_fit_run(run, config: dict, history, model, input_min, input_max, summary: dict,
+                  names=None, snapshots=None, hparams: dict | None = None,
+                  series: dict | None = None) -> Path:
+    """TensorBoard events of ``afnc fit`` (and ``afnc demo``) into the run directory ``run``.
 
     Scalars per sample: rules/num_rules, errors/e_k, thresholds/k_e, thresholds/k_d, thresholds/md_min;
-    the summary's numbers under metrics/; the membership-function figure under figures/membership.
+    the summary's numbers under metrics/; the network's parameters at its structure changes
+    (``snapshots``, histograms network/*); the config as text; the membership-function figure under
+    figures/membership; HParams (``hparams``, default the flattened ``config["gfnn"]``) against the
+    summary's numbers; ``series`` (tag -> list of numbers) as scalars over their index. The caller
+    writes config.json and creates ``run`` (``cli._common.run_dir``).
     """
-    import json
-    import time
-
     from torch.utils.tensorboard import SummaryWriter
 
-    run = Path(logdir) / f"{time.strftime('%Y%m%d-%H%M%S')}_{tag}"
-    run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(json.dumps(config, indent=2, default=str))
+    run = Path(run)
     writer = SummaryWriter(str(run))
     try:
         for rec in history:
@@ -264,11 +424,20 @@ def write_fit_run(logdir, tag: str, config: dict, history, model, input_min, inp
             writer.add_scalar("thresholds/k_d", rec.k_d, rec.k)
             if math.isfinite(rec.md_min):
                 writer.add_scalar("thresholds/md_min", rec.md_min, rec.k)
+        for tag, values in (series or {}).items():
+            for i, v in enumerate(values):
+                writer.add_scalar(tag, float(v), i)
+        metrics = {}
         for key, value in summary.items():
             if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
                 writer.add_scalar(f"metrics/{key}", value, 0)
+                metrics[f"hparam/{key}"] = float(value)
+        if snapshots is not None:
+            snapshots.write(writer)
+        writer.add_text("config", config_text(config), 0)
         writer.add_figure("figures/membership", plot_membership_functions(model, input_min, input_max, names))
+        hp = _flat(config.get("gfnn", {})) if hparams is None else hparams
+        writer.add_hparams({k: _hparam_value(v) for k, v in hp.items()}, metrics, run_name=".")
     finally:
         writer.close()
     return run
-

@@ -3,21 +3,22 @@
 DATA is a CSV file (a header row of column names), an .npz file, or the name of a built-in reference
 data set (``dsi``, ``dsi_plant``, ``jang``, ``mackey_glass_discrete``, ``mackey_glass``; their test parts
 are used unless --test is given). Prints and writes rules, train and test RMSE (and APE), case counts and
-time per sample; ``--logdir`` writes a TensorBoard run.
+time per sample; ``--logdir DIR`` writes a run ``DIR/fit/<timestamp>[_<tag>]/`` (config.json,
+summary.json, TensorBoard events).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
 
 import torch
 
-from ._common import read_json
+from .. import jsonio
+from ._common import read_json, removing_on_failure, run_dir
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -27,8 +28,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="GFNNConfig fields: a JSON file, or inline JSON '{...}' (default: defaults)")
     p.add_argument("--test", metavar="TEST", help="test data, same format as DATA")
     p.add_argument("--out", metavar="RESULT.json", help="write the result here")
-    p.add_argument("--logdir", metavar="DIR", help="write a TensorBoard run under DIR/<timestamp>_<tag>/")
-    p.add_argument("--tag", default="fit", help="run tag for --logdir (default 'fit')")
+    p.add_argument("--logdir", metavar="DIR",
+                   help="write a run (config.json, summary.json, TensorBoard) under "
+                        "DIR/fit/<timestamp>[_<tag>]/ (default: no run)")
+    p.add_argument("--tag", default="", help="suffix of the run directory name (with --logdir)")
     p.add_argument("--inputs", default=None,
                    help="CSV: comma-separated input columns (names or 0-based indices; default all but the "
                         "targets); .npz: the inputs array's key (default 'x')")
@@ -41,63 +44,24 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _columns(spec: str, header: list[str]) -> list[int]:
-    out = []
-    for item in spec.split(","):
-        item = item.strip()
-        if item in header:
-            out.append(header.index(item))
-        elif item.lstrip("-").isdigit() and -len(header) <= int(item) < len(header):
-            out.append(int(item) % len(header))
-        else:
-            raise ValueError(f"unknown column {item!r}; columns are {header}")
-    return out
-
-
 def load_table(path: str, inputs: str | None, targets: str | None, dtype) -> tuple[torch.Tensor, ...]:
-    """Inputs (n, r) and targets (n, s) from a CSV (with header) or .npz file."""
-    import numpy as np
+    """Inputs (n, r) and targets (n, s) from a CSV (with header) or .npz file
+    (:func:`afnc_torch.datasets.load_table`, which names the line and column of a bad cell)."""
+    from ..datasets import load_table as _load_table
 
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"no such data file: {path}")
-    if p.suffix == ".npz":
-        with np.load(p) as z:
-            kx, kt = inputs or "x", targets or "t"
-            for k in (kx, kt):
-                if k not in z:
-                    raise ValueError(f"{path} has no array {k!r}; it has {sorted(z.files)}")
-            x, t = np.asarray(z[kx], dtype=float), np.asarray(z[kt], dtype=float)
-    elif p.suffix == ".csv":
-        with p.open() as f:
-            header = [h.strip() for h in f.readline().strip().split(",")]
-        data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
-        if data.shape[1] != len(header):
-            raise ValueError(f"{path}: {len(header)} header names but {data.shape[1]} columns")
-        ti = _columns(targets, header) if targets else [len(header) - 1]
-        xi = _columns(inputs, header) if inputs else [i for i in range(len(header)) if i not in ti]
-        if not xi:
-            raise ValueError(f"{path}: no input columns")
-        x, t = data[:, xi], data[:, ti]
-    else:
-        raise ValueError(f"{path}: data must be .csv or .npz")
-    if x.ndim == 1:
-        x = x[:, None]
-    if t.ndim == 1:
-        t = t[:, None]
-    if x.ndim != 2 or t.ndim != 2 or x.shape[0] != t.shape[0]:
-        raise ValueError(f"{path}: inputs {x.shape} and targets {t.shape} do not pair up")
-    return torch.as_tensor(x, dtype=dtype), torch.as_tensor(t, dtype=dtype)
+    return _load_table(path, inputs, targets, dtype)[:2]
 
 
 def _load(name: str, args, dtype, *, test: bool = False):
+    """(x, t, x_test, t_test, input_names) of a data file or built-in set; (x, t) with ``test``."""
     from ..datasets import DATASETS
+    from ..datasets import load_table as _load_table
 
     if not Path(name).exists() and name in DATASETS:
         ds = DATASETS[name](dtype=dtype)
-        return (ds.x_test, ds.t_test) if test else (ds.x_train, ds.t_train, ds.x_test, ds.t_test)
-    x, t = load_table(name, args.inputs, args.targets, dtype)
-    return (x, t) if test else (x, t, None, None)
+        return (ds.x_test, ds.t_test) if test else (ds.x_train, ds.t_train, ds.x_test, ds.t_test, None)
+    x, t, names, _ = _load_table(name, args.inputs, args.targets, dtype)
+    return (x, t) if test else (x, t, None, None, names)
 
 
 def _metrics(model, x, t) -> dict[str, float]:
@@ -116,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     dtype = getattr(torch, args.dtype)
     cfg_dict = read_json(args.config) if args.config else {}
     cfg = GFNNConfig.from_dict(cfg_dict)
-    x, t, x_te, t_te = _load(args.data, args, dtype)
+    x, t, x_te, t_te, names = _load(args.data, args, dtype)
     if args.test:
         x_te, t_te = _load(args.test, args, dtype, test=True)
     if x_te is not None and x_te.shape[1] != x.shape[1]:
@@ -126,9 +90,21 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    snaps = None
+    if args.logdir:
+        from ..viz import StructureSnapshots
+
+        snaps = StructureSnapshots(step_scale=1.0)
+        snaps.watch(model)
+
+    def progress(i, n, rec):
+        bar.update(1)
+        if snaps is not None and rec.structure_changed:
+            snaps.take(i)
+
     with tqdm(total=x.shape[0], desc="fit", unit="sample", disable=None, leave=False) as bar:
         t0 = time.perf_counter()
-        history = learner.fit(x, t, progress=lambda i, n, rec: bar.update(1))
+        history = learner.fit(x, t, progress=progress)
         elapsed = time.perf_counter() - t0
     summary = {
         "rules": model.num_rules,
@@ -154,17 +130,27 @@ def run(args: argparse.Namespace) -> int:
         "widths": model.widths.tolist(),
     }
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(result, indent=2, default=lambda v: None))
+        jsonio.write_json(args.out, result)
         print(f"  result written to {args.out}")
     if args.save:
         torch.save({"model": model.state_dict(), "learner": learner.state_dict()}, args.save)
     if args.logdir:
         from ..viz import write_fit_run
 
+        snaps.final(len(history))
         flat = {k: v for k, v in summary.items() if not isinstance(v, dict)}
         flat.update({f"case_{c}": n for c, n in summary["cases"].items()})
-        run_dir = write_fit_run(args.logdir, args.tag, {"gfnn": result["config"], "data": args.data},
-                                history, model, learner.input_min, learner.input_max, flat)
-        print(f"  TensorBoard run in {run_dir}")
+        config = {"gfnn": result["config"], "data": args.data, "test": args.test, "inputs": args.inputs,
+                  "targets": args.targets, "order": args.order, "normalize": args.normalize,
+                  "dtype": args.dtype}
+        hparams = {**{f"gfnn.{k}": v for k, v in config["gfnn"].items() if v is not None and
+                      not isinstance(v, (list, tuple, dict))},
+                   "order": args.order, "normalize": args.normalize, "dtype": args.dtype}
+        out = run_dir(args.logdir, "fit", args.tag)
+        with removing_on_failure(out):
+            jsonio.write_json(out / "config.json", config)
+            jsonio.write_json(out / "summary.json", result)
+            write_fit_run(out, config, history, model, learner.input_min, learner.input_max, flat,
+                          names=names, snapshots=snaps, hparams=hparams)
+        print(f"  run written to {out}")
     return 0 if all(math.isfinite(v) for v in summary.values() if isinstance(v, float)) else 1

@@ -10,10 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
-from ..experiment import WARM_START, ReproduceConfig, apply_override, run
-from ._common import read_json
+from .. import jsonio
+from ..experiment import WARM_START, ReproduceConfig, apply_override, build, run
+from ._common import read_json, removing_on_failure, run_dir
 
 __all__ = ["add_parser", "run_command", "load_config", "load_init", "summarize"]
 
@@ -119,25 +119,26 @@ def run_command(args) -> int:
     cfg = load_config(args)
     t0 = time.perf_counter()
     model = learner_state = None
-    if getattr(args, "init", None):  # before the run directory exists: a bad file leaves nothing behind
+    if getattr(args, "init", None):
         model, learner_state = load_init(args.init)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    name = stamp + (f"_{args.tag}" if args.tag else "")
-    out = Path(args.logdir) / "reproduce" / name
-    k = 1
-    while out.exists():
-        k += 1
-        out = Path(args.logdir) / "reproduce" / f"{name}-{k}"
-    out.mkdir(parents=True)
-    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-    with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc="reproduce") as bar:
-        rec, ctrl = run(cfg, callback=bar.callback, model=model, learner_state=learner_state)
-    wall = time.perf_counter() - t0
-    summary = summarize(rec, ctrl, wall)
-    summary["init"] = getattr(args, "init", None)
-    viz.write_reproduction(out, cfg, rec, ctrl, summary)
-    summary["wall_time_s"] = time.perf_counter() - t0
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    # everything that can be refused is refused before the run directory exists: the config (validated
+    # by load_config), the files, and what building the plant and the controller checks (plant
+    # parameters, the law's settings, a warm start that does not fit)
+    build(cfg, model=model, learner_state=learner_state)
+    out = run_dir(args.logdir, "reproduce", args.tag)
+    with removing_on_failure(out):
+        jsonio.write_json(out / "config.json", cfg.to_dict())
+        snaps = viz.StructureSnapshots(dt=cfg.dt)
+        with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc="reproduce") as bar:
+            rec, ctrl = run(cfg, callback=snaps.chain(bar.callback), model=model, learner_state=learner_state,
+                            on_build=snaps.watch_controller)
+        snaps.final(rec.steps)
+        wall = time.perf_counter() - t0
+        summary = summarize(rec, ctrl, wall)
+        summary["init"] = getattr(args, "init", None)
+        viz.write_reproduction(out, cfg, rec, ctrl, summary, snapshots=snaps)
+        summary["wall_time_s"] = time.perf_counter() - t0
+        jsonio.write_json(out / "summary.json", summary)
     r = summary["trial_rmse"]
     print(f"wrote {out}")
     print("trial  " + " ".join(f"{i + 1:>7d}" for i in range(len(r["q1"]))))
