@@ -34,6 +34,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from . import jsonio
 from .gfnn import GFNN
 
 __all__ = [
@@ -331,7 +332,7 @@ def export_model(
 
     card["library_version"] = __version__
     card.update(dict(extra or {}))
-    text = json.dumps(card, indent=2, sort_keys=False) + "\n"  # fails here, before writing, if not JSON
+    text = jsonio.dumps(card)  # standard JSON (non-finite floats as strings); fails here, before writing
 
     def write_blob(tmp):
         with open(tmp, "wb") as f:
@@ -352,7 +353,7 @@ def read_model_card(stem: str | os.PathLike) -> dict[str, Any]:
     if not card_path.is_file():
         raise FileNotFoundError(f"no model card at {card_path}")
     try:
-        card = json.loads(card_path.read_text())
+        card = jsonio.loads(card_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CheckpointError(f"{card_path}: not a readable model card (corrupt or truncated?): {exc}") \
             from None

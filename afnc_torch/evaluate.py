@@ -413,24 +413,23 @@ def summarize(result: EvaluationResult, *, threshold: float = 0.05, from_trial: 
     (rad) in every trial from ``from_trial`` (1-based) on, for both joints.
 
     Returns:
-        {"quantiles": list of q, "trial_quantiles": [trial][joint][q] (rad), "share_meeting": float,
-        "threshold", "from_trial", "plants", "diverged"}.
+        {"quantiles": list of q, "trial_quantiles": [trial][joint][q] (rad), "share_meeting": float, or
+        None when the run has no trial ``from_trial`` (the metric does not exist then), "threshold",
+        "from_trial", "trials", "plants", "diverged"}.
     """
     rmse = result.trial_rmse  # (B, trials, m)
     q = torch.tensor(quantiles, dtype=torch.float64)
     # nearest-rank quantiles: no interpolation, so diverged plants (inf) never turn a quantile into NaN
     tq = torch.quantile(rmse.permute(1, 2, 0), q, dim=-1, interpolation="nearest").permute(1, 2, 0)
     later = rmse[:, from_trial - 1:]
-    if later.shape[1]:
-        meets = (later <= threshold).flatten(1).all(1)
-    else:
-        meets = torch.zeros(rmse.shape[0], dtype=torch.bool)
+    share = float((later <= threshold).flatten(1).all(1).double().mean()) if later.shape[1] else None
     return {
         "quantiles": list(quantiles),
         "trial_quantiles": tq.tolist(),
-        "share_meeting": float(meets.double().mean()),
+        "share_meeting": share,
         "threshold": threshold,
         "from_trial": from_trial,
+        "trials": int(rmse.shape[1]),
         "plants": int(rmse.shape[0]),
         "diverged": int(result.diverged.sum()),
     }

@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from . import jsonio
 from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController, pd_gain_matrix
 from .plants import TwoLinkArm
 from .simulate import SimulationRecord, simulate
@@ -205,8 +206,11 @@ class ReproduceConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ReproduceConfig:
-        """Inverse of :meth:`to_dict`; unknown keys (at any level) raise ValueError."""
-        return _from_dict(cls, d, "")
+        """Inverse of :meth:`to_dict`; unknown keys (at any level) raise ValueError.
+
+        The strings "Infinity", "-Infinity" and "NaN" are taken as those floats: config.json is standard
+        JSON, written by :func:`afnc_torch.jsonio.write_json` (``afnc.learn_gate`` is inf by default)."""
+        return _from_dict(cls, jsonio.decode(d), "")
 
 
 def _from_dict(cls, d, path: str):

@@ -241,9 +241,15 @@ class GFNNConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GFNNConfig:
-        """The config saved by ``dataclasses.asdict``; unknown keys are rejected with ValueError."""
+        """The config saved by ``dataclasses.asdict``; unknown keys are rejected with ValueError.
+
+        The strings "Infinity", "-Infinity" and "NaN" (how :mod:`afnc_torch.jsonio` writes non-finite
+        floats in standard JSON) are taken as those floats."""
         if not isinstance(d, dict):
             raise TypeError(f"a config must be a dict, got {type(d).__name__}")
+        from .jsonio import decode
+
+        d = decode(d)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:

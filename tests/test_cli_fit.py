@@ -54,7 +54,7 @@ def test_fit_npz_with_test_set_logdir_and_save(tmp_path, capsys):
     ]
     assert main(args) == 0
     assert "test_rmse" in capsys.readouterr().out
-    runs = list((tmp_path / "runs").iterdir())
+    runs = list((tmp_path / "runs" / "fit").iterdir())  # <logdir>/<command>/<timestamp>_<tag>
     assert len(runs) == 1 and runs[0].name.endswith("_t")
     assert (runs[0] / "config.json").exists() and list(runs[0].glob("events.out.tfevents.*"))
     assert (tmp_path / "m.pt").exists()
@@ -98,7 +98,7 @@ def test_fit_errors(tmp_path, capsys):
         "no such config",
         "no array",
         "do not pair up",
-        "header names",
+        "line 2 has 2 values, the header has 3 columns",
         "test inputs",
         "no input",
     ):

@@ -2,12 +2,18 @@
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import pytest
 
+from afnc_torch import jsonio
 from afnc_torch.cli import main
 from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override
+
+
+def _refuse(token):
+    raise ValueError(f"not standard JSON: {token}")
 
 
 def test_reproduce_writes_every_file(tmp_path, capsys):
@@ -32,11 +38,12 @@ def test_reproduce_writes_every_file(tmp_path, capsys):
     assert summary["final_rules"] >= 1
     assert summary["max_norm_over_bound"] <= 1.0
     assert summary["wall_time_s"] > 0
-    cfg = json.loads((run / "config.json").read_text())
+    cfg = json.loads((run / "config.json").read_text(), parse_constant=_refuse)  # standard JSON
     assert cfg["afnc"]["kappa"] == 500 and cfg["duration"] == 1
+    assert cfg["afnc"]["learn_gate"] == "Infinity"  # a non-finite value, as jsonio writes it
     # the written config is reusable
     again = ReproduceConfig.from_dict(cfg)
-    assert again.to_dict() == cfg
+    assert again.afnc.learn_gate == math.inf and again.to_dict() == jsonio.decode(cfg)
     assert "q1 rms" in capsys.readouterr().out
 
 
@@ -107,7 +114,7 @@ def test_init_adds_the_warm_start_settings(tmp_path, capsys):
     argv = ["reproduce", "--duration", "0.05", "--init", str(SHIPPED), "--set", "afnc.learn_gate=0.1"]
     assert main(argv + ["--logdir", str(tmp_path / "a")]) == 0
     run = _run_dir(tmp_path / "a")
-    cfg = json.loads((run / "config.json").read_text())
+    cfg = jsonio.read_json(run / "config.json")
     expect = ReproduceConfig()
     for s in WARM_START:
         expect = apply_override(expect, s)

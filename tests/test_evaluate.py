@@ -125,7 +125,8 @@ def test_summarize_counts_plants_meeting_the_target():
     assert q.shape == (4, 2, 7)
     torch.testing.assert_close(q[2, 0, 0], torch.tensor(0.01, dtype=torch.float64))
     assert math.isinf(float(q[0, 0, -1]))
-    assert summarize(res, from_trial=5)["share_meeting"] == 0.0
+    assert s["trials"] == 4 and summarize(res, from_trial=4)["share_meeting"] == 0.75
+    assert summarize(res, from_trial=5)["share_meeting"] is None  # no trial 5: the metric does not exist
 
 
 def test_sample_population_within_ranges():
@@ -178,12 +179,14 @@ def test_cli_evaluate(tmp_path, capsys):
             "--logdir", str(tmp_path / "runs"), "--group", "3"]
     assert main(argv) == 0
     out = capsys.readouterr().out
-    assert "share of plants" in out and "arm-steps/s" in out
+    # one trial: the share from trial 3 does not exist, and the command says so instead of "0.0% of 4"
+    assert "does not exist" in out and "0.0% of" not in out and "arm-steps/s" in out
     run = next((tmp_path / "runs" / "evaluate").iterdir())
     import json
 
     summary = json.loads((run / "summary.json").read_text())
     assert summary["plants"] == 4 and len(summary["trial_quantiles"]) == 1
+    assert summary["share_meeting"] is None and summary["trials"] == 1
     assert main(["evaluate", "--arms", "0", "--model", "none", "--logdir", str(tmp_path)]) == 2
 
 

@@ -6,11 +6,11 @@ the controller's name)."""
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
-from ..experiment import run
+from .. import jsonio
+from ..experiment import build, run
+from ._common import removing_on_failure, run_dir
 from .reproduce import add_common_arguments, load_config, summarize
 
 __all__ = ["add_parser", "run_command", "BASELINES"]
@@ -58,26 +58,28 @@ def run_command(args) -> int:
     bad = [c for c in names if c not in BASELINES]
     if bad or not names:
         raise ValueError(f"unknown controller(s) {bad}; choose from {list(BASELINES)}")
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    out = Path(args.logdir) / "compare" / (stamp + (f"_{args.tag}" if args.tag else ""))
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-    rows = []
-    writer = SummaryWriter(log_dir=str(out))
-    try:
-        for name in names:
-            t0 = time.perf_counter()
-            with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc=name) as bar:
-                rec, ctrl = run(cfg, name, callback=bar.callback)
-            row = summarize(rec, ctrl, time.perf_counter() - t0)
-            row["controller"] = name
-            rows.append(row)
-            viz.write_scalars(writer, rec, prefix=f"{name}/")
-    finally:
-        writer.close()
-    table = _table(rows)
-    (out / "table.md").write_text(table + "\n")
-    (out / "table.json").write_text(json.dumps(rows, indent=2))
+    for name in names:  # refused before the run directory exists
+        build(cfg, name)
+    out = run_dir(args.logdir, "compare", args.tag)
+    with removing_on_failure(out):
+        jsonio.write_json(out / "config.json", cfg.to_dict())
+        rows = []
+        writer = SummaryWriter(log_dir=str(out))
+        try:
+            writer.add_text("config", viz.config_text(cfg.to_dict()), 0)
+            for name in names:
+                t0 = time.perf_counter()
+                with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc=name) as bar:
+                    rec, ctrl = run(cfg, name, callback=bar.callback)
+                row = summarize(rec, ctrl, time.perf_counter() - t0)
+                row["controller"] = name
+                rows.append(row)
+                viz.write_scalars(writer, rec, prefix=f"{name}/")
+        finally:
+            writer.close()
+        table = _table(rows)
+        (out / "table.md").write_text(table + "\n")
+        jsonio.write_json(out / "table.json", rows)
     print(table)
     print(f"wrote {out}")
     return 0

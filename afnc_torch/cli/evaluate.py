@@ -6,17 +6,19 @@ trained model's rules (frozen) and W(0), one W per plant adapted by the law (17)
 settings (gains, nominal G_hat, kappa, margin, PD reading, update_every) are those of ``afnc reproduce``
 (its default config, ``--config`` and ``--set``), with structure learning off. Prints a quantile
 table, the share of plants that meet 0.05 rad in every trial from trial 3 on, and writes summary.json and
-a TensorBoard run (histograms of the per-plant RMSE) under ``--logdir/evaluate/``.
+a TensorBoard run (histograms of the per-plant RMSE, the config as text) under
+``<logdir>/evaluate/<timestamp>[_<tag>]/``. With fewer trials than ``--from-trial`` the share does not
+exist: the command says so (summary.json: ``"share_meeting": null``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
-import json
 import sys
-from pathlib import Path
+
+from .. import jsonio
+from ._common import removing_on_failure, run_dir
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -72,33 +74,38 @@ def run(args: argparse.Namespace) -> int:
     rcfg, G_hat = _controller_settings(args)
     ctrl_cfg = dataclasses.replace(rcfg.afnc, learn=False, adapt=rcfg.afnc.adapt and not args.no_adapt)
     pop = PopulationConfig(arms=args.arms, seed=args.seed)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    run_dir = Path(args.logdir) / "evaluate" / (stamp + (f"_{args.tag}" if args.tag else ""))
-    run_dir.mkdir(parents=True, exist_ok=True)
     config = {"model": str(args.model), "population": dataclasses.asdict(pop),
               "controller": dataclasses.asdict(ctrl_cfg), "gains": dataclasses.asdict(rcfg.gains),
               "duration": args.duration, "dt": args.dt, "dtype": args.dtype, "group": args.group,
-              "threads": torch.get_num_threads(), "compile": args.compile, "G_hat": G_hat.tolist()}
-    (run_dir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
-    bar = tqdm(total=args.arms * int(round(args.duration / args.dt)), desc="arm-steps", unit_scale=True,
-               disable=None, file=sys.stderr, leave=False)
-    result = evaluate_population(
-        model, pop, config=ctrl_cfg, K2=rcfg.gains.K2, K1=rcfg.gains.K1, G_hat=G_hat,
-        duration=args.duration, dt=args.dt,
-        dtype=getattr(torch, args.dtype), group=args.group, compile=args.compile,
-        callback=lambda d, t: bar.update(d - bar.n),
-    )
-    bar.close()
-    summary = summarize(result, threshold=args.threshold, from_trial=args.from_trial)
-    summary.update({"arm_steps_per_s": result.arm_steps_per_s, "wall_time_s": result.wall_time,
-                    "rules": model.num_rules, "max_norm_ratio": float(result.max_norm_ratio.max())})
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    _log(run_dir, result, summary)
+              "threads": torch.get_num_threads(), "compile": args.compile, "G_hat": G_hat.tolist(),
+              "threshold": args.threshold, "from_trial": args.from_trial, "adapt": not args.no_adapt}
+    run_path = run_dir(args.logdir, "evaluate", args.tag)
+    with removing_on_failure(run_path):
+        jsonio.write_json(run_path / "config.json", config)
+        bar = tqdm(total=args.arms * int(round(args.duration / args.dt)), desc="arm-steps", unit_scale=True,
+                   disable=None, file=sys.stderr, leave=False)
+        result = evaluate_population(
+            model, pop, config=ctrl_cfg, K2=rcfg.gains.K2, K1=rcfg.gains.K1, G_hat=G_hat,
+            duration=args.duration, dt=args.dt,
+            dtype=getattr(torch, args.dtype), group=args.group, compile=args.compile,
+            callback=lambda d, t: bar.update(d - bar.n),
+        )
+        bar.close()
+        summary = summarize(result, threshold=args.threshold, from_trial=args.from_trial)
+        summary.update({"arm_steps_per_s": result.arm_steps_per_s, "wall_time_s": result.wall_time,
+                        "rules": model.num_rules, "max_norm_ratio": float(result.max_norm_ratio.max())})
+        jsonio.write_json(run_path / "summary.json", summary)
+        _log(run_path, result, summary, config)
     _print_table(summary)
-    print(f"share of plants with RMSE <= {args.threshold} rad in every trial from trial {args.from_trial}: "
-          f"{100 * summary['share_meeting']:.1f}% of {summary['plants']} ({summary['diverged']} diverged)")
+    what = f"share of plants with RMSE <= {args.threshold} rad in every trial from trial {args.from_trial}"
+    if summary["share_meeting"] is None:
+        print(f"{what}: does not exist (the run has {summary['trials']} trial(s); --duration "
+              f"{args.duration:g} s, trials of 1 s); {summary['diverged']} of {summary['plants']} diverged")
+    else:
+        print(f"{what}: {100 * summary['share_meeting']:.1f}% of {summary['plants']} "
+              f"({summary['diverged']} diverged)")
     print(f"{result.arm_steps_per_s:.3g} controlled arm-steps/s ({result.wall_time:.1f} s); "
-          f"max ||w_i||/bound {summary['max_norm_ratio']:.4f}; run: {run_dir}")
+          f"max ||w_i||/bound {summary['max_norm_ratio']:.4f}; run: {run_path}")
     return 0
 
 
@@ -122,11 +129,14 @@ def _print_table(summary) -> None:
             print(f"{i + 1:>5} {j + 1:>5}" + "".join(f"{v:8.4f}" for v in row))
 
 
-def _log(run_dir, result, summary) -> None:
+def _log(run_dir, result, summary, config) -> None:
     import torch
     from torch.utils.tensorboard import SummaryWriter
 
+    from ..viz import config_text
+
     writer = SummaryWriter(str(run_dir))
+    writer.add_text("config", config_text(config), 0)
     rmse = result.trial_rmse
     for i in range(rmse.shape[1]):
         for j in range(rmse.shape[2]):
@@ -136,6 +146,7 @@ def _log(run_dir, result, summary) -> None:
                 writer.add_histogram(f"trial_rmse/joint{j + 1}", v, i + 1)
             for q, val in zip(summary["quantiles"], summary["trial_quantiles"][i][j]):
                 writer.add_scalar(f"quantiles_joint{j + 1}/q{round(100 * q)}", val, i + 1)
-    writer.add_scalar("summary/share_meeting", summary["share_meeting"], 0)
+    if summary["share_meeting"] is not None:
+        writer.add_scalar("summary/share_meeting", summary["share_meeting"], 0)
     writer.add_scalar("summary/arm_steps_per_s", summary["arm_steps_per_s"], 0)
     writer.close()

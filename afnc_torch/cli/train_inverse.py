@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
-import json
 import sys
 from pathlib import Path
 
-from ._common import read_json
+from .. import jsonio
+from ._common import read_json, removing_on_failure, run_dir
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -122,14 +121,34 @@ def run(args: argparse.Namespace) -> int:
     from ..offline import train_inverse
 
     cfg = build_config(args)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    name = stamp + (f"_{args.tag}" if args.tag else "")
-    run_dir = Path(args.logdir) / "train_inverse" / name
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+    run_path = run_dir(args.logdir, "train_inverse", args.tag)
+    with removing_on_failure(run_path):
+        st, card_path, ckpt, m = _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model,
+                                        tqdm)
+    ls = m["least_squares"]
+    print(f"rules {m['rules']}, {m['train_samples']} training pairs")
+    print(f"{'model':<16}{'train RMSE (Nm)':>20}{'held-out RMSE':>20}{'ellipse RMSE':>20}")
+
+    def row(label, d):
+        f = lambda v: " / ".join(f"{x:.2f}" for x in v)  # noqa: E731
+        print(f"{label:<16}{f(d['train_rmse']):>20}{f(d['heldout_rmse']):>20}{f(d['ellipse_rmse']):>20}")
+
+    row("least squares", ls)
+    if "finetune" in m:
+        row(f"GD ({m['finetune']['params']})", m["finetune"])
+    print(f"wrote {st} ({st.stat().st_size} bytes), {card_path}, {ckpt}; TensorBoard: {run_path}")
+    return 0
+
+
+def _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model, tqdm):
+    """Train, log, save and export into ``run_path``; (weights path, card path, checkpoint, metrics)."""
+    jsonio.write_json(run_path / "config.json", dataclasses.asdict(cfg))
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(str(run_dir))
+    from ..viz import StructureSnapshots, config_text
+
+    writer = SummaryWriter(str(run_path))
+    writer.add_text("config", config_text(dataclasses.asdict(cfg)), 0)
     bars: dict = {}
 
     def callback(stage, done, total, info):
@@ -161,9 +180,12 @@ def run(args: argparse.Namespace) -> int:
     for i, n in enumerate(result.structure["rules_over_samples"]):
         if i % 10 == 0:
             writer.add_scalar("structure/rules_over_samples", n, i)
+    snaps = StructureSnapshots(step_scale=1.0)
+    snaps.watch(result.model)  # the trained network's W, centres and widths (histograms network/*)
+    snaps.write(writer)
     _figures(writer, result)
     writer.close()
-    ckpt = Path(args.checkpoint) if args.checkpoint else run_dir / "checkpoint.pt"
+    ckpt = Path(args.checkpoint) if args.checkpoint else run_path / "checkpoint.pt"
     save_checkpoint(ckpt, result.model, result.learner, meta={"train_config": dataclasses.asdict(cfg),
                                                              "metrics": m})
     card = {"config": dataclasses.asdict(cfg), "data": _data_description(cfg), "metrics": m}
@@ -172,19 +194,7 @@ def run(args: argparse.Namespace) -> int:
     st, card_path = export_model(args.out, result.model, **card, extra=extra)
     if args.export_finetuned and result.finetuned is not None:
         export_model(str(args.out) + "_gd", result.finetuned, **card, extra=extra)
-    ls = m["least_squares"]
-    print(f"rules {m['rules']}, {m['train_samples']} training pairs")
-    print(f"{'model':<16}{'train RMSE (Nm)':>20}{'held-out RMSE':>20}{'ellipse RMSE':>20}")
-
-    def row(label, d):
-        f = lambda v: " / ".join(f"{x:.2f}" for x in v)  # noqa: E731
-        print(f"{label:<16}{f(d['train_rmse']):>20}{f(d['heldout_rmse']):>20}{f(d['ellipse_rmse']):>20}")
-
-    row("least squares", ls)
-    if "finetune" in m:
-        row(f"GD ({m['finetune']['params']})", m["finetune"])
-    print(f"wrote {st} ({st.stat().st_size} bytes), {card_path}, {ckpt}; TensorBoard: {run_dir}")
-    return 0
+    return st, card_path, ckpt, m
 
 
 def _figures(writer, result) -> None:
