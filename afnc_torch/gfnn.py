@@ -248,7 +248,12 @@ class GFNN(nn.Module):
         return (phi.unsqueeze(-1) * _terms(xn, self.order).unsqueeze(-2)).flatten(-2)
 
     def forward(self, x: Tensor) -> Tensor:
-        """y = W^T Phi(x) (eq. 3): raw inputs x (..., r) -> outputs (..., s)."""
+        """y = W^T Phi(x) (eq. 3): raw inputs x (..., r) -> outputs (..., s).
+
+        Raises ValueError for NaN or inf in ``x`` (also ``firing`` and ``regressor``), except under
+        ``torch.compile``: a compiled forward skips that data-dependent check (it would break the graph)
+        and returns NaN for a NaN input, so check inputs before a compiled network where they may be bad.
+        """
         self._check_input(x)
         return gfnn_forward(
             self.scale_input(x), self.centers, self.widths, self.weight, order=self.order,

@@ -128,8 +128,10 @@ class GFNNConfig:
             in scaled units. Off by default (the reference works in raw units).
         rls_p0: covariance of a new unknown in recursive mode (P block p0·I).
         rls_trace_max: bound on trace(P) under forgetting (None: p0 times the number of unknowns).
-        rls_refit: after a structure edit, re-solve W and P by regularised least squares over the window
-            (plain RLS keeps the old W and P of the old regressor; off by default).
+        rls_refit: recursive mode: after a structure edit, re-solve W and P by regularised least squares
+            over the window (True, the default). False is plain RLS (spec §2.6), which keeps the old W
+            and P of the old regressor: on a 300-sample two-input function it ends 10x less accurate
+            than batch mode (RMSE 0.138 against 0.014; 0.014 with the refit). Batch mode ignores it.
         max_rules: budget; when full, case A adds no rule (the record says ``budget_full``) but pruning
             still runs. None: no budget.
         prune_underdetermined: also prune when u(r+1) exceeds the samples (or the window); the ERR of
@@ -167,7 +169,7 @@ class GFNNConfig:
     scale_inputs: bool = False
     rls_p0: float = 1e4
     rls_trace_max: float | None = None
-    rls_refit: bool = False
+    rls_refit: bool = True
     max_rules: int | None = None
     prune_underdetermined: bool = False
     first_rule_regressor: str = "reference"
@@ -367,6 +369,8 @@ class GFNNLearner:
         self.n_samples = config.n_samples
         self.input_min: Tensor | None = None
         self.input_max: Tensor | None = None
+        self._range_from_data = False  # fit() took the range (n_samples) from its data: later chunks
+        self._n_from_data = False  # extend it (accumulate it)
         kw = self._kw()
         self._x = torch.empty(0, r, **kw)  # batch: all samples (capacity grows); recursive: ring window
         self._t = torch.empty(0, s, **kw)
@@ -776,6 +780,30 @@ class GFNNLearner:
         if self.input_min is not None:
             self.input_min, self.input_max = self.input_min.to(**kw), self.input_max.to(**kw)
 
+    def _extend_range(self, X: Tensor) -> None:
+        """A later chunk of fit(): grow the range taken from the first chunk to cover X, and warn."""
+        self._sync()
+        lo, hi = X.amin(0), X.amax(0)
+        out = (lo < self.input_min) | (hi > self.input_max)
+        if not bool(out.any()):
+            return
+        import warnings
+
+        lo0, hi0 = self.input_min.tolist(), self.input_max.tolist()
+        where = ", ".join(f"x{i + 1} in [{float(lo[i]):.4g}, {float(hi[i]):.4g}] (range [{lo0[i]:.4g}, "
+                          f"{hi0[i]:.4g}])" for i in out.nonzero().flatten().tolist())
+        head = f"GFNNLearner.fit: this chunk leaves the input range taken from the first chunk: {where}"
+        if self.config.scale_inputs and self.model.num_rules:
+            warnings.warn(f"{head}; with scale_inputs the network's scaling is fixed once it has rules, so "
+                          "the range stays; give the whole data's input_range in the config", UserWarning,
+                          stacklevel=4)
+            return
+        new_lo, new_hi = torch.minimum(self.input_min, lo), torch.maximum(self.input_max, hi)
+        warnings.warn(f"{head}; the range grows to cover it (the boundary membership functions move, so the "
+                      "result differs from one fit over all the data; give the whole data's input_range in "
+                      "the config for that)", UserWarning, stacklevel=4)
+        self._set_range(new_lo, new_hi)
+
     @torch.no_grad()
     def fit(
         self,
@@ -793,6 +821,15 @@ class GFNNLearner:
 
         If ``input_range`` is unknown it is taken from X (per input min and max; a constant input gets
         a range of ±0.5 around its value); if "three_phase" has no n_samples, n = len(X).
+
+        Successive calls continue the same pass (data in chunks). What the first call took from its
+        data follows the later chunks: ``n_samples`` becomes the samples seen so far plus the chunk's
+        (300 after 3 × 100), and the input range grows to cover each chunk, with a ``UserWarning``
+        naming the inputs that left it (the boundary membership functions move; with ``scale_inputs``
+        the network's scaling is fixed once it has rules, so the range cannot grow then, and the
+        warning says so). The schedule and the boundaries then differ from one call over all the data;
+        to make chunks give exactly the one-call result, put the whole data's ``input_range`` and
+        ``n_samples`` in the config.
         """
         kw = self._kw()
         r, s = self.model.in_features, self.model.out_features
@@ -813,8 +850,15 @@ class GFNNLearner:
             lo, hi = X.amin(0), X.amax(0)
             flat = hi <= lo
             self._set_range(torch.where(flat, lo - 0.5, lo), torch.where(flat, hi + 0.5, hi))
-        if self.n_samples is None and self.config.schedule == "three_phase":
-            self.n_samples = n
+            self._range_from_data = True
+        elif self._range_from_data and n:
+            self._extend_range(X)
+        if self.config.schedule == "three_phase":
+            if self.n_samples is None:
+                self.n_samples = n
+                self._n_from_data = True
+            elif self._n_from_data and self.num_seen and n:
+                self.n_samples = self.num_seen + n
         if progress is True:
             import sys
 
@@ -841,6 +885,9 @@ class GFNNLearner:
             "config": dataclasses.asdict(self.config),
             "num_seen": self.num_seen,
             "n_samples": self.n_samples,
+            "num_rules": self.model.num_rules,
+            "range_from_data": self._range_from_data,
+            "n_from_data": self._n_from_data,
             "input_min": None if self.input_min is None else self.input_min.clone(),
             "input_max": None if self.input_max is None else self.input_max.clone(),
             "data_x": X.clone(),
@@ -876,6 +923,13 @@ class GFNNLearner:
         recursive = self.config.consequents == "recursive"
         if not 0 <= count <= X.shape[0] or (recursive and X.shape[0] != self.config.window):
             raise ValueError("stored data do not match the learner's window or count")
+        saved_rules = state.get("num_rules")  # absent in states written before it was stored
+        if saved_rules is not None and int(saved_rules) != m.num_rules:
+            raise ValueError(f"the learner state was saved with a network of {int(saved_rules)} rules, this "
+                             f"network has {m.num_rules}; load the network's state first")
+        if saved_rules is None and int(state["num_seen"]) > 0 and m.num_rules == 0:
+            raise ValueError("the learner state has seen samples but this network has no rules; load the "
+                             "network's state first")
         P = state["P"]
         if self.config.consequents == "recursive":
             M = m.num_rules * m.num_terms
@@ -886,6 +940,8 @@ class GFNNLearner:
         lo, hi = state["input_min"], state["input_max"]
         self.num_seen = int(state["num_seen"])
         self.n_samples = state["n_samples"]
+        self._range_from_data = bool(state.get("range_from_data", False))
+        self._n_from_data = bool(state.get("n_from_data", False))
         self.input_min = None if lo is None else lo.to(**kw).clone()
         self.input_max = None if hi is None else hi.to(**kw).clone()
         self._x, self._t = X.clone(), T.clone()

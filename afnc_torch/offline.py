@@ -205,6 +205,7 @@ def default_gfnn_config(excitation: ExcitationConfig, **overrides) -> GFNNConfig
         consequents="recursive", window=150, forgetting=1.0, lstsq="minnorm",
         input_range=excitation.input_range(), scale_inputs=True, max_rules=20,
         prune_underdetermined=True, first_rule_regressor="standard",
+        rls_refit=False,  # plain RLS, as the shipped model was trained (GFNNConfig's default is the refit)
     )
     kw.update(overrides)
     return GFNNConfig(**kw)

@@ -150,7 +150,7 @@ def peers(ds, name, tuned=False):
     rows["G-FNN batch (minnorm)"] = run_gfnn(ds, GFNN_SETTINGS[name], "batch")
     rows["G-FNN batch (basic)"] = run_gfnn(ds, GFNN_SETTINGS[name], "batch", lstsq="basic")
     n = len(ds.x_train)
-    rows["G-FNN recursive"] = run_gfnn(ds, GFNN_SETTINGS[name], "recursive", window=n)
+    rows["G-FNN recursive"] = run_gfnn(ds, GFNN_SETTINGS[name], "recursive", window=n, rls_refit=False)
     rows["G-FNN recursive, rls_refit"] = run_gfnn(
         ds, GFNN_SETTINGS[name], "recursive", window=n, rls_refit=True
     )
