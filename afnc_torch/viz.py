@@ -25,6 +25,7 @@ __all__ = [
     "figure_membership",
     "figure_weight_norms",
     "figure_tracking",
+    "figure_task_bands",
     "plot_membership_functions",
     "write_fit_run",
     "write_reproduction",
@@ -121,6 +122,38 @@ def figure_tracking(rec, every: int = 5):
     axes[2].set_xlabel("time (s)")
     axes[2].legend(loc="upper right", fontsize=7)
     axes[0].set_title("Fig. 7: control responses")
+    fig.tight_layout()
+    return fig
+
+
+def figure_task_bands(summary: dict, others: dict | None = None):
+    """``afnc tasks``: per-trial RMSE of the worse joint over a family of tasks (the median and the
+    q10-q90 band of :func:`~afnc_torch.tasks.summarize_tasks`' ``trial_rmse_worse_joint``, the max
+    dotted), log scale, with the claims' 0.05 and 0.01 rad lines. ``others``: more summaries by label
+    (e.g. the exact-model row) drawn alike."""
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    rows = {"this run": summary, **(others or {})}
+    for label, s in rows.items():
+        q = s["trial_rmse_worse_joint"]
+        t = list(range(1, len(q) + 1))
+
+        def get(key, q=q):  # None (not finite: a diverged share) drawn at the top of the axis
+            return [math.nan if r[key] is None else r[key] for r in q]
+
+        line = ax.plot(t, get("q50"), marker="o", ms=3, label=f"{label}: median")[0]
+        ax.fill_between(t, get("q10"), [1e3 if v != v else v for v in get("q90")], alpha=0.2,
+                        color=line.get_color(), label=f"{label}: q10-q90")
+        ax.plot(t, get("max"), ls=":", color=line.get_color(), lw=1, label=f"{label}: max")
+    ax.axhline(0.05, color="gray", ls="--", lw=0.8)
+    ax.axhline(0.01, color="gray", ls="-.", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_ylim(1e-3, 10)
+    ax.set_xlabel("trial")
+    ax.set_ylabel("RMSE of the worse joint (rad)")
+    n = summary["n"]
+    ax.set_title(f"{n} tasks: {summary['meets_claims']['count']} meet both claims, "
+                 f"{summary['diverged']['count']} diverged")
+    ax.legend(fontsize=6, loc="upper right")
     fig.tight_layout()
     return fig
 

@@ -1,0 +1,201 @@
+"""``afnc tasks``: one configuration of a controller on N tasks of a family (see ``afnc_torch.tasks``).
+
+Draws ``--n`` tasks from ``--seed`` (a :class:`~afnc_torch.tasks.TaskFamily`, default the one near the
+paper's task, or ``--family F.json``), runs them on a local process pool of ``--workers`` processes and
+writes ``<logdir>/tasks/<timestamp>[_<tag>]/``: ``config.json`` (the controller's settings, reusable with
+``--config``), ``family.json``, ``summary.json`` (the family's shares and quantiles and one row per task)
+and a TensorBoard run (a histogram of the last trial's RMSE, the per-trial quantile bands as a figure, the
+per-task table as text). The run is deterministic for a seed, whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+
+from ..experiment import CONTROLLERS
+from ..tasks import TaskFamily, draw_tasks, run_tasks, summarize_tasks
+from ._common import read_json
+from .reproduce import load_config
+
+__all__ = ["add_parser", "run_command", "format_table"]
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "tasks",
+        help="one controller configuration on N tasks of a family (payload, ellipse, disturbance)",
+        description="Run one controller configuration on N tasks drawn from a task family and write "
+        "summary.json, family.json, config.json and a TensorBoard run under LOGDIR/tasks/<timestamp>/.",
+    )
+    p.add_argument("--n", type=int, default=64, help="tasks to draw (default 64)")
+    p.add_argument("--seed", type=int, default=0, help="the tasks' seed (default 0)")
+    p.add_argument("--family", default=None, metavar="F.json",
+                   help="a task family (JSON file or inline JSON; see afnc_torch.tasks.TaskFamily); "
+                   "default: the family near the paper's task")
+    p.add_argument("--controller", default=None, choices=sorted(CONTROLLERS),
+                   help="the controller (default the config's: afnc); pd_exact_ff is the exact-model "
+                   "row (PD + exact inverse dynamics, it knows the true plant: the limit)")
+    p.add_argument("--config", default=None, help="a config.json written by an earlier run")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field, e.g. afnc.kappa=20 (repeatable; the task sets plant, "
+                   "trajectory, disturbance, initial state and duration)")
+    p.add_argument("--init", default=None, metavar="MODEL",
+                   help="warm start every task from MODEL (as afnc reproduce --init)")
+    p.add_argument("--workers", type=int, default=None,
+                   help=f"processes (default the cores: {os.cpu_count()})")
+    p.add_argument("--logdir", default="runs", help="root of the run directories (default runs)")
+    p.add_argument("--tag", default="", help="suffix of the run directory name")
+    p.set_defaults(func=run_command)
+    return p
+
+
+def _standard(obj):
+    """``obj`` with non-finite floats as the strings "Infinity", "-Infinity", "NaN" (standard JSON; the
+    convention of issue 14's ``afnc_torch.jsonio``, whose reader turns them back into floats)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return "NaN" if obj != obj else ("Infinity" if obj > 0 else "-Infinity")
+    if isinstance(obj, dict):
+        return {k: _standard(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_standard(v) for v in obj]
+    return obj
+
+
+def _f(v, fmt="{:.4f}") -> str:
+    return "-" if v is None else fmt.format(v)
+
+
+def format_table(summary: dict, label: str = "") -> str:
+    """The printed table of one family run (markdown)."""
+    n = summary["n"]
+
+    def share(key):
+        c = summary[key]["count"]
+        return f"{c} / {n} ({100 * c / n:.0f} %)"
+
+    lines = [f"## {label or 'tasks'}: {n} tasks", "",
+             "| meets both claims | <= 0.05 rad from trial 5 | diverged | max rules (q50 / q90 / max) | "
+             "max ||w_i||/bound |", "|---|---|---|---|---|"]
+    rm = summary["rules_max"]
+    rules = "-" if rm is None else " / ".join(_f(rm[k], "{:g}") for k in ("q50", "q90", "max"))
+    lines.append(f"| {share('meets_claims')} | {share('track_from_trial5')} | {share('diverged')} | "
+                 f"{rules} | {_f(summary['max_norm_over_bound'])} |")
+    lines += ["", "per-trial RMSE of the worse joint over the tasks (rad; '-': not finite: a diverged share)",
+              "", "| trial | q10 | q50 | q90 | max |", "|---|---|---|---|---|"]
+    for t, q in enumerate(summary["trial_rmse_worse_joint"]):
+        lines.append(f"| {t + 1} | {_f(q['q10'])} | {_f(q['q50'])} | {_f(q['q90'])} | {_f(q['max'])} |")
+    lines += ["", "worst tasks (by the last trial's RMSE)", "",
+              "| task | me (kg) | A1, A2 (rad) | dist. scale | f (Hz) | last trial q1 / q2 (rad) "
+              "| diverged |",
+              "|---|---|---|---|---|---|---|"]
+    for w in summary["worst"]:
+        t = w["task"]
+        a = t["amplitude"]
+        last = w["last_trial_rmse"]
+        extra = "".join(f", {k} {t[k]:.3g}" for k in ("delta_e", "Ie") if t.get(k) is not None)
+        lines.append(f"| {w['index']}{extra} | {t['me']:.3f} | {a[0]:.3f}, {a[1]:.3f} | "
+                     f"{t['disturbance_scale']:.3f} | {t['frequency']:.3g} | {_f(last[0])} / {_f(last[1])} | "
+                     f"{'yes' if w['diverged'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def _task_rows(results: list[dict]) -> str:
+    """One markdown row per task (TensorBoard text)."""
+    lines = ["| task | me | A1 | A2 | scale | f | trial 3 q1/q2 | last q1/q2 | rules max | meets "
+             "| diverged |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        t, rm = r["task"], r["trial_rmse"]
+        k = min(2, len(rm["q1"]) - 1)
+        rules = "-" if r["rules"] is None else str(r["rules"]["max"])
+        lines.append(
+            f"| {r['index']} | {t['me']:.3f} | {t['amplitude'][0]:.3f} | {t['amplitude'][1]:.3f} | "
+            f"{t['disturbance_scale']:.3f} | {t['frequency']:.3g} | {_f(rm['q1'][k])} / {_f(rm['q2'][k])} | "
+            f"{_f(rm['q1'][-1])} / {_f(rm['q2'][-1])} | {rules} | {'yes' if r['meets_claims'] else 'no'} | "
+            f"{'yes' if r['diverged'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def _write_tensorboard(out: Path, summary: dict, results: list[dict]) -> None:
+    import numpy as np
+    from torch.utils.tensorboard import SummaryWriter
+
+    from .. import viz
+
+    writer = SummaryWriter(log_dir=str(out))
+    try:
+        for j in ("q1", "q2"):
+            last = [r["trial_rmse"][j][-1] for r in results]
+            finite = np.asarray([v for v in last if v is not None and math.isfinite(v)], dtype=float)
+            if finite.size:
+                writer.add_histogram(f"tasks/last_trial_rmse_{j}", finite, 0)
+        for key in ("meets_claims", "track_from_trial5", "diverged"):
+            writer.add_scalar(f"tasks/share_{key}", summary[key]["share"], 0)
+        for t, q in enumerate(summary["trial_rmse_worse_joint"]):
+            for k in ("q10", "q50", "q90", "max"):
+                if q[k] is not None:
+                    writer.add_scalar(f"tasks/trial_rmse_{k}", q[k], t + 1)
+        writer.add_figure("figures/trial_rmse_bands", viz.figure_task_bands(summary), 0)
+        writer.add_text("tasks/per_task", _task_rows(results), 0)
+    finally:
+        writer.close()
+
+
+def run_command(args) -> int:
+    from .. import viz
+
+    if isinstance(args.n, bool) or args.n < 1:
+        raise ValueError(f"--n must be a positive int, got {args.n}")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be a positive int, got {args.workers}")
+    family = TaskFamily() if args.family is None else TaskFamily.from_dict(read_json(args.family, "--family"))
+    ns = argparse.Namespace(config=args.config, set=args.set, init=args.init, duration=None, dt=None,
+                            seed=None)
+    cfg = load_config(ns)
+    if args.init:  # a bad file fails here, before any work or any run directory
+        from ..tasks import _load_init
+
+        _load_init(args.init)
+    controller = args.controller or cfg.controller
+    tasks = draw_tasks(family, args.n, args.seed)
+    t0 = time.perf_counter()
+    with viz.progress(total=len(tasks), desc=f"tasks ({controller})") as bar:
+        bar.bar.unit = "task"
+        done = [0]
+
+        def tick(_res):
+            done[0] += 1
+            bar.callback(done[0], len(tasks))
+
+        results = run_tasks(cfg, tasks, init=args.init, controller=controller, workers=args.workers,
+                            callback=tick)
+    wall = time.perf_counter() - t0
+    summary = summarize_tasks(results)
+    summary.update({"controller": controller, "seed": args.seed, "family": family.to_dict(),
+                    "workers": args.workers or os.cpu_count(), "init": args.init, "wall_time_total_s": wall,
+                    "tasks": results})
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    name = stamp + (f"_{args.tag}" if args.tag else "")
+    out = Path(args.logdir) / "tasks" / name
+    k = 1
+    while out.exists():
+        k += 1
+        out = Path(args.logdir) / "tasks" / f"{name}-{k}"
+    out.mkdir(parents=True)
+    try:
+        (out / "config.json").write_text(json.dumps(_standard(cfg.to_dict()), indent=2, allow_nan=False))
+        (out / "family.json").write_text(json.dumps(family.to_dict(), indent=2, allow_nan=False))
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
+        _write_tensorboard(out, summary, results)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)  # no half-written run behind
+        raise
+    print(format_table(summary, f"{controller}, seed {args.seed}"))
+    print(f"\nwall {wall:.1f} s ({summary['wall_time_s']['sum']:.1f} s of task runs); wrote {out}")
+    return 0

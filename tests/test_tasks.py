@@ -1,0 +1,220 @@
+"""The task family (afnc_torch.tasks) and `afnc tasks`: draws, claims, determinism across workers, files."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from afnc_torch.cli import main
+from afnc_torch.experiment import ReproduceConfig, build
+from afnc_torch.tasks import (
+    Task,
+    TaskFamily,
+    draw_tasks,
+    run_task,
+    run_tasks,
+    summarize_tasks,
+    task_config,
+    task_flags,
+)
+
+# tiny tasks: 5 trials of 0.2 s (a 5 Hz ellipse), 1 s of simulated time each
+TINY = {"trials": 5, "frequency": [5.0, 5.0], "me": [1.5, 2.5]}
+
+
+def _strict_loads(text):
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_default_family_is_the_issues():
+    f = TaskFamily()
+    assert f.me == [1.0, 3.0] and f.disturbance_scale == [0.0, 1.5] and f.frequency == [1.0, 1.0]
+    assert f.amplitude1 == pytest.approx([1.5 * 0.6, 1.5 * 1.2])
+    assert f.amplitude2 == pytest.approx([0.7 * 0.6, 0.7 * 1.2])
+    assert f.trials == 10 and f.delta_e is None and f.Ie is None and f.initial_offset is None
+
+
+def test_family_json_round_trip():
+    f = TaskFamily(me=[2.0, 2.5], delta_e=[0.4, 0.6], Ie=[0.2, 0.3], initial_offset=[0.1, 0.1, 0.0, 0.0],
+                   trials=6, name="x")
+    again = TaskFamily.from_dict(_strict_loads(json.dumps(f.to_dict(), allow_nan=False)))
+    assert again == f
+    assert TaskFamily.from_dict({}) == TaskFamily()  # missing keys take the defaults
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"payload": [1, 2]}, "unknown key(s) ['payload']"),
+    ({"me": [3, 1]}, "low > high"),
+    ({"me": [1, 2, 3]}, "me must be a range"),
+    ({"amplitude1": ["a", 1]}, "amplitude1 must be a range"),
+    ({"me": [0, 1]}, "me must be > 0"),
+    ({"disturbance_scale": [-1, 1]}, "disturbance_scale must be >= 0"),
+    ({"frequency": [1, float("inf")]}, "frequency must be a range"),
+    ({"initial_offset": [0.1, 0.1]}, "initial_offset must be null or 4"),
+    ({"trials": 3}, "trials must be an int >= 5"),
+    ([1, 2], "must be a JSON object"),
+])
+def test_bad_family_rejected(bad, message):
+    with pytest.raises(ValueError) as info:
+        TaskFamily.from_dict(bad)
+    assert message in str(info.value)
+
+
+def test_bad_family_file_through_the_cli(tmp_path, capsys):
+    path = tmp_path / "f.json"
+    path.write_text(json.dumps({"me": [1, 3], "payload_kg": 2}))
+    assert main(["tasks", "--n", "2", "--family", str(path), "--logdir", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key(s) ['payload_kg']" in err
+    path.write_text("{not json")
+    assert main(["tasks", "--n", "2", "--family", str(path), "--logdir", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert "--family" in err and "not valid JSON" in err
+    assert main(["tasks", "--n", "2", "--family", str(tmp_path / "none.json"),
+                 "--logdir", str(tmp_path / "runs")]) == 2
+    assert "no such config file" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()  # nothing written by a failed command
+
+
+def test_draws_are_deterministic_in_range_and_prefix_stable():
+    f = TaskFamily(delta_e=[0.4, 0.6], initial_offset=[0.1, 0.2, 0.0, 0.3])
+    a, b = draw_tasks(f, 8, 3), draw_tasks(f, 8, 3)
+    assert [t.to_dict() for t in a] == [t.to_dict() for t in b]
+    assert [t.to_dict() for t in draw_tasks(f, 3, 3)] == [t.to_dict() for t in a[:3]]
+    assert draw_tasks(f, 1, 4)[0].to_dict() != a[0].to_dict()
+    for i, t in enumerate(a):
+        assert t.index == i and t.trials == 10 and t.Ie is None
+        assert 1.0 <= t.me <= 3.0 and 0.9 <= t.amplitude[0] <= 1.8 and 0.42 <= t.amplitude[1] <= 0.84
+        assert 0.0 <= t.disturbance_scale <= 1.5 and t.frequency == 1.0 and 0.4 <= t.delta_e <= 0.6
+        assert all(abs(x) <= h for x, h in zip(t.initial_state, (0.1, 0.2, 0.0, 0.3)))
+    with pytest.raises(ValueError, match="n must be a positive int"):
+        draw_tasks(f, 0, 1)
+
+
+def test_task_config_sets_the_task_and_the_controller_stays_nominal():
+    t = Task(index=0, me=3.0, amplitude=[1.0, 0.5], disturbance_scale=0.3, frequency=2.0, delta_e=0.7, Ie=0.3,
+             initial_state=[0.1, 0.0, 0.0, 0.0], trials=6)
+    base = ReproduceConfig()
+    cfg = task_config(base, t)
+    assert cfg.plant.me == 3.0 and cfg.plant.delta_e == 0.7 and cfg.plant.Ie == 0.3
+    assert cfg.trajectory.amplitude == [1.0, 0.5] and cfg.trajectory.frequency == 2.0
+    assert cfg.disturbance.frequency == 2.0 and cfg.disturbance.scale == 0.3
+    assert cfg.trial_length == 0.5 and cfg.duration == 3.0 and cfg.plant.initial_state == [0.1, 0, 0, 0]
+    assert cfg.gains == base.gains and cfg.dt == base.dt and cfg.afnc == base.afnc
+    assert base.plant.me is None  # the given config is not changed
+    plant, _, ctrl = build(cfg)
+    _, _, nominal = build(base)
+    assert float(plant.me) == 3.0
+    assert torch.equal(ctrl.G_hat, nominal.G_hat)  # the controller knows the URDF's arm only
+
+
+def test_flags_against_hand_made_trials():
+    ok = {"q1": [0.5, 0.1, 0.05, 0.02, 0.01, 0.009], "q2": [0.5, 0.1, 0.04, 0.02, 0.01, 0.01]}
+    small = {"q1": [0.6, 0.4, 0.1, 0.1, 0.1, 0.1], "q2": [0.6, 0.4, 0.1, 0.1, 0.1, 0.1]}
+    f = task_flags(ok, small)
+    assert f == {"meets_claims": True, "claim_track": True, "claim_final": True, "track_from_trial5": True,
+                 "diverged": False}
+    late = {"q1": [0.5, 0.1, 0.051, 0.02, 0.01, 0.009], "q2": ok["q2"]}
+    f = task_flags(late, small)
+    assert not f["claim_track"] and f["claim_final"] and not f["meets_claims"] and f["track_from_trial5"]
+    final = {"q1": ok["q1"], "q2": ok["q2"][:-1] + [0.0101]}
+    assert not task_flags(final, small)["claim_final"]
+    big = {"q1": small["q1"], "q2": [0.6, 0.4, 0.51, 0.1, 0.1, 0.1]}
+    assert task_flags(ok, big)["diverged"]
+    assert not task_flags(ok, {"q1": small["q1"], "q2": [0.6, 0.9, 0.1, 0.1, 0.1, 0.1]})["diverged"]
+    gone = {"q1": ok["q1"][:4] + [None, None], "q2": ok["q2"]}
+    f = task_flags(gone, small, diverged_at=4.5)
+    assert f["diverged"] and not f["meets_claims"] and not f["track_from_trial5"]
+
+
+def test_exact_model_meets_the_claims_and_pd_does_not_on_the_papers_task():
+    cfg = ReproduceConfig()
+    exact = run_task(cfg, Task.paper(), controller="pd_exact_ff")
+    assert exact["controller"] == "pd_exact_ff" and exact["meets_claims"] and not exact["diverged"]
+    assert exact["rules"] is None and exact["max_norm_over_bound"] is None
+    pd = run_task(cfg, Task.paper(), controller="pd")
+    assert not pd["claim_track"] and len(pd["trial_rmse"]["q1"]) == 10
+    json.dumps(exact, allow_nan=False)
+
+
+def test_results_do_not_depend_on_the_workers():
+    cfg = ReproduceConfig()
+    tasks = draw_tasks(TaskFamily.from_dict(TINY), 3, 11)
+    one = run_tasks(cfg, tasks, workers=1)
+    two = run_tasks(cfg, tasks, workers=2)
+    own = run_tasks(cfg, list(reversed(tasks)), map=lambda fn, xs: reversed([fn(x) for x in xs]))
+
+    def strip(rs):
+        return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rs]
+
+    assert [r["index"] for r in one] == [0, 1, 2]
+    assert strip(one) == strip(two) == strip(own)
+    assert one[0]["rules"]["max"] >= 1 and one[0]["max_norm_over_bound"] <= 1.0
+
+
+def test_summary_quantiles_and_shares():
+    rows = []
+    for i, (a, d) in enumerate([(0.004, False), (0.02, False), (None, True)]):
+        last = [a, a]
+        rmse = {"q1": [0.5, last[0]], "q2": [0.4, last[1]]}
+        rows.append({"index": i, "task": {"me": 1.0}, "trial_rmse": rmse,
+                     "rules": {"max": 3 + i, "final": 2, "q50": 2.0, "q90": 3.0}, "max_norm_over_bound": 1.0,
+                     "meets_claims": i == 0, "track_from_trial5": i < 2, "diverged": d, "claim_track": i < 2,
+                     "claim_final": i == 0, "wall_time_s": 1.0})
+    s = summarize_tasks(rows)
+    assert s["meets_claims"] == {"count": 1, "share": 1 / 3} and s["diverged"]["count"] == 1
+    assert s["trial_rmse_worse_joint"][0] == {"q10": 0.5, "q50": 0.5, "q90": 0.5, "max": 0.5}
+    assert s["trial_rmse_worse_joint"][1]["q10"] == 0.004 and s["trial_rmse_worse_joint"][1]["max"] is None
+    assert s["rules_max"]["max"] == 5 and [w["index"] for w in s["worst"]] == [2, 1, 0]
+    _strict_loads(json.dumps(s, allow_nan=False))
+
+
+def test_cli_writes_summary_config_and_tensorboard(tmp_path, capsys):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    family = tmp_path / "tiny.json"
+    family.write_text(json.dumps(TINY))
+    rc = main(["tasks", "--n", "2", "--seed", "5", "--family", str(family), "--workers", "1",
+               "--set", "afnc.kappa=20", "--logdir", str(tmp_path), "--tag", "t"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "meets both claims" in out and "worst tasks" in out
+    run = next((tmp_path / "tasks").iterdir())
+    assert run.name.endswith("_t")
+    s = _strict_loads((run / "summary.json").read_text())
+    for key in ("n", "trials", "meets_claims", "track_from_trial5", "diverged", "trial_rmse_worse_joint",
+                "rules_max", "rules_final", "max_norm_over_bound", "worst", "controller", "seed", "family",
+                "workers", "tasks", "wall_time_total_s"):
+        assert key in s, key
+    assert s["n"] == 2 and s["trials"] == 5 and s["controller"] == "afnc" and s["seed"] == 5
+    assert len(s["trial_rmse_worse_joint"]) == 5 and set(s["trial_rmse_worse_joint"][0]) == {
+        "q10", "q50", "q90", "max"}
+    assert {"count", "share"} == set(s["meets_claims"])
+    row = s["tasks"][0]
+    for key in ("index", "task", "controller", "trial_rmse", "trial_max_error", "rules",
+                "max_norm_over_bound", "diverged", "diverged_at", "meets_claims", "claim_track",
+                "claim_final", "track_from_trial5"):
+        assert key in row, key
+    assert len(row["trial_rmse"]["q1"]) == 5 and all(
+        v is None or (isinstance(v, float) and math.isfinite(v)) for v in row["trial_rmse"]["q2"])
+    written = _strict_loads((run / "family.json").read_text())
+    assert TaskFamily.from_dict(written) == TaskFamily.from_dict(TINY)
+    cfg = _strict_loads((run / "config.json").read_text())
+    assert cfg["afnc"]["kappa"] == 20 and cfg["afnc"]["learn_gate"] == "Infinity"
+    acc = EventAccumulator(str(run), size_guidance={"histograms": 0, "images": 0, "tensors": 0}).Reload()
+    tags = acc.Tags()
+    assert {"tasks/last_trial_rmse_q1", "tasks/last_trial_rmse_q2"} <= set(tags["histograms"])
+    assert "figures/trial_rmse_bands" in tags["images"]
+    assert any(t.startswith("tasks/per_task") for t in tags["tensors"])
+
+
+def test_cli_exact_model_row(tmp_path, capsys):
+    rc = main(["tasks", "--n", "2", "--family", json.dumps(TINY), "--controller", "pd_exact_ff",
+               "--workers", "1", "--logdir", str(tmp_path)])
+    assert rc == 0
+    s = json.loads(next((tmp_path / "tasks").iterdir()).joinpath("summary.json").read_text())
+    assert s["controller"] == "pd_exact_ff" and s["rules_max"] is None
+    assert "pd_exact_ff" in capsys.readouterr().out
