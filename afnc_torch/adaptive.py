@@ -328,6 +328,9 @@ class AdaptiveLaw(Optimizer):
     a ``load`` resets the bounds from the loaded weights.
     """
 
+    #: the law resizes its own state on rule edits (attach), so GFNN's untracked-optimiser check skips it
+    follows_rule_edits = True
+
     def __init__(self, params, *, kappa: float, PB: Tensor, margin: float = 1.0) -> None:
         kappa = _check_float("kappa", kappa)
         margin = _check_float("margin", margin)

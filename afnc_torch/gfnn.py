@@ -9,7 +9,15 @@ space, see :meth:`GFNN.set_input_range`)::
 
 The output is *not* normalised by default (GD-FNN); ``normalize=True`` divides the firing strengths by
 their sum (D-FNN). Rules are added and pruned at run time; all tensors are resized in place and the
-``weight`` Parameter keeps its identity, so an optimiser or adaptive law holding it keeps working.
+Parameters (``centers``, ``log_widths``, ``weight``) keep their identity. An optimiser holding them keeps
+working across rule edits once the network tracks it (:meth:`GFNN.track_optimizer` remaps its
+per-parameter state); the adaptive law follows edits by itself.
+
+Every parameter is differentiable: ``centers`` and ``weight`` directly, the widths through
+``log_widths`` (sigma = exp(log_widths), so any gradient step keeps them positive). ``widths`` is the
+exact value the forward pass uses: a buffer that follows ``log_widths`` after an optimiser step, and that
+the online learner writes directly (then ``log_widths`` follows it), so the learner sees exactly the
+widths it sets.
 
 This module imports nothing else from the package.
 """
@@ -18,15 +26,18 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import weakref
 from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor, nn
+from torch.optim.optimizer import register_optimizer_step_pre_hook
 from torch.utils.hooks import RemovableHandle
 
 __all__ = ["GFNN", "ResizeEvent", "gfnn_forward"]
 
-FORMAT_VERSION = 1
+# 2: log_widths (the widths' Parameter) beside widths; format 1 (widths alone) still loads
+FORMAT_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,13 +123,27 @@ class GFNN(nn.Module):
         normalize: divide firing strengths by their sum (D-FNN style). Default False (GD-FNN).
         dtype, device: of every tensor; default ``torch.get_default_dtype()`` and CPU.
 
+        train_premises: whether ``centers`` and ``log_widths`` require gradients. Default True: like
+            any torch module, ``torch.optim.Adam(net.parameters())`` then trains the whole network
+            (premises and consequents). The online learner, the adaptive law and the closed loop do not
+            use autograd, so the flag costs them nothing; ``False`` freezes the premises (they stay
+            Parameters, with ``requires_grad=False``) for consequent-only gradient training.
+
     State (all registered, so ``.to()``, ``state_dict`` and ``deepcopy`` work):
-        centers: buffer (u, r), rule centres in the scaled input space.
-        widths: buffer (u, r), per-input widths, all > 0.
+        centers: Parameter (u, r), rule centres in the scaled input space.
+        log_widths: Parameter (u, r), log sigma: what optimisers update (positivity by construction).
+        widths: buffer (u, r), per-input widths sigma = exp(log_widths), all > 0: the exact value every
+            forward pass uses. Writing it (in place or by assignment) updates ``log_widths``; an in-place
+            change of ``log_widths`` (an optimiser step) updates it at its next read.
         weight: Parameter (u, p, s); ``weight[j, 0]`` is rule j's constant term, ``weight[j, 1 + i]``
             the coefficient of input i. ``weight.reshape(u * p, s)`` is the W of eq. (3).
         input_offset, input_scale: buffers (r,); the network sees ``(x - offset) / scale``
             (identity by default, see :meth:`set_input_range`).
+
+    ``state_dict`` holds ``centers``, ``widths`` (exact), ``weight``, ``input_offset``, ``input_scale``
+    (format 1, as before trainable premises); ``log_widths`` is derived on load (a state dict that holds
+    ``log_widths`` instead of ``widths`` loads too). Under ``torch.func.functional_call`` substitute
+    ``centers``, ``log_widths`` and ``weight``, not the ``widths`` buffer.
 
     The network starts with zero rules; its output is then zeros.
     """
@@ -132,6 +157,7 @@ class GFNN(nn.Module):
         *,
         order: int = 1,
         normalize: bool = False,
+        train_premises: bool = True,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
     ) -> None:
@@ -151,12 +177,98 @@ class GFNN(nn.Module):
         self.normalize = bool(normalize)
         r, p, s = in_features, self.num_terms, out_features
         kw = {"dtype": dtype, "device": device}
-        self.register_buffer("centers", torch.empty(0, r, **kw))
-        self.register_buffer("widths", torch.empty(0, r, **kw))
+        self.centers = nn.Parameter(torch.empty(0, r, **kw), requires_grad=bool(train_premises))
+        self.log_widths = nn.Parameter(torch.empty(0, r, **kw), requires_grad=bool(train_premises))
+        # the exact widths: a persistent buffer under the name "widths", read through the property below
+        # (register_buffer refuses a name the class defines, so the entry is made directly)
+        self._buffers["widths"] = torch.empty(0, r, **kw)
         self.register_buffer("input_offset", torch.zeros(r, **kw))
         self.register_buffer("input_scale", torch.ones(r, **kw))
         self.weight = nn.Parameter(torch.empty(0, p, s, **kw))
         self._resize_hooks: collections.OrderedDict[int, Callable] = collections.OrderedDict()
+        self._optimizers: list = []  # weak references to tracked optimisers (see track_optimizer)
+        self._wsync: tuple = ()
+        self._record_widths()
+
+    # ------------------------------------------------------------------ widths <-> log_widths
+    def _widths_key(self) -> tuple:
+        raw, buf = self._parameters["log_widths"], self._buffers["widths"]
+        return (raw, raw._version, raw.data_ptr(), buf, buf._version, buf.data_ptr())
+
+    def _record_widths(self) -> None:
+        """Mark ``widths`` and ``log_widths`` as agreeing (after every edit that sets both)."""
+        self._wsync = self._widths_key()
+
+    def _sync_widths(self) -> Tensor:
+        """Bring ``widths`` and ``log_widths`` into agreement and return the widths buffer.
+
+        Whichever changed since the last agreement wins: ``log_widths`` (an optimiser step, an assignment
+        of its data) sets ``widths = exp(log_widths)``; else ``widths`` (the learner writing it, in place
+        or by assignment) sets ``log_widths = log(widths)``. Nothing changed: a few integer compares.
+        """
+        key = self._widths_key()
+        old = self._wsync
+        if len(old) == 6 and all(a is b for a, b in zip(key[::3], old[::3])) and key[1:3] == old[1:3] \
+                and key[4:6] == old[4:6]:
+            return key[3]
+        raw, buf = key[0], key[3]
+        raw_same = len(old) == 6 and old[0] is raw and old[1:3] == key[1:3]
+        with torch.no_grad():
+            if not raw_same:
+                new = raw.detach().exp()
+                if new.shape == buf.shape and new.dtype == buf.dtype and new.device == buf.device:
+                    buf.copy_(new)  # in place: views of the buffer (the learner's arrays) stay valid
+                else:
+                    self._buffers["widths"] = buf = new
+            else:
+                new = buf.detach().log()
+                if new.shape == raw.shape and new.dtype == raw.dtype and new.device == raw.device:
+                    raw.copy_(new)
+                else:
+                    _replace(raw, new)
+        self._record_widths()
+        return buf
+
+    @property
+    def widths(self) -> Tensor:
+        """sigma (u, r), the exact per-input widths (a buffer; see the class docstring)."""
+        return self._sync_widths()
+
+    def _premise_widths(self) -> Tensor:
+        """The widths a forward pass uses: with autograd on ``log_widths``, exp(log_widths) as a
+        differentiable tensor whose value is the ``widths`` buffer wherever the two agree to rounding (so
+        the value is the learner's exact widths, the derivative that of exp); otherwise the buffer."""
+        raw = self._parameters["log_widths"]
+        if not (raw.requires_grad and torch.is_grad_enabled()):
+            return self._sync_widths()
+        w = raw.exp()
+        buf = self._buffers["widths"]
+        if buf.shape != w.shape or buf.dtype != w.dtype:
+            return w
+        tol = 4 * torch.finfo(w.dtype).eps
+        exact = torch.where((w.detach() - buf).abs() <= tol * buf, buf, w.detach())
+        return w + (exact - w.detach())  # Sterbenz: buf - w is exact, so the sum is buf bit for bit
+
+    def __setstate__(self, state) -> None:
+        super().__setstate__(state)
+        if "_wsync" in self.__dict__:
+            self._record_widths()  # a copy (deepcopy, pickle) agrees as the original did at the copy
+
+    def _apply(self, fn, recurse: bool = True):
+        self._sync_widths()
+        out = super()._apply(fn, recurse)
+        self._record_widths()
+        return out
+
+    @torch.no_grad()
+    def _set_premises(self, centers: Tensor, widths: Tensor, log_widths: Tensor | None = None) -> None:
+        """Replace the premise tensors' data in place (Parameter objects kept); ``log_widths`` defaults
+        to log(widths)."""
+        self._sync_widths()
+        _replace(self._parameters["centers"], centers)
+        _replace(self._parameters["log_widths"], widths.log() if log_widths is None else log_widths)
+        self._buffers["widths"] = widths
+        self._record_widths()
 
     # ------------------------------------------------------------------ shapes and helpers
     @property
@@ -229,12 +341,12 @@ class GFNN(nn.Module):
     def distances(self, x: Tensor) -> Tensor:
         """Mahalanobis-like distances md_j(x) (..., u) of raw inputs x (..., r) to every rule (spec §1)."""
         self._check_input(x)
-        return _sq_distances(self.scale_input(x), self.centers, self.widths).sqrt()
+        return _sq_distances(self.scale_input(x), self.centers, self._premise_widths()).sqrt()
 
     def firing(self, x: Tensor) -> Tensor:
         """Firing strengths phi_j(x) (..., u) of raw inputs x (..., r) (normalised if ``normalize``)."""
         self._check_input(x)
-        return _firing(self.scale_input(x), self.centers, self.widths, self.normalize)
+        return _firing(self.scale_input(x), self.centers, self._premise_widths(), self.normalize)
 
     def regressor(self, x: Tensor) -> Tensor:
         """Phi(x) of eq. (3), (..., u*p), rule-major: column ``j*p + t`` is ``phi_j * [1, x_1..x_r][t]``.
@@ -244,14 +356,14 @@ class GFNN(nn.Module):
         """
         self._check_input(x)
         xn = self.scale_input(x)
-        phi = _firing(xn, self.centers, self.widths, self.normalize)
+        phi = _firing(xn, self.centers, self._premise_widths(), self.normalize)
         return (phi.unsqueeze(-1) * _terms(xn, self.order).unsqueeze(-2)).flatten(-2)
 
     def forward(self, x: Tensor) -> Tensor:
         """y = W^T Phi(x) (eq. 3): raw inputs x (..., r) -> outputs (..., s)."""
         self._check_input(x)
         return gfnn_forward(
-            self.scale_input(x), self.centers, self.widths, self.weight, order=self.order,
+            self.scale_input(x), self.centers, self._premise_widths(), self.weight, order=self.order,
             normalize=self.normalize,
         )
 
@@ -272,9 +384,11 @@ class GFNN(nn.Module):
             hook(self, event)
 
     def __getstate__(self):
+        self._sync_widths()  # a copy (deepcopy, pickle) starts from agreeing widths and log_widths
         state = super().__getstate__()
         state = dict(state)
         state["_resize_hooks"] = collections.OrderedDict()
+        state["_optimizers"] = []  # a copy's parameters are new: no optimiser holds them
         return state
 
     def _as_rule_tensor(self, value, shape: tuple[int, ...], name: str) -> Tensor:
@@ -315,10 +429,12 @@ class GFNN(nn.Module):
         else:
             a = self._as_rule_tensor(weight, (k, p, s), "weight")
         u = self.num_rules
-        self.centers = torch.cat([self.centers, c])
-        self.widths = torch.cat([self.widths, w])
-        self.weight.data = torch.cat([self.weight.data, a])
-        self._emit(ResizeEvent("add", u, u + k, num_added=k))
+        ev = ResizeEvent("add", u, u + k, num_added=k)
+        self._remap_optimizers(ev)
+        self._set_premises(torch.cat([self.centers.data, c]), torch.cat([self.widths, w]),
+                           torch.cat([self.log_widths.data, w.log()]))
+        _replace(self.weight, torch.cat([self.weight.detach(), a]))
+        self._emit(ev)
         return torch.arange(u, u + k, device=self.centers.device)
 
     def _keep_mask(self, index_or_mask) -> Tensor:
@@ -353,10 +469,11 @@ class GFNN(nn.Module):
         u = self.num_rules
         if bool(keep.all()):
             return 0
-        self.centers = self.centers[keep]
-        self.widths = self.widths[keep]
-        self.weight.data = self.weight.data[keep]
-        self._emit(ResizeEvent("remove", u, self.num_rules, keep=keep))
+        ev = ResizeEvent("remove", u, int(keep.sum()), keep=keep)
+        self._remap_optimizers(ev)
+        self._set_premises(self.centers.detach()[keep], self.widths[keep], self.log_widths.detach()[keep])
+        _replace(self.weight, self.weight.detach()[keep])
+        self._emit(ev)
         return u - self.num_rules
 
     @torch.no_grad()
@@ -378,12 +495,77 @@ class GFNN(nn.Module):
             raise ValueError(f"copy_from: (r, s, order, normalize) {theirs} does not match {mine}")
         old_u = self.num_rules
         kw = {"dtype": self.centers.dtype, "device": self.centers.device}
-        self.centers = other.centers.detach().to(**kw, copy=True)
-        self.widths = other.widths.detach().to(**kw, copy=True)
+        ev = ResizeEvent("load", old_u, other.num_rules)
+        self._remap_optimizers(ev)
+        ow = other.widths  # synced with other's log_widths
+        self._set_premises(other.centers.detach().to(**kw, copy=True), ow.detach().to(**kw, copy=True),
+                           other.log_widths.detach().to(**kw, copy=True))
         self.input_offset = other.input_offset.detach().to(**kw, copy=True)
         self.input_scale = other.input_scale.detach().to(**kw, copy=True)
-        self.weight.data = other.weight.detach().to(**kw, copy=True)
-        self._emit(ResizeEvent("load", old_u, self.num_rules))
+        _replace(self.weight, other.weight.detach().to(**kw, copy=True))
+        self._emit(ev)
+
+    # ------------------------------------------------------------------ optimisers
+    def track_optimizer(self, optimizer: torch.optim.Optimizer) -> RemovableHandle:
+        """Keep ``optimizer``'s per-parameter state in step with this network's rule edits.
+
+        From this call on, every :meth:`add_rules`, :meth:`remove_rules`, :meth:`copy_from` and
+        shape-changing :meth:`load_state_dict` remaps the optimiser's state of ``centers``,
+        ``log_widths`` and ``weight``: every state tensor shaped like the parameter (Adam's and AdamW's
+        ``exp_avg``, ``exp_avg_sq``, ``max_exp_avg_sq``; SGD's ``momentum_buffer``; RMSprop's
+        ``square_avg``, ``grad_avg``, ``momentum_buffer``; Adagrad's ``sum``; ...) keeps the rows of the
+        surviving rules, and new rules get the optimiser's initial state: zeros, Adagrad's ``sum`` its
+        ``initial_accumulator_value``, Rprop's ``step_size`` its ``lr``. A load that changes the rule
+        count replaces every rule, so every row restarts. Scalars (``step``) are per tensor in torch
+        and are kept. The optimiser is held by a weak reference.
+
+        An optimiser that is *not* tracked and holds state of a parameter whose rule count changed
+        raises a RuntimeError naming this method at its next ``step()``, instead of a shape error deep
+        inside torch.
+
+        Returns:
+            a handle whose ``remove()`` stops the tracking.
+        Raises:
+            TypeError: not a ``torch.optim.Optimizer``. ValueError: it holds none of this network's
+            parameters.
+        """
+        if not isinstance(optimizer, torch.optim.Optimizer):
+            raise TypeError(f"track_optimizer needs a torch.optim.Optimizer, got {type(optimizer).__name__}")
+        mine = {id(p) for p in self._parameters.values()}
+        if not any(id(p) in mine for g in optimizer.param_groups for p in g["params"]):
+            raise ValueError("the optimizer holds none of this network's parameters (centers, log_widths, "
+                             "weight)")
+        for ref in self._optimizers:
+            if ref[1]() is optimizer:
+                return ref[0]
+        handle = _ListHandle(self._optimizers)
+        self._optimizers.append((handle, weakref.ref(optimizer)))
+        _install_step_check()
+        return handle
+
+    def _tracked_optimizers(self) -> list:
+        self._optimizers[:] = [h for h in self._optimizers if h[1]() is not None]
+        return [h[1]() for h in self._optimizers]
+
+    @torch.no_grad()
+    def _remap_optimizers(self, event: ResizeEvent) -> None:
+        """Before a structure edit: remap tracked optimisers' state rows (see :meth:`track_optimizer`) and
+        note the edit for the untracked-optimiser check."""
+        if event.kind == "load" and event.old_num_rules == event.new_num_rules:
+            return
+        for p in self._parameters.values():
+            _note_edit(p, tuple(p.shape))
+        for opt in self._tracked_optimizers():
+            for p in self._parameters.values():
+                st = opt.state.get(p)
+                if not st:
+                    continue
+                group = next((g for g in opt.param_groups if any(q is p for q in g["params"])), {})
+                for key, v in list(st.items()):
+                    if not isinstance(v, Tensor) or tuple(v.shape) != tuple(p.shape):
+                        continue
+                    st[key] = _remap_rows(v, event, _initial_value(opt, group, key))
+
 
     # ------------------------------------------------------------------ checkpoints
     def get_extra_state(self):
@@ -440,20 +622,53 @@ class GFNN(nn.Module):
             raise ValueError("checkpoint input_scale must be non-zero")
         return u
 
+    def _save_to_state_dict(self, destination, prefix, keep_vars) -> None:
+        self._sync_widths()  # widths = exp(log_widths) after an optimiser step
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+
+    def _complete_widths(self, state_dict, prefix: str):
+        """The state dict with both ``widths`` and ``log_widths`` (format 1 holds widths alone, a dict
+        built from ``named_parameters`` log_widths alone); both given must agree to rounding."""
+        kw, klw = prefix + "widths", prefix + "log_widths"
+        w, lw = state_dict.get(kw), state_dict.get(klw)
+        if w is None and lw is None:
+            return state_dict
+        for name, t in ((kw, w), (klw, lw)):
+            if t is not None and not (isinstance(t, Tensor) and t.dtype.is_floating_point):
+                raise ValueError(f"checkpoint entry {name} is not a floating-point tensor")
+        sd = dict(state_dict)
+        with torch.no_grad():
+            if w is None:
+                sd[kw] = lw.detach().exp()
+            elif lw is None:
+                sd[klw] = w.detach().log()
+            else:
+                if tuple(w.shape) != tuple(lw.shape):
+                    raise ValueError(f"checkpoint widths {tuple(w.shape)} and log_widths {tuple(lw.shape)} "
+                                     "differ in shape")
+                e = lw.detach().to(w.dtype).exp()
+                tol = 16 * torch.finfo(torch.promote_types(w.dtype, lw.dtype)).eps
+                if not bool(((e - w.detach()).abs() <= tol * w.detach().abs()).all()):
+                    raise ValueError("checkpoint widths and exp(log_widths) disagree (one edited, not the "
+                                     "other?)")
+        return sd
+
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
                               unexpected_keys, error_msgs):
+        state_dict = self._complete_widths(state_dict, prefix)
         u = self._validate_state(state_dict, prefix)
         old_u = self.num_rules
         if u is not None and u != self.num_rules:
-            # resize before the copy (as lazy modules materialise), keeping the Parameter object
+            # resize before the copy (as lazy modules materialise), keeping the Parameter objects
             r, p, s = self.in_features, self.num_terms, self.out_features
             kw = {"dtype": self.centers.dtype, "device": self.centers.device}
-            self.centers = torch.empty(u, r, **kw)
-            self.widths = torch.empty(u, r, **kw)
-            self.weight.data = torch.empty(u, p, s, **kw)
+            self._remap_optimizers(ResizeEvent("load", old_u, u))
+            self._set_premises(torch.empty(u, r, **kw), torch.ones(u, r, **kw), torch.zeros(u, r, **kw))
+            _replace(self.weight, torch.empty(u, p, s, **kw))
         n_missing = len(missing_keys)
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
                                       unexpected_keys, error_msgs)
+        self._record_widths()
         # the extra state (format version) is optional: tensor-only exports (safetensors) omit it
         extra_key = prefix + "_extra_state"
         if extra_key in missing_keys[n_missing:]:
@@ -462,28 +677,131 @@ class GFNN(nn.Module):
             self._emit(ResizeEvent("load", old_u, u))
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
-        """Load a state dict of any rule count; a rejected one leaves the network unchanged.
+        """Load a state dict of any rule count; a rejected one leaves the network (and the state of the
+        optimisers it tracks) unchanged.
+
+        Format 1 state dicts (``widths`` without ``log_widths``: every checkpoint and export before
+        trainable premises) load as they are: ``log_widths = log(widths)``.
 
         Raises:
             ValueError: inconsistent rule counts between tensors, wrong r or s, widths <= 0, NaN or inf,
-                a newer format version, or a different ``order``/``normalize``.
+                widths and log_widths that disagree, a newer format version, or a different
+                ``order``/``normalize``.
             RuntimeError: missing or unexpected keys (with ``strict``), as ``nn.Module`` does.
         """
+        self._sync_widths()
         snapshot = {k: v.detach().clone() for k, v in self.state_dict(keep_vars=True).items()
                     if isinstance(v, Tensor)}
+        opt_snapshot = [(opt, {id(p): dict(opt.state[p]) for p in self._parameters.values()
+                               if p in opt.state}) for opt in self._tracked_optimizers()]
         try:
             return super().load_state_dict(state_dict, strict=strict, assign=assign)
         except Exception:
             u = self.num_rules
             self._restore(snapshot)
+            for opt, states in opt_snapshot:
+                for p in self._parameters.values():
+                    if id(p) in states:
+                        opt.state[p] = states[id(p)]
             if u != self.num_rules:
                 self._emit(ResizeEvent("load", u, self.num_rules))
             raise
 
     @torch.no_grad()
     def _restore(self, snapshot: dict[str, Tensor]) -> None:
-        self.centers = snapshot["centers"]
-        self.widths = snapshot["widths"]
-        self.weight.data = snapshot["weight"]
+        self._set_premises(snapshot["centers"], snapshot["widths"], snapshot["log_widths"])
+        _replace(self.weight, snapshot["weight"])
         self.input_offset = snapshot["input_offset"]
         self.input_scale = snapshot["input_scale"]
+
+def _replace(p: Tensor, value: Tensor) -> None:
+    """Give Parameter ``p`` the tensor ``value`` in place (``set_``: the object, and so every optimiser's
+    and hook's reference to it, is kept). Unlike assigning ``p.data``, ``set_`` also renews autograd's
+    record of the shape, so a graph built before a rule edit cannot reduce the next gradient to the old
+    shape. A gradient of another shape is dropped (it belongs to the old rules)."""
+    with torch.no_grad():
+        p.set_(value)
+    if p.grad is not None and p.grad.shape != p.shape:
+        p.grad = None
+
+
+def _remap_rows(v: Tensor, event: ResizeEvent, init: float) -> Tensor:
+    """A state tensor (u, ...) after a rule edit: surviving rows kept, new rows ``init``."""
+    if event.kind == "add":
+        new = v.new_full((event.num_added,) + tuple(v.shape[1:]), init)
+        return torch.cat([v, new])
+    if event.kind == "remove":
+        return v[event.keep.to(v.device)]
+    return v.new_full((event.new_num_rules,) + tuple(v.shape[1:]), init)
+
+
+def _initial_value(opt, group, key: str) -> float:
+    """The value a fresh optimiser starts a state entry at (zeros unless torch says otherwise)."""
+    if isinstance(opt, torch.optim.Adagrad) and key == "sum":
+        return float(group.get("initial_accumulator_value", 0.0))
+    if isinstance(opt, torch.optim.Rprop) and key == "step_size":
+        lr = group.get("lr", 0.0)
+        return float(lr.item() if isinstance(lr, Tensor) else lr)
+    return 0.0
+
+
+class _ListHandle:
+    """``remove()`` drops this handle's entry from a list (the tracked optimisers)."""
+
+    def __init__(self, entries: list) -> None:
+        self._entries = entries
+
+    def remove(self) -> None:
+        self._entries[:] = [e for e in self._entries if e[0] is not self]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.remove()
+
+
+# Parameters of G-FNNs whose rule count changed, with the shapes they had before: id -> (weak reference,
+# shapes); an entry goes with its parameter. The step check below only looks at these.
+_EDITED: dict[int, tuple] = {}
+_STEP_CHECK: RemovableHandle | None = None
+
+
+def _note_edit(p: Tensor, old_shape: tuple) -> None:
+    entry = _EDITED.get(id(p))
+    if entry is None or entry[0]() is not p:
+        key = id(p)
+        _EDITED[key] = (weakref.ref(p, lambda _ref, key=key: _EDITED.pop(key, None)), {old_shape})
+    else:
+        entry[1].add(old_shape)
+    _install_step_check()
+
+
+def _install_step_check() -> None:
+    global _STEP_CHECK
+    if _STEP_CHECK is None:
+        _STEP_CHECK = register_optimizer_step_pre_hook(_check_optimizer_state)
+
+
+def _check_optimizer_state(optimizer, args, kwargs) -> None:
+    """Global optimizer step pre-hook: refuse a step whose state of a G-FNN parameter predates a rule
+    edit (the optimiser was not tracked). Cost: one look-up per edited G-FNN parameter. An optimiser
+    that resizes its own state (``follows_rule_edits = True``, the adaptive law) is not checked."""
+    if not _EDITED or getattr(optimizer, "follows_rule_edits", False):
+        return
+    state = optimizer.state
+    for ref, shapes in list(_EDITED.values()):
+        p = ref()
+        st = state.get(p) if p is not None and p in state else None
+        if not st:
+            continue
+        shape = tuple(p.shape)
+        for key, v in st.items():
+            if isinstance(v, Tensor) and v.ndim == len(shape) and tuple(v.shape) != shape \
+                    and tuple(v.shape) in shapes:
+                raise RuntimeError(
+                    f"{type(optimizer).__name__} holds state {key!r} of shape {tuple(v.shape)} for a G-FNN "
+                    f"parameter that is now {shape} after a rule edit: call net.track_optimizer(optimizer) "
+                    "right after building the optimizer, so that rule edits remap its state (or build a "
+                    "new optimizer after the edit)"
+                )

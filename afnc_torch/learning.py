@@ -417,7 +417,7 @@ class GFNNLearner:
 
     def _as_sample(self, value: Any, n: int, name: str) -> Tensor:
         """One validated sample as a tensor (n,) of the network's dtype and device (a copy or a view)."""
-        c = self.model._buffers["centers"]  # direct access: Module.__getattr__ is slow in a 1 kHz loop
+        c = self.model._parameters["centers"]  # direct access: Module.__getattr__ is slow in a 1 kHz loop
         dtype, device = c.dtype, c.device
         if isinstance(value, Tensor):
             v = value.detach()
@@ -478,7 +478,7 @@ class GFNNLearner:
         # direct dict access: nn.Module.__getattr__ is slow for a 1 kHz loop. Structure edits replace the
         # tensors (new pointers; the cached views keep the old storage alive, so no pointer is reused)
         key = (
-            m._buffers["centers"].data_ptr(), m._buffers["widths"].data_ptr(),
+            m._parameters["centers"].data_ptr(), m._buffers["widths"].data_ptr(),
             m._parameters["weight"].data_ptr(), self._x.data_ptr(), None if P is None else P.data_ptr(),
             self._use_numpy,
         )
@@ -557,7 +557,8 @@ class GFNNLearner:
 
     def _window_key(self) -> tuple:
         m = self.model
-        tensors = [m._buffers[n] for n in ("centers", "widths", "input_offset", "input_scale")] + [self._x]
+        b = m._buffers
+        tensors = [m._parameters["centers"], b["widths"], b["input_offset"], b["input_scale"], self._x]
         return (self.num_seen, self._count, self._pos) + tuple((t, t._version) for t in tensors)
 
     def _window_valid(self) -> bool:
@@ -699,6 +700,9 @@ class GFNNLearner:
                              "from its data")
         if self.n_samples is None and self.config.schedule == "three_phase":
             raise ValueError('schedule "three_phase" needs n_samples (fit() takes it from the data)')
+        if torch.is_grad_enabled():  # the algorithm uses no autograd (the premises are Parameters)
+            with torch.no_grad():
+                return self._observe(x, t)
         return self._observe(x, t)
 
     def _observe(self, x: Tensor, t: Tensor) -> StepRecord:
@@ -706,7 +710,7 @@ class GFNNLearner:
         cfg, m = self.config, self.model
         k = self.num_seen + 1
         k_e, k_d, k_w = self.thresholds(k)
-        if m._buffers["centers"].shape[0] == 0:
+        if m._parameters["centers"].shape[0] == 0:
             err = float(t.square().mean().sqrt())
             self.num_seen = k
             self._store(x, t)
@@ -759,8 +763,10 @@ class GFNNLearner:
                           budget_full)
 
     def _sync(self) -> None:
-        """Follow the network to a new dtype or device (after ``model.to(...)``)."""
-        c = self.model._buffers["centers"]
+        """Follow the network to a new dtype or device (after ``model.to(...)``), and its widths to its
+        ``log_widths`` after a gradient step on them (a no-op otherwise)."""
+        self.model._sync_widths()
+        c = self.model._parameters["centers"]
         if self._x.dtype is c.dtype and self._x.device == c.device:
             return
         kw = self._kw()

@@ -68,7 +68,7 @@ def qr_pivoted(A: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     p = min(m, n)
     cpu = A.device.type == "cpu"
     xp = np if cpu else torch
-    R = A.numpy().copy() if cpu else A.clone()  # small ops: numpy on the CPU
+    R = A.detach().numpy().copy() if cpu else A.detach().clone()  # small ops: numpy on the CPU
     perm = list(range(n))
     vs = []
     for k in range(p):
@@ -210,8 +210,8 @@ def err_gram_schmidt(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     N, M = H.shape
     cpu = H.device.type == "cpu"
     xp = np if cpu else torch
-    Hx = H.numpy() if cpu else H
-    Q = Hx.copy() if cpu else H.clone()  # column k becomes q_k
+    Hx = H.detach().numpy() if cpu else H.detach()
+    Q = Hx.copy() if cpu else Hx.clone()  # column k becomes q_k
     Ql = xp.zeros_like(Hx)  # the independent q's so far, packed
     hh = (Hx * Hx).sum(0)
     ql = xp.zeros_like(hh)
