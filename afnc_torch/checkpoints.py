@@ -47,6 +47,7 @@ __all__ = [
     "read_model_card",
     "load_model",
     "model_paths",
+    "find_model",
 ]
 
 FORMAT_VERSION = 1
@@ -277,6 +278,31 @@ def model_paths(stem: str | os.PathLike) -> tuple[Path, Path]:
     return stem.with_name(stem.name + ".safetensors"), stem.with_name(stem.name + ".json")
 
 
+#: the models shipped inside the package (symbolic links to models/ in a source tree)
+PACKAGE_MODELS = Path(__file__).resolve().parent / "_models"
+
+
+def find_model(stem: str | os.PathLike) -> Path:
+    """The export stem to read for ``stem``: itself when its card exists; otherwise, for a bare name
+    (``two_link_inverse``) or ``models/NAME`` relative to a directory that has no such file, the model
+    shipped inside the package (so the default works from any directory after ``pip install``).
+
+    Raises:
+        FileNotFoundError: neither exists (the message names both places).
+    """
+    st_path, card_path = model_paths(stem)
+    if card_path.is_file():
+        return card_path.with_suffix("")
+    given = Path(stem)
+    if not given.is_absolute() and given.parent in (Path("."), Path("models")):
+        shipped = PACKAGE_MODELS / card_path.name
+        if shipped.is_file():
+            return shipped.with_suffix("")
+        raise FileNotFoundError(f"no model card at {card_path}, and no model {card_path.stem!r} ships with "
+                                f"the package ({PACKAGE_MODELS})")
+    raise FileNotFoundError(f"no model card at {card_path}")
+
+
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
@@ -347,8 +373,9 @@ def export_model(
 
 
 def read_model_card(stem: str | os.PathLike) -> dict[str, Any]:
-    """Read and validate ``NAME.json`` (format, version, shape); returns the card dict."""
-    _, card_path = model_paths(stem)
+    """Read and validate ``NAME.json`` (format, version, shape); returns the card dict. ``stem`` is
+    resolved by :func:`find_model` (a bare name can be a model shipped with the package)."""
+    _, card_path = model_paths(find_model(stem))
     if not card_path.is_file():
         raise FileNotFoundError(f"no model card at {card_path}")
     try:
@@ -413,6 +440,7 @@ def load_model(
         CheckpointError: corrupt or truncated files, a hash or size that disagrees with the card, a
             network of another shape (r, s, order, normalize), or a newer format version.
     """
+    stem = find_model(stem)
     card = read_model_card(stem)
     tensors = _read_tensors(stem, card)
     spec = card["model"]

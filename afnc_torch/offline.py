@@ -49,6 +49,8 @@ __all__ = [
     "excitation_chunks",
     "learn_structure",
     "fit_consequents",
+    "check_enough_pairs",
+    "num_parameters",
     "torque_rmse",
     "ellipse_data",
     "finetune",
@@ -446,6 +448,28 @@ class ChunkedLeastSquares:
         return (res / max(self.num_rows, 1)).sqrt()
 
 
+def num_parameters(model: GFNN) -> int:
+    """Every trainable number of the network: centres and widths (u, r) each and consequents (u, p, s)."""
+    return sum(p.numel() for p in (model.centers, model.log_widths, model.weight))
+
+
+def check_enough_pairs(model: GFNN, num_pairs: int) -> None:
+    """Refuse to train a model from fewer (input, target) pairs than it has parameters (every pair gives
+    s equations, but fewer pairs than unknowns is an under-determined fit that only memorises).
+
+    Raises:
+        ValueError: with the counts and what to change.
+    """
+    n = num_parameters(model)
+    if num_pairs < n:
+        u, r, ps = model.num_rules, model.in_features, model.num_terms * model.out_features
+        raise ValueError(
+            f"{num_pairs} training pairs are fewer than the model's {n} parameters ({u} rules x ({r} centres "
+            f"+ {r} widths + {ps} consequents)): simulate more data (more arms, a longer duration) or allow "
+            "fewer rules (--max-rules)"
+        )
+
+
 def fit_consequents(model: GFNN, chunks, *, mode: str = "minnorm", ridge: float = 0.0,
                     callback: Callback | None = None) -> dict:
     """Least squares of the consequents W (eq. 3) over all chunks, the structure fixed; sets
@@ -624,6 +648,7 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
     learner, structure = learn_structure(model, gcfg, chunks(), config.structure_samples, exc.num_samples,
                                          seed=exc.seed, callback=callback)
     timings["structure_s"] = time.perf_counter() - t0
+    check_enough_pairs(model, exc.num_samples)
     t0 = time.perf_counter()
     ls = fit_consequents(model, chunks(), mode=config.lstsq, ridge=config.ridge, callback=callback)
     timings["least_squares_s"] = time.perf_counter() - t0

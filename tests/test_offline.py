@@ -245,7 +245,7 @@ def test_cli_train_inverse(tmp_path):
     out = tmp_path / "models" / "tiny"
     cfg = dataclasses.asdict(tiny_train())
     (tmp_path / "cfg.json").write_text(json.dumps(cfg))
-    argv = ["train-inverse", "--config", str(tmp_path / "cfg.json"), "--arms", "3", "--duration", "0.2",
+    argv = ["train-inverse", "--config", str(tmp_path / "cfg.json"), "--arms", "3", "--duration", "0.5",
             "--logdir", str(tmp_path / "runs"), "--out", str(out), "--finetune-epochs", "1",
             "--export-finetuned"]
     assert main(argv) == 0

@@ -52,6 +52,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--finetune-epochs", type=int, default=None, help="fine-tune passes over the data")
     p.add_argument("--export-finetuned", action="store_true",
                    help="also export the fine-tuned model as OUT_gd.safetensors/.json")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing export at OUT (default: refuse, before any work)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
     p.set_defaults(func=run)
 
@@ -115,6 +117,20 @@ def _data_description(cfg) -> dict:
     }
 
 
+def _refuse_overwrite(args: argparse.Namespace) -> None:
+    """Refuse, before any work, to replace an existing export (OUT and, with --export-finetuned, OUT_gd)
+    unless --force."""
+    from ..checkpoints import model_paths
+
+    if args.force:
+        return
+    stems = [str(args.out)] + ([str(args.out) + "_gd"] if args.export_finetuned else [])
+    existing = [str(p) for stem in stems for p in model_paths(stem) if p.exists()]
+    if existing:
+        raise ValueError(f"{', '.join(existing)} exist(s): pass --force to replace the export, or choose "
+                         "another --out")
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -122,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
     from ..offline import train_inverse
 
     cfg = build_config(args)
+    _refuse_overwrite(args)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     name = stamp + (f"_{args.tag}" if args.tag else "")
     run_dir = Path(args.logdir) / "train_inverse" / name
