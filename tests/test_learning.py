@@ -306,6 +306,9 @@ def test_numpy_fast_path_equals_torch_path(mode):
         lrn._use_numpy = use_numpy
         hist = lrn.fit(x, t)
         out.append((model.num_rules, [r.case for r in hist], model.weight.detach().clone()))
+    # measured: the paths' weights differ by 0 (batch) and 3e-13 (recursive, |W| ~ 4); every error and
+    # distance decision is >= 0.3 % from its threshold, so the cases cannot flip at that drift, and the
+    # tolerance leaves 3000x of room
     assert out[0][:2] == out[1][:2]
     torch.testing.assert_close(out[0][2], out[1][2], rtol=1e-9, atol=1e-11)
 
