@@ -98,7 +98,7 @@ def _ball_guard(nn2, bound, b2, n: int, eps: float, tiny: float):
     gamma = :func:`_ball_gamma`. Then ||w_i|| <= bound holds for the true norm *and* for any other way of
     computing it (torch.linalg.norm, NumPy, another summation order), not only for this ``nn2``: a column
     left alone is inside by at least 3 gamma, a scaled one by at least gamma after the rounding of the
-    scaling itself (the error analysis is in docs/reproduce.md, "The projection bound in floating point").
+    scaling itself (the error analysis is in docs/numerics.md).
     Works on tensors and on Python floats. Returns (guard, scale) with scale < 1 where guard holds.
     """
     gam = _ball_gamma(n, eps)
