@@ -360,8 +360,25 @@ def task_flags(trial_rmse: dict, trial_max: dict, diverged_at: float | None = No
 
 
 def _run_packed(args: tuple) -> dict[str, Any]:
-    """:func:`run_task` on one tuple (config dict, task dict, init, controller): what an executor maps."""
-    return run_task(*args)
+    """:func:`run_task` on one tuple (config dict, task dict, init, controller): what an executor maps.
+
+    Runs with one torch thread wherever it runs (this process, a pool worker, a Dask worker with several
+    threads): a reduction split over threads sums in another order, and a chaotic closed loop amplifies
+    that ulp, so one thread is what makes a task's result independent of where it ran."""
+    import threading
+
+    import torch
+
+    threads = torch.get_num_threads()
+    if threads == 1:
+        return run_task(*args)
+    torch.set_num_threads(1)  # process-wide: in a worker's thread it stays (its tasks all want one)
+    if threading.current_thread() is not threading.main_thread():
+        return run_task(*args)
+    try:
+        return run_task(*args)
+    finally:  # this process's own loop (workers=1): give the caller its threads back
+        torch.set_num_threads(threads)
 
 
 def _worker_init() -> None:
