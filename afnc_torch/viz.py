@@ -268,6 +268,36 @@ def _hparam_value(v):
     return str(v)
 
 
+def add_hparams(writer, hparams: dict, metrics: dict) -> None:
+    """HParams into ``writer``'s own run (one event file), bools as bools.
+
+    ``SummaryWriter.add_hparams`` stores a bool as the number 1/0 (it tests ``int`` first) and writes
+    into a second event file; this writes the same three summaries with each bool's value and type
+    made boolean, then the metrics as scalars (the HParams tab reads them from the run's scalars).
+    """
+    from tensorboard.plugins.hparams import plugin_data_pb2
+    from tensorboard.plugins.hparams.api_pb2 import DataType
+    from torch.utils.tensorboard.summary import hparams as hparams_summaries
+
+    exp, ssi, sei = hparams_summaries(hparams, metrics)
+    bools = {k: v for k, v in hparams.items() if isinstance(v, bool)}
+    if bools:
+        data = plugin_data_pb2.HParamsPluginData.FromString(ssi.value[0].metadata.plugin_data.content)
+        for k, v in bools.items():
+            data.session_start_info.hparams[k].bool_value = v
+        ssi.value[0].metadata.plugin_data.content = data.SerializeToString()
+        data = plugin_data_pb2.HParamsPluginData.FromString(exp.value[0].metadata.plugin_data.content)
+        for info in data.experiment.hparam_infos:
+            if info.name in bools:
+                info.type = DataType.Value("DATA_TYPE_BOOL")
+        exp.value[0].metadata.plugin_data.content = data.SerializeToString()
+    fw = writer._get_file_writer()
+    for summary in (exp, ssi, sei):
+        fw.add_summary(summary)
+    for k, v in metrics.items():
+        writer.add_scalar(k, v)
+
+
 def _applies(key: str, prefix: str) -> bool:
     return key == prefix or (prefix.endswith(".") and key.startswith(prefix)) or key.startswith(prefix + "[")
 
@@ -340,7 +370,7 @@ def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict, snapshots=None)
         if rmse.shape[0] >= 3:
             metrics["hparam/rmse_q1_trial3"] = float(rmse[2, 0])
             metrics["hparam/rmse_q2_trial3"] = float(rmse[2, 1])
-        writer.add_hparams(reproduce_hparams(cfg), metrics, run_name=".")
+        add_hparams(writer, reproduce_hparams(cfg), metrics)
     finally:
         writer.close()
     return paths
@@ -437,7 +467,7 @@ def write_fit_run(run, config: dict, history, model, input_min, input_max, summa
         writer.add_text("config", config_text(config), 0)
         writer.add_figure("figures/membership", plot_membership_functions(model, input_min, input_max, names))
         hp = _flat(config.get("gfnn", {})) if hparams is None else hparams
-        writer.add_hparams({k: _hparam_value(v) for k, v in hp.items()}, metrics, run_name=".")
+        add_hparams(writer, {k: _hparam_value(v) for k, v in hp.items()}, metrics)
     finally:
         writer.close()
     return run

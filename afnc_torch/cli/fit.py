@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         out = run_dir(args.logdir, "fit", args.tag)
         with removing_on_failure(out):
             jsonio.write_json(out / "config.json", config)
-            jsonio.write_json(out / "summary.json", result)
+            jsonio.write_json(out / "summary.json", summary)
             write_fit_run(out, config, history, model, learner.input_min, learner.input_max, flat,
                           names=names, snapshots=snaps, hparams=hparams)
         print(f"  run written to {out}")
