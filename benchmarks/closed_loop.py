@@ -18,7 +18,6 @@ TensorBoard, figures; target <= 30 s).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import tempfile
@@ -27,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from afnc_torch import jsonio
 from afnc_torch.experiment import ReproduceConfig, apply_override, build
 from afnc_torch.simulate import simulate
 
@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"torch": torch.__version__, "threads": args.threads, "machine": platform.machine(),
             "cpus": os.cpu_count(), "load": os.getloadavg(), "duration": args.duration}
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    jsonio.write_json(out, {"meta": meta, "rows": rows})
     return 0
 
 

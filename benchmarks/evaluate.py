@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -123,11 +122,12 @@ def main(argv=None) -> int:
               f"median {verdict[med >= 5e6]} ({med:.3g})")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"rows": rows, "rules": model.num_rules, "torch": torch.__version__,
+    from afnc_torch import jsonio
+    jsonio.write_json(out, {"rows": rows, "rules": model.num_rules, "torch": torch.__version__,
                                "load_average": os.getloadavg(),
                                "threads": torch.get_num_threads(), "machine": platform.machine(),
                                "steps": args.steps, "dtype": args.dtype, "group": args.group,
-                               "repeat": args.repeat}, indent=2) + "\n")
+                               "repeat": args.repeat})
     return 0
 
 

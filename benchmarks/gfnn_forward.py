@@ -9,14 +9,13 @@ Python loop over torch ops (the "one module per rule" pattern of weaker fuzzy re
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
 
 import torch
 
-from afnc_torch import GFNN
+from afnc_torch import GFNN, jsonio
 
 
 def loop_forward(x, centers, widths, weight):
@@ -89,10 +88,9 @@ def main(argv=None):
               f"{q['forward_speedup']:6.1f} {q['regressor']:12.3g} {q['regressor_loop']:11.3g} "
               f"{q['regressor_speedup']:6.1f}")
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump({"benchmark": "gfnn_forward", "torch": torch.__version__, "machine": platform.machine(),
-                   "threads": torch.get_num_threads(), "dtype": "float32", "r": r, "s": s, "rows": rows},
-                  f, indent=2)
+    jsonio.write_json(args.out, {"benchmark": "gfnn_forward", "torch": torch.__version__,
+                                 "machine": platform.machine(), "threads": torch.get_num_threads(),
+                                 "dtype": "float32", "r": r, "s": s, "rows": rows})
     print(f"wrote {args.out}")
     return 0
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import json
 import math
 import os
 import resource
@@ -36,7 +35,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from afnc_torch import GFNN, GFNNConfig, GFNNLearner  # noqa: E402
+from afnc_torch import GFNN, GFNNConfig, GFNNLearner, jsonio  # noqa: E402
 from afnc_torch.datasets import dsi_reference  # noqa: E402
 from afnc_torch.learning import case_counts  # noqa: E402
 
@@ -479,7 +478,7 @@ def main(argv=None) -> int:
     out["loadavg_end"] = os.getloadavg()
     path = Path(__file__).resolve().parent / "results" / "learner.json"
     path.parent.mkdir(exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
+    jsonio.write_json(path, out)
     print(f"\nwritten {path}; load average {out['loadavg_start']} -> {out['loadavg_end']}")
     return 0
 

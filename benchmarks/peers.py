@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import sys
 import time
@@ -33,7 +32,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from afnc_torch import GFNN, GFNNConfig, GFNNLearner  # noqa: E402
+from afnc_torch import GFNN, GFNNConfig, GFNNLearner, jsonio  # noqa: E402
 from afnc_torch.datasets import dsi_plant, mackey_glass_delay  # noqa: E402
 
 torch.set_num_threads(1)
@@ -231,7 +230,7 @@ def main(argv=None) -> int:
     out["loadavg_end"] = os.getloadavg()
     path = Path(__file__).resolve().parent / "results" / "peers.json"
     path.parent.mkdir(exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
+    jsonio.write_json(path, out)
     print(f"\nwritten {path}")
     return 0
 

@@ -15,7 +15,6 @@ suffer most (each parallel op waits for both threads); ``--threads 1`` gives ste
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -24,7 +23,7 @@ import time
 
 import torch
 
-from afnc_torch import TwoLinkArm
+from afnc_torch import TwoLinkArm, jsonio
 
 
 def baseline_factory(arm: TwoLinkArm, closed_form: bool = False):
@@ -166,8 +165,7 @@ def main(argv=None) -> int:
         dt=dt,
     )
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(dict(meta=meta, rows=rows), f, indent=2)
+    jsonio.write_json(args.out, dict(meta=meta, rows=rows))
     print(f"\nwrote {args.out}; load average {meta['loadavg']}")
     return 0 if all(math.isfinite(r["max_abs_diff"]) for r in rows) else 1
 

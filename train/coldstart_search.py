@@ -13,7 +13,6 @@ disturbance.scale=0.95/1.05). One JSON line per run in --out.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch
 
 torch.set_num_threads(1)
 
+from afnc_torch import jsonio  # noqa: E402
 from afnc_torch.experiment import ReproduceConfig, apply_override, run  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -121,7 +121,7 @@ def main(argv=None):
                 runs += [(pp[0], v + pp) for pp in PERTURB]
             for tag, ov in runs:
                 row = one(ov, tag)
-                f.write(json.dumps(row) + "\n")
+                f.write(jsonio.dumps(row, indent=None))
                 f.flush()
                 print(fmt(row), flush=True)
     return 0
@@ -225,7 +225,7 @@ def random_search(a):
         for _ in range(a.random):
             v = base + sample(rng, space)
             row = one(v, "nominal")
-            f.write(json.dumps(row) + "\n")
+            f.write(jsonio.dumps(row, indent=None))
             f.flush()
             print(fmt(row), flush=True)
             if "error" in row or row["first_trial_all_le_0.05"] is None:
@@ -233,7 +233,7 @@ def random_search(a):
             if row["first_trial_all_le_0.05"] <= int(lim_ok) and row["t10_max"] <= float(lim_t10):
                 for pp in PERTURB:
                     r2 = one(v + pp, pp[0])
-                    f.write(json.dumps(r2) + "\n")
+                    f.write(jsonio.dumps(r2, indent=None))
                     f.flush()
                     print(fmt(r2), flush=True)
                     if "error" in r2 or r2["t10_max"] > 0.2:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import sys
 import time
 from pathlib import Path
@@ -64,7 +63,8 @@ def main(argv=None) -> int:
         print(f"{name:<24}" + "".join(f"{c:>18}" for c in cells))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+        from afnc_torch import jsonio
+        jsonio.write_json(args.out, out)
     return 0
 
 

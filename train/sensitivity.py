@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import math
 import multiprocessing as mp
 import sys
@@ -160,7 +159,9 @@ def main(argv=None) -> int:
     if not variants:
         variants = [[]]
     variants = [args.base + v for v in variants]
-    base = json.loads(Path(args.config).read_text()) if args.config else None
+    from afnc_torch import jsonio
+
+    base = jsonio.read_json(args.config) if args.config else None
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     warm = "nominal" if args.warm_nominal else args.warm
@@ -168,7 +169,7 @@ def main(argv=None) -> int:
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, args.jobs)) as pool, out.open("a") as f:
         for row in pool.imap(run_variant, jobs):
-            f.write(json.dumps(row) + "\n")
+            f.write(jsonio.dumps(row, indent=None))
             f.flush()
             print(_fmt(row), flush=True)
     return 0

@@ -146,7 +146,8 @@ def main(argv=None) -> int:
             print(f"{name:45s} {r[0][0]:.3f} / {r[0][1]:.3f}   {r[1][0]:.3f} / {r[1][1]:.3f}")
         if args.out:
             Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.out).write_text(json.dumps({"init": args.init, "transient": rows}, indent=2) + "\n")
+            from afnc_torch import jsonio
+            jsonio.write_json(args.out, {"init": args.init, "transient": rows})
         return 0
     results = {}
     for name in args.variants.split(","):
@@ -190,7 +191,8 @@ def main(argv=None) -> int:
                               "lower_every_trial_worse_joint": lower}
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"init": args.init, "results": results}, indent=2) + "\n")
+        from afnc_torch import jsonio
+        jsonio.write_json(args.out, {"init": args.init, "results": results})
     return 0
 
 
