@@ -1,7 +1,8 @@
 """``afnc compare``: PD alone, PD + exact inverse-dynamics feed-forward, a fixed RBF grid with the same
 adaptive law, and the AFNC, on the same task and harness. Prints and writes a table (per-trial RMSE,
 control effort, parameters, wall time) and overlays all four in one TensorBoard run (tags prefixed by
-the controller's name)."""
+the controller's name; the networks' parameters as histograms; the config as text) under
+``<logdir>/compare/<timestamp>[_<tag>]/``."""
 
 from __future__ import annotations
 
@@ -69,12 +70,16 @@ def run_command(args) -> int:
             writer.add_text("config", viz.config_text(cfg.to_dict()), 0)
             for name in names:
                 t0 = time.perf_counter()
+                snaps = viz.StructureSnapshots(dt=cfg.dt)
                 with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc=name) as bar:
-                    rec, ctrl = run(cfg, name, callback=bar.callback)
+                    rec, ctrl = run(cfg, name, callback=snaps.chain(bar.callback),
+                                    on_build=snaps.watch_controller)
+                snaps.final(rec.steps)
                 row = summarize(rec, ctrl, time.perf_counter() - t0)
                 row["controller"] = name
                 rows.append(row)
                 viz.write_scalars(writer, rec, prefix=f"{name}/")
+                snaps.write(writer, prefix=f"{name}/")  # the network's parameters (afnc, rbf_grid)
         finally:
             writer.close()
         table = _table(rows)

@@ -1,8 +1,10 @@
 """``afnc reproduce``: the paper's section 5 (two-link arm, ellipse, disturbances) in one command.
 
-Writes ``<logdir>/reproduce/<timestamp>/``: TensorBoard events (rules, errors, torques, weight norms and
-bounds, case counts, figures, hparams), the PNG figures of Figs. 4-7, ``config.json`` (reusable with
-``--config``) and ``summary.json``.
+Writes ``<logdir>/reproduce/<timestamp>[_<tag>]/``: TensorBoard events (q, q_d, errors, torques, rules,
+weight norms, bounds and their ratio, case counts, the network's parameters as histograms at structure
+changes, the config as text, figures, HParams), the PNG figures of Figs. 4-7, ``config.json`` (standard
+JSON, reusable with ``--config``) and ``summary.json``. The settings are checked (and the plant and the
+controller built once) before the directory is created; a run that fails midway is removed.
 """
 
 from __future__ import annotations
