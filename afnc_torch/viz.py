@@ -57,6 +57,26 @@ def progress(total: int, desc: str = ""):
         bar.close()
 
 
+def save_figure(fig, path, writer=None, tag: str | None = None, dpi: int = 110) -> None:
+    """Render ``fig`` once: the PNG file at ``path`` and (with a writer) the same image under ``tag``
+    (``add_figure`` would draw it a second time); closes the figure."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png", dpi=dpi)
+    finally:
+        plt.close(fig)
+    data = buf.getvalue()
+    Path(path).write_bytes(data)
+    if writer is not None:
+        img = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+        writer.add_image(tag, img, 0, dataformats="HWC")
+
+
 def figure_rules(rec):
     """Fig. 4: number of fuzzy rules over time."""
     fig, ax = plt.subplots(figsize=(6, 3))
@@ -358,9 +378,8 @@ def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict, snapshots=None)
         paths = []
         for name, fig in figs.items():
             path = out / f"{name}.png"
-            fig.savefig(path, dpi=110)
+            save_figure(fig, path, writer, f"figures/{name}")
             paths.append(path)
-            writer.add_figure(f"figures/{name}", fig, 0)  # closes the figure
         rmse = rec.trial_rmse[:, 0]
         metrics = {
             "hparam/final_rules": float(summary["final_rules"]),

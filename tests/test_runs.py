@@ -259,3 +259,12 @@ def test_fig6_plots_the_ratio_to_the_bound_with_its_caption():
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+
+
+def test_python_dash_m_runs_the_cli():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "afnc_torch.cli", "--version"], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.startswith("afnc-torch ")
