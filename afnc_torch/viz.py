@@ -335,6 +335,24 @@ _APPLIES = {
 _APPLIES["pd_exact_ff"] = _APPLIES["pd"]
 
 
+def gfnn_applicable(d: dict) -> dict:
+    """The entries of a GFNNConfig dict that apply to its mode and schedule (for HParams).
+
+    Recursive mode uses no ``lstsq`` or ``first_rule_regressor``; batch mode no ``forgetting``,
+    ``window`` or ``rls_*``; "three_phase" no ``beta``, ``gamma``, ``k_w``; "exponential" no ``n_samples``.
+    """
+    skip = set()
+    if d.get("consequents", "batch") == "recursive":
+        skip |= {"lstsq", "first_rule_regressor"}
+    else:
+        skip |= {"forgetting", "window", "rls_p0", "rls_trace_max", "rls_refit"}
+    if d.get("schedule", "three_phase") == "three_phase":
+        skip |= {"beta", "gamma", "k_w"}
+    else:
+        skip |= {"n_samples"}
+    return {k: v for k, v in d.items() if k not in skip}
+
+
 def reproduce_hparams(cfg, controller: str | None = None) -> dict:
     """HParams of one ``afnc reproduce``/``compare`` run: the settings that apply to ``controller``
     (default ``cfg.controller``), with their real types; the plant parameters left to the URDF get
@@ -342,6 +360,7 @@ def reproduce_hparams(cfg, controller: str | None = None) -> dict:
     from .plants import TwoLinkArm
 
     d = cfg.to_dict()
+    d["afnc"]["gfnn"] = gfnn_applicable(d["afnc"]["gfnn"])
     urdf = TwoLinkArm()
     for name, v in list(d["plant"].items()):
         if v is None and hasattr(urdf, name):
@@ -485,7 +504,7 @@ def write_fit_run(run, config: dict, history, model, input_min, input_max, summa
             snapshots.write(writer)
         writer.add_text("config", config_text(config), 0)
         writer.add_figure("figures/membership", plot_membership_functions(model, input_min, input_max, names))
-        hp = _flat(config.get("gfnn", {})) if hparams is None else hparams
+        hp = _flat(gfnn_applicable(config.get("gfnn", {}))) if hparams is None else hparams
         add_hparams(writer, {k: _hparam_value(v) for k, v in hp.items()}, metrics)
     finally:
         writer.close()

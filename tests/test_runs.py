@@ -99,6 +99,13 @@ def test_reproduce_run_layout_events_and_config_round_trip(tmp_path, capsys):
     assert "None" not in hp.values() and "none" not in hp.values()
     assert hp["plant.me"] == pytest.approx(2.0) and hp["afnc.kappa"] == 14.0  # the URDF's payload mass
     assert hp["afnc.learn"] is True and hp["afnc.gfnn.rls_refit"] is True  # booleans, not 1.0
+    assert "afnc.gfnn.beta" in hp and "afnc.gfnn.window" in hp  # recursive learner, exponential schedule
+    from afnc_torch.viz import gfnn_applicable
+
+    d = {"consequents": "recursive", "lstsq": "basic", "window": 5, "schedule": "exponential", "n_samples": 9,
+         "beta": 0.9}
+    kept = {"consequents": "recursive", "window": 5, "schedule": "exponential", "beta": 0.9}
+    assert gfnn_applicable(d) == kept
     assert hp["gains.K2[0]"] == 25.0 and hp["controller"] == "afnc"
     for png in ("fig4_rules", "fig5_membership", "fig6_weight_norms", "fig7_tracking"):
         assert (run / f"{png}.png").stat().st_size > 1000
@@ -128,6 +135,8 @@ def test_every_command_writes_its_run_in_the_layout(tmp_path, capsys, argv):
     if argv[0] == "fit":
         hp = _hparams(ea)
         assert hp["gfnn.lstsq"] == "minnorm" and hp["gfnn.scale_inputs"] is False
+        # batch mode, three-phase schedule: the recursive and exponential settings do not apply
+        assert not {"gfnn.window", "gfnn.rls_refit", "gfnn.forgetting", "gfnn.beta"} & set(hp)
         rules = [s.value for s in ea.Scalars("network/rules")]
         assert rules[0] == 0 and rules[-1] == 6  # dsi: 0 rules before the first sample, 6 at the end
     if argv[0] == "demo":

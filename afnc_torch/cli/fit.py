@@ -143,8 +143,10 @@ def run(args: argparse.Namespace) -> int:
         config = {"gfnn": result["config"], "data": args.data, "test": args.test, "inputs": args.inputs,
                   "targets": args.targets, "order": args.order, "normalize": args.normalize,
                   "dtype": args.dtype}
-        hparams = {**{f"gfnn.{k}": v for k, v in config["gfnn"].items() if v is not None and
-                      not isinstance(v, (list, tuple, dict))},
+        from ..viz import gfnn_applicable
+
+        hparams = {**{f"gfnn.{k}": v for k, v in gfnn_applicable(config["gfnn"]).items()
+                      if v is not None and not isinstance(v, (list, tuple, dict))},
                    "order": args.order, "normalize": args.normalize, "dtype": args.dtype}
         out = run_dir(args.logdir, "fit", args.tag)
         with removing_on_failure(out):
