@@ -58,6 +58,26 @@ def progress(total: int, desc: str = ""):
         bar.close()
 
 
+def save_figure(fig, path, writer=None, tag: str | None = None, dpi: int = 110) -> None:
+    """Render ``fig`` once: the PNG file at ``path`` and (with a writer) the same image under ``tag``
+    (``add_figure`` would draw it a second time); closes the figure."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png", dpi=dpi)
+    finally:
+        plt.close(fig)
+    data = buf.getvalue()
+    Path(path).write_bytes(data)
+    if writer is not None:
+        img = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+        writer.add_image(tag, img, 0, dataformats="HWC")
+
+
 def figure_rules(rec):
     """Fig. 4: number of fuzzy rules over time."""
     fig, ax = plt.subplots(figsize=(6, 3))
@@ -301,6 +321,36 @@ def _hparam_value(v):
     return str(v)
 
 
+def add_hparams(writer, hparams: dict, metrics: dict) -> None:
+    """HParams into ``writer``'s own run (one event file), bools as bools.
+
+    ``SummaryWriter.add_hparams`` stores a bool as the number 1/0 (it tests ``int`` first) and writes
+    into a second event file; this writes the same three summaries with each bool's value and type
+    made boolean, then the metrics as scalars (the HParams tab reads them from the run's scalars).
+    """
+    from tensorboard.plugins.hparams import plugin_data_pb2
+    from tensorboard.plugins.hparams.api_pb2 import DataType
+    from torch.utils.tensorboard.summary import hparams as hparams_summaries
+
+    exp, ssi, sei = hparams_summaries(hparams, metrics)
+    bools = {k: v for k, v in hparams.items() if isinstance(v, bool)}
+    if bools:
+        data = plugin_data_pb2.HParamsPluginData.FromString(ssi.value[0].metadata.plugin_data.content)
+        for k, v in bools.items():
+            data.session_start_info.hparams[k].bool_value = v
+        ssi.value[0].metadata.plugin_data.content = data.SerializeToString()
+        data = plugin_data_pb2.HParamsPluginData.FromString(exp.value[0].metadata.plugin_data.content)
+        for info in data.experiment.hparam_infos:
+            if info.name in bools:
+                info.type = DataType.Value("DATA_TYPE_BOOL")
+        exp.value[0].metadata.plugin_data.content = data.SerializeToString()
+    fw = writer._get_file_writer()
+    for summary in (exp, ssi, sei):
+        fw.add_summary(summary)
+    for k, v in metrics.items():
+        writer.add_scalar(k, v)
+
+
 def _applies(key: str, prefix: str) -> bool:
     return key == prefix or (prefix.endswith(".") and key.startswith(prefix)) or key.startswith(prefix + "[")
 
@@ -318,6 +368,24 @@ _APPLIES = {
 _APPLIES["pd_exact_ff"] = _APPLIES["pd"]
 
 
+def gfnn_applicable(d: dict) -> dict:
+    """The entries of a GFNNConfig dict that apply to its mode and schedule (for HParams).
+
+    Recursive mode uses no ``lstsq`` or ``first_rule_regressor``; batch mode no ``forgetting``,
+    ``window`` or ``rls_*``; "three_phase" no ``beta``, ``gamma``, ``k_w``; "exponential" no ``n_samples``.
+    """
+    skip = set()
+    if d.get("consequents", "batch") == "recursive":
+        skip |= {"lstsq", "first_rule_regressor"}
+    else:
+        skip |= {"forgetting", "window", "rls_p0", "rls_trace_max", "rls_refit"}
+    if d.get("schedule", "three_phase") == "three_phase":
+        skip |= {"beta", "gamma", "k_w"}
+    else:
+        skip |= {"n_samples"}
+    return {k: v for k, v in d.items() if k not in skip}
+
+
 def reproduce_hparams(cfg, controller: str | None = None) -> dict:
     """HParams of one ``afnc reproduce``/``compare`` run: the settings that apply to ``controller``
     (default ``cfg.controller``), with their real types; the plant parameters left to the URDF get
@@ -325,6 +393,7 @@ def reproduce_hparams(cfg, controller: str | None = None) -> dict:
     from .plants import TwoLinkArm
 
     d = cfg.to_dict()
+    d["afnc"]["gfnn"] = gfnn_applicable(d["afnc"]["gfnn"])
     urdf = TwoLinkArm()
     for name, v in list(d["plant"].items()):
         if v is None and hasattr(urdf, name):
@@ -361,9 +430,8 @@ def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict, snapshots=None)
         paths = []
         for name, fig in figs.items():
             path = out / f"{name}.png"
-            fig.savefig(path, dpi=110)
+            save_figure(fig, path, writer, f"figures/{name}")
             paths.append(path)
-            writer.add_figure(f"figures/{name}", fig, 0)  # closes the figure
         rmse = rec.trial_rmse[:, 0]
         metrics = {
             "hparam/final_rules": float(summary["final_rules"]),
@@ -373,7 +441,7 @@ def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict, snapshots=None)
         if rmse.shape[0] >= 3:
             metrics["hparam/rmse_q1_trial3"] = float(rmse[2, 0])
             metrics["hparam/rmse_q2_trial3"] = float(rmse[2, 1])
-        writer.add_hparams(reproduce_hparams(cfg), metrics, run_name=".")
+        add_hparams(writer, reproduce_hparams(cfg), metrics)
     finally:
         writer.close()
     return paths
@@ -469,8 +537,8 @@ def write_fit_run(run, config: dict, history, model, input_min, input_max, summa
             snapshots.write(writer)
         writer.add_text("config", config_text(config), 0)
         writer.add_figure("figures/membership", plot_membership_functions(model, input_min, input_max, names))
-        hp = _flat(config.get("gfnn", {})) if hparams is None else hparams
-        writer.add_hparams({k: _hparam_value(v) for k, v in hp.items()}, metrics, run_name=".")
+        hp = _flat(gfnn_applicable(config.get("gfnn", {}))) if hparams is None else hparams
+        add_hparams(writer, {k: _hparam_value(v) for k, v in hp.items()}, metrics)
     finally:
         writer.close()
     return run
