@@ -70,19 +70,16 @@ def dumps(obj: Any, *, indent: int | None = 2) -> str:
     return json.dumps(encode(obj), indent=indent, allow_nan=False) + "\n"
 
 
-def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> Path:
-    """Write ``obj`` as standard JSON to ``path`` atomically (temporary file, then ``os.replace``).
-
-    The parent folder is created if needed. Raises TypeError (nothing written) for a value JSON cannot
-    hold. Returns the path.
-    """
-    text = dumps(obj, indent=indent)  # fails here, before anything is written
+def atomic_write(path: str | os.PathLike, write) -> Path:
+    """Call ``write(tmp_path)`` on a temporary file beside ``path``, then move it onto ``path``
+    (``os.replace``: readers see the old file or the whole new one, never a part). The parent folder is
+    created if needed; on any error the temporary file is removed and nothing replaces ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        write(tmp)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual permissions
@@ -92,6 +89,21 @@ def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> 
             os.unlink(tmp)
         raise
     return path
+
+
+def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> Path:
+    """Write ``obj`` as standard JSON to ``path`` atomically (temporary file, then ``os.replace``).
+
+    The parent folder is created if needed. Raises TypeError (nothing written) for a value JSON cannot
+    hold. Returns the path.
+    """
+    text = dumps(obj, indent=indent)  # fails here, before anything is written
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+
+    return atomic_write(path, write)
 
 
 def decode(obj: Any) -> Any:
