@@ -15,6 +15,7 @@ from .learning import GFNNConfig, GFNNLearner, StepRecord
 from .lyapunov import lyap
 from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
 from .plants import INTEGRATORS, CompanionSystem, TwoLinkArm
+from .refinement import RefineConfig, RefineResult, refine
 from .simulate import SimulationRecord, simulate
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
@@ -44,6 +45,9 @@ __all__ = [
     "FineTuneConfig",
     "TrainConfig",
     "train_inverse",
+    "refine",
+    "RefineConfig",
+    "RefineResult",
     "PopulationConfig",
     "evaluate_population",
     "AdaptiveLaw",

@@ -223,6 +223,11 @@ class TrainConfig:
         lstsq: "minnorm" or "basic" for the final least squares. ridge: Tikhonov term (>= 0) on the
             consequents, in the units of Phi^T Phi.
         finetune: None for no gradient fine-tune.
+        refine: None, or :class:`~afnc_torch.refine.RefineConfig` fields as a dict: after the least squares,
+            the hybrid refinement (:func:`afnc_torch.refine`) of the exported model, streamed over the
+            training data, with early stopping on ``validation``.
+        validation: the refinement's validation data (a seed of its own; not the held-out data, which
+            stays unseen by every choice).
         normalize: the G-FNN's output normalisation (spec §1; must match the network it warm-starts).
         dtype: "float32" or "float64" for learning (the export keeps it).
     """
@@ -236,6 +241,10 @@ class TrainConfig:
     lstsq: str = "minnorm"
     ridge: float = 1e-6
     finetune: FineTuneConfig | None = dataclasses.field(default_factory=FineTuneConfig)
+    refine: dict[str, Any] | None = None
+    validation: ExcitationConfig = dataclasses.field(
+        default_factory=lambda: ExcitationConfig(arms=16, duration=4.0, seed=777)
+    )
     normalize: bool = False
     dtype: str = "float64"
 
@@ -246,6 +255,14 @@ class TrainConfig:
             self.heldout = ExcitationConfig(**self.heldout)
         if isinstance(self.finetune, dict):
             self.finetune = FineTuneConfig(**self.finetune)
+        if isinstance(self.validation, dict):
+            self.validation = ExcitationConfig(**self.validation)
+        if self.refine is not None:
+            from .refinement import RefineConfig
+
+            if not isinstance(self.refine, dict):
+                raise ValueError("refine must be a dict of RefineConfig fields or None")
+            RefineConfig(**self.refine)  # validates
         if isinstance(self.structure_samples, bool) or not isinstance(self.structure_samples, int) \
                 or self.structure_samples < 1:
             raise ValueError(f"structure_samples must be a positive int, got {self.structure_samples!r}")
@@ -665,6 +682,28 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
             "ellipse_rmse": torque_rmse(model, ellipse),
         },
     }
+    if config.refine is not None:
+        from .refinement import RefineConfig, refine
+
+        rcfg = RefineConfig(**config.refine)
+        val_data = list(excitation_chunks(config.validation, plant=plant, dtype=dtype))  # small: kept
+        t0 = time.perf_counter()
+
+        def report(epoch, info):
+            if callback:
+                callback("refine", epoch, rcfg.epochs, info)
+
+        res = refine(model, chunks, None, epochs=rcfg.epochs, validation=lambda: val_data, config=rcfg,
+                     callback=report)
+        timings["refine_s"] = time.perf_counter() - t0
+        metrics["refine"] = {
+            "epochs": res.epochs, "best_epoch": res.best_epoch, "stopped_early": res.stopped_early,
+            "val_rmse": res.val_rmse, "pairs_per_second": res.pairs_per_second,
+            "seconds_per_epoch": res.seconds / max(res.epochs, 1),
+            "train_rmse": torque_rmse(model, chunks()),
+            "heldout_rmse": torque_rmse(model, held_data),
+            "ellipse_rmse": torque_rmse(model, ellipse),
+        }
     finetuned, ft_hist = None, None
     if config.finetune is not None:
         import copy

@@ -38,6 +38,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--normalize", action="store_true", help="normalised output (D-FNN style)")
     p.add_argument("--dtype", default="float64", choices=("float32", "float64"))
     p.add_argument("--save", metavar="MODEL.pt", help="save network and learner state (torch.save)")
+    p.add_argument("--refine", type=int, metavar="EPOCHS", default=None,
+                   help="after the one pass, refine every parameter for up to EPOCHS epochs "
+                        "(afnc_torch.refine: least squares for the consequents alternating with "
+                        "gradient steps on centres and widths); settings from the config's 'refine' object")
+    p.add_argument("--validation", type=int, metavar="N", default=0,
+                   help="hold the last N training samples out of everything for validation (with --refine: "
+                        "early stopping on them; default 0: none)")
     p.set_defaults(func=run)
 
 
@@ -109,19 +116,51 @@ def _metrics(model, x, t) -> dict[str, float]:
     return out
 
 
+def split_config(cfg_dict) -> tuple[dict, dict, dict]:
+    """(GFNNConfig fields, network options, RefineConfig fields) of a --config object: either GFNNConfig
+    fields alone, or {"gfnn": {...}, "network": {"order", "normalize"}, "refine": {...}} (plus an optional
+    free-form "selection" note)."""
+    if not isinstance(cfg_dict, dict):
+        raise ValueError("--config must be a JSON object")
+    if "gfnn" not in cfg_dict:
+        return cfg_dict, {}, {}
+    extra = set(cfg_dict) - {"gfnn", "network", "refine", "selection"}
+    if extra:
+        raise ValueError(f"unknown config keys {sorted(extra)} (expected gfnn, network, refine, selection)")
+    network = dict(cfg_dict.get("network") or {})
+    bad = set(network) - {"order", "normalize"}
+    if bad:
+        raise ValueError(f"unknown network options {sorted(bad)} (expected order, normalize)")
+    return dict(cfg_dict["gfnn"]), network, dict(cfg_dict.get("refine") or {})
+
+
 def run(args: argparse.Namespace) -> int:
     from .. import GFNN, GFNNConfig, GFNNLearner
     from ..learning import case_counts
 
     dtype = getattr(torch, args.dtype)
     cfg_dict = read_json(args.config) if args.config else {}
-    cfg = GFNNConfig.from_dict(cfg_dict)
+    gfnn_dict, network, refine_dict = split_config(cfg_dict)
+    cfg = GFNNConfig.from_dict(gfnn_dict)
+    refine_cfg = None
+    if args.refine is not None:
+        from ..refinement import RefineConfig
+
+        refine_cfg = RefineConfig(**{**refine_dict, "epochs": args.refine})
     x, t, x_te, t_te = _load(args.data, args, dtype)
     if args.test:
         x_te, t_te = _load(args.test, args, dtype, test=True)
     if x_te is not None and x_te.shape[1] != x.shape[1]:
         raise ValueError(f"test inputs have {x_te.shape[1]} columns, training inputs {x.shape[1]}")
-    model = GFNN(x.shape[1], t.shape[1], order=args.order, normalize=args.normalize, dtype=dtype)
+    if args.validation < 0 or args.validation >= x.shape[0]:
+        raise ValueError(f"--validation must be in 0..{x.shape[0] - 1}, got {args.validation}")
+    x_val = t_val = None
+    if args.validation:
+        x, x_val = x[:-args.validation], x[-args.validation:]
+        t, t_val = t[:-args.validation], t[-args.validation:]
+    order = args.order if args.order != 1 else int(network.get("order", 1))
+    normalize = bool(args.normalize or network.get("normalize", False))
+    model = GFNN(x.shape[1], t.shape[1], order=order, normalize=normalize, dtype=dtype)
     learner = GFNNLearner(model, cfg)
 
     from tqdm import tqdm
@@ -130,6 +169,18 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         history = learner.fit(x, t, progress=lambda i, n, rec: bar.update(1))
         elapsed = time.perf_counter() - t0
+    refined = None
+    if refine_cfg is not None:
+        from ..refinement import refine
+
+        online = {f"train_{k}": v for k, v in _metrics(model, x, t).items()}
+        if x_te is not None:
+            online.update({f"test_{k}": v for k, v in _metrics(model, x_te, t_te).items()})
+        with tqdm(total=refine_cfg.epochs, desc="refine", unit="epoch", disable=None, leave=False) as bar:
+            res = refine(model, x, t, epochs=refine_cfg.epochs, config=refine_cfg,
+                         validation=None if x_val is None else (x_val, t_val),
+                         callback=lambda e, info: bar.update(1) if e else None)
+        refined = {"config": dataclasses.asdict(refine_cfg), "online_one_pass": online, **res.to_dict()}
     summary = {
         "rules": model.num_rules,
         "samples": int(x.shape[0]),
@@ -137,7 +188,10 @@ def run(args: argparse.Namespace) -> int:
         **{f"train_{k}": v for k, v in _metrics(model, x, t).items()},
         **({f"test_{k}": v for k, v in _metrics(model, x_te, t_te).items()} if x_te is not None else {}),
         "cases": case_counts(history),
+        **({f"val_{k}": v for k, v in _metrics(model, x_val, t_val).items()} if x_val is not None else {}),
     }
+    if refined is not None:
+        summary["refined"] = True
     print(f"G-FNN: {summary['rules']} rules after {summary['samples']} samples "
           f"({summary['ms_per_sample']:.3f} ms per sample, {cfg.consequents}, lstsq={cfg.lstsq})")
     for key in ("train_rmse", "train_ape_percent", "test_rmse", "test_ape_percent"):
@@ -149,6 +203,8 @@ def run(args: argparse.Namespace) -> int:
         "test": args.test,
         "config": dataclasses.asdict(cfg),
         "summary": summary,
+        "network": {"order": order, "normalize": normalize},
+        "refine": refined,
         "rules_over_samples": [rec.num_rules for rec in history],
         "centers": model.centers.tolist(),
         "widths": model.widths.tolist(),

@@ -52,6 +52,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--finetune-epochs", type=int, default=None, help="fine-tune passes over the data")
     p.add_argument("--export-finetuned", action="store_true",
                    help="also export the fine-tuned model as OUT_gd.safetensors/.json")
+    p.add_argument("--refine", type=int, metavar="EPOCHS", default=None,
+                   help="after the least squares, refine the exported model for up to EPOCHS epochs "
+                        "(afnc_torch.refine, streamed; early stopping on the config's validation data)")
     p.add_argument("--force", action="store_true",
                    help="replace an existing export at OUT (default: refuse, before any work)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
@@ -79,6 +82,8 @@ def build_config(args: argparse.Namespace):
             exc[key] = value
     cfg.excitation = ExcitationConfig(**{**exc, **shared})
     cfg.heldout = ExcitationConfig(**{**dataclasses.asdict(cfg.heldout), **shared})
+    if args.refine is not None:
+        cfg.refine = {**(cfg.refine or {}), "epochs": args.refine}
     if args.structure_samples is not None:
         cfg.structure_samples = args.structure_samples
     if args.max_rules is not None:
@@ -161,6 +166,10 @@ def run(args: argparse.Namespace) -> int:
             bar.set_postfix(rules=info["rules"])
             writer.add_scalar("structure/rules", info["rules"], done)
             writer.add_scalar("structure/a_priori_error", info["error"], done)
+        elif stage == "refine":
+            if info.get("val_rmse") is not None:
+                bar.set_postfix(val=f"{info['val_rmse']:.4g}")
+                writer.add_scalar("refine/val_rmse", info["val_rmse"], done)
         elif stage == "finetune":
             bar.set_postfix(loss=f"{info['loss']:.4g}")
             writer.add_scalar("finetune/loss", info["loss"], done)
@@ -169,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
     for b in bars.values():
         b.close()
     m = result.metrics
-    for model_name in ("least_squares", "finetune"):
+    for model_name in ("least_squares", "refine", "finetune"):
         if model_name not in m:
             continue
         for split in ("train_rmse", "heldout_rmse", "ellipse_rmse"):
@@ -198,6 +207,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{label:<16}{f(d['train_rmse']):>20}{f(d['heldout_rmse']):>20}{f(d['ellipse_rmse']):>20}")
 
     row("least squares", ls)
+    if "refine" in m:
+        row(f"refined ({m['refine']['best_epoch']} ep)", m["refine"])
     if "finetune" in m:
         row(f"GD ({m['finetune']['params']})", m["finetune"])
     print(f"wrote {st} ({st.stat().st_size} bytes), {card_path}, {ckpt}; TensorBoard: {run_dir}")

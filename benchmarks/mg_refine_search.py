@@ -1,0 +1,127 @@
+"""Settings of the refined G-FNN on Mackey-Glass, chosen on a validation split (never on the test part).
+
+    pip install optuna
+    python benchmarks/mg_refine_search.py [--trials 60] [--seed 0]
+
+Protocol (issue 12): the training part (500 samples, ``datasets.mackey_glass_delay``) is split into its
+first 400 samples (structure learning, least squares, gradient steps) and its last 100 (validation).
+Optuna (TPE, seeded) searches the G-FNN settings (e_min, k_err, k_mf, k_overlap, normalised output), the
+refinement's learning rate and ridge, with a budget of 16 rules; each trial runs the G-FNN algorithm on the
+400, then :func:`afnc_torch.refine` with early stopping on the 100, and scores the best validation RMSE.
+The best trial's settings, with its best epoch count as ``refine.epochs``, are written to
+``benchmarks/configs/mackey_glass.json``. Only then is the test part touched, once: the chosen settings
+are run by ``afnc fit`` on the whole training part (structure, then ``--refine EPOCHS`` epochs, no
+validation) and scored on the test part; the script prints that row and writes
+``benchmarks/results/mg_refine_search.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import torch  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from afnc_torch import GFNN, GFNNConfig, GFNNLearner  # noqa: E402
+from afnc_torch.datasets import mackey_glass_delay  # noqa: E402
+from afnc_torch.refinement import RefineConfig, refine  # noqa: E402
+
+torch.set_num_threads(1)
+F64 = torch.float64
+N_VAL = 100
+MAX_RULES = 16
+FIXED = dict(e_max=0.5, input_range=([0.0] * 4, [1.0] * 4), max_rules=MAX_RULES)
+
+
+def trial_settings(trial) -> tuple[dict, dict, dict]:
+    gfnn = dict(FIXED,
+                e_min=trial.suggest_float("e_min", 1e-3, 6e-3, log=True),
+                k_err=trial.suggest_float("k_err", 3e-5, 2e-3, log=True),
+                k_mf=trial.suggest_float("k_mf", 0.1, 0.4),
+                k_overlap=trial.suggest_float("k_overlap", 1.5, 3.0))
+    network = {"normalize": trial.suggest_categorical("normalize", [False, True])}
+    ref = dict(lr=trial.suggest_float("lr", 3e-3, 5e-2, log=True),
+               ridge=trial.suggest_float("ridge", 1e-10, 1e-4, log=True),
+               batch_size=400, patience=200, optimizer="adam")
+    return gfnn, network, ref
+
+
+def validate(gfnn: dict, network: dict, ref: dict, epochs: int) -> dict:
+    ds = mackey_glass_delay()
+    x, t = ds.x_train[:-N_VAL], ds.t_train[:-N_VAL]
+    xv, tv = ds.x_train[-N_VAL:], ds.t_train[-N_VAL:]
+    net = GFNN(4, 1, dtype=F64, **network)
+    GFNNLearner(net, GFNNConfig(**gfnn)).fit(x, t)
+    res = refine(net, x, t, epochs=epochs, validation=(xv, tv), config=RefineConfig(**ref))
+    return {"rules": net.num_rules, "val_rmse": min(res.val_rmse), "best_epoch": res.best_epoch,
+            "val_rmse_epoch0": res.val_rmse[0]}
+
+
+def main() -> int:
+    import optuna
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--trials", type=int, default=60)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-epochs", type=int, default=1500)
+    args = ap.parse_args()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    records = []
+
+    def objective(trial):
+        gfnn, network, ref = trial_settings(trial)
+        out = validate(gfnn, network, ref, args.max_epochs)
+        trial.set_user_attr("best_epoch", out["best_epoch"])
+        trial.set_user_attr("rules", out["rules"])
+        records.append({"number": trial.number, **trial.params, **out})
+        print(f"trial {trial.number:3d}: {out['rules']:2d} rules, val RMSE {out['val_rmse']:.5f} "
+              f"(epoch {out['best_epoch']})", flush=True)
+        return out["val_rmse"]
+
+    t0 = time.perf_counter()
+    study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=args.seed))
+    study.optimize(objective, n_trials=args.trials)
+    best = study.best_trial
+    gfnn, network, ref = trial_settings(optuna.trial.FixedTrial(best.params))
+    ref["epochs"] = max(1, int(best.user_attrs["best_epoch"]))
+    ref["patience"] = None
+    config = {
+        "gfnn": gfnn, "network": network, "refine": ref,
+        "selection": {
+            "protocol": f"structure, least squares and gradient steps on the first {500 - N_VAL} training "
+                        f"samples; validation RMSE on the last {N_VAL}; test part unused",
+            "search": f"optuna TPE, seed {args.seed}, {args.trials} trials (benchmarks/mg_refine_search.py)",
+            "val_rmse": best.value, "rules_on_split": best.user_attrs["rules"],
+            "epochs": "the best validation epoch; the final model runs them on the whole training part",
+        },
+    }
+    cfg_path = ROOT / "benchmarks" / "configs" / "mackey_glass.json"
+    cfg_path.parent.mkdir(parents=True, exist_ok=True)
+    cfg_path.write_text(json.dumps(config, indent=2, allow_nan=False) + "\n")
+    # the test part, once: the chosen settings through the CLI, on the whole training part
+    from afnc_torch.cli import main as afnc
+
+    out = ROOT / "benchmarks" / "results" / "mg_refined_fit.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    afnc(["fit", "mackey_glass", "--config", str(cfg_path), "--refine", str(ref["epochs"]),
+          "--out", str(out)])
+    fit = json.loads(out.read_text())
+    result = {"config": config, "search_seconds": time.perf_counter() - t0, "trials": records,
+              "test": fit["summary"]}
+    (ROOT / "benchmarks" / "results" / "mg_refine_search.json").write_text(
+        json.dumps(result, indent=2, allow_nan=False) + "\n")
+    print(f"chosen on validation: val RMSE {best.value:.5f}; on the whole training part: "
+          f"{fit['summary']['rules']} rules, test RMSE {fit['summary']['test_rmse']:.5f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

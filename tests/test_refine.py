@@ -1,0 +1,137 @@
+"""Hybrid refinement (issue 12, deliverable 3): least squares for the consequents, gradient steps for the
+premises, validation split, early stopping, streaming."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from afnc_torch import GFNN, GFNNConfig, GFNNLearner, refine
+from afnc_torch.cli import main
+from afnc_torch.cli.fit import split_config
+from afnc_torch.refinement import RefineConfig
+
+F64 = torch.float64
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _data(n=200, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 2, generator=g, dtype=F64) * 2 - 1
+    return x, torch.sin(2 * x[:, :1]) * torch.cos(2 * x[:, 1:])
+
+
+def _net(x, t, **kw):
+    net = GFNN(2, 1, dtype=F64, **kw)
+    GFNNLearner(net, GFNNConfig(e_max=0.5, e_min=0.05, max_rules=6)).fit(x, t)
+    assert net.num_rules >= 2
+    return net
+
+
+def _assert_least_squares(net, x, t):
+    """The consequents are a least-squares solution for the premises: the fitted values equal those of
+    torch.linalg.lstsq (an independent solver; fitted values are unique even where W is not)."""
+    with torch.no_grad():
+        Phi = net.regressor(x)
+    ref = torch.linalg.lstsq(Phi, t, driver="gelsd").solution
+    torch.testing.assert_close(Phi @ net.weight.detach().reshape(-1, 1), Phi @ ref, rtol=0, atol=1e-9)
+
+
+def test_epoch_zero_is_least_squares_and_every_epoch_ends_with_it():
+    x, t = _data()
+    net = _net(x, t)
+    res = refine(net, x, t, epochs=0, ridge=0.0)
+    _assert_least_squares(net, x, t)
+    assert res.epochs == 0 and res.best_epoch == 0 and res.val_rmse is None
+    res = refine(net, x, t, epochs=3, lr=0.01, batch_size=32, ridge=0.0)
+    assert res.epochs == 3 and res.best_epoch == 3 and len(res.train_rmse) == 4
+    # the consequents are the least-squares optimum for the final premises
+    _assert_least_squares(net, x, t)
+    # the reported training RMSE is the model's
+    with torch.no_grad():
+        rmse = float((net(x) - t).square().mean().sqrt())
+    assert res.train_rmse[-1] == pytest.approx(rmse, rel=1e-6)
+
+
+def test_refinement_beats_the_one_pass_model_on_unseen_data():
+    x, t = _data(400)
+    xv, tv = _data(200, seed=1)
+    net = _net(x, t)
+    res = refine(net, x, t, epochs=60, validation=(xv, tv), lr=0.02, batch_size=400, patience=None)
+    # measured: the validation RMSE falls from ~0.05 (least squares on the found rules) to ~0.01
+    assert min(res.val_rmse) < 0.5 * res.val_rmse[0]
+    with torch.no_grad():
+        v = float((net(xv) - tv).square().mean().sqrt())
+    assert v == pytest.approx(min(res.val_rmse), rel=1e-12)  # the best epoch is the one kept
+    assert bool((net.widths > 0).all())
+
+
+def test_early_stopping_keeps_the_best_epoch():
+    x, t = _data(300)
+    g = torch.Generator().manual_seed(3)
+    xv = torch.rand(100, 2, generator=g, dtype=F64) * 2 - 1
+    tv = torch.randn(100, 1, generator=g, dtype=F64)  # unlearnable: no improvement to find
+    net = _net(x, t)
+    res = refine(net, x, t, epochs=200, validation=(xv, tv), lr=0.05, batch_size=64, patience=3)
+    assert res.stopped_early and res.epochs < 200
+    assert res.epochs - res.best_epoch == 3
+    with torch.no_grad():
+        v = float((net(xv) - tv).square().mean().sqrt())
+    assert v == pytest.approx(res.val_rmse[res.best_epoch], rel=1e-12)
+
+
+def test_val_fraction_is_the_last_part_and_streaming_equals_tensors():
+    x, t = _data(300)
+    a, b = _net(x, t), _net(x, t)
+    ra = refine(a, x, t, epochs=4, val_fraction=0.2, lr=0.01, batch_size=50, patience=None)
+    n = 240
+    rb = refine(b, lambda: [(x[:n], t[:n])], None, epochs=4, validation=lambda: [(x[n:], t[n:])],
+                lr=0.01, batch_size=50, patience=None)
+    for p, q in zip(a.parameters(), b.parameters()):
+        assert torch.equal(p, q)
+    assert ra.val_rmse == rb.val_rmse
+
+
+def test_frozen_flags_are_restored_and_bad_input_changes_nothing():
+    x, t = _data(300)
+    net = _net(x, t, train_premises=False)
+    before = {k: v.clone() for k, v in net.state_dict().items() if torch.is_tensor(v)}
+    with pytest.raises(ValueError, match="shape"):
+        refine(net, x, t[:10], epochs=2)
+    with pytest.raises(ValueError, match="fewer than the model's"):
+        refine(net, x[:10], t[:10], epochs=2)
+    with pytest.raises(ValueError, match="lr"):
+        refine(net, x, t, epochs=2, lr=-1.0)
+    with pytest.raises(ValueError, match="with rules"):
+        refine(GFNN(2, 1, dtype=F64), x, t, epochs=1)
+    for k, v in net.state_dict().items():
+        if torch.is_tensor(v):
+            assert torch.equal(v, before[k])
+    refine(net, x, t, epochs=2, lr=0.01)
+    assert not net.centers.requires_grad and not net.log_widths.requires_grad
+    assert not torch.equal(net.centers.detach(), before["centers"])  # trained though frozen for users
+
+
+def test_refine_config_rejects():
+    for kw in ({"epochs": -1}, {"optimizer": "lbfgs"}, {"batch_size": 0}, {"patience": 0},
+               {"val_fraction": 1.0}, {"lstsq": "qr"}):
+        with pytest.raises(ValueError):
+            RefineConfig(**kw)
+
+
+def test_cli_fit_refine(tmp_path):
+    out = tmp_path / "r.json"
+    cfg = {"gfnn": {"e_max": 0.5, "e_min": 0.01, "max_rules": 8}, "network": {"normalize": False},
+           "refine": {"lr": 0.01, "batch_size": 64, "patience": 5}}
+    (tmp_path / "c.json").write_text(json.dumps(cfg))
+    assert main(["fit", "dsi_plant", "--config", str(tmp_path / "c.json"), "--refine", "5",
+                 "--validation", "40", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    r = res["refine"]
+    assert r["config"]["epochs"] == 5 and len(r["val_rmse"]) == r["epochs"] + 1
+    assert res["summary"]["samples"] == 160 and "val_rmse" in res["summary"]
+    assert res["summary"]["val_rmse"] == pytest.approx(min(r["val_rmse"]), rel=1e-9)
+    assert "test_rmse" in r["online_one_pass"]
+    with pytest.raises(ValueError, match="unknown config keys"):
+        split_config({"gfnn": {}, "bogus": 1})
