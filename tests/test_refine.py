@@ -135,3 +135,23 @@ def test_cli_fit_refine(tmp_path):
     assert "test_rmse" in r["online_one_pass"]
     with pytest.raises(ValueError, match="unknown config keys"):
         split_config({"gfnn": {}, "bogus": 1})
+
+
+def test_train_inverse_refine_streams_and_keeps_the_best_epoch():
+    from afnc_torch.offline import ExcitationConfig, TrainConfig, train_inverse
+
+    def exc(arms, seed, duration=0.5):
+        return ExcitationConfig(arms=arms, duration=duration, chunk_steps=100, record_every=10, seed=seed)
+
+    cfg = TrainConfig(excitation=exc(3, 0), heldout=exc(2, 7, 0.3), validation=exc(2, 8, 0.3),
+                      structure_samples=60, gfnn={"max_rules": 3, "window": 40}, finetune=None,
+                      refine={"epochs": 2, "lr": 1e-3, "batch_size": 50, "patience": None})
+    res = train_inverse(cfg)
+    r = res.metrics["refine"]
+    assert r["epochs"] == 2 and len(r["val_rmse"]) == 3 and r["pairs_per_second"] > 0
+    # the exported model is the refined one (its held-out figure is the model's)
+    from afnc_torch.offline import excitation_chunks, torque_rmse
+
+    assert torque_rmse(res.model, list(excitation_chunks(cfg.heldout))) == r["heldout_rmse"]
+    with pytest.raises(ValueError):
+        TrainConfig(refine={"epochs": -1})
