@@ -57,6 +57,9 @@ class RefineConfig:
             the last epoch is kept).
         seed: shuffling of the minibatches.
         lstsq: "minnorm" or "basic" (``linalg.lstsq``).
+        tie_premises: refine the network's distinct membership functions (rules that share a centre and
+            width on an input, as the G-FNN algorithm makes them, keep sharing it) instead of every
+            rule's own; default False (every centre and width free).
     """
 
     epochs: int = 100
@@ -69,6 +72,7 @@ class RefineConfig:
     val_fraction: float = 0.0
     seed: int = 0
     lstsq: str = "minnorm"
+    tie_premises: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 0:
@@ -173,6 +177,27 @@ def _rmse(net: GFNN, chunks: Chunks) -> float:
     return math.sqrt(sq / max(n, 1))
 
 
+def _membership_functions(net: GFNN) -> tuple[Tensor, Tensor, Tensor]:
+    """The network's distinct membership functions: (index (u, r) into the flat list, centres (M,),
+    log-widths (M,)), M = the number of distinct (input, centre, width) triples. The G-FNN algorithm
+    reuses membership functions between rules (spec §2.3, k_mf); refining them as one keeps that sharing
+    (as ANFIS's grid shares its MFs), with far fewer premise parameters than per-rule ones."""
+    C, LW = net.centers.detach(), net.log_widths.detach()
+    u, r = C.shape
+    index = torch.empty(u, r, dtype=torch.long, device=C.device)
+    cs, lws, seen = [], [], {}
+    for i in range(r):
+        for j, (c, lw) in enumerate(zip(C[:, i].tolist(), LW[:, i].tolist())):
+            key = (i, c, lw)
+            if key not in seen:
+                seen[key] = len(cs)
+                cs.append(c)
+                lws.append(lw)
+            index[j, i] = seen[key]
+    kw = {"dtype": C.dtype, "device": C.device}
+    return index, torch.tensor(cs, **kw).requires_grad_(True), torch.tensor(lws, **kw).requires_grad_(True)
+
+
 def refine(
     net: GFNN,
     X,
@@ -225,15 +250,25 @@ def refine(
         raise ValueError(f"{n} training pairs are fewer than the model's {n_params} parameters: refining "
                          "would memorise them; use more data or fewer rules")
 
-    premises = [net.centers, net.log_widths]
-    flags = [p.requires_grad for p in premises]
+    flags = [p.requires_grad for p in (net.centers, net.log_widths)]
     start = copy.deepcopy(net.state_dict())
     t0 = time.perf_counter()
     rows_total = 0
     train_rmse, val_rmse = [], [] if val is not None else None
     try:
-        for p in premises:
-            p.requires_grad_(True)
+        if cfg.tie_premises:
+            idx_mf, mf_c, mf_lw = _membership_functions(net)
+            premises = [mf_c, mf_lw]
+
+            def current():
+                return mf_c[idx_mf], mf_lw[idx_mf].exp()
+        else:
+            premises = [net.centers, net.log_widths]
+            for p in premises:
+                p.requires_grad_(True)
+
+            def current():
+                return net.centers, net._premise_widths()
         opt = OPTIMIZERS[cfg.optimizer](premises, lr=cfg.lr)
         g = torch.Generator().manual_seed(cfg.seed)
         tr, rows = _least_squares(net, train, cfg)
@@ -259,13 +294,17 @@ def refine(
                 for b in range(0, x.shape[0], cfg.batch_size):
                     idx = perm[b:b + cfg.batch_size]
                     opt.zero_grad(set_to_none=True)
-                    y = gfnn_forward(x[idx], net.centers, net._premise_widths(), W, order=net.order,
-                                     normalize=net.normalize)
+                    c, w = current()
+                    y = gfnn_forward(x[idx], c, w, W, order=net.order, normalize=net.normalize)
                     (y - t[idx]).square().mean().backward()
                     opt.step()
                 rows_total += x.shape[0]
-            if not (bool(torch.isfinite(net.centers).all()) and bool(torch.isfinite(net.log_widths).all())):
+            if not all(bool(torch.isfinite(p).all()) for p in premises):
                 raise FloatingPointError(f"refine diverged at epoch {epoch} (lower lr)")
+            if cfg.tie_premises:
+                with torch.no_grad():  # the network's rules take their (shared) membership functions
+                    net.centers.copy_(mf_c[idx_mf])
+                    net.log_widths.copy_(mf_lw[idx_mf])
             tr, rows = _least_squares(net, train, cfg)
             rows_total += rows
             train_rmse.append(tr)
@@ -290,7 +329,7 @@ def refine(
         net.load_state_dict(start)  # a failed call leaves the network as it was
         raise
     finally:
-        for p, f in zip(premises, flags):
+        for p, f in zip((net.centers, net.log_widths), flags):
             p.requires_grad_(f)
             p.grad = None
     seconds = time.perf_counter() - t0

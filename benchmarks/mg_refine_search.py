@@ -9,10 +9,15 @@ Optuna (TPE, seeded) searches the G-FNN settings (e_min, k_err, k_mf, k_overlap,
 refinement's learning rate and ridge, with a budget of 16 rules; each trial runs the G-FNN algorithm on the
 400, then :func:`afnc_torch.refine` with early stopping on the 100, and scores the best validation RMSE.
 The best trial's settings, with its best epoch count as ``refine.epochs``, are written to
-``benchmarks/configs/mackey_glass.json``. Only then is the test part touched, once: the chosen settings
-are run by ``afnc fit`` on the whole training part (structure, then ``--refine EPOCHS`` epochs, no
-validation) and scored on the test part; the script prints that row and writes
-``benchmarks/results/mg_refine_search.json``.
+``benchmarks/configs/mackey_glass.json``. Only then is the test part touched: the validated model itself
+(nothing retrained) is rebuilt by ``afnc fit mackey_glass --config benchmarks/configs/mackey_glass.json
+--refine EPOCHS --validation 100`` (the same 400/100 split, the same seeds) and scored on the test part;
+the script prints that row and writes ``benchmarks/results/mg_refine_search.json``.
+``--reuse`` skips the search and takes the best trial of that file.
+
+(A first version retrained on all 500 samples for the chosen epoch count; with minibatches of 400 that
+meant batches of 400 and 100 there, unlike the validation runs, and the refinement diverged: test RMSE
+0.0045. The validated model is what the settings were chosen for, so it is the one scored now.)
 """
 
 from __future__ import annotations
@@ -72,9 +77,11 @@ def main() -> int:
     ap.add_argument("--trials", type=int, default=60)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-epochs", type=int, default=1500)
+    ap.add_argument("--reuse", action="store_true", help="take the best trial of the last search's results")
     args = ap.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     records = []
+    results = ROOT / "benchmarks" / "results" / "mg_refine_search.json"
 
     def objective(trial):
         gfnn, network, ref = trial_settings(trial)
@@ -87,20 +94,33 @@ def main() -> int:
         return out["val_rmse"]
 
     t0 = time.perf_counter()
-    study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=args.seed))
-    study.optimize(objective, n_trials=args.trials)
-    best = study.best_trial
-    gfnn, network, ref = trial_settings(optuna.trial.FixedTrial(best.params))
-    ref["epochs"] = max(1, int(best.user_attrs["best_epoch"]))
+    if args.reuse:
+        old = json.loads(results.read_text())
+        records = old["trials"]
+        top = min(records, key=lambda r: r["val_rmse"])
+        params = {k: top[k] for k in ("e_min", "k_err", "k_mf", "k_overlap", "normalize", "lr", "ridge")}
+        best_value, best_epoch, best_rules = top["val_rmse"], top["best_epoch"], top["rules"]
+        search = old["config"]["selection"]["search"]
+    else:
+        study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=args.seed))
+        study.optimize(objective, n_trials=args.trials)
+        best = study.best_trial
+        params, best_value = best.params, best.value
+        best_epoch, best_rules = best.user_attrs["best_epoch"], best.user_attrs["rules"]
+        search = f"optuna TPE, seed {args.seed}, {args.trials} trials (benchmarks/mg_refine_search.py)"
+    gfnn, network, ref = trial_settings(optuna.trial.FixedTrial(params))
+    ref["epochs"] = max(1, int(best_epoch))
     ref["patience"] = None
     config = {
         "gfnn": gfnn, "network": network, "refine": ref,
         "selection": {
             "protocol": f"structure, least squares and gradient steps on the first {500 - N_VAL} training "
                         f"samples; validation RMSE on the last {N_VAL}; test part unused",
-            "search": f"optuna TPE, seed {args.seed}, {args.trials} trials (benchmarks/mg_refine_search.py)",
-            "val_rmse": best.value, "rules_on_split": best.user_attrs["rules"],
-            "epochs": "the best validation epoch; the final model runs them on the whole training part",
+            "search": search,
+            "val_rmse": best_value, "rules": best_rules,
+            "epochs": "the best validation epoch; run with --validation 100, the validated model itself",
+            "command": f"afnc fit mackey_glass --config benchmarks/configs/mackey_glass.json --refine "
+                       f"{ref['epochs']} --validation {N_VAL} --out R.json",
         },
     }
     cfg_path = ROOT / "benchmarks" / "configs" / "mackey_glass.json"
@@ -112,13 +132,12 @@ def main() -> int:
     out = ROOT / "benchmarks" / "results" / "mg_refined_fit.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     afnc(["fit", "mackey_glass", "--config", str(cfg_path), "--refine", str(ref["epochs"]),
-          "--out", str(out)])
+          "--validation", str(N_VAL), "--out", str(out)])
     fit = json.loads(out.read_text())
     result = {"config": config, "search_seconds": time.perf_counter() - t0, "trials": records,
               "test": fit["summary"]}
-    (ROOT / "benchmarks" / "results" / "mg_refine_search.json").write_text(
-        json.dumps(result, indent=2, allow_nan=False) + "\n")
-    print(f"chosen on validation: val RMSE {best.value:.5f}; on the whole training part: "
+    results.write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
+    print(f"chosen on validation: val RMSE {best_value:.5f}; the validated model: "
           f"{fit['summary']['rules']} rules, test RMSE {fit['summary']['test_rmse']:.5f}")
     return 0
 

@@ -155,3 +155,27 @@ def test_train_inverse_refine_streams_and_keeps_the_best_epoch():
     assert torque_rmse(res.model, list(excitation_chunks(cfg.heldout))) == r["heldout_rmse"]
     with pytest.raises(ValueError):
         TrainConfig(refine={"epochs": -1})
+
+
+def test_tied_membership_functions_stay_shared_and_equal_untied_when_distinct():
+    x, t = _data(200)
+    net = _net(x, t)
+    shared = GFNN(2, 1, dtype=F64)
+    c = net.centers.detach().clone()
+    c[1, 0] = c[0, 0]  # rules 0 and 1 share input 0's membership function
+    w = net.widths.clone()
+    w[1, 0] = w[0, 0]
+    shared.add_rules(c, w)
+    refine(shared, x, t, epochs=3, lr=0.02, batch_size=200, tie_premises=True)
+    assert shared.centers[0, 0] == shared.centers[1, 0] and shared.widths[0, 0] == shared.widths[1, 0]
+    assert shared.centers[0, 0] != c[0, 0]  # and it moved
+    # all membership functions distinct: tying changes nothing but the layout
+    g = torch.Generator().manual_seed(4)
+    c, w = torch.rand(5, 2, generator=g, dtype=F64) * 2 - 1, 0.3 + torch.rand(5, 2, generator=g, dtype=F64)
+    a, b = GFNN(2, 1, dtype=F64), GFNN(2, 1, dtype=F64)
+    a.add_rules(c, w)
+    b.add_rules(c, w)
+    refine(a, x, t, epochs=3, lr=0.02, batch_size=200, tie_premises=True)
+    refine(b, x, t, epochs=3, lr=0.02, batch_size=200)
+    torch.testing.assert_close(a.centers, b.centers, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(a.widths, b.widths, rtol=1e-12, atol=1e-14)
