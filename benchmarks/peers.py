@@ -4,6 +4,15 @@
     python benchmarks/peers.py         # a few minutes; peers that are not installed are skipped
     python benchmarks/peers.py --sweep # + G-FNN's dependence on k_mf, k_err and e_min (Mackey-Glass)
     python benchmarks/peers.py --tuned # + rows with the searched settings (G-FNN and ePL-KRLS-DISCO, below)
+    python benchmarks/peers.py --validation  # Mackey-Glass, every setting chosen on a validation split
+
+The validation protocol (issue 12): the training part's last 100 samples validate, the first 400 train;
+each method's settings are chosen from a grid (G-FNN one-pass: e_min x k_mf x k_err, 27 points, budget 16
+rules; ePL-KRLS-DISCO: sigma x tau x lambda1 around its searched values, 18 points) by the validation RMSE;
+online one-pass methods then learn the whole training part once with the chosen settings, and the test
+part scores them. Methods without settings (linear least squares, exTS and ANFIS at their defaults) learn
+the whole training part. The refined G-FNN is the validated model itself (400 samples, early stopping on
+the 100; settings by benchmarks/mg_refine_search.py, benchmarks/configs/mackey_glass.json).
 
 Data (afnc_torch.datasets):
 * Mackey-Glass from the delay equation (RK4, h = 0.01), inputs x(t-18), x(t-12), x(t-6), x(t) -> x(t+6),
@@ -188,6 +197,69 @@ def peers(ds, name, tuned=False):
     return rows, skipped
 
 
+def _split(ds, n_val=100):
+    from afnc_torch.datasets import Dataset
+
+    return Dataset(ds.x_train[:-n_val], ds.t_train[:-n_val], ds.x_train[-n_val:], ds.t_train[-n_val:])
+
+
+def validation_protocol(ds):
+    """Mackey-Glass rows with every setting chosen on the validation split (see the module docstring)."""
+    import dataclasses
+
+    from afnc_torch.cli.fit import split_config
+
+    split = _split(ds)
+    rows, choices = {}, {}
+    grid = [dict(GFNN_SETTINGS["mackey_glass"], e_min=e, k_mf=m, k_err=k, max_rules=16)
+            for e, m, k in itertools.product([0.001, 0.003, 0.01], [0.1, 0.2, 0.3], [0.0002, 0.0005, 0.002])]
+    scored = [(run_gfnn(split, s, "batch")["test_rmse"], i) for i, s in enumerate(grid)]  # test = validation
+    best = grid[min(scored)[1]]
+    choices["G-FNN one-pass"] = {"settings": best, "val_rmse": min(scored)[0], "grid": len(grid)}
+    rows["G-FNN one-pass, batch (online)"] = run_gfnn(ds, best, "batch")
+    rows["linear least squares"] = run_linear(ds)
+    try:
+        from evolvingfuzzysystems.eFS import ePL_KRLS_DISCO, exTS
+    except Exception as exc:  # noqa: BLE001
+        choices["skipped"] = f"evolvingfuzzysystems not importable: {exc}"
+    else:
+        base = EPL_TUNED["mackey_glass"]
+        egrid = [dict(base, sigma=s, tau=t, lambda1=l1)
+                 for s, t, l1 in itertools.product([0.1, 0.25, 0.5], [0.1, 0.25, 0.5], [1e-7, 1e-6])]
+        escored = []
+        for i, s in enumerate(egrid):
+            try:
+                escored.append((run_evolving(ePL_KRLS_DISCO, split, **s)["test_rmse"], i))
+            except Exception:  # noqa: BLE001 - a failing setting is not chosen
+                continue
+        ebest = egrid[min(escored)[1]]
+        choices["ePL-KRLS-DISCO"] = {"settings": ebest, "val_rmse": min(escored)[0], "grid": len(egrid)}
+        rows["ePL-KRLS-DISCO (online)"] = run_evolving(ePL_KRLS_DISCO, ds, **ebest)
+        rows["exTS, defaults (online)"] = run_evolving(exTS, ds)
+    try:
+        rows["ANFIS, 16 rules, 100 epochs (offline)"] = run_anfis(ds)
+    except Exception as exc:  # noqa: BLE001
+        choices["anfis"] = f"skipped: {type(exc).__name__}: {exc}"
+    cfg = json.loads((Path(__file__).resolve().parent / "configs" / "mackey_glass.json").read_text())
+    gfnn, network, ref = split_config(cfg)
+    from afnc_torch.refinement import RefineConfig, refine
+
+    net = GFNN(4, 1, dtype=F64, **network)
+    a = time.perf_counter()
+    GFNNLearner(net, GFNNConfig(**gfnn)).fit(split.x_train, split.t_train)
+    res = refine(net, split.x_train, split.t_train, epochs=ref["epochs"],
+                 validation=(split.x_test, split.t_test), config=RefineConfig(**ref))
+    dt = time.perf_counter() - a
+    with torch.no_grad():
+        rows["G-FNN + refine (offline)"] = {
+            "rules": net.num_rules, "train_rmse": rmse(net(split.x_train), split.t_train),
+            "test_rmse": rmse(net(ds.x_test), ds.t_test), "ms_per_sample": 1e3 * dt / len(split.x_train),
+            "note": f"validated model (400 + 100), best epoch {res.best_epoch}",
+        }
+    choices["G-FNN + refine"] = {"config": cfg, "refine": dataclasses.asdict(RefineConfig(**ref))}
+    return rows, choices
+
+
 def sweep(ds):
     out = []
     for e_min, k_mf, k_err in itertools.product(
@@ -206,10 +278,25 @@ def sweep(ds):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sweep", action="store_true", help="G-FNN's dependence on e_min, k_mf, k_err")
+    ap.add_argument("--validation", action="store_true",
+                    help="only the Mackey-Glass rows of the validation protocol (every setting chosen on the "
+                         "training part's last 100 samples); writes results/peers_validation.json")
     ap.add_argument("--tuned", action="store_true",
                     help="also run the searched settings (GFNN_TUNED, EPL_TUNED) where a data set has them")
     args = ap.parse_args(argv)
     out = {"torch": torch.__version__, "numpy": np.__version__, "loadavg_start": os.getloadavg()}
+    if args.validation:
+        rows, choices = validation_protocol(mackey_glass_delay())
+        print(f"{'method':40s} {'rules':>5s} {'train RMSE':>10s} {'test RMSE':>10s} {'ms/sample':>10s}")
+        for label, r in rows.items():
+            print(f"{label:40s} {r['rules']:5d} {r['train_rmse']:10.5f} {r['test_rmse']:10.5f} "
+                  f"{r['ms_per_sample']:10.3f} {r.get('note', '')}")
+        out.update({"rows": rows, "choices": choices, "loadavg_end": os.getloadavg()})
+        path = Path(__file__).resolve().parent / "results" / "peers_validation.json"
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(json.dumps(out, indent=2, allow_nan=False, default=str))
+        print(f"\nwritten {path}")
+        return 0
     for name, ds in (("mackey_glass", mackey_glass_delay()), ("dsi_plant", dsi_plant(200, 200))):
         rows, skipped = peers(ds, name, tuned=args.tuned)
         out[name] = {"rows": rows, "skipped": skipped, "gfnn_settings": GFNN_SETTINGS[name]}
