@@ -31,7 +31,20 @@ def _check_learner_plant_loop(ns, out):
     assert rec.diverged_at is None and bool((rec.trial_rmse[1] < rec.trial_rmse[0]).all())
 
 
-CHECKS = {"phi": _check_api_tour, "record": _check_learner_plant_loop}
+def _check_torch_training(ns, out):
+    # Adam over net.parameters() reaches centres, log-widths and consequents; the added rule's state
+    # follows (the opt.step() after add_rules ran); refine's best validation RMSE is no worse than its start
+    net, opt, result = ns["net"], ns["opt"], ns["result"]
+    names = {n for n, _ in net.named_parameters()}
+    assert {"weight", "centers"} <= names and any("width" in n for n in names), names
+    tracked = {id(p) for g in opt.param_groups for p in g["params"]}
+    assert all(id(p) in tracked for p in net.parameters())
+    assert all(opt.state[p]["exp_avg"].shape == p.shape for p in net.parameters() if p in opt.state)
+    rules, best, improved = out.split("\n")[0].split()
+    assert int(rules) == net.num_rules and int(best) == result.best_epoch and improved == "True"
+
+
+CHECKS = {"phi": _check_api_tour, "record": _check_learner_plant_loop, "opt": _check_torch_training}
 
 
 def test_every_readme_example_has_a_check():
