@@ -25,7 +25,13 @@ from torch import Tensor
 
 from .control import Controller
 
-__all__ = ["SimulationRecord", "simulate", "trial_metrics", "desired_signals"]
+__all__ = ["SimulationRecord", "simulate", "trial_metrics", "desired_signals", "StopSimulation"]
+
+
+class StopSimulation(Exception):  # noqa: N818 - a signal, like StopIteration, not an error
+    """Raised by a ``trial_callback`` to end a run early (the same as the callback returning True): the
+    run stops at the end of the trial just reported and :func:`simulate` returns the truncated record,
+    with ``stopped_at`` set."""
 
 
 @dataclasses.dataclass
@@ -66,6 +72,7 @@ class SimulationRecord:
     info: dict = dataclasses.field(default_factory=dict)
     law_case: Tensor | None = None
     learner_case: list = dataclasses.field(default_factory=list)
+    stopped_at: float | None = None
 
     @property
     def steps(self) -> int:
@@ -125,6 +132,7 @@ def simulate(
     trial_length: float = 1.0,
     callback: Callable[[int, int], None] | None = None,
     callback_every: int = 100,
+    trial_callback: Callable[[int, Tensor], bool | None] | None = None,
     num_threads: int | None = 1,
     float_path: bool | None = None,
 ) -> SimulationRecord:
@@ -139,6 +147,14 @@ def simulate(
         initial_state: (B, m*n) (default zeros, B = 1), in the plant's dtype (float64).
         trial_length: seconds per trial for the metrics.
         callback: ``callback(k, T)`` every ``callback_every`` steps (a progress bar).
+        trial_callback: ``trial_callback(i, rmse)`` at the end of each trial i (0-based), with that
+            trial's RMSE per joint, rmse (B, m): exactly ``record.trial_rmse[i]`` (the same arithmetic on
+            the same window, on both paths). Returning True (or raising :class:`StopSimulation`) stops
+            the run there: the record then holds trials 0..i and ``stopped_at`` = the trial's end time
+            (what a pruner needs, e.g. Optuna's ``trial.report`` / ``trial.should_prune``). A last
+            partial trial that ``trial_metrics`` counts (and the trial in which a run diverged, if it
+            counts) is reported after the loop, as is nothing else; a True returned at the last trial
+            or after the loop changes nothing. Without it the loop does no per-trial work.
         num_threads: intra-op threads during the run (restored afterwards). The loop's tensors are tiny;
             with several threads a (10, 175) @ (175, 2) matmul took 24 ms instead of 4 us on a busy
             2-core machine (thread spin-up), so the default is 1. None leaves torch's setting.
@@ -193,15 +209,22 @@ def simulate(
         gc.freeze()
     try:
         return _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback,
-                    callback_every, use_float)
+                    callback_every, use_float, trial_callback)
     finally:
         if frozen:
             gc.unfreeze()
         torch.set_num_threads(threads)
 
 
+def _trial_window_rmse(desired: Tensor, states: Tensor, m: int) -> Tensor:
+    """RMSE per joint of one trial's window, (per, B, m*n) states -> (B, m): the arithmetic of
+    :func:`trial_metrics` (error = x_d - x, then the positions' root mean square over time)."""
+    e = desired[:, None, : states.shape[-1]] - states
+    return e[..., :m].square().mean(0).sqrt()
+
+
 def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback, callback_every,
-         use_float=False):
+         use_float=False, trial_callback=None):
     mn, m, dtype = plant.state_dim, plant.m, controller.K.dtype
     state = initial_state.to(dtype).clone()
     B = state.shape[0]
@@ -216,6 +239,24 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
     diverged = None
     k_end = T
     L = getattr(controller, "update_every", 100)
+    stopped = None
+    hook = None
+    if trial_callback is not None:
+        if trial_length <= 0:
+            raise ValueError("trial_length must be > 0")
+        per = max(1, int(round(trial_length / (dt if T > 1 else 1.0))))  # as trial_metrics windows
+
+        def hook(k1: int, window_states: Tensor) -> bool:
+            """Report the trial ending at step k1 (window_states: its (per, B, mn) states); True: stop."""
+            i = k1 // per - 1
+            rmse = _trial_window_rmse(desired[k1 - per: k1], window_states, m)
+            hook.reported = i + 1
+            try:
+                return bool(trial_callback(i, rmse))
+            except StopSimulation:
+                return True
+
+        hook.per, hook.reported = per, 0
 
     def record_block(k1: int) -> None:
         s = controller.stats()
@@ -227,8 +268,8 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
         lrc.append(s.get("learner_case", ""))
 
     if use_float:
-        k_end, diverged = _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
-                                     record_block, callback, callback_every)
+        k_end, diverged, stopped = _run_float(plant, controller, T, dt, L, state, states, torques,
+                                              wants_stats, record_block, callback, callback_every, hook)
     else:
         for k in range(T):
             t = k * dt
@@ -256,10 +297,20 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
                     record_block(k + 1)
             if callback is not None and (k + 1) % callback_every == 0:
                 callback(k + 1, T)
+            if hook is not None and (k + 1) % hook.per == 0:
+                if hook(k + 1, states[k + 1 - hook.per: k + 1]) and k + 1 < T:
+                    stopped = k_end = k + 1
+                    break
     wall = time.perf_counter() - t0
     times, states, torques, desired = times[:k_end], states[:k_end], torques[:k_end], desired[:k_end]
     error = desired[:, None, :mn] - states
     rmse, emax = trial_metrics(times, error, m, trial_length)
+    if hook is not None:  # the trials the loop did not report: a last partial one, a diverged one
+        for i in range(hook.reported, rmse.shape[0]):
+            try:
+                trial_callback(i, rmse[i])
+            except StopSimulation:
+                pass
     info = {}
     if hasattr(controller, "law_cases"):
         info["law_cases"] = controller.law_cases.clone()
@@ -284,17 +335,20 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
         wall_time=wall,
         diverged_at=diverged,
         info=info,
+        stopped_at=None if stopped is None else stopped * dt,
     )
 
 
 def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats, record_block, callback,
-               callback_every):
+               callback_every, hook=None):
     """The loop of :func:`_run` for one plant in Python floats (see ``simulate(float_path=...)``): fills
-    ``states``/``torques`` (T, 1, ...) and returns (k_end, diverged_at)."""
+    ``states``/``torques`` (T, 1, ...) and returns (k_end, diverged_at, stopped_at_step or None)."""
     dtype = states.dtype
     x = state[0].tolist()
     xs, us = [], []
-    k_end, diverged = T, None
+    k_end, diverged, stopped = T, None, None
+    per = hook.per if hook is not None else 0
+    mn = states.shape[-1]
     act, needs_update = controller.act_float, controller.needs_update
     step, acceleration = plant.float_functions()
     isfinite = math.isfinite
@@ -323,8 +377,13 @@ def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
                 record_block(k + 1)
         if callback is not None and (k + 1) % callback_every == 0:
             callback(k + 1, T)
+        if hook is not None and (k + 1) % per == 0:
+            window = torch.tensor(xs[(k + 1 - per) * mn:], dtype=dtype).view(per, 1, mn)
+            if hook(k + 1, window) and k + 1 < T:
+                stopped = k_end = k + 1
+                break
     n = len(xs) // states.shape[-1]
     if n:
         states[:n, 0] = torch.tensor(xs, dtype=dtype).view(n, -1)
         torques[:n, 0] = torch.tensor(us, dtype=dtype).view(n, -1)
-    return k_end, diverged
+    return k_end, diverged, stopped
