@@ -343,16 +343,17 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
 
 
 def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, model=None,
-        learner_state=None, on_build=None) -> tuple[SimulationRecord, Any]:
+        learner_state=None, on_build=None, trial_callback=None) -> tuple[SimulationRecord, Any]:
     """Build and simulate; returns (record, controller).
 
     ``callback(k, total)`` is simulate's progress callback; ``on_build(controller)``, if given, is called
-    once the controller is built, before the first step (e.g. to watch its network)."""
+    once the controller is built, before the first step (e.g. to watch its network);
+    ``trial_callback(i, rmse)`` is simulate's per-trial hook (which may stop the run early)."""
     torch.manual_seed(int(cfg.seed))
     plant, traj, ctrl = build(cfg, controller, model=model, learner_state=learner_state)
     if on_build is not None:
         on_build(ctrl)
     x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0, trial_length=cfg.trial_length,
-                   callback=callback)
+                   callback=callback, trial_callback=trial_callback)
     return rec, ctrl

@@ -11,7 +11,7 @@ import importlib
 import sys
 
 # module names (in this package) of the subcommands, in the order `afnc --help` lists them
-_SUBCOMMANDS: list[str] = ["demo", "reproduce", "compare", "train_inverse", "evaluate", "fit"]
+_SUBCOMMANDS: list[str] = ["demo", "reproduce", "compare", "train_inverse", "evaluate", "fit", "tune"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,408 @@
+"""``afnc tune``: an Optuna study over any settings of the reproduce config (``afnc_torch.tune``).
+
+    afnc tune --space space.json [--objective task] [--trials 40] [--config C] [--set k=v]
+              [--storage URL] [--study NAME] [--workers W] [--scheduler ADDRESS] [--logdir DIR]
+
+Writes ``<logdir>/tune/<timestamp>[_<tag>]/``: ``study.db`` (the default SQLite storage; an interrupted
+study resumes with ``--study NAME --storage sqlite:///.../study.db``), ``config.json`` (the best trial's
+full config, for ``afnc reproduce --config``), ``summary.json`` (settings, counts, best, top trials,
+parameter importances), ``space.json`` and TensorBoard events (scalars per trial, the optimisation
+history and the importances as figures, one HParams session per trial under ``trials/``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+
+from ..experiment import ReproduceConfig, apply_override
+from ..jsonio import write_json
+from ._common import read_json, removing_on_failure, run_dir
+
+__all__ = ["add_parser", "run_command"]
+
+#: pruning starts at this trial (1-based) of a run: the rank correlation of trial-k with trial-10 RMSE
+#: over 16 random configurations of train/spaces/coldstart.json reaches 0.9 at k = 4 (benchmarks/README.md,
+#: "Pruning grace"; benchmarks/tune_grace.py measures it)
+DEFAULT_GRACE = 4
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "tune",
+        help="an Optuna study over reproduce-config settings (pruned on per-trial RMSE)",
+        description="Search the settings named in a space file (key paths of the reproduce config with "
+        "a range and a scale) with an Optuna study; writes the best config.json, a table of the top "
+        "trials, parameter importances and a TensorBoard run under LOGDIR/tune/<timestamp>/.",
+    )
+    p.add_argument("--space", default=None, metavar="SPACE.json",
+                   help='key paths with ranges, e.g. {"afnc.kappa": {"scale": "log", "low": 5, "high": 60}}'
+                   "; scales log, linear, int, categorical (choices); needed unless resuming --study")
+    p.add_argument("--objective", default="task", choices=["task"],
+                   help="task: the base config's task, max-joint RMSE of the last trial (pruned per trial)")
+    p.add_argument("--trials", type=int, default=40,
+                   help="finished trials (complete or pruned) the study should hold; a resumed study "
+                   "runs only the rest (default 40)")
+    p.add_argument("--config", default=None, help="base config.json (default: the reproduce defaults)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a base-config field, e.g. duration=4 (repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="the sampler's seed (worker w: seed + w)")
+    p.add_argument("--storage", default=None, metavar="URL",
+                   help="SQLAlchemy URL of the study database (default sqlite:///RUN/study.db); a shared "
+                   "database lets processes on several machines join one study")
+    p.add_argument("--study", default=None, metavar="NAME",
+                   help="study name (default tune-<timestamp>); an existing one in --storage resumes")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel study workers: local processes (default 1), or tasks on the Dask "
+                   "cluster of --scheduler (default: its worker threads)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the workers on an existing Dask cluster (dask.distributed.Client(ADDRESS)); "
+                   "the storage must then be reachable from its workers (a shared file system or a "
+                   "database server)")
+    p.add_argument("--grace", type=int, default=DEFAULT_GRACE,
+                   help=f"prune only from this trial of a run on (default {DEFAULT_GRACE}, measured)")
+    p.add_argument("--startup", type=int, default=5, help="complete trials before any pruning (default 5)")
+    p.add_argument("--pruner", default="median", choices=["median", "none"])
+    p.add_argument("--sampler", default="tpe", choices=["tpe", "random"])
+    p.add_argument("--heartbeat", type=int, default=5, metavar="S",
+                   help="seconds between a running trial's heartbeats; a trial silent for 4x this is "
+                   "failed and retried with the same settings (a killed worker)")
+    p.add_argument("--top", type=int, default=10, help="rows of the top-trials table (default 10)")
+    p.add_argument("--logdir", default="runs", help="root of the run directories (default runs)")
+    p.add_argument("--tag", default="", help="suffix of the run directory name")
+    p.set_defaults(func=run_command)
+    return p
+
+
+def _base_config(args) -> ReproduceConfig:
+    cfg = ReproduceConfig.from_dict(read_json(args.config)) if args.config else ReproduceConfig()
+    for s in args.set:
+        cfg = apply_override(cfg, s)
+    return cfg
+
+
+def _check_args(args) -> None:
+    for name in ("trials", "grace", "top", "heartbeat"):
+        v = getattr(args, name)
+        if v < 1:
+            raise ValueError(f"--{name} must be >= 1, got {v}")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.startup < 0:
+        raise ValueError(f"--startup must be >= 0, got {args.startup}")
+    if args.space is None and not (args.study and args.storage):
+        raise ValueError("--space is needed (unless resuming an existing study with --study and --storage)")
+
+
+def _stored_study_attrs(storage: str, name: str) -> dict | None:
+    """The user attributes of an existing study (None if it does not exist)."""
+    from ..tune import require_optuna
+
+    optuna = require_optuna()
+    try:
+        summaries = optuna.study.get_all_study_summaries(storage)
+    except Exception as exc:  # noqa: BLE001 - any database error: say which URL
+        raise ValueError(f"--storage {storage}: cannot open the study database ({exc})") from None
+    for s in summaries:
+        if s.study_name == name:
+            return dict(s.user_attrs)
+    return None
+
+
+def run_command(args) -> int:
+    from .. import tune as T
+
+    try:
+        optuna = T.require_optuna()
+    except ModuleNotFoundError as exc:
+        print(f"afnc tune: error: {exc}", file=sys.stderr)
+        return 2
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    _check_args(args)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    name = args.study or f"tune-{stamp}" + (f"_{args.tag}" if args.tag else "")
+    stored = _stored_study_attrs(args.storage, name) if args.storage else None
+    if args.space is None:
+        if stored is None:
+            raise ValueError(f"study {name!r} not found in {args.storage}; give --space to create it")
+        space = T.SearchSpace.from_dict(stored["space"])
+        base = ReproduceConfig.from_dict(stored["base"])
+        if args.config or args.set:
+            base = _base_config(args)
+    else:
+        space = T.SearchSpace.from_dict(read_json(args.space, "--space"))
+        base = _base_config(args)
+    space.check(base)  # every key path, range and value, before anything is written
+    client = _dask_client(args.scheduler) if args.scheduler else None
+    out = run_dir(args.logdir, "tune", args.tag)
+    storage = args.storage or f"sqlite:///{(out / 'study.db').resolve()}"
+    settings = T.TuneSettings(
+        storage=storage, study=name, space=space.to_dict(), base=base.to_dict(), objective=args.objective,
+        trials=args.trials, seed=args.seed, grace=args.grace, startup=args.startup,
+        heartbeat_interval=args.heartbeat, grace_period=4 * args.heartbeat, pruner=args.pruner,
+        sampler=args.sampler,
+    )
+    t0 = time.perf_counter()
+    try:
+        with removing_on_failure(out):  # a mismatching resumed study fails here, before any trial
+            study = T.load_or_create_study(settings)
+            write_json(out / "space.json", space.to_dict())
+    except BaseException:
+        if client is not None:
+            client.close()
+        raise
+    print(f"study {name!r} in {storage}")
+    print(f"resume: afnc tune --study {name} --storage {storage} --trials {args.trials}")
+    interrupted = False
+    try:
+        _optimize(settings, study, args.workers, client)
+    except KeyboardInterrupt:
+        interrupted = True
+        print("interrupted: the finished trials are in the study; resume with the command above",
+              file=sys.stderr)
+    finally:
+        if client is not None:
+            client.close()
+    study = T.load_or_create_study(settings)
+    summary = _summarize(T, study, settings, args, time.perf_counter() - t0)
+    if summary["counts"].get("COMPLETE", 0):
+        write_json(out / "config.json", T.best_config(study, base).to_dict())
+    _write_tensorboard(T, out, study, summary)
+    write_json(out / "summary.json", summary)
+    _print_table(summary, args.top)
+    print(f"wrote {out}")
+    return 130 if interrupted else 0
+
+
+def _dask_client(address: str):
+    try:
+        from distributed import Client
+    except ModuleNotFoundError:
+        raise ModuleNotFoundError(
+            "--scheduler needs Dask's distributed scheduler, an optional dependency: "
+            "pip install 'afnc-torch[dask]'"
+        ) from None
+    try:
+        return Client(address, timeout="10s")
+    except (OSError, TimeoutError) as exc:
+        raise ValueError(f"--scheduler {address}: cannot connect to a Dask scheduler ({exc})") from None
+
+
+def _optimize(settings, study, workers, client) -> None:
+    """Run the study's workers (a thread here, local processes, or Dask tasks) with a progress bar that
+    follows the study's finished trials in the storage."""
+    from tqdm import tqdm
+
+    from .. import tune as T
+
+    target = settings.trials
+    done0 = T._finished(study)
+    futures, errors = [], []
+    if client is not None:
+        W = workers or max(1, sum(client.nthreads().values()))
+        futures = [client.submit(T.optimize_worker, settings.to_dict(), w, pure=False,
+                                 key=f"afnc-tune-{settings.study}-{w}") for w in range(W)]
+
+        def alive():
+            return any(not f.done() for f in futures)
+
+        def collect():
+            for f in futures:
+                if f.status == "error":
+                    errors.append(f.exception())
+    elif (workers or 1) == 1:
+        def work():
+            try:
+                T.optimize_worker(settings.to_dict(), 0)
+            except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+                errors.append(exc)
+
+        thread = threading.Thread(target=work, daemon=True)
+        thread.start()
+
+        def alive():
+            return thread.is_alive()
+
+        def collect():
+            pass
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+        futures = [pool.submit(T.optimize_worker, settings.to_dict(), w) for w in range(workers)]
+
+        def alive():
+            return any(not f.done() for f in futures)
+
+        def collect():
+            for f in futures:
+                if f.exception() is not None:
+                    errors.append(f.exception())
+            pool.shutdown()
+
+    bar = tqdm(total=target, initial=min(done0, target), desc="tune", unit="trial", disable=None)
+    try:
+        seen = done0
+        while alive():
+            time.sleep(0.5)
+            n = T._finished(study)
+            if n > seen:
+                bar.update(min(n, target) - min(seen, target))
+                seen = n
+                best = _best_value(study)
+                if best is not None:
+                    bar.set_postfix(best=f"{best:.4g}")
+        n = T._finished(study)
+        bar.update(max(0, min(n, target) - min(seen, target)))
+    except KeyboardInterrupt:
+        for f in futures:
+            f.cancel()
+        raise
+    finally:
+        bar.close()
+    collect()
+    if errors:
+        raise errors[0]
+
+
+def _best_value(study):
+    try:
+        return study.best_value
+    except ValueError:
+        return None
+
+
+def _summarize(T, study, settings, args, wall: float) -> dict:
+    optuna = T.require_optuna()
+    trials = study.get_trials(deepcopy=False)
+    counts: dict[str, int] = {}
+    for t in trials:
+        counts[t.state.name] = counts.get(t.state.name, 0) + 1
+    retried = [t.number for t in trials if "failed_trial" in t.system_attrs]
+    complete = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
+    best = None
+    if complete:
+        b = study.best_trial
+        best = {"number": b.number, "value": b.value, "params": dict(b.params)}
+    return {
+        "study": settings.study,
+        "storage": settings.storage,
+        "objective": settings.objective,
+        "target_trials": settings.trials,
+        "counts": counts,
+        "retried_trials": retried,
+        "best": best,
+        "top_trials": T.top_trials(study, args.top),
+        "importances": T.importances(study),
+        "pruner": {"name": settings.pruner, "grace": settings.grace, "startup": settings.startup},
+        "sampler": {"name": settings.sampler, "seed": settings.seed},
+        "heartbeat": {"interval_s": settings.heartbeat_interval, "grace_period_s": settings.grace_period},
+        "space": settings.space,
+        "wall_time_s": wall,
+        "scheduler": args.scheduler,
+        "workers": args.workers,
+    }
+
+
+def _print_table(summary: dict, top: int) -> None:
+    c = summary["counts"]
+    print(f"trials: {c.get('COMPLETE', 0)} complete, {c.get('PRUNED', 0)} pruned, "
+          f"{c.get('FAIL', 0)} failed; {summary['wall_time_s']:.1f} s")
+    rows = summary["top_trials"][:top]
+    if not rows:
+        print("no complete trial")
+        return
+    keys = list(summary["space"])
+    head = ["#", "value"] + keys
+    cells = [[str(r["number"]), f"{r['value']:.5g}"] + [_cell(r["params"].get(k)) for k in keys]
+             for r in rows]
+    widths = [max(len(h), *(len(row[i]) for row in cells)) for i, h in enumerate(head)]
+    print("  ".join(h.rjust(w) for h, w in zip(head, widths)))
+    for row in cells:
+        print("  ".join(v.rjust(w) for v, w in zip(row, widths)))
+    imp = summary["importances"]
+    if imp:
+        print("importance: " + ", ".join(f"{k} {v:.2f}" for k, v in imp.items()))
+
+
+def _cell(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _write_tensorboard(T, out: Path, study, summary: dict) -> None:
+    """Scalars per trial, the optimisation history and importances as figures, and one HParams session
+    per trial (``trials/<number>``: its settings and metrics)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from torch.utils.tensorboard import SummaryWriter
+
+    optuna = T.require_optuna()
+    trials = sorted(study.get_trials(deepcopy=False), key=lambda t: t.number)
+    writer = SummaryWriter(log_dir=str(out))
+    try:
+        best = math.inf
+        xs, ys, bx, by, px, py = [], [], [], [], [], []
+        for t in trials:
+            if t.state == optuna.trial.TrialState.COMPLETE and t.value is not None:
+                best = min(best, t.value)
+                writer.add_scalar("tune/value", t.value, t.number)
+                writer.add_scalar("tune/best_value", best, t.number)
+                xs.append(t.number)
+                ys.append(t.value)
+                bx.append(t.number)
+                by.append(best)
+            elif t.state == optuna.trial.TrialState.PRUNED and t.intermediate_values:
+                px.append(t.number)
+                py.append(t.intermediate_values[max(t.intermediate_values)])
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.plot(xs, ys, "o", ms=4, label="complete")
+        if px:
+            ax.plot(px, py, "x", color="gray", ms=4, label="pruned (last reported)")
+        if bx:
+            ax.step(bx, by, where="post", color="C3", label="best so far")
+        ax.set_yscale("log")
+        ax.set_xlabel("trial")
+        ax.set_ylabel("objective")
+        ax.set_title("optimisation history")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "optimization_history.png", dpi=110)
+        writer.add_figure("figures/optimization_history", fig, 0)
+        imp = summary.get("importances")
+        if imp:
+            fig, ax = plt.subplots(figsize=(6, 0.5 + 0.35 * len(imp)))
+            names = list(imp)[::-1]
+            ax.barh(names, [imp[k] for k in names])
+            ax.set_xlabel("importance (PED-ANOVA)")
+            fig.tight_layout()
+            fig.savefig(out / "importances.png", dpi=110)
+            writer.add_figure("figures/importances", fig, 0)
+            writer.add_text("tune/importances", "\n".join(f"- {k}: {v:.3f}" for k, v in imp.items()), 0)
+    finally:
+        writer.close()
+    for t in trials:
+        if t.state not in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED):
+            continue
+        hp = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in t.params.items()}
+        last = t.intermediate_values[max(t.intermediate_values)] if t.intermediate_values else math.nan
+        metrics = {
+            "hparam/value": float(t.value) if t.value is not None else float(last),
+            "hparam/pruned": float(t.state == optuna.trial.TrialState.PRUNED),
+            "hparam/trials_run": float(len(t.intermediate_values)),
+        }
+        w = SummaryWriter(log_dir=str(out / "trials" / f"{t.number:04d}"))
+        try:
+            for step, v in sorted(t.intermediate_values.items()):
+                w.add_scalar("trial/score", v, step)
+            w.add_hparams(hp, metrics, run_name=".")
+        finally:
+            w.close()
