@@ -25,10 +25,11 @@ from ._common import read_json, removing_on_failure, run_dir
 
 __all__ = ["add_parser", "run_command"]
 
-#: pruning starts at this trial (1-based) of a run: the rank correlation of trial-k with trial-10 RMSE
-#: over 16 random configurations of train/spaces/coldstart.json reaches 0.9 at k = 4 (benchmarks/README.md,
-#: "Pruning grace"; benchmarks/tune_grace.py measures it)
-DEFAULT_GRACE = 4
+#: pruning starts at this trial (1-based) of a run: over 16 random configurations of
+#: train/spaces/coldstart_2.json, Spearman's rank correlation of trial-k with trial-10 RMSE was 0.14, 0.57,
+#: 0.70, 0.79, 0.81, 0.89, 0.96, 0.99, 0.98 for k = 1..9, first >= 0.9 at k = 7 (benchmarks/tune_grace.py;
+#: benchmarks/README.md, "Pruning grace")
+DEFAULT_GRACE = 7
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

@@ -1,0 +1,179 @@
+"""afnc tune: the space file (every bad entry rejected with its key path), the task objective against a
+direct run, a tiny SQLite study that resumes, the retry of a killed worker's trial (heartbeat), the family
+objective's ordering, the rank correlation against scipy, and a Dask LocalCluster giving the local
+study's trials exactly."""
+
+import json
+import math
+import time
+
+import pytest
+import torch
+
+optuna = pytest.importorskip("optuna")
+
+from afnc_torch import jsonio  # noqa: E402
+from afnc_torch import tune as T  # noqa: E402
+from afnc_torch.cli import main  # noqa: E402
+from afnc_torch.experiment import ReproduceConfig, apply_override, run  # noqa: E402
+
+SPACE = {
+    "afnc.kappa": {"scale": "log", "low": 5, "high": 60},
+    "afnc.gfnn.window": {"scale": "int", "low": 200, "high": 400, "step": 100},
+    "afnc.learn_gate": {"scale": "categorical", "choices": ["inf", 1.0]},
+}
+
+
+def _base(duration=2.0):
+    return apply_override(ReproduceConfig(), f"duration={duration}")
+
+
+def _strict(text):
+    def refuse(c):
+        raise ValueError(f"non-standard JSON constant {c}")
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.mark.parametrize("entry, match", [
+    ({"afnc.kapa": {"scale": "log", "low": 1, "high": 2}}, "afnc.kapa"),
+    ({"afnc.gfnn.bogus": {"scale": "linear", "low": 1, "high": 2}}, "bogus"),
+    ({"nosuch.section.key": {"scale": "linear", "low": 1, "high": 2}}, "nosuch"),
+    ({"afnc.kappa": {"scale": "cubic", "low": 1, "high": 2}}, "scale must be one of"),
+    ({"afnc.kappa": {"scale": "log", "low": 0, "high": 2}}, "low > 0"),
+    ({"afnc.kappa": {"scale": "linear", "low": 3, "high": 2}}, "low < high"),
+    ({"afnc.kappa": {"scale": "linear", "low": 1, "high": 2, "chioces": [1]}}, "unknown field"),
+    ({"afnc.w0_policy": {"scale": "categorical", "choices": ["never"]}}, "never"),
+    ({"afnc.w0_policy": {"scale": "categorical", "choices": []}}, "non-empty"),
+    ({"afnc.gfnn.window": {"scale": "int", "low": 1.5, "high": 4}}, "integers"),
+    ({"afnc.kappa": {"scale": "linear", "low": -5, "high": 2}}, "afnc.kappa"),  # refused by the config
+])
+def test_space_rejects_bad_entries(entry, match):
+    space = T.SearchSpace.from_dict(entry)
+    with pytest.raises(ValueError, match=match):
+        space.check(_base())
+
+
+def test_cli_rejects_unknown_key_before_writing(tmp_path, capsys):
+    space = tmp_path / "space.json"
+    space.write_text(json.dumps({"afnc.kapa": {"scale": "log", "low": 1, "high": 2}}))
+    assert main(["tune", "--space", str(space), "--logdir", str(tmp_path / "runs")]) == 2
+    assert "afnc.kapa" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_task_objective_equals_a_direct_run():
+    cfg = T.apply_params(_base(), {"afnc.kappa": 20.0, "afnc.learn_gate": "inf"})
+    assert cfg.afnc.kappa == 20.0 and cfg.afnc.learn_gate == math.inf
+    value, attrs = T.task_objective(cfg)
+    rec, _ = run(cfg)
+    assert value == float(rec.trial_rmse[-1, 0].max())
+    assert attrs["rmse_q1"] == rec.trial_rmse[:, 0, 0].tolist()
+
+
+def _settings(tmp_path, **kw):
+    base = dict(storage=f"sqlite:///{tmp_path / 'study.db'}", study="s", space=SPACE,
+                base=_base().to_dict(), trials=4, startup=1, grace=1, heartbeat_interval=1, grace_period=2)
+    base.update(kw)
+    return T.TuneSettings(**base)
+
+
+def test_tiny_study_resumes_and_writes_a_reusable_config(tmp_path):
+    space = tmp_path / "space.json"
+    space.write_text(json.dumps(SPACE))
+    logdir = tmp_path / "runs"
+    common = ["--startup", "1", "--grace", "1", "--logdir", str(logdir)]
+    assert main(["tune", "--space", str(space), "--set", "duration=2", "--trials", "2", "--study", "s",
+                 "--storage", f"sqlite:///{tmp_path / 'study.db'}"] + common) == 0
+    # resume: the same study, two more finished trials (the first two are not rerun)
+    assert main(["tune", "--study", "s", "--storage", f"sqlite:///{tmp_path / 'study.db'}",
+                 "--trials", "4"] + common) == 0
+    study = optuna.load_study(study_name="s", storage=f"sqlite:///{tmp_path / 'study.db'}")
+    finished = [t for t in study.trials if t.state.name in ("COMPLETE", "PRUNED")]
+    assert len(finished) == 4
+    assert len({tuple(sorted(t.params.items())) for t in study.trials}) == 4  # new points after resume
+    runs = sorted((logdir / "tune").iterdir())
+    assert len(runs) == 2
+    summary = _strict((runs[-1] / "summary.json").read_text())
+    assert summary["counts"]["COMPLETE"] + summary["counts"].get("PRUNED", 0) == 4
+    assert summary["best"]["value"] == study.best_value
+    # the best config is the base config with the best trial's settings, and reproduce takes it
+    cfg_text = (runs[-1] / "config.json").read_text()
+    _strict(cfg_text)
+    cfg = ReproduceConfig.from_dict(jsonio.loads(cfg_text))
+    assert cfg.afnc.kappa == pytest.approx(study.best_params["afnc.kappa"])
+    assert cfg.duration == 2.0
+    assert len(list((runs[-1] / "trials").iterdir())) == 4  # one HParams session per finished trial
+    assert (runs[-1] / "optimization_history.png").is_file()
+
+
+def test_pruned_trials_stop_early_and_report_each_trial(tmp_path):
+    s = _settings(tmp_path, trials=5, startup=1, grace=1)
+    T.optimize_worker(s)
+    study = optuna.load_study(study_name="s", storage=s.storage)
+    for t in study.trials:
+        n = len(t.user_attrs["rmse_q1"])
+        assert sorted(t.intermediate_values) == list(range(1, n + 1))
+        scores = [max(a, b) for a, b in zip(t.user_attrs["rmse_q1"], t.user_attrs["rmse_q2"])]
+        assert [t.intermediate_values[k + 1] for k in range(n)] == scores
+        # a complete run has both trials; a pruned one stops at the trial the pruner judged (1 or 2)
+        assert n == 2 if t.state.name == "COMPLETE" else t.state.name == "PRUNED" and 1 <= n <= 2
+
+
+def test_resumed_study_with_other_settings_is_refused(tmp_path):
+    T.load_or_create_study(_settings(tmp_path, trials=1))
+    with pytest.raises(ValueError, match="space"):
+        T.load_or_create_study(_settings(tmp_path, space={"afnc.kappa": SPACE["afnc.kappa"]}))
+
+
+def test_stale_trial_of_a_killed_worker_is_retried(tmp_path):
+    # a worker that died mid-trial: a RUNNING trial whose heartbeat stopped. The next worker fails it once
+    # the grace period has passed and Optuna's retry callback queues the same settings again.
+    s = _settings(tmp_path, trials=2)
+    study = T.load_or_create_study(s)
+    dead = study.ask({"afnc.kappa": optuna.distributions.FloatDistribution(5, 60, log=True)})
+    storage = study._storage
+    storage.record_heartbeat(dead._trial_id)
+    time.sleep(s.grace_period + 0.5)
+    T.optimize_worker(s)
+    study = optuna.load_study(study_name="s", storage=s.storage)
+    states = {t.number: t.state.name for t in study.trials}
+    assert states[dead.number] == "FAIL"
+    retry = [t for t in study.trials if t.system_attrs.get("failed_trial") == dead.number]
+    assert len(retry) == 1 and retry[0].state.name in ("COMPLETE", "PRUNED")
+    assert retry[0].params["afnc.kappa"] == dead.params["afnc.kappa"]
+
+
+def test_family_value_orders_share_then_rmse():
+    n = 8
+    assert T.family_value(8, n, 0.5) < T.family_value(7, n, 0.0)  # one more task meeting beats any RMSE
+    assert T.family_value(7, n, 0.002) < T.family_value(7, n, 0.004)  # tie-break on RMSE
+    assert T.family_value(7, n, math.inf) < T.family_value(6, n, 0.0)
+    v = T.family_value(5, n, 0.01)
+    assert 1 - math.floor(v * n) / n == 5 / n
+    with pytest.raises(ValueError):
+        T.family_value(9, n, 0.0)
+
+
+def test_rank_correlation_equals_scipy():
+    stats = pytest.importorskip("scipy.stats")
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(20, generator=g)
+    y = x + 0.7 * torch.randn(20, generator=g)
+    y[3] = y[5]  # a tie
+    assert T.rank_correlation(x.tolist(), y.tolist()) == pytest.approx(stats.spearmanr(x, y)[0], abs=1e-12)
+
+
+def test_dask_local_cluster_runs_the_same_study(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    T.optimize_worker(_settings(tmp_path, study="local", trials=3))
+    # in-process cluster: no sockets (inproc transport), shut down by the test
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        fut = client.submit(T.optimize_worker, _settings(tmp_path, study="dask", trials=3).to_dict(), 0,
+                            pure=False)
+        assert fut.result() == 3
+    a = optuna.load_study(study_name="local", storage=f"sqlite:///{tmp_path / 'study.db'}").trials
+    b = optuna.load_study(study_name="dask", storage=f"sqlite:///{tmp_path / 'study.db'}").trials
+    assert [t.params for t in a] == [t.params for t in b]
+    assert [t.intermediate_values for t in a] == [t.intermediate_values for t in b]  # bit for bit
+    assert [t.value for t in a] == [t.value for t in b]
