@@ -8,8 +8,9 @@ scores the result with an *objective*:
   Every trial's RMSE is reported to Optuna's pruner through :func:`~afnc_torch.simulate`'s
   ``trial_callback``; a run the pruner stops ends there (``optuna.TrialPruned``). A diverged run scores
   :data:`DIVERGED_VALUE`.
-- ``family``: N tasks of an ``afnc tasks`` family (``tasks.TaskFamily``), scored by the share that meets
-  both claims with a tie-break on RMSE (see :func:`family_value`).
+- ``family``: N tasks of an ``afnc tasks`` family (``tasks.TaskFamily``), drawn from a seed, scored by the
+  share that meets both claims with a tie-break on RMSE (:func:`family_value`, :func:`family_objective`).
+  Not pruned (a trial is one pass over the tasks, which a local pool or a Dask cluster runs in parallel).
 
 Storage is any SQLAlchemy URL (SQLite by default, a file under the run directory). Several processes,
 machines or Dask tasks that name the same storage and study run trials of one study: that is how
@@ -38,6 +39,7 @@ __all__ = [
     "TuneSettings",
     "apply_params",
     "best_config",
+    "family_objective",
     "family_value",
     "importances",
     "load_or_create_study",
@@ -56,7 +58,7 @@ DIVERGED_VALUE = 1e3
 #: the scales a space entry may name
 SCALES = ("log", "linear", "int", "categorical")
 
-OBJECTIVES = ("task",)
+OBJECTIVES = ("task", "family")
 
 
 def require_optuna():
@@ -356,28 +358,38 @@ def _finished(study) -> int:
     return len(study.get_trials(deepcopy=False, states=states))
 
 
-def optimize_worker(settings: TuneSettings | dict, worker: int = 0, executor=None) -> int:
+def optimize_worker(settings: TuneSettings | dict, worker: int = 0, map=None) -> int:
     """Run trials of the study until it holds ``settings.trials`` finished ones; returns how many this
     worker ran. A top-level function of plain data, so a process pool or a Dask worker can run it.
 
-    ``executor`` (map-like, ``executor.map(fn, items)``) spreads a ``family`` trial's tasks; None: in
-    this process."""
+    ``map`` (``map(fn, items)``, as :func:`~afnc_torch.tasks.run_tasks` takes it: a local pool's or
+    :func:`~afnc_torch.cluster.dask_map`'s) spreads a ``family`` trial's tasks; None: in this process."""
     import torch
 
     optuna = require_optuna()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     if isinstance(settings, dict):
         settings = TuneSettings(**settings)
+    if settings.objective not in OBJECTIVES:
+        raise ValueError(f"unknown objective {settings.objective!r}; choose one of {list(OBJECTIVES)}")
     torch.set_num_threads(1)
     study = load_or_create_study(settings, worker)
     space = SearchSpace.from_dict(settings.space)
     base = ReproduceConfig.from_dict(settings.base)
-    if settings.objective not in OBJECTIVES:
-        raise ValueError(f"unknown objective {settings.objective!r}; choose one of {list(OBJECTIVES)}")
+    family = None
+    if settings.objective == "family":
+        from .tasks import TaskFamily
+
+        family = TaskFamily.from_dict(settings.family or {})
 
     def objective(trial):
         cfg = apply_params(base, space.suggest(trial))
-        value, _ = task_objective(cfg, trial)
+        if family is None:
+            value, _ = task_objective(cfg, trial)
+            return value
+        value, attrs = family_objective(cfg, family, settings.n, settings.family_seed, map=map)
+        for k, v in attrs.items():
+            trial.set_user_attr(k, v)
         return value
 
     done = 0
@@ -391,6 +403,32 @@ def optimize_worker(settings: TuneSettings | dict, worker: int = 0, executor=Non
     if _finished(study) < settings.trials:
         study.optimize(objective, n_trials=settings.trials, callbacks=[stop, count], gc_after_trial=False)
     return done
+
+
+def family_objective(cfg: ReproduceConfig, family, n: int, seed: int, map=None,
+                     workers: int | None = 1) -> tuple[float, dict]:
+    """Score one config on ``n`` tasks of ``family`` drawn from ``seed`` (``afnc tasks``): (value, attrs).
+
+    value: :func:`family_value` of the count meeting both claims and the median over the tasks of the
+    worse joint's last-trial RMSE (a diverged task counts as infinite there). attrs: the shares (meets
+    both claims, within 0.05 rad from trial 5, diverged), the last trial's RMSE quantiles and the peak
+    rule count's q90. ``map``/``workers``: as :func:`~afnc_torch.tasks.run_tasks`."""
+    from .tasks import draw_tasks, run_tasks, summarize_tasks
+
+    tasks = draw_tasks(family, int(n), int(seed))
+    results = run_tasks(cfg, tasks, map=map, workers=workers)
+    s = summarize_tasks(results)
+    last = s["trial_rmse_worse_joint"][-1]
+    stat = last["q50"] if last["q50"] is not None else math.inf
+    attrs = {
+        "meets_claims": s["meets_claims"]["share"],
+        "track_from_trial5": s["track_from_trial5"]["share"],
+        "diverged": s["diverged"]["share"],
+        "last_trial_rmse_q50": last["q50"],
+        "last_trial_rmse_q90": last["q90"],
+        "rules_max_q90": None if s["rules_max"] is None else s["rules_max"]["q90"],
+    }
+    return family_value(s["meets_claims"]["count"], s["n"], stat), attrs
 
 
 def top_trials(study, k: int = 10) -> list[dict]:

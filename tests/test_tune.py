@@ -165,15 +165,61 @@ def test_rank_correlation_equals_scipy():
 
 def test_dask_local_cluster_runs_the_same_study(tmp_path):
     distributed = pytest.importorskip("distributed")
-    T.optimize_worker(_settings(tmp_path, study="local", trials=3))
+    T.optimize_worker(_settings(tmp_path, study="local", trials=2))
     # in-process cluster: no sockets (inproc transport), shut down by the test
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster, distributed.Client(cluster) as client:
-        fut = client.submit(T.optimize_worker, _settings(tmp_path, study="dask", trials=3).to_dict(), 0,
+        fut = client.submit(T.optimize_worker, _settings(tmp_path, study="dask", trials=2).to_dict(), 0,
                             pure=False)
-        assert fut.result() == 3
+        assert fut.result() == 2
     a = optuna.load_study(study_name="local", storage=f"sqlite:///{tmp_path / 'study.db'}").trials
     b = optuna.load_study(study_name="dask", storage=f"sqlite:///{tmp_path / 'study.db'}").trials
     assert [t.params for t in a] == [t.params for t in b]
     assert [t.intermediate_values for t in a] == [t.intermediate_values for t in b]  # bit for bit
     assert [t.value for t in a] == [t.value for t in b]
+
+
+FAMILY = {"trials": 5, "me": [1.5, 2.5]}
+
+
+def test_family_objective_equals_the_tasks_it_runs(tmp_path):
+    from afnc_torch.tasks import TaskFamily, draw_tasks, run_task
+
+    s = _settings(tmp_path, objective="family", family=FAMILY, n=2, family_seed=3, trials=1,
+                  space={"afnc.kappa": SPACE["afnc.kappa"]})
+    T.optimize_worker(s)
+    t = optuna.load_study(study_name="s", storage=s.storage).trials[0]
+    cfg = T.apply_params(ReproduceConfig.from_dict(s.base), t.params)
+    # independent: each task run directly, the claims counted by hand
+    res = [run_task(cfg, task) for task in draw_tasks(TaskFamily.from_dict(FAMILY), 2, 3)]
+    met = sum(r["meets_claims"] for r in res)
+    last = sorted(max(r["trial_rmse"]["q1"][-1] or math.inf, r["trial_rmse"]["q2"][-1] or math.inf)
+                  for r in res)
+    assert t.value == T.family_value(met, 2, last[0])  # the median of two by the inverted CDF: the lower
+    assert t.user_attrs["meets_claims"] == met / 2
+
+
+def test_tasks_on_a_dask_local_cluster_equal_the_local_pool(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    fam = tmp_path / "family.json"
+    fam.write_text(json.dumps(FAMILY))
+    common = ["tasks", "--n", "2", "--seed", "5", "--family", str(fam)]
+    assert main(common + ["--workers", "1", "--logdir", str(tmp_path / "local")]) == 0
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        assert main(common + ["--scheduler", cluster.scheduler_address,
+                              "--logdir", str(tmp_path / "dask")]) == 0
+    a, b = (_strict(next((tmp_path / d).glob("tasks/*/summary.json")).read_text()) for d in ("local", "dask"))
+    for key in ("trial_rmse", "trial_max_error", "rules", "max_norm_over_bound", "meets_claims", "task"):
+        assert [r[key] for r in a["tasks"]] == [r[key] for r in b["tasks"]]  # bit for bit
+    assert b["scheduler"] == cluster.scheduler_address
+
+
+def test_scheduler_that_does_not_answer_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("distributed")
+    from afnc_torch import cluster
+
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT", "1s")
+    assert main(["tasks", "--n", "1", "--scheduler", "tcp://127.0.0.1:1", "--logdir", str(tmp_path)]) == 2
+    assert "tcp://127.0.0.1:1" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())

@@ -49,6 +49,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="warm start every task from MODEL (as afnc reproduce --init)")
     p.add_argument("--workers", type=int, default=None,
                    help=f"processes (default the cores: {os.cpu_count()})")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the tasks on an existing Dask cluster (dask.distributed.Client(ADDRESS), "
+                   "e.g. tcp://host:8786; needs afnc-torch[dask]) instead of the local pool: the same "
+                   "results, bit for bit")
     p.add_argument("--logdir", default="runs", help="root of the run directories (default runs)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
     p.set_defaults(func=run_command)
@@ -164,6 +168,12 @@ def run_command(args) -> int:
         _load_init(args.init)
     controller = args.controller or cfg.controller
     tasks = draw_tasks(family, args.n, args.seed)
+    client = mapper = None
+    if getattr(args, "scheduler", None):
+        from ..cluster import dask_client, dask_map
+
+        client = dask_client(args.scheduler)
+        mapper = dask_map(client)
     t0 = time.perf_counter()
     with viz.progress(total=len(tasks), desc=f"tasks ({controller})") as bar:
         bar.bar.unit = "task"
@@ -173,12 +183,17 @@ def run_command(args) -> int:
             done[0] += 1
             bar.callback(done[0], len(tasks))
 
-        results = run_tasks(cfg, tasks, init=args.init, controller=controller, workers=args.workers,
-                            callback=tick)
+        try:
+            results = run_tasks(cfg, tasks, init=args.init, controller=controller, workers=args.workers,
+                                callback=tick, map=mapper)
+        finally:
+            if client is not None:
+                client.close()
     wall = time.perf_counter() - t0
     summary = summarize_tasks(results)
     summary.update({"controller": controller, "seed": args.seed, "family": family.to_dict(),
-                    "workers": args.workers or os.cpu_count(), "init": args.init, "wall_time_total_s": wall,
+                    "workers": args.workers or os.cpu_count(), "scheduler": getattr(args, "scheduler", None),
+                    "init": args.init, "wall_time_total_s": wall,
                     "tasks": results})
     stamp = time.strftime("%Y%m%d-%H%M%S")
     name = stamp + (f"_{args.tag}" if args.tag else "")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import threading
 import time
@@ -43,23 +44,30 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--space", default=None, metavar="SPACE.json",
                    help='key paths with ranges, e.g. {"afnc.kappa": {"scale": "log", "low": 5, "high": 60}}'
                    "; scales log, linear, int, categorical (choices); needed unless resuming --study")
-    p.add_argument("--objective", default="task", choices=["task"],
-                   help="task: the base config's task, max-joint RMSE of the last trial (pruned per trial)")
+    p.add_argument("--objective", default="task", choices=["task", "family"],
+                   help="task: the base config's task, max-joint RMSE of the last trial (pruned per "
+                   "trial); family: --n tasks of --family drawn from --seed, the share meeting both "
+                   "claims with a tie-break on RMSE (afnc_torch.tune.family_value)")
+    p.add_argument("--family", default=None, metavar="F.json",
+                   help="the family objective's task family (default: afnc tasks' default family)")
+    p.add_argument("--n", type=int, default=16, help="tasks per trial of the family objective (default 16)")
     p.add_argument("--trials", type=int, default=40,
                    help="finished trials (complete or pruned) the study should hold; a resumed study "
                    "runs only the rest (default 40)")
     p.add_argument("--config", default=None, help="base config.json (default: the reproduce defaults)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a base-config field, e.g. duration=4 (repeatable)")
-    p.add_argument("--seed", type=int, default=0, help="the sampler's seed (worker w: seed + w)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="the sampler's seed (worker w: seed + w) and the family's task draw")
     p.add_argument("--storage", default=None, metavar="URL",
                    help="SQLAlchemy URL of the study database (default sqlite:///RUN/study.db); a shared "
                    "database lets processes on several machines join one study")
     p.add_argument("--study", default=None, metavar="NAME",
                    help="study name (default tune-<timestamp>); an existing one in --storage resumes")
     p.add_argument("--workers", type=int, default=None,
-                   help="parallel study workers: local processes (default 1), or tasks on the Dask "
-                   "cluster of --scheduler (default: its worker threads)")
+                   help="task objective: parallel study workers, local processes (default 1) or tasks on "
+                   "the Dask cluster of --scheduler (default: its worker threads); family objective: "
+                   "local processes running each trial's tasks (default the cores)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the workers on an existing Dask cluster (dask.distributed.Client(ADDRESS)); "
                    "the storage must then be reachable from its workers (a shared file system or a "
@@ -95,6 +103,8 @@ def _check_args(args) -> None:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.startup < 0:
         raise ValueError(f"--startup must be >= 0, got {args.startup}")
+    if args.n < 1:
+        raise ValueError(f"--n must be >= 1, got {args.n}")
     if args.space is None and not (args.study and args.storage):
         raise ValueError("--space is needed (unless resuming an existing study with --study and --storage)")
 
@@ -138,14 +148,25 @@ def run_command(args) -> int:
         space = T.SearchSpace.from_dict(read_json(args.space, "--space"))
         base = _base_config(args)
     space.check(base)  # every key path, range and value, before anything is written
-    client = _dask_client(args.scheduler) if args.scheduler else None
+    family = None
+    if args.objective == "family":
+        from ..tasks import TaskFamily
+
+        family = TaskFamily() if args.family is None else TaskFamily.from_dict(read_json(args.family,
+                                                                                         "--family"))
+        family = family.to_dict()
+    client = None
+    if args.scheduler:
+        from ..cluster import dask_client
+
+        client = dask_client(args.scheduler)
     out = run_dir(args.logdir, "tune", args.tag)
     storage = args.storage or f"sqlite:///{(out / 'study.db').resolve()}"
     settings = T.TuneSettings(
         storage=storage, study=name, space=space.to_dict(), base=base.to_dict(), objective=args.objective,
         trials=args.trials, seed=args.seed, grace=args.grace, startup=args.startup,
         heartbeat_interval=args.heartbeat, grace_period=4 * args.heartbeat, pruner=args.pruner,
-        sampler=args.sampler,
+        sampler=args.sampler, family=family, n=args.n, family_seed=args.seed,
     )
     t0 = time.perf_counter()
     try:
@@ -179,20 +200,6 @@ def run_command(args) -> int:
     return 130 if interrupted else 0
 
 
-def _dask_client(address: str):
-    try:
-        from distributed import Client
-    except ModuleNotFoundError:
-        raise ModuleNotFoundError(
-            "--scheduler needs Dask's distributed scheduler, an optional dependency: "
-            "pip install 'afnc-torch[dask]'"
-        ) from None
-    try:
-        return Client(address, timeout="10s")
-    except (OSError, TimeoutError) as exc:
-        raise ValueError(f"--scheduler {address}: cannot connect to a Dask scheduler ({exc})") from None
-
-
 def _optimize(settings, study, workers, client) -> None:
     """Run the study's workers (a thread here, local processes, or Dask tasks) with a progress bar that
     follows the study's finished trials in the storage."""
@@ -203,7 +210,41 @@ def _optimize(settings, study, workers, client) -> None:
     target = settings.trials
     done0 = T._finished(study)
     futures, errors = [], []
-    if client is not None:
+    pool = None
+    if settings.objective == "family":
+        # one study worker here; each trial's tasks go to a local pool (kept for the whole study) or to
+        # the Dask cluster
+        mapper = None
+        if client is not None:
+            from ..cluster import dask_map
+
+            mapper = dask_map(client)
+        elif (workers or os.cpu_count() or 1) > 1:
+            import concurrent.futures as cf
+            import multiprocessing as mp
+
+            from ..tasks import _worker_init
+
+            pool = cf.ProcessPoolExecutor(workers or os.cpu_count(), mp_context=mp.get_context("spawn"),
+                                          initializer=_worker_init)
+            mapper = pool.map
+
+        def work():
+            try:
+                T.optimize_worker(settings.to_dict(), 0, map=mapper)
+            except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+                errors.append(exc)
+
+        thread = threading.Thread(target=work, daemon=True)
+        thread.start()
+
+        def alive():
+            return thread.is_alive()
+
+        def collect():
+            if pool is not None:
+                pool.shutdown()
+    elif client is not None:
         W = workers or max(1, sum(client.nthreads().values()))
         futures = [client.submit(T.optimize_worker, settings.to_dict(), w, pure=False,
                                  key=f"afnc-tune-{settings.study}-{w}") for w in range(W)]
@@ -263,6 +304,11 @@ def _optimize(settings, study, workers, client) -> None:
     except KeyboardInterrupt:
         for f in futures:
             f.cancel()
+        if pool is not None:  # stop the local workers now: their running trials go stale, and are
+            # retried (same settings) when the study resumes (the heartbeat's grace period)
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
         raise
     finally:
         bar.close()
@@ -319,9 +365,10 @@ def _print_table(summary: dict, top: int) -> None:
         print("no complete trial")
         return
     keys = list(summary["space"])
-    head = ["#", "value"] + keys
-    cells = [[str(r["number"]), f"{r['value']:.5g}"] + [_cell(r["params"].get(k)) for k in keys]
-             for r in rows]
+    extra = [k for k in ("meets_claims", "diverged") if k in rows[0]]  # the family objective's shares
+    head = ["#", "value"] + extra + keys
+    cells = [[str(r["number"]), f"{r['value']:.5g}"] + [f"{r[k]:.2f}" for k in extra]
+             + [_cell(r["params"].get(k)) for k in keys] for r in rows]
     widths = [max(len(h), *(len(row[i]) for row in cells)) for i, h in enumerate(head)]
     print("  ".join(h.rjust(w) for h, w in zip(head, widths)))
     for row in cells:
