@@ -155,6 +155,24 @@ class SearchSpace:
                 except (ValueError, TypeError) as exc:
                     raise ValueError(f"space entry {key!r} = {v!r}: {exc}") from None
 
+    def grid(self) -> dict[str, list]:
+        """Every value of each entry, for a grid search: categorical choices and int ranges (with their
+        step); ValueError for a continuous (log / linear) entry, which has no grid."""
+        out = {}
+        for key, spec in self.params.items():
+            if spec["scale"] == "categorical":
+                out[key] = list(spec["choices"])
+            elif spec["scale"] == "int" and not spec.get("log"):
+                out[key] = list(range(int(spec["low"]), int(spec["high"]) + 1, int(spec.get("step", 1))))
+            else:
+                raise ValueError(f"space entry {key!r}: a grid needs categorical or int entries, got scale "
+                                 f"{spec['scale']!r}")
+        return out
+
+    def size(self) -> int:
+        """The number of points of :meth:`grid`."""
+        return math.prod(len(v) for v in self.grid().values())
+
     def suggest(self, trial) -> dict[str, Any]:
         """One value per key path from an Optuna trial (``trial.suggest_*``)."""
         out = {}
@@ -253,7 +271,8 @@ class TuneSettings:
         heartbeat_interval, grace_period: seconds (Optuna's RDBStorage heartbeat; a RUNNING trial whose
             heartbeat is older than grace_period is failed and retried, up to ``max_retry`` times).
         family, n, family_seed: the ``family`` objective's TaskFamily dict, task count and draw seed.
-        pruner: "median" or "none". sampler: "tpe" or "random".
+        pruner: "median" or "none". sampler: "tpe", "random" or "grid" (every combination of a space
+            of categorical and int entries, each once: a sweep; the study ends when the grid is done).
     """
 
     storage: str
@@ -310,10 +329,12 @@ def _sampler(settings: TuneSettings, worker: int, offset: int = 0):
     seed = int(settings.seed) + int(worker) + 7919 * int(offset)
     if settings.sampler == "random":
         return optuna.samplers.RandomSampler(seed=seed)
+    if settings.sampler == "grid":
+        return optuna.samplers.GridSampler(SearchSpace.from_dict(settings.space).grid(), seed=seed)
     if settings.sampler == "tpe":
         # constant_liar: running trials count as bad guesses, so parallel workers do not draw the same point
         return optuna.samplers.TPESampler(seed=seed, constant_liar=True)
-    raise ValueError(f"unknown sampler {settings.sampler!r}; choose tpe or random")
+    raise ValueError(f"unknown sampler {settings.sampler!r}; choose tpe, random or grid")
 
 
 def _pruner(settings: TuneSettings):

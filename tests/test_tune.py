@@ -125,6 +125,7 @@ def test_resumed_study_with_other_settings_is_refused(tmp_path):
         T.load_or_create_study(_settings(tmp_path, space={"afnc.kappa": SPACE["afnc.kappa"]}))
 
 
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used")  # our study.ask()
 def test_stale_trial_of_a_killed_worker_is_retried(tmp_path):
     # a worker that died mid-trial: a RUNNING trial whose heartbeat stopped. The next worker fails it once
     # the grace period has passed and Optuna's retry callback queues the same settings again.
@@ -223,3 +224,21 @@ def test_scheduler_that_does_not_answer_is_a_clear_error(tmp_path, capsys, monke
     assert main(["tasks", "--n", "1", "--scheduler", "tcp://127.0.0.1:1", "--logdir", str(tmp_path)]) == 2
     assert "tcp://127.0.0.1:1" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_missing_optional_dependencies_say_how_to_install(monkeypatch, tmp_path, capsys):
+    import sys
+
+    from afnc_torch import cluster
+
+    monkeypatch.setitem(sys.modules, "optuna", None)  # as if not installed
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    with pytest.raises(ModuleNotFoundError, match=r"afnc-torch\[tune\]"):
+        T.require_optuna()
+    with pytest.raises(ModuleNotFoundError, match=r"afnc-torch\[dask\]"):
+        cluster.require_distributed()
+    space = tmp_path / "space.json"
+    space.write_text(json.dumps(SPACE))
+    assert main(["tune", "--space", str(space), "--logdir", str(tmp_path / "runs")]) == 2
+    assert "afnc-torch[tune]" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()

@@ -51,9 +51,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--family", default=None, metavar="F.json",
                    help="the family objective's task family (default: afnc tasks' default family)")
     p.add_argument("--n", type=int, default=16, help="tasks per trial of the family objective (default 16)")
-    p.add_argument("--trials", type=int, default=40,
+    p.add_argument("--trials", type=int, default=None,
                    help="finished trials (complete or pruned) the study should hold; a resumed study "
-                   "runs only the rest (default 40)")
+                   "runs only the rest (default 40; with --sampler grid, the grid's size)")
     p.add_argument("--config", default=None, help="base config.json (default: the reproduce defaults)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a base-config field, e.g. duration=4 (repeatable)")
@@ -76,7 +76,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"prune only from this trial of a run on (default {DEFAULT_GRACE}, measured)")
     p.add_argument("--startup", type=int, default=5, help="complete trials before any pruning (default 5)")
     p.add_argument("--pruner", default="median", choices=["median", "none"])
-    p.add_argument("--sampler", default="tpe", choices=["tpe", "random"])
+    p.add_argument("--sampler", default="tpe", choices=["tpe", "random", "grid"],
+                   help="tpe (default), random, or grid: every combination of a space of categorical "
+                   "and int entries once (a sweep; --trials then defaults to the grid's size)")
     p.add_argument("--heartbeat", type=int, default=5, metavar="S",
                    help="seconds between a running trial's heartbeats; a trial silent for 4x this is "
                    "failed and retried with the same settings (a killed worker)")
@@ -95,7 +97,7 @@ def _base_config(args) -> ReproduceConfig:
 
 
 def _check_args(args) -> None:
-    for name in ("trials", "grace", "top", "heartbeat"):
+    for name in ("grace", "top", "heartbeat") + (("trials",) if args.trials is not None else ()):
         v = getattr(args, name)
         if v < 1:
             raise ValueError(f"--{name} must be >= 1, got {v}")
@@ -148,6 +150,11 @@ def run_command(args) -> int:
         space = T.SearchSpace.from_dict(read_json(args.space, "--space"))
         base = _base_config(args)
     space.check(base)  # every key path, range and value, before anything is written
+    if args.sampler == "grid":
+        grid_size = space.size()  # ValueError for a continuous entry
+        args.trials = grid_size if args.trials is None else min(args.trials, grid_size)
+    elif args.trials is None:
+        args.trials = 40
     family = None
     if args.objective == "family":
         from ..tasks import TaskFamily
