@@ -197,13 +197,14 @@ def trial_score(rmse) -> float:
     return v if math.isfinite(v) and v < DIVERGED_VALUE else DIVERGED_VALUE
 
 
-def task_objective(cfg: ReproduceConfig, trial=None) -> tuple[float, dict]:
+def task_objective(cfg: ReproduceConfig, trial=None, init: str | None = None) -> tuple[float, dict]:
     """Score one task: (value, attrs). value: max over joints of the last trial's RMSE (rad);
     :data:`DIVERGED_VALUE` if the run diverged. With an Optuna ``trial``, each trial's score
     (:func:`trial_score`) is reported at step i + 1 and the run stops when ``trial.should_prune()``
     (then ``optuna.TrialPruned`` is raised, after the attrs are set on the trial).
 
-    attrs: per-trial RMSE per joint (lists), rules (final, max), diverged_at, wall time."""
+    attrs: per-trial RMSE per joint (lists), rules (final, max), diverged_at, wall time. ``init``: the
+    warm start's model (loaded afresh for each run: the run refines it in place)."""
     from .experiment import run
 
     state = {"pruned": False}
@@ -217,8 +218,13 @@ def task_objective(cfg: ReproduceConfig, trial=None) -> tuple[float, dict]:
             return True
         return False
 
+    model = learner_state = None
+    if init is not None:
+        from .tasks import _load_init
+
+        model, learner_state = _load_init(init)
     t0 = time.perf_counter()
-    rec, _ = run(cfg, trial_callback=hook)
+    rec, _ = run(cfg, trial_callback=hook, model=model, learner_state=learner_state)
     r = rec.trial_rmse[:, 0]
     attrs = {
         "rmse_q1": [float(v) for v in r[:, 0].tolist()],
@@ -271,6 +277,7 @@ class TuneSettings:
         heartbeat_interval, grace_period: seconds (Optuna's RDBStorage heartbeat; a RUNNING trial whose
             heartbeat is older than grace_period is failed and retried, up to ``max_retry`` times).
         family, n, family_seed: the ``family`` objective's TaskFamily dict, task count and draw seed.
+        init: a model (export stem or ``.pt`` resume file) every run starts from (``--init``).
         pruner: "median" or "none". sampler: "tpe", "random" or "grid" (every combination of a space
             of categorical and int entries, each once: a sweep; the study ends when the grid is done).
     """
@@ -292,6 +299,7 @@ class TuneSettings:
     family_seed: int = 0
     pruner: str = "median"
     sampler: str = "tpe"
+    init: str | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -360,7 +368,8 @@ def load_or_create_study(settings: TuneSettings, worker: int = 0, storage=None):
         study.sampler = _sampler(settings, worker, offset)
     attrs = study.user_attrs
     mine = {"space": settings.space, "base": settings.base, "objective": settings.objective,
-            "family": settings.family, "n": settings.n, "family_seed": settings.family_seed}
+            "family": settings.family, "n": settings.n, "family_seed": settings.family_seed,
+            "init": settings.init}
     if "space" not in attrs:
         for k, v in mine.items():
             study.set_user_attr(k, v)
@@ -406,9 +415,10 @@ def optimize_worker(settings: TuneSettings | dict, worker: int = 0, map=None) ->
     def objective(trial):
         cfg = apply_params(base, space.suggest(trial))
         if family is None:
-            value, _ = task_objective(cfg, trial)
+            value, _ = task_objective(cfg, trial, init=settings.init)
             return value
-        value, attrs = family_objective(cfg, family, settings.n, settings.family_seed, map=map)
+        value, attrs = family_objective(cfg, family, settings.n, settings.family_seed, map=map,
+                                        init=settings.init)
         for k, v in attrs.items():
             trial.set_user_attr(k, v)
         return value
@@ -422,22 +432,25 @@ def optimize_worker(settings: TuneSettings | dict, worker: int = 0, map=None) ->
         done += 1
 
     if _finished(study) < settings.trials:
-        study.optimize(objective, n_trials=settings.trials, callbacks=[stop, count], gc_after_trial=False)
+        # a combination of values the config refuses (e.g. learn_every not a multiple of update_every)
+        # fails its trial, with the message in the storage, and the study goes on
+        study.optimize(objective, n_trials=settings.trials, callbacks=[stop, count], gc_after_trial=False,
+                       catch=(ValueError, TypeError))
     return done
 
 
 def family_objective(cfg: ReproduceConfig, family, n: int, seed: int, map=None,
-                     workers: int | None = 1) -> tuple[float, dict]:
+                     workers: int | None = 1, init: str | None = None) -> tuple[float, dict]:
     """Score one config on ``n`` tasks of ``family`` drawn from ``seed`` (``afnc tasks``): (value, attrs).
 
     value: :func:`family_value` of the count meeting both claims and the median over the tasks of the
     worse joint's last-trial RMSE (a diverged task counts as infinite there). attrs: the shares (meets
     both claims, within 0.05 rad from trial 5, diverged), the last trial's RMSE quantiles and the peak
-    rule count's q90. ``map``/``workers``: as :func:`~afnc_torch.tasks.run_tasks`."""
+    rule count's q90. ``map``/``workers``/``init``: as :func:`~afnc_torch.tasks.run_tasks`."""
     from .tasks import draw_tasks, run_tasks, summarize_tasks
 
     tasks = draw_tasks(family, int(n), int(seed))
-    results = run_tasks(cfg, tasks, map=map, workers=workers)
+    results = run_tasks(cfg, tasks, map=map, workers=workers, init=init)
     s = summarize_tasks(results)
     last = s["trial_rmse_worse_joint"][-1]
     stat = last["q50"] if last["q50"] is not None else math.inf

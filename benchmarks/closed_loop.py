@@ -76,9 +76,9 @@ def _warm_model():
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
-    from sensitivity import warm_model
+    from path_model import path_model
 
-    return warm_model(ReproduceConfig())
+    return path_model(ReproduceConfig())[0]
 
 
 def main(argv=None) -> int:

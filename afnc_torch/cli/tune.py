@@ -13,6 +13,7 @@ history and the importances as figures, one HParams session per trial under ``tr
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -20,7 +21,7 @@ import threading
 import time
 from pathlib import Path
 
-from ..experiment import ReproduceConfig, apply_override
+from ..experiment import WARM_START, ReproduceConfig, apply_override
 from ..jsonio import write_json
 from ._common import read_json, removing_on_failure, run_dir
 
@@ -57,6 +58,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="base config.json (default: the reproduce defaults)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a base-config field, e.g. duration=4 (repeatable)")
+    p.add_argument("--init", default=None, metavar="MODEL",
+                   help="warm start every run from MODEL (as afnc reproduce --init: adds the warm-start "
+                   "settings experiment.WARM_START to the base config unless --config is given)")
     p.add_argument("--seed", type=int, default=0,
                    help="the sampler's seed (worker w: seed + w) and the family's task draw")
     p.add_argument("--storage", default=None, metavar="URL",
@@ -90,7 +94,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _base_config(args) -> ReproduceConfig:
+    """--config (or the defaults), then with --init and no --config the warm-start settings, then --set:
+    the reading of ``afnc reproduce``."""
     cfg = ReproduceConfig.from_dict(read_json(args.config)) if args.config else ReproduceConfig()
+    if args.init and not args.config:
+        for s in WARM_START:
+            cfg = apply_override(cfg, s)
     for s in args.set:
         cfg = apply_override(cfg, s)
     return cfg
@@ -142,14 +151,25 @@ def run_command(args) -> int:
     if args.space is None:
         if stored is None:
             raise ValueError(f"study {name!r} not found in {args.storage}; give --space to create it")
+        # resuming without --space: the study's own settings (a --config/--set must match them)
         space = T.SearchSpace.from_dict(stored["space"])
         base = ReproduceConfig.from_dict(stored["base"])
         if args.config or args.set:
             base = _base_config(args)
+        args.objective = stored.get("objective", args.objective)
+        args.init = args.init or stored.get("init")
+        if args.objective == "family":
+            args.family = args.family or json.dumps(stored.get("family") or {})
+            args.n = stored.get("n", args.n)
+            args.seed = stored.get("family_seed", args.seed)
     else:
         space = T.SearchSpace.from_dict(read_json(args.space, "--space"))
         base = _base_config(args)
     space.check(base)  # every key path, range and value, before anything is written
+    if args.init:  # a bad file fails here, before any run directory
+        from ..tasks import _load_init
+
+        _load_init(args.init)
     if args.sampler == "grid":
         grid_size = space.size()  # ValueError for a continuous entry
         args.trials = grid_size if args.trials is None else min(args.trials, grid_size)
@@ -174,6 +194,7 @@ def run_command(args) -> int:
         trials=args.trials, seed=args.seed, grace=args.grace, startup=args.startup,
         heartbeat_interval=args.heartbeat, grace_period=4 * args.heartbeat, pruner=args.pruner,
         sampler=args.sampler, family=family, n=args.n, family_seed=args.seed,
+        init=None if args.init is None else str(Path(args.init).resolve()),
     )
     t0 = time.perf_counter()
     try:
