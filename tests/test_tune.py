@@ -242,3 +242,21 @@ def test_missing_optional_dependencies_say_how_to_install(monkeypatch, tmp_path,
     assert main(["tune", "--space", str(space), "--logdir", str(tmp_path / "runs")]) == 2
     assert "afnc-torch[tune]" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+
+
+def test_grid_sweep_runs_each_point_once_and_a_refused_combination_fails_alone(tmp_path):
+    # each value alone is valid; (update_every 50, learn_every 10) is not (learn_every must be a multiple)
+    space = {"afnc.update_every": {"scale": "categorical", "choices": [10, 50]},
+             "afnc.learn_every": {"scale": "categorical", "choices": [10, 50]}}
+    (tmp_path / "grid.json").write_text(json.dumps(space))
+    assert main(["tune", "--space", str(tmp_path / "grid.json"), "--sampler", "grid", "--pruner", "none",
+                 "--set", "duration=1", "--set", "afnc.learn_every=50", "--study", "g",
+                 "--storage", f"sqlite:///{tmp_path / 'g.db'}",
+                 "--logdir", str(tmp_path / "runs")]) == 0
+    trials = optuna.load_study(study_name="g", storage=f"sqlite:///{tmp_path / 'g.db'}").trials
+    points = sorted((t.params["afnc.update_every"], t.params["afnc.learn_every"]) for t in trials)
+    assert points == [(10, 10), (10, 50), (50, 10), (50, 50)]
+    state = {(t.params["afnc.update_every"], t.params["afnc.learn_every"]): t.state.name for t in trials}
+    assert state.pop((50, 10)) == "FAIL" and set(state.values()) == {"COMPLETE"}
+    with pytest.raises(ValueError, match="grid"):
+        T.SearchSpace.from_dict(SPACE).grid()
