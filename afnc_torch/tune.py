@@ -402,7 +402,16 @@ def optimize_worker(settings: TuneSettings | dict, worker: int = 0, map=None) ->
         settings = TuneSettings(**settings)
     if settings.objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {settings.objective!r}; choose one of {list(OBJECTIVES)}")
-    torch.set_num_threads(1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the closed loop's tensors are tiny (see simulate's num_threads)
+    try:
+        return _optimize(settings, worker, map)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _optimize(settings: TuneSettings, worker: int, map) -> int:
+    optuna = require_optuna()
     study = load_or_create_study(settings, worker)
     space = SearchSpace.from_dict(settings.space)
     base = ReproduceConfig.from_dict(settings.base)

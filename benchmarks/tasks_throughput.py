@@ -3,7 +3,8 @@ one run on the same tasks (and a check that all three give the same results, bit
 
 The LocalCluster listens on 127.0.0.1 only and is shut down at the end; its workers are processes with
 one thread each, as many as the pool's. Start-up (spawning the pool's processes, the cluster's scheduler
-and workers) is timed apart from the work. Writes benchmarks/results/tasks_throughput.json and a table.
+and workers, and one short closed loop in each worker: a process's first run is seconds slower) is timed
+apart from the work. Writes benchmarks/results/tasks_throughput.json and a table.
 
     python benchmarks/tasks_throughput.py --n 8 --workers 2
 """
@@ -38,13 +39,15 @@ def main(argv=None) -> int:
     rows = {}
 
     t0 = time.perf_counter()
+    _worker_init_and_return(0)
+    t1 = time.perf_counter()
     loop = run_tasks(cfg, tasks, workers=1)
-    rows["plain loop (1 process)"] = {"start_s": 0.0, "work_s": time.perf_counter() - t0}
+    rows["plain loop (1 process)"] = {"start_s": t1 - t0, "work_s": time.perf_counter() - t1}
 
     t0 = time.perf_counter()
     with cf.ProcessPoolExecutor(a.workers, mp_context=mp.get_context("spawn"),
                                 initializer=_worker_init) as pool:
-        list(pool.map(_worker_init_and_return, range(a.workers)))  # the processes are up and imported
+        list(pool.map(_worker_init_and_return, range(a.workers)))  # the processes are up and warm
         t1 = time.perf_counter()
         local = run_tasks(cfg, tasks, map=pool.map)
         t2 = time.perf_counter()
@@ -79,9 +82,14 @@ def main(argv=None) -> int:
 
 
 def _worker_init_and_return(x):
+    """Start-up of one worker: one torch thread, and a short closed loop, whose first run in a process
+    costs seconds more than the next (measured: about 7 s then 2.5-2.9 s for the same 10-s task)."""
     _worker_init()
-    import afnc_torch.experiment  # noqa: F401 - the import cost belongs to the start-up
+    from afnc_torch.experiment import run
 
+    cfg = ReproduceConfig()
+    cfg.duration = 0.5
+    run(cfg)
     return x
 
 
