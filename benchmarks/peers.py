@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import sys
 import time
@@ -33,7 +32,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from afnc_torch import GFNN, GFNNConfig, GFNNLearner  # noqa: E402
+from afnc_torch import GFNN, GFNNConfig, GFNNLearner, jsonio  # noqa: E402
 from afnc_torch.datasets import dsi_plant, mackey_glass_delay  # noqa: E402
 
 torch.set_num_threads(1)
@@ -150,7 +149,7 @@ def peers(ds, name, tuned=False):
     rows["G-FNN batch (minnorm)"] = run_gfnn(ds, GFNN_SETTINGS[name], "batch")
     rows["G-FNN batch (basic)"] = run_gfnn(ds, GFNN_SETTINGS[name], "batch", lstsq="basic")
     n = len(ds.x_train)
-    rows["G-FNN recursive"] = run_gfnn(ds, GFNN_SETTINGS[name], "recursive", window=n)
+    rows["G-FNN recursive"] = run_gfnn(ds, GFNN_SETTINGS[name], "recursive", window=n, rls_refit=False)
     rows["G-FNN recursive, rls_refit"] = run_gfnn(
         ds, GFNN_SETTINGS[name], "recursive", window=n, rls_refit=True
     )
@@ -231,7 +230,7 @@ def main(argv=None) -> int:
     out["loadavg_end"] = os.getloadavg()
     path = Path(__file__).resolve().parent / "results" / "peers.json"
     path.parent.mkdir(exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
+    jsonio.write_json(path, out)
     print(f"\nwritten {path}")
     return 0
 
