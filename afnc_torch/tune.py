@@ -25,6 +25,7 @@ Nothing here logs or writes files (the CLI, ``afnc_torch/cli/tune.py``, does).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import time
@@ -373,6 +374,12 @@ def load_or_create_study(settings: TuneSettings, worker: int = 0, storage=None):
     if "space" not in attrs:
         for k, v in mine.items():
             study.set_user_attr(k, v)
+        if settings.sampler == "grid":
+            # every point of the grid queued once, here: workers take queued trials atomically, so
+            # parallel workers never run a point twice (GridSampler alone can, when they race)
+            grid = SearchSpace.from_dict(settings.space).grid()
+            for values in itertools.product(*grid.values()):
+                study.enqueue_trial(dict(zip(grid, values)))
     else:
         differs = [k for k, v in mine.items() if attrs.get(k) != json.loads(json.dumps(v))]
         if differs:
@@ -421,7 +428,13 @@ def _optimize(settings: TuneSettings, worker: int, map) -> int:
 
         family = TaskFamily.from_dict(settings.family or {})
 
+    grid = settings.sampler == "grid"
+
     def objective(trial):
+        if grid and not _queued(trial):
+            # the queue of grid points is empty (another worker took the last one): nothing left to run
+            trial.study.stop()
+            raise _GridDone("every grid point is taken")
         cfg = apply_params(base, space.suggest(trial))
         if family is None:
             value, _ = task_objective(cfg, trial, init=settings.init)
@@ -438,14 +451,26 @@ def _optimize(settings: TuneSettings, worker: int, map) -> int:
 
     def count(study, trial):
         nonlocal done
-        done += 1
+        done += trial.state != optuna.trial.TrialState.FAIL or "fixed_params" in trial.system_attrs
+        if grid and not study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)):
+            study.stop()  # no queued grid point left for this worker
 
     if _finished(study) < settings.trials:
         # a combination of values the config refuses (e.g. learn_every not a multiple of update_every)
         # fails its trial, with the message in the storage, and the study goes on
         study.optimize(objective, n_trials=settings.trials, callbacks=[stop, count], gc_after_trial=False,
-                       catch=(ValueError, TypeError))
+                       catch=(ValueError, TypeError, _GridDone))
     return done
+
+
+def _queued(trial) -> bool:
+    """Whether a running trial came from the queue (enqueued grid point or a retry: fixed settings)."""
+    frozen = trial.study.get_trials(deepcopy=False, states=(require_optuna().trial.TrialState.RUNNING,))
+    return any(t.number == trial.number and "fixed_params" in t.system_attrs for t in frozen)
+
+
+class _GridDone(Exception):  # noqa: N818
+    """A grid worker found no queued point left (the trial it was given is failed, and it stops)."""
 
 
 def family_objective(cfg: ReproduceConfig, family, n: int, seed: int, map=None,

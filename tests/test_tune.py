@@ -260,3 +260,21 @@ def test_grid_sweep_runs_each_point_once_and_a_refused_combination_fails_alone(t
     assert state.pop((50, 10)) == "FAIL" and set(state.values()) == {"COMPLETE"}
     with pytest.raises(ValueError, match="grid"):
         T.SearchSpace.from_dict(SPACE).grid()
+
+
+def test_grid_with_two_workers_runs_each_point_exactly_once(tmp_path):
+    import threading
+
+    space = {"afnc.kappa": {"scale": "categorical", "choices": [10, 14, 20, 30]}}
+    s = _settings(tmp_path, space=space, sampler="grid", pruner="none", trials=4,
+                  base=_base(1.0).to_dict())
+    T.load_or_create_study(s)  # creates the study and queues the grid (what the CLI does first)
+    workers = [threading.Thread(target=T.optimize_worker, args=(s.to_dict(), w)) for w in range(2)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    trials = optuna.load_study(study_name="s", storage=s.storage).trials
+    ran = sorted(t.params["afnc.kappa"] for t in trials if t.state.name == "COMPLETE")
+    assert ran == [10, 14, 20, 30]
+    assert all(t.state.name in ("COMPLETE", "FAIL") for t in trials)  # FAIL: a worker found the queue empty
