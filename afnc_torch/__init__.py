@@ -15,7 +15,7 @@ from .learning import GFNNConfig, GFNNLearner, StepRecord
 from .lyapunov import lyap
 from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
 from .plants import INTEGRATORS, CompanionSystem, TwoLinkArm
-from .simulate import SimulationRecord, simulate
+from .simulate import SimulationRecord, StopSimulation, simulate
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 try:
@@ -58,6 +58,7 @@ __all__ = [
     "RBFController",
     "simulate",
     "SimulationRecord",
+    "StopSimulation",
     "ReproduceConfig",
     "__version__",
 ]

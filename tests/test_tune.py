@@ -278,3 +278,13 @@ def test_grid_with_two_workers_runs_each_point_exactly_once(tmp_path):
     ran = sorted(t.params["afnc.kappa"] for t in trials if t.state.name == "COMPLETE")
     assert ran == [10, 14, 20, 30]
     assert all(t.state.name in ("COMPLETE", "FAIL") for t in trials)  # FAIL: a worker found the queue empty
+
+
+def test_core_and_cli_import_neither_optuna_nor_dask():
+    import subprocess
+    import sys
+
+    code = ("import sys, afnc_torch, afnc_torch.tune, afnc_torch.cluster; from afnc_torch.cli import "
+            "build_parser; build_parser(); print('optuna' in sys.modules, 'distributed' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]
