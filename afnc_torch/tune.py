@@ -455,11 +455,23 @@ def _optimize(settings: TuneSettings, worker: int, map) -> int:
         if grid and not study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)):
             study.stop()  # no queued grid point left for this worker
 
-    if _finished(study) < settings.trials:
-        # a combination of values the config refuses (e.g. learn_every not a multiple of update_every)
-        # fails its trial, with the message in the storage, and the study goes on
-        study.optimize(objective, n_trials=settings.trials, callbacks=[stop, count], gc_after_trial=False,
-                       catch=(ValueError, TypeError, _GridDone))
+    for _ in range(settings.trials + 1):
+        if _finished(study) >= settings.trials or (grid and not study.get_trials(
+                deepcopy=False, states=(optuna.trial.TrialState.WAITING,))):
+            break
+        try:
+            # a combination of values the config refuses (e.g. learn_every not a multiple of
+            # update_every) fails its trial, with the message in the storage, and the study goes on
+            study.optimize(objective, n_trials=settings.trials, callbacks=[stop, count],
+                           gc_after_trial=False, catch=(ValueError, TypeError, _GridDone))
+            break
+        except ValueError as exc:
+            # "Cannot tell a COMPLETE/FAIL trial": another worker finished or failed this trial first
+            # (two workers popped one queued trial: SQLite has no row locks; or the heartbeat marked a
+            # starved worker's trial stale and queued its retry). The study holds one result per trial;
+            # this worker goes on with the next.
+            if not str(exc).startswith("Cannot tell a"):
+                raise
     return done
 
 

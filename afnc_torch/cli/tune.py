@@ -207,25 +207,29 @@ def run_command(args) -> int:
         raise
     print(f"study {name!r} in {storage}")
     print(f"resume: afnc tune --study {name} --storage {storage} --trials {args.trials}")
-    interrupted = False
+    interrupted, failure = False, None
     try:
         _optimize(settings, study, args.workers, client)
     except KeyboardInterrupt:
         interrupted = True
         print("interrupted: the finished trials are in the study; resume with the command above",
               file=sys.stderr)
+    except Exception as exc:  # noqa: BLE001 - a worker's error: the study so far is still summarised
+        failure = f"{type(exc).__name__}: {exc}"
+        print(f"afnc tune: error in a worker: {failure}", file=sys.stderr)
     finally:
         if client is not None:
             client.close()
     study = T.load_or_create_study(settings)
     summary = _summarize(T, study, settings, args, time.perf_counter() - t0)
+    summary["error"] = failure
     if summary["counts"].get("COMPLETE", 0):
         write_json(out / "config.json", T.best_config(study, base).to_dict())
     _write_tensorboard(T, out, study, summary)
     write_json(out / "summary.json", summary)
     _print_table(summary, args.top)
     print(f"wrote {out}")
-    return 130 if interrupted else 0
+    return 130 if interrupted else (2 if failure else 0)
 
 
 def _optimize(settings, study, workers, client) -> None:
