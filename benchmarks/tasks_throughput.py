@@ -45,9 +45,12 @@ def main(argv=None) -> int:
     rows["plain loop (1 process)"] = {"start_s": t1 - t0, "work_s": time.perf_counter() - t1}
 
     t0 = time.perf_counter()
-    with cf.ProcessPoolExecutor(a.workers, mp_context=mp.get_context("spawn"),
-                                initializer=_worker_init) as pool:
-        list(pool.map(_worker_init_and_return, range(a.workers)))  # the processes are up and warm
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager, cf.ProcessPoolExecutor(a.workers, mp_context=ctx,
+                                                          initializer=_worker_init) as pool:
+        # one warm-up per process: each waits at a barrier until all W are warm, so no process takes two
+        barrier = manager.Barrier(a.workers)
+        list(pool.map(_warm_at_barrier, [barrier] * a.workers))
         t1 = time.perf_counter()
         local = run_tasks(cfg, tasks, map=pool.map)
         t2 = time.perf_counter()
@@ -91,6 +94,12 @@ def _worker_init_and_return(x):
     cfg.duration = 0.5
     run(cfg)
     return x
+
+
+def _warm_at_barrier(barrier):
+    _worker_init_and_return(0)
+    barrier.wait()
+    return 0
 
 
 if __name__ == "__main__":
