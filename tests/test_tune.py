@@ -280,6 +280,7 @@ def test_grid_with_two_workers_runs_each_point_exactly_once(tmp_path):
     assert all(t.state.name in ("COMPLETE", "FAIL") for t in trials)  # FAIL: a worker found the queue empty
 
 
+@pytest.mark.slow  # a fresh interpreter importing torch: seconds (CI runs the slow tests too)
 def test_core_and_cli_import_neither_optuna_nor_dask():
     import subprocess
     import sys
