@@ -167,17 +167,22 @@ def test_rank_correlation_equals_scipy():
 def test_dask_local_cluster_runs_the_same_study(tmp_path):
     distributed = pytest.importorskip("distributed")
     T.optimize_worker(_settings(tmp_path, study="local", trials=2))
-    # in-process cluster: no sockets (inproc transport), shut down by the test
+    (tmp_path / "space.json").write_text(json.dumps(SPACE))
+    # in-process cluster: no sockets (inproc transport), shut down by the test; the CLI sends the study's
+    # worker there and the trials land in the same SQLite file
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
-                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
-        fut = client.submit(T.optimize_worker, _settings(tmp_path, study="dask", trials=2).to_dict(), 0,
-                            pure=False)
-        assert fut.result() == 2
+                                  dashboard_address=None) as cluster:
+        assert main(["tune", "--space", str(tmp_path / "space.json"), "--set", "duration=2", "--trials", "2",
+                     "--startup", "1", "--grace", "1", "--heartbeat", "1", "--study", "dask", "--storage",
+                     f"sqlite:///{tmp_path / 'study.db'}", "--scheduler", cluster.scheduler_address,
+                     "--workers", "1", "--logdir", str(tmp_path / "runs")]) == 0
     a = optuna.load_study(study_name="local", storage=f"sqlite:///{tmp_path / 'study.db'}").trials
     b = optuna.load_study(study_name="dask", storage=f"sqlite:///{tmp_path / 'study.db'}").trials
     assert [t.params for t in a] == [t.params for t in b]
     assert [t.intermediate_values for t in a] == [t.intermediate_values for t in b]  # bit for bit
     assert [t.value for t in a] == [t.value for t in b]
+    summary = _strict(next((tmp_path / "runs").glob("tune/*/summary.json")).read_text())
+    assert summary["scheduler"] == cluster.scheduler_address
 
 
 FAMILY = {"trials": 5, "me": [1.5, 2.5]}
