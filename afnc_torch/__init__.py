@@ -16,7 +16,7 @@ from .lyapunov import lyap
 from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
 from .plants import INTEGRATORS, CompanionSystem, TwoLinkArm
 from .refinement import RefineConfig, RefineResult, refine
-from .simulate import SimulationRecord, simulate
+from .simulate import SimulationRecord, StopSimulation, simulate
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 try:
@@ -62,6 +62,7 @@ __all__ = [
     "RBFController",
     "simulate",
     "SimulationRecord",
+    "StopSimulation",
     "ReproduceConfig",
     "__version__",
 ]

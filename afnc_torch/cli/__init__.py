@@ -11,7 +11,9 @@ import importlib
 import sys
 
 # module names (in this package) of the subcommands, in the order `afnc --help` lists them
-_SUBCOMMANDS: list[str] = ["demo", "reproduce", "compare", "train_inverse", "evaluate", "fit", "tasks"]
+_SUBCOMMANDS: list[str] = [
+    "demo", "reproduce", "compare", "train_inverse", "evaluate", "fit", "tasks", "tune",
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
