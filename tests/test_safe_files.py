@@ -97,3 +97,12 @@ def test_fewer_pairs_than_parameters_are_refused():
     # the pipeline: 2 arms x 0.1 s at one pair per 10 ms = 20 pairs, for a model of >= 1 rule (26 parameters)
     with pytest.raises(ValueError, match="fewer than the model's"):
         train_inverse(_tiny_cfg(arms=2, duration=0.1))
+
+
+def test_a_refused_training_leaves_no_run_directory(tmp_path, capsys):
+    (tmp_path / "cfg.json").write_text(json.dumps(dataclasses.asdict(_tiny_cfg(arms=2, duration=0.1))))
+    assert main(["train-inverse", "--config", str(tmp_path / "cfg.json"), "--logdir", str(tmp_path / "runs"),
+                 "--out", str(tmp_path / "m")]) == 2
+    assert "fewer than the model's" in capsys.readouterr().err
+    assert list((tmp_path / "runs" / "train_inverse").iterdir()) == []
+    assert not (tmp_path / "m.json").exists()

@@ -174,7 +174,16 @@ def run(args: argparse.Namespace) -> int:
             bar.set_postfix(loss=f"{info['loss']:.4g}")
             writer.add_scalar("finetune/loss", info["loss"], done)
 
-    result = train_inverse(cfg, callback=callback)
+    try:
+        result = train_inverse(cfg, callback=callback)
+    except BaseException:  # refused (too few pairs) or interrupted: leave no half-written run behind
+        for b in bars.values():
+            b.close()
+        writer.close()
+        import shutil
+
+        shutil.rmtree(run_dir, ignore_errors=True)
+        raise
     for b in bars.values():
         b.close()
     m = result.metrics
