@@ -521,7 +521,8 @@ class GFNN(nn.Module):
 
         An optimiser that is *not* tracked and holds state of a parameter whose rule count changed
         raises a RuntimeError naming this method at its next ``step()``, instead of a shape error deep
-        inside torch.
+        inside torch (an optimiser that steps through ``Optimizer.step``; edits that end at the old rule
+        count, one rule removed and one added, leave shapes that match and cannot be told apart).
 
         Returns:
             a handle whose ``remove()`` stops the tracking.
