@@ -239,6 +239,15 @@ def test_float_path_falls_back_or_refuses_where_it_does_not_apply():
     assert not PDController(K.float()).supports_float_path()
 
 
+@pytest.mark.parametrize("float_path", [False, True])
+def test_a_blow_up_inside_a_step_is_recorded_not_raised(float_path):
+    """A disturbance 1e4 times the paper's drives the arm to inf within an RK4 step (cos(inf) in a stage):
+    the run ends as diverged, with the steps before it, instead of raising math's ValueError."""
+    plant = TwoLinkArm(disturbance=Disturbance(amplitude=(1e6, 5e5)))
+    rec = simulate(plant, PDController(K, pd="torque"), EllipseTrajectory(), 3.0, 1e-3, float_path=float_path)
+    assert rec.diverged_at is not None and rec.steps < 3000
+
+
 def test_divergence_is_recorded_alike_on_both_paths():
     recs = []
     for float_path in (False, True):

@@ -224,8 +224,13 @@ def _accel_trig(a1, a2, a3, a4, c, s, w1, w2, r1, r2):
 
 
 def _acc_floats(a1, a2, a3, a4, q2, w1, w2, r1, r2):
-    """:func:`_accel_trig` for one arm in Python floats."""
-    return _accel_trig(a1, a2, a3, a4, math.cos(q2), math.sin(q2), w1, w2, r1, r2)
+    """:func:`_accel_trig` for one arm in Python floats (a non-finite q2, as in an RK4 stage of a state that
+    is blowing up, gives NaN as the tensor formula does, not math's ValueError)."""
+    try:
+        c, s = math.cos(q2), math.sin(q2)
+    except ValueError:  # cos(+-inf)
+        c = s = math.nan
+    return _accel_trig(a1, a2, a3, a4, c, s, w1, w2, r1, r2)
 
 
 def _rk4_floats(co, values, r, dt: float) -> list[float]:
