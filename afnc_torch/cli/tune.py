@@ -232,6 +232,21 @@ def run_command(args) -> int:
     return 130 if interrupted else (2 if failure else 0)
 
 
+def _in_thread(target, errors: list):
+    """Start ``target()`` in a daemon thread (an exception goes to ``errors``, for the main thread to
+    report); returns the thread's ``is_alive``."""
+
+    def work():
+        try:
+            target()
+        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+            errors.append(exc)
+
+    thread = threading.Thread(target=work, daemon=True)
+    thread.start()
+    return thread.is_alive
+
+
 def _optimize(settings, study, workers, client) -> None:
     """Run the study's workers (a thread here, local processes, or Dask tasks) with a progress bar that
     follows the study's finished trials in the storage."""
@@ -261,17 +276,7 @@ def _optimize(settings, study, workers, client) -> None:
                                           initializer=_worker_init)
             mapper = pool.map
 
-        def work():
-            try:
-                T.optimize_worker(settings.to_dict(), 0, map=mapper)
-            except BaseException as exc:  # noqa: BLE001 - reported by the main thread
-                errors.append(exc)
-
-        thread = threading.Thread(target=work, daemon=True)
-        thread.start()
-
-        def alive():
-            return thread.is_alive()
+        alive = _in_thread(lambda: T.optimize_worker(settings.to_dict(), 0, map=mapper), errors)
 
         def collect():
             if pool is not None:
@@ -289,17 +294,7 @@ def _optimize(settings, study, workers, client) -> None:
                 if f.status == "error":
                     errors.append(f.exception())
     elif (workers or 1) == 1:
-        def work():
-            try:
-                T.optimize_worker(settings.to_dict(), 0)
-            except BaseException as exc:  # noqa: BLE001 - reported by the main thread
-                errors.append(exc)
-
-        thread = threading.Thread(target=work, daemon=True)
-        thread.start()
-
-        def alive():
-            return thread.is_alive()
+        alive = _in_thread(lambda: T.optimize_worker(settings.to_dict(), 0), errors)
 
         def collect():
             pass
