@@ -52,6 +52,7 @@ __all__ = [
     "PDController",
     "PD_READINGS",
     "RBFController",
+    "Supervisor",
     "W0_POLICIES",
     "pd_gain_matrix",
 ]
@@ -59,6 +60,10 @@ __all__ = [
 PD_READINGS = ("torque", "inverse_gain", "model")
 W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
 ACCELERATIONS = ("plant", "finite_difference")
+#: the supervisor's limit on V in trials 1-2, in units of the peak V of PD alone on the nominal arm there:
+#: the AFNC's own learning transient reaches up to 4.7 times that on healthy tasks of the family (issue 11,
+#: docs/reproduce.md, "Never a runaway arm"); a learner gone wrong goes far beyond
+EARLY_FACTOR = 10.0
 
 
 def pd_gain_matrix(K2, K1, dtype=torch.float64, device=None) -> Tensor:
@@ -256,6 +261,66 @@ class InverseDynamicsController(Controller):
         return self._ff[k] + e @ self.pd_gain_T
 
 
+class Supervisor:
+    """The envelope supervisor of the AFNC: the closed loop stays bounded whatever the learner does.
+
+    The learned feed-forward W^T Phi(z_bar_d) enters the torque scaled by alpha (the PD-like term never
+    is). The supervisor watches the error's Lyapunov function V = e_vec^T P e_vec (P of eq. 15, the
+    controller's own) at every step. alpha = 1 until a *trip*, the first step where V exceeds the limit;
+    from then on alpha = 0 for the rest of the run (latched: the fallback a control engineer resets by
+    hand): the arm is under PD alone, and its error returns to PD's own envelope (the difference from PD's
+    periodic error decays, A being Hurwitz). With the AFNC's ``ff_limit`` (the learned term saturated to a
+    multiple of the nominal arm's torque on the desired path) the error before a trip is bounded too.
+
+    The limits come from what the controller can compute (``experiment.nominal_references``): PD alone on
+    the controller's *nominal* arm (the URDF's, without disturbance) along the desired path from the
+    initial state; ``v_early`` (until ``armed_from``, the end of trial 2) = the peak of its V over trials
+    1-2, ``v_late`` = ``guard_ratio**2`` times its peak over trial 2 (docs/reproduce.md, "Never a runaway
+    arm"). ``trip_time``: None or the time of the trip.
+
+    Args:
+        P: (mn, mn) the Lyapunov matrix. v_early, v_late: the limits on V. period: seconds of a trial.
+        armed_from: seconds from which ``v_late`` applies (default 2 periods).
+    """
+
+    def __init__(self, P, v_early: float, v_late: float, period: float,
+                 armed_from: float | None = None) -> None:
+        self.P = [[float(v) for v in row] for row in (P.tolist() if isinstance(P, Tensor) else P)]
+        for name, v in (("v_early", v_early), ("v_late", v_late), ("period", period)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"the supervisor's {name} must be a positive finite number, got {v!r}")
+        self.v_early, self.v_late = float(v_early), float(v_late)
+        self.period = float(period)
+        self.armed_from = 2.0 * self.period if armed_from is None else float(armed_from)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the trip (a new run)."""
+        self.trip_time: float | None = None
+
+    @property
+    def tripped(self) -> bool:
+        return self.trip_time is not None
+
+    def value(self, e: list[float]) -> float:
+        """V = e^T P e of the error vector e (m*n floats)."""
+        return sum(ei * sum(p * ej for p, ej in zip(row, e)) for ei, row in zip(e, self.P))
+
+    def limit(self, t: float) -> float:
+        """The limit on V at time t: ``v_early`` before ``armed_from``, ``v_late`` from then on."""
+        return self.v_early if t < self.armed_from else self.v_late
+
+    def alpha(self, t: float, e: list[float]) -> float:
+        """The feed-forward's scale at time t given the error vector e (m*n floats): 1, or 0 from the trip
+        on (the first step where V exceeds the limit, or is not finite)."""
+        if self.trip_time is not None:
+            return 0.0
+        if not self.value(e) <= self.limit(t):
+            self.trip_time = t
+            return 0.0
+        return 1.0
+
+
 class _AdaptiveNetworkController(Controller):
     """Shared machinery: tau = W^T Phi(z_bar_d) + PD, W adapted by the law (17) once per block."""
 
@@ -289,6 +354,8 @@ class _AdaptiveNetworkController(Controller):
         self._PB_cols: list | None = None
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
         self._last_case: Tensor | None = None  # case of eq. (17) per output at the last law step
+        self._ff_limit: Tensor | None = None  # (m,) saturation of the learned feed-forward (None: none)
+        self.guard: Supervisor | None = None  # the envelope supervisor (AFNC), None: none
 
     # the network the controller evaluates (its weight is adapted by self.law)
     policy: GFNN
@@ -307,6 +374,8 @@ class _AdaptiveNetworkController(Controller):
             W = net.weight.detach().view(-1, self.m)
             self._phi = self._regressor_rows(k, zd.shape[0])  # (L, N)
             self._ff = self._phi @ W  # (L, m)
+            if self._ff_limit is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
+                self._ff = torch.maximum(torch.minimum(self._ff, self._ff_limit), -self._ff_limit)
         else:
             self._phi = None
             self._ff = zd.new_zeros(zd.shape[0], self.m)
@@ -319,6 +388,8 @@ class _AdaptiveNetworkController(Controller):
         self._phi_cache = None  # a new desired trajectory
         self._PB_cols = None
         self._k0 = -1
+        if self.guard is not None:
+            self.guard.reset()
 
     #: control steps of Phi(z_bar_d) computed at once (the regressor depends only on the desired
     #: trajectory and the rules; recomputed when the rules or the input scaling change)
@@ -354,7 +425,12 @@ class _AdaptiveNetworkController(Controller):
             return phi @ self.policy.weight.detach().view(-1, self.m)
         if self.adapt and self._phi is not None:
             self._R[i] = (e @ self.PB)[0]  # e^T P b_i, for the law at the block's end
-        return self._ff[i] + e @ self.pd_gain_T
+        ff = self._ff[i]
+        if self.guard is not None:
+            alpha = self.guard.alpha(k * self.dt, e[0].tolist())
+            if alpha != 1.0:
+                ff = ff * alpha
+        return ff + e @ self.pd_gain_T
 
     def act_float(self, k: int, state: list[float]) -> list[float]:
         if k - self._k0 >= self.update_every or k < self._k0 or self._k0 < 0:
@@ -368,7 +444,12 @@ class _AdaptiveNetworkController(Controller):
             self._R_rows.append([sum(p * v for p, v in zip(col, e)) for col in self._PB_cols])
         if self._ff_rows is None:
             self._ff_rows = self._ff.tolist()
-        return self._float_torque(e, self._ff_rows[k - self._k0])
+        ff = self._ff_rows[k - self._k0]
+        if self.guard is not None:
+            alpha = self.guard.alpha(k * self.dt, e)
+            if alpha != 1.0:
+                ff = [f * alpha for f in ff]
+        return self._float_torque(e, ff)
 
     def _adapt_block(self, k: int) -> None:
         """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
@@ -489,6 +570,12 @@ class AFNCConfig:
         warm_p0: warm start only (a ``model`` given to :class:`AFNC`): the RLS covariance of the loaded
             rules' unknowns, P = warm_p0 * I (None: the learner's ``rls_p0``, as for new rules). A small
             value says "confidence in the trained W": the first samples refine it instead of replacing it.
+        ff_limit: the learned feed-forward of joint j is saturated to +- ff_limit * tau_bar_j, tau_bar_j
+            the peak |torque| of the controller's nominal arm along the desired path (``torque_scale``
+            given to :class:`AFNC`); inf: no saturation.
+        guard_ratio: the :class:`Supervisor`'s trip threshold after trial 2, as a ratio of the P-norm
+            sqrt(e^T P e) to its peak under PD alone on the nominal arm in trial 2 (``pd_envelope`` given
+            to :class:`AFNC`); inf: no supervisor.
     """
 
     pd: str = "inverse_gain"
@@ -506,6 +593,8 @@ class AFNCConfig:
     order: int = 1
     gfnn: dict = dataclasses.field(default_factory=dict)
     warm_p0: float | None = None
+    ff_limit: float = 4.0
+    guard_ratio: float = 0.5
 
     def __post_init__(self) -> None:
         self.validate()
@@ -519,7 +608,8 @@ class AFNCConfig:
             raise ValueError(
                 f"unknown acceleration {self.acceleration!r}; choose one of {list(ACCELERATIONS)}"
             )
-        for name in ("kappa", "Q_scale", "margin", "learning_phase_s", "learn_gate", "warm_p0"):
+        for name in ("kappa", "Q_scale", "margin", "learning_phase_s", "learn_gate", "warm_p0", "ff_limit",
+                     "guard_ratio"):
             v = getattr(self, name)
             if v is None and name == "warm_p0":
                 continue
@@ -562,6 +652,12 @@ class AFNC(_AdaptiveNetworkController):
             :func:`~afnc_torch.checkpoints.save_checkpoint`): the learner continues from its covariance,
             its window of recent samples (the most recent ``window`` of them) and its sample count, under
             this controller's learner settings (``config.gfnn``) and input range. Needs ``model``.
+        torque_scale: (m,) tau_bar, the nominal arm's peak |torque| per joint along the desired path
+            (``experiment.build`` computes it from the URDF arm): with ``config.ff_limit``, the saturation
+            of the learned feed-forward. None: no saturation.
+        pd_envelope: (V_12, V_2), the peaks of V = e_vec^T P e_vec of PD alone on the nominal arm along the
+            desired path over trials 1-2 and over trial 2, and ``period`` (s) the trial length: with
+            ``config.guard_ratio``, the :class:`Supervisor` (``self.guard``). None: no supervisor.
 
     Only one plant (B = 1) per controller: the learner is sequential.
     """
@@ -569,7 +665,8 @@ class AFNC(_AdaptiveNetworkController):
     name = "afnc"
 
     def __init__(self, K: Tensor, G_hat: Tensor | None, config: AFNCConfig | None = None, *,
-                 input_range=None, model: GFNN | None = None, learner_state: dict | None = None) -> None:
+                 input_range=None, model: GFNN | None = None, learner_state: dict | None = None,
+                 torque_scale=None, pd_envelope=None, period: float | None = None) -> None:
         config = AFNCConfig() if config is None else config
         if not isinstance(config, AFNCConfig):
             raise TypeError(f"config must be an AFNCConfig, got {type(config).__name__}")
@@ -604,6 +701,19 @@ class AFNC(_AdaptiveNetworkController):
         elif learner_state is not None:
             raise ValueError("learner_state needs the model it was saved with (model=)")
         self.law = AdaptiveLaw(self.policy, kappa=config.kappa, PB=self.PB, margin=config.margin)
+        if torque_scale is not None and math.isfinite(config.ff_limit):
+            scale = torch.as_tensor(torque_scale, dtype=dtype, device=device).reshape(-1)
+            if scale.shape != (self.m,) or not bool((torch.isfinite(scale) & (scale > 0)).all()):
+                raise ValueError(f"torque_scale must be {self.m} positive finite numbers, got "
+                                 f"{torque_scale!r}")
+            self._ff_limit = config.ff_limit * scale
+        if pd_envelope is not None and math.isfinite(config.guard_ratio):
+            if period is None or len(pd_envelope) != 2:
+                raise ValueError("pd_envelope must be (the peak V of PD alone over trials 1-2, its peak over "
+                                 "trial 2), with the trial length period=")
+            v12, v2 = (float(v) for v in pd_envelope)
+            self.guard = Supervisor(self.P, max(EARLY_FACTOR * v12, config.guard_ratio ** 2 * v2),
+                                    config.guard_ratio ** 2 * v2, period)
         self._sync_policy()
         self.learner_cases = {"first": 0, "A": 0, "B": 0, "C": 0, "D": 0}
         self.syncs = 0

@@ -20,8 +20,9 @@ from typing import Any
 import torch
 
 from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController, pd_gain_matrix
+from .lyapunov import lyap
 from .plants import TwoLinkArm
-from .simulate import SimulationRecord, simulate
+from .simulate import SimulationRecord, desired_signals, simulate
 from .trajectories import Disturbance, EllipseTrajectory
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "ReproduceConfig",
     "apply_override",
     "build",
+    "nominal_references",
     "run",
 ]
 
@@ -326,9 +328,40 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
                              Q=cfg.afnc.Q_scale * torch.eye(4, dtype=dtype),
                              update_every=cfg.afnc.update_every)
     else:
+        scale, envelope = nominal_references(cfg, K, G_hat)
         ctrl = AFNC(K, G_hat, cfg.afnc, input_range=_input_range(cfg, weighted=True), model=model,
-                    learner_state=learner_state)
+                    learner_state=learner_state, torque_scale=scale, pd_envelope=envelope,
+                    period=cfg.trial_length)
     return plant, traj, ctrl
+
+
+def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], list[float]]:
+    """What the controller can know before it runs, from the URDF's nominal arm (never the true plant,
+    never the disturbance) and the desired path: (tau_bar (m floats), [V_12, V_2]).
+
+    tau_bar_j: the peak |torque_j| of the nominal inverse dynamics along one period of the desired path
+    (the AFNC's ``ff_limit`` unit). PD alone (the same PD-like term) runs on the nominal
+    arm without disturbance over the second period from the configured initial state; V_12, V_2: the
+    peaks of V = e_vec^T P e_vec (P of eq. 15 for the AFNC's Q) of that run over trials 1-2 and over trial
+    2 (the AFNC's supervisor limits)."""
+
+    dtype = torch.float64
+    nominal = TwoLinkArm()  # the URDF's arm: no payload override, no disturbance
+    traj = EllipseTrajectory(cfg.trajectory.amplitude, cfg.trajectory.frequency)
+    period = float(cfg.trial_length)
+    n = max(2, int(round(period / cfg.dt)))
+    times = torch.arange(n, dtype=dtype) * cfg.dt
+    d = desired_signals(traj, times)
+    tau = nominal.inverse_dynamics(d[:, :2], d[:, 2:4], d[:, 4:6], torch.zeros(n, 2, dtype=dtype))
+    scale = tau.abs().amax(0).clamp_min(1e-6).tolist()
+    x0 = torch.tensor([cfg.plant.initial_state], dtype=dtype)
+    pd = PDController(K, pd=cfg.afnc.pd if cfg.afnc.pd != "model" else "inverse_gain", G_hat=G_hat)
+    rec = simulate(nominal, pd, traj, 2 * n * cfg.dt, cfg.dt, initial_state=x0)
+    P = lyap(pd.A, cfg.afnc.Q_scale * torch.eye(K.shape[1], dtype=dtype))
+    e = rec.error[:, 0]
+    V = torch.einsum("ti,ij,tj->t", e, P, e)
+    envelope = [float(V.max()), float(V[n:].max()) if V.shape[0] > n else float(V.max())]
+    return scale, envelope
 
 
 def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, model=None,

@@ -282,7 +282,8 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
         fixed controller), ``max_norm_over_bound`` (max over blocks and outputs of ||w_i|| / bound, None
         for a fixed controller), ``diverged`` (bool), ``diverged_at`` (s or None), ``meets_claims``,
         ``claim_track`` (<= 0.05 rad from trial 3), ``claim_final`` (<= 0.01 rad in the last trial),
-        ``track_from_trial5`` (<= 0.05 rad from trial 5), ``wall_time_s``.
+        ``track_from_trial5`` (<= 0.05 rad from trial 5), ``guard_trip_time`` (s: when the AFNC's
+        supervisor switched the learned term off, None if it did not or there is none), ``wall_time_s``.
     """
     from .experiment import run
 
@@ -325,6 +326,7 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
         "max_norm_over_bound": None if ratio is None else _finite_or_none(ratio),
         **flags,
         "diverged_at": rec.diverged_at,
+        "guard_trip_time": getattr(getattr(ctrl, "guard", None), "trip_time", None),
         "wall_time_s": wall,
     }
 

@@ -1,0 +1,192 @@
+"""Never a runaway arm: the AFNC's supervisor and the saturation of the learned feed-forward.
+
+The sabotage tests break the learner three ways (a refit replaced by noise, targets replaced by noise, a
+refit of the wrong sign and three times the size) and check that after trial 2 the arm's error stays in
+the envelope PD alone gives on the same task, while the same sabotage without the supervisor and the
+saturation runs the arm away (so the test can fail).
+"""
+
+import functools
+import math
+
+import pytest
+import torch
+
+from afnc_torch.control import AFNC, AFNCConfig, Supervisor
+from afnc_torch.experiment import ReproduceConfig, _input_range, apply_override, build, nominal_references
+from afnc_torch.simulate import simulate
+from afnc_torch.tasks import Task, task_config
+
+DURATION = 3.0  # trial 3 is "after trial 2"; the transient of a trip in trials 1-2 ends there
+
+
+def _sabotage(ctrl, mode: str, seed: int = 0) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    learner = ctrl.learner
+    if mode == "noise_refit":  # every refit after a structure edit returns noise of 1000 N m
+        def refit():
+            w = learner.model.weight
+            with torch.no_grad():
+                w.copy_(torch.randn(w.shape, generator=gen, dtype=w.dtype) * 1e3)
+        learner._refit_window = refit
+    elif mode == "garbage_data":  # the learner is fed torques that are noise of 500 N m
+        observe = learner.observe
+        learner.observe = lambda x, t: observe(x, torch.randn(t.shape, generator=gen, dtype=t.dtype) * 500)
+    elif mode == "flipped_refit":  # every refit comes out with the wrong sign, three times too large
+        refit_window = learner._refit_window
+
+        def refit():
+            refit_window()
+            with torch.no_grad():
+                learner.model.weight.mul_(-3.0)
+        learner._refit_window = refit
+    else:
+        raise AssertionError(mode)
+
+
+def _run(cfg, controller=None, mode=None):
+    plant, traj, ctrl = build(cfg, controller)
+    if mode is not None:
+        _sabotage(ctrl, mode)
+    x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
+    rec = simulate(plant, ctrl, traj, DURATION, cfg.dt, initial_state=x0, trial_length=cfg.trial_length)
+    per = int(round(cfg.trial_length / cfg.dt))
+    if rec.diverged_at is not None:
+        return ctrl, torch.full((2,), math.inf, dtype=torch.float64)
+    return ctrl, rec.error[2 * per:, 0, :2].abs().amax(0)  # max |e_j| after trial 2
+
+
+@functools.cache
+def _pd_envelope(task_key: str):
+    return _run(task_config(ReproduceConfig(), TASKS[task_key]), "pd")[1]
+
+
+PAPER = Task.paper()
+LIGHT = Task(index=1, me=1.0, amplitude=[0.9, 0.42], disturbance_scale=0.0, frequency=1.0)
+TASKS = {"paper": PAPER, "light": LIGHT}
+
+
+@pytest.mark.parametrize("mode", ["noise_refit", "garbage_data", "flipped_refit"])
+def test_sabotaged_learner_stays_in_pds_envelope_after_trial_2(mode):
+    cfg = task_config(ReproduceConfig(), PAPER)
+    pd = _pd_envelope("paper")
+    ctrl, guarded = _run(cfg, mode=mode)
+    assert ctrl.guard is not None and ctrl.guard.tripped and ctrl.guard.trip_time < 2.0
+    # after the trip the arm is PD alone; what is left of the trip's transient in trial 3 was measured at
+    # most 1.2 % above PD's own envelope (flipped_refit, joint 1: 1.0365 rad against 1.0250; noise_refit
+    # 0.9957, garbage_data 1.0035 of PD's): the bound allows 2 %, a runaway is 3 to 100 times PD's
+    assert (guarded <= 1.02 * pd).all(), (guarded, pd)
+    off = apply_override(apply_override(cfg, "afnc.guard_ratio=inf"), "afnc.ff_limit=inf")
+    ctrl, unguarded = _run(off, mode=mode)
+    assert ctrl.guard is None
+    assert (unguarded > 3 * pd).any(), (unguarded, pd)  # the sabotage is real: a runaway arm without
+
+
+def test_sabotage_on_a_light_arm_without_disturbance():
+    """A task whose PD envelope is half the paper's (the nominal model's overestimates it)."""
+    cfg = task_config(ReproduceConfig(), LIGHT)
+    pd = _pd_envelope("light")
+    ctrl, guarded = _run(cfg, mode="noise_refit")
+    assert ctrl.guard.tripped
+    assert (guarded <= 1.02 * pd).all(), (guarded, pd)  # measured: 0.5699 / 0.5457 against 0.5700 / 0.5457
+
+
+def test_the_papers_task_does_not_trip_and_keeps_its_result():
+    cfg = ReproduceConfig(duration=3.0)
+    plant, traj, ctrl = build(cfg)
+    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+    off = apply_override(apply_override(cfg, "afnc.guard_ratio=inf"), "afnc.ff_limit=inf")
+    plant, traj, free = build(off)
+    ref = simulate(plant, free, traj, cfg.duration, cfg.dt)
+    assert not ctrl.guard.tripped
+    # neither mechanism acts on the paper's task: the same run step for step
+    torch.testing.assert_close(rec.state, ref.state, rtol=0, atol=0)
+
+
+def test_supervisor_trips_on_v_above_the_limit_and_latches():
+    P = [[2.0, 0.5], [0.5, 1.0]]
+    s = Supervisor(P, v_early=10.0, v_late=1.0, period=1.0)
+    assert s.armed_from == 2.0 and not s.tripped
+    e = [1.0, 2.0]
+    assert s.value(e) == pytest.approx(2 * 1 + 2 * 0.5 * 1 * 2 + 1 * 4)  # e^T P e = 8
+    assert s.alpha(0.5, e) == 1.0  # 8 <= v_early
+    assert s.alpha(2.5, [0.1, 0.1]) == 1.0
+    assert s.alpha(2.5, e) == 0.0 and s.trip_time == 2.5  # 8 > v_late
+    assert s.alpha(3.0, [0.0, 0.0]) == 0.0  # latched
+    s.reset()
+    assert not s.tripped and s.alpha(0.1, [math.nan, 0.0]) == 0.0 and s.trip_time == 0.1  # NaN trips
+    with pytest.raises(ValueError, match="v_late"):
+        Supervisor(P, v_early=1.0, v_late=0.0, period=1.0)
+    with pytest.raises(ValueError, match="period"):
+        Supervisor(P, v_early=1.0, v_late=1.0, period=math.inf)
+
+
+def test_limits_come_from_the_nominal_arm_only():
+    """The references depend on the desired path and the gains, not on the true plant or disturbance."""
+    base = task_config(ReproduceConfig(), PAPER)
+    other = task_config(ReproduceConfig(), Task(index=0, me=3.0, amplitude=[1.5, 0.7], disturbance_scale=0.2,
+                                                frequency=1.0, delta_e=0.1, Ie=0.4))
+    _, _, a = build(base)
+    _, _, b = build(other)
+    assert a.guard.v_early == b.guard.v_early and a.guard.v_late == b.guard.v_late
+    assert torch.equal(a._ff_limit, b._ff_limit)
+    scale, (v12, v2) = nominal_references(base, a.K, a.G_hat)
+    assert v12 >= v2 > 0 and a.guard.v_late == pytest.approx(base.afnc.guard_ratio ** 2 * v2)
+    torch.testing.assert_close(a._ff_limit, base.afnc.ff_limit * torch.tensor(scale, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("path", ["tensor", "float"])
+def test_saturation_and_trip_per_step(path):
+    """tau = alpha clamp(W^T Phi(z_bar_d), +-ff_limit tau_bar) + G_hat^-1 K e at every step, on both paths;
+    the trip happens at the same step on both."""
+    cfg = ReproduceConfig()
+    _, _, ctrl = build(cfg)
+    T = 600
+    times = torch.arange(T, dtype=torch.float64) * cfg.dt
+    from afnc_torch.simulate import desired_signals
+    from afnc_torch.trajectories import EllipseTrajectory
+
+    desired = desired_signals(EllipseTrajectory(), times)
+    ctrl.start(times, desired, cfg.dt)
+    # a network with one rule and huge weights: its feed-forward saturates
+    ctrl.policy.add_rules(torch.zeros(1, 6, dtype=torch.float64), torch.ones(1, 6, dtype=torch.float64))
+    with torch.no_grad():
+        ctrl.policy.weight.normal_(generator=torch.Generator().manual_seed(1)).mul_(1e5)
+    ctrl._k0 = -1
+    lim = ctrl._ff_limit
+    tripped_at = None
+    for k in range(T):
+        off = 0.0 if k < 200 else 0.05 * (k - 200)  # an error growing from step 200: the trip
+        state = desired[k:k + 1, :4] - off
+        e = desired[k, :4] - state[0]
+        ff = ctrl.policy(desired[k:k + 1])[0]
+        expect_ff = torch.maximum(torch.minimum(ff, lim), -lim)
+        was = ctrl.guard.tripped
+        if path == "float":
+            tau = torch.tensor(ctrl.act_float(k, state[0].tolist()), dtype=torch.float64)
+        else:
+            tau = ctrl.act(k, state)[0]
+        if ctrl.guard.tripped and not was:
+            tripped_at = k
+        alpha = 0.0 if ctrl.guard.tripped else 1.0
+        torch.testing.assert_close(tau, alpha * expect_ff + ctrl.pd_gain_T.t() @ e, rtol=1e-12, atol=1e-9)
+        if k < 200:
+            assert (expect_ff.abs() == lim).any()  # the saturation acts
+    assert tripped_at is not None
+    v = ctrl.guard.value((0.05 * (tripped_at - 200) * torch.ones(4, dtype=torch.float64)).tolist())
+    v_before = ctrl.guard.value((0.05 * (tripped_at - 201) * torch.ones(4, dtype=torch.float64)).tolist())
+    assert v > ctrl.guard.v_early >= v_before  # the first step above the limit
+
+
+def test_afnc_without_references_has_neither_mechanism():
+    from afnc_torch.control import pd_gain_matrix
+
+    K = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])
+    ctrl = AFNC(K, None, AFNCConfig(), input_range=_input_range(ReproduceConfig()))
+    assert ctrl.guard is None and ctrl._ff_limit is None
+    with pytest.raises(ValueError, match="torque_scale"):
+        AFNC(K, None, AFNCConfig(), input_range=_input_range(ReproduceConfig()), torque_scale=[1.0, -1.0])
+    with pytest.raises(ValueError, match="pd_envelope"):
+        AFNC(K, None, AFNCConfig(), input_range=_input_range(ReproduceConfig()), pd_envelope=[1.0, 1.0])
+    with pytest.raises(ValueError, match="guard_ratio"):
+        AFNCConfig(guard_ratio=0.0)
