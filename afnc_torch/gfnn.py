@@ -92,6 +92,15 @@ def _terms(xn: Tensor, order: int) -> Tensor:
     return torch.cat([one, xn], dim=-1) if order == 1 else one
 
 
+def _regressor(xn: Tensor, centers: Tensor, widths: Tensor, order: int, normalize: bool) -> Tensor:
+    """Phi (..., u*p), rule-major, of scaled inputs xn (..., r): :meth:`GFNN.regressor` without its
+    checks (for callers whose inputs are known finite: the learner's stored samples, a controller's
+    desired trajectory). Each row depends on its own input only, so rows computed in any grouping agree
+    bit for bit (below the matmul branch of :func:`_sq_distances`)."""
+    phi = _firing(xn, centers, widths, normalize)
+    return (phi.unsqueeze(-1) * _terms(xn, order).unsqueeze(-2)).flatten(-2)
+
+
 def gfnn_forward(
     xn: Tensor, centers: Tensor, widths: Tensor, weight: Tensor, *, order: int = 1, normalize: bool = False
 ) -> Tensor:
@@ -356,8 +365,7 @@ class GFNN(nn.Module):
         """
         self._check_input(x)
         xn = self.scale_input(x)
-        phi = _firing(xn, self.centers, self._premise_widths(), self.normalize)
-        return (phi.unsqueeze(-1) * _terms(xn, self.order).unsqueeze(-2)).flatten(-2)
+        return _regressor(xn, self.centers, self._premise_widths(), self.order, self.normalize)
 
     def forward(self, x: Tensor) -> Tensor:
         """y = W^T Phi(x) (eq. 3): raw inputs x (..., r) -> outputs (..., s).

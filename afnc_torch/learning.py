@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .gfnn import GFNN, ResizeEvent, _sq_distances, _terms
+from .gfnn import _MATMUL_PAIRS, GFNN, ResizeEvent, _regressor, _sq_distances, _terms
 from .linalg import ERR_METHODS, LSTSQ, rls_grow, rls_shrink, rls_update_
 
 __all__ = [
@@ -565,33 +565,76 @@ class GFNNLearner:
         kw = self._kw()
         return torch.tensor(c_new, **kw), torch.tensor(w_new, **kw)
 
+    # The window regressor Phi (n, u*p) of the stored samples is kept across samples: row i belongs to
+    # stored slot i, so a new sample makes one row stale (recomputed when Phi is next read), and the
+    # learner's own structure edits update the columns they touch (a width change: rule J's columns; an
+    # added rule: its columns appended; removed rules: their columns dropped). Every row and column is
+    # computed by the arithmetic of GFNN.regressor, row by row and column by column as a full
+    # recomputation computes it, so the kept Phi equals a recomputation bit for bit; anything else (an
+    # edit by someone else, a load, new scaling, normalised firing) replaces the premise tensors or is
+    # caught by the key and recomputes all of it.
     def _window_key(self) -> tuple:
+        """What the kept Phi depends on besides the stored samples: the premise tensors (object,
+        version, storage) and the sample store."""
         m = self.model
         b = m._buffers
-        tensors = [m._parameters["centers"], b["widths"], b["input_offset"], b["input_scale"], self._x]
-        return (self.num_seen, self._count, self._pos) + tuple((t, t._version) for t in tensors)
+        tensors = (m._parameters["centers"], b["widths"], b["input_offset"], b["input_scale"])
+        return tuple((t, t._version, t.data_ptr()) for t in tensors) + ((self._x, self._x.data_ptr()),)
 
     def _window_valid(self) -> bool:
+        """Whether the kept Phi can be brought up to date (rules and scaling unchanged since, at most
+        ``window - 1`` samples stored since in recursive mode; the stored slots intact)."""
         c = self._phi_window
         if c is None:
             return False
         key = self._window_key()
-        return len(c[0]) == len(key) and all(
-            (a[0] is b[0] and a[1] == b[1]) if isinstance(a, tuple) else a == b for a, b in zip(c[0], key)
-        )
+        if len(c[0]) != len(key) or not all(a[0] is b[0] and a[1:] == b[1:] for a, b in zip(c[0], key)):
+            return False
+        stale = self.num_seen - c[1]
+        n = self._count
+        if stale < 0 or stale >= n or c[2].shape[0] > n or self.model.normalize:
+            return False
+        if self.config.consequents != "recursive" and c[2].shape[0] + stale != n:
+            return False
+        return n * self.model.num_rules < _MATMUL_PAIRS  # (the full computation's branch, row by row)
+
+    def _window_keep(self, Phi: Tensor) -> None:
+        self._phi_window = (self._window_key(), self.num_seen, Phi)
 
     def _window_regressor(self) -> Tensor:
-        """Phi (n, u*p) of the stored samples for the current rules, rule-major. Kept for the rest of this
-        sample's step (the ERR and the refit after a structure edit read it; a width change updates the
-        changed rule's columns only), recomputed when the rules, the scaling or the data change."""
-        if self._window_valid():
-            return self._phi_window[1]
-        Phi = self.model.regressor(self._data()[0])
-        self._phi_window = (self._window_key(), Phi)
+        """Phi (n, u*p) of the stored samples for the current rules, rule-major (see the comment above:
+        kept across samples, bit-identical to a recomputation)."""
+        m = self.model
+        X = self._data()[0]
+        if not self._window_valid():
+            Phi = m.regressor(X)
+            self._window_keep(Phi)
+            return Phi
+        _, seen, Phi = self._phi_window
+        stale = self.num_seen - seen
+        if stale == 0:
+            return Phi
+        n = X.shape[0]
+        if Phi.shape[0] < n:  # the store grew (appends only): new rows at the end, all stale
+            grown = Phi.new_empty(n, Phi.shape[1])
+            grown[: Phi.shape[0]] = Phi
+            Phi = grown
+        if self.config.consequents == "recursive":
+            W = self.config.window
+            last = (self._pos - 1) % W
+        else:
+            last = n - 1
+        first = last - stale + 1
+        cm = m._parameters["centers"]
+        args = (m._buffers["widths"], m.order, m.normalize)
+        off, sc = m._buffers["input_offset"], m._buffers["input_scale"]
+        for a, b in ((first, last + 1),) if first >= 0 else ((0, last + 1), (n + first, n)):
+            Phi[a:b] = _regressor((X[a:b] - off) / sc, cm, *args)
+        self._window_keep(Phi)
         return Phi
 
     def _update_window_rule(self, J: int) -> None:
-        """After rule J's widths changed: its columns of the cached window regressor, recomputed (the same
+        """After rule J's widths changed: its columns of the kept window regressor, recomputed (the same
         arithmetic as GFNN.regressor, so the result equals a full recomputation bit for bit)."""
         c = self._phi_window
         m = self.model
@@ -599,11 +642,35 @@ class GFNNLearner:
             self._phi_window = None
             return
         p = m.num_terms
-        xn = m.scale_input(self._data()[0])
+        Phi = c[2]  # in place: no one else holds it (the ERR took a transposed copy)
+        xn = m.scale_input(self._x[: Phi.shape[0]])  # (stale rows, if any, are recomputed when read)
         phi = torch.exp(-_sq_distances(xn, m.centers[J:J + 1], m.widths[J:J + 1]))  # (n, 1)
-        Phi = c[1]  # in place: no one else holds it (the ERR took a transposed copy)
         Phi[:, J * p:(J + 1) * p] = phi * _terms(xn, m.order)
-        self._phi_window = (self._window_key(), Phi)
+        self._phi_window = (self._window_key(), c[1], Phi)
+
+    def _window_added(self, valid: bool, num: int) -> None:
+        """After the learner appended ``num`` rules: their columns of the kept Phi (``valid``: the kept Phi
+        could be brought up to date before the edit)."""
+        c = self._phi_window
+        m = self.model
+        if not valid or c is None or m.normalize or c[2].shape[0] * m.num_rules >= _MATMUL_PAIRS:
+            self._phi_window = None
+            return
+        Phi = c[2]
+        xn = m.scale_input(self._x[: Phi.shape[0]])
+        new = _regressor(xn, m.centers[-num:], m.widths[-num:], m.order, False)
+        self._phi_window = (self._window_key(), c[1], torch.cat([Phi, new], dim=1))
+
+    def _window_removed(self, valid: bool, keep: Tensor) -> None:
+        """After the learner removed the rules where ``keep`` (old u,) is False: their columns dropped."""
+        c = self._phi_window
+        m = self.model
+        if not valid or c is None or m.normalize:
+            self._phi_window = None
+            return
+        Phi = c[2]
+        Phi = Phi.view(Phi.shape[0], keep.shape[0], -1)[:, keep].flatten(1)
+        self._phi_window = (self._window_key(), c[1], Phi)
 
     def _err(self, *, underdetermined: bool) -> Tensor:
         """ERR (u, p, s) of every rule, term and output over the stored samples (spec §2.5)."""
@@ -633,7 +700,10 @@ class GFNNLearner:
         remove = eta < cfg.k_err
         if bool(remove.all()) or not bool(remove.any()):
             return 0
-        return m.remove_rules(remove)
+        valid = self._window_valid()
+        n = m.remove_rules(remove)
+        self._window_removed(valid, ~remove)
+        return n
 
     def _adjust_widths(self, J: int, k_w: float) -> bool:
         """Spec §2.4: shrink rule J's widths where the ERR share B_iJ <= 1/r (all of them when u(r+1) > N,
@@ -749,10 +819,15 @@ class GFNNLearner:
             else:
                 c_new, w_new = self._new_rule((x - m.input_offset) / m.input_scale)
                 dup = (m.centers == c_new).all(1)
+                valid = self._window_valid()
                 m.add_rules(c_new.unsqueeze(0), w_new.unsqueeze(0))
+                self._window_added(valid, 1)
                 added = 1
                 if bool(dup.any()):  # the older rule with the same centre goes (spec §2.3)
-                    removed += m.remove_rules(torch.cat([dup, dup.new_zeros(1)]))
+                    valid = self._window_valid()
+                    gone = torch.cat([dup, dup.new_zeros(1)])
+                    removed += m.remove_rules(gone)
+                    self._window_removed(valid, ~gone)
             removed += self._prune()
             Phi = None
         elif far:
