@@ -173,14 +173,14 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: f
     eps, tiny = finfo
     n = W.shape[0]
     tol = max(64 * eps, 8 * _ball_gamma(n, eps))
-    wn2 = np.einsum("ns,ns->s", W, W).tolist()
-    wg = np.einsum("ns,ns->s", W, G).tolist()
+    wn2 = _einsum("ns,ns->s", W, W).tolist()
+    wg = _einsum("ns,ns->s", W, G).tolist()
     b2 = [b * b for b in bound.tolist()]
     on = [x >= y * (1 - tol) for x, y in zip(wn2, b2)]
     outward = [o and g > 0 for o, g in zip(on, wg)]
     coef = np.array([g / max(x, tiny) if o else 0.0 for g, x, o in zip(wg, wn2, outward)], dtype=W.dtype)
     W_new = W + dt * (G - coef * W)
-    nn2 = np.einsum("ns,ns->s", W_new, W_new).tolist()
+    nn2 = _einsum("ns,ns->s", W_new, W_new).tolist()
     over = [x > y for x, y in zip(nn2, b2)]
     scale = [_ball_guard(x, b, y, n, eps, tiny)[1] for x, b, y in zip(nn2, bound.tolist(), b2)]
     if any(c != 1.0 for c in scale):
@@ -191,12 +191,19 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: f
 
 
 _FINFO = {t: (float(np.finfo(t).eps), float(np.finfo(t).tiny)) for t in (np.float32, np.float64)}
+_NUMPY_DTYPES = (torch.float32, torch.float64)
+
+try:  # np.einsum without its Python wrapper (the same C routine: np.einsum calls it when optimize=False)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - other NumPy layouts
+    _einsum = np.einsum
 
 
 def _numpy_ok(W: Tensor, G: Tensor, bound: Tensor, counts: Tensor) -> bool:
-    return (all(t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64) and not t.requires_grad
-                for t in (W, G, bound))
-            and counts.device.type == "cpu" and counts.dtype == torch.long)
+    return (W.is_cpu and G.is_cpu and bound.is_cpu and counts.is_cpu
+            and W.dtype in _NUMPY_DTYPES and G.dtype in _NUMPY_DTYPES and bound.dtype in _NUMPY_DTYPES
+            and not (W.requires_grad or G.requires_grad or bound.requires_grad)
+            and counts.dtype == torch.long)
 
 
 class FactoredLawStep(NamedTuple):
@@ -438,7 +445,7 @@ class AdaptiveLaw(Optimizer):
             grown = (st["bound"] ** 2 + margin**2 * add2).sqrt()
             # the ball must hold the current W as computed, not only in exact arithmetic: a W on the
             # sphere whose grown radius rounds below its norm keeps the radius of its norm (an ulp more)
-            st["bound"] = torch.maximum(grown, p.detach().flatten(0, 1).norm(dim=0))
+            st["bound"] = torch.maximum(grown, torch.linalg.vector_norm(p.detach().flatten(0, 1), 2, 0))
         elif event.kind == "remove":
             st["w0"] = st["w0"][event.keep.to(st["w0"].device)]
         else:  # "load": every rule replaced
@@ -453,10 +460,14 @@ class AdaptiveLaw(Optimizer):
     @torch.no_grad()
     def _reset(self, p: Tensor, margin: float) -> None:
         st = self.state[p]
-        st["w0"] = p.detach().clone()
-        st["bound"] = margin * p.detach().flatten(0, 1).norm(dim=0)
-        st.setdefault("step", 0)
-        st.setdefault("case_counts", torch.zeros(4, p.shape[-1], dtype=torch.long, device=p.device))
+        w = p.detach()
+        st["w0"] = w.clone()
+        # (the kernel of Tensor.norm(dim=0), without torch.functional.norm's Python dispatch)
+        st["bound"] = margin * torch.linalg.vector_norm(w.flatten(0, 1), 2, 0)
+        if "step" not in st:
+            st["step"] = 0
+        if "case_counts" not in st:
+            st["case_counts"] = torch.zeros(4, p.shape[-1], dtype=torch.long, device=p.device)
 
     @torch.no_grad()
     def reset_bounds(self) -> None:
@@ -516,12 +527,16 @@ class AdaptiveLaw(Optimizer):
                         f"law state has w0 of shape {tuple(st['w0'].shape)} but the weight is "
                         f"{tuple(p.shape)}: attach() the network so the law follows its rule edits"
                     )
-                W = p.detach().reshape(u * pp, s)
-                G = G.to(W.dtype)
+                W = p.detach().view(u * pp, s) if p.is_contiguous() else p.detach().reshape(u * pp, s)
+                if G.dtype != W.dtype:
+                    G = G.to(W.dtype)
                 counts = st["case_counts"]
-                if _numpy_ok(W, G, st["bound"], counts):
-                    W_new, cases = _projected_step_numpy(W.numpy(), st["bound"].numpy(), G.numpy(), dt)
-                    p.detach().copy_(torch.from_numpy(W_new).view(u, pp, s))
+                bound = st["bound"]
+                if _numpy_ok(W, G, bound, counts):
+                    W_new, cases = _projected_step_numpy(W.numpy(), bound.numpy(), G.detach().numpy(), dt)
+                    W.copy_(torch.from_numpy(W_new))  # (W is p's storage when p is contiguous)
+                    if W.data_ptr() != p.data_ptr():
+                        p.detach().copy_(W.view(u, pp, s))
                     cn = counts.numpy()
                     for j, c in enumerate(cases):
                         cn[c, j] += 1

@@ -29,12 +29,16 @@ import dataclasses
 import weakref
 from collections.abc import Callable, Sequence
 
+import numpy as _np
 import torch
 from torch import Tensor, nn
+from torch.nn.modules import module as _module_mod
 from torch.optim.optimizer import register_optimizer_step_pre_hook
 from torch.utils.hooks import RemovableHandle
 
 __all__ = ["GFNN", "ResizeEvent", "gfnn_forward"]
+
+_NUMPY_FLOATS = (torch.float16, torch.float32, torch.float64)
 
 # 2: log_widths (the widths' Parameter) beside widths; format 1 (widths alone) still loads
 FORMAT_VERSION = 2
@@ -314,7 +318,13 @@ class GFNN(nn.Module):
             raise ValueError(
                 f"{name} must have shape (..., {self.in_features}), got {tuple(x.shape)}"
             )
-        if not torch.compiler.is_compiling() and not bool(torch.isfinite(x).all()):
+        if torch.compiler.is_compiling():
+            return
+        if x.is_cpu and x.dtype in _NUMPY_FLOATS:  # (NumPy: cheaper on small arrays)
+            finite = _np.isfinite(x.detach().numpy()).all()
+        else:
+            finite = torch.isfinite(x).all()
+        if not bool(finite):
             raise ValueError(f"{name} contains NaN or inf")
 
     # ------------------------------------------------------------------ evaluation
@@ -506,16 +516,26 @@ class GFNN(nn.Module):
         theirs = (other.in_features, other.out_features, other.order, other.normalize)
         if mine != theirs:
             raise ValueError(f"copy_from: (r, s, order, normalize) {theirs} does not match {mine}")
-        old_u = self.num_rules
-        kw = {"dtype": self.centers.dtype, "device": self.centers.device}
-        ev = ResizeEvent("load", old_u, other.num_rules)
+        mine_c = self._parameters["centers"]
+        old_u = mine_c.shape[0]
+        dtype, device = mine_c.dtype, mine_c.device
+
+        def copy(t: Tensor) -> Tensor:  # (a clone where nothing converts: the same values, less overhead)
+            t = t.detach()
+            return t.clone() if t.dtype == dtype and t.device == device else t.to(dtype=dtype, device=device)
+
+        op, ob = other._parameters, other._buffers
+        ev = ResizeEvent("load", old_u, op["centers"].shape[0])
         self._remap_optimizers(ev)
-        ow = other.widths  # synced with other's log_widths
-        self._set_premises(other.centers.detach().to(**kw, copy=True), ow.detach().to(**kw, copy=True),
-                           other.log_widths.detach().to(**kw, copy=True))
-        self.input_offset = other.input_offset.detach().to(**kw, copy=True)
-        self.input_scale = other.input_scale.detach().to(**kw, copy=True)
-        _replace(self.weight, other.weight.detach().to(**kw, copy=True))
+        ow = other._sync_widths()  # synced with other's log_widths
+        self._set_premises(copy(op["centers"]), copy(ow), copy(op["log_widths"]))
+        for name in ("input_offset", "input_scale"):
+            value = copy(ob[name])
+            if _module_mod._global_buffer_registration_hooks:  # (what Module.__setattr__ would run)
+                setattr(self, name, value)
+            else:
+                self._buffers[name] = value
+        _replace(self._parameters["weight"], copy(op["weight"]))
         self._emit(ev)
 
     # ------------------------------------------------------------------ optimisers
