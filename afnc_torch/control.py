@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from operator import add, mul, sub
 from typing import Any
 
 import numpy as np
@@ -186,12 +187,12 @@ class Controller(nn.Module):
         if self._xd_rows is None:
             self._xd_rows = self._xd.tolist()
             self._gain_rows = self.pd_gain_T.t().tolist()  # (m, m*n)
-        return [a - b for a, b in zip(self._xd_rows[k], state)]
+        return list(map(sub, self._xd_rows[k], state))
 
     def _float_torque(self, e: list[float], ff: list[float] | None = None) -> list[float]:
         """The PD-like term of e (plus the feed-forward ``ff``, m floats) in Python floats."""
-        pd = [sum(g * v for g, v in zip(row, e)) for row in self._gain_rows]
-        return pd if ff is None else [f + t for f, t in zip(ff, pd)]
+        pd = [sum(map(mul, row, e)) for row in self._gain_rows]  # (the products summed in order)
+        return pd if ff is None else list(map(add, ff, pd))
 
     def act_float(self, k: int, state: list[float]) -> list[float]:
         """:meth:`act` for one plant in Python floats: ``state`` (m*n floats) -> the torque (m floats)."""
@@ -365,7 +366,7 @@ class _AdaptiveNetworkController(Controller):
                 self._R_rows = []
             if self._PB_cols is None:
                 self._PB_cols = self.PB.t().tolist()  # (m, m*n), once per run
-            self._R_rows.append([sum(p * v for p, v in zip(col, e)) for col in self._PB_cols])
+            self._R_rows.append([sum(map(mul, col, e)) for col in self._PB_cols])
         if self._ff_rows is None:
             self._ff_rows = self._ff.tolist()
         return self._float_torque(e, self._ff_rows[k - self._k0])

@@ -105,6 +105,24 @@ def _regressor(xn: Tensor, centers: Tensor, widths: Tensor, order: int, normaliz
     return (phi.unsqueeze(-1) * _terms(xn, order).unsqueeze(-2)).flatten(-2)
 
 
+def _regressor_cpu(xn, centers, widths, order: int) -> Tensor:
+    """:func:`_regressor` (normalize=False) for float CPU arrays xn (n, r), centers and widths (u, r)
+    given as NumPy arrays, with the elementwise steps in NumPy and the two steps whose rounding is
+    torch's own (the sum over the inputs and exp) in torch on the same layout: the same bits as
+    :func:`_regressor` (each elementwise step is one IEEE operation either way), at a fraction of the
+    per-operation cost on the few rows a learner updates at a time."""
+    d = (xn[:, None, :] - centers) / widths
+    sq = torch.from_numpy(d * d).sum(-1)  # (n, u)
+    phi = sq.neg_().exp_().numpy()
+    if order == 1:
+        terms = _np.empty((xn.shape[0], xn.shape[1] + 1), dtype=xn.dtype)
+        terms[:, 0] = 1.0
+        terms[:, 1:] = xn
+    else:
+        terms = _np.ones((xn.shape[0], 1), dtype=xn.dtype)
+    return torch.from_numpy((phi[:, :, None] * terms[:, None, :]).reshape(xn.shape[0], -1))
+
+
 def gfnn_forward(
     xn: Tensor, centers: Tensor, widths: Tensor, weight: Tensor, *, order: int = 1, normalize: bool = False
 ) -> Tensor:

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .gfnn import _MATMUL_PAIRS, GFNN, ResizeEvent, _regressor, _sq_distances, _terms
+from .gfnn import _MATMUL_PAIRS, GFNN, ResizeEvent, _regressor, _regressor_cpu
 from .linalg import ERR_METHODS, LSTSQ, rls_grow, rls_shrink, rls_update_
 
 __all__ = [
@@ -598,6 +598,18 @@ class GFNNLearner:
             return False
         return n * self.model.num_rules < _MATMUL_PAIRS  # (the full computation's branch, row by row)
 
+    def _part_regressor(self, X: Tensor, rules: slice) -> Tensor:
+        """Phi of raw stored samples X (n, r) for the rules ``rules``, as GFNN.regressor computes it (the
+        NumPy variant on CPU floats: the same bits)."""
+        m = self.model
+        b = m._buffers
+        C, S = m._parameters["centers"][rules], m._sync_widths()[rules]
+        off, sc = b["input_offset"], b["input_scale"]
+        if X.is_cpu and X.dtype in (torch.float32, torch.float64) and not m.normalize:
+            xn = (X.numpy() - off.numpy()) / sc.numpy()
+            return _regressor_cpu(xn, C.detach().numpy(), S.numpy(), m.order)
+        return _regressor((X - off) / sc, C.detach(), S, m.order, m.normalize)
+
     def _window_keep(self, Phi: Tensor) -> None:
         self._phi_window = (self._window_key(), self.num_seen, Phi)
 
@@ -625,11 +637,9 @@ class GFNNLearner:
         else:
             last = n - 1
         first = last - stale + 1
-        cm = m._parameters["centers"]
-        args = (m._buffers["widths"], m.order, m.normalize)
-        off, sc = m._buffers["input_offset"], m._buffers["input_scale"]
+        everyone = slice(None)
         for a, b in ((first, last + 1),) if first >= 0 else ((0, last + 1), (n + first, n)):
-            Phi[a:b] = _regressor((X[a:b] - off) / sc, cm, *args)
+            Phi[a:b] = self._part_regressor(X[a:b], everyone)
         self._window_keep(Phi)
         return Phi
 
@@ -643,9 +653,8 @@ class GFNNLearner:
             return
         p = m.num_terms
         Phi = c[2]  # in place: no one else holds it (the ERR took a transposed copy)
-        xn = m.scale_input(self._x[: Phi.shape[0]])  # (stale rows, if any, are recomputed when read)
-        phi = torch.exp(-_sq_distances(xn, m.centers[J:J + 1], m.widths[J:J + 1]))  # (n, 1)
-        Phi[:, J * p:(J + 1) * p] = phi * _terms(xn, m.order)
+        # (rows stored since Phi was last current, if any, are recomputed when it is read)
+        Phi[:, J * p:(J + 1) * p] = self._part_regressor(self._x[: Phi.shape[0]], slice(J, J + 1))
         self._phi_window = (self._window_key(), c[1], Phi)
 
     def _window_added(self, valid: bool, num: int) -> None:
@@ -657,8 +666,7 @@ class GFNNLearner:
             self._phi_window = None
             return
         Phi = c[2]
-        xn = m.scale_input(self._x[: Phi.shape[0]])
-        new = _regressor(xn, m.centers[-num:], m.widths[-num:], m.order, False)
+        new = self._part_regressor(self._x[: Phi.shape[0]], slice(m.num_rules - num, None))
         self._phi_window = (self._window_key(), c[1], torch.cat([Phi, new], dim=1))
 
     def _window_removed(self, valid: bool, keep: Tensor) -> None:

@@ -293,6 +293,8 @@ def err_cholesky(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     A = torch.cat([H, Tm.to(H.dtype)], dim=1)
     G = A.T @ A
     L, info = torch.linalg.cholesky_ex(G)
+    if G.is_cpu and not G.requires_grad:  # the same elementwise arithmetic in NumPy (small-op speed)
+        return _err_cholesky_numpy(H, Tm, G, L, int(info), tol, vec)
     hh = G.diagonal()[:M]
     rkk = L.diagonal()[:M].square()
     if int(info) != 0 or not bool((rkk >= 1e-8 * hh).all()):
@@ -303,6 +305,28 @@ def err_cholesky(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     err[dead] = float("nan")
     err[:, tt == 0] = float("nan")
     return err.squeeze(1) if vec else err
+
+
+def _err_cholesky_numpy(H: Tensor, Tm: Tensor, G: Tensor, L: Tensor, info: int, tol: float,
+                        vec: bool) -> Tensor:
+    """The rest of :func:`err_cholesky` on CPU tensors, elementwise in NumPy (each operation the same
+    IEEE operation as torch's, so the same bits; the one reduction, T_oᵀT_o, stays in torch)."""
+    M = H.shape[1]
+    if info != 0:
+        return err_householder(H, Tm.squeeze(1) if vec else Tm, tol=tol)
+    Gn, Ln = G.numpy(), L.numpy()
+    hh = np.diagonal(Gn)[:M]
+    rkk = np.square(np.diagonal(Ln)[:M])
+    if not (rkk >= 1e-8 * hh).all():
+        return err_householder(H, Tm.squeeze(1) if vec else Tm, tol=tol)
+    tt = Tm.square().sum(dim=0).numpy()
+    err = np.ascontiguousarray(np.square(Ln[M:, :M]).T)  # R[:M, M:] = L[M:, :M]^T
+    err /= tt[None, :]
+    dead = (rkk <= (tol * tol) * hh) | (rkk == 0)
+    err[dead] = np.nan
+    err[:, tt == 0] = np.nan
+    out = torch.from_numpy(err)
+    return out.squeeze(1) if vec else out
 
 
 ERR_METHODS: dict[str, Callable[..., Tensor]] = {

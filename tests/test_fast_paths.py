@@ -101,3 +101,52 @@ def test_learner_fast_evaluation_equals_the_definition(normalize, order):
         # and the network's own regressor (the torch path) to the same rounding
         torch_Phi = net.regressor(x[None]).detach().numpy()[0]
         np.testing.assert_allclose(torch_Phi, ref_Phi, rtol=1e-13, atol=1e-300)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("order", [1, 0])
+def test_partial_regressors_equal_the_full_regressor_bit_for_bit(dtype, order):
+    """The learner keeps its window regressor across samples and updates it by rows (new samples) and by
+    columns (rules reshaped or added), through the NumPy variant ``gfnn._regressor_cpu``: every row
+    block and every rule's columns equal GFNN.regressor over the whole window exactly (the kept Phi is
+    then a recomputation's, bit for bit)."""
+    c, w, _ = _rules(9, 4, dtype, seed=7)
+    net = GFNN(4, 2, order=order, dtype=dtype)
+    net.add_rules(c, w)
+    g = torch.Generator().manual_seed(8)
+    X = (torch.rand(300, 4, generator=g, dtype=torch.float64) * 3 - 1.5).to(dtype)
+    with torch.no_grad():
+        full = net.regressor(X)
+        C, S = net.centers.numpy(), net.widths.numpy()
+        part = gfnn_module._regressor_cpu
+        rows = torch.cat([part(X[i:i + 7].numpy(), C, S, order) for i in range(0, 300, 7)])
+        assert torch.equal(rows, full)
+        p = net.num_terms
+        for j in range(9):
+            col = part(X.numpy(), C[j:j + 1], S[j:j + 1], order)
+            assert torch.equal(col, full[:, j * p:(j + 1) * p])
+
+
+def test_err_cholesky_numpy_tail_equals_the_torch_formula():
+    """err_cholesky finishes in NumPy on the CPU; the result is the torch formula's bit for bit (and NaN
+    where the formula gives NaN: the columns within tol of the span of the earlier ones)."""
+    from afnc_torch.linalg import err_cholesky
+
+    g = torch.Generator().manual_seed(9)
+    H = torch.rand(120, 20, generator=g, dtype=torch.float64)
+    H[:, 5] = H[:, 3] + 0.05 * torch.rand(120, generator=g, dtype=torch.float64)  # nearly dependent
+    H[:, 9] = H[:, 1] - H[:, 2] + 0.05 * torch.rand(120, generator=g, dtype=torch.float64)
+    T = torch.randn(120, 3, generator=g, dtype=torch.float64)
+    got = err_cholesky(H, T, tol=0.3)
+    A = torch.cat([H, T], 1)
+    G = A.T @ A
+    L = torch.linalg.cholesky(G)
+    M = 20
+    hh, rkk = G.diagonal()[:M], L.diagonal()[:M].square()
+    tt = T.square().sum(0)
+    ref = L[M:, :M].T.square() / tt
+    dead = (rkk <= 0.09 * hh) | (rkk == 0)
+    ref[dead] = float("nan")
+    assert 0 < int(dead.sum()) < M  # both kinds of column occur
+    assert torch.equal(got.isnan(), ref.isnan())
+    assert torch.equal(got.nan_to_num(-1.0), ref.nan_to_num(-1.0))
