@@ -120,7 +120,8 @@ def _regressor_cpu(xn, centers, widths, order: int) -> Tensor:
         terms[:, 1:] = xn
     else:
         terms = _np.ones((xn.shape[0], 1), dtype=xn.dtype)
-    return torch.from_numpy((phi[:, :, None] * terms[:, None, :]).reshape(xn.shape[0], -1))
+    return torch.from_numpy((phi[:, :, None] * terms[:, None, :]).reshape(xn.shape[0], -1 if xn.shape[0] else
+                                                                          centers.shape[0] * terms.shape[1]))
 
 
 def gfnn_forward(
