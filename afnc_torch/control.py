@@ -100,6 +100,20 @@ class Controller(nn.Module):
 
     name = "controller"
 
+    #: plain attributes written once per control step or block (caches, the block's rows): set directly,
+    #: without nn.Module.__setattr__'s registration checks (about 1.5 us a write); none is ever a
+    #: Parameter, buffer or submodule
+    _PLAIN_ATTRS = frozenset({
+        "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
+        "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols",
+    })
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in self._PLAIN_ATTRS:
+            object.__setattr__(self, name, value)
+        else:
+            super().__setattr__(name, value)
+
     def __init__(self, K: Tensor, *, pd: str = "inverse_gain", G_hat: Tensor | None = None) -> None:
         super().__init__()
         if pd not in PD_READINGS:
