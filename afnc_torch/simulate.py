@@ -223,7 +223,7 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
         rules.append(s["rules"])
         wn.append(s["w_norm"])
         bd.append(s["bound"])
-        lc.append(s.get("law_case", torch.full((m,), -1, dtype=torch.long)))
+        lc.append(s["law_case"] if "law_case" in s else torch.full((m,), -1, dtype=torch.long))
         lrc.append(s.get("learner_case", ""))
 
     if use_float:
