@@ -1,0 +1,83 @@
+"""The default AFNC closed loop of this checkout beside another checkout's, alternated in one process.
+
+    python benchmarks/closed_loop_ab.py --baseline DIR [--pairs 10] [--duration 10] [--out FILE.json]
+
+``DIR`` is the root of another checkout of the project (e.g. ``git worktree add /tmp/main main``); its
+``afnc_torch`` is imported under another name, so both versions run in the same process, pair by pair
+in alternating order (baseline first in even pairs, this checkout first in odd ones), each run the
+paper's task of ``afnc reproduce`` (``ReproduceConfig()``, ``--duration`` seconds) from a fresh
+``build``. Per run: the thread's CPU time per control step (steadier than wall time on a shared
+machine) and the last trial's RMSE of q1 (which must agree: the two are meant to compute the same
+loop). Prints min / median per version and the median of the per-pair ratios baseline / this.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+
+def _load_as(name: str, root: Path):
+    init = root / "afnc_torch" / "__init__.py"
+    if not init.is_file():
+        raise SystemExit(f"{root} holds no afnc_torch package")
+    spec = importlib.util.spec_from_file_location(name, init, submodule_search_locations=[str(init.parent)])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return importlib.import_module(f"{name}.experiment"), importlib.import_module(f"{name}.simulate")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--baseline", required=True, type=Path, help="root of the other checkout")
+    p.add_argument("--pairs", type=int, default=10)
+    p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--out", default="benchmarks/results/closed_loop_ab.json")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    from afnc_torch import jsonio
+
+    this = (importlib.import_module("afnc_torch.experiment"), importlib.import_module("afnc_torch.simulate"))
+    versions = {"baseline": _load_as("afnc_baseline", args.baseline.resolve()), "this": this}
+    runs: dict[str, list[dict]] = {"baseline": [], "this": []}
+    for i in range(args.pairs):
+        for name in ("baseline", "this") if i % 2 == 0 else ("this", "baseline"):
+            exp, sim = versions[name]
+            cfg = exp.apply_override(exp.ReproduceConfig(), f"duration={args.duration}")
+            plant, traj, ctrl = exp.build(cfg, "afnc")
+            c0 = time.thread_time()
+            rec = sim.simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+            cpu = (time.thread_time() - c0) / rec.steps * 1e6
+            runs[name].append({"cpu_us_per_step": cpu, "wall_us_per_step": rec.wall_time / rec.steps * 1e6,
+                               "rmse_q1_last": float(rec.trial_rmse[-1, 0, 0])})
+    summary = {}
+    for name, rs in runs.items():
+        cpu = [r["cpu_us_per_step"] for r in rs]
+        summary[name] = {"min": min(cpu), "median": statistics.median(cpu)}
+        print(f"{name:9s} CPU us/step min {min(cpu):6.1f} median {statistics.median(cpu):6.1f}  "
+              f"({1000 / statistics.median(cpu):.1f}x real time)  runs {[round(c, 1) for c in cpu]}")
+    ratio = [a["cpu_us_per_step"] / b["cpu_us_per_step"] for a, b in zip(runs["baseline"], runs["this"])]
+    summary["ratio_median"] = statistics.median(ratio)
+    same = {round(r["rmse_q1_last"], 12) for rs in runs.values() for r in rs}
+    print(f"per-pair ratio baseline / this: median {statistics.median(ratio):.2f}; last-trial RMSE of q1: "
+          f"{sorted(same)}; load average {os.getloadavg()}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    jsonio.write_json(out, {"meta": {"baseline": str(args.baseline), "pairs": args.pairs,
+                                     "duration": args.duration, "load": os.getloadavg(),
+                                     "torch": torch.__version__},
+                            "runs": runs, "summary": summary})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
