@@ -378,7 +378,7 @@ class GFNNLearner:
         self._pos = 0  # recursive: next ring slot
         self.P: Tensor | None = None
         self._arrays_cache: _Arrays | None = None
-        self._phi_window: tuple | None = None  # (key, Phi of the stored samples): see _window_regressor
+        self._phi_window: tuple | None = None  # (key, seen, Phi, premises): see _window_regressor
         self._use_numpy = True  # the CPU fast path; tests switch it off to compare with the torch path
         if config.consequents == "recursive":
             self._x = torch.zeros(config.window, r, **kw)
@@ -590,6 +590,8 @@ class GFNNLearner:
         key = self._window_key()
         if len(c[0]) != len(key) or not all(a[0] is b[0] and a[1:] == b[1:] for a, b in zip(c[0], key)):
             return False
+        if not all(torch.equal(a, b.detach()) for a, b in zip(c[3], self._premises())):
+            return False
         stale = self.num_seen - c[1]
         n = self._count
         if stale < 0 or stale >= n or c[2].shape[0] > n or self.model.normalize:
@@ -610,8 +612,19 @@ class GFNNLearner:
             return _regressor_cpu(xn, C.detach().numpy(), S.numpy(), m.order)
         return _regressor((X - off) / sc, C.detach(), S, m.order, m.normalize)
 
+    def _premises(self) -> tuple:
+        m = self.model
+        b = m._buffers
+        return (m._parameters["centers"], b["widths"], b["input_offset"], b["input_scale"])
+
+    def _window_set(self, seen: int, Phi: Tensor) -> None:
+        """Keep Phi, current as of sample ``seen``, with its key and a copy of the premises' values (an edit
+        that bypasses the version counters, e.g. through ``.data``, is caught by the values)."""
+        snap = tuple(t.detach().clone() for t in self._premises())
+        self._phi_window = (self._window_key(), seen, Phi, snap)
+
     def _window_keep(self, Phi: Tensor) -> None:
-        self._phi_window = (self._window_key(), self.num_seen, Phi)
+        self._window_set(self.num_seen, Phi)
 
     def _window_regressor(self) -> Tensor:
         """Phi (n, u*p) of the stored samples for the current rules, rule-major (see the comment above:
@@ -622,7 +635,7 @@ class GFNNLearner:
             Phi = m.regressor(X)
             self._window_keep(Phi)
             return Phi
-        _, seen, Phi = self._phi_window
+        _, seen, Phi, _ = self._phi_window
         stale = self.num_seen - seen
         if stale == 0:
             return Phi
@@ -655,7 +668,7 @@ class GFNNLearner:
         Phi = c[2]  # in place: no one else holds it (the ERR took a transposed copy)
         # (rows stored since Phi was last current, if any, are recomputed when it is read)
         Phi[:, J * p:(J + 1) * p] = self._part_regressor(self._x[: Phi.shape[0]], slice(J, J + 1))
-        self._phi_window = (self._window_key(), c[1], Phi)
+        self._window_set(c[1], Phi)
 
     def _window_added(self, valid: bool, num: int) -> None:
         """After the learner appended ``num`` rules: their columns of the kept Phi (``valid``: the kept Phi
@@ -667,7 +680,7 @@ class GFNNLearner:
             return
         Phi = c[2]
         new = self._part_regressor(self._x[: Phi.shape[0]], slice(m.num_rules - num, None))
-        self._phi_window = (self._window_key(), c[1], torch.cat([Phi, new], dim=1))
+        self._window_set(c[1], torch.cat([Phi, new], dim=1))
 
     def _window_removed(self, valid: bool, keep: Tensor) -> None:
         """After the learner removed the rules where ``keep`` (old u,) is False: their columns dropped."""
@@ -678,7 +691,7 @@ class GFNNLearner:
             return
         Phi = c[2]
         Phi = Phi.view(Phi.shape[0], keep.shape[0], -1)[:, keep].flatten(1)
-        self._phi_window = (self._window_key(), c[1], Phi)
+        self._window_set(c[1], Phi)
 
     def _err(self, *, underdetermined: bool) -> Tensor:
         """ERR (u, p, s) of every rule, term and output over the stored samples (spec §2.5)."""

@@ -619,3 +619,27 @@ def test_window_regressor_cache_changes_nothing(consequents, monkeypatch):
     for a, b in zip(n1.state_dict().values(), n2.state_dict().values()):
         if isinstance(a, torch.Tensor):
             assert torch.equal(a, b)
+
+
+def test_kept_window_regressor_follows_any_premise_change():
+    """The window regressor kept across samples is current after every sample (it equals a recomputation
+    exactly) and is dropped when the premises change behind the learner's back, even through ``.data``
+    (which bypasses the version counters)."""
+    g = torch.Generator().manual_seed(6)
+    X = torch.rand(120, 3, generator=g, dtype=torch.float64) * 2 - 1
+    T = torch.stack([torch.sin(3 * X[:, 0]) * X[:, 1], torch.cos(2 * X[:, 2]) + X[:, 0] ** 2], 1)
+    cfg = GFNNConfig(e_max=0.5, e_min=0.02, k_err=0.002, schedule="exponential", consequents="recursive",
+                     window=40, rls_refit=True, input_range=((-1.0,) * 3, (1.0,) * 3))
+    net = GFNN(3, 2, dtype=torch.float64)
+    learner = GFNNLearner(net, cfg)
+    kept = 0
+    for i in range(120):
+        learner.observe(X[i], T[i])
+        if learner._window_valid():
+            kept += 1
+            assert torch.equal(learner._window_regressor(), net.regressor(learner._data()[0]))
+    assert kept > 60  # the kept Phi is used across samples
+    assert learner._window_valid()
+    net.centers.data[0, 0] += 0.125  # no version bump
+    assert not learner._window_valid()
+    assert torch.equal(learner._window_regressor(), net.regressor(learner._data()[0]))
