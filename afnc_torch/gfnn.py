@@ -29,12 +29,16 @@ import dataclasses
 import weakref
 from collections.abc import Callable, Sequence
 
+import numpy as _np
 import torch
 from torch import Tensor, nn
+from torch.nn.modules import module as _module_mod
 from torch.optim.optimizer import register_optimizer_step_pre_hook
 from torch.utils.hooks import RemovableHandle
 
 __all__ = ["GFNN", "ResizeEvent", "gfnn_forward"]
+
+_NUMPY_FLOATS = (torch.float16, torch.float32, torch.float64)
 
 # 2: log_widths (the widths' Parameter) beside widths; format 1 (widths alone) still loads
 FORMAT_VERSION = 2
@@ -90,6 +94,34 @@ def _terms(xn: Tensor, order: int) -> Tensor:
     """Consequent terms (..., p): [1, x_1..x_r] for order 1, [1] for order 0."""
     one = torch.ones(xn.shape[:-1] + (1,), dtype=xn.dtype, device=xn.device)
     return torch.cat([one, xn], dim=-1) if order == 1 else one
+
+
+def _regressor(xn: Tensor, centers: Tensor, widths: Tensor, order: int, normalize: bool) -> Tensor:
+    """Phi (..., u*p), rule-major, of scaled inputs xn (..., r): :meth:`GFNN.regressor` without its
+    checks (for callers whose inputs are known finite: the learner's stored samples, a controller's
+    desired trajectory). Each row depends on its own input only, so rows computed in any grouping agree
+    bit for bit (below the matmul branch of :func:`_sq_distances`)."""
+    phi = _firing(xn, centers, widths, normalize)
+    return (phi.unsqueeze(-1) * _terms(xn, order).unsqueeze(-2)).flatten(-2)
+
+
+def _regressor_cpu(xn, centers, widths, order: int) -> Tensor:
+    """:func:`_regressor` (normalize=False) for float CPU arrays xn (n, r), centers and widths (u, r)
+    given as NumPy arrays, with the elementwise steps in NumPy and the two steps whose rounding is
+    torch's own (the sum over the inputs and exp) in torch on the same layout: the same bits as
+    :func:`_regressor` (each elementwise step is one IEEE operation either way), at a fraction of the
+    per-operation cost on the few rows a learner updates at a time."""
+    d = (xn[:, None, :] - centers) / widths
+    sq = torch.from_numpy(d * d).sum(-1)  # (n, u)
+    phi = sq.neg_().exp_().numpy()
+    if order == 1:
+        terms = _np.empty((xn.shape[0], xn.shape[1] + 1), dtype=xn.dtype)
+        terms[:, 0] = 1.0
+        terms[:, 1:] = xn
+    else:
+        terms = _np.ones((xn.shape[0], 1), dtype=xn.dtype)
+    return torch.from_numpy((phi[:, :, None] * terms[:, None, :]).reshape(xn.shape[0], -1 if xn.shape[0] else
+                                                                          centers.shape[0] * terms.shape[1]))
 
 
 def gfnn_forward(
@@ -305,7 +337,13 @@ class GFNN(nn.Module):
             raise ValueError(
                 f"{name} must have shape (..., {self.in_features}), got {tuple(x.shape)}"
             )
-        if not torch.compiler.is_compiling() and not bool(torch.isfinite(x).all()):
+        if torch.compiler.is_compiling():
+            return
+        if x.is_cpu and x.dtype in _NUMPY_FLOATS:  # (NumPy: cheaper on small arrays)
+            finite = _np.isfinite(x.detach().numpy()).all()
+        else:
+            finite = torch.isfinite(x).all()
+        if not bool(finite):
             raise ValueError(f"{name} contains NaN or inf")
 
     # ------------------------------------------------------------------ evaluation
@@ -356,8 +394,7 @@ class GFNN(nn.Module):
         """
         self._check_input(x)
         xn = self.scale_input(x)
-        phi = _firing(xn, self.centers, self._premise_widths(), self.normalize)
-        return (phi.unsqueeze(-1) * _terms(xn, self.order).unsqueeze(-2)).flatten(-2)
+        return _regressor(xn, self.centers, self._premise_widths(), self.order, self.normalize)
 
     def forward(self, x: Tensor) -> Tensor:
         """y = W^T Phi(x) (eq. 3): raw inputs x (..., r) -> outputs (..., s).
@@ -498,16 +535,26 @@ class GFNN(nn.Module):
         theirs = (other.in_features, other.out_features, other.order, other.normalize)
         if mine != theirs:
             raise ValueError(f"copy_from: (r, s, order, normalize) {theirs} does not match {mine}")
-        old_u = self.num_rules
-        kw = {"dtype": self.centers.dtype, "device": self.centers.device}
-        ev = ResizeEvent("load", old_u, other.num_rules)
+        mine_c = self._parameters["centers"]
+        old_u = mine_c.shape[0]
+        dtype, device = mine_c.dtype, mine_c.device
+
+        def copy(t: Tensor) -> Tensor:  # (a clone where nothing converts: the same values, less overhead)
+            t = t.detach()
+            return t.clone() if t.dtype == dtype and t.device == device else t.to(dtype=dtype, device=device)
+
+        op, ob = other._parameters, other._buffers
+        ev = ResizeEvent("load", old_u, op["centers"].shape[0])
         self._remap_optimizers(ev)
-        ow = other.widths  # synced with other's log_widths
-        self._set_premises(other.centers.detach().to(**kw, copy=True), ow.detach().to(**kw, copy=True),
-                           other.log_widths.detach().to(**kw, copy=True))
-        self.input_offset = other.input_offset.detach().to(**kw, copy=True)
-        self.input_scale = other.input_scale.detach().to(**kw, copy=True)
-        _replace(self.weight, other.weight.detach().to(**kw, copy=True))
+        ow = other._sync_widths()  # synced with other's log_widths
+        self._set_premises(copy(op["centers"]), copy(ow), copy(op["log_widths"]))
+        for name in ("input_offset", "input_scale"):
+            value = copy(ob[name])
+            if _module_mod._global_buffer_registration_hooks:  # (what Module.__setattr__ would run)
+                setattr(self, name, value)
+            else:
+                self._buffers[name] = value
+        _replace(self._parameters["weight"], copy(op["weight"]))
         self._emit(ev)
 
     # ------------------------------------------------------------------ optimisers
