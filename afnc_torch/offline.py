@@ -67,11 +67,11 @@ class ExcitationConfig:
     """How the training (or held-out) data are simulated; saved with ``asdict``.
 
     Attributes:
-        arms: B, arms simulated at once.
+        arms: B, arms simulated (in groups of ``arm_chunk``).
         duration: seconds simulated per arm.
         dt: integration and control step (s).
         record_every: one (z_bar, tau) pair per arm every this many steps.
-        chunk_steps: steps simulated per chunk (memory: arms * chunk_steps / record_every pairs).
+        chunk_steps: steps simulated per chunk (memory: arm_chunk * chunk_steps / record_every pairs).
         q_max, qd_max, qdd_max: per-joint bounds (rad, rad/s, rad/s^2) of the desired motions; the
             defaults cover the paper's ellipse (|q''_d1| <= 1.5 (2 pi)^2 = 59 rad/s^2).
         num_sines: sines per joint in each random sum.
@@ -90,6 +90,8 @@ class ExcitationConfig:
         disturbance_arms: "all" (every arm feels the disturbance) or "task" (the task arms only: the
             generic arms then show the disturbance-free dynamics over the whole box).
         seed: the random sums of sines (and nothing else: the simulation is deterministic).
+        arm_chunk: arms simulated at once (a group; memory: arm_chunk * chunk_steps, whatever ``arms``);
+            the data do not depend on it (up to rounding), only the memory and the speed do.
     """
 
     arms: int = 512
@@ -111,9 +113,10 @@ class ExcitationConfig:
     task_perturbation: float = 0.1
     disturbance_arms: str = "all"
     seed: int = 0
+    arm_chunk: int = 1024
 
     def __post_init__(self) -> None:
-        for name in ("arms", "record_every", "chunk_steps", "num_sines"):
+        for name in ("arms", "record_every", "chunk_steps", "num_sines", "arm_chunk"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"ExcitationConfig.{name} must be a positive int, got {v!r}")
@@ -144,6 +147,15 @@ class ExcitationConfig:
     def num_steps(self) -> int:
         steps = int(round(self.duration / self.dt)) // self.record_every * self.record_every
         return max(self.record_every, steps)
+
+    def arm_groups(self) -> list[tuple[int, int]]:
+        """The arm ranges (lo, hi) simulated together, ``arm_chunk`` arms each (the last may be fewer)."""
+        return [(lo, min(lo + self.arm_chunk, self.arms)) for lo in range(0, self.arms, self.arm_chunk)]
+
+    @property
+    def num_chunks(self) -> int:
+        """Chunks :func:`excitation_chunks` yields: windows of ``chunk_steps`` times arm groups."""
+        return -(-self.num_steps // self.chunk_steps) * -(-self.arms // self.arm_chunk)
 
     @property
     def num_samples(self) -> int:
@@ -284,8 +296,10 @@ class TrainConfig:
 
 
 # ---------------------------------------------------------------------------------------------- data
-def _excitation_signal(cfg: ExcitationConfig, dtype, device):
-    """The desired motions of the B arms, a callable t (T, 1) or float -> (q, q', q''), each (T, B, 2).
+def _excitation_signal(cfg: ExcitationConfig, dtype, device, groups=None):
+    """The desired motions of the B arms, a callable t (T, 1) or float -> (q, q', q''), each (T, B, 2);
+    with ``groups`` (a list of arm ranges (lo, hi)), one such callable per group, for arms lo..hi-1 alone
+    (the same motions as those arms' columns of the whole: the random draws are made once for all arms).
 
     The first B - n_task arms follow random sums of sines within the bounds; the last n_task =
     round(task_arms * B) follow the paper's ellipse plus a random sum of sines within
@@ -295,6 +309,7 @@ def _excitation_signal(cfg: ExcitationConfig, dtype, device):
 
     g = torch.Generator().manual_seed(cfg.seed)
     n_task = int(round(cfg.task_arms * cfg.arms))
+    n_gen = cfg.arms - n_task
 
     def sines(n, scale):
         return SumOfSines.random(
@@ -303,21 +318,37 @@ def _excitation_signal(cfg: ExcitationConfig, dtype, device):
             frequency=(cfg.f_min, cfg.f_max), generator=g, dtype=dtype,
         ).to(device)
 
-    generic = sines(cfg.arms - n_task, 1.0) if n_task < cfg.arms else None
-    if n_task == 0:
-        return generic
-    perturb = sines(n_task, cfg.task_perturbation)
-    ellipse = EllipseTrajectory(dtype=dtype, device=device)
+    generic = sines(n_gen, 1.0) if n_task < cfg.arms else None
+    perturb = sines(n_task, cfg.task_perturbation) if n_task else None
+    ellipse = EllipseTrajectory(dtype=dtype, device=device) if n_task else None
 
-    def traj(t):
-        parts = []
-        if generic is not None:
-            parts.append(generic(t))
-        e = ellipse(t)  # (..., 1, 2) for t (..., 1)
-        parts.append(tuple(a + b for a, b in zip(e, perturb(t))))
-        return tuple(torch.cat(x, -2) for x in zip(*parts))
+    def part(s, lo, hi):  # arms lo..hi-1 of a batched SumOfSines (None if empty)
+        if s is None or hi <= lo:
+            return None
+        if lo == 0 and hi == s.batch_size:
+            return s
+        return SumOfSines(s.amplitude[lo:hi], s.frequency[lo:hi], s.phase[lo:hi], s.offset[lo:hi],
+                          dtype=dtype, device=device)
 
-    return traj
+    def signal(lo, hi):
+        gen = part(generic, lo, min(hi, n_gen))
+        pert = part(perturb, max(lo, n_gen) - n_gen, hi - n_gen)
+        if pert is None:
+            return gen
+
+        def traj(t):
+            parts = []
+            if gen is not None:
+                parts.append(gen(t))
+            e = ellipse(t)  # (..., 1, 2) for t (..., 1)
+            parts.append(tuple(a + b for a, b in zip(e, pert(t))))
+            return tuple(torch.cat(x, -2) for x in zip(*parts))
+
+        return traj
+
+    if groups is None:
+        return signal(0, cfg.arms)
+    return [signal(lo, hi) for lo, hi in groups]
 
 
 def _disturbance(scale, dtype, device):
@@ -332,10 +363,40 @@ def _plant(device, plant=None):
     return (TwoLinkArm() if plant is None else plant).to(device=device)
 
 
+def _plant_groups(arm, groups):
+    """One plant per arm group: the plant itself when its parameters are shared, else a copy holding the
+    group's per-arm parameters."""
+    if getattr(arm, "batch_size", None) is None:
+        return [arm] * len(groups)
+    if arm.batch_size != groups[-1][1]:
+        raise ValueError(f"the plant has per-arm parameters for {arm.batch_size} arms; the excitation "
+                         f"simulates {groups[-1][1]}")
+    if len(groups) == 1:
+        return [arm]
+    import copy
+
+    from .plants.two_link import OVERRIDABLE
+
+    per_arm = {k: v for k, v in arm.physical_parameters().items() if k in OVERRIDABLE and v.dim() == 1}
+    out = []
+    for lo, hi in groups:
+        sub = copy.deepcopy(arm)
+        sub.set_parameters(**{k: v[lo:hi] for k, v in per_arm.items()})
+        out.append(sub)
+    return out
+
+
 def excitation_chunks(
     cfg: ExcitationConfig, *, plant=None, dtype: torch.dtype = torch.float64, device=None
 ) -> Iterator[tuple[Tensor, Tensor]]:
     """Simulate ``cfg.arms`` arms and yield the recorded pairs chunk by chunk.
+
+    The arms are simulated in groups of ``cfg.arm_chunk`` (all at once when ``arm_chunk >= arms``): for
+    each window of ``chunk_steps`` steps, each group in turn, so that a chunk holds one group's window and
+    the memory a chunk needs is bounded by the group size, whatever the number of arms. The stream is the
+    same, pair for pair and in the same order, as with all arms in one group (within a window the pairs
+    are arm-major, and the groups are consecutive arm ranges), up to the rounding of the batched kernels
+    (a group of one arm takes the plant's scalar path).
 
     Args:
         cfg: the excitation.
@@ -343,54 +404,63 @@ def excitation_chunks(
             ``cfg.arms`` arms); default the paper's arm.
     Yields:
         (x, tau): x (n, 6) = [q1, q2, q1', q2', q1'', q2''] actual, tau (n, 2) applied torque, n =
-        arms * chunk_steps / record_every (less in the last chunk). Arm-major within a chunk.
+        group size * chunk_steps / record_every (less in the last window). Arm-major within a chunk;
+        ``cfg.num_chunks`` chunks in all.
     """
     dist = _disturbance(cfg.disturbance, dtype, device) if cfg.disturbance > 0 else None
     n_task = int(round(cfg.task_arms * cfg.arms))
+    groups = cfg.arm_groups()
     # which arms feel the disturbance: (B, 1) mask, all arms or the task arms only
     felt = torch.ones(cfg.arms, 1, dtype=dtype, device=device)
     if cfg.disturbance_arms == "task":
         felt[: cfg.arms - n_task] = 0.0
-    arm = _plant(device, plant)
-    traj = _excitation_signal(cfg, dtype, device)
+    arms = _plant_groups(_plant(device, plant), groups)
+    trajs = _excitation_signal(cfg, dtype, device, groups)
     kp = torch.tensor(cfg.kp, dtype=dtype, device=device)
     kd = torch.tensor(cfg.kd, dtype=dtype, device=device)
     dt = cfg.dt
     # start on the desired motion: q(0) = q_d(0), q'(0) = q'_d(0)
-    q0, qd0, _ = traj(torch.zeros(1, dtype=dtype, device=device).unsqueeze(-1))
-    state = torch.cat([q0[0], qd0[0]], -1).to(dtype)
+    t0 = torch.zeros(1, dtype=dtype, device=device).unsqueeze(-1)
+    states = []
+    for traj in trajs:
+        q0, qd0, _ = traj(t0)
+        states.append(torch.cat([q0[0], qd0[0]], -1).to(dtype))
     total = cfg.num_steps
     k = 0
     while k < total:
         steps = min(cfg.chunk_steps, total - k)
-        # the desired motions, their feedforward and the disturbance of the whole chunk at once: (T, B, 2)
         t = (k + torch.arange(steps, dtype=dtype, device=device)) * dt
-        q_d, qd_d, qdd_d = traj(t.unsqueeze(-1))
-        tau_d = None if dist is None else dist(t).unsqueeze(1) * felt  # (T, B, 2)
-        ff = None
-        if cfg.feedforward:  # the simulated arm's exact computed torque at the desired motion
-            w = None if tau_d is None else tau_d.flatten(0, 1)
-            if getattr(arm, "batch_size", None) is None:
-                ff = arm.inverse_dynamics(q_d.flatten(0, 1), qd_d.flatten(0, 1), qdd_d.flatten(0, 1), w)
-                ff = ff.view(q_d.shape)
-            else:  # per-arm parameters: one step at a time
-                ff = torch.stack([arm.inverse_dynamics(q_d[j], qd_d[j], qdd_d[j],
-                                                       None if tau_d is None else tau_d[j])
-                                  for j in range(steps)])
-        xs, taus = [], []
-        for j in range(steps):
-            q, qdot = state[:, :2], state[:, 2:]
-            tau = kp * (q_d[j] - q) + kd * (qd_d[j] - qdot)
-            if ff is not None:
-                tau = tau + ff[j]
-            w = None if tau_d is None else tau_d[j]
-            if j % cfg.record_every == 0:
-                qdd = arm.acceleration(q, qdot, tau, w)
-                xs.append(torch.cat([q, qdot, qdd], -1))
-                taus.append(tau)
-            state = arm.step(state, tau, (k + j) * dt, dt, w)  # tau and tau_d held over the step
+        for gi, ((lo, hi), arm, traj) in enumerate(zip(groups, arms, trajs)):
+            # the group's desired motions, feedforward and disturbance over the window at once: (T, b, 2)
+            q_d, qd_d, qdd_d = traj(t.unsqueeze(-1))
+            tau_d = None if dist is None else dist(t).unsqueeze(1) * felt[lo:hi]  # (T, b, 2)
+            ff = None
+            if cfg.feedforward:  # the simulated arm's exact computed torque at the desired motion
+                w = None if tau_d is None else tau_d.flatten(0, 1)
+                if getattr(arm, "batch_size", None) is None:
+                    ff = arm.inverse_dynamics(q_d.flatten(0, 1), qd_d.flatten(0, 1), qdd_d.flatten(0, 1), w)
+                    ff = ff.view(q_d.shape)
+                else:  # per-arm parameters: one step at a time
+                    ff = torch.stack([arm.inverse_dynamics(q_d[j], qd_d[j], qdd_d[j],
+                                                           None if tau_d is None else tau_d[j])
+                                      for j in range(steps)])
+            state = states[gi]
+            xs, taus = [], []
+            for j in range(steps):
+                q, qdot = state[:, :2], state[:, 2:]
+                tau = kp * (q_d[j] - q) + kd * (qd_d[j] - qdot)
+                if ff is not None:
+                    tau = tau + ff[j]
+                w = None if tau_d is None else tau_d[j]
+                if j % cfg.record_every == 0:
+                    qdd = arm.acceleration(q, qdot, tau, w)
+                    xs.append(torch.cat([q, qdot, qdd], -1))
+                    taus.append(tau)
+                state = arm.step(state, tau, (k + j) * dt, dt, w)  # tau and tau_d held over the step
+            states[gi] = state
+            del q_d, qd_d, qdd_d, tau_d, ff
+            yield torch.stack(xs, 1).reshape(-1, 6), torch.stack(taus, 1).reshape(-1, 2)
         k += steps
-        yield torch.stack(xs, 1).reshape(-1, 6), torch.stack(taus, 1).reshape(-1, 2)
 
 
 def ellipse_data(
@@ -505,6 +575,26 @@ def fit_consequents(model: GFNN, chunks, *, mode: str = "minnorm", ridge: float 
 
 
 # ---------------------------------------------------------------------------------------------- structure
+#: up to this many pairs, the structure sample is ``randperm(total)[:keep]`` (as every model trained
+#: before arm groups drew it, so their configs reproduce them); above it, Floyd's algorithm draws the
+#: same kind of sample (``keep`` distinct indices, uniform) in memory O(keep) instead of O(total).
+EXACT_SELECTION_MAX = 2**21
+
+
+def _choose(total: int, keep: int, g: torch.Generator, exact_max: int | None = None) -> Tensor:
+    """``keep`` distinct indices in [0, total), uniformly at random, sorted (int64)."""
+    if total <= (EXACT_SELECTION_MAX if exact_max is None else exact_max):
+        return torch.randperm(total, generator=g)[:keep].sort().values
+    # Floyd (Bentley & Floyd 1987): for j = total - keep .. total - 1 pick t in [0, j]; take j if t is taken
+    draws = (torch.rand(keep, generator=g, dtype=torch.float64)
+             * torch.arange(total - keep + 1, total + 1, dtype=torch.float64)).long().tolist()
+    taken: set[int] = set()
+    for j, t in zip(range(total - keep, total), draws):
+        t = min(t, j)  # guard the float rounding of rand * (j + 1)
+        taken.add(j if t in taken else t)
+    return torch.tensor(sorted(taken), dtype=torch.long)
+
+
 def learn_structure(
     model: GFNN,
     config: GFNNConfig,
@@ -524,7 +614,7 @@ def learn_structure(
     """
     g = torch.Generator().manual_seed(seed)
     keep = max(1, min(num_samples, total_samples))
-    chosen = torch.randperm(total_samples, generator=g)[:keep].sort().values
+    chosen = _choose(total_samples, keep, g)
     picked_x, picked_t, start = [], [], 0
     for x, t in chunks:
         n = x.shape[0]
@@ -627,6 +717,15 @@ def finetune(
 
 
 # ---------------------------------------------------------------------------------------------- pipeline
+def _reporting(it, total: int, name: str, callback: Callback):
+    callback("data", 0, total, {"pass": name})
+    done = 0
+    for x, t in it:
+        yield x, t
+        done += x.shape[0]
+        callback("data", done, total, {"pass": name})
+
+
 @dataclasses.dataclass
 class TrainResult:
     """What :func:`train_inverse` returns.
@@ -658,17 +757,21 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
     gcfg = config.gfnn_config()
     timings = {}
 
-    def chunks(cfg=exc):
-        return excitation_chunks(cfg, plant=plant, dtype=dtype)
+    def chunks(cfg=exc, name=None):
+        """A fresh pass over the simulated data; with ``name``, reported as callback("data", pairs done,
+        pairs in all, {"pass": name}) after every chunk (0 before the first)."""
+        it = excitation_chunks(cfg, plant=plant, dtype=dtype)
+        return it if callback is None or name is None else _reporting(it, cfg.num_samples, name, callback)
 
     model = GFNN(6, 2, normalize=config.normalize, dtype=dtype)
     t0 = time.perf_counter()
-    learner, structure = learn_structure(model, gcfg, chunks(), config.structure_samples, exc.num_samples,
-                                         seed=exc.seed, callback=callback)
+    learner, structure = learn_structure(model, gcfg, chunks(name="structure sample"),
+                                         config.structure_samples, exc.num_samples, seed=exc.seed,
+                                         callback=callback)
     timings["structure_s"] = time.perf_counter() - t0
     check_enough_pairs(model, exc.num_samples)
     t0 = time.perf_counter()
-    ls = fit_consequents(model, chunks(), mode=config.lstsq, ridge=config.ridge, callback=callback)
+    ls = fit_consequents(model, chunks(name="least squares"), mode=config.lstsq, ridge=config.ridge)
     timings["least_squares_s"] = time.perf_counter() - t0
     held_data = list(excitation_chunks(held, plant=None, dtype=dtype))
     ellipse = ellipse_data(disturbance=exc.disturbance, dtype=dtype)
@@ -694,14 +797,14 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
             if callback:
                 callback("refine", epoch, rcfg.epochs, info)
 
-        res = refine(model, chunks, None, epochs=rcfg.epochs, validation=lambda: val_data, config=rcfg,
-                     callback=report)
+        res = refine(model, lambda: chunks(name="refine"), None, epochs=rcfg.epochs,
+                     validation=lambda: val_data, config=rcfg, callback=report)
         timings["refine_s"] = time.perf_counter() - t0
         metrics["refine"] = {
             "epochs": res.epochs, "best_epoch": res.best_epoch, "stopped_early": res.stopped_early,
             "val_rmse": res.val_rmse, "pairs_per_second": res.pairs_per_second,
             "seconds_per_epoch": res.seconds / max(res.epochs, 1),
-            "train_rmse": torque_rmse(model, chunks()),
+            "train_rmse": torque_rmse(model, chunks(name="refined: train RMSE")),
             "heldout_rmse": torque_rmse(model, held_data),
             "ellipse_rmse": torque_rmse(model, ellipse),
         }
@@ -711,13 +814,13 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
 
         finetuned = copy.deepcopy(model)
         t0 = time.perf_counter()
-        ft_hist = finetune(finetuned, chunks, config.finetune, callback=callback)
+        ft_hist = finetune(finetuned, lambda: chunks(name="finetune"), config.finetune, callback=callback)
         timings["finetune_s"] = time.perf_counter() - t0
         metrics["finetune"] = {
             "params": config.finetune.params,
             "init": config.finetune.init,
             "steps": ft_hist["steps"],
-            "train_rmse": torque_rmse(finetuned, chunks()),
+            "train_rmse": torque_rmse(finetuned, chunks(name="finetuned: train RMSE")),
             "heldout_rmse": torque_rmse(finetuned, held_data),
             "ellipse_rmse": torque_rmse(finetuned, ellipse),
         }

@@ -8,6 +8,7 @@ import torch
 
 from afnc_torch.checkpoints import load_model, read_model_card, resume
 from afnc_torch.cli import main
+from afnc_torch.gfnn import GFNN
 from afnc_torch.linalg import lstsq
 from afnc_torch.offline import (
     ChunkedLeastSquares,
@@ -132,6 +133,75 @@ def test_excitation_is_deterministic_and_chunking_invariant():
     assert not torch.equal(c[0][0], a[0][0])
 
 
+@pytest.mark.parametrize("per_arm", [False, True])
+def test_arm_groups_give_the_stream_of_one_group(per_arm):
+    """Simulating the arms in groups of ``arm_chunk`` yields the same pairs in the same order as all arms
+    at once (generic and task arms, the disturbance on the task arms only, per-arm payloads), to the
+    rounding of the batched kernels: measured 1e-12 on values up to 60 (a group of one arm takes the
+    plant's scalar path); the tolerance is 1e-9."""
+    kw = dict(arms=7, duration=0.3, chunk_steps=100, task_arms=0.3, disturbance=1.0, disturbance_arms="task",
+              seed=3)
+    me = torch.linspace(1.0, 4.0, 7, dtype=torch.float64)
+
+    def stream(**extra):
+        plant = TwoLinkArm(me=me) if per_arm else None
+        cfg = ExcitationConfig(**kw, **extra)
+        chunks = list(excitation_chunks(cfg, plant=plant))
+        assert len(chunks) == cfg.num_chunks
+        return torch.cat([x for x, _ in chunks]), torch.cat([t for _, t in chunks])
+
+    x1, t1 = stream()  # arm_chunk 1024 >= 7 arms: one group
+    for arm_chunk in (3, 2):  # groups 3 + 3 + 1 (the scalar path), 2 + 2 + 2 + 1
+        x, t = stream(arm_chunk=arm_chunk)
+        torch.testing.assert_close(x, x1, rtol=0, atol=1e-9)
+        torch.testing.assert_close(t, t1, rtol=0, atol=1e-9)
+
+
+def test_arm_groups_give_the_same_least_squares_and_structure_sample(monkeypatch):
+    """The least-squares fold over a grouped stream equals the one-group fold (to rounding, measured
+    ~1e-12 Nm on the residual), and the structure learning is handed the same pairs."""
+    import afnc_torch.offline as off
+
+    model, _ = load_model("two_link_inverse")
+    one = tiny(arms=6, duration=0.5)
+    grouped = dataclasses.replace(one, arm_chunk=4)
+    assert grouped.num_chunks == 2 * one.num_chunks
+    a = fit_consequents(model, excitation_chunks(one), ridge=1e-6)
+    w1 = model.weight.detach().clone()
+    b = fit_consequents(model, excitation_chunks(grouped), ridge=1e-6)
+    assert a["rows"] == b["rows"] == one.num_samples
+    torch.testing.assert_close(torch.tensor(b["train_rmse"]), torch.tensor(a["train_rmse"]), rtol=1e-8,
+                               atol=1e-9)
+    torch.testing.assert_close(model.weight, w1, rtol=1e-6, atol=1e-6)
+    seen = []
+    monkeypatch.setattr(off.GFNNLearner, "fit", lambda self, X, T, progress=None: seen.append(X) or [])
+    for cfg in (one, grouped):
+        off.learn_structure(GFNN(6, 2, dtype=torch.float64), TrainConfig(excitation=cfg).gfnn_config(),
+                            excitation_chunks(cfg), 40, cfg.num_samples)
+    assert seen[0].shape == (40, 6)
+    torch.testing.assert_close(seen[1], seen[0], rtol=0, atol=1e-9)
+
+
+def test_structure_sample_above_the_exact_threshold_is_uniform_and_distinct():
+    """Above EXACT_SELECTION_MAX the structure sample is drawn by Floyd's algorithm (memory O(keep)):
+    ``keep`` distinct sorted indices in range, each index chosen with probability keep / total (here
+    1/4 over 2000 draws: 500 expected, sd 19; bound 5 sd)."""
+    from afnc_torch.offline import _choose
+
+    g = torch.Generator().manual_seed(0)
+    hits = torch.zeros(20)
+    for _ in range(2000):
+        idx = _choose(20, 5, g, exact_max=0)
+        assert idx.dtype == torch.long and idx.tolist() == sorted(set(idx.tolist())) and len(idx) == 5
+        assert 0 <= int(idx.min()) and int(idx.max()) < 20
+        hits[idx] += 1
+    assert float((hits - 500).abs().max()) < 100
+    assert _choose(30, 30, g, exact_max=0).tolist() == list(range(30))
+    # below the threshold: randperm's subset, as models trained before arm groups drew it
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    assert _choose(1000, 10, g1).tolist() == torch.randperm(1000, generator=g2)[:10].sort().values.tolist()
+
+
 def test_task_arms_follow_the_perturbed_ellipse():
     from afnc_torch.trajectories import EllipseTrajectory
 
@@ -155,7 +225,7 @@ def test_excitation_tracks_within_bounds():
     "kw",
     [{"arms": 0}, {"dt": -1.0}, {"f_min": 3.0, "f_max": 1.0}, {"q_max": (1.0,)}, {"kp": (1.0, -1.0)},
      {"disturbance": -0.1}, {"chunk_steps": 105}, {"task_arms": 1.5}, {"task_perturbation": 0.0},
-     {"disturbance_arms": "some"}],
+     {"disturbance_arms": "some"}, {"arm_chunk": 0}],
 )
 def test_excitation_config_rejects(kw):
     with pytest.raises(ValueError):
@@ -247,10 +317,11 @@ def test_cli_train_inverse(tmp_path):
     (tmp_path / "cfg.json").write_text(json.dumps(cfg))
     argv = ["train-inverse", "--config", str(tmp_path / "cfg.json"), "--arms", "3", "--duration", "0.5",
             "--logdir", str(tmp_path / "runs"), "--out", str(out), "--finetune-epochs", "1",
-            "--export-finetuned"]
+            "--export-finetuned", "--arm-chunk", "2"]
     assert main(argv) == 0
     card = read_model_card(out)
     assert card["config"]["excitation"]["arms"] == 3 and card["data"]["arms"] == 3
+    assert card["config"]["excitation"]["arm_chunk"] == 2
     assert {"least_squares", "finetune"} <= set(card["metrics"])
     load_model(out)
     load_model(str(out) + "_gd")

@@ -35,6 +35,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default=None,
                    help="a TrainConfig as JSON, or a model card (its 'config' is used); flags override it")
     p.add_argument("--seed", type=int, default=None, help="excitation seed (default 0)")
+    p.add_argument("--arm-chunk", type=int, default=None,
+                   help="arms simulated at once (a group; bounds the memory, not the data; default 1024)")
     p.add_argument("--structure-samples", type=int, default=None,
                    help="pairs streamed through structure learning (default 2000)")
     p.add_argument("--max-rules", type=int, default=None, help="rule budget of the learner")
@@ -74,7 +76,8 @@ def build_config(args: argparse.Namespace):
     cfg = TrainConfig(**base)
     exc = dataclasses.asdict(cfg.excitation)
     shared = {"disturbance": args.disturbance, "task_arms": args.task_arms,
-              "task_perturbation": args.task_perturbation, "disturbance_arms": args.disturbance_arms}
+              "task_perturbation": args.task_perturbation, "disturbance_arms": args.disturbance_arms,
+              "arm_chunk": args.arm_chunk}
     shared = {k: v for k, v in shared.items() if v is not None}
     for key, value in (("arms", args.arms), ("duration", args.duration), ("seed", args.seed)):
         if value is not None:
@@ -176,10 +179,20 @@ def _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model, tq
     bars: dict = {}
 
     def callback(stage, done, total, info):
+        if stage == "data":  # a pass over the simulated arms (pairs): one bar, reset at each pass
+            bar = bars.get("data")
+            if bar is None:
+                bar = bars["data"] = tqdm(total=total, desc=info["pass"], unit="pair", unit_scale=True,
+                                          disable=None, file=sys.stderr, leave=False)
+            if done == 0:
+                bar.reset(total=total)
+                bar.set_description(info["pass"])
+            bar.update(done - bar.n)
+            return
         bar = bars.get(stage)
         if bar is None:
-            for b in bars.values():
-                b.close()
+            for name in [k for k in bars if k != "data"]:
+                bars.pop(name).close()
             bar = bars[stage] = tqdm(total=total if total > 0 else None, desc=stage, disable=None,
                                      file=sys.stderr, leave=False)
         bar.update(done - bar.n)
@@ -203,7 +216,7 @@ def _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model, tq
         writer.close()
         import shutil
 
-        shutil.rmtree(run_dir, ignore_errors=True)
+        shutil.rmtree(run_path, ignore_errors=True)
         raise
     for b in bars.values():
         b.close()
