@@ -239,17 +239,20 @@ def _rk4_floats(co, values, r, dt: float) -> list[float]:
     a1, a2, a3, a4 = co
     q1, q2, w1, w2 = values
     h2 = 0.5 * dt
-    acc, cos, sin = _accel_trig, math.cos, math.sin  # (_acc_floats, one call layer less per stage)
-    k1a, k1b = acc(a1, a2, a3, a4, cos(q2), sin(q2), w1, w2, *r[0])
-    v2a, v2b = w1 + h2 * k1a, w2 + h2 * k1b
-    qs = q2 + h2 * w2
-    k2a, k2b = acc(a1, a2, a3, a4, cos(qs), sin(qs), v2a, v2b, *r[1])
-    v3a, v3b = w1 + h2 * k2a, w2 + h2 * k2b
-    qs = q2 + h2 * v2b
-    k3a, k3b = acc(a1, a2, a3, a4, cos(qs), sin(qs), v3a, v3b, *r[1])
-    v4a, v4b = w1 + dt * k3a, w2 + dt * k3b
-    qs = q2 + dt * v3b
-    k4a, k4b = acc(a1, a2, a3, a4, cos(qs), sin(qs), v4a, v4b, *r[2])
+    try:
+        acc, cos, sin = _accel_trig, math.cos, math.sin  # (_acc_floats, one call layer less per stage)
+        k1a, k1b = acc(a1, a2, a3, a4, cos(q2), sin(q2), w1, w2, *r[0])
+        v2a, v2b = w1 + h2 * k1a, w2 + h2 * k1b
+        qs = q2 + h2 * w2
+        k2a, k2b = acc(a1, a2, a3, a4, cos(qs), sin(qs), v2a, v2b, *r[1])
+        v3a, v3b = w1 + h2 * k2a, w2 + h2 * k2b
+        qs = q2 + h2 * v2b
+        k3a, k3b = acc(a1, a2, a3, a4, cos(qs), sin(qs), v3a, v3b, *r[1])
+        v4a, v4b = w1 + dt * k3a, w2 + dt * k3b
+        qs = q2 + dt * v3b
+        k4a, k4b = acc(a1, a2, a3, a4, cos(qs), sin(qs), v4a, v4b, *r[2])
+    except ValueError:  # cos(+-inf) in a stage: the state is blowing up; NaN, as the tensor formula gives
+        return [math.nan] * 4
     s6 = dt / 6.0
     return [
         q1 + s6 * (w1 + 2.0 * v2a + 2.0 * v3a + v4a),
