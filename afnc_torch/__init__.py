@@ -16,6 +16,7 @@ from .lyapunov import lyap
 from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
 from .plants import INTEGRATORS, CompanionSystem, TwoLinkArm
 from .simulate import SimulationRecord, simulate
+from .tasks import Task, TaskFamily, draw_tasks, run_task, run_tasks, summarize_tasks
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 try:
@@ -59,5 +60,11 @@ __all__ = [
     "simulate",
     "SimulationRecord",
     "ReproduceConfig",
+    "Task",
+    "TaskFamily",
+    "draw_tasks",
+    "run_task",
+    "run_tasks",
+    "summarize_tasks",
     "__version__",
 ]

@@ -50,7 +50,9 @@ DEFAULT_GFNN: dict[str, Any] = {
     "gamma": 0.99,
     "k_w": 0.95,
     "consequents": "recursive",
-    "forgetting": 1.0,
+    # RLS forgetting (issue 11): the target the learner fits moves as the arm converges (the samples of
+    # trial 1 lie off the desired path); without forgetting they weigh as much as the latest ones
+    "forgetting": 0.99,
     "window": 350,
     "scale_inputs": True,
     "rls_p0": 1e4,
@@ -168,7 +170,8 @@ class ReproduceConfig:
     disturbance: DisturbanceConfig = dataclasses.field(default_factory=DisturbanceConfig)
     gains: GainsConfig = dataclasses.field(default_factory=GainsConfig)
     afnc: AFNCConfig = dataclasses.field(
-        default_factory=lambda: AFNCConfig(kappa=14.0, margin=1.0, gfnn=dict(DEFAULT_GFNN))
+        default_factory=lambda: AFNCConfig(kappa=14.0, margin=1.0, w0_policy="every_sample",
+                                           gfnn=dict(DEFAULT_GFNN))
     )
     rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)
 

@@ -218,3 +218,15 @@ def test_cli_exact_model_row(tmp_path, capsys):
     s = json.loads(next((tmp_path / "tasks").iterdir()).joinpath("summary.json").read_text())
     assert s["controller"] == "pd_exact_ff" and s["rules_max"] is None
     assert "pd_exact_ff" in capsys.readouterr().out
+
+
+def test_regression_guard_two_family_tasks_meet_the_claims():
+    """The default AFNC on two tasks of the default family (seed 1, tasks 1 and 7: me 1.66 / 1.72 kg,
+    other amplitudes and disturbances than the paper's). Claims-level tolerances: measured with the
+    defaults of issue 11, the worst RMSE from trial 3 was 0.0094 / 0.022 rad (claim 0.05) and trial 10
+    0.0040 / 0.0039 rad (claim 0.01), 9 / 11 rules at the peak (limit 12)."""
+    tasks = draw_tasks(TaskFamily(), 8, 1)
+    for r in run_tasks(ReproduceConfig(), [tasks[1], tasks[7]], workers=1):
+        assert r["meets_claims"] and not r["diverged"], r["trial_rmse"]
+        assert r["rules"]["max"] <= 12 and r["max_norm_over_bound"] <= 1.0
+        assert r["guard_trip_time"] is None
