@@ -594,7 +594,7 @@ class AFNCConfig:
     gfnn: dict = dataclasses.field(default_factory=dict)
     warm_p0: float | None = None
     ff_limit: float = 4.0
-    guard_ratio: float = 0.5
+    guard_ratio: float = 1.0
 
     def __post_init__(self) -> None:
         self.validate()
