@@ -17,6 +17,7 @@ from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_invers
 from .plants import INTEGRATORS, CompanionSystem, TwoLinkArm
 from .refinement import RefineConfig, RefineResult, refine
 from .simulate import SimulationRecord, StopSimulation, simulate
+from .tasks import Task, TaskFamily, draw_tasks, run_task, run_tasks, summarize_tasks
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 try:
@@ -64,5 +65,11 @@ __all__ = [
     "SimulationRecord",
     "StopSimulation",
     "ReproduceConfig",
+    "Task",
+    "TaskFamily",
+    "draw_tasks",
+    "run_task",
+    "run_tasks",
+    "summarize_tasks",
     "__version__",
 ]
