@@ -48,6 +48,7 @@ __all__ = [
     "load_model",
     "model_paths",
     "find_model",
+    "load_init",
 ]
 
 FORMAT_VERSION = 1
@@ -450,3 +451,17 @@ def load_model(
     except (ValueError, RuntimeError) as exc:
         raise CheckpointError(f"{where}: model rejected, network unchanged: {exc}") from exc
     return model, card
+
+
+def load_init(path: str | os.PathLike, *, dtype: torch.dtype = torch.float64) -> tuple[GFNN, dict | None]:
+    """A warm start (``--init``): ``(model, learner_state)``. An export (``models/NAME``, or a bare name
+    of a model shipped in the package) gives ``(GFNN, None)``; a resume file (``.pt``, see
+    :func:`save_checkpoint`) gives its network and its learner's ``state_dict()`` (None if it holds none).
+
+    Raises:
+        CheckpointError / FileNotFoundError: as :func:`load_model` and :func:`resume`.
+    """
+    if str(path).endswith(".pt"):
+        model, learner, _ = resume(path, dtype=dtype)
+        return model, None if learner is None else learner.state_dict()
+    return load_model(path, dtype=dtype)[0], None

@@ -247,16 +247,10 @@ def task_config(config, task: Task):
 
 
 def _load_init(path) -> tuple:
-    """(model, learner state or None) from an export (models/NAME) or a ``.pt`` resume file (the same
-    reading as ``afnc reproduce --init``)."""
-    import torch
+    """(model, learner state or None) of ``--init`` (:func:`~afnc_torch.checkpoints.load_init`)."""
+    from .checkpoints import load_init
 
-    from .checkpoints import load_model, resume
-
-    if str(path).endswith(".pt"):
-        model, learner, _ = resume(path, dtype=torch.float64)
-        return model, None if learner is None else learner.state_dict()
-    return load_model(path, dtype=torch.float64)[0], None
+    return load_init(path)
 
 
 def _finite_or_none(v: float) -> float | None:

@@ -67,16 +67,10 @@ def load_config(args) -> ReproduceConfig:
 
 
 def load_init(path) -> tuple:
-    """(model, learner_state) for ``--init``: an export (models/NAME) gives (GFNN, None); a resume file
-    (``.pt``, ``checkpoints.save_checkpoint``) gives its network and its learner's state (None if none)."""
-    import torch
+    """(model, learner_state) for ``--init`` (:func:`afnc_torch.checkpoints.load_init`)."""
+    from ..checkpoints import load_init as _load_init
 
-    from ..checkpoints import load_model, resume
-
-    if str(path).endswith(".pt"):
-        model, learner, _ = resume(path, dtype=torch.float64)
-        return model, None if learner is None else learner.state_dict()
-    return load_model(path, dtype=torch.float64)[0], None
+    return _load_init(path)
 
 
 def summarize(rec, ctrl, wall: float) -> dict:

@@ -11,16 +11,15 @@ per-task table as text). The run is deterministic for a seed, whatever the numbe
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import shutil
 import time
 from pathlib import Path
 
+from .. import jsonio
 from ..experiment import CONTROLLERS
 from ..tasks import TaskFamily, draw_tasks, run_tasks, summarize_tasks
-from ._common import read_json
+from ._common import read_json, removing_on_failure, run_dir
 from .reproduce import load_config
 
 __all__ = ["add_parser", "run_command", "format_table"]
@@ -57,18 +56,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--tag", default="", help="suffix of the run directory name")
     p.set_defaults(func=run_command)
     return p
-
-
-def _standard(obj):
-    """``obj`` with non-finite floats as the strings "Infinity", "-Infinity", "NaN" (standard JSON; the
-    convention of issue 14's ``afnc_torch.jsonio``, whose reader turns them back into floats)."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return "NaN" if obj != obj else ("Infinity" if obj > 0 else "-Infinity")
-    if isinstance(obj, dict):
-        return {k: _standard(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_standard(v) for v in obj]
-    return obj
 
 
 def _f(v, fmt="{:.4f}") -> str:
@@ -195,22 +182,12 @@ def run_command(args) -> int:
                     "workers": args.workers or os.cpu_count(), "scheduler": getattr(args, "scheduler", None),
                     "init": args.init, "wall_time_total_s": wall,
                     "tasks": results})
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    name = stamp + (f"_{args.tag}" if args.tag else "")
-    out = Path(args.logdir) / "tasks" / name
-    k = 1
-    while out.exists():
-        k += 1
-        out = Path(args.logdir) / "tasks" / f"{name}-{k}"
-    out.mkdir(parents=True)
-    try:
-        (out / "config.json").write_text(json.dumps(_standard(cfg.to_dict()), indent=2, allow_nan=False))
-        (out / "family.json").write_text(json.dumps(family.to_dict(), indent=2, allow_nan=False))
-        (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
+    out = run_dir(args.logdir, "tasks", args.tag)
+    with removing_on_failure(out):  # no half-written run behind
+        jsonio.write_json(out / "config.json", cfg.to_dict())
+        jsonio.write_json(out / "family.json", family.to_dict())
+        jsonio.write_json(out / "summary.json", summary)
         _write_tensorboard(out, summary, results)
-    except BaseException:
-        shutil.rmtree(out, ignore_errors=True)  # no half-written run behind
-        raise
     print(format_table(summary, f"{controller}, seed {args.seed}"))
     print(f"\nwall {wall:.1f} s ({summary['wall_time_s']['sum']:.1f} s of task runs); wrote {out}")
     return 0
