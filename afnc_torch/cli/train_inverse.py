@@ -138,6 +138,22 @@ def _refuse_overwrite(args: argparse.Namespace) -> None:
                          "another --out")
 
 
+def _fixed_mmap_threshold(threshold: int = 128 * 1024) -> bool:
+    """On glibc, fix malloc's mmap threshold (as MALLOC_MMAP_THRESHOLD_ does), so that the streamed
+    chunks' large, short-lived buffers go back to the system when freed. glibc otherwise raises the
+    threshold after the first frees and serves them from the heap, whose fragments made the peak RSS creep
+    with the number of chunks (1.15 GB at 65536 arms x 1 s instead of ~0.5 GB; measured, see
+    benchmarks/README.md). Returns whether it was set (False off glibc: nothing changes)."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(-3, threshold))  # M_MMAP_THRESHOLD = -3 (malloc.h)
+    except (OSError, AttributeError):
+        return False
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -146,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = build_config(args)
     _refuse_overwrite(args)
+    _fixed_mmap_threshold()
     run_path = run_dir(args.logdir, "train_inverse", args.tag)
     with removing_on_failure(run_path):
         st, card_path, ckpt, m = _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model,
