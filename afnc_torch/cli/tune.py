@@ -21,7 +21,7 @@ import threading
 import time
 from pathlib import Path
 
-from ..experiment import WARM_START, ReproduceConfig, apply_override
+from ..experiment import ReproduceConfig
 from ..jsonio import write_json
 from ._common import read_json, removing_on_failure, run_dir
 
@@ -95,14 +95,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def _base_config(args) -> ReproduceConfig:
     """--config (or the defaults), then with --init and no --config the warm-start settings, then --set:
-    the reading of ``afnc reproduce``."""
-    cfg = ReproduceConfig.from_dict(read_json(args.config)) if args.config else ReproduceConfig()
-    if args.init and not args.config:
-        for s in WARM_START:
-            cfg = apply_override(cfg, s)
-    for s in args.set:
-        cfg = apply_override(cfg, s)
-    return cfg
+    ``afnc reproduce``'s reading (:func:`.reproduce.load_config`; tune's --seed is the task draw's)."""
+    from .reproduce import load_config
+
+    return load_config(argparse.Namespace(config=args.config, init=args.init, set=args.set, duration=None,
+                                          dt=None, seed=None))
 
 
 def _check_args(args) -> None:
