@@ -289,10 +289,10 @@ def projected_step_factored(
     # 1/L of the rank-L update's work. Columns within rounding of the sphere get the radial guard.
     finfo = torch.finfo(out.dtype)
     norm2 = (out * out).sum(-2)
-    guard, fix = _ball_guard(norm2, bound, bound * bound, N, finfo.eps, finfo.tiny)
-    if bool(guard.any()):
-        out.mul_(fix.unsqueeze(-2))
-        norm2 = norm2 * (fix * fix)
+    _, fix = _ball_guard(norm2, bound, bound * bound, N, finfo.eps, finfo.tiny)
+    # unconditional (fix is exactly 1 on unguarded columns, and x * 1 is exact): no device sync per step
+    out.mul_(fix.unsqueeze(-2))
+    norm2 = norm2 * (fix * fix)
     return FactoredLawStep(out, case, norm2)
 
 
