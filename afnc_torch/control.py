@@ -61,6 +61,8 @@ __all__ = [
 PD_READINGS = ("torque", "inverse_gain", "model")
 W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
 ACCELERATIONS = ("plant", "finite_difference")
+PRIORS = ("none", "nominal")
+SAMPLE_POINTS = ("actual", "desired")
 #: the supervisor's limit on V in trials 1-2, in units of the peak V of PD alone on the nominal arm there:
 #: the AFNC's own learning transient reaches up to 4.7 times that on healthy tasks of the family (issue 11,
 #: docs/reproduce.md, "Never a runaway arm"); a learner gone wrong goes far beyond
@@ -306,7 +308,7 @@ class Supervisor:
                 raise ValueError(f"the supervisor's {name} must be a positive finite number, got {v!r}")
         self.v_early, self.v_late = float(v_early), float(v_late)
         self.period = float(period)
-        self.armed_from = 2.0 * self.period if armed_from is None else float(armed_from)
+        self.armed_from = 1.0 * self.period if armed_from is None else float(armed_from)
         self.reset()
 
     def reset(self) -> None:
@@ -591,6 +593,13 @@ class AFNCConfig:
         guard_ratio: the :class:`Supervisor`'s trip threshold after trial 2, as a ratio of the P-norm
             sqrt(e^T P e) to its peak under PD alone on the nominal arm in trial 2 (``pd_envelope`` given
             to :class:`AFNC`); inf: no supervisor.
+        prior: "none" (the paper's: the G-FNN learns the whole inverse map) or "nominal" (the G-FNN
+            learns the residual u - tau_nom(z) of the nominal arm's inverse dynamics tau_nom, which
+            :class:`AFNC` gets as ``nominal=``, and the feed-forward is tau_nom(z_bar_d) + W^T Phi(z_bar_d)).
+        sample_at: where the learner's sample is placed: "actual" (input z_bar, the measured state and
+            acceleration, target the torque applied) or "desired" (input z_bar_d(t), target the torque
+            applied shifted by the nominal model, u + tau_nom(z_bar_d) - tau_nom(z_bar): the time-dependent
+            part of the dynamics, the disturbance, then lands on the path at the time it acted).
     """
 
     pd: str = "inverse_gain"
@@ -610,6 +619,8 @@ class AFNCConfig:
     warm_p0: float | None = None
     ff_limit: float = 4.0
     guard_ratio: float = 1.0
+    prior: str = "none"
+    sample_at: str = "actual"
 
     def __post_init__(self) -> None:
         self.validate()
@@ -619,6 +630,10 @@ class AFNCConfig:
             raise ValueError(f"unknown pd reading {self.pd!r}; choose one of {list(PD_READINGS)}")
         if self.w0_policy not in W0_POLICIES:
             raise ValueError(f"unknown w0_policy {self.w0_policy!r}; choose one of {list(W0_POLICIES)}")
+        if self.prior not in PRIORS:
+            raise ValueError(f"unknown prior {self.prior!r}; choose one of {list(PRIORS)}")
+        if self.sample_at not in SAMPLE_POINTS:
+            raise ValueError(f"unknown sample_at {self.sample_at!r}; choose one of {list(SAMPLE_POINTS)}")
         if self.acceleration not in ACCELERATIONS:
             raise ValueError(
                 f"unknown acceleration {self.acceleration!r}; choose one of {list(ACCELERATIONS)}"
@@ -681,7 +696,8 @@ class AFNC(_AdaptiveNetworkController):
 
     def __init__(self, K: Tensor, G_hat: Tensor | None, config: AFNCConfig | None = None, *,
                  input_range=None, model: GFNN | None = None, learner_state: dict | None = None,
-                 torque_scale=None, pd_envelope=None, period: float | None = None) -> None:
+                 torque_scale=None, pd_envelope=None, period: float | None = None,
+                 nominal: Callable | None = None) -> None:
         config = AFNCConfig() if config is None else config
         if not isinstance(config, AFNCConfig):
             raise TypeError(f"config must be an AFNCConfig, got {type(config).__name__}")
@@ -729,6 +745,13 @@ class AFNC(_AdaptiveNetworkController):
             v12, v2 = (float(v) for v in pd_envelope)
             self.guard = Supervisor(self.P, max(EARLY_FACTOR * v12, config.guard_ratio ** 2 * v2),
                                     config.guard_ratio ** 2 * v2, period)
+        if (config.prior == "nominal" or config.sample_at == "desired") and nominal is None:
+            raise ValueError("prior='nominal' and sample_at='desired' need nominal= (the nominal arm's "
+                             "inverse dynamics (q, qd, qdd) -> tau)")
+        self.nominal = nominal
+        self.prior = nominal if config.prior == "nominal" else None
+        self._prior_ff: Tensor | None = None
+        self._nominal_d: Tensor | None = None
         self._sync_policy()
         self.learner_cases = {"first": 0, "A": 0, "B": 0, "C": 0, "D": 0}
         self.syncs = 0
@@ -745,6 +768,20 @@ class AFNC(_AdaptiveNetworkController):
 
     def needs_acceleration(self, k: int) -> bool:
         return self._learning(k) and self.config.acceleration == "plant" and self._learn_now(k)
+
+    def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
+        super().start(times, desired, dt)
+        self._nominal_d = None
+        if self.prior is not None or self.config.sample_at == "desired":
+            m = self.m  # tau_nom(z_bar_d) along the whole desired path, once per run
+            zd = desired
+            self._nominal_d = self.nominal(zd[:, :m], zd[:, m:2 * m], zd[:, 2 * m:]).to(desired)
+        self._prior_ff = self._nominal_d if self.prior is not None else None
+
+    def _block(self, k: int) -> None:
+        super()._block(k)
+        if self._prior_ff is not None:  # the nominal arm's torque on the desired path (not saturated)
+            self._ff = self._ff + self._prior_ff[k:k + self._ff.shape[0]]
 
     def _learn_now(self, k: int) -> bool:
         return self._block_end(k) and (k + 1) % self.config.learn_every == 0
@@ -785,15 +822,23 @@ class AFNC(_AdaptiveNetworkController):
                     if self._prev_state is not None:
                         prev = self._prev_state
                         acc = (state[0, n - self.m:n] - prev[0, n - self.m:n]) / self.dt
-                        self._observe(torch.cat([prev[0], acc]), self._prev_tau[0])
+                        self._observe(torch.cat([prev[0], acc]), self._prev_tau[0], k - 1)
                 else:
                     if qdd is None:
                         raise ValueError("AFNC.update needs the plant's acceleration (qdd) at this step")
-                    self._observe(torch.cat([state[0], qdd.reshape(-1)]), tau[0])
+                    self._observe(torch.cat([state[0], qdd.reshape(-1)]), tau[0], k)
         if fd:
             self._prev_state, self._prev_tau = state, tau
 
-    def _observe(self, x: Tensor, t: Tensor) -> None:
+    def _observe(self, x: Tensor, t: Tensor, k: int) -> None:
+        m = self.m
+        if self.config.sample_at == "desired":
+            if self.prior is None:  # (with the prior, its tau_nom(z_bar_d) cancels the shift's)
+                t = t + self._nominal_d[k]
+            t = t - self.nominal(x[None, :m], x[None, m:2 * m], x[None, 2 * m:])[0]
+            x = self._zd[k]
+        elif self.prior is not None:  # the learner's target: what the nominal model does not explain
+            t = t - self.prior(x[None, :m], x[None, m:2 * m], x[None, 2 * m:])[0]
         rec = self.learner.observe(x, t)
         self._last_record = rec
         self.learner_cases[rec.case] = self.learner_cases.get(rec.case, 0) + 1

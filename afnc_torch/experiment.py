@@ -51,9 +51,10 @@ DEFAULT_GFNN: dict[str, Any] = {
     "gamma": 0.99,
     "k_w": 0.95,
     "consequents": "recursive",
-    # RLS forgetting (issue 11): the target the learner fits moves as the arm converges (the samples of
-    # trial 1 lie off the desired path); without forgetting they weigh as much as the latest ones
-    "forgetting": 0.99,
+    # RLS forgetting (issue 11): a sample placed on the desired path (afnc.sample_at) is shifted by the
+    # nominal model, whose error grows with the tracking error at the time; forgetting 0.95 per sample
+    # (a memory of about 0.2 s) discards the samples taken while the arm tracked worse (docs/reproduce.md)
+    "forgetting": 0.95,
     "window": 350,
     "scale_inputs": True,
     "rls_p0": 1e4,
@@ -172,7 +173,7 @@ class ReproduceConfig:
     gains: GainsConfig = dataclasses.field(default_factory=GainsConfig)
     afnc: AFNCConfig = dataclasses.field(
         default_factory=lambda: AFNCConfig(kappa=14.0, margin=1.0, w0_policy="every_sample",
-                                           gfnn=dict(DEFAULT_GFNN))
+                                           prior="nominal", sample_at="desired", gfnn=dict(DEFAULT_GFNN))
     )
     rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)
 
@@ -347,9 +348,10 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
                              update_every=cfg.afnc.update_every)
     else:
         scale, envelope = nominal_references(cfg, K, G_hat)
+        nominal = TwoLinkArm().inverse_dynamics  # the URDF's arm, no disturbance: never the true plant
         ctrl = AFNC(K, G_hat, cfg.afnc, input_range=_input_range(cfg, weighted=True), model=model,
                     learner_state=learner_state, torque_scale=scale, pd_envelope=envelope,
-                    period=cfg.trial_length)
+                    period=cfg.trial_length, nominal=nominal)
     return plant, traj, ctrl
 
 

@@ -42,6 +42,7 @@ __all__ = [
 STATE_VERSION = 1
 CASES = ("A", "B", "C", "D")
 CONSEQUENTS = ("batch", "recursive")
+REFIT_WEIGHTS = ("forgetting", "uniform")
 FIRST_RULE_REGRESSORS = ("reference", "standard")
 
 
@@ -132,6 +133,10 @@ class GFNNConfig:
             over the window (True, the default). False is plain RLS (spec §2.6), which keeps the old W
             and P of the old regressor: on a 300-sample two-input function it ends 10x less accurate
             than batch mode (RMSE 0.138 against 0.014; 0.014 with the refit). Batch mode ignores it.
+        refit_weights: how the refit weighs the window's samples under ``forgetting`` < 1: "forgetting"
+            (the default: sample of age a, in samples, by forgetting^a, as the recursion weighs it, so a
+            structure edit does not bring back data the recursion had forgotten) or "uniform" (all 1, the
+            behaviour before issue 11). The regulariser stays I/p0 either way (a new unknown's prior).
         max_rules: budget; when full, case A adds no rule (the record says ``budget_full``) but pruning
             still runs. None: no budget.
         prune_underdetermined: also prune when u(r+1) exceeds the samples (or the window); the ERR of
@@ -170,6 +175,7 @@ class GFNNConfig:
     rls_p0: float = 1e4
     rls_trace_max: float | None = None
     rls_refit: bool = True
+    refit_weights: str = "forgetting"
     max_rules: int | None = None
     prune_underdetermined: bool = False
     first_rule_regressor: str = "reference"
@@ -212,6 +218,7 @@ class GFNNConfig:
             ("lstsq", LSTSQ),
             ("first_rule_regressor", FIRST_RULE_REGRESSORS),
             ("err_method", ERR_METHODS),
+            ("refit_weights", REFIT_WEIGHTS),
         ):
             value = getattr(self, name)
             if not isinstance(value, str) or value not in choices:
@@ -755,11 +762,24 @@ class GFNNLearner:
 
     def _refit_window(self) -> None:
         """After a structure edit (``rls_refit``): W and P from the regularised least squares over the window,
-        W = (ΦᵀΦ + I/p0)⁻¹ ΦᵀT, P = (ΦᵀΦ + I/p0)⁻¹, as RLS from W = 0, P = p0·I over the window gives."""
+        W = (ΦᵀΛΦ + I/p0)⁻¹ ΦᵀΛT, P = (ΦᵀΛΦ + I/p0)⁻¹, Λ = diag(forgetting^age) (``refit_weights``
+        "forgetting"; I for "uniform" or no forgetting): as RLS from W = 0, P = p0·I over the window gives
+        (whose prior term would have decayed to forgetting^n / p0; kept at 1/p0, a fresh unknown's)."""
         m = self.model
         X, T = self._data()
         Phi = self._window_regressor()
-        G = Phi.T @ Phi
+        lam = self.config.forgetting
+        if lam < 1.0 and self.config.refit_weights == "forgetting":
+            # the samples weighted as the RLS's forgetting weighs them (lam^age, the newest at slot pos-1 of
+            # the ring), so a refit does not bring back what the recursion had forgotten (issue 11)
+            n = Phi.shape[0]
+            age = (self._pos - 1 - torch.arange(n, device=Phi.device)).remainder(self.config.window)
+            wts = torch.pow(torch.full((n,), lam, dtype=Phi.dtype, device=Phi.device), age.to(Phi.dtype))
+            Phi_w = Phi * wts[:, None]
+            G = Phi_w.T @ Phi
+            T = wts[:, None] * T
+        else:
+            G = Phi.T @ Phi
         G.diagonal().add_(1.0 / self.config.rls_p0)
         L, info = torch.linalg.cholesky_ex(G)
         if int(info) == 0:

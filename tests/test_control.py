@@ -339,3 +339,93 @@ def test_feedforward_is_eq_11_at_every_step_and_follows_rule_edits(path):
     ctrl.policy.copy_from(other.policy)  # new tensors, another rule count (seen from the next block on)
     assert ctrl.policy.num_rules == 9
     torch.testing.assert_close(act(275), expect(275))
+
+
+# ------------------------------------------------ issue 11: the nominal prior, samples on the path
+def _nominal():
+    from afnc_torch.plants import TwoLinkArm
+
+    return TwoLinkArm().inverse_dynamics
+
+
+def _recording_afnc(prior, sample_at):
+    """An AFNC whose learner records what it is given (the controller's map from measurement to sample)."""
+    cfg = AFNCConfig(prior=prior, sample_at=sample_at, learn_every=10, update_every=10,
+                     gfnn=dict(DEFAULT_GFNN))
+    ctrl = AFNC(K, G_HAT, cfg, input_range=RANGE, nominal=_nominal())
+    seen = []
+    observe = ctrl.learner.observe
+
+    def spy(x, t):
+        seen.append((x.clone(), t.clone()))
+        return observe(x, t)
+
+    ctrl.learner.observe = spy
+    return ctrl, seen
+
+
+@pytest.mark.parametrize("prior", ["none", "nominal"])
+@pytest.mark.parametrize("sample_at", ["actual", "desired"])
+def test_learner_sample_is_the_documented_map(prior, sample_at):
+    """The learner's sample at a learning step k, from its definition (AFNCConfig.prior / sample_at),
+    computed here with the URDF arm's inverse dynamics independently of the controller:
+    actual: (z_bar, u [- tau_nom(z_bar)]); desired: (z_bar_d(k), u + tau_nom(z_bar_d) - tau_nom(z_bar)
+    [- tau_nom(z_bar_d)])."""
+    ctrl, seen = _recording_afnc(prior, sample_at)
+    desired = _start(ctrl, T=40)
+    tau_nom = _nominal()
+    state = torch.tensor([[0.1, -0.2, 0.3, 0.4]], dtype=torch.float64)
+    u = torch.tensor([[12.0, -3.0]], dtype=torch.float64)
+    qdd = torch.tensor([1.5, -0.5], dtype=torch.float64)
+    k = 9  # the first block's end and a learning step
+    ctrl.act(k - 9, state)
+    ctrl.update(k, state, u, qdd)
+    (x, t), = seen
+    z = torch.cat([state[0], qdd])
+    nom_z = tau_nom(z[None, :2], z[None, 2:4], z[None, 4:])[0]
+    nom_d = tau_nom(desired[k:k + 1, :2], desired[k:k + 1, 2:4], desired[k:k + 1, 4:])[0]
+    want_x = z if sample_at == "actual" else desired[k]
+    want_t = u[0].clone()
+    if sample_at == "desired":
+        want_t = want_t + nom_d - nom_z
+        if prior == "nominal":
+            want_t = want_t - nom_d
+    elif prior == "nominal":
+        want_t = want_t - nom_z
+    torch.testing.assert_close(x, want_x, rtol=0, atol=0)
+    torch.testing.assert_close(t, want_t, rtol=1e-14, atol=1e-12)
+
+
+@pytest.mark.parametrize("path", ["tensor", "float"])
+def test_prior_feedforward_is_nominal_plus_saturated_network(path):
+    """With prior="nominal": tau = tau_nom(z_bar_d) + sat(W^T Phi(z_bar_d)) + G_hat^-1 K e; the saturation
+    (ff_limit * tau_bar) bounds the learned term only."""
+    cfg = AFNCConfig(prior="nominal", sample_at="desired", gfnn=dict(DEFAULT_GFNN))
+    limit = torch.tensor([3.0, 2.0], dtype=torch.float64)
+    ctrl = AFNC(K, G_HAT, cfg, input_range=RANGE, nominal=_nominal(),
+                torque_scale=(limit / cfg.ff_limit).tolist())
+    ctrl.learner.observe(torch.zeros(6, dtype=torch.float64), torch.tensor([40.0, -1.0], dtype=torch.float64))
+    ctrl._sync_policy()
+    assert ctrl.policy.num_rules == 1
+    desired = _start(ctrl, T=30)
+    state = torch.tensor([[0.1, -0.2, 0.3, 0.4]], dtype=torch.float64)
+    nom = _nominal()(desired[:, :2], desired[:, 2:4], desired[:, 4:])
+    for k in (0, 3, 12, 29):
+        net = torch.maximum(torch.minimum(ctrl.policy(desired[k:k + 1])[0].detach(), limit), -limit)
+        want = nom[k] + net + M_NOM @ (K @ (desired[k, :4] - state[0]))
+        got = (torch.tensor(ctrl.act_float(k, state[0].tolist()), dtype=torch.float64) if path == "float"
+               else ctrl.act(k, state)[0])
+        torch.testing.assert_close(got, want, rtol=1e-13, atol=1e-10)
+    assert float(ctrl.policy(desired).detach().abs().amax()) > 3.0  # the saturation did act
+
+
+def test_prior_and_sample_at_bad_input():
+    with pytest.raises(ValueError, match="prior"):
+        AFNCConfig(prior="exact")
+    with pytest.raises(ValueError, match="sample_at"):
+        AFNCConfig(sample_at="both")
+    for kw in (dict(prior="nominal"), dict(sample_at="desired")):
+        with pytest.raises(ValueError, match="nominal="):
+            AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN), **kw), input_range=RANGE)
+    with pytest.raises(ValueError, match="unknown"):
+        apply_override(ReproduceConfig(), "afnc.prior=true_plant")

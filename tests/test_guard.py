@@ -137,9 +137,13 @@ def test_limits_come_from_the_nominal_arm_only():
 
 @pytest.mark.parametrize("path", ["tensor", "float"])
 def test_saturation_and_trip_per_step(path):
-    """tau = alpha clamp(W^T Phi(z_bar_d), +-ff_limit tau_bar) + G_hat^-1 K e at every step, on both paths;
-    the trip happens at the same step on both."""
+    """tau = alpha (tau_nom(z_bar_d) + clamp(W^T Phi(z_bar_d), +-ff_limit tau_bar)) + G_hat^-1 K e at every
+    step, on both paths (tau_nom: the URDF arm's inverse dynamics, the default ``afnc.prior``); the trip
+    happens at the same step on both."""
+    from afnc_torch.plants import TwoLinkArm
+
     cfg = ReproduceConfig()
+    assert cfg.afnc.prior == "nominal"
     _, _, ctrl = build(cfg)
     T = 600
     times = torch.arange(T, dtype=torch.float64) * cfg.dt
@@ -148,6 +152,7 @@ def test_saturation_and_trip_per_step(path):
 
     desired = desired_signals(EllipseTrajectory(), times)
     ctrl.start(times, desired, cfg.dt)
+    nominal = TwoLinkArm().inverse_dynamics(desired[:, :2], desired[:, 2:4], desired[:, 4:])
     # a network with one rule and huge weights: its feed-forward saturates
     ctrl.policy.add_rules(torch.zeros(1, 6, dtype=torch.float64), torch.ones(1, 6, dtype=torch.float64))
     with torch.no_grad():
@@ -169,7 +174,8 @@ def test_saturation_and_trip_per_step(path):
         if ctrl.guard.tripped and not was:
             tripped_at = k
         alpha = 0.0 if ctrl.guard.tripped else 1.0
-        torch.testing.assert_close(tau, alpha * expect_ff + ctrl.pd_gain_T.t() @ e, rtol=1e-12, atol=1e-9)
+        torch.testing.assert_close(tau, alpha * (nominal[k] + expect_ff) + ctrl.pd_gain_T.t() @ e, rtol=1e-12,
+                                   atol=1e-9)
         if k < 200:
             assert (expect_ff.abs() == lim).any()  # the saturation acts
     assert tripped_at is not None

@@ -542,6 +542,33 @@ def test_rls_refit_solves_ridge_least_squares_over_the_window_after_an_edit():
     assert bool(torch.isfinite(model.weight).all())
 
 
+@pytest.mark.parametrize("weights", ["forgetting", "uniform"])
+def test_rls_refit_under_forgetting_weighs_the_window_as_the_recursion_does(weights):
+    """With forgetting lam < 1 the refit after an edit solves (Phi^T L Phi + I/p0) W = Phi^T L T with
+    L = diag(lam^age) over the window in arrival order (``refit_weights="forgetting"``), or L = I
+    ("uniform"); built here from the raw samples, independently of the learner's ring buffer."""
+    x, t = _stream(90, r=2, seed=11)
+    lam = 0.9
+    settings = dict(r=2, consequents="recursive", rls_refit=True, window=25, rls_p0=50.0, n_samples=90,
+                    e_max=0.05, e_min=0.01, k_mf=0.1, forgetting=lam, refit_weights=weights)
+    model, lrn = _learner(**settings)
+    hist = lrn.fit(x, t)
+    last = max(i for i, rec in enumerate(hist) if rec.structure_changed)
+    assert last >= 25  # the ring has wrapped: arrival order differs from slot order
+    model2, lrn2 = _learner(**settings)
+    lrn2.fit(x[: last + 1], t[: last + 1])
+    lo = last + 1 - 25
+    Phi = model2.regressor(x[lo : last + 1])
+    age = torch.arange(24, -1, -1, dtype=F64)
+    w = lam ** age if weights == "forgetting" else torch.ones(25, dtype=F64)
+    G = Phi.T @ (w[:, None] * Phi) + torch.eye(Phi.shape[1], dtype=F64) / 50.0
+    W = torch.linalg.solve(G, Phi.T @ (w[:, None] * t[lo : last + 1]))
+    torch.testing.assert_close(model2.weight.detach().reshape(-1, 1), W, rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(lrn2.P, torch.linalg.inv(G), rtol=1e-8, atol=1e-10)
+    with pytest.raises(ValueError, match="refit_weights"):
+        GFNNConfig(refit_weights="recent")
+
+
 @pytest.mark.slow
 def test_long_recursive_stream_has_flat_memory_and_no_nan():
     """300k samples along a periodic path in recursive mode (benchmarks/learner.py --stream runs 1M)."""
