@@ -61,7 +61,7 @@ __all__ = [
 PD_READINGS = ("torque", "inverse_gain", "model")
 W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
 ACCELERATIONS = ("plant", "finite_difference")
-PRIORS = ("none", "nominal")
+PRIORS = (None, "nominal")
 SAMPLE_POINTS = ("actual", "desired")
 #: the supervisor's limit on V in trials 1-2, in units of the peak V of PD alone on the nominal arm there:
 #: the AFNC's own learning transient reaches up to 4.7 times that on healthy tasks of the family (issue 11,
@@ -308,7 +308,7 @@ class Supervisor:
                 raise ValueError(f"the supervisor's {name} must be a positive finite number, got {v!r}")
         self.v_early, self.v_late = float(v_early), float(v_late)
         self.period = float(period)
-        self.armed_from = 1.0 * self.period if armed_from is None else float(armed_from)
+        self.armed_from = 2.0 * self.period if armed_from is None else float(armed_from)
         self.reset()
 
     def reset(self) -> None:
@@ -593,13 +593,21 @@ class AFNCConfig:
         guard_ratio: the :class:`Supervisor`'s trip threshold after trial 2, as a ratio of the P-norm
             sqrt(e^T P e) to its peak under PD alone on the nominal arm in trial 2 (``pd_envelope`` given
             to :class:`AFNC`); inf: no supervisor.
-        prior: "none" (the paper's: the G-FNN learns the whole inverse map) or "nominal" (the G-FNN
+        prior: None (the paper's: the G-FNN learns the whole inverse map) or "nominal" (the G-FNN
             learns the residual u - tau_nom(z) of the nominal arm's inverse dynamics tau_nom, which
             :class:`AFNC` gets as ``nominal=``, and the feed-forward is tau_nom(z_bar_d) + W^T Phi(z_bar_d)).
         sample_at: where the learner's sample is placed: "actual" (input z_bar, the measured state and
             acceleration, target the torque applied) or "desired" (input z_bar_d(t), target the torque
             applied shifted by the nominal model, u + tau_nom(z_bar_d) - tau_nom(z_bar): the time-dependent
             part of the dynamics, the disturbance, then lands on the path at the time it acted).
+        model_gate: use the learned term only while it explains the recent samples better than no learned
+            term: E_model <= E_zero, exponential averages (the learner's ``forgetting``) of the learner's
+            a-priori squared error on each sample and of the squared target itself (what the prior alone,
+            or zero torque without one, leaves); at a structure edit both restart from the new model's
+            mean squared residual on the learner's window and the window's mean squared target. While
+            closed the feed-forward is off, the prior's too: PD alone, the reference of the supervisor's
+            guarantee (the prior alone can be worse than PD on an arm far from the nominal one). Not
+            latched; no threshold to set. ``gated_samples`` counts the samples at which it was closed.
     """
 
     pd: str = "inverse_gain"
@@ -619,8 +627,9 @@ class AFNCConfig:
     warm_p0: float | None = None
     ff_limit: float = 4.0
     guard_ratio: float = 1.0
-    prior: str = "none"
+    prior: str | None = None
     sample_at: str = "actual"
+    model_gate: bool = False
 
     def __post_init__(self) -> None:
         self.validate()
@@ -631,7 +640,7 @@ class AFNCConfig:
         if self.w0_policy not in W0_POLICIES:
             raise ValueError(f"unknown w0_policy {self.w0_policy!r}; choose one of {list(W0_POLICIES)}")
         if self.prior not in PRIORS:
-            raise ValueError(f"unknown prior {self.prior!r}; choose one of {list(PRIORS)}")
+            raise ValueError(f"unknown prior {self.prior!r}; choose None (null) or 'nominal'")
         if self.sample_at not in SAMPLE_POINTS:
             raise ValueError(f"unknown sample_at {self.sample_at!r}; choose one of {list(SAMPLE_POINTS)}")
         if self.acceleration not in ACCELERATIONS:
@@ -653,7 +662,7 @@ class AFNCConfig:
         le = self.learn_every
         if isinstance(le, bool) or not isinstance(le, int) or le < 1 or le % ue:
             raise ValueError(f"learn_every must be a positive multiple of update_every ({ue}), got {le!r}")
-        for name in ("learn", "adapt"):
+        for name in ("learn", "adapt", "model_gate"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool")
         if self.order not in (0, 1):
@@ -746,12 +755,15 @@ class AFNC(_AdaptiveNetworkController):
             self.guard = Supervisor(self.P, max(EARLY_FACTOR * v12, config.guard_ratio ** 2 * v2),
                                     config.guard_ratio ** 2 * v2, period)
         if (config.prior == "nominal" or config.sample_at == "desired") and nominal is None:
-            raise ValueError("prior='nominal' and sample_at='desired' need nominal= (the nominal arm's "
+            raise ValueError("prior 'nominal' and sample_at 'desired' need nominal= (the nominal arm's "
                              "inverse dynamics (q, qd, qdd) -> tau)")
         self.nominal = nominal
         self.prior = nominal if config.prior == "nominal" else None
         self._prior_ff: Tensor | None = None
         self._nominal_d: Tensor | None = None
+        self._e_model = self._e_zero = 0.0  # the model gate's averages
+        self._gate_open = True
+        self.gated_samples = 0
         self._sync_policy()
         self.learner_cases = {"first": 0, "A": 0, "B": 0, "C": 0, "D": 0}
         self.syncs = 0
@@ -771,6 +783,8 @@ class AFNC(_AdaptiveNetworkController):
 
     def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
         super().start(times, desired, dt)
+        self._e_model = self._e_zero = 0.0
+        self._gate_open = True
         self._nominal_d = None
         if self.prior is not None or self.config.sample_at == "desired":
             m = self.m  # tau_nom(z_bar_d) along the whole desired path, once per run
@@ -780,7 +794,9 @@ class AFNC(_AdaptiveNetworkController):
 
     def _block(self, k: int) -> None:
         super()._block(k)
-        if self._prior_ff is not None:  # the nominal arm's torque on the desired path (not saturated)
+        if not self._gate_open:  # the model gate: PD alone, the reference of the guarantee (no prior either)
+            self._ff = torch.zeros_like(self._ff)
+        elif self._prior_ff is not None:  # the nominal arm's torque on the desired path (not saturated)
             self._ff = self._ff + self._prior_ff[k:k + self._ff.shape[0]]
 
     def _learn_now(self, k: int) -> bool:
@@ -840,6 +856,21 @@ class AFNC(_AdaptiveNetworkController):
         elif self.prior is not None:  # the learner's target: what the nominal model does not explain
             t = t - self.prior(x[None, :m], x[None, m:2 * m], x[None, 2 * m:])[0]
         rec = self.learner.observe(x, t)
+        if self.config.model_gate:
+            lam = self.learner.config.forgetting
+            if rec.structure_changed and self.model.num_rules:
+                # a new structure: the old model's record says nothing of it; judge it on the window
+                X, T = self.learner._data()
+                res = T - self.learner._window_regressor() @ self.model.weight.detach().view(-1, m)
+                self._e_model, self._e_zero = float(res.square().mean()), float(T.square().mean())
+            else:
+                self._e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
+                self._e_zero = lam * self._e_zero + (1.0 - lam) * float(t.square().mean())
+            is_open = self._e_model <= self._e_zero
+            if is_open != self._gate_open:
+                self._gate_open = is_open
+                self._k0 = -1  # the block's feed-forward is stale
+            self.gated_samples += not is_open
         self._last_record = rec
         self.learner_cases[rec.case] = self.learner_cases.get(rec.case, 0) + 1
         policy = self.config.w0_policy

@@ -72,6 +72,8 @@ DEFAULT_GFNN: dict[str, Any] = {
 #: what ``afnc reproduce --init MODEL`` adds to the config before the user's ``--set`` (which overrides
 #: them): the loaded model is kept and refined, not relearned (measured in docs/offline.md, "Warm start")
 WARM_START: tuple[str, ...] = (
+    "afnc.prior=null",  # a trained model is the whole inverse map (offline.py fits u, not a residual)
+    "afnc.sample_at=actual",  # the warm start as measured in docs/offline.md
     "afnc.warm_p0=0.03",  # RLS covariance of the loaded rules: confidence in the trained W
     "afnc.learn_gate=0.05",  # learn only from an arm that tracks (docs/reproduce.md, "Why", items 2-3)
     "afnc.w0_policy=every_sample",  # the controller's W follows the learner's refined estimate
@@ -173,7 +175,8 @@ class ReproduceConfig:
     gains: GainsConfig = dataclasses.field(default_factory=GainsConfig)
     afnc: AFNCConfig = dataclasses.field(
         default_factory=lambda: AFNCConfig(kappa=14.0, margin=1.0, w0_policy="every_sample",
-                                           prior="nominal", sample_at="desired", gfnn=dict(DEFAULT_GFNN))
+                                           prior="nominal", sample_at="desired", model_gate=True,
+                                           gfnn=dict(DEFAULT_GFNN))
     )
     rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)
 

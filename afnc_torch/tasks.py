@@ -277,7 +277,9 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
         for a fixed controller), ``diverged`` (bool), ``diverged_at`` (s or None), ``meets_claims``,
         ``claim_track`` (<= 0.05 rad from trial 3), ``claim_final`` (<= 0.01 rad in the last trial),
         ``track_from_trial5`` (<= 0.05 rad from trial 5), ``guard_trip_time`` (s: when the AFNC's
-        supervisor switched the learned term off, None if it did not or there is none), ``wall_time_s``.
+        supervisor switched the learned term off, None if it did not or there is none), ``gated_samples``
+        (learner samples at which the AFNC's model gate held the learned term off; None for other
+        controllers), ``wall_time_s``.
     """
     from .experiment import run
 
@@ -321,6 +323,7 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
         **flags,
         "diverged_at": rec.diverged_at,
         "guard_trip_time": getattr(getattr(ctrl, "guard", None), "trip_time", None),
+        "gated_samples": getattr(ctrl, "gated_samples", None),
         "wall_time_s": wall,
     }
 

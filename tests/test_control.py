@@ -364,7 +364,7 @@ def _recording_afnc(prior, sample_at):
     return ctrl, seen
 
 
-@pytest.mark.parametrize("prior", ["none", "nominal"])
+@pytest.mark.parametrize("prior", [None, "nominal"])
 @pytest.mark.parametrize("sample_at", ["actual", "desired"])
 def test_learner_sample_is_the_documented_map(prior, sample_at):
     """The learner's sample at a learning step k, from its definition (AFNCConfig.prior / sample_at),
@@ -429,3 +429,69 @@ def test_prior_and_sample_at_bad_input():
             AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN), **kw), input_range=RANGE)
     with pytest.raises(ValueError, match="unknown"):
         apply_override(ReproduceConfig(), "afnc.prior=true_plant")
+
+
+def test_model_gate_follows_its_definition_at_every_sample():
+    """AFNCConfig.model_gate, recomputed here from the learner's records: E_model and E_zero are exponential
+    averages (the learner's forgetting) of the a-priori squared error and of the squared target; at a
+    structure edit both restart from the new model's mean squared residual on the window (the network's
+    own forward on the stored samples) and the window's mean squared target; open iff E_model <= E_zero.
+    A sabotaged refit (noise) must close it; while closed the torque is PD's alone."""
+    from afnc_torch.simulate import simulate
+
+    cfg = apply_override(ReproduceConfig(duration=0.8), "afnc.model_gate=true")
+    plant, traj, ctrl = build(cfg)
+    lam = ctrl.learner.config.forgetting
+    learner = ctrl.learner
+    gen = torch.Generator().manual_seed(0)
+    refit = learner._refit_window
+    edits = [0]
+
+    def noisy_refit():  # the third edit's refit is replaced by noise
+        refit()
+        edits[0] += 1
+        if edits[0] == 3:
+            with torch.no_grad():
+                learner.model.weight.copy_(torch.randn(learner.model.weight.shape, generator=gen,
+                                                       dtype=torch.float64) * 1e3)
+
+    learner._refit_window = noisy_refit
+    observe, log = learner.observe, []
+
+    def spy(x, t):
+        rec = observe(x, t)
+        X, T = learner._data()
+        with torch.no_grad():
+            res = T - learner.model(X)
+        edited = rec.structure_changed and learner.model.num_rules > 0
+        log.append((rec.error, float(t.square().mean()), edited, float(res.square().mean()),
+                    float(T.square().mean())))
+        return rec
+
+    learner.observe = spy
+    opened = []
+    inner = ctrl._observe
+
+    def after(*a):
+        inner(*a)
+        opened.append(ctrl._gate_open)
+
+    ctrl._observe = after
+    simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+    e_model = e_zero = 0.0
+    want = []
+    for err, t2, edited, w_res, w_t2 in log:
+        if edited:
+            e_model, e_zero = w_res, w_t2
+        else:
+            e_model, e_zero = lam * e_model + (1 - lam) * err ** 2, lam * e_zero + (1 - lam) * t2
+        want.append(e_model <= e_zero)
+    assert opened == want and len(want) == 80
+    assert edits[0] >= 3 and not all(want) and ctrl.gated_samples == want.count(False)
+    # closed: the block's feed-forward is off, the prior's too (PD alone); open: prior + network
+    ctrl._gate_open = False
+    ctrl._block(500)
+    assert bool((ctrl._ff == 0).all())
+    ctrl._gate_open = True
+    ctrl._block(500)
+    assert not bool((ctrl._ff == 0).any())

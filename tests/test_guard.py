@@ -66,20 +66,43 @@ LIGHT = Task(index=1, me=1.0, amplitude=[0.9, 0.42], disturbance_scale=0.0, freq
 TASKS = {"paper": PAPER, "light": LIGHT}
 
 
+MECHANISMS_OFF = ("afnc.guard_ratio=inf", "afnc.ff_limit=inf", "afnc.model_gate=false")
+
+
+def _without(cfg, *sets):
+    for a in sets:
+        cfg = apply_override(cfg, a)
+    return cfg
+
+
 @pytest.mark.parametrize("mode", ["noise_refit", "garbage_data", "flipped_refit"])
 def test_sabotaged_learner_stays_in_pds_envelope_after_trial_2(mode):
+    """The three sabotages from t = 0 on the paper's task. What acts, measured with the defaults of issue
+    11: noise_refit and flipped_refit are held off by the model gate from the first structure edit on (PD
+    alone while it is closed; the supervisor trips at 2.52 s on a switch's transient): max |e| after trial
+    2 1.0339 / 1.2969 rad against PD's 1.0247 / 1.2985 (0.9 % above on joint 1); garbage_data trips the
+    supervisor at 0.045 s: 1.0318 / 1.2980 (0.7 %). The bound allows 2 %; a runaway is 3-100 x PD's."""
     cfg = task_config(ReproduceConfig(), PAPER)
     pd = _pd_envelope("paper")
     ctrl, guarded = _run(cfg, mode=mode)
-    assert ctrl.guard is not None and ctrl.guard.tripped and ctrl.guard.trip_time < 2.0
-    # after the trip the arm is PD alone; what is left of the trip's transient in trial 3 was measured at
-    # most 1.2 % above PD's own envelope (flipped_refit, joint 1: 1.0365 rad against 1.0250; noise_refit
-    # 0.9957, garbage_data 1.0035 of PD's): the bound allows 2 %, a runaway is 3 to 100 times PD's
+    assert ctrl.gated_samples > 0 or (ctrl.guard.tripped and ctrl.guard.trip_time < 2.0)
     assert (guarded <= 1.02 * pd).all(), (guarded, pd)
-    off = apply_override(apply_override(cfg, "afnc.guard_ratio=inf"), "afnc.ff_limit=inf")
-    ctrl, unguarded = _run(off, mode=mode)
-    assert ctrl.guard is None
-    assert (unguarded > 3 * pd).any(), (unguarded, pd)  # the sabotage is real: a runaway arm without
+    ctrl, unguarded = _run(_without(cfg, *MECHANISMS_OFF), mode=mode)
+    assert ctrl.guard is None and ctrl.gated_samples == 0
+    # the sabotage is real: without the mechanisms the arm leaves PD's envelope (measured with the defaults
+    # of issue 11: noise_refit and garbage_data run away, flipped_refit 1.72 x PD's on joint 1)
+    assert (unguarded > 1.5 * pd).any(), (unguarded, pd)
+
+
+@pytest.mark.parametrize("mode", ["noise_refit", "flipped_refit"])
+def test_model_gate_alone_holds_a_broken_refit_off(mode):
+    """Without the supervisor and the saturation, the gate alone: a refit whose model explains the window
+    worse than no learned term is not used (PD alone while the gate is closed)."""
+    cfg = _without(task_config(ReproduceConfig(), PAPER), "afnc.guard_ratio=inf", "afnc.ff_limit=inf")
+    ctrl, gated = _run(cfg, mode=mode)
+    assert ctrl.guard is None and ctrl.gated_samples > 0
+    # measured: 1.0339 / 1.2969 rad against PD's 1.0247 / 1.2985 (the residue of the gate's switches)
+    assert (gated <= 1.02 * _pd_envelope("paper")).all(), gated
 
 
 def test_sabotage_on_a_light_arm_without_disturbance():
@@ -87,7 +110,7 @@ def test_sabotage_on_a_light_arm_without_disturbance():
     cfg = task_config(ReproduceConfig(), LIGHT)
     pd = _pd_envelope("light")
     ctrl, guarded = _run(cfg, mode="noise_refit")
-    assert ctrl.guard.tripped
+    assert ctrl.guard.tripped or ctrl.gated_samples > 0
     assert (guarded <= 1.02 * pd).all(), (guarded, pd)  # measured: 0.5699 / 0.5457 against 0.5700 / 0.5457
 
 
@@ -95,10 +118,9 @@ def test_the_papers_task_does_not_trip_and_keeps_its_result():
     cfg = ReproduceConfig(duration=3.0)
     plant, traj, ctrl = build(cfg)
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
-    off = apply_override(apply_override(cfg, "afnc.guard_ratio=inf"), "afnc.ff_limit=inf")
-    plant, traj, free = build(off)
+    plant, traj, free = build(_without(cfg, *MECHANISMS_OFF))
     ref = simulate(plant, free, traj, cfg.duration, cfg.dt)
-    assert not ctrl.guard.tripped
+    assert not ctrl.guard.tripped and ctrl.gated_samples == 0
     # neither mechanism acts on the paper's task: the same run step for step
     torch.testing.assert_close(rec.state, ref.state, rtol=0, atol=0)
 

@@ -196,7 +196,7 @@ def test_cli_writes_summary_config_and_tensorboard(tmp_path, capsys):
     row = s["tasks"][0]
     for key in ("index", "task", "controller", "trial_rmse", "trial_max_error", "rules",
                 "max_norm_over_bound", "diverged", "diverged_at", "meets_claims", "claim_track",
-                "claim_final", "track_from_trial5"):
+                "claim_final", "track_from_trial5", "guard_trip_time", "gated_samples"):
         assert key in row, key
     assert len(row["trial_rmse"]["q1"]) == 5 and all(
         v is None or (isinstance(v, float) and math.isfinite(v)) for v in row["trial_rmse"]["q2"])
@@ -229,4 +229,4 @@ def test_regression_guard_two_family_tasks_meet_the_claims():
     for r in run_tasks(ReproduceConfig(), [tasks[1], tasks[7]], workers=1):
         assert r["meets_claims"] and not r["diverged"], r["trial_rmse"]
         assert r["rules"]["max"] <= 12 and r["max_norm_over_bound"] <= 1.0
-        assert r["guard_trip_time"] is None
+        assert r["guard_trip_time"] is None and r["gated_samples"] == 0
