@@ -45,6 +45,8 @@ import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
 
+from .gfnn import _no_grad
+
 __all__ = [
     "AdaptiveLaw",
     "LawStep",
@@ -431,7 +433,7 @@ class AdaptiveLaw(Optimizer):
             raise ValueError("the network's weight is not a parameter of this AdaptiveLaw")
         self._handles.append(network.register_resize_hook(self._on_resize))
 
-    @torch.no_grad()
+    @_no_grad
     def _on_resize(self, network, event) -> None:
         p = network.weight
         st = self.state.get(p)
@@ -457,7 +459,7 @@ class AdaptiveLaw(Optimizer):
                 return g
         raise ValueError("tensor is not a parameter of this AdaptiveLaw")  # pragma: no cover
 
-    @torch.no_grad()
+    @_no_grad
     def _reset(self, p: Tensor, margin: float) -> None:
         st = self.state[p]
         w = p.detach()
@@ -469,7 +471,7 @@ class AdaptiveLaw(Optimizer):
         if "case_counts" not in st:
             st["case_counts"] = torch.zeros(4, p.shape[-1], dtype=torch.long, device=p.device)
 
-    @torch.no_grad()
+    @_no_grad
     def reset_bounds(self) -> None:
         """Record W(0) = the current weights and the radii ``margin * ||w_i(0)||`` (eq. 16).
 

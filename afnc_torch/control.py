@@ -41,7 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from .adaptive import AdaptiveLaw
-from .gfnn import GFNN
+from .gfnn import _MATMUL_PAIRS, GFNN, _no_grad, _regressor_cpu
 from .learning import GFNNConfig, GFNNLearner
 from .lyapunov import companion_matrix, input_matrix, lyap
 
@@ -319,7 +319,8 @@ class Supervisor:
 
     def value(self, e: list[float]) -> float:
         """V = e^T P e of the error vector e (m*n floats)."""
-        return sum(ei * sum(p * ej for p, ej in zip(row, e)) for ei, row in zip(e, self.P))
+        # (the same products summed in the same order as the nested sums over zip, without generators)
+        return sum(map(mul, e, [sum(map(mul, row, e)) for row in self.P]))
 
     def limit(self, t: float) -> float:
         """The limit on V at time t: ``v_early`` before ``armed_from``, ``v_late`` from then on."""
@@ -334,6 +335,27 @@ class Supervisor:
             self.trip_time = t
             return 0.0
         return 1.0
+
+
+def _desired_regressor(net: GFNN, zd: Tensor) -> Tensor | None:
+    """Phi(z_bar_d) (n, N) of desired-trajectory rows zd (n, r) with subnormal entries (< 1e-150) zeroed,
+    as ``net.regressor(zd).masked_fill(|.| < 1e-150, 0)`` computes it, through the NumPy variant of the
+    regressor (the same bits, :func:`~afnc_torch.gfnn._regressor_cpu`) for float CPU tensors below the
+    matrix-product branch; None where that does not apply (the caller takes ``net.regressor``)."""
+    c = net._parameters["centers"]
+    if (not (zd.is_cpu and zd.dtype in (torch.float32, torch.float64) and zd.dtype == c.dtype)
+            or net.normalize or zd.ndim != 2 or zd.shape[1] != net.in_features
+            or zd.shape[0] * c.shape[0] >= _MATMUL_PAIRS or c.requires_grad and torch.is_grad_enabled()):
+        return None
+    x = zd.numpy()
+    if not np.isfinite(x).all():
+        return None  # (net.regressor raises its error)
+    b = net._buffers
+    xn = (x - b["input_offset"].numpy()) / b["input_scale"].numpy()
+    phi = _regressor_cpu(xn, c.detach().numpy(), net._sync_widths().numpy(), net.order)
+    a = phi.numpy()
+    a[np.abs(a) < 1e-150] = 0.0
+    return phi
 
 
 class _AdaptiveNetworkController(Controller):
@@ -413,13 +435,19 @@ class _AdaptiveNetworkController(Controller):
     def _regressor_rows(self, k: int, n: int) -> Tensor:
         """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps."""
         net = self.policy
-        key = tuple((t, t._version) for t in (net.centers, net.widths, net.input_offset, net.input_scale))
+        b = net._buffers  # (direct access: Module.__getattr__ is slow once per block)
+        key = tuple((t, t._version) for t in (net._parameters["centers"], net._sync_widths(),
+                                              b["input_offset"], b["input_scale"]))
         c = self._phi_cache
         if (c is None or k < self._phi_c0 or k + n > self._phi_c0 + c.shape[0]
                 or any(a is not b or u != v for (a, u), (b, v) in zip(key, self._phi_key))):
-            phi = net.regressor(self._zd[k:k + max(n, self.regressor_chunk)])
-            # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
-            self._phi_cache = c = phi.masked_fill(phi.abs() < 1e-150, 0.0)
+            zd = self._zd[k:k + max(n, self.regressor_chunk)]
+            phi = _desired_regressor(net, zd)
+            if phi is None:
+                phi = net.regressor(zd)
+                # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
+                phi = phi.masked_fill(phi.abs() < 1e-150, 0.0)
+            self._phi_cache = c = phi
             self._phi_c0, self._phi_key = k, key
         i = k - self._phi_c0
         return c[i:i + n]
@@ -736,7 +764,7 @@ class AFNC(_AdaptiveNetworkController):
         self._prev_tau: Tensor | None = None
         self._last_record = None
 
-    @torch.no_grad()
+    @_no_grad
     def _sync_policy(self) -> None:
         """W(0) := the learner's estimate (structure and weights); the law records its radii."""
         self.policy.copy_from(self.model)  # a "load" event: the law resets its bounds
@@ -768,7 +796,7 @@ class AFNC(_AdaptiveNetworkController):
         # the finite-difference reading keeps the previous step's state: every step then
         return self._block_end(k) or self.config.acceleration == "finite_difference"
 
-    @torch.no_grad()
+    @_no_grad
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         cfg = self.config
         fd = cfg.acceleration == "finite_difference"

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import weakref
 from collections.abc import Callable, Sequence
 
@@ -61,6 +62,21 @@ class ResizeEvent:
     new_num_rules: int
     num_added: int = 0
     keep: Tensor | None = None
+
+
+def _no_grad(fn: Callable) -> Callable:
+    """``@torch.no_grad()`` for a function called in a 1 kHz loop: a plain call when grad mode is already
+    off (a simulation runs under no_grad), without creating and entering a context object (a few
+    microseconds a call)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if not torch.is_grad_enabled():
+            return fn(*args, **kwargs)
+        with torch.no_grad():
+            return fn(*args, **kwargs)
+
+    return wrapper
 
 
 # Above this many (sample, rule) pairs the squared distances are computed by one matrix product
@@ -240,7 +256,7 @@ class GFNN(nn.Module):
         """
         key = self._widths_key()
         old = self._wsync
-        if len(old) == 6 and all(a is b for a, b in zip(key[::3], old[::3])) and key[1:3] == old[1:3] \
+        if len(old) == 6 and key[0] is old[0] and key[3] is old[3] and key[1:3] == old[1:3] \
                 and key[4:6] == old[4:6]:
             return key[3]
         raw, buf = key[0], key[3]
@@ -292,7 +308,7 @@ class GFNN(nn.Module):
         self._record_widths()
         return out
 
-    @torch.no_grad()
+    @_no_grad
     def _set_premises(self, centers: Tensor, widths: Tensor, log_widths: Tensor | None = None) -> None:
         """Replace the premise tensors' data in place (Parameter objects kept); ``log_widths`` defaults
         to log(widths)."""
@@ -431,6 +447,7 @@ class GFNN(nn.Module):
         state = dict(state)
         state["_resize_hooks"] = collections.OrderedDict()
         state["_optimizers"] = []  # a copy's parameters are new: no optimiser holds them
+        state.pop("_copy_memo", None)  # (views of this network's and another's tensors: not the copy's)
         return state
 
     def _as_rule_tensor(self, value, shape: tuple[int, ...], name: str) -> Tensor:
@@ -449,7 +466,7 @@ class GFNN(nn.Module):
             raise ValueError(f"{name} contains NaN or inf")
         return value.to(self.centers.device)
 
-    @torch.no_grad()
+    @_no_grad
     def add_rules(self, centers: Tensor, widths: Tensor, weight: Tensor | None = None) -> Tensor:
         """Append k rules in place.
 
@@ -497,7 +514,7 @@ class GFNN(nn.Module):
         keep[idx % max(u, 1)] = False
         return keep
 
-    @torch.no_grad()
+    @_no_grad
     def remove_rules(self, index_or_mask) -> int:
         """Remove rules in place, keeping the order of the rest.
 
@@ -518,7 +535,7 @@ class GFNN(nn.Module):
         self._emit(ev)
         return u - self.num_rules
 
-    @torch.no_grad()
+    @_no_grad
     def copy_from(self, other: GFNN) -> None:
         """Make this network a copy of ``other`` in place: rules (centres, widths), weights and input
         scaling, in this network's dtype and device; the ``weight`` Parameter object is kept and a "load"
@@ -547,15 +564,58 @@ class GFNN(nn.Module):
         ev = ResizeEvent("load", old_u, op["centers"].shape[0])
         self._remap_optimizers(ev)
         ow = other._sync_widths()  # synced with other's log_widths
-        self._set_premises(copy(op["centers"]), copy(ow), copy(op["log_widths"]))
-        for name in ("input_offset", "input_scale"):
-            value = copy(ob[name])
-            if _module_mod._global_buffer_registration_hooks:  # (what Module.__setattr__ would run)
-                setattr(self, name, value)
-            else:
-                self._buffers[name] = value
+        if not self._same_premises(other, ow):
+            self._set_premises(copy(op["centers"]), copy(ow), copy(op["log_widths"]))
+            for name in ("input_offset", "input_scale"):
+                value = copy(ob[name])
+                if _module_mod._global_buffer_registration_hooks:  # (what Module.__setattr__ would run)
+                    setattr(self, name, value)
+                else:
+                    self._buffers[name] = value
+            self._remember_copy(other)
+        # (else the premises and the scaling already hold other's values bit for bit: kept as they are, so
+        # caches keyed on them, e.g. a controller's regressor of its desired trajectory, stay valid)
         _replace(self._parameters["weight"], copy(op["weight"]))
         self._emit(ev)
+
+    def _same_premises(self, other: GFNN, other_widths: Tensor) -> bool:
+        """Whether this network's centres, widths, log widths and input scaling equal ``other``'s bit for
+        bit, so that copying them would change nothing: both sides hold the tensors (same objects, storage
+        and version) and the bytes that the last :meth:`copy_from` from ``other`` left (the bytes are
+        compared too, through NumPy views kept from then: an edit through ``.data`` bumps no version).
+        Only for CPU tensors of one float dtype (else False: the copy is made)."""
+        memo = self.__dict__.get("_copy_memo")
+        if memo is None or memo[0]() is not other:
+            return False
+        mp, op, mb, ob = self._parameters, other._parameters, self._buffers, other._buffers
+        mine = (mp["centers"], self._sync_widths(), mp["log_widths"], mb["input_offset"], mb["input_scale"])
+        theirs = (op["centers"], other_widths, op["log_widths"], ob["input_offset"], ob["input_scale"])
+        for (a, av, ak, b, bv, bk, data), x, y in zip(memo[1], mine, theirs):
+            if (x is not a or y is not b or (x._version, x.data_ptr()) != ak or (y._version, y.data_ptr()) != bk
+                    or av.tobytes() != data or bv.tobytes() != data):
+                return False
+        return True
+
+    def _remember_copy(self, other: GFNN) -> None:
+        """After a copy from ``other``: what :meth:`_same_premises` checks next time (CPU floats only)."""
+        mp, op, mb, ob = self._parameters, other._parameters, self._buffers, other._buffers
+        mine = (mp["centers"], self._buffers["widths"], mp["log_widths"], mb["input_offset"],
+                mb["input_scale"])
+        theirs = (op["centers"], other._buffers["widths"], op["log_widths"], ob["input_offset"],
+                  ob["input_scale"])
+        entries = []
+        for x, y in zip(mine, theirs):
+            if not (x.is_cpu and y.is_cpu and x.dtype == y.dtype and x.dtype in _NUMPY_FLOATS
+                    and x.is_contiguous() and y.is_contiguous()):
+                self.__dict__.pop("_copy_memo", None)
+                return
+            xv, yv = x.detach().numpy(), y.detach().numpy()
+            data = xv.tobytes()
+            if yv.tobytes() != data:  # (cannot happen after a copy; safe side)
+                self.__dict__.pop("_copy_memo", None)
+                return
+            entries.append((x, xv, (x._version, x.data_ptr()), y, yv, (y._version, y.data_ptr()), data))
+        self.__dict__["_copy_memo"] = (weakref.ref(other), entries)
 
     # ------------------------------------------------------------------ optimisers
     def track_optimizer(self, optimizer: torch.optim.Optimizer) -> RemovableHandle:
@@ -772,7 +832,10 @@ def _replace(p: Tensor, value: Tensor) -> None:
     and hook's reference to it, is kept). Unlike assigning ``p.data``, ``set_`` also renews autograd's
     record of the shape, so a graph built before a rule edit cannot reduce the next gradient to the old
     shape. A gradient of another shape is dropped (it belongs to the old rules)."""
-    with torch.no_grad():
+    if torch.is_grad_enabled():
+        with torch.no_grad():
+            p.set_(value)
+    else:
         p.set_(value)
     if p.grad is not None and p.grad.shape != p.shape:
         p.grad = None
