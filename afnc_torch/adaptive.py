@@ -165,7 +165,7 @@ def projected_step(W: Tensor, bound: Tensor, G: Tensor, dt: float | Tensor) -> L
     return LawStep(W_new, case)
 
 
-def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: float):
+def _projected_step_numpy(W: np.ndarray, bound: np.ndarray | list, G: np.ndarray, dt: float):
     """:func:`projected_step` for one (N, s) weight in NumPy, the per-column logic in Python floats (the
     same formulas and cases; the column sums may round differently by an ulp). Used by
     :meth:`AdaptiveLaw.step` for CPU tensors: a NumPy operation on a few hundred values costs ~1 us
@@ -175,16 +175,17 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: f
     eps, tiny = finfo
     n = W.shape[0]
     tol = max(64 * eps, 8 * _ball_gamma(n, eps))
+    bound = bound if isinstance(bound, list) else bound.tolist()
     wn2 = _einsum("ns,ns->s", W, W).tolist()
     wg = _einsum("ns,ns->s", W, G).tolist()
-    b2 = [b * b for b in bound.tolist()]
+    b2 = [b * b for b in bound]
     on = [x >= y * (1 - tol) for x, y in zip(wn2, b2)]
     outward = [o and g > 0 for o, g in zip(on, wg)]
     coef = np.array([g / max(x, tiny) if o else 0.0 for g, x, o in zip(wg, wn2, outward)], dtype=W.dtype)
     W_new = W + dt * (G - coef * W)
     nn2 = _einsum("ns,ns->s", W_new, W_new).tolist()
     over = [x > y for x, y in zip(nn2, b2)]
-    scale = [_ball_guard(x, b, y, n, eps, tiny)[1] for x, b, y in zip(nn2, bound.tolist(), b2)]
+    scale = [_ball_guard(x, b, y, n, eps, tiny)[1] for x, b, y in zip(nn2, bound, b2)]
     if any(c != 1.0 for c in scale):
         W_new *= np.array(scale, dtype=W.dtype)
     case = [BOUNDARY_PROJECTED if w else BOUNDARY_INWARD if o else CLIPPED if v else INTERIOR
@@ -194,6 +195,7 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: f
 
 _FINFO = {t: (float(np.finfo(t).eps), float(np.finfo(t).tiny)) for t in (np.float32, np.float64)}
 _NUMPY_DTYPES = (torch.float32, torch.float64)
+_NP_DTYPE = {torch.float32: np.dtype(np.float32), torch.float64: np.dtype(np.float64)}
 
 try:  # np.einsum without its Python wrapper (the same C routine: np.einsum calls it when optimize=False)
     from numpy._core.multiarray import c_einsum as _einsum
@@ -410,6 +412,9 @@ class AdaptiveLaw(Optimizer):
         PB = self._check_PB(PB, params)
         super().__init__(params, {"kappa": kappa, "PB": PB, "margin": margin})
         self._handles = []
+        #: how many "load" events of attached networks reset the bounds (a controller that copies a network
+        #: into its policy sees from it that the bounds are already those reset_bounds() would record)
+        self.load_resets = 0
         for net in networks:
             self.attach(net)
 
@@ -452,6 +457,7 @@ class AdaptiveLaw(Optimizer):
             st["w0"] = st["w0"][event.keep.to(st["w0"].device)]
         else:  # "load": every rule replaced
             self._reset(p, margin)
+            self.load_resets = getattr(self, "load_resets", 0) + 1
 
     def _group_of(self, p: Tensor) -> dict:
         for g in self.param_groups:
@@ -517,8 +523,8 @@ class AdaptiveLaw(Optimizer):
                 if rate is None:
                     self._check_step_inputs(regressor, error, u * pp, g["PB"])
                     G = adaptive_law_rate(regressor, error, g["PB"], g["kappa"])
-                else:
-                    if not isinstance(rate, Tensor) or tuple(rate.shape) != (u * pp, s):
+                else:  # (a NumPy array too: a controller's block rate, computed in NumPy on the CPU)
+                    if not isinstance(rate, (Tensor, np.ndarray)) or tuple(rate.shape) != (u * pp, s):
                         raise ValueError(f"rate must have shape ({u * pp}, {s})")
                     G = rate
                 st = self.state[p]
@@ -530,16 +536,21 @@ class AdaptiveLaw(Optimizer):
                         f"{tuple(p.shape)}: attach() the network so the law follows its rule edits"
                     )
                 W = p.detach().view(u * pp, s) if p.is_contiguous() else p.detach().reshape(u * pp, s)
-                if G.dtype != W.dtype:
-                    G = G.to(W.dtype)
                 counts = st["case_counts"]
                 bound = st["bound"]
-                if _numpy_ok(W, G, bound, counts):
-                    W_new, cases = _projected_step_numpy(W.numpy(), bound.numpy(), G.detach().numpy(), dt)
-                    W.copy_(torch.from_numpy(W_new))  # (W is p's storage when p is contiguous)
+                npy = isinstance(G, np.ndarray)
+                if npy and not (_numpy_ok(W, W, bound, counts) and G.dtype == _NP_DTYPE[W.dtype]):
+                    G, npy = torch.from_numpy(np.ascontiguousarray(G)).to(device=W.device), False
+                if not npy and G.dtype != W.dtype:
+                    G = G.to(W.dtype)
+                if npy or _numpy_ok(W, G, bound, counts):
+                    Wn = W.numpy()
+                    W_new, cases = _projected_step_numpy(Wn, bound.tolist(), G if npy else G.detach().numpy(),
+                                                         dt)
+                    np.copyto(Wn, W_new)  # (W is p's storage when p is contiguous)
                     if W.data_ptr() != p.data_ptr():
                         p.detach().copy_(W.view(u, pp, s))
-                    cn = counts.numpy()
+                    cn = self._numpy_view(counts)
                     for j, c in enumerate(cases):
                         cn[c, j] += 1
                     case = torch.tensor(cases, dtype=torch.long)
@@ -550,6 +561,19 @@ class AdaptiveLaw(Optimizer):
                     counts[case.to(counts.device), torch.arange(s, device=counts.device)] += 1
                 st["step"] += 1
         return case
+
+    def _numpy_view(self, t: Tensor) -> np.ndarray:
+        """``t.numpy()`` of a CPU tensor, kept across calls while ``t`` keeps its storage and shape (the
+        case counts, incremented at every step: a view costs as much as a small NumPy operation)."""
+        views = self.__dict__.get("_views")
+        if views is None or len(views) > 64:
+            views = self.__dict__["_views"] = {}
+        e = views.get(id(t))
+        if e is not None and e[0] is t and e[1] == t.data_ptr() and e[2] == t.shape:
+            return e[3]
+        v = t.numpy()
+        views[id(t)] = (t, t.data_ptr(), t.shape, v)
+        return v
 
     @staticmethod
     def _check_step_inputs(regressor, error, N: int, PB: Tensor) -> None:

@@ -111,6 +111,7 @@ class Controller(nn.Module):
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols",
+        "_counts_view",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -390,6 +391,7 @@ class _AdaptiveNetworkController(Controller):
         self._ff_rows: list | None = None
         self._PB_cols: list | None = None
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
+        self._counts_view: tuple | None = None  # (law_cases, its NumPy view)
         self._last_case: Tensor | None = None  # case of eq. (17) per output at the last law step
         self._ff_limit: Tensor | None = None  # (m,) saturation of the learned feed-forward (None: none)
         self.guard: Supervisor | None = None  # the envelope supervisor (AFNC), None: none
@@ -499,13 +501,21 @@ class _AdaptiveNetworkController(Controller):
         if not self.adapt or self._phi is None:
             return
         n = k - self._k0 + 1
-        if self._R_rows is not None:  # the float path filled the block's rows
-            R = torch.tensor(self._R_rows[:n], dtype=self._phi.dtype, device=self._phi.device)
+        phi = self._phi if self._phi.shape[0] == n else self._phi[:n]  # (the same view either way)
+        rows = self._R_rows
+        if rows is not None:  # the float path filled the block's rows
+            R = torch.tensor(rows if len(rows) == n else rows[:n], dtype=phi.dtype, device=phi.device)
         else:
             R = self._R[:n]
-        rate = (self.kappa / n) * (self._phi[:n].t() @ R)  # (N, m): mean of kappa Phi e^T P b_i
+        G = phi.t() @ R
+        if G.is_cpu and G.dtype == torch.float64:  # the scaling in NumPy (the same products), and the law
+            G = G.numpy()                           # takes the NumPy array as it is
+        rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
         case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
-        counts = self.law_cases.numpy()  # (a CPU tensor: one NumPy increment per output)
+        counts = self._counts_view
+        if counts is None or counts[0] is not self.law_cases:
+            counts = self._counts_view = (self.law_cases, self.law_cases.numpy())
+        counts = counts[1]  # (a CPU tensor: one NumPy increment per output)
         for j, c in enumerate(case.tolist()):
             counts[c, j] += 1
         self._last_case = case
@@ -767,8 +777,12 @@ class AFNC(_AdaptiveNetworkController):
     @_no_grad
     def _sync_policy(self) -> None:
         """W(0) := the learner's estimate (structure and weights); the law records its radii."""
-        self.policy.copy_from(self.model)  # a "load" event: the law resets its bounds
-        self.law.reset_bounds()
+        law = self.law
+        resets = getattr(law, "load_resets", None)
+        self.policy.copy_from(self.model)  # a "load" event: the law (attached to the policy) resets its bounds
+        if resets is None or law.load_resets == resets or len(law.param_groups) != 1 \
+                or len(law.param_groups[0]["params"]) != 1:
+            law.reset_bounds()  # (not reset by the event: the first sync, when the law has no state yet)
         self._k0 = -1  # the block cache is stale
 
     def needs_acceleration(self, k: int) -> bool:
