@@ -121,7 +121,7 @@ def _regressor(xn: Tensor, centers: Tensor, widths: Tensor, order: int, normaliz
     return (phi.unsqueeze(-1) * _terms(xn, order).unsqueeze(-2)).flatten(-2)
 
 
-def _regressor_cpu(xn, centers, widths, order: int) -> Tensor:
+def _regressor_cpu(xn, centers, widths, order: int, *, as_numpy: bool = False) -> Tensor:
     """:func:`_regressor` (normalize=False) for float CPU arrays xn (n, r), centers and widths (u, r)
     given as NumPy arrays, with the elementwise steps in NumPy and the two steps whose rounding is
     torch's own (the sum over the inputs and exp) in torch on the same layout: the same bits as
@@ -136,8 +136,9 @@ def _regressor_cpu(xn, centers, widths, order: int) -> Tensor:
         terms[:, 1:] = xn
     else:
         terms = _np.ones((xn.shape[0], 1), dtype=xn.dtype)
-    return torch.from_numpy((phi[:, :, None] * terms[:, None, :]).reshape(xn.shape[0], -1 if xn.shape[0] else
-                                                                          centers.shape[0] * terms.shape[1]))
+    out = (phi[:, :, None] * terms[:, None, :]).reshape(xn.shape[0], -1 if xn.shape[0] else
+                                                         centers.shape[0] * terms.shape[1])
+    return out if as_numpy else torch.from_numpy(out)
 
 
 def gfnn_forward(

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from .gfnn import _MATMUL_PAIRS, GFNN, ResizeEvent, _regressor, _regressor_cpu
-from .linalg import ERR_METHODS, LSTSQ, rls_grow, rls_shrink, rls_update_
+from .linalg import ERR_METHODS, LSTSQ, _err_cholesky_of, rls_grow, rls_shrink, rls_update_
 
 __all__ = [
     "CASES",
@@ -326,6 +326,32 @@ def case_counts(history: Sequence[StepRecord]) -> dict[str, int]:
 
 
 # ---------------------------------------------------------------------------------------------- learner
+def _snapshot(tensors: Sequence[Tensor]) -> tuple:
+    """The values of tensors, to tell later whether they changed without a version bump (an edit through
+    ``.data``): for contiguous CPU floats a NumPy view of the tensor and its bytes now (cheap to compare),
+    else a clone. Compare with :func:`_snapshot_same` only while the tensors are the same objects with the
+    same storage (the caller's key)."""
+    out = []
+    for t in tensors:
+        if t.is_cpu and t.dtype in (torch.float32, torch.float64) and t.is_contiguous():
+            v = t.detach().numpy()
+            out.append((v, v.tobytes()))
+        else:
+            out.append((None, t.detach().clone()))
+    return tuple(out)
+
+
+def _snapshot_same(snap: tuple, tensors: Sequence[Tensor]) -> bool:
+    """Whether tensors hold the values of their :func:`_snapshot` (bit for bit for the viewed ones)."""
+    for (view, value), t in zip(snap, tensors):
+        if view is not None:
+            if view.tobytes() != value:
+                return False
+        elif not torch.equal(value, t.detach()):
+            return False
+    return True
+
+
 class _Arrays(NamedTuple):
     key: tuple
     xp: Any  # numpy (views of CPU tensors) or torch
@@ -578,8 +604,9 @@ class GFNNLearner:
         version, storage) and the sample store."""
         m = self.model
         b = m._buffers
-        tensors = (m._parameters["centers"], b["widths"], b["input_offset"], b["input_scale"])
-        return tuple((t, t._version, t.data_ptr()) for t in tensors) + ((self._x, self._x.data_ptr()),)
+        c, w, o, sc, x = m._parameters["centers"], b["widths"], b["input_offset"], b["input_scale"], self._x
+        return ((c, c._version, c.data_ptr()), (w, w._version, w.data_ptr()), (o, o._version, o.data_ptr()),
+                (sc, sc._version, sc.data_ptr()), (x, x.data_ptr()))
 
     def _window_valid(self) -> bool:
         """Whether the kept Phi can be brought up to date (rules and scaling unchanged since, at most
@@ -590,7 +617,7 @@ class GFNNLearner:
         key = self._window_key()
         if len(c[0]) != len(key) or not all(a[0] is b[0] and a[1:] == b[1:] for a, b in zip(c[0], key)):
             return False
-        if not all(torch.equal(a, b.detach()) for a, b in zip(c[3], self._premises())):
+        if not _snapshot_same(c[3], self._premises()):
             return False
         stale = self.num_seen - c[1]
         n = self._count
@@ -600,17 +627,33 @@ class GFNNLearner:
             return False
         return n * self.model.num_rules < _MATMUL_PAIRS  # (the full computation's branch, row by row)
 
-    def _part_regressor(self, X: Tensor, rules: slice) -> Tensor:
-        """Phi of raw stored samples X (n, r) for the rules ``rules``, as GFNN.regressor computes it (the
-        NumPy variant on CPU floats: the same bits)."""
+    def _part_regressor(self, rows: slice, rules: slice):
+        """Phi of the stored samples ``rows`` (of the store ``_x``) for the rules ``rules``, as
+        GFNN.regressor computes it: a NumPy array on CPU floats (the NumPy variant of the regressor: the
+        same bits), else a tensor."""
         m = self.model
         b = m._buffers
-        C, S = m._parameters["centers"][rules], m._sync_widths()[rules]
-        off, sc = b["input_offset"], b["input_scale"]
+        S = m._sync_widths()
+        X = self._x
         if X.is_cpu and X.dtype in (torch.float32, torch.float64) and not m.normalize:
-            xn = (X.numpy() - off.numpy()) / sc.numpy()
-            return _regressor_cpu(xn, C.detach().numpy(), S.numpy(), m.order)
-        return _regressor((X - off) / sc, C.detach(), S, m.order, m.normalize)
+            A = self._arrays() if self._use_numpy else None  # (its NumPy views: no conversions per call)
+            if A is None:
+                A = _Arrays(None, np, b["input_offset"].numpy(), b["input_scale"].numpy(),
+                            m._parameters["centers"].detach().numpy(), S.numpy(), None, None, X.numpy(), None,
+                            None)
+            xn = (A.Xw[rows] - A.off) / A.sc
+            return _regressor_cpu(xn, A.C[rules], A.S[rules], m.order, as_numpy=True)
+        off, sc = b["input_offset"], b["input_scale"]
+        return _regressor((X[rows] - off) / sc, m._parameters["centers"][rules].detach(), S[rules], m.order,
+                          m.normalize)
+
+    @staticmethod
+    def _write(Phi: Tensor, index, value) -> None:
+        """Phi[index] = value (value a NumPy array from :meth:`_part_regressor`, or a tensor)."""
+        if isinstance(value, np.ndarray):
+            Phi.numpy()[index] = value  # (a copy either way; NumPy's is cheaper on a few rows)
+        else:
+            Phi[index] = value
 
     def _premises(self) -> tuple:
         m = self.model
@@ -620,8 +663,7 @@ class GFNNLearner:
     def _window_set(self, seen: int, Phi: Tensor) -> None:
         """Keep Phi, current as of sample ``seen``, with its key and a copy of the premises' values (an edit
         that bypasses the version counters, e.g. through ``.data``, is caught by the values)."""
-        snap = tuple(t.detach().clone() for t in self._premises())
-        self._phi_window = (self._window_key(), seen, Phi, snap)
+        self._phi_window = (self._window_key(), seen, Phi, _snapshot(self._premises()))
 
     def _window_keep(self, Phi: Tensor) -> None:
         self._window_set(self.num_seen, Phi)
@@ -652,7 +694,7 @@ class GFNNLearner:
         first = last - stale + 1
         everyone = slice(None)
         for a, b in ((first, last + 1),) if first >= 0 else ((0, last + 1), (n + first, n)):
-            Phi[a:b] = self._part_regressor(X[a:b], everyone)
+            self._write(Phi, slice(a, b), self._part_regressor(slice(a, b), everyone))
         self._window_keep(Phi)
         return Phi
 
@@ -667,7 +709,8 @@ class GFNNLearner:
         p = m.num_terms
         Phi = c[2]  # in place: no one else holds it (the ERR took a transposed copy)
         # (rows stored since Phi was last current, if any, are recomputed when it is read)
-        Phi[:, J * p:(J + 1) * p] = self._part_regressor(self._x[: Phi.shape[0]], slice(J, J + 1))
+        self._write(Phi, (slice(None), slice(J * p, (J + 1) * p)),
+                    self._part_regressor(slice(0, Phi.shape[0]), slice(J, J + 1)))
         self._window_set(c[1], Phi)
 
     def _window_added(self, valid: bool, num: int) -> None:
@@ -679,7 +722,8 @@ class GFNNLearner:
             self._phi_window = None
             return
         Phi = c[2]
-        new = self._part_regressor(self._x[: Phi.shape[0]], slice(m.num_rules - num, None))
+        new = self._part_regressor(slice(0, Phi.shape[0]), slice(m.num_rules - num, None))
+        new = torch.from_numpy(new) if isinstance(new, np.ndarray) else new
         self._window_set(c[1], torch.cat([Phi, new], dim=1))
 
     def _window_removed(self, valid: bool, keep: Tensor) -> None:
@@ -698,12 +742,25 @@ class GFNNLearner:
         m = self.model
         X, T = self._data()
         u, p = m.num_rules, m.num_terms
-        # term-major columns t*u + j (GFNN.term_major_permutation), as a transposed copy of the cache
-        H = self._window_regressor().view(-1, u, p).transpose(1, 2).reshape(-1, p * u)
+        Phi = self._window_regressor()
         tol = self.config.err_tol
         if underdetermined:
-            tol = max(tol, math.sqrt(torch.finfo(H.dtype).eps))
-        err = ERR_METHODS[self.config.err_method](H, T, tol=tol)  # (p*u, s), row t*u + j
+            tol = max(tol, math.sqrt(torch.finfo(Phi.dtype).eps))
+        n, s = Phi.shape[0], T.shape[1]
+        if (self.config.err_method == "cholesky" and Phi.is_cpu and Phi.dtype in (torch.float32, torch.float64)
+                and T.dtype == Phi.dtype and not Phi.requires_grad and n >= p * u + s):
+            # [H T] in one buffer (torch's allocation, filled through NumPy): the values and layout of
+            # err_cholesky's concatenation of the term-major copy of H and T, without the two copies
+            A = Phi.new_empty(n, p * u + s)
+            An = A.numpy()
+            Hv = An[:, : p * u].reshape(n, p, u)  # (a view: the column axis split into (term, rule))
+            np.copyto(Hv, Phi.numpy().reshape(n, u, p).transpose(0, 2, 1))
+            An[:, p * u:] = T.numpy()
+            err = _err_cholesky_of(A, p * u, T, tol)
+        else:
+            # term-major columns t*u + j (GFNN.term_major_permutation), as a transposed copy of the cache
+            H = Phi.view(-1, u, p).transpose(1, 2).reshape(-1, p * u)
+            err = ERR_METHODS[self.config.err_method](H, T, tol=tol)  # (p*u, s), row t*u + j
         err = err.view(p, u, -1).transpose(0, 1)
         if underdetermined:
             err = torch.nan_to_num(err, nan=0.0)
@@ -739,10 +796,20 @@ class GFNNLearner:
             mask = torch.ones(r, dtype=torch.bool, device=m.centers.device)
         if not bool(mask.any()):
             return False
-        w = m.widths[J].clone()
+        S = m.widths
         valid = self._window_valid()
-        m.widths[J] = torch.where(mask, (w * k_w).clamp_min(cfg.min_width), w)
-        changed = bool((m.widths[J] != w).any())
+        if S.is_cpu and S.dtype in (torch.float32, torch.float64) and S.is_contiguous():
+            # the row in NumPy (the same products, maximum and selection), written back through torch (so
+            # that the buffer's version counter moves: log_widths and every cache keyed on it follow)
+            w = S.numpy()[J].copy()
+            new = np.where(mask.numpy(), np.maximum(w * k_w, cfg.min_width), w)
+            S[J] = torch.from_numpy(new)
+            m._sync_widths()  # (log_widths follows now, as the original's re-read of m.widths made it)
+            changed = bool((new != w).any())
+        else:
+            w = S[J].clone()
+            S[J] = torch.where(mask, (w * k_w).clamp_min(cfg.min_width), w)
+            changed = bool((S[J] != w).any())
         if changed and valid:
             self._update_window_rule(J)
         return changed
@@ -760,13 +827,24 @@ class GFNNLearner:
         X, T = self._data()
         Phi = self._window_regressor()
         G = Phi.T @ Phi
-        G.diagonal().add_(1.0 / self.config.rls_p0)
+        cpu = G.is_cpu and G.dtype in (torch.float32, torch.float64) and not G.requires_grad
+        if cpu:  # the elementwise steps in NumPy (the same IEEE operations), on tensors of torch's allocation
+            G.numpy().reshape(-1)[:: G.shape[0] + 1] += 1.0 / self.config.rls_p0
+        else:
+            G.diagonal().add_(1.0 / self.config.rls_p0)
         L, info = torch.linalg.cholesky_ex(G)
         if int(info) == 0:
             P = torch.cholesky_inverse(L)
         else:  # numerically indefinite (huge raw inputs): the pseudo-inverse
             P = torch.linalg.pinv(G, hermitian=True)
-        P = (P + P.T) / 2
+        if cpu and P.is_contiguous():
+            Q = torch.empty_like(P)
+            Pn, Qn = P.numpy(), Q.numpy()
+            np.add(Pn, Pn.T, out=Qn)
+            np.divide(Qn, 2, out=Qn)
+            P = Q
+        else:
+            P = (P + P.T) / 2
         W = P @ (Phi.T @ T)
         self.P = P
         m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))

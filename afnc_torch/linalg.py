@@ -295,6 +295,22 @@ def err_cholesky(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     L, info = torch.linalg.cholesky_ex(G)
     if G.is_cpu and not G.requires_grad:  # the same elementwise arithmetic in NumPy (small-op speed)
         return _err_cholesky_numpy(H, Tm, G, L, int(info), tol, vec)
+    return _err_cholesky_rest(H, T, Tm, G, L, info, tol, vec)
+
+
+def _err_cholesky_of(A: Tensor, M: int, Tm: Tensor, tol: float) -> Tensor:
+    """:func:`err_cholesky` of H = A[:, :M] and T = Tm = A[:, M:] given A = [H T] (N, M + s) itself, a CPU
+    float tensor with N >= M + s and 2-D targets (the learner builds A in place of the two copies of its
+    term-major H and the concatenation; A must hold exactly the values of ``torch.cat([H, Tm], 1)``, laid
+    out as a contiguous tensor of torch's allocation, so the Gram product is the same call on the same
+    memory layout). No input checks."""
+    G = A.T @ A
+    L, info = torch.linalg.cholesky_ex(G)
+    return _err_cholesky_numpy(None, Tm, G, L, int(info), tol, False, A=A, M=M)
+
+
+def _err_cholesky_rest(H, T, Tm, G, L, info, tol, vec):
+    M = H.shape[1]
     hh = G.diagonal()[:M]
     rkk = L.diagonal()[:M].square()
     if int(info) != 0 or not bool((rkk >= 1e-8 * hh).all()):
@@ -307,18 +323,26 @@ def err_cholesky(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     return err.squeeze(1) if vec else err
 
 
-def _err_cholesky_numpy(H: Tensor, Tm: Tensor, G: Tensor, L: Tensor, info: int, tol: float,
-                        vec: bool) -> Tensor:
+def _err_cholesky_numpy(H: Tensor | None, Tm: Tensor, G: Tensor, L: Tensor, info: int, tol: float,
+                        vec: bool, *, A: Tensor | None = None, M: int | None = None) -> Tensor:
     """The rest of :func:`err_cholesky` on CPU tensors, elementwise in NumPy (each operation the same
-    IEEE operation as torch's, so the same bits; the one reduction, T_oᵀT_o, stays in torch)."""
-    M = H.shape[1]
+    IEEE operation as torch's, so the same bits; the one reduction, T_oᵀT_o, stays in torch). H None:
+    H = A[:, :M] (a contiguous copy where the Householder fallback needs it)."""
+    if H is None:
+        def fallback():
+            return err_householder(A[:, :M].contiguous(), Tm, tol=tol)
+    else:
+        M = H.shape[1]
+
+        def fallback():
+            return err_householder(H, Tm.squeeze(1) if vec else Tm, tol=tol)
     if info != 0:
-        return err_householder(H, Tm.squeeze(1) if vec else Tm, tol=tol)
+        return fallback()
     Gn, Ln = G.numpy(), L.numpy()
     hh = np.diagonal(Gn)[:M]
     rkk = np.square(np.diagonal(Ln)[:M])
     if not (rkk >= 1e-8 * hh).all():
-        return err_householder(H, Tm.squeeze(1) if vec else Tm, tol=tol)
+        return fallback()
     tt = Tm.square().sum(dim=0).numpy()
     err = np.ascontiguousarray(np.square(Ln[M:, :M]).T)  # R[:M, M:] = L[M:, :M]^T
     err /= tt[None, :]
