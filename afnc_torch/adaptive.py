@@ -550,10 +550,10 @@ class AdaptiveLaw(Optimizer):
                     np.copyto(Wn, W_new)  # (W is p's storage when p is contiguous)
                     if W.data_ptr() != p.data_ptr():
                         p.detach().copy_(W.view(u, pp, s))
-                    cn = self._numpy_view(counts)
+                    cn = counts.numpy()
                     for j, c in enumerate(cases):
                         cn[c, j] += 1
-                    case = torch.tensor(cases, dtype=torch.long)
+                    case = torch.from_numpy(np.array(cases, dtype=np.int64))  # (torch.tensor(list): 3x slower)
                 else:
                     res = projected_step(W, st["bound"], G.detach(), dt)
                     p.detach().copy_(res.weight.view(u, pp, s))
@@ -561,19 +561,6 @@ class AdaptiveLaw(Optimizer):
                     counts[case.to(counts.device), torch.arange(s, device=counts.device)] += 1
                 st["step"] += 1
         return case
-
-    def _numpy_view(self, t: Tensor) -> np.ndarray:
-        """``t.numpy()`` of a CPU tensor, kept across calls while ``t`` keeps its storage and shape (the
-        case counts, incremented at every step: a view costs as much as a small NumPy operation)."""
-        views = self.__dict__.get("_views")
-        if views is None or len(views) > 64:
-            views = self.__dict__["_views"] = {}
-        e = views.get(id(t))
-        if e is not None and e[0] is t and e[1] == t.data_ptr() and e[2] == t.shape:
-            return e[3]
-        v = t.numpy()
-        views[id(t)] = (t, t.data_ptr(), t.shape, v)
-        return v
 
     @staticmethod
     def _check_step_inputs(regressor, error, N: int, PB: Tensor) -> None:

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .adaptive import AdaptiveLaw
+from .adaptive import AdaptiveLaw, _einsum
 from .gfnn import _MATMUL_PAIRS, GFNN, _no_grad, _regressor_cpu
 from .learning import GFNNConfig, GFNNLearner
 from .lyapunov import companion_matrix, input_matrix, lyap
@@ -111,7 +111,7 @@ class Controller(nn.Module):
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols",
-        "_counts_view",
+        "_counts_view", "_zd_view",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -338,19 +338,17 @@ class Supervisor:
         return 1.0
 
 
-def _desired_regressor(net: GFNN, zd: Tensor) -> Tensor | None:
+def _desired_regressor(net: GFNN, zd: Tensor, x: np.ndarray) -> Tensor | None:
     """Phi(z_bar_d) (n, N) of desired-trajectory rows zd (n, r) with subnormal entries (< 1e-150) zeroed,
     as ``net.regressor(zd).masked_fill(|.| < 1e-150, 0)`` computes it, through the NumPy variant of the
     regressor (the same bits, :func:`~afnc_torch.gfnn._regressor_cpu`) for float CPU tensors below the
-    matrix-product branch; None where that does not apply (the caller takes ``net.regressor``)."""
+    matrix-product branch; None where that does not apply (the caller takes ``net.regressor``). ``x``: the
+    rows as a NumPy array, known finite."""
     c = net._parameters["centers"]
     if (not (zd.is_cpu and zd.dtype in (torch.float32, torch.float64) and zd.dtype == c.dtype)
             or net.normalize or zd.ndim != 2 or zd.shape[1] != net.in_features
             or zd.shape[0] * c.shape[0] >= _MATMUL_PAIRS or c.requires_grad and torch.is_grad_enabled()):
         return None
-    x = zd.numpy()
-    if not np.isfinite(x).all():
-        return None  # (net.regressor raises its error)
     b = net._buffers
     xn = (x - b["input_offset"].numpy()) / b["input_scale"].numpy()
     phi = _regressor_cpu(xn, c.detach().numpy(), net._sync_widths().numpy(), net.order)
@@ -392,6 +390,7 @@ class _AdaptiveNetworkController(Controller):
         self._PB_cols: list | None = None
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
         self._counts_view: tuple | None = None  # (law_cases, its NumPy view)
+        self._zd_view: tuple | None = None  # (the desired trajectory, its NumPy view or None)
         self._last_case: Tensor | None = None  # case of eq. (17) per output at the last law step
         self._ff_limit: Tensor | None = None  # (m,) saturation of the learned feed-forward (None: none)
         self.guard: Supervisor | None = None  # the envelope supervisor (AFNC), None: none
@@ -438,13 +437,21 @@ class _AdaptiveNetworkController(Controller):
         """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps."""
         net = self.policy
         b = net._buffers  # (direct access: Module.__getattr__ is slow once per block)
-        key = tuple((t, t._version) for t in (net._parameters["centers"], net._sync_widths(),
-                                              b["input_offset"], b["input_scale"]))
+        t0, t1, t2, t3 = net._parameters["centers"], net._sync_widths(), b["input_offset"], b["input_scale"]
+        key = (t0, t1, t2, t3, t0._version, t1._version, t2._version, t3._version)
+        old = self._phi_key
         c = self._phi_cache
-        if (c is None or k < self._phi_c0 or k + n > self._phi_c0 + c.shape[0]
-                or any(a is not b or u != v for (a, u), (b, v) in zip(key, self._phi_key))):
-            zd = self._zd[k:k + max(n, self.regressor_chunk)]
-            phi = _desired_regressor(net, zd)
+        if (c is None or k < self._phi_c0 or k + n > self._phi_c0 + c.shape[0] or len(old) != 8
+                or not (t0 is old[0] and t1 is old[1] and t2 is old[2] and t3 is old[3])
+                or key[4:] != old[4:]):
+            rows = slice(k, k + max(n, self.regressor_chunk))
+            zd = self._zd[rows]
+            zv = self._zd_view
+            if zv is None or zv[0] is not self._zd:  # the desired trajectory as NumPy, checked once a run
+                z = self._zd
+                ok = z.is_cpu and z.dtype in (torch.float32, torch.float64) and z.ndim == 2
+                zv = self._zd_view = (z, z.numpy() if ok and bool(np.isfinite(z.numpy()).all()) else None)
+            phi = None if zv[1] is None else _desired_regressor(net, zd, zv[1][rows])
             if phi is None:
                 phi = net.regressor(zd)
                 # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
@@ -508,9 +515,13 @@ class _AdaptiveNetworkController(Controller):
         else:
             R = self._R[:n]
         G = phi.t() @ R
-        if G.is_cpu and G.dtype == torch.float64:  # the scaling in NumPy (the same products), and the law
-            G = G.numpy()                           # takes the NumPy array as it is
-        rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
+        if G.is_cpu and G.dtype == torch.float64:
+            # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the NumPy
+            # array it reads (no conversion there)
+            rate = torch.empty_like(G).numpy()
+            np.multiply(self.kappa / n, G.numpy(), out=rate)
+        else:
+            rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
         case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
         counts = self._counts_view
         if counts is None or counts[0] is not self.law_cases:
@@ -524,11 +535,11 @@ class _AdaptiveNetworkController(Controller):
         return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
 
     def weight_norms(self) -> Tensor:
-        """||w_i|| (m,) of the controller's W."""
+        """||w_i|| (m,) of the controller's W (a new tensor)."""
         W = self.policy.weight.detach()
         if W.device.type == "cpu":  # once per block: NumPy's small-array call is ~4x cheaper than torch's
-            w = W.numpy().reshape(-1, self.m)
-            return torch.from_numpy(np.sqrt(np.einsum("ns,ns->s", w, w)))
+            w = W.numpy().reshape(-1, self.m)  # (np.einsum's C routine without its wrapper: the same sums)
+            return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
         return W.flatten(0, 1).norm(dim=0)
 
     def stats(self) -> dict[str, Any]:
@@ -536,7 +547,7 @@ class _AdaptiveNetworkController(Controller):
         bound = st["bound"] if st else torch.full((self.m,), float("nan"))
         case = self._last_case if self._last_case is not None else torch.full((self.m,), -1, dtype=torch.long)
         self._last_case = None
-        return {"rules": self.policy.num_rules, "w_norm": self.weight_norms().clone(), "bound": bound.clone(),
+        return {"rules": self.policy.num_rules, "w_norm": self.weight_norms(), "bound": bound.clone(),
                 "law_case": case}
 
     def num_parameters(self) -> int:

@@ -661,7 +661,7 @@ class GFNN(nn.Module):
         self._optimizers[:] = [h for h in self._optimizers if h[1]() is not None]
         return [h[1]() for h in self._optimizers]
 
-    @torch.no_grad()
+    @_no_grad
     def _remap_optimizers(self, event: ResizeEvent) -> None:
         """Before a structure edit: remap tracked optimisers' state rows (see :meth:`track_optimizer`) and
         note the edit for the untracked-optimiser check."""

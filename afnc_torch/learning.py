@@ -456,7 +456,7 @@ class GFNNLearner:
         c = self.model._parameters["centers"]  # direct access: Module.__getattr__ is slow in a 1 kHz loop
         dtype, device = c.dtype, c.device
         if isinstance(value, Tensor):
-            v = value.detach()
+            v = value.detach() if value.requires_grad else value  # (read only here: no alias is written)
             if v.dtype != dtype or v.device != device:
                 v = v.to(dtype=dtype, device=device)
         else:
@@ -469,7 +469,10 @@ class GFNNLearner:
             v = v.reshape(1)
         if v.shape != (n,):
             raise ValueError(f"{name} must have shape ({n},), got {tuple(v.shape)}")
-        finite = np.isfinite(v.numpy()).all() if v.device.type == "cpu" else torch.isfinite(v).all()
+        if v.is_cpu:  # a few values: Python's test on the list is cheaper than a NumPy view and reduction
+            finite = all(map(math.isfinite, v.tolist())) if n <= 64 else np.isfinite(v.numpy()).all()
+        else:
+            finite = torch.isfinite(v).all()
         if not bool(finite):
             raise ValueError(f"{name} contains NaN or inf")
         return v

@@ -20,6 +20,7 @@ import math
 import time
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -344,6 +345,7 @@ def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
     """The loop of :func:`_run` for one plant in Python floats (see ``simulate(float_path=...)``): fills
     ``states``/``torques`` (T, 1, ...) and returns (k_end, diverged_at, stopped_at_step or None)."""
     dtype = states.dtype
+    npdtype = torch.empty(0, dtype=dtype).numpy().dtype
     x = state[0].tolist()
     xs, us = [], []
     k_end, diverged, stopped = T, None, None
@@ -357,9 +359,11 @@ def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
         tau = act(k, x)
         if needs_update(k):
             qdd = None  # (tensors only where the controller learns or adapts)
+            # (tensors through NumPy: the same float64 values, a third of torch.tensor's cost on a list)
             if controller.needs_acceleration(k):
-                qdd = torch.tensor([acceleration(x, tau, t)], dtype=dtype)
-            controller.update(k, torch.tensor([x], dtype=dtype), torch.tensor([tau], dtype=dtype), qdd)
+                qdd = torch.from_numpy(np.array([acceleration(x, tau, t)], dtype=npdtype))
+            controller.update(k, torch.from_numpy(np.array([x], dtype=npdtype)),
+                              torch.from_numpy(np.array([tau], dtype=npdtype)), qdd)
         xs.extend(x)  # flat lists: one object for the garbage collector to scan, not one per step
         us.extend(tau)
         try:
