@@ -440,7 +440,7 @@ class AdaptiveLaw(Optimizer):
 
     @_no_grad
     def _on_resize(self, network, event) -> None:
-        p = network.weight
+        p = network._parameters["weight"]
         st = self.state.get(p)
         if not st:
             return
@@ -461,8 +461,9 @@ class AdaptiveLaw(Optimizer):
 
     def _group_of(self, p: Tensor) -> dict:
         for g in self.param_groups:
-            if any(q is p for q in g["params"]):
-                return g
+            for q in g["params"]:
+                if q is p:
+                    return g
         raise ValueError("tensor is not a parameter of this AdaptiveLaw")  # pragma: no cover
 
     @_no_grad
@@ -470,8 +471,10 @@ class AdaptiveLaw(Optimizer):
         st = self.state[p]
         w = p.detach()
         st["w0"] = w.clone()
-        # (the kernel of Tensor.norm(dim=0), without torch.functional.norm's Python dispatch)
-        st["bound"] = margin * torch.linalg.vector_norm(w.flatten(0, 1), 2, 0)
+        # (the kernel of Tensor.norm(dim=0), without torch.functional.norm's Python dispatch; times a margin
+        # of 1 is the norm itself, bit for bit)
+        norm = torch.linalg.vector_norm(w.flatten(0, 1), 2, 0)
+        st["bound"] = norm if margin == 1.0 else margin * norm
         if "step" not in st:
             st["step"] = 0
         if "case_counts" not in st:

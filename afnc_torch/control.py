@@ -332,7 +332,9 @@ class Supervisor:
         on (the first step where V exceeds the limit, or is not finite)."""
         if self.trip_time is not None:
             return 0.0
-        if not self.value(e) <= self.limit(t):
+        # (value(e) and limit(t), inline: once per control step)
+        v = sum(map(mul, e, [sum(map(mul, row, e)) for row in self.P]))
+        if not v <= (self.v_early if t < self.armed_from else self.v_late):
             self.trip_time = t
             return 0.0
         return 1.0
@@ -485,23 +487,32 @@ class _AdaptiveNetworkController(Controller):
         return ff + e @ self.pd_gain_T
 
     def act_float(self, k: int, state: list[float]) -> list[float]:
-        if k - self._k0 >= self.update_every or k < self._k0 or self._k0 < 0:
+        # (the arithmetic of _float_error and _float_torque, with the float copies and attributes read
+        # once into locals: this runs at every control step)
+        k0 = self._k0
+        if k - k0 >= self.update_every or k < k0 or k0 < 0:
             self._block(k)
-        e = self._float_error(k, state)
+            k0 = self._k0
+        xd = self._xd_rows
+        e = self._float_error(k, state) if xd is None else list(map(sub, xd[k], state))
         if self.adapt and self._phi is not None:
-            if self._R_rows is None:
-                self._R_rows = []
-            if self._PB_cols is None:
-                self._PB_cols = self.PB.t().tolist()  # (m, m*n), once per run
-            self._R_rows.append([sum(map(mul, col, e)) for col in self._PB_cols])
-        if self._ff_rows is None:
-            self._ff_rows = self._ff.tolist()
-        ff = self._ff_rows[k - self._k0]
-        if self.guard is not None:
-            alpha = self.guard.alpha(k * self.dt, e)
+            rows = self._R_rows
+            if rows is None:
+                rows = self._R_rows = []
+            cols = self._PB_cols
+            if cols is None:
+                cols = self._PB_cols = self.PB.t().tolist()  # (m, m*n), once per run
+            rows.append([sum(map(mul, col, e)) for col in cols])
+        ffr = self._ff_rows
+        if ffr is None:
+            ffr = self._ff_rows = self._ff.tolist()
+        ff = ffr[k - k0]
+        guard = self.guard
+        if guard is not None:
+            alpha = guard.alpha(k * self.dt, e)
             if alpha != 1.0:
                 ff = [f * alpha for f in ff]
-        return self._float_torque(e, ff)
+        return list(map(add, ff, [sum(map(mul, row, e)) for row in self._gain_rows]))
 
     def _adapt_block(self, k: int) -> None:
         """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
@@ -813,9 +824,9 @@ class AFNC(_AdaptiveNetworkController):
             raise ValueError(f"the AFNC controls one plant (B = 1), got a state of batch {state.shape[0]}")
         return super().act(k, state)
 
-    def act_float(self, k: int, state: list[float]) -> list[float]:
-        # defined here because act is (the B = 1 check): supports_float_path pairs the two by class
-        return super().act_float(k, state)
+    # defined here because act is (the B = 1 check): supports_float_path pairs the two by class (the base's
+    # function itself, without a call through super() at every step)
+    act_float = _AdaptiveNetworkController.act_float
 
     def needs_update(self, k: int) -> bool:
         # the finite-difference reading keeps the previous step's state: every step then
