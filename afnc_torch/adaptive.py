@@ -556,7 +556,7 @@ class AdaptiveLaw(Optimizer):
                     cn = counts.numpy()
                     for j, c in enumerate(cases):
                         cn[c, j] += 1
-                    case = torch.from_numpy(np.array(cases, dtype=np.int64))  # (torch.tensor(list): 3x slower)
+                    case = torch.from_numpy(np.array(cases, dtype=np.int64))  # (torch.tensor: 3x slower)
                 else:
                     res = projected_step(W, st["bound"], G.detach(), dt)
                     p.detach().copy_(res.weight.view(u, pp, s))

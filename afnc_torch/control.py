@@ -526,7 +526,7 @@ class _AdaptiveNetworkController(Controller):
         else:
             R = self._R[:n]
         G = phi.t() @ R
-        if G.is_cpu and G.dtype == torch.float64:
+        if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
             # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the NumPy
             # array it reads (no conversion there)
             rate = torch.empty_like(G).numpy()
@@ -801,7 +801,7 @@ class AFNC(_AdaptiveNetworkController):
         """W(0) := the learner's estimate (structure and weights); the law records its radii."""
         law = self.law
         resets = getattr(law, "load_resets", None)
-        self.policy.copy_from(self.model)  # a "load" event: the law (attached to the policy) resets its bounds
+        self.policy.copy_from(self.model)  # a "load" event: the law (attached to the policy) resets bounds
         if resets is None or law.load_resets == resets or len(law.param_groups) != 1 \
                 or len(law.param_groups[0]["params"]) != 1:
             law.reset_bounds()  # (not reset by the event: the first sync, when the law has no state yet)

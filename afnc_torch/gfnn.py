@@ -592,8 +592,8 @@ class GFNN(nn.Module):
         mine = (mp["centers"], self._sync_widths(), mp["log_widths"], mb["input_offset"], mb["input_scale"])
         theirs = (op["centers"], other_widths, op["log_widths"], ob["input_offset"], ob["input_scale"])
         for (a, av, ak, b, bv, bk, data), x, y in zip(memo[1], mine, theirs):
-            if (x is not a or y is not b or (x._version, x.data_ptr()) != ak or (y._version, y.data_ptr()) != bk
-                    or av.tobytes() != data or bv.tobytes() != data):
+            if (x is not a or y is not b or (x._version, x.data_ptr()) != ak
+                    or (y._version, y.data_ptr()) != bk or av.tobytes() != data or bv.tobytes() != data):
                 return False
         return True
 

@@ -406,6 +406,9 @@ class GFNNLearner:
         self._arrays_cache: _Arrays | None = None
         self._phi_window: tuple | None = None  # (key, seen, Phi, premises): see _window_regressor
         self._use_numpy = True  # the CPU fast path; tests switch it off to compare with the torch path
+        # the structure edits' NumPy steps (the ERR's [H T] buffer, the refit's and the width edit's
+        # elementwise steps): the same bits as the torch steps; tests switch it off to compare
+        self._fast_edits = True
         if config.consequents == "recursive":
             self._x = torch.zeros(config.window, r, **kw)
             self._t = torch.zeros(config.window, s, **kw)
@@ -750,7 +753,8 @@ class GFNNLearner:
         if underdetermined:
             tol = max(tol, math.sqrt(torch.finfo(Phi.dtype).eps))
         n, s = Phi.shape[0], T.shape[1]
-        if (self.config.err_method == "cholesky" and Phi.is_cpu and Phi.dtype in (torch.float32, torch.float64)
+        if (self._fast_edits and self.config.err_method == "cholesky" and Phi.is_cpu
+                and Phi.dtype in (torch.float32, torch.float64)
                 and T.dtype == Phi.dtype and not Phi.requires_grad and n >= p * u + s):
             # [H T] in one buffer (torch's allocation, filled through NumPy): the values and layout of
             # err_cholesky's concatenation of the term-major copy of H and T, without the two copies
@@ -801,7 +805,7 @@ class GFNNLearner:
             return False
         S = m.widths
         valid = self._window_valid()
-        if S.is_cpu and S.dtype in (torch.float32, torch.float64) and S.is_contiguous():
+        if self._fast_edits and S.is_cpu and S.dtype in (torch.float32, torch.float64) and S.is_contiguous():
             # the row in NumPy (the same products, maximum and selection), written back through torch (so
             # that the buffer's version counter moves: log_widths and every cache keyed on it follow)
             w = S.numpy()[J].copy()
@@ -830,7 +834,8 @@ class GFNNLearner:
         X, T = self._data()
         Phi = self._window_regressor()
         G = Phi.T @ Phi
-        cpu = G.is_cpu and G.dtype in (torch.float32, torch.float64) and not G.requires_grad
+        cpu = (self._fast_edits and G.is_cpu and G.dtype in (torch.float32, torch.float64)
+               and not G.requires_grad)
         if cpu:  # the elementwise steps in NumPy (the same IEEE operations), on tensors of torch's allocation
             G.numpy().reshape(-1)[:: G.shape[0] + 1] += 1.0 / self.config.rls_p0
         else:
