@@ -527,9 +527,10 @@ class GFNNLearner:
         A = self._arrays_cache
         if A is not None and A.key == key:
             return A
-        tensors = (m.input_offset, m.input_scale, m.centers, m.widths,
-                   m.weight.data.view(-1, m.out_features), P, self._x, self._t)
-        if m.centers.device.type == "cpu" and self._use_numpy:
+        b, c = m._buffers, m._parameters["centers"]
+        tensors = (b["input_offset"], b["input_scale"], c, m._sync_widths(),
+                   m._parameters["weight"].detach().view(-1, m.out_features), P, self._x, self._t)
+        if c.device.type == "cpu" and self._use_numpy:
             views = [None if v is None else v.detach().numpy() for v in tensors]
             A = _Arrays(key, np, *views, np.ones(m.num_terms, dtype=views[0].dtype))
         else:
@@ -845,7 +846,9 @@ class GFNNLearner:
             P = torch.cholesky_inverse(L)
         else:  # numerically indefinite (huge raw inputs): the pseudo-inverse
             P = torch.linalg.pinv(G, hermitian=True)
-        if cpu and P.is_contiguous():
+        if cpu and (P.is_contiguous() or P.t().is_contiguous()):
+            # (in P's own layout: cholesky_inverse gives column-major, and torch's P + P.T follows its first
+            # operand's layout, which the later products, torch's and NumPy's, see; tested)
             Q = torch.empty_like(P)
             Pn, Qn = P.numpy(), Q.numpy()
             np.add(Pn, Pn.T, out=Qn)
@@ -854,7 +857,12 @@ class GFNNLearner:
         else:
             P = (P + P.T) / 2
         W = P @ (Phi.T @ T)
-        self.P = P
+        old = self.P
+        if (cpu and old is not None and old.shape == P.shape and old.dtype == P.dtype and old.is_cpu
+                and old.stride() == P.stride() and (old.is_contiguous() or old.t().is_contiguous())):
+            old.copy_(P)  # (in place, in the same layout: the learner's NumPy views of P stay valid)
+        else:
+            self.P = P
         m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
 
     def _fit_recursive(self, xa, ta, Phi, A: _Arrays | None) -> None:

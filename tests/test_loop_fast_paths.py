@@ -248,3 +248,17 @@ def test_supervisor_alpha_trips_exactly_where_value_exceeds_the_limit():
         assert sup.alpha(t, e) == (1.0 if sup.value(e) <= limit else 0.0)
     sup = Supervisor(torch.tensor(P), v_early=1e-9, v_late=1e-9, period=1.0)
     assert sup.alpha(0.1, [math.nan] * 4) == 0.0 and sup.trip_time == 0.1  # NaN trips
+
+
+def test_symmetrised_covariance_keeps_torchs_layout():
+    """The refit's (P + P^T) / 2 in NumPy into ``empty_like(P)`` gives torch's values and memory layout
+    for the column-major P of cholesky_inverse and for a row-major P (the later products see the layout)."""
+    g = torch.Generator().manual_seed(11)
+    M = torch.randn(9, 9, generator=g, dtype=F64)
+    L = torch.linalg.cholesky(M @ M.T + torch.eye(9, dtype=F64))
+    for P in (torch.cholesky_inverse(L), torch.cholesky_inverse(L).contiguous()):
+        ref = (P + P.T) / 2
+        Q = torch.empty_like(P)
+        np.add(P.numpy(), P.numpy().T, out=Q.numpy())
+        np.divide(Q.numpy(), 2, out=Q.numpy())
+        assert _same(Q, ref) and Q.stride() == ref.stride()
