@@ -111,7 +111,7 @@ class Controller(nn.Module):
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols",
-        "_counts_view", "_zd_view",
+        "_counts_view", "_zd_view", "syncs",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
