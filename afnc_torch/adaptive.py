@@ -182,7 +182,11 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray | list, G: np.ndarray
     on = [x >= y * (1 - tol) for x, y in zip(wn2, b2)]
     outward = [o and g > 0 for o, g in zip(on, wg)]
     coef = np.array([g / max(x, tiny) if o else 0.0 for g, x, o in zip(wg, wn2, outward)], dtype=W.dtype)
-    W_new = W + dt * (G - coef * W)
+    # W + dt (G - coef W), the same three operations in one buffer
+    W_new = np.multiply(coef, W)
+    np.subtract(G, W_new, out=W_new)
+    np.multiply(dt, W_new, out=W_new)
+    np.add(W, W_new, out=W_new)
     nn2 = _einsum("ns,ns->s", W_new, W_new).tolist()
     over = [x > y for x, y in zip(nn2, b2)]
     scale = [_ball_guard(x, b, y, n, eps, tiny)[1] for x, b, y in zip(nn2, bound, b2)]

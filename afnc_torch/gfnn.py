@@ -64,6 +64,9 @@ class ResizeEvent:
     keep: Tensor | None = None
 
 
+_LOAD_EVENTS: dict[tuple[int, int], ResizeEvent] = {}  # copy_from's "load" events by (old, new) rule count
+
+
 def _no_grad(fn: Callable) -> Callable:
     """``@torch.no_grad()`` for a function called in a 1 kHz loop: a plain call when grad mode is already
     off (a simulation runs under no_grad), without creating and entering a context object (a few
@@ -542,7 +545,10 @@ class GFNN(nn.Module):
         scaling, in this network's dtype and device; the ``weight`` Parameter object is kept and a "load"
         resize event fires (as :meth:`load_state_dict` does). ``other`` must have the same r, s, order
         and normalisation. For copies between live networks (a controller taking its learner's estimate
-        every few samples), without the checkpoint validation and snapshot of ``load_state_dict``.
+        every few samples), without the checkpoint validation and snapshot of ``load_state_dict``. When
+        the premises (centres, widths, log widths, input scaling) already hold ``other``'s values bit for
+        bit since the last copy from it (CPU floats), their tensors are kept rather than replaced by equal
+        copies, so caches keyed on them stay valid; the weights are always copied.
 
         Raises:
             ValueError: ``other`` is not a GFNN of the same kind.
@@ -562,7 +568,12 @@ class GFNN(nn.Module):
             return t.clone() if t.dtype == dtype and t.device == device else t.to(dtype=dtype, device=device)
 
         op, ob = other._parameters, other._buffers
-        ev = ResizeEvent("load", old_u, op["centers"].shape[0])
+        new_u = op["centers"].shape[0]
+        ev = _LOAD_EVENTS.get((old_u, new_u))
+        if ev is None:  # (events are frozen: one per rule-count pair serves every copy)
+            if len(_LOAD_EVENTS) > 4096:
+                _LOAD_EVENTS.clear()
+            ev = _LOAD_EVENTS.setdefault((old_u, new_u), ResizeEvent("load", old_u, new_u))
         self._remap_optimizers(ev)
         ow = other._sync_widths()  # synced with other's log_widths
         if not self._same_premises(other, ow):
