@@ -45,6 +45,8 @@ import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
 
+from .gfnn import _no_grad
+
 __all__ = [
     "AdaptiveLaw",
     "LawStep",
@@ -163,7 +165,7 @@ def projected_step(W: Tensor, bound: Tensor, G: Tensor, dt: float | Tensor) -> L
     return LawStep(W_new, case)
 
 
-def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: float):
+def _projected_step_numpy(W: np.ndarray, bound: np.ndarray | list, G: np.ndarray, dt: float):
     """:func:`projected_step` for one (N, s) weight in NumPy, the per-column logic in Python floats (the
     same formulas and cases; the column sums may round differently by an ulp). Used by
     :meth:`AdaptiveLaw.step` for CPU tensors: a NumPy operation on a few hundred values costs ~1 us
@@ -173,16 +175,21 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: f
     eps, tiny = finfo
     n = W.shape[0]
     tol = max(64 * eps, 8 * _ball_gamma(n, eps))
+    bound = bound if isinstance(bound, list) else bound.tolist()
     wn2 = _einsum("ns,ns->s", W, W).tolist()
     wg = _einsum("ns,ns->s", W, G).tolist()
-    b2 = [b * b for b in bound.tolist()]
+    b2 = [b * b for b in bound]
     on = [x >= y * (1 - tol) for x, y in zip(wn2, b2)]
     outward = [o and g > 0 for o, g in zip(on, wg)]
     coef = np.array([g / max(x, tiny) if o else 0.0 for g, x, o in zip(wg, wn2, outward)], dtype=W.dtype)
-    W_new = W + dt * (G - coef * W)
+    # W + dt (G - coef W), the same three operations in one buffer
+    W_new = np.multiply(coef, W)
+    np.subtract(G, W_new, out=W_new)
+    np.multiply(dt, W_new, out=W_new)
+    np.add(W, W_new, out=W_new)
     nn2 = _einsum("ns,ns->s", W_new, W_new).tolist()
     over = [x > y for x, y in zip(nn2, b2)]
-    scale = [_ball_guard(x, b, y, n, eps, tiny)[1] for x, b, y in zip(nn2, bound.tolist(), b2)]
+    scale = [_ball_guard(x, b, y, n, eps, tiny)[1] for x, b, y in zip(nn2, bound, b2)]
     if any(c != 1.0 for c in scale):
         W_new *= np.array(scale, dtype=W.dtype)
     case = [BOUNDARY_PROJECTED if w else BOUNDARY_INWARD if o else CLIPPED if v else INTERIOR
@@ -192,6 +199,7 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray, G: np.ndarray, dt: f
 
 _FINFO = {t: (float(np.finfo(t).eps), float(np.finfo(t).tiny)) for t in (np.float32, np.float64)}
 _NUMPY_DTYPES = (torch.float32, torch.float64)
+_NP_DTYPE = {torch.float32: np.dtype(np.float32), torch.float64: np.dtype(np.float64)}
 
 try:  # np.einsum without its Python wrapper (the same C routine: np.einsum calls it when optimize=False)
     from numpy._core.multiarray import c_einsum as _einsum
@@ -408,6 +416,9 @@ class AdaptiveLaw(Optimizer):
         PB = self._check_PB(PB, params)
         super().__init__(params, {"kappa": kappa, "PB": PB, "margin": margin})
         self._handles = []
+        #: how many "load" events of attached networks reset the bounds (a controller that copies a network
+        #: into its policy sees from it that the bounds are already those reset_bounds() would record)
+        self.load_resets = 0
         for net in networks:
             self.attach(net)
 
@@ -431,9 +442,9 @@ class AdaptiveLaw(Optimizer):
             raise ValueError("the network's weight is not a parameter of this AdaptiveLaw")
         self._handles.append(network.register_resize_hook(self._on_resize))
 
-    @torch.no_grad()
+    @_no_grad
     def _on_resize(self, network, event) -> None:
-        p = network.weight
+        p = network._parameters["weight"]
         st = self.state.get(p)
         if not st:
             return
@@ -450,26 +461,30 @@ class AdaptiveLaw(Optimizer):
             st["w0"] = st["w0"][event.keep.to(st["w0"].device)]
         else:  # "load": every rule replaced
             self._reset(p, margin)
+            self.load_resets = getattr(self, "load_resets", 0) + 1
 
     def _group_of(self, p: Tensor) -> dict:
         for g in self.param_groups:
-            if any(q is p for q in g["params"]):
-                return g
+            for q in g["params"]:
+                if q is p:
+                    return g
         raise ValueError("tensor is not a parameter of this AdaptiveLaw")  # pragma: no cover
 
-    @torch.no_grad()
+    @_no_grad
     def _reset(self, p: Tensor, margin: float) -> None:
         st = self.state[p]
         w = p.detach()
         st["w0"] = w.clone()
-        # (the kernel of Tensor.norm(dim=0), without torch.functional.norm's Python dispatch)
-        st["bound"] = margin * torch.linalg.vector_norm(w.flatten(0, 1), 2, 0)
+        # (the kernel of Tensor.norm(dim=0), without torch.functional.norm's Python dispatch; times a margin
+        # of 1 is the norm itself, bit for bit)
+        norm = torch.linalg.vector_norm(w.flatten(0, 1), 2, 0)
+        st["bound"] = norm if margin == 1.0 else margin * norm
         if "step" not in st:
             st["step"] = 0
         if "case_counts" not in st:
             st["case_counts"] = torch.zeros(4, p.shape[-1], dtype=torch.long, device=p.device)
 
-    @torch.no_grad()
+    @_no_grad
     def reset_bounds(self) -> None:
         """Record W(0) = the current weights and the radii ``margin * ||w_i(0)||`` (eq. 16).
 
@@ -515,8 +530,8 @@ class AdaptiveLaw(Optimizer):
                 if rate is None:
                     self._check_step_inputs(regressor, error, u * pp, g["PB"])
                     G = adaptive_law_rate(regressor, error, g["PB"], g["kappa"])
-                else:
-                    if not isinstance(rate, Tensor) or tuple(rate.shape) != (u * pp, s):
+                else:  # (a NumPy array too: a controller's block rate, computed in NumPy on the CPU)
+                    if not isinstance(rate, (Tensor, np.ndarray)) or tuple(rate.shape) != (u * pp, s):
                         raise ValueError(f"rate must have shape ({u * pp}, {s})")
                     G = rate
                 st = self.state[p]
@@ -528,19 +543,24 @@ class AdaptiveLaw(Optimizer):
                         f"{tuple(p.shape)}: attach() the network so the law follows its rule edits"
                     )
                 W = p.detach().view(u * pp, s) if p.is_contiguous() else p.detach().reshape(u * pp, s)
-                if G.dtype != W.dtype:
-                    G = G.to(W.dtype)
                 counts = st["case_counts"]
                 bound = st["bound"]
-                if _numpy_ok(W, G, bound, counts):
-                    W_new, cases = _projected_step_numpy(W.numpy(), bound.numpy(), G.detach().numpy(), dt)
-                    W.copy_(torch.from_numpy(W_new))  # (W is p's storage when p is contiguous)
+                npy = isinstance(G, np.ndarray)
+                if npy and not (_numpy_ok(W, W, bound, counts) and G.dtype == _NP_DTYPE[W.dtype]):
+                    G, npy = torch.from_numpy(np.ascontiguousarray(G)).to(device=W.device), False
+                if not npy and G.dtype != W.dtype:
+                    G = G.to(W.dtype)
+                if npy or _numpy_ok(W, G, bound, counts):
+                    Wn = W.numpy()
+                    W_new, cases = _projected_step_numpy(Wn, bound.tolist(), G if npy else G.detach().numpy(),
+                                                         dt)
+                    np.copyto(Wn, W_new)  # (W is p's storage when p is contiguous)
                     if W.data_ptr() != p.data_ptr():
                         p.detach().copy_(W.view(u, pp, s))
                     cn = counts.numpy()
                     for j, c in enumerate(cases):
                         cn[c, j] += 1
-                    case = torch.tensor(cases, dtype=torch.long)
+                    case = torch.from_numpy(np.array(cases, dtype=np.int64))  # (torch.tensor: 3x slower)
                 else:
                     res = projected_step(W, st["bound"], G.detach(), dt)
                     p.detach().copy_(res.weight.view(u, pp, s))

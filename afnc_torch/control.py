@@ -40,8 +40,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .adaptive import AdaptiveLaw
-from .gfnn import GFNN
+from .adaptive import AdaptiveLaw, _einsum
+from .gfnn import _MATMUL_PAIRS, GFNN, _no_grad, _regressor_cpu
 from .learning import GFNNConfig, GFNNLearner
 from .lyapunov import companion_matrix, input_matrix, lyap
 
@@ -113,6 +113,7 @@ class Controller(nn.Module):
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols",
+        "_counts_view", "_zd_view", "syncs",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -321,7 +322,8 @@ class Supervisor:
 
     def value(self, e: list[float]) -> float:
         """V = e^T P e of the error vector e (m*n floats)."""
-        return sum(ei * sum(p * ej for p, ej in zip(row, e)) for ei, row in zip(e, self.P))
+        # (the same products summed in the same order as the nested sums over zip, without generators)
+        return sum(map(mul, e, [sum(map(mul, row, e)) for row in self.P]))
 
     def limit(self, t: float) -> float:
         """The limit on V at time t: ``v_early`` before ``armed_from``, ``v_late`` from then on."""
@@ -332,10 +334,31 @@ class Supervisor:
         on (the first step where V exceeds the limit, or is not finite)."""
         if self.trip_time is not None:
             return 0.0
-        if not self.value(e) <= self.limit(t):
+        # (value(e) and limit(t), inline: once per control step)
+        v = sum(map(mul, e, [sum(map(mul, row, e)) for row in self.P]))
+        if not v <= (self.v_early if t < self.armed_from else self.v_late):
             self.trip_time = t
             return 0.0
         return 1.0
+
+
+def _desired_regressor(net: GFNN, zd: Tensor, x: np.ndarray) -> Tensor | None:
+    """Phi(z_bar_d) (n, N) of desired-trajectory rows zd (n, r) with subnormal entries (< 1e-150) zeroed,
+    as ``net.regressor(zd).masked_fill(|.| < 1e-150, 0)`` computes it, through the NumPy variant of the
+    regressor (the same bits, :func:`~afnc_torch.gfnn._regressor_cpu`) for float CPU tensors below the
+    matrix-product branch; None where that does not apply (the caller takes ``net.regressor``). ``x``: the
+    rows as a NumPy array, known finite."""
+    c = net._parameters["centers"]
+    if (not (zd.is_cpu and zd.dtype in (torch.float32, torch.float64) and zd.dtype == c.dtype)
+            or net.normalize or zd.ndim != 2 or zd.shape[1] != net.in_features
+            or zd.shape[0] * c.shape[0] >= _MATMUL_PAIRS or c.requires_grad and torch.is_grad_enabled()):
+        return None
+    b = net._buffers
+    xn = (x - b["input_offset"].numpy()) / b["input_scale"].numpy()
+    phi = _regressor_cpu(xn, c.detach().numpy(), net._sync_widths().numpy(), net.order)
+    a = phi.numpy()
+    a[np.abs(a) < 1e-150] = 0.0
+    return phi
 
 
 class _AdaptiveNetworkController(Controller):
@@ -370,6 +393,8 @@ class _AdaptiveNetworkController(Controller):
         self._ff_rows: list | None = None
         self._PB_cols: list | None = None
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
+        self._counts_view: tuple | None = None  # (law_cases, its NumPy view)
+        self._zd_view: tuple | None = None  # (the desired trajectory, its NumPy view or None)
         self._last_case: Tensor | None = None  # case of eq. (17) per output at the last law step
         self._ff_limit: Tensor | None = None  # (m,) saturation of the learned feed-forward (None: none)
         self.guard: Supervisor | None = None  # the envelope supervisor (AFNC), None: none
@@ -415,13 +440,27 @@ class _AdaptiveNetworkController(Controller):
     def _regressor_rows(self, k: int, n: int) -> Tensor:
         """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps."""
         net = self.policy
-        key = tuple((t, t._version) for t in (net.centers, net.widths, net.input_offset, net.input_scale))
+        b = net._buffers  # (direct access: Module.__getattr__ is slow once per block)
+        t0, t1, t2, t3 = net._parameters["centers"], net._sync_widths(), b["input_offset"], b["input_scale"]
+        key = (t0, t1, t2, t3, t0._version, t1._version, t2._version, t3._version)
+        old = self._phi_key
         c = self._phi_cache
-        if (c is None or k < self._phi_c0 or k + n > self._phi_c0 + c.shape[0]
-                or any(a is not b or u != v for (a, u), (b, v) in zip(key, self._phi_key))):
-            phi = net.regressor(self._zd[k:k + max(n, self.regressor_chunk)])
-            # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
-            self._phi_cache = c = phi.masked_fill(phi.abs() < 1e-150, 0.0)
+        if (c is None or k < self._phi_c0 or k + n > self._phi_c0 + c.shape[0] or len(old) != 8
+                or not (t0 is old[0] and t1 is old[1] and t2 is old[2] and t3 is old[3])
+                or key[4:] != old[4:]):
+            rows = slice(k, k + max(n, self.regressor_chunk))
+            zd = self._zd[rows]
+            zv = self._zd_view
+            if zv is None or zv[0] is not self._zd:  # the desired trajectory as NumPy, checked once a run
+                z = self._zd
+                ok = z.is_cpu and z.dtype in (torch.float32, torch.float64) and z.ndim == 2
+                zv = self._zd_view = (z, z.numpy() if ok and bool(np.isfinite(z.numpy()).all()) else None)
+            phi = None if zv[1] is None else _desired_regressor(net, zd, zv[1][rows])
+            if phi is None:
+                phi = net.regressor(zd)
+                # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
+                phi = phi.masked_fill(phi.abs() < 1e-150, 0.0)
+            self._phi_cache = c = phi
             self._phi_c0, self._phi_key = k, key
         i = k - self._phi_c0
         return c[i:i + n]
@@ -450,36 +489,57 @@ class _AdaptiveNetworkController(Controller):
         return ff + e @ self.pd_gain_T
 
     def act_float(self, k: int, state: list[float]) -> list[float]:
-        if k - self._k0 >= self.update_every or k < self._k0 or self._k0 < 0:
+        # (the arithmetic of _float_error and _float_torque, with the float copies and attributes read
+        # once into locals: this runs at every control step)
+        k0 = self._k0
+        if k - k0 >= self.update_every or k < k0 or k0 < 0:
             self._block(k)
-        e = self._float_error(k, state)
+            k0 = self._k0
+        xd = self._xd_rows
+        e = self._float_error(k, state) if xd is None else list(map(sub, xd[k], state))
         if self.adapt and self._phi is not None:
-            if self._R_rows is None:
-                self._R_rows = []
-            if self._PB_cols is None:
-                self._PB_cols = self.PB.t().tolist()  # (m, m*n), once per run
-            self._R_rows.append([sum(map(mul, col, e)) for col in self._PB_cols])
-        if self._ff_rows is None:
-            self._ff_rows = self._ff.tolist()
-        ff = self._ff_rows[k - self._k0]
-        if self.guard is not None:
-            alpha = self.guard.alpha(k * self.dt, e)
+            rows = self._R_rows
+            if rows is None:
+                rows = self._R_rows = []
+            cols = self._PB_cols
+            if cols is None:
+                cols = self._PB_cols = self.PB.t().tolist()  # (m, m*n), once per run
+            rows.append([sum(map(mul, col, e)) for col in cols])
+        ffr = self._ff_rows
+        if ffr is None:
+            ffr = self._ff_rows = self._ff.tolist()
+        ff = ffr[k - k0]
+        guard = self.guard
+        if guard is not None:
+            alpha = guard.alpha(k * self.dt, e)
             if alpha != 1.0:
                 ff = [f * alpha for f in ff]
-        return self._float_torque(e, ff)
+        return list(map(add, ff, [sum(map(mul, row, e)) for row in self._gain_rows]))
 
     def _adapt_block(self, k: int) -> None:
         """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
         if not self.adapt or self._phi is None:
             return
         n = k - self._k0 + 1
-        if self._R_rows is not None:  # the float path filled the block's rows
-            R = torch.tensor(self._R_rows[:n], dtype=self._phi.dtype, device=self._phi.device)
+        phi = self._phi if self._phi.shape[0] == n else self._phi[:n]  # (the same view either way)
+        rows = self._R_rows
+        if rows is not None:  # the float path filled the block's rows
+            R = torch.tensor(rows if len(rows) == n else rows[:n], dtype=phi.dtype, device=phi.device)
         else:
             R = self._R[:n]
-        rate = (self.kappa / n) * (self._phi[:n].t() @ R)  # (N, m): mean of kappa Phi e^T P b_i
+        G = phi.t() @ R
+        if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
+            # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the NumPy
+            # array it reads (no conversion there)
+            rate = torch.empty_like(G).numpy()
+            np.multiply(self.kappa / n, G.numpy(), out=rate)
+        else:
+            rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
         case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
-        counts = self.law_cases.numpy()  # (a CPU tensor: one NumPy increment per output)
+        counts = self._counts_view
+        if counts is None or counts[0] is not self.law_cases:
+            counts = self._counts_view = (self.law_cases, self.law_cases.numpy())
+        counts = counts[1]  # (a CPU tensor: one NumPy increment per output)
         for j, c in enumerate(case.tolist()):
             counts[c, j] += 1
         self._last_case = case
@@ -488,11 +548,11 @@ class _AdaptiveNetworkController(Controller):
         return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
 
     def weight_norms(self) -> Tensor:
-        """||w_i|| (m,) of the controller's W."""
+        """||w_i|| (m,) of the controller's W (a new tensor)."""
         W = self.policy.weight.detach()
         if W.device.type == "cpu":  # once per block: NumPy's small-array call is ~4x cheaper than torch's
-            w = W.numpy().reshape(-1, self.m)
-            return torch.from_numpy(np.sqrt(np.einsum("ns,ns->s", w, w)))
+            w = W.numpy().reshape(-1, self.m)  # (np.einsum's C routine without its wrapper: the same sums)
+            return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
         return W.flatten(0, 1).norm(dim=0)
 
     def stats(self) -> dict[str, Any]:
@@ -500,7 +560,7 @@ class _AdaptiveNetworkController(Controller):
         bound = st["bound"] if st else torch.full((self.m,), float("nan"))
         case = self._last_case if self._last_case is not None else torch.full((self.m,), -1, dtype=torch.long)
         self._last_case = None
-        return {"rules": self.policy.num_rules, "w_norm": self.weight_norms().clone(), "bound": bound.clone(),
+        return {"rules": self.policy.num_rules, "w_norm": self.weight_norms(), "bound": bound.clone(),
                 "law_case": case}
 
     def num_parameters(self) -> int:
@@ -771,11 +831,15 @@ class AFNC(_AdaptiveNetworkController):
         self._prev_tau: Tensor | None = None
         self._last_record = None
 
-    @torch.no_grad()
+    @_no_grad
     def _sync_policy(self) -> None:
         """W(0) := the learner's estimate (structure and weights); the law records its radii."""
-        self.policy.copy_from(self.model)  # a "load" event: the law resets its bounds
-        self.law.reset_bounds()
+        law = self.law
+        resets = getattr(law, "load_resets", None)
+        self.policy.copy_from(self.model)  # a "load" event: the law (attached to the policy) resets bounds
+        if resets is None or law.load_resets == resets or len(law.param_groups) != 1 \
+                or len(law.param_groups[0]["params"]) != 1:
+            law.reset_bounds()  # (not reset by the event: the first sync, when the law has no state yet)
         self._k0 = -1  # the block cache is stale
 
     def needs_acceleration(self, k: int) -> bool:
@@ -813,15 +877,15 @@ class AFNC(_AdaptiveNetworkController):
             raise ValueError(f"the AFNC controls one plant (B = 1), got a state of batch {state.shape[0]}")
         return super().act(k, state)
 
-    def act_float(self, k: int, state: list[float]) -> list[float]:
-        # defined here because act is (the B = 1 check): supports_float_path pairs the two by class
-        return super().act_float(k, state)
+    # defined here because act is (the B = 1 check): supports_float_path pairs the two by class (the base's
+    # function itself, without a call through super() at every step)
+    act_float = _AdaptiveNetworkController.act_float
 
     def needs_update(self, k: int) -> bool:
         # the finite-difference reading keeps the previous step's state: every step then
         return self._block_end(k) or self.config.acceleration == "finite_difference"
 
-    @torch.no_grad()
+    @_no_grad
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         cfg = self.config
         fd = cfg.acceleration == "finite_difference"
