@@ -60,6 +60,12 @@ class RefineConfig:
         tie_premises: refine the network's distinct membership functions (rules that share a centre and
             width on an input, as the G-FNN algorithm makes them, keep sharing it) instead of every
             rule's own; default False (every centre and width free).
+        lr_end: the learning rate of the last epoch as a fraction of ``lr``, reached by a cosine decay
+            over ``epochs`` (lr_e = lr (lr_end + (1 - lr_end) (1 + cos(pi (e - 1) / epochs)) / 2) for
+            epoch e = 1..epochs); 1.0 (default): constant.
+        premise_decay: weight lambda >= 0 of a penalty lambda * (||c - c0||^2 + ||log sigma - log sigma0||^2)
+            added to the gradient steps' loss (the mean squared error), c0, sigma0 the premises at the call
+            (the structure as found): it keeps the refined rules near the G-FNN's; 0.0 (default): none.
     """
 
     epochs: int = 100
@@ -73,6 +79,8 @@ class RefineConfig:
     seed: int = 0
     lstsq: str = "minnorm"
     tie_premises: bool = False
+    lr_end: float = 1.0
+    premise_decay: float = 0.0
 
     def __post_init__(self) -> None:
         if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 0:
@@ -93,6 +101,12 @@ class RefineConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
         if self.lstsq not in ("minnorm", "basic"):
             raise ValueError(f"lstsq must be 'minnorm' or 'basic', got {self.lstsq!r}")
+        if not (isinstance(self.lr_end, (int, float)) and not isinstance(self.lr_end, bool)
+                and 0.0 < self.lr_end <= 1.0):
+            raise ValueError(f"lr_end must be in (0, 1], got {self.lr_end!r}")
+        if not (isinstance(self.premise_decay, (int, float)) and not isinstance(self.premise_decay, bool)
+                and math.isfinite(self.premise_decay) and self.premise_decay >= 0):
+            raise ValueError(f"premise_decay must be a finite number >= 0, got {self.premise_decay!r}")
 
 
 @dataclasses.dataclass
@@ -270,6 +284,7 @@ def refine(
             def current():
                 return net.centers, net._premise_widths()
         opt = OPTIMIZERS[cfg.optimizer](premises, lr=cfg.lr)
+        anchors = [p.detach().clone() for p in premises] if cfg.premise_decay > 0 else None
         g = torch.Generator().manual_seed(cfg.seed)
         tr, rows = _least_squares(net, train, cfg)
         if rows < n_params:
@@ -287,6 +302,11 @@ def refine(
         since, stopped, epoch = 0, False, 0
         for epoch in range(1, cfg.epochs + 1):
             W = net.weight.detach()
+            if cfg.lr_end < 1.0:
+                cos = math.cos(math.pi * (epoch - 1) / cfg.epochs)
+                frac = cfg.lr_end + (1 - cfg.lr_end) * 0.5 * (1 + cos)
+                for group in opt.param_groups:
+                    group["lr"] = cfg.lr * frac
             for x, t in train():
                 x = net.scale_input(x.to(net.centers.dtype))
                 t = t.to(net.centers.dtype)
@@ -296,7 +316,11 @@ def refine(
                     opt.zero_grad(set_to_none=True)
                     c, w = current()
                     y = gfnn_forward(x[idx], c, w, W, order=net.order, normalize=net.normalize)
-                    (y - t[idx]).square().mean().backward()
+                    loss = (y - t[idx]).square().mean()
+                    if anchors is not None:
+                        loss = loss + cfg.premise_decay * sum((p - a).square().sum()
+                                                              for p, a in zip(premises, anchors))
+                    loss.backward()
                     opt.step()
                 rows_total += x.shape[0]
             if not all(bool(torch.isfinite(p).all()) for p in premises):

@@ -46,51 +46,69 @@ MAX_RULES = 16
 FIXED = dict(e_max=0.5, input_range=([0.0] * 4, [1.0] * 4), max_rules=MAX_RULES)
 
 
-def trial_settings(trial) -> tuple[dict, dict, dict]:
+# the previous search's best trial (60 trials over the first eight dimensions), tried first
+PREVIOUS_BEST = dict(e_min=0.00104295215838677, k_err=5.0881442894587103e-05, k_mf=0.2873951182639704,
+                     k_overlap=1.808314481772698, normalize=False, lr=0.046173501455957125,
+                     ridge=1.3783399667456031e-08, optimizer="adam", lr_end=1.0, premise_decay=0.0)
+
+
+def trial_settings(trial, max_epochs: int = 2000, patience: int = 300) -> tuple[dict, dict, dict]:
     gfnn = dict(FIXED,
                 e_min=trial.suggest_float("e_min", 1e-3, 6e-3, log=True),
-                k_err=trial.suggest_float("k_err", 3e-5, 2e-3, log=True),
-                k_mf=trial.suggest_float("k_mf", 0.1, 0.4),
-                k_overlap=trial.suggest_float("k_overlap", 1.5, 3.0))
+                k_err=trial.suggest_float("k_err", 2e-5, 5e-4, log=True),
+                k_mf=trial.suggest_float("k_mf", 0.1, 0.45),
+                k_overlap=trial.suggest_float("k_overlap", 1.3, 3.0))
     network = {"normalize": trial.suggest_categorical("normalize", [False, True])}
-    ref = dict(lr=trial.suggest_float("lr", 3e-3, 5e-2, log=True),
-               ridge=trial.suggest_float("ridge", 1e-10, 1e-4, log=True),
-               batch_size=400, patience=200, optimizer="adam")
+    ref = dict(lr=trial.suggest_float("lr", 5e-3, 1e-1, log=True),
+               ridge=trial.suggest_float("ridge", 1e-12, 1e-6, log=True),
+               optimizer=trial.suggest_categorical("optimizer", ["adam", "rmsprop"]),
+               lr_end=trial.suggest_categorical("lr_end", [1.0, 0.1, 0.01]),
+               premise_decay=trial.suggest_categorical("premise_decay", [0.0, 1e-8, 1e-7, 1e-6]),
+               batch_size=400, patience=patience, epochs=max_epochs)
     return gfnn, network, ref
 
 
-def validate(gfnn: dict, network: dict, ref: dict, epochs: int) -> dict:
+def validate(gfnn: dict, network: dict, ref: dict) -> dict:
+    """One trial: the G-FNN algorithm on the first 400 training samples, then ``refine`` with early
+    stopping on the last 100; the best validation RMSE and its epoch."""
     ds = mackey_glass_delay()
     x, t = ds.x_train[:-N_VAL], ds.t_train[:-N_VAL]
     xv, tv = ds.x_train[-N_VAL:], ds.t_train[-N_VAL:]
     net = GFNN(4, 1, dtype=F64, **network)
     GFNNLearner(net, GFNNConfig(**gfnn)).fit(x, t)
-    res = refine(net, x, t, epochs=epochs, validation=(xv, tv), config=RefineConfig(**ref))
+    res = refine(net, x, t, epochs=ref["epochs"], validation=(xv, tv), config=RefineConfig(**ref))
     return {"rules": net.num_rules, "val_rmse": min(res.val_rmse), "best_epoch": res.best_epoch,
-            "val_rmse_epoch0": res.val_rmse[0]}
+            "val_rmse_epoch0": res.val_rmse[0], "epochs_run": res.epochs}
 
 
 def main() -> int:
     import optuna
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--trials", type=int, default=60)
+    ap.add_argument("--trials", type=int, default=150)
+    ap.add_argument("--timeout", type=float, default=None, help="stop the search after this many seconds")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-epochs", type=int, default=1500)
+    ap.add_argument("--max-epochs", type=int, default=2000)
+    ap.add_argument("--patience", type=int, default=300)
     ap.add_argument("--reuse", action="store_true", help="take the best trial of the last search's results")
+    ap.add_argument("--no-test", action="store_true",
+                    help="write the config and stop: do not score the chosen model on the test part")
     args = ap.parse_args()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     records = []
     results = ROOT / "benchmarks" / "results" / "mg_refine_search.json"
+    results.parent.mkdir(parents=True, exist_ok=True)
+    trials_path = results.with_name("mg_refine_search_trials.json")
 
     def objective(trial):
-        gfnn, network, ref = trial_settings(trial)
-        out = validate(gfnn, network, ref, args.max_epochs)
+        gfnn, network, ref = trial_settings(trial, args.max_epochs, args.patience)
+        out = validate(gfnn, network, ref)
         trial.set_user_attr("best_epoch", out["best_epoch"])
         trial.set_user_attr("rules", out["rules"])
         records.append({"number": trial.number, **trial.params, **out})
+        trials_path.write_text(json.dumps(records, indent=1, allow_nan=False) + "\n")
         print(f"trial {trial.number:3d}: {out['rules']:2d} rules, val RMSE {out['val_rmse']:.5f} "
-              f"(epoch {out['best_epoch']})", flush=True)
+              f"(epoch {out['best_epoch']}) {trial.params}", flush=True)
         return out["val_rmse"]
 
     t0 = time.perf_counter()
@@ -98,19 +116,21 @@ def main() -> int:
         old = json.loads(results.read_text())
         records = old["trials"]
         top = min(records, key=lambda r: r["val_rmse"])
-        params = {k: top[k] for k in ("e_min", "k_err", "k_mf", "k_overlap", "normalize", "lr", "ridge")}
+        params = {k: top[k] for k in PREVIOUS_BEST}
         best_value, best_epoch, best_rules = top["val_rmse"], top["best_epoch"], top["rules"]
         search = old["config"]["selection"]["search"]
     else:
         study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=args.seed))
-        study.optimize(objective, n_trials=args.trials)
+        study.enqueue_trial(PREVIOUS_BEST)
+        study.optimize(objective, n_trials=args.trials, timeout=args.timeout)
         best = study.best_trial
         params, best_value = best.params, best.value
         best_epoch, best_rules = best.user_attrs["best_epoch"], best.user_attrs["rules"]
-        search = f"optuna TPE, seed {args.seed}, {args.trials} trials (benchmarks/mg_refine_search.py)"
-    gfnn, network, ref = trial_settings(optuna.trial.FixedTrial(params))
-    ref["epochs"] = max(1, int(best_epoch))
-    ref["patience"] = None
+        search = (f"optuna TPE, seed {args.seed}, {len(study.trials)} trials, the first the previous "
+                  "search's best (benchmarks/mg_refine_search.py)")
+    # the trial's own settings (its epoch cap and patience): with --validation 100 the run keeps the
+    # best validation epoch, so the command rebuilds the validated model itself
+    gfnn, network, ref = trial_settings(optuna.trial.FixedTrial(params), args.max_epochs, args.patience)
     config = {
         "gfnn": gfnn, "network": network, "refine": ref,
         "selection": {
@@ -118,7 +138,9 @@ def main() -> int:
                         f"samples; validation RMSE on the last {N_VAL}; test part unused",
             "search": search,
             "val_rmse": best_value, "rules": best_rules,
-            "epochs": "the best validation epoch; run with --validation 100, the validated model itself",
+            "best_epoch": best_epoch,
+            "epochs": "the trial's epoch cap and patience; with --validation 100 the run keeps the best "
+                      "validation epoch (best_epoch): the validated model itself",
             "command": f"afnc fit mackey_glass --config benchmarks/configs/mackey_glass.json --refine "
                        f"{ref['epochs']} --validation {N_VAL} --out R.json",
         },
@@ -126,6 +148,12 @@ def main() -> int:
     cfg_path = ROOT / "benchmarks" / "configs" / "mackey_glass.json"
     cfg_path.parent.mkdir(parents=True, exist_ok=True)
     cfg_path.write_text(json.dumps(config, indent=2, allow_nan=False) + "\n")
+    if args.no_test:
+        results.write_text(json.dumps({"config": config, "search_seconds": time.perf_counter() - t0,
+                                       "trials": records}, indent=2, allow_nan=False) + "\n")
+        print(f"chosen on validation: val RMSE {best_value:.5f}, {best_rules} rules; {cfg_path} written "
+              "(test part not scored)")
+        return 0
     # the test part, once: the chosen settings through the CLI, on the whole training part
     from afnc_torch.cli import main as afnc
 

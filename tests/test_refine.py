@@ -1,7 +1,9 @@
 """Hybrid refinement (issue 12, deliverable 3): least squares for the consequents, gradient steps for the
 premises, validation split, early stopping, streaming."""
 
+import copy
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -118,6 +120,67 @@ def test_refine_config_rejects():
                {"val_fraction": 1.0}, {"lstsq": "qr"}):
         with pytest.raises(ValueError):
             RefineConfig(**kw)
+    for kw in ({"lr_end": 0.0}, {"lr_end": 1.5}, {"lr_end": True}, {"lr_end": float("nan")}):
+        with pytest.raises(ValueError, match="lr_end"):
+            RefineConfig(**kw)
+    for kw in ({"premise_decay": -1e-9}, {"premise_decay": float("inf")}, {"premise_decay": "0"}):
+        with pytest.raises(ValueError, match="premise_decay"):
+            RefineConfig(**kw)
+
+
+def _manual_refine(net, x, t, *, epochs, lr, batch, ridge, lr_end=1.0, decay=0.0, seed=0):
+    """refine() with plain SGD written out: the cosine learning-rate schedule and the premise penalty
+    from their formulas, the consequents from the ridge normal equations (Phi^T Phi + lambda I) W =
+    Phi^T t (closed form, not the library's QR fold)."""
+    from afnc_torch.gfnn import gfnn_forward
+
+    m = copy.deepcopy(net)
+    c, lw = m.centers.detach().clone(), m.log_widths.detach().clone()
+    c0, lw0 = c.clone(), lw.clone()
+    u, p, s = m.weight.shape
+
+    def solve():
+        with torch.no_grad():
+            m.centers.copy_(c)
+            m.log_widths.copy_(lw)
+            Phi = m.regressor(x)
+        A = Phi.T @ Phi + ridge * torch.eye(Phi.shape[1], dtype=F64)
+        return torch.linalg.solve(A, Phi.T @ t).view(u, p, s)
+
+    W = solve()
+    g = torch.Generator().manual_seed(seed)
+    xn = m.scale_input(x)
+    for e in range(1, epochs + 1):
+        rate = lr * (lr_end + (1 - lr_end) * 0.5 * (1 + math.cos(math.pi * (e - 1) / epochs)))
+        perm = torch.randperm(x.shape[0], generator=g)
+        for b in range(0, x.shape[0], batch):
+            idx = perm[b:b + batch]
+            cc, ll = c.clone().requires_grad_(True), lw.clone().requires_grad_(True)
+            y = gfnn_forward(xn[idx], cc, ll.exp(), W, order=m.order, normalize=m.normalize)
+            penalty = (cc - c0).square().sum() + (ll - lw0).square().sum()
+            loss = (y - t[idx]).square().mean() + decay * penalty
+            gc, gl = torch.autograd.grad(loss, (cc, ll))
+            c, lw = c - rate * gc, lw - rate * gl
+        W = solve()
+    return c, lw, W
+
+
+@pytest.mark.parametrize("lr_end, decay", [(1.0, 0.0), (0.2, 0.0), (1.0, 1.0), (0.3, 1.0)])
+def test_schedule_and_premise_decay_equal_their_formulas(lr_end, decay):
+    x, t = _data(120)
+    net = _net(x, t)
+    start = copy.deepcopy(net)
+    kw = dict(epochs=3, lr=0.05, batch=60, ridge=1e-6)
+    c, lw, W = _manual_refine(start, x, t, **kw, lr_end=lr_end, decay=decay)
+    res = refine(net, x, t, epochs=3, lr=0.05, batch_size=60, ridge=1e-6, optimizer="sgd", patience=None,
+                 lr_end=lr_end, premise_decay=decay)
+    assert res.best_epoch == 3
+    torch.testing.assert_close(net.centers.detach(), c, rtol=0, atol=1e-10)
+    torch.testing.assert_close(net.log_widths.detach(), lw, rtol=0, atol=1e-10)
+    torch.testing.assert_close(net.weight.detach(), W, rtol=0, atol=1e-7)
+    if (lr_end, decay) != (1.0, 0.0):  # and the options do change the run (the checks are not vacuous)
+        c1, lw1, _ = _manual_refine(start, x, t, **kw)
+        assert (c - c1).abs().max() > 1e-6
 
 
 def test_cli_fit_refine(tmp_path):
