@@ -1,19 +1,23 @@
 """Settings of the refined G-FNN on Mackey-Glass, chosen on a validation split (never on the test part).
 
     pip install optuna
-    python benchmarks/mg_refine_search.py [--trials 60] [--seed 0]
+    python benchmarks/mg_refine_search.py [--trials 300] [--timeout 2400] [--seed 0] [--no-test]
 
 Protocol (issue 12): the training part (500 samples, ``datasets.mackey_glass_delay``) is split into its
 first 400 samples (structure learning, least squares, gradient steps) and its last 100 (validation).
-Optuna (TPE, seeded) searches the G-FNN settings (e_min, k_err, k_mf, k_overlap, normalised output), the
-refinement's learning rate and ridge, with a budget of 16 rules; each trial runs the G-FNN algorithm on the
-400, then :func:`afnc_torch.refine` with early stopping on the 100, and scores the best validation RMSE.
-The best trial's settings, with its best epoch count as ``refine.epochs``, are written to
-``benchmarks/configs/mackey_glass.json``. Only then is the test part touched: the validated model itself
-(nothing retrained) is rebuilt by ``afnc fit mackey_glass --config benchmarks/configs/mackey_glass.json
---refine EPOCHS --validation 100`` (the same 400/100 split, the same seeds) and scored on the test part;
-the script prints that row and writes ``benchmarks/results/mg_refine_search.json``.
-``--reuse`` skips the search and takes the best trial of that file.
+Optuna (TPE, seeded; the previous search's best trial enqueued first) searches the G-FNN settings (e_min,
+k_err, k_mf, k_overlap, normalised output) and the refinement's (learning rate, ridge, optimiser Adam or
+RMSprop, cosine decay ``lr_end``, ``premise_decay``), with a budget of 16 rules; each trial runs the G-FNN
+algorithm on the 400, then :func:`afnc_torch.refine` (full batch, at most ``--max-epochs`` epochs, early
+stopping after ``--patience`` epochs without a better validation RMSE) and scores the best validation
+RMSE. The best trial's settings, with its epoch cap and patience, are written to
+``benchmarks/configs/mackey_glass.json``. Only then is the test part touched (unless ``--no-test``): the
+validated model itself (nothing retrained) is rebuilt by ``afnc fit mackey_glass --config
+benchmarks/configs/mackey_glass.json --refine EPOCHS --validation 100`` (the same 400/100 split, the same
+seeds; the run keeps its best validation epoch) and scored on the test part; the script prints that row
+and writes ``benchmarks/results/mg_refine_search.json`` (every trial also goes to
+``mg_refine_search_trials.json`` as it ends). ``--reuse`` skips the search and takes the best trial of
+that file.
 
 (A first version retrained on all 500 samples for the chosen epoch count; with minibatches of 400 that
 meant batches of 400 and 100 there, unlike the validation runs, and the refinement diverged: test RMSE
@@ -52,7 +56,10 @@ PREVIOUS_BEST = dict(e_min=0.00104295215838677, k_err=5.0881442894587103e-05, k_
                      ridge=1.3783399667456031e-08, optimizer="adam", lr_end=1.0, premise_decay=0.0)
 
 
-def trial_settings(trial, max_epochs: int = 2000, patience: int = 300) -> tuple[dict, dict, dict]:
+def trial_settings(trial, max_epochs: int = 2000, patience: int = 300,
+                   decay_range: tuple[float, float] | None = None) -> tuple[dict, dict, dict]:
+    """(GFNNConfig fields, network options, RefineConfig fields) of a trial. ``decay_range``: search
+    premise_decay log-uniformly in it instead of over {0, 1e-8, 1e-7, 1e-6}."""
     gfnn = dict(FIXED,
                 e_min=trial.suggest_float("e_min", 1e-3, 6e-3, log=True),
                 k_err=trial.suggest_float("k_err", 2e-5, 5e-4, log=True),
@@ -63,7 +70,9 @@ def trial_settings(trial, max_epochs: int = 2000, patience: int = 300) -> tuple[
                ridge=trial.suggest_float("ridge", 1e-12, 1e-6, log=True),
                optimizer=trial.suggest_categorical("optimizer", ["adam", "rmsprop"]),
                lr_end=trial.suggest_categorical("lr_end", [1.0, 0.1, 0.01]),
-               premise_decay=trial.suggest_categorical("premise_decay", [0.0, 1e-8, 1e-7, 1e-6]),
+               premise_decay=(trial.suggest_categorical("premise_decay", [0.0, 1e-8, 1e-7, 1e-6])
+                              if decay_range is None else
+                              trial.suggest_float("premise_decay", *decay_range, log=True)),
                batch_size=400, patience=patience, epochs=max_epochs)
     return gfnn, network, ref
 
@@ -90,6 +99,11 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-epochs", type=int, default=2000)
     ap.add_argument("--patience", type=int, default=300)
+    ap.add_argument("--decay-range", type=float, nargs=2, metavar=("LO", "HI"), default=None,
+                    help="search premise_decay log-uniformly in [LO, HI] (default: over 0, 1e-8, 1e-7, 1e-6)")
+    ap.add_argument("--start-from", metavar="TRIALS.json", default=None,
+                    help="enqueue the best trial of an earlier search's trials file first (instead of "
+                         "PREVIOUS_BEST)")
     ap.add_argument("--reuse", action="store_true", help="take the best trial of the last search's results")
     ap.add_argument("--no-test", action="store_true",
                     help="write the config and stop: do not score the chosen model on the test part")
@@ -101,7 +115,7 @@ def main() -> int:
     trials_path = results.with_name("mg_refine_search_trials.json")
 
     def objective(trial):
-        gfnn, network, ref = trial_settings(trial, args.max_epochs, args.patience)
+        gfnn, network, ref = trial_settings(trial, args.max_epochs, args.patience, args.decay_range)
         out = validate(gfnn, network, ref)
         trial.set_user_attr("best_epoch", out["best_epoch"])
         trial.set_user_attr("rules", out["rules"])
@@ -121,16 +135,23 @@ def main() -> int:
         search = old["config"]["selection"]["search"]
     else:
         study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=args.seed))
-        study.enqueue_trial(PREVIOUS_BEST)
+        first = PREVIOUS_BEST
+        if args.start_from:
+            earlier = json.loads(Path(args.start_from).read_text())
+            first = {k: min(earlier, key=lambda r: r["val_rmse"])[k] for k in PREVIOUS_BEST}
+        study.enqueue_trial(first)
         study.optimize(objective, n_trials=args.trials, timeout=args.timeout)
         best = study.best_trial
         params, best_value = best.params, best.value
         best_epoch, best_rules = best.user_attrs["best_epoch"], best.user_attrs["rules"]
-        search = (f"optuna TPE, seed {args.seed}, {len(study.trials)} trials, the first the previous "
-                  "search's best (benchmarks/mg_refine_search.py)")
+        search = (f"optuna TPE, seed {args.seed}, {len(study.trials)} trials, the first the best of "
+                  f"{args.start_from or 'the previous search'}"
+                  + (f", premise_decay in {args.decay_range}" if args.decay_range else "")
+                  + " (benchmarks/mg_refine_search.py)")
     # the trial's own settings (its epoch cap and patience): with --validation 100 the run keeps the
     # best validation epoch, so the command rebuilds the validated model itself
-    gfnn, network, ref = trial_settings(optuna.trial.FixedTrial(params), args.max_epochs, args.patience)
+    gfnn, network, ref = trial_settings(optuna.trial.FixedTrial(params), args.max_epochs, args.patience,
+                                        args.decay_range)
     config = {
         "gfnn": gfnn, "network": network, "refine": ref,
         "selection": {
