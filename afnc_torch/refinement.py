@@ -12,9 +12,11 @@ network offline, epoch by epoch, as ANFIS's hybrid rule does (Jang 1993): each e
 3. measures the validation RMSE; the parameters of the best epoch so far are kept, and the run stops
    after ``patience`` epochs without an improvement of at least ``min_delta``.
 
-Epoch 0 is step 2 alone (least squares for the structure as found). The data may be tensors (cut into
-batches) or a function returning a fresh iterable of (x, t) chunks (streamed: nothing is stored, every
-pass re-reads the source). The rule count never changes.
+Optional, in step 1: a cosine decay of the learning rate (``lr_end``) and a penalty that keeps the
+premises near those found by the G-FNN algorithm (``premise_decay``). Epoch 0 is step 2 alone (least
+squares for the structure as found). The data may be tensors (cut into batches) or a function returning
+a fresh iterable of (x, t) chunks (streamed: nothing is stored, every pass re-reads the source).
+The rule count never changes.
 
 Library code: returns a record, logs nothing; ``callback(epoch, info)`` reports progress.
 """
@@ -61,7 +63,8 @@ class RefineConfig:
             width on an input, as the G-FNN algorithm makes them, keep sharing it) instead of every
             rule's own; default False (every centre and width free).
         lr_end: the learning rate of the last epoch as a fraction of ``lr``, reached by a cosine decay
-            over ``epochs`` (lr_e = lr (lr_end + (1 - lr_end) (1 + cos(pi (e - 1) / epochs)) / 2) for
+            over ``epochs`` (the cap: early stopping does not shorten the schedule, and another cap
+            changes it) (lr_e = lr (lr_end + (1 - lr_end) (1 + cos(pi (e - 1) / epochs)) / 2) for
             epoch e = 1..epochs); 1.0 (default): constant.
         premise_decay: weight lambda >= 0 of a penalty lambda * (||c - c0||^2 + ||log sigma - log sigma0||^2)
             added to the gradient steps' loss (the mean squared error), c0, sigma0 the premises at the call
