@@ -664,7 +664,8 @@ class AFNCConfig:
             term: E_model <= E_zero, exponential averages (the learner's ``forgetting``) of the learner's
             a-priori squared error on each sample and of the squared target itself (what the prior alone,
             or zero torque without one, leaves); at a structure edit both restart from the new model's
-            mean squared residual on the learner's window and the window's mean squared target. While
+            squared residual on the learner's window and the window's squared target, averaged with the
+            same weights (forgetting^age, normalised). While
             closed the feed-forward is off, the prior's too: PD alone, the reference of the supervisor's
             guarantee (the prior alone can be worse than PD on an arm far from the nominal one). Not
             latched; no threshold to set. ``gated_samples`` counts the samples at which it was closed.
@@ -923,10 +924,17 @@ class AFNC(_AdaptiveNetworkController):
         if self.config.model_gate:
             lam = self.learner.config.forgetting
             if rec.structure_changed and self.model.num_rules:
-                # a new structure: the old model's record says nothing of it; judge it on the window
-                X, T = self.learner._data()
-                res = T - self.learner._window_regressor() @ self.model.weight.detach().view(-1, m)
-                self._e_model, self._e_zero = float(res.square().mean()), float(T.square().mean())
+                # a new structure: the old model's record says nothing of it; judge it on the window, each
+                # sample weighted as the averages (and the refit) weigh it: lam^age
+                lrn = self.learner
+                X, T = lrn._data()
+                res = T - lrn._window_regressor() @ self.model.weight.detach().view(-1, m)
+                n = T.shape[0]
+                age = (lrn._pos - 1 - torch.arange(n)).remainder(lrn.config.window).to(T.dtype)
+                w = torch.full((n,), lam, dtype=T.dtype).pow(age)
+                w = w / w.sum()
+                self._e_model = float(w @ res.square().mean(1))
+                self._e_zero = float(w @ T.square().mean(1))
             else:
                 self._e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
                 self._e_zero = lam * self._e_zero + (1.0 - lam) * float(t.square().mean())

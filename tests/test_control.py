@@ -434,8 +434,9 @@ def test_prior_and_sample_at_bad_input():
 def test_model_gate_follows_its_definition_at_every_sample():
     """AFNCConfig.model_gate, recomputed here from the learner's records: E_model and E_zero are exponential
     averages (the learner's forgetting) of the a-priori squared error and of the squared target; at a
-    structure edit both restart from the new model's mean squared residual on the window (the network's
-    own forward on the stored samples) and the window's mean squared target; open iff E_model <= E_zero.
+    structure edit both restart from the new model's squared residual on the window (the network's own
+    forward on the stored samples) and the window's squared target, averaged with weights lam^age;
+    open iff E_model <= E_zero.
     A sabotaged refit (noise) must close it; while closed the torque is PD's alone."""
     from afnc_torch.simulate import simulate
 
@@ -463,9 +464,13 @@ def test_model_gate_follows_its_definition_at_every_sample():
         X, T = learner._data()
         with torch.no_grad():
             res = T - learner.model(X)
+        # arrival order of the ring's slots: the newest at pos - 1
+        age = torch.tensor([(learner._pos - 1 - i) % learner.config.window for i in range(T.shape[0])],
+                           dtype=torch.float64)
+        w = lam ** age / (lam ** age).sum()
         edited = rec.structure_changed and learner.model.num_rules > 0
-        log.append((rec.error, float(t.square().mean()), edited, float(res.square().mean()),
-                    float(T.square().mean())))
+        log.append((rec.error, float(t.square().mean()), edited, float((w[:, None] * res.square()).sum() / 2),
+                    float((w[:, None] * T.square()).sum() / 2)))
         return rec
 
     learner.observe = spy
