@@ -175,7 +175,7 @@ class ReproduceConfig:
     gains: GainsConfig = dataclasses.field(default_factory=GainsConfig)
     afnc: AFNCConfig = dataclasses.field(
         default_factory=lambda: AFNCConfig(kappa=14.0, margin=1.0, w0_policy="every_sample",
-                                           prior="nominal", sample_at="desired", model_gate=True,
+                                           sample_at="desired", model_gate=True,
                                            gfnn=dict(DEFAULT_GFNN))
     )
     rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)

@@ -78,10 +78,11 @@ def _without(cfg, *sets):
 @pytest.mark.parametrize("mode", ["noise_refit", "garbage_data", "flipped_refit"])
 def test_sabotaged_learner_stays_in_pds_envelope_after_trial_2(mode):
     """The three sabotages from t = 0 on the paper's task. What acts, measured with the defaults of issue
-    11: noise_refit and flipped_refit are held off by the model gate from the first structure edit on (PD
-    alone while it is closed; the supervisor trips at 2.52 s on a switch's transient): max |e| after trial
-    2 1.0339 / 1.2969 rad against PD's 1.0247 / 1.2985 (0.9 % above on joint 1); garbage_data trips the
-    supervisor at 0.045 s: 1.0318 / 1.2980 (0.7 %). The bound allows 2 %; a runaway is 3-100 x PD's."""
+    11's second pass: noise_refit and flipped_refit are held off by the model gate from the first structure
+    edit on (PD alone while it is closed; the supervisor trips at 2.52 s on a switch's transient): max |e|
+    after trial 2 1.0263 / 1.2978 rad against PD's 1.0247 / 1.2985 (0.15 % above on joint 1);
+    garbage_data trips the supervisor at 0.048 s: 1.0306 / 1.2981 (0.6 %, the decay of PD's own start-up
+    transient from the state of the trip). The bound allows 2 %; a runaway is 3-100 x PD's."""
     cfg = task_config(ReproduceConfig(), PAPER)
     pd = _pd_envelope("paper")
     ctrl, guarded = _run(cfg, mode=mode)
@@ -89,9 +90,9 @@ def test_sabotaged_learner_stays_in_pds_envelope_after_trial_2(mode):
     assert (guarded <= 1.02 * pd).all(), (guarded, pd)
     ctrl, unguarded = _run(_without(cfg, *MECHANISMS_OFF), mode=mode)
     assert ctrl.guard is None and ctrl.gated_samples == 0
-    # the sabotage is real: without the mechanisms the arm leaves PD's envelope (measured with the defaults
-    # of issue 11: noise_refit and garbage_data run away, flipped_refit 1.72 x PD's on joint 1)
-    assert (unguarded > 1.5 * pd).any(), (unguarded, pd)
+    # the sabotage is real: a runaway arm without the mechanisms (measured: 5.6 / 16.4, 2.9 / 7.2 and 5.0 /
+    # 7.6 x PD's for noise_refit, garbage_data, flipped_refit)
+    assert (unguarded > 3 * pd).any(), (unguarded, pd)
 
 
 @pytest.mark.parametrize("mode", ["noise_refit", "flipped_refit"])
@@ -101,7 +102,7 @@ def test_model_gate_alone_holds_a_broken_refit_off(mode):
     cfg = _without(task_config(ReproduceConfig(), PAPER), "afnc.guard_ratio=inf", "afnc.ff_limit=inf")
     ctrl, gated = _run(cfg, mode=mode)
     assert ctrl.guard is None and ctrl.gated_samples > 0
-    # measured: 1.0339 / 1.2969 rad against PD's 1.0247 / 1.2985 (the residue of the gate's switches)
+    # measured: 1.0263 / 1.2978 rad against PD's 1.0247 / 1.2985 (the residue of the gate's switches)
     assert (gated <= 1.02 * _pd_envelope("paper")).all(), gated
 
 
@@ -111,7 +112,7 @@ def test_sabotage_on_a_light_arm_without_disturbance():
     pd = _pd_envelope("light")
     ctrl, guarded = _run(cfg, mode="noise_refit")
     assert ctrl.guard.tripped or ctrl.gated_samples > 0
-    assert (guarded <= 1.02 * pd).all(), (guarded, pd)  # measured: 0.5699 / 0.5457 against 0.5700 / 0.5457
+    assert (guarded <= 1.02 * pd).all(), (guarded, pd)  # measured: 0.56986 / 0.54565, PD's to 1e-6
 
 
 def test_the_papers_task_does_not_trip_and_keeps_its_result():
@@ -157,15 +158,15 @@ def test_limits_come_from_the_nominal_arm_only():
     torch.testing.assert_close(a._ff_limit, base.afnc.ff_limit * torch.tensor(scale, dtype=torch.float64))
 
 
+@pytest.mark.parametrize("prior", [None, "nominal"])
 @pytest.mark.parametrize("path", ["tensor", "float"])
-def test_saturation_and_trip_per_step(path):
-    """tau = alpha (tau_nom(z_bar_d) + clamp(W^T Phi(z_bar_d), +-ff_limit tau_bar)) + G_hat^-1 K e at every
-    step, on both paths (tau_nom: the URDF arm's inverse dynamics, the default ``afnc.prior``); the trip
-    happens at the same step on both."""
+def test_saturation_and_trip_per_step(path, prior):
+    """tau = alpha (clamp(W^T Phi(z_bar_d), +-ff_limit tau_bar) [+ tau_nom(z_bar_d)]) + G_hat^-1 K e at every
+    step, on both paths, with and without the nominal prior (tau_nom: the URDF arm's inverse dynamics); the
+    trip happens at the same step on both."""
     from afnc_torch.plants import TwoLinkArm
 
-    cfg = ReproduceConfig()
-    assert cfg.afnc.prior == "nominal"
+    cfg = ReproduceConfig() if prior is None else apply_override(ReproduceConfig(), "afnc.prior=nominal")
     _, _, ctrl = build(cfg)
     T = 600
     times = torch.arange(T, dtype=torch.float64) * cfg.dt
@@ -175,6 +176,8 @@ def test_saturation_and_trip_per_step(path):
     desired = desired_signals(EllipseTrajectory(), times)
     ctrl.start(times, desired, cfg.dt)
     nominal = TwoLinkArm().inverse_dynamics(desired[:, :2], desired[:, 2:4], desired[:, 4:])
+    if prior is None:
+        nominal = torch.zeros_like(nominal)
     # a network with one rule and huge weights: its feed-forward saturates
     ctrl.policy.add_rules(torch.zeros(1, 6, dtype=torch.float64), torch.ones(1, 6, dtype=torch.float64))
     with torch.no_grad():
