@@ -70,17 +70,12 @@ DEFAULT_GFNN: dict[str, Any] = {
 
 
 #: what ``afnc reproduce --init MODEL`` adds to the config before the user's ``--set`` (which overrides
-#: them): the loaded model is kept and refined, not relearned (measured in docs/offline.md, "Warm start")
+#: it): a trained model is the whole inverse map (offline.py fits u, not a residual). The learner then
+#: continues as in the cold start (samples on the desired path, forgetting, refits): measured on 24 family
+#: tasks, 24 meet both claims, against 0 with the warm-start settings of issue 6 (learn gate 0.05 rad,
+#: warm_p0 0.03, no forgetting, no pruning or reshaping; docs/offline.md, "Warm start")
 WARM_START: tuple[str, ...] = (
-    "afnc.prior=null",  # a trained model is the whole inverse map (offline.py fits u, not a residual)
-    "afnc.sample_at=actual",  # the warm start as measured in docs/offline.md
-    "afnc.warm_p0=0.03",  # RLS covariance of the loaded rules: confidence in the trained W
-    "afnc.learn_gate=0.05",  # learn only from an arm that tracks (docs/reproduce.md, "Why", items 2-3)
-    "afnc.w0_policy=every_sample",  # the controller's W follows the learner's refined estimate
-    "afnc.gfnn.forgetting=1.0",  # no covariance wind-up along the directions the path does not excite
-    "afnc.gfnn.k_err=0",  # no pruning: the window holds path data only, on which ERR misjudges the rules
-    "afnc.gfnn.k_w=1.0",  # keep the trained widths (case C reshaping breaks the trained model)
-    "afnc.gfnn.rls_refit=false",  # a refit over the window would restart W from zero
+    "afnc.prior=null",
 )
 
 

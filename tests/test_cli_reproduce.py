@@ -120,14 +120,14 @@ def test_init_adds_the_warm_start_settings(tmp_path, capsys):
         expect = apply_override(expect, s)
     expect = apply_override(apply_override(expect, "duration=0.05"), "afnc.learn_gate=0.1")
     assert cfg == expect.to_dict()
-    assert cfg["afnc"]["warm_p0"] == 0.03 and cfg["afnc"]["w0_policy"] == "every_sample"
+    assert cfg["afnc"]["prior"] is None and cfg["afnc"]["learn_gate"] == 0.1
     summary = json.loads((run / "summary.json").read_text())
     assert summary["final_rules"] == 16 and summary["init"] == str(SHIPPED)
     capsys.readouterr()
     # a config.json with another value, given with --config: not overwritten by WARM_START
     from afnc_torch.cli.reproduce import load_config
 
-    cfg["afnc"]["warm_p0"] = 0.5
+    cfg["afnc"]["warm_p0"] = 0.5  # (a value WARM_START does not set: --config is taken as it is)
     (tmp_path / "c.json").write_text(json.dumps(cfg))
     ns = argparse.Namespace(config=str(tmp_path / "c.json"), init=str(SHIPPED), set=[], duration=None,
                             dt=None, seed=None)

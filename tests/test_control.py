@@ -243,24 +243,22 @@ def test_warm_p0_sets_the_loaded_rules_covariance(shipped):
 
 
 def test_warm_start_keeps_and_refines_the_loaded_model(shipped):
-    """`afnc reproduce --init`'s settings (WARM_START), learning on: the loaded rules stay (count within
-    the budget max(max_rules, loaded rules), centres and widths unchanged), the learner refines W from
-    the samples of the tracking arm and the controller follows it, and the arm tracks far better than
-    under the PD-like term alone (trial 2: 0.11 / 0.12 rad against 0.62 / 0.57)."""
+    """`afnc reproduce --init`'s settings (WARM_START: the loaded model as the whole inverse map, the
+    learner continuing as in the cold start), learning on: the loaded rules stay within the budget
+    max(max_rules, loaded rules), the learner refines W from every sample and the controller follows it,
+    and the arm tracks far better than under the PD-like term alone (measured, trial 2: 0.073 / 0.050 rad
+    against 0.64 / 0.57; trial 3 0.0041 / 0.0029 over the 10 s run)."""
     from afnc_torch.experiment import run
 
     cfg = _warm_config(duration=2.0)
+    assert cfg.afnc.prior is None and cfg.afnc.sample_at == ReproduceConfig().afnc.sample_at
     warm, ctrl = run(cfg, model=shipped)
     pd_alone, _ = run(ReproduceConfig(duration=2.0, controller="pd"))
     u = shipped.num_rules
     budget = max(cfg.afnc.gfnn["max_rules"], u)
-    assert int(warm.rules.min()) == u and int(warm.rules.max()) <= budget
-    torch.testing.assert_close(ctrl.model.centers, shipped.centers, rtol=0, atol=0)
-    torch.testing.assert_close(ctrl.model.widths, shipped.widths, rtol=0, atol=0)
-    assert ctrl.learner.num_seen > 0 and ctrl.syncs == ctrl.learner.num_seen  # every sample re-taken
+    assert int(warm.rules[0]) == u and int(warm.rules.max()) <= budget
+    assert ctrl.learner.num_seen == 200 and ctrl.syncs == ctrl.learner.num_seen  # every sample re-taken
     assert not torch.equal(ctrl.model.weight, shipped.weight)  # refined
-    # the gate: no sample from the start-up transient (every learned sample had max |e| < 0.05)
-    assert ctrl.learner.num_seen < 100
     assert bool((warm.trial_rmse[1, 0] < 0.3 * pd_alone.trial_rmse[1, 0]).all())
     assert float(warm.trial_rmse[1, 0].max()) < 0.15
 
