@@ -189,12 +189,13 @@ def test_act_float_equals_act_at_every_step(name):
 # test above bounds (~1e-15 relative); the loop amplifies it. Measured on the default 1.5 s runs
 # (tensor path against itself with q1(0) perturbed by delta = 1e-12 and 1e-10): max state deviation /
 # delta = 5.7 (pd), 26 (pd_exact_ff), 2.9 (rbf_grid) and, for the AFNC, 88-3300 with the defaults before
-# issue 11 and 24-245 with its defaults (learning, refits and the law's boundary cases make it nonlinear
-# in delta). With ~1e-15 injected at each of 1500 steps the drift is then at most ~1e-15 * 1500 * 3300 =
-# 5e-9 for the AFNC (measured: 1.1e-9 and 3.1e-9 on two machines with the earlier defaults, 2.8e-10 with
-# issue 11's; below 1e-14 for the fixed controllers). The tolerances are 200x (AFNC) and 1000x (fixed)
-# those bounds: loose enough for any machine of this kind, far below any real mismatch (a wrong sign or
-# gain in the float PD term moves the state by > 1e-2 within 0.2 s).
+# issue 11, 24-245 with its first pass's defaults and 14-19 with its second pass's (learning, refits and
+# the law's boundary cases make it nonlinear in delta). With ~1e-15 injected at each of 1500 steps the
+# drift is then at most ~1e-15 * 1500 * 3300 = 5e-9 for the AFNC (measured: 1.1e-9 and 3.1e-9 on two
+# machines with the earlier defaults, 2.8e-10 with issue 11's first pass, 0 with its second pass on the
+# project machine; below 1e-14 for the fixed controllers). The tolerances are 200x (AFNC) and 1000x
+# (fixed) those bounds: loose enough for any machine of this kind, far below any real mismatch (a wrong
+# sign or gain in the float PD term moves the state by > 1e-2 within 0.2 s).
 _RUN_TOL = {"pd": 1e-11, "pd_exact_ff": 1e-11, "rbf_grid": 1e-11, "afnc": 1e-6}
 
 
