@@ -223,8 +223,8 @@ def test_cli_exact_model_row(tmp_path, capsys):
 def test_regression_guard_two_family_tasks_meet_the_claims():
     """The default AFNC on two tasks of the default family (seed 1, tasks 1 and 7: me 1.66 / 1.72 kg,
     other amplitudes and disturbances than the paper's). Claims-level tolerances: measured with the
-    defaults of issue 11's second pass, the worst RMSE from trial 3 was 0.0068 / 0.0072 rad (claim 0.05)
-    and trial 10 <= 0.0034 rad (claim 0.01), 6 / 7 rules at the peak (limit 12), the gate never closed
+    defaults of issue 11's second pass, the worst RMSE from trial 3 was 0.0044 / 0.0052 rad (claim 0.05)
+    and trial 10 <= 0.0033 rad (claim 0.01), 6 / 7 rules at the peak (limit 12), the gate never closed
     (first pass: 0.0094 / 0.022, 0.0040 / 0.0039, 9 / 11 rules)."""
     tasks = draw_tasks(TaskFamily(), 8, 1)
     for r in run_tasks(ReproduceConfig(), [tasks[1], tasks[7]], workers=1):
