@@ -852,9 +852,7 @@ class AFNC(_AdaptiveNetworkController):
         self._gate_open = True
         self._nominal_d = None
         if self.prior is not None or self.config.sample_at == "desired":
-            m = self.m  # tau_nom(z_bar_d) along the whole desired path, once per run
-            zd = desired
-            self._nominal_d = self.nominal(zd[:, :m], zd[:, m:2 * m], zd[:, 2 * m:]).to(desired)
+            self._nominal_d = self._nominal_at(desired)  # tau_nom(z_bar_d) along the whole path, once a run
         self._prior_ff = self._nominal_d if self.prior is not None else None
 
     def _block(self, k: int) -> None:
@@ -911,15 +909,20 @@ class AFNC(_AdaptiveNetworkController):
         if fd:
             self._prev_state, self._prev_tau = state, tau
 
+    def _nominal_at(self, z: Tensor) -> Tensor:
+        """tau_nom of rows z (T, 3m) = [q, q', q''] -> (T, m), in z's dtype."""
+        m = self.m
+        return self.nominal(z[:, :m], z[:, m:2 * m], z[:, 2 * m:]).to(z)
+
     def _observe(self, x: Tensor, t: Tensor, k: int) -> None:
         m = self.m
         if self.config.sample_at == "desired":
             if self.prior is None:  # (with the prior, its tau_nom(z_bar_d) cancels the shift's)
                 t = t + self._nominal_d[k]
-            t = t - self.nominal(x[None, :m], x[None, m:2 * m], x[None, 2 * m:])[0]
+            t = t - self._nominal_at(x[None])[0]
             x = self._zd[k]
         elif self.prior is not None:  # the learner's target: what the nominal model does not explain
-            t = t - self.prior(x[None, :m], x[None, m:2 * m], x[None, 2 * m:])[0]
+            t = t - self._nominal_at(x[None])[0]
         rec = self.learner.observe(x, t)
         if self.config.model_gate:
             lam = self.learner.config.forgetting
@@ -927,11 +930,9 @@ class AFNC(_AdaptiveNetworkController):
                 # a new structure: the old model's record says nothing of it; judge it on the window, each
                 # sample weighted as the averages (and the refit) weigh it: lam^age
                 lrn = self.learner
-                X, T = lrn._data()
+                _, T = lrn._data()
                 res = T - lrn._window_regressor() @ self.model.weight.detach().view(-1, m)
-                n = T.shape[0]
-                age = (lrn._pos - 1 - torch.arange(n)).remainder(lrn.config.window).to(T.dtype)
-                w = torch.full((n,), lam, dtype=T.dtype).pow(age)
+                w = lrn.window_weights()
                 w = w / w.sum()
                 self._e_model = float(w @ res.square().mean(1))
                 self._e_zero = float(w @ T.square().mean(1))

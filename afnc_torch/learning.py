@@ -835,6 +835,15 @@ class GFNNLearner:
         W = LSTSQ[self.config.lstsq](m.regressor(X), T)
         m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
 
+    def window_weights(self) -> Tensor:
+        """forgetting^age (n,) of the stored samples in slot order (recursive mode: age 0 for the newest, at
+        slot ``pos - 1`` of the ring; n = the stored count): how the recursion weighs each of them now."""
+        X, _ = self._data()
+        n = X.shape[0]
+        age = (self._pos - 1 - torch.arange(n, device=X.device)).remainder(self.config.window)
+        lam = torch.full((n,), self.config.forgetting, dtype=X.dtype, device=X.device)
+        return torch.pow(lam, age.to(X.dtype))
+
     def _refit_window(self) -> None:
         """After a structure edit (``rls_refit``): W and P from the regularised least squares over the window,
         W = (ΦᵀΛΦ + I/p0)⁻¹ ΦᵀΛT, P = (ΦᵀΛΦ + I/p0)⁻¹, Λ = diag(forgetting^age) (``refit_weights``
@@ -843,13 +852,10 @@ class GFNNLearner:
         m = self.model
         X, T = self._data()
         Phi = self._window_regressor()
-        lam = self.config.forgetting
-        if lam < 1.0 and self.config.refit_weights == "forgetting":
-            # the samples weighted as the RLS's forgetting weighs them (lam^age, the newest at slot pos-1 of
-            # the ring), so a refit does not bring back what the recursion had forgotten (issue 11)
-            n = Phi.shape[0]
-            age = (self._pos - 1 - torch.arange(n, device=Phi.device)).remainder(self.config.window)
-            wts = torch.pow(torch.full((n,), lam, dtype=Phi.dtype, device=Phi.device), age.to(Phi.dtype))
+        if self.config.forgetting < 1.0 and self.config.refit_weights == "forgetting":
+            # the samples weighted as the RLS's forgetting weighs them, so a refit does not bring back what
+            # the recursion had forgotten (issue 11)
+            wts = self.window_weights()
             G = (Phi * wts[:, None]).T @ Phi
             T = wts[:, None] * T
         else:

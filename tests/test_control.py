@@ -482,14 +482,18 @@ def test_model_gate_follows_its_definition_at_every_sample():
     ctrl._observe = after
     simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
     e_model = e_zero = 0.0
-    want = []
+    want, clear = [], []
     for err, t2, edited, w_res, w_t2 in log:
         if edited:
             e_model, e_zero = w_res, w_t2
         else:
             e_model, e_zero = lam * e_model + (1 - lam) * err ** 2, lam * e_zero + (1 - lam) * t2
         want.append(e_model <= e_zero)
-    assert opened == want and len(want) == 80
+        # (the two computations of the window's residual differ by rounding: a sample within 1e-9 of a
+        # tie may fall either way on another machine; measured here: none)
+        clear.append(abs(e_model - e_zero) > 1e-9 * max(e_model, e_zero))
+    assert len(want) == 80 and sum(clear) >= 78
+    assert [o for o, c in zip(opened, clear) if c] == [w for w, c in zip(want, clear) if c]
     assert edits[0] >= 3 and not all(want) and ctrl.gated_samples == want.count(False)
     # closed: the block's feed-forward is off, the prior's too (PD alone); open: prior + network
     ctrl._gate_open = False
