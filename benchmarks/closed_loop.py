@@ -103,6 +103,9 @@ def main(argv=None) -> int:
         ("afnc, law only (warm, learn off)", "afnc", ["afnc.learn=false"], "warm", None),
         ("afnc (default)", "afnc", [], None, None),
         ("afnc (default), tensor path", "afnc", [], None, False),
+        ("afnc, issue 11 first pass's learner", "afnc", ["afnc.sample_at=actual", "afnc.model_gate=false",
+                                                         "afnc.gfnn.forgetting=0.99",
+                                                         "afnc.gfnn.refit_weights=uniform"], None, None),
         ("afnc, learner every 50 steps", "afnc", ["afnc.learn_every=50"], None, None),
     ):
         m = _warm_model() if model == "warm" else None
