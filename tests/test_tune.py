@@ -134,7 +134,10 @@ def test_stale_trial_of_a_killed_worker_is_retried(tmp_path):
     dead = study.ask({"afnc.kappa": optuna.distributions.FloatDistribution(5, 60, log=True)})
     storage = study._storage
     storage.record_heartbeat(dead._trial_id)
-    time.sleep(s.grace_period + 0.5)
+    # SQLite's CURRENT_TIMESTAMP, which Optuna compares the heartbeat with, has whole seconds: the
+    # difference it sees can be up to 1 s less than the time slept, and it must exceed grace_period when
+    # the worker's first trial starts (with grace + 0.5 s this failed once in CI: the trials were short)
+    time.sleep(s.grace_period + 1.5)
     T.optimize_worker(s)
     study = optuna.load_study(study_name="s", storage=s.storage)
     states = {t.number: t.state.name for t in study.trials}
