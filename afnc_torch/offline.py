@@ -51,6 +51,10 @@ __all__ = [
     "fit_consequents",
     "check_enough_pairs",
     "num_parameters",
+    "DEFAULT_EXCITATION",
+    "DEFAULT_REFINE",
+    "default_train_config",
+    "torque_rms",
     "torque_rmse",
     "ellipse_data",
     "finetune",
@@ -87,6 +91,11 @@ class ExcitationConfig:
             arms show the model the disturbance as the AFNC meets it on the path (phase-locked with
             the ellipse, so a function of z_bar there).
         task_perturbation: scale of those arms' perturbation, relative to the bounds.
+        task_amplitude: (lo, hi): each task arm's ellipse amplitudes are the paper's (1.5, 0.7) rad times
+            factors drawn U[lo, hi] per arm and joint (the task family's ranges, ``afnc tasks``: (0.6,
+            1.2)); (1.0, 1.0), the default, is the paper's ellipse itself (as every model before issue
+            12's second pass was trained). The factors are drawn after the sines, so (1.0, 1.0) leaves
+            the stream of an older card unchanged.
         disturbance_arms: "all" (every arm feels the disturbance) or "task" (the task arms only: the
             generic arms then show the disturbance-free dynamics over the whole box).
         seed: the random sums of sines (and nothing else: the simulation is deterministic).
@@ -111,6 +120,7 @@ class ExcitationConfig:
     disturbance: float = 0.0
     task_arms: float = 0.0
     task_perturbation: float = 0.1
+    task_amplitude: tuple[float, float] = (1.0, 1.0)
     disturbance_arms: str = "all"
     seed: int = 0
     arm_chunk: int = 1024
@@ -137,6 +147,12 @@ class ExcitationConfig:
             raise ValueError(f"ExcitationConfig.task_arms must be in [0, 1], got {self.task_arms!r}")
         if not (isinstance(self.task_perturbation, (int, float)) and self.task_perturbation > 0):
             raise ValueError(f"ExcitationConfig.task_perturbation must be > 0, got {self.task_perturbation}")
+        amp = tuple(float(x) for x in self.task_amplitude) if isinstance(self.task_amplitude, (list, tuple)) \
+            else ()
+        if len(amp) != 2 or not all(math.isfinite(x) and x > 0 for x in amp) or amp[0] > amp[1]:
+            raise ValueError(f"ExcitationConfig.task_amplitude must be (lo, hi) with 0 < lo <= hi, got "
+                             f"{self.task_amplitude!r}")
+        self.task_amplitude = amp
         if self.disturbance_arms not in ("all", "task"):
             raise ValueError(f"ExcitationConfig.disturbance_arms must be 'all' or 'task', got "
                              f"{self.disturbance_arms!r}")
@@ -295,6 +311,32 @@ class TrainConfig:
         return getattr(torch, self.dtype)
 
 
+#: the excitation of the default ``afnc train-inverse`` (the shipped ``models/two_link_inverse``, issue
+#: 12's second pass): every arm on an ellipse of the task family (the paper's amplitudes times U[0.6, 1.2]
+#: per joint, ``afnc tasks``) plus a random sum of sines within 10 % of the bounds, on the URDF's nominal
+#: arm, without disturbance: the pairs are then exactly the arm's inverse dynamics, a function of z_bar
+#: (the disturbance of a task is not, and is left to the online learner)
+DEFAULT_EXCITATION: dict[str, Any] = {"task_arms": 1.0, "task_amplitude": (0.6, 1.2), "disturbance": 0.0}
+#: the hybrid refinement of the default ``afnc train-inverse`` (least squares alone reaches about 7 % of
+#: the RMS torque with the G-FNN's 11 rules; 60 refinement epochs about 1-2 %, docs/offline.md)
+DEFAULT_REFINE: dict[str, Any] = {"epochs": 60, "lr": 1e-3, "batch_size": 1024, "patience": 10,
+                                  "ridge": 1e-6}
+
+
+def default_train_config() -> TrainConfig:
+    """The :class:`TrainConfig` of the default ``afnc train-inverse`` (the shipped model's recipe):
+    :data:`DEFAULT_EXCITATION` for the training, held-out and validation data (each its own seed),
+    :data:`DEFAULT_REFINE`, no gradient fine-tune. ``TrainConfig()`` itself keeps the library's plain
+    defaults (generic arms over the whole box, least squares alone, the GD fine-tune for comparison)."""
+    base = TrainConfig()
+    return TrainConfig(
+        excitation=ExcitationConfig(**{**dataclasses.asdict(base.excitation), **DEFAULT_EXCITATION}),
+        heldout=ExcitationConfig(**{**dataclasses.asdict(base.heldout), **DEFAULT_EXCITATION}),
+        validation=ExcitationConfig(**{**dataclasses.asdict(base.validation), **DEFAULT_EXCITATION}),
+        refine=dict(DEFAULT_REFINE), finetune=None,
+    )
+
+
 # ---------------------------------------------------------------------------------------------- data
 def _excitation_signal(cfg: ExcitationConfig, dtype, device, groups=None):
     """The desired motions of the B arms, a callable t (T, 1) or float -> (q, q', q''), each (T, B, 2);
@@ -302,8 +344,9 @@ def _excitation_signal(cfg: ExcitationConfig, dtype, device, groups=None):
     (the same motions as those arms' columns of the whole: the random draws are made once for all arms).
 
     The first B - n_task arms follow random sums of sines within the bounds; the last n_task =
-    round(task_arms * B) follow the paper's ellipse plus a random sum of sines within
-    ``task_perturbation`` times the bounds (the task's trajectory, perturbed).
+    round(task_arms * B) follow the paper's ellipse (its amplitudes times factors U[task_amplitude] per
+    arm and joint) plus a random sum of sines within ``task_perturbation`` times the bounds (the task's
+    trajectory, perturbed).
     """
     from .trajectories import EllipseTrajectory, SumOfSines
 
@@ -321,6 +364,11 @@ def _excitation_signal(cfg: ExcitationConfig, dtype, device, groups=None):
     generic = sines(n_gen, 1.0) if n_task < cfg.arms else None
     perturb = sines(n_task, cfg.task_perturbation) if n_task else None
     ellipse = EllipseTrajectory(dtype=dtype, device=device) if n_task else None
+    lo_a, hi_a = cfg.task_amplitude
+    if n_task and (lo_a, hi_a) != (1.0, 1.0):  # per-arm amplitudes: (n_task, 1, 2), one term per joint
+        factor = lo_a + (hi_a - lo_a) * torch.rand(n_task, 1, 2, generator=g, dtype=dtype)
+        ellipse = SumOfSines(ellipse.amplitude.cpu() * factor, ellipse.frequency[None].cpu(),
+                             ellipse.phase[None].cpu(), dtype=dtype).to(device)
 
     def part(s, lo, hi):  # arms lo..hi-1 of a batched SumOfSines (None if empty)
         if s is None or hi <= lo:
@@ -340,8 +388,9 @@ def _excitation_signal(cfg: ExcitationConfig, dtype, device, groups=None):
             parts = []
             if gen is not None:
                 parts.append(gen(t))
-            e = ellipse(t)  # (..., 1, 2) for t (..., 1)
-            parts.append(tuple(a + b for a, b in zip(e, pert(t))))
+            e = ellipse(t) if ellipse.batch_size is None else \
+                part(ellipse, max(lo, n_gen) - n_gen, hi - n_gen)(t)
+            parts.append(tuple(a + b for a, b in zip(e, pert(t))))  # e (..., 1 or b, 2) for t (..., 1)
             return tuple(torch.cat(x, -2) for x in zip(*parts))
 
         return traj
@@ -656,6 +705,19 @@ def torque_rmse(model: GFNN, chunks) -> list[float]:
     return (sq / max(n, 1)).sqrt().tolist()
 
 
+def torque_rms(chunks) -> list[float]:
+    """RMS of the torque per joint (Nm) over (x, tau) chunks (or one (x, tau) pair): the scale of
+    :func:`torque_rmse` (a model's relative error is rmse / rms)."""
+    if isinstance(chunks, tuple) and len(chunks) == 2 and isinstance(chunks[0], Tensor):
+        chunks = [chunks]
+    sq, n = None, 0
+    for _, t in chunks:
+        e = t.double().square().sum(0)
+        sq = e if sq is None else sq + e
+        n += t.shape[0]
+    return (sq / max(n, 1)).sqrt().tolist()
+
+
 # ---------------------------------------------------------------------------------------------- fine-tune
 def finetune(
     model: GFNN,
@@ -824,5 +886,14 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
             "heldout_rmse": torque_rmse(finetuned, held_data),
             "ellipse_rmse": torque_rmse(finetuned, ellipse),
         }
+    # the exported model (refined when refine ran) against the torque's scale: issue 12's 2 % target
+    final = metrics["refine"] if "refine" in metrics else metrics["least_squares"]
+    rms = {"heldout": torque_rms(held_data), "ellipse": torque_rms(ellipse)}
+    metrics["exported"] = {
+        "stage": "refine" if "refine" in metrics else "least_squares",
+        "heldout_rms_torque": rms["heldout"], "ellipse_rms_torque": rms["ellipse"],
+        "heldout_percent": [100.0 * e / r for e, r in zip(final["heldout_rmse"], rms["heldout"])],
+        "ellipse_percent": [100.0 * e / r for e, r in zip(final["ellipse_rmse"], rms["ellipse"])],
+    }
     metrics["timings"] = timings
     return TrainResult(model, learner, finetuned, metrics, structure, ft_hist)

@@ -214,6 +214,68 @@ def test_task_arms_follow_the_perturbed_ellipse():
     assert float((x[0, :, :2] - q).abs().max()) > 0.1  # a generic arm does not
 
 
+def test_task_amplitude_scales_each_arms_ellipse_within_its_range():
+    """Each task arm follows A_j sin / cos with A = (1.5, 0.7) * U[lo, hi] per arm and joint (perturbation
+    1e-6: the ellipse alone): the ratio q_d / ellipse is the same factor at every time, inside the range;
+    the default (1, 1) is the stream of a config without the field (older cards), bit for bit."""
+    import math
+
+    from afnc_torch.offline import _excitation_signal
+
+    lo, hi = 0.6, 1.2
+    cfg = tiny(arms=6, duration=1.0, task_arms=0.5, task_perturbation=1e-6, task_amplitude=(lo, hi))
+    t = torch.linspace(0.01, 0.99, 50, dtype=torch.float64)
+    q = _excitation_signal(cfg, torch.float64, None)(t.unsqueeze(-1))[0]  # (T, B, 2)
+    w = 2 * math.pi * t.unsqueeze(-1)
+    ref = torch.stack([1.5 * torch.sin(w), 0.7 * torch.cos(w)], -1)  # (T, 1, 2)
+    mask = ref.abs() > 0.2
+    factors = []
+    for arm in (3, 4, 5):
+        for j in (0, 1):
+            ratio = (q[:, arm, j] / ref[:, 0, j])[mask[:, 0, j]]
+            factors.append(float(ratio.mean()))
+            assert float(ratio.max() - ratio.min()) < 1e-4
+    assert all(lo <= f <= hi for f in factors) and max(factors) - min(factors) > 1e-3
+    assert float((q[:, 0] - ref[:, 0]).abs().max()) > 0.1  # a generic arm does not follow it
+    old = dataclasses.asdict(tiny(arms=4, task_arms=0.5))
+    del old["task_amplitude"]
+    a = torch.cat([x for x, _ in excitation_chunks(ExcitationConfig(**old))])
+    b = torch.cat([x for x, _ in excitation_chunks(tiny(arms=4, task_arms=0.5, task_amplitude=(1.0, 1.0)))])
+    assert torch.equal(a, b)
+    # arm groups keep the stream (the per-arm amplitudes are cut like the sines)
+    c = ExcitationConfig(**{**dataclasses.asdict(cfg), "arm_chunk": 2})
+    x1 = torch.cat([x for x, _ in excitation_chunks(cfg)])
+    x2 = torch.cat([x for x, _ in excitation_chunks(c)])
+    assert x1.shape == x2.shape and float((x1.sort(0).values - x2.sort(0).values).abs().max()) < 1e-9
+
+
+def test_default_train_config_is_the_commands_default():
+    """`afnc train-inverse` without --config trains default_train_config(): the task family's ellipses,
+    no disturbance, the refinement, no GD fine-tune; training, held-out and validation data share the
+    distribution (each its own seed); flags apply to all three."""
+    import argparse
+
+    from afnc_torch.cli.train_inverse import add_parser, build_config
+    from afnc_torch.offline import DEFAULT_EXCITATION, DEFAULT_REFINE, default_train_config
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    cfg = build_config(parser.parse_args(["train-inverse"]))
+    assert dataclasses.asdict(cfg) == dataclasses.asdict(default_train_config())
+    seeds = set()
+    for exc in (cfg.excitation, cfg.heldout, cfg.validation):
+        assert (exc.task_arms, exc.task_amplitude, exc.disturbance) == (1.0, (0.6, 1.2), 0.0)
+        seeds.add(exc.seed)
+    assert len(seeds) == 3 and cfg.refine == DEFAULT_REFINE and cfg.finetune is None
+    assert DEFAULT_EXCITATION["task_amplitude"] == (0.6, 1.2)
+    cfg = build_config(parser.parse_args(["train-inverse", "--task-amplitude", "0.8", "1.0", "--task-arms",
+                                          "0.5", "--refine", "3"]))
+    for exc in (cfg.excitation, cfg.heldout, cfg.validation):
+        assert (exc.task_arms, exc.task_amplitude) == (0.5, (0.8, 1.0))
+    assert cfg.refine["epochs"] == 3 and cfg.refine["lr"] == DEFAULT_REFINE["lr"]
+    assert TrainConfig().refine is None and TrainConfig().excitation.task_arms == 0.0  # library defaults
+
+
 def test_excitation_tracks_within_bounds():
     cfg = tiny(arms=8, duration=1.0)
     x = torch.cat([x for x, _ in excitation_chunks(cfg)])
@@ -225,7 +287,9 @@ def test_excitation_tracks_within_bounds():
     "kw",
     [{"arms": 0}, {"dt": -1.0}, {"f_min": 3.0, "f_max": 1.0}, {"q_max": (1.0,)}, {"kp": (1.0, -1.0)},
      {"disturbance": -0.1}, {"chunk_steps": 105}, {"task_arms": 1.5}, {"task_perturbation": 0.0},
-     {"disturbance_arms": "some"}, {"arm_chunk": 0}],
+     {"disturbance_arms": "some"}, {"arm_chunk": 0}, {"task_amplitude": (1.2, 0.6)},
+     {"task_amplitude": (0.0, 1.0)}, {"task_amplitude": (1.0,)}, {"task_amplitude": 1.0},
+     {"task_amplitude": (0.5, float("inf"))}],
 )
 def test_excitation_config_rejects(kw):
     with pytest.raises(ValueError):
@@ -267,6 +331,15 @@ def test_train_tiny_end_to_end(trained):
                                atol=1e-6)
     assert m["train_samples"] == cfg.excitation.num_samples
     assert trained.structure["samples"] == cfg.structure_samples
+    # the exported model's error relative to the torque's RMS, recomputed from the data
+    held = torch.cat([t for _, t in excitation_chunks(cfg.heldout)])
+    rms = held.square().mean(0).sqrt()
+    ex = m["exported"]
+    assert ex["stage"] == "least_squares"
+    f64 = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+    torch.testing.assert_close(f64(ex["heldout_rms_torque"]), rms, rtol=1e-12, atol=0)
+    pct = 100 * f64(m["least_squares"]["heldout_rmse"]) / rms
+    torch.testing.assert_close(f64(ex["heldout_percent"]), pct, rtol=1e-12, atol=0)
 
 
 def test_least_squares_is_optimal_for_the_structure(trained):

@@ -1,9 +1,11 @@
 """`afnc train-inverse`: learn a G-FNN inverse model offline from many simulated arms, export it.
 
-Simulates B arms at once under random sums of sines (PD-stabilised), learns the G-FNN structure over a
-stream of the data, fits the consequents by least squares over all of it (in chunks), evaluates on
-held-out trajectories and the paper's ellipse, fine-tunes the same structure by gradient descent for
-comparison, and writes ``NAME.safetensors`` + ``NAME.json`` (the card) and a resume file
+Simulates B arms at once (PD-stabilised; by default each on an ellipse of the task family plus small
+random sines, the nominal arm without disturbance: ``offline.default_train_config``), learns the G-FNN
+structure over a stream of the data, fits the consequents by least squares over all of it (in chunks),
+refines centres, widths and consequents (``afnc_torch.refine``, early stopping on validation arms),
+evaluates on held-out arms and the paper's ellipse (RMSE and % of the RMS torque), and writes
+``NAME.safetensors`` + ``NAME.json`` (the card) and a resume file
 (``checkpoint.pt`` in the run directory). TensorBoard run under ``--logdir/train_inverse/``.
 """
 
@@ -43,19 +45,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--disturbance", type=float, default=None,
                    help="paper's tau_d in the training data, as a fraction (default 0: none)")
     p.add_argument("--task-arms", type=float, default=None,
-                   help="fraction of arms on the paper's ellipse plus small random sines (default 0)")
+                   help="fraction of arms on an ellipse of the task family plus small random sines "
+                        "(default 1; 0: "
+                        "random sums of sines over the whole box)")
     p.add_argument("--task-perturbation", type=float, default=None,
                    help="those arms' perturbation, relative to the bounds (default 0.1)")
+    p.add_argument("--task-amplitude", type=float, nargs=2, metavar=("LO", "HI"), default=None,
+                   help="the task arms' ellipse amplitudes: the paper's times U[LO, HI] per arm and joint "
+                        "(default 0.6 1.2, the task family's; 1 1: the paper's ellipse)")
     p.add_argument("--disturbance-arms", choices=["all", "task"], default=None,
                    help="arms that feel the disturbance: all (default) or the task arms only")
     p.add_argument("--finetune", choices=["none", "weights", "all"], default=None,
-                   help="gradient fine-tune of the consequents or of everything (default all)")
+                   help="gradient fine-tune of the consequents or of everything, for comparison "
+                        "(default none)")
     p.add_argument("--finetune-epochs", type=int, default=None, help="fine-tune passes over the data")
     p.add_argument("--export-finetuned", action="store_true",
                    help="also export the fine-tuned model as OUT_gd.safetensors/.json")
     p.add_argument("--refine", type=int, metavar="EPOCHS", default=None,
                    help="after the least squares, refine the exported model for up to EPOCHS epochs "
-                        "(afnc_torch.refine, streamed; early stopping on the config's validation data)")
+                        "(afnc_torch.refine, streamed; early stopping on the config's validation data; "
+                        "default 60, 0: least squares alone)")
     p.add_argument("--force", action="store_true",
                    help="replace an existing export at OUT (default: refuse, before any work)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
@@ -64,7 +73,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def build_config(args: argparse.Namespace):
     from ..checkpoints import MODEL_KIND
-    from ..offline import ExcitationConfig, FineTuneConfig, TrainConfig
+    from ..offline import ExcitationConfig, FineTuneConfig, TrainConfig, default_train_config
 
     base: dict = {}
     if args.config:
@@ -73,10 +82,11 @@ def build_config(args: argparse.Namespace):
             base = base.get("config") or {}
         if not isinstance(base, dict):
             raise ValueError(f"{args.config}: a TrainConfig must be a JSON object")
-    cfg = TrainConfig(**base)
+    cfg = TrainConfig(**base) if args.config else default_train_config()
     exc = dataclasses.asdict(cfg.excitation)
     shared = {"disturbance": args.disturbance, "task_arms": args.task_arms,
               "task_perturbation": args.task_perturbation, "disturbance_arms": args.disturbance_arms,
+              "task_amplitude": None if args.task_amplitude is None else tuple(args.task_amplitude),
               "arm_chunk": args.arm_chunk}
     shared = {k: v for k, v in shared.items() if v is not None}
     for key, value in (("arms", args.arms), ("duration", args.duration), ("seed", args.seed)):
@@ -84,6 +94,7 @@ def build_config(args: argparse.Namespace):
             exc[key] = value
     cfg.excitation = ExcitationConfig(**{**exc, **shared})
     cfg.heldout = ExcitationConfig(**{**dataclasses.asdict(cfg.heldout), **shared})
+    cfg.validation = ExcitationConfig(**{**dataclasses.asdict(cfg.validation), **shared})
     if args.refine is not None:
         cfg.refine = {**(cfg.refine or {}), "epochs": args.refine}
     if args.structure_samples is not None:
@@ -180,6 +191,10 @@ def run(args: argparse.Namespace) -> int:
         row(f"refined ({m['refine']['best_epoch']} ep)", m["refine"])
     if "finetune" in m:
         row(f"GD ({m['finetune']['params']})", m["finetune"])
+    ex = m["exported"]
+    pct = lambda v: " / ".join(f"{x:.2f}" for x in v)  # noqa: E731
+    print(f"exported ({ex['stage']}): held-out {pct(ex['heldout_percent'])} %, ellipse "
+          f"{pct(ex['ellipse_percent'])} % of the RMS torque per joint")
     print(f"wrote {st} ({st.stat().st_size} bytes), {card_path}, {ckpt}; TensorBoard: {run_path}")
     return 0
 
@@ -282,7 +297,7 @@ def _figures(writer, result) -> None:
     fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     for j, ax in enumerate(axes):
         ax.plot(time, t[:, j], "k", label="arm (eq. 25)")
-        ax.plot(time, y[:, j], label="G-FNN (least squares)")
+        ax.plot(time, y[:, j], label=f"G-FNN ({result.metrics['exported']['stage']})")
         if y_gd is not None:
             ax.plot(time, y_gd[:, j], "--", label="G-FNN (GD fine-tune)")
         ax.set_ylabel(f"tau{j + 1} (N m)")
