@@ -73,9 +73,16 @@ DEFAULT_GFNN: dict[str, Any] = {
 #: it): a trained model is the whole inverse map (offline.py fits u, not a residual). The learner then
 #: continues as in the cold start (samples on the desired path, forgetting, refits): measured on 24 family
 #: tasks, 24 meet both claims, against 0 with the warm-start settings of issue 6 (learn gate 0.05 rad,
-#: warm_p0 0.03, no forgetting, no pruning or reshaping; docs/offline.md, "Warm start")
+#: warm_p0 0.03, no forgetting, no pruning or reshaping; docs/offline.md, "Warm start"). One learner
+#: setting differs (issue 12, second pass): the error threshold e_min = 4 N m, the loaded model's own
+#: accuracy (the default ``afnc train-inverse`` is trained to <= 2 % of the RMS torque, ~200 N m on
+#: joint 1), so that the learner adds rules for what the model does not know, not for its residual error
+#: between its narrow rules (with the cold start's 1.6 N m, the shipped model's 11 rules saw ~500 rule
+#: additions and prunings in 1000 samples and plateaus of 0.01-0.02 rad on 3 of 24 tasks; 2.5 and 4 N m:
+#: 24 / 24 meet the claims, 8 N m: 24 / 24 but later convergence)
 WARM_START: tuple[str, ...] = (
     "afnc.prior=null",
+    "afnc.gfnn.e_min=4.0",
 )
 
 

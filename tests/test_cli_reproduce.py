@@ -122,7 +122,9 @@ def test_init_adds_the_warm_start_settings(tmp_path, capsys):
     assert cfg == expect.to_dict()
     assert cfg["afnc"]["prior"] is None and cfg["afnc"]["learn_gate"] == 0.1
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["final_rules"] == 16 and summary["init"] == str(SHIPPED)
+    from afnc_torch.checkpoints import read_model_card
+
+    assert summary["final_rules"] == read_model_card(SHIPPED)["num_rules"] and summary["init"] == str(SHIPPED)
     capsys.readouterr()
     # a config.json with another value, given with --config: not overwritten by WARM_START
     from afnc_torch.cli.reproduce import load_config
@@ -158,7 +160,7 @@ def test_init_from_a_resume_file(tmp_path, capsys):
     argv = ["reproduce", "--duration", "0.05", "--init", str(tmp_path / "w.pt"), "--logdir", str(tmp_path)]
     assert main(argv) == 0
     summary = json.loads((_run_dir(tmp_path) / "summary.json").read_text())
-    assert summary["final_rules"] == 16
+    assert summary["final_rules"] == model.num_rules  # no structure edit in 50 ms
     # an export gives no learner state; a resume file without a learner neither
     assert load_init(SHIPPED)[1] is None
     save_checkpoint(tmp_path / "n.pt", model)
