@@ -7,7 +7,8 @@ Rows, each the same ``simulate`` harness on the paper's task (dt = 1 ms, float64
 ``plant only, float step`` (the single-arm float kernel ``simulate`` uses), ``pd`` (PD-like term +
 plant), ``pd_exact_ff``, ``rbf_grid`` (25 rules, the law every 10 steps),
 ``afnc, law only`` (warm network from the desired path, learning off), ``afnc`` (the default: learner
-and law every 10 steps, controller and plant every step), the same through the tensor path
+and law every 10 steps, controller and plant every step), ``afnc --init two_link_inverse`` (the shipped
+offline model as W(0) with ``experiment.WARM_START``), the same through the tensor path
 (``simulate(float_path=False)``, the baseline of the float path) and ``afnc, learner every 50 steps``.
 ``cpu us`` is the process CPU time per step (steadier than wall time on a shared machine). The
 target of issue 5 is >= 10x faster than real time, i.e. <= 100 us per control step; ``x real time`` is
@@ -27,7 +28,8 @@ from pathlib import Path
 import torch
 
 from afnc_torch import jsonio
-from afnc_torch.experiment import ReproduceConfig, apply_override, build
+from afnc_torch.checkpoints import load_model
+from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override, build
 from afnc_torch.simulate import simulate
 
 
@@ -102,6 +104,7 @@ def main(argv=None) -> int:
         ("rbf_grid", "rbf_grid", [], None, None),
         ("afnc, law only (warm, learn off)", "afnc", ["afnc.learn=false"], "warm", None),
         ("afnc (default)", "afnc", [], None, None),
+        ("afnc --init two_link_inverse", "afnc", list(WARM_START), "shipped", None),
         ("afnc (default), tensor path", "afnc", [], None, False),
         ("afnc, issue 11 first pass's learner", "afnc", ["afnc.sample_at=actual", "afnc.model_gate=false",
                                                          "afnc.gfnn.forgetting=0.99",
@@ -109,6 +112,8 @@ def main(argv=None) -> int:
         ("afnc, learner every 50 steps", "afnc", ["afnc.learn_every=50"], None, None),
     ):
         m = _warm_model() if model == "warm" else None
+        if model == "shipped":  # the shipped offline model as W(0), with the warm-start settings
+            m = load_model("two_link_inverse", dtype=torch.float64)[0]
         per, info = _loop(ctrl, sets, args.duration, model=m, float_path=fp)
         rows.append({"name": name, "us_per_step": per * 1e6, **info})
     if not args.skip_reproduce:
