@@ -113,7 +113,7 @@ class Controller(nn.Module):
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols",
-        "_counts_view", "_zd_view", "syncs",
+        "_counts_view", "_zd_view", "syncs", "_nominal_float",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -819,6 +819,7 @@ class AFNC(_AdaptiveNetworkController):
             raise ValueError("prior 'nominal' and sample_at 'desired' need nominal= (the nominal arm's "
                              "inverse dynamics (q, qd, qdd) -> tau)")
         self.nominal = nominal
+        self._nominal_float = False  # the float form of nominal (None: none), found on first use
         self.prior = nominal if config.prior == "nominal" else None
         self._prior_ff: Tensor | None = None
         self._nominal_d: Tensor | None = None
@@ -851,6 +852,7 @@ class AFNC(_AdaptiveNetworkController):
         self._e_model = self._e_zero = 0.0
         self._gate_open = True
         self._nominal_d = None
+        self._nominal_float = False  # (the nominal arm's parameters read again at the first sample)
         if self.prior is not None or self.config.sample_at == "desired":
             self._nominal_d = self._nominal_at(desired)  # tau_nom(z_bar_d) along the whole path, once a run
         self._prior_ff = self._nominal_d if self.prior is not None else None
@@ -914,15 +916,26 @@ class AFNC(_AdaptiveNetworkController):
         m = self.m
         return self.nominal(z[:, :m], z[:, m:2 * m], z[:, 2 * m:]).to(z)
 
+    def _nominal_row(self, x: Tensor) -> Tensor:
+        """tau_nom of one sample x (3m,) -> (m,): ``_nominal_at(x[None])[0]`` bit for bit, through the
+        nominal arm's float inverse dynamics where it has one (:func:`_float_nominal`; a float64 CPU
+        sample), else through ``_nominal_at``."""
+        fn = self._nominal_float
+        if fn is False:
+            fn = self._nominal_float = _float_nominal(self.nominal)
+        if fn is None or x.dtype != torch.float64 or not x.is_cpu:
+            return self._nominal_at(x[None])[0]
+        return torch.from_numpy(np.array(fn(x.tolist()), dtype=np.float64))
+
     def _observe(self, x: Tensor, t: Tensor, k: int) -> None:
         m = self.m
         if self.config.sample_at == "desired":
             if self.prior is None:  # (with the prior, its tau_nom(z_bar_d) cancels the shift's)
                 t = t + self._nominal_d[k]
-            t = t - self._nominal_at(x[None])[0]
+            t = t - self._nominal_row(x)
             x = self._zd[k]
         elif self.prior is not None:  # the learner's target: what the nominal model does not explain
-            t = t - self._nominal_at(x[None])[0]
+            t = t - self._nominal_row(x)
         rec = self.learner.observe(x, t)
         if self.config.model_gate:
             lam = self.learner.config.forgetting
@@ -957,6 +970,24 @@ class AFNC(_AdaptiveNetworkController):
         rec, self._last_record = self._last_record, None
         out["learner_case"] = rec.case if rec is not None else ""
         return out
+
+
+def _float_nominal(nominal: Callable | None) -> Callable | None:
+    """The float form ``z (3m floats) -> tau (m floats)`` of a nominal inverse dynamics that is an arm's
+    own ``inverse_dynamics`` method (bound, defined by the same class as the arm's
+    ``float_inverse_dynamics``, unbatched float64 parameters); None for any other callable."""
+    owner, func = getattr(nominal, "__self__", None), getattr(nominal, "__func__", None)
+    if owner is None or getattr(nominal, "__name__", None) != "inverse_dynamics":
+        return None
+    cls = type(owner)
+    home = _defined_in(cls, "inverse_dynamics")
+    if home is None or func is not vars(home)["inverse_dynamics"] or home is not _defined_in(
+            cls, "float_inverse_dynamics"):
+        return None
+    try:
+        return owner.float_inverse_dynamics()
+    except ValueError:  # batched or non-float64 parameters
+        return None
 
 
 def _adopt_learner_state(learner: GFNNLearner, state: dict) -> dict:

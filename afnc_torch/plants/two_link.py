@@ -704,6 +704,48 @@ class TwoLinkArm(CompanionSystem):
 
         return step, acceleration
 
+    def float_inverse_dynamics(self) -> Callable:
+        """:meth:`inverse_dynamics` (without ``tau_d``) for one arm in Python floats, bit for bit:
+
+            inverse(z) -> [tau1, tau2]      z = [q1, q2, qd1, qd2, qdd1, qdd2], six float64 values
+
+        cos q2 and sin q2 come from torch (one-element tensors, the kernels ``inverse_dynamics`` calls:
+        torch's cos differs from the C library's ``math.cos`` in the last bit for about 0.2 % of
+        arguments); the rest is the tensor formula's float64 arithmetic in its order (M(q) qdd summed
+        from 0 as the small batched product does, then + Q(q, qd)). The arm's coefficients are read now.
+        A NaN or inf in z raises the ValueError of :meth:`inverse_dynamics` (through it).
+
+        Raises:
+            ValueError: per-arm (batched) parameters, or coefficients that are not float64.
+        """
+        co = self.coefficients
+        if co.dim() != 1 or co.dtype != torch.float64:
+            raise ValueError("the float inverse dynamics needs one arm's float64 coefficients (unbatched)")
+        a1, a2, a3, a4 = self._coeffs(co, 1)[:4]
+        buf = torch.empty(3, dtype=torch.float64)  # [q2, cos q2, sin q2], one-element views
+        q2t, ct, st = buf[0:1], buf[1:2], buf[2:3]
+        view = buf.numpy()
+        cos, sin, isfinite = torch.cos, torch.sin, math.isfinite
+        tensor_form = self.inverse_dynamics
+
+        def inverse(z):
+            q1, q2, w1, w2, d1, d2 = z
+            if not all(map(isfinite, z)):  # the tensor method's error
+                zt = torch.tensor([z], dtype=torch.float64)
+                return tensor_form(zt[:, :2], zt[:, 2:4], zt[:, 4:])[0].tolist()
+            view[0] = q2
+            cos(q2t, out=ct)
+            sin(q2t, out=st)
+            c, s = view[1].item(), view[2].item()
+            g = a3 * c + a4 * s  # mass_matrix
+            m12 = a2 + g
+            m11 = a1 + 2.0 * g
+            h = a3 * s - a4 * c  # bias
+            return [0.0 + m11 * d1 + m12 * d2 + -h * w2 * (2.0 * w1 + w2),
+                    0.0 + m12 * d1 + a2 * d2 + h * w1 * w1]
+
+        return inverse
+
     def _rk4_fused(self, state, u, t, dt, tau_d, model) -> Tensor:
         """RK4 for many arms: in-place operations on preallocated contiguous buffers, in cache-sized chunks.
 
