@@ -415,6 +415,7 @@ class AdaptiveLaw(Optimizer):
                 raise ValueError("AdaptiveLaw adapts G-FNN weights of shape (u, p, s)")
         PB = self._check_PB(PB, params)
         super().__init__(params, {"kappa": kappa, "PB": PB, "margin": margin})
+        self._block_views: tuple | None = None  # (weight, pointer, counts, NumPy views): _step_block_numpy
         self._handles = []
         #: how many "load" events of attached networks reset the bounds (a controller that copies a network
         #: into its policy sees from it that the bounds are already those reset_bounds() would record)
@@ -568,6 +569,44 @@ class AdaptiveLaw(Optimizer):
                     counts[case.to(counts.device), torch.arange(s, device=counts.device)] += 1
                 st["step"] += 1
         return case
+
+    def _step_block_numpy(self, rate: np.ndarray, dt: float) -> list[int] | None:
+        """:meth:`_step` with a NumPy ``rate`` for a law over one float64 CPU weight, for a controller's
+        block step: the same kernel (:func:`_projected_step_numpy`) on the same arrays, the same writes
+        (the weight, the case counts, the step count), without the per-call validation and conversions
+        (the caller passes a finite rate of the weight's shape and dtype, and a dt > 0). Returns the
+        cases (s ints), or None where it does not apply (no state yet, several parameters, another dtype,
+        device or layout, a law that does not follow the weight's shape): the caller then takes ``_step``."""
+        groups = self.param_groups
+        if len(groups) != 1 or len(groups[0]["params"]) != 1:
+            return None
+        p = groups[0]["params"][0]
+        st = self.state.get(p)
+        if not st or st["w0"].shape != p.shape:
+            return None
+        counts = st["case_counts"]
+        views = self._block_views
+        if views is None or views[0] is not p or views[1] != p.data_ptr() or views[2] is not counts \
+                or views[3].shape != rate.shape:
+            if not (p.is_cpu and p.dtype == torch.float64 and p.is_contiguous() and counts.is_cpu
+                    and counts.dtype == torch.long and counts.is_contiguous()
+                    and rate.dtype == np.float64 and p.shape[0] * p.shape[1] == rate.shape[0]
+                    and p.shape[2] == rate.shape[1]):
+                return None
+            u, pp, s = p.shape
+            views = self._block_views = (p, p.data_ptr(), counts, p.detach().view(u * pp, s).numpy(),
+                                         counts.numpy())
+        bound = st["bound"]
+        if not (bound.is_cpu and bound.dtype == torch.float64):
+            return None
+        Wn = views[3]
+        W_new, cases = _projected_step_numpy(Wn, bound.tolist(), rate, dt)
+        np.copyto(Wn, W_new)
+        cn = views[4]
+        for j, c in enumerate(cases):
+            cn[c, j] += 1
+        st["step"] += 1
+        return cases
 
     @staticmethod
     def _check_step_inputs(regressor, error, N: int, PB: Tensor) -> None:

@@ -113,7 +113,8 @@ class Controller(nn.Module):
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols",
-        "_counts_view", "_zd_view", "syncs", "_nominal_float",
+        "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
+        "gated_samples",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -524,23 +525,33 @@ class _AdaptiveNetworkController(Controller):
         phi = self._phi if self._phi.shape[0] == n else self._phi[:n]  # (the same view either way)
         rows = self._R_rows
         if rows is not None:  # the float path filled the block's rows
-            R = torch.tensor(rows if len(rows) == n else rows[:n], dtype=phi.dtype, device=phi.device)
+            rows = rows if len(rows) == n else rows[:n]
+            if phi.is_cpu and phi.dtype == torch.float64:  # (the same values and layout as torch.tensor's)
+                R = torch.from_numpy(np.array(rows, dtype=np.float64))
+            else:
+                R = torch.tensor(rows, dtype=phi.dtype, device=phi.device)
         else:
             R = self._R[:n]
         G = phi.t() @ R
+        cases = None
         if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
             # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the NumPy
             # array it reads (no conversion there)
             rate = torch.empty_like(G).numpy()
             np.multiply(self.kappa / n, G.numpy(), out=rate)
+            cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
         else:
             rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
-        case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
+        if cases is None:
+            case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
+            cases = case.tolist()
+        else:
+            case = torch.from_numpy(np.array(cases, dtype=np.int64))
         counts = self._counts_view
         if counts is None or counts[0] is not self.law_cases:
             counts = self._counts_view = (self.law_cases, self.law_cases.numpy())
         counts = counts[1]  # (a CPU tensor: one NumPy increment per output)
-        for j, c in enumerate(case.tolist()):
+        for j, c in enumerate(cases):
             counts[c, j] += 1
         self._last_case = case
 
@@ -916,23 +927,38 @@ class AFNC(_AdaptiveNetworkController):
         m = self.m
         return self.nominal(z[:, :m], z[:, m:2 * m], z[:, 2 * m:]).to(z)
 
-    def _nominal_row(self, x: Tensor) -> Tensor:
-        """tau_nom of one sample x (3m,) -> (m,): ``_nominal_at(x[None])[0]`` bit for bit, through the
-        nominal arm's float inverse dynamics where it has one (:func:`_float_nominal`; a float64 CPU
-        sample), else through ``_nominal_at``."""
+    def _nominal_floats(self, x: Tensor) -> list[float] | None:
+        """tau_nom of one sample x (3m,) as m floats, ``_nominal_at(x[None])[0]`` bit for bit, through the
+        nominal arm's float inverse dynamics (:func:`_float_nominal`) for a float64 CPU sample; None where
+        that does not apply."""
         fn = self._nominal_float
         if fn is False:
             fn = self._nominal_float = _float_nominal(self.nominal)
         if fn is None or x.dtype != torch.float64 or not x.is_cpu:
+            return None
+        return fn(x.tolist())
+
+    def _nominal_row(self, x: Tensor) -> Tensor:
+        """tau_nom of one sample x (3m,) -> (m,): ``_nominal_at(x[None])[0]`` bit for bit (the float form
+        where :meth:`_nominal_floats` applies)."""
+        out = self._nominal_floats(x)
+        if out is None:
             return self._nominal_at(x[None])[0]
-        return torch.from_numpy(np.array(fn(x.tolist()), dtype=np.float64))
+        return torch.from_numpy(np.array(out, dtype=np.float64))
 
     def _observe(self, x: Tensor, t: Tensor, k: int) -> None:
         m = self.m
+        tn = None  # the target as a NumPy array on the CPU fast path (float64)
         if self.config.sample_at == "desired":
-            if self.prior is None:  # (with the prior, its tau_nom(z_bar_d) cancels the shift's)
-                t = t + self._nominal_d[k]
-            t = t - self._nominal_row(x)
+            nom = self._nominal_floats(x) if t.dtype == torch.float64 and t.is_cpu else None
+            if nom is not None:  # the same elementwise float64 sums in NumPy
+                tn = t.numpy() + self._nominal_d.numpy()[k] if self.prior is None else t.numpy().copy()
+                np.subtract(tn, nom, out=tn)
+                t = torch.from_numpy(tn)
+            else:
+                if self.prior is None:  # (with the prior, its tau_nom(z_bar_d) cancels the shift's)
+                    t = t + self._nominal_d[k]
+                t = t - self._nominal_row(x)
             x = self._zd[k]
         elif self.prior is not None:  # the learner's target: what the nominal model does not explain
             t = t - self._nominal_row(x)
@@ -951,7 +977,12 @@ class AFNC(_AdaptiveNetworkController):
                 self._e_zero = float(w @ T.square().mean(1))
             else:
                 self._e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
-                self._e_zero = lam * self._e_zero + (1.0 - lam) * float(t.square().mean())
+                if tn is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
+                    a, b = tn.tolist()
+                    sq = (a * a + b * b) / 2
+                else:
+                    sq = float(t.square().mean())
+                self._e_zero = lam * self._e_zero + (1.0 - lam) * sq
             is_open = self._e_model <= self._e_zero
             if is_open != self._gate_open:
                 self._gate_open = is_open
