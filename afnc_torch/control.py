@@ -435,8 +435,11 @@ class _AdaptiveNetworkController(Controller):
             self.guard.reset()
 
     #: control steps of Phi(z_bar_d) computed at once (the regressor depends only on the desired
-    #: trajectory and the rules; recomputed when the rules or the input scaling change)
-    regressor_chunk = 50
+    #: trajectory and the rules; recomputed when the rules or the input scaling change). Each row is
+    #: computed on its own (the same bits for any chunk), as long as the chunk stays below the regressor's
+    #: matrix-product branch (``gfnn._MATMUL_PAIRS`` sample-rule pairs): else ``regressor_chunk_small``
+    regressor_chunk = 200
+    regressor_chunk_small = 50
 
     def _regressor_rows(self, k: int, n: int) -> Tensor:
         """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps."""
@@ -449,7 +452,10 @@ class _AdaptiveNetworkController(Controller):
         if (c is None or k < self._phi_c0 or k + n > self._phi_c0 + c.shape[0] or len(old) != 8
                 or not (t0 is old[0] and t1 is old[1] and t2 is old[2] and t3 is old[3])
                 or key[4:] != old[4:]):
-            rows = slice(k, k + max(n, self.regressor_chunk))
+            chunk = self.regressor_chunk
+            if chunk * t0.shape[0] >= _MATMUL_PAIRS:
+                chunk = self.regressor_chunk_small
+            rows = slice(k, k + max(n, chunk))
             zd = self._zd[rows]
             zv = self._zd_view
             if zv is None or zv[0] is not self._zd:  # the desired trajectory as NumPy, checked once a run
