@@ -409,22 +409,38 @@ class _AdaptiveNetworkController(Controller):
         L = self.update_every
         self._k0 = k
         zd = self._zd[k:k + L]
-        net = self.policy
-        if net.num_rules and self.pd == "model":  # filled step by step in act (state dependent)
-            self._phi = zd.new_zeros(zd.shape[0], net.num_rules * net.num_terms)
+        net = self._modules["policy"]  # (direct access: Module.__getattr__ is slow once per block)
+        u = net._parameters["centers"].shape[0]
+        if u and self.pd == "model":  # filled step by step in act (state dependent)
+            self._phi = zd.new_zeros(zd.shape[0], u * net.num_terms)
             self._ff = None
-        elif net.num_rules:
-            W = net.weight.detach().view(-1, self.m)
+        elif u:
+            W = net._parameters["weight"].detach().view(-1, self.m)
             self._phi = self._regressor_rows(k, zd.shape[0])  # (L, N)
-            self._ff = self._phi @ W  # (L, m)
-            if self._ff_limit is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
-                self._ff = torch.maximum(torch.minimum(self._ff, self._ff_limit), -self._ff_limit)
+            ff = self._phi @ W  # (L, m)
+            lim = self._ff_limit
+            if lim is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
+                if ff.is_cpu and ff.dtype == torch.float64 and lim.is_cpu and lim.dtype == torch.float64:
+                    a = ff.numpy()  # (the same elementwise minimum and maximum, in place in NumPy)
+                    lv = lim.numpy()
+                    np.minimum(a, lv, out=a)
+                    np.maximum(a, -lv, out=a)
+                else:
+                    ff = torch.maximum(torch.minimum(ff, lim), -lim)
+            self._ff = ff
         else:
             self._phi = None
             self._ff = zd.new_zeros(zd.shape[0], self.m)
-        self._R = zd.new_zeros(zd.shape[0], self.m)
+        self._R = None  # the tensor path's e^T P b_i rows of the block, allocated by act on first use
         self._R_rows = None
         self._ff_rows = None
+
+    def _R_block(self) -> Tensor:
+        """The tensor path's (L, m) rows e^T P b_i of the block (zeros until act writes them)."""
+        R = self._R
+        if R is None:
+            R = self._R = self._phi.new_zeros(self._phi.shape[0], self.m)
+        return R
 
     def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
         super().start(times, desired, dt)
@@ -484,10 +500,10 @@ class _AdaptiveNetworkController(Controller):
             phi = self.policy.regressor(x)
             self._phi[i] = phi[0]
             if self.adapt:
-                self._R[i] = (e @ self.PB)[0]
+                self._R_block()[i] = (e @ self.PB)[0]
             return phi @ self.policy.weight.detach().view(-1, self.m)
         if self.adapt and self._phi is not None:
-            self._R[i] = (e @ self.PB)[0]  # e^T P b_i, for the law at the block's end
+            self._R_block()[i] = (e @ self.PB)[0]  # e^T P b_i, for the law at the block's end
         ff = self._ff[i]
         if self.guard is not None:
             alpha = self.guard.alpha(k * self.dt, e[0].tolist())
@@ -537,7 +553,7 @@ class _AdaptiveNetworkController(Controller):
             else:
                 R = torch.tensor(rows, dtype=phi.dtype, device=phi.device)
         else:
-            R = self._R[:n]
+            R = self._R_block()[:n]
         G = phi.t() @ R
         cases = None
         if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
@@ -566,19 +582,20 @@ class _AdaptiveNetworkController(Controller):
 
     def weight_norms(self) -> Tensor:
         """||w_i|| (m,) of the controller's W (a new tensor)."""
-        W = self.policy.weight.detach()
+        W = self._modules["policy"]._parameters["weight"].detach()
         if W.device.type == "cpu":  # once per block: NumPy's small-array call is ~4x cheaper than torch's
             w = W.numpy().reshape(-1, self.m)  # (np.einsum's C routine without its wrapper: the same sums)
             return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
         return W.flatten(0, 1).norm(dim=0)
 
     def stats(self) -> dict[str, Any]:
-        st = self.law.state.get(self.policy.weight)
+        net = self._modules["policy"]  # (direct access: Module.__getattr__ is slow once per block)
+        st = self.law.state.get(net._parameters["weight"])
         bound = st["bound"] if st else torch.full((self.m,), float("nan"))
         case = self._last_case if self._last_case is not None else torch.full((self.m,), -1, dtype=torch.long)
         self._last_case = None
-        return {"rules": self.policy.num_rules, "w_norm": self.weight_norms(), "bound": bound.clone(),
-                "law_case": case}
+        return {"rules": net._parameters["centers"].shape[0], "w_norm": self.weight_norms(),
+                "bound": bound.clone(), "law_case": case}
 
     def num_parameters(self) -> int:
         return self.policy.weight.numel()
@@ -1003,7 +1020,7 @@ class AFNC(_AdaptiveNetworkController):
 
     def stats(self) -> dict[str, Any]:
         out = super().stats()
-        out["learner_rules"] = self.model.num_rules
+        out["learner_rules"] = self._modules["model"]._parameters["centers"].shape[0]
         rec, self._last_record = self._last_record, None
         out["learner_case"] = rec.case if rec is not None else ""
         return out
