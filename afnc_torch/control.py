@@ -112,7 +112,7 @@ class Controller(nn.Module):
     #: Parameter, buffer or submodule
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
-        "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols",
+        "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols", "_plan22",
         "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
         "gated_samples",
     })
@@ -330,6 +330,13 @@ class Supervisor:
         """The limit on V at time t: ``v_early`` before ``armed_from``, ``v_late`` from then on."""
         return self.v_early if t < self.armed_from else self.v_late
 
+    def alpha_of_value(self, t: float, v: float) -> float:
+        """:meth:`alpha` given V = e^T P e at time t (already computed; the supervisor not tripped)."""
+        if not v <= (self.v_early if t < self.armed_from else self.v_late):
+            self.trip_time = t
+            return 0.0
+        return 1.0
+
     def alpha(self, t: float, e: list[float]) -> float:
         """The feed-forward's scale at time t given the error vector e (m*n floats): 1, or 0 from the trip
         on (the first step where V exceeds the limit, or is not finite)."""
@@ -393,6 +400,7 @@ class _AdaptiveNetworkController(Controller):
         self._phi_key: tuple = ()
         self._ff_rows: list | None = None
         self._PB_cols: list | None = None
+        self._plan22: tuple | None = None
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
         self._counts_view: tuple | None = None  # (law_cases, its NumPy view)
         self._zd_view: tuple | None = None  # (the desired trajectory, its NumPy view or None)
@@ -446,6 +454,7 @@ class _AdaptiveNetworkController(Controller):
         super().start(times, desired, dt)
         self._phi_cache = None  # a new desired trajectory
         self._PB_cols = None
+        self._plan22 = None  # (act_float's constants, built at the first step; False: not m = n = 2)
         self._k0 = -1
         if self.guard is not None:
             self.guard.reset()
@@ -518,6 +527,11 @@ class _AdaptiveNetworkController(Controller):
         if k - k0 >= self.update_every or k < k0 or k0 < 0:
             self._block(k)
             k0 = self._k0
+        plan = self._plan22
+        if plan is None or (plan is not False and plan[0] is not self.guard):
+            plan = self._plan22 = self._make_plan22() if self.m == 2 and self.n == 2 else False
+        if plan is not False:
+            return self._act_float_22(k, k0, state, plan)
         xd = self._xd_rows
         e = self._float_error(k, state) if xd is None else list(map(sub, xd[k], state))
         if self.adapt and self._phi is not None:
@@ -538,6 +552,52 @@ class _AdaptiveNetworkController(Controller):
             if alpha != 1.0:
                 ff = [f * alpha for f in ff]
         return list(map(add, ff, [sum(map(mul, row, e)) for row in self._gain_rows]))
+
+    def _make_plan22(self) -> tuple:
+        """The per-run constants of :meth:`_act_float_22` (m = n = 2): (the supervisor, the desired
+        states' float rows, the columns of P B, the PD gain rows, the supervisor's P rows, flat)."""
+        if self._xd_rows is None:
+            self._xd_rows = self._xd.tolist()
+            self._gain_rows = self.pd_gain_T.t().tolist()
+        if self._PB_cols is None:
+            self._PB_cols = self.PB.t().tolist()
+        guard = self.guard
+        flat = [v for rows in (self._PB_cols, self._gain_rows) for row in rows for v in row]
+        P = None if guard is None else tuple(v for row in guard.P for v in row)
+        return (guard, self._xd_rows, tuple(flat), P)
+
+    def _act_float_22(self, k: int, k0: int, state: list[float], plan: tuple) -> list[float]:
+        """:meth:`act_float` for m = n = 2 (the two-link arm), the same float arithmetic written out: every
+        dot product of four terms summed from 0.0 left to right, as ``sum(map(mul, row, e))`` sums them
+        (CPython before 3.12; from 3.12 ``sum`` compensates its rounding, this does not)."""
+        guard, xd_rows, (a0, a1, a2, a3, b0, b1, b2, b3, g0, g1, g2, g3, h0, h1, h2, h3), P = plan
+        d0, d1, d2, d3 = xd_rows[k]
+        s0, s1, s2, s3 = state
+        e0, e1, e2, e3 = d0 - s0, d1 - s1, d2 - s2, d3 - s3
+        if self.adapt and self._phi is not None:
+            rows = self._R_rows
+            if rows is None:
+                rows = self._R_rows = []
+            rows.append([0.0 + a0 * e0 + a1 * e1 + a2 * e2 + a3 * e3,
+                         0.0 + b0 * e0 + b1 * e1 + b2 * e2 + b3 * e3])
+        ffr = self._ff_rows
+        if ffr is None:
+            ffr = self._ff_rows = self._ff.tolist()
+        f0, f1 = ffr[k - k0]
+        if guard is not None:
+            if guard.trip_time is None:  # Supervisor.alpha's V = e^T P e, the same sums
+                p = P
+                v = (0.0 + e0 * (0.0 + p[0] * e0 + p[1] * e1 + p[2] * e2 + p[3] * e3)
+                     + e1 * (0.0 + p[4] * e0 + p[5] * e1 + p[6] * e2 + p[7] * e3)
+                     + e2 * (0.0 + p[8] * e0 + p[9] * e1 + p[10] * e2 + p[11] * e3)
+                     + e3 * (0.0 + p[12] * e0 + p[13] * e1 + p[14] * e2 + p[15] * e3))
+                alpha = guard.alpha_of_value(k * self.dt, v)
+            else:
+                alpha = 0.0
+            if alpha != 1.0:
+                f0, f1 = f0 * alpha, f1 * alpha
+        return [f0 + (0.0 + g0 * e0 + g1 * e1 + g2 * e2 + g3 * e3),
+                f1 + (0.0 + h0 * e0 + h1 * e1 + h2 * e2 + h3 * e3)]
 
     def _adapt_block(self, k: int) -> None:
         """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
