@@ -977,8 +977,10 @@ class AFNC(_AdaptiveNetworkController):
     act_float = _AdaptiveNetworkController.act_float
 
     def needs_update(self, k: int) -> bool:
-        # the finite-difference reading keeps the previous step's state: every step then
-        return self._block_end(k) or self.config.acceleration == "finite_difference"
+        # the finite-difference reading keeps the previous step's state: every step then (_block_end inline:
+        # this runs at every control step)
+        return ((k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
+                or self.config.acceleration == "finite_difference")
 
     @_no_grad
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
