@@ -468,7 +468,7 @@ class _AdaptiveNetworkController(Controller):
 
     def _regressor_rows(self, k: int, n: int) -> Tensor:
         """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps."""
-        net = self.policy
+        net = self._modules["policy"]
         b = net._buffers  # (direct access: Module.__getattr__ is slow once per block)
         t0, t1, t2, t3 = net._parameters["centers"], net._sync_widths(), b["input_offset"], b["input_scale"]
         key = (t0, t1, t2, t3, t0._version, t1._version, t2._version, t3._version)
@@ -932,7 +932,9 @@ class AFNC(_AdaptiveNetworkController):
         """W(0) := the learner's estimate (structure and weights); the law records its radii."""
         law = self.law
         resets = getattr(law, "load_resets", None)
-        self.policy.copy_from(self.model)  # a "load" event: the law (attached to the policy) resets bounds
+        mods = self._modules  # (direct access: Module.__getattr__ is slow once per block)
+        # a "load" event: the law (attached to the policy) resets bounds
+        mods["policy"].copy_from(mods["model"])
         if resets is None or law.load_resets == resets or len(law.param_groups) != 1 \
                 or len(law.param_groups[0]["params"]) != 1:
             law.reset_bounds()  # (not reset by the event: the first sync, when the law has no state yet)
@@ -1076,7 +1078,10 @@ class AFNC(_AdaptiveNetworkController):
         self._last_record = rec
         self.learner_cases[rec.case] = self.learner_cases.get(rec.case, 0) + 1
         policy = self.config.w0_policy
-        if policy == "every_sample" or rec.structure_changed or self.policy.num_rules != self.model.num_rules:
+        mods = self._modules
+        u_policy = mods["policy"]._parameters["centers"].shape[0]
+        if policy == "every_sample" or rec.structure_changed or u_policy != mods["model"]._parameters[
+                "centers"].shape[0]:
             self._sync_policy()
             self.syncs += 1
 
