@@ -428,7 +428,8 @@ class _AdaptiveNetworkController(Controller):
             ff = self._phi @ W  # (L, m)
             lim = self._ff_limit
             if lim is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
-                if ff.is_cpu and ff.dtype == torch.float64 and lim.is_cpu and lim.dtype == torch.float64:
+                if (ff.is_cpu and ff.dtype == torch.float64 and not ff.requires_grad and lim.is_cpu
+                        and lim.dtype == torch.float64):
                     a = ff.numpy()  # (the same elementwise minimum and maximum, in place in NumPy)
                     lv = lim.numpy()
                     np.minimum(a, lv, out=a)

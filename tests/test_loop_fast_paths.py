@@ -262,3 +262,193 @@ def test_symmetrised_covariance_keeps_torchs_layout():
         np.add(P.numpy(), P.numpy().T, out=Q.numpy())
         np.divide(Q.numpy(), 2, out=Q.numpy())
         assert _same(Q, ref) and Q.stride() == ref.stride()
+
+
+# ---------------------------------------------------------------------------------- issue 13, third pass
+def _dot(row, e) -> float:
+    """A dot product summed from 0.0 left to right (what ``sum(map(mul, row, e))`` does before 3.12)."""
+    acc = 0.0
+    for a, b in zip(row, e):
+        acc = acc + a * b
+    return acc
+
+
+def _arm_samples(n=4000, seed=12):
+    """Rows [q1, q2, qd1, qd2, qdd1, qdd2]: wide angles (torch's and the C library's cos differ in the last
+    bit on some), small values, zeros of either sign."""
+    g = torch.Generator().manual_seed(seed)
+    Z = torch.randn(n, 6, generator=g, dtype=F64) * torch.tensor([3, 3, 5, 5, 50, 50.0], dtype=F64)
+    Z[:50] *= 1e-6
+    Z[50:60, 4:] = 0.0
+    Z[60:70, 4:] = -0.0
+    Z[70:80, 2:4] = -0.0
+    Z[80:90, 1] = -0.0
+    return Z
+
+
+def test_float_inverse_dynamics_equals_the_tensor_method_bit_for_bit():
+    from afnc_torch import TwoLinkArm
+
+    for arm in (TwoLinkArm(), TwoLinkArm(me=2.7)):
+        inverse = arm.float_inverse_dynamics()
+        for z in _arm_samples():
+            ref = arm.inverse_dynamics(z[None, :2], z[None, 2:4], z[None, 4:])[0]
+            got = torch.tensor(inverse(z.tolist()), dtype=F64)
+            assert _same(got, ref), z.tolist()
+        with pytest.raises(ValueError, match="NaN or infinite"):  # the tensor method's error
+            inverse([0.1, math.nan, 0.0, 0.0, 1.0, 1.0])
+    batched = TwoLinkArm(me=torch.tensor([2.1, 2.2], dtype=F64))
+    with pytest.raises(ValueError, match="unbatched"):
+        batched.float_inverse_dynamics()
+
+
+def test_float_nominal_takes_only_an_arms_own_inverse_dynamics():
+    from afnc_torch import TwoLinkArm
+    from afnc_torch.control import _float_nominal
+
+    class Other(TwoLinkArm):
+        def inverse_dynamics(self, q, qd, qdd, tau_d=None):  # a changed model: its float form is unknown
+            return 2.0 * super().inverse_dynamics(q, qd, qdd, tau_d)
+
+    arm = TwoLinkArm()
+    assert _float_nominal(arm.inverse_dynamics) is not None
+    assert _float_nominal(Other().inverse_dynamics) is None
+    assert _float_nominal(lambda q, qd, qdd: arm.inverse_dynamics(q, qd, qdd)) is None
+    assert _float_nominal(None) is None
+    assert _float_nominal(TwoLinkArm(me=torch.tensor([2.1, 2.2], dtype=F64)).inverse_dynamics) is None
+
+
+def test_nominal_row_equals_nominal_at():
+    ctrl = _warm_afnc(0.1)
+    assert ctrl._nominal_floats(ctrl._zd[0]) is not None  # (the float form is taken)
+    for z in _arm_samples(500, seed=13):
+        assert _same(ctrl._nominal_row(z), ctrl._nominal_at(z[None])[0])
+
+
+def test_learner_target_and_gate_average_equal_the_tensor_expressions():
+    """The sample's target shift in NumPy and the model gate's mean square in floats: the torch
+    expressions they replace, t + tau_nom(z_bar_d) - tau_nom(z) and float(t.square().mean()) (m = 2)."""
+    g = np.random.default_rng(14)
+    for _ in range(2000):
+        scale = 10.0 ** g.integers(-8, 4, size=3)
+        t, nd, nom = (g.normal(size=2) * s for s in scale)
+        tt = torch.from_numpy(t.copy())
+        ref = (tt + torch.from_numpy(nd)) - torch.from_numpy(nom)
+        tn = t + nd
+        np.subtract(tn, nom.tolist(), out=tn)
+        assert _same(torch.from_numpy(tn), ref)
+        a, b = tn.tolist()
+        assert (a * a + b * b) / 2 == float(ref.square().mean())
+
+
+def test_law_block_step_equals_the_general_step():
+    """``AdaptiveLaw._step_block_numpy`` against ``_step`` with the same NumPy rate: W, cases, case counts
+    and step count, over interior, boundary and clipped steps, and across a weight replaced (set_) and a
+    rule added; None (the general step) where it does not apply."""
+    results = []
+    for fast in (False, True):
+        net = _net(u=4, r=3, s=2, seed=15)
+        law = AdaptiveLaw(net, kappa=5.0, PB=torch.ones(4, 2, dtype=F64))
+        law.reset_bounds()
+        g = torch.Generator().manual_seed(16)
+        cases = []
+        for i in range(24):
+            if i == 8:  # a new tensor behind the same Parameter (as GFNN.copy_from does)
+                with torch.no_grad():
+                    net.weight.set_(net.weight.detach().clone())
+            if i == 16:
+                net.add_rules(torch.zeros(1, 3, dtype=F64), torch.ones(1, 3, dtype=F64))
+            N = net.weight.shape[0] * net.weight.shape[1]
+            rate = (torch.randn(N, 2, generator=g, dtype=F64) * (10.0 ** (i % 4))).numpy()
+            if fast:
+                got = law._step_block_numpy(rate, 0.01)
+                assert got is not None
+                cases.append(got)
+            else:
+                cases.append(law._step(None, None, 0.01, rate).tolist())
+        st = law.state[net.weight]
+        results.append((net.weight.detach().clone(), cases, st["case_counts"].clone(), st["step"]))
+    (W0, c0, n0, s0), (W1, c1, n1, s1) = results
+    assert _same(W0, W1) and c0 == c1 and torch.equal(n0, n1) and s0 == s1
+    assert {c for cs in c0 for c in cs} >= {0, 3}
+    net32 = _net(u=2, r=3, s=2, seed=17, dtype=torch.float32)
+    law32 = AdaptiveLaw(net32, kappa=1.0, PB=torch.ones(4, 2, dtype=torch.float32))
+    law32.reset_bounds()
+    assert law32._step_block_numpy(np.zeros((8, 2), dtype=np.float32), 0.01) is None
+    fresh = AdaptiveLaw(_net(seed=18), kappa=1.0, PB=torch.ones(4, 2, dtype=F64))  # no state yet
+    assert fresh._step_block_numpy(np.zeros((20, 2)), 0.01) is None
+
+
+def test_act_float_for_two_joints_equals_the_general_float_step():
+    """``_act_float_22`` (m = n = 2 written out) against the general float step on the same controller
+    state: the torque, the block's rows e^T P b_i and the supervisor's trip, at every step of two blocks
+    and for errors that trip it; both against sums written out left to right."""
+    import sys
+
+    ctrl = _warm_afnc(0.6)
+    k0 = 400
+    for scale in (1e-3, 1e-1, 3.0):
+        out = {}
+        for plan in ("22", "general"):
+            ctrl.guard.reset()
+            ctrl._k0 = -1
+            ctrl._plan22 = None if plan == "22" else False
+            rng = np.random.default_rng(20)
+            taus, rows = [], []
+            for k in range(k0, k0 + 20):
+                x = (np.array(ctrl._xd_rows[k]) + rng.normal(size=4) * scale).tolist()
+                taus.append(ctrl.act_float(k, x))
+                if (k - k0) % 10 == 9:
+                    rows.append(list(ctrl._R_rows))
+            out[plan] = (taus, rows, ctrl.guard.trip_time)
+        assert ctrl._plan22 is False
+        if sys.version_info < (3, 12):  # (from 3.12 sum() compensates its rounding)
+            assert out["22"] == out["general"]
+        # the reference in sums written out: error, rows, V, torque
+        ctrl.guard.reset()
+        ctrl._k0, ctrl._plan22 = -1, None
+        rng = np.random.default_rng(20)
+        P, cols, gains = ctrl.guard.P, ctrl.PB.t().tolist(), ctrl.pd_gain_T.t().tolist()
+        trip = None
+        for i, k in enumerate(range(k0, k0 + 20)):
+            x = (np.array(ctrl._xd_rows[k]) + rng.normal(size=4) * scale).tolist()
+            e = [a - b for a, b in zip(ctrl._xd_rows[k], x)]
+            if k == k0 or k == k0 + 10:
+                ctrl._block(k)
+            ff = ctrl._ff.tolist()[(k - k0) % 10]
+            v = _dot(e, [_dot(row, e) for row in P])
+            if trip is None and not v <= ctrl.guard.limit(k * ctrl.dt):
+                trip = k * ctrl.dt
+            if trip is not None:  # alpha = 0 from the trip on
+                ff = [f * 0.0 for f in ff]
+            ref = [f + _dot(row, e) for f, row in zip(ff, gains)]
+            assert out["22"][0][i] == ref
+            assert out["22"][1][i // 10][(k - k0) % 10] == [_dot(c, e) for c in cols]
+        assert out["22"][2] == trip
+        assert (trip is not None) == (scale == 3.0)  # (the supervisor tripped in the large-error case only)
+
+
+def test_feedforward_saturation_in_numpy_equals_torch():
+    ctrl = _warm_afnc(0.6)
+    k0 = 400
+    lim = ctrl._ff_limit
+    ctrl._ff_limit = lim / 50  # (so that the saturation acts on most entries)
+    with torch.no_grad():
+        ctrl._block(k0)
+        W = ctrl.policy.weight.detach().view(-1, ctrl.m)
+        ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
+    assert _same(ctrl._ff, ref)
+    assert bool((ref.abs() == ctrl._ff_limit).any()) and bool((ref.abs() < ctrl._ff_limit).any())
+
+
+def test_desired_regressor_rows_do_not_depend_on_the_chunk():
+    """Each row of the desired path's regressor is computed on its own: 200 rows at once (the controller's
+    chunk) equal 50-row chunks and single rows, bit for bit."""
+    net = _net(u=9, r=6, seed=21)
+    zd = torch.rand(200, 6, generator=torch.Generator().manual_seed(22), dtype=F64) * 5 - 2
+    with torch.no_grad():
+        whole = _desired_regressor(net, zd, zd.numpy())
+        z = zd.numpy()
+        parts = torch.cat([_desired_regressor(net, zd[i:i + 50], z[i:i + 50]) for i in range(0, 200, 50)])
+        single = torch.cat([_desired_regressor(net, zd[i:i + 1], z[i:i + 1]) for i in range(0, 200, 7)])
+    assert _same(whole, parts) and _same(whole[::7], single)
