@@ -113,6 +113,7 @@ class Controller(nn.Module):
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols", "_plan22",
+        "_w_views", "_rate_buf",
         "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
         "gated_samples",
     })
@@ -401,6 +402,8 @@ class _AdaptiveNetworkController(Controller):
         self._ff_rows: list | None = None
         self._PB_cols: list | None = None
         self._plan22: tuple | None = None
+        self._w_views: tuple | None = None  # the policy weight's views (_weight_views)
+        self._rate_buf: tuple | None = None  # (the law's block rate buffer, its NumPy view)
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
         self._counts_view: tuple | None = None  # (law_cases, its NumPy view)
         self._zd_view: tuple | None = None  # (the desired trajectory, its NumPy view or None)
@@ -423,7 +426,8 @@ class _AdaptiveNetworkController(Controller):
             self._phi = zd.new_zeros(zd.shape[0], u * net.num_terms)
             self._ff = None
         elif u:
-            W = net._parameters["weight"].detach().view(-1, self.m)
+            views = self._weight_views()
+            W = net._parameters["weight"].detach().view(-1, self.m) if views is None else views[0]
             self._phi = self._regressor_rows(k, zd.shape[0])  # (L, N)
             ff = self._phi @ W  # (L, m)
             lim = self._ff_limit
@@ -620,7 +624,11 @@ class _AdaptiveNetworkController(Controller):
         if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
             # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the NumPy
             # array it reads (no conversion there)
-            rate = torch.empty_like(G).numpy()
+            buf = self._rate_buf  # (a torch-allocated buffer kept from block to block, as empty_like gives)
+            if buf is None or buf[0].shape != G.shape:
+                t = torch.empty_like(G)
+                buf = self._rate_buf = (t, t.numpy())
+            rate = buf[1]
             np.multiply(self.kappa / n, G.numpy(), out=rate)
             cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
         else:
@@ -641,8 +649,25 @@ class _AdaptiveNetworkController(Controller):
     def _block_end(self, k: int) -> bool:
         return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
 
+    def _weight_views(self) -> tuple | None:
+        """(W (N, m) as a tensor view, its NumPy view or None off the CPU) of the policy's contiguous
+        weight, cached while the Parameter keeps its storage and shape (``GFNN.copy_from`` copies into
+        it); None for a non-contiguous weight."""
+        p = self._modules["policy"]._parameters["weight"]
+        c = self._w_views
+        if c is None or c[0] is not p or c[1] != p.data_ptr() or c[2] != p.shape:
+            if not p.is_contiguous():
+                return None
+            W = p.detach().view(-1, self.m)
+            c = self._w_views = (p, p.data_ptr(), p.shape, W, W.numpy() if W.device.type == "cpu" else None)
+        return c[3], c[4]
+
     def weight_norms(self) -> Tensor:
         """||w_i|| (m,) of the controller's W (a new tensor)."""
+        views = self._weight_views()
+        if views is not None and views[1] is not None:  # (the same memory and strides as the reshape below)
+            w = views[1]
+            return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
         W = self._modules["policy"]._parameters["weight"].detach()
         if W.device.type == "cpu":  # once per block: NumPy's small-array call is ~4x cheaper than torch's
             w = W.numpy().reshape(-1, self.m)  # (np.einsum's C routine without its wrapper: the same sums)
@@ -1006,7 +1031,12 @@ class AFNC(_AdaptiveNetworkController):
                 else:
                     if qdd is None:
                         raise ValueError("AFNC.update needs the plant's acceleration (qdd) at this step")
-                    self._observe(torch.cat([state[0], qdd.reshape(-1)]), tau[0], k)
+                    if (cfg.sample_at == "desired" and state.dtype == tau.dtype == qdd.dtype == torch.float64
+                            and state.is_cpu and tau.is_cpu and self._nominal_function() is not None):
+                        # (the sample z_bar only feeds the float nominal model: Python floats, no tensor)
+                        self._observe(state[0].tolist() + qdd.reshape(-1).tolist(), tau[0], k)
+                    else:
+                        self._observe(torch.cat([state[0], qdd.reshape(-1)]), tau[0], k)
         if fd:
             self._prev_state, self._prev_tau = state, tau
 
@@ -1015,16 +1045,25 @@ class AFNC(_AdaptiveNetworkController):
         m = self.m
         return self.nominal(z[:, :m], z[:, m:2 * m], z[:, 2 * m:]).to(z)
 
-    def _nominal_floats(self, x: Tensor) -> list[float] | None:
-        """tau_nom of one sample x (3m,) as m floats, ``_nominal_at(x[None])[0]`` bit for bit, through the
-        nominal arm's float inverse dynamics (:func:`_float_nominal`) for a float64 CPU sample; None where
-        that does not apply."""
+    def _nominal_function(self) -> Callable | None:
+        """The nominal model's float form (:func:`_float_nominal`, found once a run), or None."""
         fn = self._nominal_float
         if fn is False:
             fn = self._nominal_float = _float_nominal(self.nominal)
-        if fn is None or x.dtype != torch.float64 or not x.is_cpu:
+        return fn
+
+    def _nominal_floats(self, x: Tensor | list[float]) -> list[float] | None:
+        """tau_nom of one sample x (3m,) as m floats, ``_nominal_at(x[None])[0]`` bit for bit, through the
+        nominal arm's float inverse dynamics (:func:`_float_nominal`) for a float64 CPU sample (or its
+        3m Python floats); None where that does not apply."""
+        fn = self._nominal_function()
+        if fn is None:
             return None
-        return fn(x.tolist())
+        if isinstance(x, Tensor):
+            if x.dtype != torch.float64 or not x.is_cpu:
+                return None
+            x = x.tolist()
+        return fn(x)
 
     def _nominal_row(self, x: Tensor) -> Tensor:
         """tau_nom of one sample x (3m,) -> (m,): ``_nominal_at(x[None])[0]`` bit for bit (the float form
@@ -1034,7 +1073,9 @@ class AFNC(_AdaptiveNetworkController):
             return self._nominal_at(x[None])[0]
         return torch.from_numpy(np.array(out, dtype=np.float64))
 
-    def _observe(self, x: Tensor, t: Tensor, k: int) -> None:
+    def _observe(self, x: Tensor | list[float], t: Tensor, k: int) -> None:
+        """One learner sample from z_bar = x (3m,) (a tensor; or its Python floats where only the float
+        nominal model reads it: ``sample_at="desired"``) and the torque t (m,) applied at step k."""
         m = self.m
         tn = None  # the target as a NumPy array on the CPU fast path (float64)
         if self.config.sample_at == "desired":

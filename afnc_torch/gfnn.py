@@ -542,8 +542,9 @@ class GFNN(nn.Module):
     @_no_grad
     def copy_from(self, other: GFNN) -> None:
         """Make this network a copy of ``other`` in place: rules (centres, widths), weights and input
-        scaling, in this network's dtype and device; the ``weight`` Parameter object is kept and a "load"
-        resize event fires (as :meth:`load_state_dict` does). ``other`` must have the same r, s, order
+        scaling, in this network's dtype and device; the ``weight`` Parameter object is kept (and its
+        storage, when the rule count, dtype and device are the same: the values are copied into it) and a
+        "load" resize event fires (as :meth:`load_state_dict` does). ``other`` must have the same r, s, order
         and normalisation. For copies between live networks (a controller taking its learner's estimate
         every few samples), without the checkpoint validation and snapshot of ``load_state_dict``. When
         the premises (centres, widths, log widths, input scaling) already hold ``other``'s values bit for
@@ -587,7 +588,14 @@ class GFNN(nn.Module):
             self._remember_copy(other)
         # (else the premises and the scaling already hold other's values bit for bit: kept as they are, so
         # caches keyed on them, e.g. a controller's regressor of its desired trajectory, stay valid)
-        _replace(self._parameters["weight"], copy(op["weight"]))
+        w, ow_ = self._parameters["weight"], op["weight"]
+        if (w.shape == ow_.shape and w.dtype == ow_.dtype and w.device == ow_.device and w.is_contiguous()
+                and ow_.is_contiguous() and w.data_ptr() != ow_.data_ptr()):
+            # the same values into the same storage (as load_state_dict copies): views of the weight and
+            # caches keyed on its storage (the adaptive law's NumPy views) stay valid
+            w.detach().copy_(ow_.detach())
+        else:
+            _replace(w, copy(ow_))
         self._emit(ev)
 
     def _same_premises(self, other: GFNN, other_widths: Tensor) -> bool:

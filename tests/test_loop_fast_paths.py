@@ -452,3 +452,50 @@ def test_desired_regressor_rows_do_not_depend_on_the_chunk():
         parts = torch.cat([_desired_regressor(net, zd[i:i + 50], z[i:i + 50]) for i in range(0, 200, 50)])
         single = torch.cat([_desired_regressor(net, zd[i:i + 1], z[i:i + 1]) for i in range(0, 200, 7)])
     assert _same(whole, parts) and _same(whole[::7], single)
+
+
+def test_copy_from_copies_the_weight_into_its_storage_when_the_shape_is_kept():
+    src = _net(seed=23)
+    dst = GFNN(3, 2, dtype=F64)
+    dst.copy_from(src)  # another rule count: a new tensor
+    ptr = dst.weight.data_ptr()
+    with torch.no_grad():
+        src.weight.mul_(-0.5)
+    dst.copy_from(src)
+    assert dst.weight.data_ptr() == ptr and dst.weight.data_ptr() != src.weight.data_ptr()
+    assert _same(dst.weight.detach(), src.weight.detach())
+    with torch.no_grad():
+        src.weight.add_(1.0)  # a copy, not an alias
+    assert not torch.equal(dst.weight.detach(), src.weight.detach())
+    src.add_rules(torch.zeros(1, 3, dtype=F64), torch.ones(1, 3, dtype=F64))
+    dst.copy_from(src)
+    assert dst.weight.shape == src.weight.shape and _same(dst.weight.detach(), src.weight.detach())
+
+
+def test_controller_weight_views_follow_the_policy_weight():
+    """The cached views behind ``weight_norms`` and the block's W: the reference expressions after a copy
+    into the same storage, after a rule edit (a new tensor) and after a weight replaced through ``.data``."""
+    from afnc_torch.adaptive import _einsum
+
+    ctrl = _warm_afnc(0.3)
+    net = ctrl.policy
+
+    def ref_norms():
+        w = net.weight.detach().numpy().reshape(-1, ctrl.m)
+        return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
+
+    for edit in ("none", "copy", "add", "data"):
+        if edit == "copy":
+            with torch.no_grad():
+                ctrl.model.weight.mul_(1.5)
+            ctrl._sync_policy()
+        elif edit == "add":
+            net.add_rules(torch.zeros(1, 6, dtype=F64), torch.ones(1, 6, dtype=F64))
+        elif edit == "data":
+            net.weight.data = net.weight.detach() * 2.0
+        assert _same(ctrl.weight_norms(), ref_norms())
+        with torch.no_grad():
+            ctrl._block(100)
+            W = net.weight.detach().view(-1, ctrl.m)
+            ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
+        assert _same(ctrl._ff, ref)
