@@ -478,7 +478,9 @@ class AdaptiveLaw(Optimizer):
         st["w0"] = w.clone()
         # (the kernel of Tensor.norm(dim=0), without torch.functional.norm's Python dispatch; times a margin
         # of 1 is the norm itself, bit for bit)
-        norm = torch.linalg.vector_norm(w.flatten(0, 1), 2, 0)
+        # (a contiguous w: its view, the same memory and strides as flatten's, a cheaper call)
+        flat = w.view(-1, w.shape[-1]) if w.is_contiguous() else w.flatten(0, 1)
+        norm = torch.linalg.vector_norm(flat, 2, 0)
         st["bound"] = norm if margin == 1.0 else margin * norm
         if "step" not in st:
             st["step"] = 0

@@ -113,7 +113,7 @@ class Controller(nn.Module):
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols", "_plan22",
-        "_w_views", "_rate_buf",
+        "_w_views", "_rate_buf", "_ff_limit_np",
         "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
         "gated_samples",
     })
@@ -404,6 +404,7 @@ class _AdaptiveNetworkController(Controller):
         self._plan22: tuple | None = None
         self._w_views: tuple | None = None  # the policy weight's views (_weight_views)
         self._rate_buf: tuple | None = None  # (the law's block rate buffer, its NumPy view)
+        self._ff_limit_np: tuple | None = None  # (_ff_limit, its version, its NumPy view, the negated)
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
         self._counts_view: tuple | None = None  # (law_cases, its NumPy view)
         self._zd_view: tuple | None = None  # (the desired trajectory, its NumPy view or None)
@@ -419,31 +420,37 @@ class _AdaptiveNetworkController(Controller):
         """Regressor and feed-forward for the block starting at step k (one batched call each)."""
         L = self.update_every
         self._k0 = k
-        zd = self._zd[k:k + L]
+        rows = max(0, min(L, self._zd.shape[0] - k))  # (the block's steps: the rows of _zd[k:k + L])
         net = self._modules["policy"]  # (direct access: Module.__getattr__ is slow once per block)
         u = net._parameters["centers"].shape[0]
         if u and self.pd == "model":  # filled step by step in act (state dependent)
-            self._phi = zd.new_zeros(zd.shape[0], u * net.num_terms)
+            self._phi = self._zd.new_zeros(rows, u * net.num_terms)
             self._ff = None
         elif u:
             views = self._weight_views()
             W = net._parameters["weight"].detach().view(-1, self.m) if views is None else views[0]
-            self._phi = self._regressor_rows(k, zd.shape[0])  # (L, N)
+            self._phi = self._regressor_rows(k, rows)  # (L, N)
             ff = self._phi @ W  # (L, m)
             lim = self._ff_limit
             if lim is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
-                if (ff.is_cpu and ff.dtype == torch.float64 and not ff.requires_grad and lim.is_cpu
-                        and lim.dtype == torch.float64):
+                lims = None
+                if ff.is_cpu and ff.dtype == torch.float64 and not ff.requires_grad:
+                    lims = self._ff_limit_np
+                    if lims is None or lims[0] is not lim or lims[1] != lim._version:
+                        lims = None
+                        if lim.is_cpu and lim.dtype == torch.float64:
+                            lv = lim.numpy()
+                            lims = self._ff_limit_np = (lim, lim._version, lv, -lv)
+                if lims is not None:
                     a = ff.numpy()  # (the same elementwise minimum and maximum, in place in NumPy)
-                    lv = lim.numpy()
-                    np.minimum(a, lv, out=a)
-                    np.maximum(a, -lv, out=a)
+                    np.minimum(a, lims[2], out=a)
+                    np.maximum(a, lims[3], out=a)
                 else:
                     ff = torch.maximum(torch.minimum(ff, lim), -lim)
             self._ff = ff
         else:
             self._phi = None
-            self._ff = zd.new_zeros(zd.shape[0], self.m)
+            self._ff = self._zd.new_zeros(rows, self.m)
         self._R = None  # the tensor path's e^T P b_i rows of the block, allocated by act on first use
         self._R_rows = None
         self._ff_rows = None
@@ -1034,7 +1041,8 @@ class AFNC(_AdaptiveNetworkController):
                     if (cfg.sample_at == "desired" and state.dtype == tau.dtype == qdd.dtype == torch.float64
                             and state.is_cpu and tau.is_cpu and self._nominal_function() is not None):
                         # (the sample z_bar only feeds the float nominal model: Python floats, no tensor)
-                        self._observe(state[0].tolist() + qdd.reshape(-1).tolist(), tau[0], k)
+                        qv = qdd.tolist()[0] if qdd.shape == (1, self.m) else qdd.reshape(-1).tolist()
+                        self._observe(state[0].tolist() + qv, tau[0], k)
                     else:
                         self._observe(torch.cat([state[0], qdd.reshape(-1)]), tau[0], k)
         if fd:

@@ -439,6 +439,24 @@ def test_feedforward_saturation_in_numpy_equals_torch():
         ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
     assert _same(ctrl._ff, ref)
     assert bool((ref.abs() == ctrl._ff_limit).any()) and bool((ref.abs() < ctrl._ff_limit).any())
+    ctrl._ff_limit.mul_(3.0)  # an edit in place: the cached NumPy limits follow it
+    with torch.no_grad():
+        ctrl._block(k0)
+        ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
+    assert _same(ctrl._ff, ref)
+
+
+def test_law_reset_norm_of_the_view_equals_the_flattened_norm():
+    for contiguous in (True, False):
+        net = _net(u=6, r=3, s=2, seed=24)
+        if not contiguous:  # a weight in another layout: the flatten path
+            with torch.no_grad():
+                net.weight.set_(net.weight.detach().transpose(0, 1).contiguous().transpose(0, 1))
+            assert not net.weight.is_contiguous()
+        law = AdaptiveLaw(net, kappa=1.0, PB=torch.ones(4, 2, dtype=F64))
+        law.reset_bounds()
+        ref = torch.linalg.vector_norm(net.weight.detach().flatten(0, 1), 2, 0)
+        assert _same(law.state[net.weight]["bound"], ref)
 
 
 def test_desired_regressor_rows_do_not_depend_on_the_chunk():

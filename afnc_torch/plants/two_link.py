@@ -722,10 +722,10 @@ class TwoLinkArm(CompanionSystem):
         if co.dim() != 1 or co.dtype != torch.float64:
             raise ValueError("the float inverse dynamics needs one arm's float64 coefficients (unbatched)")
         a1, a2, a3, a4 = self._coeffs(co, 1)[:4]
-        buf = torch.empty(3, dtype=torch.float64)  # [q2, cos q2, sin q2], one-element views
-        q2t, ct, st = buf[0:1], buf[1:2], buf[2:3]
+        buf = torch.empty(2, dtype=torch.float64)  # [cos q2, sin q2], computed in place (the same kernels)
+        ct, st = buf[0:1], buf[1:2]
         view = buf.numpy()
-        cos, sin, isfinite = torch.cos, torch.sin, math.isfinite
+        isfinite = math.isfinite
         tensor_form = self.inverse_dynamics
 
         def inverse(z):
@@ -733,10 +733,10 @@ class TwoLinkArm(CompanionSystem):
             if not all(map(isfinite, z)):  # the tensor method's error
                 zt = torch.tensor([z], dtype=torch.float64)
                 return tensor_form(zt[:, :2], zt[:, 2:4], zt[:, 4:])[0].tolist()
-            view[0] = q2
-            cos(q2t, out=ct)
-            sin(q2t, out=st)
-            c, s = view[1].item(), view[2].item()
+            view[0] = view[1] = q2
+            ct.cos_()
+            st.sin_()
+            c, s = buf.tolist()
             g = a3 * c + a4 * s  # mass_matrix
             m12 = a2 + g
             m11 = a1 + 2.0 * g
