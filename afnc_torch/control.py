@@ -113,7 +113,7 @@ class Controller(nn.Module):
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols", "_plan22",
-        "_w_views", "_rate_buf", "_ff_limit_np",
+        "_w_views", "_rate_buf", "_ff_limit_np", "_nominal_d_np",
         "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
         "gated_samples",
     })
@@ -947,6 +947,7 @@ class AFNC(_AdaptiveNetworkController):
                              "inverse dynamics (q, qd, qdd) -> tau)")
         self.nominal = nominal
         self._nominal_float = False  # the float form of nominal (None: none), found on first use
+        self._nominal_d_np: tuple | None = None  # (_nominal_d, its NumPy view)
         self.prior = nominal if config.prior == "nominal" else None
         self._prior_ff: Tensor | None = None
         self._nominal_d: Tensor | None = None
@@ -1089,7 +1090,10 @@ class AFNC(_AdaptiveNetworkController):
         if self.config.sample_at == "desired":
             nom = self._nominal_floats(x) if t.dtype == torch.float64 and t.is_cpu else None
             if nom is not None:  # the same elementwise float64 sums in NumPy
-                tn = t.numpy() + self._nominal_d.numpy()[k] if self.prior is None else t.numpy().copy()
+                nd = self._nominal_d_np
+                if nd is None or nd[0] is not self._nominal_d:
+                    nd = self._nominal_d_np = (self._nominal_d, self._nominal_d.numpy())
+                tn = t.numpy() + nd[1][k] if self.prior is None else t.numpy().copy()
                 np.subtract(tn, nom, out=tn)
                 t = torch.from_numpy(tn)
             else:

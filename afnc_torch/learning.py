@@ -557,6 +557,8 @@ class GFNNLearner:
             phi = phi / max(float(phi.sum()), torch.finfo(m.centers.dtype).tiny)
         if m.order == 1:
             A.terms[1:] = xn
+            if A.xp is np:  # (the same products as the broadcast, by one ufunc call)
+                return md2, np.multiply.outer(phi, A.terms).reshape(-1)
             return md2, (phi[:, None] * A.terms[None, :]).reshape(-1)
         return md2, phi
 

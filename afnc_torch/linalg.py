@@ -382,8 +382,12 @@ def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None):
     e = t - phi @ W
     root = math.sqrt(denom)
     v = Pf / root
-    W += v[:, None] * (e / root)[None, :]
-    P -= v[:, None] * v[None, :]
+    if isinstance(P, np.ndarray):  # (the same products as the broadcasts below, by one ufunc call each)
+        W += np.multiply.outer(v, e / root)
+        P -= np.multiply.outer(v, v)
+    else:
+        W += v[:, None] * (e / root)[None, :]
+        P -= v[:, None] * v[None, :]
     if lam != 1.0:
         if max_trace is None or float(P.trace()) / lam <= max_trace:
             P *= 1.0 / lam

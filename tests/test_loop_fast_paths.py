@@ -517,3 +517,38 @@ def test_controller_weight_views_follow_the_policy_weight():
             W = net.weight.detach().view(-1, ctrl.m)
             ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
         assert _same(ctrl._ff, ref)
+
+
+def test_rls_update_in_numpy_equals_the_broadcast_products():
+    """The NumPy RLS step's outer products by ``np.multiply.outer``: the broadcast expressions it replaces,
+    bit for bit (the torch path keeps the broadcasts)."""
+    from afnc_torch.linalg import rls_update_
+
+    g = np.random.default_rng(25)
+    for M, s, lam in ((35, 2, 0.95), (7, 1, 1.0), (12, 3, 0.99)):
+        A = g.normal(size=(M, M))
+        P0, W0 = A @ A.T + np.eye(M), g.normal(size=(M, s))
+        phi, t = g.normal(size=M), g.normal(size=s)
+        P, W = P0.copy(), W0.copy()
+        e = rls_update_(W, P, phi, t, lam, None)
+        Pf = P0 @ phi
+        root = math.sqrt(lam + float(phi @ Pf))
+        v = Pf / root
+        We = W0 + v[:, None] * ((t - phi @ W0) / root)[None, :]
+        Pe = P0 - v[:, None] * v[None, :]
+        if lam != 1.0:
+            Pe *= 1.0 / lam
+        assert np.array_equal(W, We) and np.array_equal(P, Pe) and np.array_equal(e, t - phi @ W0)
+
+
+def test_learner_regressor_of_a_sample_equals_the_broadcast_product():
+    net = _net(u=5, r=6, seed=26)
+    lrn = GFNNLearner(net, GFNNConfig(consequents="recursive", input_range=([-2.0] * 6, [3.0] * 6)))
+    A = lrn._arrays()
+    x = np.random.default_rng(27).uniform(-2, 3, size=6)
+    md2, phi = lrn._evaluate(x, A)
+    xn = (x - A.off) / A.sc
+    d = (xn - A.C) / A.S
+    f = np.exp(-(d * d).sum(1))
+    terms = np.concatenate([[1.0], xn])
+    assert np.array_equal(phi, (f[:, None] * terms[None, :]).reshape(-1))
