@@ -986,8 +986,8 @@ class GFNNLearner:
             self._refit_window()
         else:
             self._fit_recursive(xa, ta, Phi, A)
-        return StepRecord(k, case, e, md_min, J, k_e, k_d, k_w, m.num_rules, added, removed, reshaped,
-                          budget_full)
+        u = m._parameters["centers"].shape[0]  # (direct access: Module.__getattr__ is slow per sample)
+        return StepRecord(k, case, e, md_min, J, k_e, k_d, k_w, u, added, removed, reshaped, budget_full)
 
     def _sync(self) -> None:
         """Follow the network to a new dtype or device (after ``model.to(...)``), and its widths to its
