@@ -689,10 +689,12 @@ class TwoLinkArm(CompanionSystem):
                 raise ValueError("u contains NaN or infinite values")
             if terms is None:
                 r = [(u1, u2)] * 3
-            else:
+            else:  # (the three stage times written out: the same operations as a comprehension over them)
                 (ea, wa, pa), (eb, wb, pb) = terms
-                r = [(u1 - ea * sin(wa * s + pa), u2 - eb * sin(wb * s + pb))
-                     for s in (t, t + 0.5 * dt, t + dt)]
+                s1, s2 = t + 0.5 * dt, t + dt
+                r = ((u1 - ea * sin(wa * t + pa), u2 - eb * sin(wb * t + pb)),
+                     (u1 - ea * sin(wa * s1 + pa), u2 - eb * sin(wb * s1 + pb)),
+                     (u1 - ea * sin(wa * s2 + pa), u2 - eb * sin(wb * s2 + pb)))
             return _rk4_floats(co, state, r, dt)
 
         def acceleration(state, u, t):
