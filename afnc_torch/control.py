@@ -225,6 +225,24 @@ class Controller(nn.Module):
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         """Learning and adaptation after step k's torque (nothing for fixed controllers)."""
 
+    def update_float(self, k: int, state: list[float], tau: list[float], t: float,
+                     acceleration: Callable) -> None:
+        """:meth:`update` for the float path at a step :meth:`needs_update` names: ``state`` (m*n floats),
+        ``tau`` (m floats) and the plant's float ``acceleration(state, tau, t) -> m floats``, called only
+        where :meth:`needs_acceleration` says so. This one builds the tensors and calls :meth:`update`
+        (one row each, float64); a subclass may do the same work without them."""
+        qdd = None
+        if self.needs_acceleration(k):
+            qdd = torch.from_numpy(np.array([acceleration(state, tau, t)], dtype=np.float64))
+        self.update(k, torch.from_numpy(np.array([state], dtype=np.float64)),
+                    torch.from_numpy(np.array([tau], dtype=np.float64)), qdd)
+
+    def float_update(self) -> Callable | None:
+        """The bound :meth:`update_float` where the class that defines :meth:`update` defines it too (a
+        subclass that overrides ``update`` alone gets None: its update is then called with tensors)."""
+        cls = type(self)
+        return self.update_float if _defined_in(cls, "update") is _defined_in(cls, "update_float") else None
+
     def stats(self) -> dict[str, Any]:
         """Scalars for the record at the current block (rule count, weight norms, ...)."""
         return {}
@@ -1049,6 +1067,23 @@ class AFNC(_AdaptiveNetworkController):
         if fd:
             self._prev_state, self._prev_tau = state, tau
 
+    @_no_grad
+    def update_float(self, k: int, state: list[float], tau: list[float], t: float,
+                     acceleration: Callable) -> None:
+        """:meth:`update` on the float path without tensors for the sample (the default reading: the
+        plant's acceleration, no learn gate, samples on the desired path through a float nominal model,
+        float64 on the CPU); any other configuration through the tensors (``Controller.update_float``)."""
+        cfg = self.config
+        K = self._buffers["K"]  # (direct access: Module.__getattr__ is slow once per block)
+        if (cfg.acceleration != "plant" or cfg.learn_gate != math.inf or cfg.sample_at != "desired"
+                or K.dtype != torch.float64 or not K.is_cpu or self._nominal_function() is None):
+            return Controller.update_float(self, k, state, tau, t, acceleration)
+        if not self._block_end(k):
+            return
+        self._adapt_block(k)  # the law on the structure the block used
+        if self._learning(k) and self._learn_now(k):
+            self._observe(state + list(acceleration(state, tau, t)), tau, k)
+
     def _nominal_at(self, z: Tensor) -> Tensor:
         """tau_nom of rows z (T, 3m) = [q, q', q''] -> (T, m), in z's dtype."""
         m = self.m
@@ -1082,18 +1117,23 @@ class AFNC(_AdaptiveNetworkController):
             return self._nominal_at(x[None])[0]
         return torch.from_numpy(np.array(out, dtype=np.float64))
 
-    def _observe(self, x: Tensor | list[float], t: Tensor, k: int) -> None:
-        """One learner sample from z_bar = x (3m,) (a tensor; or its Python floats where only the float
-        nominal model reads it: ``sample_at="desired"``) and the torque t (m,) applied at step k."""
+    def _observe(self, x: Tensor | list[float], t: Tensor | list[float], k: int) -> None:
+        """One learner sample from z_bar = x (3m,) and the torque t (m,) applied at step k: tensors, or
+        (x, or both from :meth:`update_float`) Python floats where only the float nominal model reads x
+        (``sample_at="desired"``)."""
         m = self.m
         tn = None  # the target as a NumPy array on the CPU fast path (float64)
         if self.config.sample_at == "desired":
-            nom = self._nominal_floats(x) if t.dtype == torch.float64 and t.is_cpu else None
+            floats = isinstance(t, list)  # (update_float: the torque as floats, for the float nominal model)
+            nom = self._nominal_floats(x) if floats or (t.dtype == torch.float64 and t.is_cpu) else None
             if nom is not None:  # the same elementwise float64 sums in NumPy
                 nd = self._nominal_d_np
                 if nd is None or nd[0] is not self._nominal_d:
                     nd = self._nominal_d_np = (self._nominal_d, self._nominal_d.numpy())
-                tn = t.numpy() + nd[1][k] if self.prior is None else t.numpy().copy()
+                if floats:
+                    tn = np.add(t, nd[1][k]) if self.prior is None else np.array(t, dtype=np.float64)
+                else:
+                    tn = t.numpy() + nd[1][k] if self.prior is None else t.numpy().copy()
                 np.subtract(tn, nom, out=tn)
                 t = torch.from_numpy(tn)
             else:

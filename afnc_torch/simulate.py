@@ -353,17 +353,22 @@ def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
     mn = states.shape[-1]
     act, needs_update = controller.act_float, controller.needs_update
     step, acceleration = plant.float_functions()
+    getter = getattr(controller, "float_update", None)  # (update_float paired with update, or None)
+    update_float = getter() if getter is not None and npdtype == np.float64 else None
     isfinite = math.isfinite
     for k in range(T):
         t = k * dt
         tau = act(k, x)
         if needs_update(k):
-            qdd = None  # (tensors only where the controller learns or adapts)
-            # (tensors through NumPy: the same float64 values, a third of torch.tensor's cost on a list)
-            if controller.needs_acceleration(k):
-                qdd = torch.from_numpy(np.array([acceleration(x, tau, t)], dtype=npdtype))
-            controller.update(k, torch.from_numpy(np.array([x], dtype=npdtype)),
-                              torch.from_numpy(np.array([tau], dtype=npdtype)), qdd)
+            if update_float is not None:
+                update_float(k, x, tau, t, acceleration)
+            else:
+                qdd = None  # (tensors only where the controller learns or adapts)
+                # (tensors through NumPy: the same float64 values, a third of torch.tensor's cost on a list)
+                if controller.needs_acceleration(k):
+                    qdd = torch.from_numpy(np.array([acceleration(x, tau, t)], dtype=npdtype))
+                controller.update(k, torch.from_numpy(np.array([x], dtype=npdtype)),
+                                  torch.from_numpy(np.array([tau], dtype=npdtype)), qdd)
         xs.extend(x)  # flat lists: one object for the garbage collector to scan, not one per step
         us.extend(tau)
         try:

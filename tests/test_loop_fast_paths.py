@@ -552,3 +552,63 @@ def test_learner_regressor_of_a_sample_equals_the_broadcast_product():
     f = np.exp(-(d * d).sum(1))
     terms = np.concatenate([[1.0], xn])
     assert np.array_equal(phi, (f[:, None] * terms[None, :]).reshape(-1))
+
+
+def _record(rec, ctrl) -> dict:
+    out = {"state": rec.state, "torque": rec.torque, "w_norm": rec.w_norm, "bound": rec.bound,
+           "rules": rec.rules, "law_case": rec.law_case, "W": ctrl.policy.weight.detach().clone()}
+    if hasattr(ctrl, "learner"):
+        out["learner W"] = ctrl.model.weight.detach().clone()
+        out["P"] = ctrl.learner.P.clone()
+    return out
+
+
+@pytest.mark.parametrize("override", ["", "afnc.prior=nominal", "afnc.sample_at=actual",
+                                      "afnc.acceleration=finite_difference", "afnc.learn_gate=0.3"])
+def test_update_float_equals_update_with_tensors(override):
+    """The float path's block update without tensors (``AFNC.update_float``) against the tensors handed to
+    ``update`` (``Controller.update_float``, what simulate did before): the whole run bit for bit, in the
+    default reading and in readings that go through the tensors."""
+    cfg = apply_override(ReproduceConfig(), "duration=1.5")
+    if override:
+        cfg = apply_override(cfg, override)
+    from afnc_torch.control import Controller
+
+    runs, kinds = [], []
+    for fast in (True, False):
+        plant, traj, ctrl = build(cfg, "afnc")
+        assert ctrl.float_update() is not None
+        if not fast:  # the tensors, as the base class builds them
+            ctrl.float_update = lambda c=ctrl: (lambda *a: Controller.update_float(c, *a))
+        observe = ctrl._observe
+
+        def spy(x, t, k, observe=observe, fast=fast):
+            kinds.append((fast, type(t).__name__))
+            return observe(x, t, k)
+
+        ctrl._observe = spy
+        rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+        runs.append((_record(rec, ctrl), rec.learner_case))
+    (a, ca), (b, cb) = runs
+    for key in a:
+        assert _same(a[key], b[key]), key
+    assert ca == cb
+    floats = {kind for fast, kind in kinds if fast}
+    assert floats == ({"list"} if override in ("", "afnc.prior=nominal") else {"Tensor"})  # (the path taken)
+    assert {kind for fast, kind in kinds if not fast} == {"Tensor"}
+
+
+def test_float_update_pairs_with_update():
+    from afnc_torch.control import AFNC, Controller, RBFController
+
+    class Own(AFNC):
+        def update(self, k, state, tau, qdd):  # update alone overridden: its update_float is not this class's
+            super().update(k, state, tau, qdd)
+
+    assert Own.update_float is AFNC.update_float
+    ctrl = _warm_afnc(0.1)
+    ctrl.__class__ = Own
+    assert ctrl.float_update() is None
+    ctrl.__class__ = AFNC
+    assert ctrl.float_update() is not None
+    assert RBFController.update_float is Controller.update_float  # (RBF's own update: tensors)
