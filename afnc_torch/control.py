@@ -1143,7 +1143,14 @@ class AFNC(_AdaptiveNetworkController):
             x = self._zd[k]
         elif self.prior is not None:  # the learner's target: what the nominal model does not explain
             t = t - self._nominal_row(x)
-        rec = self.learner.observe(x, t)
+        zv = self._zd_view
+        tl = None if tn is None else tn.tolist()
+        if (tl is not None and zv is not None and zv[0] is self._zd and zv[1] is not None
+                and all(map(math.isfinite, tl))):
+            # x: a row of the desired path (checked finite once a run, _regressor_rows), t: checked here
+            rec = self.learner._observe_checked(x, t, zv[1][k], tn)
+        else:
+            rec = self.learner.observe(x, t)
         if self.config.model_gate:
             lam = self.learner.config.forgetting
             if rec.structure_changed and self.model.num_rules:
@@ -1158,8 +1165,8 @@ class AFNC(_AdaptiveNetworkController):
                 self._e_zero = float(w @ T.square().mean(1))
             else:
                 self._e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
-                if tn is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
-                    a, b = tn.tolist()
+                if tl is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
+                    a, b = tl
                     sq = (a * a + b * b) / 2
                 else:
                     sq = float(t.square().mean())
