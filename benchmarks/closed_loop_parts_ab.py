@@ -35,13 +35,13 @@ def _stream(exp, sim) -> list:
     cfg = exp.ReproduceConfig()
     plant, traj, ctrl = exp.build(cfg, "afnc")
     samples = []
-    observe = ctrl.learner.observe
+    observe = ctrl.learner._observe  # (every entry, observe or the controller's checked one, calls it once)
 
-    def record(x, t):
+    def record(x, t, *arrays):
         samples.append((x.clone(), t.clone()))
-        return observe(x, t)
+        return observe(x, t, *arrays)
 
-    ctrl.learner.observe = record
+    ctrl.learner._observe = record
     sim.simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
     return samples
 
