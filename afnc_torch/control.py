@@ -238,10 +238,13 @@ class Controller(nn.Module):
                     torch.from_numpy(np.array([tau], dtype=np.float64)), qdd)
 
     def float_update(self) -> Callable | None:
-        """The bound :meth:`update_float` where the class that defines :meth:`update` defines it too (a
-        subclass that overrides ``update`` alone gets None: its update is then called with tensors)."""
+        """The bound :meth:`update_float` where the class that defines :meth:`update` defines it too; None
+        for a subclass that overrides ``update`` alone, or an instance whose ``update`` was replaced (a
+        hook): its update is then called with tensors."""
         cls = type(self)
-        return self.update_float if _defined_in(cls, "update") is _defined_in(cls, "update_float") else None
+        if "update" in vars(self) or _defined_in(cls, "update") is not _defined_in(cls, "update_float"):
+            return None
+        return self.update_float
 
     def stats(self) -> dict[str, Any]:
         """Scalars for the record at the current block (rule count, weight norms, ...)."""
@@ -1143,14 +1146,7 @@ class AFNC(_AdaptiveNetworkController):
             x = self._zd[k]
         elif self.prior is not None:  # the learner's target: what the nominal model does not explain
             t = t - self._nominal_row(x)
-        zv = self._zd_view
-        tl = None if tn is None else tn.tolist()
-        if (tl is not None and zv is not None and zv[0] is self._zd and zv[1] is not None
-                and all(map(math.isfinite, tl))):
-            # x: a row of the desired path (checked finite once a run, _regressor_rows), t: checked here
-            rec = self.learner._observe_checked(x, t, zv[1][k], tn)
-        else:
-            rec = self.learner.observe(x, t)
+        rec = self.learner.observe(x, t)  # (the learner's public entry: callers may hook it)
         if self.config.model_gate:
             lam = self.learner.config.forgetting
             if rec.structure_changed and self.model.num_rules:
@@ -1165,8 +1161,8 @@ class AFNC(_AdaptiveNetworkController):
                 self._e_zero = float(w @ T.square().mean(1))
             else:
                 self._e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
-                if tl is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
-                    a, b = tl
+                if tn is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
+                    a, b = tn.tolist()
                     sq = (a * a + b * b) / 2
                 else:
                     sq = float(t.square().mean())

@@ -927,23 +927,7 @@ class GFNNLearner:
                 return self._observe(x, t)
         return self._observe(x, t)
 
-    def _observe_checked(self, x: Tensor, t: Tensor, xa: np.ndarray, ta: np.ndarray) -> StepRecord:
-        """:meth:`observe` for a caller that has checked the sample itself (the AFNC's loop, once per
-        sample): x (r,) and t (s,) finite CPU tensors of the network's dtype, ``xa`` and ``ta`` NumPy
-        arrays of the same values; grad mode off. Skips the per-call conversion and finiteness test;
-        anything else not so (another dtype, device or shape, no input range, grad mode on, a
-        "three_phase" schedule without n_samples) goes through :meth:`observe`."""
-        m = self.model
-        c = m._parameters["centers"]
-        three_phase = self.n_samples is None and self.config.schedule == "three_phase"
-        if (x.dtype is not c.dtype or t.dtype is not c.dtype or not (x.is_cpu and t.is_cpu and c.is_cpu)
-                or x.shape != (m.in_features,) or t.shape != (m.out_features,) or self.input_min is None
-                or torch.is_grad_enabled() or three_phase):
-            return self.observe(x, t)
-        return self._observe(x, t, xa, ta)
-
-    def _observe(self, x: Tensor, t: Tensor, xa: np.ndarray | None = None,
-                 ta: np.ndarray | None = None) -> StepRecord:
+    def _observe(self, x: Tensor, t: Tensor) -> StepRecord:
         self._sync()
         cfg, m = self.config, self.model
         k = self.num_seen + 1
@@ -957,10 +941,7 @@ class GFNNLearner:
         self.num_seen = k
         A = self._arrays()
         fast = A.xp is np
-        if not fast:
-            xa, ta = x, t
-        elif xa is None:  # (else the caller's arrays of the same values)
-            xa, ta = x.numpy(), t.numpy()
+        xa, ta = (x.numpy(), t.numpy()) if fast else (x, t)
         if fast and cfg.consequents == "recursive":
             self._store(xa, ta, A)
         else:

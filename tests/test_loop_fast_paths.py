@@ -611,49 +611,7 @@ def test_float_update_pairs_with_update():
     assert ctrl.float_update() is None
     ctrl.__class__ = AFNC
     assert ctrl.float_update() is not None
+    update = ctrl.update
+    ctrl.update = lambda *a: update(*a)  # a hook on the instance: the tensors go through it
+    assert ctrl.float_update() is None
     assert RBFController.update_float is Controller.update_float  # (RBF's own update: tensors)
-
-
-def test_learner_observe_checked_equals_observe():
-    """The AFNC's checked entry of the learner (NumPy arrays of the sample handed over, no per-call
-    test) against ``observe`` on the same stream: every record, the network and the covariance bit for
-    bit; where its conditions fail it is ``observe`` (the same errors)."""
-    g = torch.Generator().manual_seed(28)
-    X = torch.rand(300, 3, generator=g, dtype=F64) * 4 - 2
-    T = torch.stack([X[:, 0].sin() + X[:, 1] * X[:, 2], X.square().sum(1).sqrt()], 1)
-    cfg = GFNNConfig(consequents="recursive", input_range=([-2.0] * 3, [2.0] * 3), forgetting=0.97,
-                     schedule="exponential")
-    out = []
-    for checked in (False, True):
-        lrn = GFNNLearner(GFNN(3, 2, dtype=F64), cfg)
-        with torch.no_grad():
-            recs = [lrn._observe_checked(x, t, x.numpy(), t.numpy()) if checked else lrn.observe(x, t)
-                    for x, t in zip(X, T)]
-        out.append((recs, lrn.model.state_dict(), lrn.P.clone()))
-    (r0, s0, P0), (r1, s1, P1) = out
-    assert r0 == r1 and _same(P0, P1)
-    assert all(_same(s0[k], s1[k]) if isinstance(s0[k], torch.Tensor) else s0[k] == s1[k] for k in s0)
-    assert {r.case for r in r0} >= {"A", "D"}
-    lrn = GFNNLearner(GFNN(3, 2, dtype=F64), cfg)
-    with torch.no_grad(), pytest.raises(ValueError, match="shape"):  # (observe's checks)
-        lrn._observe_checked(X[0, :2], T[0], X[0, :2].numpy(), T[0].numpy())
-
-
-def test_afnc_hands_its_samples_to_the_checked_learner_entry():
-    cfg = apply_override(ReproduceConfig(), "duration=0.5")
-    plant, traj, ctrl = build(cfg, "afnc")
-    calls = {"checked": 0, "observe": 0}
-    lrn = ctrl.learner
-    checked, observe = lrn._observe_checked, lrn.observe
-
-    def spy_checked(*a):
-        calls["checked"] += 1
-        return checked(*a)
-
-    def spy_observe(*a):
-        calls["observe"] += 1
-        return observe(*a)
-
-    lrn._observe_checked, lrn.observe = spy_checked, spy_observe
-    simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
-    assert calls["checked"] > 40 and calls["observe"] <= 2  # (the first samples: no rule, no regressor yet)
