@@ -13,8 +13,10 @@ once per block of ``update_every`` steps, so the per-step cost is a few tensor o
 
 For one plant in float64 on the CPU, ``simulate`` drives the controllers through a float path instead:
 ``act_float(k, state_list) -> torque_list`` (the same arithmetic in Python floats) every step, and
-``update`` (with tensors) only at the steps ``needs_update(k)`` names; ``supports_float_path()`` says
-whether a controller offers it (a subclass overriding ``act`` or ``update`` alone does not).
+``update`` only at the steps ``needs_update(k)`` names, through ``update_float`` (which builds the tensors
+``update`` takes, or, in the AFNC's default reading, does the same work without them);
+``supports_float_path()`` says whether a controller offers it (a subclass overriding ``act`` or
+``update`` alone does not).
 
 The PD-like term (spec §5): ``pd="torque"`` adds K e_vec to the torque as eq. (11) writes it;
 ``pd="inverse_gain"`` adds G_hat^-1 K e_vec as eqs. (7)-(10) do, with a constant nominal input gain G_hat

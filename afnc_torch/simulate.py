@@ -160,11 +160,11 @@ def simulate(
             with several threads a (10, 175) @ (175, 2) matmul took 24 ms instead of 4 us on a busy
             2-core machine (thread spin-up), so the default is 1. None leaves torch's setting.
         float_path: run the per-step work of one plant in Python floats (``controller.act_float``,
-            ``plant.float_functions()``; the controller's ``update`` only at the steps it
-            ``needs_update``, with tensors): the same arithmetic in float64 without a dozen tensor
-            operations per step. None (default): whenever B = 1, float64 on the CPU, and both plant and
-            controller ``supports_float_path()``; False: always tensors; True: the float path or
-            ValueError.
+            ``plant.float_functions()``; the controller's update only at the steps it ``needs_update``,
+            through its ``float_update()`` or with tensors): the same arithmetic in float64 without a
+            dozen tensor operations per step. None (default): whenever B = 1, float64 on the CPU, and
+            both plant and controller ``supports_float_path()``; False: always tensors; True: the float
+            path or ValueError.
 
     Returns:
         :class:`SimulationRecord`.
