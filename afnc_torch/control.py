@@ -13,8 +13,10 @@ once per block of ``update_every`` steps, so the per-step cost is a few tensor o
 
 For one plant in float64 on the CPU, ``simulate`` drives the controllers through a float path instead:
 ``act_float(k, state_list) -> torque_list`` (the same arithmetic in Python floats) every step, and
-``update`` (with tensors) only at the steps ``needs_update(k)`` names; ``supports_float_path()`` says
-whether a controller offers it (a subclass overriding ``act`` or ``update`` alone does not).
+``update`` only at the steps ``needs_update(k)`` names, through ``update_float`` (which builds the tensors
+``update`` takes, or, in the AFNC's default reading, does the same work without them);
+``supports_float_path()`` says whether a controller offers it (a subclass overriding ``act`` or
+``update`` alone does not).
 
 The PD-like term (spec §5): ``pd="torque"`` adds K e_vec to the torque as eq. (11) writes it;
 ``pd="inverse_gain"`` adds G_hat^-1 K e_vec as eqs. (7)-(10) do, with a constant nominal input gain G_hat
@@ -112,8 +114,10 @@ class Controller(nn.Module):
     #: Parameter, buffer or submodule
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
-        "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols",
-        "_counts_view", "_zd_view", "syncs",
+        "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols", "_plan22",
+        "_w_views", "_rate_buf", "_ff_limit_np", "_nominal_d_np",
+        "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
+        "gated_samples",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -223,6 +227,27 @@ class Controller(nn.Module):
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         """Learning and adaptation after step k's torque (nothing for fixed controllers)."""
 
+    def update_float(self, k: int, state: list[float], tau: list[float], t: float,
+                     acceleration: Callable) -> None:
+        """:meth:`update` for the float path at a step :meth:`needs_update` names: ``state`` (m*n floats),
+        ``tau`` (m floats) and the plant's float ``acceleration(state, tau, t) -> m floats``, called only
+        where :meth:`needs_acceleration` says so. This one builds the tensors and calls :meth:`update`
+        (one row each, float64); a subclass may do the same work without them."""
+        qdd = None
+        if self.needs_acceleration(k):
+            qdd = torch.from_numpy(np.array([acceleration(state, tau, t)], dtype=np.float64))
+        self.update(k, torch.from_numpy(np.array([state], dtype=np.float64)),
+                    torch.from_numpy(np.array([tau], dtype=np.float64)), qdd)
+
+    def float_update(self) -> Callable | None:
+        """The bound :meth:`update_float` where the class that defines :meth:`update` defines it too; None
+        for a subclass that overrides ``update`` alone, or an instance whose ``update`` was replaced (a
+        hook): its update is then called with tensors."""
+        cls = type(self)
+        if "update" in vars(self) or _defined_in(cls, "update") is not _defined_in(cls, "update_float"):
+            return None
+        return self.update_float
+
     def stats(self) -> dict[str, Any]:
         """Scalars for the record at the current block (rule count, weight norms, ...)."""
         return {}
@@ -329,6 +354,13 @@ class Supervisor:
         """The limit on V at time t: ``v_early`` before ``armed_from``, ``v_late`` from then on."""
         return self.v_early if t < self.armed_from else self.v_late
 
+    def alpha_of_value(self, t: float, v: float) -> float:
+        """:meth:`alpha` given V = e^T P e at time t (already computed; the supervisor not tripped)."""
+        if not v <= (self.v_early if t < self.armed_from else self.v_late):
+            self.trip_time = t
+            return 0.0
+        return 1.0
+
     def alpha(self, t: float, e: list[float]) -> float:
         """The feed-forward's scale at time t given the error vector e (m*n floats): 1, or 0 from the trip
         on (the first step where V exceeds the limit, or is not finite)."""
@@ -392,6 +424,10 @@ class _AdaptiveNetworkController(Controller):
         self._phi_key: tuple = ()
         self._ff_rows: list | None = None
         self._PB_cols: list | None = None
+        self._plan22: tuple | None = None
+        self._w_views: tuple | None = None  # the policy weight's views (_weight_views)
+        self._rate_buf: tuple | None = None  # (the law's block rate buffer, its NumPy view)
+        self._ff_limit_np: tuple | None = None  # (_ff_limit, its version, its NumPy view, the negated)
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
         self._counts_view: tuple | None = None  # (law_cases, its NumPy view)
         self._zd_view: tuple | None = None  # (the desired trajectory, its NumPy view or None)
@@ -407,39 +443,67 @@ class _AdaptiveNetworkController(Controller):
         """Regressor and feed-forward for the block starting at step k (one batched call each)."""
         L = self.update_every
         self._k0 = k
-        zd = self._zd[k:k + L]
-        net = self.policy
-        if net.num_rules and self.pd == "model":  # filled step by step in act (state dependent)
-            self._phi = zd.new_zeros(zd.shape[0], net.num_rules * net.num_terms)
+        rows = max(0, min(L, self._zd.shape[0] - k))  # (the block's steps: the rows of _zd[k:k + L])
+        net = self._modules["policy"]  # (direct access: Module.__getattr__ is slow once per block)
+        u = net._parameters["centers"].shape[0]
+        if u and self.pd == "model":  # filled step by step in act (state dependent)
+            self._phi = self._zd.new_zeros(rows, u * net.num_terms)
             self._ff = None
-        elif net.num_rules:
-            W = net.weight.detach().view(-1, self.m)
-            self._phi = self._regressor_rows(k, zd.shape[0])  # (L, N)
-            self._ff = self._phi @ W  # (L, m)
-            if self._ff_limit is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
-                self._ff = torch.maximum(torch.minimum(self._ff, self._ff_limit), -self._ff_limit)
+        elif u:
+            views = self._weight_views()
+            W = net._parameters["weight"].detach().view(-1, self.m) if views is None else views[0]
+            self._phi = self._regressor_rows(k, rows)  # (L, N)
+            ff = self._phi @ W  # (L, m)
+            lim = self._ff_limit
+            if lim is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
+                lims = None
+                if ff.is_cpu and ff.dtype == torch.float64 and not ff.requires_grad:
+                    lims = self._ff_limit_np
+                    if lims is None or lims[0] is not lim or lims[1] != lim._version:
+                        lims = None
+                        if lim.is_cpu and lim.dtype == torch.float64:
+                            lv = lim.numpy()
+                            lims = self._ff_limit_np = (lim, lim._version, lv, -lv)
+                if lims is not None:
+                    a = ff.numpy()  # (the same elementwise minimum and maximum, in place in NumPy)
+                    np.minimum(a, lims[2], out=a)
+                    np.maximum(a, lims[3], out=a)
+                else:
+                    ff = torch.maximum(torch.minimum(ff, lim), -lim)
+            self._ff = ff
         else:
             self._phi = None
-            self._ff = zd.new_zeros(zd.shape[0], self.m)
-        self._R = zd.new_zeros(zd.shape[0], self.m)
+            self._ff = self._zd.new_zeros(rows, self.m)
+        self._R = None  # the tensor path's e^T P b_i rows of the block, allocated by act on first use
         self._R_rows = None
         self._ff_rows = None
+
+    def _R_block(self) -> Tensor:
+        """The tensor path's (L, m) rows e^T P b_i of the block (zeros until act writes them)."""
+        R = self._R
+        if R is None:
+            R = self._R = self._phi.new_zeros(self._phi.shape[0], self.m)
+        return R
 
     def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
         super().start(times, desired, dt)
         self._phi_cache = None  # a new desired trajectory
         self._PB_cols = None
+        self._plan22 = None  # (act_float's constants, built at the first step; False: not m = n = 2)
         self._k0 = -1
         if self.guard is not None:
             self.guard.reset()
 
     #: control steps of Phi(z_bar_d) computed at once (the regressor depends only on the desired
-    #: trajectory and the rules; recomputed when the rules or the input scaling change)
-    regressor_chunk = 50
+    #: trajectory and the rules; recomputed when the rules or the input scaling change). Each row is
+    #: computed on its own (the same bits for any chunk), as long as the chunk stays below the regressor's
+    #: matrix-product branch (``gfnn._MATMUL_PAIRS`` sample-rule pairs): else ``regressor_chunk_small``
+    regressor_chunk = 200
+    regressor_chunk_small = 50
 
     def _regressor_rows(self, k: int, n: int) -> Tensor:
         """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps."""
-        net = self.policy
+        net = self._modules["policy"]
         b = net._buffers  # (direct access: Module.__getattr__ is slow once per block)
         t0, t1, t2, t3 = net._parameters["centers"], net._sync_widths(), b["input_offset"], b["input_scale"]
         key = (t0, t1, t2, t3, t0._version, t1._version, t2._version, t3._version)
@@ -448,7 +512,10 @@ class _AdaptiveNetworkController(Controller):
         if (c is None or k < self._phi_c0 or k + n > self._phi_c0 + c.shape[0] or len(old) != 8
                 or not (t0 is old[0] and t1 is old[1] and t2 is old[2] and t3 is old[3])
                 or key[4:] != old[4:]):
-            rows = slice(k, k + max(n, self.regressor_chunk))
+            chunk = self.regressor_chunk
+            if chunk * t0.shape[0] >= _MATMUL_PAIRS:
+                chunk = self.regressor_chunk_small
+            rows = slice(k, k + max(n, chunk))
             zd = self._zd[rows]
             zv = self._zd_view
             if zv is None or zv[0] is not self._zd:  # the desired trajectory as NumPy, checked once a run
@@ -477,10 +544,10 @@ class _AdaptiveNetworkController(Controller):
             phi = self.policy.regressor(x)
             self._phi[i] = phi[0]
             if self.adapt:
-                self._R[i] = (e @ self.PB)[0]
+                self._R_block()[i] = (e @ self.PB)[0]
             return phi @ self.policy.weight.detach().view(-1, self.m)
         if self.adapt and self._phi is not None:
-            self._R[i] = (e @ self.PB)[0]  # e^T P b_i, for the law at the block's end
+            self._R_block()[i] = (e @ self.PB)[0]  # e^T P b_i, for the law at the block's end
         ff = self._ff[i]
         if self.guard is not None:
             alpha = self.guard.alpha(k * self.dt, e[0].tolist())
@@ -495,6 +562,11 @@ class _AdaptiveNetworkController(Controller):
         if k - k0 >= self.update_every or k < k0 or k0 < 0:
             self._block(k)
             k0 = self._k0
+        plan = self._plan22
+        if plan is None or (plan is not False and plan[0] is not self.guard):
+            plan = self._plan22 = self._make_plan22() if self.m == 2 and self.n == 2 else False
+        if plan is not False:
+            return self._act_float_22(k, k0, state, plan)
         xd = self._xd_rows
         e = self._float_error(k, state) if xd is None else list(map(sub, xd[k], state))
         if self.adapt and self._phi is not None:
@@ -516,6 +588,52 @@ class _AdaptiveNetworkController(Controller):
                 ff = [f * alpha for f in ff]
         return list(map(add, ff, [sum(map(mul, row, e)) for row in self._gain_rows]))
 
+    def _make_plan22(self) -> tuple:
+        """The per-run constants of :meth:`_act_float_22` (m = n = 2): (the supervisor, the desired
+        states' float rows, the columns of P B, the PD gain rows, the supervisor's P rows, flat)."""
+        if self._xd_rows is None:
+            self._xd_rows = self._xd.tolist()
+            self._gain_rows = self.pd_gain_T.t().tolist()
+        if self._PB_cols is None:
+            self._PB_cols = self.PB.t().tolist()
+        guard = self.guard
+        flat = [v for rows in (self._PB_cols, self._gain_rows) for row in rows for v in row]
+        P = None if guard is None else tuple(v for row in guard.P for v in row)
+        return (guard, self._xd_rows, tuple(flat), P)
+
+    def _act_float_22(self, k: int, k0: int, state: list[float], plan: tuple) -> list[float]:
+        """:meth:`act_float` for m = n = 2 (the two-link arm), the same float arithmetic written out: every
+        dot product of four terms summed from 0.0 left to right, as ``sum(map(mul, row, e))`` sums them
+        (CPython before 3.12; from 3.12 ``sum`` compensates its rounding, this does not)."""
+        guard, xd_rows, (a0, a1, a2, a3, b0, b1, b2, b3, g0, g1, g2, g3, h0, h1, h2, h3), P = plan
+        d0, d1, d2, d3 = xd_rows[k]
+        s0, s1, s2, s3 = state
+        e0, e1, e2, e3 = d0 - s0, d1 - s1, d2 - s2, d3 - s3
+        if self.adapt and self._phi is not None:
+            rows = self._R_rows
+            if rows is None:
+                rows = self._R_rows = []
+            rows.append([0.0 + a0 * e0 + a1 * e1 + a2 * e2 + a3 * e3,
+                         0.0 + b0 * e0 + b1 * e1 + b2 * e2 + b3 * e3])
+        ffr = self._ff_rows
+        if ffr is None:
+            ffr = self._ff_rows = self._ff.tolist()
+        f0, f1 = ffr[k - k0]
+        if guard is not None:
+            if guard.trip_time is None:  # Supervisor.alpha's V = e^T P e, the same sums
+                p = P
+                v = (0.0 + e0 * (0.0 + p[0] * e0 + p[1] * e1 + p[2] * e2 + p[3] * e3)
+                     + e1 * (0.0 + p[4] * e0 + p[5] * e1 + p[6] * e2 + p[7] * e3)
+                     + e2 * (0.0 + p[8] * e0 + p[9] * e1 + p[10] * e2 + p[11] * e3)
+                     + e3 * (0.0 + p[12] * e0 + p[13] * e1 + p[14] * e2 + p[15] * e3))
+                alpha = guard.alpha_of_value(k * self.dt, v)
+            else:
+                alpha = 0.0
+            if alpha != 1.0:
+                f0, f1 = f0 * alpha, f1 * alpha
+        return [f0 + (0.0 + g0 * e0 + g1 * e1 + g2 * e2 + g3 * e3),
+                f1 + (0.0 + h0 * e0 + h1 * e1 + h2 * e2 + h3 * e3)]
+
     def _adapt_block(self, k: int) -> None:
         """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
         if not self.adapt or self._phi is None:
@@ -524,44 +642,76 @@ class _AdaptiveNetworkController(Controller):
         phi = self._phi if self._phi.shape[0] == n else self._phi[:n]  # (the same view either way)
         rows = self._R_rows
         if rows is not None:  # the float path filled the block's rows
-            R = torch.tensor(rows if len(rows) == n else rows[:n], dtype=phi.dtype, device=phi.device)
+            rows = rows if len(rows) == n else rows[:n]
+            if phi.is_cpu and phi.dtype == torch.float64:  # (the same values and layout as torch.tensor's)
+                R = torch.from_numpy(np.array(rows, dtype=np.float64))
+            else:
+                R = torch.tensor(rows, dtype=phi.dtype, device=phi.device)
         else:
-            R = self._R[:n]
+            R = self._R_block()[:n]
         G = phi.t() @ R
+        cases = None
         if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
             # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the NumPy
             # array it reads (no conversion there)
-            rate = torch.empty_like(G).numpy()
+            buf = self._rate_buf  # (a torch-allocated buffer kept from block to block, as empty_like gives)
+            if buf is None or buf[0].shape != G.shape:
+                t = torch.empty_like(G)
+                buf = self._rate_buf = (t, t.numpy())
+            rate = buf[1]
             np.multiply(self.kappa / n, G.numpy(), out=rate)
+            cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
         else:
             rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
-        case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
+        if cases is None:
+            case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
+            cases = case.tolist()
+        else:
+            case = torch.from_numpy(np.array(cases, dtype=np.int64))
         counts = self._counts_view
         if counts is None or counts[0] is not self.law_cases:
             counts = self._counts_view = (self.law_cases, self.law_cases.numpy())
         counts = counts[1]  # (a CPU tensor: one NumPy increment per output)
-        for j, c in enumerate(case.tolist()):
+        for j, c in enumerate(cases):
             counts[c, j] += 1
         self._last_case = case
 
     def _block_end(self, k: int) -> bool:
         return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
 
+    def _weight_views(self) -> tuple | None:
+        """(W (N, m) as a tensor view, its NumPy view or None off the CPU) of the policy's contiguous
+        weight, cached while the Parameter keeps its storage and shape (``GFNN.copy_from`` copies into
+        it); None for a non-contiguous weight."""
+        p = self._modules["policy"]._parameters["weight"]
+        c = self._w_views
+        if c is None or c[0] is not p or c[1] != p.data_ptr() or c[2] != p.shape:
+            if not p.is_contiguous():
+                return None
+            W = p.detach().view(-1, self.m)
+            c = self._w_views = (p, p.data_ptr(), p.shape, W, W.numpy() if W.device.type == "cpu" else None)
+        return c[3], c[4]
+
     def weight_norms(self) -> Tensor:
         """||w_i|| (m,) of the controller's W (a new tensor)."""
-        W = self.policy.weight.detach()
+        views = self._weight_views()
+        if views is not None and views[1] is not None:  # (the same memory and strides as the reshape below)
+            w = views[1]
+            return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
+        W = self._modules["policy"]._parameters["weight"].detach()
         if W.device.type == "cpu":  # once per block: NumPy's small-array call is ~4x cheaper than torch's
             w = W.numpy().reshape(-1, self.m)  # (np.einsum's C routine without its wrapper: the same sums)
             return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
         return W.flatten(0, 1).norm(dim=0)
 
     def stats(self) -> dict[str, Any]:
-        st = self.law.state.get(self.policy.weight)
+        net = self._modules["policy"]  # (direct access: Module.__getattr__ is slow once per block)
+        st = self.law.state.get(net._parameters["weight"])
         bound = st["bound"] if st else torch.full((self.m,), float("nan"))
         case = self._last_case if self._last_case is not None else torch.full((self.m,), -1, dtype=torch.long)
         self._last_case = None
-        return {"rules": self.policy.num_rules, "w_norm": self.weight_norms(), "bound": bound.clone(),
-                "law_case": case}
+        return {"rules": net._parameters["centers"].shape[0], "w_norm": self.weight_norms(),
+                "bound": bound.clone(), "law_case": case}
 
     def num_parameters(self) -> int:
         return self.policy.weight.numel()
@@ -819,6 +969,8 @@ class AFNC(_AdaptiveNetworkController):
             raise ValueError("prior 'nominal' and sample_at 'desired' need nominal= (the nominal arm's "
                              "inverse dynamics (q, qd, qdd) -> tau)")
         self.nominal = nominal
+        self._nominal_float = False  # the float form of nominal (None: none), found on first use
+        self._nominal_d_np: tuple | None = None  # (_nominal_d, its NumPy view)
         self.prior = nominal if config.prior == "nominal" else None
         self._prior_ff: Tensor | None = None
         self._nominal_d: Tensor | None = None
@@ -837,7 +989,9 @@ class AFNC(_AdaptiveNetworkController):
         """W(0) := the learner's estimate (structure and weights); the law records its radii."""
         law = self.law
         resets = getattr(law, "load_resets", None)
-        self.policy.copy_from(self.model)  # a "load" event: the law (attached to the policy) resets bounds
+        mods = self._modules  # (direct access: Module.__getattr__ is slow once per block)
+        # a "load" event: the law (attached to the policy) resets bounds
+        mods["policy"].copy_from(mods["model"])
         if resets is None or law.load_resets == resets or len(law.param_groups) != 1 \
                 or len(law.param_groups[0]["params"]) != 1:
             law.reset_bounds()  # (not reset by the event: the first sync, when the law has no state yet)
@@ -851,6 +1005,7 @@ class AFNC(_AdaptiveNetworkController):
         self._e_model = self._e_zero = 0.0
         self._gate_open = True
         self._nominal_d = None
+        self._nominal_float = False  # (the nominal arm's parameters read again at the first sample)
         if self.prior is not None or self.config.sample_at == "desired":
             self._nominal_d = self._nominal_at(desired)  # tau_nom(z_bar_d) along the whole path, once a run
         self._prior_ff = self._nominal_d if self.prior is not None else None
@@ -881,8 +1036,10 @@ class AFNC(_AdaptiveNetworkController):
     act_float = _AdaptiveNetworkController.act_float
 
     def needs_update(self, k: int) -> bool:
-        # the finite-difference reading keeps the previous step's state: every step then
-        return self._block_end(k) or self.config.acceleration == "finite_difference"
+        # the finite-difference reading keeps the previous step's state: every step then (_block_end inline:
+        # this runs at every control step)
+        return ((k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
+                or self.config.acceleration == "finite_difference")
 
     @_no_grad
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
@@ -905,25 +1062,93 @@ class AFNC(_AdaptiveNetworkController):
                 else:
                     if qdd is None:
                         raise ValueError("AFNC.update needs the plant's acceleration (qdd) at this step")
-                    self._observe(torch.cat([state[0], qdd.reshape(-1)]), tau[0], k)
+                    if (cfg.sample_at == "desired" and state.dtype == tau.dtype == qdd.dtype == torch.float64
+                            and state.is_cpu and tau.is_cpu and self._nominal_function() is not None):
+                        # (the sample z_bar only feeds the float nominal model: Python floats, no tensor)
+                        qv = qdd.tolist()[0] if qdd.shape == (1, self.m) else qdd.reshape(-1).tolist()
+                        self._observe(state[0].tolist() + qv, tau[0], k)
+                    else:
+                        self._observe(torch.cat([state[0], qdd.reshape(-1)]), tau[0], k)
         if fd:
             self._prev_state, self._prev_tau = state, tau
+
+    @_no_grad
+    def update_float(self, k: int, state: list[float], tau: list[float], t: float,
+                     acceleration: Callable) -> None:
+        """:meth:`update` on the float path without tensors for the sample (the default reading: the
+        plant's acceleration, no learn gate, samples on the desired path through a float nominal model,
+        float64 on the CPU); any other configuration through the tensors (``Controller.update_float``)."""
+        cfg = self.config
+        K = self._buffers["K"]  # (direct access: Module.__getattr__ is slow once per block)
+        if (cfg.acceleration != "plant" or cfg.learn_gate != math.inf or cfg.sample_at != "desired"
+                or K.dtype != torch.float64 or not K.is_cpu or self._nominal_function() is None):
+            return Controller.update_float(self, k, state, tau, t, acceleration)
+        if not self._block_end(k):
+            return
+        self._adapt_block(k)  # the law on the structure the block used
+        if self._learning(k) and self._learn_now(k):
+            self._observe(state + list(acceleration(state, tau, t)), tau, k)
 
     def _nominal_at(self, z: Tensor) -> Tensor:
         """tau_nom of rows z (T, 3m) = [q, q', q''] -> (T, m), in z's dtype."""
         m = self.m
         return self.nominal(z[:, :m], z[:, m:2 * m], z[:, 2 * m:]).to(z)
 
-    def _observe(self, x: Tensor, t: Tensor, k: int) -> None:
+    def _nominal_function(self) -> Callable | None:
+        """The nominal model's float form (:func:`_float_nominal`, found once a run), or None."""
+        fn = self._nominal_float
+        if fn is False:
+            fn = self._nominal_float = _float_nominal(self.nominal)
+        return fn
+
+    def _nominal_floats(self, x: Tensor | list[float]) -> list[float] | None:
+        """tau_nom of one sample x (3m,) as m floats, ``_nominal_at(x[None])[0]`` bit for bit, through the
+        nominal arm's float inverse dynamics (:func:`_float_nominal`) for a float64 CPU sample (or its
+        3m Python floats); None where that does not apply."""
+        fn = self._nominal_function()
+        if fn is None:
+            return None
+        if isinstance(x, Tensor):
+            if x.dtype != torch.float64 or not x.is_cpu:
+                return None
+            x = x.tolist()
+        return fn(x)
+
+    def _nominal_row(self, x: Tensor) -> Tensor:
+        """tau_nom of one sample x (3m,) -> (m,): ``_nominal_at(x[None])[0]`` bit for bit (the float form
+        where :meth:`_nominal_floats` applies)."""
+        out = self._nominal_floats(x)
+        if out is None:
+            return self._nominal_at(x[None])[0]
+        return torch.from_numpy(np.array(out, dtype=np.float64))
+
+    def _observe(self, x: Tensor | list[float], t: Tensor | list[float], k: int) -> None:
+        """One learner sample from z_bar = x (3m,) and the torque t (m,) applied at step k: tensors, or
+        (x, or both from :meth:`update_float`) Python floats where only the float nominal model reads x
+        (``sample_at="desired"``)."""
         m = self.m
+        tn = None  # the target as a NumPy array on the CPU fast path (float64)
         if self.config.sample_at == "desired":
-            if self.prior is None:  # (with the prior, its tau_nom(z_bar_d) cancels the shift's)
-                t = t + self._nominal_d[k]
-            t = t - self._nominal_at(x[None])[0]
+            floats = isinstance(t, list)  # (update_float: the torque as floats, for the float nominal model)
+            nom = self._nominal_floats(x) if floats or (t.dtype == torch.float64 and t.is_cpu) else None
+            if nom is not None:  # the same elementwise float64 sums in NumPy
+                nd = self._nominal_d_np
+                if nd is None or nd[0] is not self._nominal_d:
+                    nd = self._nominal_d_np = (self._nominal_d, self._nominal_d.numpy())
+                if floats:
+                    tn = np.add(t, nd[1][k]) if self.prior is None else np.array(t, dtype=np.float64)
+                else:
+                    tn = t.numpy() + nd[1][k] if self.prior is None else t.numpy().copy()
+                np.subtract(tn, nom, out=tn)
+                t = torch.from_numpy(tn)
+            else:
+                if self.prior is None:  # (with the prior, its tau_nom(z_bar_d) cancels the shift's)
+                    t = t + self._nominal_d[k]
+                t = t - self._nominal_row(x)
             x = self._zd[k]
         elif self.prior is not None:  # the learner's target: what the nominal model does not explain
-            t = t - self._nominal_at(x[None])[0]
-        rec = self.learner.observe(x, t)
+            t = t - self._nominal_row(x)
+        rec = self.learner.observe(x, t)  # (the learner's public entry: callers may hook it)
         if self.config.model_gate:
             lam = self.learner.config.forgetting
             if rec.structure_changed and self.model.num_rules:
@@ -938,7 +1163,12 @@ class AFNC(_AdaptiveNetworkController):
                 self._e_zero = float(w @ T.square().mean(1))
             else:
                 self._e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
-                self._e_zero = lam * self._e_zero + (1.0 - lam) * float(t.square().mean())
+                if tn is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
+                    a, b = tn.tolist()
+                    sq = (a * a + b * b) / 2
+                else:
+                    sq = float(t.square().mean())
+                self._e_zero = lam * self._e_zero + (1.0 - lam) * sq
             is_open = self._e_model <= self._e_zero
             if is_open != self._gate_open:
                 self._gate_open = is_open
@@ -947,16 +1177,37 @@ class AFNC(_AdaptiveNetworkController):
         self._last_record = rec
         self.learner_cases[rec.case] = self.learner_cases.get(rec.case, 0) + 1
         policy = self.config.w0_policy
-        if policy == "every_sample" or rec.structure_changed or self.policy.num_rules != self.model.num_rules:
+        mods = self._modules
+        u_policy = mods["policy"]._parameters["centers"].shape[0]
+        if policy == "every_sample" or rec.structure_changed or u_policy != mods["model"]._parameters[
+                "centers"].shape[0]:
             self._sync_policy()
             self.syncs += 1
 
     def stats(self) -> dict[str, Any]:
         out = super().stats()
-        out["learner_rules"] = self.model.num_rules
+        out["learner_rules"] = self._modules["model"]._parameters["centers"].shape[0]
         rec, self._last_record = self._last_record, None
         out["learner_case"] = rec.case if rec is not None else ""
         return out
+
+
+def _float_nominal(nominal: Callable | None) -> Callable | None:
+    """The float form ``z (3m floats) -> tau (m floats)`` of a nominal inverse dynamics that is an arm's
+    own ``inverse_dynamics`` method (bound, defined by the same class as the arm's
+    ``float_inverse_dynamics``, unbatched float64 parameters); None for any other callable."""
+    owner, func = getattr(nominal, "__self__", None), getattr(nominal, "__func__", None)
+    if owner is None or getattr(nominal, "__name__", None) != "inverse_dynamics":
+        return None
+    cls = type(owner)
+    home = _defined_in(cls, "inverse_dynamics")
+    if home is None or func is not vars(home)["inverse_dynamics"] or home is not _defined_in(
+            cls, "float_inverse_dynamics"):
+        return None
+    try:
+        return owner.float_inverse_dynamics()
+    except ValueError:  # batched or non-float64 parameters
+        return None
 
 
 def _adopt_learner_state(learner: GFNNLearner, state: dict) -> dict:

@@ -160,11 +160,11 @@ def simulate(
             with several threads a (10, 175) @ (175, 2) matmul took 24 ms instead of 4 us on a busy
             2-core machine (thread spin-up), so the default is 1. None leaves torch's setting.
         float_path: run the per-step work of one plant in Python floats (``controller.act_float``,
-            ``plant.float_functions()``; the controller's ``update`` only at the steps it
-            ``needs_update``, with tensors): the same arithmetic in float64 without a dozen tensor
-            operations per step. None (default): whenever B = 1, float64 on the CPU, and both plant and
-            controller ``supports_float_path()``; False: always tensors; True: the float path or
-            ValueError.
+            ``plant.float_functions()``; the controller's update only at the steps it ``needs_update``,
+            through its ``float_update()`` or with tensors): the same arithmetic in float64 without a
+            dozen tensor operations per step. None (default): whenever B = 1, float64 on the CPU, and
+            both plant and controller ``supports_float_path()``; False: always tensors; True: the float
+            path or ValueError.
 
     Returns:
         :class:`SimulationRecord`.
@@ -353,17 +353,22 @@ def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
     mn = states.shape[-1]
     act, needs_update = controller.act_float, controller.needs_update
     step, acceleration = plant.float_functions()
+    getter = getattr(controller, "float_update", None)  # (update_float paired with update, or None)
+    update_float = getter() if getter is not None and npdtype == np.float64 else None
     isfinite = math.isfinite
     for k in range(T):
         t = k * dt
         tau = act(k, x)
         if needs_update(k):
-            qdd = None  # (tensors only where the controller learns or adapts)
-            # (tensors through NumPy: the same float64 values, a third of torch.tensor's cost on a list)
-            if controller.needs_acceleration(k):
-                qdd = torch.from_numpy(np.array([acceleration(x, tau, t)], dtype=npdtype))
-            controller.update(k, torch.from_numpy(np.array([x], dtype=npdtype)),
-                              torch.from_numpy(np.array([tau], dtype=npdtype)), qdd)
+            if update_float is not None:
+                update_float(k, x, tau, t, acceleration)
+            else:
+                qdd = None  # (tensors only where the controller learns or adapts)
+                # (tensors through NumPy: the same float64 values, a third of torch.tensor's cost on a list)
+                if controller.needs_acceleration(k):
+                    qdd = torch.from_numpy(np.array([acceleration(x, tau, t)], dtype=npdtype))
+                controller.update(k, torch.from_numpy(np.array([x], dtype=npdtype)),
+                                  torch.from_numpy(np.array([tau], dtype=npdtype)), qdd)
         xs.extend(x)  # flat lists: one object for the garbage collector to scan, not one per step
         us.extend(tau)
         try:

@@ -262,3 +262,356 @@ def test_symmetrised_covariance_keeps_torchs_layout():
         np.add(P.numpy(), P.numpy().T, out=Q.numpy())
         np.divide(Q.numpy(), 2, out=Q.numpy())
         assert _same(Q, ref) and Q.stride() == ref.stride()
+
+
+# ---------------------------------------------------------------------------------- issue 13, third pass
+def _dot(row, e) -> float:
+    """A dot product summed from 0.0 left to right (what ``sum(map(mul, row, e))`` does before 3.12)."""
+    acc = 0.0
+    for a, b in zip(row, e):
+        acc = acc + a * b
+    return acc
+
+
+def _arm_samples(n=4000, seed=12):
+    """Rows [q1, q2, qd1, qd2, qdd1, qdd2]: wide angles (torch's and the C library's cos differ in the last
+    bit on some), small values, zeros of either sign."""
+    g = torch.Generator().manual_seed(seed)
+    Z = torch.randn(n, 6, generator=g, dtype=F64) * torch.tensor([3, 3, 5, 5, 50, 50.0], dtype=F64)
+    Z[:50] *= 1e-6
+    Z[50:60, 4:] = 0.0
+    Z[60:70, 4:] = -0.0
+    Z[70:80, 2:4] = -0.0
+    Z[80:90, 1] = -0.0
+    return Z
+
+
+def test_float_inverse_dynamics_equals_the_tensor_method_bit_for_bit():
+    from afnc_torch import TwoLinkArm
+
+    for arm in (TwoLinkArm(), TwoLinkArm(me=2.7)):
+        inverse = arm.float_inverse_dynamics()
+        for z in _arm_samples():
+            ref = arm.inverse_dynamics(z[None, :2], z[None, 2:4], z[None, 4:])[0]
+            got = torch.tensor(inverse(z.tolist()), dtype=F64)
+            assert _same(got, ref), z.tolist()
+        with pytest.raises(ValueError, match="NaN or infinite"):  # the tensor method's error
+            inverse([0.1, math.nan, 0.0, 0.0, 1.0, 1.0])
+    batched = TwoLinkArm(me=torch.tensor([2.1, 2.2], dtype=F64))
+    with pytest.raises(ValueError, match="unbatched"):
+        batched.float_inverse_dynamics()
+
+
+def test_float_nominal_takes_only_an_arms_own_inverse_dynamics():
+    from afnc_torch import TwoLinkArm
+    from afnc_torch.control import _float_nominal
+
+    class Other(TwoLinkArm):
+        def inverse_dynamics(self, q, qd, qdd, tau_d=None):  # a changed model: its float form is unknown
+            return 2.0 * super().inverse_dynamics(q, qd, qdd, tau_d)
+
+    arm = TwoLinkArm()
+    assert _float_nominal(arm.inverse_dynamics) is not None
+    assert _float_nominal(Other().inverse_dynamics) is None
+    assert _float_nominal(lambda q, qd, qdd: arm.inverse_dynamics(q, qd, qdd)) is None
+    assert _float_nominal(None) is None
+    assert _float_nominal(TwoLinkArm(me=torch.tensor([2.1, 2.2], dtype=F64)).inverse_dynamics) is None
+
+
+def test_nominal_row_equals_nominal_at():
+    ctrl = _warm_afnc(0.1)
+    assert ctrl._nominal_floats(ctrl._zd[0]) is not None  # (the float form is taken)
+    for z in _arm_samples(500, seed=13):
+        assert _same(ctrl._nominal_row(z), ctrl._nominal_at(z[None])[0])
+
+
+def test_learner_target_and_gate_average_equal_the_tensor_expressions():
+    """The sample's target shift in NumPy and the model gate's mean square in floats: the torch
+    expressions they replace, t + tau_nom(z_bar_d) - tau_nom(z) and float(t.square().mean()) (m = 2)."""
+    g = np.random.default_rng(14)
+    for _ in range(2000):
+        scale = 10.0 ** g.integers(-8, 4, size=3)
+        t, nd, nom = (g.normal(size=2) * s for s in scale)
+        tt = torch.from_numpy(t.copy())
+        ref = (tt + torch.from_numpy(nd)) - torch.from_numpy(nom)
+        tn = t + nd
+        np.subtract(tn, nom.tolist(), out=tn)
+        assert _same(torch.from_numpy(tn), ref)
+        a, b = tn.tolist()
+        assert (a * a + b * b) / 2 == float(ref.square().mean())
+
+
+def test_law_block_step_equals_the_general_step():
+    """``AdaptiveLaw._step_block_numpy`` against ``_step`` with the same NumPy rate: W, cases, case counts
+    and step count, over interior, boundary and clipped steps, and across a weight replaced (set_) and a
+    rule added; None (the general step) where it does not apply."""
+    results = []
+    for fast in (False, True):
+        net = _net(u=4, r=3, s=2, seed=15)
+        law = AdaptiveLaw(net, kappa=5.0, PB=torch.ones(4, 2, dtype=F64))
+        law.reset_bounds()
+        g = torch.Generator().manual_seed(16)
+        cases = []
+        for i in range(24):
+            if i == 8:  # a new tensor behind the same Parameter (as GFNN.copy_from does)
+                with torch.no_grad():
+                    net.weight.set_(net.weight.detach().clone())
+            if i == 16:
+                net.add_rules(torch.zeros(1, 3, dtype=F64), torch.ones(1, 3, dtype=F64))
+            N = net.weight.shape[0] * net.weight.shape[1]
+            rate = (torch.randn(N, 2, generator=g, dtype=F64) * (10.0 ** (i % 4))).numpy()
+            if fast:
+                got = law._step_block_numpy(rate, 0.01)
+                assert got is not None
+                cases.append(got)
+            else:
+                cases.append(law._step(None, None, 0.01, rate).tolist())
+        st = law.state[net.weight]
+        results.append((net.weight.detach().clone(), cases, st["case_counts"].clone(), st["step"]))
+    (W0, c0, n0, s0), (W1, c1, n1, s1) = results
+    assert _same(W0, W1) and c0 == c1 and torch.equal(n0, n1) and s0 == s1
+    assert {c for cs in c0 for c in cs} >= {0, 3}
+    net32 = _net(u=2, r=3, s=2, seed=17, dtype=torch.float32)
+    law32 = AdaptiveLaw(net32, kappa=1.0, PB=torch.ones(4, 2, dtype=torch.float32))
+    law32.reset_bounds()
+    assert law32._step_block_numpy(np.zeros((8, 2), dtype=np.float32), 0.01) is None
+    fresh = AdaptiveLaw(_net(seed=18), kappa=1.0, PB=torch.ones(4, 2, dtype=F64))  # no state yet
+    assert fresh._step_block_numpy(np.zeros((20, 2)), 0.01) is None
+
+
+def test_act_float_for_two_joints_equals_the_general_float_step():
+    """``_act_float_22`` (m = n = 2 written out) against the general float step on the same controller
+    state: the torque, the block's rows e^T P b_i and the supervisor's trip, at every step of two blocks
+    and for errors that trip it; both against sums written out left to right."""
+    import sys
+
+    ctrl = _warm_afnc(0.6)
+    k0 = 400
+    for scale in (1e-3, 1e-1, 3.0):
+        out = {}
+        for plan in ("22", "general"):
+            ctrl.guard.reset()
+            ctrl._k0 = -1
+            ctrl._plan22 = None if plan == "22" else False
+            rng = np.random.default_rng(20)
+            taus, rows = [], []
+            for k in range(k0, k0 + 20):
+                x = (np.array(ctrl._xd_rows[k]) + rng.normal(size=4) * scale).tolist()
+                taus.append(ctrl.act_float(k, x))
+                if (k - k0) % 10 == 9:
+                    rows.append(list(ctrl._R_rows))
+            out[plan] = (taus, rows, ctrl.guard.trip_time)
+        assert ctrl._plan22 is False
+        if sys.version_info < (3, 12):  # (from 3.12 sum() compensates its rounding)
+            assert out["22"] == out["general"]
+        # the reference in sums written out: error, rows, V, torque
+        ctrl.guard.reset()
+        ctrl._k0, ctrl._plan22 = -1, None
+        rng = np.random.default_rng(20)
+        P, cols, gains = ctrl.guard.P, ctrl.PB.t().tolist(), ctrl.pd_gain_T.t().tolist()
+        trip = None
+        for i, k in enumerate(range(k0, k0 + 20)):
+            x = (np.array(ctrl._xd_rows[k]) + rng.normal(size=4) * scale).tolist()
+            e = [a - b for a, b in zip(ctrl._xd_rows[k], x)]
+            if k == k0 or k == k0 + 10:
+                ctrl._block(k)
+            ff = ctrl._ff.tolist()[(k - k0) % 10]
+            v = _dot(e, [_dot(row, e) for row in P])
+            if trip is None and not v <= ctrl.guard.limit(k * ctrl.dt):
+                trip = k * ctrl.dt
+            if trip is not None:  # alpha = 0 from the trip on
+                ff = [f * 0.0 for f in ff]
+            ref = [f + _dot(row, e) for f, row in zip(ff, gains)]
+            assert out["22"][0][i] == ref
+            assert out["22"][1][i // 10][(k - k0) % 10] == [_dot(c, e) for c in cols]
+        assert out["22"][2] == trip
+        assert (trip is not None) == (scale == 3.0)  # (the supervisor tripped in the large-error case only)
+
+
+def test_feedforward_saturation_in_numpy_equals_torch():
+    ctrl = _warm_afnc(0.6)
+    k0 = 400
+    lim = ctrl._ff_limit
+    ctrl._ff_limit = lim / 50  # (so that the saturation acts on most entries)
+    with torch.no_grad():
+        ctrl._block(k0)
+        W = ctrl.policy.weight.detach().view(-1, ctrl.m)
+        ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
+    assert _same(ctrl._ff, ref)
+    assert bool((ref.abs() == ctrl._ff_limit).any()) and bool((ref.abs() < ctrl._ff_limit).any())
+    ctrl._ff_limit.mul_(3.0)  # an edit in place: the cached NumPy limits follow it
+    with torch.no_grad():
+        ctrl._block(k0)
+        ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
+    assert _same(ctrl._ff, ref)
+
+
+def test_law_reset_norm_of_the_view_equals_the_flattened_norm():
+    for contiguous in (True, False):
+        net = _net(u=6, r=3, s=2, seed=24)
+        if not contiguous:  # a weight in another layout: the flatten path
+            with torch.no_grad():
+                net.weight.set_(net.weight.detach().transpose(0, 1).contiguous().transpose(0, 1))
+            assert not net.weight.is_contiguous()
+        law = AdaptiveLaw(net, kappa=1.0, PB=torch.ones(4, 2, dtype=F64))
+        law.reset_bounds()
+        ref = torch.linalg.vector_norm(net.weight.detach().flatten(0, 1), 2, 0)
+        assert _same(law.state[net.weight]["bound"], ref)
+
+
+def test_desired_regressor_rows_do_not_depend_on_the_chunk():
+    """Each row of the desired path's regressor is computed on its own: 200 rows at once (the controller's
+    chunk) equal 50-row chunks and single rows, bit for bit."""
+    net = _net(u=9, r=6, seed=21)
+    zd = torch.rand(200, 6, generator=torch.Generator().manual_seed(22), dtype=F64) * 5 - 2
+    with torch.no_grad():
+        whole = _desired_regressor(net, zd, zd.numpy())
+        z = zd.numpy()
+        parts = torch.cat([_desired_regressor(net, zd[i:i + 50], z[i:i + 50]) for i in range(0, 200, 50)])
+        single = torch.cat([_desired_regressor(net, zd[i:i + 1], z[i:i + 1]) for i in range(0, 200, 7)])
+    assert _same(whole, parts) and _same(whole[::7], single)
+
+
+def test_copy_from_copies_the_weight_into_its_storage_when_the_shape_is_kept():
+    src = _net(seed=23)
+    dst = GFNN(3, 2, dtype=F64)
+    dst.copy_from(src)  # another rule count: a new tensor
+    ptr = dst.weight.data_ptr()
+    with torch.no_grad():
+        src.weight.mul_(-0.5)
+    dst.copy_from(src)
+    assert dst.weight.data_ptr() == ptr and dst.weight.data_ptr() != src.weight.data_ptr()
+    assert _same(dst.weight.detach(), src.weight.detach())
+    with torch.no_grad():
+        src.weight.add_(1.0)  # a copy, not an alias
+    assert not torch.equal(dst.weight.detach(), src.weight.detach())
+    src.add_rules(torch.zeros(1, 3, dtype=F64), torch.ones(1, 3, dtype=F64))
+    dst.copy_from(src)
+    assert dst.weight.shape == src.weight.shape and _same(dst.weight.detach(), src.weight.detach())
+
+
+def test_controller_weight_views_follow_the_policy_weight():
+    """The cached views behind ``weight_norms`` and the block's W: the reference expressions after a copy
+    into the same storage, after a rule edit (a new tensor) and after a weight replaced through ``.data``."""
+    from afnc_torch.adaptive import _einsum
+
+    ctrl = _warm_afnc(0.3)
+    net = ctrl.policy
+
+    def ref_norms():
+        w = net.weight.detach().numpy().reshape(-1, ctrl.m)
+        return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
+
+    for edit in ("none", "copy", "add", "data"):
+        if edit == "copy":
+            with torch.no_grad():
+                ctrl.model.weight.mul_(1.5)
+            ctrl._sync_policy()
+        elif edit == "add":
+            net.add_rules(torch.zeros(1, 6, dtype=F64), torch.ones(1, 6, dtype=F64))
+        elif edit == "data":
+            net.weight.data = net.weight.detach() * 2.0
+        assert _same(ctrl.weight_norms(), ref_norms())
+        with torch.no_grad():
+            ctrl._block(100)
+            W = net.weight.detach().view(-1, ctrl.m)
+            ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
+        assert _same(ctrl._ff, ref)
+
+
+def test_rls_update_in_numpy_equals_the_broadcast_products():
+    """The NumPy RLS step's outer products by ``np.multiply.outer``: the broadcast expressions it replaces,
+    bit for bit (the torch path keeps the broadcasts)."""
+    from afnc_torch.linalg import rls_update_
+
+    g = np.random.default_rng(25)
+    for M, s, lam in ((35, 2, 0.95), (7, 1, 1.0), (12, 3, 0.99)):
+        A = g.normal(size=(M, M))
+        P0, W0 = A @ A.T + np.eye(M), g.normal(size=(M, s))
+        phi, t = g.normal(size=M), g.normal(size=s)
+        P, W = P0.copy(), W0.copy()
+        e = rls_update_(W, P, phi, t, lam, None)
+        Pf = P0 @ phi
+        root = math.sqrt(lam + float(phi @ Pf))
+        v = Pf / root
+        We = W0 + v[:, None] * ((t - phi @ W0) / root)[None, :]
+        Pe = P0 - v[:, None] * v[None, :]
+        if lam != 1.0:
+            Pe *= 1.0 / lam
+        assert np.array_equal(W, We) and np.array_equal(P, Pe) and np.array_equal(e, t - phi @ W0)
+
+
+def test_learner_regressor_of_a_sample_equals_the_broadcast_product():
+    net = _net(u=5, r=6, seed=26)
+    lrn = GFNNLearner(net, GFNNConfig(consequents="recursive", input_range=([-2.0] * 6, [3.0] * 6)))
+    A = lrn._arrays()
+    x = np.random.default_rng(27).uniform(-2, 3, size=6)
+    md2, phi = lrn._evaluate(x, A)
+    xn = (x - A.off) / A.sc
+    d = (xn - A.C) / A.S
+    f = np.exp(-(d * d).sum(1))
+    terms = np.concatenate([[1.0], xn])
+    assert np.array_equal(phi, (f[:, None] * terms[None, :]).reshape(-1))
+
+
+def _record(rec, ctrl) -> dict:
+    out = {"state": rec.state, "torque": rec.torque, "w_norm": rec.w_norm, "bound": rec.bound,
+           "rules": rec.rules, "law_case": rec.law_case, "W": ctrl.policy.weight.detach().clone()}
+    if hasattr(ctrl, "learner"):
+        out["learner W"] = ctrl.model.weight.detach().clone()
+        out["P"] = ctrl.learner.P.clone()
+    return out
+
+
+@pytest.mark.parametrize("override", ["", "afnc.prior=nominal", "afnc.sample_at=actual",
+                                      "afnc.acceleration=finite_difference", "afnc.learn_gate=0.3"])
+def test_update_float_equals_update_with_tensors(override):
+    """The float path's block update without tensors (``AFNC.update_float``) against the tensors handed to
+    ``update`` (``Controller.update_float``, what simulate did before): the whole run bit for bit, in the
+    default reading and in readings that go through the tensors."""
+    cfg = apply_override(ReproduceConfig(), "duration=1.5")
+    if override:
+        cfg = apply_override(cfg, override)
+    from afnc_torch.control import Controller
+
+    runs, kinds = [], []
+    for fast in (True, False):
+        plant, traj, ctrl = build(cfg, "afnc")
+        assert ctrl.float_update() is not None
+        if not fast:  # the tensors, as the base class builds them
+            ctrl.float_update = lambda c=ctrl: (lambda *a: Controller.update_float(c, *a))
+        observe = ctrl._observe
+
+        def spy(x, t, k, observe=observe, fast=fast):
+            kinds.append((fast, type(t).__name__))
+            return observe(x, t, k)
+
+        ctrl._observe = spy
+        rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+        runs.append((_record(rec, ctrl), rec.learner_case))
+    (a, ca), (b, cb) = runs
+    for key in a:
+        assert _same(a[key], b[key]), key
+    assert ca == cb
+    floats = {kind for fast, kind in kinds if fast}
+    assert floats == ({"list"} if override in ("", "afnc.prior=nominal") else {"Tensor"})  # (the path taken)
+    assert {kind for fast, kind in kinds if not fast} == {"Tensor"}
+
+
+def test_float_update_pairs_with_update():
+    from afnc_torch.control import AFNC, Controller, RBFController
+
+    class Own(AFNC):
+        def update(self, k, state, tau, qdd):  # update alone overridden: its update_float is not this class's
+            super().update(k, state, tau, qdd)
+
+    assert Own.update_float is AFNC.update_float
+    ctrl = _warm_afnc(0.1)
+    ctrl.__class__ = Own
+    assert ctrl.float_update() is None
+    ctrl.__class__ = AFNC
+    assert ctrl.float_update() is not None
+    update = ctrl.update
+    ctrl.update = lambda *a: update(*a)  # a hook on the instance: the tensors go through it
+    assert ctrl.float_update() is None
+    assert RBFController.update_float is Controller.update_float  # (RBF's own update: tensors)

@@ -689,10 +689,12 @@ class TwoLinkArm(CompanionSystem):
                 raise ValueError("u contains NaN or infinite values")
             if terms is None:
                 r = [(u1, u2)] * 3
-            else:
+            else:  # (the three stage times written out: the same operations as a comprehension over them)
                 (ea, wa, pa), (eb, wb, pb) = terms
-                r = [(u1 - ea * sin(wa * s + pa), u2 - eb * sin(wb * s + pb))
-                     for s in (t, t + 0.5 * dt, t + dt)]
+                s1, s2 = t + 0.5 * dt, t + dt
+                r = ((u1 - ea * sin(wa * t + pa), u2 - eb * sin(wb * t + pb)),
+                     (u1 - ea * sin(wa * s1 + pa), u2 - eb * sin(wb * s1 + pb)),
+                     (u1 - ea * sin(wa * s2 + pa), u2 - eb * sin(wb * s2 + pb)))
             return _rk4_floats(co, state, r, dt)
 
         def acceleration(state, u, t):
@@ -703,6 +705,48 @@ class TwoLinkArm(CompanionSystem):
             return list(_acc_floats(a1, a2, a3, a4, state[1], state[2], state[3], r1, r2))
 
         return step, acceleration
+
+    def float_inverse_dynamics(self) -> Callable:
+        """:meth:`inverse_dynamics` (without ``tau_d``) for one arm in Python floats, bit for bit:
+
+            inverse(z) -> [tau1, tau2]      z = [q1, q2, qd1, qd2, qdd1, qdd2], six float64 values
+
+        cos q2 and sin q2 come from torch (one-element tensors, the kernels ``inverse_dynamics`` calls:
+        torch's cos differs from the C library's ``math.cos`` in the last bit for about 0.2 % of
+        arguments); the rest is the tensor formula's float64 arithmetic in its order (M(q) qdd summed
+        from 0 as the small batched product does, then + Q(q, qd)). The arm's coefficients are read now.
+        A NaN or inf in z raises the ValueError of :meth:`inverse_dynamics` (through it).
+
+        Raises:
+            ValueError: per-arm (batched) parameters, or coefficients that are not float64.
+        """
+        co = self.coefficients
+        if co.dim() != 1 or co.dtype != torch.float64:
+            raise ValueError("the float inverse dynamics needs one arm's float64 coefficients (unbatched)")
+        a1, a2, a3, a4 = self._coeffs(co, 1)[:4]
+        buf = torch.empty(2, dtype=torch.float64)  # [cos q2, sin q2], computed in place (the same kernels)
+        ct, st = buf[0:1], buf[1:2]
+        view = buf.numpy()
+        isfinite = math.isfinite
+        tensor_form = self.inverse_dynamics
+
+        def inverse(z):
+            q1, q2, w1, w2, d1, d2 = z
+            if not all(map(isfinite, z)):  # the tensor method's error
+                zt = torch.tensor([z], dtype=torch.float64)
+                return tensor_form(zt[:, :2], zt[:, 2:4], zt[:, 4:])[0].tolist()
+            view[0] = view[1] = q2
+            ct.cos_()
+            st.sin_()
+            c, s = buf.tolist()
+            g = a3 * c + a4 * s  # mass_matrix
+            m12 = a2 + g
+            m11 = a1 + 2.0 * g
+            h = a3 * s - a4 * c  # bias
+            return [0.0 + m11 * d1 + m12 * d2 + -h * w2 * (2.0 * w1 + w2),
+                    0.0 + m12 * d1 + a2 * d2 + h * w1 * w1]
+
+        return inverse
 
     def _rk4_fused(self, state, u, t, dt, tau_d, model) -> Tensor:
         """RK4 for many arms: in-place operations on preallocated contiguous buffers, in cache-sized chunks.
