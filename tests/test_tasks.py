@@ -231,3 +231,35 @@ def test_regression_guard_two_family_tasks_meet_the_claims():
         assert r["meets_claims"] and not r["diverged"], r["trial_rmse"]
         assert r["rules"]["max"] <= 12 and r["max_norm_over_bound"] <= 1.0
         assert r["guard_trip_time"] is None and r["gated_samples"] == 0
+
+
+def test_warm_vs_cold_bar_counts_tasks_by_the_issues_definition(tmp_path):
+    """train/warm_vs_cold.py: per task, in every trial from 2 on and both joints, (a) warm <= cold and (b)
+    warm <= 2 exact + 0.005; a diverged (None) trial fails both. Hand-made runs with known answers."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "train" / "warm_vs_cold.py"
+    spec = importlib.util.spec_from_file_location("warm_vs_cold", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def run(rows):
+        return {i: {"index": i, "trial_rmse": {"q1": list(r), "q2": list(r)}} for i, r in enumerate(rows)}
+
+    cold = run([[1.0, 0.02, 0.01], [1.0, 0.02, 0.01], [1.0, 0.02, 0.01], [1.0, 0.02, 0.01]])
+    exact = run([[1.0, 0.001, 0.001]] * 4)
+    warm = run([[9.0, 0.02, 0.005],     # trial 1 does not count; (a) holds, (b) fails in trial 2
+                [1.0, 0.006, 0.006],    # (a) and (b)
+                [1.0, 0.006, 0.011],    # (b) fails in trial 3 (0.011 > 0.007), (a) too (> 0.01)
+                [1.0, None, None]])     # diverged
+    r = mod.bar(cold, warm, exact)
+    assert r["meets"] == {"no_worse_than_cold": 2, "within_2x_exact": 1, "both": 1}
+    assert r["failing_per_trial"]["within_2x_exact"] == {2: 2, 3: 2}
+    assert r["failing_per_trial"]["no_worse_than_cold"] == {2: 1, 3: 2}
+    # from files: a logdir with tasks/<run>/summary.json
+    d = tmp_path / "tasks" / "20260101-000000"
+    d.mkdir(parents=True)
+    (d / "summary.json").write_text(json.dumps({"tasks": list(warm.values())}))
+    assert mod.load(str(tmp_path)) == {int(k): v for k, v in warm.items()}
