@@ -197,6 +197,42 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray | list, G: np.ndarray
     return W_new, case
 
 
+def _projected_step_numpy_(W: np.ndarray, bound: list[float], G: np.ndarray, dt: float,
+                           buf: np.ndarray) -> list[int]:
+    """:func:`_projected_step_numpy` in place: the new W written into W (N, s) itself, ``buf`` (N, s,
+    C-contiguous like W) as scratch; the same operations on the same values in the same order (the
+    column sums by the same einsum on the same layout), so the same bits. For the law's block step.
+    Returns the cases (s ints)."""
+    eps, tiny = _FINFO[W.dtype.type]
+    n = W.shape[0]
+    gam = (n + 8) * eps  # (_ball_gamma)
+    tol = max(64 * eps, 8 * gam)
+    wn2 = _einsum("ns,ns->s", W, W).tolist()
+    wg = _einsum("ns,ns->s", W, G).tolist()
+    b2 = [b * b for b in bound]
+    on = [x >= y * (1 - tol) for x, y in zip(wn2, b2)]
+    outward = [o and g > 0 for o, g in zip(on, wg)]
+    coef = np.array([g / max(x, tiny) if o else 0.0 for g, x, o in zip(wg, wn2, outward)], dtype=W.dtype)
+    np.multiply(coef, W, out=buf)  # W + dt (G - coef W)
+    np.subtract(G, buf, out=buf)
+    np.multiply(dt, buf, out=buf)
+    np.add(W, buf, out=W)
+    nn2 = _einsum("ns,ns->s", W, W).tolist()
+    case = []
+    scale = []
+    shrink = False
+    for x, b, y, w, o in zip(nn2, bound, b2, outward, on):
+        if x > y * (1 - 3 * gam):  # (_ball_guard)
+            scale.append(b * (1 - 2 * gam) / math.sqrt(max(x, tiny)))
+            shrink = shrink or scale[-1] != 1.0
+        else:
+            scale.append(1.0)
+        case.append(BOUNDARY_PROJECTED if w else BOUNDARY_INWARD if o else CLIPPED if x > y else INTERIOR)
+    if shrink:
+        W *= np.array(scale, dtype=W.dtype)
+    return case
+
+
 _FINFO = {t: (float(np.finfo(t).eps), float(np.finfo(t).tiny)) for t in (np.float32, np.float64)}
 _NUMPY_DTYPES = (torch.float32, torch.float64)
 _NP_DTYPE = {torch.float32: np.dtype(np.float32), torch.float64: np.dtype(np.float64)}
@@ -475,6 +511,8 @@ class AdaptiveLaw(Optimizer):
     def _reset(self, p: Tensor, margin: float) -> None:
         st = self.state[p]
         w = p.detach()
+        if self._reset_numpy(st, p, w, margin):
+            return
         st["w0"] = w.clone()
         # (the kernel of Tensor.norm(dim=0), without torch.functional.norm's Python dispatch; times a margin
         # of 1 is the norm itself, bit for bit)
@@ -486,6 +524,37 @@ class AdaptiveLaw(Optimizer):
             st["step"] = 0
         if "case_counts" not in st:
             st["case_counts"] = torch.zeros(4, p.shape[-1], dtype=torch.long, device=p.device)
+
+    def _reset_numpy(self, st: dict, p: Tensor, w: Tensor, margin: float) -> bool:
+        """:meth:`_reset` for a float64 CPU weight (u, p, s) with s >= 2 columns and fewer than 32768
+        values (once per control block in the closed loop): W(0) copied into the state's own ``w0``
+        when it has the weight's shape (a new tensor otherwise), the radii ``margin * ||w_i||`` from the
+        column sums of squares in NumPy (``np.einsum("ns,ns->s")``: the same sums, row by row for each
+        column, as torch's ``vector_norm(W, 2, 0)`` computes them on a reduction over the outer dimension;
+        tests/test_loop_fast_paths.py checks them bit for bit), the bound's floats kept for
+        :meth:`_step_block_numpy`. Returns False (nothing done) where it does not apply."""
+        if not (w.is_cpu and w.dtype == torch.float64 and w.ndim == 3 and w.shape[-1] >= 2
+                and w.numel() < 32768 and w.is_contiguous()) or "case_counts" not in st or "step" not in st:
+            return False
+        s = w.shape[-1]
+        old = st.get("w0")
+        cache = getattr(self, "_w0_views", None)
+        if (cache is not None and old is cache[0] and cache[2] is p and old.shape == w.shape
+                and old.data_ptr() == cache[1] and w.data_ptr() == cache[3]):
+            w0v, wv = cache[4], cache[5]
+            np.copyto(w0v, wv)  # (W(0) into its own storage: the same values as a clone)
+        else:
+            old = w.clone()
+            wv = w.view(-1, s).numpy()
+            self._w0_views = (old, old.data_ptr(), p, w.data_ptr(), old.view(-1, s).numpy(), wv)
+        st["w0"] = old
+        norm = np.sqrt(_einsum("ns,ns->s", wv, wv))
+        if margin != 1.0:
+            norm = margin * norm
+        bound = torch.from_numpy(norm)
+        st["bound"] = bound
+        self._bound_floats = (bound, bound._version, norm.tolist())
+        return True
 
     @_no_grad
     def reset_bounds(self) -> None:
@@ -596,14 +665,17 @@ class AdaptiveLaw(Optimizer):
                     and p.shape[2] == rate.shape[1]):
                 return None
             u, pp, s = p.shape
-            views = self._block_views = (p, p.data_ptr(), counts, p.detach().view(u * pp, s).numpy(),
-                                         counts.numpy())
+            Wv = p.detach().view(u * pp, s).numpy()
+            views = self._block_views = (p, p.data_ptr(), counts, Wv, counts.numpy(), np.empty_like(Wv))
         bound = st["bound"]
-        if not (bound.is_cpu and bound.dtype == torch.float64):
+        bf = getattr(self, "_bound_floats", None)  # (the radii as floats, kept by _reset_numpy)
+        if bf is not None and bf[0] is bound and bf[1] == bound._version:
+            bound = bf[2]
+        elif bound.is_cpu and bound.dtype == torch.float64:
+            bound = bound.tolist()
+        else:
             return None
-        Wn = views[3]
-        W_new, cases = _projected_step_numpy(Wn, bound.tolist(), rate, dt)
-        np.copyto(Wn, W_new)
+        cases = _projected_step_numpy_(views[3], bound, rate, dt, views[5])
         cn = views[4]
         for j, c in enumerate(cases):
             cn[c, j] += 1

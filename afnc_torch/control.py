@@ -117,7 +117,7 @@ class Controller(nn.Module):
         "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols", "_plan22",
         "_w_views", "_rate_buf", "_ff_limit_np", "_nominal_d_np",
         "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
-        "gated_samples",
+        "gated_samples", "_steps",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -159,6 +159,7 @@ class Controller(nn.Module):
         self._times: Tensor | None = None
         self._xd: Tensor | None = None
         self._zd: Tensor | None = None
+        self._steps = 0  # (the rows of _zd)
         self.dt = 0.0
 
     def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
@@ -168,6 +169,7 @@ class Controller(nn.Module):
             raise ValueError(f"desired must have shape (T, {mn + self.m}), got {tuple(desired.shape)}")
         self._times = times
         self._zd = desired
+        self._steps = desired.shape[0]  # (T as an int: read at every control step by needs_update)
         self._xd = desired[:, :mn]
         self.dt = float(dt)
         self._xd_rows = None  # Python-float copies for the single-plant float path (built on first use)
@@ -626,11 +628,12 @@ class _AdaptiveNetworkController(Controller):
                      + e1 * (0.0 + p[4] * e0 + p[5] * e1 + p[6] * e2 + p[7] * e3)
                      + e2 * (0.0 + p[8] * e0 + p[9] * e1 + p[10] * e2 + p[11] * e3)
                      + e3 * (0.0 + p[12] * e0 + p[13] * e1 + p[14] * e2 + p[15] * e3))
-                alpha = guard.alpha_of_value(k * self.dt, v)
+                t = k * self.dt  # (Supervisor.alpha_of_value inline)
+                if not v <= (guard.v_early if t < guard.armed_from else guard.v_late):
+                    guard.trip_time = t
+                    f0, f1 = f0 * 0.0, f1 * 0.0
             else:
-                alpha = 0.0
-            if alpha != 1.0:
-                f0, f1 = f0 * alpha, f1 * alpha
+                f0, f1 = f0 * 0.0, f1 * 0.0
         return [f0 + (0.0 + g0 * e0 + g1 * e1 + g2 * e2 + g3 * e3),
                 f1 + (0.0 + h0 * e0 + h1 * e1 + h2 * e2 + h3 * e3)]
 
@@ -677,7 +680,7 @@ class _AdaptiveNetworkController(Controller):
         self._last_case = case
 
     def _block_end(self, k: int) -> bool:
-        return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
+        return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._steps
 
     def _weight_views(self) -> tuple | None:
         """(W (N, m) as a tensor view, its NumPy view or None off the CPU) of the policy's contiguous
@@ -1038,7 +1041,7 @@ class AFNC(_AdaptiveNetworkController):
     def needs_update(self, k: int) -> bool:
         # the finite-difference reading keeps the previous step's state: every step then (_block_end inline:
         # this runs at every control step)
-        return ((k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
+        return ((k - self._k0 + 1) >= self.update_every or k + 1 >= self._steps
                 or self.config.acceleration == "finite_difference")
 
     @_no_grad

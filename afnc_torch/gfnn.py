@@ -452,6 +452,7 @@ class GFNN(nn.Module):
         state["_resize_hooks"] = collections.OrderedDict()
         state["_optimizers"] = []  # a copy's parameters are new: no optimiser holds them
         state.pop("_copy_memo", None)  # (views of this network's and another's tensors: not the copy's)
+        state.pop("_weight_copy", None)
         return state
 
     def _as_rule_tensor(self, value, shape: tuple[int, ...], name: str) -> Tensor:
@@ -589,11 +590,18 @@ class GFNN(nn.Module):
         # (else the premises and the scaling already hold other's values bit for bit: kept as they are, so
         # caches keyed on them, e.g. a controller's regressor of its desired trajectory, stay valid)
         w, ow_ = self._parameters["weight"], op["weight"]
-        if (w.shape == ow_.shape and w.dtype == ow_.dtype and w.device == ow_.device and w.is_contiguous()
+        wc = self.__dict__.get("_weight_copy")  # (NumPy views of both weights from the last such copy)
+        if (wc is not None and wc[0] is w and wc[2] is ow_ and w.data_ptr() == wc[1]
+                and ow_.data_ptr() == wc[3] and w.shape == ow_.shape == wc[4].shape):
+            _np.copyto(wc[4], wc[5])  # (the copy below through the views of the same memory: the same bytes)
+        elif (w.shape == ow_.shape and w.dtype == ow_.dtype and w.device == ow_.device and w.is_contiguous()
                 and ow_.is_contiguous() and w.data_ptr() != ow_.data_ptr()):
             # the same values into the same storage (as load_state_dict copies): views of the weight and
             # caches keyed on its storage (the adaptive law's NumPy views) stay valid
             w.detach().copy_(ow_.detach())
+            if w.is_cpu and w.dtype in _NUMPY_FLOATS:
+                self.__dict__["_weight_copy"] = (w, w.data_ptr(), ow_, ow_.data_ptr(), w.detach().numpy(),
+                                                 ow_.detach().numpy())
         else:
             _replace(w, copy(ow_))
         self._emit(ev)

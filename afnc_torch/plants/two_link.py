@@ -678,24 +678,80 @@ class TwoLinkArm(CompanionSystem):
                              "state-independent Disturbance")
         co = self._float_coefficients()
         terms = None if self.disturbance is None else list(self.disturbance.float_terms())
-        sin, isfinite = math.sin, math.isfinite
+        sin, cos, isfinite = math.sin, math.cos, math.isfinite
         a1, a2, a3, a4 = co
 
         def step(state, u, t, dt):
+            # _rk4_floats with _accel_trig written out four times (the same operations in the same order,
+            # without five calls a step; tests/test_loop_fast_paths.py checks it bit for bit)
             if not all(map(isfinite, state)):
                 raise ValueError("state contains NaN or infinite values")
             u1, u2 = u
             if not (isfinite(u1) and isfinite(u2)):
                 raise ValueError("u contains NaN or infinite values")
             if terms is None:
-                r = [(u1, u2)] * 3
+                ra1 = rb1 = rc1 = u1
+                ra2 = rb2 = rc2 = u2
             else:  # (the three stage times written out: the same operations as a comprehension over them)
                 (ea, wa, pa), (eb, wb, pb) = terms
                 s1, s2 = t + 0.5 * dt, t + dt
-                r = ((u1 - ea * sin(wa * t + pa), u2 - eb * sin(wb * t + pb)),
-                     (u1 - ea * sin(wa * s1 + pa), u2 - eb * sin(wb * s1 + pb)),
-                     (u1 - ea * sin(wa * s2 + pa), u2 - eb * sin(wb * s2 + pb)))
-            return _rk4_floats(co, state, r, dt)
+                ra1, ra2 = u1 - ea * sin(wa * t + pa), u2 - eb * sin(wb * t + pb)
+                rb1, rb2 = u1 - ea * sin(wa * s1 + pa), u2 - eb * sin(wb * s1 + pb)
+                rc1, rc2 = u1 - ea * sin(wa * s2 + pa), u2 - eb * sin(wb * s2 + pb)
+            q1, q2, w1, w2 = state
+            h2 = 0.5 * dt
+            try:
+                c, s = cos(q2), sin(q2)
+                g = a3 * c + a4 * s
+                h = a3 * s - a4 * c
+                m12 = a2 + g
+                m11 = a1 + 2.0 * g
+                b1 = ra1 + h * w2 * (2.0 * w1 + w2)
+                b2 = ra2 - h * w1 * w1
+                det = m11 * a2 - m12 * m12
+                k1a, k1b = (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
+                v2a, v2b = w1 + h2 * k1a, w2 + h2 * k1b
+                qs = q2 + h2 * w2
+                c, s = cos(qs), sin(qs)
+                g = a3 * c + a4 * s
+                h = a3 * s - a4 * c
+                m12 = a2 + g
+                m11 = a1 + 2.0 * g
+                b1 = rb1 + h * v2b * (2.0 * v2a + v2b)
+                b2 = rb2 - h * v2a * v2a
+                det = m11 * a2 - m12 * m12
+                k2a, k2b = (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
+                v3a, v3b = w1 + h2 * k2a, w2 + h2 * k2b
+                qs = q2 + h2 * v2b
+                c, s = cos(qs), sin(qs)
+                g = a3 * c + a4 * s
+                h = a3 * s - a4 * c
+                m12 = a2 + g
+                m11 = a1 + 2.0 * g
+                b1 = rb1 + h * v3b * (2.0 * v3a + v3b)
+                b2 = rb2 - h * v3a * v3a
+                det = m11 * a2 - m12 * m12
+                k3a, k3b = (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
+                v4a, v4b = w1 + dt * k3a, w2 + dt * k3b
+                qs = q2 + dt * v3b
+                c, s = cos(qs), sin(qs)
+                g = a3 * c + a4 * s
+                h = a3 * s - a4 * c
+                m12 = a2 + g
+                m11 = a1 + 2.0 * g
+                b1 = rc1 + h * v4b * (2.0 * v4a + v4b)
+                b2 = rc2 - h * v4a * v4a
+                det = m11 * a2 - m12 * m12
+                k4a, k4b = (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
+            except ValueError:  # cos(+-inf) in a stage: the state is blowing up; NaN, as the tensor formula gives
+                return [math.nan] * 4
+            s6 = dt / 6.0
+            return [
+                q1 + s6 * (w1 + 2.0 * v2a + 2.0 * v3a + v4a),
+                q2 + s6 * (w2 + 2.0 * v2b + 2.0 * v3b + v4b),
+                w1 + s6 * (k1a + 2.0 * k2a + 2.0 * k3a + k4a),
+                w2 + s6 * (k1b + 2.0 * k2b + 2.0 * k3b + k4b),
+            ]
 
         def acceleration(state, u, t):
             r1, r2 = u
