@@ -444,18 +444,19 @@ class _AdaptiveNetworkController(Controller):
     def _block(self, k: int) -> None:
         """Regressor and feed-forward for the block starting at step k (one batched call each)."""
         L = self.update_every
-        self._k0 = k
-        rows = max(0, min(L, self._zd.shape[0] - k))  # (the block's steps: the rows of _zd[k:k + L])
+        d = self.__dict__  # (plain attributes written directly: this runs once per block, see _PLAIN_ATTRS)
+        d["_k0"] = k
+        rows = max(0, min(L, self._steps - k))  # (the block's steps: the rows of _zd[k:k + L])
         net = self._modules["policy"]  # (direct access: Module.__getattr__ is slow once per block)
         u = net._parameters["centers"].shape[0]
         if u and self.pd == "model":  # filled step by step in act (state dependent)
-            self._phi = self._zd.new_zeros(rows, u * net.num_terms)
-            self._ff = None
+            d["_phi"] = self._zd.new_zeros(rows, u * net.num_terms)
+            d["_ff"] = None
         elif u:
             views = self._weight_views()
             W = net._parameters["weight"].detach().view(-1, self.m) if views is None else views[0]
-            self._phi = self._regressor_rows(k, rows)  # (L, N)
-            ff = self._phi @ W  # (L, m)
+            phi = d["_phi"] = self._regressor_rows(k, rows)  # (L, N)
+            ff = phi @ W  # (L, m)
             lim = self._ff_limit
             if lim is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
                 lims = None
@@ -472,13 +473,13 @@ class _AdaptiveNetworkController(Controller):
                     np.maximum(a, lims[3], out=a)
                 else:
                     ff = torch.maximum(torch.minimum(ff, lim), -lim)
-            self._ff = ff
+            d["_ff"] = ff
         else:
-            self._phi = None
-            self._ff = self._zd.new_zeros(rows, self.m)
-        self._R = None  # the tensor path's e^T P b_i rows of the block, allocated by act on first use
-        self._R_rows = None
-        self._ff_rows = None
+            d["_phi"] = None
+            d["_ff"] = self._zd.new_zeros(rows, self.m)
+        d["_R"] = None  # the tensor path's e^T P b_i rows of the block, allocated by act on first use
+        d["_R_rows"] = None
+        d["_ff_rows"] = None
 
     def _R_block(self) -> Tensor:
         """The tensor path's (L, m) rows e^T P b_i of the block (zeros until act writes them)."""
@@ -614,12 +615,12 @@ class _AdaptiveNetworkController(Controller):
         if self.adapt and self._phi is not None:
             rows = self._R_rows
             if rows is None:
-                rows = self._R_rows = []
+                rows = self.__dict__["_R_rows"] = []
             rows.append([0.0 + a0 * e0 + a1 * e1 + a2 * e2 + a3 * e3,
                          0.0 + b0 * e0 + b1 * e1 + b2 * e2 + b3 * e3])
         ffr = self._ff_rows
         if ffr is None:
-            ffr = self._ff_rows = self._ff.tolist()
+            ffr = self.__dict__["_ff_rows"] = self._ff.tolist()
         f0, f1 = ffr[k - k0]
         if guard is not None:
             if guard.trip_time is None:  # Supervisor.alpha's V = e^T P e, the same sums
@@ -677,7 +678,7 @@ class _AdaptiveNetworkController(Controller):
         counts = counts[1]  # (a CPU tensor: one NumPy increment per output)
         for j, c in enumerate(cases):
             counts[c, j] += 1
-        self._last_case = case
+        self.__dict__["_last_case"] = case
 
     def _block_end(self, k: int) -> bool:
         return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._steps
@@ -712,7 +713,7 @@ class _AdaptiveNetworkController(Controller):
         st = self.law.state.get(net._parameters["weight"])
         bound = st["bound"] if st else torch.full((self.m,), float("nan"))
         case = self._last_case if self._last_case is not None else torch.full((self.m,), -1, dtype=torch.long)
-        self._last_case = None
+        self.__dict__["_last_case"] = None
         return {"rules": net._parameters["centers"].shape[0], "w_norm": self.weight_norms(),
                 "bound": bound.clone(), "law_case": case}
 
@@ -998,7 +999,7 @@ class AFNC(_AdaptiveNetworkController):
         if resets is None or law.load_resets == resets or len(law.param_groups) != 1 \
                 or len(law.param_groups[0]["params"]) != 1:
             law.reset_bounds()  # (not reset by the event: the first sync, when the law has no state yet)
-        self._k0 = -1  # the block cache is stale
+        self.__dict__["_k0"] = -1  # the block cache is stale
 
     def needs_acceleration(self, k: int) -> bool:
         return self._learning(k) and self.config.acceleration == "plant" and self._learn_now(k)
@@ -1165,19 +1166,21 @@ class AFNC(_AdaptiveNetworkController):
                 self._e_model = float(w @ res.square().mean(1))
                 self._e_zero = float(w @ T.square().mean(1))
             else:
-                self._e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
+                e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
                 if tn is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
                     a, b = tn.tolist()
                     sq = (a * a + b * b) / 2
                 else:
                     sq = float(t.square().mean())
-                self._e_zero = lam * self._e_zero + (1.0 - lam) * sq
+                d = self.__dict__  # (plain attributes written directly, once per sample)
+                d["_e_model"] = e_model
+                d["_e_zero"] = lam * self._e_zero + (1.0 - lam) * sq
             is_open = self._e_model <= self._e_zero
             if is_open != self._gate_open:
                 self._gate_open = is_open
                 self._k0 = -1  # the block's feed-forward is stale
-            self.gated_samples += not is_open
-        self._last_record = rec
+            self.__dict__["gated_samples"] += not is_open
+        self.__dict__["_last_record"] = rec
         self.learner_cases[rec.case] = self.learner_cases.get(rec.case, 0) + 1
         policy = self.config.w0_policy
         mods = self._modules
@@ -1185,12 +1188,13 @@ class AFNC(_AdaptiveNetworkController):
         if policy == "every_sample" or rec.structure_changed or u_policy != mods["model"]._parameters[
                 "centers"].shape[0]:
             self._sync_policy()
-            self.syncs += 1
+            self.__dict__["syncs"] += 1
 
     def stats(self) -> dict[str, Any]:
         out = super().stats()
         out["learner_rules"] = self._modules["model"]._parameters["centers"].shape[0]
-        rec, self._last_record = self._last_record, None
+        rec = self._last_record
+        self.__dict__["_last_record"] = None
         out["learner_case"] = rec.case if rec is not None else ""
         return out
 
