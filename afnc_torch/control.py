@@ -653,17 +653,26 @@ class _AdaptiveNetworkController(Controller):
                 R = torch.tensor(rows, dtype=phi.dtype, device=phi.device)
         else:
             R = self._R_block()[:n]
-        G = phi.t() @ R
         cases = None
+        gbuf = self._rate_buf  # (torch-allocated buffers kept from block to block: (rate, its view, G, its view))
+        if (gbuf is not None and rows is not None and gbuf[2].shape[0] == phi.shape[1]
+                and gbuf[2].shape[1] == R.shape[1] and phi.is_cpu and phi.dtype == torch.float64
+                and not phi.requires_grad):
+            # (a float64 CPU block of the float path, as the last: G = Phi^T R into the kept buffer, the same
+            # product kernel as phi.t() @ R; tests/test_loop_fast_paths.py checks it bit for bit)
+            G = torch.mm(phi.t(), R, out=gbuf[2])
+        else:
+            G = phi.t() @ R
         if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
             # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the NumPy
             # array it reads (no conversion there)
-            buf = self._rate_buf  # (a torch-allocated buffer kept from block to block, as empty_like gives)
+            buf = gbuf
             if buf is None or buf[0].shape != G.shape:
                 t = torch.empty_like(G)
-                buf = self._rate_buf = (t, t.numpy())
+                g2 = torch.empty_like(G)
+                buf = self.__dict__["_rate_buf"] = (t, t.numpy(), g2, g2.numpy())
             rate = buf[1]
-            np.multiply(self.kappa / n, G.numpy(), out=rate)
+            np.multiply(self.kappa / n, (buf[3] if G is buf[2] else G.numpy()), out=rate)
             cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
         else:
             rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
