@@ -500,8 +500,10 @@ class _AdaptiveNetworkController(Controller):
     #: control steps of Phi(z_bar_d) computed at once (the regressor depends only on the desired
     #: trajectory and the rules; recomputed when the rules or the input scaling change). Each row is
     #: computed on its own (the same bits for any chunk), as long as the chunk stays below the regressor's
-    #: matrix-product branch (``gfnn._MATMUL_PAIRS`` sample-rule pairs): else ``regressor_chunk_small``
-    regressor_chunk = 200
+    #: matrix-product branch (``gfnn._MATMUL_PAIRS`` sample-rule pairs): else as many steps as stay below
+    #: it, at least ``regressor_chunk_small``. (1000 steps: a recomputation costs little more than one of
+    #: 200, and the default loop's 50 a run become 10 plus one per rule change: ~1 us per step less.)
+    regressor_chunk = 1000
     regressor_chunk_small = 50
 
     def _regressor_rows(self, k: int, n: int) -> Tensor:
@@ -517,7 +519,7 @@ class _AdaptiveNetworkController(Controller):
                 or key[4:] != old[4:]):
             chunk = self.regressor_chunk
             if chunk * t0.shape[0] >= _MATMUL_PAIRS:
-                chunk = self.regressor_chunk_small
+                chunk = max(self.regressor_chunk_small, (_MATMUL_PAIRS - 1) // t0.shape[0])
             rows = slice(k, k + max(n, chunk))
             zd = self._zd[rows]
             zv = self._zd_view

@@ -460,15 +460,19 @@ def test_law_reset_norm_of_the_view_equals_the_flattened_norm():
 
 
 def test_desired_regressor_rows_do_not_depend_on_the_chunk():
-    """Each row of the desired path's regressor is computed on its own: 200 rows at once (the controller's
-    chunk) equal 50-row chunks and single rows, bit for bit."""
-    net = _net(u=9, r=6, seed=21)
-    zd = torch.rand(200, 6, generator=torch.Generator().manual_seed(22), dtype=F64) * 5 - 2
+    """Each row of the desired path's regressor is computed on its own: the controller's chunk (1000 rows
+    at once, 12 rules: the default loop's largest) equals 50-row chunks and single rows, bit for bit."""
+    from afnc_torch.control import _AdaptiveNetworkController
+
+    n = _AdaptiveNetworkController.regressor_chunk
+    assert n == 1000
+    net = _net(u=12, r=6, seed=21)
+    zd = torch.rand(n, 6, generator=torch.Generator().manual_seed(22), dtype=F64) * 5 - 2
     with torch.no_grad():
         whole = _desired_regressor(net, zd, zd.numpy())
         z = zd.numpy()
-        parts = torch.cat([_desired_regressor(net, zd[i:i + 50], z[i:i + 50]) for i in range(0, 200, 50)])
-        single = torch.cat([_desired_regressor(net, zd[i:i + 1], z[i:i + 1]) for i in range(0, 200, 7)])
+        parts = torch.cat([_desired_regressor(net, zd[i:i + 50], z[i:i + 50]) for i in range(0, n, 50)])
+        single = torch.cat([_desired_regressor(net, zd[i:i + 1], z[i:i + 1]) for i in range(0, n, 7)])
     assert _same(whole, parts) and _same(whole[::7], single)
 
 
