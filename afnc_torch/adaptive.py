@@ -544,9 +544,15 @@ class AdaptiveLaw(Optimizer):
             w0v, wv = cache[4], cache[5]
             np.copyto(w0v, wv)  # (W(0) into its own storage: the same values as a clone)
         else:
-            old = w.clone()
             wv = w.view(-1, s).numpy()
-            self._w0_views = (old, old.data_ptr(), p, w.data_ptr(), old.view(-1, s).numpy(), wv)
+            if (isinstance(old, Tensor) and old.shape == w.shape and old.dtype == w.dtype and old.is_cpu
+                    and old.is_contiguous() and old.data_ptr() != w.data_ptr()):
+                w0v = old.view(-1, s).numpy()
+                np.copyto(w0v, wv)
+            else:
+                old = w.clone()
+                w0v = old.view(-1, s).numpy()
+            self._w0_views = (old, old.data_ptr(), p, w.data_ptr(), w0v, wv)
         st["w0"] = old
         norm = np.sqrt(_einsum("ns,ns->s", wv, wv))
         if margin != 1.0:

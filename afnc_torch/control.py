@@ -656,7 +656,7 @@ class _AdaptiveNetworkController(Controller):
         else:
             R = self._R_block()[:n]
         cases = None
-        gbuf = self._rate_buf  # (torch-allocated buffers kept from block to block: (rate, its view, G, its view))
+        gbuf = self._rate_buf  # (torch-allocated, kept from block to block: rate, its view, G, its view)
         if (gbuf is not None and rows is not None and gbuf[2].shape[0] == phi.shape[1]
                 and gbuf[2].shape[1] == R.shape[1] and phi.is_cpu and phi.dtype == torch.float64
                 and not phi.requires_grad):

@@ -619,3 +619,130 @@ def test_float_update_pairs_with_update():
     ctrl.update = lambda *a: update(*a)  # a hook on the instance: the tensors go through it
     assert ctrl.float_update() is None
     assert RBFController.update_float is Controller.update_float  # (RBF's own update: tensors)
+
+
+# ---------------------------------------------------------------------------------------------- fourth pass
+def _reference_float_step(arm, x, u, t, dt):
+    """The float step as it was before it was written out: the stage inputs, then ``_rk4_floats``."""
+    from afnc_torch.plants.two_link import _rk4_floats
+
+    terms = None if arm.disturbance is None else list(arm.disturbance.float_terms())
+    u1, u2 = u
+    if terms is None:
+        r = [(u1, u2)] * 3
+    else:
+        (ea, wa, pa), (eb, wb, pb) = terms
+        r = [(u1 - ea * math.sin(wa * s + pa), u2 - eb * math.sin(wb * s + pb))
+             for s in (t, t + 0.5 * dt, t + dt)]
+    return _rk4_floats(arm._float_coefficients(), x, r, dt)
+
+
+@pytest.mark.parametrize("disturbed", [True, False])
+def test_float_step_written_out_equals_rk4_floats(disturbed):
+    """``TwoLinkArm.float_functions()``'s step (the four stages written out) equals ``_rk4_floats`` bit for
+    bit on random states, torques and times, and gives its NaN where a stage overflows."""
+    plant, _, _ = build(apply_override(ReproduceConfig(), "duration=0.1"), "afnc")
+    if not disturbed:
+        plant.disturbance = None
+    step, _ = plant.float_functions()
+    rng = np.random.default_rng(40)
+    for _ in range(3000):
+        scale = 10.0 ** rng.uniform(-3, 2)
+        x = (rng.normal(size=4) * scale).tolist()
+        u = (rng.normal(size=2) * 10.0 ** rng.uniform(-2, 4)).tolist()
+        t, dt = float(rng.uniform(0, 20)), float(rng.choice([1e-3, 1e-4, 0.02]))
+        got, ref = step(x, u, t, dt), _reference_float_step(plant, x, u, t, dt)
+        assert np.array_equal(np.array(got).view(np.int64), np.array(ref).view(np.int64)), (x, u, t, dt)
+    x = [0.1, 0.2, 1e200, -1e200]  # the stages overflow: cos(inf) -> NaN, as the reference gives
+    got, ref = step(x, [1.0, 2.0], 0.0, 1e-3), _reference_float_step(plant, x, [1.0, 2.0], 0.0, 1e-3)
+    assert all(map(math.isnan, ref)) and all(map(math.isnan, got))
+    with pytest.raises(ValueError, match="state"):
+        step([0.0, math.inf, 0.0, 0.0], [0.0, 0.0], 0.0, 1e-3)
+    with pytest.raises(ValueError, match="u contains"):
+        step([0.0, 0.0, 0.0, 0.0], [math.nan, 0.0], 0.0, 1e-3)
+
+
+@pytest.mark.parametrize("s", [2, 3])
+@pytest.mark.parametrize("margin", [1.0, 1.7])
+def test_law_reset_in_numpy_equals_the_torch_norm(s, margin):
+    """``AdaptiveLaw._reset_numpy`` (float64 CPU weights with s >= 2 columns): the radii equal
+    ``margin * torch.linalg.vector_norm(W, 2, 0)`` bit for bit over 12 decades of magnitude and 1-15 rules,
+    W(0) equals the weight and is copied into its own storage from the second reset on (not an alias)."""
+    rng = np.random.default_rng(41 + s)
+    for i in range(300):
+        u = int(rng.integers(1, 16))
+        net = _net(u=u, r=3, s=s, seed=i)
+        with torch.no_grad():
+            net.weight.mul_(10.0 ** rng.uniform(-6, 6))
+        law = AdaptiveLaw(net, kappa=1.0, PB=torch.ones(4, s, dtype=F64), margin=margin)
+        law.reset_bounds()
+        st = law.state[net.weight]
+        ptr = st["w0"].data_ptr()
+        with torch.no_grad():
+            net.weight.mul_(-1.5)  # new weights, the same storage: the second reset copies into w0's
+        law.reset_bounds()
+        ref = torch.linalg.vector_norm(net.weight.detach().flatten(0, 1), 2, 0)
+        ref = ref if margin == 1.0 else margin * ref
+        assert _same(st["bound"], ref)
+        assert _same(st["w0"], net.weight.detach()) and st["w0"].data_ptr() == ptr != net.weight.data_ptr()
+        assert law._bound_floats[0] is st["bound"] and law._bound_floats[2] == st["bound"].tolist()
+    net = _net(u=3, r=3, s=1, seed=0)  # one column: torch's own reduction (NumPy's sums differ there)
+    law = AdaptiveLaw(net, kappa=1.0, PB=torch.ones(4, 1, dtype=F64))
+    assert not law._reset_numpy({"step": 0, "case_counts": None}, net.weight, net.weight.detach(), 1.0)
+
+
+def test_law_block_step_reads_the_radii_as_edited():
+    """The block step's cached radii (kept by the reset) give way to an edit of the bound in place or a new
+    bound tensor: the same W and cases as ``_step``, which reads the tensor."""
+    out = []
+    for fast in (False, True):
+        net = _net(u=4, r=3, s=2, seed=50)
+        law = AdaptiveLaw(net, kappa=5.0, PB=torch.ones(4, 2, dtype=F64))
+        law.reset_bounds()
+        st = law.state[net.weight]
+        g = torch.Generator().manual_seed(51)
+        cases = []
+        for i in range(12):
+            if i == 4:
+                st["bound"].mul_(0.5)  # in place: the cached floats are stale
+            if i == 8:
+                st["bound"] = st["bound"] * 0.7  # a new tensor
+            rate = (torch.randn(16, 2, generator=g, dtype=F64) * 100).numpy()
+            cases.append(law._step_block_numpy(rate, 0.01) if fast
+                         else law._step(None, None, 0.01, rate).tolist())
+        out.append((net.weight.detach().clone(), cases))
+    assert _same(out[0][0], out[1][0]) and out[0][1] == out[1][1]
+    assert {c for cs in out[0][1] for c in cs} - {0}  # (the smaller radii made the boundary cases occur)
+
+
+def test_copy_from_weight_through_numpy_views_follows_every_replacement():
+    """Repeated ``copy_from`` (the third copy on goes through the kept NumPy views): after edits in place,
+    a weight replaced behind the same Parameter (``set_``) on either side, and a rule edit, always the
+    source's weight bit for bit, never an alias."""
+    src, dst = _net(seed=60), GFNN(3, 2, dtype=F64)
+    for i in range(8):
+        with torch.no_grad():
+            if i == 3:
+                src.weight.set_(src.weight.detach().clone() * 2.0)
+            elif i == 5:
+                dst.weight.set_(dst.weight.detach().clone())
+            else:
+                src.weight.mul_(-1.25).add_(0.5)
+        if i == 6:
+            src.add_rules(torch.zeros(1, 3, dtype=F64), torch.ones(1, 3, dtype=F64))
+        dst.copy_from(src)
+        assert _same(dst.weight.detach(), src.weight.detach())
+        assert dst.weight.data_ptr() != src.weight.data_ptr()
+
+
+def test_block_rate_product_into_the_kept_buffer_equals_the_product():
+    """``torch.mm(Phi.t(), R, out=buffer)`` (the block's G from the second block on) equals ``Phi.t() @ R``
+    bit for bit, for the block shapes of 1-15 rules."""
+    rng = np.random.default_rng(70)
+    for _ in range(400):
+        N = 7 * int(rng.integers(1, 16))
+        n = int(rng.integers(1, 11))
+        phi = torch.from_numpy(rng.random((n, N)) ** 3 * 10.0 ** rng.uniform(-3, 3))
+        R = torch.from_numpy(rng.normal(size=(n, 2)) * 10.0 ** rng.uniform(-4, 2))
+        buf = torch.empty(N, 2, dtype=F64)
+        assert _same(torch.mm(phi.t(), R, out=buf), phi.t() @ R)

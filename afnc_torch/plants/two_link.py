@@ -743,7 +743,7 @@ class TwoLinkArm(CompanionSystem):
                 b2 = rc2 - h * v4a * v4a
                 det = m11 * a2 - m12 * m12
                 k4a, k4b = (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
-            except ValueError:  # cos(+-inf) in a stage: the state is blowing up; NaN, as the tensor formula gives
+            except ValueError:  # cos(+-inf) in a stage: the state is blowing up; NaN, as the tensor formula
                 return [math.nan] * 4
             s6 = dt / 6.0
             return [
