@@ -114,7 +114,8 @@ class Controller(nn.Module):
     #: Parameter, buffer or submodule
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
-        "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols", "_plan22",
+        "_phi_c0", "_phi_key", "_phi_cache_np", "_phi_np", "_prev_state", "_prev_tau", "_xd_rows",
+        "_gain_rows", "_PB_cols", "_plan22",
         "_w_views", "_rate_buf", "_ff_limit_np", "_nominal_d_np",
         "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
         "gated_samples", "_steps",
@@ -422,6 +423,8 @@ class _AdaptiveNetworkController(Controller):
         self._R: Tensor | None = None
         self._R_rows: list | None = None  # the float path's e^T P b_i rows of the block
         self._phi_cache: Tensor | None = None
+        self._phi_cache_np: tuple | None = None  # (the cache, its NumPy view: float64 on the CPU, else None)
+        self._phi_np: np.ndarray | None = None  # (the block's rows of it, or None)
         self._phi_c0 = 0
         self._phi_key: tuple = ()
         self._ff_rows: list | None = None
@@ -451,12 +454,23 @@ class _AdaptiveNetworkController(Controller):
         u = net._parameters["centers"].shape[0]
         if u and self.pd == "model":  # filled step by step in act (state dependent)
             d["_phi"] = self._zd.new_zeros(rows, u * net.num_terms)
-            d["_ff"] = None
+            d["_ff"] = d["_phi_np"] = None
         elif u:
             views = self._weight_views()
             W = net._parameters["weight"].detach().view(-1, self.m) if views is None else views[0]
             phi = d["_phi"] = self._regressor_rows(k, rows)  # (L, N)
-            ff = phi @ W  # (L, m)
+            pn = self._phi_cache_np  # (the cache's NumPy view: float64 on the CPU, no autograd)
+            pn = pn[1] if pn is not None and pn[0] is self._phi_cache else None
+            wn = None if views is None or pn is None else views[1]
+            if wn is not None and wn.dtype == np.float64:
+                i = k - self._phi_c0
+                pn = d["_phi_np"] = pn[i:i + rows]
+                # Phi W by NumPy's einsum: the same sums as torch's product of these shapes (each entry
+                # summed over the rule-major terms in order; tests/test_loop_fast_paths.py checks it)
+                ff = torch.from_numpy(_einsum("ij,jk->ik", pn, wn))  # (L, m)
+            else:
+                d["_phi_np"] = None
+                ff = phi @ W  # (L, m)
             lim = self._ff_limit
             if lim is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
                 lims = None
@@ -475,7 +489,7 @@ class _AdaptiveNetworkController(Controller):
                     ff = torch.maximum(torch.minimum(ff, lim), -lim)
             d["_ff"] = ff
         else:
-            d["_phi"] = None
+            d["_phi"] = d["_phi_np"] = None
             d["_ff"] = self._zd.new_zeros(rows, self.m)
         d["_R"] = None  # the tensor path's e^T P b_i rows of the block, allocated by act on first use
         d["_R_rows"] = None
@@ -533,6 +547,8 @@ class _AdaptiveNetworkController(Controller):
                 # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
                 phi = phi.masked_fill(phi.abs() < 1e-150, 0.0)
             self._phi_cache = c = phi
+            self._phi_cache_np = (phi, phi.numpy() if phi.is_cpu and phi.dtype == torch.float64
+                                  and not phi.requires_grad else None)
             self._phi_c0, self._phi_key = k, key
         i = k - self._phi_c0
         return c[i:i + n]
@@ -647,37 +663,42 @@ class _AdaptiveNetworkController(Controller):
         n = k - self._k0 + 1
         phi = self._phi if self._phi.shape[0] == n else self._phi[:n]  # (the same view either way)
         rows = self._R_rows
-        if rows is not None:  # the float path filled the block's rows
-            rows = rows if len(rows) == n else rows[:n]
-            if phi.is_cpu and phi.dtype == torch.float64:  # (the same values and layout as torch.tensor's)
-                R = torch.from_numpy(np.array(rows, dtype=np.float64))
-            else:
-                R = torch.tensor(rows, dtype=phi.dtype, device=phi.device)
-        else:
-            R = self._R_block()[:n]
+        pn = self._phi_np if rows is not None else None
         cases = None
-        gbuf = self._rate_buf  # (torch-allocated, kept from block to block: rate, its view, G, its view)
-        if (gbuf is not None and rows is not None and gbuf[2].shape[0] == phi.shape[1]
-                and gbuf[2].shape[1] == R.shape[1] and phi.is_cpu and phi.dtype == torch.float64
-                and not phi.requires_grad):
-            # (a float64 CPU block of the float path, as the last: G = Phi^T R into the kept buffer, the same
-            # product kernel as phi.t() @ R; tests/test_loop_fast_paths.py checks it bit for bit)
-            G = torch.mm(phi.t(), R, out=gbuf[2])
-        else:
-            G = phi.t() @ R
-        if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
-            # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the NumPy
-            # array it reads (no conversion there)
-            buf = gbuf
-            if buf is None or buf[0].shape != G.shape:
-                t = torch.empty_like(G)
-                g2 = torch.empty_like(G)
-                buf = self.__dict__["_rate_buf"] = (t, t.numpy(), g2, g2.numpy())
+        if pn is not None:  # the float path filled the block's rows; a float64 CPU block (see _block)
+            rows = rows if len(rows) == n else rows[:n]
+            # G = Phi^T R by NumPy's einsum: the same sums as torch's product of these shapes (each entry
+            # summed over the block's steps in order; tests/test_loop_fast_paths.py checks it bit for bit)
+            G = _einsum("ji,jk->ik", pn if pn.shape[0] == n else pn[:n], np.array(rows, dtype=np.float64))
+            buf = self._rate_buf  # (a torch-allocated buffer kept from block to block, as empty_like gives)
+            if buf is None or buf[1].shape != G.shape:
+                t = torch.empty(G.shape, dtype=torch.float64)
+                buf = self.__dict__["_rate_buf"] = (t, t.numpy())
             rate = buf[1]
-            np.multiply(self.kappa / n, (buf[3] if G is buf[2] else G.numpy()), out=rate)
+            np.multiply(self.kappa / n, G, out=rate)
             cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
         else:
-            rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
+            if rows is not None:  # the float path filled the block's rows
+                rows = rows if len(rows) == n else rows[:n]
+                if phi.is_cpu and phi.dtype == torch.float64:  # (the values and layout of torch.tensor's)
+                    R = torch.from_numpy(np.array(rows, dtype=np.float64))
+                else:
+                    R = torch.tensor(rows, dtype=phi.dtype, device=phi.device)
+            else:
+                R = self._R_block()[:n]
+            G = phi.t() @ R
+            if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
+                # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the
+                # NumPy array it reads (no conversion there)
+                buf = self._rate_buf
+                if buf is None or buf[0].shape != G.shape:
+                    t = torch.empty_like(G)
+                    buf = self.__dict__["_rate_buf"] = (t, t.numpy())
+                rate = buf[1]
+                np.multiply(self.kappa / n, G.numpy(), out=rate)
+                cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
+            else:
+                rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
         if cases is None:
             case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
             cases = case.tolist()

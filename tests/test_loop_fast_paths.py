@@ -735,14 +735,30 @@ def test_copy_from_weight_through_numpy_views_follows_every_replacement():
         assert dst.weight.data_ptr() != src.weight.data_ptr()
 
 
-def test_block_rate_product_into_the_kept_buffer_equals_the_product():
-    """``torch.mm(Phi.t(), R, out=buffer)`` (the block's G from the second block on) equals ``Phi.t() @ R``
-    bit for bit, for the block shapes of 1-15 rules."""
+def test_block_products_by_einsum_equal_torchs_products():
+    """The block's feed-forward Phi W and rate Phi^T R by NumPy's einsum (``_block``, ``_adapt_block`` on the
+    float path) equal torch's ``phi @ W`` and ``phi.t() @ R`` bit for bit, for the block shapes of 1-15 rules
+    over 12 decades (each entry is summed over its terms in order by both); and the controller's block
+    after a warm run holds exactly the tensor expressions."""
+    from afnc_torch.adaptive import _einsum
+
     rng = np.random.default_rng(70)
-    for _ in range(400):
+    for _ in range(1000):
         N = 7 * int(rng.integers(1, 16))
         n = int(rng.integers(1, 11))
-        phi = torch.from_numpy(rng.random((n, N)) ** 3 * 10.0 ** rng.uniform(-3, 3))
-        R = torch.from_numpy(rng.normal(size=(n, 2)) * 10.0 ** rng.uniform(-4, 2))
-        buf = torch.empty(N, 2, dtype=F64)
-        assert _same(torch.mm(phi.t(), R, out=buf), phi.t() @ R)
+        phi = rng.random((n, N)) ** 3 * 10.0 ** rng.uniform(-3, 3)
+        if rng.random() < 0.2:
+            phi[rng.random(phi.shape) < 0.5] = 0.0  # (far rules: zeroed subnormals)
+        W = rng.normal(size=(N, 2)) * 10.0 ** rng.uniform(-6, 6)
+        R = rng.normal(size=(n, 2)) * 10.0 ** rng.uniform(-6, 2)
+        pt = torch.from_numpy(phi)
+        assert _same(torch.from_numpy(_einsum("ij,jk->ik", phi, W)), pt @ torch.from_numpy(W))
+        assert _same(torch.from_numpy(_einsum("ji,jk->ik", phi, R)), pt.t() @ torch.from_numpy(R))
+    ctrl = _warm_afnc(0.6)
+    with torch.no_grad():
+        ctrl.act_float(400, ctrl._xd[400].tolist())  # a new block
+        assert ctrl._phi_np is not None and np.shares_memory(ctrl._phi_np, ctrl._phi_cache.numpy())
+        assert _same(torch.from_numpy(ctrl._phi_np), ctrl._phi)
+        W = ctrl.policy.weight.detach().view(-1, ctrl.m)
+        ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
+        assert _same(ctrl._ff, ref)
