@@ -377,6 +377,16 @@ class Supervisor:
         return 1.0
 
 
+def _block_product(spec: str, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """A small float64 product of the block (``"ij,jk->ik"``: Phi W; ``"ji,jk->ik"``: Phi^T R) by NumPy's
+    einsum, or None where any entry is zero (the caller then takes torch's product). Torch's CPU product of
+    these shapes sums each entry's terms in order from the first, einsum from 0.0 (measured bit for bit on
+    both kernel sets, tests/test_loop_fast_paths.py): the sums agree except for the sign of a zero sum
+    (einsum's 0.0 + -0.0), so a result without zeros is torch's, bit for bit."""
+    out = _einsum(spec, a, b)
+    return out if out.all() else None
+
+
 def _desired_regressor(net: GFNN, zd: Tensor, x: np.ndarray) -> Tensor | None:
     """Phi(z_bar_d) (n, N) of desired-trajectory rows zd (n, r) with subnormal entries (< 1e-150) zeroed,
     as ``net.regressor(zd).masked_fill(|.| < 1e-150, 0)`` computes it, through the NumPy variant of the
@@ -462,15 +472,14 @@ class _AdaptiveNetworkController(Controller):
             pn = self._phi_cache_np  # (the cache's NumPy view: float64 on the CPU, no autograd)
             pn = pn[1] if pn is not None and pn[0] is self._phi_cache else None
             wn = None if views is None or pn is None else views[1]
+            ff = None
             if wn is not None and wn.dtype == np.float64:
                 i = k - self._phi_c0
                 pn = d["_phi_np"] = pn[i:i + rows]
-                # Phi W by NumPy's einsum: the same sums as torch's product of these shapes (each entry
-                # summed over the rule-major terms in order; tests/test_loop_fast_paths.py checks it)
-                ff = torch.from_numpy(_einsum("ij,jk->ik", pn, wn))  # (L, m)
+                ff = _block_product("ij,jk->ik", pn, wn)  # (Phi W: torch's bits, or None)
             else:
                 d["_phi_np"] = None
-                ff = phi @ W  # (L, m)
+            ff = phi @ W if ff is None else torch.from_numpy(ff)  # (L, m)
             lim = self._ff_limit
             if lim is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
                 lims = None
@@ -667,9 +676,10 @@ class _AdaptiveNetworkController(Controller):
         cases = None
         if pn is not None:  # the float path filled the block's rows; a float64 CPU block (see _block)
             rows = rows if len(rows) == n else rows[:n]
-            # G = Phi^T R by NumPy's einsum: the same sums as torch's product of these shapes (each entry
-            # summed over the block's steps in order; tests/test_loop_fast_paths.py checks it bit for bit)
-            G = _einsum("ji,jk->ik", pn if pn.shape[0] == n else pn[:n], np.array(rows, dtype=np.float64))
+            Rn = np.array(rows, dtype=np.float64)
+            G = _block_product("ji,jk->ik", pn if pn.shape[0] == n else pn[:n], Rn)  # (Phi^T R)
+            if G is None:  # (a zero entry: torch's product, for its sign of zero)
+                G = (phi.t() @ torch.from_numpy(Rn)).numpy()
             buf = self._rate_buf  # (a torch-allocated buffer kept from block to block, as empty_like gives)
             if buf is None or buf[1].shape != G.shape:
                 t = torch.empty(G.shape, dtype=torch.float64)

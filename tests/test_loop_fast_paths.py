@@ -736,13 +736,14 @@ def test_copy_from_weight_through_numpy_views_follows_every_replacement():
 
 
 def test_block_products_by_einsum_equal_torchs_products():
-    """The block's feed-forward Phi W and rate Phi^T R by NumPy's einsum (``_block``, ``_adapt_block`` on the
-    float path) equal torch's ``phi @ W`` and ``phi.t() @ R`` bit for bit, for the block shapes of 1-15 rules
-    over 12 decades (each entry is summed over its terms in order by both); and the controller's block
-    after a warm run holds exactly the tensor expressions."""
-    from afnc_torch.adaptive import _einsum
+    """The block's feed-forward Phi W and rate Phi^T R by NumPy's einsum (``_block_product``, in ``_block``
+    and ``_adapt_block`` on the float path) equal torch's ``phi @ W`` and ``phi.t() @ R`` bit for bit, for
+    the block shapes of 1-15 rules over 12 decades, or defer to them where an entry is zero (the sign of a
+    zero sum differs); and the controller's block after a warm run holds exactly the tensor expressions."""
+    from afnc_torch.control import _block_product
 
     rng = np.random.default_rng(70)
+    zeros = 0
     for _ in range(1000):
         N = 7 * int(rng.integers(1, 16))
         n = int(rng.integers(1, 11))
@@ -752,8 +753,14 @@ def test_block_products_by_einsum_equal_torchs_products():
         W = rng.normal(size=(N, 2)) * 10.0 ** rng.uniform(-6, 6)
         R = rng.normal(size=(n, 2)) * 10.0 ** rng.uniform(-6, 2)
         pt = torch.from_numpy(phi)
-        assert _same(torch.from_numpy(_einsum("ij,jk->ik", phi, W)), pt @ torch.from_numpy(W))
-        assert _same(torch.from_numpy(_einsum("ji,jk->ik", phi, R)), pt.t() @ torch.from_numpy(R))
+        for got, ref in ((_block_product("ij,jk->ik", phi, W), pt @ torch.from_numpy(W)),
+                         (_block_product("ji,jk->ik", phi, R), pt.t() @ torch.from_numpy(R))):
+            if got is None:  # (a zero entry: the caller takes torch's product)
+                assert not bool(ref.all())
+                zeros += 1
+            else:
+                assert _same(torch.from_numpy(got), ref)
+    assert 0 < zeros < 200
     ctrl = _warm_afnc(0.6)
     with torch.no_grad():
         ctrl.act_float(400, ctrl._xd[400].tolist())  # a new block
