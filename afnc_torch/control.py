@@ -377,6 +377,9 @@ class Supervisor:
         return 1.0
 
 
+_count_nonzero = np.count_nonzero
+
+
 def _block_product(spec: str, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
     """A small float64 product of the block (``"ij,jk->ik"``: Phi W; ``"ji,jk->ik"``: Phi^T R) by NumPy's
     einsum, or None where any entry is zero (the caller then takes torch's product). Torch's CPU product of
@@ -384,7 +387,7 @@ def _block_product(spec: str, a: np.ndarray, b: np.ndarray) -> np.ndarray | None
     both kernel sets, tests/test_loop_fast_paths.py): the sums agree except for the sign of a zero sum
     (einsum's 0.0 + -0.0), so a result without zeros is torch's, bit for bit."""
     out = _einsum(spec, a, b)
-    return out if out.all() else None
+    return out if _count_nonzero(out) == out.size else None
 
 
 def _desired_regressor(net: GFNN, zd: Tensor, x: np.ndarray) -> Tensor | None:
