@@ -555,6 +555,9 @@ class AdaptiveLaw(Optimizer):
             self._w0_views = (old, old.data_ptr(), p, w.data_ptr(), w0v, wv)
         st["w0"] = old
         norm = np.sqrt(_einsum("ns,ns->s", wv, wv))
+        #: (the weight, its bytes and ||w_i|| at this reset: a controller's record of ||w_i|| reads it while
+        #: the weight keeps these bytes, the same norms by the same sums)
+        self._reset_norm = (p, wv.tobytes(), norm)
         if margin != 1.0:
             norm = margin * norm
         bound = torch.from_numpy(norm)

@@ -746,6 +746,10 @@ class _AdaptiveNetworkController(Controller):
         views = self._weight_views()
         if views is not None and views[1] is not None:  # (the same memory and strides as the reshape below)
             w = views[1]
+            rn = getattr(self.law, "_reset_norm", None)  # (the norms of the law's last reset, and its bytes)
+            if (rn is not None and rn[0] is self._modules["policy"]._parameters["weight"]
+                    and rn[2].shape[0] == w.shape[1] and w.tobytes() == rn[1]):
+                return torch.from_numpy(rn[2].copy())  # (the same bytes: the same sums, computed once)
             return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
         W = self._modules["policy"]._parameters["weight"].detach()
         if W.device.type == "cpu":  # once per block: NumPy's small-array call is ~4x cheaper than torch's
@@ -1177,18 +1181,24 @@ class AFNC(_AdaptiveNetworkController):
         (``sample_at="desired"``)."""
         m = self.m
         tn = None  # the target as a NumPy array on the CPU fast path (float64)
+        tl = None  # (and as floats, where computed in floats)
         if self.config.sample_at == "desired":
             floats = isinstance(t, list)  # (update_float: the torque as floats, for the float nominal model)
             nom = self._nominal_floats(x) if floats or (t.dtype == torch.float64 and t.is_cpu) else None
             if nom is not None:  # the same elementwise float64 sums in NumPy
                 nd = self._nominal_d_np
                 if nd is None or nd[0] is not self._nominal_d:
-                    nd = self._nominal_d_np = (self._nominal_d, self._nominal_d.numpy())
-                if floats:
-                    tn = np.add(t, nd[1][k]) if self.prior is None else np.array(t, dtype=np.float64)
+                    d = self._nominal_d
+                    nd = self._nominal_d_np = (d, d.numpy(), d.tolist())  # (once a run)
+                if floats and self.prior is None:  # (t + shift) - nom in floats: the same two IEEE operations
+                    tl = [a + b - c for a, b, c in zip(t, nd[2][k], nom)]
+                    tn = np.array(tl, dtype=np.float64)
                 else:
-                    tn = t.numpy() + nd[1][k] if self.prior is None else t.numpy().copy()
-                np.subtract(tn, nom, out=tn)
+                    if floats:
+                        tn = np.array(t, dtype=np.float64)
+                    else:
+                        tn = t.numpy() + nd[1][k] if self.prior is None else t.numpy().copy()
+                    np.subtract(tn, nom, out=tn)
                 t = torch.from_numpy(tn)
             else:
                 if self.prior is None:  # (with the prior, its tau_nom(z_bar_d) cancels the shift's)
@@ -1213,7 +1223,7 @@ class AFNC(_AdaptiveNetworkController):
             else:
                 e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
                 if tn is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
-                    a, b = tn.tolist()
+                    a, b = tn.tolist() if tl is None else tl
                     sq = (a * a + b * b) / 2
                 else:
                     sq = float(t.square().mean())
