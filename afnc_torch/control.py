@@ -482,11 +482,12 @@ class _AdaptiveNetworkController(Controller):
                 ff = _block_product("ij,jk->ik", pn, wn)  # (Phi W: torch's bits, or None)
             else:
                 d["_phi_np"] = None
+            a = ff  # (the product's NumPy array, or None)
             ff = phi @ W if ff is None else torch.from_numpy(ff)  # (L, m)
             lim = self._ff_limit
             if lim is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
                 lims = None
-                if ff.is_cpu and ff.dtype == torch.float64 and not ff.requires_grad:
+                if a is not None or (ff.is_cpu and ff.dtype == torch.float64 and not ff.requires_grad):
                     lims = self._ff_limit_np
                     if lims is None or lims[0] is not lim or lims[1] != lim._version:
                         lims = None
@@ -494,7 +495,8 @@ class _AdaptiveNetworkController(Controller):
                             lv = lim.numpy()
                             lims = self._ff_limit_np = (lim, lim._version, lv, -lv)
                 if lims is not None:
-                    a = ff.numpy()  # (the same elementwise minimum and maximum, in place in NumPy)
+                    if a is None:
+                        a = ff.numpy()  # (the same elementwise minimum and maximum, in place in NumPy)
                     np.minimum(a, lims[2], out=a)
                     np.maximum(a, lims[3], out=a)
                 else:
