@@ -464,17 +464,18 @@ class GFNNLearner:
     def _as_sample(self, value: Any, n: int, name: str) -> Tensor:
         """One validated sample as a tensor (n,) of the network's dtype and device (a copy or a view)."""
         c = self.model._parameters["centers"]  # direct access: Module.__getattr__ is slow in a 1 kHz loop
-        dtype, device = c.dtype, c.device
+        dtype = c.dtype
         if isinstance(value, Tensor):
             v = value.detach() if value.requires_grad else value  # (read only here: no alias is written)
-            if v.dtype != dtype or v.device != device:
-                v = v.to(dtype=dtype, device=device)
+            # (two CPU tensors share the device: no device objects built and compared in the loop)
+            if v.dtype != dtype or not (v.is_cpu and c.is_cpu or v.device == c.device):
+                v = v.to(dtype=dtype, device=c.device)
         else:
             try:
                 arr = np.asarray(value, dtype=torch.empty(0, dtype=dtype).numpy().dtype)
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"{name} is not numeric: {exc}") from None
-            v = torch.from_numpy(arr.copy()).to(device)
+            v = torch.from_numpy(arr.copy()).to(c.device)
         if v.dim() == 0 and n == 1:
             v = v.reshape(1)
         if v.shape != (n,):
@@ -892,15 +893,18 @@ class GFNNLearner:
             self.P = P
         m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
 
-    def _fit_recursive(self, xa, ta, Phi, A: _Arrays | None) -> None:
+    def _fit_recursive(self, xa, ta, Phi, A: _Arrays | None, error=None) -> None:
+        """One RLS step on sample (xa, ta); Phi its regressor (None: computed here), ``error`` the a-priori
+        error ``ta - Phi @ W`` computed from that Phi and the current W (or None)."""
         if Phi is None:
+            error = None
             A = self._arrays()
             if A.xp is np and isinstance(xa, Tensor):
                 xa, ta = xa.numpy(), ta.numpy()
             _, Phi = self._evaluate(xa, A)
         cfg = self.config
         tmax = cfg.rls_trace_max if cfg.rls_trace_max is not None else cfg.rls_p0 * Phi.shape[0]
-        rls_update_(A.W, A.P, Phi, ta, cfg.forgetting, tmax)
+        rls_update_(A.W, A.P, Phi, ta, cfg.forgetting, tmax, error=error)
 
     def observe(self, x: Any, t: Any) -> StepRecord:
         """Learn from one sample (spec §2.1-2.6) and return what happened.
@@ -984,8 +988,8 @@ class GFNNLearner:
             self._fit_batch()
         elif cfg.rls_refit and (added or removed or reshaped):
             self._refit_window()
-        else:
-            self._fit_recursive(xa, ta, Phi, A)
+        else:  # (Phi not None: no edit since res = ta - Phi @ W, the step's a-priori error)
+            self._fit_recursive(xa, ta, Phi, A, res if Phi is not None else None)
         u = m._parameters["centers"].shape[0]  # (direct access: Module.__getattr__ is slow per sample)
         return StepRecord(k, case, e, md_min, J, k_e, k_d, k_w, u, added, removed, reshaped, budget_full)
 
@@ -994,7 +998,8 @@ class GFNNLearner:
         ``log_widths`` after a gradient step on them (a no-op otherwise)."""
         self.model._sync_widths()
         c = self.model._parameters["centers"]
-        if self._x.dtype is c.dtype and self._x.device == c.device:
+        x = self._x
+        if x.dtype is c.dtype and (x.is_cpu and c.is_cpu or x.device == c.device):
             return
         kw = self._kw()
         self._x, self._t = self._x.to(**kw), self._t.to(**kw)

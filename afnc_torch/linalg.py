@@ -360,7 +360,7 @@ ERR_METHODS: dict[str, Callable[..., Tensor]] = {
 }
 
 
-def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None):
+def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, *, error=None):
     """One recursive least-squares step with forgetting factor λ, in place.
 
     e = t − Wᵀφ (a-priori error); W ← W + Pφ eᵀ / (λ + φᵀPφ); P ← (P − Pφ φᵀP / (λ + φᵀPφ)) / λ.
@@ -373,13 +373,15 @@ def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None):
     Args:
         W: (M, s) weights, updated in place. P: (M, M) symmetric covariance, updated in place.
         phi: (M,) regressor. t: (s,) target.
+        error: optionally the a-priori error ``t - phi @ W`` (s,) as the caller computed it from the same
+            arrays (the learner's common path has it): used instead of computing it again.
 
     Returns:
         e: (s,) the a-priori error.
     """
     Pf = P @ phi
     denom = lam + float(phi @ Pf)
-    e = t - phi @ W
+    e = t - phi @ W if error is None else error
     root = math.sqrt(denom)
     v = Pf / root
     if isinstance(P, np.ndarray):  # (the same products as the broadcasts below, by one ufunc call each)

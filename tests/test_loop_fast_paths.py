@@ -769,3 +769,26 @@ def test_block_products_by_einsum_equal_torchs_products():
         W = ctrl.policy.weight.detach().view(-1, ctrl.m)
         ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
         assert _same(ctrl._ff, ref)
+
+
+def test_rls_update_with_the_callers_error_equals_the_update_that_computes_it():
+    """``rls_update_(..., error=t - phi @ W)`` (the learner's common path hands over the a-priori error it
+    computed for its case test) leaves W and P bit for bit as the update that computes it, NumPy and torch."""
+    from afnc_torch.linalg import rls_update_
+
+    rng = np.random.default_rng(80)
+    for _ in range(200):
+        M = int(rng.integers(1, 90))
+        A = rng.normal(size=(M, M))
+        P0, W0 = A @ A.T, rng.normal(size=(M, 2))
+        phi, t = rng.random(M), rng.normal(size=2) * 10.0
+        for xp in ("numpy", "torch"):
+            out = []
+            for given in (False, True):
+                P, W = P0.copy(), W0.copy()
+                ph, tt = phi, t
+                if xp == "torch":
+                    P, W, ph, tt = (torch.from_numpy(a) for a in (P, W, phi, t))
+                e = rls_update_(W, P, ph, tt, 0.95, 1e12, error=(tt - ph @ W) if given else None)
+                out.append([torch.as_tensor(a) for a in (W, P, e)])
+            assert all(_same(a, b) for a, b in zip(*out))
