@@ -680,6 +680,8 @@ class TwoLinkArm(CompanionSystem):
         terms = None if self.disturbance is None else list(self.disturbance.float_terms())
         sin, cos, isfinite = math.sin, math.cos, math.isfinite
         a1, a2, a3, a4 = co
+        if terms is not None:  # (the disturbance's terms, read now: unpacked once, not at every step)
+            (ea, wa, pa), (eb, wb, pb) = terms
 
         def step(state, u, t, dt):
             # _rk4_floats with _accel_trig written out four times (the same operations in the same order,
@@ -693,7 +695,6 @@ class TwoLinkArm(CompanionSystem):
                 ra1 = rb1 = rc1 = u1
                 ra2 = rb2 = rc2 = u2
             else:  # (the three stage times written out: the same operations as a comprehension over them)
-                (ea, wa, pa), (eb, wb, pb) = terms
                 s1, s2 = t + 0.5 * dt, t + dt
                 ra1, ra2 = u1 - ea * sin(wa * t + pa), u2 - eb * sin(wb * t + pb)
                 rb1, rb2 = u1 - ea * sin(wa * s1 + pa), u2 - eb * sin(wb * s1 + pb)
@@ -756,7 +757,6 @@ class TwoLinkArm(CompanionSystem):
         def acceleration(state, u, t):
             r1, r2 = u
             if terms is not None:
-                (ea, wa, pa), (eb, wb, pb) = terms
                 r1, r2 = r1 - ea * sin(wa * t + pa), r2 - eb * sin(wb * t + pb)
             return list(_acc_floats(a1, a2, a3, a4, state[1], state[2], state[3], r1, r2))
 
