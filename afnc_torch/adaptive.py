@@ -557,7 +557,7 @@ class AdaptiveLaw(Optimizer):
         norm = np.sqrt(_einsum("ns,ns->s", wv, wv))
         #: (the weight, its bytes and ||w_i|| at this reset: a controller's record of ||w_i|| reads it while
         #: the weight keeps these bytes, the same norms by the same sums)
-        self._reset_norm = (p, wv.tobytes(), norm)
+        self._reset_norm = (p, wv.tobytes(), norm.copy())  # (a copy: the bound may share norm's memory)
         if margin != 1.0:
             norm = margin * norm
         bound = torch.from_numpy(norm)

@@ -792,3 +792,28 @@ def test_rls_update_with_the_callers_error_equals_the_update_that_computes_it():
                 e = rls_update_(W, P, ph, tt, 0.95, 1e12, error=(tt - ph @ W) if given else None)
                 out.append([torch.as_tensor(a) for a in (W, P, e)])
             assert all(_same(a, b) for a, b in zip(*out))
+
+
+def test_weight_norms_from_the_reset_equal_the_norms_of_the_weight():
+    """The record's ||w_i|| read from the law's last reset (while the weight keeps its bytes) equals the
+    norms computed from the weight, after a sync, after the law's block step, after an edit of the weight
+    through NumPy (no version bump) and after an edit of the bound in place (which it must not follow)."""
+    from afnc_torch.adaptive import _einsum
+
+    ctrl = _warm_afnc(0.3)
+
+    def ref():
+        w = ctrl.policy.weight.detach().numpy().reshape(-1, ctrl.m)
+        return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
+
+    ctrl._sync_policy()
+    assert ctrl.law._reset_norm[0] is ctrl.policy.weight
+    assert _same(ctrl.weight_norms(), ref())
+    ctrl.law.state[ctrl.policy.weight]["bound"].mul_(0.5)  # the radii edited: the norms are not
+    assert _same(ctrl.weight_norms(), ref())
+    ctrl.policy.weight.detach().numpy()[0, 0, 0] += 1.0  # the weight edited behind torch's back
+    assert _same(ctrl.weight_norms(), ref())
+    ctrl._sync_policy()
+    rate = np.full((ctrl.policy.weight.shape[0] * ctrl.policy.weight.shape[1], ctrl.m), 3.0)
+    assert ctrl.law._step_block_numpy(rate, 0.01) is not None  # the law's block step moves W
+    assert _same(ctrl.weight_norms(), ref())
