@@ -114,10 +114,11 @@ class Controller(nn.Module):
     #: Parameter, buffer or submodule
     _PLAIN_ATTRS = frozenset({
         "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
-        "_phi_c0", "_phi_key", "_prev_state", "_prev_tau", "_xd_rows", "_gain_rows", "_PB_cols", "_plan22",
+        "_phi_c0", "_phi_key", "_phi_cache_np", "_phi_np", "_prev_state", "_prev_tau", "_xd_rows",
+        "_gain_rows", "_PB_cols", "_plan22",
         "_w_views", "_rate_buf", "_ff_limit_np", "_nominal_d_np",
         "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
-        "gated_samples",
+        "gated_samples", "_steps",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -159,6 +160,7 @@ class Controller(nn.Module):
         self._times: Tensor | None = None
         self._xd: Tensor | None = None
         self._zd: Tensor | None = None
+        self._steps = 0  # (the rows of _zd)
         self.dt = 0.0
 
     def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
@@ -168,6 +170,7 @@ class Controller(nn.Module):
             raise ValueError(f"desired must have shape (T, {mn + self.m}), got {tuple(desired.shape)}")
         self._times = times
         self._zd = desired
+        self._steps = desired.shape[0]  # (T as an int: read at every control step by needs_update)
         self._xd = desired[:, :mn]
         self.dt = float(dt)
         self._xd_rows = None  # Python-float copies for the single-plant float path (built on first use)
@@ -374,6 +377,19 @@ class Supervisor:
         return 1.0
 
 
+_count_nonzero = np.count_nonzero
+
+
+def _block_product(spec: str, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """A small float64 product of the block (``"ij,jk->ik"``: Phi W; ``"ji,jk->ik"``: Phi^T R) by NumPy's
+    einsum, or None where any entry is zero (the caller then takes torch's product). Torch's CPU product of
+    these shapes sums each entry's terms in order from the first, einsum from 0.0 (measured bit for bit on
+    both kernel sets, tests/test_loop_fast_paths.py): the sums agree except for the sign of a zero sum
+    (einsum's 0.0 + -0.0), so a result without zeros is torch's, bit for bit."""
+    out = _einsum(spec, a, b)
+    return out if _count_nonzero(out) == out.size else None
+
+
 def _desired_regressor(net: GFNN, zd: Tensor, x: np.ndarray) -> Tensor | None:
     """Phi(z_bar_d) (n, N) of desired-trajectory rows zd (n, r) with subnormal entries (< 1e-150) zeroed,
     as ``net.regressor(zd).masked_fill(|.| < 1e-150, 0)`` computes it, through the NumPy variant of the
@@ -420,6 +436,8 @@ class _AdaptiveNetworkController(Controller):
         self._R: Tensor | None = None
         self._R_rows: list | None = None  # the float path's e^T P b_i rows of the block
         self._phi_cache: Tensor | None = None
+        self._phi_cache_np: tuple | None = None  # (the cache, its NumPy view: float64 on the CPU, else None)
+        self._phi_np: np.ndarray | None = None  # (the block's rows of it, or None)
         self._phi_c0 = 0
         self._phi_key: tuple = ()
         self._ff_rows: list | None = None
@@ -442,22 +460,34 @@ class _AdaptiveNetworkController(Controller):
     def _block(self, k: int) -> None:
         """Regressor and feed-forward for the block starting at step k (one batched call each)."""
         L = self.update_every
-        self._k0 = k
-        rows = max(0, min(L, self._zd.shape[0] - k))  # (the block's steps: the rows of _zd[k:k + L])
+        d = self.__dict__  # (plain attributes written directly: this runs once per block, see _PLAIN_ATTRS)
+        d["_k0"] = k
+        rows = max(0, min(L, self._steps - k))  # (the block's steps: the rows of _zd[k:k + L])
         net = self._modules["policy"]  # (direct access: Module.__getattr__ is slow once per block)
         u = net._parameters["centers"].shape[0]
         if u and self.pd == "model":  # filled step by step in act (state dependent)
-            self._phi = self._zd.new_zeros(rows, u * net.num_terms)
-            self._ff = None
+            d["_phi"] = self._zd.new_zeros(rows, u * net.num_terms)
+            d["_ff"] = d["_phi_np"] = None
         elif u:
             views = self._weight_views()
             W = net._parameters["weight"].detach().view(-1, self.m) if views is None else views[0]
-            self._phi = self._regressor_rows(k, rows)  # (L, N)
-            ff = self._phi @ W  # (L, m)
+            phi = d["_phi"] = self._regressor_rows(k, rows)  # (L, N)
+            pn = self._phi_cache_np  # (the cache's NumPy view: float64 on the CPU, no autograd)
+            pn = pn[1] if pn is not None and pn[0] is self._phi_cache else None
+            wn = None if views is None or pn is None else views[1]
+            ff = None
+            if wn is not None and wn.dtype == np.float64:
+                i = k - self._phi_c0
+                pn = d["_phi_np"] = pn[i:i + rows]
+                ff = _block_product("ij,jk->ik", pn, wn)  # (Phi W: torch's bits, or None)
+            else:
+                d["_phi_np"] = None
+            a = ff  # (the product's NumPy array, or None)
+            ff = phi @ W if ff is None else torch.from_numpy(ff)  # (L, m)
             lim = self._ff_limit
             if lim is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
                 lims = None
-                if ff.is_cpu and ff.dtype == torch.float64 and not ff.requires_grad:
+                if a is not None or (ff.is_cpu and ff.dtype == torch.float64 and not ff.requires_grad):
                     lims = self._ff_limit_np
                     if lims is None or lims[0] is not lim or lims[1] != lim._version:
                         lims = None
@@ -465,18 +495,19 @@ class _AdaptiveNetworkController(Controller):
                             lv = lim.numpy()
                             lims = self._ff_limit_np = (lim, lim._version, lv, -lv)
                 if lims is not None:
-                    a = ff.numpy()  # (the same elementwise minimum and maximum, in place in NumPy)
+                    if a is None:
+                        a = ff.numpy()  # (the same elementwise minimum and maximum, in place in NumPy)
                     np.minimum(a, lims[2], out=a)
                     np.maximum(a, lims[3], out=a)
                 else:
                     ff = torch.maximum(torch.minimum(ff, lim), -lim)
-            self._ff = ff
+            d["_ff"] = ff
         else:
-            self._phi = None
-            self._ff = self._zd.new_zeros(rows, self.m)
-        self._R = None  # the tensor path's e^T P b_i rows of the block, allocated by act on first use
-        self._R_rows = None
-        self._ff_rows = None
+            d["_phi"] = d["_phi_np"] = None
+            d["_ff"] = self._zd.new_zeros(rows, self.m)
+        d["_R"] = None  # the tensor path's e^T P b_i rows of the block, allocated by act on first use
+        d["_R_rows"] = None
+        d["_ff_rows"] = None
 
     def _R_block(self) -> Tensor:
         """The tensor path's (L, m) rows e^T P b_i of the block (zeros until act writes them)."""
@@ -497,8 +528,10 @@ class _AdaptiveNetworkController(Controller):
     #: control steps of Phi(z_bar_d) computed at once (the regressor depends only on the desired
     #: trajectory and the rules; recomputed when the rules or the input scaling change). Each row is
     #: computed on its own (the same bits for any chunk), as long as the chunk stays below the regressor's
-    #: matrix-product branch (``gfnn._MATMUL_PAIRS`` sample-rule pairs): else ``regressor_chunk_small``
-    regressor_chunk = 200
+    #: matrix-product branch (``gfnn._MATMUL_PAIRS`` sample-rule pairs): else as many steps as stay below
+    #: it, at least ``regressor_chunk_small``. (1000 steps: a recomputation costs little more than one of
+    #: 200, and the default loop's 50 a run become 10 plus one per rule change: ~1 us per step less.)
+    regressor_chunk = 1000
     regressor_chunk_small = 50
 
     def _regressor_rows(self, k: int, n: int) -> Tensor:
@@ -514,7 +547,7 @@ class _AdaptiveNetworkController(Controller):
                 or key[4:] != old[4:]):
             chunk = self.regressor_chunk
             if chunk * t0.shape[0] >= _MATMUL_PAIRS:
-                chunk = self.regressor_chunk_small
+                chunk = max(self.regressor_chunk_small, (_MATMUL_PAIRS - 1) // t0.shape[0])
             rows = slice(k, k + max(n, chunk))
             zd = self._zd[rows]
             zv = self._zd_view
@@ -528,6 +561,8 @@ class _AdaptiveNetworkController(Controller):
                 # far-away rules fire at subnormal levels, which slow every matmul by orders of magnitude
                 phi = phi.masked_fill(phi.abs() < 1e-150, 0.0)
             self._phi_cache = c = phi
+            self._phi_cache_np = (phi, phi.numpy() if phi.is_cpu and phi.dtype == torch.float64
+                                  and not phi.requires_grad else None)
             self._phi_c0, self._phi_key = k, key
         i = k - self._phi_c0
         return c[i:i + n]
@@ -612,12 +647,12 @@ class _AdaptiveNetworkController(Controller):
         if self.adapt and self._phi is not None:
             rows = self._R_rows
             if rows is None:
-                rows = self._R_rows = []
+                rows = self.__dict__["_R_rows"] = []
             rows.append([0.0 + a0 * e0 + a1 * e1 + a2 * e2 + a3 * e3,
                          0.0 + b0 * e0 + b1 * e1 + b2 * e2 + b3 * e3])
         ffr = self._ff_rows
         if ffr is None:
-            ffr = self._ff_rows = self._ff.tolist()
+            ffr = self.__dict__["_ff_rows"] = self._ff.tolist()
         f0, f1 = ffr[k - k0]
         if guard is not None:
             if guard.trip_time is None:  # Supervisor.alpha's V = e^T P e, the same sums
@@ -626,11 +661,12 @@ class _AdaptiveNetworkController(Controller):
                      + e1 * (0.0 + p[4] * e0 + p[5] * e1 + p[6] * e2 + p[7] * e3)
                      + e2 * (0.0 + p[8] * e0 + p[9] * e1 + p[10] * e2 + p[11] * e3)
                      + e3 * (0.0 + p[12] * e0 + p[13] * e1 + p[14] * e2 + p[15] * e3))
-                alpha = guard.alpha_of_value(k * self.dt, v)
+                t = k * self.dt  # (Supervisor.alpha_of_value inline)
+                if not v <= (guard.v_early if t < guard.armed_from else guard.v_late):
+                    guard.trip_time = t
+                    f0, f1 = f0 * 0.0, f1 * 0.0
             else:
-                alpha = 0.0
-            if alpha != 1.0:
-                f0, f1 = f0 * alpha, f1 * alpha
+                f0, f1 = f0 * 0.0, f1 * 0.0
         return [f0 + (0.0 + g0 * e0 + g1 * e1 + g2 * e2 + g3 * e3),
                 f1 + (0.0 + h0 * e0 + h1 * e1 + h2 * e2 + h3 * e3)]
 
@@ -641,28 +677,43 @@ class _AdaptiveNetworkController(Controller):
         n = k - self._k0 + 1
         phi = self._phi if self._phi.shape[0] == n else self._phi[:n]  # (the same view either way)
         rows = self._R_rows
-        if rows is not None:  # the float path filled the block's rows
-            rows = rows if len(rows) == n else rows[:n]
-            if phi.is_cpu and phi.dtype == torch.float64:  # (the same values and layout as torch.tensor's)
-                R = torch.from_numpy(np.array(rows, dtype=np.float64))
-            else:
-                R = torch.tensor(rows, dtype=phi.dtype, device=phi.device)
-        else:
-            R = self._R_block()[:n]
-        G = phi.t() @ R
+        pn = self._phi_np if rows is not None else None
         cases = None
-        if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
-            # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the NumPy
-            # array it reads (no conversion there)
+        if pn is not None:  # the float path filled the block's rows; a float64 CPU block (see _block)
+            rows = rows if len(rows) == n else rows[:n]
+            Rn = np.array(rows, dtype=np.float64)
+            G = _block_product("ji,jk->ik", pn if pn.shape[0] == n else pn[:n], Rn)  # (Phi^T R)
+            if G is None:  # (a zero entry: torch's product, for its sign of zero)
+                G = (phi.t() @ torch.from_numpy(Rn)).numpy()
             buf = self._rate_buf  # (a torch-allocated buffer kept from block to block, as empty_like gives)
-            if buf is None or buf[0].shape != G.shape:
-                t = torch.empty_like(G)
-                buf = self._rate_buf = (t, t.numpy())
+            if buf is None or buf[1].shape != G.shape:
+                t = torch.empty(G.shape, dtype=torch.float64)
+                buf = self.__dict__["_rate_buf"] = (t, t.numpy())
             rate = buf[1]
-            np.multiply(self.kappa / n, G.numpy(), out=rate)
+            np.multiply(self.kappa / n, G, out=rate)
             cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
         else:
-            rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
+            if rows is not None:  # the float path filled the block's rows
+                rows = rows if len(rows) == n else rows[:n]
+                if phi.is_cpu and phi.dtype == torch.float64:  # (the values and layout of torch.tensor's)
+                    R = torch.from_numpy(np.array(rows, dtype=np.float64))
+                else:
+                    R = torch.tensor(rows, dtype=phi.dtype, device=phi.device)
+            else:
+                R = self._R_block()[:n]
+            G = phi.t() @ R
+            if G.is_cpu and G.dtype == torch.float64 and not G.requires_grad:
+                # the scaling in NumPy (the same products) into a tensor's memory, handed to the law as the
+                # NumPy array it reads (no conversion there)
+                buf = self._rate_buf
+                if buf is None or buf[0].shape != G.shape:
+                    t = torch.empty_like(G)
+                    buf = self.__dict__["_rate_buf"] = (t, t.numpy())
+                rate = buf[1]
+                np.multiply(self.kappa / n, G.numpy(), out=rate)
+                cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
+            else:
+                rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
         if cases is None:
             case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
             cases = case.tolist()
@@ -674,10 +725,10 @@ class _AdaptiveNetworkController(Controller):
         counts = counts[1]  # (a CPU tensor: one NumPy increment per output)
         for j, c in enumerate(cases):
             counts[c, j] += 1
-        self._last_case = case
+        self.__dict__["_last_case"] = case
 
     def _block_end(self, k: int) -> bool:
-        return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
+        return (k - self._k0 + 1) >= self.update_every or k + 1 >= self._steps
 
     def _weight_views(self) -> tuple | None:
         """(W (N, m) as a tensor view, its NumPy view or None off the CPU) of the policy's contiguous
@@ -697,6 +748,10 @@ class _AdaptiveNetworkController(Controller):
         views = self._weight_views()
         if views is not None and views[1] is not None:  # (the same memory and strides as the reshape below)
             w = views[1]
+            rn = getattr(self.law, "_reset_norm", None)  # (the norms of the law's last reset, and its bytes)
+            if (rn is not None and rn[0] is self._modules["policy"]._parameters["weight"]
+                    and rn[2].shape[0] == w.shape[1] and w.tobytes() == rn[1]):
+                return torch.from_numpy(rn[2].copy())  # (the same bytes: the same sums, computed once)
             return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
         W = self._modules["policy"]._parameters["weight"].detach()
         if W.device.type == "cpu":  # once per block: NumPy's small-array call is ~4x cheaper than torch's
@@ -709,7 +764,7 @@ class _AdaptiveNetworkController(Controller):
         st = self.law.state.get(net._parameters["weight"])
         bound = st["bound"] if st else torch.full((self.m,), float("nan"))
         case = self._last_case if self._last_case is not None else torch.full((self.m,), -1, dtype=torch.long)
-        self._last_case = None
+        self.__dict__["_last_case"] = None
         return {"rules": net._parameters["centers"].shape[0], "w_norm": self.weight_norms(),
                 "bound": bound.clone(), "law_case": case}
 
@@ -995,7 +1050,7 @@ class AFNC(_AdaptiveNetworkController):
         if resets is None or law.load_resets == resets or len(law.param_groups) != 1 \
                 or len(law.param_groups[0]["params"]) != 1:
             law.reset_bounds()  # (not reset by the event: the first sync, when the law has no state yet)
-        self._k0 = -1  # the block cache is stale
+        self.__dict__["_k0"] = -1  # the block cache is stale
 
     def needs_acceleration(self, k: int) -> bool:
         return self._learning(k) and self.config.acceleration == "plant" and self._learn_now(k)
@@ -1038,7 +1093,7 @@ class AFNC(_AdaptiveNetworkController):
     def needs_update(self, k: int) -> bool:
         # the finite-difference reading keeps the previous step's state: every step then (_block_end inline:
         # this runs at every control step)
-        return ((k - self._k0 + 1) >= self.update_every or k + 1 >= self._zd.shape[0]
+        return ((k - self._k0 + 1) >= self.update_every or k + 1 >= self._steps
                 or self.config.acceleration == "finite_difference")
 
     @_no_grad
@@ -1128,18 +1183,24 @@ class AFNC(_AdaptiveNetworkController):
         (``sample_at="desired"``)."""
         m = self.m
         tn = None  # the target as a NumPy array on the CPU fast path (float64)
+        tl = None  # (and as floats, where computed in floats)
         if self.config.sample_at == "desired":
             floats = isinstance(t, list)  # (update_float: the torque as floats, for the float nominal model)
             nom = self._nominal_floats(x) if floats or (t.dtype == torch.float64 and t.is_cpu) else None
             if nom is not None:  # the same elementwise float64 sums in NumPy
                 nd = self._nominal_d_np
                 if nd is None or nd[0] is not self._nominal_d:
-                    nd = self._nominal_d_np = (self._nominal_d, self._nominal_d.numpy())
-                if floats:
-                    tn = np.add(t, nd[1][k]) if self.prior is None else np.array(t, dtype=np.float64)
+                    d = self._nominal_d
+                    nd = self._nominal_d_np = (d, d.numpy(), d.tolist())  # (once a run)
+                if floats and self.prior is None:  # (t + shift) - nom in floats: the same two IEEE operations
+                    tl = [a + b - c for a, b, c in zip(t, nd[2][k], nom)]
+                    tn = np.array(tl, dtype=np.float64)
                 else:
-                    tn = t.numpy() + nd[1][k] if self.prior is None else t.numpy().copy()
-                np.subtract(tn, nom, out=tn)
+                    if floats:
+                        tn = np.array(t, dtype=np.float64)
+                    else:
+                        tn = t.numpy() + nd[1][k] if self.prior is None else t.numpy().copy()
+                    np.subtract(tn, nom, out=tn)
                 t = torch.from_numpy(tn)
             else:
                 if self.prior is None:  # (with the prior, its tau_nom(z_bar_d) cancels the shift's)
@@ -1162,19 +1223,21 @@ class AFNC(_AdaptiveNetworkController):
                 self._e_model = float(w @ res.square().mean(1))
                 self._e_zero = float(w @ T.square().mean(1))
             else:
-                self._e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
+                e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
                 if tn is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
-                    a, b = tn.tolist()
+                    a, b = tn.tolist() if tl is None else tl
                     sq = (a * a + b * b) / 2
                 else:
                     sq = float(t.square().mean())
-                self._e_zero = lam * self._e_zero + (1.0 - lam) * sq
+                d = self.__dict__  # (plain attributes written directly, once per sample)
+                d["_e_model"] = e_model
+                d["_e_zero"] = lam * self._e_zero + (1.0 - lam) * sq
             is_open = self._e_model <= self._e_zero
             if is_open != self._gate_open:
                 self._gate_open = is_open
                 self._k0 = -1  # the block's feed-forward is stale
-            self.gated_samples += not is_open
-        self._last_record = rec
+            self.__dict__["gated_samples"] += not is_open
+        self.__dict__["_last_record"] = rec
         self.learner_cases[rec.case] = self.learner_cases.get(rec.case, 0) + 1
         policy = self.config.w0_policy
         mods = self._modules
@@ -1182,12 +1245,13 @@ class AFNC(_AdaptiveNetworkController):
         if policy == "every_sample" or rec.structure_changed or u_policy != mods["model"]._parameters[
                 "centers"].shape[0]:
             self._sync_policy()
-            self.syncs += 1
+            self.__dict__["syncs"] += 1
 
     def stats(self) -> dict[str, Any]:
         out = super().stats()
         out["learner_rules"] = self._modules["model"]._parameters["centers"].shape[0]
-        rec, self._last_record = self._last_record, None
+        rec = self._last_record
+        self.__dict__["_last_record"] = None
         out["learner_case"] = rec.case if rec is not None else ""
         return out
 

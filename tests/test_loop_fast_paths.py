@@ -460,15 +460,19 @@ def test_law_reset_norm_of_the_view_equals_the_flattened_norm():
 
 
 def test_desired_regressor_rows_do_not_depend_on_the_chunk():
-    """Each row of the desired path's regressor is computed on its own: 200 rows at once (the controller's
-    chunk) equal 50-row chunks and single rows, bit for bit."""
-    net = _net(u=9, r=6, seed=21)
-    zd = torch.rand(200, 6, generator=torch.Generator().manual_seed(22), dtype=F64) * 5 - 2
+    """Each row of the desired path's regressor is computed on its own: the controller's chunk (1000 rows
+    at once, 12 rules: the default loop's largest) equals 50-row chunks and single rows, bit for bit."""
+    from afnc_torch.control import _AdaptiveNetworkController
+
+    n = _AdaptiveNetworkController.regressor_chunk
+    assert n == 1000
+    net = _net(u=12, r=6, seed=21)
+    zd = torch.rand(n, 6, generator=torch.Generator().manual_seed(22), dtype=F64) * 5 - 2
     with torch.no_grad():
         whole = _desired_regressor(net, zd, zd.numpy())
         z = zd.numpy()
-        parts = torch.cat([_desired_regressor(net, zd[i:i + 50], z[i:i + 50]) for i in range(0, 200, 50)])
-        single = torch.cat([_desired_regressor(net, zd[i:i + 1], z[i:i + 1]) for i in range(0, 200, 7)])
+        parts = torch.cat([_desired_regressor(net, zd[i:i + 50], z[i:i + 50]) for i in range(0, n, 50)])
+        single = torch.cat([_desired_regressor(net, zd[i:i + 1], z[i:i + 1]) for i in range(0, n, 7)])
     assert _same(whole, parts) and _same(whole[::7], single)
 
 
@@ -615,3 +619,201 @@ def test_float_update_pairs_with_update():
     ctrl.update = lambda *a: update(*a)  # a hook on the instance: the tensors go through it
     assert ctrl.float_update() is None
     assert RBFController.update_float is Controller.update_float  # (RBF's own update: tensors)
+
+
+# ---------------------------------------------------------------------------------------------- fourth pass
+def _reference_float_step(arm, x, u, t, dt):
+    """The float step as it was before it was written out: the stage inputs, then ``_rk4_floats``."""
+    from afnc_torch.plants.two_link import _rk4_floats
+
+    terms = None if arm.disturbance is None else list(arm.disturbance.float_terms())
+    u1, u2 = u
+    if terms is None:
+        r = [(u1, u2)] * 3
+    else:
+        (ea, wa, pa), (eb, wb, pb) = terms
+        r = [(u1 - ea * math.sin(wa * s + pa), u2 - eb * math.sin(wb * s + pb))
+             for s in (t, t + 0.5 * dt, t + dt)]
+    return _rk4_floats(arm._float_coefficients(), x, r, dt)
+
+
+@pytest.mark.parametrize("disturbed", [True, False])
+def test_float_step_written_out_equals_rk4_floats(disturbed):
+    """``TwoLinkArm.float_functions()``'s step (the four stages written out) equals ``_rk4_floats`` bit for
+    bit on random states, torques and times, and gives its NaN where a stage overflows."""
+    plant, _, _ = build(apply_override(ReproduceConfig(), "duration=0.1"), "afnc")
+    if not disturbed:
+        plant.disturbance = None
+    step, _ = plant.float_functions()
+    rng = np.random.default_rng(40)
+    for _ in range(3000):
+        scale = 10.0 ** rng.uniform(-3, 2)
+        x = (rng.normal(size=4) * scale).tolist()
+        u = (rng.normal(size=2) * 10.0 ** rng.uniform(-2, 4)).tolist()
+        t, dt = float(rng.uniform(0, 20)), float(rng.choice([1e-3, 1e-4, 0.02]))
+        got, ref = step(x, u, t, dt), _reference_float_step(plant, x, u, t, dt)
+        assert np.array_equal(np.array(got).view(np.int64), np.array(ref).view(np.int64)), (x, u, t, dt)
+    x = [0.1, 0.2, 1e200, -1e200]  # the stages overflow: cos(inf) -> NaN, as the reference gives
+    got, ref = step(x, [1.0, 2.0], 0.0, 1e-3), _reference_float_step(plant, x, [1.0, 2.0], 0.0, 1e-3)
+    assert all(map(math.isnan, ref)) and all(map(math.isnan, got))
+    with pytest.raises(ValueError, match="state"):
+        step([0.0, math.inf, 0.0, 0.0], [0.0, 0.0], 0.0, 1e-3)
+    with pytest.raises(ValueError, match="u contains"):
+        step([0.0, 0.0, 0.0, 0.0], [math.nan, 0.0], 0.0, 1e-3)
+
+
+@pytest.mark.parametrize("s", [2, 3])
+@pytest.mark.parametrize("margin", [1.0, 1.7])
+def test_law_reset_in_numpy_equals_the_torch_norm(s, margin):
+    """``AdaptiveLaw._reset_numpy`` (float64 CPU weights with s >= 2 columns): the radii equal
+    ``margin * torch.linalg.vector_norm(W, 2, 0)`` bit for bit over 12 decades of magnitude and 1-15 rules,
+    W(0) equals the weight and is copied into its own storage from the second reset on (not an alias)."""
+    rng = np.random.default_rng(41 + s)
+    for i in range(300):
+        u = int(rng.integers(1, 16))
+        net = _net(u=u, r=3, s=s, seed=i)
+        with torch.no_grad():
+            net.weight.mul_(10.0 ** rng.uniform(-6, 6))
+        law = AdaptiveLaw(net, kappa=1.0, PB=torch.ones(4, s, dtype=F64), margin=margin)
+        law.reset_bounds()
+        st = law.state[net.weight]
+        ptr = st["w0"].data_ptr()
+        with torch.no_grad():
+            net.weight.mul_(-1.5)  # new weights, the same storage: the second reset copies into w0's
+        law.reset_bounds()
+        ref = torch.linalg.vector_norm(net.weight.detach().flatten(0, 1), 2, 0)
+        ref = ref if margin == 1.0 else margin * ref
+        assert _same(st["bound"], ref)
+        assert _same(st["w0"], net.weight.detach()) and st["w0"].data_ptr() == ptr != net.weight.data_ptr()
+        assert law._bound_floats[0] is st["bound"] and law._bound_floats[2] == st["bound"].tolist()
+    net = _net(u=3, r=3, s=1, seed=0)  # one column: torch's own reduction (NumPy's sums differ there)
+    law = AdaptiveLaw(net, kappa=1.0, PB=torch.ones(4, 1, dtype=F64))
+    assert not law._reset_numpy({"step": 0, "case_counts": None}, net.weight, net.weight.detach(), 1.0)
+
+
+def test_law_block_step_reads_the_radii_as_edited():
+    """The block step's cached radii (kept by the reset) give way to an edit of the bound in place or a new
+    bound tensor: the same W and cases as ``_step``, which reads the tensor."""
+    out = []
+    for fast in (False, True):
+        net = _net(u=4, r=3, s=2, seed=50)
+        law = AdaptiveLaw(net, kappa=5.0, PB=torch.ones(4, 2, dtype=F64))
+        law.reset_bounds()
+        st = law.state[net.weight]
+        g = torch.Generator().manual_seed(51)
+        cases = []
+        for i in range(12):
+            if i == 4:
+                st["bound"].mul_(0.5)  # in place: the cached floats are stale
+            if i == 8:
+                st["bound"] = st["bound"] * 0.7  # a new tensor
+            rate = (torch.randn(16, 2, generator=g, dtype=F64) * 100).numpy()
+            cases.append(law._step_block_numpy(rate, 0.01) if fast
+                         else law._step(None, None, 0.01, rate).tolist())
+        out.append((net.weight.detach().clone(), cases))
+    assert _same(out[0][0], out[1][0]) and out[0][1] == out[1][1]
+    assert {c for cs in out[0][1] for c in cs} - {0}  # (the smaller radii made the boundary cases occur)
+
+
+def test_copy_from_weight_through_numpy_views_follows_every_replacement():
+    """Repeated ``copy_from`` (the third copy on goes through the kept NumPy views): after edits in place,
+    a weight replaced behind the same Parameter (``set_``) on either side, and a rule edit, always the
+    source's weight bit for bit, never an alias."""
+    src, dst = _net(seed=60), GFNN(3, 2, dtype=F64)
+    for i in range(8):
+        with torch.no_grad():
+            if i == 3:
+                src.weight.set_(src.weight.detach().clone() * 2.0)
+            elif i == 5:
+                dst.weight.set_(dst.weight.detach().clone())
+            else:
+                src.weight.mul_(-1.25).add_(0.5)
+        if i == 6:
+            src.add_rules(torch.zeros(1, 3, dtype=F64), torch.ones(1, 3, dtype=F64))
+        dst.copy_from(src)
+        assert _same(dst.weight.detach(), src.weight.detach())
+        assert dst.weight.data_ptr() != src.weight.data_ptr()
+
+
+def test_block_products_by_einsum_equal_torchs_products():
+    """The block's feed-forward Phi W and rate Phi^T R by NumPy's einsum (``_block_product``, in ``_block``
+    and ``_adapt_block`` on the float path) equal torch's ``phi @ W`` and ``phi.t() @ R`` bit for bit, for
+    the block shapes of 1-15 rules over 12 decades, or defer to them where an entry is zero (the sign of a
+    zero sum differs); and the controller's block after a warm run holds exactly the tensor expressions."""
+    from afnc_torch.control import _block_product
+
+    rng = np.random.default_rng(70)
+    zeros = 0
+    for _ in range(1000):
+        N = 7 * int(rng.integers(1, 16))
+        n = int(rng.integers(1, 11))
+        phi = rng.random((n, N)) ** 3 * 10.0 ** rng.uniform(-3, 3)
+        if rng.random() < 0.2:
+            phi[rng.random(phi.shape) < 0.5] = 0.0  # (far rules: zeroed subnormals)
+        W = rng.normal(size=(N, 2)) * 10.0 ** rng.uniform(-6, 6)
+        R = rng.normal(size=(n, 2)) * 10.0 ** rng.uniform(-6, 2)
+        pt = torch.from_numpy(phi)
+        for got, ref in ((_block_product("ij,jk->ik", phi, W), pt @ torch.from_numpy(W)),
+                         (_block_product("ji,jk->ik", phi, R), pt.t() @ torch.from_numpy(R))):
+            if got is None:  # (a zero entry: the caller takes torch's product)
+                assert not bool(ref.all())
+                zeros += 1
+            else:
+                assert _same(torch.from_numpy(got), ref)
+    assert 0 < zeros < 200
+    ctrl = _warm_afnc(0.6)
+    with torch.no_grad():
+        ctrl.act_float(400, ctrl._xd[400].tolist())  # a new block
+        assert ctrl._phi_np is not None and np.shares_memory(ctrl._phi_np, ctrl._phi_cache.numpy())
+        assert _same(torch.from_numpy(ctrl._phi_np), ctrl._phi)
+        W = ctrl.policy.weight.detach().view(-1, ctrl.m)
+        ref = torch.maximum(torch.minimum(ctrl._phi @ W, ctrl._ff_limit), -ctrl._ff_limit)
+        assert _same(ctrl._ff, ref)
+
+
+def test_rls_update_with_the_callers_error_equals_the_update_that_computes_it():
+    """``rls_update_(..., error=t - phi @ W)`` (the learner's common path hands over the a-priori error it
+    computed for its case test) leaves W and P bit for bit as the update that computes it, NumPy and torch."""
+    from afnc_torch.linalg import rls_update_
+
+    rng = np.random.default_rng(80)
+    for _ in range(200):
+        M = int(rng.integers(1, 90))
+        A = rng.normal(size=(M, M))
+        P0, W0 = A @ A.T, rng.normal(size=(M, 2))
+        phi, t = rng.random(M), rng.normal(size=2) * 10.0
+        for xp in ("numpy", "torch"):
+            out = []
+            for given in (False, True):
+                P, W = P0.copy(), W0.copy()
+                ph, tt = phi, t
+                if xp == "torch":
+                    P, W, ph, tt = (torch.from_numpy(a) for a in (P, W, phi, t))
+                e = rls_update_(W, P, ph, tt, 0.95, 1e12, error=(tt - ph @ W) if given else None)
+                out.append([torch.as_tensor(a) for a in (W, P, e)])
+            assert all(_same(a, b) for a, b in zip(*out))
+
+
+def test_weight_norms_from_the_reset_equal_the_norms_of_the_weight():
+    """The record's ||w_i|| read from the law's last reset (while the weight keeps its bytes) equals the
+    norms computed from the weight, after a sync, after the law's block step, after an edit of the weight
+    through NumPy (no version bump) and after an edit of the bound in place (which it must not follow)."""
+    from afnc_torch.adaptive import _einsum
+
+    ctrl = _warm_afnc(0.3)
+
+    def ref():
+        w = ctrl.policy.weight.detach().numpy().reshape(-1, ctrl.m)
+        return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
+
+    ctrl._sync_policy()
+    assert ctrl.law._reset_norm[0] is ctrl.policy.weight
+    assert _same(ctrl.weight_norms(), ref())
+    ctrl.law.state[ctrl.policy.weight]["bound"].mul_(0.5)  # the radii edited: the norms are not
+    assert _same(ctrl.weight_norms(), ref())
+    ctrl.policy.weight.detach().numpy()[0, 0, 0] += 1.0  # the weight edited behind torch's back
+    assert _same(ctrl.weight_norms(), ref())
+    ctrl._sync_policy()
+    rate = np.full((ctrl.policy.weight.shape[0] * ctrl.policy.weight.shape[1], ctrl.m), 3.0)
+    assert ctrl.law._step_block_numpy(rate, 0.01) is not None  # the law's block step moves W
+    assert _same(ctrl.weight_norms(), ref())
