@@ -436,3 +436,21 @@ def test_reproduce_init_warm_starts_from_an_export(tmp_path, trained, capsys):
     capsys.readouterr()
     assert main(argv) == 2
     assert "truncated" in capsys.readouterr().err
+
+
+def test_the_shipped_model_meets_its_card_and_the_two_percent_target():
+    """The shipped model, re-evaluated on its card's held-out arms (re-simulated from the card's config)
+    and on the paper's ellipse: the card's exported RMSE and percentages, and <= 2 % of the RMS torque
+    per joint on both (issue 12, item 4)."""
+    from afnc_torch.offline import ellipse_data, torque_rms
+
+    model, card = load_model("two_link_inverse")
+    cfg = TrainConfig(**card["config"])
+    held = list(excitation_chunks(cfg.heldout, dtype=model.centers.dtype))
+    ellipse = ellipse_data(disturbance=cfg.excitation.disturbance, dtype=model.centers.dtype)
+    ex = card["metrics"]["exported"]
+    for data, key in ((held, "heldout"), (ellipse, "ellipse")):
+        pct = [100 * e / r for e, r in zip(torque_rmse(model, data), torque_rms(data))]
+        torch.testing.assert_close(torch.tensor(pct, dtype=torch.float64),
+                                   torch.tensor(ex[f"{key}_percent"], dtype=torch.float64), rtol=1e-9, atol=0)
+        assert max(pct) <= 2.0, (key, pct)
