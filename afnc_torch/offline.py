@@ -692,30 +692,30 @@ def learn_structure(
 
 
 # ---------------------------------------------------------------------------------------------- metrics
-def torque_rmse(model: GFNN, chunks) -> list[float]:
-    """Torque RMSE per joint (Nm) of the model over (x, tau) chunks (or one (x, tau) pair)."""
+def _rms_per_joint(chunks, residual: Callable[[Tensor, Tensor], Tensor]) -> list[float]:
+    """sqrt(mean over all rows of residual(x, t)^2) per column, over (x, t) chunks (or one (x, t) pair),
+    accumulated in float64 chunk by chunk."""
     if isinstance(chunks, tuple) and len(chunks) == 2 and isinstance(chunks[0], Tensor):
         chunks = [chunks]
     sq, n = None, 0
     with torch.no_grad():
         for x, t in chunks:
-            e = (model(x.to(model.centers.dtype)) - t.to(model.centers.dtype)).double().square().sum(0)
+            e = residual(x, t).double().square().sum(0)
             sq = e if sq is None else sq + e
             n += x.shape[0]
     return (sq / max(n, 1)).sqrt().tolist()
 
 
+def torque_rmse(model: GFNN, chunks) -> list[float]:
+    """Torque RMSE per joint (Nm) of the model over (x, tau) chunks (or one (x, tau) pair)."""
+    dtype = model.centers.dtype
+    return _rms_per_joint(chunks, lambda x, t: model(x.to(dtype)) - t.to(dtype))
+
+
 def torque_rms(chunks) -> list[float]:
     """RMS of the torque per joint (Nm) over (x, tau) chunks (or one (x, tau) pair): the scale of
     :func:`torque_rmse` (a model's relative error is rmse / rms)."""
-    if isinstance(chunks, tuple) and len(chunks) == 2 and isinstance(chunks[0], Tensor):
-        chunks = [chunks]
-    sq, n = None, 0
-    for _, t in chunks:
-        e = t.double().square().sum(0)
-        sq = e if sq is None else sq + e
-        n += t.shape[0]
-    return (sq / max(n, 1)).sqrt().tolist()
+    return _rms_per_joint(chunks, lambda x, t: t)
 
 
 # ---------------------------------------------------------------------------------------------- fine-tune
