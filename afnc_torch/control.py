@@ -449,7 +449,7 @@ class _AdaptiveNetworkController(Controller):
         self.law_cases = torch.zeros(4, self.m, dtype=torch.long)
         self._counts_view: tuple | None = None  # (law_cases, its NumPy view)
         self._zd_view: tuple | None = None  # (the desired trajectory, its NumPy view or None)
-        self._last_case: Tensor | None = None  # case of eq. (17) per output at the last law step
+        self._last_case: Tensor | list | None = None  # case of eq. (17) per output at the last law step
         self._ff_limit: Tensor | None = None  # (m,) saturation of the learned feed-forward (None: none)
         self.guard: Supervisor | None = None  # the envelope supervisor (AFNC), None: none
 
@@ -718,7 +718,7 @@ class _AdaptiveNetworkController(Controller):
             case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
             cases = case.tolist()
         else:
-            case = torch.from_numpy(np.array(cases, dtype=np.int64))
+            case = cases  # (ints: a tensor only where a record asks for one, see stats)
         counts = self._counts_view
         if counts is None or counts[0] is not self.law_cases:
             counts = self._counts_view = (self.law_cases, self.law_cases.numpy())
@@ -763,10 +763,47 @@ class _AdaptiveNetworkController(Controller):
         net = self._modules["policy"]  # (direct access: Module.__getattr__ is slow once per block)
         st = self.law.state.get(net._parameters["weight"])
         bound = st["bound"] if st else torch.full((self.m,), float("nan"))
-        case = self._last_case if self._last_case is not None else torch.full((self.m,), -1, dtype=torch.long)
+        case = self._last_case
+        if case is None:
+            case = torch.full((self.m,), -1, dtype=torch.long)
+        elif not isinstance(case, Tensor):  # (the float path's cases as ints: the same values)
+            case = torch.tensor(case, dtype=torch.long)
         self.__dict__["_last_case"] = None
         return {"rules": net._parameters["centers"].shape[0], "w_norm": self.weight_norms(),
                 "bound": bound.clone(), "law_case": case}
+
+    def block_values(self) -> tuple | None:
+        """:meth:`stats` as Python values, for the float path's block record (no tensor per block): (rules,
+        ||w_i|| (m floats), the radii (m floats), the law's cases (m ints, or None before the first step),
+        the learner's case ("" without a learner)), the same values as ``stats()`` holds, with the same side
+        effects (the last case and record are consumed); None where the weight is not a float64 CPU tensor
+        (nothing consumed: the caller takes :meth:`stats`)."""
+        net = self._modules["policy"]  # (direct access: Module.__getattr__ is slow once per block)
+        w = net._parameters["weight"]
+        views = self._weight_views()
+        if views is None or views[1] is None or views[1].dtype != np.float64:
+            return None
+        st = self.law.state.get(w)
+        if st:
+            bound = st["bound"]
+            bf = getattr(self.law, "_bound_floats", None)  # (the radii as floats, kept by the law's reset)
+            if bf is not None and bf[0] is bound and bf[1] == bound._version:
+                bound = bf[2]
+            else:
+                bound = bound.tolist()
+        else:
+            bound = [math.nan] * self.m
+        case = self._last_case
+        if isinstance(case, Tensor):
+            case = case.tolist()
+        self.__dict__["_last_case"] = None
+        v = views[1]
+        rn = getattr(self.law, "_reset_norm", None)  # (the norms of the law's last reset, and its bytes)
+        if rn is not None and rn[0] is w and rn[2].shape[0] == v.shape[1] and v.tobytes() == rn[1]:
+            norms = rn[2].tolist()  # (the same bytes: the same sums, computed once)
+        else:
+            norms = np.sqrt(_einsum("ns,ns->s", v, v)).tolist()
+        return net._parameters["centers"].shape[0], norms, bound, case, ""
 
     def num_parameters(self) -> int:
         return self.policy.weight.numel()
@@ -1254,6 +1291,14 @@ class AFNC(_AdaptiveNetworkController):
         self.__dict__["_last_record"] = None
         out["learner_case"] = rec.case if rec is not None else ""
         return out
+
+    def block_values(self) -> tuple | None:
+        v = super().block_values()
+        if v is None:
+            return None
+        rec = self._last_record
+        self.__dict__["_last_record"] = None
+        return v[:4] + (rec.case if rec is not None else "",)
 
 
 def _float_nominal(nominal: Callable | None) -> Callable | None:

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .control import Controller
+from .control import Controller, _defined_in
 
 __all__ = ["SimulationRecord", "simulate", "trial_metrics", "desired_signals", "StopSimulation"]
 
@@ -217,6 +217,13 @@ def simulate(
         torch.set_num_threads(threads)
 
 
+def _stacked(rows: list, lists: bool, m: int, dtype: torch.dtype) -> Tensor:
+    """The block record's rows (K, m): a stack of (m,) tensors, or of lists of m values (``lists``)."""
+    if not rows:
+        return torch.zeros(0, m, dtype=dtype)
+    return torch.tensor(rows, dtype=dtype) if lists else torch.stack(rows)
+
+
 def _trial_window_rmse(desired: Tensor, states: Tensor, m: int) -> Tensor:
     """RMSE per joint of one trial's window, (per, B, m*n) states -> (B, m): the arithmetic of
     :func:`trial_metrics` (error = x_d - x, then the positions' root mean square over time)."""
@@ -268,9 +275,30 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
         lc.append(s["law_case"] if "law_case" in s else torch.full((m,), -1, dtype=torch.long))
         lrc.append(s.get("learner_case", ""))
 
+    # (block_values only where the class that defines it also defines stats: a subclass's own stats wins)
+    values = getattr(controller, "block_values", None) if use_float and wants_stats else None
+    if values is not None and _defined_in(type(controller), "stats") is not _defined_in(
+            type(controller), "block_values"):
+        values = None
+    lists = values is not None  # (the float path's record as Python values: tensors once, at the end)
+
+    def record_values(k1: int) -> None:
+        v = values()
+        if v is None:  # (a weight the values do not cover: the tensors, converted to the same values)
+            s = controller.stats()
+            v = (s["rules"], s["w_norm"].tolist(), s["bound"].tolist(),
+                 s["law_case"].tolist() if "law_case" in s else None, s.get("learner_case", ""))
+        block_t.append(k1 * dt)
+        rules.append(v[0])
+        wn.append(v[1])
+        bd.append(v[2])
+        lc.append(v[3] if v[3] is not None else [-1] * m)
+        lrc.append(v[4])
+
     if use_float:
         k_end, diverged, stopped = _run_float(plant, controller, T, dt, L, state, states, torques,
-                                              wants_stats, record_block, callback, callback_every, hook)
+                                              wants_stats, record_values if lists else record_block,
+                                              callback, callback_every, hook)
     else:
         for k in range(T):
             t = k * dt
@@ -326,11 +354,11 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
         desired=desired,
         block_times=torch.tensor(block_t, dtype=dtype),
         rules=torch.tensor(rules, dtype=torch.long),
-        w_norm=torch.stack(wn) if wn else torch.zeros(0, m, dtype=dtype),
-        bound=torch.stack(bd) if bd else torch.zeros(0, m, dtype=dtype),
+        w_norm=_stacked(wn, lists, m, dtype),
+        bound=_stacked(bd, lists, m, dtype),
         trial_rmse=rmse,
         trial_max=emax,
-        law_case=torch.stack(lc) if lc else torch.zeros(0, m, dtype=torch.long),
+        law_case=_stacked(lc, lists, m, torch.long),
         learner_case=lrc,
         trial_length=float(trial_length),
         wall_time=wall,

@@ -165,7 +165,7 @@ def test_adapt_block_equals_the_tensor_rate_step():
     W = ctrl.policy.weight.detach().clone()
     counts = ctrl.law_cases.clone()
     ctrl._adapt_block(k0 + 9)
-    fast, fast_case = ctrl.policy.weight.detach().clone(), ctrl._last_case.clone()
+    fast, fast_case = ctrl.policy.weight.detach().clone(), torch.as_tensor(ctrl._last_case)
     with torch.no_grad():
         ctrl.policy.weight.copy_(W)
     n = 10
@@ -817,3 +817,42 @@ def test_weight_norms_from_the_reset_equal_the_norms_of_the_weight():
     rate = np.full((ctrl.policy.weight.shape[0] * ctrl.policy.weight.shape[1], ctrl.m), 3.0)
     assert ctrl.law._step_block_numpy(rate, 0.01) is not None  # the law's block step moves W
     assert _same(ctrl.weight_norms(), ref())
+
+
+@pytest.mark.parametrize("override", ["", "afnc.learn=false"])
+def test_block_record_from_values_equals_the_record_from_stats(override):
+    """The float path's block record from ``block_values()`` (Python values, tensors once at the end)
+    equals the record from ``stats()`` (a tensor per block) bit for bit, and a subclass's own ``stats``
+    is what its record takes."""
+    cfg = apply_override(ReproduceConfig(), "duration=1.2")
+    if override:
+        cfg = apply_override(cfg, override)
+    recs = []
+    for mode in ("values", "stats", "subclass"):
+        plant, traj, ctrl = build(cfg, "afnc")
+        calls = {"stats": 0}
+        stats = ctrl.stats
+
+        def counted(stats=stats, calls=calls):
+            calls["stats"] += 1
+            return stats()
+
+        ctrl.stats = counted
+        if mode == "stats":
+            ctrl.block_values = lambda: None  # (the fallback: stats() per block)
+        elif mode == "subclass":
+            ctrl.__class__ = type("OwnStats", (type(ctrl),), {"stats": type(ctrl).stats})
+        rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+        assert (calls["stats"] == 0) == (mode == "values")
+        recs.append(rec)
+    a = recs[0]
+    for b in recs[1:]:
+        for key in ("block_times", "rules", "w_norm", "bound", "law_case", "state"):
+            x, y = getattr(a, key), getattr(b, key)
+            assert x.dtype == y.dtype and x.shape == y.shape and _same(x, y), key
+        assert a.learner_case == b.learner_case
+    assert a.rules.shape[0] == 120
+    if override:  # no rules, no law step: every block's cases are the -1 of "none yet"
+        assert bool((a.law_case == -1).all()) and a.learner_case == [""] * 120
+    else:
+        assert bool((a.law_case >= 0).any()) and "D" in a.learner_case
