@@ -113,7 +113,8 @@ class Controller(nn.Module):
     #: without nn.Module.__setattr__'s registration checks (about 1.5 us a write); none is ever a
     #: Parameter, buffer or submodule
     _PLAIN_ATTRS = frozenset({
-        "_k0", "_phi", "_ff", "_R", "_R_rows", "_ff_rows", "_last_case", "_last_record", "_phi_cache",
+        "_k0", "_phi", "_ff", "_phi_t", "_phi_lazy", "_ff_t", "_ff_np", "_R", "_R_rows", "_ff_rows",
+        "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_phi_cache_np", "_phi_np", "_prev_state", "_prev_tau", "_xd_rows",
         "_gain_rows", "_PB_cols", "_plan22",
         "_w_views", "_rate_buf", "_ff_limit_np", "_nominal_d_np",
@@ -431,8 +432,12 @@ class _AdaptiveNetworkController(Controller):
         self.update_every = update_every
         self.adapt = bool(adapt)
         self._k0 = -1
-        self._phi: Tensor | None = None
-        self._ff: Tensor | None = None
+        # the block's regressor rows and feed-forward (the properties _phi and _ff): tensors, or made from
+        # the float path's NumPy arrays when first read (that path needs no tensor per block)
+        self._phi_t: Tensor | None = None
+        self._phi_lazy: tuple | None = None  # (the regressor cache, the first row, the rows) or None
+        self._ff_t: Tensor | None = None
+        self._ff_np: np.ndarray | None = None
         self._R: Tensor | None = None
         self._R_rows: list | None = None  # the float path's e^T P b_i rows of the block
         self._phi_cache: Tensor | None = None
@@ -457,6 +462,35 @@ class _AdaptiveNetworkController(Controller):
     policy: GFNN
     law: AdaptiveLaw
 
+    @property
+    def _phi(self) -> Tensor | None:
+        """Phi(z_bar_d) (L, N) of the current block's steps (None: no rules), a view of the regressor
+        cache."""
+        phi = self._phi_t
+        if phi is None and self._phi_lazy is not None:
+            c, i, n = self._phi_lazy
+            phi = self.__dict__["_phi_t"] = c[i:i + n]
+        return phi
+
+    @_phi.setter
+    def _phi(self, value: Tensor | None) -> None:
+        d = self.__dict__
+        d["_phi_t"], d["_phi_lazy"] = value, None
+
+    @property
+    def _ff(self) -> Tensor | None:
+        """The block's learned feed-forward W^T Phi (L, m) (saturated), a tensor (over the float path's
+        NumPy array when that made it)."""
+        ff = self._ff_t
+        if ff is None and self._ff_np is not None:
+            ff = self.__dict__["_ff_t"] = torch.from_numpy(self._ff_np)
+        return ff
+
+    @_ff.setter
+    def _ff(self, value: Tensor | None) -> None:
+        d = self.__dict__
+        d["_ff_t"], d["_ff_np"], d["_ff_rows"] = value, None, None
+
     def _block(self, k: int) -> None:
         """Regressor and feed-forward for the block starting at step k (one batched call each)."""
         L = self.update_every
@@ -466,24 +500,30 @@ class _AdaptiveNetworkController(Controller):
         net = self._modules["policy"]  # (direct access: Module.__getattr__ is slow once per block)
         u = net._parameters["centers"].shape[0]
         if u and self.pd == "model":  # filled step by step in act (state dependent)
-            d["_phi"] = self._zd.new_zeros(rows, u * net.num_terms)
-            d["_ff"] = d["_phi_np"] = None
+            d["_phi_t"], d["_phi_lazy"] = self._zd.new_zeros(rows, u * net.num_terms), None
+            d["_ff_t"] = d["_ff_np"] = d["_phi_np"] = None
         elif u:
             views = self._weight_views()
-            W = net._parameters["weight"].detach().view(-1, self.m) if views is None else views[0]
-            phi = d["_phi"] = self._regressor_rows(k, rows)  # (L, N)
-            pn = self._phi_cache_np  # (the cache's NumPy view: float64 on the CPU, no autograd)
-            pn = pn[1] if pn is not None and pn[0] is self._phi_cache else None
-            wn = None if views is None or pn is None else views[1]
+            phi = pn = None
+            c = self._regressor_rows(k, rows, tensor=False)  # (the cache; its block rows from i)
+            i = k - self._phi_c0
+            pc = self._phi_cache_np  # (the cache's NumPy view: float64 on the CPU, no autograd)
+            wn = None if views is None or pc is None or pc[0] is not c or pc[1] is None else views[1]
             ff = None
             if wn is not None and wn.dtype == np.float64:
-                i = k - self._phi_c0
-                pn = d["_phi_np"] = pn[i:i + rows]
+                d["_phi_t"], d["_phi_lazy"] = None, (c, i, rows)  # (the tensor rows where read: _phi)
+                pn = d["_phi_np"] = pc[1][i:i + rows]
                 ff = _block_product("ij,jk->ik", pn, wn)  # (Phi W: torch's bits, or None)
             else:
                 d["_phi_np"] = None
-            a = ff  # (the product's NumPy array, or None)
-            ff = phi @ W if ff is None else torch.from_numpy(ff)  # (L, m)
+            if ff is None:
+                phi = c[i:i + rows]  # (L, N)
+                d["_phi_t"], d["_phi_lazy"] = phi, None
+                W = net._parameters["weight"].detach().view(-1, self.m) if views is None else views[0]
+                ff = phi @ W  # (L, m)
+                a = None
+            else:
+                a = ff  # (the product's NumPy array)
             lim = self._ff_limit
             if lim is not None:  # the saturation of the learned term (AFNC, ``ff_limit``)
                 lims = None
@@ -501,10 +541,13 @@ class _AdaptiveNetworkController(Controller):
                     np.maximum(a, lims[3], out=a)
                 else:
                     ff = torch.maximum(torch.minimum(ff, lim), -lim)
-            d["_ff"] = ff
+            if a is not None and not isinstance(ff, Tensor):  # (NumPy: a tensor only where one reads _ff)
+                d["_ff_t"], d["_ff_np"] = None, a
+            else:
+                d["_ff_t"], d["_ff_np"] = ff, None
         else:
-            d["_phi"] = d["_phi_np"] = None
-            d["_ff"] = self._zd.new_zeros(rows, self.m)
+            d["_phi_t"] = d["_phi_lazy"] = d["_phi_np"] = d["_ff_np"] = None
+            d["_ff_t"] = self._zd.new_zeros(rows, self.m)
         d["_R"] = None  # the tensor path's e^T P b_i rows of the block, allocated by act on first use
         d["_R_rows"] = None
         d["_ff_rows"] = None
@@ -534,8 +577,9 @@ class _AdaptiveNetworkController(Controller):
     regressor_chunk = 1000
     regressor_chunk_small = 50
 
-    def _regressor_rows(self, k: int, n: int) -> Tensor:
-        """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps."""
+    def _regressor_rows(self, k: int, n: int, tensor: bool = True) -> Tensor:
+        """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps (``tensor=False``:
+        the cache itself, whose rows ``k - self._phi_c0`` on are these)."""
         net = self._modules["policy"]
         b = net._buffers  # (direct access: Module.__getattr__ is slow once per block)
         t0, t1, t2, t3 = net._parameters["centers"], net._sync_widths(), b["input_offset"], b["input_scale"]
@@ -564,6 +608,8 @@ class _AdaptiveNetworkController(Controller):
             self._phi_cache_np = (phi, phi.numpy() if phi.is_cpu and phi.dtype == torch.float64
                                   and not phi.requires_grad else None)
             self._phi_c0, self._phi_key = k, key
+        if not tensor:
+            return c
         i = k - self._phi_c0
         return c[i:i + n]
 
@@ -604,7 +650,7 @@ class _AdaptiveNetworkController(Controller):
             return self._act_float_22(k, k0, state, plan)
         xd = self._xd_rows
         e = self._float_error(k, state) if xd is None else list(map(sub, xd[k], state))
-        if self.adapt and self._phi is not None:
+        if self.adapt and (self._phi_lazy is not None or self._phi_t is not None):  # (rules: _phi, unmade)
             rows = self._R_rows
             if rows is None:
                 rows = self._R_rows = []
@@ -614,7 +660,7 @@ class _AdaptiveNetworkController(Controller):
             rows.append([sum(map(mul, col, e)) for col in cols])
         ffr = self._ff_rows
         if ffr is None:
-            ffr = self._ff_rows = self._ff.tolist()
+            ffr = self._ff_rows = self._ff_np.tolist() if self._ff_np is not None else self._ff.tolist()
         ff = ffr[k - k0]
         guard = self.guard
         if guard is not None:
@@ -644,7 +690,7 @@ class _AdaptiveNetworkController(Controller):
         d0, d1, d2, d3 = xd_rows[k]
         s0, s1, s2, s3 = state
         e0, e1, e2, e3 = d0 - s0, d1 - s1, d2 - s2, d3 - s3
-        if self.adapt and self._phi is not None:
+        if self.adapt and (self._phi_lazy is not None or self._phi_t is not None):  # (rules: _phi, unmade)
             rows = self._R_rows
             if rows is None:
                 rows = self.__dict__["_R_rows"] = []
@@ -652,7 +698,8 @@ class _AdaptiveNetworkController(Controller):
                          0.0 + b0 * e0 + b1 * e1 + b2 * e2 + b3 * e3])
         ffr = self._ff_rows
         if ffr is None:
-            ffr = self.__dict__["_ff_rows"] = self._ff.tolist()
+            fa = self._ff_np  # (the block's NumPy product where the float path made one: no torch call)
+            ffr = self.__dict__["_ff_rows"] = fa.tolist() if fa is not None else self._ff.tolist()
         f0, f1 = ffr[k - k0]
         if guard is not None:
             if guard.trip_time is None:  # Supervisor.alpha's V = e^T P e, the same sums
@@ -672,10 +719,9 @@ class _AdaptiveNetworkController(Controller):
 
     def _adapt_block(self, k: int) -> None:
         """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
-        if not self.adapt or self._phi is None:
+        if not self.adapt or (self._phi_t is None and self._phi_lazy is None):  # (no rules: no law step)
             return
         n = k - self._k0 + 1
-        phi = self._phi if self._phi.shape[0] == n else self._phi[:n]  # (the same view either way)
         rows = self._R_rows
         pn = self._phi_np if rows is not None else None
         cases = None
@@ -684,6 +730,8 @@ class _AdaptiveNetworkController(Controller):
             Rn = np.array(rows, dtype=np.float64)
             G = _block_product("ji,jk->ik", pn if pn.shape[0] == n else pn[:n], Rn)  # (Phi^T R)
             if G is None:  # (a zero entry: torch's product, for its sign of zero)
+                phi = self._phi
+                phi = phi if phi.shape[0] == n else phi[:n]
                 G = (phi.t() @ torch.from_numpy(Rn)).numpy()
             buf = self._rate_buf  # (a torch-allocated buffer kept from block to block, as empty_like gives)
             if buf is None or buf[1].shape != G.shape:
@@ -693,6 +741,8 @@ class _AdaptiveNetworkController(Controller):
             np.multiply(self.kappa / n, G, out=rate)
             cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
         else:
+            phi = self._phi
+            phi = phi if phi.shape[0] == n else phi[:n]  # (the same view either way)
             if rows is not None:  # the float path filled the block's rows
                 rows = rows if len(rows) == n else rows[:n]
                 if phi.is_cpu and phi.dtype == torch.float64:  # (the values and layout of torch.tensor's)

@@ -794,7 +794,7 @@ class TwoLinkArm(CompanionSystem):
             view[0] = view[1] = q2
             ct.cos_()
             st.sin_()
-            c, s = buf.tolist()
+            c, s = view.tolist()  # (through the NumPy view of the same memory: no torch call)
             g = a3 * c + a4 * s  # mass_matrix
             m12 = a2 + g
             m11 = a1 + 2.0 * g
