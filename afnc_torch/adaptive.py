@@ -510,9 +510,9 @@ class AdaptiveLaw(Optimizer):
     @_no_grad
     def _reset(self, p: Tensor, margin: float) -> None:
         st = self.state[p]
-        w = p.detach()
-        if self._reset_numpy(st, p, w, margin):
+        if self._reset_numpy(st, p, margin):
             return
+        w = p.detach()
         st["w0"] = w.clone()
         # (the kernel of Tensor.norm(dim=0), without torch.functional.norm's Python dispatch; times a margin
         # of 1 is the norm itself, bit for bit)
@@ -525,25 +525,27 @@ class AdaptiveLaw(Optimizer):
         if "case_counts" not in st:
             st["case_counts"] = torch.zeros(4, p.shape[-1], dtype=torch.long, device=p.device)
 
-    def _reset_numpy(self, st: dict, p: Tensor, w: Tensor, margin: float) -> bool:
+    def _reset_numpy(self, st: dict, p: Tensor, margin: float) -> bool:
         """:meth:`_reset` for a float64 CPU weight (u, p, s) with s >= 2 columns and fewer than 32768
         values (once per control block in the closed loop): W(0) copied into the state's own ``w0``
         when it has the weight's shape (a new tensor otherwise), the radii ``margin * ||w_i||`` from the
         column sums of squares in NumPy (``np.einsum("ns,ns->s")``: the same sums, row by row for each
         column, as torch's ``vector_norm(W, 2, 0)`` computes them on a reduction over the outer dimension;
         tests/test_loop_fast_paths.py checks them bit for bit), the bound's floats kept for
-        :meth:`_step_block_numpy`. Returns False (nothing done) where it does not apply."""
-        if not (w.is_cpu and w.dtype == torch.float64 and w.ndim == 3 and w.shape[-1] >= 2
-                and w.numel() < 32768 and w.is_contiguous()) or "case_counts" not in st or "step" not in st:
+        :meth:`_step_block_numpy`. Returns False (nothing done) where it does not apply. (``p`` itself is
+        read, not a detached alias: the same dtype, layout and memory, one tensor fewer a block.)"""
+        if not (p.is_cpu and p.dtype == torch.float64 and p.ndim == 3 and p.shape[-1] >= 2
+                and p.numel() < 32768 and p.is_contiguous()) or "case_counts" not in st or "step" not in st:
             return False
-        s = w.shape[-1]
+        s = p.shape[-1]
         old = st.get("w0")
         cache = getattr(self, "_w0_views", None)
-        if (cache is not None and old is cache[0] and cache[2] is p and old.shape == w.shape
-                and old.data_ptr() == cache[1] and w.data_ptr() == cache[3]):
+        if (cache is not None and old is cache[0] and cache[2] is p and old.shape == p.shape
+                and old.data_ptr() == cache[1] and p.data_ptr() == cache[3]):
             w0v, wv = cache[4], cache[5]
             np.copyto(w0v, wv)  # (W(0) into its own storage: the same values as a clone)
         else:
+            w = p.detach()
             wv = w.view(-1, s).numpy()
             if (isinstance(old, Tensor) and old.shape == w.shape and old.dtype == w.dtype and old.is_cpu
                     and old.is_contiguous() and old.data_ptr() != w.data_ptr()):

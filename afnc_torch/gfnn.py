@@ -563,10 +563,10 @@ class GFNN(nn.Module):
             raise ValueError(f"copy_from: (r, s, order, normalize) {theirs} does not match {mine}")
         mine_c = self._parameters["centers"]
         old_u = mine_c.shape[0]
-        dtype, device = mine_c.dtype, mine_c.device
 
         def copy(t: Tensor) -> Tensor:  # (a clone where nothing converts: the same values, less overhead)
             t = t.detach()
+            dtype, device = mine_c.dtype, mine_c.device  # (read here: only a copy needs them)
             return t.clone() if t.dtype == dtype and t.device == device else t.to(dtype=dtype, device=device)
 
         op, ob = other._parameters, other._buffers
@@ -608,9 +608,9 @@ class GFNN(nn.Module):
 
     def _same_premises(self, other: GFNN, other_widths: Tensor) -> bool:
         """Whether this network's centres, widths, log widths and input scaling equal ``other``'s bit for
-        bit, so that copying them would change nothing: both sides hold the tensors (same objects, storage
-        and version) and the bytes that the last :meth:`copy_from` from ``other`` left (the bytes are
-        compared too, through NumPy views kept from then: an edit through ``.data`` bumps no version).
+        bit, so that copying them would change nothing: both sides hold the tensors (same objects and
+        storage) with the bytes that the last :meth:`copy_from` from ``other`` left (compared through NumPy
+        views kept from then: any edit, in place, through ``.data`` or by a new storage, is seen).
         Only for CPU tensors of one float dtype (else False: the copy is made)."""
         memo = self.__dict__.get("_copy_memo")
         if memo is None or memo[0]() is not other:
@@ -619,8 +619,10 @@ class GFNN(nn.Module):
         mine = (mp["centers"], self._sync_widths(), mp["log_widths"], mb["input_offset"], mb["input_scale"])
         theirs = (op["centers"], other_widths, op["log_widths"], ob["input_offset"], ob["input_scale"])
         for (a, av, ak, b, bv, bk, data), x, y in zip(memo[1], mine, theirs):
-            if (x is not a or y is not b or (x._version, x.data_ptr()) != ak
-                    or (y._version, y.data_ptr()) != bk or av.tobytes() != data or bv.tobytes() != data):
+            # (no version compare: the bytes are compared, and an in-place write of the same bytes leaves
+            # the same values; caches keyed on a version see its bump themselves)
+            if (x is not a or y is not b or x.data_ptr() != ak or y.data_ptr() != bk
+                    or av.tobytes() != data or bv.tobytes() != data):
                 return False
         return True
 
@@ -642,7 +644,7 @@ class GFNN(nn.Module):
             if yv.tobytes() != data:  # (cannot happen after a copy; safe side)
                 self.__dict__.pop("_copy_memo", None)
                 return
-            entries.append((x, xv, (x._version, x.data_ptr()), y, yv, (y._version, y.data_ptr()), data))
+            entries.append((x, xv, x.data_ptr(), y, yv, y.data_ptr(), data))
         self.__dict__["_copy_memo"] = (weakref.ref(other), entries)
 
     # ------------------------------------------------------------------ optimisers

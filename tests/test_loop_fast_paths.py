@@ -688,7 +688,7 @@ def test_law_reset_in_numpy_equals_the_torch_norm(s, margin):
         assert law._bound_floats[0] is st["bound"] and law._bound_floats[2] == st["bound"].tolist()
     net = _net(u=3, r=3, s=1, seed=0)  # one column: torch's own reduction (NumPy's sums differ there)
     law = AdaptiveLaw(net, kappa=1.0, PB=torch.ones(4, 1, dtype=F64))
-    assert not law._reset_numpy({"step": 0, "case_counts": None}, net.weight, net.weight.detach(), 1.0)
+    assert not law._reset_numpy({"step": 0, "case_counts": None}, net.weight, 1.0)
 
 
 def test_law_block_step_reads_the_radii_as_edited():
