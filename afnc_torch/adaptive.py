@@ -534,17 +534,21 @@ class AdaptiveLaw(Optimizer):
         tests/test_loop_fast_paths.py checks them bit for bit), the bound's floats kept for
         :meth:`_step_block_numpy`. Returns False (nothing done) where it does not apply. (``p`` itself is
         read, not a detached alias: the same dtype, layout and memory, one tensor fewer a block.)"""
-        if not (p.is_cpu and p.dtype == torch.float64 and p.ndim == 3 and p.shape[-1] >= 2
-                and p.numel() < 32768 and p.is_contiguous()) or "case_counts" not in st or "step" not in st:
-            return False
-        s = p.shape[-1]
         old = st.get("w0")
         cache = getattr(self, "_w0_views", None)
-        if (cache is not None and old is cache[0] and cache[2] is p and old.shape == p.shape
-                and old.data_ptr() == cache[1] and p.data_ptr() == cache[3]):
+        if (cache is not None and old is cache[0] and cache[2] is p and "case_counts" in st and "step" in st
+                and p.data_ptr() == cache[3] and old.data_ptr() == cache[1] and old.shape == p.shape
+                and p.dtype == torch.float64 and p.is_contiguous()):
+            # (the views' weight: the memory and shape that passed the checks below, so the same device,
+            # rank and size; its dtype and layout are checked again)
             w0v, wv = cache[4], cache[5]
             np.copyto(w0v, wv)  # (W(0) into its own storage: the same values as a clone)
         else:
+            if not (p.is_cpu and p.dtype == torch.float64 and p.ndim == 3 and p.shape[-1] >= 2
+                    and p.numel() < 32768 and p.is_contiguous()) or "case_counts" not in st \
+                    or "step" not in st:
+                return False
+            s = p.shape[-1]
             w = p.detach()
             wv = w.view(-1, s).numpy()
             if (isinstance(old, Tensor) and old.shape == w.shape and old.dtype == w.dtype and old.is_cpu

@@ -258,12 +258,12 @@ class GFNN(nn.Module):
         of its data) sets ``widths = exp(log_widths)``; else ``widths`` (the learner writing it, in place
         or by assignment) sets ``log_widths = log(widths)``. Nothing changed: a few integer compares.
         """
-        key = self._widths_key()
         old = self._wsync
-        if len(old) == 6 and key[0] is old[0] and key[3] is old[3] and key[1:3] == old[1:3] \
-                and key[4:6] == old[4:6]:
-            return key[3]
-        raw, buf = key[0], key[3]
+        raw, buf = self._parameters["log_widths"], self._buffers["widths"]
+        if (len(old) == 6 and raw is old[0] and buf is old[3] and raw._version == old[1]
+                and buf._version == old[4] and raw.data_ptr() == old[2] and buf.data_ptr() == old[5]):
+            return buf  # (the key's compares one by one, without building it: this runs a few times a block)
+        key = self._widths_key()
         raw_same = len(old) == 6 and old[0] is raw and old[1:3] == key[1:3]
         with torch.no_grad():
             if not raw_same:

@@ -691,6 +691,24 @@ def test_law_reset_in_numpy_equals_the_torch_norm(s, margin):
     assert not law._reset_numpy({"step": 0, "case_counts": None}, net.weight, 1.0)
 
 
+def test_law_reset_sees_a_weight_transposed_in_its_own_memory():
+    """The reset's cached views are not used when the weight keeps its memory and shape but not its layout
+    (dims 0 and 1 swapped): the radii are the norms of the weight as it now reads (the torch reset)."""
+    net = _net(u=4, r=3, s=2, seed=60)  # weight (4, 4, 2): dims 0 and 1 swap within the same shape
+    law = AdaptiveLaw(net, kappa=1.0, PB=torch.ones(4, 2, dtype=F64))
+    law.reset_bounds()
+    law.reset_bounds()  # (the second reset takes the cached views)
+    p = net.weight
+    ptr = p.data_ptr()
+    with torch.no_grad():
+        p.data = p.data.transpose(0, 1)
+    assert p.shape == (4, 4, 2) and p.data_ptr() == ptr and not p.is_contiguous()
+    law.reset_bounds()
+    ref = torch.linalg.vector_norm(p.detach().flatten(0, 1), 2, 0)
+    assert _same(law.state[p]["bound"], ref)
+    assert _same(law.state[p]["w0"], p.detach())
+
+
 def test_law_block_step_reads_the_radii_as_edited():
     """The block step's cached radii (kept by the reset) give way to an edit of the bound in place or a new
     bound tensor: the same W and cases as ``_step``, which reads the tensor."""
