@@ -209,10 +209,16 @@ def _projected_step_numpy_(W: np.ndarray, bound: list[float], G: np.ndarray, dt:
     tol = max(64 * eps, 8 * gam)
     wn2 = _einsum("ns,ns->s", W, W).tolist()
     wg = _einsum("ns,ns->s", W, G).tolist()
-    b2 = [b * b for b in bound]
-    on = [x >= y * (1 - tol) for x, y in zip(wn2, b2)]
-    outward = [o and g > 0 for o, g in zip(on, wg)]
-    coef = np.array([g / max(x, tiny) if o else 0.0 for g, x, o in zip(wg, wn2, outward)], dtype=W.dtype)
+    b2, on, outward, coef = [], [], [], []
+    for b, x, g in zip(bound, wn2, wg):  # (the columns' tests of _projected_step_numpy in one loop)
+        y = b * b
+        o = x >= y * (1 - tol)
+        w = o and g > 0
+        b2.append(y)
+        on.append(o)
+        outward.append(w)
+        coef.append(g / max(x, tiny) if w else 0.0)
+    coef = np.array(coef, dtype=W.dtype)
     np.multiply(coef, W, out=buf)  # W + dt (G - coef W)
     np.subtract(G, buf, out=buf)
     np.multiply(dt, buf, out=buf)
@@ -507,8 +513,8 @@ class AdaptiveLaw(Optimizer):
                     return g
         raise ValueError("tensor is not a parameter of this AdaptiveLaw")  # pragma: no cover
 
-    @_no_grad
     def _reset(self, p: Tensor, margin: float) -> None:
+        # (no no_grad of its own: its callers, _on_resize and reset_bounds, run under it)
         st = self.state[p]
         if self._reset_numpy(st, p, margin):
             return

@@ -1126,9 +1126,9 @@ class AFNC(_AdaptiveNetworkController):
         self._prev_tau: Tensor | None = None
         self._last_record = None
 
-    @_no_grad
     def _sync_policy(self) -> None:
-        """W(0) := the learner's estimate (structure and weights); the law records its radii."""
+        """W(0) := the learner's estimate (structure and weights); the law records its radii. (No no_grad
+        of its own: copy_from and reset_bounds, its tensor work, run under it.)"""
         law = self.law
         resets = getattr(law, "load_resets", None)
         mods = self._modules  # (direct access: Module.__getattr__ is slow once per block)
@@ -1328,9 +1328,8 @@ class AFNC(_AdaptiveNetworkController):
         self.learner_cases[rec.case] = self.learner_cases.get(rec.case, 0) + 1
         policy = self.config.w0_policy
         mods = self._modules
-        u_policy = mods["policy"]._parameters["centers"].shape[0]
-        if policy == "every_sample" or rec.structure_changed or u_policy != mods["model"]._parameters[
-                "centers"].shape[0]:
+        if policy == "every_sample" or rec.structure_changed or mods["policy"]._parameters[
+                "centers"].shape[0] != mods["model"]._parameters["centers"].shape[0]:
             self._sync_policy()
             self.__dict__["syncs"] += 1
 
