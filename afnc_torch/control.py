@@ -583,12 +583,13 @@ class _AdaptiveNetworkController(Controller):
         net = self._modules["policy"]
         b = net._buffers  # (direct access: Module.__getattr__ is slow once per block)
         t0, t1, t2, t3 = net._parameters["centers"], net._sync_widths(), b["input_offset"], b["input_scale"]
-        key = (t0, t1, t2, t3, t0._version, t1._version, t2._version, t3._version)
         old = self._phi_key
         c = self._phi_cache
         if (c is None or k < self._phi_c0 or k + n > self._phi_c0 + c.shape[0] or len(old) != 8
                 or not (t0 is old[0] and t1 is old[1] and t2 is old[2] and t3 is old[3])
-                or key[4:] != old[4:]):
+                or t0._version != old[4] or t1._version != old[5] or t2._version != old[6]
+                or t3._version != old[7]):
+            key = (t0, t1, t2, t3, t0._version, t1._version, t2._version, t3._version)
             chunk = self.regressor_chunk
             if chunk * t0.shape[0] >= _MATMUL_PAIRS:
                 chunk = max(self.regressor_chunk_small, (_MATMUL_PAIRS - 1) // t0.shape[0])
