@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from .gfnn import _MATMUL_PAIRS, GFNN, ResizeEvent, _regressor, _regressor_cpu
-from .linalg import ERR_METHODS, LSTSQ, _err_cholesky_of, rls_grow, rls_shrink, rls_update_
+from .linalg import ERR_METHODS, LSTSQ, _err_cholesky_of, _RLSWork, rls_grow, rls_shrink, rls_update_
 
 __all__ = [
     "CASES",
@@ -373,6 +373,43 @@ class _Arrays(NamedTuple):
     terms: Any  # buffer [1, x_1..x_r]
 
 
+class _Fast:
+    """Buffers of the learner's common path (recursive mode, NumPy views on the CPU, first-order and
+    unnormalised consequents) for one :class:`_Arrays` (one structure and one set of tensors): the
+    temporaries of :meth:`GFNNLearner._evaluate` and of the RLS step written into them (``out=``), in the
+    layout NumPy allocates (C-contiguous), so the same ufuncs and reductions give the same bits.
+
+    Shapes: u rules, r inputs, p = r + 1 terms, s outputs; ``Phi`` (u*p,) is a flat view of ``Phi2``
+    (u, p); ``xn`` (r,) is a view of ``terms`` (p,) = [1, xn]."""
+
+    __slots__ = ("A", "terms", "xn", "D", "md2", "neg", "phi", "Phi2", "Phi", "res", "rls")
+
+    def __init__(self, A: _Arrays, u: int, r: int, s: int) -> None:
+        dt = A.C.dtype
+        self.A = A
+        self.terms = np.ones(r + 1, dtype=dt)
+        self.xn = self.terms[1:]
+        self.D = np.empty((u, r), dtype=dt)
+        self.md2 = np.empty(u, dtype=dt)
+        self.neg = np.empty(u, dtype=dt)
+        self.phi = np.empty(u, dtype=dt)
+        self.Phi2 = np.empty((u, r + 1), dtype=dt)
+        self.Phi = self.Phi2.reshape(-1)
+        self.res = np.empty(s, dtype=dt)
+        self.rls = _RLSWork(u * (r + 1), s, dt)
+
+    def evaluate(self, x, A: _Arrays):
+        """md_j^2 (u,) and Phi (u*p,) of one raw sample x (r,): :meth:`GFNNLearner._evaluate` (order 1,
+        unnormalised, NumPy) in these buffers, the same operations in the same order."""
+        xn, D, md2 = self.xn, self.D, self.md2
+        np.divide(np.subtract(x, A.off, out=xn), A.sc, out=xn)  # xn = (x - off) / sc, into terms[1:]
+        np.divide(np.subtract(xn, A.C, out=D), A.S, out=D)  # d = (xn - C) / S
+        np.add.reduce(np.multiply(D, D, out=D), axis=1, out=md2)  # (d * d).sum(1)
+        np.exp(np.negative(md2, out=self.neg), out=self.phi)  # exp(-md2)
+        np.multiply.outer(self.phi, self.terms, out=self.Phi2)
+        return md2, self.Phi
+
+
 class GFNNLearner:
     """Online structure and parameter learning of a :class:`GFNN` (spec section 2).
 
@@ -411,6 +448,8 @@ class GFNNLearner:
         self._pos = 0  # recursive: next ring slot
         self.P: Tensor | None = None
         self._arrays_cache: _Arrays | None = None
+        self._fast_cache: _Fast | None = None  # the common path's buffers, for the _Arrays they name
+        self._d_cache: tuple | None = None  # (eps_min, eps_max, d_max, d_min): see _thresholds_now
         self._phi_window: tuple | None = None  # (key, seen, Phi, premises): see _window_regressor
         self._use_numpy = True  # the CPU fast path; tests switch it off to compare with the torch path
         # the structure edits' NumPy steps (the ERR's [H T] buffer, the refit's and the width edit's
@@ -893,9 +932,11 @@ class GFNNLearner:
             self.P = P
         m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
 
-    def _fit_recursive(self, xa, ta, Phi, A: _Arrays | None, error=None) -> None:
+    def _fit_recursive(self, xa, ta, Phi, A: _Arrays | None, error=None,
+                       work: _RLSWork | None = None) -> None:
         """One RLS step on sample (xa, ta); Phi its regressor (None: computed here), ``error`` the a-priori
-        error ``ta - Phi @ W`` computed from that Phi and the current W (or None)."""
+        error ``ta - Phi @ W`` computed from that Phi and the current W (or None); ``work`` the buffers of
+        the NumPy step (or None)."""
         if Phi is None:
             error = None
             A = self._arrays()
@@ -904,7 +945,9 @@ class GFNNLearner:
             _, Phi = self._evaluate(xa, A)
         cfg = self.config
         tmax = cfg.rls_trace_max if cfg.rls_trace_max is not None else cfg.rls_p0 * Phi.shape[0]
-        rls_update_(A.W, A.P, Phi, ta, cfg.forgetting, tmax, error=error)
+        if work is not None and not work.fits(A.W, A.P):
+            work = None
+        rls_update_(A.W, A.P, Phi, ta, cfg.forgetting, tmax, error=error, work=work)
 
     def observe(self, x: Any, t: Any) -> StepRecord:
         """Learn from one sample (spec §2.1-2.6) and return what happened.
@@ -919,8 +962,10 @@ class GFNNLearner:
             ValueError: NaN, inf or a wrong shape in x or t; no input range known; "three_phase" without
                 n_samples. Nothing is changed then.
         """
-        x = self._as_sample(x, self.model.in_features, "x")
-        t = self._as_sample(t, self.model.out_features, "t")
+        fast = self._fast_sample(x, t)
+        if fast is None:
+            x = self._as_sample(x, self.model.in_features, "x")
+            t = self._as_sample(t, self.model.out_features, "t")
         if self.input_min is None:
             raise ValueError("the learner needs input_range (config) before observe(); fit() takes it "
                              "from its data")
@@ -928,14 +973,55 @@ class GFNNLearner:
             raise ValueError('schedule "three_phase" needs n_samples (fit() takes it from the data)')
         if torch.is_grad_enabled():  # the algorithm uses no autograd (the premises are Parameters)
             with torch.no_grad():
-                return self._observe(x, t)
-        return self._observe(x, t)
+                return self._observe(x, t, fast)
+        return self._observe(x, t, fast)
 
-    def _observe(self, x: Tensor, t: Tensor) -> StepRecord:
+    def _fast_sample(self, x: Any, t: Any) -> tuple[list[float], list[float]] | None:
+        """x and t as lists of floats where both are CPU tensors of the network's (float) dtype, without
+        grad, of shapes (r,) and (s,), and finite (what :meth:`_as_sample` checks, in fewer calls; the
+        sample is then x and t themselves, as :meth:`_as_sample` returns them); else None (the general
+        path, which raises the errors)."""
+        if not (isinstance(x, Tensor) and isinstance(t, Tensor)):
+            return None
+        m = self.model
+        c = m._parameters["centers"]
+        dt = c.dtype
+        if (x.dtype is not dt or t.dtype is not dt or not (x.is_cpu and t.is_cpu and c.is_cpu)
+                or x.requires_grad or t.requires_grad or (dt is not torch.float64 and dt is not torch.float32)
+                or x.shape != (m.in_features,) or t.shape != (m.out_features,)):
+            return None
+        xl, tl = x.tolist(), t.tolist()
+        isfinite = math.isfinite
+        if not (all(map(isfinite, xl)) and all(map(isfinite, tl))):
+            return None
+        return xl, tl
+
+    def _thresholds_now(self, k: int) -> tuple[float, float, float]:
+        """:meth:`thresholds` (k), the "exponential" schedule inline with d_max and d_min kept while ε_min
+        and ε_max stay (the same floats: the same expressions on the same values)."""
+        cfg = self.config
+        if cfg.schedule != "exponential" or SCHEDULES["exponential"] is not _exponential:
+            return self.thresholds(k)
+        e1, e2 = cfg.eps_min, cfg.eps_max
+        d = self._d_cache
+        if d is None or d[0] != e1 or d[1] != e2:
+            d = self._d_cache = (e1, e2, cfg.d_max, cfg.d_min)
+        return max(cfg.e_max * cfg.beta**k, cfg.e_min), max(d[2] * cfg.gamma**k, d[3]), cfg.k_w
+
+    def _fast_buffers(self, A: _Arrays) -> _Fast:
+        """The :class:`_Fast` buffers of A (made once per A: after each structure edit)."""
+        F = self._fast_cache
+        if F is None or F.A is not A:
+            m = self.model
+            F = self._fast_cache = _Fast(A, A.C.shape[0], m.in_features, m.out_features)
+        return F
+
+    def _observe(self, x: Tensor, t: Tensor, fast: tuple | None = None) -> StepRecord:
+        """One sample (validated); ``fast`` the lists of :meth:`_fast_sample` (or None)."""
         self._sync()
         cfg, m = self.config, self.model
         k = self.num_seen + 1
-        k_e, k_d, k_w = self.thresholds(k)
+        k_e, k_d, k_w = self._thresholds_now(k)
         if m._parameters["centers"].shape[0] == 0:
             err = float(t.square().mean().sqrt())
             self.num_seen = k
@@ -944,16 +1030,29 @@ class GFNNLearner:
             return StepRecord(k, "first", err, math.inf, -1, k_e, k_d, k_w, m.num_rules, added=1)
         self.num_seen = k
         A = self._arrays()
-        fast = A.xp is np
-        xa, ta = (x.numpy(), t.numpy()) if fast else (x, t)
-        if fast and cfg.consequents == "recursive":
-            self._store(xa, ta, A)
+        F = None
+        if (fast is not None and A.xp is np and cfg.consequents == "recursive" and m.order == 1
+                and not m.normalize and A.Xw.dtype == A.C.dtype):
+            # the common path: the sample written from its floats straight into its window row (the same
+            # values as _store's copy), evaluated and fitted in the buffers of F (the same bits)
+            F = self._fast_buffers(A)
+            pos = self._pos
+            xa, ta = A.Xw[pos], A.Tw[pos]
+            xa[:], ta[:] = fast
+            self._pos = (pos + 1) % cfg.window
+            self._count = min(self._count + 1, cfg.window)
+            md2, Phi = F.evaluate(xa, A)
         else:
-            self._store(x, t)
-        md2, Phi = self._evaluate(xa, A)
+            npath = A.xp is np
+            xa, ta = (x.numpy(), t.numpy()) if npath else (x, t)
+            if npath and cfg.consequents == "recursive":
+                self._store(xa, ta, A)
+            else:
+                self._store(x, t)
+            md2, Phi = self._evaluate(xa, A)
         J = int(md2.argmin())
         md_min = math.sqrt(float(md2[J]))
-        res = ta - Phi @ A.W
+        res = ta - Phi @ A.W if F is None else np.subtract(ta, Phi @ A.W, out=F.res)
         e = math.sqrt(float(res @ res) / m.out_features)
         far, big = md_min > k_d, e > k_e
         added = removed = 0
@@ -989,7 +1088,8 @@ class GFNNLearner:
         elif cfg.rls_refit and (added or removed or reshaped):
             self._refit_window()
         else:  # (Phi not None: no edit since res = ta - Phi @ W, the step's a-priori error)
-            self._fit_recursive(xa, ta, Phi, A, res if Phi is not None else None)
+            self._fit_recursive(xa, ta, Phi, A, res if Phi is not None else None,
+                                None if F is None or Phi is None else F.rls)
         u = m._parameters["centers"].shape[0]  # (direct access: Module.__getattr__ is slow per sample)
         return StepRecord(k, case, e, md_min, J, k_e, k_d, k_w, u, added, removed, reshaped, budget_full)
 

@@ -360,7 +360,7 @@ ERR_METHODS: dict[str, Callable[..., Tensor]] = {
 }
 
 
-def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, *, error=None):
+def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, *, error=None, work=None):
     """One recursive least-squares step with forgetting factor λ, in place.
 
     e = t − Wᵀφ (a-priori error); W ← W + Pφ eᵀ / (λ + φᵀPφ); P ← (P − Pφ φᵀP / (λ + φᵀPφ)) / λ.
@@ -375,10 +375,14 @@ def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, 
         phi: (M,) regressor. t: (s,) target.
         error: optionally the a-priori error ``t - phi @ W`` (s,) as the caller computed it from the same
             arrays (the learner's common path has it): used instead of computing it again.
+        work: NumPy arrays only: an :class:`_RLSWork` for these shapes and dtype (its buffers take the
+            temporaries; the same operations on the same layouts, so the same bits as without it).
 
     Returns:
         e: (s,) the a-priori error.
     """
+    if work is not None:
+        return work.update_(W, P, phi, t, lam, max_trace, error)
     Pf = P @ phi
     denom = lam + float(phi @ Pf)
     e = t - phi @ W if error is None else error
@@ -394,6 +398,60 @@ def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, 
         if max_trace is None or float(P.trace()) / lam <= max_trace:
             P *= 1.0 / lam
     return e
+
+
+class _RLSWork:
+    """Buffers for :func:`rls_update_` on NumPy arrays W (M, s), P (M, M) of one dtype: the step's
+    temporaries written into them (``out=``) instead of new arrays, and P's diagonal view for its trace.
+
+    Every operation is the one :func:`rls_update_` does, on arrays of the layout NumPy would allocate
+    (C-contiguous), so the results are the same bits; only allocations and attribute look-ups go. The
+    matrix-vector products stay the same calls (``P @ phi``, ``phi @ Pf``).
+
+    Args:
+        M: unknowns. s: outputs. dtype: the NumPy dtype of W and P.
+    """
+
+    __slots__ = ("M", "s", "dtype", "er", "MS", "MM", "_P", "_diag")
+
+    def __init__(self, M: int, s: int, dtype) -> None:
+        self.M, self.s, self.dtype = M, s, np.dtype(dtype)
+        self.er = np.empty(s, dtype=self.dtype)
+        self.MS = np.empty((M, s), dtype=self.dtype)
+        self.MM = np.empty((M, M), dtype=self.dtype)
+        self._P = None
+        self._diag = None
+
+    def fits(self, W, P) -> bool:
+        """Whether W, P are NumPy arrays of the shapes and dtype these buffers are for."""
+        return (isinstance(P, np.ndarray) and isinstance(W, np.ndarray) and P.shape == (self.M, self.M)
+                and W.shape == (self.M, self.s) and P.dtype == self.dtype and W.dtype == self.dtype)
+
+    def trace(self, P) -> float:
+        """trace(P) as ``P.trace()`` computes it (the add-reduction of P's diagonal view)."""
+        if self._P is not P:
+            self._P, self._diag = P, np.diagonal(P)
+        return float(np.add.reduce(self._diag))
+
+    def update_(self, W, P, phi, t, lam, max_trace, error):
+        """The NumPy branch of :func:`rls_update_` in these buffers (see there)."""
+        if not self.fits(W, P):
+            raise ValueError(f"_RLSWork is for W ({self.M}, {self.s}), P ({self.M}, {self.M}) of "
+                             f"{self.dtype}")
+        Pf = P @ phi
+        denom = lam + float(phi @ Pf)
+        e = t - phi @ W if error is None else error
+        root = math.sqrt(denom)
+        v = np.divide(Pf, root, out=Pf)
+        np.add(W, np.multiply.outer(v, np.divide(e, root, out=self.er), out=self.MS), out=W)
+        vv = np.multiply.outer(v, v, out=self.MM)
+        # (P column-major, as the refit leaves it: vvᵀ through its transpose, the same array (v_i v_j =
+        # v_j v_i exactly), so that both operands share P's layout and the subtraction runs contiguously)
+        np.subtract(P, vv.T if P.flags.f_contiguous and not P.flags.c_contiguous else vv, out=P)
+        if lam != 1.0:
+            if max_trace is None or self.trace(P) / lam <= max_trace:
+                np.multiply(P, 1.0 / lam, out=P)
+        return e
 
 
 def rls_grow(P: Tensor, num: int, p0: float) -> Tensor:
