@@ -945,8 +945,6 @@ class GFNNLearner:
             _, Phi = self._evaluate(xa, A)
         cfg = self.config
         tmax = cfg.rls_trace_max if cfg.rls_trace_max is not None else cfg.rls_p0 * Phi.shape[0]
-        if work is not None and not work.fits(A.W, A.P):
-            work = None
         rls_update_(A.W, A.P, Phi, ta, cfg.forgetting, tmax, error=error, work=work)
 
     def observe(self, x: Any, t: Any) -> StepRecord:

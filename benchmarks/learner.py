@@ -11,6 +11,13 @@
 3. Batch mode on the DSI reference data (spec §4.1) beside a plain NumPy implementation of the same steps,
    same run: rules, RMSE and time per sample, both least-squares modes.
 4. ``--stream N``: N samples in recursive mode; RSS sampled along the way, peak RSS, NaN check.
+5. ``--baseline DIR`` (another checkout, e.g. /work/base): the learner of the default AFNC closed loop
+   (``afnc reproduce``'s task, 10 s) beside that checkout's, in this process. (a) In the loop: each
+   version's ``observe`` timed inside its own closed-loop run, runs alternated; (b) replay: the loop's
+   1000 ``observe`` inputs (and the weight the law left before each) recorded once and replayed on a
+   fresh learner of each version, alternated; the records and final state must be identical. Times per
+   case (B/D: the common path; C; A), median over samples, median over runs; ``--only closed_loop`` runs
+   this part alone.
 
 Writes benchmarks/results/learner.json. Torch and NumPy run single-threaded (the machine is shared).
 """
@@ -20,6 +27,8 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import importlib
+import importlib.util
 import math
 import os
 import resource
@@ -416,13 +425,130 @@ def bench_long_stream(n: int):
     }
 
 
+# ------------------------------------------------------------------------------ closed loop vs a baseline
+def _load_as(name: str, root: Path):
+    """The afnc_torch package of another checkout, imported as ``name`` (both versions in one process)."""
+    init = root / "afnc_torch" / "__init__.py"
+    if not init.is_file():
+        raise SystemExit(f"{root} holds no afnc_torch package")
+    spec = importlib.util.spec_from_file_location(name, init, submodule_search_locations=[str(init.parent)])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _loop_run(pkg: str, record: bool = False):
+    """One closed-loop run of the paper's task (10 s) with the learner's ``observe`` timed (and its inputs
+    recorded: x, t, the weight before the call, the record)."""
+    exp = importlib.import_module(f"{pkg}.experiment")
+    sim = importlib.import_module(f"{pkg}.simulate")
+    cfg = exp.apply_override(exp.ReproduceConfig(), "duration=10")
+    plant, traj, ctrl = exp.build(cfg, "afnc")
+    lrn = ctrl.learner
+    orig = lrn.observe
+    times, recs, calls = [], [], []
+    pc = time.perf_counter
+
+    def observe(x, t):
+        w = lrn.model.weight.detach().clone() if record else None
+        a = pc()
+        rec = orig(x, t)
+        times.append(pc() - a)
+        recs.append(rec)
+        if record:
+            calls.append((x.clone(), t.clone(), w))
+        return rec
+
+    lrn.observe = observe
+    sim.simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+    return lrn.config, times, recs, calls
+
+
+def _replay(pkg: str, config, calls):
+    """The recorded observe calls on a fresh network and learner of ``pkg``: times, records, learner."""
+    mod = importlib.import_module(pkg)
+    m = mod.GFNN(R, S, dtype=F64)
+    lrn = mod.GFNNLearner(m, mod.GFNNConfig(**dataclasses.asdict(config)))
+    times, recs = [], []
+    pc = time.perf_counter
+    with torch.no_grad():
+        for x, t, w in calls:
+            if m.num_rules and m.weight.shape == w.shape:
+                m.weight.data.copy_(w)  # (what the adaptive law left before this sample in the loop)
+            a = pc()
+            recs.append(lrn.observe(x, t))
+            times.append(pc() - a)
+    return times, recs, lrn
+
+
+def _case_stats(times_runs, cases) -> dict:
+    out = {}
+    for name, sel in (("B/D", "BD"), ("C", "C"), ("A", "A")):
+        idx = [i for i, c in enumerate(cases) if c in sel]
+        if not idx:
+            continue
+        med = [statistics.median([ts[i] for i in idx]) * 1e6 for ts in times_runs]
+        mean = [statistics.fmean([ts[i] for i in idx]) * 1e6 for ts in times_runs]
+        out[name] = {"samples": len(idx), "median_us": statistics.median(med), "min_median_us": min(med),
+                     "mean_us": statistics.median(mean)}
+    return out
+
+
+def bench_closed_loop(baseline: Path, runs: int = 6):
+    """Section 5: this checkout's learner beside the baseline's, in the loop and in replay (see the doc)."""
+    _load_as("afnc_lbase", baseline.resolve())
+    versions = {"baseline": "afnc_lbase", "this": "afnc_torch"}
+    loop = {k: [] for k in versions}
+    cases = {}
+    for i in range(runs):
+        for name in versions if i % 2 == 0 else reversed(versions):
+            _, times, recs, _ = _loop_run(versions[name])
+            loop[name].append(times)
+            cases.setdefault(name, [r.case for r in recs])
+    if cases["baseline"] != cases["this"]:
+        raise SystemExit("the two versions' closed loops took different learner cases")
+    config, _, loop_recs, calls = _loop_run("afnc_torch", record=True)
+    rep = {k: [] for k in versions}
+    ref = [dataclasses.astuple(r) for r in loop_recs]
+    final = {}
+    for i in range(runs):
+        for name in versions if i % 2 == 0 else reversed(versions):
+            times, recs, lrn = _replay(versions[name], config, calls)
+            if [dataclasses.astuple(r) for r in recs] != ref:
+                raise SystemExit(f"replay on {name}: records differ from the loop's")
+            rep[name].append(times)
+            final[name] = (lrn.P.clone(), lrn.model.weight.detach().clone(), lrn.model.widths.clone())
+    same_final = all(torch.equal(a, b) for a, b in zip(final["baseline"], final["this"]))
+    if not same_final:
+        raise SystemExit("replay: final learner states differ")
+    rc = [r.case for r in loop_recs]
+    out = {"runs": runs, "cases": case_counts(loop_recs), "records_identical": True,
+           "final_state_identical": same_final}
+    for part, data, cs in (("loop", loop, cases["this"]), ("replay", rep, rc)):
+        out[part] = {name: _case_stats(data[name], cs) for name in versions}
+        out[part]["ratio_BD_median"] = (out[part]["baseline"]["B/D"]["median_us"]
+                                        / out[part]["this"]["B/D"]["median_us"])
+        out[part]["saved_BD_median_us"] = (out[part]["baseline"]["B/D"]["median_us"]
+                                           - out[part]["this"]["B/D"]["median_us"])
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--stream", type=int, default=0, help="also run a recursive stream of this many samples")
     ap.add_argument("--quick", action="store_true", help="smaller sizes (smoke run)")
-    ap.add_argument("--only", choices=("per_sample", "all"), default="all", help="part 1 only (and --stream)")
+    ap.add_argument("--only", choices=("per_sample", "all", "closed_loop"), default="all",
+                    help="part 1 only (and --stream), or part 5 only (needs --baseline)")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another checkout: part 5, its learner beside this one's in the closed loop")
+    ap.add_argument("--runs", type=int, default=6, help="part 5: runs per version (alternated)")
     args = ap.parse_args(argv)
     out = {"torch": torch.__version__, "threads": torch.get_num_threads(), "loadavg_start": os.getloadavg()}
+    if args.only == "closed_loop":
+        if args.baseline is None:
+            ap.error("--only closed_loop needs --baseline")
+        return _closed_loop_main(args, out)
     marks = (1_000, 2_000, 5_000) if args.quick else (1_000, 10_000, 50_000)
     out["per_sample"] = bench_per_sample(marks)
     print(f"\n1. per-sample time, u = {U}, r = {R}, s = {S}, fixed structure (cases B/D)")
@@ -475,8 +601,38 @@ def main(argv=None) -> int:
             f"{s['rss_mb_last']:.1f} MB at the end, peak {s['peak_rss_mb']:.1f} MB, NaN in records: "
             f"{s['nan_in_records']}, state finite: {s['state_finite']}"
         )
+    if args.baseline is not None:
+        _closed_loop_section(args, out)
     out["loadavg_end"] = os.getloadavg()
     path = Path(__file__).resolve().parent / "results" / "learner.json"
+    path.parent.mkdir(exist_ok=True)
+    jsonio.write_json(path, out)
+    print(f"\nwritten {path}; load average {out['loadavg_start']} -> {out['loadavg_end']}")
+    return 0
+
+
+def _closed_loop_section(args, out: dict) -> None:
+    out["closed_loop_vs_baseline"] = c = bench_closed_loop(args.baseline, args.runs)
+    c["baseline_dir"] = str(args.baseline)
+    print(f"\n5. the default AFNC closed loop's learner, this checkout beside {args.baseline} "
+          f"({c['runs']} runs each, alternated; cases {c['cases']})")
+    print(f"{'':8s} {'version':9s} {'B/D med us':>10s} {'B/D mean':>9s} {'C med':>8s} {'A med':>8s}")
+    for part in ("loop", "replay"):
+        for name in ("baseline", "this"):
+            st = c[part][name]
+            print(f"{part:8s} {name:9s} {st['B/D']['median_us']:10.1f} {st['B/D']['mean_us']:9.1f} "
+                  f"{st.get('C', {}).get('median_us', math.nan):8.1f} "
+                  f"{st.get('A', {}).get('median_us', math.nan):8.1f}")
+        print(f"{part:8s} B/D: {c[part]['saved_BD_median_us']:.1f} us per sample saved, ratio base / this "
+              f"{c[part]['ratio_BD_median']:.3f}")
+    print(f"replay: records identical to the loop's and final states identical: {c['records_identical']}, "
+          f"{c['final_state_identical']}")
+
+
+def _closed_loop_main(args, out: dict) -> int:
+    _closed_loop_section(args, out)
+    out["loadavg_end"] = os.getloadavg()
+    path = Path(__file__).resolve().parent / "results" / "learner_closed_loop.json"
     path.parent.mkdir(exist_ok=True)
     jsonio.write_json(path, out)
     print(f"\nwritten {path}; load average {out['loadavg_start']} -> {out['loadavg_end']}")
