@@ -455,6 +455,9 @@ class GFNNLearner:
         # the structure edits' NumPy steps (the ERR's [H T] buffer, the refit's and the width edit's
         # elementwise steps): the same bits as the torch steps; tests switch it off to compare
         self._fast_edits = True
+        # the common path of observe() (recursive mode, CPU): validation from the samples' floats and the
+        # step in preallocated NumPy buffers (the same bits); tests switch it off to compare
+        self._fast_common = True
         if config.consequents == "recursive":
             self._x = torch.zeros(config.window, r, **kw)
             self._t = torch.zeros(config.window, s, **kw)
@@ -932,20 +935,21 @@ class GFNNLearner:
             self.P = P
         m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
 
-    def _fit_recursive(self, xa, ta, Phi, A: _Arrays | None, error=None,
-                       work: _RLSWork | None = None) -> None:
+    def _rls_trace_max(self, M: int) -> float:
+        """The RLS bound on trace(P) for M unknowns: ``rls_trace_max``, or p0 times M."""
+        cfg = self.config
+        return cfg.rls_trace_max if cfg.rls_trace_max is not None else cfg.rls_p0 * M
+
+    def _fit_recursive(self, xa, ta, Phi, A: _Arrays | None, error=None) -> None:
         """One RLS step on sample (xa, ta); Phi its regressor (None: computed here), ``error`` the a-priori
-        error ``ta - Phi @ W`` computed from that Phi and the current W (or None); ``work`` the buffers of
-        the NumPy step (or None)."""
+        error ``ta - Phi @ W`` computed from that Phi and the current W (or None)."""
         if Phi is None:
             error = None
             A = self._arrays()
             if A.xp is np and isinstance(xa, Tensor):
                 xa, ta = xa.numpy(), ta.numpy()
             _, Phi = self._evaluate(xa, A)
-        cfg = self.config
-        tmax = cfg.rls_trace_max if cfg.rls_trace_max is not None else cfg.rls_p0 * Phi.shape[0]
-        rls_update_(A.W, A.P, Phi, ta, cfg.forgetting, tmax, error=error, work=work)
+        rls_update_(A.W, A.P, Phi, ta, self.config.forgetting, self._rls_trace_max(Phi.shape[0]), error=error)
 
     def observe(self, x: Any, t: Any) -> StepRecord:
         """Learn from one sample (spec §2.1-2.6) and return what happened.
@@ -960,7 +964,7 @@ class GFNNLearner:
             ValueError: NaN, inf or a wrong shape in x or t; no input range known; "three_phase" without
                 n_samples. Nothing is changed then.
         """
-        fast = self._fast_sample(x, t)
+        fast = self._fast_sample(x, t) if self._fast_common else None
         if fast is None:
             x = self._as_sample(x, self.model.in_features, "x")
             t = self._as_sample(t, self.model.out_features, "t")
@@ -1006,10 +1010,13 @@ class GFNNLearner:
             d = self._d_cache = (e1, e2, cfg.d_max, cfg.d_min)
         return max(cfg.e_max * cfg.beta**k, cfg.e_min), max(d[2] * cfg.gamma**k, d[3]), cfg.k_w
 
-    def _fast_buffers(self, A: _Arrays) -> _Fast:
-        """The :class:`_Fast` buffers of A (made once per A: after each structure edit)."""
+    def _fast_buffers(self, A: _Arrays) -> _Fast | None:
+        """The :class:`_Fast` buffers of A (made once per A: after each structure edit), or None where A
+        holds tensors (not NumPy views) or the store's dtype is not the network's."""
         F = self._fast_cache
         if F is None or F.A is not A:
+            if A.xp is not np or A.Xw.dtype != A.C.dtype or A.Tw.dtype != A.C.dtype:
+                return None
             m = self.model
             F = self._fast_cache = _Fast(A, A.C.shape[0], m.in_features, m.out_features)
         return F
@@ -1029,11 +1036,13 @@ class GFNNLearner:
         self.num_seen = k
         A = self._arrays()
         F = None
-        if (fast is not None and A.xp is np and cfg.consequents == "recursive" and m.order == 1
-                and not m.normalize and A.Xw.dtype == A.C.dtype):
+        if fast is not None and cfg.consequents == "recursive" and m.order == 1 and not m.normalize:
+            F = self._fast_cache
+            if F is None or F.A is not A:
+                F = self._fast_buffers(A)
+        if F is not None:
             # the common path: the sample written from its floats straight into its window row (the same
             # values as _store's copy), evaluated and fitted in the buffers of F (the same bits)
-            F = self._fast_buffers(A)
             pos = self._pos
             xa, ta = A.Xw[pos], A.Tw[pos]
             xa[:], ta[:] = fast
@@ -1085,9 +1094,10 @@ class GFNNLearner:
             self._fit_batch()
         elif cfg.rls_refit and (added or removed or reshaped):
             self._refit_window()
+        elif F is not None and Phi is not None:  # the common path: _fit_recursive's step in F's buffers
+            F.rls.update_(A.W, A.P, Phi, ta, cfg.forgetting, self._rls_trace_max(Phi.shape[0]), res)
         else:  # (Phi not None: no edit since res = ta - Phi @ W, the step's a-priori error)
-            self._fit_recursive(xa, ta, Phi, A, res if Phi is not None else None,
-                                None if F is None or Phi is None else F.rls)
+            self._fit_recursive(xa, ta, Phi, A, res if Phi is not None else None)
         u = m._parameters["centers"].shape[0]  # (direct access: Module.__getattr__ is slow per sample)
         return StepRecord(k, case, e, md_min, J, k_e, k_d, k_w, u, added, removed, reshaped, budget_full)
 
