@@ -373,6 +373,10 @@ class _Arrays(NamedTuple):
     terms: Any  # buffer [1, x_1..x_r]
 
 
+_add_reduce, _divide, _exp, _multiply, _negative, _subtract = (
+    np.add.reduce, np.divide, np.exp, np.multiply, np.negative, np.subtract)
+
+
 class _Fast:
     """Buffers of the learner's common path (recursive mode, NumPy views on the CPU, first-order and
     unnormalised consequents) for one :class:`_Arrays` (one structure and one set of tensors): the
@@ -382,7 +386,7 @@ class _Fast:
     Shapes: u rules, r inputs, p = r + 1 terms, s outputs; ``Phi`` (u*p,) is a flat view of ``Phi2``
     (u, p); ``xn`` (r,) is a view of ``terms`` (p,) = [1, xn]."""
 
-    __slots__ = ("A", "terms", "xn", "D", "md2", "neg", "phi", "Phi2", "Phi", "res", "rls")
+    __slots__ = ("A", "terms", "xn", "D", "md2", "neg", "phi", "phicol", "Phi2", "Phi", "res", "rls")
 
     def __init__(self, A: _Arrays, u: int, r: int, s: int) -> None:
         dt = A.C.dtype
@@ -393,6 +397,7 @@ class _Fast:
         self.md2 = np.empty(u, dtype=dt)
         self.neg = np.empty(u, dtype=dt)
         self.phi = np.empty(u, dtype=dt)
+        self.phicol = self.phi[:, None]  # (u, 1) view: phi[:, None] * terms is np.multiply.outer(phi, terms)
         self.Phi2 = np.empty((u, r + 1), dtype=dt)
         self.Phi = self.Phi2.reshape(-1)
         self.res = np.empty(s, dtype=dt)
@@ -402,11 +407,12 @@ class _Fast:
         """md_j^2 (u,) and Phi (u*p,) of one raw sample x (r,): :meth:`GFNNLearner._evaluate` (order 1,
         unnormalised, NumPy) in these buffers, the same operations in the same order."""
         xn, D, md2 = self.xn, self.D, self.md2
-        np.divide(np.subtract(x, A.off, out=xn), A.sc, out=xn)  # xn = (x - off) / sc, into terms[1:]
-        np.divide(np.subtract(xn, A.C, out=D), A.S, out=D)  # d = (xn - C) / S
-        np.add.reduce(np.multiply(D, D, out=D), axis=1, out=md2)  # (d * d).sum(1)
-        np.exp(np.negative(md2, out=self.neg), out=self.phi)  # exp(-md2)
-        np.multiply.outer(self.phi, self.terms, out=self.Phi2)
+        # (out= passed by position: the same ufunc calls, without the keyword parsing)
+        _divide(_subtract(x, A.off, xn), A.sc, xn)  # xn = (x - off) / sc, into terms[1:]
+        _divide(_subtract(xn, A.C, D), A.S, D)  # d = (xn - C) / S
+        _add_reduce(_multiply(D, D, D), 1, None, md2)  # (d * d).sum(1)
+        _exp(_negative(md2, self.neg), self.phi)  # exp(-md2)
+        _multiply(self.phicol, self.terms, self.Phi2)  # the outer product phi_j * terms
         return md2, self.Phi
 
 
@@ -1059,7 +1065,7 @@ class GFNNLearner:
             md2, Phi = self._evaluate(xa, A)
         J = int(md2.argmin())
         md_min = math.sqrt(float(md2[J]))
-        res = ta - Phi @ A.W if F is None else np.subtract(ta, Phi @ A.W, out=F.res)
+        res = ta - Phi @ A.W if F is None else _subtract(ta, Phi @ A.W, F.res)
         e = math.sqrt(float(res @ res) / m.out_features)
         far, big = md_min > k_d, e > k_e
         added = removed = 0

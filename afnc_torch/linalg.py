@@ -400,6 +400,9 @@ def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, 
     return e
 
 
+_add, _divide, _multiply, _subtract = np.add, np.divide, np.multiply, np.subtract
+
+
 class _RLSWork:
     """Buffers for :func:`rls_update_` on NumPy arrays W (M, s), P (M, M) of one dtype: the step's
     temporaries written into them (``out=``) instead of new arrays, and P's diagonal view for its trace.
@@ -431,7 +434,7 @@ class _RLSWork:
         """trace(P) as ``P.trace()`` computes it (the add-reduction of P's diagonal view)."""
         if self._P is not P:
             self._P, self._diag = P, np.diagonal(P)
-        return float(np.add.reduce(self._diag))
+        return float(_add.reduce(self._diag))
 
     def update_(self, W, P, phi, t, lam, max_trace, error):
         """The NumPy branch of :func:`rls_update_` in these buffers (see there)."""
@@ -442,15 +445,16 @@ class _RLSWork:
         denom = lam + float(phi @ Pf)
         e = t - phi @ W if error is None else error
         root = math.sqrt(denom)
-        v = np.divide(Pf, root, out=Pf)
-        np.add(W, np.multiply.outer(v, np.divide(e, root, out=self.er), out=self.MS), out=W)
-        vv = np.multiply.outer(v, v, out=self.MM)
+        v = _divide(Pf, root, Pf)  # (out= by position: the same ufunc calls without keyword parsing)
+        vcol = v[:, None]  # (vcol * y is np.multiply.outer(v, y): the same products)
+        _add(W, _multiply(vcol, _divide(e, root, self.er), self.MS), W)
+        vv = _multiply(vcol, v, self.MM)
         # (P column-major, as the refit leaves it: vvᵀ through its transpose, the same array (v_i v_j =
         # v_j v_i exactly), so that both operands share P's layout and the subtraction runs contiguously)
-        np.subtract(P, vv.T if P.flags.f_contiguous and not P.flags.c_contiguous else vv, out=P)
+        _subtract(P, vv.T if P.flags.f_contiguous and not P.flags.c_contiguous else vv, P)
         if lam != 1.0:
             if max_trace is None or self.trace(P) / lam <= max_trace:
-                np.multiply(P, 1.0 / lam, out=P)
+                _multiply(P, 1.0 / lam, P)
         return e
 
 
