@@ -415,15 +415,22 @@ class _RLSWork:
         M: unknowns. s: outputs. dtype: the NumPy dtype of W and P.
     """
 
-    __slots__ = ("M", "s", "dtype", "er", "MS", "MM", "_P", "_diag")
+    __slots__ = ("M", "s", "dtype", "er", "MS", "MM", "_W", "_P", "_diag", "_flip")
 
     def __init__(self, M: int, s: int, dtype) -> None:
         self.M, self.s, self.dtype = M, s, np.dtype(dtype)
         self.er = np.empty(s, dtype=self.dtype)
         self.MS = np.empty((M, s), dtype=self.dtype)
         self.MM = np.empty((M, M), dtype=self.dtype)
-        self._P = None
-        self._diag = None
+        self._W = None  # the W and P last checked (a NumPy array's shape, dtype and layout never change)
+        self._P = None  # (P: that of the views below)
+        self._diag = None  # its diagonal view
+        self._flip = False  # whether it is column-major only (then vvᵀ is used through its transpose)
+
+    def _bind(self, P) -> None:
+        if self._P is not P:
+            self._P, self._diag = P, np.diagonal(P)
+            self._flip = bool(P.flags.f_contiguous and not P.flags.c_contiguous)
 
     def fits(self, W, P) -> bool:
         """Whether W, P are NumPy arrays of the shapes and dtype these buffers are for."""
@@ -432,15 +439,17 @@ class _RLSWork:
 
     def trace(self, P) -> float:
         """trace(P) as ``P.trace()`` computes it (the add-reduction of P's diagonal view)."""
-        if self._P is not P:
-            self._P, self._diag = P, np.diagonal(P)
+        self._bind(P)
         return float(_add.reduce(self._diag))
 
     def update_(self, W, P, phi, t, lam, max_trace, error):
         """The NumPy branch of :func:`rls_update_` in these buffers (see there)."""
-        if not self.fits(W, P):
-            raise ValueError(f"_RLSWork is for W ({self.M}, {self.s}), P ({self.M}, {self.M}) of "
-                             f"{self.dtype}")
+        if W is not self._W or P is not self._P:
+            if not self.fits(W, P):
+                raise ValueError(f"_RLSWork is for W ({self.M}, {self.s}), P ({self.M}, {self.M}) of "
+                                 f"{self.dtype}")
+            self._bind(P)
+            self._W = W
         Pf = P @ phi
         denom = lam + float(phi @ Pf)
         e = t - phi @ W if error is None else error
@@ -451,9 +460,9 @@ class _RLSWork:
         vv = _multiply(vcol, v, self.MM)
         # (P column-major, as the refit leaves it: vvᵀ through its transpose, the same array (v_i v_j =
         # v_j v_i exactly), so that both operands share P's layout and the subtraction runs contiguously)
-        _subtract(P, vv.T if P.flags.f_contiguous and not P.flags.c_contiguous else vv, P)
+        _subtract(P, vv.T if self._flip else vv, P)
         if lam != 1.0:
-            if max_trace is None or self.trace(P) / lam <= max_trace:
+            if max_trace is None or float(_add.reduce(self._diag)) / lam <= max_trace:  # trace(P)
                 _multiply(P, 1.0 / lam, P)
         return e
 
