@@ -407,9 +407,13 @@ class _RLSWork:
     """Buffers for :func:`rls_update_` on NumPy arrays W (M, s), P (M, M) of one dtype: the step's
     temporaries written into them (``out=``) instead of new arrays, and P's diagonal view for its trace.
 
-    Every operation is the one :func:`rls_update_` does, on arrays of the layout NumPy would allocate
-    (C-contiguous), so the results are the same bits; only allocations and attribute look-ups go. The
-    matrix-vector products stay the same calls (``P @ phi``, ``phi @ Pf``).
+    Every operation is the one :func:`rls_update_` does (the outer products as ``v[:, None] * y``, the same
+    products; the trace as ``P.trace()`` reduces the diagonal view), into buffers of the layout NumPy
+    would allocate (C-contiguous), so the results are the same bits; only allocations, keyword parsing
+    and attribute look-ups go. For a column-major P (as the learner's refit leaves it) vvᵀ enters the
+    subtraction through its transpose, the same values (v_i v_j = v_j v_i exactly) in P's layout. The
+    products with BLAS stay the same calls on the same arrays (``P @ phi``, ``phi @ Pf``). Tested against
+    the plain step in ``tests/test_learner_fast_path.py``.
 
     Args:
         M: unknowns. s: outputs. dtype: the NumPy dtype of W and P.
