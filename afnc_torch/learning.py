@@ -1102,6 +1102,9 @@ class GFNNLearner:
             self._refit_window()
         elif F is not None and Phi is not None:  # the common path: _fit_recursive's step in F's buffers
             F.rls.update_(A.W, A.P, Phi, ta, cfg.forgetting, self._rls_trace_max(Phi.shape[0]), res)
+            # (no structure edit in this sample: the rules are A's)
+            return StepRecord(k, case, e, md_min, J, k_e, k_d, k_w, A.C.shape[0], added, removed, reshaped,
+                              budget_full)
         else:  # (Phi not None: no edit since res = ta - Phi @ W, the step's a-priori error)
             self._fit_recursive(xa, ta, Phi, A, res if Phi is not None else None)
         u = m._parameters["centers"].shape[0]  # (direct access: Module.__getattr__ is slow per sample)
