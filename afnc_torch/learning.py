@@ -988,7 +988,7 @@ class GFNNLearner:
         """x and t as lists of floats where both are CPU tensors of the network's (float) dtype, without
         grad, of shapes (r,) and (s,), and finite (what :meth:`_as_sample` checks, in fewer calls; the
         sample is then x and t themselves, as :meth:`_as_sample` returns them); else None (the general
-        path, which raises the errors)."""
+        path, which raises the errors: nothing is changed before)."""
         if not (isinstance(x, Tensor) and isinstance(t, Tensor)):
             return None
         m = self.model
@@ -999,8 +999,10 @@ class GFNNLearner:
                 or x.shape != (m.in_features,) or t.shape != (m.out_features,)):
             return None
         xl, tl = x.tolist(), t.tolist()
-        isfinite = math.isfinite
-        if not (all(map(isfinite, xl)) and all(map(isfinite, tl))):
+        # all finite iff their sum is (a NaN or inf makes the sum NaN or inf); a sum that overflows from
+        # finite values only sends the sample to the general path, whose check is exact
+        s = sum(xl, sum(tl))
+        if s - s != 0.0:
             return None
         return xl, tl
 

@@ -300,3 +300,27 @@ def test_samples_off_the_fast_path_give_the_same_step(variant):
     assert dataclasses.astuple(lrn.observe(xv, tv)) == want
     for a, b in zip(_final(lrn), _final(ref)):
         assert _same(a, b)
+
+
+def test_fast_sample_check_takes_only_finite_samples():
+    """The fast check (the sum of the floats finite) accepts exactly the finite samples it can prove finite;
+    a finite sample whose sum overflows goes to the general path, which learns from it as before."""
+    lrn = _learner_with_rules()
+    x, t = torch.tensor([0.1, 0.2, 0.3], dtype=F64), torch.tensor([0.3, -0.1], dtype=F64)
+    assert lrn._fast_sample(x, t) == (x.tolist(), t.tolist())
+    for bad in (math.nan, math.inf, -math.inf):
+        for i in range(3):
+            xb = x.clone()
+            xb[i] = bad
+            assert lrn._fast_sample(xb, t) is None
+        assert lrn._fast_sample(x, torch.tensor([1.0, bad], dtype=F64)) is None
+    assert lrn._fast_sample(torch.tensor([math.inf, -math.inf, 0.0], dtype=F64), t) is None
+    big = torch.tensor([1e308, 1e308, 0.0], dtype=F64)  # finite, its sum overflows
+    assert lrn._fast_sample(big, t) is None
+    ref = _learner_with_rules()
+    ref._fast_common = False
+    with np.errstate(over="ignore"):  # (md² overflows to inf: the rule is far, as on the general path)
+        a, b = lrn.observe(big, t), ref.observe(big, t)
+    assert dataclasses.astuple(a) == dataclasses.astuple(b)
+    for u, v in zip(_final(lrn), _final(ref)):
+        assert _same(u, v)
