@@ -360,7 +360,7 @@ ERR_METHODS: dict[str, Callable[..., Tensor]] = {
 }
 
 
-def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, *, error=None):
+def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, *, error=None, work=None):
     """One recursive least-squares step with forgetting factor λ, in place.
 
     e = t − Wᵀφ (a-priori error); W ← W + Pφ eᵀ / (λ + φᵀPφ); P ← (P − Pφ φᵀP / (λ + φᵀPφ)) / λ.
@@ -375,10 +375,14 @@ def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, 
         phi: (M,) regressor. t: (s,) target.
         error: optionally the a-priori error ``t - phi @ W`` (s,) as the caller computed it from the same
             arrays (the learner's common path has it): used instead of computing it again.
+        work: NumPy arrays only: an :class:`_RLSWork` for these shapes and dtype (its buffers take the
+            temporaries; the same operations on the same layouts, so the same bits as without it).
 
     Returns:
         e: (s,) the a-priori error.
     """
+    if work is not None:
+        return work.update_(W, P, phi, t, lam, max_trace, error)
     Pf = P @ phi
     denom = lam + float(phi @ Pf)
     e = t - phi @ W if error is None else error
@@ -394,6 +398,77 @@ def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, 
         if max_trace is None or float(P.trace()) / lam <= max_trace:
             P *= 1.0 / lam
     return e
+
+
+_add, _divide, _multiply, _subtract = np.add, np.divide, np.multiply, np.subtract
+
+
+class _RLSWork:
+    """Buffers for :func:`rls_update_` on NumPy arrays W (M, s), P (M, M) of one dtype: the step's
+    temporaries written into them (``out=``) instead of new arrays, and P's diagonal view for its trace.
+
+    Every operation is the one :func:`rls_update_` does (the outer products as ``v[:, None] * y``, the same
+    products; the trace as ``P.trace()`` reduces the diagonal view), into buffers of the layout NumPy
+    would allocate (C-contiguous), so the results are the same bits; only allocations, keyword parsing
+    and attribute look-ups go. For a column-major P (as the learner's refit leaves it) vvᵀ enters the
+    subtraction through its transpose, the same values (v_i v_j = v_j v_i exactly) in P's layout. The
+    products with BLAS stay the same calls on the same arrays (``P @ phi``, ``phi @ Pf``). Tested against
+    the plain step in ``tests/test_learner_fast_path.py``.
+
+    Args:
+        M: unknowns. s: outputs. dtype: the NumPy dtype of W and P.
+    """
+
+    __slots__ = ("M", "s", "dtype", "er", "MS", "MM", "_W", "_P", "_diag", "_flip")
+
+    def __init__(self, M: int, s: int, dtype) -> None:
+        self.M, self.s, self.dtype = M, s, np.dtype(dtype)
+        self.er = np.empty(s, dtype=self.dtype)
+        self.MS = np.empty((M, s), dtype=self.dtype)
+        self.MM = np.empty((M, M), dtype=self.dtype)
+        self._W = None  # the W and P last checked (a NumPy array's shape, dtype and layout never change)
+        self._P = None  # (P: that of the views below)
+        self._diag = None  # its diagonal view
+        self._flip = False  # whether it is column-major only (then vvᵀ is used through its transpose)
+
+    def _bind(self, P) -> None:
+        if self._P is not P:
+            self._P, self._diag = P, np.diagonal(P)
+            self._flip = bool(P.flags.f_contiguous and not P.flags.c_contiguous)
+
+    def fits(self, W, P) -> bool:
+        """Whether W, P are NumPy arrays of the shapes and dtype these buffers are for."""
+        return (isinstance(P, np.ndarray) and isinstance(W, np.ndarray) and P.shape == (self.M, self.M)
+                and W.shape == (self.M, self.s) and P.dtype == self.dtype and W.dtype == self.dtype)
+
+    def trace(self, P) -> float:
+        """trace(P) as ``P.trace()`` computes it (the add-reduction of P's diagonal view)."""
+        self._bind(P)
+        return float(_add.reduce(self._diag))
+
+    def update_(self, W, P, phi, t, lam, max_trace, error):
+        """The NumPy branch of :func:`rls_update_` in these buffers (see there)."""
+        if W is not self._W or P is not self._P:
+            if not self.fits(W, P):
+                raise ValueError(f"_RLSWork is for W ({self.M}, {self.s}), P ({self.M}, {self.M}) of "
+                                 f"{self.dtype}")
+            self._bind(P)
+            self._W = W
+        Pf = P @ phi
+        denom = lam + float(phi @ Pf)
+        e = t - phi @ W if error is None else error
+        root = math.sqrt(denom)
+        v = _divide(Pf, root, Pf)  # (out= by position: the same ufunc calls without keyword parsing)
+        vcol = v[:, None]  # (vcol * y is np.multiply.outer(v, y): the same products)
+        _add(W, _multiply(vcol, _divide(e, root, self.er), self.MS), W)
+        vv = _multiply(vcol, v, self.MM)
+        # (P column-major, as the refit leaves it: vvᵀ through its transpose, the same array (v_i v_j =
+        # v_j v_i exactly), so that both operands share P's layout and the subtraction runs contiguously)
+        _subtract(P, vv.T if self._flip else vv, P)
+        if lam != 1.0:
+            if max_trace is None or float(_add.reduce(self._diag)) / lam <= max_trace:  # trace(P)
+                _multiply(P, 1.0 / lam, P)
+        return e
 
 
 def rls_grow(P: Tensor, num: int, p0: float) -> Tensor:
