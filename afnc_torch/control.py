@@ -1269,7 +1269,6 @@ class AFNC(_AdaptiveNetworkController):
         """One learner sample from z_bar = x (3m,) and the torque t (m,) applied at step k: tensors, or
         (x, or both from :meth:`update_float`) Python floats where only the float nominal model reads x
         (``sample_at="desired"``)."""
-        m = self.m
         tn = None  # the target as a NumPy array on the CPU fast path (float64)
         tl = None  # (and as floats, where computed in floats)
         if self.config.sample_at == "desired":
@@ -1282,6 +1281,14 @@ class AFNC(_AdaptiveNetworkController):
                     nd = self._nominal_d_np = (d, d.numpy(), d.tolist())  # (once a run)
                 if floats and self.prior is None:  # (t + shift) - nom in floats: the same two IEEE operations
                     tl = [a + b - c for a, b, c in zip(t, nd[2][k], nom)]
+                    zv = self._zd_view  # (the desired trajectory's NumPy view, set with the regressor cache)
+                    lrn = self.learner
+                    if (zv is not None and zv[0] is self._zd and zv[1] is not None
+                            and zv[1].dtype == np.float64 and "observe" not in lrn.__dict__
+                            and type(lrn).observe is GFNNLearner.observe):
+                        # the sample as floats through the learner's own observe (a hook on the instance
+                        # gets the tensors below): the values of _zd[k] and the target, without making them
+                        return self._after_sample(lrn.observe(zv[1][k].tolist(), tl), None, tl)
                     tn = np.array(tl, dtype=np.float64)
                 else:
                     if floats:
@@ -1298,6 +1305,12 @@ class AFNC(_AdaptiveNetworkController):
         elif self.prior is not None:  # the learner's target: what the nominal model does not explain
             t = t - self._nominal_row(x)
         rec = self.learner.observe(x, t)  # (the learner's public entry: callers may hook it)
+        self._after_sample(rec, t, tl if tl is not None else (tn.tolist() if tn is not None else None))
+
+    def _after_sample(self, rec, t: Tensor | None, tl: list[float] | None) -> None:
+        """The model gate's averages, the record and the W(0) sync after the learner's sample ``rec``: t the
+        learner's target (m,) as a tensor, or its floats ``tl`` (m = 2: the same mean of two squares)."""
+        m = self.m
         if self.config.model_gate:
             lam = self.learner.config.forgetting
             if rec.structure_changed and self.model.num_rules:
@@ -1312,9 +1325,11 @@ class AFNC(_AdaptiveNetworkController):
                 self._e_zero = float(w @ T.square().mean(1))
             else:
                 e_model = lam * self._e_model + (1.0 - lam) * rec.error ** 2
-                if tn is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
-                    a, b = tn.tolist() if tl is None else tl
+                if tl is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
+                    a, b = tl
                     sq = (a * a + b * b) / 2
+                elif t is None:
+                    sq = float(torch.tensor(tl, dtype=torch.float64).square().mean())
                 else:
                     sq = float(t.square().mean())
                 d = self.__dict__  # (plain attributes written directly, once per sample)

@@ -286,6 +286,12 @@ def _check_range(rng: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
 
 
 # ---------------------------------------------------------------------------------------------- records
+def _tensor_of(values: list[float]) -> Tensor:
+    """A float64 CPU tensor of a list of Python floats (exact: the learner's list samples, see
+    ``GFNNLearner._fast_lists``)."""
+    return torch.tensor(values, dtype=torch.float64)
+
+
 @dataclasses.dataclass
 class StepRecord:
     """What one :meth:`GFNNLearner.observe` call saw and did (never NaN).
@@ -989,6 +995,8 @@ class GFNNLearner:
         grad, of shapes (r,) and (s,), and finite (what :meth:`_as_sample` checks, in fewer calls; the
         sample is then x and t themselves, as :meth:`_as_sample` returns them); else None (the general
         path, which raises the errors: nothing is changed before)."""
+        if type(x) is list and type(t) is list:  # (Python floats: a float64 network's own values)
+            return self._fast_lists(x, t)
         if not (isinstance(x, Tensor) and isinstance(t, Tensor)):
             return None
         m = self.model
@@ -1005,6 +1013,29 @@ class GFNNLearner:
         if s - s != 0.0:
             return None
         return xl, tl
+
+    def _fast_lists(self, x: list, t: list) -> tuple[list[float], list[float]] | None:
+        """:meth:`_fast_sample` for x and t given as lists of Python floats (a caller that computed the
+        sample in floats, as the AFNC's float path does), for a float64 network on the CPU: the same
+        values as the tensors ``torch.tensor(x, dtype=float64)`` would hold (float64 is exact for them),
+        checked for length and finiteness as :meth:`_as_sample` checks them; else None (the general path,
+        which converts them and raises its errors). Only lists of ``float`` (no ints, bools or strings:
+        those take the general path's conversion)."""
+        m = self.model
+        c = m._parameters["centers"]
+        if (c.dtype is not torch.float64 or not c.is_cpu or len(x) != m.in_features
+                or len(t) != m.out_features):
+            return None
+        for v in x:
+            if type(v) is not float:
+                return None
+        for v in t:
+            if type(v) is not float:
+                return None
+        s = sum(x, sum(t))  # (finite iff the sum is, as in _fast_sample; an overflow takes the general path)
+        if s - s != 0.0:
+            return None
+        return x, t
 
     def _thresholds_now(self, k: int) -> tuple[float, float, float]:
         """:meth:`thresholds` (k), the "exponential" schedule inline with d_max and d_min kept while ε_min
@@ -1030,11 +1061,16 @@ class GFNNLearner:
         return F
 
     def _observe(self, x: Tensor, t: Tensor, fast: tuple | None = None) -> StepRecord:
-        """One sample (validated); ``fast`` the lists of :meth:`_fast_sample` (or None)."""
+        """One sample (validated); ``fast`` the lists of :meth:`_fast_sample` (or None). x and t are tensors,
+        or (with ``fast``) the lists themselves: then made tensors (of the same values) where a path
+        needs them."""
         self._sync()
         cfg, m = self.config, self.model
         k = self.num_seen + 1
         k_e, k_d, k_w = self._thresholds_now(k)
+        if type(x) is list and not (m._parameters["centers"].shape[0] and cfg.consequents == "recursive"
+                                    and m.order == 1 and not m.normalize):
+            x, t = _tensor_of(x), _tensor_of(t)  # (a path below that reads tensors)
         if m._parameters["centers"].shape[0] == 0:
             err = float(t.square().mean().sqrt())
             self.num_seen = k
@@ -1058,6 +1094,8 @@ class GFNNLearner:
             self._count = min(self._count + 1, cfg.window)
             md2, Phi = F.evaluate(xa, A)
         else:
+            if type(x) is list:  # (no buffers for this A: the tensors of the same values)
+                x, t = _tensor_of(x), _tensor_of(t)
             npath = A.xp is np
             xa, ta = (x.numpy(), t.numpy()) if npath else (x, t)
             if npath and cfg.consequents == "recursive":
@@ -1077,6 +1115,8 @@ class GFNNLearner:
             if cfg.max_rules is not None and A.C.shape[0] >= cfg.max_rules:
                 budget_full = True
             else:
+                if type(x) is list:  # (the sample's floats: its tensor, the same values)
+                    x = _tensor_of(x)
                 c_new, w_new = self._new_rule((x - m.input_offset) / m.input_scale)
                 dup = (m.centers == c_new).all(1)
                 valid = self._window_valid()

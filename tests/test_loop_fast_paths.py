@@ -874,3 +874,66 @@ def test_block_record_from_values_equals_the_record_from_stats(override):
         assert bool((a.law_case == -1).all()) and a.learner_case == [""] * 120
     else:
         assert bool((a.law_case >= 0).any()) and "D" in a.learner_case
+
+
+def test_learner_samples_as_floats_equal_the_samples_as_tensors():
+    """The AFNC's float path hands the learner its sample as Python floats (the learner's list entry)
+    where the learner's own ``observe`` runs, and as tensors where ``observe`` is hooked on the instance:
+    the whole run is the same bit for bit, and a hook sees tensors, as before."""
+    cfg = apply_override(ReproduceConfig(), "duration=1.5")
+    runs, seen = [], []
+    for hooked in (False, True):
+        plant, traj, ctrl = build(cfg, "afnc")
+        lrn = ctrl.learner
+        if hooked:
+            own = lrn.observe
+
+            def hook(x, t, own=own):
+                seen.append((type(x), type(t)))
+                return own(x, t)
+
+            lrn.observe = hook
+        rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+        runs.append((_record(rec, ctrl), rec.learner_case, dict(ctrl.learner_cases), ctrl._e_model,
+                     ctrl._e_zero, ctrl.learner.num_seen))
+    (a, *ra), (b, *rb) = runs
+    for key in a:
+        assert _same(a[key], b[key]), key
+    assert ra == rb and ra[-1] == 150
+    assert seen and all(kinds == (torch.Tensor, torch.Tensor) for kinds in seen)
+
+
+def test_learner_list_samples_equal_tensor_samples_and_keep_the_checks():
+    """``GFNNLearner.observe`` with lists of floats equals the same samples as float64 tensors bit for bit
+    (every case, structure edits included); lists it cannot take on its fast path (ints, a NaN, a wrong
+    length) go through the general conversion and its errors, with nothing changed."""
+    rng = np.random.default_rng(70)
+    X, T = rng.uniform(-1, 1, size=(400, 3)), rng.normal(size=(400, 2))
+    out = []
+    for as_list in (False, True):
+        net = GFNN(3, 2, dtype=F64)
+        lrn = GFNNLearner(net, GFNNConfig(consequents="recursive", schedule="exponential",
+                                                 input_range=([-1.0] * 3, [1.0] * 3)))
+        recs = []
+        for x, t in zip(X, T):
+            if as_list:
+                recs.append(lrn.observe(x.tolist(), t.tolist()))
+            else:
+                recs.append(lrn.observe(torch.from_numpy(x.copy()), torch.from_numpy(t.copy())))
+        out.append((recs, net.state_dict(), lrn.P.clone()))
+    (ra, sa, pa), (rb, sb, pb) = out
+    assert ra == rb and {r.case for r in ra} >= {"A", "D"}
+    assert all(_same(sa[k], sb[k]) for k in sa if isinstance(sa[k], torch.Tensor)) and _same(pa, pb)
+    net = GFNN(3, 2, dtype=F64)
+    lrn = GFNNLearner(net, GFNNConfig(consequents="recursive", schedule="exponential",
+                                                 input_range=([-1.0] * 3, [1.0] * 3)))
+    assert lrn._fast_lists([0.1, 0.2, 0.3], [1.0, 2.0]) is not None  # (the fast entry takes floats)
+    assert lrn._fast_lists([1, 0, 0], [1.0, 2.0]) is None and lrn._fast_lists([0.1] * 3, [1.0]) is None
+    lrn.observe([0.1, 0.2, 0.3], [1.0, 2.0])
+    lrn.observe([1, 0, 0], [1, 2])  # (ints: the general conversion)
+    before = (lrn.num_seen, net.state_dict()["weight"].clone())
+    for x, t in (([0.1, float("nan"), 0.3], [1.0, 2.0]), ([0.1, 0.2], [1.0, 2.0]),
+                 ([0.1, 0.2, 0.3], [1.0, float("inf")])):
+        with pytest.raises(ValueError):
+            lrn.observe(x, t)
+    assert lrn.num_seen == before[0] == 2 and _same(net.state_dict()["weight"], before[1])
