@@ -218,10 +218,16 @@ def simulate(
 
 
 def _stacked(rows: list, lists: bool, m: int, dtype: torch.dtype) -> Tensor:
-    """The block record's rows (K, m): a stack of (m,) tensors, or of lists of m values (``lists``)."""
+    """The block record's rows (K, m): a stack of (m,) tensors, or (``lists``) of lists of m values in
+    ``dtype`` (rows that came as tensors, from ``stats()``, keep theirs: the others follow it)."""
     if not rows:
         return torch.zeros(0, m, dtype=dtype)
-    return torch.tensor(rows, dtype=dtype) if lists else torch.stack(rows)
+    if not lists:
+        return torch.stack(rows)
+    kept = next((r.dtype for r in rows if isinstance(r, Tensor)), None)
+    if kept is None:
+        return torch.tensor(rows, dtype=dtype)
+    return torch.stack([r if isinstance(r, Tensor) else torch.tensor(r, dtype=kept) for r in rows])
 
 
 def _trial_window_rmse(desired: Tensor, states: Tensor, m: int) -> Tensor:
@@ -284,10 +290,9 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
 
     def record_values(k1: int) -> None:
         v = values()
-        if v is None:  # (a weight the values do not cover: the tensors, converted to the same values)
+        if v is None:  # (a weight the values do not cover: the record of stats(), as record_block keeps it)
             s = controller.stats()
-            v = (s["rules"], s["w_norm"].tolist(), s["bound"].tolist(),
-                 s["law_case"].tolist() if "law_case" in s else None, s.get("learner_case", ""))
+            v = (s["rules"], s["w_norm"], s["bound"], s.get("law_case"), s.get("learner_case", ""))
         block_t.append(k1 * dt)
         rules.append(v[0])
         wn.append(v[1])
