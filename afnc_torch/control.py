@@ -540,6 +540,8 @@ class _AdaptiveNetworkController(Controller):
                     np.minimum(a, lims[2], out=a)
                     np.maximum(a, lims[3], out=a)
                 else:
+                    if not isinstance(ff, Tensor):  # (the NumPy product with a limit NumPy does not take)
+                        ff = torch.from_numpy(ff)
                     ff = torch.maximum(torch.minimum(ff, lim), -lim)
             if a is not None and not isinstance(ff, Tensor):  # (NumPy: a tensor only where one reads _ff)
                 d["_ff_t"], d["_ff_np"] = None, a
@@ -1358,6 +1360,7 @@ class AFNC(_AdaptiveNetworkController):
         return out
 
     def block_values(self) -> tuple | None:
+        """The base's :meth:`block_values` with the learner's case of the block (consumed, as ``stats``)."""
         v = super().block_values()
         if v is None:
             return None
