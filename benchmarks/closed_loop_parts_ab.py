@@ -38,7 +38,9 @@ def _stream(exp, sim) -> list:
     observe = ctrl.learner._observe  # (every entry, observe or the controller's checked one, calls it once)
 
     def record(x, t, *arrays):
-        samples.append((x.clone(), t.clone()))
+        # (tensors, or the Python floats the float path hands the learner: tensors of the same values)
+        samples.append(tuple(v.clone() if isinstance(v, torch.Tensor)
+                             else torch.tensor(v, dtype=torch.float64) for v in (x, t)))
         return observe(x, t, *arrays)
 
     ctrl.learner._observe = record
