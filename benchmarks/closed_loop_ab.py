@@ -25,7 +25,8 @@ from pathlib import Path
 import torch
 
 
-def _load_as(name: str, root: Path):
+def _load_package(name: str, root: Path):
+    """The afnc_torch package of another checkout, imported as ``name`` (both versions in one process)."""
     init = root / "afnc_torch" / "__init__.py"
     if not init.is_file():
         raise SystemExit(f"{root} holds no afnc_torch package")
@@ -33,6 +34,12 @@ def _load_as(name: str, root: Path):
     mod = importlib.util.module_from_spec(spec)
     sys.modules[name] = mod
     spec.loader.exec_module(mod)
+    return mod
+
+
+def _load_as(name: str, root: Path):
+    """:func:`_load_package`'s experiment and simulate modules."""
+    _load_package(name, root)
     return importlib.import_module(f"{name}.experiment"), importlib.import_module(f"{name}.simulate")
 
 

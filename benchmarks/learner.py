@@ -427,15 +427,11 @@ def bench_long_stream(n: int):
 
 # ------------------------------------------------------------------------------ closed loop vs a baseline
 def _load_as(name: str, root: Path):
-    """The afnc_torch package of another checkout, imported as ``name`` (both versions in one process)."""
-    init = root / "afnc_torch" / "__init__.py"
-    if not init.is_file():
-        raise SystemExit(f"{root} holds no afnc_torch package")
-    spec = importlib.util.spec_from_file_location(name, init, submodule_search_locations=[str(init.parent)])
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """The afnc_torch package of another checkout, imported as ``name`` (closed_loop_ab's loader)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from closed_loop_ab import _load_package
+
+    return _load_package(name, root)
 
 
 def _loop_run(pkg: str, record: bool = False):
@@ -603,8 +599,13 @@ def main(argv=None) -> int:
         )
     if args.baseline is not None:
         _closed_loop_section(args, out)
+    return _write(out, "learner.json")
+
+
+def _write(out: dict, name: str) -> int:
+    """``out`` with the end's load average as results/NAME; prints where."""
     out["loadavg_end"] = os.getloadavg()
-    path = Path(__file__).resolve().parent / "results" / "learner.json"
+    path = Path(__file__).resolve().parent / "results" / name
     path.parent.mkdir(exist_ok=True)
     jsonio.write_json(path, out)
     print(f"\nwritten {path}; load average {out['loadavg_start']} -> {out['loadavg_end']}")
@@ -631,12 +632,7 @@ def _closed_loop_section(args, out: dict) -> None:
 
 def _closed_loop_main(args, out: dict) -> int:
     _closed_loop_section(args, out)
-    out["loadavg_end"] = os.getloadavg()
-    path = Path(__file__).resolve().parent / "results" / "learner_closed_loop.json"
-    path.parent.mkdir(exist_ok=True)
-    jsonio.write_json(path, out)
-    print(f"\nwritten {path}; load average {out['loadavg_start']} -> {out['loadavg_end']}")
-    return 0
+    return _write(out, "learner_closed_loop.json")
 
 
 if __name__ == "__main__":
