@@ -465,12 +465,13 @@ def _optimize(settings: TuneSettings, worker: int, map) -> int:
             study.optimize(objective, n_trials=settings.trials, callbacks=[stop, count],
                            gc_after_trial=False, catch=(ValueError, TypeError, _GridDone))
             break
-        except ValueError as exc:
-            # "Cannot tell a COMPLETE/FAIL trial": another worker finished or failed this trial first
-            # (two workers popped one queued trial: SQLite has no row locks; or the heartbeat marked a
-            # starved worker's trial stale and queued its retry). The study holds one result per trial;
-            # this worker goes on with the next.
-            if not str(exc).startswith("Cannot tell a"):
+        except (ValueError, optuna.exceptions.UpdateFinishedTrialError) as exc:
+            # "Cannot tell a COMPLETE/FAIL trial" (optuna's check before it writes) or "Trial#N has already
+            # finished" (the storage's, when the other write lands between the check and this one):
+            # another worker finished or failed this trial first (two workers popped one queued trial:
+            # SQLite has no row locks; or the heartbeat marked a starved worker's trial stale and queued
+            # its retry). The study holds one result per trial; this worker goes on with the next.
+            if isinstance(exc, ValueError) and not str(exc).startswith("Cannot tell a"):
                 raise
     return done
 

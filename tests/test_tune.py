@@ -277,15 +277,52 @@ def test_grid_with_two_workers_runs_each_point_exactly_once(tmp_path):
     s = _settings(tmp_path, space=space, sampler="grid", pruner="none", trials=4,
                   base=_base(1.0).to_dict())
     T.load_or_create_study(s)  # creates the study and queues the grid (what the CLI does first)
-    workers = [threading.Thread(target=T.optimize_worker, args=(s.to_dict(), w)) for w in range(2)]
+    errors = []
+
+    def worker(w):
+        try:
+            T.optimize_worker(s.to_dict(), w)
+        except BaseException as exc:  # (a worker that dies is a failure, not a thread warning)
+            errors.append(exc)
+
+    workers = [threading.Thread(target=worker, args=(w,)) for w in range(2)]
     for w in workers:
         w.start()
     for w in workers:
         w.join()
+    assert errors == []
     trials = optuna.load_study(study_name="s", storage=s.storage).trials
     ran = sorted(t.params["afnc.kappa"] for t in trials if t.state.name == "COMPLETE")
     assert ran == [10, 14, 20, 30]
     assert all(t.state.name in ("COMPLETE", "FAIL") for t in trials)  # FAIL: a worker found the queue empty
+
+
+def test_a_worker_goes_on_when_another_finished_its_trial_first(tmp_path, monkeypatch):
+    """The race of two workers on one queued trial, made to happen: the storage refuses this worker's
+    result because the trial has already finished (optuna's UpdateFinishedTrialError, which a CI run
+    once hit in the two-worker test above); the worker goes on with the next grid point, and every point
+    runs once."""
+    from optuna.storages._rdb.storage import RDBStorage
+
+    space = {"afnc.kappa": {"scale": "categorical", "choices": [10, 14, 20]}}
+    s = _settings(tmp_path, space=space, sampler="grid", pruner="none", trials=3,
+                  base=_base(1.0).to_dict())
+    T.load_or_create_study(s)
+    real = RDBStorage.set_trial_state_values
+    raced = []
+
+    def racing(self, trial_id, state, values=None):
+        done = real(self, trial_id, state, values)
+        if not raced and state == optuna.trial.TrialState.COMPLETE:  # "the other worker" wrote it first
+            raced.append(trial_id)
+            raise optuna.exceptions.UpdateFinishedTrialError(f"Trial#{trial_id} has already finished")
+        return done
+
+    monkeypatch.setattr(RDBStorage, "set_trial_state_values", racing)
+    T.optimize_worker(s.to_dict(), 0)
+    trials = optuna.load_study(study_name="s", storage=s.storage).trials
+    ran = sorted(t.params["afnc.kappa"] for t in trials if t.state.name == "COMPLETE")
+    assert raced and ran == [10, 14, 20]
 
 
 @pytest.mark.slow  # a fresh interpreter importing torch: seconds (CI runs the slow tests too)
