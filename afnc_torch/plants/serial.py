@@ -1,0 +1,809 @@
+"""Any serial arm from its URDF: batched rigid-body dynamics (RNEA, CRBA, forward dynamics) in torch.
+
+    M(q) q'' + C(q, q') q' + g(q) + tau_f(q') = tau - tau_d                     (the arm's equation of motion)
+
+which is eq. (1) of Gao & Er with n = 2, m = dof: F = -M^-1 (C q' + g + tau_f), G = M^-1, D = -M^-1 tau_d
+(as eq. (25) is for the two-link arm). State (B, 2m) = [q, q'], batch first.
+
+The model (:func:`~afnc_torch.plants.urdf.read_serial_chain`): the chain from ``base_link`` to ``tip_link``
+with its revolute, continuous and prismatic joints as the degrees of freedom (axis and origin as written);
+links on fixed joints are merged into their parent body, and the joints off the chain (fingers, a gripper
+jaw) are held at zero with their links merged likewise. The base does not move; ``gravity`` is given in the
+base link's frame.
+
+Algorithms (Featherstone, *Rigid Body Dynamics Algorithms*, 2008), vectorised over the batch: spatial
+vectors as pairs of (B, 3) tensors in each body's frame, rotations (B, 3, 3), body inertias as (mass,
+first moment h = mass * centre, rotational inertia about the body origin), which add when bodies combine.
+
+- ``inverse_dynamics``: the recursive Newton-Euler algorithm (RNEA), gravity as a base acceleration;
+  ``bias(q, q')`` = C q' + g is the RNEA at q'' = 0, ``gravity_torque(q)`` = g(q) at q' = q'' = 0.
+- ``mass_matrix``: the composite-rigid-body algorithm (CRBA), symmetric positive definite.
+- ``acceleration``: forward dynamics q'' = M^-1 (tau - tau_d - C q' - g - tau_f), with a batched Cholesky
+  factorisation of M (``torch.linalg.cholesky_ex`` and ``cholesky_solve``).
+
+Parameters: the URDF's inertias (buffers in ``dtype`` on ``device``), a payload (mass, centre, inertia at a
+named link, shared or one per arm, changed between steps with :meth:`SerialArm.set_parameters`) and joint
+friction tau_f = viscous * q' + coulomb * sign(q') (off by default). Each computation runs in the dtype and
+on the device of its inputs (float32 or float64).
+
+``step`` runs RK4 (default) or any integrator of ``INTEGRATORS``. For one arm in a 1 kHz loop,
+:meth:`SerialArm.float_functions` returns a step on Python floats that delegates each RK4 stage to
+Pinocchio's ABA (``pin.aba``) on a model built from this arm's own placements and inertias (payload
+included) when Pinocchio is installed (``afnc-torch[pinocchio]``); without it ``supports_float_path()``
+is False and ``simulate`` uses the tensor path.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from .base import CompanionSystem, TimeLike, _as_time, _check_finite
+from .urdf import JointLimits, SerialChainModel, read_serial_chain
+
+__all__ = ["SerialArm", "ROBOTS", "robot_path"]
+
+_REPO_ROBOTS = Path(__file__).resolve().parents[2] / "models" / "robots"
+_PACKAGE_ROBOTS = Path(__file__).resolve().parents[1] / "_models" / "robots"
+
+#: the robots shipped in ``models/robots/`` (inertial-only URDFs): name -> (file, base link, tip link)
+ROBOTS: dict[str, tuple[str, str, str]] = {
+    "panda": ("panda.urdf", "panda_link0", "panda_hand_tcp"),
+    "ur5": ("ur5.urdf", "world", "tool0"),
+    "so101": ("so101.urdf", "base_link", "gripper_link"),
+    "two_link": ("../two_link.urdf", "base_link", "end_effector"),
+}
+
+
+def robot_path(name: str) -> Path:
+    """The URDF of a shipped robot (a key of ``ROBOTS``), from the source tree or the installed package."""
+    if name not in ROBOTS:
+        raise ValueError(f"unknown robot {name!r}; shipped robots: {sorted(ROBOTS)}")
+    for folder in (_REPO_ROBOTS, _PACKAGE_ROBOTS):
+        path = (folder / ROBOTS[name][0]).resolve()
+        if path.is_file():
+            return path
+    raise FileNotFoundError(f"the URDF of {name!r} ({ROBOTS[name][0]}) is missing from {_REPO_ROBOTS}")
+
+
+# ---- small batched 3-vector algebra: x (..., 3), R (..., 3, 3) -------------------------------------------
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    return torch.linalg.cross(a, b, dim=-1)
+
+
+def _rot(r: Tensor, x: Tensor) -> Tensor:
+    """R x: (..., 3, 3), (..., 3) -> (..., 3)."""
+    return (r * x.unsqueeze(-2)).sum(-1)
+
+
+def _rot_t(r: Tensor, x: Tensor) -> Tensor:
+    """R^T x: (..., 3, 3), (..., 3) -> (..., 3)."""
+    return (r * x.unsqueeze(-1)).sum(-2)
+
+
+def _dot(a: Tensor, b: Tensor) -> Tensor:
+    return (a * b).sum(-1)
+
+
+class _Params:
+    """The arm's constants in one dtype/device (a cache entry; rebuilt when a parameter changes)."""
+
+    def __init__(self, arm: SerialArm, dtype: torch.dtype, device: torch.device) -> None:
+        def cast(x: Tensor) -> Tensor:
+            return x.to(dtype=dtype, device=device)
+
+        self.prismatic = arm._prismatic
+        self.axis = cast(arm.joint_axes)  # (m, 3)
+        r0 = cast(arm.joint_rotations)  # (m, 3, 3)
+        a = self.axis
+        outer = a.unsqueeze(-1) * a.unsqueeze(-2)
+        skew = torch.zeros_like(r0)
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
+        skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = a[:, 2], -a[:, 1], a[:, 0]
+        eye = torch.eye(3, dtype=dtype, device=device)
+        # Rodrigues: R0 Rot(a, q) = R0 a a^T + cos q R0 (1 - a a^T) + sin q R0 [a]x
+        self.c0, self.c1, self.c2 = r0 @ outer, r0 @ (eye - outer), r0 @ skew
+        self.r0 = r0
+        self.p0 = cast(arm.joint_positions)  # (m, 3)
+        self.r0a = (r0 @ a.unsqueeze(-1)).squeeze(-1)  # prismatic displacement direction in the parent
+        mass, first, inertia = arm._body_inertias()
+        self.mass, self.first, self.inertia = cast(mass), cast(first), cast(inertia)  # (.., m), (.., m, 3)..
+        self.gravity = cast(arm.gravity)
+        self.viscous, self.coulomb = cast(arm.friction_viscous), cast(arm.friction_coulomb)
+        self.friction = bool((arm.friction_viscous != 0).any() or (arm.friction_coulomb != 0).any())
+        self.eye = eye
+
+    def body(self, k: int, batch: int) -> tuple[Tensor, Tensor, Tensor]:
+        """Body k's (mass (B, 1), h (B, 3), I_o (B, 3, 3)) (shared ones broadcast)."""
+        m, h, io = self.mass[..., k], self.first[..., k, :], self.inertia[..., k, :, :]
+        return m.reshape(-1, 1).expand(batch, 1), h.expand(batch, 3), io.expand(batch, 3, 3)
+
+
+class SerialArm(CompanionSystem):
+    """A serial arm built from a URDF: batched rigid-body dynamics (order n = 2, m = dof joints).
+
+    Args:
+        urdf: path of a URDF file, or the URDF text itself (a string starting with ``<``).
+        base_link: the link the arm is mounted on (default: the URDF's root).
+        tip_link: the last link of the chain (default: the only leaf below the base; a tree with several
+            leaves needs it named).
+        dtype, device: of the parameter buffers (computations follow their inputs).
+        gravity: (3,) acceleration of gravity in the base link's frame (default (0, 0, -9.81)).
+        payload: None, or a mapping with ``mass`` (float or (B,)), optional ``com`` ((3,) or (B, 3), in the
+            link's frame, default 0), ``inertia`` (about the centre in the link's axes: (3, 3), (B, 3, 3),
+            or (6,) / (B, 6) as (ixx, iyy, izz, ixy, ixz, iyz); default 0) and ``link`` (a link of the
+            model, default the tip).
+        friction: None, or a mapping with ``viscous`` and/or ``coulomb`` ((m,) or (B, m) each, >= 0):
+            tau_f = viscous * q' + coulomb * sign(q').
+        disturbance: optional model ``tau_d = disturbance(t, state)`` (B, m) used when ``step`` gets no
+            ``tau_d``; D = -M^-1 tau_d.
+        integrator: default integrator, a key of ``INTEGRATORS``.
+
+    Attributes: ``joint_names`` (chain order), ``dof`` (= m), ``joint_types``, ``limits``
+    (:class:`~afnc_torch.plants.urdf.JointLimits`: position lower/upper, velocity, effort, as read),
+    ``base_link``, ``tip_link``, ``locked_joints`` (off the chain, held at zero), ``merged_links``.
+
+    Shapes: q, qd, qdd, tau, tau_d (B, m); state (B, 2m) = [q, qd]; with per-arm payload or friction B
+    must equal ``batch_size``.
+
+    Raises:
+        ValueError: a URDF that does not give a serial arm (see :mod:`~afnc_torch.plants.urdf`), or bad
+            payload, friction or gravity; nothing is built.
+    """
+
+    order = 2
+
+    def __init__(
+        self,
+        urdf: str | os.PathLike,
+        base_link: str | None = None,
+        tip_link: str | None = None,
+        *,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+        gravity=(0.0, 0.0, -9.81),
+        payload: Mapping | None = None,
+        friction: Mapping | None = None,
+        disturbance: Callable | None = None,
+        integrator: str = "rk4",
+    ) -> None:
+        super().__init__(integrator=integrator, disturbance=disturbance)
+        if dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        model = read_serial_chain(urdf, base_link, tip_link)
+        self.model: SerialChainModel = model
+        self.m = model.dof
+        self.urdf = model.source
+        self.joint_names = list(model.joint_names)
+        self.joint_types = list(model.joint_types)
+        self.limits: JointLimits = model.limits
+        self.base_link, self.tip_link = model.base_link, model.tip_link
+        self.locked_joints, self.merged_links = list(model.locked_joints), list(model.merged_links)
+        self._prismatic = [t == "prismatic" for t in model.joint_types]
+        dev = torch.device("cpu") if device is None else torch.device(device)
+        g = torch.as_tensor(gravity, dtype=torch.float64)
+        if g.shape != (3,) or not bool(torch.isfinite(g).all()):
+            raise ValueError(f"gravity must be 3 finite numbers, got {gravity!r}")
+
+        def buf(x) -> Tensor:
+            return torch.as_tensor(x, dtype=torch.float64).to(dtype=dtype, device=dev)
+
+        tensors = {
+            "joint_axes": buf(model.axes), "joint_rotations": buf(model.rotations),
+            "joint_positions": buf(model.positions), "link_mass": buf(model.mass),
+            "link_first_moment": buf(model.first_moment), "link_inertia": buf(model.inertia),
+            "gravity": buf(g),
+        }  # fmt: skip
+        zeros = torch.zeros(self.m, dtype=dtype, device=dev)
+        values = {
+            "payload_mass": torch.zeros((), dtype=dtype, device=dev),
+            "payload_com": torch.zeros(3, dtype=dtype, device=dev),
+            "payload_inertia": torch.zeros(3, 3, dtype=dtype, device=dev),
+            "friction_viscous": zeros,
+            "friction_coulomb": zeros.clone(),
+        }
+        link = self.tip_link
+        if payload is not None:
+            new, link = self._validated_payload(payload, values)
+            values.update(new)
+        if friction is not None:
+            values.update(self._validated_friction(friction, values))
+        self._check_batch(values)
+        for name, value in tensors.items():  # the URDF's model (rebuilt from it, not saved)
+            self.register_buffer(name, value, persistent=False)
+        for name, value in values.items():
+            self.register_buffer(name, value)
+        self.payload_link = link
+        self._cache: dict = {}
+        self._pin = None
+
+    # ---- construction helpers --------------------------------------------------------------------------
+    @classmethod
+    def from_name(cls, name: str, **kwargs) -> SerialArm:
+        """A shipped robot by name (a key of ``ROBOTS``: panda, ur5, so101, two_link) with its base and
+        tip; ``kwargs`` go to the constructor. Reads the URDF shipped with the package (nothing is
+        downloaded)."""
+        _, base, tip = ROBOTS[name] if name in ROBOTS else (None, None, None)
+        path = robot_path(name)
+        return cls(path, kwargs.pop("base_link", base), kwargs.pop("tip_link", tip), **kwargs)
+
+    @property
+    def dof(self) -> int:
+        """m, the number of joints of the chain."""
+        return self.m
+
+    # ---- parameters ------------------------------------------------------------------------------------
+    def _as_param(self, value, name: str, shapes: tuple[tuple[int, ...], ...], like: Tensor) -> Tensor:
+        if isinstance(value, bool) or not isinstance(value, (int, float, list, tuple, Tensor)):
+            raise TypeError(f"{name} must be a number, a sequence or a tensor, got {type(value).__name__}")
+        try:
+            t = torch.as_tensor(value, dtype=like.dtype).detach().to(device=like.device).clone()
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise TypeError(f"{name}: {exc}") from None
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} must be finite")
+        ok = any(t.shape == s or (t.dim() == len(s) + 1 and t.shape[1:] == s) for s in shapes)
+        if not ok:
+            want = " or ".join(f"{s} / (B, {', '.join(map(str, s))})".replace(", )", ")") for s in shapes)
+            raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
+        return t
+
+    def _validated_payload(self, payload, current: dict) -> tuple[dict, str]:
+        if not isinstance(payload, Mapping):
+            raise TypeError(f"payload must be a mapping (mass, com, inertia, link), got {type(payload).__name__}")
+        unknown = set(payload) - {"mass", "com", "inertia", "link"}
+        if unknown:
+            raise ValueError(f"unknown payload field(s) {sorted(unknown)}; use mass, com, inertia, link")
+        if "mass" not in payload:
+            raise ValueError("payload needs a mass")
+        link = payload.get("link", self.tip_link)
+        if link not in self.model.link_frames or self.model.link_frames[link][0] < 0:
+            movable = [k for k, v in self.model.link_frames.items() if v[0] >= 0]
+            raise ValueError(f"payload link {link!r} is not a moving link of the arm; links: {movable}")
+        like = current["payload_mass"]
+        mass = self._as_param(payload["mass"], "payload mass", ((),), like)
+        if not bool((mass >= 0).all()):
+            raise ValueError(f"payload mass must be >= 0, got min {float(mass.min())}")
+        com = self._as_param(payload.get("com", (0.0, 0.0, 0.0)), "payload com", ((3,),), like)
+        inertia = self._as_param(payload.get("inertia", 0.0), "payload inertia", ((), (3, 3), (6,)), like)
+        if inertia.shape[-1:] == (6,):
+            ixx, iyy, izz, ixy, ixz, iyz = inertia.unbind(-1)
+            inertia = torch.stack([torch.stack([ixx, ixy, ixz], -1), torch.stack([ixy, iyy, iyz], -1),
+                                   torch.stack([ixz, iyz, izz], -1)], -2)  # fmt: skip
+        elif inertia.dim() <= 1:
+            inertia = inertia.reshape(-1, 1, 1) * torch.eye(3, dtype=like.dtype, device=like.device)
+            inertia = inertia.squeeze(0) if inertia.shape[0] == 1 else inertia
+        if not bool((inertia == inertia.transpose(-1, -2)).all()):
+            raise ValueError("payload inertia must be symmetric")
+        eig = torch.linalg.eigvalsh(inertia.to(torch.float64))
+        if not bool((eig >= -1e-12 * eig.abs().amax(-1, keepdim=True).clamp_min(1.0)).all()):
+            raise ValueError(f"payload inertia must be positive semi-definite, min eigenvalue {float(eig.min())}")
+        return {"payload_mass": mass, "payload_com": com, "payload_inertia": inertia}, link
+
+    def _validated_friction(self, friction, current: dict) -> dict:
+        if not isinstance(friction, Mapping):
+            raise TypeError(f"friction must be a mapping (viscous, coulomb), got {type(friction).__name__}")
+        unknown = set(friction) - {"viscous", "coulomb"}
+        if unknown:
+            raise ValueError(f"unknown friction field(s) {sorted(unknown)}; use viscous, coulomb")
+        out = {}
+        for key in ("viscous", "coulomb"):
+            if key in friction:
+                t = self._as_param(friction[key], f"friction {key}", ((self.m,),), current["friction_viscous"])
+                if not bool((t >= 0).all()):
+                    raise ValueError(f"friction {key} must be >= 0, got min {float(t.min())}")
+                out[f"friction_{key}"] = t
+        return out
+
+    def _check_batch(self, values: dict) -> None:
+        base_dims = {"payload_mass": 0, "payload_com": 1, "payload_inertia": 2, "friction_viscous": 1,
+                     "friction_coulomb": 1}  # fmt: skip
+        sizes = {k: v.shape[0] for k, v in values.items() if k in base_dims and v.dim() > base_dims[k]}
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"per-arm payload and friction must share one batch size, got {sizes}")
+
+    def set_parameters(self, *, payload=..., friction=..., gravity=...) -> SerialArm:
+        """Replace the payload (a mapping as in the constructor, or None for none), the friction (a
+        mapping; None: off) and/or gravity ((3,)); checked first, so a failed call changes nothing.
+        Changes take effect at the next call (between steps). Returns self."""
+        current = {name: getattr(self, name) for name in
+                   ("payload_mass", "payload_com", "payload_inertia", "friction_viscous", "friction_coulomb")}  # fmt: skip
+        new: dict = {}
+        link = self.payload_link
+        like = self.link_mass
+        if payload is None:
+            new.update(payload_mass=like.new_zeros(()), payload_com=like.new_zeros(3),
+                       payload_inertia=like.new_zeros(3, 3))
+            link = self.tip_link
+        elif payload is not ...:
+            p, link = self._validated_payload(payload, current)
+            new.update(p)
+        if friction is None:
+            new.update(friction_viscous=like.new_zeros(self.m), friction_coulomb=like.new_zeros(self.m))
+        elif friction is not ...:
+            new.update(self._validated_friction(friction, current))
+        g = None
+        if gravity is not ...:
+            g = torch.as_tensor(gravity, dtype=torch.float64)
+            if g.shape != (3,) or not bool(torch.isfinite(g).all()):
+                raise ValueError(f"gravity must be 3 finite numbers, got {gravity!r}")
+        self._check_batch({**current, **new})
+        for name, value in new.items():
+            setattr(self, name, value)
+        if g is not None:
+            self.gravity = g.to(dtype=self.gravity.dtype, device=self.gravity.device)
+        self.payload_link = link
+        self._cache.clear()
+        self._pin = None
+        return self
+
+    @property
+    def batch_size(self) -> int | None:
+        """B of the per-arm payload or friction, or None when all parameters are shared."""
+        for name, base in (("payload_mass", 0), ("payload_com", 1), ("payload_inertia", 2),
+                           ("friction_viscous", 1), ("friction_coulomb", 1)):  # fmt: skip
+            t = getattr(self, name)
+            if t.dim() > base:
+                return t.shape[0]
+        return None
+
+    def _body_inertias(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The bodies' (mass (.., m), first moment (.., m, 3), inertia about the origin (.., m, 3, 3)) with
+        the payload merged in, .. = () or (B,)."""
+        mass, first, inertia = self.link_mass, self.link_first_moment, self.link_inertia
+        pm = self.payload_mass
+        if not bool((pm != 0).any()) and not bool((self.payload_inertia != 0).any()):
+            return mass, first, inertia
+        k, r, p = self.model.link_frames[self.payload_link]
+        r = torch.as_tensor(r, dtype=mass.dtype, device=mass.device)
+        p = torch.as_tensor(p, dtype=mass.dtype, device=mass.device)
+        c = _rot(r, self.payload_com) + p  # (.., 3) in the body frame
+        ic = r @ self.payload_inertia @ r.T
+        pm_ = pm.unsqueeze(-1)
+        eye = torch.eye(3, dtype=mass.dtype, device=mass.device)
+        io = ic + pm_.unsqueeze(-1) * (_dot(c, c)[..., None, None] * eye - c.unsqueeze(-1) * c.unsqueeze(-2))
+        lead = torch.broadcast_shapes(pm.shape, c.shape[:-1], io.shape[:-2])
+        mass = mass.expand(*lead, self.m).clone()
+        first = first.expand(*lead, self.m, 3).clone()
+        inertia = inertia.expand(*lead, self.m, 3, 3).clone()
+        mass[..., k] += pm
+        first[..., k, :] += pm_ * c
+        inertia[..., k, :, :] += io
+        return mass, first, inertia
+
+    def _params(self, like: Tensor, batch: int) -> _Params:
+        key = (like.dtype, like.device)
+        hit = self._cache.get(key)
+        if hit is None:
+            hit = self._cache[key] = _Params(self, like.dtype, like.device)
+        b = self.batch_size
+        if b is not None and b != batch:
+            raise ValueError(f"the arm has per-arm parameters for B = {b} arms, got a batch of {batch}")
+        return hit
+
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):
+        # the payload and friction may change between shared and per-arm shapes: resize before the copy
+        for name in ("payload_mass", "payload_com", "payload_inertia", "friction_viscous", "friction_coulomb"):
+            value = state_dict.get(prefix + name)
+            current = getattr(self, name)
+            if isinstance(value, Tensor) and value.shape != current.shape:
+                setattr(self, name, torch.empty(value.shape, dtype=current.dtype, device=current.device))
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+        self._cache.clear()
+        self._pin = None
+
+    def _apply(self, fn, recurse=True):
+        self._cache.clear()
+        return super()._apply(fn, recurse)
+
+    # ---- input checks ----------------------------------------------------------------------------------
+    def _check_joint(self, name: str, x, like: Tensor | None = None) -> Tensor:
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{name} must be a tensor of shape (B, {self.m}), got {type(x).__name__}")
+        if not x.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor, got {x.dtype}")
+        if x.dim() != 2 or x.shape[1] != self.m:
+            raise ValueError(f"{name} must have shape (B, {self.m}), got {tuple(x.shape)}")
+        if like is not None:
+            if x.shape[0] != like.shape[0]:
+                raise ValueError(f"{name} has batch {x.shape[0]} but q has {like.shape[0]}")
+            if x.dtype != like.dtype:
+                raise TypeError(f"{name} has dtype {x.dtype} but q has {like.dtype}")
+            if x.device != like.device:
+                raise ValueError(f"{name} is on {x.device} but q is on {like.device}")
+        _check_finite(x, name)
+        return x
+
+    # ---- kernels (no checks) ---------------------------------------------------------------------------
+    def _kinematics(self, p: _Params, q: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """Per joint k: (R (B, 3, 3), pos (B, 3)) placing body k in body k-1."""
+        out = []
+        for k in range(self.m):
+            qk = q[:, k, None, None]
+            if self._prismatic[k]:
+                out.append((p.r0[k].expand(q.shape[0], 3, 3), p.p0[k] + p.r0a[k] * q[:, k, None]))
+            else:
+                out.append((p.c0[k] + torch.cos(qk) * p.c1[k] + torch.sin(qk) * p.c2[k], p.p0[k].expand(q.shape[0], 3)))
+        return out
+
+    def _rnea(self, p: _Params, kin, qd: Tensor | None, qdd: Tensor | None, gravity: bool = True) -> Tensor:
+        """Recursive Newton-Euler: tau = M qdd + C qd + g (terms left out for None / gravity=False)."""
+        batch = kin[0][0].shape[0]
+        like = kin[0][0]
+        zero = like.new_zeros(batch, 3)
+        w, v, dw = zero, zero, zero
+        dv = (-p.gravity).expand(batch, 3) if gravity else zero
+        forces = []
+        for k, (r, pos) in enumerate(kin):
+            a = p.axis[k]
+            if k > 0:
+                v = _rot_t(r, v + _cross(w, pos))
+                dv = _rot_t(r, dv + _cross(dw, pos))
+                w, dw = _rot_t(r, w), _rot_t(r, dw)
+            else:  # the base is at rest
+                dv = _rot_t(r, dv)
+            if qd is not None:
+                sq = a * qd[:, k, None]
+                if self._prismatic[k]:
+                    dv = dv + _cross(w, sq)
+                    v = v + sq
+                else:
+                    dv = dv + _cross(v, sq)
+                    dw = dw + _cross(w, sq)
+                    w = w + sq
+            if qdd is not None:
+                sa = a * qdd[:, k, None]
+                if self._prismatic[k]:
+                    dv = dv + sa
+                else:
+                    dw = dw + sa
+            mass, h, io = p.body(k, batch)
+            # f = I a + v x* I v, with I (w, v) = (I_o w + h x v, m v + w x h)
+            n = _rot(io, dw) + _cross(h, dv)
+            f = mass * dv + _cross(dw, h)
+            if qd is not None:
+                nv = _rot(io, w) + _cross(h, v)
+                fv = mass * v + _cross(w, h)
+                n = n + _cross(w, nv) + _cross(v, fv)
+                f = f + _cross(w, fv)
+            forces.append((n, f))
+        tau = [None] * self.m
+        n, f = zero, zero
+        for k in range(self.m - 1, -1, -1):
+            nk, fk = forces[k]
+            if k < self.m - 1:
+                r, pos = kin[k + 1]
+                fp = _rot(r, f)
+                n, f = nk + _rot(r, n) + _cross(pos.expand_as(fp), fp), fk + fp
+            else:
+                n, f = nk, fk
+            tau[k] = _dot(p.axis[k], f if self._prismatic[k] else n)
+        return torch.stack(tau, -1)
+
+    def _crba(self, p: _Params, kin) -> Tensor:
+        """Composite-rigid-body algorithm: M(q) (B, m, m)."""
+        batch = kin[0][0].shape[0]
+        m = self.m
+        entries = [[None] * m for _ in range(m)]
+        cm = ch = ci = None
+        for k in range(m - 1, -1, -1):
+            mass, h, io = p.body(k, batch)
+            if cm is not None:  # add the composite of bodies k+1.. (in body k+1's frame) moved to frame k
+                r, pos = kin[k + 1]
+                pos = pos.expand(batch, 3)
+                h2 = _rot(r, ch)
+                i2 = r @ ci @ r.transpose(-1, -2)
+                ph = _dot(pos, h2)[:, None, None]
+                outer = pos.unsqueeze(-1) * pos.unsqueeze(-2)
+                shift = cm[:, :, None] * (_dot(pos, pos)[:, None, None] * p.eye - outer)
+                cross_terms = (2.0 * ph * p.eye - pos.unsqueeze(-1) * h2.unsqueeze(-2)
+                               - h2.unsqueeze(-1) * pos.unsqueeze(-2))
+                ci = io + i2 + shift + cross_terms
+                ch = h + h2 + cm * pos
+                cm = mass + cm
+            else:
+                cm, ch, ci = mass, h, io
+            a = p.axis[k]
+            if self._prismatic[k]:
+                n, f = _cross(ch, a.expand(batch, 3)), cm * a
+            else:
+                n, f = _rot(ci, a.expand(batch, 3)), _cross(a.expand(batch, 3), ch)
+            entries[k][k] = _dot(a, f if self._prismatic[k] else n)
+            for j in range(k - 1, -1, -1):  # carry the force to the bodies below
+                r, pos = kin[j + 1]
+                f = _rot(r, f)
+                n = _rot(r, n) + _cross(pos.expand_as(f), f)
+                entries[k][j] = entries[j][k] = _dot(p.axis[j], f if self._prismatic[j] else n)
+        return torch.stack([torch.stack(row, -1) for row in entries], -2)
+
+    def _friction(self, p: _Params, qd: Tensor) -> Tensor | None:
+        if not p.friction:
+            return None
+        return p.viscous * qd + p.coulomb * torch.sign(qd)
+
+    def _forward(self, p: _Params, q: Tensor, qd: Tensor, r: Tensor) -> Tensor:
+        """q'' = M^-1 (r - C qd - g - tau_f) for r = tau - tau_d (no checks)."""
+        kin = self._kinematics(p, q)
+        rhs = r - self._rnea(p, kin, qd, None)
+        fr = self._friction(p, qd)
+        if fr is not None:
+            rhs = rhs - fr
+        mass = self._crba(p, kin)
+        chol, info = torch.linalg.cholesky_ex(mass)
+        return torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1)
+
+    # ---- public dynamics -------------------------------------------------------------------------------
+    def mass_matrix(self, q: Tensor) -> Tensor:
+        """M(q) by the CRBA: (B, m) -> (B, m, m), symmetric positive definite."""
+        self._check_joint("q", q)
+        p = self._params(q, q.shape[0])
+        return self._crba(p, self._kinematics(p, q))
+
+    def bias(self, q: Tensor, qd: Tensor) -> Tensor:
+        """C(q, qd) qd + g(q), Coriolis, centrifugal and gravity torques (RNEA at qdd = 0; no friction):
+        (B, m), (B, m) -> (B, m)."""
+        self._check_joint("q", q)
+        self._check_joint("qd", qd, q)
+        p = self._params(q, q.shape[0])
+        return self._rnea(p, self._kinematics(p, q), qd, None)
+
+    def gravity_torque(self, q: Tensor) -> Tensor:
+        """g(q), the joint torques that hold the arm still against gravity: (B, m) -> (B, m)."""
+        self._check_joint("q", q)
+        p = self._params(q, q.shape[0])
+        return self._rnea(p, self._kinematics(p, q), None, None)
+
+    def friction_torque(self, qd: Tensor) -> Tensor:
+        """tau_f = viscous * qd + coulomb * sign(qd): (B, m) -> (B, m) (zeros when friction is off)."""
+        self._check_joint("qd", qd)
+        p = self._params(qd, qd.shape[0])
+        fr = self._friction(p, qd)
+        return torch.zeros_like(qd) if fr is None else fr
+
+    def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor, tau_d: Tensor | None = None) -> Tensor:
+        """tau = M(q) qdd + C(q, qd) qd + g(q) + tau_f(qd) + tau_d by the RNEA: (B, m) each -> (B, m)."""
+        self._check_joint("q", q)
+        self._check_joint("qd", qd, q)
+        self._check_joint("qdd", qdd, q)
+        p = self._params(q, q.shape[0])
+        tau = self._rnea(p, self._kinematics(p, q), qd, qdd)
+        fr = self._friction(p, qd)
+        if fr is not None:
+            tau = tau + fr
+        if tau_d is not None:
+            tau = tau + self._check_joint("tau_d", tau_d, q)
+        return tau
+
+    def acceleration(self, q: Tensor, qd: Tensor, tau: Tensor, tau_d: Tensor | None = None) -> Tensor:
+        """Forward dynamics q'' = M^-1 (tau - tau_d - C qd - g - tau_f): (B, m) each -> (B, m)."""
+        self._check_joint("q", q)
+        self._check_joint("qd", qd, q)
+        self._check_joint("tau", tau, q)
+        r = tau
+        if tau_d is not None:
+            r = tau - self._check_joint("tau_d", tau_d, q)
+        return self._forward(self._params(q, q.shape[0]), q, qd, r)
+
+    def kinetic_energy(self, q: Tensor, qd: Tensor) -> Tensor:
+        """T = 1/2 qd^T M(q) qd: (B, m), (B, m) -> (B,)."""
+        self._check_joint("qd", qd, self._check_joint("q", q))
+        return 0.5 * torch.einsum("bi,bij,bj->b", qd, self.mass_matrix(q), qd)
+
+    def potential_energy(self, q: Tensor) -> Tensor:
+        """V = -sum_k m_k gravity . c_k(q), the centres c_k in the base frame (zero at the base origin):
+        (B, m) -> (B,)."""
+        self._check_joint("q", q)
+        batch = q.shape[0]
+        p = self._params(q, batch)
+        rot = pos = None
+        total = q.new_zeros(batch)
+        for k, (r, d) in enumerate(self._kinematics(p, q)):
+            d = d.expand(batch, 3)
+            if rot is None:
+                rot, pos = r, d
+            else:
+                pos = pos + _rot(rot, d)
+                rot = rot @ r
+            mass, h, _ = p.body(k, batch)
+            total = total - _dot(p.gravity, mass * pos + _rot(rot, h))
+        return total
+
+    def energy(self, q: Tensor, qd: Tensor) -> Tensor:
+        """T + V: (B, m), (B, m) -> (B,), conserved with tau = 0, no friction and no disturbance."""
+        return self.kinetic_energy(q, qd) + self.potential_energy(q)
+
+    # ---- companion form (eq. 1) ------------------------------------------------------------------------
+    def _split_state(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        if not isinstance(state, Tensor) or state.dim() != 2 or state.shape[1] != 2 * self.m:
+            shape = tuple(state.shape) if isinstance(state, Tensor) else type(state).__name__
+            raise ValueError(f"state must have shape (B, {2 * self.m}) = [q, qd], got {shape}")
+        return state[:, : self.m], state[:, self.m :]
+
+    def F(self, state: Tensor) -> Tensor:  # noqa: N802 - the paper's name
+        """F(z) = -M^-1 (C qd + g + tau_f): (B, 2m) -> (B, m)."""
+        q, qd = self._split_state(state)
+        return self.acceleration(q, qd, torch.zeros_like(q))
+
+    def G(self, state: Tensor) -> Tensor:  # noqa: N802 - the paper's name
+        """G(z) = M(q)^-1: (B, 2m) -> (B, m, m)."""
+        q, _ = self._split_state(state)
+        return torch.cholesky_inverse(torch.linalg.cholesky(self.mass_matrix(q)))
+
+    def D(self, state: Tensor, tau_d: Tensor) -> Tensor:  # noqa: N802 - the paper's name
+        """D = -M(q)^-1 tau_d: (B, 2m), (B, m) -> (B, m)."""
+        q, _ = self._split_state(state)
+        chol = torch.linalg.cholesky(self.mass_matrix(q))
+        return -torch.cholesky_solve(tau_d.unsqueeze(-1), chol).squeeze(-1)
+
+    def highest_derivative(self, state: Tensor, u: Tensor, w: Tensor | None = None) -> Tensor:
+        """q'' = F + G tau + D (eq. 1), fused: (B, 2m), (B, m), (B, m) or None -> (B, m)."""
+        q, qd = self._split_state(state)
+        return self.acceleration(q, qd, u, w)
+
+    # ---- stepping --------------------------------------------------------------------------------------
+    def step(
+        self,
+        state: Tensor,
+        u: Tensor,
+        t: TimeLike,
+        dt: TimeLike,
+        tau_d: Tensor | None = None,
+        *,
+        method: str | None = None,
+    ) -> Tensor:
+        """Advance B arms by one step: (B, 2m) -> (B, 2m).
+
+        Args:
+            state: (B, 2m) = [q, qd].
+            u: joint torques tau (B, m) (or (m,)), held over the step.
+            t: time at the start of the step, float or (B,).
+            dt: positive step, float or (B,).
+            tau_d: disturbance torque (B, m) held over the step; None uses the ``disturbance`` model at the
+                stage times (no model: none).
+            method: integrator name (default ``self.integrator``).
+
+        RK4 runs here with the inputs checked once (the same arithmetic as ``rk4_step``, tested equal).
+        """
+        name = self.integrator if method is None else method
+        fn = self._integrator(name)
+        batch, u, tau_d = self._check_inputs(state, u, tau_d, "tau_d")
+        t = _as_time(t, "t", batch, state)
+        dt = _as_time(dt, "dt", batch, state, positive=True)
+        p = self._params(state, batch)
+        if name != "rk4":
+            return fn(self, state, u, t, dt, tau_d)
+        m = self.m
+        h = dt * 0.5
+
+        def deriv(x: Tensor, tt) -> Tensor:
+            w = tau_d if tau_d is not None else self.disturbance_input(tt, x)
+            r = u if w is None else u - w
+            return torch.cat([x[:, m:], self._forward(p, x[:, :m], x[:, m:], r)], dim=-1)
+
+        k1 = deriv(state, t)
+        k2 = deriv(state + h * k1, t + h)
+        k3 = deriv(state + h * k2, t + h)
+        k4 = deriv(state + dt * k3, t + dt)
+        return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    # ---- single-arm float path (Pinocchio) -------------------------------------------------------------
+    def supports_float_path(self) -> bool:
+        """Whether :meth:`float_functions` applies: Pinocchio installed, RK4, one set of parameters
+        (unbatched or B = 1), and no disturbance model or a state-independent one with ``float_terms``."""
+        model = self.disturbance
+        try:
+            import pinocchio  # noqa: F401
+        except ImportError:
+            return False
+        return (
+            self.integrator == "rk4"
+            and self.batch_size in (None, 1)
+            and (model is None or (getattr(model, "depends_on_state", True) is False
+                                   and hasattr(model, "float_terms")))
+        )
+
+    def pinocchio_model(self):
+        """A Pinocchio model (``pin.Model``) of this arm built from its own joint placements and body
+        inertias (payload included; one set of parameters), with ``gravity``. Needs Pinocchio."""
+        import numpy as np
+        import pinocchio as pin
+
+        if self.batch_size not in (None, 1):
+            raise ValueError("a Pinocchio model needs one set of parameters (B in (None, 1))")
+        mass, first, inertia = (x.detach().to(dtype=torch.float64, device="cpu") for x in self._body_inertias())
+        mass, first, inertia = mass.reshape(-1, self.m), first.reshape(-1, self.m, 3), inertia.reshape(-1, self.m, 3, 3)
+        model = pin.Model()
+        parent = 0
+        axes = self.joint_axes.detach().double().cpu().numpy()
+        rots = self.joint_rotations.detach().double().cpu().numpy()
+        poss = self.joint_positions.detach().double().cpu().numpy()
+        for k in range(self.m):
+            axis = axes[k]
+            joint = (pin.JointModelPrismaticUnaligned(axis) if self._prismatic[k]
+                     else pin.JointModelRevoluteUnaligned(axis))
+            parent = model.addJoint(parent, joint, pin.SE3(rots[k], poss[k]), self.joint_names[k])
+            mk = float(mass[0, k])
+            c = first[0, k].numpy() / mk
+            ic = inertia[0, k].numpy() - mk * (float(c @ c) * np.eye(3) - np.outer(c, c))
+            model.appendBodyToJoint(parent, pin.Inertia(mk, c, ic), pin.SE3.Identity())
+        model.gravity.linear = self.gravity.detach().double().cpu().numpy()
+        return model
+
+    def float_functions(self) -> tuple[Callable, Callable]:
+        """``(step, acceleration)`` for one arm on Python floats (lists), RK4 with Pinocchio's ABA per
+        stage on :meth:`pinocchio_model` (float64):
+
+            step(state, u, t, dt) -> state'      state [q, qd] (2m), u [tau] (m) held over the step
+            acceleration(state, u, t) -> qdd (m)
+
+        The parameters and the disturbance model are read now; ``step`` raises ValueError on NaN or inf.
+
+        Raises:
+            ValueError: a plant without the float path (see :meth:`supports_float_path`).
+        """
+        if not self.supports_float_path():
+            raise ValueError("the float path needs Pinocchio (afnc-torch[pinocchio]), RK4, unbatched "
+                             "parameters and no disturbance or a state-independent Disturbance")
+        import numpy as np
+        import pinocchio as pin
+
+        model = self.pinocchio_model()
+        data = model.createData()
+        m = self.m
+        viscous = self.friction_viscous.detach().double().cpu().reshape(-1, m)[0].numpy()
+        coulomb = self.friction_coulomb.detach().double().cpu().reshape(-1, m)[0].numpy()
+        friction = bool(viscous.any() or coulomb.any())
+        terms = None if self.disturbance is None else list(self.disturbance.float_terms())
+        if terms is not None and len(terms) != m:
+            raise ValueError(f"the disturbance model has {len(terms)} outputs, the arm {m} joints")
+        aba, isfinite, sin = pin.aba, math.isfinite, math.sin
+
+        def tau_at(u, t):
+            if terms is None:
+                return u
+            return u - np.array([a * sin(w * t + ph) for a, w, ph in terms])
+
+        def acc(q, v, r):
+            if friction:
+                r = r - viscous * v - coulomb * np.sign(v)
+            return aba(model, data, q, v, r)
+
+        def step(state, u, t, dt):
+            if not all(map(isfinite, state)):
+                raise ValueError("state contains NaN or infinite values")
+            if not all(map(isfinite, u)):
+                raise ValueError("u contains NaN or infinite values")
+            x = np.asarray(state, dtype=float)
+            u = np.asarray(u, dtype=float)
+            r0, r1, r2 = tau_at(u, t), tau_at(u, t + 0.5 * dt), tau_at(u, t + dt)
+            q, v = x[:m], x[m:]
+            h = 0.5 * dt
+            a1 = acc(q, v, r0)
+            v2 = v + h * a1
+            a2 = acc(q + h * v, v2, r1)
+            v3 = v + h * a2
+            a3 = acc(q + h * v2, v3, r1)
+            v4 = v + dt * a3
+            a4 = acc(q + dt * v3, v4, r2)
+            s6 = dt / 6.0
+            return np.concatenate([q + s6 * (v + 2.0 * v2 + 2.0 * v3 + v4),
+                                   v + s6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)]).tolist()
+
+        def acceleration(state, u, t):
+            x = np.asarray(state, dtype=float)
+            return acc(x[:m], x[m:], tau_at(np.asarray(u, dtype=float), t)).tolist()
+
+        return step, acceleration
+
+    def extra_repr(self) -> str:
+        return (f"urdf={os.path.basename(self.urdf)!r}, base={self.base_link!r}, tip={self.tip_link!r}, "
+                f"dof={self.m}, batch_size={self.batch_size}, integrator={self.integrator!r}")
