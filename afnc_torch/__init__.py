@@ -14,7 +14,7 @@ from .gfnn import GFNN
 from .learning import GFNNConfig, GFNNLearner, StepRecord
 from .lyapunov import lyap
 from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
-from .plants import INTEGRATORS, CompanionSystem, TwoLinkArm
+from .plants import INTEGRATORS, CompanionSystem, SerialArm, TwoLinkArm
 from .refinement import RefineConfig, RefineResult, refine
 from .simulate import SimulationRecord, StopSimulation, simulate
 from .tasks import Task, TaskFamily, draw_tasks, run_task, run_tasks, summarize_tasks
@@ -33,6 +33,7 @@ __all__ = [
     "CompanionSystem",
     "INTEGRATORS",
     "TwoLinkArm",
+    "SerialArm",
     "Disturbance",
     "EllipseTrajectory",
     "SumOfSines",

@@ -1,0 +1,1 @@
+../../../models/robots/panda.urdf

@@ -1,0 +1,1 @@
+../../../models/robots/so101.urdf

@@ -1,0 +1,1 @@
+../../../models/robots/ur5.urdf
