@@ -1,0 +1,117 @@
+"""SerialArm against Pinocchio (an independent implementation): M(q), RNEA and forward dynamics of every
+shipped robot, the two-link arm and a random chain with prismatic joints, at 100 random states each, to
+1e-10 relative in float64. Pinocchio builds its model from the same URDF file; joints off the chain are
+locked at zero with ``pin.buildReducedModel``. Payloads are added to Pinocchio's model independently."""
+
+import numpy as np
+import pytest
+import torch
+
+from afnc_torch import SerialArm
+from afnc_torch.plants import robot_path
+from afnc_torch.trajectories import Disturbance
+
+from .serial_helpers import ROBOT_NAMES, random_chain_urdf, random_states
+
+pin = pytest.importorskip("pinocchio")
+
+N = 100
+RTOL = 1e-10
+
+
+def pin_model(arm: SerialArm, urdf_text: str):
+    """Pinocchio's model of the URDF, the off-chain joints locked at 0, with the arm's gravity."""
+    full = pin.buildModelFromXML(urdf_text)
+    lock = [full.getJointId(name) for name in arm.locked_joints]
+    model = pin.buildReducedModel(full, lock, pin.neutral(full)) if lock else full
+    model.gravity.linear = arm.gravity.double().numpy()
+    assert model.nv == arm.dof
+    return model
+
+
+def pin_q(model, arm, q):
+    """Pinocchio's configuration of q (continuous joints have nq = 2: cos, sin)."""
+    out = []
+    for k, name in enumerate(arm.joint_names):
+        joint = model.joints[model.getJointId(name)]
+        out += [np.cos(q[k]), np.sin(q[k])] if joint.nq == 2 else [q[k]]
+    return np.array(out)
+
+
+def rel(a, b) -> float:
+    return float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-300))
+
+
+def worst_errors(arm, model, batch=N, seed=0):
+    q, qd, qdd, tau = random_states(arm, batch, seed)
+    mass = arm.mass_matrix(q).numpy()
+    inv = arm.inverse_dynamics(q, qd, qdd).numpy()
+    acc = arm.acceleration(q, qd, tau).numpy()
+    data = model.createData()
+    err = {"M": 0.0, "rnea": 0.0, "aba": 0.0}
+    for i in range(batch):
+        qi = pin_q(model, arm, q[i].numpy())
+        m_ref = pin.crba(model, data, qi)
+        m_ref = np.triu(m_ref) + np.triu(m_ref, 1).T
+        err["M"] = max(err["M"], rel(mass[i], m_ref))
+        err["rnea"] = max(err["rnea"], rel(inv[i], pin.rnea(model, data, qi, qd[i].numpy(), qdd[i].numpy())))
+        err["aba"] = max(err["aba"], rel(acc[i], pin.aba(model, data, qi, qd[i].numpy(), tau[i].numpy())))
+    return err
+
+
+@pytest.mark.parametrize("name", ROBOT_NAMES)
+def test_shipped_robot_matches_pinocchio(name):
+    arm = SerialArm.from_name(name)
+    err = worst_errors(arm, pin_model(arm, robot_path(name).read_text()))
+    assert max(err.values()) < RTOL, err
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_random_chain_with_prismatic_joints_matches_pinocchio(seed):
+    text = random_chain_urdf(seed)
+    arm = SerialArm(text, tip_link="tool", gravity=(0.3, -2.0, -9.0))
+    assert arm.joint_types.count("prismatic") == 2 and arm.locked_joints == ["finger_joint"]
+    err = worst_errors(arm, pin_model(arm, text))
+    assert max(err.values()) < RTOL, err
+
+
+def test_payload_matches_pinocchio_with_the_payload_appended():
+    com, inertia = [0.01, -0.02, 0.05], np.array([[0.01, 0.001, 0.0], [0.001, 0.02, 0.002], [0.0, 0.002, 0.015]])
+    arm = SerialArm.from_name("panda", payload={"mass": 1.5, "com": com, "inertia": torch.tensor(inertia)})
+    model = pin_model(arm, robot_path("panda").read_text())
+    # the tip frame panda_hand_tcp hangs on joint 7: append the payload there through its frame placement
+    frame = model.frames[model.getFrameId("panda_hand_tcp")]
+    model.appendBodyToJoint(frame.parentJoint, pin.Inertia(1.5, np.array(com), inertia), frame.placement)
+    err = worst_errors(arm, model, batch=20)
+    assert max(err.values()) < RTOL, err
+
+
+def test_per_arm_payload_equals_one_arm_at_a_time():
+    masses = torch.tensor([0.0, 0.5, 2.0, 3.0], dtype=torch.float64)
+    arm = SerialArm.from_name("ur5", payload={"mass": masses, "com": [0.0, 0.0, 0.1]})
+    q, qd, _, tau = random_states(arm, 4, seed=3)
+    acc = arm.acceleration(q, qd, tau)
+    for i in range(4):
+        one = SerialArm.from_name("ur5", payload={"mass": float(masses[i]), "com": [0.0, 0.0, 0.1]})
+        torch.testing.assert_close(acc[i : i + 1], one.acceleration(q[i : i + 1], qd[i : i + 1], tau[i : i + 1]),
+                                   rtol=1e-13, atol=1e-13)
+    assert arm.batch_size == 4
+
+
+def test_float_path_equals_tensor_step():
+    # the one-arm float path (pin.aba per RK4 stage) and the tensor RK4, with payload, friction, tau_d
+    arm = SerialArm.from_name("panda", payload={"mass": 0.8}, friction={"viscous": [0.5] * 7, "coulomb": [0.2] * 7},
+                              disturbance=Disturbance(amplitude=[1.0] * 7, frequency=[0.5] * 7, phase=[0.0] * 7))
+    assert arm.supports_float_path()
+    step, acceleration = arm.float_functions()
+    q, qd, _, tau = random_states(arm, 1, seed=5)
+    state = torch.cat([q, qd], -1)
+    expected = arm.step(state, tau, 0.3, 1e-3)
+    got = torch.tensor([step(state[0].tolist(), tau[0].tolist(), 0.3, 1e-3)], dtype=torch.float64)
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+    acc = acceleration(state[0].tolist(), tau[0].tolist(), 0.3)
+    tau_d = arm.disturbance_input(0.3, state)
+    torch.testing.assert_close(torch.tensor([acc], dtype=torch.float64), arm.acceleration(q, qd, tau, tau_d),
+                               rtol=1e-11, atol=1e-11)
+    with pytest.raises(ValueError, match="state"):
+        step([float("nan")] * 14, tau[0].tolist(), 0.0, 1e-3)
