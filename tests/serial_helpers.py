@@ -34,9 +34,11 @@ def random_chain_urdf(seed: int = 0) -> str:
         a = rng.normal(size=(3, 3))
         inertia = a @ a.T * 0.05 + 0.01 * np.eye(3)
         i = [repr(float(inertia[a, b])) for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
-        return (f'<inertial><origin xyz="{_f(rng.uniform(-0.2, 0.2, 3))}" rpy="{_f(rng.uniform(-3, 3, 3))}"/>'
-                f'<mass value="{float(rng.uniform(0.5, 3.0))!r}"/><inertia ixx="{i[0]}" ixy="{i[1]}" '
-                f'ixz="{i[2]}" iyy="{i[3]}" iyz="{i[4]}" izz="{i[5]}"/></inertial>')
+        return (
+            f'<inertial><origin xyz="{_f(rng.uniform(-0.2, 0.2, 3))}" rpy="{_f(rng.uniform(-3, 3, 3))}"/>'
+            f'<mass value="{float(rng.uniform(0.5, 3.0))!r}"/><inertia ixx="{i[0]}" ixy="{i[1]}" '
+            f'ixz="{i[2]}" iyy="{i[3]}" iyz="{i[4]}" izz="{i[5]}"/></inertial>'
+        )
 
     def axis():
         v = rng.normal(size=3)
@@ -45,8 +47,11 @@ def random_chain_urdf(seed: int = 0) -> str:
     def joint(name, kind, parent, child, limits=True):
         lim = '<limit lower="-2.0" upper="2.0" effort="50" velocity="3"/>' if limits else ""
         ax = f'<axis xyz="{_f(axis())}"/>' if kind != "fixed" else ""
-        return (f'<joint name="{name}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>'
-                f'<origin xyz="{_f(rng.uniform(-0.4, 0.4, 3))}" rpy="{_f(rng.uniform(-3, 3, 3))}"/>{ax}{lim}</joint>')
+        return (
+            f'<joint name="{name}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>'
+            f'<origin xyz="{_f(rng.uniform(-0.4, 0.4, 3))}" rpy="{_f(rng.uniform(-3, 3, 3))}"/>'
+            f"{ax}{lim}</joint>"
+        )
 
     links = ["base", "l1", "l2", "l3", "l3b", "l4", "l5", "finger", "tool"]
     body = "".join(f'<link name="{n}">{inertial() if n not in ("tool",) else ""}</link>' for n in links)

@@ -71,7 +71,9 @@ def test_forward_and_inverse_dynamics_are_inverse(arms, name):
     assert_close(lhs, tau - tau_d, rtol=1e-10, atol=1e-10)
 
 
-@pytest.mark.parametrize("name, dt, duration", [("panda", 4e-3, 0.2), ("ur5", 4e-3, 0.2), ("so101", 1e-3, 0.05)])
+@pytest.mark.parametrize(
+    "name, dt, duration", [("panda", 4e-3, 0.2), ("ur5", 4e-3, 0.2), ("so101", 1e-3, 0.05)]
+)
 def test_energy_conserved_by_rk4_at_fourth_order(arms, name, dt, duration):
     """tau = 0, no friction: the drift of T + V after a fixed time falls as dt^4 (measured order 3.5-4.5;
     the SO-101's light wrist needs the smaller steps to be in RK4's asymptotic range)."""
@@ -93,7 +95,9 @@ def test_step_equals_generic_rk4_and_other_integrators(arms):
     arm = arms["so101"]
     q, qd, _, tau = random_states(arm, 16, seed=7)
     state = torch.cat([q, qd], -1)
-    assert_close(arm.step(state, tau, 0.1, 1e-3), rk4_step(arm, state, tau, 0.1, 1e-3), rtol=1e-14, atol=1e-14)
+    assert_close(
+        arm.step(state, tau, 0.1, 1e-3), rk4_step(arm, state, tau, 0.1, 1e-3), rtol=1e-14, atol=1e-14
+    )
     out = arm.step(state, tau, 0.1, 1e-3, method="semi_implicit_euler")
     qdd = arm.acceleration(q, qd, tau)
     assert_close(out[:, arm.dof :], qd + 1e-3 * qdd, rtol=1e-14, atol=1e-14)
@@ -105,12 +109,20 @@ def test_batch_equals_loop(arms, name):
     arm = arms[name]
     q, qd, qdd, tau = random_states(arm, 6, seed=8)
     state = torch.cat([q, qd], -1)
-    batched = (arm.mass_matrix(q), arm.inverse_dynamics(q, qd, qdd), arm.acceleration(q, qd, tau),
-               arm.step(state, tau, 0.0, 1e-3))
+    batched = (
+        arm.mass_matrix(q),
+        arm.inverse_dynamics(q, qd, qdd),
+        arm.acceleration(q, qd, tau),
+        arm.step(state, tau, 0.0, 1e-3),
+    )
     for i in range(6):
         s = slice(i, i + 1)
-        one = (arm.mass_matrix(q[s]), arm.inverse_dynamics(q[s], qd[s], qdd[s]), arm.acceleration(q[s], qd[s], tau[s]),
-               arm.step(state[s], tau[s], 0.0, 1e-3))
+        one = (
+            arm.mass_matrix(q[s]),
+            arm.inverse_dynamics(q[s], qd[s], qdd[s]),
+            arm.acceleration(q[s], qd[s], tau[s]),
+            arm.step(state[s], tau[s], 0.0, 1e-3),
+        )
         for a, b in zip(batched, one):
             assert_close(a[s], b, rtol=1e-14, atol=1e-14)
 
@@ -123,8 +135,10 @@ def test_float32_within_its_tolerance(arms, name):
     q32, qd32, qdd32, tau32 = (x.float() for x in (q, qd, qdd, tau))
     mass, mass32 = arm.mass_matrix(q), arm.mass_matrix(q32)
     assert mass32.dtype == torch.float32
+
     def rel(a, b):
         return float((a.double() - b).abs().max() / b.abs().max())
+
     assert rel(mass32, mass) < 1e-5
     assert rel(arm.inverse_dynamics(q32, qd32, qdd32), arm.inverse_dynamics(q, qd, qdd)) < 1e-5
     assert rel(arm.acceleration(q32, qd32, tau32), arm.acceleration(q, qd, tau)) < 1e-3
@@ -138,9 +152,13 @@ def test_prismatic_and_continuous_chain_invariants():
     assert arm.limits.lower[2] == -math.inf  # the continuous joint
     # d/dt T = qd . (tau - g) with no friction: the power balance, checked by a central difference
     dt = 1e-5
-    e = [arm.energy(*s.split(arm.dof, -1)) for s in (
-        arm.step(torch.cat([q, qd], -1), tau, 0.0, dt, method="rk4"),
-        arm.step(torch.cat([q, qd], -1), tau, 0.0, -dt if False else dt, method="rk4"))]
+    e = [
+        arm.energy(*s.split(arm.dof, -1))
+        for s in (
+            arm.step(torch.cat([q, qd], -1), tau, 0.0, dt, method="rk4"),
+            arm.step(torch.cat([q, qd], -1), tau, 0.0, -dt if False else dt, method="rk4"),
+        )
+    ]
     assert_close((e[0] - arm.energy(q, qd)) / dt, (qd * tau).sum(-1), rtol=1e-3, atol=1e-3)
 
 
@@ -149,8 +167,10 @@ def test_friction_enters_inverse_and_forward_dynamics():
     arm = SerialArm.from_name("ur5", friction={"viscous": [0.5] * 6, "coulomb": [1.0, 0, 2.0, 0, 0, 0.3]})
     plain = SerialArm.from_name("ur5")
     q, qd, qdd, tau = random_states(arm, 20, seed=11)
-    expected = torch.tensor([0.5] * 6, dtype=torch.float64) * qd + torch.tensor([1.0, 0, 2.0, 0, 0, 0.3],
-                                                                             dtype=torch.float64) * qd.sign()
+    expected = (
+        torch.tensor([0.5] * 6, dtype=torch.float64) * qd
+        + torch.tensor([1.0, 0, 2.0, 0, 0, 0.3], dtype=torch.float64) * qd.sign()
+    )
     assert_close(arm.inverse_dynamics(q, qd, qdd) - plain.inverse_dynamics(q, qd, qdd), expected)
     assert_close(arm.friction_torque(qd), expected)
     assert_close(arm.acceleration(q, qd, tau), plain.acceleration(q, qd, tau - expected))
@@ -163,7 +183,9 @@ def test_payload_changes_between_steps_and_state_dict_round_trip():
     q, qd, _, tau = random_states(arm, 3, seed=12)
     state = torch.cat([q, qd], -1)
     before = arm.step(state, tau, 0.0, 1e-3)
-    arm.set_parameters(payload={"mass": torch.tensor([0.5, 1.0, 2.0]), "inertia": [1e-3, 1e-3, 1e-3, 0, 0, 0]})
+    arm.set_parameters(
+        payload={"mass": torch.tensor([0.5, 1.0, 2.0]), "inertia": [1e-3, 1e-3, 1e-3, 0, 0, 0]}
+    )
     after = arm.step(state, tau, 0.0, 1e-3)
     assert not torch.equal(before, after) and arm.batch_size == 3
     other = SerialArm.from_name("panda")
@@ -177,11 +199,16 @@ def test_failed_set_parameters_changes_nothing():
     arm = SerialArm.from_name("ur5", payload={"mass": 1.0})
     q, qd, _, tau = random_states(arm, 2, seed=13)
     expected = arm.acceleration(q, qd, tau)
-    bad = [dict(payload={"mass": -1.0}), dict(payload={"mass": 1.0, "link": "nowhere"}),
-           dict(payload={"mass": 1.0, "inertia": [[1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]]}),
-           dict(payload={"mass": 1.0, "colour": 1}), dict(friction={"viscous": [-1.0] * 6}),
-           dict(friction={"viscous": [1.0] * 5}), dict(gravity=(0.0, 1.0)),
-           dict(payload={"mass": torch.ones(3)}, friction={"viscous": torch.ones(2, 6)})]
+    bad = [
+        dict(payload={"mass": -1.0}),
+        dict(payload={"mass": 1.0, "link": "nowhere"}),
+        dict(payload={"mass": 1.0, "inertia": [[1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]]}),
+        dict(payload={"mass": 1.0, "colour": 1}),
+        dict(friction={"viscous": [-1.0] * 6}),
+        dict(friction={"viscous": [1.0] * 5}),
+        dict(gravity=(0.0, 1.0)),
+        dict(payload={"mass": torch.ones(3)}, friction={"viscous": torch.ones(2, 6)}),
+    ]
     for kwargs in bad:
         with pytest.raises((ValueError, TypeError)):
             arm.set_parameters(**kwargs)
@@ -197,17 +224,20 @@ def test_devices_and_dtypes_follow_the_inputs(device):
 
 # ---- bad input --------------------------------------------------------------------------------------------
 CHAIN = """<robot name="r"><link name="base"/>
-<link name="a"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial></link>
+<link name="a"><inertial><mass value="1"/>
+<inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial></link>
 <link name="b">{b_inertial}</link><link name="c"/>
 <joint name="ja" type="{ja}"><parent link="base"/><child link="a"/><axis xyz="0 0 1"/></joint>
 <joint name="jb" type="revolute"><parent link="a"/><child link="b"/><axis xyz="1 0 0"/>
 <limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
 <joint name="jc" type="fixed"><parent link="a"/><child link="c"/></joint></robot>"""
-GOOD_B = '<inertial><mass value="{m}"/><inertia ixx="{i}" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>'
+GOOD_B = (
+    '<inertial><mass value="{m}"/><inertia ixx="{i}" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>'
+)
 
 
-def chain(ja="continuous", b_inertial=GOOD_B.format(m=1, i=1)):
-    return CHAIN.format(ja=ja, b_inertial=b_inertial)
+def chain(ja="continuous", b_inertial=None):
+    return CHAIN.format(ja=ja, b_inertial=GOOD_B.format(m=1, i=1) if b_inertial is None else b_inertial)
 
 
 def test_good_chain_builds():

@@ -76,7 +76,10 @@ def test_random_chain_with_prismatic_joints_matches_pinocchio(seed):
 
 
 def test_payload_matches_pinocchio_with_the_payload_appended():
-    com, inertia = [0.01, -0.02, 0.05], np.array([[0.01, 0.001, 0.0], [0.001, 0.02, 0.002], [0.0, 0.002, 0.015]])
+    com, inertia = (
+        [0.01, -0.02, 0.05],
+        np.array([[0.01, 0.001, 0.0], [0.001, 0.02, 0.002], [0.0, 0.002, 0.015]]),
+    )
     arm = SerialArm.from_name("panda", payload={"mass": 1.5, "com": com, "inertia": torch.tensor(inertia)})
     model = pin_model(arm, robot_path("panda").read_text())
     # the tip frame panda_hand_tcp hangs on joint 7: append the payload there through its frame placement
@@ -93,15 +96,23 @@ def test_per_arm_payload_equals_one_arm_at_a_time():
     acc = arm.acceleration(q, qd, tau)
     for i in range(4):
         one = SerialArm.from_name("ur5", payload={"mass": float(masses[i]), "com": [0.0, 0.0, 0.1]})
-        torch.testing.assert_close(acc[i : i + 1], one.acceleration(q[i : i + 1], qd[i : i + 1], tau[i : i + 1]),
-                                   rtol=1e-13, atol=1e-13)
+        torch.testing.assert_close(
+            acc[i : i + 1],
+            one.acceleration(q[i : i + 1], qd[i : i + 1], tau[i : i + 1]),
+            rtol=1e-13,
+            atol=1e-13,
+        )
     assert arm.batch_size == 4
 
 
 def test_float_path_equals_tensor_step():
     # the one-arm float path (pin.aba per RK4 stage) and the tensor RK4, with payload, friction, tau_d
-    arm = SerialArm.from_name("panda", payload={"mass": 0.8}, friction={"viscous": [0.5] * 7, "coulomb": [0.2] * 7},
-                              disturbance=Disturbance(amplitude=[1.0] * 7, frequency=[0.5] * 7, phase=[0.0] * 7))
+    arm = SerialArm.from_name(
+        "panda",
+        payload={"mass": 0.8},
+        friction={"viscous": [0.5] * 7, "coulomb": [0.2] * 7},
+        disturbance=Disturbance(amplitude=[1.0] * 7, frequency=[0.5] * 7, phase=[0.0] * 7),
+    )
     assert arm.supports_float_path()
     step, acceleration = arm.float_functions()
     q, qd, _, tau = random_states(arm, 1, seed=5)
@@ -111,7 +122,8 @@ def test_float_path_equals_tensor_step():
     torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
     acc = acceleration(state[0].tolist(), tau[0].tolist(), 0.3)
     tau_d = arm.disturbance_input(0.3, state)
-    torch.testing.assert_close(torch.tensor([acc], dtype=torch.float64), arm.acceleration(q, qd, tau, tau_d),
-                               rtol=1e-11, atol=1e-11)
+    torch.testing.assert_close(
+        torch.tensor([acc], dtype=torch.float64), arm.acceleration(q, qd, tau, tau_d), rtol=1e-11, atol=1e-11
+    )
     with pytest.raises(ValueError, match="state"):
         step([float("nan")] * 14, tau[0].tolist(), 0.0, 1e-3)

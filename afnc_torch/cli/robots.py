@@ -51,8 +51,11 @@ def run_command(args) -> int:
     head = ["name", "dof", "base -> tip", "joints (locked at 0)", "source"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        joints = ", ".join(r["joints"]) + (f" ({', '.join(r['locked_joints'])})" if r["locked_joints"] else "")
-        lines.append(f"| {r['name']} | {r['dof']} | {r['base_link']} -> {r['tip_link']} | {joints} | "
-                     f"{r['source']} |")
+        joints = ", ".join(r["joints"]) + (
+            f" ({', '.join(r['locked_joints'])})" if r["locked_joints"] else ""
+        )
+        lines.append(
+            f"| {r['name']} | {r['dof']} | {r['base_link']} -> {r['tip_link']} | {joints} | {r['source']} |"
+        )
     print("\n".join(lines))
     return 0

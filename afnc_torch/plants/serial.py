@@ -43,10 +43,14 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from . import _rbd
 from .base import CompanionSystem, TimeLike, _as_time, _check_finite
 from .urdf import JointLimits, SerialChainModel, read_serial_chain
 
 __all__ = ["SerialArm", "ROBOTS", "robot_path"]
+
+#: the buffers that may be shared or per arm (state dict entries)
+_PER_ARM = ("payload_mass", "payload_com", "payload_inertia", "friction_viscous", "friction_coulomb")
 
 _REPO_ROBOTS = Path(__file__).resolve().parents[2] / "models" / "robots"
 _PACKAGE_ROBOTS = Path(__file__).resolve().parents[1] / "_models" / "robots"
@@ -71,19 +75,10 @@ def robot_path(name: str) -> Path:
     raise FileNotFoundError(f"the URDF of {name!r} ({ROBOTS[name][0]}) is missing from {_REPO_ROBOTS}")
 
 
-# ---- small batched 3-vector algebra: x (..., 3), R (..., 3, 3) -------------------------------------------
-def _cross(a: Tensor, b: Tensor) -> Tensor:
-    return torch.linalg.cross(a, b, dim=-1)
-
-
+# ---- (..., 3) vectors, (..., 3, 3) matrices (parameters only; the kernels are in _rbd) ------------------
 def _rot(r: Tensor, x: Tensor) -> Tensor:
     """R x: (..., 3, 3), (..., 3) -> (..., 3)."""
     return (r * x.unsqueeze(-2)).sum(-1)
-
-
-def _rot_t(r: Tensor, x: Tensor) -> Tensor:
-    """R^T x: (..., 3, 3), (..., 3) -> (..., 3)."""
-    return (r * x.unsqueeze(-1)).sum(-2)
 
 
 def _dot(a: Tensor, b: Tensor) -> Tensor:
@@ -91,37 +86,48 @@ def _dot(a: Tensor, b: Tensor) -> Tensor:
 
 
 class _Params:
-    """The arm's constants in one dtype/device (a cache entry; rebuilt when a parameter changes)."""
+    """The arm's constants for one dtype/device (a cache entry; rebuilt when a parameter changes): the
+    elementwise model of ``_rbd`` (floats; per-arm payload terms as (B,) tensors) and the friction."""
 
     def __init__(self, arm: SerialArm, dtype: torch.dtype, device: torch.device) -> None:
-        def cast(x: Tensor) -> Tensor:
-            return x.to(dtype=dtype, device=device)
-
-        self.prismatic = arm._prismatic
-        self.axis = cast(arm.joint_axes)  # (m, 3)
-        r0 = cast(arm.joint_rotations)  # (m, 3, 3)
-        a = self.axis
-        outer = a.unsqueeze(-1) * a.unsqueeze(-2)
-        skew = torch.zeros_like(r0)
-        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
-        skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = a[:, 2], -a[:, 1], a[:, 0]
-        eye = torch.eye(3, dtype=dtype, device=device)
-        # Rodrigues: R0 Rot(a, q) = R0 a a^T + cos q R0 (1 - a a^T) + sin q R0 [a]x
-        self.c0, self.c1, self.c2 = r0 @ outer, r0 @ (eye - outer), r0 @ skew
-        self.r0 = r0
-        self.p0 = cast(arm.joint_positions)  # (m, 3)
-        self.r0a = (r0 @ a.unsqueeze(-1)).squeeze(-1)  # prismatic displacement direction in the parent
         mass, first, inertia = arm._body_inertias()
-        self.mass, self.first, self.inertia = cast(mass), cast(first), cast(inertia)  # (.., m), (.., m, 3)..
-        self.gravity = cast(arm.gravity)
-        self.viscous, self.coulomb = cast(arm.friction_viscous), cast(arm.friction_coulomb)
+        m = arm.m
+        if mass.dim() == 1:  # shared: Python floats (constants folded into the kernels)
+            bm, bh, bi = mass.tolist(), [tuple(x) for x in first.tolist()], inertia.tolist()
+            bi = [tuple(tuple(row) for row in x) for x in bi]
+        else:  # per arm: (B,) tensor terms, one contiguous row each
+            mass = mass.to(dtype=dtype, device=device).t().contiguous()
+            first = first.to(dtype=dtype, device=device).permute(1, 2, 0).contiguous()
+            inertia = inertia.to(dtype=dtype, device=device).permute(1, 2, 3, 0).contiguous()
+            bm = list(mass.unbind(0))
+            bh = [tuple(first[k].unbind(0)) for k in range(m)]
+            bi = [tuple(tuple(inertia[k, i].unbind(0)) for i in range(3)) for k in range(m)]
+        self.model = _rbd.Model(
+            arm._prismatic,
+            arm.joint_axes.tolist(),
+            arm.joint_rotations.tolist(),
+            arm.joint_positions.tolist(),
+            bm,
+            bh,
+            bi,
+            arm.gravity.tolist(),
+        )
+        self.viscous = arm.friction_viscous.to(dtype=dtype, device=device)
+        self.coulomb = arm.friction_coulomb.to(dtype=dtype, device=device)
         self.friction = bool((arm.friction_viscous != 0).any() or (arm.friction_coulomb != 0).any())
-        self.eye = eye
 
-    def body(self, k: int, batch: int) -> tuple[Tensor, Tensor, Tensor]:
-        """Body k's (mass (B, 1), h (B, 3), I_o (B, 3, 3)) (shared ones broadcast)."""
-        m, h, io = self.mass[..., k], self.first[..., k, :], self.inertia[..., k, :, :]
-        return m.reshape(-1, 1).expand(batch, 1), h.expand(batch, 3), io.expand(batch, 3, 3)
+
+def _columns(x: Tensor) -> list[Tensor]:
+    """(B, m) -> m contiguous (B,) rows."""
+    return list(x.t().contiguous().unbind(0))
+
+
+def _stack(terms: list, like: Tensor, dim: int = -1) -> Tensor:
+    """Stack terms (floats or (B,) tensors) into a tensor along ``dim``."""
+    batch = like.shape[0]
+    return torch.stack(
+        [t.expand(batch) if isinstance(t, Tensor) else like.new_full((batch,), t) for t in terms], dim
+    )
 
 
 class SerialArm(CompanionSystem):
@@ -255,7 +261,9 @@ class SerialArm(CompanionSystem):
 
     def _validated_payload(self, payload, current: dict) -> tuple[dict, str]:
         if not isinstance(payload, Mapping):
-            raise TypeError(f"payload must be a mapping (mass, com, inertia, link), got {type(payload).__name__}")
+            raise TypeError(
+                f"payload must be a mapping (mass, com, inertia, link), got {type(payload).__name__}"
+            )
         unknown = set(payload) - {"mass", "com", "inertia", "link"}
         if unknown:
             raise ValueError(f"unknown payload field(s) {sorted(unknown)}; use mass, com, inertia, link")
@@ -282,7 +290,9 @@ class SerialArm(CompanionSystem):
             raise ValueError("payload inertia must be symmetric")
         eig = torch.linalg.eigvalsh(inertia.to(torch.float64))
         if not bool((eig >= -1e-12 * eig.abs().amax(-1, keepdim=True).clamp_min(1.0)).all()):
-            raise ValueError(f"payload inertia must be positive semi-definite, min eigenvalue {float(eig.min())}")
+            raise ValueError(
+                f"payload inertia must be positive semi-definite, min eigenvalue {float(eig.min())}"
+            )
         return {"payload_mass": mass, "payload_com": com, "payload_inertia": inertia}, link
 
     def _validated_friction(self, friction, current: dict) -> dict:
@@ -294,7 +304,9 @@ class SerialArm(CompanionSystem):
         out = {}
         for key in ("viscous", "coulomb"):
             if key in friction:
-                t = self._as_param(friction[key], f"friction {key}", ((self.m,),), current["friction_viscous"])
+                t = self._as_param(
+                    friction[key], f"friction {key}", ((self.m,),), current["friction_viscous"]
+                )
                 if not bool((t >= 0).all()):
                     raise ValueError(f"friction {key} must be >= 0, got min {float(t.min())}")
                 out[f"friction_{key}"] = t
@@ -311,14 +323,16 @@ class SerialArm(CompanionSystem):
         """Replace the payload (a mapping as in the constructor, or None for none), the friction (a
         mapping; None: off) and/or gravity ((3,)); checked first, so a failed call changes nothing.
         Changes take effect at the next call (between steps). Returns self."""
-        current = {name: getattr(self, name) for name in
-                   ("payload_mass", "payload_com", "payload_inertia", "friction_viscous", "friction_coulomb")}  # fmt: skip
+        current = {name: getattr(self, name) for name in _PER_ARM}
         new: dict = {}
         link = self.payload_link
         like = self.link_mass
         if payload is None:
-            new.update(payload_mass=like.new_zeros(()), payload_com=like.new_zeros(3),
-                       payload_inertia=like.new_zeros(3, 3))
+            new.update(
+                payload_mass=like.new_zeros(()),
+                payload_com=like.new_zeros(3),
+                payload_inertia=like.new_zeros(3, 3),
+            )
             link = self.tip_link
         elif payload is not ...:
             p, link = self._validated_payload(payload, current)
@@ -390,7 +404,13 @@ class SerialArm(CompanionSystem):
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
     ):
         # the payload and friction may change between shared and per-arm shapes: resize before the copy
-        for name in ("payload_mass", "payload_com", "payload_inertia", "friction_viscous", "friction_coulomb"):
+        for name in (
+            "payload_mass",
+            "payload_com",
+            "payload_inertia",
+            "friction_viscous",
+            "friction_coulomb",
+        ):
             value = state_dict.get(prefix + name)
             current = getattr(self, name)
             if isinstance(value, Tensor) and value.shape != current.shape:
@@ -424,106 +444,19 @@ class SerialArm(CompanionSystem):
         return x
 
     # ---- kernels (no checks) ---------------------------------------------------------------------------
-    def _kinematics(self, p: _Params, q: Tensor) -> list[tuple[Tensor, Tensor]]:
-        """Per joint k: (R (B, 3, 3), pos (B, 3)) placing body k in body k-1."""
-        out = []
-        for k in range(self.m):
-            qk = q[:, k, None, None]
-            if self._prismatic[k]:
-                out.append((p.r0[k].expand(q.shape[0], 3, 3), p.p0[k] + p.r0a[k] * q[:, k, None]))
-            else:
-                out.append((p.c0[k] + torch.cos(qk) * p.c1[k] + torch.sin(qk) * p.c2[k], p.p0[k].expand(q.shape[0], 3)))
-        return out
+    def _kin(self, p: _Params, q: Tensor):
+        return _rbd.kinematics(p.model, _columns(q))
 
-    def _rnea(self, p: _Params, kin, qd: Tensor | None, qdd: Tensor | None, gravity: bool = True) -> Tensor:
-        """Recursive Newton-Euler: tau = M qdd + C qd + g (terms left out for None / gravity=False)."""
-        batch = kin[0][0].shape[0]
-        like = kin[0][0]
-        zero = like.new_zeros(batch, 3)
-        w, v, dw = zero, zero, zero
-        dv = (-p.gravity).expand(batch, 3) if gravity else zero
-        forces = []
-        for k, (r, pos) in enumerate(kin):
-            a = p.axis[k]
-            if k > 0:
-                v = _rot_t(r, v + _cross(w, pos))
-                dv = _rot_t(r, dv + _cross(dw, pos))
-                w, dw = _rot_t(r, w), _rot_t(r, dw)
-            else:  # the base is at rest
-                dv = _rot_t(r, dv)
-            if qd is not None:
-                sq = a * qd[:, k, None]
-                if self._prismatic[k]:
-                    dv = dv + _cross(w, sq)
-                    v = v + sq
-                else:
-                    dv = dv + _cross(v, sq)
-                    dw = dw + _cross(w, sq)
-                    w = w + sq
-            if qdd is not None:
-                sa = a * qdd[:, k, None]
-                if self._prismatic[k]:
-                    dv = dv + sa
-                else:
-                    dw = dw + sa
-            mass, h, io = p.body(k, batch)
-            # f = I a + v x* I v, with I (w, v) = (I_o w + h x v, m v + w x h)
-            n = _rot(io, dw) + _cross(h, dv)
-            f = mass * dv + _cross(dw, h)
-            if qd is not None:
-                nv = _rot(io, w) + _cross(h, v)
-                fv = mass * v + _cross(w, h)
-                n = n + _cross(w, nv) + _cross(v, fv)
-                f = f + _cross(w, fv)
-            forces.append((n, f))
-        tau = [None] * self.m
-        n, f = zero, zero
-        for k in range(self.m - 1, -1, -1):
-            nk, fk = forces[k]
-            if k < self.m - 1:
-                r, pos = kin[k + 1]
-                fp = _rot(r, f)
-                n, f = nk + _rot(r, n) + _cross(pos.expand_as(fp), fp), fk + fp
-            else:
-                n, f = nk, fk
-            tau[k] = _dot(p.axis[k], f if self._prismatic[k] else n)
-        return torch.stack(tau, -1)
+    def _rnea(self, p: _Params, q: Tensor, qd: Tensor | None, qdd: Tensor | None) -> Tensor:
+        kin = self._kin(p, q)
+        tau = _rbd.rnea(
+            p.model, kin, None if qd is None else _columns(qd), None if qdd is None else _columns(qdd)
+        )
+        return _stack(tau, q)
 
-    def _crba(self, p: _Params, kin) -> Tensor:
-        """Composite-rigid-body algorithm: M(q) (B, m, m)."""
-        batch = kin[0][0].shape[0]
-        m = self.m
-        entries = [[None] * m for _ in range(m)]
-        cm = ch = ci = None
-        for k in range(m - 1, -1, -1):
-            mass, h, io = p.body(k, batch)
-            if cm is not None:  # add the composite of bodies k+1.. (in body k+1's frame) moved to frame k
-                r, pos = kin[k + 1]
-                pos = pos.expand(batch, 3)
-                h2 = _rot(r, ch)
-                i2 = r @ ci @ r.transpose(-1, -2)
-                ph = _dot(pos, h2)[:, None, None]
-                outer = pos.unsqueeze(-1) * pos.unsqueeze(-2)
-                shift = cm[:, :, None] * (_dot(pos, pos)[:, None, None] * p.eye - outer)
-                cross_terms = (2.0 * ph * p.eye - pos.unsqueeze(-1) * h2.unsqueeze(-2)
-                               - h2.unsqueeze(-1) * pos.unsqueeze(-2))
-                ci = io + i2 + shift + cross_terms
-                ch = h + h2 + cm * pos
-                cm = mass + cm
-            else:
-                cm, ch, ci = mass, h, io
-            a = p.axis[k]
-            if self._prismatic[k]:
-                n, f = _cross(ch, a.expand(batch, 3)), cm * a
-            else:
-                n, f = _rot(ci, a.expand(batch, 3)), _cross(a.expand(batch, 3), ch)
-            entries[k][k] = _dot(a, f if self._prismatic[k] else n)
-            for j in range(k - 1, -1, -1):  # carry the force to the bodies below
-                r, pos = kin[j + 1]
-                f = _rot(r, f)
-                n = _rot(r, n) + _cross(pos.expand_as(f), f)
-                entries[k][j] = entries[j][k] = _dot(p.axis[j], f if self._prismatic[j] else n)
-        return torch.stack([torch.stack(row, -1) for row in entries], -2)
+    def _crba(self, p: _Params, q: Tensor) -> Tensor:
+        rows = _rbd.crba(p.model, self._kin(p, q))
+        return torch.stack([_stack(row, q) for row in rows], -2)
 
     def _friction(self, p: _Params, qd: Tensor) -> Tensor | None:
         if not p.friction:
@@ -531,36 +464,34 @@ class SerialArm(CompanionSystem):
         return p.viscous * qd + p.coulomb * torch.sign(qd)
 
     def _forward(self, p: _Params, q: Tensor, qd: Tensor, r: Tensor) -> Tensor:
-        """q'' = M^-1 (r - C qd - g - tau_f) for r = tau - tau_d (no checks)."""
-        kin = self._kinematics(p, q)
-        rhs = r - self._rnea(p, kin, qd, None)
+        """q'' = M^-1 (r - C qd - g - tau_f) for r = tau - tau_d (no checks): RNEA at qdd = 0, CRBA and an
+        elementwise Cholesky solve on (B,) terms."""
         fr = self._friction(p, qd)
         if fr is not None:
-            rhs = rhs - fr
-        mass = self._crba(p, kin)
-        chol, info = torch.linalg.cholesky_ex(mass)
-        return torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1)
+            r = r - fr
+        md = p.model
+        kin = _rbd.kinematics(md, _columns(q))
+        bias = _rbd.rnea(md, kin, _columns(qd), None)
+        rhs = [_rbd.sub(rk, bk) for rk, bk in zip(_columns(r), bias)]
+        return _stack(_rbd.cholesky_solve(_rbd.crba(md, kin), rhs), q)
 
     # ---- public dynamics -------------------------------------------------------------------------------
     def mass_matrix(self, q: Tensor) -> Tensor:
         """M(q) by the CRBA: (B, m) -> (B, m, m), symmetric positive definite."""
         self._check_joint("q", q)
-        p = self._params(q, q.shape[0])
-        return self._crba(p, self._kinematics(p, q))
+        return self._crba(self._params(q, q.shape[0]), q)
 
     def bias(self, q: Tensor, qd: Tensor) -> Tensor:
         """C(q, qd) qd + g(q), Coriolis, centrifugal and gravity torques (RNEA at qdd = 0; no friction):
         (B, m), (B, m) -> (B, m)."""
         self._check_joint("q", q)
         self._check_joint("qd", qd, q)
-        p = self._params(q, q.shape[0])
-        return self._rnea(p, self._kinematics(p, q), qd, None)
+        return self._rnea(self._params(q, q.shape[0]), q, qd, None)
 
     def gravity_torque(self, q: Tensor) -> Tensor:
         """g(q), the joint torques that hold the arm still against gravity: (B, m) -> (B, m)."""
         self._check_joint("q", q)
-        p = self._params(q, q.shape[0])
-        return self._rnea(p, self._kinematics(p, q), None, None)
+        return self._rnea(self._params(q, q.shape[0]), q, None, None)
 
     def friction_torque(self, qd: Tensor) -> Tensor:
         """tau_f = viscous * qd + coulomb * sign(qd): (B, m) -> (B, m) (zeros when friction is off)."""
@@ -575,7 +506,7 @@ class SerialArm(CompanionSystem):
         self._check_joint("qd", qd, q)
         self._check_joint("qdd", qdd, q)
         p = self._params(q, q.shape[0])
-        tau = self._rnea(p, self._kinematics(p, q), qd, qdd)
+        tau = self._rnea(p, q, qd, qdd)
         fr = self._friction(p, qd)
         if fr is not None:
             tau = tau + fr
@@ -602,20 +533,8 @@ class SerialArm(CompanionSystem):
         """V = -sum_k m_k gravity . c_k(q), the centres c_k in the base frame (zero at the base origin):
         (B, m) -> (B,)."""
         self._check_joint("q", q)
-        batch = q.shape[0]
-        p = self._params(q, batch)
-        rot = pos = None
-        total = q.new_zeros(batch)
-        for k, (r, d) in enumerate(self._kinematics(p, q)):
-            d = d.expand(batch, 3)
-            if rot is None:
-                rot, pos = r, d
-            else:
-                pos = pos + _rot(rot, d)
-                rot = rot @ r
-            mass, h, _ = p.body(k, batch)
-            total = total - _dot(p.gravity, mass * pos + _rot(rot, h))
-        return total
+        p = self._params(q, q.shape[0])
+        return _stack([_rbd.potential(p.model, self._kin(p, q))], q)[:, 0]
 
     def energy(self, q: Tensor, qd: Tensor) -> Tensor:
         """T + V: (B, m), (B, m) -> (B,), conserved with tau = 0, no friction and no disturbance."""
@@ -707,8 +626,10 @@ class SerialArm(CompanionSystem):
         return (
             self.integrator == "rk4"
             and self.batch_size in (None, 1)
-            and (model is None or (getattr(model, "depends_on_state", True) is False
-                                   and hasattr(model, "float_terms")))
+            and (
+                model is None
+                or (getattr(model, "depends_on_state", True) is False and hasattr(model, "float_terms"))
+            )
         )
 
     def pinocchio_model(self):
@@ -719,8 +640,14 @@ class SerialArm(CompanionSystem):
 
         if self.batch_size not in (None, 1):
             raise ValueError("a Pinocchio model needs one set of parameters (B in (None, 1))")
-        mass, first, inertia = (x.detach().to(dtype=torch.float64, device="cpu") for x in self._body_inertias())
-        mass, first, inertia = mass.reshape(-1, self.m), first.reshape(-1, self.m, 3), inertia.reshape(-1, self.m, 3, 3)
+        mass, first, inertia = (
+            x.detach().to(dtype=torch.float64, device="cpu") for x in self._body_inertias()
+        )
+        mass, first, inertia = (
+            mass.reshape(-1, self.m),
+            first.reshape(-1, self.m, 3),
+            inertia.reshape(-1, self.m, 3, 3),
+        )
         model = pin.Model()
         parent = 0
         axes = self.joint_axes.detach().double().cpu().numpy()
@@ -728,8 +655,11 @@ class SerialArm(CompanionSystem):
         poss = self.joint_positions.detach().double().cpu().numpy()
         for k in range(self.m):
             axis = axes[k]
-            joint = (pin.JointModelPrismaticUnaligned(axis) if self._prismatic[k]
-                     else pin.JointModelRevoluteUnaligned(axis))
+            joint = (
+                pin.JointModelPrismaticUnaligned(axis)
+                if self._prismatic[k]
+                else pin.JointModelRevoluteUnaligned(axis)
+            )
             parent = model.addJoint(parent, joint, pin.SE3(rots[k], poss[k]), self.joint_names[k])
             mk = float(mass[0, k])
             c = first[0, k].numpy() / mk
@@ -751,8 +681,10 @@ class SerialArm(CompanionSystem):
             ValueError: a plant without the float path (see :meth:`supports_float_path`).
         """
         if not self.supports_float_path():
-            raise ValueError("the float path needs Pinocchio (afnc-torch[pinocchio]), RK4, unbatched "
-                             "parameters and no disturbance or a state-independent Disturbance")
+            raise ValueError(
+                "the float path needs Pinocchio (afnc-torch[pinocchio]), RK4, unbatched "
+                "parameters and no disturbance or a state-independent Disturbance"
+            )
         import numpy as np
         import pinocchio as pin
 
@@ -795,8 +727,9 @@ class SerialArm(CompanionSystem):
             v4 = v + dt * a3
             a4 = acc(q + dt * v3, v4, r2)
             s6 = dt / 6.0
-            return np.concatenate([q + s6 * (v + 2.0 * v2 + 2.0 * v3 + v4),
-                                   v + s6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)]).tolist()
+            return np.concatenate(
+                [q + s6 * (v + 2.0 * v2 + 2.0 * v3 + v4), v + s6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)]
+            ).tolist()
 
         def acceleration(state, u, t):
             x = np.asarray(state, dtype=float)
@@ -805,5 +738,7 @@ class SerialArm(CompanionSystem):
         return step, acceleration
 
     def extra_repr(self) -> str:
-        return (f"urdf={os.path.basename(self.urdf)!r}, base={self.base_link!r}, tip={self.tip_link!r}, "
-                f"dof={self.m}, batch_size={self.batch_size}, integrator={self.integrator!r}")
+        return (
+            f"urdf={os.path.basename(self.urdf)!r}, base={self.base_link!r}, tip={self.tip_link!r}, "
+            f"dof={self.m}, batch_size={self.batch_size}, integrator={self.integrator!r}"
+        )

@@ -93,11 +93,13 @@ def rpy_matrix(rpy) -> np.ndarray:
     """URDF roll-pitch-yaw (fixed axes x, y, z) to a rotation matrix: R = Rz(y) Ry(p) Rx(r)."""
     r, p, y = (float(v) for v in rpy)
     cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 def _origin(obj) -> tuple[np.ndarray, np.ndarray]:
@@ -215,7 +217,8 @@ def read_serial_chain(
     if tip not in below:
         where = "no link" if tip not in links else "no chain from the base to"
         raise ValueError(
-            f"{source}: {where} {tip!r} (tip_link) below base {base!r}; the leaves below {base!r} are {leaves}"
+            f"{source}: {where} {tip!r} (tip_link) below base {base!r}; "
+            f"the leaves below {base!r} are {leaves}"
         )
     chain = []  # joints base -> tip
     name = tip

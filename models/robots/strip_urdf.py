@@ -41,9 +41,11 @@ def strip(src: Path, upstream: str, rel: str) -> str:
                     child.attrib = {k: v for k, v in child.attrib.items() if k in keep}
                 joint.append(child)
     ET.indent(out, space="  ")
-    head = (f"<?xml version=\"1.0\"?>\n<!-- Inertial-only copy of example-robot-data 6.0.0 robots/{rel}\n"
-            f"     (upstream: {upstream}); visual, collision and transmission data removed by\n"
-            f"     models/robots/strip_urdf.py. See NOTICE. -->\n")
+    head = (
+        f'<?xml version="1.0"?>\n<!-- Inertial-only copy of example-robot-data 6.0.0 robots/{rel}\n'
+        f"     (upstream: {upstream}); visual, collision and transmission data removed by\n"
+        f"     models/robots/strip_urdf.py. See NOTICE. -->\n"
+    )
     return head + ET.tostring(out, encoding="unicode") + "\n"
 
 
