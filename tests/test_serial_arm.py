@@ -150,16 +150,11 @@ def test_prismatic_and_continuous_chain_invariants():
     qdd = arm.acceleration(q, qd, tau)
     assert_close(arm.inverse_dynamics(q, qd, qdd), tau, rtol=1e-10, atol=1e-10)
     assert arm.limits.lower[2] == -math.inf  # the continuous joint
-    # d/dt T = qd . (tau - g) with no friction: the power balance, checked by a central difference
+    # power balance with no friction: d(T + V)/dt = qd . tau, by one small RK4 step
     dt = 1e-5
-    e = [
-        arm.energy(*s.split(arm.dof, -1))
-        for s in (
-            arm.step(torch.cat([q, qd], -1), tau, 0.0, dt, method="rk4"),
-            arm.step(torch.cat([q, qd], -1), tau, 0.0, -dt if False else dt, method="rk4"),
-        )
-    ]
-    assert_close((e[0] - arm.energy(q, qd)) / dt, (qd * tau).sum(-1), rtol=1e-3, atol=1e-3)
+    after = arm.step(torch.cat([q, qd], -1), tau, 0.0, dt)
+    rate = (arm.energy(after[:, : arm.dof], after[:, arm.dof :]) - arm.energy(q, qd)) / dt
+    assert_close(rate, (qd * tau).sum(-1), rtol=1e-3, atol=1e-3)
 
 
 # ---- parameters: payload, friction, state dict -----------------------------------------------------------
