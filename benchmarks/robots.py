@@ -207,9 +207,12 @@ def speed(sizes, threads_list, repeats, min_time) -> tuple[list[dict], list[dict
             arm.step(state, u, 0.0, dt)
 
     t_float, t_pin, t_tensor = best_of([float_path, pin_python, tensor_b1], repeats, min_time)
-    one = [dict(path=p, us=min(t) * 1e6, median_us=statistics.median(t) * 1e6)
-           for p, t in (("SerialArm.float_functions step (pin.aba)", t_float),
-                        ("Pinocchio RK4 step from Python", t_pin), ("SerialArm.step, B = 1 tensors", t_tensor))]  # fmt: skip
+    paths = (
+        ("SerialArm.float_functions step (pin.aba)", t_float),
+        ("Pinocchio RK4 step from Python", t_pin),
+        ("SerialArm.step, B = 1 tensors", t_tensor),
+    )
+    one = [dict(path=p, us=min(t) * 1e6, median_us=statistics.median(t) * 1e6) for p, t in paths]
     for r in one:
         print(f"one arm: {r['path']:<45} {r['us']:10.1f} us (median {r['median_us']:.1f})")
     return rows, one, mem
@@ -234,8 +237,10 @@ def main(argv=None) -> int:
         print("\n| robot | dof | Pinocchio M | Pinocchio RNEA | Pinocchio ABA | MuJoCo M | MuJoCo inverse |")
         print("|---|---:|---:|---:|---:|---:|---:|")
         for r in out["agreement"]:
-            print(f"| {r['robot']} | {r['dof']} | {r['pin_M']:.1e} | {r['pin_rnea']:.1e} | {r['pin_aba']:.1e} | "
-                  f"{r['mujoco_M']:.1e} | {r['mujoco_inverse']:.1e} |")  # fmt: skip
+            print(
+                f"| {r['robot']} | {r['dof']} | {r['pin_M']:.1e} | {r['pin_rnea']:.1e} | {r['pin_aba']:.1e} "
+                f"| {r['mujoco_M']:.1e} | {r['mujoco_inverse']:.1e} |"
+            )
     if args.part in ("speed", "all"):
         rows, one, mem = speed(args.sizes, args.threads, repeats, min_time)
         out.update(speed=rows, one_arm=one, bytes_per_arm_peak=mem)
@@ -246,7 +251,8 @@ def main(argv=None) -> int:
         for r in rows:
             print(
                 f"| {r['threads']} | {r['dtype']} | {r['batch']:,} | {r['ours_ms']:.2f} | "
-                f"{r['ours_arm_steps_per_s']:.3g} | {r['pin_loop_arm_steps_per_s']:.3g} | {r['speedup']:.2f}× |"
+                f"{r['ours_arm_steps_per_s']:.3g} | {r['pin_loop_arm_steps_per_s']:.3g} "
+                f"| {r['speedup']:.2f}× |"
             )
         print(
             "\npeak memory per arm (bytes, RSS growth at the largest B):",

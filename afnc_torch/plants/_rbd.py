@@ -110,9 +110,28 @@ def cross(u, v):
     )
 
 
+def cross_acc(acc, u, v):
+    """acc + u x v (the products fused into the sums)."""
+    return (
+        madd(madd(acc[0], u[1], v[2]), u[2], v[1], -1.0),
+        madd(madd(acc[1], u[2], v[0]), u[0], v[2], -1.0),
+        madd(madd(acc[2], u[0], v[1]), u[1], v[0], -1.0),
+    )
+
+
 def matvec(r, x):
     """R x."""
     return tuple(dot(row, x) for row in r)
+
+
+def matvec_acc(acc, r, x):
+    """acc + R x."""
+    out = []
+    for a, row in zip(acc, r):
+        for rij, xj in zip(row, x):
+            a = madd(a, rij, xj)
+        out.append(a)
+    return tuple(out)
 
 
 def matTvec(r, x):  # noqa: N802
@@ -208,17 +227,17 @@ def rnea(md: Model, kin, qd, qdd, gravity: bool = True) -> list:
     for k, (r, p) in enumerate(kin):
         a = md.axis[k]
         # X_k: to body k's frame
-        v = matTvec(r, vadd(v, cross(w, p)))
-        dv = matTvec(r, vadd(dv, cross(dw, p)))
+        v = matTvec(r, cross_acc(v, w, p))
+        dv = matTvec(r, cross_acc(dv, dw, p))
         w, dw = matTvec(r, w), matTvec(r, dw)
         if qd is not None:
             sq = vscale(qd[k], a)
             if md.prismatic[k]:
-                dv = vadd(dv, cross(w, sq))
+                dv = cross_acc(dv, w, sq)
                 v = vadd(v, sq)
             else:
-                dv = vadd(dv, cross(v, sq))
-                dw = vadd(dw, cross(w, sq))
+                dv = cross_acc(dv, v, sq)
+                dw = cross_acc(dw, w, sq)
                 w = vadd(w, sq)
         if qdd is not None:
             sa = vscale(qdd[k], a)
@@ -227,13 +246,13 @@ def rnea(md: Model, kin, qd, qdd, gravity: bool = True) -> list:
             else:
                 dw = vadd(dw, sa)
         mass, h, io = md.mass[k], md.first[k], md.inertia[k]
-        n = vadd(matvec(io, dw), cross(h, dv))
-        f = vadd(vscale(mass, dv), cross(dw, h))
+        n = cross_acc(matvec(io, dw), h, dv)
+        f = cross_acc(vscale(mass, dv), dw, h)
         if qd is not None:
-            nv = vadd(matvec(io, w), cross(h, v))
-            fv = vadd(vscale(mass, v), cross(w, h))
-            n = vadd(n, vadd(cross(w, nv), cross(v, fv)))
-            f = vadd(f, cross(w, fv))
+            nv = cross_acc(matvec(io, w), h, v)
+            fv = cross_acc(vscale(mass, v), w, h)
+            n = cross_acc(cross_acc(n, w, nv), v, fv)
+            f = cross_acc(f, w, fv)
         forces.append((n, f))
     tau = [None] * md.m
     n = f = zero
@@ -242,7 +261,7 @@ def rnea(md: Model, kin, qd, qdd, gravity: bool = True) -> list:
         if k < md.m - 1:
             r, p = kin[k + 1]
             fp = matvec(r, f)
-            n, f = vadd(nk, vadd(matvec(r, n), cross(p, fp))), vadd(fk, fp)
+            n, f = cross_acc(matvec_acc(nk, r, n), p, fp), vadd(fk, fp)
         else:
             n, f = nk, fk
         tau[k] = dot(md.axis[k], f if md.prismatic[k] else n)
@@ -292,7 +311,7 @@ def crba(md: Model, kin) -> list[list]:
         for j in range(k - 1, -1, -1):  # carry the force down to body j
             r, p = kin[j + 1]
             f = matvec(r, f)
-            n = vadd(matvec(r, n), cross(p, f))
+            n = cross_acc(matvec(r, n), p, f)
             out[k][j] = out[j][k] = dot(md.axis[j], f if md.prismatic[j] else n)
     return out
 
