@@ -24,7 +24,7 @@ from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, 
 from .lyapunov import lyap
 from .plants import TwoLinkArm
 from .simulate import SimulationRecord, desired_signals, simulate
-from .trajectories import Disturbance, EllipseTrajectory
+from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 __all__ = [
     "CONTROLLERS",
@@ -33,7 +33,10 @@ __all__ = [
     "ReproduceConfig",
     "apply_override",
     "build",
+    "RATED_PAYLOAD",
+    "RobotConfig",
     "nominal_references",
+    "robot_config",
     "run",
 ]
 
@@ -144,6 +147,49 @@ class RBFConfig:
 
 
 @dataclasses.dataclass
+class RobotConfig:
+    """The arm, when it is not the paper's two-link arm of eq. (25) (docs/robots.md).
+
+    Attributes:
+        name: None (the paper's two-link arm, ``plant`` and ``gains.nominal_q2`` apply), a shipped robot
+            (``afnc robots``: panda, ur5, so101, two_link) or the path of a URDF file: a
+            :class:`~afnc_torch.plants.SerialArm`. :func:`robot_config` fills the rest of the config for
+            it by the rules of docs/robots.md.
+        base, tip: the chain's base and tip links (None: the shipped robot's, or the URDF's root and only
+            leaf).
+        payload: kg, a point mass at the tip link's origin on the true plant (the controller's nominal arm
+            is the URDF's, without it).
+        nominal_pose: (m,) rad, the centre of the desired path and the initial pose; G_hat = M(pose)^-1 of
+            the nominal arm (None: the midpoint of the position limits, 0 where unbounded).
+        phase: (m,) rad, the phase of each joint's sinusoid q_d,j = pose_j + A_j sin(2 pi f t + phase_j)
+            (None: 0, pi/2, 0, pi/2, ...: the paper's sin / cos).
+    """
+
+    name: str | None = None
+    base: str | None = None
+    tip: str | None = None
+    payload: float = 0.0
+    nominal_pose: list | None = None
+    phase: list | None = None
+
+
+#: the rated payloads (kg) the task families draw up to: Franka Panda 3 kg (Franka's datasheet), UR5 5 kg
+#: (Universal Robots' datasheet), SO-101 0.25 kg (an assumption: the STS3215 servos' arm has no rating;
+#: a few hundred grams is what its builders quote)
+RATED_PAYLOAD: dict[str, float] = {"panda": 3.0, "ur5": 5.0, "so101": 0.25, "two_link": 1.0}
+
+#: home poses of the shipped robots (rad), where the midpoint of the limits is not one (the UR5's midpoint
+#: is the arm stretched out horizontally; its home pose points the arm up)
+HOME_POSES: dict[str, list[float]] = {
+    "panda": [0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4],  # Franka's "ready"
+    "ur5": [0.0, -math.pi / 2, 0.0, -math.pi / 2, 0.0, 0.0],
+}
+
+#: the PD rule: the paper's natural frequency and damping (K2 = 25 = OMEGA**2, K1 = 7 = 2 ZETA OMEGA)
+OMEGA, ZETA = 5.0, 0.7
+
+
+@dataclasses.dataclass
 class ReproduceConfig:
     """Every setting of ``afnc reproduce`` (see the module doc).
 
@@ -181,6 +227,7 @@ class ReproduceConfig:
                                            gfnn=dict(DEFAULT_GFNN))
     )
     rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)
+    robot: RobotConfig = dataclasses.field(default_factory=RobotConfig)
 
     def __post_init__(self) -> None:
         self.validate()
@@ -196,10 +243,25 @@ class ReproduceConfig:
             raise ValueError(f"trial_length {self.trial_length} is shorter than one step of dt = {self.dt}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {self.controller!r}; choose one of {sorted(CONTROLLERS)}")
-        if len(self.plant.initial_state) != 4 or not all(
+        m = len(self.trajectory.amplitude)
+        if len(self.plant.initial_state) != 2 * m or not all(
             isinstance(v, (int, float)) and math.isfinite(v) for v in self.plant.initial_state
         ):
-            raise ValueError(f"plant.initial_state must be 4 finite numbers, got {self.plant.initial_state}")
+            raise ValueError(f"plant.initial_state must be {2 * m} finite numbers ([q, qd] of the {m} joints "
+                             f"of trajectory.amplitude), got {self.plant.initial_state}")
+        for name in ("disturbance.amplitude", "gains.K2", "gains.K1", "robot.nominal_pose", "robot.phase"):
+            sec, key = name.split(".")
+            v = getattr(getattr(self, sec), key)
+            if v is None and sec == "robot":
+                continue
+            if not isinstance(v, (list, tuple)) or len(v) != m:
+                raise ValueError(f"{name} must be {m} numbers (one per joint of trajectory.amplitude), got {v!r}")
+        r = self.robot
+        if r.name is not None and not isinstance(r.name, str):
+            raise ValueError(f"robot.name must be null, a robot name or a URDF path, got {r.name!r}")
+        if isinstance(r.payload, bool) or not isinstance(r.payload, (int, float)) or not (
+                math.isfinite(r.payload) and r.payload >= 0):
+            raise ValueError(f"robot.payload must be a finite number >= 0 (kg), got {r.payload!r}")
         if self.gains.nominal_gain not in ("nominal", "identity"):
             raise ValueError(f"gains.nominal_gain must be nominal or identity, got {self.gains.nominal_gain}")
         wts = self.input_range_weights
@@ -243,10 +305,10 @@ _SECTIONS: dict = {}
 
 
 def _register_sections() -> None:
-    for f in ("plant", "trajectory", "disturbance", "gains", "afnc", "rbf"):
+    for f in ("plant", "trajectory", "disturbance", "gains", "afnc", "rbf", "robot"):
         _SECTIONS[(ReproduceConfig, f)] = {
             "plant": PlantConfig, "trajectory": TrajectoryConfig, "disturbance": DisturbanceConfig,
-            "gains": GainsConfig, "afnc": AFNCConfig, "rbf": RBFConfig,
+            "gains": GainsConfig, "afnc": AFNCConfig, "rbf": RBFConfig, "robot": RobotConfig,
         }[f]
 
 
@@ -311,7 +373,84 @@ def _input_range(cfg: ReproduceConfig, dtype=torch.float64, *, weighted: bool = 
     peak = torch.cat([amp, amp * w, amp * w * w]) * cfg.input_range_factor
     if weighted and cfg.input_range_weights is not None:
         peak = peak * torch.as_tensor([float(v) for v in cfg.input_range_weights], dtype=dtype)
-    return (-peak).tolist(), peak.tolist()
+    if cfg.robot.name is None:
+        return (-peak).tolist(), peak.tolist()
+    # a robot's path is centred on its nominal pose: the angles' range is centred there too
+    centre = torch.zeros_like(peak)
+    centre[: amp.shape[0]] = torch.tensor(_pose(cfg), dtype=dtype)
+    return (centre - peak).tolist(), (centre + peak).tolist()
+
+
+#: the paper's disturbance relative to the nominal arm's peak path torque: tau_d = (100, 50) N m against
+#: tau_bar = (337.5, 130.8) N m on the two-link arm (ratios 0.30, 0.38): a robot's tau_d,j = RHO tau_bar_j
+DISTURBANCE_RATIO = 1.0 / 3.0
+#: the two-link arm's |tau_bar| (N m): a robot's learner thresholds (e_max, e_min) are the defaults times
+#: |tau_bar_robot| / this (the learner's error is the norm over the joints' torques)
+TWO_LINK_TORQUE_NORM = math.hypot(337.5062916432065, 130.82003248151625)
+
+
+def _load_arm(cfg: ReproduceConfig, *, payload: float = 0.0, disturbance=None, integrator: str = "rk4"):
+    """The :class:`~afnc_torch.plants.SerialArm` of ``cfg.robot`` (a shipped name or a URDF path), with a
+    point-mass payload (kg) at the tip."""
+    from pathlib import Path
+
+    from .plants import SerialArm
+    from .plants.serial import ROBOTS
+
+    r = cfg.robot
+    links = {k: v for k, v in (("base_link", r.base), ("tip_link", r.tip)) if v is not None}
+    kwargs = dict(disturbance=disturbance, integrator=integrator, **links)
+    if payload:
+        kwargs["payload"] = {"mass": float(payload)}
+    if r.name in ROBOTS:
+        return SerialArm.from_name(r.name, **kwargs)
+    if not Path(r.name).is_file():
+        raise ValueError(f"unknown robot {r.name!r}: neither a shipped robot ({', '.join(sorted(ROBOTS))}) nor "
+                         "a URDF file")
+    return SerialArm(r.name, kwargs.pop("base_link", None), kwargs.pop("tip_link", None), **kwargs)
+
+
+def _default_pose(name: str | None, arm) -> list[float]:
+    """A robot's nominal pose: its home pose (:data:`HOME_POSES`) or the midpoint of its position limits
+    (0 where a joint is unbounded)."""
+    if name in HOME_POSES and len(HOME_POSES[name]) == arm.dof:
+        return list(HOME_POSES[name])
+    lo, hi = arm.limits.lower, arm.limits.upper
+    return [0.5 * (a + b) if math.isfinite(a) and math.isfinite(b) else 0.0 for a, b in zip(lo, hi)]
+
+
+def _pose(cfg: ReproduceConfig) -> list[float]:
+    r = cfg.robot
+    if r.nominal_pose is not None:
+        return [float(v) for v in r.nominal_pose]
+    return _default_pose(r.name, _load_arm(cfg))
+
+
+def _trajectory(cfg: ReproduceConfig):
+    """The desired path: the paper's ellipse, or a robot's per-joint sinusoids about its nominal pose."""
+    if cfg.robot.name is None:
+        return EllipseTrajectory(cfg.trajectory.amplitude, cfg.trajectory.frequency)
+    m = len(cfg.trajectory.amplitude)
+    phase = cfg.robot.phase if cfg.robot.phase is not None else [(j % 2) * math.pi / 2 for j in range(m)]
+    return SumOfSines([[float(a) for a in cfg.trajectory.amplitude]], float(cfg.trajectory.frequency),
+                      [[float(p) for p in phase]], _pose(cfg))
+
+
+def _robot_parts(cfg: ReproduceConfig, dist):
+    """(true plant, nominal arm, G_hat) of a robot config: the true plant carries the payload and the
+    disturbance; the nominal arm is the URDF's alone."""
+    plant = _load_arm(cfg, payload=cfg.robot.payload, disturbance=dist, integrator=cfg.plant.integrator)
+    m = plant.dof
+    if len(cfg.trajectory.amplitude) != m:
+        raise ValueError(f"trajectory.amplitude has {len(cfg.trajectory.amplitude)} entries, the robot "
+                         f"{cfg.robot.name!r} has {m} joints (plant.initial_state needs {2 * m})")
+    nominal = _load_arm(cfg)
+    dtype = torch.float64
+    if cfg.gains.nominal_gain == "identity":
+        G_hat = torch.eye(m, dtype=dtype)
+    else:
+        G_hat = torch.linalg.inv(nominal.mass_matrix(torch.tensor([_pose(cfg)], dtype=dtype))[0])
+    return plant, nominal, G_hat
 
 
 def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, learner_state=None):
@@ -325,13 +464,20 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
         raise ValueError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}")
     dtype = torch.float64
     p = cfg.plant
-    overrides = {k: getattr(p, k) for k in ("m1", "lc1", "I1", "me", "lce", "delta_e", "Ie")
-                 if getattr(p, k) is not None}
     dist = Disturbance(cfg.disturbance.amplitude, cfg.disturbance.frequency, scale=cfg.disturbance.scale)
-    plant = TwoLinkArm(disturbance=dist, integrator=p.integrator, **overrides)
-    traj = EllipseTrajectory(cfg.trajectory.amplitude, cfg.trajectory.frequency)
+    nominal_arm = None
+    if cfg.robot.name is not None:
+        plant, nominal_arm, G_hat = _robot_parts(cfg, dist)
+    else:
+        overrides = {k: getattr(p, k) for k in ("m1", "lc1", "I1", "me", "lce", "delta_e", "Ie")
+                     if getattr(p, k) is not None}
+        plant = TwoLinkArm(disturbance=dist, integrator=p.integrator, **overrides)
+    traj = _trajectory(cfg)
+    m = plant.m
     K = pd_gain_matrix(cfg.gains.K2, cfg.gains.K1, dtype=dtype)
-    if cfg.gains.nominal_gain == "identity":
+    if nominal_arm is not None:
+        pass
+    elif cfg.gains.nominal_gain == "identity":
         G_hat = torch.eye(2, dtype=dtype)
     else:
         # the nominal arm is the URDF's (no payload override): the controller does not know the true plant
@@ -349,11 +495,12 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
         r = cfg.rbf
         ctrl = RBFController(K, _input_range(cfg), grid=r.grid, grid_inputs=tuple(r.grid_inputs),
                              order=r.order, radius=r.radius, pd=pd, G_hat=G_hat, kappa=r.kappa,
-                             Q=cfg.afnc.Q_scale * torch.eye(4, dtype=dtype),
+                             Q=cfg.afnc.Q_scale * torch.eye(2 * m, dtype=dtype),
                              update_every=cfg.afnc.update_every)
     else:
         scale, envelope = nominal_references(cfg, K, G_hat)
-        nominal = TwoLinkArm().inverse_dynamics  # the URDF's arm, no disturbance: never the true plant
+        # the URDF's arm, no disturbance: never the true plant
+        nominal = TwoLinkArm().inverse_dynamics if nominal_arm is None else nominal_arm.inverse_dynamics
         ctrl = AFNC(K, G_hat, cfg.afnc, input_range=_input_range(cfg, weighted=True), model=model,
                     learner_state=learner_state, torque_scale=scale, pd_envelope=envelope,
                     period=cfg.trial_length, nominal=nominal)
@@ -371,13 +518,15 @@ def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], lis
     2 (the AFNC's supervisor limits)."""
 
     dtype = torch.float64
-    nominal = TwoLinkArm()  # the URDF's arm: no payload override, no disturbance
-    traj = EllipseTrajectory(cfg.trajectory.amplitude, cfg.trajectory.frequency)
+    # the URDF's arm: no payload override, no disturbance
+    nominal = TwoLinkArm() if cfg.robot.name is None else _load_arm(cfg)
+    traj = _trajectory(cfg)
+    m = nominal.m
     period = float(cfg.trial_length)
     n = max(2, int(round(period / cfg.dt)))
     times = torch.arange(n, dtype=dtype) * cfg.dt
     d = desired_signals(traj, times)
-    tau = nominal.inverse_dynamics(d[:, :2], d[:, 2:4], d[:, 4:6], torch.zeros(n, 2, dtype=dtype))
+    tau = nominal.inverse_dynamics(d[:, :m], d[:, m:2 * m], d[:, 2 * m:], torch.zeros(n, m, dtype=dtype))
     scale = tau.abs().amax(0).clamp_min(1e-6).tolist()
     x0 = torch.tensor([cfg.plant.initial_state], dtype=dtype)
     pd = PDController(K, pd=cfg.afnc.pd if cfg.afnc.pd != "model" else "inverse_gain", G_hat=G_hat)
@@ -387,6 +536,101 @@ def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], lis
     V = torch.einsum("ti,ij,tj->t", e, P, e)
     envelope = [float(V.max()), float(V[n:].max()) if V.shape[0] > n else float(V.max())]
     return scale, envelope
+
+
+
+#: the peak nominal path torque a robot's default path may need, as a share of each joint's effort limit
+#: (at the family's largest amplitude and frequency, x 1.2 and 1.5 Hz, with the rated payload)
+EFFORT_SHARE = 0.8
+#: the default path's largest amplitude (rad) and its share of a joint's velocity limit at 1 Hz
+MAX_AMPLITUDE = 0.5
+VELOCITY_SHARE = 0.5
+
+
+def robot_config(robot: str, base: str | None = None, tip: str | None = None, *,
+                 payload: float | None = None) -> ReproduceConfig:
+    """The paper's experiment on another arm (``afnc reproduce --robot``): the defaults of
+    :class:`ReproduceConfig` with everything the dimension and the arm set derived by one rule for every
+    robot (docs/robots.md):
+
+    - nominal pose: the robot's home pose or the midpoint of its position limits; the arm starts there at
+      rest; G_hat = M(pose)^-1 of the nominal (URDF) arm, K2 = 25 I, K1 = 7 I (the paper's omega = 5 rad/s,
+      zeta = 0.7, in acceleration units: the PD torque is M(pose) (K2 e + K1 e'));
+    - the path q_d,j = pose_j + A_j sin(2 pi t + phase_j) at 1 Hz, phases 0, pi/2, 0, ... (the paper's
+      sin / cos), A_j = min(MAX_AMPLITUDE, 0.8 of the room to the nearer position limit / 1.2,
+      VELOCITY_SHARE of the velocity limit / 2 pi), all shrunk by 0.9 until the nominal arm with the rated
+      payload stays within EFFORT_SHARE of each effort limit at the family's 1.2 A and 1.5 Hz;
+    - tau_d,j = DISTURBANCE_RATIO tau_bar_j (tau_bar: the nominal arm's peak path torque), 1 Hz;
+    - payload: half the rated payload (:data:`RATED_PAYLOAD`, 0 for an unrated URDF) unless given;
+    - the learner: the defaults' error thresholds e_max, e_min times |tau_bar| / |tau_bar| of the two-link
+      arm; input weights 1 on joint 1's angle and velocity, 10 on every other input (the paper's
+      [1, 10, 1, 10, 10, 10] for m = 2).
+
+    Raises:
+        ValueError: an unknown robot, bad links, or an arm whose gravity torque at the pose alone
+            exceeds the effort limits.
+    """
+    cfg = ReproduceConfig()
+    cfg.robot = RobotConfig(name=str(robot), base=base, tip=tip)
+    arm = _load_arm(cfg)
+    m = arm.dof
+    name = cfg.robot.name
+    pose = _default_pose(name, arm)
+    lo, hi, vel, eff = arm.limits.lower, arm.limits.upper, arm.limits.velocity, arm.limits.effort
+    amp = []
+    for j in range(m):
+        room = min(pose[j] - lo[j], hi[j] - pose[j])
+        a = min(MAX_AMPLITUDE, 0.8 * room / 1.2, VELOCITY_SHARE * vel[j] / (2 * math.pi))
+        if not a > 0:
+            raise ValueError(f"joint {arm.joint_names[j]!r}: its pose {pose[j]:.4g} leaves no room inside the "
+                             f"limits [{lo[j]:.4g}, {hi[j]:.4g}]")
+        amp.append(a)
+    rated = RATED_PAYLOAD.get(name, 0.0)
+    heavy = _load_arm(cfg, payload=rated) if rated else arm
+    phase = [(j % 2) * math.pi / 2 for j in range(m)]
+    dtype = torch.float64
+    times = torch.arange(1000, dtype=dtype) / 1000.0 / 1.5
+
+    def peak(arm_, scale: float, f: float) -> list[float]:
+        tr = SumOfSines([[scale * a for a in amp]], f, [phase], pose)
+        d = desired_signals(tr, times)
+        return arm_.inverse_dynamics(d[:, :m], d[:, m:2 * m], d[:, 2 * m:]).abs().amax(0).tolist()
+
+    for _ in range(40):
+        if all(t <= EFFORT_SHARE * e for t, e in zip(peak(heavy, 1.2, 1.5), eff)):
+            break
+        amp = [0.9 * a for a in amp]
+    else:
+        raise ValueError(f"robot {name!r}: the torque at its pose {pose} exceeds {EFFORT_SHARE} of the effort "
+                         f"limits {list(eff)} whatever the amplitude")
+    cfg.trajectory.amplitude = amp
+    cfg.trajectory.frequency = 1.0
+    cfg.robot.nominal_pose = pose
+    cfg.robot.phase = phase
+    cfg.robot.payload = 0.5 * rated if payload is None else float(payload)
+    cfg.plant.initial_state = list(pose) + [0.0] * m
+    # the gravity's negative stiffness at the pose, in acceleration units: lambda_g = the largest eigenvalue
+    # of -M^-1 dg/dq of the nominal arm (0 for the paper's horizontal arm); omega^2 = OMEGA^2 + 2 lambda_g
+    # keeps the linearised PD loop at the pose as stiff as the paper's (with a margin for the payload)
+    q0 = torch.tensor(pose, dtype=dtype)
+    jac = torch.autograd.functional.jacobian(lambda q: arm.gravity_torque(q[None])[0], q0)
+    lam_g = max(0.0, float(torch.linalg.eigvals(-torch.linalg.solve(arm.mass_matrix(q0[None])[0], jac))
+                           .real.max()))
+    omega = math.sqrt(OMEGA ** 2 + 2.0 * lam_g)
+    cfg.gains.K2, cfg.gains.K1 = [omega ** 2] * m, [2 * ZETA * omega] * m
+    cfg.input_range_weights = [1.0] + [10.0] * (m - 1) + [1.0] + [10.0] * (m - 1) + [10.0] * m
+    cfg.disturbance.frequency = 1.0
+    cfg.disturbance.amplitude = [0.0] * m
+    cfg.validate()
+    times = torch.arange(1000, dtype=dtype) / 1000.0
+    d = desired_signals(_trajectory(cfg), times)
+    tau_bar = arm.inverse_dynamics(d[:, :m], d[:, m:2 * m], d[:, 2 * m:]).abs().amax(0)
+    cfg.disturbance.amplitude = [DISTURBANCE_RATIO * float(t) for t in tau_bar]
+    ratio = float(tau_bar.norm()) / TWO_LINK_TORQUE_NORM
+    g = cfg.afnc.gfnn
+    g["e_max"], g["e_min"] = DEFAULT_GFNN["e_max"] * ratio, DEFAULT_GFNN["e_min"] * ratio
+    cfg.validate()
+    return cfg
 
 
 def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, model=None,
