@@ -255,7 +255,8 @@ class ReproduceConfig:
             if v is None and sec == "robot":
                 continue
             if not isinstance(v, (list, tuple)) or len(v) != m:
-                raise ValueError(f"{name} must be {m} numbers (one per joint of trajectory.amplitude), got {v!r}")
+                raise ValueError(f"{name} must be {m} numbers (one per joint of trajectory.amplitude), "
+                                 f"got {v!r}")
         r = self.robot
         if r.name is not None and not isinstance(r.name, str):
             raise ValueError(f"robot.name must be null, a robot name or a URDF path, got {r.name!r}")
@@ -405,8 +406,8 @@ def _load_arm(cfg: ReproduceConfig, *, payload: float = 0.0, disturbance=None, i
     if r.name in ROBOTS:
         return SerialArm.from_name(r.name, **kwargs)
     if not Path(r.name).is_file():
-        raise ValueError(f"unknown robot {r.name!r}: neither a shipped robot ({', '.join(sorted(ROBOTS))}) nor "
-                         "a URDF file")
+        shipped = ", ".join(sorted(ROBOTS))
+        raise ValueError(f"unknown robot {r.name!r}: neither a shipped robot ({shipped}) nor a URDF file")
     return SerialArm(r.name, kwargs.pop("base_link", None), kwargs.pop("tip_link", None), **kwargs)
 
 
@@ -582,8 +583,8 @@ def robot_config(robot: str, base: str | None = None, tip: str | None = None, *,
         room = min(pose[j] - lo[j], hi[j] - pose[j])
         a = min(MAX_AMPLITUDE, 0.8 * room / 1.2, VELOCITY_SHARE * vel[j] / (2 * math.pi))
         if not a > 0:
-            raise ValueError(f"joint {arm.joint_names[j]!r}: its pose {pose[j]:.4g} leaves no room inside the "
-                             f"limits [{lo[j]:.4g}, {hi[j]:.4g}]")
+            raise ValueError(f"joint {arm.joint_names[j]!r}: its pose {pose[j]:.4g} leaves no room inside "
+                             f"the limits [{lo[j]:.4g}, {hi[j]:.4g}]")
         amp.append(a)
     rated = RATED_PAYLOAD.get(name, 0.0)
     heavy = _load_arm(cfg, payload=rated) if rated else arm
@@ -601,8 +602,8 @@ def robot_config(robot: str, base: str | None = None, tip: str | None = None, *,
             break
         amp = [0.9 * a for a in amp]
     else:
-        raise ValueError(f"robot {name!r}: the torque at its pose {pose} exceeds {EFFORT_SHARE} of the effort "
-                         f"limits {list(eff)} whatever the amplitude")
+        raise ValueError(f"robot {name!r}: the torque at its pose {pose} exceeds {EFFORT_SHARE} of the "
+                         f"effort limits {list(eff)} whatever the amplitude")
     cfg.trajectory.amplitude = amp
     cfg.trajectory.frequency = 1.0
     cfg.robot.nominal_pose = pose

@@ -45,6 +45,7 @@ __all__ = [
     "Task",
     "TaskFamily",
     "draw_tasks",
+    "robot_family",
     "run_task",
     "run_tasks",
     "summarize_tasks",
@@ -85,6 +86,11 @@ class TaskFamily:
             U[-h, h] per component (None: from rest, the paper's).
         trials: trials (periods) per task, >= 5; the claims' last trial is trial ``trials`` (the paper's 10).
         name: free text naming the family.
+        joints, payload, amplitude_scale: a robot's family (``afnc tasks --robot``, :func:`robot_family`;
+            all None for the two-link arm): ``joints`` = m, ``payload`` the range of the point mass (kg)
+            at the tip, ``amplitude_scale`` the range of each joint's factor on the config's amplitude
+            (drawn per joint); ``me``, ``amplitude1``, ``amplitude2``, ``delta_e``, ``Ie`` and
+            ``initial_offset`` do not apply then (the arm starts at its pose, at rest).
 
     ``to_dict`` / ``from_dict`` round trip through JSON; ``from_dict`` rejects unknown keys.
     """
@@ -99,6 +105,9 @@ class TaskFamily:
     initial_offset: list | None = None
     trials: int = 10
     name: str = "near the paper's task (issue 11)"
+    joints: int | None = None
+    payload: list | None = None
+    amplitude_scale: list | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -132,6 +141,22 @@ class TaskFamily:
                              f"{self.trials!r}")
         if not isinstance(self.name, str):
             raise ValueError(f"task family: name must be a string, got {self.name!r}")
+        robot = (self.joints, self.payload, self.amplitude_scale)
+        if any(v is not None for v in robot):
+            j = self.joints
+            if isinstance(j, bool) or not isinstance(j, int) or j < 1:
+                raise ValueError(f"task family: joints must be a positive int (a robot's family), got {j!r}")
+            for key in ("payload", "amplitude_scale"):
+                r = getattr(self, key)
+                if not isinstance(r, (list, tuple)) or len(r) != 2 or not all(_number(v) for v in r) or (
+                        float(r[0]) > float(r[1])):
+                    raise ValueError(f"task family: {key} must be a range [low, high] (a robot's family), "
+                                     f"got {r!r}")
+            if float(self.payload[0]) < 0 or float(self.amplitude_scale[0]) <= 0:
+                raise ValueError("task family: payload must be >= 0 and amplitude_scale > 0")
+            if self.initial_offset is not None or self.delta_e is not None or self.Ie is not None:
+                raise ValueError("task family: initial_offset, delta_e and Ie are the two-link arm's; a "
+                                 "robot's family (joints set) takes none")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -159,6 +184,8 @@ class Task:
         delta_e, Ie: None where the family leaves them at the URDF's values.
         initial_state: [q1, q2, qd1, qd2] at t = 0.
         trials: trials per run.
+        payload, amplitude_scale: a robot's task (None for the two-link arm; ``me`` and ``amplitude`` are
+            None then): the tip payload (kg) and the factors on the config's amplitudes.
     """
 
     index: int
@@ -170,6 +197,8 @@ class Task:
     Ie: float | None = None  # noqa: N815 - the paper's name
     initial_state: list = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
     trials: int = 10
+    payload: float | None = None
+    amplitude_scale: list | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -210,6 +239,14 @@ def draw_tasks(family: TaskFamily, n: int, seed: int) -> list[Task]:
             x = float(rng.uniform(0.0, 1.0))  # drawn even for a fixed range: the stream stays aligned
             return lo + (hi - lo) * x
 
+        if family.joints is not None:  # a robot's: payload, one factor per joint, scale, frequency
+            pl = u(family.payload)
+            factors = [u(family.amplitude_scale) for _ in range(family.joints)]
+            scale, freq = u(family.disturbance_scale), u(family.frequency)
+            tasks.append(Task(index=i, me=None, amplitude=None, disturbance_scale=scale, frequency=freq,
+                              initial_state=None, trials=family.trials, payload=pl, amplitude_scale=factors))
+            continue
+
         me, a1, a2 = u(family.me), u(family.amplitude1), u(family.amplitude2)
         scale, freq = u(family.disturbance_scale), u(family.frequency)
         de = u(family.delta_e) if family.delta_e is not None else None
@@ -230,6 +267,22 @@ def task_config(config, task: Task):
 
     cfg = ReproduceConfig.from_dict(config.to_dict() if isinstance(config, ReproduceConfig) else config)
     period = 1.0 / float(task.frequency)
+    if task.payload is not None:  # a robot's task: the payload, the amplitudes scaled; the pose at rest
+        if cfg.robot.name is None:
+            raise ValueError("a robot's task (payload set) needs a robot config (afnc tasks --robot)")
+        if len(task.amplitude_scale) != len(cfg.trajectory.amplitude):
+            raise ValueError(f"the task scales {len(task.amplitude_scale)} amplitudes, the config has "
+                             f"{len(cfg.trajectory.amplitude)} joints")
+        cfg.robot.payload = float(task.payload)
+        cfg.trajectory.amplitude = [float(a) * float(f) for a, f in zip(cfg.trajectory.amplitude,
+                                                                         task.amplitude_scale)]
+        cfg.trajectory.frequency = float(task.frequency)
+        cfg.disturbance.frequency = float(task.frequency)
+        cfg.disturbance.scale = float(task.disturbance_scale)
+        cfg.trial_length = period
+        cfg.duration = period * int(task.trials)
+        cfg.validate()
+        return cfg
     cfg.plant.me = float(task.me)
     if task.delta_e is not None:
         cfg.plant.delta_e = float(task.delta_e)
@@ -244,6 +297,22 @@ def task_config(config, task: Task):
     cfg.duration = period * int(task.trials)
     cfg.validate()
     return cfg
+
+
+def robot_family(config, *, trials: int = 10) -> TaskFamily:
+    """The task family of a robot config (``afnc tasks --robot``; docs/robots.md): the payload from 0 to
+    the robot's rated payload at the tip (``experiment.RATED_PAYLOAD``; 0 for an unrated URDF), each
+    joint's amplitude x U[0.6, 1.2], the disturbance x U[0, 1.5], the frequency U[0.5, 1.5] Hz."""
+    from .experiment import RATED_PAYLOAD, ReproduceConfig
+
+    cfg = config if isinstance(config, ReproduceConfig) else ReproduceConfig.from_dict(config)
+    if cfg.robot.name is None:
+        raise ValueError("robot_family needs a robot config (experiment.robot_config)")
+    rated = RATED_PAYLOAD.get(cfg.robot.name, 0.0)
+    return TaskFamily(disturbance_scale=[0.0, 1.5], frequency=[0.5, 1.5], trials=trials,
+                      name=f"{cfg.robot.name}: payload 0-{rated:g} kg, amplitudes x 0.6-1.2, disturbance "
+                      "x 0-1.5, 0.5-1.5 Hz (issue 22)", joints=len(cfg.trajectory.amplitude),
+                      payload=[0.0, rated], amplitude_scale=[0.6, 1.2])
 
 
 def _load_init(path) -> tuple:
@@ -294,15 +363,16 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
     rec, ctrl = run(cfg, controller, model=model, learner_state=learner_state)
     wall = time.perf_counter() - t0
     trials = int(task.trials)
-    rmse = rec.trial_rmse[:, 0]  # (reached trials, 2)
+    rmse = rec.trial_rmse[:, 0]  # (reached trials, m)
     emax = rec.trial_max[:, 0]
+    m = rmse.shape[1]
 
     def per_trial(x):
         rows = [[_finite_or_none(float(v)) for v in row] for row in x.tolist()][:trials]
         if rec.diverged_at is not None:  # the last (partial) trial ended at the divergence: not a trial
             rows = rows[: int(rec.diverged_at * task.frequency + 1e-9)]
-        rows += [[None, None]] * (trials - len(rows))
-        return {"q1": [r[0] for r in rows], "q2": [r[1] for r in rows]}
+        rows += [[None] * m] * (trials - len(rows))
+        return {f"q{j + 1}": [r[j] for r in rows] for j in range(m)}
 
     r, m = per_trial(rmse), per_trial(emax)
     flags = task_flags(r, m, rec.diverged_at)
@@ -337,21 +407,23 @@ def task_flags(trial_rmse: dict, trial_max: dict, diverged_at: float | None = No
     on; ``diverged``: max |e| > 0.5 rad on either joint in any trial after trial 2, or ``diverged_at``
     set (the state left the finite numbers or exceeded 1e6).
     """
-    trials = len(trial_rmse["q1"])
-    if trials < TRACK_FROM_TRIAL or any(len(d[q]) != trials for d in (trial_rmse, trial_max)
-                                       for q in ("q1", "q2")):
-        raise ValueError(f"the claims need >= {TRACK_FROM_TRIAL} trials of both joints, one entry each")
+    joints = list(trial_rmse)  # q1, q2 (the two-link arm), ..., qm (an m-joint arm): every joint
+    trials = len(trial_rmse["q1"]) if "q1" in trial_rmse else 0
+    if (trials < TRACK_FROM_TRIAL or len(joints) < 2 or set(trial_max) != set(joints)
+            or any(len(d[q]) != trials for d in (trial_rmse, trial_max) for q in joints)):
+        raise ValueError(f"the claims need >= {TRACK_FROM_TRIAL} trials of every joint (q1, q2, ...), one "
+                         "entry each")
 
     def val(v):
         return math.inf if v is None else v
 
     def all_within(d, lo_trial, limit):
-        return all(val(d[q][t]) <= limit for q in ("q1", "q2") for t in range(lo_trial - 1, trials))
+        return all(val(d[q][t]) <= limit for q in joints for t in range(lo_trial - 1, trials))
 
     track = all_within(trial_rmse, CLAIM_FROM_TRIAL, CLAIM_TRACK)
-    final = all(val(trial_rmse[q][trials - 1]) <= CLAIM_FINAL for q in ("q1", "q2"))
+    final = all(val(trial_rmse[q][trials - 1]) <= CLAIM_FINAL for q in joints)
     diverged = diverged_at is not None or any(
-        val(trial_max[q][t]) > DIVERGED_RAD for q in ("q1", "q2")
+        val(trial_max[q][t]) > DIVERGED_RAD for q in joints
         for t in range(DIVERGED_AFTER_TRIAL, trials))
     return {"meets_claims": bool(track and final), "claim_track": bool(track), "claim_final": bool(final),
             "track_from_trial5": bool(all_within(trial_rmse, TRACK_FROM_TRIAL, CLAIM_TRACK)),
@@ -464,8 +536,8 @@ def summarize_tasks(results: list[dict[str, Any]], worst: int = 5) -> dict[str, 
     trials = len(results[0]["trial_rmse"]["q1"])
 
     def worse(r, t):
-        a, b = r["trial_rmse"]["q1"][t], r["trial_rmse"]["q2"][t]
-        return None if a is None or b is None else max(a, b)
+        v = [d[t] for d in r["trial_rmse"].values()]
+        return None if any(x is None for x in v) else max(v)
 
     def count(key):
         c = sum(bool(r[key]) for r in results)
@@ -490,7 +562,7 @@ def summarize_tasks(results: list[dict[str, Any]], worst: int = 5) -> dict[str, 
         "rules_final": _quantiles(final) if final else None,
         "max_norm_over_bound": (None if any(v is None for v in ratios) else max(ratios)) if ratios else None,
         "worst": [{"index": r["index"], "task": r["task"], "last_trial_rmse":
-                   [r["trial_rmse"]["q1"][-1], r["trial_rmse"]["q2"][-1]], "diverged": r["diverged"]}
+                   [d[-1] for d in r["trial_rmse"].values()], "diverged": r["diverged"]}
                   for r in order[:worst]],
         "wall_time_s": {"sum": sum(r["wall_time_s"] for r in results),
                         "max": max(r["wall_time_s"] for r in results)},

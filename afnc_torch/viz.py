@@ -92,6 +92,13 @@ def figure_rules(rec):
     return fig
 
 
+def input_names(m: int) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(names, units) of the 3m inputs [q, q', q''] of an m-joint arm's G-FNN."""
+    names = tuple(f"{p}{i + 1}" for p in ("q", "qd", "qdd") for i in range(m))
+    units = tuple(u for u in ("rad", "rad/s", "rad/s²") for _ in range(m))
+    return names, units
+
+
 def figure_membership(network, input_min=None, input_max=None, names=INPUT_NAMES, units=INPUT_UNITS):
     """Fig. 5: the Gaussian membership functions of every rule along each input, in the inputs' units.
 
@@ -99,6 +106,8 @@ def figure_membership(network, input_min=None, input_max=None, names=INPUT_NAMES
         network: a GFNN. input_min, input_max: (r,) the range to draw per input, raw units (default the
             network's scaling range ``input_offset -+ input_scale``). names, units: per input.
     """
+    if len(names) != network.in_features and network.in_features % 3 == 0:
+        names, units = input_names(network.in_features // 3)
     if input_min is None or input_max is None:
         off = network.input_offset.detach().double().cpu()
         sc = network.input_scale.detach().double().cpu()
@@ -136,18 +145,19 @@ def figure_weight_norms(rec):
 
 
 def figure_tracking(rec, every: int = 5):
-    """Fig. 7: desired and actual q1, q2 and the tracking errors."""
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    """Fig. 7: desired and actual q1, q2 (each joint of an m-joint arm) and the tracking errors."""
+    m = rec.torque.shape[-1]
+    fig, axes = plt.subplots(m + 1, 1, figsize=(7, 7 if m == 2 else 1.6 * (m + 1)), sharex=True)
     t = rec.times[::every].numpy()
-    for i in range(2):
+    for i in range(m):
         axes[i].plot(t, rec.desired[::every, i].numpy(), "k--", lw=1, label=f"q_d{i + 1}")
         axes[i].plot(t, rec.state[::every, 0, i].numpy(), lw=1, label=f"q{i + 1}")
         axes[i].set_ylabel("rad")
         axes[i].legend(loc="upper right", fontsize=7)
-        axes[2].plot(t, rec.error[::every, 0, i].numpy(), lw=1, label=f"e{i + 1}")
-    axes[2].set_ylabel("error (rad)")
-    axes[2].set_xlabel("time (s)")
-    axes[2].legend(loc="upper right", fontsize=7)
+        axes[m].plot(t, rec.error[::every, 0, i].numpy(), lw=1, label=f"e{i + 1}")
+    axes[m].set_ylabel("error (rad)")
+    axes[m].set_xlabel("time (s)")
+    axes[m].legend(loc="upper right", fontsize=7, ncol=1 if m == 2 else 4)
     axes[0].set_title("Fig. 7: control responses")
     fig.tight_layout()
     return fig

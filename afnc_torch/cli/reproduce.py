@@ -14,7 +14,7 @@ import json
 import time
 
 from .. import jsonio
-from ..experiment import WARM_START, ReproduceConfig, apply_override, build, run
+from ..experiment import WARM_START, ReproduceConfig, apply_override, build, robot_config, run
 from ._common import read_json, removing_on_failure, run_dir
 
 __all__ = ["add_parser", "run_command", "load_config", "load_init", "summarize"]
@@ -45,13 +45,31 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config field, e.g. plant.me=3 or afnc.kappa=300 (repeatable)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
+    add_robot_arguments(p)
+
+
+def add_robot_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default=None, metavar="NAME|PATH.urdf",
+                   help="run the paper's experiment on another arm: a shipped robot (afnc robots: panda, "
+                   "ur5, so101) or a URDF file; the path, disturbance, payload, gains and learner scales "
+                   "follow from the arm by the rules of docs/robots.md (default: the paper's two-link arm)")
+    p.add_argument("--base", default=None, help="with --robot: the chain's base link")
+    p.add_argument("--tip", default=None, help="with --robot: the chain's tip link")
 
 
 def load_config(args) -> ReproduceConfig:
-    """The config from --config, then --duration/--dt/--seed, then (with --init and no --config) the
+    """The config from --config (or --robot: :func:`~afnc_torch.experiment.robot_config`), then
+    --duration/--dt/--seed, then (with --init and no --config) the
     warm-start settings ``experiment.WARM_START``, then every --set (in order)."""
+    robot = getattr(args, "robot", None)
+    if robot is None and (getattr(args, "base", None) or getattr(args, "tip", None)):
+        raise ValueError("--base and --tip need --robot")
     if args.config:
         cfg = ReproduceConfig.from_dict(read_json(args.config))
+        if robot is not None:
+            raise ValueError("--robot and --config exclude each other (a config.json holds its robot)")
+    elif robot is not None:
+        cfg = robot_config(robot, getattr(args, "base", None), getattr(args, "tip", None))
     else:
         cfg = ReproduceConfig()
     for name in ("duration", "dt", "seed"):
@@ -85,8 +103,8 @@ def summarize(rec, ctrl, wall: float) -> dict:
     overshoot = float((-sign * e2).clamp_min(0).max()) if e2.numel() else 0.0
     out = {
         "controller": getattr(ctrl, "name", type(ctrl).__name__),
-        "trial_rmse": {"q1": rmse[:, 0].tolist(), "q2": rmse[:, 1].tolist()},
-        "trial_max_error": {"q1": rec.trial_max[:, 0, 0].tolist(), "q2": rec.trial_max[:, 0, 1].tolist()},
+        "trial_rmse": {f"q{j + 1}": rmse[:, j].tolist() for j in range(rmse.shape[1])},
+        "trial_max_error": {f"q{j + 1}": rec.trial_max[:, 0, j].tolist() for j in range(rmse.shape[1])},
         "final_rules": int(rec.rules[-1]) if rec.rules.numel() else 0,
         "max_rules": int(rec.rules.max()) if rec.rules.numel() else 0,
         "max_norm_over_bound": rec.max_norm_ratio() if rec.w_norm.numel() else None,
@@ -138,8 +156,8 @@ def run_command(args) -> int:
     r = summary["trial_rmse"]
     print(f"wrote {out}")
     print("trial  " + " ".join(f"{i + 1:>7d}" for i in range(len(r["q1"]))))
-    print("q1 rms " + " ".join(f"{v:7.4f}" for v in r["q1"]))
-    print("q2 rms " + " ".join(f"{v:7.4f}" for v in r["q2"]))
+    for j, rows in r.items():
+        print(f"{j:<2} rms " + " ".join(f"{v:7.4f}" for v in rows))
     ratio = summary["max_norm_over_bound"]
     ratio_text = "n/a" if ratio is None else f"{ratio:.4f}"
     print(f"rules: final {summary['final_rules']}, max {summary['max_rules']}; "

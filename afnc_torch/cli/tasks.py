@@ -18,9 +18,9 @@ from pathlib import Path
 
 from .. import jsonio
 from ..experiment import CONTROLLERS
-from ..tasks import TaskFamily, draw_tasks, run_tasks, summarize_tasks
+from ..tasks import TaskFamily, draw_tasks, robot_family, run_tasks, summarize_tasks
 from ._common import read_json, removing_on_failure, run_dir
-from .reproduce import load_config
+from .reproduce import add_robot_arguments, load_config
 
 __all__ = ["add_parser", "run_command", "format_table"]
 
@@ -54,6 +54,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "results, bit for bit")
     p.add_argument("--logdir", default="runs", help="root of the run directories (default runs)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
+    add_robot_arguments(p)
     p.set_defaults(func=run_command)
     return p
 
@@ -85,10 +86,21 @@ def format_table(summary: dict, label: str = "") -> str:
               "| task | me (kg) | A1, A2 (rad) | dist. scale | f (Hz) | last trial q1 / q2 (rad) "
               "| diverged |",
               "|---|---|---|---|---|---|---|"]
+    robot = any(w["task"].get("payload") is not None for w in summary["worst"])
+    if robot:  # a robot's family: payload and the amplitude factors per joint; the worse joint's last RMSE
+        lines[-2:] = ["| task | payload (kg) | amplitude factors | dist. scale | f (Hz) | last trial, worst "
+                      "joint (rad) | diverged |", "|---|---|---|---|---|---|---|"]
     for w in summary["worst"]:
         t = w["task"]
-        a = t["amplitude"]
         last = w["last_trial_rmse"]
+        if robot:
+            worst = None if any(v is None for v in last) else max(last)
+            lines.append(f"| {w['index']} | {t['payload']:.3f} | "
+                         f"{', '.join(f'{v:.2f}' for v in t['amplitude_scale'])} | "
+                         f"{t['disturbance_scale']:.3f} | {t['frequency']:.3g} | {_f(worst)} | "
+                         f"{'yes' if w['diverged'] else 'no'} |")
+            continue
+        a = t["amplitude"]
         extra = "".join(f", {k} {t[k]:.3g}" for k in ("delta_e", "Ie") if t.get(k) is not None)
         lines.append(f"| {w['index']}{extra} | {t['me']:.3f} | {a[0]:.3f}, {a[1]:.3f} | "
                      f"{t['disturbance_scale']:.3f} | {t['frequency']:.3g} | {_f(last[0])} / {_f(last[1])} | "
@@ -104,6 +116,16 @@ def _task_rows(results: list[dict]) -> str:
     for r in results:
         t, rm = r["task"], r["trial_rmse"]
         k = min(2, len(rm["q1"]) - 1)
+        if t.get("payload") is not None:  # a robot's task: payload, the worse joint
+            def worst(i, rm=rm):
+                v = [d[i] for d in rm.values()]
+                return None if any(x is None for x in v) else max(v)
+            rules = "-" if r["rules"] is None else str(r["rules"]["max"])
+            lines.append(f"| {r['index']} | payload {t['payload']:.3f} | - | - | "
+                         f"{t['disturbance_scale']:.3f} | {t['frequency']:.3g} | {_f(worst(k))} (worst joint) | "
+                         f"{_f(worst(-1))} | {rules} | "
+                         f"{'yes' if r['meets_claims'] else 'no'} | {'yes' if r['diverged'] else 'no'} |")
+            continue
         rules = "-" if r["rules"] is None else str(r["rules"]["max"])
         lines.append(
             f"| {r['index']} | {t['me']:.3f} | {t['amplitude'][0]:.3f} | {t['amplitude'][1]:.3f} | "
@@ -121,7 +143,7 @@ def _write_tensorboard(out: Path, summary: dict, results: list[dict]) -> None:
 
     writer = SummaryWriter(log_dir=str(out))
     try:
-        for j in ("q1", "q2"):
+        for j in results[0]["trial_rmse"]:
             last = [r["trial_rmse"][j][-1] for r in results]
             finite = np.asarray([v for v in last if v is not None and math.isfinite(v)], dtype=float)
             if finite.size:
@@ -145,10 +167,14 @@ def run_command(args) -> int:
         raise ValueError(f"--n must be a positive int, got {args.n}")
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be a positive int, got {args.workers}")
-    family = TaskFamily() if args.family is None else TaskFamily.from_dict(read_json(args.family, "--family"))
     ns = argparse.Namespace(config=args.config, set=args.set, init=args.init, duration=None, dt=None,
-                            seed=None)
+                            seed=None, robot=getattr(args, "robot", None), base=getattr(args, "base", None),
+                            tip=getattr(args, "tip", None))
     cfg = load_config(ns)
+    if args.family is not None:
+        family = TaskFamily.from_dict(read_json(args.family, "--family"))
+    else:
+        family = robot_family(cfg) if cfg.robot.name is not None else TaskFamily()
     if args.init:  # a bad file fails here, before any work or any run directory
         from ..tasks import _load_init
 
