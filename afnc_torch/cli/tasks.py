@@ -122,8 +122,8 @@ def _task_rows(results: list[dict]) -> str:
                 return None if any(x is None for x in v) else max(v)
             rules = "-" if r["rules"] is None else str(r["rules"]["max"])
             lines.append(f"| {r['index']} | payload {t['payload']:.3f} | - | - | "
-                         f"{t['disturbance_scale']:.3f} | {t['frequency']:.3g} | {_f(worst(k))} (worst joint) | "
-                         f"{_f(worst(-1))} | {rules} | "
+                         f"{t['disturbance_scale']:.3f} | {t['frequency']:.3g} | "
+                         f"{_f(worst(k))} (worst joint) | {_f(worst(-1))} | {rules} | "
                          f"{'yes' if r['meets_claims'] else 'no'} | {'yes' if r['diverged'] else 'no'} |")
             continue
         rules = "-" if r["rules"] is None else str(r["rules"]["max"])

@@ -1,0 +1,166 @@
+"""The AFNC and its experiment on any serial arm (issue 22): m joints through SerialArm, robot configs,
+robot task families, bad input."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from afnc_torch.control import AFNC, InverseDynamicsController, PDController
+from afnc_torch.experiment import (
+    ReproduceConfig,
+    apply_override,
+    build,
+    robot_config,
+    run,
+)
+from afnc_torch.plants import SerialArm, TwoLinkArm
+from afnc_torch.simulate import simulate
+from afnc_torch.tasks import draw_tasks, robot_family, task_config, task_flags
+
+ROOT = Path(__file__).resolve().parents[1]
+THREE_LINK = str(ROOT / "models" / "robots" / "three_link.urdf")
+
+
+def test_two_link_urdf_through_serial_arm_equals_the_two_link_path():
+    """The paper's AFNC run on SerialArm(models/two_link.urdf) and on TwoLinkArm (eq. 25): the same
+    closed loop to the integrators' rounding (tolerance 1e-8 rad over 1 s: the learner's first rules
+    and the law's steps included), each on its float path (Pinocchio's ABA against eq. 25 written out)."""
+    cfg = apply_override(ReproduceConfig(), "duration=1.0")
+    plant, traj, _ = build(cfg)
+    serial = SerialArm.from_name("two_link", disturbance=plant.disturbance)
+    recs = []
+    for p in (plant, serial):
+        _, _, ctrl = build(cfg)
+        recs.append(simulate(p, ctrl, traj, cfg.duration, cfg.dt))
+    assert recs[0].rules.tolist() == recs[1].rules.tolist()
+    diff = float((recs[0].state - recs[1].state).abs().max())
+    assert diff < 1e-8, diff
+    assert float(recs[0].state.abs().max()) > 0.5  # (a run that moved)
+
+
+def test_serial_arm_m7_batch_equals_loop():
+    """Panda (m = 7): PD and the exact inverse-dynamics controller on 3 arms at once equal each arm
+    alone (tensor path, the same per-step map), and the float path equals the tensor path."""
+    cfg = robot_config("panda")
+    plant, traj, ctrl = build(cfg, "pd_exact_ff")
+    m = plant.dof
+    assert m == 7 and isinstance(ctrl, InverseDynamicsController)
+    x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
+    offsets = torch.linspace(-0.05, 0.05, 3, dtype=torch.float64)[:, None] * torch.ones(1, 2 * m)
+    xb = x0 + offsets
+    for c in (ctrl, PDController(ctrl.K, G_hat=ctrl.G_hat)):
+        batch = simulate(plant, c, traj, 0.02, cfg.dt, initial_state=xb, float_path=False)
+        for b in range(3):
+            one = simulate(plant, c, traj, 0.02, cfg.dt, initial_state=xb[b:b + 1], float_path=False)
+            assert torch.allclose(batch.state[:, b], one.state[:, 0], rtol=0, atol=1e-12)
+    pytest.importorskip("pinocchio")
+    fl = simulate(plant, ctrl, traj, 0.02, cfg.dt, initial_state=x0, float_path=True)
+    tn = simulate(plant, ctrl, traj, 0.02, cfg.dt, initial_state=x0, float_path=False)
+    assert float((fl.state - tn.state).abs().max()) < 1e-10
+
+
+def test_afnc_m7_float_path_equals_tensor_path():
+    """The AFNC's general-m float path (act_float, update_float) against its tensor path on the Panda
+    over 0.05 s (learner samples, the first rules, law steps): the same rules, states to 1e-9 rad."""
+    pytest.importorskip("pinocchio")
+    cfg = apply_override(robot_config("panda"), "duration=0.05")
+    recs = []
+    for fp in (True, False):
+        plant, traj, ctrl = build(cfg)
+        assert isinstance(ctrl, AFNC) and ctrl.m == 7 and ctrl.P.shape == (14, 14)
+        x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
+        recs.append(simulate(plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0, float_path=fp))
+    assert recs[0].rules.tolist() == recs[1].rules.tolist() and int(recs[0].rules.max()) > 0
+    assert float((recs[0].state - recs[1].state).abs().max()) < 1e-9
+
+
+def test_robot_config_rules():
+    """The derived settings: pose at rest, the path within the position and velocity limits, the
+    nominal arm's path torque within the effort limits, the PD rule, the paper's m = 2 weights."""
+    cfg = robot_config("panda")
+    arm = SerialArm.from_name("panda")
+    m = arm.dof
+    pose, amp = cfg.robot.nominal_pose, cfg.trajectory.amplitude
+    assert cfg.plant.initial_state == pose + [0.0] * m
+    for j in range(m):
+        assert arm.limits.lower[j] < pose[j] - 1.2 * amp[j] and pose[j] + 1.2 * amp[j] < arm.limits.upper[j]
+        assert amp[j] * 2 * math.pi * 1.0 <= arm.limits.velocity[j]
+    times = torch.arange(1000, dtype=torch.float64) / 1000
+    _, traj, _ = build(cfg, "pd")
+    q, qd, qdd = traj(times)
+    tau = arm.inverse_dynamics(q, qd, qdd).abs().amax(0)
+    assert all(t <= e for t, e in zip(tau.tolist(), arm.limits.effort))
+    w = cfg.gains.K2[0] ** 0.5
+    assert cfg.gains.K1 == [pytest.approx(2 * 0.7 * w)] * m and w >= 5.0
+    assert cfg.input_range_weights == [1.0] + [10.0] * 6 + [1.0] + [10.0] * 6 + [10.0] * 7
+    assert cfg.robot.payload == 1.5  # half the rated 3 kg
+    # the rule through the two-link arm (no gravity): the paper's gains
+    two = robot_config("two_link")
+    assert two.gains.K2 == [25.0, 25.0] and two.gains.K1 == [7.0, 7.0]
+
+
+def test_bad_robot_and_mismatched_config_refused():
+    with pytest.raises(ValueError, match="unknown robot 'nope'") as e:
+        robot_config("nope")
+    assert "\n" not in str(e.value)
+    cfg = robot_config("so101")
+    with pytest.raises(ValueError, match="plant.initial_state must be 10 finite numbers") as e:
+        apply_override(cfg, "plant.initial_state=[0, 0, 0, 0]")
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="gains.K2 must be 5 numbers"):
+        apply_override(cfg, "gains.K2=[25, 25]")
+    bad = ReproduceConfig.from_dict(cfg.to_dict())
+    bad.robot.name = "panda"  # 5 amplitudes for a 7-joint arm
+    with pytest.raises(ValueError, match="trajectory.amplitude has 5 entries, the robot 'panda' has 7 joints"):
+        build(bad)
+
+
+def test_three_link_arm_converges_under_the_defaults():
+    """Regression guard: a shipped 3-link URDF (upright, gravity pulling it over) under robot_config's
+    defaults; 4 trials: the AFNC within the paper's 0.05 rad from trial 2 and 0.01 rad in trial 4, rules
+    added, and better than PD alone (which sags under gravity)."""
+    cfg = apply_override(robot_config(THREE_LINK), "duration=4.0")
+    rec, ctrl = run(cfg)
+    worst = rec.trial_rmse[:, 0].amax(1)
+    assert rec.diverged_at is None and int(rec.rules.max()) >= 1
+    assert float(worst[1:].max()) <= 0.05 and float(worst[-1]) <= 0.01
+    pd, _ = run(cfg, "pd")
+    assert float(pd.trial_rmse[-1, 0].amax()) > 2 * float(worst[-1])
+
+
+def test_robot_family_draws_and_task_config():
+    cfg = robot_config("ur5")
+    fam = robot_family(cfg)
+    assert fam.joints == 6 and fam.payload == [0.0, 5.0] and fam.frequency == [0.5, 1.5]
+    tasks = draw_tasks(fam, 3, 7)
+    assert [t.to_dict() for t in tasks] == [t.to_dict() for t in draw_tasks(fam, 3, 7)]
+    t = tasks[1]
+    assert 0 <= t.payload <= 5 and len(t.amplitude_scale) == 6
+    assert all(0.6 <= f <= 1.2 for f in t.amplitude_scale)
+    c = task_config(cfg, t)
+    assert c.robot.payload == t.payload and c.trial_length == pytest.approx(1 / t.frequency)
+    assert c.trajectory.amplitude == [a * f for a, f in zip(cfg.trajectory.amplitude, t.amplitude_scale)]
+    assert c.disturbance.scale == t.disturbance_scale
+    with pytest.raises(ValueError, match="needs a robot config"):
+        task_config(ReproduceConfig(), t)
+
+
+def test_task_flags_cover_every_joint():
+    ok = [0.02, 0.01, 0.004, 0.004, 0.004]
+    rm = {"q1": ok, "q2": ok, "q3": [0.02, 0.01, 0.004, 0.004, 0.02]}
+    mx = {k: [0.1] * 5 for k in rm}
+    f = task_flags(rm, mx)
+    assert f["claim_track"] and not f["claim_final"]  # joint 3's last trial fails the 0.01 claim
+    mx["q3"] = [0.1, 0.1, 0.6, 0.1, 0.1]
+    assert task_flags(rm, mx)["diverged"]
+
+
+def test_two_link_arm_is_the_default():
+    cfg = ReproduceConfig()
+    assert cfg.robot.name is None
+    plant, _, _ = build(cfg, "pd")
+    assert isinstance(plant, TwoLinkArm)
