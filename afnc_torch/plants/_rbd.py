@@ -198,15 +198,18 @@ class Model:
         self.gravity = tuple(float(v) for v in gravity)
 
 
-def kinematics(md: Model, q):
-    """Per joint k: (R_k, p_k) placing body k in body k-1; q a list of m terms."""
+def kinematics(md: Model, q, cos=None, sin=None):
+    """Per joint k: (R_k, p_k) placing body k in body k-1; q a list of m terms (``cos``, ``sin``: their
+    cosines and sines if computed already, e.g. in one call over all joints)."""
     out = []
     for k in range(md.m):
         qk = q[k]
         if md.prismatic[k]:
             out.append((md.r0[k], tuple(madd(p, a, qk) for p, a in zip(md.p0[k], md.r0a[k]))))
             continue
-        if isinstance(qk, Tensor):
+        if cos is not None:
+            c, s = cos[k], sin[k]
+        elif isinstance(qk, Tensor):
             c, s = torch.cos(qk), torch.sin(qk)
         else:
             c, s = math.cos(qk), math.sin(qk)

@@ -11,26 +11,34 @@ links on fixed joints are merged into their parent body, and the joints off the 
 jaw) are held at zero with their links merged likewise. The base does not move; ``gravity`` is given in the
 base link's frame.
 
-Algorithms (Featherstone, *Rigid Body Dynamics Algorithms*, 2008), vectorised over the batch: spatial
-vectors as pairs of (B, 3) tensors in each body's frame, rotations (B, 3, 3), body inertias as (mass,
-first moment h = mass * centre, rotational inertia about the body origin), which add when bodies combine.
+Algorithms (Featherstone, *Rigid Body Dynamics Algorithms*, 2008), vectorised over the batch in
+``_rbd.py``: written elementwise on (B,) tensors (one value per arm), the model's constants (joint
+placements, axes, shared inertias) folded in as Python floats, so that products with 0 and +-1 vanish and
+each remaining operation is one contiguous kernel over the batch (about 1,300 for a Panda's forward
+dynamics). Body coordinates; body inertias as (mass, first moment h = mass * centre, rotational inertia
+about the body origin), which add when links are merged.
 
 - ``inverse_dynamics``: the recursive Newton-Euler algorithm (RNEA), gravity as a base acceleration;
   ``bias(q, q')`` = C q' + g is the RNEA at q'' = 0, ``gravity_torque(q)`` = g(q) at q' = q'' = 0.
 - ``mass_matrix``: the composite-rigid-body algorithm (CRBA), symmetric positive definite.
-- ``acceleration``: forward dynamics q'' = M^-1 (tau - tau_d - C q' - g - tau_f), with a batched Cholesky
-  factorisation of M (``torch.linalg.cholesky_ex`` and ``cholesky_solve``).
+- ``acceleration``: forward dynamics q'' = M^-1 (tau - tau_d - C q' - g - tau_f) by an elementwise
+  Cholesky factorisation of M.
 
 Parameters: the URDF's inertias (buffers in ``dtype`` on ``device``), a payload (mass, centre, inertia at a
 named link, shared or one per arm, changed between steps with :meth:`SerialArm.set_parameters`) and joint
 friction tau_f = viscous * q' + coulomb * sign(q') (off by default). Each computation runs in the dtype and
 on the device of its inputs (float32 or float64).
 
-``step`` runs RK4 (default) or any integrator of ``INTEGRATORS``. For one arm in a 1 kHz loop,
+``step`` runs RK4 (default) or any integrator of ``INTEGRATORS``, always on tensors (about 1,300 small
+kernels per stage: at B = 1 a step costs milliseconds, and with 2 threads on a loaded machine each op can
+wait for the second thread; 1 thread is faster, as ``simulate``'s default). For one arm in a 1 kHz loop,
 :meth:`SerialArm.float_functions` returns a step on Python floats that delegates each RK4 stage to
 Pinocchio's ABA (``pin.aba``) on a model built from this arm's own placements and inertias (payload
 included) when Pinocchio is installed (``afnc-torch[pinocchio]``); without it ``supports_float_path()``
 is False and ``simulate`` uses the tensor path.
+
+``TwoLinkArm`` stays the reference of eq. (25) (closed form, fused kernels); ``SerialArm`` on
+``models/two_link.urdf`` equals it to 1e-12 (tests/test_serial_arm.py) and is the general path.
 """
 
 from __future__ import annotations
@@ -445,7 +453,11 @@ class SerialArm(CompanionSystem):
 
     # ---- kernels (no checks) ---------------------------------------------------------------------------
     def _kin(self, p: _Params, q: Tensor):
-        return _rbd.kinematics(p.model, _columns(q))
+        # cos and sin of all joints in one call each (each call may open a parallel region)
+        rows = q.t().contiguous()
+        return _rbd.kinematics(
+            p.model, list(rows.unbind(0)), torch.cos(rows).unbind(0), torch.sin(rows).unbind(0)
+        )
 
     def _rnea(self, p: _Params, q: Tensor, qd: Tensor | None, qdd: Tensor | None) -> Tensor:
         kin = self._kin(p, q)
@@ -470,7 +482,7 @@ class SerialArm(CompanionSystem):
         if fr is not None:
             r = r - fr
         md = p.model
-        kin = _rbd.kinematics(md, _columns(q))
+        kin = self._kin(p, q)
         bias = _rbd.rnea(md, kin, _columns(qd), None)
         rhs = [_rbd.sub(rk, bk) for rk, bk in zip(_columns(r), bias)]
         return _stack(_rbd.cholesky_solve(_rbd.crba(md, kin), rhs), q)
