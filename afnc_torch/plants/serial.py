@@ -100,16 +100,30 @@ class _Params:
     def __init__(self, arm: SerialArm, dtype: torch.dtype, device: torch.device) -> None:
         mass, first, inertia = arm._body_inertias()
         m = arm.m
-        if mass.dim() == 1:  # shared: Python floats (constants folded into the kernels)
-            bm, bh, bi = mass.tolist(), [tuple(x) for x in first.tolist()], inertia.tolist()
-            bi = [tuple(tuple(row) for row in x) for x in bi]
-        else:  # per arm: (B,) tensor terms, one contiguous row each
-            mass = mass.to(dtype=dtype, device=device).t().contiguous()
-            first = first.to(dtype=dtype, device=device).permute(1, 2, 0).contiguous()
-            inertia = inertia.to(dtype=dtype, device=device).permute(1, 2, 3, 0).contiguous()
-            bm = list(mass.unbind(0))
-            bh = [tuple(first[k].unbind(0)) for k in range(m)]
-            bi = [tuple(tuple(inertia[k, i].unbind(0)) for i in range(3)) for k in range(m)]
+        if mass.dim() == 2:  # per arm (a payload): bodies equal across the batch stay constants
+            same = [
+                bool((mass[:, k] == mass[0, k]).all() and (first[:, k] == first[0, k]).all()
+                     and (inertia[:, k] == inertia[0, k]).all())
+                for k in range(m)
+            ]  # fmt: skip
+        else:
+            same = [True] * m
+        bm, bh, bi = [], [], []
+        for k in range(m):
+            if same[k]:  # shared: Python floats (constants folded into the kernels)
+                mk, hk, ik = mass[..., k], first[..., k, :], inertia[..., k, :, :]
+                if mass.dim() == 2:
+                    mk, hk, ik = mk[0], hk[0], ik[0]
+                bm.append(float(mk))
+                bh.append(tuple(hk.tolist()))
+                bi.append(tuple(tuple(row) for row in ik.tolist()))
+            else:  # per arm: (B,) tensor terms, one contiguous row each
+                mk = mass[:, k].to(dtype=dtype, device=device).contiguous()
+                hk = first[:, k].to(dtype=dtype, device=device).t().contiguous()
+                ik = inertia[:, k].to(dtype=dtype, device=device).permute(1, 2, 0).contiguous()
+                bm.append(mk)
+                bh.append(tuple(hk.unbind(0)))
+                bi.append(tuple(tuple(ik[i].unbind(0)) for i in range(3)))
         self.model = _rbd.Model(
             arm._prismatic,
             arm.joint_axes.tolist(),
