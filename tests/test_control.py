@@ -308,6 +308,61 @@ def test_warm_start_from_a_learner_state(shipped):
         AFNC(K, G_HAT, batch, input_range=RANGE, model=net, learner_state=state)
 
 
+def test_an_adopted_full_window_takes_the_next_sample_in_place_of_the_oldest(shipped):
+    """A saved window re-packed into a smaller one fills it: the ring's next slot is then the oldest
+    sample's (slot 0), so the next sample replaces it and the window holds the last ``window`` samples in
+    arrival order (oldest at ``pos``, newest at ``pos - 1``)."""
+    from afnc_torch.learning import GFNNConfig, GFNNLearner
+
+    g = torch.Generator().manual_seed(4)
+    net = shipped.__class__(6, 2, dtype=torch.float64)
+    net.load_state_dict(shipped.state_dict())
+    saved = GFNNLearner(net, GFNNConfig.from_dict(dict(DEFAULT_GFNN, input_range=RANGE, window=5)))
+    lo, hi = torch.tensor(RANGE[0], dtype=torch.float64), torch.tensor(RANGE[1], dtype=torch.float64)
+    X = lo + (hi - lo) * torch.rand(9, 6, generator=g, dtype=torch.float64)
+    T = 10 * torch.randn(9, 2, generator=g, dtype=torch.float64)
+    for x, t in zip(X[:8], T[:8]):
+        saved.observe(x, t)
+    acfg = AFNCConfig(gfnn=dict(DEFAULT_GFNN, window=3, k_err=0.0, k_w=1.0))
+    learner = AFNC(K, G_HAT, acfg, input_range=RANGE, model=net, learner_state=saved.state_dict()).learner
+    learner.observe(X[8], T[8])
+    own = learner.state_dict()
+    assert own["count"] == 3 and own["num_seen"] == 9
+    order = (own["pos"] + torch.arange(3)) % 3  # oldest first
+    torch.testing.assert_close(own["data_x"][order], X[6:9], rtol=0, atol=0)
+    torch.testing.assert_close(own["data_t"][order], T[6:9], rtol=0, atol=0)
+
+
+def test_learn_gate_learns_only_below_the_gate():
+    """``learn_gate``: the learner takes the sample of a learning step only while max |e| of the joint
+    positions is below the gate (here 0.3 rad; an error of 0.1 rad on the first half of the steps, 0.5 rad
+    on the second): the samples taken are those of the ungated controller's learning steps in the first
+    half, and none after."""
+    from afnc_torch.simulate import desired_signals
+    from afnc_torch.trajectories import EllipseTrajectory
+
+    steps = 200
+    taken = {}
+    for gate in ("inf", "0.3"):
+        cfg = apply_override(ReproduceConfig(), f"afnc.learn_gate={gate}")
+        _, _, ctrl = build(cfg)
+        times = torch.arange(steps, dtype=torch.float64) * cfg.dt
+        desired = desired_signals(EllipseTrajectory(), times)
+        ctrl.start(times, desired, cfg.dt)
+        seen = []
+        for k in range(steps):
+            off = 0.1 if k < steps // 2 else 0.5
+            state = desired[k:k + 1, :4] + torch.tensor([[off, -off, 0.0, 0.0]], dtype=torch.float64)
+            tau = ctrl.act(k, state)
+            n = ctrl.learner.num_seen
+            ctrl.update(k, state, tau, desired[k:k + 1, 4:])
+            if ctrl.learner.num_seen > n:
+                seen.append(k)
+        taken[gate] = seen
+    assert len(taken["inf"]) >= 10 and {k >= steps // 2 for k in taken["inf"]} == {False, True}
+    assert taken["0.3"] == [k for k in taken["inf"] if k < steps // 2]
+
+
 @pytest.mark.parametrize("path", ["tensor", "float"])
 def test_feedforward_is_eq_11_at_every_step_and_follows_rule_edits(path):
     """tau = W^T Phi(z_bar_d) + G_hat^-1 K e at every step, from the cached block regressor, also after the
@@ -478,16 +533,21 @@ def test_model_gate_follows_its_definition_at_every_sample():
     def after(*a):
         inner(*a)
         opened.append(ctrl._gate_open)
+        averages.append((ctrl._e_model, ctrl._e_zero))
 
+    averages = []
     ctrl._observe = after
     simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
     e_model = e_zero = 0.0
     want, clear = [], []
-    for err, t2, edited, w_res, w_t2 in log:
+    for i, (err, t2, edited, w_res, w_t2) in enumerate(log):
         if edited:
             e_model, e_zero = w_res, w_t2
         else:
             e_model, e_zero = lam * e_model + (1 - lam) * err ** 2, lam * e_zero + (1 - lam) * t2
+        # the averages themselves, not only the flag (measured: within 2e-14 relative of the recomputation;
+        # the window sums are computed two ways)
+        assert averages[i] == pytest.approx((e_model, e_zero), rel=1e-10, abs=0), (i, edited)
         want.append(e_model <= e_zero)
         # (the two computations of the window's residual differ by rounding: a sample within 1e-9 of a
         # tie may fall either way on another machine; measured here: none)

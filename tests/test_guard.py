@@ -6,6 +6,7 @@ the envelope PD alone gives on the same task, while the same sabotage without th
 saturation runs the arm away (so the test can fail).
 """
 
+import contextlib
 import functools
 import math
 
@@ -158,12 +159,20 @@ def test_limits_come_from_the_nominal_arm_only():
     torch.testing.assert_close(a._ff_limit, base.afnc.ff_limit * torch.tensor(scale, dtype=torch.float64))
 
 
+@pytest.mark.parametrize("grad", ["no_grad", "autograd"])
 @pytest.mark.parametrize("prior", [None, "nominal"])
 @pytest.mark.parametrize("path", ["tensor", "float"])
-def test_saturation_and_trip_per_step(path, prior):
+def test_saturation_and_trip_per_step(path, prior, grad):
     """tau = alpha (clamp(W^T Phi(z_bar_d), +-ff_limit tau_bar) [+ tau_nom(z_bar_d)]) + G_hat^-1 K e at every
     step, on both paths, with and without the nominal prior (tau_nom: the URDF arm's inverse dynamics); the
-    trip happens at the same step on both."""
+    trip happens at the same step on both. Under ``torch.no_grad`` (as ``simulate`` runs the loop) the block's
+    regressor, product and saturation take the NumPy branch; with autograd on (the policy's parameters
+    require grad), the tensor branch: both are checked."""
+    with torch.no_grad() if grad == "no_grad" else contextlib.nullcontext():
+        _saturation_and_trip_per_step(path, prior, grad)
+
+
+def _saturation_and_trip_per_step(path, prior, grad):
     from afnc_torch.plants import TwoLinkArm
 
     cfg = ReproduceConfig() if prior is None else apply_override(ReproduceConfig(), "afnc.prior=nominal")
@@ -203,6 +212,8 @@ def test_saturation_and_trip_per_step(path, prior):
                                    atol=1e-9)
         if k < 200:
             assert (expect_ff.abs() == lim).any()  # the saturation acts
+        # the branch the block took: the NumPy arrays without autograd, tensors with it
+        assert (ctrl._phi_np is not None) == (grad == "no_grad"), k
     assert tripped_at is not None
     v = ctrl.guard.value((0.05 * (tripped_at - 200) * torch.ones(4, dtype=torch.float64)).tolist())
     v_before = ctrl.guard.value((0.05 * (tripped_at - 201) * torch.ones(4, dtype=torch.float64)).tolist())
@@ -221,3 +232,29 @@ def test_afnc_without_references_has_neither_mechanism():
         AFNC(K, None, AFNCConfig(), input_range=_input_range(ReproduceConfig()), pd_envelope=[1.0, 1.0])
     with pytest.raises(ValueError, match="guard_ratio"):
         AFNCConfig(guard_ratio=0.0)
+
+
+def test_start_of_a_new_run_resets_a_tripped_supervisor():
+    """The trip is latched within a run only: ``start`` (a new run, as ``simulate`` calls it) clears it, so
+    a reused controller puts the learned term back at its first step (alpha = 1)."""
+    from afnc_torch.simulate import desired_signals
+    from afnc_torch.trajectories import EllipseTrajectory
+
+    cfg = ReproduceConfig()
+    _, _, ctrl = build(cfg)
+    T = 50
+    times = torch.arange(T, dtype=torch.float64) * cfg.dt
+    desired = desired_signals(EllipseTrajectory(), times)
+    ctrl.policy.add_rules(torch.zeros(1, 6, dtype=torch.float64), torch.ones(1, 6, dtype=torch.float64))
+    with torch.no_grad():
+        ctrl.policy.weight.fill_(1.0)
+    for run in range(2):
+        ctrl.start(times, desired, cfg.dt)
+        assert not ctrl.guard.tripped and ctrl.guard.trip_time is None, run
+        on_path = desired[:1, :4]
+        ff = torch.maximum(torch.minimum(ctrl.policy(desired[:1])[0], ctrl._ff_limit), -ctrl._ff_limit)
+        assert bool((ff != 0).all())
+        torch.testing.assert_close(ctrl.act(0, on_path)[0], ff, rtol=1e-12, atol=1e-12)  # alpha = 1, e = 0
+        ctrl.act(1, on_path - 10.0)  # V far above the limit: the trip
+        assert ctrl.guard.tripped and ctrl.guard.trip_time == pytest.approx(cfg.dt)
+        torch.testing.assert_close(ctrl.act(2, desired[2:3, :4])[0], torch.zeros(2, dtype=torch.float64))

@@ -263,3 +263,69 @@ def test_warm_vs_cold_bar_counts_tasks_by_the_issues_definition(tmp_path):
     d.mkdir(parents=True)
     (d / "summary.json").write_text(json.dumps({"tasks": list(warm.values())}))
     assert mod.load(str(tmp_path)) == {int(k): v for k, v in warm.items()}
+
+
+# ------------------------------------------------------------------------ mutation round 2 (issue 24)
+def test_draws_follow_the_documented_stream_order():
+    """Task i's values are lo + (hi - lo) U_k with U_k the k-th uniform of default_rng([seed, i]), in the
+    documented order me, A1, A2, disturbance scale, frequency, delta_e, Ie, initial offset (wide,
+    distinct ranges: a swap of two draws moves values out of their place)."""
+    import numpy as np
+
+    f = TaskFamily(me=[1.0, 3.0], amplitude1=[0.9, 1.8], amplitude2=[0.42, 0.84], disturbance_scale=[0.0, 1.5],
+                   frequency=[0.5, 4.0], delta_e=[0.4, 0.6], Ie=[0.2, 0.5], initial_offset=[0.1, 0.2, 0.3, 0.4])
+    ranges = [f.me, f.amplitude1, f.amplitude2, f.disturbance_scale, f.frequency, f.delta_e, f.Ie] + [
+        [-h, h] for h in f.initial_offset]
+    for i, t in enumerate(draw_tasks(f, 4, 7)):
+        u = np.random.default_rng([7, i]).uniform(0.0, 1.0, size=len(ranges))
+        want = [lo + (hi - lo) * float(x) for (lo, hi), x in zip(ranges, u)]
+        got = [t.me, *t.amplitude, t.disturbance_scale, t.frequency, t.delta_e, t.Ie, *t.initial_state]
+        assert got == pytest.approx(want, rel=1e-15, abs=0)
+
+
+def test_summary_takes_the_largest_norm_ratio():
+    """``max_norm_over_bound`` of the family is the largest of the tasks' (one ratio above 1 shows)."""
+    rows = []
+    for i, ratio in enumerate([0.5, 1.7, 1.0]):
+        rows.append({"index": i, "task": {}, "trial_rmse": {"q1": [0.1], "q2": [0.1]},
+                     "rules": {"max": 3, "final": 2, "q50": 2.0, "q90": 3.0}, "max_norm_over_bound": ratio,
+                     "meets_claims": False, "track_from_trial5": False, "diverged": False, "claim_track": False,
+                     "claim_final": False, "wall_time_s": 1.0})
+    assert summarize_tasks(rows)["max_norm_over_bound"] == 1.7
+    rows[0]["max_norm_over_bound"] = None  # a diverged task's ratio (not finite): the family's is unknown
+    assert summarize_tasks(rows)["max_norm_over_bound"] is None
+
+
+def test_a_divergence_keeps_the_whole_trials_before_it_at_any_frequency(monkeypatch):
+    """A trial lasts 1/f: a run that diverged at t s reached floor(t f) whole trials; the partial one and
+    those never reached are None (here f = 2 Hz, t = 1.7 s: three whole trials of 0.5 s)."""
+    from types import SimpleNamespace
+
+    from afnc_torch import experiment
+
+    reached = 4  # trials 1-3 whole, trial 4 cut at 1.7 s
+    rmse = torch.arange(1, reached * 2 + 1, dtype=torch.float64).view(reached, 1, 2) / 100
+
+    def fake_run(cfg, controller=None, **kw):
+        assert cfg.trial_length == 0.5
+        rec = SimpleNamespace(trial_rmse=rmse, trial_max=rmse * 10, diverged_at=1.7,
+                              rules=torch.zeros(0), w_norm=torch.zeros(0))
+        return rec, SimpleNamespace(name="fake")
+
+    monkeypatch.setattr(experiment, "run", fake_run)
+    task = Task(index=0, me=2.0, amplitude=[1.5, 0.7], disturbance_scale=1.0, frequency=2.0, trials=6)
+    res = run_task(ReproduceConfig(), task)
+    assert res["trial_rmse"]["q1"][:3] == pytest.approx([0.01, 0.03, 0.05])
+    assert res["trial_rmse"]["q1"][3:] == [None] * 3
+    assert res["trial_max_error"]["q2"][:3] == pytest.approx([0.2, 0.4, 0.6])
+    assert res["trial_max_error"]["q2"][3:] == [None] * 3 and res["diverged"] and not res["meets_claims"]
+
+
+def test_meets_claims_needs_the_final_claim_too():
+    """``meets_claims`` is claim_track and claim_final: tracking from trial 3 alone is not enough."""
+    track = {"q1": [0.5, 0.1, 0.05, 0.03, 0.02, 0.02], "q2": [0.5, 0.1, 0.04, 0.03, 0.02, 0.02]}
+    small = {"q1": [0.1] * 6, "q2": [0.1] * 6}
+    f = task_flags(track, small)
+    assert f["claim_track"] and not f["claim_final"] and not f["meets_claims"]
+    done = {"q1": track["q1"][:-1] + [0.01], "q2": track["q2"][:-1] + [0.009]}
+    assert task_flags(done, small)["meets_claims"]

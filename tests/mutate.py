@@ -1,0 +1,199 @@
+"""Plant single-edit mutants one at a time in a temporary copy of the checkout and see which a test kills.
+
+Usage (from the repository root, with the project's Python):
+
+    python tests/mutate.py                  # every mutant of MUTANTS
+    python tests/mutate.py --only prune-boundary draw-order
+    python tests/mutate.py --list           # the mutants, without running anything
+
+The working tree is never edited: the checkout's files (tracked and untracked, not ignored: ``git ls-files
+-co --exclude-standard``) are copied once into a temporary folder; each mutant replaces one exact string
+(which must occur exactly once) in one file of that copy, runs ``pytest -x -q`` on its named tests there,
+and puts the file back. A mutant is *killed* when pytest fails (exit status 1), *survived* when it passes;
+any other status (a collection error, a timeout) is reported as such. The unmutated copy is run first on
+the union of the tests: a red baseline makes the table meaningless, so it stops there.
+
+A mutant is a realistic bug in a mechanism (a comparison inverted, a line dropped, a bound off by one, two
+draws swapped), not a syntax error. See tests/MUTATION.md for the habit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class Mutant:
+    name: str
+    file: str  # relative to the repository root
+    old: str  # an exact string that occurs once in the file
+    new: str
+    tests: tuple[str, ...]  # pytest arguments: files or node ids, relative to the root
+    why: str = ""
+
+
+#: issue 24, section 1: the 14 survivors of the second round, each with the tests that now kill it
+MUTANTS = [
+    Mutant("start-keeps-trip", "afnc_torch/control.py",
+           "        if self.guard is not None:\n            self.guard.reset()",
+           "        if self.guard is not None:\n            pass",
+           ("tests/test_guard.py::test_start_of_a_new_run_resets_a_tripped_supervisor",),
+           "AFNC.start() does not reset the supervisor"),
+    Mutant("gate-weights-unnormalised", "afnc_torch/control.py",
+           "                w = lrn.window_weights()\n                w = w / w.sum()\n",
+           "                w = lrn.window_weights()\n",
+           ("tests/test_control.py::test_model_gate_follows_its_definition_at_every_sample",),
+           "the model gate's window weights not normalised after an edit"),
+    Mutant("adopted-ring-pos", "afnc_torch/control.py",
+           'out["count"], out["pos"] = n, n % window',
+           'out["count"], out["pos"] = n, n',
+           ("tests/test_control.py::test_an_adopted_full_window_takes_the_next_sample_in_place_of_the_oldest",),
+           "an adopted learner state's ring position not wrapped"),
+    Mutant("learn-gate-inverted", "afnc_torch/control.py",
+           ".abs().max()) < gate:",
+           ".abs().max()) > gate:",
+           ("tests/test_control.py::test_learn_gate_learns_only_below_the_gate",),
+           "the learn gate's comparison inverted"),
+    Mutant("prune-boundary", "afnc_torch/learning.py",
+           "under = u * p > self._count",
+           "under = u * p >= self._count",
+           ("tests/test_learning.py::test_pruning_gate_allows_n_equal_to_u_r_plus_1",),
+           "pruning's u p > count as >="),
+    Mutant("draw-order", "afnc_torch/tasks.py",
+           "scale, freq = u(family.disturbance_scale), u(family.frequency)",
+           "freq, scale = u(family.frequency), u(family.disturbance_scale)",
+           ("tests/test_tasks.py::test_draws_follow_the_documented_stream_order",),
+           "draw_tasks drawing the frequency before the disturbance scale"),
+    Mutant("summary-min-ratio", "afnc_torch/tasks.py",
+           "else max(ratios)) if ratios",
+           "else min(ratios)) if ratios",
+           ("tests/test_tasks.py::test_summary_takes_the_largest_norm_ratio",),
+           "summarize_tasks taking min of the bound ratios"),
+    Mutant("divergence-cut-frequency", "afnc_torch/tasks.py",
+           "int(rec.diverged_at * task.frequency + 1e-9)",
+           "int(rec.diverged_at + 1e-9)",
+           ("tests/test_tasks.py::test_a_divergence_keeps_the_whole_trials_before_it_at_any_frequency",),
+           "the divergence cut dropping x task.frequency"),
+    Mutant("meets-claims-track-only", "afnc_torch/tasks.py",
+           '"meets_claims": bool(track and final)',
+           '"meets_claims": bool(track)',
+           ("tests/test_tasks.py::test_meets_claims_needs_the_final_claim_too",),
+           "meets_claims = claim_track"),
+    Mutant("min-delta-sign", "afnc_torch/refinement.py",
+           "best[1] * (1 - cfg.min_delta)",
+           "best[1] * (1 + cfg.min_delta)",
+           ("tests/test_refine.py::test_min_delta_counts_only_relative_improvements_of_at_least_it",),
+           "refinement's (1 - min_delta) as (1 + min_delta)"),
+    Mutant("rprop-step-key", "afnc_torch/gfnn.py",
+           'isinstance(opt, torch.optim.Rprop) and key == "step_size"',
+           'isinstance(opt, torch.optim.Rprop) and key == "step"',
+           ("tests/test_optim_tracking.py",),
+           "Rprop's new rows of step_size not started at lr"),
+    Mutant("copy-from-no-remap", "afnc_torch/gfnn.py",
+           "        self._remap_optimizers(ev)\n        ow = other._sync_widths()",
+           "        ow = other._sync_widths()",
+           ("tests/test_optim_tracking.py::test_copy_from_remaps_a_tracked_optimizer",),
+           "copy_from not remapping tracked optimisers"),
+    Mutant("atomic-writer-leaves-tmp", "afnc_torch/jsonio.py",
+           "        if os.path.exists(tmp):\n            os.unlink(tmp)\n",
+           "        pass\n",
+           ("tests/test_runs.py::test_jsonio_writes_standard_json_and_reads_it_back",
+            "tests/test_checkpoints.py::test_a_failed_write_leaves_nothing"),
+           "the atomic writer leaving its temporary file when the write fails"),
+    Mutant("csv-most-negative-index", "afnc_torch/datasets.py",
+           "-len(header) <= int(item) < len(header)",
+           "-len(header) < int(item) < len(header)",
+           ("tests/test_cli_fit.py::test_fit_csv_column_selection",),
+           "a CSV column chosen by the most negative index refused"),
+]
+
+
+def _copy_checkout(dst: Path) -> None:
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
+                           capture_output=True).stdout.decode().split("\0")
+    for rel in filter(None, files):
+        src = ROOT / rel
+        if src.is_file():
+            (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst / rel)
+
+
+def _pytest(root: Path, tests, timeout: float) -> tuple[int | str, float]:
+    env = dict(os.environ, PYTHONPATH=str(root), OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"),
+               PYTHONDONTWRITEBYTECODE="1")
+    t0 = time.perf_counter()
+    try:
+        rc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
+                            cwd=root, env=env, capture_output=True, timeout=timeout).returncode
+    except subprocess.TimeoutExpired:
+        rc = "timeout"
+    return rc, time.perf_counter() - t0
+
+
+def _verdict(rc) -> str:
+    return {0: "survived", 1: "killed"}.get(rc, f"error ({rc})")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--only", nargs="+", metavar="NAME", help="run these mutants only")
+    ap.add_argument("--list", action="store_true", help="list the mutants and exit")
+    ap.add_argument("--timeout", type=float, default=600.0, help="seconds per pytest run (default 600)")
+    args = ap.parse_args(argv)
+    mutants = MUTANTS
+    if args.only:
+        unknown = sorted(set(args.only) - {m.name for m in MUTANTS})
+        if unknown:
+            ap.error(f"unknown mutants {unknown}; known: {[m.name for m in MUTANTS]}")
+        mutants = [m for m in MUTANTS if m.name in args.only]
+    if args.list:
+        for m in mutants:
+            print(f"{m.name:28s} {m.file:28s} {m.why}")
+        return 0
+    with tempfile.TemporaryDirectory(prefix="afnc-mutate-") as tmp:
+        root = Path(tmp)
+        _copy_checkout(root)
+        for m in mutants:  # every mutant applies (exactly once) before anything runs
+            n = (root / m.file).read_text().count(m.old)
+            if n != 1:
+                print(f"{m.name}: the string to replace occurs {n} times in {m.file}", file=sys.stderr)
+                return 2
+        union = list(dict.fromkeys(t for m in mutants for t in m.tests))
+        rc, sec = _pytest(root, union, args.timeout)
+        print(f"baseline (no mutant): {'green' if rc == 0 else f'RED ({rc})'} in {sec:.1f} s")
+        if rc != 0:
+            return 2
+        rows = []
+        for m in mutants:
+            path = root / m.file
+            original = path.read_text()
+            path.write_text(original.replace(m.old, m.new, 1))
+            try:
+                rc, sec = _pytest(root, m.tests, args.timeout)
+            finally:
+                path.write_text(original)
+            rows.append((m, _verdict(rc), sec))
+            print(f"  {m.name}: {_verdict(rc)} ({sec:.1f} s)", flush=True)
+    print()
+    print(f"| {'mutant':28s} | {'file':26s} | {'verdict':9s} | {'s':>5s} | tests")
+    print(f"|{'-' * 30}|{'-' * 28}|{'-' * 11}|{'-' * 7}|------")
+    for m, verdict, sec in rows:
+        tests = ", ".join(t.split("::")[-1] for t in m.tests)
+        print(f"| {m.name:28s} | {m.file:26s} | {verdict:9s} | {sec:5.1f} | {tests}")
+    killed = sum(v == "killed" for _, v, _ in rows)
+    print(f"\n{killed} of {len(rows)} killed")
+    return 0 if killed == len(rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
