@@ -228,6 +228,54 @@ def test_export_rejects_bad_arguments(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+def _spy_temp_files(monkeypatch):
+    """The temporary files the atomic writer creates (each path, as mkstemp made it)."""
+    import tempfile
+
+    from afnc_torch import jsonio
+
+    made, mkstemp = [], tempfile.mkstemp
+
+    def spy(*a, **kw):
+        fd, path = mkstemp(*a, **kw)
+        made.append(path)
+        return fd, path
+
+    monkeypatch.setattr(jsonio.tempfile, "mkstemp", spy)
+    return made
+
+
+def test_a_failed_write_leaves_nothing(tmp_path, monkeypatch):
+    """A write that fails after its temporary file exists leaves neither that file nor a target: a
+    resume file whose payload fails mid-serialisation (a lambda torch.save cannot pickle), and an export
+    whose rename fails; a target already there keeps its bytes."""
+    import os
+
+    from afnc_torch import jsonio
+
+    made = _spy_temp_files(monkeypatch)
+    with pytest.raises(Exception, match="lambda|pickle"):
+        save_checkpoint(tmp_path / "c.pt", make_model(), meta={"f": lambda: 0})
+    assert len(made) == 1 and not any(tmp_path.iterdir())  # the temporary file was made, then removed
+    replace, seen = os.replace, []
+
+    def failing_replace(src, dst):
+        seen.append(os.path.getsize(src))  # the temporary file exists, written
+        raise OSError("disk full")
+
+    monkeypatch.setattr(jsonio.os, "replace", failing_replace)
+    with pytest.raises(OSError, match="disk full"):
+        export_model(tmp_path / "m", make_model())
+    assert seen and seen[0] > 0 and not any(tmp_path.iterdir())
+    monkeypatch.setattr(jsonio.os, "replace", replace)
+    path = save_checkpoint(tmp_path / "c.pt", make_model())
+    old = path.read_bytes()
+    monkeypatch.setattr(jsonio.os, "replace", failing_replace)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, make_model(u=5))
+    assert sorted(tmp_path.iterdir()) == [path] and path.read_bytes() == old
+
+
 def test_export_overwrites_atomically(tmp_path):
     export_model(tmp_path / "m", make_model(u=2))
     export_model(tmp_path / "m", make_model(u=4, seed=3))

@@ -105,9 +105,31 @@ def test_fit_errors(tmp_path, capsys):
         assert text in err, text
 
 
-@pytest.mark.parametrize("spec", ["0,1", "a,b"])
-def test_fit_csv_column_selection(tmp_path, spec, capsys):
+@pytest.mark.parametrize("spec, picked", [("0,1", "ab"), ("a,b", "ab"), ("b,a", "ba"), ("-4,-3", "ab"),
+                                           ("c,-4", "ca")])
+def test_fit_csv_column_selection(tmp_path, spec, picked, capsys):
+    """The chosen columns (names, 0-based indices, negative indices down to -len(header)), in the order
+    given, are what the learner is fed: its stored samples are those columns' values, and the fit equals
+    the learner's own fit of them (an unused column c stays out)."""
+    import torch
+
+    from afnc_torch import GFNN, GFNNConfig, GFNNLearner
+
+    cols = {"a": [float(i) for i in range(12)], "b": [float(i % 3) for i in range(12)],
+            "y": [i * 0.1 for i in range(12)], "c": [100.0 + 7 * (i % 4) for i in range(12)]}
     csv = tmp_path / "d.csv"
-    rows = "\n".join(f"{i},{i % 3},{i * 0.1}" for i in range(12))
-    csv.write_text("a,b,y\n" + rows + "\n")
-    assert main(["fit", str(csv), "--inputs", spec, "--targets", "2"]) == 0
+    rows = "\n".join(",".join(repr(cols[k][i]) for k in "abyc") for i in range(12))
+    csv.write_text("a,b,y,c\n" + rows + "\n")
+    out, save = tmp_path / "r.json", tmp_path / "m.pt"
+    # (--inputs=SPEC: argparse takes a lone "-4,-3" for an option)
+    assert main(["fit", str(csv), f"--inputs={spec}", "--targets", "2", "--out", str(out), "--save",
+                 str(save)]) == 0
+    x = torch.tensor([cols[k] for k in picked], dtype=torch.float64).t()
+    t = torch.tensor(cols["y"], dtype=torch.float64)[:, None]
+    saved = torch.load(save, weights_only=False)["learner"]
+    n = saved["count"]
+    assert torch.equal(saved["data_x"][:n], x) and torch.equal(saved["data_t"][:n], t)
+    net = GFNN(2, 1, dtype=torch.float64)
+    GFNNLearner(net, GFNNConfig()).fit(x, t)
+    res = json.loads(out.read_text())
+    assert res["centers"] == net.centers.tolist() and res["summary"]["samples"] == 12

@@ -242,6 +242,22 @@ def test_pruning_removes_insignificant_rules_but_never_all():
     assert lrn._prune() == 0 and model.num_rules == 1
 
 
+def test_pruning_gate_allows_n_equal_to_u_r_plus_1():
+    """Spec §2.5's gate u(r+1) <= N, on its boundary: two rules of one input (u(r+1) = 4) are pruned with
+    N = 4 stored samples (the edge rule that barely fires goes) and not with N = 3 (underdetermined)."""
+    for n, pruned in ((4, 1), (3, 0)):
+        x, t = _stream(n, r=1, seed=4)
+        model, lrn = _learner(r=1, e_max=1e3, e_min=1e3, n_samples=40, k_err=0.1)
+        lrn.fit(x * 0.5, t + 2.0)  # samples in [0, 2]: one rule
+        assert model.num_rules == 1 and lrn._count == n
+        kept = model.centers.clone()
+        model.add_rules(torch.tensor([[4.6]], dtype=F64), torch.tensor([[0.2]], dtype=F64))
+        assert model.num_rules * model.num_terms == 4
+        assert lrn._prune() == pruned and model.num_rules == 2 - pruned, n
+        if pruned:
+            assert torch.equal(model.centers, kept)
+
+
 def test_budget_blocks_new_rules():
     x, t = _stream(60, r=2, seed=5)
     model, lrn = _learner(r=2, e_max=0.05, e_min=0.01, n_samples=60, k_mf=0.0, max_rules=2)

@@ -19,8 +19,11 @@ OPTIMIZERS = [
     (torch.optim.RMSprop, {"lr": 0.005, "momentum": 0.5, "centered": True},
      {"square_avg": 0.0, "momentum_buffer": 0.0, "grad_avg": 0.0}),
     (torch.optim.Adagrad, {"lr": 0.05, "initial_accumulator_value": 0.3}, {"sum": 0.3}),
+    # Rprop: ``prev`` starts at zeros, ``step_size`` at lr (torch.optim.Rprop's _init_group); ``step`` is a
+    # scalar per tensor and stays
+    (torch.optim.Rprop, {"lr": 0.01}, {"prev": 0.0, "step_size": 0.01}),
 ]
-IDS = ["Adam", "AdamW-amsgrad", "SGD-momentum", "RMSprop", "Adagrad"]
+IDS = ["Adam", "AdamW-amsgrad", "SGD-momentum", "RMSprop", "Adagrad", "Rprop"]
 
 
 def _net(u=3, seed=0):
@@ -107,6 +110,32 @@ def test_a_shape_changing_load_restarts_every_row(cls, hp, init):
         for k, v0 in init.items():
             assert torch.equal(opt.state[p][k], torch.full_like(p, v0)), (name, k)
     _train(net, opt, x, y, 2)  # and it steps
+
+
+@pytest.mark.parametrize("cls, hp, init", OPTIMIZERS, ids=IDS)
+def test_copy_from_remaps_a_tracked_optimizer(cls, hp, init):
+    """``copy_from`` a network of another rule count is a load: every row of the tracked state restarts at
+    the optimiser's initial value (as a fresh optimiser's state), the scalars stay, and training goes on; a
+    copy of the same rule count keeps the state as it is."""
+    x, y = _data()
+    net = _net()
+    opt = cls(net.parameters(), **hp)
+    net.track_optimizer(opt)
+    _train(net, opt, x, y, 3)
+    before = {k: v.clone() for k, v in opt.state[net.weight].items()}
+    net.copy_from(_net(u=3, seed=4))
+    for k, v in before.items():
+        assert torch.equal(opt.state[net.weight][k], v), k
+    net.copy_from(_net(u=5, seed=3))
+    assert net.num_rules == 5
+    for name, p in net.named_parameters():
+        assert set(opt.state[p]) == set(before)
+        for k, v0 in init.items():
+            assert torch.equal(opt.state[p][k], torch.full_like(p, v0)), (name, k)
+        for k in set(before) - set(init):  # the scalars (step)
+            assert torch.equal(torch.as_tensor(opt.state[p][k]), torch.as_tensor(before[k])), (name, k)
+    _train(net, opt, x, y, 2)  # and it steps
+    assert all(bool(torch.isfinite(p).all()) for p in net.parameters())
 
 
 def test_an_untracked_optimizer_gets_an_error_naming_track_optimizer():

@@ -83,6 +83,40 @@ def test_early_stopping_keeps_the_best_epoch():
     assert v == pytest.approx(res.val_rmse[res.best_epoch], rel=1e-12)
 
 
+def _replay(val, min_delta, patience):
+    """(best epoch, last epoch run) by RefineConfig's definition, from the validation RMSE of epochs 0..:
+    an epoch counts as an improvement when its RMSE is below (1 - min_delta) times the best so far."""
+    best, at, since = val[0], 0, 0
+    for e, v in enumerate(val[1:], 1):
+        if v < best * (1 - min_delta):
+            best, at, since = v, e, 0
+        else:
+            since += 1
+        if patience is not None and since >= patience:
+            return at, e
+    return at, len(val) - 1
+
+
+def test_min_delta_counts_only_relative_improvements_of_at_least_it():
+    """min_delta = 0.1: the kept epoch and the early stop follow the definition replayed on the run's own
+    validation curve; the curve is one where that choice differs from min_delta = 0's and from counting any
+    RMSE below (1 + min_delta) times the best (so the test can fail)."""
+    x, t = _data(300)
+    xv, tv = _data(100, seed=5)
+    net = _net(x, t)
+    res = refine(copy.deepcopy(net), x, t, epochs=30, validation=(xv, tv), lr=0.02, patience=None,
+                 min_delta=0.1)
+    val = res.val_rmse
+    assert (res.best_epoch, res.epochs) == _replay(val, 0.1, None) and not res.stopped_early
+    assert res.best_epoch not in (_replay(val, 0.0, None)[0], _replay(val, -0.1, None)[0])
+    stopped = refine(net, x, t, epochs=30, validation=(xv, tv), lr=0.02, patience=5, min_delta=0.1)
+    assert stopped.val_rmse == val[: stopped.epochs + 1]  # the same curve up to the stop
+    assert (stopped.best_epoch, stopped.epochs) == _replay(val, 0.1, 5) and stopped.stopped_early
+    with torch.no_grad():
+        v = float((net(xv) - tv).square().mean().sqrt())
+    assert v == pytest.approx(val[stopped.best_epoch], rel=1e-12)  # the network holds the kept epoch
+
+
 def test_val_fraction_is_the_last_part_and_streaming_equals_tensors():
     x, t = _data(300)
     a, b = _net(x, t), _net(x, t)

@@ -9,6 +9,7 @@ and HParams of real types, read back with TensorBoard's ``EventAccumulator``.
 import dataclasses
 import json
 import math
+import os
 import re
 from pathlib import Path
 from types import SimpleNamespace
@@ -205,7 +206,7 @@ def test_two_runs_in_one_second_get_distinct_directories(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- jsonio
-def test_jsonio_writes_standard_json_and_reads_it_back(tmp_path):
+def test_jsonio_writes_standard_json_and_reads_it_back(tmp_path, monkeypatch):
     obj = {"a": math.inf, "b": [-math.inf, math.nan, 1.5], "c": (1, 2), "t": torch.tensor([0.5, math.inf]),
            "p": tmp_path, "s": "text"}
     path = jsonio.write_json(tmp_path / "x.json", obj)
@@ -218,6 +219,31 @@ def test_jsonio_writes_standard_json_and_reads_it_back(tmp_path):
     with pytest.raises(TypeError, match="cannot write object"):
         jsonio.write_json(path, {"bad": object()})
     assert jsonio.read_json(path)["s"] == "text" and sorted(p.name for p in tmp_path.iterdir()) == ["x.json"]
+    # a failure after the temporary file is written (at the rename): no temporary file left, the old file
+    # kept, and no new file where there was none
+    old = path.read_bytes()
+    real_replace, seen = os.replace, []
+
+    def failing_replace(src, dst):
+        seen.append(Path(src).read_text())
+        raise OSError("disk full")
+
+    monkeypatch.setattr(jsonio.os, "replace", failing_replace)
+    for target in (path, tmp_path / "new.json"):
+        with pytest.raises(OSError, match="disk full"):
+            jsonio.write_json(target, {"s": "other"})
+    assert len(seen) == 2 and all(json.loads(t) == {"s": "other"} for t in seen)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.json"] and path.read_bytes() == old
+    # and a write that fails half-way through (the atomic writer's own callback)
+    monkeypatch.setattr(jsonio.os, "replace", real_replace)
+
+    def half(tmp):
+        Path(tmp).write_text('{"s": ')
+        raise RuntimeError("interrupted")
+
+    with pytest.raises(RuntimeError, match="interrupted"):
+        jsonio.atomic_write(path, half)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.json"] and path.read_bytes() == old
 
 
 def test_configs_take_the_non_finite_strings_back():

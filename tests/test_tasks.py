@@ -272,8 +272,9 @@ def test_draws_follow_the_documented_stream_order():
     distinct ranges: a swap of two draws moves values out of their place)."""
     import numpy as np
 
-    f = TaskFamily(me=[1.0, 3.0], amplitude1=[0.9, 1.8], amplitude2=[0.42, 0.84], disturbance_scale=[0.0, 1.5],
-                   frequency=[0.5, 4.0], delta_e=[0.4, 0.6], Ie=[0.2, 0.5], initial_offset=[0.1, 0.2, 0.3, 0.4])
+    f = TaskFamily(me=[1.0, 3.0], amplitude1=[0.9, 1.8], amplitude2=[0.42, 0.84],
+                   disturbance_scale=[0.0, 1.5], frequency=[0.5, 4.0], delta_e=[0.4, 0.6], Ie=[0.2, 0.5],
+                   initial_offset=[0.1, 0.2, 0.3, 0.4])
     ranges = [f.me, f.amplitude1, f.amplitude2, f.disturbance_scale, f.frequency, f.delta_e, f.Ie] + [
         [-h, h] for h in f.initial_offset]
     for i, t in enumerate(draw_tasks(f, 4, 7)):
@@ -289,8 +290,8 @@ def test_summary_takes_the_largest_norm_ratio():
     for i, ratio in enumerate([0.5, 1.7, 1.0]):
         rows.append({"index": i, "task": {}, "trial_rmse": {"q1": [0.1], "q2": [0.1]},
                      "rules": {"max": 3, "final": 2, "q50": 2.0, "q90": 3.0}, "max_norm_over_bound": ratio,
-                     "meets_claims": False, "track_from_trial5": False, "diverged": False, "claim_track": False,
-                     "claim_final": False, "wall_time_s": 1.0})
+                     "meets_claims": False, "track_from_trial5": False, "diverged": False,
+                     "claim_track": False, "claim_final": False, "wall_time_s": 1.0})
     assert summarize_tasks(rows)["max_norm_over_bound"] == 1.7
     rows[0]["max_norm_over_bound"] = None  # a diverged task's ratio (not finite): the family's is unknown
     assert summarize_tasks(rows)["max_norm_over_bound"] is None
