@@ -118,6 +118,22 @@ MUTANTS = [
 ]
 
 
+#: issue 24, section 1: bugs the weak tests (named for more than they checked) let through before they were
+#: made to check what their names say (run with --extra)
+EXTRA = [
+    Mutant("numpy-saturation-no-lower-clamp", "afnc_torch/control.py",
+           "np.minimum(a, lims[2], out=a)\n                    np.maximum(a, lims[3], out=a)",
+           "np.minimum(a, lims[2], out=a)",
+           ("tests/test_guard.py::test_saturation_and_trip_per_step",),
+           "the NumPy branch of the saturation (simulate's) without its lower clamp"),
+    Mutant("csv-columns-ignored", "afnc_torch/datasets.py",
+           "x, t = data[:, xi], data[:, ti]",
+           "x, t = data[:, :len(xi)], data[:, ti]",
+           ("tests/test_cli_fit.py::test_fit_csv_column_selection",),
+           "the CSV inputs taken as the first columns whatever --inputs says"),
+]
+
+
 def _copy_checkout(dst: Path) -> None:
     files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
                            capture_output=True).stdout.decode().split("\0")
@@ -128,16 +144,20 @@ def _copy_checkout(dst: Path) -> None:
             shutil.copy2(src, dst / rel)
 
 
-def _pytest(root: Path, tests, timeout: float) -> tuple[int | str, float]:
+def _pytest(root: Path, tests, timeout: float) -> tuple[int | str, float, str]:
+    """(pytest's exit status or "timeout", seconds, the first failure's test and error lines)."""
     env = dict(os.environ, PYTHONPATH=str(root), OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"),
                PYTHONDONTWRITEBYTECODE="1")
     t0 = time.perf_counter()
     try:
-        rc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
-                            cwd=root, env=env, capture_output=True, timeout=timeout).returncode
+        out = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-rf",
+                              *tests], cwd=root, env=env, capture_output=True, text=True, timeout=timeout)
+        rc, lines = out.returncode, (out.stdout + out.stderr).splitlines()
     except subprocess.TimeoutExpired:
-        rc = "timeout"
-    return rc, time.perf_counter() - t0
+        rc, lines = "timeout", []
+    failed = [ln for ln in lines if ln.startswith("FAILED ")][:1]
+    error = [ln.strip() for ln in lines if ln.startswith("E ")][:1]
+    return rc, time.perf_counter() - t0, " / ".join(failed + error)
 
 
 def _verdict(rc) -> str:
@@ -148,14 +168,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", nargs="+", metavar="NAME", help="run these mutants only")
     ap.add_argument("--list", action="store_true", help="list the mutants and exit")
+    ap.add_argument("--extra", action="store_true", help="also the weak-test mutants (EXTRA)")
+    ap.add_argument("-v", "--verbose", action="store_true", help="print each kill's failing test and error")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per pytest run (default 600)")
     args = ap.parse_args(argv)
-    mutants = MUTANTS
+    known = MUTANTS + EXTRA
+    mutants = MUTANTS + (EXTRA if args.extra else [])
     if args.only:
-        unknown = sorted(set(args.only) - {m.name for m in MUTANTS})
+        unknown = sorted(set(args.only) - {m.name for m in known})
         if unknown:
-            ap.error(f"unknown mutants {unknown}; known: {[m.name for m in MUTANTS]}")
-        mutants = [m for m in MUTANTS if m.name in args.only]
+            ap.error(f"unknown mutants {unknown}; known: {[m.name for m in known]}")
+        mutants = [m for m in known if m.name in args.only]
     if args.list:
         for m in mutants:
             print(f"{m.name:28s} {m.file:28s} {m.why}")
@@ -169,8 +192,8 @@ def main(argv=None) -> int:
                 print(f"{m.name}: the string to replace occurs {n} times in {m.file}", file=sys.stderr)
                 return 2
         union = list(dict.fromkeys(t for m in mutants for t in m.tests))
-        rc, sec = _pytest(root, union, args.timeout)
-        print(f"baseline (no mutant): {'green' if rc == 0 else f'RED ({rc})'} in {sec:.1f} s")
+        rc, sec, why = _pytest(root, union, args.timeout)
+        print(f"baseline (no mutant): {'green' if rc == 0 else f'RED ({rc}): {why}'} in {sec:.1f} s")
         if rc != 0:
             return 2
         rows = []
@@ -179,11 +202,12 @@ def main(argv=None) -> int:
             original = path.read_text()
             path.write_text(original.replace(m.old, m.new, 1))
             try:
-                rc, sec = _pytest(root, m.tests, args.timeout)
+                rc, sec, why = _pytest(root, m.tests, args.timeout)
             finally:
                 path.write_text(original)
             rows.append((m, _verdict(rc), sec))
-            print(f"  {m.name}: {_verdict(rc)} ({sec:.1f} s)", flush=True)
+            detail = f"\n      {why}" if args.verbose and why else ""
+            print(f"  {m.name}: {_verdict(rc)} ({sec:.1f} s){detail}", flush=True)
     print()
     print(f"| {'mutant':28s} | {'file':26s} | {'verdict':9s} | {'s':>5s} | tests")
     print(f"|{'-' * 30}|{'-' * 28}|{'-' * 11}|{'-' * 7}|------")
