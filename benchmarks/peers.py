@@ -5,6 +5,7 @@
     python benchmarks/peers.py --sweep # + G-FNN's dependence on k_mf, k_err and e_min (Mackey-Glass)
     python benchmarks/peers.py --tuned # + rows with the searched settings (G-FNN and ePL-KRLS-DISCO, below)
     python benchmarks/peers.py --validation  # Mackey-Glass, every setting chosen on a validation split
+                                       # (with ANFIS trained as Jang 1993 did: benchmarks/anfis_jang.py)
 
 The validation protocol (issue 12): the training part's last 100 samples validate, the first 400 train;
 each method's settings are chosen from a grid (G-FNN one-pass: e_min x k_mf x k_err, 27 points, budget 16
@@ -202,12 +203,34 @@ def _split(ds, n_val=100):
     return Dataset(ds.x_train[:-n_val], ds.t_train[:-n_val], ds.x_train[-n_val:], ds.t_train[-n_val:])
 
 
-def validation_protocol(ds):
-    """Mackey-Glass rows with every setting chosen on the validation split (see the module docstring)."""
+def run_gfnn_refined(ds, n_val=100):
+    """G-FNN one pass + ``refine`` under the validation protocol (benchmarks/configs/mackey_glass.json):
+    (row, choice)."""
     import dataclasses
 
     from afnc_torch.cli.fit import split_config
+    from afnc_torch.refinement import RefineConfig, refine
 
+    split = _split(ds, n_val)
+    cfg = jsonio.loads((Path(__file__).resolve().parent / "configs" / "mackey_glass.json").read_text())
+    gfnn, network, ref = split_config(cfg)
+    net = GFNN(4, 1, dtype=F64, **network)
+    a = time.perf_counter()
+    GFNNLearner(net, GFNNConfig(**gfnn)).fit(split.x_train, split.t_train)
+    res = refine(net, split.x_train, split.t_train, epochs=ref["epochs"],
+                 validation=(split.x_test, split.t_test), config=RefineConfig(**ref))
+    dt = time.perf_counter() - a
+    with torch.no_grad():
+        row = {
+            "rules": net.num_rules, "train_rmse": rmse(net(split.x_train), split.t_train),
+            "test_rmse": rmse(net(ds.x_test), ds.t_test), "ms_per_sample": 1e3 * dt / len(split.x_train),
+            "note": f"validated model (400 + 100), best epoch {res.best_epoch}",
+        }
+    return row, {"config": cfg, "refine": dataclasses.asdict(RefineConfig(**ref))}
+
+
+def validation_protocol(ds):
+    """Mackey-Glass rows with every setting chosen on the validation split (see the module docstring)."""
     split = _split(ds)
     rows, choices = {}, {}
     grid = [dict(GFNN_SETTINGS["mackey_glass"], e_min=e, k_mf=m, k_err=k, max_rules=16)
@@ -239,23 +262,11 @@ def validation_protocol(ds):
         rows["ANFIS, 16 rules, 100 epochs (offline)"] = run_anfis(ds)
     except Exception as exc:  # noqa: BLE001
         choices["anfis"] = f"skipped: {type(exc).__name__}: {exc}"
-    cfg = jsonio.loads((Path(__file__).resolve().parent / "configs" / "mackey_glass.json").read_text())
-    gfnn, network, ref = split_config(cfg)
-    from afnc_torch.refinement import RefineConfig, refine
+    from anfis_jang import run_anfis_jang  # ANFIS trained as Jang (1993) did: benchmarks/anfis_jang.py
 
-    net = GFNN(4, 1, dtype=F64, **network)
-    a = time.perf_counter()
-    GFNNLearner(net, GFNNConfig(**gfnn)).fit(split.x_train, split.t_train)
-    res = refine(net, split.x_train, split.t_train, epochs=ref["epochs"],
-                 validation=(split.x_test, split.t_test), config=RefineConfig(**ref))
-    dt = time.perf_counter() - a
-    with torch.no_grad():
-        rows["G-FNN + refine (offline)"] = {
-            "rules": net.num_rules, "train_rmse": rmse(net(split.x_train), split.t_train),
-            "test_rmse": rmse(net(ds.x_test), ds.t_test), "ms_per_sample": 1e3 * dt / len(split.x_train),
-            "note": f"validated model (400 + 100), best epoch {res.best_epoch}",
-        }
-    choices["G-FNN + refine"] = {"config": cfg, "refine": dataclasses.asdict(RefineConfig(**ref))}
+    rows["ANFIS as Jang (16 rules, hybrid, 500 epochs, validated)"], choices["ANFIS, Jang's protocol"] = \
+        run_anfis_jang(ds)
+    rows["G-FNN + refine (offline)"], choices["G-FNN + refine"] = run_gfnn_refined(ds)
     return rows, choices
 
 
