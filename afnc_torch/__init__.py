@@ -3,8 +3,7 @@
 The public API. Everything else in the package is an implementation detail.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
+from ._version import __version__
 from .adaptive import AdaptiveLaw, adaptive_law_step, projected_step, projected_step_factored
 from .checkpoints import CheckpointError, export_model, load_checkpoint, load_model, resume, save_checkpoint
 from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
@@ -19,11 +18,6 @@ from .refinement import RefineConfig, RefineResult, refine
 from .simulate import SimulationRecord, StopSimulation, simulate
 from .tasks import Task, TaskFamily, draw_tasks, run_task, run_tasks, summarize_tasks
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
-
-try:
-    __version__ = version("afnc-torch")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree without install
-    __version__ = "0.0.0"
 
 __all__ = [
     "GFNN",

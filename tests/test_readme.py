@@ -63,3 +63,27 @@ def test_readme_example_runs(index, capsys):
             check(ns, out)
             return
     pytest.fail(f"README example {index + 1} has no check")
+
+
+def test_readme_jang_command_gives_the_readme_row(tmp_path):
+    # the README's `afnc fit jang --config '...'` run through the CLI gives the rules and APEs it states
+    import json
+
+    from afnc_torch.cli import main
+
+    text = " ".join(README.read_text().split())  # the command may wrap across lines
+    cmd = re.search(r"`afnc fit jang --config '(\{.*?\})'`", text)
+    row = re.search(r"(\d+) rules, APE ([\d.]+) % train and ([\d.]+) % test", text)
+    assert cmd and row, "README lost the Jang command or its row"
+    out = tmp_path / "r.json"
+    assert main(["fit", "jang", "--config", cmd.group(1), "--out", str(out)]) == 0
+    summary = json.loads(out.read_text())["summary"]
+    assert summary["rules"] == int(row.group(1))
+    for key, stated in (("train_ape_percent", row.group(2)), ("test_ape_percent", row.group(3))):
+        # to the README's digits (half a unit in the last place, plus rounding room)
+        assert abs(summary[key] - float(stated)) <= 10 ** -len(stated.split(".")[1]), (key, summary[key])
+
+
+def test_readme_states_no_test_count():
+    # a count of the tests goes stale with every new test: the README says none
+    assert not re.search(r"\b\d+ tests\b", README.read_text())
