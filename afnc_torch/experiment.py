@@ -280,17 +280,22 @@ def apply_override(config: ReproduceConfig, assignment: str) -> ReproduceConfig:
     if not all(parts):
         raise ValueError(f"bad key {key!r}")
     d = config.to_dict()
+
+    def known(node, i):  # the keys at that level, as full key paths (what --config's error lists)
+        return sorted(".".join([*parts[:i], k]) for k in node)
+
     node = d
     for i, p in enumerate(parts[:-1]):
         if not isinstance(node, dict) or p not in node:
-            raise ValueError(f"unknown config key {'.'.join(parts[: i + 1])!r}")
+            where = f"; known: {known(node, i)}" if isinstance(node, dict) else ""
+            raise ValueError(f"unknown config key {'.'.join(parts[: i + 1])!r}{where}")
         node = node[p]
     last = parts[-1]
     if not isinstance(node, dict):
         raise ValueError(f"config key {'.'.join(parts[:-1])!r} is not a section")
     is_gfnn = parts[:-1] == ["afnc", "gfnn"]
     if last not in node and not is_gfnn:
-        raise ValueError(f"unknown config key {key!r}")
+        raise ValueError(f"unknown config key {key!r}; known: {known(node, len(parts) - 1)}")
     node[last] = _parse_value(text)
     return ReproduceConfig.from_dict(d)
 

@@ -16,6 +16,14 @@ _SUBCOMMANDS: list[str] = [
 ]
 
 
+def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The subcommands' parsers by name (``afnc NAME``)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return dict(action.choices)
+    return {}
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .. import __version__
 
@@ -31,8 +39,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``afnc ARGV``; the exit status (0 done, 1 a non-finite result, 2 refused, 130 interrupted).
+
+    An argument a subcommand does not know is reported with that subcommand's usage (exit 2); a refused
+    setting or file is one line ``afnc CMD: error: ...``; Ctrl-C is one line ``afnc CMD: interrupted``
+    (a run directory being written is removed first, ``_common.removing_on_failure``).
+    """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # argparse would report them with the top-level usage: report them as the subcommand's
+        sub = _subparsers(parser).get(getattr(args, "command", None) or "")
+        (sub or parser).error(f"unrecognized arguments: {' '.join(extra)}")
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0
@@ -41,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError, FileNotFoundError, KeyError) as exc:
         print(f"afnc {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"afnc {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

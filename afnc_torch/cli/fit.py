@@ -44,7 +44,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--refine", type=int, metavar="EPOCHS", default=None,
                    help="after the one pass, refine every parameter for up to EPOCHS epochs "
                         "(afnc_torch.refine: least squares for the consequents alternating with "
-                        "gradient steps on centres and widths); settings from the config's 'refine' object")
+                        "gradient steps on centres and widths); settings from the config's 'refine' object; "
+                        "needs --validation N (or the refine object's val_fraction) to choose the epoch")
     p.add_argument("--validation", type=int, metavar="N", default=0,
                    help="hold the last N training samples out of everything for validation (with --refine: "
                         "early stopping on them; default 0: none)")
@@ -111,6 +112,10 @@ def run(args: argparse.Namespace) -> int:
         from ..refinement import RefineConfig
 
         refine_cfg = RefineConfig(**{**refine_dict, "epochs": args.refine})
+        if not args.validation and refine_cfg.val_fraction == 0:
+            raise ValueError("--refine needs a validation split to choose its epoch: give --validation N "
+                             "(the last N training samples), or \"val_fraction\" in the config's \"refine\" "
+                             "object (the last fraction of the samples after the one pass)")
     x, t, x_te, t_te, names = _load(args.data, args, dtype)
     if args.test:
         x_te, t_te = _load(args.test, args, dtype, test=True)
@@ -170,7 +175,12 @@ def run(args: argparse.Namespace) -> int:
         summary["refined"] = True
     print(f"G-FNN: {summary['rules']} rules after {summary['samples']} samples "
           f"({summary['ms_per_sample']:.3f} ms per sample, {cfg.consequents}, lstsq={cfg.lstsq})")
-    for key in ("train_rmse", "train_ape_percent", "test_rmse", "test_ape_percent"):
+    if refined is not None:
+        split = (f"the last {args.validation} training samples" if args.validation else
+                 f"the last {refine_cfg.val_fraction:g} of the training samples (val_fraction)")
+        print(f"  refined: {refined['epochs']} of {refine_cfg.epochs} epochs, best epoch "
+              f"{refined['best_epoch']} by the validation RMSE on {split}")
+    for key in ("train_rmse", "train_ape_percent", "test_rmse", "test_ape_percent", "val_rmse"):
         if key in summary:
             print(f"  {key:18s} {summary[key]:.6g}")
     print("  cases A/B/C/D      " + "/".join(str(summary["cases"][c]) for c in "ABCD"))

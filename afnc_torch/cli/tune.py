@@ -4,10 +4,11 @@
               [--storage URL] [--study NAME] [--workers W] [--scheduler ADDRESS] [--logdir DIR]
 
 Writes ``<logdir>/tune/<timestamp>[_<tag>]/``: ``study.db`` (the default SQLite storage; an interrupted
-study resumes with ``--study NAME --storage sqlite:///.../study.db``), ``config.json`` (the best trial's
-full config, for ``afnc reproduce --config``), ``summary.json`` (settings, counts, best, top trials,
-parameter importances), ``space.json`` and TensorBoard events (scalars per trial, the optimisation
-history and the importances as figures, one HParams session per trial under ``trials/``).
+study resumes with ``--study NAME`` under the same ``--logdir``, or ``--storage sqlite:///.../study.db``),
+``config.json`` (the best trial's full config, for ``afnc reproduce --config``), ``summary.json``
+(settings, counts, best, top trials, parameter importances), ``space.json`` and TensorBoard events
+(scalars per trial, the optimisation history and the importances as figures, one HParams session per
+trial under ``trials/``).
 """
 
 from __future__ import annotations
@@ -67,7 +68,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="SQLAlchemy URL of the study database (default sqlite:///RUN/study.db); a shared "
                    "database lets processes on several machines join one study")
     p.add_argument("--study", default=None, metavar="NAME",
-                   help="study name (default tune-<timestamp>); an existing one in --storage resumes")
+                   help="study name (default tune-<timestamp>); an existing one in --storage resumes; "
+                   "without --storage, a study of that name in LOGDIR/tune/*/study.db (the newest run "
+                   "holding one) resumes there")
     p.add_argument("--workers", type=int, default=None,
                    help="task objective: parallel study workers, local processes (default 1) or tasks on "
                    "the Dask cluster of --scheduler (default: its worker threads); family objective: "
@@ -114,7 +117,24 @@ def _check_args(args) -> None:
     if args.n < 1:
         raise ValueError(f"--n must be >= 1, got {args.n}")
     if args.space is None and not (args.study and args.storage):
-        raise ValueError("--space is needed (unless resuming an existing study with --study and --storage)")
+        if args.study:
+            raise ValueError(f"study {args.study!r} is in no {Path(args.logdir) / 'tune'}/*/study.db: give "
+                             "--space to create it, or --storage URL (and --logdir) where it is")
+        raise ValueError("--space is needed (unless resuming an existing study with --study, and --storage "
+                         "or the --logdir it was run under)")
+
+
+def _find_study(logdir, name: str) -> str | None:
+    """The storage URL of the newest run under ``logdir/tune/`` whose study.db holds study ``name``."""
+    for db in sorted((Path(logdir) / "tune").glob("*/study.db"), reverse=True):  # timestamped: newest first
+        url = f"sqlite:///{db.resolve()}"
+        try:
+            found = _stored_study_attrs(url, name) is not None
+        except ValueError:  # not a study database (a half-written one): look further
+            continue
+        if found:
+            return url
+    return None
 
 
 def _stored_study_attrs(storage: str, name: str) -> dict | None:
@@ -141,6 +161,10 @@ def run_command(args) -> int:
         print(f"afnc tune: error: {exc}", file=sys.stderr)
         return 2
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    if args.study and not args.storage:  # resume by name under the same --logdir
+        args.storage = _find_study(args.logdir, args.study)
+        if args.storage:
+            print(f"resuming study {args.study!r} found in {args.storage}")
     _check_args(args)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     name = args.study or f"tune-{stamp}" + (f"_{args.tag}" if args.tag else "")

@@ -1,0 +1,99 @@
+"""The CLI as a user meets it (issue 24): errors name the subcommand and what is known, Ctrl-C is one
+line, ``fit --refine`` needs a validation split, ``tune --study NAME`` resumes under the same --logdir."""
+
+import json
+
+import pytest
+
+from afnc_torch.cli import main
+
+
+@pytest.mark.parametrize("command", [["fit", "dsi"], ["reproduce"], ["tasks"], ["tune"], ["evaluate"]])
+def test_unknown_flag_prints_the_subcommands_usage(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(command + ["--bogus", "1"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"usage: afnc {command[0]} ")
+    assert f"afnc {command[0]}: error: unrecognized arguments: --bogus 1" in err
+
+
+def test_unknown_flag_before_a_subcommand_prints_the_top_level_usage(capsys):
+    with pytest.raises(SystemExit):
+        main(["--bogus"])
+    err = capsys.readouterr().err
+    assert err.startswith("usage: afnc [-h]") and "unrecognized arguments: --bogus" in err
+
+
+@pytest.mark.parametrize("key, listed", [
+    ("afnc.kapa", ["'afnc.kappa'", "'afnc.learn_gate'"]),  # a field of a section: that section's keys
+    ("afnx.kappa", ["'afnc'", "'duration'", "'plant'"]),  # an unknown section: the top level's
+    ("plant.me.x", []),  # not a section: said so
+])
+def test_set_with_an_unknown_key_lists_the_known_keys(key, listed, tmp_path, capsys):
+    for cmd in (["reproduce"], ["tasks", "--n", "1"]):
+        assert main(cmd + ["--set", f"{key}=3", "--logdir", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and key.split(".")[0] in err
+        for name in listed:
+            assert name in err.split("known:")[1], err
+    assert not any(tmp_path.iterdir())
+
+
+def test_ctrl_c_is_one_line_and_removes_the_run(tmp_path, capsys, monkeypatch):
+    import afnc_torch.viz as viz
+
+    def interrupted(run, *a, **k):  # Ctrl-C while the run directory is being written
+        (run / "partial").touch()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(viz, "write_fit_run", interrupted)
+    try:
+        rc = main(["fit", "dsi", "--logdir", str(tmp_path)])
+    except KeyboardInterrupt:  # re-raised would stop pytest itself: a failure of this test instead
+        pytest.fail("main let KeyboardInterrupt through (a traceback for the user)")
+    assert rc == 130
+    err = capsys.readouterr().err
+    assert err == "afnc fit: interrupted\n"
+    assert list((tmp_path / "fit").iterdir()) == []  # the half-written run is gone
+
+
+def test_fit_refine_without_validation_is_refused(tmp_path, capsys):
+    cfg = json.dumps({"gfnn": {"e_max": 0.5, "e_min": 0.01, "max_rules": 8}})
+    out = tmp_path / "r.json"
+    assert main(["fit", "dsi_plant", "--config", cfg, "--refine", "3", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--refine needs a validation split" in err and "--validation N" in err and "val_fraction" in err
+    assert not out.exists()
+
+
+def test_fit_refine_with_the_configs_val_fraction_refines_on_that_split(tmp_path, capsys):
+    cfg = json.dumps({"gfnn": {"e_max": 0.5, "e_min": 0.01, "max_rules": 8},
+                      "refine": {"val_fraction": 0.2, "patience": 2}})
+    out = tmp_path / "r.json"
+    assert main(["fit", "dsi_plant", "--config", cfg, "--refine", "4", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    r = json.loads(out.read_text())["refine"]
+    assert r["val_rmse"] is not None and len(r["val_rmse"]) == r["epochs"] + 1
+    assert f"best epoch {r['best_epoch']} by the validation RMSE on the last 0.2" in text
+
+
+def test_tune_study_resumes_by_name_under_the_same_logdir(tmp_path, capsys):
+    optuna = pytest.importorskip("optuna")
+    space = tmp_path / "space.json"
+    space.write_text(json.dumps({"afnc.kappa": {"scale": "log", "low": 5, "high": 60}}))
+    logdir = tmp_path / "runs"
+    common = ["--startup", "1", "--grace", "1", "--logdir", str(logdir), "--set", "duration=1"]
+    assert main(["tune", "--space", str(space), "--trials", "1", "--study", "s"] + common) == 0
+    (first,) = (logdir / "tune").iterdir()
+    capsys.readouterr()
+    assert main(["tune", "--study", "s", "--trials", "2"] + common) == 0  # no --space, no --storage
+    url = f"sqlite:///{(first / 'study.db').resolve()}"
+    assert f"resuming study 's' found in {url}" in capsys.readouterr().out
+    study = optuna.load_study(study_name="s", storage=f"sqlite:///{first / 'study.db'}")
+    assert len([t for t in study.trials if t.state.name in ("COMPLETE", "PRUNED")]) == 2
+    assert len(list((logdir / "tune").iterdir())) == 2  # the resumed run's own directory
+    # a name in no study database there: the error says how
+    assert main(["tune", "--study", "other", "--logdir", str(logdir)]) == 2
+    err = capsys.readouterr().err
+    assert "'other'" in err and "--space" in err and "--storage" in err
