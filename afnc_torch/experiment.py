@@ -395,10 +395,13 @@ def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], lis
 
 
 def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, model=None,
-        learner_state=None, on_build=None, trial_callback=None) -> tuple[SimulationRecord, Any]:
+        learner_state=None, on_build=None, trial_callback=None,
+        callback_every: int = 100) -> tuple[SimulationRecord, Any]:
     """Build and simulate; returns (record, controller).
 
-    ``callback(k, total)`` is simulate's progress callback; ``on_build(controller)``, if given, is called
+    ``callback(k, total)`` is simulate's progress callback, every ``callback_every`` steps (the CLI's
+    structure snapshots pass ``afnc.update_every``: at every block, where the record's block statistics
+    are taken, so both carry the same times); ``on_build(controller)``, if given, is called
     once the controller is built, before the first step (e.g. to watch its network);
     ``trial_callback(i, rmse)`` is simulate's per-trial hook (which may stop the run early)."""
     torch.manual_seed(int(cfg.seed))
@@ -407,5 +410,5 @@ def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, m
         on_build(ctrl)
     x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0, trial_length=cfg.trial_length,
-                   callback=callback, trial_callback=trial_callback)
+                   callback=callback, callback_every=callback_every, trial_callback=trial_callback)
     return rec, ctrl

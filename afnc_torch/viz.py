@@ -185,15 +185,94 @@ def figure_task_bands(summary: dict, others: dict | None = None):
     return fig
 
 
+_MS = "x axis: the step is the simulated time in ms (step 1000 = 1 s)."
+_NORM_WHY = (" Under the `afnc reproduce` defaults (w0_policy \"every_sample\", margin 1) the radius is "
+             "re-recorded as margin x ||w_i|| at every learner sample, so norm_w{i} = bound_w{i} and "
+             "norm_over_bound_w{i} = 1 at every point: the law (17) has no room inside the ball (see "
+             "docs/reproduce.md); other settings separate them.")
+#: (regular expression on the tag without its prefix, description; ``{i}``/``{c}`` from the match)
+TAG_DESCRIPTIONS = [
+    (r"tracking/q(?P<i>\d+)", "joint angle q{i} (rad), every 10 control steps (Fig. 7). " + _MS),
+    (r"tracking/q_d(?P<i>\d+)", "desired joint angle q_d{i} (rad), every 10 control steps (Fig. 7). " + _MS),
+    (r"error/e(?P<i>\d+)", "tracking error e{i} = q_d{i} - q{i} (rad), every 10 control steps. " + _MS),
+    (r"torque/tau(?P<i>\d+)", "applied joint torque tau{i} (N m), every 10 control steps. " + _MS),
+    (r"rules/count", "fuzzy rules of the network at the end of each learner/law block (Fig. 4). " + _MS),
+    (r"weights/norm_w(?P<i>\d+)", "||w_i|| of output {i}'s weights at the end of each block (Fig. 6; "
+     "unitless, the network's output is N m)." + _NORM_WHY + " " + _MS),
+    (r"weights/bound_w(?P<i>\d+)", "the projection bound of eq. (16) on ||w_{i}||: margin x ||w_{i}(0)|| "
+     "at the last re-recording of W(0) (Fig. 6)." + _NORM_WHY + " " + _MS),
+    (r"weights/norm_over_bound_w(?P<i>\d+)", "||w_{i}|| / bound (1.0 = on the projection bound, where the "
+     "law (17) projects; below 1 = inside the ball; Fig. 6)." + _NORM_WHY + " " + _MS),
+    (r"cases/law_(?P<c>\w+)_w(?P<i>\d+)", "cumulative count of the blocks in which output {i}'s adaptive "
+     "law (17) took case '{c}'. " + _MS),
+    (r"cases/learner_(?P<c>[A-D])", "cumulative count of the learner samples of case {c} (spec §2: A adds "
+     "a rule; the same blocks as the rises of network/rules and rules/count). " + _MS),
+    (r"trial/rmse_q(?P<i>\d+)", "RMSE of q{i} over each trial (rad). x axis: the trial number (1-based)."),
+    (r"trial/max_q(?P<i>\d+)", "largest |e{i}| in each trial (rad). x axis: the trial number (1-based)."),
+    (r"network/rules", "rules at each structure change of the network (the histograms network/* are "
+     "taken at the same steps). x axis: {unit}."),
+    (r"rules/num_rules", "rules after each sample. x axis: the sample number k (1-based)."),
+    (r"errors/e_k", "the learner's a-priori error e_k of sample k (RMS over the outputs, before learning "
+     "it; the target's units). x axis: the sample number k."),
+    (r"thresholds/k_e", "the error threshold k_e of sample k (spec §2; the target's units). x axis: the "
+     "sample number k."),
+    (r"thresholds/k_d", "the distance threshold k_d of sample k (spec §2; scaled input units). x axis: the "
+     "sample number k."),
+    (r"thresholds/md_min", "the smallest Mahalanobis distance of sample k to a rule (scaled input units). "
+     "x axis: the sample number k."),
+    (r"tasks/share_(?P<c>\w+)", "share of the tasks (0-1) in '{c}'. Single point at step 0."),
+    (r"tasks/trial_rmse_(?P<c>\w+)", "the {c} over the tasks of the per-trial RMSE of the worse joint "
+     "(rad). x axis: the trial number (1-based)."),
+]
+
+
+class DescribedWriter:
+    """A SummaryWriter whose ``add_scalar`` puts each tag's description (:data:`TAG_DESCRIPTIONS`, units
+    and what the x axis is) in the tag's first event, where TensorBoard shows it; everything else is the
+    wrapped writer's. ``unit``: the text of ``{unit}`` (network/rules' x axis)."""
+
+    def __init__(self, writer, prefix: str = "", unit: str = "the simulated time in ms") -> None:
+        self._writer, self._prefix, self._unit = writer, prefix, unit
+
+    def __getattr__(self, name):
+        return getattr(self._writer, name)
+
+    def description(self, tag: str) -> str | None:
+        import re
+
+        name = tag[len(self._prefix):] if self._prefix and tag.startswith(self._prefix) else tag
+        for pattern, text in TAG_DESCRIPTIONS:
+            m = re.fullmatch(pattern, name)
+            if m:
+                return text.format(unit=self._unit, **m.groupdict())
+        return None
+
+    def add_scalar(self, tag, scalar_value, global_step=None, walltime=None, **kwargs):
+        described = self._writer.__dict__.setdefault("_afnc_described", set())
+        text = None if tag in described else self.description(tag)
+        if text is None:
+            return self._writer.add_scalar(tag, scalar_value, global_step, walltime, **kwargs)
+        from torch.utils.tensorboard.summary import scalar
+
+        described.add(tag)
+        summary = scalar(tag, scalar_value)
+        meta = summary.value[0].metadata
+        meta.plugin_data.plugin_name = "scalars"
+        meta.summary_description = text
+        self._writer._get_file_writer().add_summary(summary, global_step, walltime)
+
+
 def write_scalars(writer, rec, prefix: str = "", every: int = 10) -> None:
     """Time series of one record as scalars (tags ``section/metric``; step = time in ms).
 
-    Every ``every`` control steps: ``tracking/q{i}``, ``tracking/q_d{i}`` (rad; Fig. 7),
+    Every tag's description (:class:`DescribedWriter`) gives its units and its x axis. Every ``every``
+    control steps: ``tracking/q{i}``, ``tracking/q_d{i}`` (rad; Fig. 7),
     ``error/e{i}`` = q_d{i} - q{i} (rad), ``torque/tau{i}`` (N m). Per learner/law block:
     ``rules/count`` (Fig. 4), ``weights/norm_w{i}``, ``weights/bound_w{i}`` and
     ``weights/norm_over_bound_w{i}`` (Fig. 6; 1.0 = on the projection bound), cumulative
     ``cases/law_*`` and ``cases/learner_*``. Per trial: ``trial/rmse_q{i}``, ``trial/max_q{i}``.
     """
+    writer = writer if isinstance(writer, DescribedWriter) else DescribedWriter(writer, prefix)
     steps = range(0, rec.steps, every)
     for k in steps:
         ms = int(round(float(rec.times[k]) * 1000))
@@ -234,12 +313,15 @@ class StructureSnapshots:
     ``watch(net)`` (or ``watch_controller(ctrl)``: its ``policy`` network, if any) takes a first
     snapshot; ``take(k)`` takes one when the rule count, the centres or the widths differ from the last
     snapshot; ``chain(callback)`` wraps a progress callback ``callback(k, total)`` (simulate calls it
-    every 100 steps) so that every call checks; ``final(k)`` always takes one (W at the end).
+    every ``callback_every`` steps: the CLI passes ``afnc.update_every``, so the snapshots fall on the
+    record's block ends, the steps of rules/count and cases/*) so that every call checks; ``final(k)``
+    always takes one (W at the end).
     ``step_scale`` turns k into the TensorBoard step (``dt * 1000`` for the ms of the scalars).
     """
 
     def __init__(self, dt: float | None = None, step_scale: float | None = None) -> None:
         self.step_scale = step_scale if step_scale is not None else (1.0 if dt is None else 1000.0 * dt)
+        self.unit = "the sample number k" if dt is None else "the simulated time in ms"  # (descriptions)
         self.net = None
         self.items: list[tuple[int, torch.Tensor, torch.Tensor, torch.Tensor]] = []
 
@@ -276,6 +358,7 @@ class StructureSnapshots:
     def write(self, writer, prefix: str = "") -> int:
         """Histograms ``network/weight``, ``network/centers``, ``network/widths`` (centres and widths in
         the network's scaled units) and scalar ``network/rules`` at each snapshot; returns how many."""
+        writer = DescribedWriter(getattr(writer, "_writer", writer), prefix, self.unit)
         n = 0
         for k, W, c, w in self.items:
             step = int(round(k * self.step_scale))
@@ -516,7 +599,7 @@ def write_fit_run(run, config: dict, history, model, input_min, input_max, summa
     from torch.utils.tensorboard import SummaryWriter
 
     run = Path(run)
-    writer = SummaryWriter(str(run))
+    writer = DescribedWriter(SummaryWriter(str(run)), unit="the sample number k")
     try:
         for rec in history:
             writer.add_scalar("rules/num_rules", rec.num_rules, rec.k)

@@ -73,7 +73,7 @@ def run_command(args) -> int:
                 snaps = viz.StructureSnapshots(dt=cfg.dt)
                 with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc=name) as bar:
                     rec, ctrl = run(cfg, name, callback=snaps.chain(bar.callback),
-                                    on_build=snaps.watch_controller)
+                                    on_build=snaps.watch_controller, callback_every=cfg.afnc.update_every)
                 snaps.final(rec.steps)
                 row = summarize(rec, ctrl, time.perf_counter() - t0)
                 row["controller"] = name

@@ -127,7 +127,7 @@ def run_command(args) -> int:
         snaps = viz.StructureSnapshots(dt=cfg.dt)
         with viz.progress(total=int(round(cfg.duration / cfg.dt)), desc="reproduce") as bar:
             rec, ctrl = run(cfg, callback=snaps.chain(bar.callback), model=model, learner_state=learner_state,
-                            on_build=snaps.watch_controller)
+                            on_build=snaps.watch_controller, callback_every=cfg.afnc.update_every)
         snaps.final(rec.steps)
         wall = time.perf_counter() - t0
         summary = summarize(rec, ctrl, wall)

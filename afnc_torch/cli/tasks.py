@@ -5,7 +5,8 @@ paper's task, or ``--family F.json``), runs them on a local process pool of ``--
 writes ``<logdir>/tasks/<timestamp>[_<tag>]/``: ``config.json`` (the controller's settings, reusable with
 ``--config``), ``family.json``, ``summary.json`` (the family's shares and quantiles and one row per task)
 and a TensorBoard run (a histogram of the last trial's RMSE, the per-trial quantile bands as a figure, the
-per-task table as text). The run is deterministic for a seed, whatever the number of workers.
+per-task table and the config as text, HParams: the settings against the family's shares). The run is
+deterministic for a seed, whatever the number of workers.
 """
 
 from __future__ import annotations
@@ -113,14 +114,45 @@ def _task_rows(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _write_tensorboard(out: Path, summary: dict, results: list[dict]) -> None:
+def tasks_hparams(cfg, controller: str, family: dict, n: int, seed: int, init) -> dict:
+    """HParams of one ``afnc tasks`` run: the controller's settings that apply to it
+    (:func:`~afnc_torch.viz.reproduce_hparams`) less those every task sets itself (plant, trajectory,
+    disturbance, duration), the family (``family.*``) and ``tasks.n``, ``tasks.seed``, ``tasks.init``."""
+    from .. import viz
+
+    own = ("plant.", "trajectory.", "disturbance.")
+    hp = {k: v for k, v in viz.reproduce_hparams(cfg, controller).items()
+          if k != "duration" and not k.startswith(own)}
+    hp.update({f"family.{k}": viz._hparam_value(v) for k, v in viz._flat(family).items()})
+    hp.update({"tasks.n": int(n), "tasks.seed": int(seed), "tasks.init": str(init or "")})
+    return hp
+
+
+def tasks_metrics(summary: dict) -> dict:
+    """The HParams metrics of a family run: the three shares, the worst bound ratio, the rule count's
+    median of maxima and the last trial's median and q90 RMSE of the worse joint (finite ones only)."""
+    m = {f"hparam/share_{k}": summary[k]["share"] for k in ("meets_claims", "track_from_trial5", "diverged")}
+    last = summary["trial_rmse_worse_joint"][-1] if summary["trial_rmse_worse_joint"] else {}
+    m.update({"hparam/last_trial_rmse_q50": last.get("q50"), "hparam/last_trial_rmse_q90": last.get("q90"),
+              "hparam/max_norm_over_bound": summary.get("max_norm_over_bound"),
+              "hparam/rules_max_q50": (summary.get("rules_max") or {}).get("q50")})
+    return {k: float(v) for k, v in m.items() if v is not None and math.isfinite(v)}
+
+
+def _write_tensorboard(out: Path, summary: dict, results: list[dict], cfg=None, hparams=None) -> None:
+    """Histograms, shares, quantile bands and the per-task table; with ``cfg`` the config as text
+    (``config``) and with ``hparams`` HParams against :func:`tasks_metrics` in this run itself."""
     import numpy as np
     from torch.utils.tensorboard import SummaryWriter
 
     from .. import viz
 
-    writer = SummaryWriter(log_dir=str(out))
+    writer = viz.DescribedWriter(SummaryWriter(log_dir=str(out)))
     try:
+        if cfg is not None:
+            writer.add_text("config", viz.config_text(cfg.to_dict()), 0)
+        if hparams is not None:
+            viz.add_hparams(writer, hparams, tasks_metrics(summary))
         for j in ("q1", "q2"):
             last = [r["trial_rmse"][j][-1] for r in results]
             finite = np.asarray([v for v in last if v is not None and math.isfinite(v)], dtype=float)
@@ -187,7 +219,8 @@ def run_command(args) -> int:
         jsonio.write_json(out / "config.json", cfg.to_dict())
         jsonio.write_json(out / "family.json", family.to_dict())
         jsonio.write_json(out / "summary.json", summary)
-        _write_tensorboard(out, summary, results)
+        _write_tensorboard(out, summary, results, cfg,
+                           tasks_hparams(cfg, controller, family.to_dict(), args.n, args.seed, args.init))
     print(format_table(summary, f"{controller}, seed {args.seed}"))
     print(f"\nwall {wall:.1f} s ({summary['wall_time_s']['sum']:.1f} s of task runs); wrote {out}")
     return 0
