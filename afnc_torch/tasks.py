@@ -28,6 +28,7 @@ numbers).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -386,6 +387,25 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
+@contextlib.contextmanager
+def _sigint_ignored():
+    """SIGINT ignored in this block (main thread only; elsewhere a no-op): the worker processes spawned
+    in it inherit the ignored signal (Python installs its KeyboardInterrupt handler only over the default
+    one), so a terminal's Ctrl-C, sent to the whole process group, interrupts this process alone, which
+    then ends its workers, instead of every worker printing a traceback."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def run_tasks(config, tasks: Sequence[Task], *, init=None, controller: str | None = None,
               map: Callable[[Callable, Iterable], Iterable] | None = None, workers: int | None = None,
               callback: Callable[[dict], None] | None = None) -> list[dict[str, Any]]:
@@ -434,9 +454,17 @@ def run_tasks(config, tasks: Sequence[Task], *, init=None, controller: str | Non
             import multiprocessing
 
             ctx = multiprocessing.get_context("spawn")
-            with cf.ProcessPoolExecutor(max_workers=w, mp_context=ctx, initializer=_worker_init) as pool:
-                futures = [pool.submit(_run_packed, x) for x in items]
+            pool = cf.ProcessPoolExecutor(max_workers=w, mp_context=ctx, initializer=_worker_init)
+            try:
+                with _sigint_ignored():  # (the workers start at the submits)
+                    futures = [pool.submit(_run_packed, x) for x in items]
                 collect(f.result() for f in cf.as_completed(futures))
+            except BaseException:  # Ctrl-C or a task's error: end the workers now, not after every task
+                for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                    proc.terminate()
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+            pool.shutdown()
     results.sort(key=lambda r: r["index"])
     return results
 

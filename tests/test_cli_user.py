@@ -97,3 +97,49 @@ def test_tune_study_resumes_by_name_under_the_same_logdir(tmp_path, capsys):
     assert main(["tune", "--study", "other", "--logdir", str(logdir)]) == 2
     err = capsys.readouterr().err
     assert "'other'" in err and "--space" in err and "--storage" in err
+
+
+def test_workers_spawned_for_tasks_ignore_sigint():
+    # a terminal's Ctrl-C goes to the whole process group: the workers must leave it to the parent
+    import concurrent.futures as cf
+    import multiprocessing
+    import signal
+
+    from afnc_torch.tasks import _sigint_ignored
+
+    before = signal.getsignal(signal.SIGINT)
+    pool = cf.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        with _sigint_ignored():
+            future = pool.submit(signal.getsignal, signal.SIGINT)  # (a builtin: nothing to import)
+        assert signal.getsignal(signal.SIGINT) is before  # restored here
+        assert future.result(timeout=120) == signal.SIG_IGN
+    finally:
+        pool.shutdown()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not hasattr(__import__("os"), "killpg"), reason="process groups (POSIX)")
+def test_ctrl_c_of_a_tasks_run_with_workers_is_one_line(tmp_path):
+    # the real thing: SIGINT to the process group of `afnc tasks --workers 2` while its workers run
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}
+    p = subprocess.Popen([sys.executable, "-m", "afnc_torch.cli", "tasks", "--n", "4", "--workers", "2",
+                          "--logdir", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True, env=env, cwd=root)
+    children = Path(f"/proc/{p.pid}/task/{p.pid}/children")
+    deadline = time.time() + 120
+    while time.time() < deadline and not (children.exists() and len(children.read_text().split()) >= 2):
+        time.sleep(0.2)
+    time.sleep(3)  # the workers are importing or running tasks
+    os.killpg(p.pid, signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and err == "afnc tasks: interrupted\n", err[-2000:]
+    assert not (tmp_path / "tasks").exists() or not list((tmp_path / "tasks").iterdir())
