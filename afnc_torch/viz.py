@@ -197,8 +197,8 @@ TAG_DESCRIPTIONS = [
     (r"error/e(?P<i>\d+)", "tracking error e{i} = q_d{i} - q{i} (rad), every 10 control steps. " + _MS),
     (r"torque/tau(?P<i>\d+)", "applied joint torque tau{i} (N m), every 10 control steps. " + _MS),
     (r"rules/count", "fuzzy rules of the network at the end of each learner/law block (Fig. 4). " + _MS),
-    (r"weights/norm_w(?P<i>\d+)", "||w_i|| of output {i}'s weights at the end of each block (Fig. 6; "
-     "unitless, the network's output is N m)." + _NORM_WHY + " " + _MS),
+    (r"weights/norm_w(?P<i>\d+)", "||w_{i}||, the norm of output {i}'s weights, at the end of each block "
+     "(Fig. 6; N m: the output W^T Phi is a torque and Phi is unitless)." + _NORM_WHY + " " + _MS),
     (r"weights/bound_w(?P<i>\d+)", "the projection bound of eq. (16) on ||w_{i}||: margin x ||w_{i}(0)|| "
      "at the last re-recording of W(0) (Fig. 6)." + _NORM_WHY + " " + _MS),
     (r"weights/norm_over_bound_w(?P<i>\d+)", "||w_{i}|| / bound (1.0 = on the projection bound, where the "

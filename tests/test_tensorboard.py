@@ -46,7 +46,7 @@ def reproduce_run(tmp_path_factory):
 
 
 UNITS = {"tracking/q1": "(rad)", "tracking/q_d2": "(rad)", "error/e1": "(rad)", "torque/tau1": "(N m)",
-         "torque/tau2": "(N m)", "rules/count": "rules", "weights/norm_w1": "||w_i||",
+         "torque/tau2": "(N m)", "rules/count": "rules", "weights/norm_w1": "||w_1||, the norm of output 1",
          "weights/bound_w2": "bound", "weights/norm_over_bound_w1": "1.0 = on the projection bound",
          "cases/learner_A": "A adds a rule", "network/rules": "structure change"}
 
