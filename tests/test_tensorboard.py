@@ -73,7 +73,9 @@ def test_norm_equals_bound_under_the_defaults_and_the_description_says_why(repro
     for i in (1, 2):
         norm = [(e.step, e.value) for e in ea.Scalars(f"weights/norm_w{i}")]
         bound = [(e.step, e.value) for e in ea.Scalars(f"weights/bound_w{i}")]
-        assert norm == bound and len(norm) > 10  # at every point
+        # at every point (the events hold float32: equal to its resolution)
+        assert [s for s, _ in norm] == [s for s, _ in bound] and len(norm) > 10
+        assert [v for _, v in norm] == pytest.approx([v for _, v in bound], rel=1e-6, abs=0)
         for tag in (f"weights/norm_w{i}", f"weights/bound_w{i}", f"weights/norm_over_bound_w{i}"):
             text = _description(ea, tag)
             assert 'w0_policy "every_sample"' in text and "margin 1" in text and "at every point" in text
