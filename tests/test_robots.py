@@ -115,7 +115,7 @@ def test_bad_robot_and_mismatched_config_refused():
         apply_override(cfg, "gains.K2=[25, 25]")
     bad = ReproduceConfig.from_dict(cfg.to_dict())
     bad.robot.name = "panda"  # 5 amplitudes for a 7-joint arm
-    with pytest.raises(ValueError, match="trajectory.amplitude has 5 entries, the robot 'panda' has 7 joints"):
+    with pytest.raises(ValueError, match="amplitude has 5 entries, the robot 'panda' has 7 joints"):
         build(bad)
 
 
