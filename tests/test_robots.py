@@ -164,3 +164,16 @@ def test_two_link_arm_is_the_default():
     assert cfg.robot.name is None
     plant, _, _ = build(cfg, "pd")
     assert isinstance(plant, TwoLinkArm)
+
+
+def test_robot_input_range_is_centred_on_the_pose():
+    """The learner's range of a robot's angles is the path's: pose +- factor A (not +- factor A about 0)."""
+    from afnc_torch.experiment import input_range
+
+    cfg = robot_config("panda")
+    lo, hi = input_range(cfg)
+    m = 7
+    for j in range(m):
+        assert (lo[j] + hi[j]) / 2 == pytest.approx(cfg.robot.nominal_pose[j], abs=1e-12)
+        assert hi[j] - lo[j] == pytest.approx(2 * 1.2 * cfg.trajectory.amplitude[j])
+        assert lo[m + j] == -hi[m + j]
