@@ -163,6 +163,9 @@ class RobotConfig:
             the nominal arm (None: the midpoint of the position limits, 0 where unbounded).
         phase: (m,) rad, the phase of each joint's sinusoid q_d,j = pose_j + A_j sin(2 pi f t + phase_j)
             (None: 0, pi/2, 0, pi/2, ...: the paper's sin / cos).
+        engine: what steps the true plant: "torch" (SerialArm's RK4; Pinocchio's ABA on the float path)
+            or "mujoco" (:class:`~afnc_torch.plants.mujoco_arm.MujocoArm`: MuJoCo's RK4 on the same URDF,
+            ``--plant mujoco``); the controller's nominal model is the URDF's torch dynamics either way.
     """
 
     name: str | None = None
@@ -171,6 +174,7 @@ class RobotConfig:
     payload: float = 0.0
     nominal_pose: list | None = None
     phase: list | None = None
+    engine: str = "torch"
 
 
 #: the rated payloads (kg) the task families draw up to: Franka Panda 3 kg (Franka's datasheet), UR5 5 kg
@@ -260,6 +264,10 @@ class ReproduceConfig:
         r = self.robot
         if r.name is not None and not isinstance(r.name, str):
             raise ValueError(f"robot.name must be null, a robot name or a URDF path, got {r.name!r}")
+        if r.engine not in ("torch", "mujoco"):
+            raise ValueError(f"robot.engine must be torch or mujoco, got {r.engine!r}")
+        if r.engine == "mujoco" and r.name is None:
+            raise ValueError("robot.engine mujoco (--plant mujoco) needs a robot (--robot NAME|PATH.urdf)")
         if isinstance(r.payload, bool) or not isinstance(r.payload, (int, float)) or not (
                 math.isfinite(r.payload) and r.payload >= 0):
             raise ValueError(f"robot.payload must be a finite number >= 0 (kg), got {r.payload!r}")
@@ -447,6 +455,10 @@ def _robot_parts(cfg: ReproduceConfig, dist):
     disturbance; the nominal arm is the URDF's alone."""
     plant = _load_arm(cfg, payload=cfg.robot.payload, disturbance=dist, integrator=cfg.plant.integrator)
     m = plant.dof
+    if cfg.robot.engine == "mujoco":
+        from .plants.mujoco_arm import MujocoArm
+
+        plant = MujocoArm(_load_arm(cfg), payload=cfg.robot.payload, disturbance=dist)
     if len(cfg.trajectory.amplitude) != m:
         raise ValueError(f"trajectory.amplitude has {len(cfg.trajectory.amplitude)} entries, the robot "
                          f"{cfg.robot.name!r} has {m} joints (plant.initial_state needs {2 * m})")

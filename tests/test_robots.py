@@ -177,3 +177,55 @@ def test_robot_input_range_is_centred_on_the_pose():
         assert (lo[j] + hi[j]) / 2 == pytest.approx(cfg.robot.nominal_pose[j], abs=1e-12)
         assert hi[j] - lo[j] == pytest.approx(2 * 1.2 * cfg.trajectory.amplitude[j])
         assert lo[m + j] == -hi[m + j]
+
+
+def test_mujoco_plant_steps_as_serial_arm():
+    """MuJoCo's RK4 on the same URDF (fingers fixed, the payload a fused point mass): forward dynamics to
+    1e-12 relative of SerialArm's, one step without disturbance equal to SerialArm's RK4 (Pinocchio's
+    ABA) to 1e-10; a rerun on the same plant object gives the same record (a fresh MjData per run)."""
+    pytest.importorskip("mujoco")
+    pytest.importorskip("pinocchio")
+    from afnc_torch.plants.mujoco_arm import MujocoArm
+
+    arm = SerialArm.from_name("panda", payload={"mass": 1.3})
+    mj = MujocoArm(SerialArm.from_name("panda"), payload=1.3)
+    g = torch.Generator().manual_seed(3)
+    q, qd, tau = (torch.rand(4, 7, generator=g, dtype=torch.float64) - 0.5 for _ in range(3))
+    a_ref = arm.acceleration(q, qd, tau)
+    assert float((mj.acceleration(q, qd, tau) - a_ref).abs().max() / a_ref.abs().max()) < 1e-12
+    s1, _ = arm.float_functions()
+    s2, _ = mj.float_functions()
+    x = torch.cat([q[0], qd[0]]).tolist()
+    u = tau[0].tolist()
+    diff = max(abs(a - b) for a, b in zip(s1(x, u, 0.0, 1e-3), s2(x, u, 0.0, 1e-3)))
+    assert diff < 1e-10
+    cfg = apply_override(apply_override(robot_config("panda"), "robot.engine=mujoco"), "duration=0.2")
+    plant, traj, ctrl = build(cfg, "pd_exact_ff")
+    assert isinstance(plant, MujocoArm)
+    x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
+    r1 = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0)
+    r2 = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0)
+    assert torch.equal(r1.state, r2.state)
+    torch_plant, _, _ = build(apply_override(cfg, "robot.engine=torch"), "pd_exact_ff")
+    r3 = simulate(torch_plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0)
+    # tau_d held at the step's midpoint: measured 6.5e-6 (a velocity) over 0.2 s
+    assert float((r1.state - r3.state).abs().max()) < 3e-5
+
+
+def test_mujoco_engine_needs_a_robot():
+    with pytest.raises(ValueError, match="needs a robot"):
+        apply_override(ReproduceConfig(), "robot.engine=mujoco")
+
+
+@pytest.mark.slow
+def test_mujoco_tasks_workers_2_equal_workers_1():
+    pytest.importorskip("mujoco")
+    from afnc_torch.tasks import run_tasks
+
+    cfg = apply_override(robot_config("panda"), "robot.engine=mujoco")
+    fam = robot_family(cfg, trials=5)
+    tasks = draw_tasks(fam, 2, 0)
+    one = run_tasks(cfg, tasks, controller="pd_exact_ff", workers=1)
+    two = run_tasks(cfg, tasks, controller="pd_exact_ff", workers=2)
+    for a, b in zip(one, two):
+        assert a["trial_rmse"] == b["trial_rmse"] and a["trial_max_error"] == b["trial_max_error"]

@@ -55,6 +55,10 @@ def add_robot_arguments(p: argparse.ArgumentParser) -> None:
                    "follow from the arm by the rules of docs/robots.md (default: the paper's two-link arm)")
     p.add_argument("--base", default=None, help="with --robot: the chain's base link")
     p.add_argument("--tip", default=None, help="with --robot: the chain's tip link")
+    p.add_argument("--plant", default=None, choices=("torch", "mujoco"),
+                   help="with --robot: what steps the arm: torch (SerialArm, default) or mujoco (MuJoCo's "
+                   "RK4 on the same URDF; needs afnc-torch[mujoco]); the controller's model stays the torch "
+                   "one")
 
 
 def load_config(args) -> ReproduceConfig:
@@ -72,6 +76,8 @@ def load_config(args) -> ReproduceConfig:
         cfg = robot_config(robot, getattr(args, "base", None), getattr(args, "tip", None))
     else:
         cfg = ReproduceConfig()
+    if getattr(args, "plant", None) is not None:
+        cfg = apply_override(cfg, f"robot.engine={args.plant}")
     for name in ("duration", "dt", "seed"):
         v = getattr(args, name)
         if v is not None:

@@ -201,7 +201,7 @@ def run_command(args) -> int:
         raise ValueError(f"--workers must be a positive int, got {args.workers}")
     ns = argparse.Namespace(config=args.config, set=args.set, init=args.init, duration=None, dt=None,
                             seed=None, robot=getattr(args, "robot", None), base=getattr(args, "base", None),
-                            tip=getattr(args, "tip", None))
+                            tip=getattr(args, "tip", None), plant=getattr(args, "plant", None))
     cfg = load_config(ns)
     if args.family is not None:
         family = TaskFamily.from_dict(read_json(args.family, "--family"))
