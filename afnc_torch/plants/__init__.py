@@ -2,6 +2,7 @@
 its URDF (``SerialArm``)."""
 
 from .base import INTEGRATORS, CompanionSystem, rk4_step, semi_implicit_euler_step
+from .mujoco_arm import MujocoArm
 from .serial import ROBOTS, SerialArm, robot_path
 from .two_link import DEFAULT_URDF, ArmParameters, TwoLinkArm, arm_coefficients, read_two_link_urdf
 
@@ -16,6 +17,7 @@ __all__ = [
     "arm_coefficients",
     "read_two_link_urdf",
     "SerialArm",
+    "MujocoArm",
     "ROBOTS",
     "robot_path",
 ]
