@@ -229,3 +229,18 @@ def test_mujoco_tasks_workers_2_equal_workers_1():
     two = run_tasks(cfg, tasks, controller="pd_exact_ff", workers=2)
     for a, b in zip(one, two):
         assert a["trial_rmse"] == b["trial_rmse"] and a["trial_max_error"] == b["trial_max_error"]
+
+
+def test_robot_nominal_has_a_float_form_equal_to_the_tensor_rnea():
+    """The AFNC's nominal model of a robot takes its float form (Pinocchio's rnea: the 1 kHz loop's learner
+    samples without tensors) and it equals SerialArm's RNEA to 1e-12 relative."""
+    pytest.importorskip("pinocchio")
+    cfg = robot_config("panda")
+    _, _, ctrl = build(cfg)
+    fn = ctrl._nominal_function()
+    assert fn is not None
+    g = torch.Generator().manual_seed(5)
+    z = torch.rand(3, 21, generator=g, dtype=torch.float64) - 0.5
+    ref = ctrl.nominal(z[:, :7], z[:, 7:14], z[:, 14:])
+    got = torch.tensor([fn(row) for row in z.tolist()], dtype=torch.float64)
+    assert float((got - ref).abs().max() / ref.abs().max()) < 1e-12
