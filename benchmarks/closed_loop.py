@@ -9,7 +9,9 @@ plant), ``pd_exact_ff``, ``rbf_grid`` (25 rules, the law every 10 steps),
 ``afnc, law only`` (warm network from the desired path, learning off), ``afnc`` (the default: learner
 and law every 10 steps, controller and plant every step), ``afnc --init two_link_inverse`` (the shipped
 offline model as W(0) with ``experiment.WARM_START``), the same through the tensor path
-(``simulate(float_path=False)``, the baseline of the float path) and ``afnc, learner every 50 steps``.
+(``simulate(float_path=False)``, the baseline of the float path), ``afnc, learner every 50 steps`` and
+the Panda rows of issue 22 (``experiment.robot_config("panda")``: pd_exact_ff, the AFNC, the AFNC on the
+MuJoCo plant; ``--only panda`` runs these alone).
 ``cpu us`` is the process CPU time per step (steadier than wall time on a shared machine). The
 target of issue 5 is >= 10x faster than real time, i.e. <= 100 us per control step; ``x real time`` is
 1 ms / (time per step). The last row times ``afnc reproduce --duration 10`` end to end (simulation,
@@ -29,7 +31,7 @@ import torch
 
 from afnc_torch import jsonio
 from afnc_torch.checkpoints import load_model
-from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override, build
+from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override, build, robot_config
 from afnc_torch.simulate import simulate
 
 
@@ -57,8 +59,9 @@ def _plant_only_float(duration: float, dt: float) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def _loop(name: str, sets: list[str], duration: float, model=None, float_path=None) -> tuple[float, dict]:
-    cfg = ReproduceConfig()
+def _loop(name: str, sets: list[str], duration: float, model=None, float_path=None,
+          robot: str | None = None) -> tuple[float, dict]:
+    cfg = ReproduceConfig() if robot is None else robot_config(robot)
     for s in sets + [f"duration={duration}"]:
         cfg = apply_override(cfg, s)
     plant, traj, ctrl = build(cfg, name, model=model)
@@ -89,6 +92,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--skip-reproduce", action="store_true")
     p.add_argument("--out", default="benchmarks/results/closed_loop.json")
+    p.add_argument("--only", default=None, metavar="TEXT",
+                   help="only the controller rows whose name contains TEXT (e.g. panda), and the plant rows")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     dt = 1e-3
@@ -110,13 +115,22 @@ def main(argv=None) -> int:
                                                          "afnc.gfnn.forgetting=0.99",
                                                          "afnc.gfnn.refit_weights=uniform"], None, None),
         ("afnc, learner every 50 steps", "afnc", ["afnc.learn_every=50"], None, None),
+        # issue 22: the Panda (m = 7) under robot_config's defaults; the plant RK4 with Pinocchio's ABA
+        # (SerialArm's float path), or MuJoCo's RK4 (--plant mujoco)
+        ("panda: pd_exact_ff", "pd_exact_ff", [], None, "panda"),
+        ("panda: afnc (default)", "afnc", [], None, "panda"),
+        ("panda: afnc (default), mujoco plant", "afnc", ["robot.engine=mujoco"], None, "panda"),
     ):
+        if args.only is not None and args.only not in name:
+            continue
+        robot = fp if isinstance(fp, str) else None
+        fp = None if robot is not None else fp
         m = _warm_model() if model == "warm" else None
         if model == "shipped":  # the shipped offline model as W(0), with the warm-start settings
             m = load_model("two_link_inverse", dtype=torch.float64)[0]
-        per, info = _loop(ctrl, sets, args.duration, model=m, float_path=fp)
+        per, info = _loop(ctrl, sets, args.duration, model=m, float_path=fp, robot=robot)
         rows.append({"name": name, "us_per_step": per * 1e6, **info})
-    if not args.skip_reproduce:
+    if not args.skip_reproduce and args.only is None:
         from afnc_torch.cli import main as cli
 
         with tempfile.TemporaryDirectory() as tmp:
