@@ -244,3 +244,27 @@ def test_robot_nominal_has_a_float_form_equal_to_the_tensor_rnea():
     ref = ctrl.nominal(z[:, :7], z[:, 7:14], z[:, 14:])
     got = torch.tensor([fn(row) for row in z.tolist()], dtype=torch.float64)
     assert float((got - ref).abs().max() / ref.abs().max()) < 1e-12
+
+
+def test_frozen_afnc_batch_m7_equals_each_arm_alone():
+    """FrozenAFNCBatch (one W per plant, the law per plant) on 3 Panda arms with different payloads equals
+    three B = 1 runs, each arm alone (0.02 s: two law steps, from an AFNC's learned structure)."""
+    from afnc_torch.evaluate import FrozenAFNCBatch
+
+    cfg = apply_override(robot_config("panda"), "duration=0.05")
+    rec, afnc = run(cfg)
+    assert afnc.policy.num_rules > 0
+    _, traj, _ = build(cfg, "pd")
+    x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
+    masses = [0.0, 1.0, 2.5]
+    dist = build(cfg, "pd")[0].disturbance
+    batch_arm = SerialArm.from_name("panda", payload={"mass": torch.tensor(masses, dtype=torch.float64)},
+                                    disturbance=dist)
+    ctrl = FrozenAFNCBatch(afnc.policy, 3, afnc.K, afnc.G_hat, cfg.afnc)
+    both = simulate(batch_arm, ctrl, traj, 0.02, cfg.dt, initial_state=x0.expand(3, -1).clone())
+    for b, mass in enumerate(masses):
+        arm = SerialArm.from_name("panda", payload={"mass": mass}, disturbance=dist)
+        one = simulate(arm, FrozenAFNCBatch(afnc.policy, 1, afnc.K, afnc.G_hat, cfg.afnc), traj, 0.02,
+                       cfg.dt, initial_state=x0, float_path=False)
+        assert float((both.state[:, b] - one.state[:, 0]).abs().max()) < 1e-12
+    assert float((both.state[:, 0] - both.state[:, 2]).abs().max()) > 1e-6  # (the payloads differ)
