@@ -87,8 +87,8 @@ class TaskFamily:
             U[-h, h] per component (None: from rest, the paper's).
         trials: trials (periods) per task, >= 5; the claims' last trial is trial ``trials`` (the paper's 10).
         name: free text naming the family.
-        joints, payload, amplitude_scale: a robot's family (``afnc tasks --robot``, :func:`robot_family`;
-            all None for the two-link arm): ``joints`` = m, ``payload`` the range of the point mass (kg)
+        joints, tip_payload, amplitude_scale: a robot's family (``afnc tasks --robot``, :func:`robot_family`;
+            all None for the two-link arm): ``joints`` = m, ``tip_payload`` the range of the point mass (kg)
             at the tip, ``amplitude_scale`` the range of each joint's factor on the config's amplitude
             (drawn per joint); ``me``, ``amplitude1``, ``amplitude2``, ``delta_e``, ``Ie`` and
             ``initial_offset`` do not apply then (the arm starts at its pose, at rest).
@@ -107,7 +107,7 @@ class TaskFamily:
     trials: int = 10
     name: str = "near the paper's task (issue 11)"
     joints: int | None = None
-    payload: list | None = None
+    tip_payload: list | None = None
     amplitude_scale: list | None = None
 
     def __post_init__(self) -> None:
@@ -142,19 +142,19 @@ class TaskFamily:
                              f"{self.trials!r}")
         if not isinstance(self.name, str):
             raise ValueError(f"task family: name must be a string, got {self.name!r}")
-        robot = (self.joints, self.payload, self.amplitude_scale)
+        robot = (self.joints, self.tip_payload, self.amplitude_scale)
         if any(v is not None for v in robot):
             j = self.joints
             if isinstance(j, bool) or not isinstance(j, int) or j < 1:
                 raise ValueError(f"task family: joints must be a positive int (a robot's family), got {j!r}")
-            for key in ("payload", "amplitude_scale"):
+            for key in ("tip_payload", "amplitude_scale"):
                 r = getattr(self, key)
                 if not isinstance(r, (list, tuple)) or len(r) != 2 or not all(_number(v) for v in r) or (
                         float(r[0]) > float(r[1])):
                     raise ValueError(f"task family: {key} must be a range [low, high] (a robot's family), "
                                      f"got {r!r}")
-            if float(self.payload[0]) < 0 or float(self.amplitude_scale[0]) <= 0:
-                raise ValueError("task family: payload must be >= 0 and amplitude_scale > 0")
+            if float(self.tip_payload[0]) < 0 or float(self.amplitude_scale[0]) <= 0:
+                raise ValueError("task family: tip_payload must be >= 0 and amplitude_scale > 0")
             if self.initial_offset is not None or self.delta_e is not None or self.Ie is not None:
                 raise ValueError("task family: initial_offset, delta_e and Ie are the two-link arm's; a "
                                  "robot's family (joints set) takes none")
@@ -185,7 +185,7 @@ class Task:
         delta_e, Ie: None where the family leaves them at the URDF's values.
         initial_state: [q1, q2, qd1, qd2] at t = 0.
         trials: trials per run.
-        payload, amplitude_scale: a robot's task (None for the two-link arm; ``me`` and ``amplitude`` are
+        tip_payload, amplitude_scale: a robot's task (None for the two-link arm; ``me`` and ``amplitude`` are
             None then): the tip payload (kg) and the factors on the config's amplitudes.
     """
 
@@ -198,7 +198,7 @@ class Task:
     Ie: float | None = None  # noqa: N815 - the paper's name
     initial_state: list = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
     trials: int = 10
-    payload: float | None = None
+    tip_payload: float | None = None
     amplitude_scale: list | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -241,11 +241,12 @@ def draw_tasks(family: TaskFamily, n: int, seed: int) -> list[Task]:
             return lo + (hi - lo) * x
 
         if family.joints is not None:  # a robot's: payload, one factor per joint, scale, frequency
-            pl = u(family.payload)
+            pl = u(family.tip_payload)
             factors = [u(family.amplitude_scale) for _ in range(family.joints)]
             scale, freq = u(family.disturbance_scale), u(family.frequency)
             tasks.append(Task(index=i, me=None, amplitude=None, disturbance_scale=scale, frequency=freq,
-                              initial_state=None, trials=family.trials, payload=pl, amplitude_scale=factors))
+                              initial_state=None, trials=family.trials, tip_payload=pl,
+                              amplitude_scale=factors))
             continue
 
         me, a1, a2 = u(family.me), u(family.amplitude1), u(family.amplitude2)
@@ -268,13 +269,13 @@ def task_config(config, task: Task):
 
     cfg = ReproduceConfig.from_dict(config.to_dict() if isinstance(config, ReproduceConfig) else config)
     period = 1.0 / float(task.frequency)
-    if task.payload is not None:  # a robot's task: the payload, the amplitudes scaled; the pose at rest
+    if task.tip_payload is not None:  # a robot's task: the payload, the amplitudes scaled; the pose at rest
         if cfg.robot.name is None:
-            raise ValueError("a robot's task (payload set) needs a robot config (afnc tasks --robot)")
+            raise ValueError("a robot's task (tip_payload set) needs a robot config (afnc tasks --robot)")
         if len(task.amplitude_scale) != len(cfg.trajectory.amplitude):
             raise ValueError(f"the task scales {len(task.amplitude_scale)} amplitudes, the config has "
                              f"{len(cfg.trajectory.amplitude)} joints")
-        cfg.robot.payload = float(task.payload)
+        cfg.robot.payload = float(task.tip_payload)
         cfg.trajectory.amplitude = [float(a) * float(f) for a, f in zip(cfg.trajectory.amplitude,
                                                                          task.amplitude_scale)]
         cfg.trajectory.frequency = float(task.frequency)
@@ -313,7 +314,7 @@ def robot_family(config, *, trials: int = 10) -> TaskFamily:
     return TaskFamily(disturbance_scale=[0.0, 1.5], frequency=[0.5, 1.5], trials=trials,
                       name=f"{cfg.robot.name}: payload 0-{rated:g} kg, amplitudes x 0.6-1.2, disturbance "
                       "x 0-1.5, 0.5-1.5 Hz (issue 22)", joints=len(cfg.trajectory.amplitude),
-                      payload=[0.0, rated], amplitude_scale=[0.6, 1.2])
+                      tip_payload=[0.0, rated], amplitude_scale=[0.6, 1.2])
 
 
 def _load_init(path) -> tuple:

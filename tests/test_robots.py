@@ -135,14 +135,14 @@ def test_three_link_arm_converges_under_the_defaults():
 def test_robot_family_draws_and_task_config():
     cfg = robot_config("ur5")
     fam = robot_family(cfg)
-    assert fam.joints == 6 and fam.payload == [0.0, 5.0] and fam.frequency == [0.5, 1.5]
+    assert fam.joints == 6 and fam.tip_payload == [0.0, 5.0] and fam.frequency == [0.5, 1.5]
     tasks = draw_tasks(fam, 3, 7)
     assert [t.to_dict() for t in tasks] == [t.to_dict() for t in draw_tasks(fam, 3, 7)]
     t = tasks[1]
-    assert 0 <= t.payload <= 5 and len(t.amplitude_scale) == 6
+    assert 0 <= t.tip_payload <= 5 and len(t.amplitude_scale) == 6
     assert all(0.6 <= f <= 1.2 for f in t.amplitude_scale)
     c = task_config(cfg, t)
-    assert c.robot.payload == t.payload and c.trial_length == pytest.approx(1 / t.frequency)
+    assert c.robot.payload == t.tip_payload and c.trial_length == pytest.approx(1 / t.frequency)
     assert c.trajectory.amplitude == [a * f for a, f in zip(cfg.trajectory.amplitude, t.amplitude_scale)]
     assert c.disturbance.scale == t.disturbance_scale
     with pytest.raises(ValueError, match="needs a robot config"):

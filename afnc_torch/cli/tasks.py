@@ -87,7 +87,7 @@ def format_table(summary: dict, label: str = "") -> str:
               "| task | me (kg) | A1, A2 (rad) | dist. scale | f (Hz) | last trial q1 / q2 (rad) "
               "| diverged |",
               "|---|---|---|---|---|---|---|"]
-    robot = any(w["task"].get("payload") is not None for w in summary["worst"])
+    robot = any(w["task"].get("tip_payload") is not None for w in summary["worst"])
     if robot:  # a robot's family: payload and the amplitude factors per joint; the worse joint's last RMSE
         lines[-2:] = ["| task | payload (kg) | amplitude factors | dist. scale | f (Hz) | last trial, worst "
                       "joint (rad) | diverged |", "|---|---|---|---|---|---|---|"]
@@ -96,7 +96,7 @@ def format_table(summary: dict, label: str = "") -> str:
         last = w["last_trial_rmse"]
         if robot:
             worst = None if any(v is None for v in last) else max(last)
-            lines.append(f"| {w['index']} | {t['payload']:.3f} | "
+            lines.append(f"| {w['index']} | {t['tip_payload']:.3f} | "
                          f"{', '.join(f'{v:.2f}' for v in t['amplitude_scale'])} | "
                          f"{t['disturbance_scale']:.3f} | {t['frequency']:.3g} | {_f(worst)} | "
                          f"{'yes' if w['diverged'] else 'no'} |")
@@ -117,12 +117,12 @@ def _task_rows(results: list[dict]) -> str:
     for r in results:
         t, rm = r["task"], r["trial_rmse"]
         k = min(2, len(rm["q1"]) - 1)
-        if t.get("payload") is not None:  # a robot's task: payload, the worse joint
+        if t.get("tip_payload") is not None:  # a robot's task: payload, the worse joint
             def worst(i, rm=rm):
                 v = [d[i] for d in rm.values()]
                 return None if any(x is None for x in v) else max(v)
             rules = "-" if r["rules"] is None else str(r["rules"]["max"])
-            lines.append(f"| {r['index']} | payload {t['payload']:.3f} | - | - | "
+            lines.append(f"| {r['index']} | payload {t['tip_payload']:.3f} | - | - | "
                          f"{t['disturbance_scale']:.3f} | {t['frequency']:.3g} | "
                          f"{_f(worst(k))} (worst joint) | {_f(worst(-1))} | {rules} | "
                          f"{'yes' if r['meets_claims'] else 'no'} | {'yes' if r['diverged'] else 'no'} |")
