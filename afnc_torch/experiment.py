@@ -5,6 +5,9 @@
 keys); :func:`apply_override` implements ``--set a.b=value``. :func:`build` turns a config into the plant,
 the trajectory and a controller, and :func:`run` simulates it. No logging here (see ``afnc_torch/cli``).
 
+Another arm (``afnc reproduce --robot``): :func:`robot_config` derives the same experiment for any
+:class:`~afnc_torch.plants.SerialArm` by one rule (the ``robot`` section; docs/robots.md).
+
 Fixed by the paper (defaults; changing them is not a way to meet a target): the two-link arm from
 ``models/two_link.urdf`` from zero initial state, q_d1 = 1.5 sin(2 pi t), q_d2 = 0.7 cos(2 pi t),
 tau_d = (100, 50) sin(2 pi t) N m, K2 = diag(25, 25), K1 = diag(7, 7).
