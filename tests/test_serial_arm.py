@@ -106,6 +106,7 @@ def test_step_equals_generic_rk4_and_other_integrators(arms):
 
 @pytest.mark.parametrize("name", ["panda", "ur5"])
 def test_batch_equals_loop(arms, name):
+    """Each arm's row of a batched call is the one-arm call bit for bit (elementwise kernels on (B,) rows)."""
     arm = arms[name]
     q, qd, qdd, tau = random_states(arm, 6, seed=8)
     state = torch.cat([q, qd], -1)
@@ -124,12 +125,13 @@ def test_batch_equals_loop(arms, name):
             arm.step(state[s], tau[s], 0.0, 1e-3),
         )
         for a, b in zip(batched, one):
-            assert_close(a[s], b, rtol=1e-14, atol=1e-14)
+            assert torch.equal(a[s], b)
 
 
 @pytest.mark.parametrize("name", ROBOT_NAMES)
 def test_float32_within_its_tolerance(arms, name):
-    """float32 against float64: M, tau within 1e-5 relative, q'' within 1e-3 relative (M's conditioning)."""
+    """float32 against float64 (relative to the largest entry): M, tau and q'' within 1e-5 (measured
+    5e-8 to 6e-7 over the four robots, cond(M) up to 1e3)."""
     arm = arms[name]
     q, qd, qdd, tau = random_states(arm, 100, seed=9)
     q32, qd32, qdd32, tau32 = (x.float() for x in (q, qd, qdd, tau))
@@ -141,7 +143,7 @@ def test_float32_within_its_tolerance(arms, name):
 
     assert rel(mass32, mass) < 1e-5
     assert rel(arm.inverse_dynamics(q32, qd32, qdd32), arm.inverse_dynamics(q, qd, qdd)) < 1e-5
-    assert rel(arm.acceleration(q32, qd32, tau32), arm.acceleration(q, qd, tau)) < 1e-3
+    assert rel(arm.acceleration(q32, qd32, tau32), arm.acceleration(q, qd, tau)) < 1e-5
 
 
 def test_prismatic_and_continuous_chain_invariants():
@@ -155,6 +157,19 @@ def test_prismatic_and_continuous_chain_invariants():
     after = arm.step(torch.cat([q, qd], -1), tau, 0.0, dt)
     rate = (arm.energy(after[:, : arm.dof], after[:, arm.dof :]) - arm.energy(q, qd)) / dt
     assert_close(rate, (qd * tau).sum(-1), rtol=1e-3, atol=1e-3)
+
+
+def test_companion_form_maps_of_eq1(arms):
+    """F + G u + D (eq. 1, the generic base-class formula) equals the fused forward dynamics."""
+    from afnc_torch.plants import CompanionSystem
+
+    arm = SerialArm.from_name("so101", friction={"viscous": [0.1] * 5, "coulomb": [0.05] * 5})
+    q, qd, _, tau = random_states(arm, 10, seed=15)
+    state, tau_d = torch.cat([q, qd], -1), torch.randn_like(tau)
+    generic = CompanionSystem.highest_derivative(arm, state, tau, tau_d)
+    assert_close(generic, arm.highest_derivative(state, tau, tau_d), rtol=1e-10, atol=1e-10)
+    assert_close(arm.G(state) @ arm.mass_matrix(q), torch.eye(5, dtype=torch.float64).expand(10, 5, 5),
+                 rtol=1e-10, atol=1e-10)  # fmt: skip
 
 
 # ---- parameters: payload, friction, state dict -----------------------------------------------------------
