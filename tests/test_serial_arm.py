@@ -205,6 +205,24 @@ def test_payload_changes_between_steps_and_state_dict_round_trip():
         arm.step(state[:2], tau[:2], 0.0, 1e-3)
 
 
+def test_state_dict_keeps_the_payload_link_and_refuses_bad_values():
+    arm = SerialArm.from_name("panda", payload={"mass": 2.0, "com": [0.0, 0.0, 0.1], "link": "panda_link5"})
+    other = SerialArm.from_name("panda")
+    other.load_state_dict(arm.state_dict())
+    assert other.payload_link == "panda_link5"
+    q, qd, _, tau = random_states(arm, 3, seed=16)
+    assert torch.equal(other.acceleration(q, qd, tau), arm.acceleration(q, qd, tau))
+    bad = arm.state_dict()
+    bad["payload_mass"] = torch.tensor(-1.0, dtype=torch.float64)
+    fresh = SerialArm.from_name("panda")
+    before = fresh.acceleration(q, qd, tau)
+    with pytest.raises(RuntimeError, match="payload mass must be >= 0"):
+        fresh.load_state_dict(bad)
+    assert torch.equal(fresh.acceleration(q, qd, tau), before) and fresh.payload_link == "panda_hand_tcp"
+    fresh.set_parameters(gravity=(0.0, 0.0, 0.0))
+    assert torch.equal(fresh.gravity_torque(q), torch.zeros_like(q))
+
+
 def test_failed_set_parameters_changes_nothing():
     arm = SerialArm.from_name("ur5", payload={"mass": 1.0})
     q, qd, _, tau = random_states(arm, 2, seed=13)

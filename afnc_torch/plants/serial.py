@@ -425,23 +425,42 @@ class SerialArm(CompanionSystem):
     def _load_from_state_dict(
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
     ):
-        # the payload and friction may change between shared and per-arm shapes: resize before the copy
-        for name in (
-            "payload_mass",
-            "payload_com",
-            "payload_inertia",
-            "friction_viscous",
-            "friction_coulomb",
-        ):
-            value = state_dict.get(prefix + name)
-            current = getattr(self, name)
-            if isinstance(value, Tensor) and value.shape != current.shape:
-                setattr(self, name, torch.empty(value.shape, dtype=current.dtype, device=current.device))
+        # the payload and friction may change between shared and per-arm shapes: check the values (as
+        # set_parameters does), resize the buffers before the copy; invalid values change nothing
+        incoming = {
+            n: state_dict[prefix + n] for n in _PER_ARM if isinstance(state_dict.get(prefix + n), Tensor)
+        }
+        current = {n: getattr(self, n) for n in _PER_ARM}
+        extra = state_dict.get(prefix + "_extra_state")
+        link = extra.get("payload_link", self.tip_link) if isinstance(extra, dict) else self.payload_link
+        try:
+            merged = {**current, **incoming}
+            self._validated_payload(
+                {"mass": merged["payload_mass"], "com": merged["payload_com"],
+                 "inertia": merged["payload_inertia"], "link": link}, current)  # fmt: skip
+            self._validated_friction(
+                {"viscous": merged["friction_viscous"], "coulomb": merged["friction_coulomb"]}, current
+            )
+            self._check_batch(merged)
+        except (ValueError, TypeError) as exc:
+            error_msgs.append(f"SerialArm: {exc}")
+            return
+        for name, value in incoming.items():
+            if value.shape != current[name].shape:
+                c = current[name]
+                setattr(self, name, torch.empty(value.shape, dtype=c.dtype, device=c.device))
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
         self._cache.clear()
         self._pin = None
+
+    def get_extra_state(self) -> dict:
+        """The payload's link (saved in the state dict beside the payload buffers)."""
+        return {"payload_link": self.payload_link}
+
+    def set_extra_state(self, state) -> None:
+        self.payload_link = state["payload_link"]  # (checked in _load_from_state_dict)
 
     def _apply(self, fn, recurse=True):
         self._cache.clear()
