@@ -248,7 +248,6 @@ class SerialArm(CompanionSystem):
             self.register_buffer(name, value)
         self.payload_link = link
         self._cache: dict = {}
-        self._pin = None
 
     # ---- construction helpers --------------------------------------------------------------------------
     @classmethod
@@ -375,7 +374,6 @@ class SerialArm(CompanionSystem):
             self.gravity = g.to(dtype=self.gravity.dtype, device=self.gravity.device)
         self.payload_link = link
         self._cache.clear()
-        self._pin = None
         return self
 
     @property
@@ -453,7 +451,6 @@ class SerialArm(CompanionSystem):
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
         self._cache.clear()
-        self._pin = None
 
     def get_extra_state(self) -> dict:
         """The payload's link (saved in the state dict beside the payload buffers)."""
