@@ -26,61 +26,112 @@ import math
 import torch
 from torch import Tensor
 
-Term = float | Tensor
+
+class Neg:
+    """-t for a tensor t, not computed: the sign is carried to the next sum, which absorbs it (a - t for
+    a + Neg(t)), so that a negated product costs no kernel of its own. ``force`` computes it."""
+
+    __slots__ = ("t",)
+
+    def __init__(self, t: Tensor) -> None:
+        self.t = t
+
+
+Term = float | Tensor | Neg
+
+
+def _split(x):
+    """(sign, float or tensor) of a term."""
+    if type(x) is Neg:
+        return -1.0, x.t
+    return 1.0, x
+
+
+def _signed(sign: float, raw):
+    if type(raw) is float:
+        return sign * raw
+    return raw if sign > 0 else Neg(raw)
+
+
+def force(x: Term) -> float | Tensor:
+    """The value of a term: a float or a tensor (a pending negation computed)."""
+    return -x.t if type(x) is Neg else x
 
 
 # ---- terms ---------------------------------------------------------------------------------------------
 def mul(a: Term, b: Term) -> Term:
+    sa, a = _split(a)
+    sb, b = _split(b)
+    s = sa * sb
     if type(a) is float:
         if a == 0.0:
             return 0.0
-        if a == 1.0:
-            return b
-        if a == -1.0:
-            return -b
-    if type(b) is float:
-        if b == 0.0:
-            return 0.0
-        if b == 1.0:
-            return a
-        if b == -1.0:
-            return -a
-    return a * b
-
-
-def add(a: Term, b: Term) -> Term:
-    if type(a) is float and a == 0.0:
-        return b
-    if type(b) is float and b == 0.0:
-        return a
-    return a + b
-
-
-def sub(a: Term, b: Term) -> Term:
-    if type(b) is float and b == 0.0:
-        return a
-    if type(a) is float and a == 0.0:
-        return -b
-    return a - b
-
-
-def madd(acc: Term, a: Term, b: Term, sign: float = 1.0) -> Term:
-    """acc + sign * a * b, one kernel where acc and a or b are tensors."""
-    if type(a) is float and type(b) is float:
-        return add(acc, sign * a * b) if sign != 1.0 else add(acc, a * b)
-    if type(a) is float:
+        if type(b) is float:
+            return s * a * b
         a, b = b, a
     # a is a tensor now
     if type(b) is float:
         if b == 0.0:
+            return 0.0
+        if b == 1.0 or b == -1.0:
+            return _signed(s * b, a)
+        return a * (s * b)
+    return _signed(s, a * b)
+
+
+def _axpy(a: Term, b: Term, sign: float) -> Term:
+    """a + sign * b."""
+    sa, ra = _split(a)
+    sb, rb = _split(b)
+    sb *= sign
+    if type(rb) is float and rb == 0.0:
+        return a
+    if type(ra) is float and ra == 0.0:
+        return _signed(sb, rb)
+    if type(ra) is float and type(rb) is float:
+        return sa * ra + sb * rb
+    if sa > 0:
+        return ra + rb if sb > 0 else ra - rb
+    return rb - ra if sb > 0 else Neg(ra + rb)
+
+
+def add(a: Term, b: Term) -> Term:
+    return _axpy(a, b, 1.0)
+
+
+def sub(a: Term, b: Term) -> Term:
+    return _axpy(a, b, -1.0)
+
+
+def madd(acc: Term, a: Term, b: Term, sign: float = 1.0) -> Term:
+    """acc + sign * a * b, one kernel where acc and a or b are tensors."""
+    sa, a = _split(a)
+    sb, b = _split(b)
+    sign = sign * sa * sb
+    if type(a) is float and type(b) is float:
+        return _axpy(acc, sign * a * b, 1.0)
+    if type(a) is float:
+        a, b = b, a
+    sc, c = _split(acc)
+    # a is a tensor now
+    if type(b) is float:
+        if b == 0.0:
             return acc
-        if type(acc) is float:
-            return add(mul(a, sign * b), acc) if acc != 0.0 else mul(a, sign * b)
-        return torch.add(acc, a, alpha=sign * b)
-    if type(acc) is float:
-        p = a * b if sign == 1.0 else -(a * b)
-        return p if acc == 0.0 else p + acc
-    return torch.addcmul(acc, a, b, value=sign)
+        coef = sign * b
+        if type(c) is float:
+            if c == 0.0:
+                return _signed(coef, a) if coef in (1.0, -1.0) else a * coef
+            return a * coef + c
+        if sc > 0:
+            return torch.add(c, a, alpha=coef)
+        return Neg(torch.add(c, a, alpha=-coef))
+    if type(c) is float:
+        if c == 0.0:
+            return _signed(sign, a * b)
+        return a * b + c if sign > 0 else c - a * b
+    if sc > 0:
+        return torch.addcmul(c, a, b, value=sign)
+    return Neg(torch.addcmul(c, a, b, value=-sign))
 
 
 def dot(u, v) -> Term:
@@ -328,6 +379,7 @@ def cholesky_solve(mass: list[list], rhs: list) -> list:
         d = mass[j][j]
         for t in range(j):
             d = madd(d, low[j][t], low[j][t], -1.0)
+        d = force(d)
         inv[j] = torch.rsqrt(d) if isinstance(d, Tensor) else 1.0 / math.sqrt(d)
         for i in range(j + 1, m):
             x = mass[i][j]

@@ -147,6 +147,7 @@ def _columns(x: Tensor) -> list[Tensor]:
 def _stack(terms: list, like: Tensor, dim: int = -1) -> Tensor:
     """Stack terms (floats or (B,) tensors) into a tensor along ``dim``."""
     batch = like.shape[0]
+    terms = [_rbd.force(t) for t in terms]
     return torch.stack(
         [t.expand(batch) if isinstance(t, Tensor) else like.new_full((batch,), t) for t in terms], dim
     )
