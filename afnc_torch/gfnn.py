@@ -34,7 +34,7 @@ import numpy as _np
 import torch
 from torch import Tensor, nn
 from torch.nn.modules import module as _module_mod
-from torch.optim.optimizer import register_optimizer_step_pre_hook
+from torch.optim.optimizer import register_optimizer_step_post_hook, register_optimizer_step_pre_hook
 from torch.utils.hooks import RemovableHandle
 
 __all__ = ["GFNN", "ResizeEvent", "gfnn_forward"]
@@ -144,6 +144,30 @@ def _regressor_cpu(xn, centers, widths, order: int, *, as_numpy: bool = False) -
     return out if as_numpy else torch.from_numpy(out)
 
 
+def _exact_exp(raw: Tensor, buf: Tensor) -> Tensor:
+    """exp(raw), differentiable in raw, whose value is ``buf`` bit for bit wherever the two agree to
+    rounding (4 eps relative), else exp(raw); exp(raw) itself when the shapes or dtypes differ."""
+    w = raw.exp()
+    if buf.shape != w.shape or buf.dtype != w.dtype:
+        return w
+    tol = 4 * torch.finfo(w.dtype).eps
+    exact = torch.where((w.detach() - buf).abs() <= tol * buf, buf, w.detach())
+    return w + (exact - w.detach())  # Sterbenz: buf - w is exact, so the sum is buf bit for bit
+
+
+def _functorch_wrapped(x: Tensor) -> bool:
+    """Whether ``x`` is a torch.func transform's wrapper (vmap's batched tensor, grad's tracking one)."""
+    return torch._C._functorch.is_functorch_wrapped_tensor(x)
+
+
+def _unwrapped(x: Tensor) -> Tensor:
+    """The plain tensor under torch.func wrappers (vmap: with its batch dimension; grad: the values)."""
+    f = torch._C._functorch
+    while f.is_functorch_wrapped_tensor(x):
+        x = f.get_unwrapped(x)
+    return x
+
+
 def gfnn_forward(
     xn: Tensor, centers: Tensor, widths: Tensor, weight: Tensor, *, order: int = 1, normalize: bool = False
 ) -> Tensor:
@@ -241,6 +265,7 @@ class GFNN(nn.Module):
         self._optimizers: list = []  # weak references to tracked optimisers (see track_optimizer)
         self._wsync: tuple = ()
         self._record_widths()
+        _watch_widths(self)
 
     # ------------------------------------------------------------------ widths <-> log_widths
     def _widths_key(self) -> tuple:
@@ -283,28 +308,78 @@ class GFNN(nn.Module):
 
     @property
     def widths(self) -> Tensor:
-        """sigma (u, r), the exact per-input widths (a buffer; see the class docstring)."""
+        """sigma (u, r), the exact per-input widths (a buffer; see the class docstring).
+
+        Assigning it (``net.widths = t``, t of shape (u, r), the network's dtype, finite, > 0) takes
+        effect at once: the buffer becomes ``t`` (moved to the network's device) and ``log_widths`` is
+        set to log(t) in place in the same call, so an optimiser step after the assignment (between
+        ``backward()`` and ``step()`` too) starts from the assigned widths: ``log_widths.grad`` is kept
+        and applied to log(t). A rejected value leaves the network unchanged.
+        """
         return self._sync_widths()
+
+    def __setattr__(self, name: str, value) -> None:
+        if name == "widths" and "_wsync" in self.__dict__:
+            self._assign_widths(value)
+        else:
+            super().__setattr__(name, value)
+
+    @_no_grad
+    def _assign_widths(self, value) -> None:
+        """``net.widths = value``: the buffer and log_widths together (see :attr:`widths`)."""
+        if not isinstance(value, Tensor):
+            raise TypeError(f"widths must be a torch.Tensor, got {type(value).__name__}")
+        raw = self._parameters["log_widths"]
+        if value.dtype != raw.dtype:
+            raise TypeError(f"widths has dtype {value.dtype} but the network is {raw.dtype}")
+        if tuple(value.shape) != tuple(raw.shape):
+            raise ValueError(f"widths must have shape {tuple(raw.shape)} (num_rules, in_features), got "
+                             f"{tuple(value.shape)}: add or remove rules with add_rules / remove_rules")
+        value = value.detach().to(raw.device)
+        if not bool(torch.isfinite(value).all()) or not bool((value > 0).all()):
+            raise ValueError("widths must be finite and all > 0")
+        raw.copy_(value.log())
+        self._buffers["widths"] = value
+        self._record_widths()
 
     def _premise_widths(self) -> Tensor:
         """The widths a forward pass uses: with autograd on ``log_widths``, exp(log_widths) as a
         differentiable tensor whose value is the ``widths`` buffer wherever the two agree to rounding (so
-        the value is the learner's exact widths, the derivative that of exp); otherwise the buffer."""
+        the value is the learner's exact widths, the derivative that of exp); otherwise the buffer.
+
+        Under ``torch.compile`` this runs eagerly (:meth:`_compile_inputs`). Under ``torch.func.functional_call`` with substituted ``log_widths`` or
+        ``widths`` nothing is written: the substituted tensors give the value, as above."""
         raw = self._parameters["log_widths"]
+        old, buf = self._wsync, self._buffers["widths"]
+        if len(old) == 6 and (buf is not old[3] or (raw is not old[0] and type(raw) is not nn.Parameter)):
+            return _exact_exp(raw, buf)  # (functional_call substituted one of them: nothing is written)
         if not (raw.requires_grad and torch.is_grad_enabled()):
             return self._sync_widths()
-        w = raw.exp()
-        buf = self._buffers["widths"]
-        if buf.shape != w.shape or buf.dtype != w.dtype:
-            return w
-        tol = 4 * torch.finfo(w.dtype).eps
-        exact = torch.where((w.detach() - buf).abs() <= tol * buf, buf, w.detach())
-        return w + (exact - w.detach())  # Sterbenz: buf - w is exact, so the sum is buf bit for bit
+        return _exact_exp(raw, self._buffers["widths"])
+
+    def _rule_tensors(self) -> tuple[Tensor, Tensor, Tensor]:
+        """(centers, widths, weight) for an evaluation: the Parameters and :meth:`_premise_widths`, or,
+        under ``torch.compile``, the same values from :meth:`_compile_inputs`."""
+        if torch.compiler.is_compiling():
+            return self._compile_inputs()
+        return self._parameters["centers"], self._premise_widths(), self._parameters["weight"]
+
+    @torch.compiler.disable
+    def _compile_inputs(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The rule tensors handed to a compiled evaluation, made eagerly (one graph break before the
+        graph): the widths agreement (version and pointer compares) stays out of the graph and its
+        guards, and the tensors come as views rather than as Parameters, whose shapes dynamo keeps
+        static (``force_parameter_static_shapes``). So the rule count is an ordinary dynamic size: the
+        first rule edit after compiling recompiles once (automatic dynamic shapes), later ones not at all
+        (``torch.compile(net, dynamic=True)``: not even once). Gradients flow through the views."""
+        c, a = self._parameters["centers"], self._parameters["weight"]
+        return c.view_as(c), self._premise_widths().view_as(c), a.view_as(a)
 
     def __setstate__(self, state) -> None:
         super().__setstate__(state)
         if "_wsync" in self.__dict__:
             self._record_widths()  # a copy (deepcopy, pickle) agrees as the original did at the copy
+            _watch_widths(self)
 
     def _apply(self, fn, recurse: bool = True):
         self._sync_widths()
@@ -348,18 +423,33 @@ class GFNN(nn.Module):
             f"normalize={self.normalize}, num_rules={self.num_rules}"
         )
 
-    def _check_input(self, x: Tensor, name: str = "x") -> None:
+    def _checked_rule_tensors(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`_check_input` of ``x``, then :meth:`_rule_tensors` (under ``torch.compile`` these come
+        first, so that the traced code reads no Parameter: see :meth:`_compile_inputs`)."""
+        if torch.compiler.is_compiling():
+            tensors = self._compile_inputs()
+            self._check_input(x, dtype=tensors[0].dtype)
+            return tensors
+        self._check_input(x)
+        return self._rule_tensors()
+
+    def _check_input(self, x: Tensor, name: str = "x", dtype: torch.dtype | None = None) -> None:
         if not isinstance(x, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-        if x.dtype != self.centers.dtype:
-            raise TypeError(f"{name} has dtype {x.dtype} but the network is {self.centers.dtype}")
+        dtype = self._parameters["centers"].dtype if dtype is None else dtype
+        if x.dtype != dtype:
+            raise TypeError(f"{name} has dtype {x.dtype} but the network is {dtype}")
         if x.ndim == 0 or x.shape[-1] != self.in_features:
             raise ValueError(
                 f"{name} must have shape (..., {self.in_features}), got {tuple(x.shape)}"
             )
         if torch.compiler.is_compiling():
             return
-        if x.is_cpu and x.dtype in _NUMPY_FLOATS:  # (NumPy: cheaper on small arrays)
+        if torch._C._functorch.peek_interpreter_stack() is not None:
+            # under a torch.func transform (vmap, grad, jacrev, ...): in torch, on the plain tensor beneath
+            # (vmap's batched tensor allows no data-dependent bool; NumPy sees no storage there)
+            finite = torch.isfinite(_unwrapped(x)).all()
+        elif x.is_cpu and x.dtype in _NUMPY_FLOATS:  # (NumPy: cheaper on small arrays)
             finite = _np.isfinite(x.detach().numpy()).all()
         else:
             finite = torch.isfinite(x).all()
@@ -398,13 +488,13 @@ class GFNN(nn.Module):
 
     def distances(self, x: Tensor) -> Tensor:
         """Mahalanobis-like distances md_j(x) (..., u) of raw inputs x (..., r) to every rule (spec §1)."""
-        self._check_input(x)
-        return _sq_distances(self.scale_input(x), self.centers, self._premise_widths()).sqrt()
+        c, w, _ = self._checked_rule_tensors(x)
+        return _sq_distances(self.scale_input(x), c, w).sqrt()
 
     def firing(self, x: Tensor) -> Tensor:
         """Firing strengths phi_j(x) (..., u) of raw inputs x (..., r) (normalised if ``normalize``)."""
-        self._check_input(x)
-        return _firing(self.scale_input(x), self.centers, self._premise_widths(), self.normalize)
+        c, w, _ = self._checked_rule_tensors(x)
+        return _firing(self.scale_input(x), c, w, self.normalize)
 
     def regressor(self, x: Tensor) -> Tensor:
         """Phi(x) of eq. (3), (..., u*p), rule-major: column ``j*p + t`` is ``phi_j * [1, x_1..x_r][t]``.
@@ -412,9 +502,8 @@ class GFNN(nn.Module):
         ``x`` are raw inputs (..., r); the x terms are the scaled inputs. Use
         :meth:`term_major_permutation` for the spec's term-major order.
         """
-        self._check_input(x)
-        xn = self.scale_input(x)
-        return _regressor(xn, self.centers, self._premise_widths(), self.order, self.normalize)
+        c, w, _ = self._checked_rule_tensors(x)
+        return _regressor(self.scale_input(x), c, w, self.order, self.normalize)
 
     def forward(self, x: Tensor) -> Tensor:
         """y = W^T Phi(x) (eq. 3): raw inputs x (..., r) -> outputs (..., s).
@@ -423,11 +512,8 @@ class GFNN(nn.Module):
         ``torch.compile``: a compiled forward skips that data-dependent check (it would break the graph)
         and returns NaN for a NaN input, so check inputs before a compiled network where they may be bad.
         """
-        self._check_input(x)
-        return gfnn_forward(
-            self.scale_input(x), self.centers, self._premise_widths(), self.weight, order=self.order,
-            normalize=self.normalize,
-        )
+        c, w, a = self._checked_rule_tensors(x)
+        return gfnn_forward(self.scale_input(x), c, w, a, order=self.order, normalize=self.normalize)
 
     # ------------------------------------------------------------------ structure edits
     def register_resize_hook(self, hook: Callable[[GFNN, ResizeEvent], None]) -> RemovableHandle:
@@ -481,6 +567,11 @@ class GFNN(nn.Module):
             weight: (k, p, s) or (p, s) consequents; zeros when None.
         Returns:
             the indices (k,) of the new rules (the last k).
+
+        Pending gradients (an edit between ``backward()`` and ``step()``) are kept for the existing rules,
+        and the new rules' rows of ``centers.grad``, ``log_widths.grad`` and ``weight.grad`` are zero, so
+        the step moves the old rules as it would have and leaves the new ones where they were put (with
+        a tracked optimiser, see :meth:`track_optimizer`; weight decay still acts on them).
         """
         r, p, s = self.in_features, self.num_terms, self.out_features
         c = self._as_rule_tensor(centers, (-1, r), "centers")
@@ -495,9 +586,11 @@ class GFNN(nn.Module):
         u = self.num_rules
         ev = ResizeEvent("add", u, u + k, num_added=k)
         self._remap_optimizers(ev)
+        grads = self._remapped_grads(ev)
         self._set_premises(torch.cat([self.centers.data, c]), torch.cat([self.widths, w]),
                            torch.cat([self.log_widths.data, w.log()]))
         _replace(self.weight, torch.cat([self.weight.detach(), a]))
+        _set_grads(grads)
         self._emit(ev)
         return torch.arange(u, u + k, device=self.centers.device)
 
@@ -528,6 +621,9 @@ class GFNN(nn.Module):
                 mask (u,) that is True for the rules to remove.
         Returns:
             the number of rules removed.
+
+        Pending gradients keep the rows of the surviving rules (an edit between ``backward()`` and
+        ``step()``: the step moves the survivors as it would have).
         """
         keep = self._keep_mask(index_or_mask)
         u = self.num_rules
@@ -535,8 +631,10 @@ class GFNN(nn.Module):
             return 0
         ev = ResizeEvent("remove", u, int(keep.sum()), keep=keep)
         self._remap_optimizers(ev)
+        grads = self._remapped_grads(ev)
         self._set_premises(self.centers.detach()[keep], self.widths[keep], self.log_widths.detach()[keep])
         _replace(self.weight, self.weight.detach()[keep])
+        _set_grads(grads)
         self._emit(ev)
         return u - self.num_rules
 
@@ -710,6 +808,16 @@ class GFNN(nn.Module):
                     st[key] = _remap_rows(v, event, _initial_value(opt, group, key))
 
 
+    def _remapped_grads(self, event: ResizeEvent) -> list:
+        """Before an add or remove: each parameter's pending gradient with the edit's rows (survivors'
+        rows kept, new rows zero), for :func:`_set_grads` after the edit."""
+        out = []
+        for p in self._parameters.values():
+            g = p.grad
+            if g is not None and not g.is_sparse and tuple(g.shape) == tuple(p.shape):
+                out.append((p, _remap_rows(g, event, 0.0)))
+        return out
+
     # ------------------------------------------------------------------ checkpoints
     def get_extra_state(self):
         return {"format_version": FORMAT_VERSION, "order": self.order, "normalize": self.normalize}
@@ -871,6 +979,12 @@ def _replace(p: Tensor, value: Tensor) -> None:
         p.grad = None
 
 
+def _set_grads(grads: list) -> None:
+    """Give each parameter its remapped gradient (see :meth:`GFNN._remapped_grads`)."""
+    for p, g in grads:
+        p.grad = g
+
+
 def _remap_rows(v: Tensor, event: ResizeEvent, init: float) -> Tensor:
     """A state tensor (u, ...) after a rule edit: surviving rows kept, new rows ``init``."""
     if event.kind == "add":
@@ -905,6 +1019,42 @@ class _ListHandle:
 
     def __exit__(self, *exc) -> None:
         self.remove()
+
+
+# Every G-FNN by its log_widths Parameter: id -> weak reference (an entry goes with its network). The
+# optimiser step hooks below bring a stepped network's widths and log_widths into agreement.
+_WIDTH_NETS: dict[int, weakref.ref] = {}
+_WIDTH_HOOKS: tuple = ()
+
+
+def _watch_widths(net: GFNN) -> None:
+    key = id(net._parameters["log_widths"])
+
+    def gone(ref, key=key):
+        if _WIDTH_NETS.get(key) is ref:
+            del _WIDTH_NETS[key]
+
+    _WIDTH_NETS[key] = weakref.ref(net, gone)
+    global _WIDTH_HOOKS
+    if not _WIDTH_HOOKS:
+        _WIDTH_HOOKS = (register_optimizer_step_pre_hook(_sync_stepped_widths),
+                        register_optimizer_step_post_hook(_sync_stepped_widths))
+
+
+def _sync_stepped_widths(optimizer, args, kwargs) -> None:
+    """Global optimizer step pre- and post-hook: every G-FNN whose ``log_widths`` the optimiser holds
+    has its widths and log_widths brought into agreement (see :meth:`GFNN._sync_widths`) before the step
+    (an in-place write of ``net.widths`` after ``backward()`` is the value the step starts from) and
+    after it (``net.widths`` is exp(log_widths) at once, not at its next read). Cost: one dict look-up
+    per parameter of the optimiser; none for an optimiser that keeps its own state (the adaptive law)."""
+    if not _WIDTH_NETS or getattr(optimizer, "follows_rule_edits", False):
+        return
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            ref = _WIDTH_NETS.get(id(p))
+            net = ref() if ref is not None else None
+            if net is not None and net._parameters.get("log_widths") is p:
+                net._sync_widths()
 
 
 # Parameters of G-FNNs whose rule count changed, with the shapes they had before: id -> (weak reference,

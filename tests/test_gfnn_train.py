@@ -144,10 +144,14 @@ def test_rule_edits_keep_parameter_identity_and_fresh_gradient_shapes():
     x, y = _data(20)
     old = (net(x) - y).square().sum()  # a graph from before the edit stays alive
     old.backward()
+    pending = [p.grad.clone() for p in net.parameters()]
     net.add_rules(torch.zeros(2, dtype=F64), torch.ones(2, dtype=F64))
     net.remove_rules([0])
     assert [id(p) for p in net.parameters()] == ids
-    assert all(p.grad is None for p in net.parameters())  # gradients of the old shape are dropped
+    # pending gradients follow the edits: the survivors' rows kept, the new rule's row zero (issue 24)
+    for p, g in zip(net.parameters(), pending):
+        assert torch.equal(p.grad, torch.cat([g, torch.zeros_like(g[:1])])[1:])
+    net.zero_grad()
     loss = (net(x) - y).square().sum()
     loss.backward()
     fresh = GFNN(2, 1, dtype=F64)
