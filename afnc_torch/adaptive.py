@@ -7,7 +7,9 @@ Two layers, as torch.optim does (``SGD`` + ``sgd()``):
   dimensions (e.g. ``(B, u*p, s)`` for B plants evaluated at once). No autograd, no Python branching on
   data, so one implementation serves the single controller and batched evaluations.
 * :class:`AdaptiveLaw`: a ``torch.optim.Optimizer`` over a G-FNN's ``weight`` Parameter (u, p, s), whose
-  rule-major reshape (u*p, s) is the W of eq. (3). Its state (``w0``, ``bound``) follows the network's
+  rule-major reshape (u*p, s) is the W of eq. (3). It honours the Optimizer contract: ``step()`` after
+  :meth:`AdaptiveLaw.set_inputs`, or ``step(closure)`` with a closure returning the law's inputs
+  (regressor, error, dt); the direct ``step(regressor, error, dt)`` stays. Its state (``w0``, ``bound``) follows the network's
   rule edits through the network's resize hook, and ``state_dict`` round trips (with shape checks).
 
 Discrete projection. Over a step of length dt the rate of eq. (14), g_i = kappa Phi e^T P b_i, is first
@@ -458,6 +460,7 @@ class AdaptiveLaw(Optimizer):
         PB = self._check_PB(PB, params)
         super().__init__(params, {"kappa": kappa, "PB": PB, "margin": margin})
         self._block_views: tuple | None = None  # (weight, pointer, counts, NumPy views): _step_block_numpy
+        self._inputs: tuple | None = None  # set_inputs' (regressor, error, dt, rate) for the next step()
         self._handles = []
         #: how many "load" events of attached networks reset the bounds (a controller that copies a network
         #: into its policy sees from it that the bounds are already those reset_bounds() would record)
@@ -596,20 +599,73 @@ class AdaptiveLaw(Optimizer):
         return st["bound"]
 
     # ------------------------------------------------------------------ the law
-    def step(self, regressor: Tensor, error: Tensor, dt: float, *, rate: Tensor | None = None) -> Tensor:
+    def set_inputs(self, regressor: Tensor | None, error: Tensor | None, dt: float, *,
+                   rate: Tensor | None = None) -> None:
+        """Store the inputs of the next :meth:`step` (``law.set_inputs(phi, e, dt); law.step()``: the
+        ``torch.optim`` way, where ``step()`` takes no data). Checked by that step, used once.
+
+        Args: as :meth:`step`.
+        """
+        self._inputs = (regressor, error, dt, rate)
+
+    def step(self, closure=None, error: Tensor | None = None, dt: float | None = None, *,
+             rate: Tensor | None = None) -> Tensor:
         """Integrate the law (17) over ``dt`` for every parameter.
 
+        The ``torch.optim.Optimizer`` contract is honoured: ``step()`` takes the inputs stored by
+        :meth:`set_inputs` (used once), and ``step(closure)`` calls ``closure()``, which returns the
+        inputs as a tuple ``(regressor, error, dt)`` (or with ``rate`` as a fourth entry) or a dict with
+        those keys; as for any optimiser, the closure is evaluated afresh at every step. The direct form
+        ``step(regressor, error, dt)`` (``step(None, None, dt, rate=R)``) works as before. Every form
+        runs the same kernel on the same values (the results are bit for bit those of the direct call).
+
         Args:
-            regressor: Phi(z_d) (u*p,), rule-major (``GFNN.regressor``), for the current rule base.
-            error: the tracking error vector (m*n,), e = z_d - z stacked as [e; e'; ...].
+            regressor: Phi(z_d) (u*p,), rule-major (``GFNN.regressor``), for the current rule base, of the
+                law's dtype.
+            error: the tracking error vector (m*n,), e = z_d - z stacked as [e; e'; ...], of the law's
+                dtype.
             dt: step length (> 0).
             rate: optional precomputed unprojected rate (u*p, s) (e.g. the law's rate averaged over a
                 block of control steps); then ``regressor`` and ``error`` are ignored (may be None).
         Returns:
             the cases (s,) of eq. (17) for the last parameter (see :class:`LawStep`).
+        Raises:
+            TypeError: a regressor or error that is not a tensor of the law's dtype (the message names
+                both dtypes), a closure's result of the wrong form, or ``step()`` without stored inputs
+                (a RuntimeError). ValueError: shapes, NaN or inf, dt <= 0.
         """
+        if callable(closure):
+            if error is not None or dt is not None or rate is not None:
+                raise TypeError("step(closure) takes no other arguments (the closure returns the inputs)")
+            regressor, error, dt, rate = self._closure_inputs(closure())
+        elif closure is None and error is None and dt is None and rate is None:
+            inputs = self.__dict__.get("_inputs")
+            if inputs is None:
+                raise RuntimeError("AdaptiveLaw.step() has no inputs: call law.set_inputs(regressor, error, dt) "
+                                   "first, or step(closure) with a closure returning (regressor, error, dt), or "
+                                   "step(regressor, error, dt)")
+            regressor, error, dt, rate = inputs
+            self._inputs = None
+        else:
+            regressor = closure
+            if dt is None:
+                raise TypeError("AdaptiveLaw.step(regressor, error, dt) needs dt")
         with torch.no_grad():
             return self._step(regressor, error, dt, rate)
+
+    @staticmethod
+    def _closure_inputs(got) -> tuple:
+        """(regressor, error, dt, rate) from a closure's result (see :meth:`step`)."""
+        if isinstance(got, dict):
+            unknown = set(got) - {"regressor", "error", "dt", "rate"}
+            if unknown or "dt" not in got:
+                raise TypeError("a step closure's dict needs 'dt' and may hold only 'regressor', 'error', "
+                                f"'dt', 'rate'; got {sorted(got)}")
+            return got.get("regressor"), got.get("error"), got["dt"], got.get("rate")
+        if isinstance(got, (tuple, list)) and len(got) in (3, 4):
+            return tuple(got) + (None,) * (4 - len(got))
+        raise TypeError("a step closure must return (regressor, error, dt), (regressor, error, dt, rate) or "
+                        f"a dict of those, got {type(got).__name__}")
 
     def _step(self, regressor: Tensor | None, error: Tensor | None, dt: float, rate: Tensor | None) -> Tensor:
         """:meth:`step` without ``Optimizer.step``'s profiling and hook wrapper (about 30 us), for a
@@ -621,7 +677,7 @@ class AdaptiveLaw(Optimizer):
             for p in g["params"]:
                 u, pp, s = p.shape
                 if rate is None:
-                    self._check_step_inputs(regressor, error, u * pp, g["PB"])
+                    self._check_step_inputs(regressor, error, u * pp, g["PB"], p.dtype)
                     G = adaptive_law_rate(regressor, error, g["PB"], g["kappa"])
                 else:  # (a NumPy array too: a controller's block rate, computed in NumPy on the CPU)
                     if not isinstance(rate, (Tensor, np.ndarray)) or tuple(rate.shape) != (u * pp, s):
@@ -704,9 +760,12 @@ class AdaptiveLaw(Optimizer):
         return cases
 
     @staticmethod
-    def _check_step_inputs(regressor, error, N: int, PB: Tensor) -> None:
+    def _check_step_inputs(regressor, error, N: int, PB: Tensor, dtype: torch.dtype) -> None:
         if not isinstance(regressor, Tensor) or not isinstance(error, Tensor):
             raise TypeError("regressor and error must be torch.Tensors")
+        if error.dtype != PB.dtype:  # (e^T P b_i needs one dtype; the regressor is promoted as before)
+            raise TypeError(f"error has dtype {error.dtype} but the law's PB is {PB.dtype} (its weight "
+                            f"{dtype}): pass error.to({PB.dtype})")
         if regressor.shape != (N,):
             raise ValueError(
                 f"regressor must have shape ({N},) for the current rules, got {tuple(regressor.shape)}"

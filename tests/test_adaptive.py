@@ -514,3 +514,58 @@ def test_law_takes_the_torch_kernel_off_numpy(monkeypatch):
     torch.testing.assert_close(nets[0].weight, nets[1].weight, rtol=1e-13, atol=1e-13)
     for law, net in zip(laws, nets):
         assert law.state[net.weight]["case_counts"].sum().item() == 2
+
+
+# ---------------------------------------------------------------- the Optimizer contract (issue 24)
+def test_step_with_closure_or_stored_inputs_equals_the_direct_call_bit_for_bit():
+    """AdaptiveLaw honours torch.optim's contract: step() after set_inputs, and step(closure) with the
+    closure returning the inputs, take the very step of step(regressor, error, dt); the closure is called
+    once per step, the stored inputs are used once."""
+    PB = _PB()
+    nets = [_net() for _ in range(4)]
+    laws = [AdaptiveLaw(n, kappa=50.0, PB=PB) for n in nets]
+    g = torch.Generator().manual_seed(9)
+    calls = []
+    for k in range(30):
+        phi = torch.randn(21, generator=g, dtype=torch.float64)
+        e = torch.randn(4, generator=g, dtype=torch.float64) * (1 + 5 * (k % 3))
+        cases = [laws[0].step(phi, e, 0.01)]
+        laws[1].set_inputs(phi, e, 0.01)
+        cases.append(laws[1].step())
+        cases.append(laws[2].step(lambda: (calls.append(k), (phi, e, 0.01))[1]))
+        cases.append(laws[3].step(lambda: {"regressor": phi, "error": e, "dt": 0.01}))
+        assert all(torch.equal(c, cases[0]) for c in cases)
+        assert all(torch.equal(n.weight, nets[0].weight) for n in nets[1:])
+    assert calls == list(range(30))
+    assert all(torch.equal(law.state[n.weight]["case_counts"], laws[0].state[nets[0].weight]["case_counts"])
+               for law, n in zip(laws, nets))
+    assert isinstance(laws[0], torch.optim.Optimizer)
+    with pytest.raises(RuntimeError, match="set_inputs"):  # the stored inputs were used once
+        laws[1].step()
+
+
+def test_step_refuses_bad_closures_and_mixed_forms():
+    net, PB = _net(), _PB()
+    law = AdaptiveLaw(net, kappa=1.0, PB=PB)
+    phi, e = torch.zeros(21, dtype=torch.float64), torch.zeros(4, dtype=torch.float64)
+    before = net.weight.detach().clone()
+    with pytest.raises(RuntimeError, match="no inputs"):
+        law.step()
+    with pytest.raises(TypeError, match="closure must return"):
+        law.step(lambda: 1.0)
+    with pytest.raises(TypeError, match="'dt'"):
+        law.step(lambda: {"regressor": phi, "error": e})
+    with pytest.raises(TypeError, match="no other arguments"):
+        law.step(lambda: (phi, e, 0.1), e)
+    with pytest.raises(TypeError, match="needs dt"):
+        law.step(phi, e)
+    assert torch.equal(net.weight.detach(), before)
+
+
+def test_error_of_another_dtype_is_named():
+    net, PB = _net(), _PB()
+    law = AdaptiveLaw(net, kappa=1.0, PB=PB)
+    before = net.weight.detach().clone()
+    with pytest.raises(TypeError, match=r"error has dtype torch.float32 but the law's PB is torch.float64"):
+        law.step(torch.zeros(21, dtype=torch.float64), torch.zeros(4, dtype=torch.float32), 0.1)
+    assert torch.equal(net.weight.detach(), before) and not law.state[net.weight]
