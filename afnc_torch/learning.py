@@ -33,6 +33,7 @@ __all__ = [
     "CASES",
     "GFNNConfig",
     "GFNNLearner",
+    "RuleChurnWarning",
     "SCHEDULES",
     "StepRecord",
     "WIDTH_RULES",
@@ -40,6 +41,12 @@ __all__ = [
 ]
 
 STATE_VERSION = 1
+# rule churn (see GFNNLearner._note_churn): this many rules both added and removed within CHURN_SPAN samples
+CHURN_SPAN, CHURN_EDITS = 200, 10
+
+
+class RuleChurnWarning(UserWarning):
+    """The learner keeps adding and pruning rules (see :meth:`GFNNLearner.observe`)."""
 CASES = ("A", "B", "C", "D")
 CONSEQUENTS = ("batch", "recursive")
 REFIT_WEIGHTS = ("forgetting", "uniform")
@@ -247,6 +254,28 @@ class GFNNConfig:
     def d_min(self) -> float:
         """sqrt(ln(1/ε_max)), the fine distance threshold."""
         return math.sqrt(math.log(1 / self.eps_max))
+
+    @classmethod
+    def stream(cls, input_range: Any, **overrides: Any) -> GFNNConfig:
+        """A preset for online learning on an open-ended stream: only the data's input range is needed.
+
+        The "exponential" schedule (no ``n_samples``), recursive consequents (RLS over a window, with the
+        refit after each edit), inputs scaled onto [-1, 1] (``scale_inputs``, so the distances and widths
+        mean the same whatever the data's units), new widths at k = 2 times the distance (``k_overlap``)
+        and pruning at ``k_err = 0.002``: with the defaults' k = 1.35 and k_err = 0.01 in scaled units,
+        pruning removes what the error criterion adds, sample after sample (rule churn, which
+        :class:`GFNNLearner` warns about). On 3,000 random samples of sin(x1) cos(x2) on [-2, 2]^2 it
+        ends with 7 rules and a test RMSE of 0.005 at about 0.15 ms per sample
+        (``benchmarks/learner_stream.py``).
+
+        Args:
+            input_range: (mins, maxs), r floats each: the range the stream's inputs cover.
+            overrides: any other field, e.g. ``e_min`` or ``max_rules``.
+        """
+        settings = {"schedule": "exponential", "consequents": "recursive", "scale_inputs": True,
+                    "k_overlap": 2.0, "k_err": 0.002}
+        settings.update(overrides)
+        return cls(input_range=input_range, **settings)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GFNNConfig:
@@ -478,6 +507,8 @@ class GFNNLearner:
             lo, hi = config.input_range
             self._set_range(torch.tensor(lo, **kw), torch.tensor(hi, **kw))
         self._hook = model.register_resize_hook(self._on_resize)
+        self._churn: list = []  # (k, added, removed) of the recent samples that edited rules: _note_churn
+        self.churn_warned = False
 
     # ------------------------------------------------------------------ helpers
     def _kw(self) -> dict[str, Any]:
@@ -982,9 +1013,10 @@ class GFNNLearner:
             t = self._as_sample(t, self.model.out_features, "t")
         if self.input_min is None:
             raise ValueError("the learner needs input_range (config) before observe(); fit() takes it "
-                             "from its data")
+                             "from its data (for a stream: GFNNConfig.stream(input_range))")
         if self.n_samples is None and self.config.schedule == "three_phase":
-            raise ValueError('schedule "three_phase" needs n_samples (fit() takes it from the data)')
+            raise ValueError('schedule "three_phase" needs n_samples (fit() takes it from the data; for a '
+                             'stream: GFNNConfig.stream(input_range), the "exponential" schedule)')
         if torch.is_grad_enabled():  # the algorithm uses no autograd (the premises are Parameters)
             with torch.no_grad():
                 return self._observe(x, t, fast)
@@ -1130,6 +1162,8 @@ class GFNNLearner:
                     self._window_removed(valid, ~gone)
             removed += self._prune()
             Phi = None
+            if added or removed:
+                self._note_churn(k, added, removed)
         elif far:
             case = "B"
         elif big:
@@ -1151,6 +1185,27 @@ class GFNNLearner:
             self._fit_recursive(xa, ta, Phi, A, res if Phi is not None else None)
         u = m._parameters["centers"].shape[0]  # (direct access: Module.__getattr__ is slow per sample)
         return StepRecord(k, case, e, md_min, J, k_e, k_d, k_w, u, added, removed, reshaped, budget_full)
+
+    def _note_churn(self, k: int, added: int, removed: int) -> None:
+        """After a sample that edited rules: warn once (:class:`RuleChurnWarning`) when at least
+        CHURN_EDITS rules were added and CHURN_EDITS removed within the last CHURN_SPAN samples, i.e.
+        pruning removes what the error criterion adds (every such sample refits the window: slow, and
+        the error does not fall). Costs nothing on samples without an edit."""
+        ev = self.__dict__.setdefault("_churn", [])
+        ev.append((k, added, removed))
+        while ev and ev[0][0] <= k - CHURN_SPAN:
+            del ev[0]
+        n_add, n_rm = sum(e[1] for e in ev), sum(e[2] for e in ev)
+        if n_add >= CHURN_EDITS and n_rm >= CHURN_EDITS and not self.__dict__.get("churn_warned"):
+            self.churn_warned = True
+            import warnings
+
+            cfg = self.config
+            warnings.warn(
+                f"GFNNLearner: rule churn: {n_add} rules added and {n_rm} removed in the last {CHURN_SPAN} "
+                f"samples (sample {k}, {self.model.num_rules} rules): pruning (k_err={cfg.k_err}) removes "
+                f"what the error criterion adds; lower k_err, raise k_overlap or e_min, or start from "
+                f"GFNNConfig.stream(input_range)", RuleChurnWarning, stacklevel=3)
 
     def _sync(self) -> None:
         """Follow the network to a new dtype or device (after ``model.to(...)``), and its widths to its
