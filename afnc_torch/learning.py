@@ -1188,7 +1188,8 @@ class GFNNLearner:
 
     def _note_churn(self, k: int, added: int, removed: int) -> None:
         """After a sample that edited rules: warn once (:class:`RuleChurnWarning`) when at least
-        CHURN_EDITS rules were added and CHURN_EDITS removed within the last CHURN_SPAN samples, i.e.
+        CHURN_EDITS rules were added and CHURN_EDITS removed within the last CHURN_SPAN samples, after
+        the first CHURN_SPAN samples (the structure of a fresh learner settles there), i.e.
         pruning removes what the error criterion adds (every such sample refits the window: slow, and
         the error does not fall). Costs nothing on samples without an edit."""
         ev = self.__dict__.setdefault("_churn", [])
@@ -1196,7 +1197,8 @@ class GFNNLearner:
         while ev and ev[0][0] <= k - CHURN_SPAN:
             del ev[0]
         n_add, n_rm = sum(e[1] for e in ev), sum(e[2] for e in ev)
-        if n_add >= CHURN_EDITS and n_rm >= CHURN_EDITS and not self.__dict__.get("churn_warned"):
+        if (n_add >= CHURN_EDITS and n_rm >= CHURN_EDITS and k > CHURN_SPAN
+                and not self.__dict__.get("churn_warned")):
             self.churn_warned = True
             import warnings
 

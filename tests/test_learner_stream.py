@@ -72,15 +72,19 @@ def test_churning_configuration_warns_once():
 
 @pytest.mark.parametrize("adds, removes, spread, warns", [
     (CHURN_EDITS, CHURN_EDITS, 1, True),
+    (CHURN_EDITS, CHURN_EDITS, 0, False),  # all within the first CHURN_SPAN samples: a fresh learner
     (CHURN_EDITS - 1, CHURN_EDITS, 1, False),
     (CHURN_EDITS, CHURN_EDITS - 1, 1, False),
     (CHURN_EDITS, CHURN_EDITS, CHURN_SPAN // (CHURN_EDITS - 1), True),  # the first still in the span
     (CHURN_EDITS, CHURN_EDITS, CHURN_SPAN // (CHURN_EDITS - 1) + 1, False),  # ... and just out of it
 ])
 def test_churn_threshold_boundaries(adds, removes, spread, warns):
+    # spread 0: edits at samples 1..10, inside a fresh learner's first CHURN_SPAN samples; else from sample
+    # CHURN_SPAN + 1 on, ``spread`` samples apart
+    start, spread = (1, 1) if spread == 0 else (CHURN_SPAN + 1, spread)
     learner = GFNNLearner(GFNN(2, 1, dtype=F64), GFNNConfig.stream(RANGE))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         for i in range(max(adds, removes)):
-            learner._note_churn(1 + i * spread, int(i < adds), int(i < removes))
+            learner._note_churn(start + i * spread, int(i < adds), int(i < removes))
     assert any(issubclass(w.category, RuleChurnWarning) for w in caught) == warns
