@@ -37,7 +37,7 @@ from torch.nn.modules import module as _module_mod
 from torch.optim.optimizer import register_optimizer_step_post_hook, register_optimizer_step_pre_hook
 from torch.utils.hooks import RemovableHandle
 
-__all__ = ["GFNN", "ResizeEvent", "gfnn_forward"]
+__all__ = ["GFNN", "ResizeEvent", "RuleTable", "gfnn_forward"]
 
 _NUMPY_FLOATS = (torch.float16, torch.float32, torch.float64)
 
@@ -62,6 +62,52 @@ class ResizeEvent:
     new_num_rules: int
     num_added: int = 0
     keep: Tensor | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class RuleTable:
+    """The rules of a :class:`GFNN` in the inputs' own (raw) units: what :meth:`GFNN.rule_table` returns.
+
+    Rule j reads: IF x_1 is about ``centers[j, 0]`` (width ``widths[j, 0]``) AND ... THEN
+    y_o = ``consequents[j, 0, o]`` + sum_i ``consequents[j, 1 + i, o]`` x_i (eq. 3 with the input scaling
+    folded in: the same outputs for raw x).
+
+    Attributes:
+        names: the r input names.
+        centers, widths: (u, r) float64, centre and width sigma of each rule's Gaussian along each input
+            (membership exp(-((x_i - c_ij) / sigma_ij)^2)).
+        consequents: (u, p, s) float64, p = r + 1 (constant first) or 1 (order 0), in raw units.
+        firing_share: (u,) float64 or None: each rule's share of the firing on the given data, the mean
+            over samples of phi_j(x) / sum_k phi_k(x) (the shares sum to 1; a sample no rule fires on
+            counts for none); None without data.
+        normalize: whether the network divides the firing strengths by their sum (then the output is the
+            firing-weighted mean of the consequents).
+    """
+
+    names: tuple[str, ...]
+    centers: Tensor
+    widths: Tensor
+    consequents: Tensor
+    firing_share: Tensor | None
+    normalize: bool
+
+    @property
+    def num_rules(self) -> int:
+        return self.centers.shape[0]
+
+    def rows(self) -> list[dict]:
+        """One JSON-ready dict per rule (Python floats): rule (1-based), centers and widths by input name,
+        consequents (list over outputs of [constant, coefficient of each input]), firing_share."""
+        out = []
+        for j in range(self.num_rules):
+            out.append({
+                "rule": j + 1,
+                "centers": dict(zip(self.names, self.centers[j].tolist())),
+                "widths": dict(zip(self.names, self.widths[j].tolist())),
+                "consequents": self.consequents[j].t().tolist(),
+                "firing_share": None if self.firing_share is None else float(self.firing_share[j]),
+            })
+        return out
 
 
 _LOAD_EVENTS: dict[tuple[int, int], ResizeEvent] = {}  # copy_from's "load" events by (old, new) rule count
@@ -514,6 +560,45 @@ class GFNN(nn.Module):
         """
         c, w, a = self._checked_rule_tensors(x)
         return gfnn_forward(self.scale_input(x), c, w, a, order=self.order, normalize=self.normalize)
+
+    @_no_grad
+    def rule_table(self, x: Tensor | None = None, names: Sequence[str] | None = None) -> RuleTable:
+        """Every rule's centres, widths and consequents in raw input units, and its firing share on ``x``.
+
+        Args:
+            x: optional raw inputs (n, r) (or (..., r)) for the firing shares (:class:`RuleTable`).
+            names: the r input names (default x1..xr).
+        Returns:
+            a :class:`RuleTable` (float64 CPU tensors). Centres and widths are mapped back from the scaled
+            space (c = offset + scale c_scaled, sigma = |scale| sigma_scaled); the consequents of eq. (3)
+            are rewritten for raw x: a_i / scale_i for input i, a_0 - sum_i a_i offset_i / scale_i for
+            the constant.
+        Raises:
+            ValueError: names not r strings; x of the wrong shape or with NaN or inf. TypeError: x not a
+            tensor of the network's dtype.
+        """
+        r = self.in_features
+        if names is None:
+            names = tuple(f"x{i + 1}" for i in range(r))
+        else:
+            names = tuple(names)
+            if len(names) != r or not all(isinstance(n, str) and n for n in names):
+                raise ValueError(f"names must be {r} non-empty strings, got {list(names)!r}")
+        share = None
+        if x is not None:
+            phi = self.firing(x).reshape(-1, self.num_rules).double().cpu()
+            tot = phi.sum(-1, keepdim=True)
+            share = (phi / tot.where(tot > 0, torch.ones_like(tot))).sum(0) / max(phi.shape[0], 1)
+        off = self.input_offset.detach().double().cpu()
+        sc = self.input_scale.detach().double().cpu()
+        c = off + sc * self.centers.detach().double().cpu()
+        w = sc.abs() * self.widths.detach().double().cpu()
+        a = self.weight.detach().double().cpu().clone()  # (u, p, s)
+        if self.order == 1:
+            coef = a[:, 1:, :] / sc[:, None]
+            const = a[:, :1, :] - (coef * off[:, None]).sum(1, keepdim=True)
+            a = torch.cat([const, coef], dim=1)
+        return RuleTable(names, c, w, a, share, self.normalize)
 
     # ------------------------------------------------------------------ structure edits
     def register_resize_hook(self, hook: Callable[[GFNN, ResizeEvent], None]) -> RemovableHandle:

@@ -12,7 +12,7 @@ import sys
 
 # module names (in this package) of the subcommands, in the order `afnc --help` lists them
 _SUBCOMMANDS: list[str] = [
-    "demo", "reproduce", "compare", "train_inverse", "evaluate", "fit", "tasks", "tune",
+    "demo", "reproduce", "compare", "train_inverse", "evaluate", "fit", "tasks", "tune", "inspect",
 ]
 
 
