@@ -255,8 +255,16 @@ class GFNN(nn.Module):
         centers: Parameter (u, r), rule centres in the scaled input space.
         log_widths: Parameter (u, r), log sigma: what optimisers update (positivity by construction).
         widths: buffer (u, r), per-input widths sigma = exp(log_widths), all > 0: the exact value every
-            forward pass uses. Writing it (in place or by assignment) updates ``log_widths``; an in-place
-            change of ``log_widths`` (an optimiser step) updates it at its next read.
+            forward pass uses. An assignment (``net.widths = t``) sets ``log_widths`` in the same call;
+            an in-place write updates ``log_widths`` at the next read or optimiser step (before the step:
+            the step starts from the written widths). An optimiser step of ``log_widths`` updates it
+            right after the step (any other in-place change of ``log_widths``: at its next read).
+
+    Edits between ``backward()`` and ``step()``: :meth:`add_rules` and :meth:`remove_rules` keep the
+    pending gradients of the surviving rules (new rules' rows zero); a ``load`` that changes the rule
+    count drops them (every rule is replaced). ``torch.compile`` follows rule edits with one recompile
+    in all (see :meth:`_compile_inputs`); ``torch.vmap``, ``torch.func.grad`` and ``functional_call``
+    check their inputs in torch.
         weight: Parameter (u, p, s); ``weight[j, 0]`` is rule j's constant term, ``weight[j, 1 + i]``
             the coefficient of input i. ``weight.reshape(u * p, s)`` is the W of eq. (3).
         input_offset, input_scale: buffers (r,); the network sees ``(x - offset) / scale``

@@ -42,7 +42,7 @@ __all__ = [
 
 STATE_VERSION = 1
 # rule churn (see GFNNLearner._note_churn): this many rules both added and removed within CHURN_SPAN samples
-CHURN_SPAN, CHURN_EDITS = 200, 10
+CHURN_SPAN, CHURN_EDITS = 200, 20
 
 
 class RuleChurnWarning(UserWarning):

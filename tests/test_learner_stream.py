@@ -56,18 +56,20 @@ def test_refusals_name_the_stream_preset():
 
 
 def test_churning_configuration_warns_once():
-    """The defaults in scaled units add and prune a rule at almost every case-A sample on this stream:
-    the learner says so (once), with the counts."""
-    cfg = GFNNConfig(schedule="exponential", consequents="recursive", input_range=RANGE, scale_inputs=True)
-    learner = GFNNLearner(GFNN(2, 1, dtype=F64), cfg)
-    X, T = _stream(1500)  # (the churn starts near sample 700; the warning comes at sample 903)
+    """The defaults on the Mackey-Glass training set add 126 rules and prune 121 in 500 samples (5 rules
+    at the end): the learner says so, once, with the counts."""
+    from afnc_torch.datasets import DATASETS
+
+    ds = DATASETS["mackey_glass"](dtype=F64)
+    learner = GFNNLearner(GFNN(4, 1, dtype=F64), GFNNConfig())
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        for x, t in zip(X.tolist(), T.tolist()):
-            learner.observe(x, t)
+        hist = learner.fit(ds.x_train, ds.t_train)
     churn = [w for w in caught if issubclass(w.category, RuleChurnWarning)]
     assert len(churn) == 1 and learner.churn_warned
-    assert "rule churn" in str(churn[0].message) and f"last {CHURN_SPAN} samples" in str(churn[0].message)
+    assert sum(r.added for r in hist) > 100 and sum(r.removed for r in hist) > 100
+    msg = str(churn[0].message)
+    assert "rule churn" in msg and f"last {CHURN_SPAN} samples" in msg and "k_err=0.01" in msg
 
 
 @pytest.mark.parametrize("adds, removes, spread, warns", [
