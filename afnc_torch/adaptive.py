@@ -9,8 +9,9 @@ Two layers, as torch.optim does (``SGD`` + ``sgd()``):
 * :class:`AdaptiveLaw`: a ``torch.optim.Optimizer`` over a G-FNN's ``weight`` Parameter (u, p, s), whose
   rule-major reshape (u*p, s) is the W of eq. (3). It honours the Optimizer contract: ``step()`` after
   :meth:`AdaptiveLaw.set_inputs`, or ``step(closure)`` with a closure returning the law's inputs
-  (regressor, error, dt); the direct ``step(regressor, error, dt)`` stays. Its state (``w0``, ``bound``) follows the network's
-  rule edits through the network's resize hook, and ``state_dict`` round trips (with shape checks).
+  (regressor, error, dt); the direct ``step(regressor, error, dt)`` stays. Its state (``w0``,
+  ``bound``) follows the network's rule edits through the network's resize hook, and ``state_dict``
+  round trips (with shape checks).
 
 Discrete projection. Over a step of length dt the rate of eq. (14), g_i = kappa Phi e^T P b_i, is first
 projected as in eq. (17) (its radial component is removed when w_i is on the boundary and g_i points
@@ -641,9 +642,9 @@ class AdaptiveLaw(Optimizer):
         elif closure is None and error is None and dt is None and rate is None:
             inputs = self.__dict__.get("_inputs")
             if inputs is None:
-                raise RuntimeError("AdaptiveLaw.step() has no inputs: call law.set_inputs(regressor, error, dt) "
-                                   "first, or step(closure) with a closure returning (regressor, error, dt), or "
-                                   "step(regressor, error, dt)")
+                raise RuntimeError("AdaptiveLaw.step() has no inputs: call law.set_inputs(regressor, error, "
+                                   "dt) first, or step(closure) with a closure returning (regressor, error, "
+                                   "dt), or step(regressor, error, dt)")
             regressor, error, dt, rate = inputs
             self._inputs = None
         else:

@@ -401,8 +401,9 @@ class GFNN(nn.Module):
         differentiable tensor whose value is the ``widths`` buffer wherever the two agree to rounding (so
         the value is the learner's exact widths, the derivative that of exp); otherwise the buffer.
 
-        Under ``torch.compile`` this runs eagerly (:meth:`_compile_inputs`). Under ``torch.func.functional_call`` with substituted ``log_widths`` or
-        ``widths`` nothing is written: the substituted tensors give the value, as above."""
+        Under ``torch.compile`` this runs eagerly (:meth:`_compile_inputs`). Under
+        ``torch.func.functional_call`` with substituted ``log_widths`` or ``widths`` nothing is written:
+        the substituted tensors give the value, as above."""
         raw = self._parameters["log_widths"]
         old, buf = self._wsync, self._buffers["widths"]
         if len(old) == 6 and (buf is not old[3] or (raw is not old[0] and type(raw) is not nn.Parameter)):

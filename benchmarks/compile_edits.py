@@ -52,7 +52,8 @@ def measure(GFNN, edits: int, dtype, dynamic: bool, grad: bool) -> dict:
             if i % 3 == 2 and net.num_rules > 3:
                 net.remove_rules([int(torch.randint(net.num_rules, (1,), generator=g))])
             else:
-                net.add_rules(torch.rand(2, generator=g).to(dtype) * 2 - 1, torch.full((2,), 0.5, dtype=dtype),
+                net.add_rules(torch.rand(2, generator=g).to(dtype) * 2 - 1,
+                              torch.full((2,), 0.5, dtype=dtype),
                               torch.randn(3, 2, generator=g).to(dtype))
         with torch.set_grad_enabled(grad):
             t0 = time.perf_counter()
@@ -65,8 +66,8 @@ def measure(GFNN, edits: int, dtype, dynamic: bool, grad: bool) -> dict:
                      "max_abs_diff": float((y - ye).abs().max())})
     return {"rows": rows, "recompiles": graphs[0] - rows[0]["graphs"],
             "max_abs_diff": max(r["max_abs_diff"] for r in rows),
-            "compile_seconds": [r["seconds"] for r in rows if r["edit"] == 0 or r["graphs"] > rows[r["edit"] - 1]
-                                ["graphs"]]}
+            "compile_seconds": [r["seconds"] for k, r in enumerate(rows)
+                                if k == 0 or r["graphs"] > rows[k - 1]["graphs"]]}
 
 
 def main(argv=None) -> int:
@@ -96,7 +97,8 @@ def main(argv=None) -> int:
         rows = res["rows"]
         plain = sorted(r["seconds"] for k, r in enumerate(rows) if k and r["graphs"] == rows[k - 1]["graphs"])
         res["median_call_without_compile_seconds"] = plain[len(plain) // 2] if plain else None
-        print(f"{name}: {res['recompiles']} recompiles over {args.edits} edits (first compile and recompiles: "
+        print(f"{name}: {res['recompiles']} recompiles over {args.edits} edits (first compile and "
+              "recompiles: "
               f"{secs} s); calls without a compile: median "
               f"{(res['median_call_without_compile_seconds'] or float('nan')) * 1e3:.2f} ms; "
               f"max |compiled - eager| {res['max_abs_diff']:.3g}")

@@ -93,7 +93,8 @@ def main(argv=None) -> int:
         for name in CONFIGS:
             results[name].append(run(name, data))
     out = {}
-    print(f"{'configuration':40s} {'rules':>5s} {'added':>6s} {'removed':>7s} {'test RMSE':>9s} {'ms/sample':>9s}")
+    print(f"{'configuration':40s} {'rules':>5s} {'added':>6s} {'removed':>7s} {'test RMSE':>9s} "
+          f"{'ms/sample':>9s}")
     for name, runs in results.items():
         if "refused" in runs[0]:
             out[name] = runs[0]
@@ -106,8 +107,8 @@ def main(argv=None) -> int:
         print(f"{name:40s} {res['rules']:5d} {res['added']:6d} {res['removed']:7d} {res['test_rmse']:9.4f} "
               f"{res['ms_per_sample']:9.3f}" + ("  (churn warning)" if res["churn_warning"] else ""))
     out["load_average"] = os.getloadavg()
-    out["stream"] = (f"{args.samples} samples uniform on [-2, 2]^2, y = sin(x1) cos(x2); test 2000 more draws; "
-                     f"{args.repeat} runs alternated")
+    out["stream"] = (f"{args.samples} samples uniform on [-2, 2]^2, y = sin(x1) cos(x2); test 2000 more "
+                     f"draws; {args.repeat} runs alternated")
     path = Path(__file__).resolve().parent / "results" / "learner_stream.json"
     path.parent.mkdir(exist_ok=True)
     jsonio.write_json(path, out)

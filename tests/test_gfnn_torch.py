@@ -164,7 +164,8 @@ def test_functional_call_with_other_log_widths_uses_them_and_writes_nothing():
         with torch.set_grad_enabled(grad):
             y = torch.func.functional_call(net, other, (x,))
         torch.testing.assert_close(y.detach(), twin(x).detach(), rtol=1e-14, atol=1e-15)
-        assert torch.equal(net._buffers["widths"], widths) and torch.equal(net.log_widths.detach(), log_widths)
+        assert torch.equal(net._buffers["widths"], widths)
+        assert torch.equal(net.log_widths.detach(), log_widths)
 
 
 def test_vmap_refuses_a_nan_input_naming_it():

@@ -19,7 +19,8 @@ def _net(order=1, normalize=False, seed=0):
     net = GFNN(3, 2, order=order, normalize=normalize, dtype=F64)
     net.set_input_range([-2.0, 0.0, 10.0], [2.0, 5.0, 30.0])
     u, p = 4, net.num_terms
-    net.add_rules(torch.rand(u, 3, generator=g, dtype=F64) * 2 - 1, 0.3 + torch.rand(u, 3, generator=g, dtype=F64),
+    net.add_rules(torch.rand(u, 3, generator=g, dtype=F64) * 2 - 1,
+                  0.3 + torch.rand(u, 3, generator=g, dtype=F64),
                   torch.randn(u, p, 2, generator=g, dtype=F64))
     return net
 
@@ -39,8 +40,8 @@ def test_rule_table_in_raw_units_reproduces_the_network(order, normalize):
     phi = torch.exp(-(((x[:, None, :] - t.centers) / t.widths) ** 2).sum(-1))  # (n, u)
     if normalize:
         phi = phi / phi.sum(-1, keepdim=True)
-    terms = torch.cat([torch.ones(x.shape[0], 1, dtype=F64), x], 1) if order == 1 else torch.ones(x.shape[0], 1,
-                                                                                                 dtype=F64)
+    one = torch.ones(x.shape[0], 1, dtype=F64)
+    terms = torch.cat([one, x], 1) if order == 1 else one
     y = torch.einsum("nu,np,ups->ns", phi, terms, t.consequents)
     torch.testing.assert_close(y, net(x).detach(), rtol=1e-11, atol=1e-11)
     assert t.names == ("a", "b", "c") and t.normalize == normalize

@@ -45,7 +45,7 @@ def _fmt(v: float) -> str:
     return f"{v:.4g}"
 
 
-def _names_units(card: dict, r: int, s: int) -> tuple[list[str], list[str | None], list[str], list[str | None]]:
+def _names_units(card: dict, r: int, s: int) -> tuple[list, list, list, list]:
     """Input and output names and units from the card's ``data`` section (defaults where absent)."""
     data = card.get("data") if isinstance(card.get("data"), dict) else {}
     units = data.get("units") if isinstance(data.get("units"), dict) else {}
@@ -59,7 +59,8 @@ def _names_units(card: dict, r: int, s: int) -> tuple[list[str], list[str | None
 
     names = listed(data.get("inputs"), r, [f"x{i + 1}" for i in range(r)])
     outs = listed(data.get("outputs"), s, [f"y{o + 1}" for o in range(s)])
-    return names, listed(units.get("inputs"), r, [None] * r), outs, listed(units.get("outputs"), s, [None] * s)
+    in_units = listed(units.get("inputs"), r, [None] * r)
+    return names, in_units, outs, listed(units.get("outputs"), s, [None] * s)
 
 
 def rule_lines(table, units, out_names, out_units) -> list[str]:
@@ -84,7 +85,7 @@ def rule_lines(table, units, out_names, out_units) -> list[str]:
             u = f"  [{out_units[o]}]" if out_units[o] else ""
             lines.append(f"  {'THEN' if o == 0 else ' AND'} {out} = {' '.join(terms)}{u}")
     if table.normalize:
-        lines.append("(normalised network: each output is the firing-weighted mean of the rules' consequents)")
+        lines.append("(normalised network: each output is the firing-weighted mean of the consequents)")
     else:
         lines.append("(each output is the sum over rules of the firing strength times the consequent, eq. 3)")
     return lines
@@ -127,15 +128,15 @@ def run(args: argparse.Namespace) -> int:
         lo, hi = torch.tensor(rng["mins"], **kw), torch.tensor(rng["maxs"], **kw)
     table = model.rule_table(x, names)
     stem = find_model(args.model)
-    head = f"{stem}: {model.num_rules} rules, {r} inputs ({', '.join(names)}), {s} outputs ({', '.join(out_names)})"
-    print(head)
+    print(f"{stem}: {model.num_rules} rules, {r} inputs ({', '.join(names)}), {s} outputs "
+          f"({', '.join(out_names)})")
     print(f"firing shares on {source}")
     print()
     print("\n".join(rule_lines(table, units, out_names, out_units)))
     if args.plot is None or args.plot.lower() != "none":
         path = Path(args.plot) if args.plot else Path(f"{Path(stem).name}_membership.png")
-        fig = plot_membership_functions(model, lo, hi, names=names, units=units,
-                                        title=f"{Path(stem).name}: membership functions ({model.num_rules} rules)")
+        title = f"{Path(stem).name}: membership functions ({model.num_rules} rules)"
+        fig = plot_membership_functions(model, lo, hi, names=names, units=units, title=title)
         save_figure(fig, path)
         print(f"membership functions: {path}", file=sys.stderr)
     if args.json:
