@@ -328,7 +328,7 @@ class GFNN(nn.Module):
 
     def _record_widths(self) -> None:
         """Mark ``widths`` and ``log_widths`` as agreeing (after every edit that sets both)."""
-        self._wsync = self._widths_key()
+        self.__dict__["_wsync"] = self._widths_key()  # (not through Module.__setattr__: a plain attribute)
 
     def _sync_widths(self) -> Tensor:
         """Bring ``widths`` and ``log_widths`` into agreement and return the widths buffer.
