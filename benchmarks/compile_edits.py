@@ -63,7 +63,7 @@ def measure(GFNN, edits: int, dtype, dynamic: bool, grad: bool) -> dict:
             wall = time.perf_counter() - t0
             ye = net(x)
         rows.append({"edit": i, "rules": net.num_rules, "graphs": graphs[0], "seconds": wall,
-                     "max_abs_diff": float((y - ye).abs().max())})
+                     "max_abs_diff": float((y - ye).detach().abs().max())})
     return {"rows": rows, "recompiles": graphs[0] - rows[0]["graphs"],
             "max_abs_diff": max(r["max_abs_diff"] for r in rows),
             "compile_seconds": [r["seconds"] for k, r in enumerate(rows)
