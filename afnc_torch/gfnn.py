@@ -595,7 +595,8 @@ class GFNN(nn.Module):
                 raise ValueError(f"names must be {r} non-empty strings, got {list(names)!r}")
         share = None
         if x is not None:
-            phi = self.firing(x).reshape(-1, self.num_rules).double().cpu()
+            phi = self.firing(x).double().cpu()
+            phi = phi.reshape(-1, phi.shape[-1]) if phi.numel() else phi.new_zeros(0, self.num_rules)
             tot = phi.sum(-1, keepdim=True)
             share = (phi / tot.where(tot > 0, torch.ones_like(tot))).sum(0) / max(phi.shape[0], 1)
         off = self.input_offset.detach().double().cpu()

@@ -55,6 +55,8 @@ def test_rule_table_firing_shares():
     torch.testing.assert_close(t.firing_share, expect, rtol=1e-13, atol=0)
     assert abs(float(t.firing_share.sum()) - 1) < 1e-12 and t.names == ("x1", "x2", "x3")
     assert net.rule_table().firing_share is None
+    empty = GFNN(3, 2, dtype=F64).rule_table(x)
+    assert empty.num_rules == 0 and empty.firing_share.shape == (0,) and empty.consequents.shape == (0, 4, 2)
     rows = net.rule_table(x).rows()
     assert len(rows) == 4 and rows[0]["rule"] == 1 and set(rows[0]["centers"]) == {"x1", "x2", "x3"}
     assert rows[2]["consequents"] == t.consequents[2].t().tolist()
