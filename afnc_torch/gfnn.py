@@ -201,11 +201,6 @@ def _exact_exp(raw: Tensor, buf: Tensor) -> Tensor:
     return w + (exact - w.detach())  # Sterbenz: buf - w is exact, so the sum is buf bit for bit
 
 
-def _functorch_wrapped(x: Tensor) -> bool:
-    """Whether ``x`` is a torch.func transform's wrapper (vmap's batched tensor, grad's tracking one)."""
-    return torch._C._functorch.is_functorch_wrapped_tensor(x)
-
-
 def _unwrapped(x: Tensor) -> Tensor:
     """The plain tensor under torch.func wrappers (vmap: with its batch dimension; grad: the values)."""
     f = torch._C._functorch
@@ -259,12 +254,6 @@ class GFNN(nn.Module):
             an in-place write updates ``log_widths`` at the next read or optimiser step (before the step:
             the step starts from the written widths). An optimiser step of ``log_widths`` updates it
             right after the step (any other in-place change of ``log_widths``: at its next read).
-
-    Edits between ``backward()`` and ``step()``: :meth:`add_rules` and :meth:`remove_rules` keep the
-    pending gradients of the surviving rules (new rules' rows zero); a ``load`` that changes the rule
-    count drops them (every rule is replaced). ``torch.compile`` follows rule edits with one recompile
-    in all (see :meth:`_compile_inputs`); ``torch.vmap``, ``torch.func.grad`` and ``functional_call``
-    check their inputs in torch.
         weight: Parameter (u, p, s); ``weight[j, 0]`` is rule j's constant term, ``weight[j, 1 + i]``
             the coefficient of input i. ``weight.reshape(u * p, s)`` is the W of eq. (3).
         input_offset, input_scale: buffers (r,); the network sees ``(x - offset) / scale``
@@ -276,6 +265,12 @@ class GFNN(nn.Module):
     ``centers``, ``log_widths`` and ``weight``, not the ``widths`` buffer.
 
     The network starts with zero rules; its output is then zeros.
+
+    Edits between ``backward()`` and ``step()``: :meth:`add_rules` and :meth:`remove_rules` keep the
+    pending gradients of the surviving rules (new rules' rows zero); a ``load`` that changes the rule
+    count drops them (every rule is replaced). ``torch.compile`` follows rule edits with one recompile
+    in all (see :meth:`_compile_inputs`); ``torch.vmap``, ``torch.func.grad`` and ``functional_call``
+    check their inputs in torch.
     """
 
     _version = FORMAT_VERSION
