@@ -9,8 +9,8 @@ from .checkpoints import CheckpointError, export_model, load_checkpoint, load_mo
 from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
 from .evaluate import PopulationConfig, evaluate_population
 from .experiment import ReproduceConfig
-from .gfnn import GFNN
-from .learning import GFNNConfig, GFNNLearner, StepRecord
+from .gfnn import GFNN, RuleTable
+from .learning import GFNNConfig, GFNNLearner, RuleChurnWarning, StepRecord
 from .lyapunov import lyap
 from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
 from .plants import INTEGRATORS, CompanionSystem, TwoLinkArm
@@ -21,9 +21,11 @@ from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 __all__ = [
     "GFNN",
+    "RuleTable",
     "GFNNConfig",
     "GFNNLearner",
     "StepRecord",
+    "RuleChurnWarning",
     "CompanionSystem",
     "INTEGRATORS",
     "TwoLinkArm",
