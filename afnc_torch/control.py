@@ -33,6 +33,7 @@ inverse-dynamics feed-forward at the desired state, which knows M, Q and tau_d, 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from operator import add, mul, sub
@@ -62,7 +63,7 @@ __all__ = [
 
 PD_READINGS = ("torque", "inverse_gain", "model")
 W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
-ACCELERATIONS = ("plant", "finite_difference")
+ACCELERATIONS = ("plant", "finite_difference", "filtered")
 PRIORS = (None, "nominal")
 SAMPLE_POINTS = ("actual", "desired")
 #: the supervisor's limit on V in trials 1-2, in units of the peak V of PD alone on the nominal arm there:
@@ -119,7 +120,7 @@ class Controller(nn.Module):
         "_gain_rows", "_PB_cols", "_plan22",
         "_w_views", "_rate_buf", "_ff_limit_np", "_nominal_d_np",
         "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
-        "gated_samples", "_steps",
+        "gated_samples", "_steps", "_filt",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -934,8 +935,13 @@ class AFNCConfig:
         learn_every: control steps per learner sample, a multiple of ``update_every`` (the learner is
             the costly part of the loop: about 2 ms per sample on the project machine).
         learn, adapt: switch the G-FNN learning and the adaptive law on or off (ablations).
-        acceleration: "plant" (the actual z^(n) from the plant model) or "finite_difference" (backward
-            difference of the measured velocity, what a real arm gives).
+        acceleration: the learner's z^(n): "plant" (the actual z^(n) from the plant model, the paper's
+            idealisation: no real arm gives it), "finite_difference" (backward difference of the
+            measured velocity) or "filtered" (no z^(n) from anywhere: a delayed, smoothed central
+            difference, one filter applied to both sides of the dynamics, the measured velocity and the
+            torque applied, the sample placed ``filter_steps`` steps back with the desired signals of
+            that step; see ``AFNC._update_filtered`` and docs/sensing.md).
+        filter_steps: N, the half-width (control steps) of the "filtered" reading's window (2N + 1 steps).
         learn_gate: learn only while max |e| (rad) is below this (inf: always).
         order: G-FNN consequent order (1: first-order TSK, the spec's default).
         gfnn: the learner's GFNNConfig as a dict (see :class:`~afnc_torch.GFNNConfig`).
@@ -977,6 +983,7 @@ class AFNCConfig:
     learn: bool = True
     adapt: bool = True
     acceleration: str = "plant"
+    filter_steps: int = 40
     learn_gate: float = math.inf
     order: int = 1
     gfnn: dict = dataclasses.field(default_factory=dict)
@@ -1018,6 +1025,9 @@ class AFNCConfig:
         le = self.learn_every
         if isinstance(le, bool) or not isinstance(le, int) or le < 1 or le % ue:
             raise ValueError(f"learn_every must be a positive multiple of update_every ({ue}), got {le!r}")
+        fs = self.filter_steps
+        if isinstance(fs, bool) or not isinstance(fs, int) or not 1 <= fs <= 500:
+            raise ValueError(f"filter_steps must be an int in 1..500, got {fs!r}")
         for name in ("learn", "adapt", "model_gate"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool")
@@ -1154,6 +1164,66 @@ class AFNC(_AdaptiveNetworkController):
         if self.prior is not None or self.config.sample_at == "desired":
             self._nominal_d = self._nominal_at(desired)  # tau_nom(z_bar_d) along the whole path, once a run
         self._prior_ff = self._nominal_d if self.prior is not None else None
+        self._filt = None
+
+    def _update_filtered(self, k: int, state: list[float], tau: list[float]) -> None:
+        """:meth:`update` of the "filtered" reading (floats), a delayed, smoothed central difference: the
+        measured state and the torque applied are kept for the last 2N + 1 steps (N = ``filter_steps``);
+        at a learner step k the sample is centred at c = k - N: the acceleration is the slope at c of the
+        least-squares line (a quadratic's derivative at the centre) through the measured velocities of steps
+        c - N..c + N, D q' = sum_j d_j q'_(c+j), d_j = j / (dt sum j^2); that is exactly W applied to the
+        velocity's step differences (q'_(i+1) - q'_i) / dt, with the parabolic kernel
+        w_i = sum_(j > i) j / sum j^2 (i = -N..N-1, sum w_i = 1), and the same W is applied to the torque
+        (held over each step, so the same differences): one filter on both sides of the dynamics, no
+        differentiated measurement. z_bar = [q_c, q'_c, D q'] (measured), target W tau (shifted by the
+        nominal model as ``sample_at`` says, with the desired signals of step c: the same delay)."""
+        buf = self._filt
+        n2 = 2 * self.config.filter_steps
+        if buf is None:
+            buf = self._filt = ([], [])
+        xs, us = buf
+        xs.append(state)
+        us.append(tau)
+        if len(xs) > n2 + 1:
+            del xs[0], us[0]
+        if not self._block_end(k):
+            return
+        self._adapt_block(k)  # the law on the structure the block used
+        if not (self._learning(k) and self._learn_now(k)) or len(xs) <= n2:
+            return
+        cfg = self.config
+        if cfg.learn_gate != math.inf and max(
+                abs(a_ - b_) for a_, b_ in zip(self._xd_float(k), state[: self.m])) >= cfg.learn_gate:
+            return
+        d, w = _smoothing_kernels(cfg.filter_steps, self.dt)
+        m, mn = self.m, self.m * self.n
+        N = cfg.filter_steps
+        c = k - N
+        acc = [sum(dj * x[i] for dj, x in zip(d, xs)) for i in range(mn - m, mn)]
+        t = [sum(wj * u[i] for wj, u in zip(w, us)) for i in range(m)]
+        x = list(xs[N]) + acc
+        if cfg.sample_at == "desired" or self.prior is not None:
+            nom = self._nominal_floats(x)
+            if nom is None:
+                nom = self._nominal_at(torch.tensor([x], dtype=torch.float64))[0].tolist()
+            if cfg.sample_at == "desired" and self.prior is None:
+                nd = self._nominal_d_np
+                if nd is None or nd[0] is not self._nominal_d:
+                    dd = self._nominal_d
+                    nd = self._nominal_d_np = (dd, dd.numpy(), dd.tolist())
+                t = [p + q - r for p, q, r in zip(t, nd[2][c], nom)]
+            else:
+                t = [p - r for p, r in zip(t, nom)]
+        if cfg.sample_at == "desired":
+            x = self._zd[c].tolist()
+        rec = self.learner.observe(x, t)  # (Python floats: the learner's list entry)
+        self._after_sample(rec, None, t)
+
+    def _xd_float(self, k: int) -> list[float]:
+        if self._xd_rows is None:
+            self._xd_rows = self._xd.tolist()
+            self._gain_rows = self.pd_gain_T.t().tolist()
+        return self._xd_rows[k][: self.m]
 
     def _block(self, k: int) -> None:
         super()._block(k)
@@ -1184,11 +1254,13 @@ class AFNC(_AdaptiveNetworkController):
         # the finite-difference reading keeps the previous step's state: every step then (_block_end inline:
         # this runs at every control step)
         return ((k - self._k0 + 1) >= self.update_every or k + 1 >= self._steps
-                or self.config.acceleration == "finite_difference")
+                or self.config.acceleration != "plant")
 
     @_no_grad
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         cfg = self.config
+        if cfg.acceleration == "filtered":
+            return self._update_filtered(k, state[0].tolist(), tau[0].tolist())
         fd = cfg.acceleration == "finite_difference"
         if not self._block_end(k):
             if fd:
@@ -1224,6 +1296,8 @@ class AFNC(_AdaptiveNetworkController):
         plant's acceleration, no learn gate, samples on the desired path through a float nominal model,
         float64 on the CPU); any other configuration through the tensors (``Controller.update_float``)."""
         cfg = self.config
+        if cfg.acceleration == "filtered":
+            return self._update_filtered(k, state, tau)
         K = self._buffers["K"]  # (direct access: Module.__getattr__ is slow once per block)
         if (cfg.acceleration != "plant" or cfg.learn_gate != math.inf or cfg.sample_at != "desired"
                 or K.dtype != torch.float64 or not K.is_cpu or self._nominal_function() is None):
@@ -1367,6 +1441,20 @@ class AFNC(_AdaptiveNetworkController):
         rec = self._last_record
         self.__dict__["_last_record"] = None
         return v[:4] + (rec.case if rec is not None else "",)
+
+
+@functools.lru_cache(maxsize=16)
+def _smoothing_kernels(n: int, dt: float, degree: int = 4) -> tuple[tuple, tuple]:
+    """The "filtered" reading's kernels for half-width n (see ``AFNC._update_filtered``): (d_j, j = -n..n:
+    the derivative at the centre of the least-squares polynomial of ``degree`` through 2n + 1 samples,
+    in 1/s; exact on polynomials of that degree), (w_i, i = -n..n-1: the kernel on the step differences
+    that d is, w_i = dt sum_(j > i) d_j, sum 1)."""
+    j = np.arange(-n, n + 1, dtype=np.float64)
+    V = np.vander(j, degree + 1, increasing=True)  # (2n+1, degree+1)
+    row = np.linalg.pinv(V)[1]  # the fit's linear coefficient: the slope at the centre per unit step
+    d = row / dt
+    w = np.cumsum(d[::-1])[::-1][1:] * dt  # w_i = dt sum_(j > i) d_j, i = -n..n-1
+    return tuple(d.tolist()), tuple(w.tolist())
 
 
 def _float_nominal(nominal: Callable | None) -> Callable | None:

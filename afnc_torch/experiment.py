@@ -23,6 +23,7 @@ from . import jsonio
 from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController, pd_gain_matrix
 from .lyapunov import lyap
 from .plants import TwoLinkArm
+from .sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, urdf_effort_limits
 from .simulate import SimulationRecord, desired_signals, simulate
 from .trajectories import Disturbance, EllipseTrajectory
 
@@ -35,6 +36,7 @@ __all__ = [
     "build",
     "nominal_references",
     "run",
+    "run_models",
 ]
 
 #: the G-FNN learner settings chosen for the closed loop (documented in docs/reproduce.md)
@@ -160,6 +162,9 @@ class ReproduceConfig:
             fixed-point analysis gives |lambda| 0.61 with all weights 1, 0.31 with joint 2 at 1/1;
             docs/reproduce.md, "Input metric"). The RBF baseline's grid does not use them.
         controller: "afnc", "pd", "pd_exact_ff" or "rbf_grid".
+        sensing, actuation, events: the measurement model, the torque limits and the run's events
+            (payload steps, sensor glitches) of :mod:`afnc_torch.sensing`; the defaults are the ideal
+            sensor (the true state), no limits and no events: the paper's runs.
     """
 
     duration: float = 10.0
@@ -177,10 +182,13 @@ class ReproduceConfig:
     gains: GainsConfig = dataclasses.field(default_factory=GainsConfig)
     afnc: AFNCConfig = dataclasses.field(
         default_factory=lambda: AFNCConfig(kappa=14.0, margin=1.0, w0_policy="every_sample",
-                                           sample_at="desired", model_gate=True,
+                                           sample_at="desired", model_gate=True, acceleration="filtered",
                                            gfnn=dict(DEFAULT_GFNN))
     )
     rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)
+    sensing: SensingConfig = dataclasses.field(default_factory=SensingConfig)
+    actuation: ActuationConfig = dataclasses.field(default_factory=ActuationConfig)
+    events: EventsConfig = dataclasses.field(default_factory=EventsConfig)
 
     def __post_init__(self) -> None:
         self.validate()
@@ -211,6 +219,14 @@ class ReproduceConfig:
                                 or not all(positive(v) for v in wts)):
             raise ValueError(f"input_range_weights must be {n_in} positive numbers (or null), got {wts!r}")
         self.afnc.validate()
+        m = len(self.trajectory.amplitude)
+        for name, cls in (("sensing", SensingConfig), ("actuation", ActuationConfig),
+                          ("events", EventsConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise TypeError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+        self.sensing.validate()
+        self.actuation.validate(m)
+        self.events.validate(m)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -243,10 +259,11 @@ _SECTIONS: dict = {}
 
 
 def _register_sections() -> None:
-    for f in ("plant", "trajectory", "disturbance", "gains", "afnc", "rbf"):
+    for f in ("plant", "trajectory", "disturbance", "gains", "afnc", "rbf", "sensing", "actuation", "events"):
         _SECTIONS[(ReproduceConfig, f)] = {
             "plant": PlantConfig, "trajectory": TrajectoryConfig, "disturbance": DisturbanceConfig,
-            "gains": GainsConfig, "afnc": AFNCConfig, "rbf": RBFConfig,
+            "gains": GainsConfig, "afnc": AFNCConfig, "rbf": RBFConfig, "sensing": SensingConfig,
+            "actuation": ActuationConfig, "events": EventsConfig,
         }[f]
 
 
@@ -401,6 +418,38 @@ def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, m
     if on_build is not None:
         on_build(ctrl)
     x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
+    measurement, actuator, events = run_models(cfg, plant)
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0, trial_length=cfg.trial_length,
-                   callback=callback, trial_callback=trial_callback)
+                   callback=callback, trial_callback=trial_callback, measurement=measurement,
+                   actuator=actuator, plant_events=events)
     return rec, ctrl
+
+
+def _payload_step(kg: float):
+    def add(plant, kg=kg):
+        plant.set_parameters(me=float(plant.me) + kg)
+    return add
+
+
+def run_models(cfg: ReproduceConfig, plant) -> tuple:
+    """(measurement or None, actuator or None, plant events) of a config for :func:`simulate`: None
+    and [] for the ideal sensor, no limits and no events (the loop is then today's, bit for bit)."""
+    m = len(cfg.trajectory.amplitude)
+    s = cfg.sensing
+    measurement = None
+    if not s.is_ideal() or cfg.events.glitches:
+        measurement = Measurement(s, m, cfg.dt, glitches=cfg.events.glitches)
+    lim = cfg.actuation.torque_limit
+    actuator = None
+    if lim == "urdf":
+        actuator = Actuator(urdf_effort_limits(plant.urdf))
+    elif lim is not None:
+        actuator = Actuator(lim)
+    me = float(plant.me)
+    for p in sorted(cfg.events.payload, key=lambda p: p["time"]):
+        me += float(p["kg"])
+        if me <= 0:
+            raise ValueError(f"events.payload: me would be {me} kg after the step at {p['time']} s "
+                             "(must stay positive)")
+    events = [(float(p["time"]), _payload_step(float(p["kg"]))) for p in cfg.events.payload]
+    return measurement, actuator, events

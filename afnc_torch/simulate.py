@@ -53,7 +53,11 @@ class SimulationRecord:
         trial_rmse, trial_max: (trials, B, m) per-trial RMSE and max |e| of the joint positions.
         trial_length: seconds per trial. wall_time: seconds. diverged_at: time of a non-finite state
             (None when the run stayed finite; the series then stop there).
-        info: controller counters (law cases, learner cases, syncs).
+        info: controller counters (law cases, learner cases, syncs); with a measurement model
+            ``info["sensing"]`` (rejected readings), with an actuator ``info["actuation"]`` (limits,
+            saturated steps).
+        measured: (T, B, m*n) the state the controller saw (None without a measurement model: the true
+            state ``state``).
     """
 
     times: Tensor
@@ -74,6 +78,7 @@ class SimulationRecord:
     law_case: Tensor | None = None
     learner_case: list = dataclasses.field(default_factory=list)
     stopped_at: float | None = None
+    measured: Tensor | None = None
 
     @property
     def steps(self) -> int:
@@ -136,6 +141,9 @@ def simulate(
     trial_callback: Callable[[int, Tensor], bool | None] | None = None,
     num_threads: int | None = 1,
     float_path: bool | None = None,
+    measurement=None,
+    actuator=None,
+    plant_events=None,
 ) -> SimulationRecord:
     """Run the closed loop for ``duration`` seconds at control step ``dt`` (see the module doc).
 
@@ -208,13 +216,32 @@ def simulate(
     frozen = not gc.get_freeze_count()
     if frozen:
         gc.freeze()
+    sensed = measurement is not None or actuator is not None or bool(plant_events)
+    saved = None
+    if sensed:
+        if initial_state.shape[0] != 1:
+            raise ValueError("measurement, actuator and plant_events need one plant (B = 1)")
+        if plant_events:
+            saved = {k: v.clone() for k, v in plant.physical_parameters().items()}
     try:
+        if sensed:
+            return _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback,
+                        callback_every, use_float, trial_callback,
+                        sensed=(measurement, actuator, sorted(plant_events or [], key=lambda e: e[0])))
         return _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback,
                     callback_every, use_float, trial_callback)
     finally:
+        if saved is not None:
+            plant.set_parameters(**{k: v for k, v in saved.items() if k in _overridable(plant)})
         if frozen:
             gc.unfreeze()
         torch.set_num_threads(threads)
+
+
+def _overridable(plant) -> tuple:
+    from .plants.two_link import OVERRIDABLE
+
+    return OVERRIDABLE
 
 
 def _stacked(rows: list, lists: bool, m: int, dtype: torch.dtype) -> Tensor:
@@ -238,7 +265,7 @@ def _trial_window_rmse(desired: Tensor, states: Tensor, m: int) -> Tensor:
 
 
 def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, callback, callback_every,
-         use_float=False, trial_callback=None):
+         use_float=False, trial_callback=None, sensed=None):
     mn, m, dtype = plant.state_dim, plant.m, controller.K.dtype
     state = initial_state.to(dtype).clone()
     B = state.shape[0]
@@ -300,7 +327,13 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
         lc.append(v[3] if v[3] is not None else [-1] * m)
         lrc.append(v[4])
 
-    if use_float:
+    measured = None
+    if sensed is not None:
+        measured = torch.empty(T, B, mn, dtype=dtype)
+        k_end, diverged, stopped = _run_sensed(plant, controller, T, dt, L, state, states, torques, measured,
+                                               wants_stats, record_values if lists else record_block,
+                                               callback, callback_every, hook, use_float, *sensed)
+    elif use_float:
         k_end, diverged, stopped = _run_float(plant, controller, T, dt, L, state, states, torques,
                                               wants_stats, record_values if lists else record_block,
                                               callback, callback_every, hook)
@@ -346,6 +379,13 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
             except StopSimulation:
                 pass
     info = {}
+    if sensed is not None:
+        if sensed[0] is not None:
+            info["sensing"] = sensed[0].info()
+        if sensed[1] is not None:
+            info["actuation"] = sensed[1].info()
+        if sensed[2]:
+            info["plant_events"] = [float(e[0]) for e in sensed[2]]
     if hasattr(controller, "law_cases"):
         info["law_cases"] = controller.law_cases.clone()
     if hasattr(controller, "learner_cases"):
@@ -370,6 +410,7 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
         diverged_at=diverged,
         info=info,
         stopped_at=None if stopped is None else stopped * dt,
+        measured=None if measured is None else measured[:k_end],
     )
 
 
@@ -427,5 +468,125 @@ def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
     n = len(xs) // states.shape[-1]
     if n:
         states[:n, 0] = torch.tensor(xs, dtype=dtype).view(n, -1)
+        torques[:n, 0] = torch.tensor(us, dtype=dtype).view(n, -1)
+    return k_end, diverged, stopped
+
+
+def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, wants_stats, record_block,
+                callback, callback_every, hook, use_float, measurement, actuator, events):
+    """The loop of :func:`_run` with a measurement model, an actuator and/or plant events (one plant):
+    the controller acts on the measured state, the plant steps the true one with the applied torque.
+    Fills ``states`` (true), ``measured`` and ``torques`` (applied); returns as :func:`_run_float`."""
+    dtype = states.dtype
+    npdtype = torch.empty(0, dtype=dtype).numpy().dtype
+    x = state[0].tolist()
+    mn = states.shape[-1]
+    xs, ms, us = [], [], []
+    k_end, diverged, stopped = T, None, None
+    per = hook.per if hook is not None else 0
+    if measurement is not None:
+        measurement.start(T)
+    if use_float:
+        step, acceleration = plant.float_functions()
+        act, needs_update = controller.act_float, controller.needs_update
+        getter = getattr(controller, "float_update", None)
+        update_float = getter() if getter is not None and npdtype == np.float64 else None
+    else:
+        update_float = None
+
+        def step(xl, u, t, h):
+            out = plant.step(torch.tensor([xl], dtype=dtype), torch.tensor([u], dtype=dtype), t, h)
+            return out[0].tolist()
+
+        def acceleration(xl, u, t):
+            st = torch.tensor([xl], dtype=dtype)
+            tau_d = plant.disturbance_input(t, st)
+            return plant.acceleration(st[:, : mn - plant.m], st[:, mn - plant.m:],
+                                      torch.tensor([u], dtype=dtype), tau_d)[0].tolist()
+    # the events' steps: (k, offset within the step or 0.0, fn)
+    pending = []
+    for t_e, fn in events:
+        k_e = int(math.floor(t_e / dt + 1e-9))
+        off = t_e - k_e * dt
+        if abs(off) <= 1e-9 * dt:
+            off = 0.0
+        pending.append((k_e, off, fn))
+    isfinite = math.isfinite
+    ei = 0
+    for k in range(T):
+        t = k * dt
+        while ei < len(pending) and pending[ei][0] < k:  # (an event before the run's first step)
+            pending[ei][2](plant)
+            ei += 1
+            if use_float:
+                step, acceleration = plant.float_functions()
+        while ei < len(pending) and pending[ei][0] == k and pending[ei][1] == 0.0:
+            pending[ei][2](plant)
+            ei += 1
+            if use_float:
+                step, acceleration = plant.float_functions()
+        y = x if measurement is None else measurement.measure(k, x)
+        if use_float:
+            tau = act(k, y)
+        else:
+            tau = controller.act(k, torch.tensor([y], dtype=dtype))[0].tolist()
+        if actuator is not None:
+            tau = actuator.apply(tau)
+        if use_float and needs_update(k):
+            xt = x
+
+            def true_acceleration(_s, u, tt, xt=xt, acc=acceleration):
+                return acc(xt, u, tt)
+
+            if update_float is not None:
+                update_float(k, y, tau, t, true_acceleration)
+            else:
+                qdd = None
+                if controller.needs_acceleration(k):
+                    qdd = torch.from_numpy(np.array([acceleration(x, tau, t)], dtype=npdtype))
+                controller.update(k, torch.from_numpy(np.array([y], dtype=npdtype)),
+                                  torch.from_numpy(np.array([tau], dtype=npdtype)), qdd)
+        elif not use_float:
+            qdd = None
+            if controller.needs_acceleration(k):
+                qdd = torch.tensor([acceleration(x, tau, t)], dtype=dtype)
+            controller.update(k, torch.tensor([y], dtype=dtype), torch.tensor([tau], dtype=dtype), qdd)
+        xs.extend(x)
+        ms.extend(y)
+        us.extend(tau)
+        try:
+            if ei < len(pending) and pending[ei][0] == k:  # an event inside this step: split it there
+                off = pending[ei][1]
+                x = step(x, tau, t, off)
+                while ei < len(pending) and pending[ei][0] == k and pending[ei][1] == off:
+                    pending[ei][2](plant)
+                    ei += 1
+                if use_float:
+                    step, acceleration = plant.float_functions()
+                x = step(x, tau, t + off, dt - off)
+            else:
+                x = step(x, tau, t, dt)
+        except ValueError:
+            if all(map(isfinite, x)) and all(map(isfinite, tau)):
+                raise
+            diverged, k_end = k * dt, k + 1
+            break
+        if (k + 1) % L == 0 or k + 1 == T:
+            if not all(map(isfinite, x)) or max(map(abs, x)) > 1e6:
+                diverged, k_end = (k + 1) * dt, k + 1
+                break
+            if wants_stats:
+                record_block(k + 1)
+        if callback is not None and (k + 1) % callback_every == 0:
+            callback(k + 1, T)
+        if hook is not None and (k + 1) % per == 0:
+            window = torch.tensor(xs[(k + 1 - per) * mn:], dtype=dtype).view(per, 1, mn)
+            if hook(k + 1, window) and k + 1 < T:
+                stopped = k_end = k + 1
+                break
+    n = len(xs) // mn
+    if n:
+        states[:n, 0] = torch.tensor(xs, dtype=dtype).view(n, -1)
+        measured[:n, 0] = torch.tensor(ms, dtype=dtype).view(n, -1)
         torques[:n, 0] = torch.tensor(us, dtype=dtype).view(n, -1)
     return k_end, diverged, stopped

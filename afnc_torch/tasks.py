@@ -225,7 +225,9 @@ def draw_tasks(family: TaskFamily, n: int, seed: int) -> list[Task]:
 def task_config(config, task: Task):
     """The :class:`~afnc_torch.experiment.ReproduceConfig` of ``config`` on ``task``: the true plant
     (me, delta_e, Ie), the ellipse, the disturbance scale and frequency, the initial state, and the run
-    length (``trials`` periods, one trial per period). Every other setting is ``config``'s."""
+    length (``trials`` periods, one trial per period), and, with a measurement model, the sensor noise's
+    seed (drawn from the config's ``sensing.seed`` and the task's index: each task its own noise). Every
+    other setting is ``config``'s."""
     from .experiment import ReproduceConfig
 
     cfg = ReproduceConfig.from_dict(config.to_dict() if isinstance(config, ReproduceConfig) else config)
@@ -242,6 +244,10 @@ def task_config(config, task: Task):
     cfg.disturbance.scale = float(task.disturbance_scale)
     cfg.trial_length = period
     cfg.duration = period * int(task.trials)
+    if not cfg.sensing.is_ideal() or cfg.events.glitches:
+        # each task its own sensor noise: a stream of (the config's sensing seed, the task's index)
+        rng = np.random.default_rng([int(cfg.sensing.seed), int(task.index)])
+        cfg.sensing.seed = int(rng.integers(2 ** 31))
     cfg.validate()
     return cfg
 
