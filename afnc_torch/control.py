@@ -942,6 +942,8 @@ class AFNCConfig:
             torque applied, the sample placed ``filter_steps`` steps back with the desired signals of
             that step; see ``AFNC._update_filtered`` and docs/sensing.md).
         filter_steps: N, the half-width (control steps) of the "filtered" reading's window (2N + 1 steps).
+        filter_degree: the degree (2 or 4) of the least-squares polynomial whose slope is that reading's
+            acceleration (4: flatter in the band, more noise).
         learn_gate: learn only while max |e| (rad) is below this (inf: always).
         order: G-FNN consequent order (1: first-order TSK, the spec's default).
         gfnn: the learner's GFNNConfig as a dict (see :class:`~afnc_torch.GFNNConfig`).
@@ -983,7 +985,8 @@ class AFNCConfig:
     learn: bool = True
     adapt: bool = True
     acceleration: str = "plant"
-    filter_steps: int = 40
+    filter_steps: int = 20
+    filter_degree: int = 2
     learn_gate: float = math.inf
     order: int = 1
     gfnn: dict = dataclasses.field(default_factory=dict)
@@ -1028,6 +1031,8 @@ class AFNCConfig:
         fs = self.filter_steps
         if isinstance(fs, bool) or not isinstance(fs, int) or not 1 <= fs <= 500:
             raise ValueError(f"filter_steps must be an int in 1..500, got {fs!r}")
+        if self.filter_degree not in (2, 4):
+            raise ValueError(f"filter_degree must be 2 or 4, got {self.filter_degree!r}")
         for name in ("learn", "adapt", "model_gate"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool")
@@ -1167,57 +1172,74 @@ class AFNC(_AdaptiveNetworkController):
         self._filt = None
 
     def _update_filtered(self, k: int, state: list[float], tau: list[float]) -> None:
-        """:meth:`update` of the "filtered" reading (floats), a delayed, smoothed central difference: the
-        measured state and the torque applied are kept for the last 2N + 1 steps (N = ``filter_steps``);
-        at a learner step k the sample is centred at c = k - N: the acceleration is the slope at c of the
-        least-squares line (a quadratic's derivative at the centre) through the measured velocities of steps
-        c - N..c + N, D q' = sum_j d_j q'_(c+j), d_j = j / (dt sum j^2); that is exactly W applied to the
-        velocity's step differences (q'_(i+1) - q'_i) / dt, with the parabolic kernel
-        w_i = sum_(j > i) j / sum j^2 (i = -N..N-1, sum w_i = 1), and the same W is applied to the torque
-        (held over each step, so the same differences): one filter on both sides of the dynamics, no
-        differentiated measurement. z_bar = [q_c, q'_c, D q'] (measured), target W tau (shifted by the
-        nominal model as ``sample_at`` says, with the desired signals of step c: the same delay)."""
+        """:meth:`update` of the "filtered" reading (floats): a delayed, smoothed central difference, one
+        filter on both sides of the dynamics. At every step the previous step's residual
+        r_i = tau_i - tau_nom(q_i, q'_i, a_i) is kept, a_i = (q'_(i+1) - q'_i) / dt the measured velocity's
+        step difference over step i (the torque tau_i is held over that step; tau_nom the nominal arm's
+        inverse dynamics, zero without one; tau_nom is linear in a_i, so no differentiated noise survives
+        the filter below). At a learner step k the sample is centred at c = k - N (N = ``filter_steps``):
+        W r = sum_(i = -N..N-1) w_i r_(c+i), the kernel w_i = dt sum_(j > i) d_j of d, the derivative at the
+        centre of the least-squares quartic through 2N + 1 samples (:func:`_smoothing_kernels`: flat in
+        the trajectory's band, sum w = 1), so that W applied to the step differences of q' is D q' =
+        sum_j d_j q'_(c+j). The sample: ``sample_at="desired"``: input z_bar_d of step c, target
+        tau_nom(z_bar_d(c)) + W r (the nominal prior: W r); ``"actual"``: input [q_c, q'_c, D q'] (measured),
+        target tau_nom(input) + W r (the prior: W r)."""
         buf = self._filt
-        n2 = 2 * self.config.filter_steps
+        cfg = self.config
+        N = cfg.filter_steps
         if buf is None:
-            buf = self._filt = ([], [])
-        xs, us = buf
-        xs.append(state)
-        us.append(tau)
-        if len(xs) > n2 + 1:
-            del xs[0], us[0]
+            buf = self._filt = ([], [], None)
+        rs, xs, prev = buf
+        m, mn = self.m, self.m * self.n
+        if prev is not None:  # the residual of step k - 1, now that its velocity difference is known
+            px, pt = prev
+            dt = self.dt
+            acc = [(a_ - b_) / dt for a_, b_ in zip(state[mn - m:mn], px[mn - m:mn])]
+            nom = self._nominal_filter_row(px + acc)
+            rs.append([a_ - b_ for a_, b_ in zip(pt, nom)] if nom is not None else list(pt))
+            xs.append(px)
+            if len(rs) > 2 * N:
+                del rs[0], xs[0]
+        self._filt = (rs, xs, (state, tau))
         if not self._block_end(k):
             return
         self._adapt_block(k)  # the law on the structure the block used
-        if not (self._learning(k) and self._learn_now(k)) or len(xs) <= n2:
+        if not (self._learning(k) and self._learn_now(k)) or len(rs) < 2 * N:
             return
-        cfg = self.config
         if cfg.learn_gate != math.inf and max(
                 abs(a_ - b_) for a_, b_ in zip(self._xd_float(k), state[: self.m])) >= cfg.learn_gate:
             return
-        d, w = _smoothing_kernels(cfg.filter_steps, self.dt)
-        m, mn = self.m, self.m * self.n
-        N = cfg.filter_steps
-        c = k - N
-        acc = [sum(dj * x[i] for dj, x in zip(d, xs)) for i in range(mn - m, mn)]
-        t = [sum(wj * u[i] for wj, u in zip(w, us)) for i in range(m)]
-        x = list(xs[N]) + acc
-        if cfg.sample_at == "desired" or self.prior is not None:
-            nom = self._nominal_floats(x)
-            if nom is None:
-                nom = self._nominal_at(torch.tensor([x], dtype=torch.float64))[0].tolist()
-            if cfg.sample_at == "desired" and self.prior is None:
+        d, w = _smoothing_kernels(N, self.dt, cfg.filter_degree)
+        c = k - N  # rs/xs hold steps k - 2N..k - 1; the state at step c is xs[N]
+        t = [sum(wj * r[i] for wj, r in zip(w, rs)) for i in range(m)]
+        if cfg.sample_at == "desired":
+            x = self._zd[c].tolist()
+            if self.prior is None and self.nominal is not None:
                 nd = self._nominal_d_np
                 if nd is None or nd[0] is not self._nominal_d:
                     dd = self._nominal_d
                     nd = self._nominal_d_np = (dd, dd.numpy(), dd.tolist())
-                t = [p + q - r for p, q, r in zip(t, nd[2][c], nom)]
-            else:
-                t = [p - r for p, r in zip(t, nom)]
-        if cfg.sample_at == "desired":
-            x = self._zd[c].tolist()
+                t = [a_ + b_ for a_, b_ in zip(t, nd[2][c])]
+        else:
+            vs = [row[mn - m:mn] for row in xs[1:]] + [state[mn - m:mn]]  # q' of steps c - N + 1..k
+            vs = [xs[0][mn - m:mn]] + vs[:2 * N]  # steps c - N..c + N
+            acc = [sum(dj * v[i] for dj, v in zip(d, vs)) for i in range(m)]
+            x = list(xs[N]) + acc
+            if self.prior is None:
+                nom = self._nominal_filter_row(x)
+                if nom is not None:
+                    t = [a_ + b_ for a_, b_ in zip(t, nom)]
         rec = self.learner.observe(x, t)  # (Python floats: the learner's list entry)
         self._after_sample(rec, None, t)
+
+    def _nominal_filter_row(self, x: list[float]) -> list[float] | None:
+        """tau_nom(x) as m floats for the "filtered" reading (None without a nominal model)."""
+        if self.nominal is None:
+            return None
+        nom = self._nominal_floats(x)
+        if nom is None:
+            nom = self._nominal_at(torch.tensor([x], dtype=torch.float64))[0].tolist()
+        return nom
 
     def _xd_float(self, k: int) -> list[float]:
         if self._xd_rows is None:

@@ -30,6 +30,7 @@ from .trajectories import Disturbance, EllipseTrajectory
 __all__ = [
     "CONTROLLERS",
     "DEFAULT_GFNN",
+    "PRESETS",
     "WARM_START",
     "ReproduceConfig",
     "apply_override",
@@ -313,6 +314,16 @@ def apply_override(config: ReproduceConfig, assignment: str) -> ReproduceConfig:
 
 
 CONTROLLERS = ("afnc", "pd", "pd_exact_ff", "rbf_grid")
+
+#: named controller settings (``--preset NAME``, applied before ``--set``). "paper": the paper's reading
+#: of the AFNC, in which the adaptive law (17) acts: the learner's samples at the measured state (z_bar,
+#: the torque applied), W(0) taken from the learner only when its structure changes, the law stepping
+#: every ``update_every`` control steps in between (under the defaults, ``w0_policy="every_sample"``
+#: re-takes W(0) at every learner sample and the law's steps are overwritten: it is inert there;
+#: docs/sensing.md)
+PRESETS: dict[str, tuple[str, ...]] = {
+    "paper": ("afnc.sample_at=actual", "afnc.w0_policy=on_structure_change", "afnc.adapt=true"),
+}
 
 
 def input_range(cfg: ReproduceConfig, *, weighted: bool = False) -> tuple[list, list]:

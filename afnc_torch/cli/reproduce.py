@@ -10,11 +10,13 @@ controller built once) before the directory is created; a run that fails midway 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
 from .. import jsonio
-from ..experiment import WARM_START, ReproduceConfig, apply_override, build, run
+from ..experiment import PRESETS, WARM_START, ReproduceConfig, apply_override, build, run
+from ..sensing import sensing_preset
 from ._common import read_json, removing_on_failure, run_dir
 
 __all__ = ["add_parser", "run_command", "load_config", "load_init", "summarize"]
@@ -45,11 +47,29 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config field, e.g. plant.me=3 or afnc.kappa=300 (repeatable)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
+    add_sensing_arguments(p)
+
+
+def add_sensing_arguments(p: argparse.ArgumentParser) -> None:
+    """--sensing and --preset (reproduce, tasks, compare, tune share them)."""
+    from ..experiment import PRESETS
+    from ..sensing import SENSING_PRESETS
+
+    p.add_argument("--sensing", default=None, choices=sorted(SENSING_PRESETS),
+                   help="what the controller measures (afnc_torch.sensing): ideal (the true state, the "
+                   "default), realistic (17-bit encoders, sigma_q 1e-4 rad, a velocity sensor with 0.01 "
+                   "rad/s white noise, glitch rejection) or noisy10 (x10 the noise); the plant and the "
+                   "metrics use the true state. Applied before --set (sensing.*)")
+    p.add_argument("--preset", default=None, choices=sorted(PRESETS),
+                   help="named controller settings applied before --set: paper (the paper's reading: "
+                   "samples at the measured state, W(0) on structure change, the adaptive law (17) "
+                   "acting between them; under the defaults the law is inert, see docs/sensing.md)")
 
 
 def load_config(args) -> ReproduceConfig:
     """The config from --config, then --duration/--dt/--seed, then (with --init and no --config) the
-    warm-start settings ``experiment.WARM_START``, then every --set (in order)."""
+    warm-start settings ``experiment.WARM_START``, then --preset, then --sensing (the measurement model,
+    its seed kept), then every --set (in order)."""
     if args.config:
         cfg = ReproduceConfig.from_dict(read_json(args.config))
     else:
@@ -61,6 +81,13 @@ def load_config(args) -> ReproduceConfig:
     if getattr(args, "init", None) and not args.config:  # a config.json of a warm run already holds them
         for s in WARM_START:
             cfg = apply_override(cfg, s)
+    preset = getattr(args, "preset", None)
+    if preset is not None:
+        for s in PRESETS[preset]:
+            cfg = apply_override(cfg, s)
+    sensing = getattr(args, "sensing", None)
+    if sensing is not None:
+        cfg = dataclasses.replace(cfg, sensing=sensing_preset(sensing, seed=cfg.sensing.seed))
     for s in args.set:
         cfg = apply_override(cfg, s)
     return cfg

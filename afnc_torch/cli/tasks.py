@@ -20,7 +20,7 @@ from .. import jsonio
 from ..experiment import CONTROLLERS
 from ..tasks import TaskFamily, draw_tasks, run_tasks, summarize_tasks
 from ._common import read_json, removing_on_failure, run_dir
-from .reproduce import load_config
+from .reproduce import add_sensing_arguments, load_config
 
 __all__ = ["add_parser", "run_command", "format_table"]
 
@@ -54,6 +54,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "results, bit for bit")
     p.add_argument("--logdir", default="runs", help="root of the run directories (default runs)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
+    add_sensing_arguments(p)
     p.set_defaults(func=run_command)
     return p
 
@@ -147,7 +148,7 @@ def run_command(args) -> int:
         raise ValueError(f"--workers must be a positive int, got {args.workers}")
     family = TaskFamily() if args.family is None else TaskFamily.from_dict(read_json(args.family, "--family"))
     ns = argparse.Namespace(config=args.config, set=args.set, init=args.init, duration=None, dt=None,
-                            seed=None)
+                            seed=None, sensing=args.sensing, preset=args.preset)
     cfg = load_config(ns)
     if args.init:  # a bad file fails here, before any work or any run directory
         from ..tasks import _load_init
