@@ -1229,7 +1229,11 @@ class AFNC(_AdaptiveNetworkController):
                 nom = self._nominal_filter_row(x)
                 if nom is not None:
                     t = [a_ + b_ for a_, b_ in zip(t, nom)]
-        rec = self.learner.observe(x, t)  # (Python floats: the learner's list entry)
+        lrn = self.learner
+        if "observe" in lrn.__dict__ or type(lrn).observe is not GFNNLearner.observe:  # a hook: tensors
+            rec = lrn.observe(torch.tensor(x, dtype=self.K.dtype), torch.tensor(t, dtype=self.K.dtype))
+        else:
+            rec = lrn.observe(x, t)  # (Python floats: the learner's list entry)
         self._after_sample(rec, None, t)
 
     def _nominal_filter_row(self, x: list[float]) -> list[float] | None:

@@ -510,7 +510,7 @@ def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, w
         off = t_e - k_e * dt
         if abs(off) <= 1e-9 * dt:
             off = 0.0
-        pending.append((k_e, off, fn))
+        pending.append((k_e, off, fn, float(t_e)))
     isfinite = math.isfinite
     ei = 0
     for k in range(T):
@@ -556,14 +556,14 @@ def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, w
         us.extend(tau)
         try:
             if ei < len(pending) and pending[ei][0] == k:  # an event inside this step: split it there
-                off = pending[ei][1]
-                x = step(x, tau, t, off)
+                off, t_e = pending[ei][1], pending[ei][3]
+                x = step(x, tau, t, t_e - t)  # (to the event's time, then from it to the step's end)
                 while ei < len(pending) and pending[ei][0] == k and pending[ei][1] == off:
                     pending[ei][2](plant)
                     ei += 1
                 if use_float:
                     step, acceleration = plant.float_functions()
-                x = step(x, tau, t + off, dt - off)
+                x = step(x, tau, t_e, (t + dt) - t_e)
             else:
                 x = step(x, tau, t, dt)
         except ValueError:

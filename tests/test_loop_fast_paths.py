@@ -568,12 +568,16 @@ def _record(rec, ctrl) -> dict:
 
 
 @pytest.mark.parametrize("override", ["", "afnc.prior=nominal", "afnc.sample_at=actual",
-                                      "afnc.acceleration=finite_difference", "afnc.learn_gate=0.3"])
+                                      "afnc.acceleration=finite_difference", "afnc.learn_gate=0.3",
+                                      "afnc.acceleration=filtered"])
 def test_update_float_equals_update_with_tensors(override):
     """The float path's block update without tensors (``AFNC.update_float``) against the tensors handed to
     ``update`` (``Controller.update_float``, what simulate did before): the whole run bit for bit, in the
-    default reading and in readings that go through the tensors."""
+    plant's-acceleration reading (the default before issue 20) and in readings that go through the
+    tensors; and in the "filtered" reading (issue 20's default), whose update takes the same floats from
+    either (it does not go through ``_observe``)."""
     cfg = apply_override(ReproduceConfig(), "duration=1.5")
+    cfg = apply_override(cfg, "afnc.acceleration=plant")
     if override:
         cfg = apply_override(cfg, override)
     from afnc_torch.control import Controller
@@ -597,6 +601,9 @@ def test_update_float_equals_update_with_tensors(override):
     for key in a:
         assert _same(a[key], b[key]), key
     assert ca == cb
+    if override == "afnc.acceleration=filtered":
+        assert kinds == [] and a["rules"].numel() and int(a["rules"].max()) > 0  # (it learned)
+        return
     floats = {kind for fast, kind in kinds if fast}
     assert floats == ({"list"} if override in ("", "afnc.prior=nominal") else {"Tensor"})  # (the path taken)
     assert {kind for fast, kind in kinds if not fast} == {"Tensor"}
@@ -879,8 +886,15 @@ def test_block_record_from_values_equals_the_record_from_stats(override):
 def test_learner_samples_as_floats_equal_the_samples_as_tensors():
     """The AFNC's float path hands the learner its sample as Python floats (the learner's list entry)
     where the learner's own ``observe`` runs, and as tensors where ``observe`` is hooked on the instance:
-    the whole run is the same bit for bit, and a hook sees tensors, as before."""
+    the whole run is the same bit for bit, and a hook sees tensors, as before (in the plant's-acceleration
+    reading, the default before issue 20, and in the "filtered" reading, its default now)."""
+    for reading, samples in (("plant", 150), ("filtered", 146)):  # (filtered: none in the first 2N steps)
+        _samples_as_floats_equal_tensors(reading, samples)
+
+
+def _samples_as_floats_equal_tensors(reading: str, samples: int) -> None:
     cfg = apply_override(ReproduceConfig(), "duration=1.5")
+    cfg = apply_override(cfg, f"afnc.acceleration={reading}")
     runs, seen = [], []
     for hooked in (False, True):
         plant, traj, ctrl = build(cfg, "afnc")
@@ -899,7 +913,7 @@ def test_learner_samples_as_floats_equal_the_samples_as_tensors():
     (a, *ra), (b, *rb) = runs
     for key in a:
         assert _same(a[key], b[key]), key
-    assert ra == rb and ra[-1] == 150
+    assert ra == rb and ra[-1] == samples
     assert seen and all(kinds == (torch.Tensor, torch.Tensor) for kinds in seen)
 
 

@@ -1,0 +1,349 @@
+"""Issue 20: the measurement and actuation model (afnc_torch.sensing), its place in the loop, the events,
+and the AFNC's "filtered" learner target (no q'' from the plant)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from afnc_torch.control import AFNC, _smoothing_kernels
+from afnc_torch.experiment import ReproduceConfig, apply_override, build, run, run_models
+from afnc_torch.sensing import (
+    ActuationConfig,
+    Actuator,
+    EventsConfig,
+    Measurement,
+    SensingConfig,
+    sensing_preset,
+)
+from afnc_torch.simulate import simulate
+from afnc_torch.tasks import TaskFamily, draw_tasks, run_task
+
+DT = 1e-3
+
+
+def _true_states(T: int, seed: int = 0) -> list:
+    """A smooth true trajectory [q1, q2, qd1, qd2] (T rows)."""
+    t = np.arange(T) * DT
+    q = np.stack([1.5 * np.sin(2 * np.pi * t), 0.7 * np.cos(2 * np.pi * t)], 1)
+    qd = np.stack([1.5 * 2 * np.pi * np.cos(2 * np.pi * t), -0.7 * 2 * np.pi * np.sin(2 * np.pi * t)], 1)
+    return np.concatenate([q, qd], 1).tolist()
+
+
+def _measure_all(cfg: SensingConfig, xs: list, glitches=None, general: bool = False) -> np.ndarray:
+    m = Measurement(cfg, 2, DT, glitches=glitches)
+    m.start(len(xs))
+    f = m._measure if general else m.measure
+    return np.array([f(k, x) for k, x in enumerate(xs)]), m
+
+
+# ---- the measurement against its definition ---------------------------------------------------------
+
+def test_noise_variance_and_whiteness_match_the_configured_sigmas():
+    """sigma_q 1e-3 rad, sigma_v 0.05 rad/s, no quantisation: the sample variance of (measured - true) over
+    40000 steps is sigma^2 within 4 % (the sample variance's relative sd is sqrt(2 / n) = 0.7 %), the
+    joints and steps uncorrelated (|r| < 0.03, 6 sd of a correlation of white noise)."""
+    xs = _true_states(40000)
+    y, _ = _measure_all(SensingConfig(q_noise=1e-3, qd_noise=0.05, seed=3), xs)
+    e = y - np.array(xs)
+    for cols, sigma in (((0, 1), 1e-3), ((2, 3), 0.05)):
+        for c in cols:
+            assert abs(e[:, c].var() / sigma ** 2 - 1) < 0.04
+            assert abs(np.corrcoef(e[1:, c], e[:-1, c])[0, 1]) < 0.03  # white in time
+        assert abs(np.corrcoef(e[:, cols[0]], e[:, cols[1]])[0, 1]) < 0.03
+
+
+def test_quantisation_is_the_encoder_step():
+    """17 bits, no noise: every reading is an integer multiple of Delta = 2 pi / 2^17, within Delta / 2 of
+    the true angle (the nearest count), the velocity untouched."""
+    delta = 2 * math.pi / 2 ** 17
+    xs = _true_states(3000)
+    y, _ = _measure_all(SensingConfig(counts_per_rev=2 ** 17), xs)
+    x = np.array(xs)
+    counts = y[:, :2] / delta
+    assert np.abs(counts - np.round(counts)).max() < 1e-6
+    assert np.abs(y[:, :2] - x[:, :2]).max() <= delta / 2 * (1 + 1e-9)
+    assert np.array_equal(y[:, 2:], x[:, 2:])
+    assert np.abs(y[:, :2] - x[:, :2]).max() > 0.4 * delta  # (it does round)
+
+
+def test_delay_hands_the_previous_steps_measurement():
+    xs = _true_states(500)
+    cfg = SensingConfig(q_noise=1e-4, qd_noise=0.01, counts_per_rev=2 ** 17, seed=5)
+    now, _ = _measure_all(cfg, xs)
+    late, _ = _measure_all(SensingConfig(**{**cfg.__dict__, "delay": 1}), xs)
+    assert np.array_equal(late[1:], now[:-1]) and np.array_equal(late[0], now[0])
+
+
+def test_velocity_by_difference_is_the_backward_difference_of_the_measured_positions():
+    xs = _true_states(400)
+    y, _ = _measure_all(SensingConfig(velocity="difference", counts_per_rev=2 ** 17, q_noise=1e-4), xs)
+    assert np.array_equal(y[0, 2:], [0.0, 0.0])
+    assert np.allclose(y[1:, 2:], (y[1:, :2] - y[:-1, :2]) / DT, rtol=0, atol=1e-12)
+
+
+def test_written_out_measurement_equals_the_general_one_and_is_seeded():
+    xs = _true_states(3000)
+    glitches = [{"time": 0.5, "joint": 0, "kind": "nan"}, {"time": 1.2, "joint": 1, "kind": "outlier",
+                                                           "value": 0.5}]
+    cfg = sensing_preset("realistic", seed=11)
+    fast, m1 = _measure_all(cfg, xs, glitches)
+    slow, m2 = _measure_all(cfg, xs, glitches, general=True)
+    assert np.array_equal(fast, slow) and m1.rejected == m2.rejected == 2
+    again, _ = _measure_all(cfg, xs, glitches)
+    other, _ = _measure_all(sensing_preset("realistic", seed=12), xs, glitches)
+    assert np.array_equal(again, fast) and not np.array_equal(other, fast)
+
+
+def test_a_glitch_is_replaced_by_the_prediction_and_counted():
+    xs = _true_states(2000)
+    glitches = [{"time": 0.5, "joint": 0, "kind": "nan"}, {"time": 1.2, "joint": 1, "kind": "outlier",
+                                                           "value": 0.5}]
+    y, m = _measure_all(sensing_preset("realistic"), xs, glitches)
+    assert np.isfinite(y).all() and m.rejected == 2 and m.rejected_steps == [500, 1200]
+    for k in (500, 1200):
+        assert np.allclose(y[k, :2], y[k - 1, :2] + y[k - 1, 2:] * DT, rtol=0, atol=1e-15)
+        assert np.abs(y[k, :2] - np.array(xs[k])[:2]).max() < 1e-3  # (not the glitch)
+
+
+# ---- the loop ------------------------------------------------------------------------------------------
+
+def _short(sets=(), duration=2.0) -> ReproduceConfig:
+    cfg = apply_override(ReproduceConfig(), f"duration={duration}")
+    for s in sets:
+        cfg = apply_override(cfg, s)
+    return cfg
+
+
+def test_the_sensed_loop_with_the_ideal_sensor_is_the_plain_loop_bit_for_bit():
+    """The sensed loop (a Measurement of the ideal config forced on) against the loop without one: the
+    same states, torques and learner, bit for bit; and the default config measures nothing."""
+    cfg = _short(duration=1.5)
+    recs = []
+    for forced in (False, True):
+        plant, traj, ctrl = build(cfg)
+        meas = Measurement(SensingConfig(), 2, cfg.dt) if forced else None
+        recs.append((simulate(plant, ctrl, traj, cfg.duration, cfg.dt, measurement=meas), ctrl))
+    (a, ca), (b, cb) = recs
+    assert torch.equal(a.state, b.state) and torch.equal(a.torque, b.torque)
+    assert torch.equal(ca.model.weight, cb.model.weight) and torch.equal(b.measured, b.state)
+    assert a.measured is None and run_models(ReproduceConfig(), build(cfg)[0]) == (None, None, [])
+
+
+def test_the_controller_sees_the_measurement_and_the_metrics_the_true_state():
+    cfg = _short(["sensing.q_noise=1e-3", "sensing.qd_noise=0.1"], duration=0.5)
+    seen = []
+    plant, traj, ctrl = build(cfg, "pd")
+    act = ctrl.act_float
+
+    def spy(k, x):
+        seen.append(list(x))
+        return act(k, x)
+
+    ctrl.act_float = spy
+    meas, _, _ = run_models(cfg, plant)
+    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, measurement=meas)
+    assert np.array_equal(np.array(seen), rec.measured[:, 0].numpy())
+    assert float((rec.measured - rec.state).abs().max()) > 1e-3
+    assert torch.equal(rec.error, rec.desired[:, None, :4] - rec.state)
+
+
+@pytest.mark.parametrize("float_path", [True, False])
+def test_torque_limits_hold_at_every_step(float_path):
+    """Limits below what the AFNC asks for (realistic sensing): every applied torque within them, the
+    limit reached (clipping happened), on the float branch simulate takes and on the tensor branch."""
+    lim = [120.0, 40.0]
+    cfg = _short(["actuation.torque_limit=[120, 40]"], duration=1.0)
+    cfg.sensing = sensing_preset("realistic")
+    plant, traj, ctrl = build(cfg)
+    meas, act, _ = run_models(cfg, plant)
+    with torch.no_grad():
+        rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, measurement=meas, actuator=act,
+                       float_path=float_path)
+    tau = rec.torque[:, 0]
+    assert bool((tau.abs() <= torch.tensor(lim, dtype=tau.dtype)).all())
+    assert rec.info["actuation"]["saturated_steps"] > 0
+    assert float(tau[:, 0].abs().max()) == lim[0]
+
+
+def test_payload_step_changes_the_plant_at_exactly_the_given_time():
+    """A payload step at t = 0.0105 s (inside step 10) against a hand-made loop: the same PD torques, step
+    10 split at 0.0005 s with the old me and the rest with me + 2; before, the plant's own steps; the
+    plant's me restored after the run."""
+    cfg = _short(['events.payload=[{"time": 0.0105, "kg": 2.0}]'], duration=0.05)
+    plant, traj, ctrl = build(cfg, "pd")
+    me0 = float(plant.me)
+    _, _, events = run_models(cfg, plant)
+    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, plant_events=events)
+    assert float(plant.me) == me0
+    # the hand-made loop
+    _, _, ctrl2 = build(cfg, "pd")
+    times = torch.arange(50, dtype=torch.float64) * cfg.dt
+    from afnc_torch.simulate import desired_signals
+
+    ctrl2.start(times, desired_signals(traj, times), cfg.dt)
+    step, _ = plant.float_functions()
+    x = [0.0] * 4
+    for k in range(50):
+        assert x == rec.state[k, 0].tolist(), k
+        tau = ctrl2.act_float(k, x)
+        t = k * cfg.dt
+        if k == 10:
+            x = step(x, tau, t, 0.0105 - t)
+            plant.set_parameters(me=me0 + 2.0)
+            step, _ = plant.float_functions()
+            x = step(x, tau, 0.0105, t + cfg.dt - 0.0105)
+        else:
+            x = step(x, tau, t, cfg.dt)
+    plant.set_parameters(me=me0)
+
+
+def test_payload_step_on_the_grid_takes_effect_at_that_step():
+    cfg = _short(['events.payload=[{"time": 0.01, "kg": 2.0}]'], duration=0.02)
+    base = _short(duration=0.02)
+    a, _ = run(cfg, "pd")
+    b, _ = run(base, "pd")
+    assert torch.equal(a.state[:11], b.state[:11]) and not torch.equal(a.state[11], b.state[11])
+
+
+def test_a_glitch_never_reaches_the_learner():
+    """A NaN reading of q1 and a 0.5 rad outlier on q2 under realistic sensing: the loop goes on, both are
+    rejected and counted, the torques stay finite, every learner sample is finite; the samples equal
+    those of the same run without the glitches bit for bit up to the first glitch, and the ones whose
+    window (2N = 40 residuals) holds a glitch step differ from them by < 1.5 N m (measured: <= 0.6 N m, the
+    held prediction instead of the noisy reading and the loops' drift after it; the 0.5 rad outlier through
+    the PD term moves the torque by ~100 N m at that step, several N m through the kernel), and what the
+    controller saw holds neither glitch. Later the two closed loops drift apart (the learner's structure
+    edits), which says nothing of the glitch."""
+    glitch = ('events.glitches=[{"time": 0.6, "joint": 0, "kind": "nan"}, '
+              '{"time": 0.8, "joint": 1, "kind": "outlier", "value": 0.5}]')
+    samples = []
+    recs = []
+    for sets in ([], [glitch]):
+        cfg = _short(sets, duration=1.2)
+        cfg.sensing = sensing_preset("realistic")
+        plant, traj, ctrl = build(cfg)
+        got = []
+        own = ctrl.learner.observe
+
+        def hook(x, t, own=own, got=got):
+            got.append((x.tolist(), t.tolist()))
+            return own(x, t)
+
+        ctrl.learner.observe = hook
+        meas, _, _ = run_models(cfg, plant)
+        recs.append(simulate(plant, ctrl, traj, cfg.duration, cfg.dt, measurement=meas))
+        samples.append(got)
+    clean, glitched = samples
+    assert recs[1].info["sensing"]["rejected"] == 2 and recs[1].diverged_at is None
+    assert bool(torch.isfinite(recs[1].torque).all())
+    assert len(clean) == len(glitched) > 100
+    assert all(all(map(math.isfinite, x + t)) for x, t in glitched)
+    seen = recs[1].measured[:, 0]
+    assert bool(torch.isfinite(seen).all()) and float((seen - recs[1].state[:, 0])[:, :2].abs().max()) < 0.01
+    first = next(i for i, (a, b) in enumerate(zip(clean, glitched)) if a != b)
+    # sample i is taken at step k = 10 (i + 1) + 2N - 1 = 10 i + 49 and holds the residuals of steps
+    # k - 40..k - 1: the glitch at step 600 is in samples 56-59, the one at step 800 in samples 76-79
+    assert first == 56, first
+    for g in (56, 76):
+        for i in range(g, g + 4):
+            assert np.allclose(clean[i][1], glitched[i][1], rtol=0, atol=1.5), (i, clean[i], glitched[i])
+
+
+# ---- the learner's target without q'' -----------------------------------------------------------------
+
+@pytest.mark.parametrize("degree", [2, 4])
+def test_smoothing_kernels_are_a_derivative_and_the_same_filter_on_both_sides(degree):
+    """d: exact on polynomials up to its degree (the slope at the centre); w: sums to 1, and W applied to
+    the step differences (v_(i+1) - v_i) / dt is d applied to v, for any v (one filter on both sides)."""
+    n = 7
+    d, w = (np.array(a) for a in _smoothing_kernels(n, DT, degree))
+    j = np.arange(-n, n + 1) * DT
+    for p in range(degree + 1):
+        assert abs(d @ j ** p - (p * 0.0 ** (p - 1) if p else 0.0)) < 1e-6 * max(1, p)
+    assert abs(w.sum() - 1) < 1e-12
+    v = np.random.default_rng(1).standard_normal(2 * n + 1)
+    assert abs(w @ (np.diff(v) / DT) - d @ v) < 1e-9 * np.abs(d @ v + 1)
+
+
+def test_the_default_learner_never_reads_the_plants_acceleration():
+    cfg = _short(duration=1.0)
+    assert cfg.afnc.acceleration == "filtered"
+    plant, traj, ctrl = build(cfg)
+    assert isinstance(ctrl, AFNC) and not any(ctrl.needs_acceleration(k) for k in range(1000))
+
+    class NoAcceleration(type(plant)):
+        def float_functions(self):
+            step, _ = super().float_functions()
+
+            def acceleration(*a):
+                raise AssertionError("the plant's acceleration was read")
+
+            return step, acceleration
+
+    plant2 = NoAcceleration(disturbance=plant.disturbance, me=float(plant.me))
+    rec = simulate(plant2, ctrl, traj, cfg.duration, cfg.dt)
+    assert ctrl.learner.num_seen > 50 and rec.diverged_at is None
+
+
+def test_regression_guard_two_family_tasks_under_realistic_sensing():
+    """The default AFNC (the "filtered" target) on tasks 1 and 7 of the default family (seed 1) under
+    --sensing realistic: both claims met, no divergence, no reading rejected. Measured (issue 20): worst
+    RMSE from trial 3 0.0047 / 0.0062 rad (claim 0.05), trial 10 0.0038 / 0.0043 rad (claim 0.01)."""
+    cfg = ReproduceConfig()
+    cfg.sensing = sensing_preset("realistic")
+    tasks = draw_tasks(TaskFamily(), 8, 1)
+    for t in (tasks[1], tasks[7]):
+        r = run_task(cfg, t)
+        assert r["meets_claims"] and not r["diverged"], r["trial_rmse"]
+        assert r["sensing"]["rejected"] == 0
+        worst = max(max(r["trial_rmse"][q][2:]) for q in ("q1", "q2"))
+        assert worst <= 0.02 and max(r["trial_rmse"][q][-1] for q in ("q1", "q2")) <= 0.0065
+
+
+# ---- bad values -----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("assignment, field", [
+    ("sensing.q_noise=-1", "sensing.q_noise"),
+    ("sensing.qd_noise=NaN", "sensing.qd_noise"),
+    ("sensing.counts_per_rev=1.5", "sensing.counts_per_rev"),
+    ("sensing.velocity=camera", "sensing.velocity"),
+    ("sensing.delay=2", "sensing.delay"),
+    ("sensing.max_jump=0", "sensing.max_jump"),
+    ("sensing.hold_limit=0", "sensing.hold_limit"),
+    ("sensing.seed=-3", "sensing.seed"),
+    ("actuation.torque_limit=[100, -1]", "actuation.torque_limit"),
+    ("actuation.torque_limit=[100]", "actuation.torque_limit"),
+    ('events.payload=[{"time": -1, "kg": 2}]', "events.payload"),
+    ('events.payload=[{"t": 1, "kg": 2}]', "events.payload"),
+    ('events.glitches=[{"time": 1, "joint": 2, "kind": "nan"}]', "events.glitches"),
+    ('events.glitches=[{"time": 1, "joint": 0, "kind": "spike"}]', "events.glitches"),
+    ('events.glitches=[{"time": 1, "joint": 0, "kind": "outlier"}]', "events.glitches"),
+    ("afnc.filter_steps=0", "filter_steps"),
+    ("afnc.filter_degree=3", "filter_degree"),
+    ("afnc.acceleration=observer", "acceleration"),
+])
+def test_bad_values_are_refused_in_one_line(assignment, field):
+    cfg = ReproduceConfig()
+    with pytest.raises(ValueError) as e:
+        apply_override(cfg, assignment)
+    assert field in str(e.value) and "\n" not in str(e.value)
+    assert cfg.to_dict() == ReproduceConfig().to_dict()  # (unchanged)
+
+
+def test_bad_objects_are_refused():
+    with pytest.raises(ValueError, match="sensing preset"):
+        sensing_preset("perfect")
+    with pytest.raises(ValueError, match="torque limits"):
+        Actuator([1.0, math.inf])
+    with pytest.raises(ValueError, match="joint 1 of an arm with 1"):
+        Measurement(SensingConfig(), 1, DT, glitches=[{"time": 0.0, "joint": 1, "kind": "nan"}])
+    with pytest.raises(ValueError, match="me would be"):
+        cfg = _short(['events.payload=[{"time": 1.0, "kg": -5.0}]'])
+        run_models(cfg, build(cfg, "pd")[0])
+    with pytest.raises(ValueError, match="effort"):
+        run_models(_short(['actuation.torque_limit="urdf"']), build(_short(), "pd")[0])
+    assert ActuationConfig().torque_limit is None and EventsConfig().payload == []
