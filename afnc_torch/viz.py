@@ -418,6 +418,7 @@ def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict, snapshots=None)
     writer = SummaryWriter(log_dir=str(out))
     try:
         write_scalars(writer, rec)
+        write_sensing_scalars(writer, rec)
         if snapshots is not None:
             snapshots.write(writer)
         writer.add_text("config", config_text(cfg.to_dict()), 0)
@@ -542,3 +543,28 @@ def write_fit_run(run, config: dict, history, model, input_min, input_max, summa
     finally:
         writer.close()
     return run
+
+
+def write_sensing_scalars(writer, rec, prefix: str = "", every: int = 10) -> None:
+    """What the controller measured beside the true state (issue 20), every ``every`` control steps (x:
+    ms), only for a run with a measurement model (``rec.measured``): ``sensing/q<i>_true`` and
+    ``sensing/q<i>_measured`` (rad), ``sensing/qd<i>_true`` and ``sensing/qd<i>_measured`` (rad/s),
+    ``sensing/q<i>_measurement_error`` (measured - true, rad); and the counts ``sensing/rejected_readings``
+    and ``actuation/saturated_steps`` where the record has them."""
+    meas = getattr(rec, "measured", None)
+    if meas is None:
+        return
+    m = rec.torque.shape[-1]
+    for k in range(0, rec.steps, every):
+        ms = int(round(float(rec.times[k]) * 1000))
+        for i in range(m):
+            q, qm = float(rec.state[k, 0, i]), float(meas[k, 0, i])
+            writer.add_scalar(f"{prefix}sensing/q{i + 1}_true", q, ms)
+            writer.add_scalar(f"{prefix}sensing/q{i + 1}_measured", qm, ms)
+            writer.add_scalar(f"{prefix}sensing/q{i + 1}_measurement_error", qm - q, ms)
+            writer.add_scalar(f"{prefix}sensing/qd{i + 1}_true", float(rec.state[k, 0, m + i]), ms)
+            writer.add_scalar(f"{prefix}sensing/qd{i + 1}_measured", float(meas[k, 0, m + i]), ms)
+    if "sensing" in rec.info:
+        writer.add_scalar(f"{prefix}sensing/rejected_readings", rec.info["sensing"]["rejected"], 0)
+    if "actuation" in rec.info:
+        writer.add_scalar(f"{prefix}actuation/saturated_steps", rec.info["actuation"]["saturated_steps"], 0)

@@ -347,3 +347,32 @@ def test_bad_objects_are_refused():
     with pytest.raises(ValueError, match="effort"):
         run_models(_short(['actuation.torque_limit="urdf"']), build(_short(), "pd")[0])
     assert ActuationConfig().torque_limit is None and EventsConfig().payload == []
+
+
+# ---- the CLI and TensorBoard ---------------------------------------------------------------------------
+
+def test_cli_reproduce_sensing_writes_measured_and_true_signals(tmp_path, capsys):
+    """``afnc reproduce --sensing realistic --set sensing.seed=4 --preset paper``: the config holds the
+    preset's sensing (the --set after it), the paper preset's settings, and TensorBoard the measured and
+    true signals."""
+    import json
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from afnc_torch.cli import main
+
+    rc = main(["reproduce", "--duration", "0.3", "--logdir", str(tmp_path), "--sensing", "realistic",
+               "--set", "sensing.seed=4", "--preset", "paper"])
+    assert rc == 0
+    run_dir = next((tmp_path / "reproduce").iterdir())
+    cfg = json.loads((run_dir / "config.json").read_text())
+    assert cfg["sensing"] == {**sensing_preset("realistic").__dict__, "seed": 4}
+    assert cfg["afnc"]["sample_at"] == "actual" and cfg["afnc"]["w0_policy"] == "on_structure_change"
+    tags = set(EventAccumulator(str(run_dir), size_guidance={"scalars": 0}).Reload().Tags()["scalars"])
+    for i in (1, 2):
+        assert {f"sensing/q{i}_true", f"sensing/q{i}_measured", f"sensing/qd{i}_measured",
+                f"sensing/q{i}_measurement_error"} <= tags
+    assert "sensing/rejected_readings" in tags
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--sensing", "perfect", "--logdir", str(tmp_path)])
+    capsys.readouterr()
