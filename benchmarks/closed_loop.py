@@ -7,7 +7,10 @@ Rows, each the same ``simulate`` harness on the paper's task (dt = 1 ms, float64
 ``plant only, float step`` (the single-arm float kernel ``simulate`` uses), ``pd`` (PD-like term +
 plant), ``pd_exact_ff``, ``rbf_grid`` (25 rules, the law every 10 steps),
 ``afnc, law only`` (warm network from the desired path, learning off), ``afnc`` (the default: learner
-and law every 10 steps, controller and plant every step), ``afnc --init two_link_inverse`` (the shipped
+and law every 10 steps, controller and plant every step; since issue 20 the learner's target is the
+"filtered" reading, no q'' from the plant), ``afnc, plant q''`` (the default before issue 20),
+``afnc (default), --sensing realistic`` and ``afnc, plant q'', --sensing realistic`` (the measurement
+model of issue 20 at every step; its target: >= 25x real time), ``afnc --init two_link_inverse`` (the shipped
 offline model as W(0) with ``experiment.WARM_START``), the same through the tensor path
 (``simulate(float_path=False)``, the baseline of the float path) and ``afnc, learner every 50 steps``.
 ``cpu us`` is the process CPU time per step (steadier than wall time on a shared machine). The
@@ -29,7 +32,8 @@ import torch
 
 from afnc_torch import jsonio
 from afnc_torch.checkpoints import load_model
-from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override, build
+from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override, build, run_models
+from afnc_torch.sensing import sensing_preset
 from afnc_torch.simulate import simulate
 
 
@@ -57,13 +61,18 @@ def _plant_only_float(duration: float, dt: float) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def _loop(name: str, sets: list[str], duration: float, model=None, float_path=None) -> tuple[float, dict]:
+def _loop(name: str, sets: list[str], duration: float, model=None, float_path=None,
+          sensing: str | None = None) -> tuple[float, dict]:
     cfg = ReproduceConfig()
     for s in sets + [f"duration={duration}"]:
         cfg = apply_override(cfg, s)
+    if sensing is not None:
+        cfg.sensing = sensing_preset(sensing)
     plant, traj, ctrl = build(cfg, name, model=model)
+    meas, act, events = run_models(cfg, plant)
     c0 = time.process_time()
-    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, float_path=float_path)
+    rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, float_path=float_path, measurement=meas,
+                   actuator=act, plant_events=events)
     cpu = time.process_time() - c0
     info = {"steps": rec.steps, "final_rules": int(rec.rules[-1]) if rec.rules.numel() else 0,
             "cpu_us_per_step": cpu / rec.steps * 1e6,
@@ -89,6 +98,9 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--skip-reproduce", action="store_true")
     p.add_argument("--out", default="benchmarks/results/closed_loop.json")
+    p.add_argument("--only", default=None, metavar="TEXT",
+                   help="only the controller rows whose name contains TEXT (several: A|B), and the plant baselines")
+    p.add_argument("--repeat", type=int, default=1, help="run the rows this many times, alternated")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     dt = 1e-3
@@ -98,7 +110,7 @@ def main(argv=None) -> int:
     rows.append({"name": "plant only, float step", "us_per_step": _plant_only_float(args.duration, dt) * 1e6})
     # each controller through simulate's default (the single-plant float path), and the AFNC once more
     # through the tensor path (float_path=False): the same arithmetic, the baseline of the float path
-    for name, ctrl, sets, model, fp in (
+    table = (
         ("pd", "pd", [], None, None),
         ("pd_exact_ff", "pd_exact_ff", [], None, None),
         ("rbf_grid", "rbf_grid", [], None, None),
@@ -110,12 +122,23 @@ def main(argv=None) -> int:
                                                          "afnc.gfnn.forgetting=0.99",
                                                          "afnc.gfnn.refit_weights=uniform"], None, None),
         ("afnc, learner every 50 steps", "afnc", ["afnc.learn_every=50"], None, None),
-    ):
-        m = _warm_model() if model == "warm" else None
-        if model == "shipped":  # the shipped offline model as W(0), with the warm-start settings
-            m = load_model("two_link_inverse", dtype=torch.float64)[0]
-        per, info = _loop(ctrl, sets, args.duration, model=m, float_path=fp)
-        rows.append({"name": name, "us_per_step": per * 1e6, **info})
+        # issue 20: the default learner target ("filtered") against the plant's q'' (the default before),
+        # and both under --sensing realistic (the measurement model at every step)
+        ("afnc, plant q'' (default before issue 20)", "afnc", ["afnc.acceleration=plant"], None, None),
+        ("afnc (default), --sensing realistic", "afnc", ["sensing=realistic"], None, None),
+        ("afnc, plant q'', --sensing realistic", "afnc", ["afnc.acceleration=plant", "sensing=realistic"],
+         None, None),
+    )
+    table = [r for r in table if args.only is None or any(o in r[0] for o in args.only.split("|"))]
+    for _ in range(args.repeat):
+        for name, ctrl, sets, model, fp in table:
+            m = _warm_model() if model == "warm" else None
+            if model == "shipped":  # the shipped offline model as W(0), with the warm-start settings
+                m = load_model("two_link_inverse", dtype=torch.float64)[0]
+            sensing = next((s.split("=", 1)[1] for s in sets if s.startswith("sensing=")), None)
+            sets = [s for s in sets if not s.startswith("sensing=")]
+            per, info = _loop(ctrl, sets, args.duration, model=m, float_path=fp, sensing=sensing)
+            rows.append({"name": name, "us_per_step": per * 1e6, **info})
     if not args.skip_reproduce:
         from afnc_torch.cli import main as cli
 
