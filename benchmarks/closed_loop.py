@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     p.add_argument("--skip-reproduce", action="store_true")
     p.add_argument("--out", default="benchmarks/results/closed_loop.json")
     p.add_argument("--only", default=None, metavar="TEXT",
-                   help="only the controller rows whose name contains TEXT (several: A|B), and the plant baselines")
+                   help="only the controller rows whose name contains TEXT (several: A|B), and the plants")
     p.add_argument("--repeat", type=int, default=1, help="run the rows this many times, alternated")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
