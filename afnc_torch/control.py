@@ -32,6 +32,7 @@ inverse-dynamics feed-forward at the desired state, which knows M, Q and tau_d, 
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
@@ -1188,19 +1189,29 @@ class AFNC(_AdaptiveNetworkController):
         cfg = self.config
         N = cfg.filter_steps
         if buf is None:
-            buf = self._filt = ([], [], None)
-        rs, xs, prev = buf
+            buf = self._filt = [collections.deque(maxlen=2 * N), collections.deque(maxlen=2 * N), None,
+                                _two_link_coefficients(self.nominal) if self.m == self.n == 2 else None]
+        rs, xs, prev, co = buf
         m, mn = self.m, self.m * self.n
         if prev is not None:  # the residual of step k - 1, now that its velocity difference is known
             px, pt = prev
             dt = self.dt
-            acc = [(a_ - b_) / dt for a_, b_ in zip(state[mn - m:mn], px[mn - m:mn])]
-            nom = self._nominal_filter_row(px + acc)
-            rs.append([a_ - b_ for a_, b_ in zip(pt, nom)] if nom is not None else list(pt))
+            if co is not None:  # the two-link arm's nominal inverse dynamics written out (floats)
+                a1, a2, a3, a4 = co
+                _, q2, w1, w2 = px
+                d1, d2 = (state[2] - w1) / dt, (state[3] - w2) / dt
+                c, s = math.cos(q2), math.sin(q2)
+                g = a3 * c + a4 * s
+                h = a3 * s - a4 * c
+                m12 = a2 + g
+                rs.append((pt[0] - (a1 + 2.0 * g) * d1 - m12 * d2 + h * w2 * (2.0 * w1 + w2),
+                           pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1))
+            else:
+                acc = [(a_ - b_) / dt for a_, b_ in zip(state[mn - m:mn], px[mn - m:mn])]
+                nom = self._nominal_filter_row(px + acc)
+                rs.append([a_ - b_ for a_, b_ in zip(pt, nom)] if nom is not None else list(pt))
             xs.append(px)
-            if len(rs) > 2 * N:
-                del rs[0], xs[0]
-        self._filt = (rs, xs, (state, tau))
+        buf[2] = (state, tau)
         if not self._block_end(k):
             return
         self._adapt_block(k)  # the law on the structure the block used
@@ -1221,8 +1232,7 @@ class AFNC(_AdaptiveNetworkController):
                     nd = self._nominal_d_np = (dd, dd.numpy(), dd.tolist())
                 t = [a_ + b_ for a_, b_ in zip(t, nd[2][c])]
         else:
-            vs = [row[mn - m:mn] for row in xs[1:]] + [state[mn - m:mn]]  # q' of steps c - N + 1..k
-            vs = [xs[0][mn - m:mn]] + vs[:2 * N]  # steps c - N..c + N
+            vs = [row[mn - m:mn] for row in xs] + [state[mn - m:mn]]  # q' of steps c - N..c + N
             acc = [sum(dj * v[i] for dj, v in zip(d, vs)) for i in range(m)]
             x = list(xs[N]) + acc
             if self.prior is None:
@@ -1481,6 +1491,18 @@ def _smoothing_kernels(n: int, dt: float, degree: int = 4) -> tuple[tuple, tuple
     d = row / dt
     w = np.cumsum(d[::-1])[::-1][1:] * dt  # w_i = dt sum_(j > i) d_j, i = -n..n-1
     return tuple(d.tolist()), tuple(w.tolist())
+
+
+def _two_link_coefficients(nominal: Callable | None) -> tuple | None:
+    """(a1, a2, a3, a4) of a nominal model that is a two-link arm's own ``inverse_dynamics`` (as
+    :func:`_float_nominal` finds it; unbatched float64 coefficients), else None."""
+    if _float_nominal(nominal) is None:
+        return None
+    owner = nominal.__self__
+    co = getattr(owner, "coefficients", None)
+    if co is None or co.dim() != 1 or co.shape[0] < 4 or not hasattr(owner, "_coeffs"):
+        return None
+    return tuple(float(v) for v in owner._coeffs(co, 1)[:4])
 
 
 def _float_nominal(nominal: Callable | None) -> Callable | None:

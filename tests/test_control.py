@@ -100,8 +100,10 @@ def test_w0_policies_and_structure_following(policy):
     assert ctrl.policy.num_rules >= 1
     w = ctrl.policy.weight.detach().flatten(0, 1).norm(dim=0)
     assert bool((w <= law_state["bound"]).all())
-    # one learner sample per 10-step block; learning_phase stops after 0.1 s
-    assert ctrl.learner.num_seen == (10 if policy == "learning_phase" else 20)
+    # one learner sample per 10-step block, the first once the "filtered" reading (the default since
+    # issue 20) holds its 2N = 40 residuals (steps 49, 59, ...); learning_phase stops after 0.1 s
+    assert ctrl.config.acceleration == "filtered" and ctrl.config.filter_steps == 20
+    assert ctrl.learner.num_seen == (6 if policy == "learning_phase" else 16)
     if policy == "every_sample":
         assert ctrl.syncs == ctrl.learner.num_seen
 
@@ -125,7 +127,7 @@ def test_learning_and_adaptation_switches():
     cfg.afnc.adapt = False
     plant, traj, ctrl = build(cfg)
     _drive(ctrl, plant, traj, 100)
-    assert int(ctrl.law_cases.sum()) == 0 and ctrl.learner.num_seen == 10
+    assert int(ctrl.law_cases.sum()) == 0 and ctrl.learner.num_seen == 6  # (steps 49..99: "filtered")
 
 
 def test_rbf_grid():
@@ -257,7 +259,8 @@ def test_warm_start_keeps_and_refines_the_loaded_model(shipped):
     u = shipped.num_rules
     budget = max(cfg.afnc.gfnn["max_rules"], u)
     assert int(warm.rules[0]) == u and int(warm.rules.max()) <= budget
-    assert ctrl.learner.num_seen == 200 and ctrl.syncs == ctrl.learner.num_seen  # every sample re-taken
+    # every sample re-taken; none in the first 2N = 40 steps of the "filtered" reading (issue 20)
+    assert ctrl.learner.num_seen == 196 and ctrl.syncs == ctrl.learner.num_seen
     assert not torch.equal(ctrl.model.weight, shipped.weight)  # refined
     assert bool((warm.trial_rmse[1, 0] < 0.3 * pd_alone.trial_rmse[1, 0]).all())
     assert float(warm.trial_rmse[1, 0].max()) < 0.15
@@ -438,7 +441,10 @@ def test_model_gate_follows_its_definition_at_every_sample():
     A sabotaged refit (noise) must close it; while closed the torque is PD's alone."""
     from afnc_torch.simulate import simulate
 
+    # (the plant's-acceleration reading, whose samples pass through _observe, spied below; the gate's
+    # arithmetic after a sample, _after_sample, is the same for the "filtered" reading)
     cfg = apply_override(ReproduceConfig(duration=0.8), "afnc.model_gate=true")
+    cfg = apply_override(cfg, "afnc.acceleration=plant")
     plant, traj, ctrl = build(cfg)
     lam = ctrl.learner.config.forgetting
     learner = ctrl.learner

@@ -376,3 +376,25 @@ def test_cli_reproduce_sensing_writes_measured_and_true_signals(tmp_path, capsys
     with pytest.raises(SystemExit):
         main(["reproduce", "--sensing", "perfect", "--logdir", str(tmp_path)])
     capsys.readouterr()
+
+
+def test_filtered_residual_written_out_equals_the_nominal_models(monkeypatch):
+    """The "filtered" reading's per-step residual through the two-link arm's coefficients written out
+    (math.cos) against the nominal model's own float inverse dynamics (torch's cos): the same learner
+    samples to 1e-9 relative over 0.4 s (cos differs in the last bit for a few arguments)."""
+    import afnc_torch.control as control
+
+    runs = []
+    for written in (True, False):
+        if not written:
+            monkeypatch.setattr(control, "_two_link_coefficients", lambda nominal: None)
+        cfg = _short(duration=0.4)
+        plant, traj, ctrl = build(cfg)
+        got = []
+        own = ctrl.learner.observe
+        ctrl.learner.observe = lambda x, t, own=own, got=got: (got.append(x.tolist() + t.tolist()),
+                                                               own(x, t))[1]
+        simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+        runs.append(np.array(got))
+    assert runs[0].shape == runs[1].shape and runs[0].shape[0] > 30
+    assert np.allclose(runs[0], runs[1], rtol=1e-9, atol=1e-9)

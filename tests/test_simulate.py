@@ -109,7 +109,8 @@ def test_projection_bound_along_the_default_run():
         assert (rec.law_case == c).sum(0).tolist() == rec.info["law_cases"][c].tolist()
     learner = rec.info["learner_cases"]
     assert sum(rec.learner_case.count(c) for c in "ABCD") == sum(learner[c] for c in "ABCD")
-    assert rec.learner_case[0] == "first"
+    # the "filtered" reading's first sample once it holds 2N = 40 residuals: the block ending at step 49
+    assert rec.learner_case[:4] == [""] * 4 and rec.learner_case[4] == "first"
 
 
 def test_bad_input():
