@@ -18,6 +18,7 @@ exact-model controller applies on that task (same sensing) after trial 1;
 ``law_off``, ``payload_law_off``: ``afnc.adapt=false`` on ``realistic`` / ``payload``;
 ``paper``, ``paper_payload``: ``--preset paper`` on ``realistic`` / ``payload``;
 ``plant_qdd``: realistic with the plant's q'' (``afnc.acceleration=plant``, the former default);
+``payload_plant_qdd``, ``payload_n10``: the payload row with the plant's q'' / with ``afnc.filter_steps=10``;
 ``fd``: realistic with ``afnc.acceleration=finite_difference``; ``q_only``: noise on q only (sigma 1e-4);
 ``pd``: PD alone, realistic.
 """
@@ -56,6 +57,8 @@ ROWS = {
     "law_off": (REALISTIC + LAW_OFF, None), "payload_law_off": (REALISTIC + PAYLOAD + LAW_OFF, None),
     "paper": (REALISTIC + PAPER, None), "paper_payload": (REALISTIC + PAYLOAD + PAPER, None),
     "plant_qdd": (REALISTIC + ["afnc.acceleration=plant"], None),
+    "payload_plant_qdd": (REALISTIC + PAYLOAD + ["afnc.acceleration=plant"], None),
+    "payload_n10": (REALISTIC + PAYLOAD + ["afnc.filter_steps=10"], None),
     "fd": (REALISTIC + ["afnc.acceleration=finite_difference"], None),
     "q_only": (["sensing.q_noise=1e-4"], None),
     "pd": (REALISTIC, "pd"),
