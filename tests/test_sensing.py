@@ -398,3 +398,26 @@ def test_filtered_residual_written_out_equals_the_nominal_models(monkeypatch):
         runs.append(np.array(got))
     assert runs[0].shape == runs[1].shape and runs[0].shape[0] > 30
     assert np.allclose(runs[0], runs[1], rtol=1e-9, atol=1e-9)
+
+
+def test_cli_tasks_sensing(tmp_path, capsys):
+    """``afnc tasks --sensing realistic``: the config carries the preset, each task its own noise stream
+    (the record of rejected readings per task is there), the exact-model row under the same sensing."""
+    import json
+
+    from afnc_torch.cli import main
+
+    rc = main(["tasks", "--n", "2", "--family", json.dumps({"trials": 5}), "--sensing", "realistic",
+               "--controller", "pd_exact_ff", "--workers", "1", "--logdir", str(tmp_path)])
+    assert rc == 0
+    run_dir = next((tmp_path / "tasks").iterdir())
+    cfg = json.loads((run_dir / "config.json").read_text())
+    assert cfg["sensing"] == sensing_preset("realistic").__dict__
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert [t["sensing"]["rejected"] for t in s["tasks"]] == [0, 0] and s["meets_claims"]["count"] == 2
+    capsys.readouterr()
+    a, b = (ReproduceConfig.from_dict(cfg), ReproduceConfig.from_dict(cfg))
+    from afnc_torch.tasks import task_config
+
+    tasks = draw_tasks(TaskFamily(trials=5), 2, 0)
+    assert task_config(a, tasks[0]).sensing.seed != task_config(b, tasks[1]).sensing.seed
