@@ -16,6 +16,7 @@ from .lyapunov import lyap
 from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
 from .plants import INTEGRATORS, CompanionSystem, TwoLinkArm
 from .refinement import RefineConfig, RefineResult, refine
+from .sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, sensing_preset
 from .simulate import SimulationRecord, StopSimulation, simulate
 from .tasks import Task, TaskFamily, draw_tasks, run_task, run_tasks, summarize_tasks
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
@@ -65,6 +66,12 @@ __all__ = [
     "SimulationRecord",
     "StopSimulation",
     "ReproduceConfig",
+    "SensingConfig",
+    "ActuationConfig",
+    "EventsConfig",
+    "Measurement",
+    "Actuator",
+    "sensing_preset",
     "Task",
     "TaskFamily",
     "draw_tasks",
