@@ -32,7 +32,9 @@ inverse-dynamics feed-forward at the desired state, which knows M, Q and tau_d, 
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from operator import add, mul, sub
@@ -62,7 +64,7 @@ __all__ = [
 
 PD_READINGS = ("torque", "inverse_gain", "model")
 W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
-ACCELERATIONS = ("plant", "finite_difference")
+ACCELERATIONS = ("plant", "finite_difference", "filtered")
 PRIORS = (None, "nominal")
 SAMPLE_POINTS = ("actual", "desired")
 #: the supervisor's limit on V in trials 1-2, in units of the peak V of PD alone on the nominal arm there:
@@ -119,7 +121,7 @@ class Controller(nn.Module):
         "_gain_rows", "_PB_cols", "_plan22",
         "_w_views", "_rate_buf", "_ff_limit_np", "_nominal_d_np",
         "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
-        "gated_samples", "_steps",
+        "gated_samples", "_steps", "_filt",
     })
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -934,8 +936,15 @@ class AFNCConfig:
         learn_every: control steps per learner sample, a multiple of ``update_every`` (the learner is
             the costly part of the loop: about 2 ms per sample on the project machine).
         learn, adapt: switch the G-FNN learning and the adaptive law on or off (ablations).
-        acceleration: "plant" (the actual z^(n) from the plant model) or "finite_difference" (backward
-            difference of the measured velocity, what a real arm gives).
+        acceleration: the learner's z^(n): "plant" (the actual z^(n) from the plant model, the paper's
+            idealisation: no real arm gives it), "finite_difference" (backward difference of the
+            measured velocity) or "filtered" (no z^(n) from anywhere: a delayed, smoothed central
+            difference, one filter applied to both sides of the dynamics, the measured velocity and the
+            torque applied, the sample placed ``filter_steps`` steps back with the desired signals of
+            that step; see ``AFNC._update_filtered`` and docs/sensing.md).
+        filter_steps: N, the half-width (control steps) of the "filtered" reading's window (2N + 1 steps).
+        filter_degree: the degree (2 or 4) of the least-squares polynomial whose slope is that reading's
+            acceleration (4: flatter in the band, more noise).
         learn_gate: learn only while max |e| (rad) is below this (inf: always).
         order: G-FNN consequent order (1: first-order TSK, the spec's default).
         gfnn: the learner's GFNNConfig as a dict (see :class:`~afnc_torch.GFNNConfig`).
@@ -977,6 +986,8 @@ class AFNCConfig:
     learn: bool = True
     adapt: bool = True
     acceleration: str = "plant"
+    filter_steps: int = 20
+    filter_degree: int = 2
     learn_gate: float = math.inf
     order: int = 1
     gfnn: dict = dataclasses.field(default_factory=dict)
@@ -1018,6 +1029,11 @@ class AFNCConfig:
         le = self.learn_every
         if isinstance(le, bool) or not isinstance(le, int) or le < 1 or le % ue:
             raise ValueError(f"learn_every must be a positive multiple of update_every ({ue}), got {le!r}")
+        fs = self.filter_steps
+        if isinstance(fs, bool) or not isinstance(fs, int) or not 1 <= fs <= 500:
+            raise ValueError(f"filter_steps must be an int in 1..500, got {fs!r}")
+        if self.filter_degree not in (2, 4):
+            raise ValueError(f"filter_degree must be 2 or 4, got {self.filter_degree!r}")
         for name in ("learn", "adapt", "model_gate"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool")
@@ -1154,6 +1170,96 @@ class AFNC(_AdaptiveNetworkController):
         if self.prior is not None or self.config.sample_at == "desired":
             self._nominal_d = self._nominal_at(desired)  # tau_nom(z_bar_d) along the whole path, once a run
         self._prior_ff = self._nominal_d if self.prior is not None else None
+        self._filt = None
+
+    def _update_filtered(self, k: int, state: list[float], tau: list[float]) -> None:
+        """:meth:`update` of the "filtered" reading (floats): a delayed, smoothed central difference, one
+        filter on both sides of the dynamics. At every step the previous step's residual
+        r_i = tau_i - tau_nom(q_i, q'_i, a_i) is kept, a_i = (q'_(i+1) - q'_i) / dt the measured velocity's
+        step difference over step i (the torque tau_i is held over that step; tau_nom the nominal arm's
+        inverse dynamics, zero without one; tau_nom is linear in a_i, so no differentiated noise survives
+        the filter below). At a learner step k the sample is centred at c = k - N (N = ``filter_steps``):
+        W r = sum_(i = -N..N-1) w_i r_(c+i), the kernel w_i = dt sum_(j > i) d_j of d, the derivative at the
+        centre of the least-squares quartic through 2N + 1 samples (:func:`_smoothing_kernels`: flat in
+        the trajectory's band, sum w = 1), so that W applied to the step differences of q' is D q' =
+        sum_j d_j q'_(c+j). The sample: ``sample_at="desired"``: input z_bar_d of step c, target
+        tau_nom(z_bar_d(c)) + W r (the nominal prior: W r); ``"actual"``: input [q_c, q'_c, D q'] (measured),
+        target tau_nom(input) + W r (the prior: W r)."""
+        buf = self._filt
+        cfg = self.config
+        N = cfg.filter_steps
+        if buf is None:
+            buf = self._filt = [collections.deque(maxlen=2 * N), collections.deque(maxlen=2 * N), None,
+                                _two_link_coefficients(self.nominal) if self.m == self.n == 2 else None]
+        rs, xs, prev, co = buf
+        m, mn = self.m, self.m * self.n
+        if prev is not None:  # the residual of step k - 1, now that its velocity difference is known
+            px, pt = prev
+            dt = self.dt
+            if co is not None:  # the two-link arm's nominal inverse dynamics written out (floats)
+                a1, a2, a3, a4 = co
+                _, q2, w1, w2 = px
+                d1, d2 = (state[2] - w1) / dt, (state[3] - w2) / dt
+                c, s = math.cos(q2), math.sin(q2)
+                g = a3 * c + a4 * s
+                h = a3 * s - a4 * c
+                m12 = a2 + g
+                rs.append((pt[0] - (a1 + 2.0 * g) * d1 - m12 * d2 + h * w2 * (2.0 * w1 + w2),
+                           pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1))
+            else:
+                acc = [(a_ - b_) / dt for a_, b_ in zip(state[mn - m:mn], px[mn - m:mn])]
+                nom = self._nominal_filter_row(px + acc)
+                rs.append([a_ - b_ for a_, b_ in zip(pt, nom)] if nom is not None else list(pt))
+            xs.append(px)
+        buf[2] = (state, tau)
+        if not self._block_end(k):
+            return
+        self._adapt_block(k)  # the law on the structure the block used
+        if not (self._learning(k) and self._learn_now(k)) or len(rs) < 2 * N:
+            return
+        if cfg.learn_gate != math.inf and max(
+                abs(a_ - b_) for a_, b_ in zip(self._xd_float(k), state[: self.m])) >= cfg.learn_gate:
+            return
+        d, w = _smoothing_kernels(N, self.dt, cfg.filter_degree)
+        c = k - N  # rs/xs hold steps k - 2N..k - 1; the state at step c is xs[N]
+        t = [sum(wj * r[i] for wj, r in zip(w, rs)) for i in range(m)]
+        if cfg.sample_at == "desired":
+            x = self._zd[c].tolist()
+            if self.prior is None and self.nominal is not None:
+                nd = self._nominal_d_np
+                if nd is None or nd[0] is not self._nominal_d:
+                    dd = self._nominal_d
+                    nd = self._nominal_d_np = (dd, dd.numpy(), dd.tolist())
+                t = [a_ + b_ for a_, b_ in zip(t, nd[2][c])]
+        else:
+            vs = [row[mn - m:mn] for row in xs] + [state[mn - m:mn]]  # q' of steps c - N..c + N
+            acc = [sum(dj * v[i] for dj, v in zip(d, vs)) for i in range(m)]
+            x = list(xs[N]) + acc
+            if self.prior is None:
+                nom = self._nominal_filter_row(x)
+                if nom is not None:
+                    t = [a_ + b_ for a_, b_ in zip(t, nom)]
+        lrn = self.learner
+        if "observe" in lrn.__dict__ or type(lrn).observe is not GFNNLearner.observe:  # a hook: tensors
+            rec = lrn.observe(torch.tensor(x, dtype=self.K.dtype), torch.tensor(t, dtype=self.K.dtype))
+        else:
+            rec = lrn.observe(x, t)  # (Python floats: the learner's list entry)
+        self._after_sample(rec, None, t)
+
+    def _nominal_filter_row(self, x: list[float]) -> list[float] | None:
+        """tau_nom(x) as m floats for the "filtered" reading (None without a nominal model)."""
+        if self.nominal is None:
+            return None
+        nom = self._nominal_floats(x)
+        if nom is None:
+            nom = self._nominal_at(torch.tensor([x], dtype=torch.float64))[0].tolist()
+        return nom
+
+    def _xd_float(self, k: int) -> list[float]:
+        if self._xd_rows is None:
+            self._xd_rows = self._xd.tolist()
+            self._gain_rows = self.pd_gain_T.t().tolist()
+        return self._xd_rows[k][: self.m]
 
     def _block(self, k: int) -> None:
         super()._block(k)
@@ -1184,11 +1290,13 @@ class AFNC(_AdaptiveNetworkController):
         # the finite-difference reading keeps the previous step's state: every step then (_block_end inline:
         # this runs at every control step)
         return ((k - self._k0 + 1) >= self.update_every or k + 1 >= self._steps
-                or self.config.acceleration == "finite_difference")
+                or self.config.acceleration != "plant")
 
     @_no_grad
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         cfg = self.config
+        if cfg.acceleration == "filtered":
+            return self._update_filtered(k, state[0].tolist(), tau[0].tolist())
         fd = cfg.acceleration == "finite_difference"
         if not self._block_end(k):
             if fd:
@@ -1224,6 +1332,8 @@ class AFNC(_AdaptiveNetworkController):
         plant's acceleration, no learn gate, samples on the desired path through a float nominal model,
         float64 on the CPU); any other configuration through the tensors (``Controller.update_float``)."""
         cfg = self.config
+        if cfg.acceleration == "filtered":
+            return self._update_filtered(k, state, tau)
         K = self._buffers["K"]  # (direct access: Module.__getattr__ is slow once per block)
         if (cfg.acceleration != "plant" or cfg.learn_gate != math.inf or cfg.sample_at != "desired"
                 or K.dtype != torch.float64 or not K.is_cpu or self._nominal_function() is None):
@@ -1367,6 +1477,32 @@ class AFNC(_AdaptiveNetworkController):
         rec = self._last_record
         self.__dict__["_last_record"] = None
         return v[:4] + (rec.case if rec is not None else "",)
+
+
+@functools.lru_cache(maxsize=16)
+def _smoothing_kernels(n: int, dt: float, degree: int = 4) -> tuple[tuple, tuple]:
+    """The "filtered" reading's kernels for half-width n (see ``AFNC._update_filtered``): (d_j, j = -n..n:
+    the derivative at the centre of the least-squares polynomial of ``degree`` through 2n + 1 samples,
+    in 1/s; exact on polynomials of that degree), (w_i, i = -n..n-1: the kernel on the step differences
+    that d is, w_i = dt sum_(j > i) d_j, sum 1)."""
+    j = np.arange(-n, n + 1, dtype=np.float64)
+    V = np.vander(j, degree + 1, increasing=True)  # (2n+1, degree+1)
+    row = np.linalg.pinv(V)[1]  # the fit's linear coefficient: the slope at the centre per unit step
+    d = row / dt
+    w = np.cumsum(d[::-1])[::-1][1:] * dt  # w_i = dt sum_(j > i) d_j, i = -n..n-1
+    return tuple(d.tolist()), tuple(w.tolist())
+
+
+def _two_link_coefficients(nominal: Callable | None) -> tuple | None:
+    """(a1, a2, a3, a4) of a nominal model that is a two-link arm's own ``inverse_dynamics`` (as
+    :func:`_float_nominal` finds it; unbatched float64 coefficients), else None."""
+    if _float_nominal(nominal) is None:
+        return None
+    owner = nominal.__self__
+    co = getattr(owner, "coefficients", None)
+    if co is None or co.dim() != 1 or co.shape[0] < 4 or not hasattr(owner, "_coeffs"):
+        return None
+    return tuple(float(v) for v in owner._coeffs(co, 1)[:4])
 
 
 def _float_nominal(nominal: Callable | None) -> Callable | None:

@@ -226,7 +226,9 @@ def draw_tasks(family: TaskFamily, n: int, seed: int) -> list[Task]:
 def task_config(config, task: Task):
     """The :class:`~afnc_torch.experiment.ReproduceConfig` of ``config`` on ``task``: the true plant
     (me, delta_e, Ie), the ellipse, the disturbance scale and frequency, the initial state, and the run
-    length (``trials`` periods, one trial per period). Every other setting is ``config``'s."""
+    length (``trials`` periods, one trial per period), and, with a measurement model, the sensor noise's
+    seed (drawn from the config's ``sensing.seed`` and the task's index: each task its own noise). Every
+    other setting is ``config``'s."""
     from .experiment import ReproduceConfig
 
     cfg = ReproduceConfig.from_dict(config.to_dict() if isinstance(config, ReproduceConfig) else config)
@@ -243,6 +245,10 @@ def task_config(config, task: Task):
     cfg.disturbance.scale = float(task.disturbance_scale)
     cfg.trial_length = period
     cfg.duration = period * int(task.trials)
+    if not cfg.sensing.is_ideal() or cfg.events.glitches:
+        # each task its own sensor noise: a stream of (the config's sensing seed, the task's index)
+        rng = np.random.default_rng([int(cfg.sensing.seed), int(task.index)])
+        cfg.sensing.seed = int(rng.integers(2 ** 31))
     cfg.validate()
     return cfg
 
@@ -280,7 +286,9 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
         ``track_from_trial5`` (<= 0.05 rad from trial 5), ``guard_trip_time`` (s: when the AFNC's
         supervisor switched the learned term off, None if it did not or there is none), ``gated_samples``
         (learner samples at which the AFNC's model gate held the learned term off; None for other
-        controllers), ``wall_time_s``.
+        controllers), ``max_abs_torque`` (the peak |torque| applied per joint), ``sensing`` (the
+        measurement's record, rejected readings: None for the ideal sensor), ``actuation`` (the limits and
+        the steps at which they clipped: None without limits), ``wall_time_s``.
     """
     from .experiment import run
 
@@ -325,6 +333,9 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
         "diverged_at": rec.diverged_at,
         "guard_trip_time": getattr(getattr(ctrl, "guard", None), "trip_time", None),
         "gated_samples": getattr(ctrl, "gated_samples", None),
+        "max_abs_torque": [_finite_or_none(float(v)) for v in rec.torque[:, 0].abs().amax(0).tolist()],
+        "sensing": rec.info.get("sensing"),
+        "actuation": rec.info.get("actuation"),
         "wall_time_s": wall,
     }
 
