@@ -310,7 +310,8 @@ def test_a_divergence_keeps_the_whole_trials_before_it_at_any_frequency(monkeypa
     def fake_run(cfg, controller=None, **kw):
         assert cfg.trial_length == 0.5
         rec = SimpleNamespace(trial_rmse=rmse, trial_max=rmse * 10, diverged_at=1.7,
-                              rules=torch.zeros(0), w_norm=torch.zeros(0))
+                              rules=torch.zeros(0), w_norm=torch.zeros(0),
+                              torque=torch.zeros(4, 1, 2, dtype=torch.float64), info={})
         return rec, SimpleNamespace(name="fake")
 
     monkeypatch.setattr(experiment, "run", fake_run)
