@@ -380,7 +380,7 @@ def cholesky_solve(mass: list[list], rhs: list) -> list:
         for t in range(j):
             d = madd(d, low[j][t], low[j][t], -1.0)
         d = force(d)
-        inv[j] = torch.rsqrt(d) if isinstance(d, Tensor) else 1.0 / math.sqrt(d)
+        inv[j] = 1.0 / math.sqrt(d) if type(d) is float else torch.rsqrt(d)  # (a tensor or a traced term)
         for i in range(j + 1, m):
             x = mass[i][j]
             for t in range(j):

@@ -51,7 +51,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from . import _rbd
+from . import _rbd, _rbd_float
 from .base import CompanionSystem, TimeLike, _as_time, _check_finite
 from .urdf import JointLimits, SerialChainModel, read_serial_chain
 
@@ -657,15 +657,37 @@ class SerialArm(CompanionSystem):
         k4 = deriv(state + dt * k3, t + dt)
         return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
-    # ---- single-arm float path (Pinocchio) -------------------------------------------------------------
-    def supports_float_path(self) -> bool:
-        """Whether :meth:`float_functions` applies: Pinocchio installed, RK4, one set of parameters
-        (unbatched or B = 1), and no disturbance model or a state-independent one with ``float_terms``."""
-        model = self.disturbance
+    # ---- single-arm float path (generated code, or Pinocchio) -------------------------------------------
+    #: which single-arm float path :meth:`float_functions` returns: ``"auto"`` (Pinocchio's ABA when
+    #: Pinocchio is installed, being the faster: 1.9-2.0x the generated code's speed on a Panda; else the
+    #: generated code), ``"generated"`` (always the code generated from the ``_rbd`` kernels) or
+    #: ``"pinocchio"`` (always Pinocchio; without it ``supports_float_path()`` is False). Set it on an
+    #: instance (``arm.float_backend = "generated"``) or pass ``float_backend=`` to :meth:`float_functions`.
+    float_backend: str = "auto"
+
+    def _float_backend(self, backend: str | None = None) -> str:
+        """The float path chosen: "generated" or "pinocchio" (ValueError for an unknown name)."""
+        name = self.float_backend if backend is None else backend
+        if name not in ("auto", "generated", "pinocchio"):
+            raise ValueError(f"float_backend must be 'auto', 'generated' or 'pinocchio', got {name!r}")
+        if name != "auto":
+            return name
         try:
             import pinocchio  # noqa: F401
         except ImportError:
-            return False
+            return "generated"
+        return "pinocchio"
+
+    def supports_float_path(self) -> bool:
+        """Whether :meth:`float_functions` applies: RK4, one set of parameters (unbatched or B = 1), no
+        disturbance model or a state-independent one with ``float_terms``, and with ``float_backend =
+        "pinocchio"`` Pinocchio installed (the generated path needs nothing beyond the core install)."""
+        model = self.disturbance
+        if self.float_backend == "pinocchio":
+            try:
+                import pinocchio  # noqa: F401
+            except ImportError:
+                return False
         return (
             self.integrator == "rk4"
             and self.batch_size in (None, 1)
@@ -674,6 +696,23 @@ class SerialArm(CompanionSystem):
                 or (getattr(model, "depends_on_state", True) is False and hasattr(model, "float_terms"))
             )
         )
+
+    def generated_dynamics(self) -> _rbd_float.GeneratedDynamics:
+        """This arm's forward dynamics as generated Python on floats (see ``_rbd_float``): ``.acc(q, qd,
+        r)`` -> q'' (m floats each; r = tau - tau_d), ``.source``, ``.operations``, ``.seconds`` (the time
+        it took to generate). Built on the first call and cached (payload and friction included) until
+        :meth:`set_parameters`, a state-dict load or a move. Needs one set of parameters (B in (None, 1))."""
+        hit = self._cache.get("float_generated")
+        if hit is None:
+            if self.batch_size not in (None, 1):
+                raise ValueError("the generated float path needs one set of parameters (B in (None, 1))")
+            p = _Params(self, torch.float64, torch.device("cpu"))
+            hit = _rbd_float.generate_forward_dynamics(
+                p.model, p.viscous.double().reshape(-1, self.m)[0].tolist(),
+                p.coulomb.double().reshape(-1, self.m)[0].tolist(),
+            )  # fmt: skip
+            self._cache["float_generated"] = hit
+        return hit
 
     def pinocchio_model(self):
         """A Pinocchio model (``pin.Model``) of this arm built from its own joint placements and body
@@ -711,23 +750,32 @@ class SerialArm(CompanionSystem):
         model.gravity.linear = self.gravity.detach().double().cpu().numpy()
         return model
 
-    def float_functions(self) -> tuple[Callable, Callable]:
-        """``(step, acceleration)`` for one arm on Python floats (lists), RK4 with Pinocchio's ABA per
-        stage on :meth:`pinocchio_model` (float64):
+    def float_functions(self, float_backend: str | None = None) -> tuple[Callable, Callable]:
+        """``(step, acceleration)`` for one arm on Python floats (lists), float64 RK4:
 
             step(state, u, t, dt) -> state'      state [q, qd] (2m), u [tau] (m) held over the step
             acceleration(state, u, t) -> qdd (m)
 
-        The parameters and the disturbance model are read now; ``step`` raises ValueError on NaN or inf.
+        ``float_backend`` (default the attribute ``float_backend``, "auto"): "pinocchio" runs Pinocchio's ABA
+        per stage on :meth:`pinocchio_model` (the default when Pinocchio is installed: the faster),
+        "generated" the code :meth:`generated_dynamics` generates from the ``_rbd`` kernels (no dependency;
+        equal to the tensor path to a few ulp; the default without Pinocchio). The parameters and the
+        disturbance model are read now; ``step`` raises ValueError on NaN or inf.
 
         Raises:
-            ValueError: a plant without the float path (see :meth:`supports_float_path`).
+            ValueError: a plant without the float path (see :meth:`supports_float_path`), or an unknown
+                ``float_backend``.
         """
-        if not self.supports_float_path():
+        backend = self._float_backend(float_backend)
+        if not self.supports_float_path() or (
+            backend == "pinocchio" and self._float_backend("auto") != "pinocchio"
+        ):
             raise ValueError(
-                "the float path needs Pinocchio (afnc-torch[pinocchio]), RK4, unbatched "
-                "parameters and no disturbance or a state-independent Disturbance"
+                "the float path needs RK4, unbatched parameters and no disturbance or a state-independent "
+                "Disturbance (float_backend 'pinocchio': Pinocchio installed, afnc-torch[pinocchio])"
             )
+        if backend == "generated":
+            return self._generated_float_functions()
         import numpy as np
         import pinocchio as pin
 
@@ -777,6 +825,37 @@ class SerialArm(CompanionSystem):
         def acceleration(state, u, t):
             x = np.asarray(state, dtype=float)
             return acc(x[:m], x[m:], tau_at(np.asarray(u, dtype=float), t)).tolist()
+
+        return step, acceleration
+
+    def _generated_float_functions(self) -> tuple[Callable, Callable]:
+        m = self.m
+        acc = self.generated_dynamics().acc
+        rk4 = _rbd_float.rk4_floats(acc, m)
+        terms = None if self.disturbance is None else list(self.disturbance.float_terms())
+        if terms is not None and len(terms) != m:
+            raise ValueError(f"the disturbance model has {len(terms)} outputs, the arm {m} joints")
+        isfinite, sin = math.isfinite, math.sin
+
+        def tau_at(u, t):
+            return [x - a * sin(w * t + ph) for x, (a, w, ph) in zip(u, terms)]
+
+        def step(state, u, t, dt):
+            if not all(map(isfinite, state)):
+                raise ValueError("state contains NaN or infinite values")
+            if not all(map(isfinite, u)):
+                raise ValueError("u contains NaN or infinite values")
+            if terms is None:
+                return rk4(state, u, u, u, dt)
+            r1 = tau_at(u, t + 0.5 * dt)
+            return rk4(state, tau_at(u, t), r1, tau_at(u, t + dt), dt)
+
+        def acceleration(state, u, t):
+            r = u if terms is None else tau_at(u, t)
+            try:
+                return acc(state[:m], state[m:], r)
+            except (ValueError, ZeroDivisionError):  # a math error (cos of inf): NaN, as the tensors give
+                return [math.nan] * m
 
         return step, acceleration
 
