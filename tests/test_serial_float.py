@@ -164,6 +164,6 @@ def test_simulate_on_the_generated_float_path_equals_the_tensor_path(monkeypatch
         records.append(simulate(arm, controller, trajectory, 0.05, 1e-3, trial_length=0.05,
                                 float_path=float_path))  # fmt: skip
     assert records[0].diverged_at is None and records[0].state.shape[0] == 50
-    # measured: states agree to 3e-15 relative over the 50 steps
+    # measured: states agree to 4e-16 relative over the 50 steps (trial RMSE to 2e-18)
     assert _rel(records[0].state, records[1].state) < 1e-12
     torch.testing.assert_close(records[0].trial_rmse, records[1].trial_rmse, rtol=1e-9, atol=1e-12)
