@@ -164,7 +164,9 @@ def simulate(
             through its ``float_update()`` or with tensors): the same arithmetic in float64 without a
             dozen tensor operations per step. None (default): whenever B = 1, float64 on the CPU, and
             both plant and controller ``supports_float_path()``; False: always tensors; True: the float
-            path or ValueError.
+            path or ValueError. A ``SerialArm``'s float path is Pinocchio's ABA per RK4 stage when
+            Pinocchio is installed, else its forward dynamics generated as Python on floats; set
+            ``plant.float_backend = "generated"`` or ``"pinocchio"`` to force one.
 
     Returns:
         :class:`SimulationRecord`.

@@ -1,7 +1,7 @@
 """SerialArm (any serial arm from its URDF): agreement with Pinocchio and MuJoCo, and speed beside Pinocchio.
 
-    python benchmarks/robots.py [--part agreement|speed|all] [--threads 1 2] [--sizes 1 64 4096 16384 65536]
-                                [--quick] [--out benchmarks/results/robots.json]
+    python benchmarks/robots.py [--part agreement|speed|one_arm|all] [--threads 1 2]
+                                [--sizes 1 64 4096 16384 65536] [--quick] [--out benchmarks/results/robots.json]
 
 Agreement: every shipped robot at 100 random states (float64): worst relative error (max |ours - ref| /
 max |ref| per state) of M(q), inverse dynamics (RNEA) and forward dynamics against Pinocchio (reduced
@@ -12,9 +12,11 @@ Speed: one RK4 step of the Panda (tau and tau_d held) for B arms with ``SerialAr
 float32 and float64), beside a Pinocchio RK4 loop in the same process (``pin.aba`` per stage, one arm at a
 time, the loop over 256 arms: its arm-steps/s do not depend on B). Samples of ours and the loop alternate
 and the best sample is reported (the least disturbed by other load; the JSON keeps the medians and the load
-average). One-arm 1 kHz loop: the float path ``SerialArm.float_functions()`` (what ``simulate`` uses for
-one arm: RK4 with pin.aba per stage) and the tensor ``step`` at B = 1, beside a plain Pinocchio RK4 step
-written in Python. Memory per arm: the peak resident-set growth of the largest batch divided by B.
+average). One-arm 1 kHz loop (also alone: ``--part one_arm``): the two float paths of
+``SerialArm.float_functions()`` (what ``simulate`` uses for one arm: the code generated from the ``_rbd``
+kernels, and RK4 with pin.aba per stage, the default when Pinocchio is installed) and the tensor ``step`` at
+B = 1, beside a plain Pinocchio RK4 step written in Python; and the size and generation time of each
+robot's generated code. Memory per arm: the peak resident-set growth of the largest batch divided by B.
 """
 
 from __future__ import annotations
@@ -188,16 +190,30 @@ def speed(sizes, threads_list, repeats, min_time) -> tuple[list[dict], list[dict
                 print(f"threads {threads} {row['dtype']:>8} B={batch:>6}  ours {row['ours_ms']:9.2f} ms/step "
                       f"({ours_rate:9.3g} arm-steps/s)  pin loop {pin_rate:9.3g} arm-steps/s  "
                       f"x{row['speedup']:6.2f}  load {row['loadavg'][0]:.1f}", flush=True)  # fmt: skip
-    # the one-arm loop
+    one = one_arm(repeats, min_time)
+    return rows, one, mem
+
+
+def one_arm(repeats, min_time) -> list[dict]:
+    """One Panda arm step (RK4, dt = 1 ms, 1 thread): the float paths of ``SerialArm.float_functions``
+    (generated code; Pinocchio's ABA) beside a plain Pinocchio RK4 step from Python and the tensor step at
+    B = 1, alternated in one process."""
     torch.set_num_threads(1)
-    step_f, _ = arm.float_functions()
+    arm = SerialArm.from_name("panda")
+    pin_step = pin_rk4_factory(arm.pinocchio_model())
+    dt = 1e-3
+    step_g, _ = arm.float_functions(float_backend="generated")
+    step_p, _ = arm.float_functions(float_backend="pinocchio")
     q, qd, _, tau = random_states(arm, 1, seed=4)
     state, u = torch.cat([q, qd], -1), tau
     sl, ul = state[0].tolist(), u[0].tolist()
     qn, vn, tn = q[0].numpy(), qd[0].numpy(), tau[0].numpy()
 
-    def float_path():
-        step_f(sl, ul, 0.0, dt)
+    def generated():
+        step_g(sl, ul, 0.0, dt)
+
+    def float_pin():
+        step_p(sl, ul, 0.0, dt)
 
     def pin_python():
         pin_step(qn, vn, tn, dt)
@@ -206,21 +222,44 @@ def speed(sizes, threads_list, repeats, min_time) -> tuple[list[dict], list[dict
         with torch.no_grad():
             arm.step(state, u, 0.0, dt)
 
-    t_float, t_pin, t_tensor = best_of([float_path, pin_python, tensor_b1], repeats, min_time)
+    times = best_of([generated, float_pin, pin_python, tensor_b1], repeats, min_time)
     paths = (
-        ("SerialArm.float_functions step (pin.aba)", t_float),
-        ("Pinocchio RK4 step from Python", t_pin),
-        ("SerialArm.step, B = 1 tensors", t_tensor),
+        "SerialArm.float_functions step (generated code)",
+        "SerialArm.float_functions step (pin.aba)",
+        "Pinocchio RK4 step from Python",
+        "SerialArm.step, B = 1 tensors",
     )
-    one = [dict(path=p, us=min(t) * 1e6, median_us=statistics.median(t) * 1e6) for p, t in paths]
+    ref = min(times[2])
+    one = [dict(path=p, us=min(t) * 1e6, median_us=statistics.median(t) * 1e6, vs_pinocchio=min(t) / ref,
+                loadavg=os.getloadavg()) for p, t in zip(paths, times)]  # fmt: skip
     for r in one:
-        print(f"one arm: {r['path']:<45} {r['us']:10.1f} us (median {r['median_us']:.1f})")
-    return rows, one, mem
+        print(f"one arm: {r['path']:<50} {r['us']:10.1f} us (median {r['median_us']:.1f}) "
+              f"{r['vs_pinocchio']:6.2f}x Pinocchio  load {r['loadavg'][0]:.1f}")  # fmt: skip
+    return one
+
+
+def generation() -> list[dict]:
+    """The generated forward dynamics of each shipped robot: size and the time to generate it (trace, emit,
+    compile), and one evaluation on floats."""
+    rows = []
+    for name in ROBOTS:
+        arm = SerialArm.from_name(name)
+        gen = arm.generated_dynamics()
+        q, qd, _, tau = random_states(arm, 1, seed=6)
+        args = q[0].tolist(), qd[0].tolist(), tau[0].tolist()
+        (t_acc,) = best_of([lambda args=args, acc=gen.acc: acc(*args)], 3, 0.05)
+        rows.append(dict(robot=name, dof=arm.dof, lines=gen.lines, operations=gen.operations,
+                         source_bytes=len(gen.source), generate_ms=gen.seconds * 1e3,
+                         acc_us=min(t_acc) * 1e6))  # fmt: skip
+        r = rows[-1]
+        print(f"generated {name:>9}: {r['lines']} lines, {r['operations']} operations, "
+              f"{r['source_bytes']} bytes, {r['generate_ms']:.1f} ms to generate, acc {r['acc_us']:.1f} us")
+    return rows
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", default="all", choices=("agreement", "speed", "all"))
+    ap.add_argument("--part", default="all", choices=("agreement", "speed", "one_arm", "all"))
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 4096, 16384, 65536])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--quick", action="store_true", help="fewer, shorter samples")
@@ -258,6 +297,10 @@ def main(argv=None) -> int:
             "\npeak memory per arm (bytes, RSS growth at the largest B):",
             {k: round(v) for k, v in mem.items()},
         )
+    if args.part == "one_arm":
+        out.update(generated=generation(), one_arm=one_arm(repeats, min_time))
+    elif args.part in ("speed", "all"):
+        out["generated"] = generation()
     out["meta"]["loadavg_end"] = os.getloadavg()
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     jsonio.write_json(args.out, out)

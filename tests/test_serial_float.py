@@ -8,6 +8,7 @@ import sys
 
 import pytest
 import torch
+
 from afnc_torch import Disturbance
 from afnc_torch.plants import SerialArm
 
@@ -83,7 +84,8 @@ def test_blowing_up_stage_gives_nan_as_the_tensor_path():
     arm = SerialArm.from_name("ur5")
     step, acceleration = arm.float_functions(float_backend="generated")
     state = [0.1] * 6 + [1e300] * 6  # finite, but the RK4 stages overflow: cos(inf) in a stage
-    ref = arm.step(torch.tensor([state], dtype=torch.float64), torch.zeros(1, 6, dtype=torch.float64), 0.0, 1.0)
+    zero = torch.zeros(1, 6, dtype=torch.float64)
+    ref = arm.step(torch.tensor([state], dtype=torch.float64), zero, 0.0, 1.0)
     assert not bool(torch.isfinite(ref).all())
     assert not all(map(math.isfinite, step(state, [0.0] * 6, 0.0, 1.0)))
     assert all(map(math.isnan, acceleration([math.inf] * 12, [0.0] * 6, 0.0)))
@@ -121,7 +123,8 @@ def test_without_pinocchio_the_generated_path_is_used(monkeypatch):
     step, _ = arm.float_functions()
     q, qd, _, tau = random_states(arm, 1, seed=9)
     state = torch.cat([q, qd], -1)
-    assert _rel(step(state[0].tolist(), tau[0].tolist(), 0.0, 1e-3), arm.step(state, tau, 0.0, 1e-3)[0]) < 1e-12
+    got = step(state[0].tolist(), tau[0].tolist(), 0.0, 1e-3)
+    assert _rel(got, arm.step(state, tau, 0.0, 1e-3)[0]) < 1e-12
     with pytest.raises(ValueError, match="Pinocchio"):
         arm.float_functions(float_backend="pinocchio")
     arm.float_backend = "pinocchio"

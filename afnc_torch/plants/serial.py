@@ -32,10 +32,12 @@ on the device of its inputs (float32 or float64).
 ``step`` runs RK4 (default) or any integrator of ``INTEGRATORS``, always on tensors (about 1,300 small
 kernels per stage: at B = 1 a step costs milliseconds, and with 2 threads on a loaded machine each op can
 wait for the second thread; 1 thread is faster, as ``simulate``'s default). For one arm in a 1 kHz loop,
-:meth:`SerialArm.float_functions` returns a step on Python floats that delegates each RK4 stage to
-Pinocchio's ABA (``pin.aba``) on a model built from this arm's own placements and inertias (payload
-included) when Pinocchio is installed (``afnc-torch[pinocchio]``); without it ``supports_float_path()``
-is False and ``simulate`` uses the tensor path.
+:meth:`SerialArm.float_functions` returns an RK4 step on Python floats, which ``simulate`` uses for one
+arm (``float_backend``): by default, when Pinocchio is installed (``afnc-torch[pinocchio]``), each stage
+delegated to Pinocchio's ABA (``pin.aba``) on a model built from this arm's own placements and inertias
+(payload included), the faster; without Pinocchio the forward dynamics generated from the ``_rbd``
+kernels as straight-line Python on floats (``_rbd_float``, :meth:`SerialArm.generated_dynamics`; about
+4.5x a Pinocchio step on a Panda, 150x faster than the tensor step at B = 1; benchmarks/README.md).
 
 ``TwoLinkArm`` stays the reference of eq. (25) (closed form, fused kernels); ``SerialArm`` on
 ``models/two_link.urdf`` equals it to 1e-12 (tests/test_serial_arm.py) and is the general path.
@@ -659,7 +661,7 @@ class SerialArm(CompanionSystem):
 
     # ---- single-arm float path (generated code, or Pinocchio) -------------------------------------------
     #: which single-arm float path :meth:`float_functions` returns: ``"auto"`` (Pinocchio's ABA when
-    #: Pinocchio is installed, being the faster: 1.9-2.0x the generated code's speed on a Panda; else the
+    #: Pinocchio is installed, being the faster: about 4x the generated code's speed on a Panda; else the
     #: generated code), ``"generated"`` (always the code generated from the ``_rbd`` kernels) or
     #: ``"pinocchio"`` (always Pinocchio; without it ``supports_float_path()`` is False). Set it on an
     #: instance (``arm.float_backend = "generated"``) or pass ``float_backend=`` to :meth:`float_functions`.
