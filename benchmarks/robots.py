@@ -1,7 +1,8 @@
 """SerialArm (any serial arm from its URDF): agreement with Pinocchio and MuJoCo, and speed beside Pinocchio.
 
     python benchmarks/robots.py [--part agreement|speed|one_arm|all] [--threads 1 2]
-                                [--sizes 1 64 4096 16384 65536] [--quick] [--out benchmarks/results/robots.json]
+                                [--sizes 1 64 4096 16384 65536] [--quick]
+                                [--out benchmarks/results/robots.json]
 
 Agreement: every shipped robot at 100 random states (float64): worst relative error (max |ours - ref| /
 max |ref| per state) of M(q), inverse dynamics (RNEA) and forward dynamics against Pinocchio (reduced
