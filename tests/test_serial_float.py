@@ -170,3 +170,17 @@ def test_simulate_on_the_generated_float_path_equals_the_tensor_path(monkeypatch
     # measured: states agree to 4e-16 relative over the 50 steps (trial RMSE to 2e-18)
     assert _rel(records[0].state, records[1].state) < 1e-12
     torch.testing.assert_close(records[0].trial_rmse, records[1].trial_rmse, rtol=1e-9, atol=1e-12)
+
+
+def test_per_arm_parameters_of_one_arm_take_the_generated_path():
+    # B = 1 per-arm payload and friction: one set of parameters, folded in as constants
+    arm = SerialArm.from_name(
+        "panda",
+        payload={"mass": torch.tensor([0.7], dtype=torch.float64)},
+        friction={"viscous": torch.full((1, 7), 0.3, dtype=torch.float64)},
+    )
+    assert arm.batch_size == 1 and arm.supports_float_path()
+    step, _ = arm.float_functions(float_backend="generated")
+    x = torch.linspace(-1.0, 1.0, 14, dtype=torch.float64)[None]
+    u = torch.ones(1, 7, dtype=torch.float64)
+    assert _rel(step(x[0].tolist(), u[0].tolist(), 0.0, 1e-3), arm.step(x, u, 0.0, 1e-3)[0]) < 1e-12
