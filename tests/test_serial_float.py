@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from afnc_torch import Disturbance
-from afnc_torch.plants import SerialArm
+from afnc_torch.plants import SerialArm, _rbd
+from afnc_torch.plants.serial import _Params
 
 from .serial_helpers import ROBOT_NAMES, random_chain_urdf, random_states
 
@@ -52,6 +53,30 @@ def test_generated_acceleration_equals_tensor_path(name, setting):
     # the constants 0 and +-1 folded (no product with them left), no tensor in the generated code
     for dead in ("* 0.0)", "* 1.0)", "* -1.0)", "(0.0 *", "(1.0 *", "(-1.0 *", "torch"):
         assert dead not in gen.source
+
+
+def _kernels_on_floats(model, q, qd, r, viscous, coulomb):
+    """q'' by the _rbd kernels run on Python floats (they take floats as they take tensors)."""
+    r = [rk - (v * a + math.copysign(1.0, v) * b if v else v * a)
+         for rk, v, a, b in zip(r, qd, viscous, coulomb)]  # fmt: skip
+    kin = _rbd.kinematics(model, q)
+    rhs = [_rbd.sub(a, b) for a, b in zip(r, _rbd.rnea(model, kin, qd, None))]
+    return [_rbd.force(x) for x in _rbd.cholesky_solve(_rbd.crba(model, kin), rhs)]
+
+
+@pytest.mark.parametrize("name", [*ROBOT_NAMES, "chain"])
+def test_generated_code_is_the_kernels_on_floats_bit_for_bit(name):
+    # the generated code performs the kernels' own float operations: equal bit for bit to _rbd on floats
+    m = _arm(name).dof
+    viscous, coulomb = [0.3 + 0.1 * j for j in range(m)], [0.5 + 0.2 * j for j in range(m)]
+    arm = _arm(name, payload={"mass": 0.9, "com": [0.01, 0.02, -0.03]},
+               friction={"viscous": viscous, "coulomb": coulomb})  # fmt: skip
+    gen = arm.generated_dynamics()
+    model = _Params(arm, torch.float64, torch.device("cpu")).model
+    q, qd, _, tau = random_states(arm, 20, seed=33)
+    for i in range(20):
+        args = q[i].tolist(), qd[i].tolist(), tau[i].tolist()
+        assert gen.acc(*args) == _kernels_on_floats(model, *args, viscous, coulomb)
 
 
 @pytest.mark.parametrize("name", ["panda", "chain"])
