@@ -10,8 +10,9 @@ recorded operations are then emitted as one Python function of floats,
 
 (math.cos / math.sin, float arithmetic, one assignment per value used more than once, single-use values
 written inline, nothing computed that the outputs do not need), compiled with ``compile`` / ``exec``.
-The same operations in the same order as the tensor path (float64), except ``torch.rsqrt`` written as
-``1.0 / sqrt``: the two agree to a few ulp (tests/test_serial_float.py holds them to 1e-12 relative).
+It performs the kernels' own float operations: equal bit for bit to ``_rbd`` run on Python floats, and
+to the tensor path (float64) within 3e-14 relative, torch's CPU kernels rounding some operations
+differently (tests/test_serial_float.py: both, the latter held to 1e-12).
 
 :func:`rk4_floats` advances one arm by classical RK4 over such an ``acc`` (the stage formulas of
 ``SerialArm.step`` and of the Pinocchio float path). ``SerialArm.float_functions`` caches the generated
