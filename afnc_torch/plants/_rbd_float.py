@@ -22,7 +22,6 @@ function per arm (cleared by ``set_parameters``, a state-dict load, or a move).
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections.abc import Callable, Sequence
 
@@ -200,9 +199,6 @@ class GeneratedDynamics:
                 f"{1e3 * self.seconds:.1f} ms to generate)")  # fmt: skip
 
 
-_LOCK = threading.Lock()
-
-
 def generate_forward_dynamics(
     model: _rbd.Model, viscous: Sequence[float] = (), coulomb: Sequence[float] = ()
 ) -> GeneratedDynamics:
@@ -226,21 +222,20 @@ def generate_forward_dynamics(
     prelude = [f"q{k} = q[{k}]" for k in range(m)]  # (unpacking a list by index: no iterator)
     prelude += [f"v{k} = qd[{k}]" for k in range(m)] + [f"r{k} = r[{k}]" for k in range(m)]
     prelude += [f"c{k} = cos(q{k})" for k in revolute] + [f"s{k} = sin(q{k})" for k in revolute]
-    with _LOCK:
-        # the friction as the tensor path computes it: r - (viscous * qd + coulomb * sign(qd))
-        rr = []
-        for k in range(m):
-            fr = 0.0
-            if viscous[k] != 0.0:
-                fr = qd[k] * viscous[k]
-            if coulomb[k] != 0.0:
-                sg = qd[k]._new("sign", qd[k]) * coulomb[k]
-                fr = sg if isinstance(fr, float) else fr + sg
-            rr.append(r[k] if isinstance(fr, float) else r[k] - fr)
-        kin = _rbd.kinematics(model, q, cos, sin)
-        bias = _rbd.rnea(model, kin, qd, None)
-        rhs = [_rbd.sub(rk, bk) for rk, bk in zip(rr, bias)]
-        out = [_rbd.force(x) for x in _rbd.cholesky_solve(_rbd.crba(model, kin), rhs)]
+    # the friction as the tensor path computes it: r - (viscous * qd + coulomb * sign(qd))
+    rr = []
+    for k in range(m):
+        fr = 0.0
+        if viscous[k] != 0.0:
+            fr = qd[k] * viscous[k]
+        if coulomb[k] != 0.0:
+            sg = qd[k]._new("sign", qd[k]) * coulomb[k]
+            fr = sg if isinstance(fr, float) else fr + sg
+        rr.append(r[k] if isinstance(fr, float) else r[k] - fr)
+    kin = _rbd.kinematics(model, q, cos, sin)
+    bias = _rbd.rnea(model, kin, qd, None)
+    rhs = [_rbd.sub(rk, bk) for rk, bk in zip(rr, bias)]
+    out = [_rbd.force(x) for x in _rbd.cholesky_solve(_rbd.crba(model, kin), rhs)]
     source = _emit(out, ["q", "qd", "r"], prelude)
     namespace = {"cos": math.cos, "sin": math.sin, "sqrt": math.sqrt}
     exec(compile(source, f"<SerialArm forward dynamics, {m} joints>", "exec"), namespace)
