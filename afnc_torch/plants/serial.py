@@ -36,8 +36,8 @@ wait for the second thread; 1 thread is faster, as ``simulate``'s default). For 
 arm (``float_backend``): by default, when Pinocchio is installed (``afnc-torch[pinocchio]``), each stage
 delegated to Pinocchio's ABA (``pin.aba``) on a model built from this arm's own placements and inertias
 (payload included), the faster; without Pinocchio the forward dynamics generated from the ``_rbd``
-kernels as straight-line Python on floats (``_rbd_float``, :meth:`SerialArm.generated_dynamics`; about
-4.5x a Pinocchio step on a Panda, 150x faster than the tensor step at B = 1; benchmarks/README.md).
+kernels as straight-line Python on floats (``_rbd_float``, :meth:`SerialArm.generated_dynamics`; 3.3-4.5x
+a Pinocchio RK4 step on a Panda, 160x faster than the tensor step at B = 1; benchmarks/README.md).
 
 ``TwoLinkArm`` stays the reference of eq. (25) (closed form, fused kernels); ``SerialArm`` on
 ``models/two_link.urdf`` equals it to 1e-12 (tests/test_serial_arm.py) and is the general path.
@@ -661,7 +661,7 @@ class SerialArm(CompanionSystem):
 
     # ---- single-arm float path (generated code, or Pinocchio) -------------------------------------------
     #: which single-arm float path :meth:`float_functions` returns: ``"auto"`` (Pinocchio's ABA when
-    #: Pinocchio is installed, being the faster: about 4x the generated code's speed on a Panda; else the
+    #: Pinocchio is installed, being the faster: 3-4x the generated code's speed on a Panda; else the
     #: generated code), ``"generated"`` (always the code generated from the ``_rbd`` kernels) or
     #: ``"pinocchio"`` (always Pinocchio; without it ``supports_float_path()`` is False). Set it on an
     #: instance (``arm.float_backend = "generated"``) or pass ``float_backend=`` to :meth:`float_functions`.
@@ -752,7 +752,7 @@ class SerialArm(CompanionSystem):
         model.gravity.linear = self.gravity.detach().double().cpu().numpy()
         return model
 
-    def float_functions(self, float_backend: str | None = None) -> tuple[Callable, Callable]:
+    def float_functions(self, *, float_backend: str | None = None) -> tuple[Callable, Callable]:
         """``(step, acceleration)`` for one arm on Python floats (lists), float64 RK4:
 
             step(state, u, t, dt) -> state'      state [q, qd] (2m), u [tau] (m) held over the step
@@ -761,7 +761,7 @@ class SerialArm(CompanionSystem):
         ``float_backend`` (default the attribute ``float_backend``, "auto"): "pinocchio" runs Pinocchio's ABA
         per stage on :meth:`pinocchio_model` (the default when Pinocchio is installed: the faster),
         "generated" the code :meth:`generated_dynamics` generates from the ``_rbd`` kernels (no dependency;
-        equal to the tensor path to a few ulp; the default without Pinocchio). The parameters and the
+        within 3e-14 relative of the tensor path; the default without Pinocchio). The parameters and the
         disturbance model are read now; ``step`` raises ValueError on NaN or inf.
 
         Raises:
