@@ -9,21 +9,24 @@ from .checkpoints import CheckpointError, export_model, load_checkpoint, load_mo
 from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
 from .evaluate import PopulationConfig, evaluate_population
 from .experiment import ReproduceConfig
-from .gfnn import GFNN
-from .learning import GFNNConfig, GFNNLearner, StepRecord
+from .gfnn import GFNN, RuleTable
+from .learning import GFNNConfig, GFNNLearner, RuleChurnWarning, StepRecord
 from .lyapunov import lyap
 from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
 from .plants import INTEGRATORS, CompanionSystem, SerialArm, TwoLinkArm
 from .refinement import RefineConfig, RefineResult, refine
+from .sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, sensing_preset
 from .simulate import SimulationRecord, StopSimulation, simulate
 from .tasks import Task, TaskFamily, draw_tasks, run_task, run_tasks, summarize_tasks
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 __all__ = [
     "GFNN",
+    "RuleTable",
     "GFNNConfig",
     "GFNNLearner",
     "StepRecord",
+    "RuleChurnWarning",
     "CompanionSystem",
     "INTEGRATORS",
     "TwoLinkArm",
@@ -60,6 +63,12 @@ __all__ = [
     "SimulationRecord",
     "StopSimulation",
     "ReproduceConfig",
+    "SensingConfig",
+    "ActuationConfig",
+    "EventsConfig",
+    "Measurement",
+    "Actuator",
+    "sensing_preset",
     "Task",
     "TaskFamily",
     "draw_tasks",

@@ -26,12 +26,14 @@ from . import jsonio
 from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController, pd_gain_matrix
 from .lyapunov import lyap
 from .plants import TwoLinkArm
+from .sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, urdf_effort_limits
 from .simulate import SimulationRecord, desired_signals, simulate
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 __all__ = [
     "CONTROLLERS",
     "DEFAULT_GFNN",
+    "PRESETS",
     "WARM_START",
     "ReproduceConfig",
     "apply_override",
@@ -41,6 +43,7 @@ __all__ = [
     "nominal_references",
     "robot_config",
     "run",
+    "run_models",
 ]
 
 #: the G-FNN learner settings chosen for the closed loop (documented in docs/reproduce.md)
@@ -213,6 +216,9 @@ class ReproduceConfig:
             fixed-point analysis gives |lambda| 0.61 with all weights 1, 0.31 with joint 2 at 1/1;
             docs/reproduce.md, "Input metric"). The RBF baseline's grid does not use them.
         controller: "afnc", "pd", "pd_exact_ff" or "rbf_grid".
+        sensing, actuation, events: the measurement model, the torque limits and the run's events
+            (payload steps, sensor glitches) of :mod:`afnc_torch.sensing`; the defaults are the ideal
+            sensor (the true state), no limits and no events: the paper's runs.
     """
 
     duration: float = 10.0
@@ -230,10 +236,13 @@ class ReproduceConfig:
     gains: GainsConfig = dataclasses.field(default_factory=GainsConfig)
     afnc: AFNCConfig = dataclasses.field(
         default_factory=lambda: AFNCConfig(kappa=14.0, margin=1.0, w0_policy="every_sample",
-                                           sample_at="desired", model_gate=True,
+                                           sample_at="desired", model_gate=True, acceleration="filtered",
                                            gfnn=dict(DEFAULT_GFNN))
     )
     rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)
+    sensing: SensingConfig = dataclasses.field(default_factory=SensingConfig)
+    actuation: ActuationConfig = dataclasses.field(default_factory=ActuationConfig)
+    events: EventsConfig = dataclasses.field(default_factory=EventsConfig)
     robot: RobotConfig = dataclasses.field(default_factory=RobotConfig)
 
     def __post_init__(self) -> None:
@@ -285,6 +294,14 @@ class ReproduceConfig:
                                 or not all(positive(v) for v in wts)):
             raise ValueError(f"input_range_weights must be {n_in} positive numbers (or null), got {wts!r}")
         self.afnc.validate()
+        m = len(self.trajectory.amplitude)
+        for name, cls in (("sensing", SensingConfig), ("actuation", ActuationConfig),
+                          ("events", EventsConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise TypeError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+        self.sensing.validate()
+        self.actuation.validate(m)
+        self.events.validate(m)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -317,10 +334,12 @@ _SECTIONS: dict = {}
 
 
 def _register_sections() -> None:
-    for f in ("plant", "trajectory", "disturbance", "gains", "afnc", "rbf", "robot"):
+    for f in ("plant", "trajectory", "disturbance", "gains", "afnc", "rbf", "sensing", "actuation", "events",
+              "robot"):
         _SECTIONS[(ReproduceConfig, f)] = {
             "plant": PlantConfig, "trajectory": TrajectoryConfig, "disturbance": DisturbanceConfig,
-            "gains": GainsConfig, "afnc": AFNCConfig, "rbf": RBFConfig, "robot": RobotConfig,
+            "gains": GainsConfig, "afnc": AFNCConfig, "rbf": RBFConfig, "sensing": SensingConfig,
+            "actuation": ActuationConfig, "events": EventsConfig, "robot": RobotConfig,
         }[f]
 
 
@@ -375,6 +394,16 @@ def apply_override(config: ReproduceConfig, assignment: str) -> ReproduceConfig:
 
 
 CONTROLLERS = ("afnc", "pd", "pd_exact_ff", "rbf_grid")
+
+#: named controller settings (``--preset NAME``, applied before ``--set``). "paper": the paper's reading
+#: of the AFNC, in which the adaptive law (17) acts: the learner's samples at the measured state (z_bar,
+#: the torque applied), W(0) taken from the learner only when its structure changes, the law stepping
+#: every ``update_every`` control steps in between (under the defaults, ``w0_policy="every_sample"``
+#: re-takes W(0) at every learner sample and the law's steps are overwritten: it is inert there;
+#: docs/sensing.md)
+PRESETS: dict[str, tuple[str, ...]] = {
+    "paper": ("afnc.sample_at=actual", "afnc.w0_policy=on_structure_change", "afnc.adapt=true"),
+}
 
 
 def input_range(cfg: ReproduceConfig, *, weighted: bool = False) -> tuple[list, list]:
@@ -704,6 +733,44 @@ def run(cfg: ReproduceConfig, controller: str | None = None, *, callback=None, m
     if on_build is not None:
         on_build(ctrl)
     x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
+    measurement, actuator, events = run_models(cfg, plant)
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, initial_state=x0, trial_length=cfg.trial_length,
-                   callback=callback, callback_every=callback_every, trial_callback=trial_callback)
+                   callback=callback, callback_every=callback_every, trial_callback=trial_callback,
+                   measurement=measurement, actuator=actuator, plant_events=events)
     return rec, ctrl
+
+
+def _payload_step(kg: float):
+    def add(plant, kg=kg):
+        plant.set_parameters(me=float(plant.me) + kg)
+    return add
+
+
+def run_models(cfg: ReproduceConfig, plant) -> tuple:
+    """(measurement or None, actuator or None, plant events) of a config for :func:`simulate`: None
+    and [] for the ideal sensor, no limits and no events (the loop is then today's, bit for bit)."""
+    m = len(cfg.trajectory.amplitude)
+    s = cfg.sensing
+    measurement = None
+    if not s.is_ideal() or cfg.events.glitches:
+        measurement = Measurement(s, m, cfg.dt, glitches=cfg.events.glitches)
+    lim = cfg.actuation.torque_limit
+    actuator = None
+    if lim == "urdf":
+        arm = getattr(plant, "arm", plant)  # (a MujocoArm: its SerialArm's URDF)
+        actuator = Actuator(urdf_effort_limits(arm.urdf))
+    elif lim is not None:
+        actuator = Actuator(lim)
+    if not hasattr(plant, "me"):  # a robot (SerialArm, MujocoArm): no link-2-plus-payload parameter
+        if cfg.events.payload:
+            raise ValueError("events.payload changes the two-link arm's me; a robot's payload is "
+                             "robot.payload")
+        return measurement, actuator, []
+    me = float(plant.me)
+    for p in sorted(cfg.events.payload, key=lambda p: p["time"]):
+        me += float(p["kg"])
+        if me <= 0:
+            raise ValueError(f"events.payload: me would be {me} kg after the step at {p['time']} s "
+                             "(must stay positive)")
+    events = [(float(p["time"]), _payload_step(float(p["kg"]))) for p in cfg.events.payload]
+    return measurement, actuator, events

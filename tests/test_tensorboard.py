@@ -92,7 +92,14 @@ def test_learner_cases_and_network_rules_change_at_the_same_steps(reproduce_run)
     count = _changes(ea.Scalars("rules/count"))
     net = _changes(ea.Scalars("network/rules"))
     assert len(count) >= 3  # the run adds rules: the test compares something
-    assert net[0] == (0, 0.0) and net[1:] == count  # the same rule counts at the same ms
+    # the same rule counts at the same ms, from the first rule on (both start at 0 rules: network/rules
+    # at 0 ms, rules/count at the first block's end; the learner's first sample may come blocks later)
+    assert net[0] == (0, 0.0) and count[0][1] <= 1.0
+
+    def from_first_rule(changes):
+        return [c for i, c in enumerate(changes) if any(v > 0 for _, v in changes[: i + 1])]
+
+    assert from_first_rule(net) == from_first_rule(count)
     added = [e.step for e in ea.Scalars("cases/learner_A")]  # case A: a rule added, at these ms
     net_steps = {e.step: e.value for e in ea.Scalars("network/rules")}
     count_at = {e.step: e.value for e in ea.Scalars("rules/count")}

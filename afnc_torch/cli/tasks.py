@@ -21,7 +21,7 @@ from .. import jsonio
 from ..experiment import CONTROLLERS
 from ..tasks import TaskFamily, draw_tasks, robot_family, run_tasks, summarize_tasks
 from ._common import read_json, removing_on_failure, run_dir
-from .reproduce import add_robot_arguments, load_config
+from .reproduce import add_robot_arguments, add_sensing_arguments, load_config
 
 __all__ = ["add_parser", "run_command", "format_table"]
 
@@ -56,6 +56,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--logdir", default="runs", help="root of the run directories (default runs)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
     add_robot_arguments(p)
+    add_sensing_arguments(p)
     p.set_defaults(func=run_command)
     return p
 
@@ -200,7 +201,8 @@ def run_command(args) -> int:
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be a positive int, got {args.workers}")
     ns = argparse.Namespace(config=args.config, set=args.set, init=args.init, duration=None, dt=None,
-                            seed=None, robot=getattr(args, "robot", None), base=getattr(args, "base", None),
+                            seed=None, sensing=args.sensing, preset=args.preset,
+                            robot=getattr(args, "robot", None), base=getattr(args, "base", None),
                             tip=getattr(args, "tip", None), plant=getattr(args, "plant", None))
     cfg = load_config(ns)
     if args.family is not None:
