@@ -1172,9 +1172,11 @@ class AFNC(_AdaptiveNetworkController):
         self._prior_ff = self._nominal_d if self.prior is not None else None
         self._filt = None
 
-    def _update_filtered(self, k: int, state: list[float], tau: list[float]) -> None:
-        """:meth:`update` of the "filtered" reading (floats): a delayed, smoothed central difference, one
-        filter on both sides of the dynamics. At every step the previous step's residual
+    def _update_filtered(self, k: int, state: list[float], tau: list[float], t: float | None = None,
+                         acceleration: Callable | None = None) -> None:
+        """:meth:`update` of the "filtered" reading (floats; ``t`` and ``acceleration``, unused, make it the
+        float path's ``update_float`` itself, see :meth:`float_update`): a delayed, smoothed central
+        difference, one filter on both sides of the dynamics. At every step the previous step's residual
         r_i = tau_i - tau_nom(q_i, q'_i, a_i) is kept, a_i = (q'_(i+1) - q'_i) / dt the measured velocity's
         step difference over step i (the torque tau_i is held over that step; tau_nom the nominal arm's
         inverse dynamics, zero without one; tau_nom is linear in a_i, so no differentiated noise survives
@@ -1186,16 +1188,16 @@ class AFNC(_AdaptiveNetworkController):
         tau_nom(z_bar_d(c)) + W r (the nominal prior: W r); ``"actual"``: input [q_c, q'_c, D q'] (measured),
         target tau_nom(input) + W r (the prior: W r)."""
         buf = self._filt
-        cfg = self.config
-        N = cfg.filter_steps
         if buf is None:
-            buf = self._filt = [collections.deque(maxlen=2 * N), collections.deque(maxlen=2 * N), None,
-                                _two_link_coefficients(self.nominal) if self.m == self.n == 2 else None]
-        rs, xs, prev, co = buf
-        m, mn = self.m, self.m * self.n
+            N = self.config.filter_steps
+            co = _two_link_coefficients(self.nominal) if self.m == self.n == 2 else None
+            # the residuals as m columns (the kernel's dot products run along them), the states, the
+            # previous step's (state, tau), the two-link coefficients, dt
+            buf = self._filt = [[collections.deque(maxlen=2 * N) for _ in range(self.m)],
+                                collections.deque(maxlen=2 * N), None, co, self.dt]
+        cols, xs, prev, co, dt = buf
         if prev is not None:  # the residual of step k - 1, now that its velocity difference is known
             px, pt = prev
-            dt = self.dt
             if co is not None:  # the two-link arm's nominal inverse dynamics written out (floats)
                 a1, a2, a3, a4 = co
                 _, q2, w1, w2 = px
@@ -1204,25 +1206,35 @@ class AFNC(_AdaptiveNetworkController):
                 g = a3 * c + a4 * s
                 h = a3 * s - a4 * c
                 m12 = a2 + g
-                rs.append((pt[0] - (a1 + 2.0 * g) * d1 - m12 * d2 + h * w2 * (2.0 * w1 + w2),
-                           pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1))
+                cols[0].append(pt[0] - (a1 + 2.0 * g) * d1 - m12 * d2 + h * w2 * (2.0 * w1 + w2))
+                cols[1].append(pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1)
             else:
+                m, mn = self.m, self.m * self.n
                 acc = [(a_ - b_) / dt for a_, b_ in zip(state[mn - m:mn], px[mn - m:mn])]
                 nom = self._nominal_filter_row(px + acc)
-                rs.append([a_ - b_ for a_, b_ in zip(pt, nom)] if nom is not None else list(pt))
+                for col, r in zip(cols, [a_ - b_ for a_, b_ in zip(pt, nom)] if nom is not None else pt):
+                    col.append(r)
             xs.append(px)
         buf[2] = (state, tau)
-        if not self._block_end(k):
+        if (k - self._k0 + 1) < self.update_every and k + 1 < self._steps:  # (not _block_end: every step)
             return
+        self._filtered_sample(k, state)
+
+    def _filtered_sample(self, k: int, state: list[float]) -> None:
+        """The block end of :meth:`_update_filtered`: the law, then the learner's sample (see there)."""
+        cols, xs = self._filt[0], self._filt[1]
+        cfg = self.config
+        N = cfg.filter_steps
+        m, mn = self.m, self.m * self.n
         self._adapt_block(k)  # the law on the structure the block used
-        if not (self._learning(k) and self._learn_now(k)) or len(rs) < 2 * N:
+        if not (self._learning(k) and self._learn_now(k)) or len(xs) < 2 * N:
             return
         if cfg.learn_gate != math.inf and max(
                 abs(a_ - b_) for a_, b_ in zip(self._xd_float(k), state[: self.m])) >= cfg.learn_gate:
             return
         d, w = _smoothing_kernels(N, self.dt, cfg.filter_degree)
         c = k - N  # rs/xs hold steps k - 2N..k - 1; the state at step c is xs[N]
-        t = [sum(wj * r[i] for wj, r in zip(w, rs)) for i in range(m)]
+        t = [sum(map(mul, w, col)) for col in cols]  # (sum_i w_i r_i, summed in order)
         if cfg.sample_at == "desired":
             x = self._zd[c].tolist()
             if self.prior is None and self.nominal is not None:
@@ -1289,8 +1301,8 @@ class AFNC(_AdaptiveNetworkController):
     def needs_update(self, k: int) -> bool:
         # the finite-difference reading keeps the previous step's state: every step then (_block_end inline:
         # this runs at every control step)
-        return ((k - self._k0 + 1) >= self.update_every or k + 1 >= self._steps
-                or self.config.acceleration != "plant")
+        return (self.config.acceleration != "plant" or (k - self._k0 + 1) >= self.update_every
+                or k + 1 >= self._steps)
 
     @_no_grad
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
@@ -1324,6 +1336,15 @@ class AFNC(_AdaptiveNetworkController):
                         self._observe(torch.cat([state[0], qdd.reshape(-1)]), tau[0], k)
         if fd:
             self._prev_state, self._prev_tau = state, tau
+
+    def float_update(self) -> Callable | None:
+        """The base's :meth:`float_update`; for the "filtered" reading under no_grad (as ``simulate`` runs)
+        :meth:`_update_filtered` itself, the call :meth:`update_float` makes at every control step."""
+        fn = super().float_update()
+        if (fn is not None and self.config.acceleration == "filtered" and "update_float" not in vars(self)
+                and not torch.is_grad_enabled()):
+            return self._update_filtered
+        return fn
 
     @_no_grad
     def update_float(self, k: int, state: list[float], tau: list[float], t: float,

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -255,6 +256,13 @@ class Measurement:
         if self.m == 2 and self.config.delay == 0 and self.config.velocity == "sensor":
             return self._measure2(k, x)
         return self._measure(k, x)
+
+    def _step_function(self) -> Callable[[int, list], list]:
+        """The function :meth:`measure` calls for this configuration (the loop calls it directly: one call
+        a control step less)."""
+        if self.m == 2 and self.config.delay == 0 and self.config.velocity == "sensor":
+            return self._measure2
+        return self._measure
 
     def _measure2(self, k: int, x: list) -> list:
         """:meth:`_measure` for m = 2, velocity "sensor", no delay: the same operations written out (this

@@ -513,19 +513,27 @@ def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, w
         pending.append((k_e, off, fn, float(t_e)))
     isfinite = math.isfinite
     ei = 0
+    k_next = pending[0][0] if pending else T  # (the next event's step: the event checks only there)
+    measure = None if measurement is None else measurement._step_function()
+
+    def true_acceleration(_s, u, tt):
+        """The plant's acceleration at the true state of this step (the controller gets the measured)."""
+        return acceleration(x, u, tt)
+
     for k in range(T):
         t = k * dt
-        while ei < len(pending) and pending[ei][0] < k:  # (an event before the run's first step)
-            pending[ei][2](plant)
-            ei += 1
-            if use_float:
-                step, acceleration = plant.float_functions()
-        while ei < len(pending) and pending[ei][0] == k and pending[ei][1] == 0.0:
-            pending[ei][2](plant)
-            ei += 1
-            if use_float:
-                step, acceleration = plant.float_functions()
-        y = x if measurement is None else measurement.measure(k, x)
+        if k >= k_next:
+            while ei < len(pending) and pending[ei][0] < k:  # (an event before the run's first step)
+                pending[ei][2](plant)
+                ei += 1
+                if use_float:
+                    step, acceleration = plant.float_functions()
+            while ei < len(pending) and pending[ei][0] == k and pending[ei][1] == 0.0:
+                pending[ei][2](plant)
+                ei += 1
+                if use_float:
+                    step, acceleration = plant.float_functions()
+        y = x if measure is None else measure(k, x)
         if use_float:
             tau = act(k, y)
         else:
@@ -533,11 +541,6 @@ def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, w
         if actuator is not None:
             tau = actuator.apply(tau)
         if use_float and needs_update(k):
-            xt = x
-
-            def true_acceleration(_s, u, tt, xt=xt, acc=acceleration):
-                return acc(xt, u, tt)
-
             if update_float is not None:
                 update_float(k, y, tau, t, true_acceleration)
             else:
@@ -555,7 +558,7 @@ def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, w
         ms.extend(y)
         us.extend(tau)
         try:
-            if ei < len(pending) and pending[ei][0] == k:  # an event inside this step: split it there
+            if k >= k_next and ei < len(pending) and pending[ei][0] == k:  # an event inside this step: split
                 off, t_e = pending[ei][1], pending[ei][3]
                 x = step(x, tau, t, t_e - t)  # (to the event's time, then from it to the step's end)
                 while ei < len(pending) and pending[ei][0] == k and pending[ei][1] == off:
@@ -571,6 +574,8 @@ def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, w
                 raise
             diverged, k_end = k * dt, k + 1
             break
+        if k >= k_next:
+            k_next = pending[ei][0] if ei < len(pending) else T
         if (k + 1) % L == 0 or k + 1 == T:
             if not all(map(isfinite, x)) or max(map(abs, x)) > 1e6:
                 diverged, k_end = (k + 1) * dt, k + 1

@@ -1,14 +1,17 @@
 """The default AFNC closed loop of this checkout beside another checkout's, alternated in one process.
 
-    python benchmarks/closed_loop_ab.py --baseline DIR [--pairs 10] [--duration 10] [--out FILE.json]
+    python benchmarks/closed_loop_ab.py --baseline DIR [--pairs 10] [--duration 10] [--sensing NAME]
+        [--set KEY=VALUE ...] [--out FILE.json]
 
 ``DIR`` is the root of another checkout of the project (e.g. ``git worktree add /tmp/main main``); its
 ``afnc_torch`` is imported under another name, so both versions run in the same process, pair by pair
 in alternating order (baseline first in even pairs, this checkout first in odd ones), each run the
 paper's task of ``afnc reproduce`` (``ReproduceConfig()``, ``--duration`` seconds) from a fresh
-``build``. Per run: the thread's CPU time per control step (steadier than wall time on a shared
-machine) and the last trial's RMSE of q1 (which must agree: the two are meant to compute the same
-loop). Prints min / median per version and the median of the per-pair ratios baseline / this.
+``build`` (``--sensing``: under that preset of ``afnc reproduce --sensing``, the measurement model of
+``run_models`` at every step; ``--set``: config overrides, e.g. ``afnc.acceleration=plant``). Per run:
+the thread's CPU time per control step (steadier than wall time on a shared machine) and the last
+trial's RMSE of q1 (which must agree: the two are meant to compute the same loop). Prints min / median
+per version and the median of the per-pair ratios baseline / this.
 """
 
 from __future__ import annotations
@@ -48,6 +51,8 @@ def main(argv=None) -> int:
     p.add_argument("--baseline", required=True, type=Path, help="root of the other checkout")
     p.add_argument("--pairs", type=int, default=10)
     p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--sensing", default=None, help="a sensing preset (afnc_torch.sensing.SENSING_PRESETS)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override")
     p.add_argument("--out", default="benchmarks/results/closed_loop_ab.json")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -59,10 +64,17 @@ def main(argv=None) -> int:
     for i in range(args.pairs):
         for name in ("baseline", "this") if i % 2 == 0 else ("this", "baseline"):
             exp, sim = versions[name]
-            cfg = exp.apply_override(exp.ReproduceConfig(), f"duration={args.duration}")
+            cfg = exp.ReproduceConfig()
+            for s in args.set + [f"duration={args.duration}"]:
+                cfg = exp.apply_override(cfg, s)
+            if args.sensing is not None:
+                pkg = exp.__name__.rsplit(".", 1)[0]  # (this version's own sensing module)
+                cfg.sensing = importlib.import_module(f"{pkg}.sensing").sensing_preset(args.sensing)
             plant, traj, ctrl = exp.build(cfg, "afnc")
+            meas, act, events = exp.run_models(cfg, plant)
             c0 = time.thread_time()
-            rec = sim.simulate(plant, ctrl, traj, cfg.duration, cfg.dt)
+            rec = sim.simulate(plant, ctrl, traj, cfg.duration, cfg.dt, measurement=meas, actuator=act,
+                               plant_events=events)
             cpu = (time.thread_time() - c0) / rec.steps * 1e6
             runs[name].append({"cpu_us_per_step": cpu, "wall_us_per_step": rec.wall_time / rec.steps * 1e6,
                                "rmse_q1_last": float(rec.trial_rmse[-1, 0, 0])})
@@ -81,7 +93,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     jsonio.write_json(out, {"meta": {"baseline": str(args.baseline), "pairs": args.pairs,
                                      "duration": args.duration, "load": os.getloadavg(),
-                                     "torch": torch.__version__},
+                                     "sensing": args.sensing, "set": args.set, "torch": torch.__version__},
                             "runs": runs, "summary": summary})
     return 0
 
