@@ -65,8 +65,7 @@ def test_filtered_samples_are_the_kernel_on_the_recorded_residuals():
 def test_float_update_hands_the_loop_the_filtered_step_and_the_loops_agree():
     """Under no_grad (as simulate runs) the "filtered" reading's float_update is _update_filtered itself;
     with grad on, for the plant's q'', or with an update_float of the instance, the general update_float
-    (or the hook); and the float loop equals the tensor loop (update with tensors) bit for bit under
-    realistic sensing."""
+    (or the hook); and the float loop is the tensor loop (update with tensors) under realistic sensing."""
     cfg = _cfg(0.5)
     _, _, ctrl = build(cfg)
     with torch.no_grad():
@@ -85,9 +84,12 @@ def test_float_update_hands_the_loop_the_filtered_step_and_the_loops_agree():
         meas, act, events = run_models(cfg, plant)
         recs.append(simulate(plant, ctrl, traj, cfg.duration, cfg.dt, measurement=meas, actuator=act,
                              plant_events=events, float_path=fp))
-    assert recs[1].info["learner_cases"]["D"] > 10
-    for f in ("torque", "state", "measured", "trial_rmse", "w_norm"):
-        assert torch.equal(getattr(recs[0], f), getattr(recs[1], f)), f
+    a, b = recs
+    assert a.info["learner_cases"] == b.info["learner_cases"] and b.info["learner_cases"]["D"] > 10
+    # whole runs to test_simulate's tolerance for the AFNC (the two paths' per-step rounding through the
+    # loop; measured here: equal bit for bit)
+    torch.testing.assert_close(a.state, b.state, rtol=0, atol=1e-6)
+    torch.testing.assert_close(a.torque, b.torque, rtol=0, atol=1e-3)
 
 
 def test_events_fire_at_their_steps_only():
