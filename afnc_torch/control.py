@@ -1233,7 +1233,7 @@ class AFNC(_AdaptiveNetworkController):
                 abs(a_ - b_) for a_, b_ in zip(self._xd_float(k), state[: self.m])) >= cfg.learn_gate:
             return
         d, w = _smoothing_kernels(N, self.dt, cfg.filter_degree)
-        c = k - N  # rs/xs hold steps k - 2N..k - 1; the state at step c is xs[N]
+        c = k - N  # cols/xs hold steps k - 2N..k - 1; the state at step c is xs[N]
         t = [sum(map(mul, w, col)) for col in cols]  # (sum_i w_i r_i, summed in order)
         if cfg.sample_at == "desired":
             x = self._zd[c].tolist()
