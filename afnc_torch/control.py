@@ -1099,7 +1099,9 @@ class AFNC(_AdaptiveNetworkController):
         dtype, device = K.dtype, K.device
         self.model = GFNN(r, self.m, order=config.order, dtype=dtype, device=device)
         self.policy = GFNN(r, self.m, order=config.order, dtype=dtype, device=device)
-        self.learner = GFNNLearner(self.model, self.gfnn_config)
+        # its rules come and go by design (samples forgotten within the window; the record counts every
+        # edit): no RuleChurnWarning from inside the control loop
+        self.learner = GFNNLearner(self.model, self.gfnn_config, warn_churn=False)
         if model is not None:
             if not isinstance(model, GFNN) or model.in_features != r or model.out_features != self.m:
                 raise ValueError(f"model must be a GFNN with {r} inputs and {self.m} outputs")

@@ -457,6 +457,8 @@ class GFNNLearner:
     Args:
         model: the network to edit in place (any rule count, typically zero).
         config: a :class:`GFNNConfig`.
+        warn_churn: warn once (:class:`RuleChurnWarning`) when pruning keeps removing what the error
+            criterion adds; False for a learner whose rules come and go by design (the AFNC's).
 
     The learner registers a resize hook on the network, so the RLS covariance follows every structure
     edit, its own and anyone else's. Its state (samples seen, data or window, covariance, the resolved
@@ -464,7 +466,7 @@ class GFNNLearner:
     learner's, to resume bit-identically.
     """
 
-    def __init__(self, model: GFNN, config: GFNNConfig | None = None) -> None:
+    def __init__(self, model: GFNN, config: GFNNConfig | None = None, *, warn_churn: bool = True) -> None:
         if not isinstance(model, GFNN):
             raise TypeError(f"model must be a GFNN, got {type(model).__name__}")
         config = GFNNConfig() if config is None else config
@@ -509,6 +511,9 @@ class GFNNLearner:
         self._hook = model.register_resize_hook(self._on_resize)
         self._churn: list = []  # (k, added, removed) of the recent samples that edited rules: _note_churn
         self.churn_warned = False
+        # False for a learner whose rules come and go by design (the AFNC's: it forgets within its
+        # window and its record counts every edit): then no RuleChurnWarning
+        self.warn_churn = bool(warn_churn)
 
     # ------------------------------------------------------------------ helpers
     def _kw(self) -> dict[str, Any]:
@@ -1198,7 +1203,7 @@ class GFNNLearner:
             del ev[0]
         n_add, n_rm = sum(e[1] for e in ev), sum(e[2] for e in ev)
         if (n_add >= CHURN_EDITS and n_rm >= CHURN_EDITS and k > CHURN_SPAN
-                and not self.__dict__.get("churn_warned")):
+                and not self.__dict__.get("churn_warned") and self.__dict__.get("warn_churn", True)):
             self.churn_warned = True
             import warnings
 

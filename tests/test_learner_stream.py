@@ -90,3 +90,19 @@ def test_churn_threshold_boundaries(adds, removes, spread, warns):
         for i in range(max(adds, removes)):
             learner._note_churn(start + i * spread, int(i < adds), int(i < removes))
     assert any(issubclass(w.category, RuleChurnWarning) for w in caught) == warns
+
+
+def test_warn_churn_false_keeps_a_churning_learner_quiet_and_the_afnc_uses_it():
+    """Churn past the threshold (as in the boundary test above) with ``warn_churn=False``: no warning;
+    the AFNC's learner (rules that come and go with its short window by design) is built that way."""
+    from afnc_torch import AFNC
+    from afnc_torch.experiment import ReproduceConfig, build
+
+    learner = GFNNLearner(GFNN(2, 1, dtype=F64), GFNNConfig.stream(RANGE), warn_churn=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuleChurnWarning)
+        for i in range(2 * CHURN_EDITS):
+            learner._note_churn(CHURN_SPAN + 1 + i, 1, 1)
+    assert not learner.churn_warned
+    ctrl = build(ReproduceConfig())[2]
+    assert isinstance(ctrl, AFNC) and ctrl.learner.warn_churn is False
