@@ -334,3 +334,35 @@ def test_core_and_cli_import_neither_optuna_nor_dask():
             "build_parser; build_parser(); print('optuna' in sys.modules, 'distributed' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]
+
+
+THREE_LINK_URDF = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "models" / "robots"
+                      / "three_link.urdf")
+
+
+def test_tune_robot_base_config_and_family(tmp_path, capsys):
+    """--robot: the study's base config is robot_config's (with --set after it) and the family objective's
+    default family is the robot's (tasks.robot_family), not the two-link one; a bad name is one line."""
+    from afnc_torch.cli import tune as cli_tune
+    from afnc_torch.experiment import robot_config
+    from afnc_torch.tasks import TaskFamily, robot_family
+
+    space = tmp_path / "space.json"
+    space.write_text(json.dumps({"afnc.kappa": SPACE["afnc.kappa"]}))
+    logdir = tmp_path / "runs"
+    assert main(["tune", "--robot", THREE_LINK_URDF, "--space", str(space), "--set", "duration=1",
+                 "--trials", "1", "--study", "r", "--storage", f"sqlite:///{tmp_path / 'study.db'}",
+                 "--logdir", str(logdir)]) == 0
+    study = optuna.load_study(study_name="r", storage=f"sqlite:///{tmp_path / 'study.db'}")
+    want = apply_override(robot_config(THREE_LINK_URDF), "duration=1").to_dict()
+    assert study.user_attrs["base"] == jsonio.loads(jsonio.dumps(want))
+    (run_path,) = (logdir / "tune").iterdir()
+    best = ReproduceConfig.from_dict(jsonio.loads((run_path / "config.json").read_text()))
+    assert best.robot.name == THREE_LINK_URDF and len(best.trajectory.amplitude) == 3
+    base = robot_config(THREE_LINK_URDF)
+    assert cli_tune._family(None, base) == robot_family(base).to_dict()
+    assert cli_tune._family(None, ReproduceConfig()) == TaskFamily().to_dict()
+    capsys.readouterr()
+    assert main(["tune", "--robot", "nope", "--space", str(space), "--logdir", str(logdir)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "unknown robot 'nope'" in err and "\n" not in err

@@ -25,6 +25,7 @@ from pathlib import Path
 from ..experiment import ReproduceConfig
 from ..jsonio import write_json
 from ._common import read_json, removing_on_failure, run_dir
+from .reproduce import add_robot_arguments
 
 __all__ = ["add_parser", "run_command"]
 
@@ -51,12 +52,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "trial); family: --n tasks of --family drawn from --seed, the share meeting both "
                    "claims with a tie-break on RMSE (afnc_torch.tune.family_value)")
     p.add_argument("--family", default=None, metavar="F.json",
-                   help="the family objective's task family (default: afnc tasks' default family)")
+                   help="the family objective's task family (default: afnc tasks' default family; with "
+                   "--robot, the robot's family, tasks.robot_family)")
     p.add_argument("--n", type=int, default=16, help="tasks per trial of the family objective (default 16)")
     p.add_argument("--trials", type=int, default=None,
                    help="finished trials (complete or pruned) the study should hold; a resumed study "
                    "runs only the rest (default 40; with --sampler grid, the grid's size)")
-    p.add_argument("--config", default=None, help="base config.json (default: the reproduce defaults)")
+    p.add_argument("--config", default=None, help="base config.json (default: the reproduce defaults; "
+                   "--robot: experiment.robot_config)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a base-config field, e.g. duration=4 (repeatable)")
     p.add_argument("--init", default=None, metavar="MODEL",
@@ -89,6 +92,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--heartbeat", type=int, default=5, metavar="S",
                    help="seconds between a running trial's heartbeats; a trial silent for 4x this is "
                    "failed and retried with the same settings (a killed worker)")
+    add_robot_arguments(p)
     p.add_argument("--top", type=int, default=10, help="rows of the top-trials table (default 10)")
     p.add_argument("--logdir", default="runs", help="root of the run directories (default runs)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
@@ -102,7 +106,9 @@ def _base_config(args) -> ReproduceConfig:
     from .reproduce import load_config
 
     return load_config(argparse.Namespace(config=args.config, init=args.init, set=args.set, duration=None,
-                                          dt=None, seed=None))
+                                          dt=None, seed=None, robot=getattr(args, "robot", None),
+                                          base=getattr(args, "base", None), tip=getattr(args, "tip", None),
+                                          plant=getattr(args, "plant", None)))
 
 
 def _check_args(args) -> None:
@@ -122,6 +128,19 @@ def _check_args(args) -> None:
                              "--space to create it, or --storage URL (and --logdir) where it is")
         raise ValueError("--space is needed (unless resuming an existing study with --study, and --storage "
                          "or the --logdir it was run under)")
+
+
+def _family(family, base: ReproduceConfig) -> dict:
+    """The family objective's task family as a dict: ``--family`` (file or inline JSON), else the base
+    config's robot family (:func:`~afnc_torch.tasks.robot_family`, with ``--robot`` or a robot's
+    ``--config``), else ``afnc tasks``' default family."""
+    from ..tasks import TaskFamily, robot_family
+
+    if family is not None:
+        return TaskFamily.from_dict(read_json(family, "--family")).to_dict()
+    if base.robot.name is not None:
+        return robot_family(base).to_dict()
+    return TaskFamily().to_dict()
 
 
 def _find_study(logdir, name: str) -> str | None:
@@ -196,13 +215,7 @@ def run_command(args) -> int:
         args.trials = grid_size if args.trials is None else min(args.trials, grid_size)
     elif args.trials is None:
         args.trials = 40
-    family = None
-    if args.objective == "family":
-        from ..tasks import TaskFamily
-
-        family = TaskFamily() if args.family is None else TaskFamily.from_dict(read_json(args.family,
-                                                                                         "--family"))
-        family = family.to_dict()
+    family = _family(args.family, base) if args.objective == "family" else None
     client = None
     if args.scheduler:
         from ..cluster import dask_client
