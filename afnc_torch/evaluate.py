@@ -35,6 +35,8 @@ from .simulate import desired_signals
 
 __all__ = [
     "PopulationConfig",
+    "RobotPopulationConfig",
+    "robot_population_plant",
     "FrozenAFNCBatch",
     "EvaluationResult",
     "sample_population",
@@ -79,13 +81,46 @@ class PopulationConfig:
             raise ValueError("payload masses must be > 0 and disturbance fractions >= 0")
 
 
-def sample_population(cfg: PopulationConfig) -> dict[str, Tensor]:
-    """Draw the per-plant parameters: {"me", "delta_e" (rad), "disturbance"}, each (B,) float64."""
+@dataclasses.dataclass
+class RobotPopulationConfig:
+    """The plant population of :func:`evaluate_population` on a robot (``afnc evaluate --robot``): the
+    two-link arm's m_e and delta_e have no meaning on an m-joint arm, so each plant draws a point-mass
+    payload at the tip (kg, the task families' range: 0 to the robot's rated payload,
+    ``experiment.RATED_PAYLOAD``) and a factor on the robot config's disturbance tau_d; saved with
+    ``asdict``.
+
+    Attributes:
+        arms: B, plants evaluated.
+        payload_range: tip payload, kg (``--robot``'s default: 0 to the rated payload).
+        disturbance_range: factor on the config's tau_d amplitude.
+        seed: the draws.
+    """
+
+    arms: int = 1024
+    payload_range: tuple[float, float] = (0.0, 0.0)
+    disturbance_range: tuple[float, float] = (0.0, 1.5)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.arms, bool) or not isinstance(self.arms, int) or self.arms < 1:
+            raise ValueError(f"RobotPopulationConfig.arms must be a positive int, got {self.arms!r}")
+        for name in ("payload_range", "disturbance_range"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) != 2 or not (math.isfinite(v[0]) and math.isfinite(v[1])) or v[0] > v[1] or v[0] < 0:
+                raise ValueError(f"RobotPopulationConfig.{name} must be a range 0 <= low <= high, got {v!r}")
+            setattr(self, name, v)
+
+
+def sample_population(cfg: PopulationConfig | RobotPopulationConfig) -> dict[str, Tensor]:
+    """Draw the per-plant parameters, each (B,) float64: {"me", "delta_e" (rad), "disturbance"} for a
+    :class:`PopulationConfig`, {"payload" (kg), "disturbance"} for a :class:`RobotPopulationConfig`."""
     g = torch.Generator().manual_seed(cfg.seed)
 
     def draw(lo, hi):
         return lo + (hi - lo) * torch.rand(cfg.arms, generator=g, dtype=torch.float64)
 
+    if isinstance(cfg, RobotPopulationConfig):
+        return {"payload": draw(*cfg.payload_range), "disturbance": draw(*cfg.disturbance_range)}
     return {
         "me": draw(*cfg.me_range),
         "delta_e": torch.deg2rad(draw(*cfg.delta_e_range_deg)),
@@ -100,6 +135,19 @@ def population_plant(params: dict[str, Tensor], *, dtype: torch.dtype = torch.fl
 
     dist = Disturbance(scale=params["disturbance"], dtype=dtype, device=device)
     return TwoLinkArm(me=params["me"], delta_e=params["delta_e"], disturbance=dist).to(device=device)
+
+
+def robot_population_plant(robot, params: dict[str, Tensor]):
+    """A batched :class:`~afnc_torch.plants.SerialArm` of a robot config (``experiment.robot_config``):
+    per-arm tip payload ``params["payload"]`` (kg) and the config's disturbance times
+    ``params["disturbance"]``. Its buffers are float64; it computes in its inputs' dtype."""
+    from .experiment import _load_arm
+    from .trajectories import Disturbance
+
+    d = robot.disturbance
+    dist = Disturbance(d.amplitude, d.frequency, scale=d.scale * params["disturbance"].to(torch.float64))
+    return _load_arm(robot, payload=params["payload"].to(torch.float64), disturbance=dist,
+                     integrator=robot.plant.integrator)
 
 
 class FrozenAFNCBatch(_AdaptiveNetworkController):
@@ -313,6 +361,7 @@ def evaluate_population(
     group: int = 16384,
     compile: bool = False,
     callback: Callable[[int, int], None] | None = None,
+    robot=None,
 ) -> EvaluationResult:
     """Run the frozen-structure AFNC over a population of plants (see the module doc).
 
@@ -329,14 +378,26 @@ def evaluate_population(
             32 MiB of L3, ahead of 8192); the result does not depend on it.
         compile: compile the law's kernel (see :class:`FrozenAFNCBatch`).
         callback: ``callback(done_arm_steps, total_arm_steps)`` once per block.
+        robot: None (the two-link arm of eq. 25), or a robot config (``experiment.robot_config``): the
+            plants are its :class:`~afnc_torch.plants.SerialArm` (:func:`robot_population_plant`; the
+            population a :class:`RobotPopulationConfig` or {"payload", "disturbance"}), starting from
+            its ``plant.initial_state``; the default trajectory is its path (m joints).
     Returns:
         :class:`EvaluationResult`.
     """
     from .trajectories import EllipseTrajectory
 
-    params = sample_population(population) if isinstance(population, PopulationConfig) else population
-    B = int(params["me"].shape[0])
-    for name in ("me", "delta_e", "disturbance"):
+    if robot is not None and robot.robot.name is None:
+        raise ValueError("robot must be a robot config (experiment.robot_config), not the two-link default")
+    if isinstance(population, (PopulationConfig, RobotPopulationConfig)):
+        if isinstance(population, RobotPopulationConfig) != (robot is not None):
+            raise TypeError("a robot needs a RobotPopulationConfig and the two-link arm a PopulationConfig")
+        params = sample_population(population)
+    else:
+        params = population
+    names = ("payload", "disturbance") if robot is not None else ("me", "delta_e", "disturbance")
+    B = int(params[names[0]].shape[0]) if names[0] in params else 0
+    for name in names:
         if name not in params or tuple(params[name].shape) != (B,):
             raise ValueError(f"population parameter {name!r} must have shape ({B},)")
     for name, v in (("duration", duration), ("dt", dt)):
@@ -345,7 +406,13 @@ def evaluate_population(
     if isinstance(group, bool) or not isinstance(group, int) or group < 1:
         raise ValueError(f"group must be a positive int, got {group!r}")
     config = AFNCConfig() if config is None else config
-    trajectory = EllipseTrajectory(dtype=torch.float64) if trajectory is None else trajectory
+    if trajectory is None:
+        if robot is None:
+            trajectory = EllipseTrajectory(dtype=torch.float64)
+        else:
+            from .experiment import _trajectory
+
+            trajectory = _trajectory(robot)
     T = int(round(duration / dt))
     if T < 1:
         raise ValueError(f"duration {duration} is shorter than one step of {dt}")
@@ -361,7 +428,9 @@ def evaluate_population(
         trial_of[a:b] = i
     counts = torch.tensor([b - a for a, b in bounds], dtype=torch.float64)
     trial_list, time_list = trial_of.tolist(), times.tolist()  # Python scalars for the step loop
-    m = 2
+    m = 2 if robot is None else len(robot.trajectory.amplitude)
+    x0 = (torch.zeros(2 * m, dtype=dtype, device=device) if robot is None
+          else torch.tensor(robot.plant.initial_state, dtype=torch.float64).to(dtype=dtype, device=device))
     sq = torch.zeros(B, len(bounds), m, dtype=torch.float64)
     ratio = torch.zeros(B, m, dtype=torch.float64)
     diverged = torch.zeros(B, dtype=torch.bool)
@@ -369,10 +438,12 @@ def evaluate_population(
     for g0 in range(0, B, group):
         idx = slice(g0, min(B, g0 + group))
         nb = idx.stop - idx.start
-        plant = population_plant({k: v[idx] for k, v in params.items()}, dtype=dtype, device=device)
+        part = {k: v[idx] for k, v in params.items()}
+        plant = (population_plant(part, dtype=dtype, device=device) if robot is None
+                 else robot_population_plant(robot, part))
         ctrl = FrozenAFNCBatch(model, nb, K.to(device), G_hat, config, compile=compile).to(device)
         ctrl.start(times, desired, dt)
-        state = torch.zeros(nb, 4, dtype=dtype, device=device)
+        state = x0.expand(nb, -1).clone()
         acc = torch.zeros(len(bounds), nb, m, dtype=dtype, device=device)
         alive = torch.ones(nb, dtype=torch.bool, device=device)
         r_max = torch.zeros(nb, m, dtype=dtype, device=device)
@@ -391,7 +462,7 @@ def evaluate_population(
                 bad = ~torch.isfinite(state).all(1) | (state.abs().amax(1) > 1e6)
                 if bool(bad.any()):  # freeze a diverged plant at rest; its metrics become inf
                     alive &= ~bad
-                    state = torch.where(bad.unsqueeze(1), torch.zeros_like(state), state)
+                    state = torch.where(bad.unsqueeze(1), x0.expand_as(state), state)
                     ctrl.weight_nbm = ctrl.weight_nbm.masked_fill(bad.view(1, -1, 1), 0.0)
             if block_end:
                 tiny = torch.finfo(dtype).tiny

@@ -437,7 +437,7 @@ TWO_LINK_TORQUE_NORM = math.hypot(337.5062916432065, 130.82003248151625)
 
 def _load_arm(cfg: ReproduceConfig, *, payload: float = 0.0, disturbance=None, integrator: str = "rk4"):
     """The :class:`~afnc_torch.plants.SerialArm` of ``cfg.robot`` (a shipped name or a URDF path), with a
-    point-mass payload (kg) at the tip."""
+    point-mass payload (kg, a float or (B,) per arm) at the tip."""
     from pathlib import Path
 
     from .plants import SerialArm
@@ -446,7 +446,9 @@ def _load_arm(cfg: ReproduceConfig, *, payload: float = 0.0, disturbance=None, i
     r = cfg.robot
     links = {k: v for k, v in (("base_link", r.base), ("tip_link", r.tip)) if v is not None}
     kwargs = dict(disturbance=disturbance, integrator=integrator, **links)
-    if payload:
+    if isinstance(payload, torch.Tensor):  # per arm, (B,) kg (afnc evaluate --robot)
+        kwargs["payload"] = {"mass": payload}
+    elif payload:
         kwargs["payload"] = {"mass": float(payload)}
     if r.name in ROBOTS:
         return SerialArm.from_name(r.name, **kwargs)

@@ -215,3 +215,52 @@ def test_carried_weight_norms_equal_exact_norms():
             torch.testing.assert_close(ctrl.weight_norms(), exact, rtol=1e-12, atol=0)
             assert bool((exact <= ctrl.bound * (1 + 1e-12)).all())
     assert int(ctrl.law_cases[1:].sum()) > 0  # the boundary was reached: the carried norm mattered
+
+
+THREE_LINK_URDF = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "models" / "robots"
+                      / "three_link.urdf")
+
+
+def test_robot_population_equals_each_arm_run_alone():
+    """evaluate_population on a robot (per-arm tip payload and disturbance factor, from the robot's pose)
+    with no rules (the PD term through G_hat) equals afnc reproduce's PD run of each arm alone, its payload
+    and disturbance scale set in the config (an independent build: experiment.build, simulate)."""
+    from afnc_torch.evaluate import evaluate_population
+    from afnc_torch.experiment import apply_override, build, robot_config, run
+    from afnc_torch.gfnn import GFNN
+
+    cfg = apply_override(robot_config(THREE_LINK_URDF), "duration=0.4")
+    _, _, pd = build(cfg, "pd")
+    params = {"payload": torch.tensor([0.0, 0.4], dtype=torch.float64),
+              "disturbance": torch.tensor([1.0, 0.3], dtype=torch.float64)}
+    res = evaluate_population(GFNN(9, 3, dtype=torch.float64), params, config=cfg.afnc, K2=cfg.gains.K2,
+                              K1=cfg.gains.K1, G_hat=pd.G_hat, duration=0.4, dt=cfg.dt, dtype=torch.float64,
+                              robot=cfg)
+    assert res.trial_rmse.shape == (2, 1, 3)
+    for b in range(2):
+        one = apply_override(cfg, f"robot.payload={float(params['payload'][b])}")
+        one = apply_override(one, f"disturbance.scale={float(params['disturbance'][b])}")
+        rec, _ = run(one, "pd")
+        torch.testing.assert_close(res.trial_rmse[b, 0], rec.trial_rmse[0, 0], rtol=1e-9, atol=1e-12)
+    assert float((res.trial_rmse[0] - res.trial_rmse[1]).abs().max()) > 1e-4  # (the arms differ)
+
+
+def test_evaluate_cli_robot_runs_and_refuses_bad_input(tmp_path, capsys):
+    import json
+
+    logdir = tmp_path / "runs"
+    assert main(["evaluate", "--robot", THREE_LINK_URDF, "--model", "none", "--arms", "3", "--duration",
+                 "0.2", "--payload", "0", "0.5", "--logdir", str(logdir)]) == 0
+    (run_path,) = (logdir / "evaluate").iterdir()
+    summary = json.loads((run_path / "summary.json").read_text())
+    config = json.loads((run_path / "config.json").read_text())
+    assert summary["plants"] == 3 and len(summary["trial_quantiles"][0]) == 3  # three joints
+    assert config["population"]["payload_range"] == [0.0, 0.5] and config["robot"]["name"] == THREE_LINK_URDF
+    for argv, msg in ((["--robot", "nope", "--model", "none"], "unknown robot 'nope'"),
+                      (["--robot", THREE_LINK_URDF], "--robot needs --model"),
+                      (["--payload", "0", "1", "--model", "none"], "need --robot")):
+        capsys.readouterr()
+        assert main(["evaluate", "--arms", "2", "--duration", "0.1", "--logdir", str(logdir)] + argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert msg in err and "\n" not in err, err
+    assert len(list((logdir / "evaluate").iterdir())) == 1  # nothing written by a refused run

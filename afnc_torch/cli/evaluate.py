@@ -19,6 +19,7 @@ import sys
 
 from .. import jsonio
 from ._common import removing_on_failure, run_dir
+from .reproduce import add_robot_arguments
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,8 +30,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--arms", type=int, default=1024, help="plants evaluated at once (default 1024)")
-    p.add_argument("--model", default="models/two_link_inverse",
-                   help="exported model stem (default models/two_link_inverse); 'none' for no rules (PD)")
+    p.add_argument("--model", default=None,
+                   help="exported model stem (default models/two_link_inverse; with --robot it must be "
+                   "given: a model of that robot from afnc train-inverse --robot); 'none' for no rules (PD)")
     p.add_argument("--duration", type=float, default=10.0, help="seconds (default 10: ten trials)")
     p.add_argument("--dt", type=float, default=1e-3, help="control and integration step (default 1e-3)")
     p.add_argument("--seed", type=int, default=0, help="population draw (default 0)")
@@ -49,6 +51,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "matrix product for a scheduler slice)")
     p.add_argument("--compile", action="store_true",
                    help="compile the law kernel's per-column arithmetic (torch.compile)")
+    add_robot_arguments(p)
+    p.add_argument("--payload", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                   help="with --robot: the tip payload range, kg (default 0 to the robot's rated payload, "
+                   "the task families' range; the two-link arm's m_e and delta_e do not apply)")
+    p.add_argument("--disturbance", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                   help="with --robot: the factor range on the robot's tau_d (default 0 to 1.5)")
     p.add_argument("--logdir", default="runs", help="TensorBoard root (default runs)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
     p.set_defaults(func=run)
@@ -66,15 +74,37 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--arms, --duration, --dt and --from-trial must be positive")
     if args.threads < 1:
         raise ValueError("--threads must be >= 1")
+    robot = getattr(args, "robot", None)
+    if robot is None and (args.payload is not None or args.disturbance is not None):
+        raise ValueError("--payload and --disturbance need --robot (the two-link population is fixed)")
+    if robot is not None and args.model is None:
+        raise ValueError("--robot needs --model: a model of that robot (afnc train-inverse --robot) or "
+                         "'none'")
+    if args.model is None:
+        args.model = "models/two_link_inverse"
     torch.set_num_threads(args.threads)
+    rcfg, G_hat = _controller_settings(args)  # a bad robot name fails here, before any file is read
+    m = len(rcfg.trajectory.amplitude) if rcfg.robot.name is not None else 2
     if str(args.model).lower() == "none":
-        model, card = GFNN(6, 2, dtype=torch.float64), None
+        model, card = GFNN(3 * m, m, dtype=torch.float64), None
     else:
         model, card = load_model(args.model)
-    rcfg, G_hat = _controller_settings(args)
+    if (model.in_features, model.out_features) != (3 * m, m):
+        raise ValueError(f"--model {args.model}: a G-FNN with {model.in_features} inputs and "
+                         f"{model.out_features} outputs, the arm needs {3 * m} and {m}")
     ctrl_cfg = dataclasses.replace(rcfg.afnc, learn=False, adapt=rcfg.afnc.adapt and not args.no_adapt)
-    pop = PopulationConfig(arms=args.arms, seed=args.seed)
-    config = {"model": str(args.model), "population": dataclasses.asdict(pop),
+    if rcfg.robot.name is None:
+        pop = PopulationConfig(arms=args.arms, seed=args.seed)
+    else:
+        from ..evaluate import RobotPopulationConfig
+        from ..experiment import RATED_PAYLOAD
+
+        pop = RobotPopulationConfig(
+            arms=args.arms, seed=args.seed,
+            payload_range=tuple(args.payload or (0.0, RATED_PAYLOAD.get(rcfg.robot.name, 0.0))),
+            disturbance_range=tuple(args.disturbance or (0.0, 1.5)))
+    config = {"model": str(args.model), "robot": dataclasses.asdict(rcfg.robot),
+              "population": dataclasses.asdict(pop),
               "controller": dataclasses.asdict(ctrl_cfg), "gains": dataclasses.asdict(rcfg.gains),
               "duration": args.duration, "dt": args.dt, "dtype": args.dtype, "group": args.group,
               "threads": torch.get_num_threads(), "compile": args.compile, "G_hat": G_hat.tolist(),
@@ -89,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
             duration=args.duration, dt=args.dt,
             dtype=getattr(torch, args.dtype), group=args.group, compile=args.compile,
             callback=lambda d, t: bar.update(d - bar.n),
+            robot=None if rcfg.robot.name is None else rcfg,
         )
         bar.close()
         summary = summarize(result, threshold=args.threshold, from_trial=args.from_trial)
@@ -114,7 +145,9 @@ def _controller_settings(args):
     from ..experiment import build
     from .reproduce import load_config
 
-    ns = argparse.Namespace(config=args.config, set=args.set, duration=None, dt=None, seed=None)
+    ns = argparse.Namespace(config=args.config, set=args.set, duration=None, dt=None, seed=None,
+                            robot=getattr(args, "robot", None), base=getattr(args, "base", None),
+                            tip=getattr(args, "tip", None), plant=getattr(args, "plant", None))
     rcfg = load_config(ns)
     _, _, ctrl = build(rcfg, "pd")  # the same G_hat as afnc reproduce's controller
     return rcfg, ctrl.G_hat
