@@ -59,6 +59,9 @@ __all__ = [
     "ellipse_data",
     "finetune",
     "train_inverse",
+    "robot_excitation_chunks",
+    "robot_path_data",
+    "robot_gfnn_config",
     "default_gfnn_config",
 ]
 
@@ -527,6 +530,76 @@ def ellipse_data(
     return torch.cat([q, qd, qdd], -1), arm.inverse_dynamics(q, qd, qdd, tau_d)
 
 
+def robot_excitation_chunks(
+    robot, cfg: ExcitationConfig, *, dtype: torch.dtype = torch.float64, device=None
+) -> Iterator[tuple[Tensor, Tensor]]:
+    """Inverse-model pairs of a robot (``afnc train-inverse --robot``), chunk by chunk, without a closed
+    loop: each of ``cfg.arms`` arms follows a path of the robot's task family (``tasks.robot_family``:
+    q_j = pose_j + f_a,j A_j sin(2 pi f t + phase_j), f_a,j ~ U[``cfg.task_amplitude``] per arm and
+    joint, f ~ U[0.5, 1.5] Hz per arm) plus a random sum of ``cfg.num_sines`` sines per joint within
+    ``cfg.task_perturbation`` times the path's peaks (1.2 A, 1.2 A w_max, 1.2 A w_max^2 at 1.5 Hz;
+    frequencies U[f_min, f_max]); the torque is the nominal (URDF) arm's inverse dynamics there
+    (SerialArm's RNEA, batched; no payload, no disturbance: the pairs are exactly a function of z_bar).
+    ``cfg``'s q_max, qd_max, qdd_max, kp, kd, feedforward, disturbance are not used.
+
+    Args:
+        robot: a robot config (``experiment.robot_config``).
+        cfg: arms, duration, dt, record_every, chunk_steps, arm_chunk, task_amplitude,
+            task_perturbation, num_sines, f_min, f_max, seed.
+    Yields:
+        (x, tau): x (n, 3m) = [q, q', q''], tau (n, m) N m, arm-major within a chunk; ``cfg.num_chunks``
+        chunks, ``cfg.num_samples`` pairs in all.
+    """
+    from .experiment import _load_arm, _pose
+    from .trajectories import SumOfSines
+
+    if robot.robot.name is None:
+        raise ValueError("robot_excitation_chunks needs a robot config (experiment.robot_config)")
+    arm = _load_arm(robot)
+    m = arm.dof
+    amp = torch.tensor([float(a) for a in robot.trajectory.amplitude], dtype=torch.float64)
+    m_phase = robot.robot.phase
+    if m_phase is None:
+        m_phase = [(j % 2) * math.pi / 2 for j in range(m)]
+    g = torch.Generator().manual_seed(cfg.seed)
+    B = cfg.arms
+    lo_a, hi_a = cfg.task_amplitude
+    factor = lo_a + (hi_a - lo_a) * torch.rand(B, 1, m, generator=g, dtype=torch.float64)
+    freq = 0.5 + torch.rand(B, 1, 1, generator=g, dtype=torch.float64)
+    base = SumOfSines(amp * factor, freq.expand(B, 1, m), torch.tensor(m_phase, dtype=torch.float64)
+                      .expand(B, 1, m), torch.tensor(_pose(robot), dtype=torch.float64).expand(B, m),
+                      dtype=dtype, device=device)
+    w = 2 * math.pi * 1.5
+    peak = 1.2 * amp * cfg.task_perturbation
+    pert = SumOfSines.random(B, m, terms=cfg.num_sines, position=peak.tolist(), velocity=(peak * w).tolist(),
+                             acceleration=(peak * w * w).tolist(), frequency=(cfg.f_min, cfg.f_max),
+                             generator=g, dtype=dtype).to(device)
+    every = cfg.record_every
+    total = cfg.num_steps // every  # samples per arm
+    per_chunk = cfg.chunk_steps // every
+    for k in range(0, total, per_chunk):
+        t = (k + torch.arange(min(per_chunk, total - k), dtype=dtype, device=device)) * (every * cfg.dt)
+        for lo, hi in cfg.arm_groups():
+            parts = []
+            for sig in (base, pert):
+                sub = SumOfSines(sig.amplitude[lo:hi], sig.frequency[lo:hi], sig.phase[lo:hi],
+                                 sig.offset[lo:hi], dtype=dtype, device=device)
+                parts.append(sub(t.unsqueeze(-1)))  # each (T, b, m)
+            q, qd, qdd = (a.add(b).transpose(0, 1).reshape(-1, m) for a, b in zip(*parts))
+            yield torch.cat([q, qd, qdd], -1), arm.inverse_dynamics(q, qd, qdd)
+
+
+def robot_path_data(robot, *, dtype: torch.dtype = torch.float64, device=None) -> tuple[Tensor, Tensor]:
+    """One period of a robot's nominal path (its config's trajectory, 1 ms steps) as inverse-model data:
+    z_bar_d (n, 3m) and the nominal arm's torque (n, m) there (no payload, no disturbance)."""
+    from .experiment import _load_arm, _trajectory
+
+    period = 1.0 / float(robot.trajectory.frequency)
+    t = torch.arange(int(round(period / 1e-3)), dtype=dtype, device=device) * 1e-3
+    q, qd, qdd = (x.to(dtype) for x in _trajectory(robot).to(device=device)(t))
+    return torch.cat([q, qd, qdd], -1), _load_arm(robot).inverse_dynamics(q, qd, qdd)
+
+
 # ---------------------------------------------------------------------------------------------- least squares
 class ChunkedLeastSquares:
     """Least squares over data that arrive in chunks, in bounded memory (a running QR factor).
@@ -811,21 +884,52 @@ class TrainResult:
     finetune_history: dict[str, Any] | None
 
 
-def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None = None) -> TrainResult:
+def robot_gfnn_config(config: TrainConfig, robot) -> GFNNConfig:
+    """The G-FNN parameters of :func:`train_inverse` on a robot: ``config.gfnn_config()`` with the input
+    range of the AFNC on that config (``experiment._input_range``: pose +- 1.2 A, +- 1.2 A w,
+    +- 1.2 A w^2) and e_max, e_min times the robot config's threshold factor (its ``afnc.gfnn.e_max`` /
+    the default's: |tau_bar| / |tau_bar| of the two-link arm)."""
+    from .experiment import DEFAULT_GFNN, _input_range
+
+    gcfg = config.gfnn_config()
+    ratio = float(robot.afnc.gfnn["e_max"]) / DEFAULT_GFNN["e_max"]
+    return dataclasses.replace(gcfg, input_range=tuple(tuple(v) for v in _input_range(robot)),
+                               e_max=gcfg.e_max * ratio, e_min=gcfg.e_min * ratio)
+
+
+def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None = None,
+                  robot=None) -> TrainResult:
     """The offline pipeline: simulate, learn the structure, least squares over all data, evaluate,
-    optionally fine-tune by gradient descent (see the module docstring)."""
+    optionally fine-tune by gradient descent (see the module docstring).
+
+    ``robot``: None (the two-link arm), or a robot config (``experiment.robot_config``): the data are
+    :func:`robot_excitation_chunks` (the robot's family paths, the nominal arm's exact torque), the
+    network has 3m inputs and m outputs, its input range is the AFNC's for that config (the path's
+    pose +- 1.2 A, ...) and its error thresholds e_max, e_min are scaled by the robot config's factor
+    (its ``afnc.gfnn.e_max`` / the default's); the metrics' "ellipse" entries are one period of the
+    robot's nominal path (:func:`robot_path_data`)."""
     dtype = config.torch_dtype
     exc, held = config.excitation, config.heldout
     gcfg = config.gfnn_config()
     timings = {}
+    if robot is not None:
+        if plant is not None:
+            raise ValueError("train_inverse takes plant or robot, not both")
+        gcfg = robot_gfnn_config(config, robot)
+
+    def source(cfg):
+        if robot is not None:
+            return robot_excitation_chunks(robot, cfg, dtype=dtype)
+        return excitation_chunks(cfg, plant=plant, dtype=dtype)
 
     def chunks(cfg=exc, name=None):
         """A fresh pass over the simulated data; with ``name``, reported as callback("data", pairs done,
         pairs in all, {"pass": name}) after every chunk (0 before the first)."""
-        it = excitation_chunks(cfg, plant=plant, dtype=dtype)
+        it = source(cfg)
         return it if callback is None or name is None else _reporting(it, cfg.num_samples, name, callback)
 
-    model = GFNN(6, 2, normalize=config.normalize, dtype=dtype)
+    m = 2 if robot is None else len(robot.trajectory.amplitude)
+    model = GFNN(3 * m, m, normalize=config.normalize, dtype=dtype)
     t0 = time.perf_counter()
     learner, structure = learn_structure(model, gcfg, chunks(name="structure sample"),
                                          config.structure_samples, exc.num_samples, seed=exc.seed,
@@ -835,8 +939,9 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
     t0 = time.perf_counter()
     ls = fit_consequents(model, chunks(name="least squares"), mode=config.lstsq, ridge=config.ridge)
     timings["least_squares_s"] = time.perf_counter() - t0
-    held_data = list(excitation_chunks(held, plant=None, dtype=dtype))
-    ellipse = ellipse_data(disturbance=exc.disturbance, dtype=dtype)
+    held_data = list(source(held) if robot is not None else excitation_chunks(held, plant=None, dtype=dtype))
+    ellipse = (robot_path_data(robot, dtype=dtype) if robot is not None
+               else ellipse_data(disturbance=exc.disturbance, dtype=dtype))
     metrics: dict[str, Any] = {
         "rules": model.num_rules,
         "train_samples": ls["rows"],
@@ -852,7 +957,7 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
         from .refinement import RefineConfig, refine
 
         rcfg = RefineConfig(**config.refine)
-        val_data = list(excitation_chunks(config.validation, plant=plant, dtype=dtype))  # small: kept
+        val_data = list(source(config.validation))  # small: kept
         t0 = time.perf_counter()
 
         def report(epoch, info):

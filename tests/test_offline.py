@@ -454,3 +454,71 @@ def test_the_shipped_model_meets_its_card_and_the_two_percent_target():
         torch.testing.assert_close(torch.tensor(pct, dtype=torch.float64),
                                    torch.tensor(ex[f"{key}_percent"], dtype=torch.float64), rtol=1e-9, atol=0)
         assert max(pct) <= 2.0, (key, pct)
+
+
+THREE_LINK_URDF = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "models" / "robots"
+                      / "three_link.urdf")
+SMALL_ROBOT_TRAINING = {
+    "excitation": {"arms": 8, "duration": 1.0, "task_arms": 1.0, "task_amplitude": [0.6, 1.2], "seed": 0},
+    "heldout": {"arms": 4, "duration": 1.0, "task_arms": 1.0, "task_amplitude": [0.6, 1.2], "seed": 12345},
+    "validation": {"arms": 2, "duration": 1.0, "task_arms": 1.0, "task_amplitude": [0.6, 1.2], "seed": 777},
+    "refine": {"epochs": 1, "lr": 1e-3, "batch_size": 1024, "patience": 10, "ridge": 1e-6},
+    "finetune": None, "structure_samples": 300}
+
+
+def test_robot_excitation_pairs_obey_the_forward_dynamics():
+    """robot_excitation_chunks: x = [q, q', q''] (3m) and tau (m) of the nominal arm, arm-major, as many
+    pairs as the config says; q'' is the forward dynamics (SerialArm.acceleration, an independent
+    computation: M(q)^-1 (tau - h)) at the torque, and the path stays within the family's reach
+    (pose +- 1.2 A (1 + task_perturbation))."""
+    from afnc_torch.experiment import _load_arm, _pose, robot_config
+    from afnc_torch.offline import ExcitationConfig, robot_excitation_chunks
+
+    robot = robot_config(THREE_LINK_URDF)
+    cfg = ExcitationConfig(arms=3, duration=0.5, chunk_steps=200, arm_chunk=2, task_amplitude=(0.6, 1.2))
+    chunks = list(robot_excitation_chunks(robot, cfg))
+    assert len(chunks) == cfg.num_chunks and sum(x.shape[0] for x, _ in chunks) == cfg.num_samples
+    x, tau = (torch.cat(c) for c in zip(*chunks))
+    assert x.shape[1] == 9 and tau.shape[1] == 3
+    arm = _load_arm(robot)
+    qdd = arm.acceleration(x[:, :3], x[:, 3:6], tau)
+    torch.testing.assert_close(qdd, x[:, 6:], rtol=1e-9, atol=1e-8)
+    reach = 1.2 * torch.tensor(robot.trajectory.amplitude, dtype=torch.float64) * (1 + cfg.task_perturbation)
+    assert bool(((x[:, :3] - torch.tensor(_pose(robot))).abs() <= reach + 1e-12).all())
+    assert float(x[:, :3].std(0).min()) > 0.01  # (it moves every joint)
+
+
+def test_train_inverse_cli_robot_writes_a_model_of_the_arm(tmp_path, capsys):
+    """afnc train-inverse --robot (a small excitation): a G-FNN with 3m inputs and m outputs, the card's
+    input names per joint, its held-out metrics those of the exported model on fresh held-out pairs, and
+    bad input refused with one line before anything is written."""
+    import json
+
+    from afnc_torch.checkpoints import load_model
+    from afnc_torch.cli import main
+    from afnc_torch.experiment import robot_config
+    from afnc_torch.offline import TrainConfig, robot_excitation_chunks, torque_rmse
+
+    conf = tmp_path / "train.json"
+    conf.write_text(json.dumps(SMALL_ROBOT_TRAINING))
+    out = tmp_path / "tl"
+    assert main(["train-inverse", "--robot", THREE_LINK_URDF, "--config", str(conf), "--out", str(out),
+                 "--logdir", str(tmp_path / "runs")]) == 0
+    model, card = load_model(str(out))
+    assert (model.in_features, model.out_features) == (9, 3) and model.num_rules >= 1
+    assert card["data"]["inputs"] == ["q1", "q2", "q3", "qd1", "qd2", "qd3", "qdd1", "qdd2", "qdd3"]
+    assert card["data"]["outputs"] == ["tau1", "tau2", "tau3"] and "--robot" in card["reproduce"]
+    held_cfg = TrainConfig(**SMALL_ROBOT_TRAINING).heldout
+    held = list(robot_excitation_chunks(robot_config(THREE_LINK_URDF), held_cfg))
+    got = torque_rmse(model.double(), held)
+    want = card["metrics"]["refine"]["heldout_rmse"]
+    assert got == pytest.approx(want, rel=1e-6)
+    for argv, msg in ((["--robot", "nope"], "unknown robot 'nope'"),
+                      (["--robot", THREE_LINK_URDF, "--plant", "mujoco"], "takes no --plant"),
+                      (["--tip", "link3"], "need --robot")):
+        capsys.readouterr()
+        assert main(["train-inverse", "--config", str(conf), "--out", str(tmp_path / "bad"),
+                     "--logdir", str(tmp_path / "runs2")] + argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert msg in err and "\n" not in err, err
+    assert not (tmp_path / "runs2").exists() and not (tmp_path / "bad.json").exists()

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from .. import jsonio
 from ._common import read_json, removing_on_failure, run_dir
+from .reproduce import add_robot_arguments
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -30,8 +31,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--arms", type=int, default=None, help="arms simulated at once (default 512)")
     p.add_argument("--duration", type=float, default=None, help="seconds simulated per arm (default 4)")
     p.add_argument("--logdir", default="runs", help="TensorBoard root (default runs)")
-    p.add_argument("--out", default="models/two_link_inverse",
-                   help="export stem: writes OUT.safetensors and OUT.json (default models/two_link_inverse)")
+    p.add_argument("--out", default=None,
+                   help="export stem: writes OUT.safetensors and OUT.json (default models/two_link_inverse; "
+                   "with --robot, models/ROBOT_inverse)")
     p.add_argument("--checkpoint", default=None,
                    help="resume file to write (default RUN_DIR/checkpoint.pt)")
     p.add_argument("--config", default=None,
@@ -68,6 +70,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true",
                    help="replace an existing export at OUT (default: refuse, before any work)")
     p.add_argument("--tag", default="", help="suffix of the run directory name")
+    add_robot_arguments(p)  # (--plant is refused: the data are the nominal arm's inverse dynamics)
     p.set_defaults(func=run)
 
 
@@ -171,13 +174,16 @@ def run(args: argparse.Namespace) -> int:
     from ..checkpoints import export_model, save_checkpoint
     from ..offline import train_inverse
 
+    robot = _robot(args)
+    if args.out is None:
+        args.out = "models/two_link_inverse" if robot is None else f"models/{_robot_stem(robot)}_inverse"
     cfg = build_config(args)
     _refuse_overwrite(args)
     _fixed_mmap_threshold()
     run_path = run_dir(args.logdir, "train_inverse", args.tag)
     with removing_on_failure(run_path):
         st, card_path, ckpt, m = _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model,
-                                        tqdm)
+                                        tqdm, robot)
     ls = m["least_squares"]
     print(f"rules {m['rules']}, {m['train_samples']} training pairs")
     print(f"{'model':<16}{'train RMSE (Nm)':>20}{'held-out RMSE':>20}{'ellipse RMSE':>20}")
@@ -199,7 +205,51 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model, tqdm):
+def _robot(args):
+    """The robot config of --robot (``experiment.robot_config``), or None (the two-link arm)."""
+    if getattr(args, "robot", None) is None:
+        if args.base or args.tip or args.plant:
+            raise ValueError("--base, --tip and --plant need --robot")
+        return None
+    if args.plant not in (None, "torch"):
+        raise ValueError("train-inverse --robot takes no --plant: the data are the nominal (URDF) arm's "
+                         "inverse dynamics")
+    from ..experiment import robot_config
+
+    return robot_config(args.robot, args.base, args.tip)
+
+
+def _robot_stem(robot) -> str:
+    return Path(robot.robot.name).stem if robot.robot.name.endswith(".urdf") else robot.robot.name
+
+
+def _robot_data_description(cfg, robot) -> dict:
+    exc = cfg.excitation
+    m = len(robot.trajectory.amplitude)
+    names = [f"{k}{j + 1}" for k in ("q", "qd", "qdd") for j in range(m)]
+    return {
+        "plant": f"SerialArm {robot.robot.name} (base {robot.robot.base}, tip {robot.robot.tip}), the "
+                 "nominal URDF arm: no payload, no disturbance",
+        "robot": dataclasses.asdict(robot.robot),
+        "inputs": names,
+        "outputs": [f"tau{j + 1}" for j in range(m)],
+        "units": {"inputs": ["rad"] * m + ["rad/s"] * m + ["rad/s^2"] * m, "outputs": "N m"},
+        "excitation": "the robot's family paths (amplitudes x U[task_amplitude] per joint, 0.5-1.5 Hz) plus "
+                      "random sines within task_perturbation of the path's peaks; the torque is the "
+                      "nominal arm's inverse dynamics there (offline.robot_excitation_chunks)",
+        "path": {"pose": robot.robot.nominal_pose, "amplitude": robot.trajectory.amplitude,
+                 "frequency": robot.trajectory.frequency},
+        "task_amplitude": list(exc.task_amplitude),
+        "task_perturbation": exc.task_perturbation,
+        "arms": exc.arms,
+        "seconds_per_arm": exc.duration,
+        "samples": exc.num_samples,
+        "heldout": {"arms": cfg.heldout.arms, "seconds_per_arm": cfg.heldout.duration,
+                    "seed": cfg.heldout.seed},
+    }
+
+
+def _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model, tqdm, robot=None):
     """Train, log, save and export into ``run_path``; (weights path, card path, checkpoint, metrics)."""
     jsonio.write_json(run_path / "config.json", dataclasses.asdict(cfg))
     from torch.utils.tensorboard import SummaryWriter
@@ -241,7 +291,8 @@ def _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model, tq
             writer.add_scalar("finetune/loss", info["loss"], done)
 
     try:
-        result = train_inverse(cfg, callback=callback)
+        result = (train_inverse(cfg, callback=callback) if robot is None
+                  else train_inverse(cfg, callback=callback, robot=robot))
     except BaseException:  # refused (too few pairs) or interrupted: leave no half-written run behind
         for b in bars.values():
             b.close()
@@ -265,14 +316,24 @@ def _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model, tq
     snaps = StructureSnapshots(step_scale=1.0)
     snaps.watch(result.model)  # the trained network's W, centres and widths (histograms network/*)
     snaps.write(writer)
-    _figures(writer, result)
+    if robot is None:
+        _figures(writer, result)
     writer.close()
     ckpt = Path(args.checkpoint) if args.checkpoint else run_path / "checkpoint.pt"
     save_checkpoint(ckpt, result.model, result.learner, meta={"train_config": dataclasses.asdict(cfg),
                                                              "metrics": m})
-    card = {"config": dataclasses.asdict(cfg), "data": _data_description(cfg), "metrics": m}
-    extra = {"gfnn_config": dataclasses.asdict(cfg.gfnn_config()),
-             "reproduce": f"afnc train-inverse --config {args.out}.json --out {args.out}"}
+    if robot is None:
+        card = {"config": dataclasses.asdict(cfg), "data": _data_description(cfg), "metrics": m}
+        extra = {"gfnn_config": dataclasses.asdict(cfg.gfnn_config()),
+                 "reproduce": f"afnc train-inverse --config {args.out}.json --out {args.out}"}
+    else:
+        links = "".join(f" --{k} {v}" for k, v in (("base", args.base), ("tip", args.tip)) if v)
+        card = {"config": dataclasses.asdict(cfg), "data": _robot_data_description(cfg, robot), "metrics": m}
+        from ..offline import robot_gfnn_config
+
+        extra = {"gfnn_config": dataclasses.asdict(robot_gfnn_config(cfg, robot)),
+                 "reproduce": f"afnc train-inverse --robot {args.robot}{links} --config {args.out}.json "
+                              f"--out {args.out}"}
     st, card_path = export_model(args.out, result.model, **card, extra=extra)
     if args.export_finetuned and result.finetuned is not None:
         export_model(str(args.out) + "_gd", result.finetuned, **card, extra=extra)
