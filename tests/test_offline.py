@@ -486,6 +486,14 @@ def test_robot_excitation_pairs_obey_the_forward_dynamics():
     reach = 1.2 * torch.tensor(robot.trajectory.amplitude, dtype=torch.float64) * (1 + cfg.task_perturbation)
     assert bool(((x[:, :3] - torch.tensor(_pose(robot))).abs() <= reach + 1e-12).all())
     assert float(x[:, :3].std(0).min()) > 0.01  # (it moves every joint)
+    # q' and q'' are q's time derivatives: central differences along arm 0's samples (10 ms apart; one
+    # chunk of 20 samples), to the differences' truncation error
+    a0 = chunks[0][0][:20]
+    h = cfg.record_every * cfg.dt
+    fd1 = (a0[2:, :3] - a0[:-2, :3]) / (2 * h)
+    fd2 = (a0[2:, :3] - 2 * a0[1:-1, :3] + a0[:-2, :3]) / h ** 2
+    torch.testing.assert_close(fd1, a0[1:-1, 3:6], rtol=0, atol=0.01 * float(a0[:, 3:6].abs().max()))
+    torch.testing.assert_close(fd2, a0[1:-1, 6:], rtol=0, atol=0.01 * float(a0[:, 6:].abs().max()))
 
 
 def test_train_inverse_cli_robot_writes_a_model_of_the_arm(tmp_path, capsys):
