@@ -103,12 +103,13 @@ def run(args: argparse.Namespace) -> int:
             arms=args.arms, seed=args.seed,
             payload_range=tuple(args.payload or (0.0, RATED_PAYLOAD.get(rcfg.robot.name, 0.0))),
             disturbance_range=tuple(args.disturbance or (0.0, 1.5)))
-    config = {"model": str(args.model), "robot": dataclasses.asdict(rcfg.robot),
-              "population": dataclasses.asdict(pop),
+    config = {"model": str(args.model), "population": dataclasses.asdict(pop),
               "controller": dataclasses.asdict(ctrl_cfg), "gains": dataclasses.asdict(rcfg.gains),
               "duration": args.duration, "dt": args.dt, "dtype": args.dtype, "group": args.group,
               "threads": torch.get_num_threads(), "compile": args.compile, "G_hat": G_hat.tolist(),
               "threshold": args.threshold, "from_trial": args.from_trial, "adapt": not args.no_adapt}
+    if rcfg.robot.name is not None:  # (the two-link run's config.json stays as it was)
+        config["robot"] = dataclasses.asdict(rcfg.robot)
     run_path = run_dir(args.logdir, "evaluate", args.tag)
     with removing_on_failure(run_path):
         jsonio.write_json(run_path / "config.json", config)
