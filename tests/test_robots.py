@@ -268,3 +268,26 @@ def test_frozen_afnc_batch_m7_equals_each_arm_alone():
                        cfg.dt, initial_state=x0, float_path=False)
         assert float((both.state[:, b] - one.state[:, 0]).abs().max()) < 1e-12
     assert float((both.state[:, 0] - both.state[:, 2]).abs().max()) > 1e-6  # (the payloads differ)
+
+
+def test_warm_start_threshold_in_the_robots_units():
+    """--init on a robot: WARM_START's e_min (4 N m on the two-link arm) scaled by the robot config's
+    threshold factor (e_max / the default's), as robot_config scales the defaults; the two-link arm
+    keeps 4."""
+    import argparse
+
+    from afnc_torch.cli.reproduce import load_config
+    from afnc_torch.experiment import DEFAULT_GFNN
+
+    def cfg(robot):
+        return load_config(argparse.Namespace(config=None, robot=robot, base=None, tip=None, plant=None,
+                                              duration=None, dt=None, seed=None, init="m", preset=None,
+                                              sensing=None, set=[]))
+
+    base = robot_config(THREE_LINK)
+    ratio = base.afnc.gfnn["e_max"] / DEFAULT_GFNN["e_max"]
+    assert abs(ratio - 1) > 0.1
+    warm = cfg(THREE_LINK)
+    assert warm.afnc.gfnn["e_min"] == pytest.approx(4.0 * ratio, rel=1e-12)
+    assert warm.afnc.prior is None and warm.afnc.gfnn["e_max"] == base.afnc.gfnn["e_max"]
+    assert cfg(None).afnc.gfnn["e_min"] == 4.0

@@ -110,6 +110,11 @@ def load_config(args) -> ReproduceConfig:
     if getattr(args, "init", None) and not args.config:  # a config.json of a warm run already holds them
         for s in WARM_START:
             cfg = apply_override(cfg, s)
+        if cfg.robot.name is not None:  # WARM_START's e_min is in the two-link arm's N m: the robot's units
+            from ..experiment import DEFAULT_GFNN
+
+            ratio = float(cfg.afnc.gfnn["e_max"]) / DEFAULT_GFNN["e_max"]
+            cfg = apply_override(cfg, f"afnc.gfnn.e_min={float(cfg.afnc.gfnn['e_min']) * ratio!r}")
     preset = getattr(args, "preset", None)
     if preset is not None:
         for s in PRESETS[preset]:
