@@ -258,6 +258,7 @@ def test_evaluate_cli_robot_runs_and_refuses_bad_input(tmp_path, capsys):
     assert config["population"]["payload_range"] == [0.0, 0.5] and config["robot"]["name"] == THREE_LINK_URDF
     for argv, msg in ((["--robot", "nope", "--model", "none"], "unknown robot 'nope'"),
                       (["--robot", THREE_LINK_URDF], "--robot needs --model"),
+                      (["--robot", THREE_LINK_URDF, "--model", "none", "--plant", "mujoco"], "not supported"),
                       (["--payload", "0", "1", "--model", "none"], "need --robot")):
         capsys.readouterr()
         assert main(["evaluate", "--arms", "2", "--duration", "0.1", "--logdir", str(logdir)] + argv) == 2

@@ -84,6 +84,9 @@ def run(args: argparse.Namespace) -> int:
         args.model = "models/two_link_inverse"
     torch.set_num_threads(args.threads)
     rcfg, G_hat = _controller_settings(args)  # a bad robot name fails here, before any file is read
+    if rcfg.robot.engine != "torch":
+        raise ValueError("afnc evaluate --robot steps the arms with SerialArm (batched): --plant mujoco is "
+                         "not supported here")
     m = len(rcfg.trajectory.amplitude) if rcfg.robot.name is not None else 2
     if str(args.model).lower() == "none":
         model, card = GFNN(3 * m, m, dtype=torch.float64), None
