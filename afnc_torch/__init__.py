@@ -7,7 +7,7 @@ from ._version import __version__
 from .adaptive import AdaptiveLaw, adaptive_law_step, projected_step, projected_step_factored
 from .checkpoints import CheckpointError, export_model, load_checkpoint, load_model, resume, save_checkpoint
 from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
-from .evaluate import PopulationConfig, evaluate_population
+from .evaluate import PopulationConfig, RobotPopulationConfig, evaluate_population
 from .experiment import ReproduceConfig
 from .gfnn import GFNN, RuleTable
 from .learning import GFNNConfig, GFNNLearner, RuleChurnWarning, StepRecord
@@ -48,6 +48,7 @@ __all__ = [
     "RefineConfig",
     "RefineResult",
     "PopulationConfig",
+    "RobotPopulationConfig",
     "evaluate_population",
     "AdaptiveLaw",
     "adaptive_law_step",
