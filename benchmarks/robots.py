@@ -157,6 +157,8 @@ def speed(sizes, threads_list, repeats, min_time) -> tuple[list[dict], list[dict
         for i in range(loop_arms):
             pin_step(qs[i], vs[i], ts[i], dt)
 
+    eager_arm = SerialArm.from_name("panda")
+    eager_arm.tensor_codegen = False  # the kernels run eagerly (the path before the generated tensor code)
     rows = []
     mem = {}
     for threads in threads_list:
@@ -173,8 +175,11 @@ def speed(sizes, threads_list, repeats, min_time) -> tuple[list[dict], list[dict
                     def ours(x=x, u=u, tau_d=tau_d):
                         return arm.step(x, u, 0.0, dt, tau_d)
 
+                    def eager(x=x, u=u, tau_d=tau_d):
+                        return eager_arm.step(x, u, 0.0, dt, tau_d)
+
                     reps = max(2, repeats if batch <= 16384 else repeats // 3)
-                    t_ours, t_pin = best_of([ours, pin_loop], reps, min_time)
+                    t_ours, t_pin, t_eager = best_of([ours, pin_loop, eager], reps, min_time)
                 if batch == max(sizes):
                     grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0
                     mem[f"{str(dtype).removeprefix('torch.')}_threads{threads}"] = grown * 1024 / batch
@@ -185,12 +190,15 @@ def speed(sizes, threads_list, repeats, min_time) -> tuple[list[dict], list[dict
                     ours_ms=min(t_ours) * 1e3, ours_median_ms=statistics.median(t_ours) * 1e3,
                     ours_arm_steps_per_s=ours_rate, pin_loop_arm_steps_per_s=pin_rate,
                     pin_loop_median_arm_steps_per_s=loop_arms / statistics.median(t_pin),
-                    speedup=ours_rate / pin_rate, loadavg=os.getloadavg(),
+                    speedup=ours_rate / pin_rate, eager_ms=min(t_eager) * 1e3,
+                    eager_speedup=batch / min(t_eager) / pin_rate, loadavg=os.getloadavg(),
                 )  # fmt: skip
                 rows.append(row)
                 print(f"threads {threads} {row['dtype']:>8} B={batch:>6}  ours {row['ours_ms']:9.2f} ms/step "
                       f"({ours_rate:9.3g} arm-steps/s)  pin loop {pin_rate:9.3g} arm-steps/s  "
-                      f"x{row['speedup']:6.2f}  load {row['loadavg'][0]:.1f}", flush=True)  # fmt: skip
+                      f"x{row['speedup']:6.2f}  (eager kernels {row['eager_ms']:9.2f} ms, "
+                      f"x{row['eager_speedup']:6.2f})  "
+                      f"load {row['loadavg'][0]:.1f}", flush=True)  # fmt: skip
     one = one_arm(repeats, min_time)
     return rows, one, mem
 

@@ -199,13 +199,8 @@ class GeneratedDynamics:
                 f"{1e3 * self.seconds:.1f} ms to generate)")  # fmt: skip
 
 
-def generate_forward_dynamics(
-    model: _rbd.Model, viscous: Sequence[float] = (), coulomb: Sequence[float] = ()
-) -> GeneratedDynamics:
-    """Trace ``_rbd``'s forward dynamics of ``model`` (all its constants Python floats: one set of
-    parameters) with joint friction tau_f = viscous * qd + coulomb * sign(qd) (floats per joint, zeros
-    skipped) and compile it (see the module docstring)."""
-    t0 = time.perf_counter()
+def _trace(model: _rbd.Model, viscous: Sequence[float], coulomb: Sequence[float]):
+    """Trace the forward dynamics: (outputs (Syms or floats), prelude lines, revolute joints)."""
     m = model.m
     for k in range(m):
         if not (isinstance(model.mass[k], float) and all(isinstance(v, float) for v in model.first[k])):
@@ -236,6 +231,18 @@ def generate_forward_dynamics(
     bias = _rbd.rnea(model, kin, qd, None)
     rhs = [_rbd.sub(rk, bk) for rk, bk in zip(rr, bias)]
     out = [_rbd.force(x) for x in _rbd.cholesky_solve(_rbd.crba(model, kin), rhs)]
+    return out, prelude, revolute
+
+
+def generate_forward_dynamics(
+    model: _rbd.Model, viscous: Sequence[float] = (), coulomb: Sequence[float] = ()
+) -> GeneratedDynamics:
+    """Trace ``_rbd``'s forward dynamics of ``model`` (all its constants Python floats: one set of
+    parameters) with joint friction tau_f = viscous * qd + coulomb * sign(qd) (floats per joint, zeros
+    skipped) and compile it (see the module docstring)."""
+    t0 = time.perf_counter()
+    out, prelude, _ = _trace(model, viscous, coulomb)
+    m = model.m
     source = _emit(out, ["q", "qd", "r"], prelude)
     namespace = {"cos": math.cos, "sin": math.sin, "sqrt": math.sqrt}
     exec(compile(source, f"<SerialArm forward dynamics, {m} joints>", "exec"), namespace)
@@ -273,3 +280,147 @@ def rk4_floats(acc: Callable, m: int) -> Callable:
         ]
 
     return step
+
+
+class BatchedDynamics:
+    """A generated forward-dynamics function of one arm over (B,) tensor rows, writing into a reused
+    workspace (see :func:`generate_batched_forward_dynamics`).
+
+    Attributes: ``fn(q, v, r, c, s, work, out)`` (q, v, r: m (B,) rows; c, s: the cos / sin rows of the
+    revolute joints in ``revolute`` order, ``None`` elsewhere; ``work``: ``registers`` (B,) tensors;
+    ``out``: m (B,) rows, written), ``source``, ``operations`` (tensor operations per call),
+    ``registers``, ``seconds``.
+    """
+
+    def __init__(self, fn: Callable, source: str, operations: int, registers: int, seconds: float) -> None:
+        self.fn, self.source, self.operations = fn, source, operations
+        self.registers, self.seconds = registers, seconds
+
+    def __repr__(self) -> str:
+        return (f"BatchedDynamics({self.operations} tensor operations, {self.registers} registers, "
+                f"{1e3 * self.seconds:.1f} ms to generate)")  # fmt: skip
+
+
+def _batched_source(outputs: Sequence, m: int) -> tuple[str, int, int]:
+    """Source of ``def acc(q, v, r, c, s, W, out)`` computing ``outputs`` with out= tensor operations on a
+    workspace, registers reused by liveness; (source, operations, registers)."""
+    reachable: dict[int, Sym] = {}
+    uses: dict[int, int] = {}
+    stack = [o for o in outputs if isinstance(o, Sym)]
+    while stack:
+        s = stack.pop()
+        if s.index in reachable:
+            continue
+        reachable[s.index] = s
+        for a in s.args:
+            if isinstance(a, Sym):
+                uses[a.index] = uses.get(a.index, 0) + 1
+                stack.append(a)
+    out_of = {}
+    for k, o in enumerate(outputs):
+        if isinstance(o, Sym) and o.op != "in" and o.index not in out_of:
+            out_of[o.index] = k
+    # instructions: (dest Sym, kind, operands); a single-use product feeding + or - is fused into
+    # addcmul / add(alpha=)
+    fused: set[int] = set()
+    instrs = []
+    for index in sorted(reachable):
+        s = reachable[index]
+        if s.op == "in":
+            continue
+        args = list(s.args)
+        kind = s.op
+        if s.op in ("+", "-"):
+            for j in (1, 0) if s.op == "+" else (1,):
+                p = args[j]
+                other = args[1 - j]
+                if (isinstance(p, Sym) and p.op == "*" and uses.get(p.index) == 1 and p.index not in out_of
+                        and isinstance(other, Sym)):  # fmt: skip
+                    sign = 1.0 if s.op == "+" else -1.0
+                    a, b = p.args
+                    if isinstance(a, float):
+                        a, b = b, a
+                    if isinstance(b, float):
+                        kind, args = "add_alpha", [other, a, sign * b]
+                    else:
+                        kind, args = "addcmul", [other, a, b, sign]
+                    fused.add(p.index)
+                    break
+        instrs.append((s, kind, args))
+    instrs = [ins for ins in instrs if ins[0].index not in fused]
+    last: dict[int, int] = {}
+    for pos, (_, _, args) in enumerate(instrs):
+        for a in args:
+            if isinstance(a, Sym):
+                last[a.index] = pos
+    names: dict[int, str] = {}
+    for index, s in reachable.items():
+        if s.op == "in":
+            name = s.args[0]
+            names[index] = f"{name[0]}[{name[1:]}]"
+    free: list[int] = []
+    count = 0
+    lines = []
+
+    def arg(a) -> str:
+        return _literal(a) if isinstance(a, float) else names[a.index]
+
+    for pos, (s, kind, args) in enumerate(instrs):
+        if s.index in out_of:
+            dest = f"out[{out_of[s.index]}]"
+        else:
+            reg = free.pop() if free else count
+            count = max(count, reg + 1)
+            dest = f"w{reg}"
+        names[s.index] = dest
+        a = [arg(x) for x in args]
+        if kind == "*":
+            if isinstance(args[0], float):
+                a = a[::-1]
+            lines.append(f"mul({a[0]}, {a[1]}, out={dest})")
+        elif kind == "+":
+            if isinstance(args[0], float):
+                a = a[::-1]
+            lines.append(f"add({a[0]}, {a[1]}, out={dest})")
+        elif kind == "-":
+            if isinstance(args[0], float):  # c - x = -(x - c) exactly
+                lines.append(f"sub({a[1]}, {a[0]}, out={dest}).neg_()")
+            else:
+                lines.append(f"sub({a[0]}, {a[1]}, out={dest})")
+        elif kind == "add_alpha":
+            lines.append(f"add({a[0]}, {a[1]}, alpha={a[2]}, out={dest})")
+        elif kind == "addcmul":
+            lines.append(f"addcmul({a[0]}, {a[1]}, {a[2]}, value={a[3]}, out={dest})")
+        elif kind in ("neg", "rsqrt", "cos", "sin", "sign"):
+            lines.append(f"{kind}({a[0]}, out={dest})")
+        else:  # pragma: no cover - the tape holds only the operations above
+            raise TypeError(f"no batched form of the operation {kind!r}")
+        for x in args:
+            if isinstance(x, Sym) and last.get(x.index) == pos and names[x.index].startswith("w"):
+                free.append(int(names[x.index][1:]))
+    for k, o in enumerate(outputs):
+        if isinstance(o, float):
+            lines.append(f"out[{k}].fill_({_literal(o)})")
+        elif out_of.get(o.index) != k:
+            lines.append(f"out[{k}].copy_({names[o.index]})")
+    unpack = f"({', '.join(f'w{i}' for i in range(count))},) = W\n    " if count else ""
+    source = "def acc(q, v, r, c, s, W, out):\n    " + unpack + "\n    ".join(lines) + "\n    return out\n"
+    return source, len(lines), count
+
+
+def generate_batched_forward_dynamics(
+    model: _rbd.Model, viscous: Sequence[float] = (), coulomb: Sequence[float] = ()
+) -> BatchedDynamics:
+    """Trace ``_rbd``'s forward dynamics of ``model`` (one set of parameters, as
+    :func:`generate_forward_dynamics`) and emit it as straight-line tensor code: each recorded operation one
+    ``torch`` call with ``out=`` into a workspace register (a register reused once its value is dead),
+    a product used once fused into the following ``addcmul`` / ``add(alpha=)`` as the kernels do."""
+    t0 = time.perf_counter()
+    out, _, _ = _trace(model, viscous, coulomb)
+    source, operations, registers = _batched_source(out, model.m)
+    namespace = {
+        "mul": torch.mul, "add": torch.add, "sub": torch.sub, "addcmul": torch.addcmul, "neg": torch.neg,
+        "rsqrt": torch.rsqrt, "cos": torch.cos, "sin": torch.sin, "sign": torch.sign,
+    }  # fmt: skip
+    exec(compile(source, f"<SerialArm batched forward dynamics, {model.m} joints>", "exec"), namespace)
+    return BatchedDynamics(namespace["acc"], source, operations, registers, time.perf_counter() - t0)

@@ -139,6 +139,27 @@ class _Params:
         self.viscous = arm.friction_viscous.to(dtype=dtype, device=device)
         self.coulomb = arm.friction_coulomb.to(dtype=dtype, device=device)
         self.friction = bool((arm.friction_viscous != 0).any() or (arm.friction_coulomb != 0).any())
+        self.batched: _rbd_float.BatchedDynamics | None | bool = False  # built on first use
+        self.workspace: tuple[int, list[Tensor]] | None = None  # (B, registers), the latest batch size
+
+    def batched_dynamics(self) -> _rbd_float.BatchedDynamics | None:
+        """The generated straight-line tensor forward dynamics (None: per-arm parameters, not traceable)."""
+        if self.batched is False:
+            self.batched = None
+            if self.viscous.dim() == 1 and self.coulomb.dim() == 1:
+                try:
+                    self.batched = _rbd_float.generate_batched_forward_dynamics(
+                        self.model, self.viscous.double().tolist(), self.coulomb.double().tolist()
+                    )
+                except ValueError:
+                    pass
+        return self.batched
+
+    def work(self, like: Tensor, registers: int) -> list[Tensor]:
+        batch = like.shape[0]
+        if self.workspace is None or self.workspace[0] != batch:
+            self.workspace = (batch, [like.new_empty(batch) for _ in range(registers)])
+        return self.workspace[1]
 
 
 def _columns(x: Tensor) -> list[Tensor]:
@@ -511,6 +532,14 @@ class SerialArm(CompanionSystem):
     def _forward(self, p: _Params, q: Tensor, qd: Tensor, r: Tensor) -> Tensor:
         """q'' = M^-1 (r - C qd - g - tau_f) for r = tau - tau_d (no checks): RNEA at qdd = 0, CRBA and an
         elementwise Cholesky solve on (B,) terms."""
+        gen = p.batched_dynamics() if self.tensor_codegen else None
+        if gen is not None and not (q.requires_grad or qd.requires_grad or r.requires_grad):
+            rows = q.t().contiguous()
+            cos, sin = torch.cos(rows).unbind(0), torch.sin(rows).unbind(0)
+            out = torch.empty((self.m, q.shape[0]), dtype=q.dtype, device=q.device)
+            gen.fn(rows.unbind(0), _columns(qd), _columns(r), cos, sin, p.work(q, gen.registers),
+                   out.unbind(0))  # fmt: skip
+            return out.t().contiguous()
         fr = self._friction(p, qd)
         if fr is not None:
             r = r - fr
@@ -658,6 +687,13 @@ class SerialArm(CompanionSystem):
         k3 = deriv(state + h * k2, t + h)
         k4 = deriv(state + dt * k3, t + dt)
         return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    #: whether the batched forward dynamics (``acceleration``, ``F``, ``step``) runs as straight-line tensor
+    #: code generated from the ``_rbd`` kernels' trace (``_rbd_float.generate_batched_forward_dynamics``:
+    #: one ``out=`` operation per recorded term into a reused workspace, ~2.3x faster per call on a Panda at
+    #: B = 16,384) when the arm has one set of parameters and no input needs a gradient; False always runs
+    #: the kernels eagerly (the reference; per-arm payload or friction always does).
+    tensor_codegen: bool = True
 
     # ---- single-arm float path (generated code, or Pinocchio) -------------------------------------------
     #: which single-arm float path :meth:`float_functions` returns: ``"auto"`` (Pinocchio's ABA when
