@@ -9,8 +9,9 @@ max |ref| per state) of M(q), inverse dynamics (RNEA) and forward dynamics again
 model, off-chain joints locked at 0) and of M and inverse dynamics against MuJoCo (mj_fullM, mj_inverse;
 armature, damping and friction loss 0, constraints off). The same checks as tests/test_serial_*.py.
 
-Speed: one RK4 step of the Panda (tau and tau_d held) for B arms with ``SerialArm.step`` (eager torch,
-float32 and float64), beside a Pinocchio RK4 loop in the same process (``pin.aba`` per stage, one arm at a
+Speed: one RK4 step of the Panda (tau and tau_d held) for B arms with ``SerialArm.step`` (float32 and
+float64; the generated tensor code, and beside it the eager kernels on an arm with ``tensor_codegen =
+False``), beside a Pinocchio RK4 loop in the same process (``pin.aba`` per stage, one arm at a
 time, the loop over 256 arms: its arm-steps/s do not depend on B). Samples of ours and the loop alternate
 and the best sample is reported (the least disturbed by other load; the JSON keeps the medians and the load
 average). One-arm 1 kHz loop (also alone: ``--part one_arm``): the two float paths of

@@ -17,6 +17,14 @@ differently (tests/test_serial_float.py: both, the latter held to 1e-12).
 :func:`rk4_floats` advances one arm by classical RK4 over such an ``acc`` (the stage formulas of
 ``SerialArm.step`` and of the Pinocchio float path). ``SerialArm.float_functions`` caches the generated
 function per arm (cleared by ``set_parameters``, a state-dict load, or a move).
+
+:func:`generate_batched_forward_dynamics` emits the same trace as straight-line *tensor* code for B arms
+sharing one set of parameters: one ``torch`` operation with ``out=`` per recorded term (a single-use
+product fused into the ``addcmul`` / ``add(alpha=)`` that consumes it, as ``_rbd`` does), written into a
+workspace of (B,) registers reused by liveness (a register is freed after its value's last use, and the
+operation's result never shares a register with its operands), so a call allocates only its (m, B)
+result. ``SerialArm``'s batched forward dynamics uses it by default (``tensor_codegen``;
+tests/test_serial_codegen.py holds it to the eager kernels within 1e-12 relative in float64).
 """
 
 from __future__ import annotations
@@ -29,7 +37,10 @@ import torch
 
 from . import _rbd
 
-__all__ = ["Sym", "GeneratedDynamics", "generate_forward_dynamics", "rk4_floats"]
+__all__ = [
+    "Sym", "GeneratedDynamics", "generate_forward_dynamics", "rk4_floats", "BatchedDynamics",
+    "generate_batched_forward_dynamics",
+]  # fmt: skip
 
 
 class Sym:

@@ -29,9 +29,13 @@ named link, shared or one per arm, changed between steps with :meth:`SerialArm.s
 friction tau_f = viscous * q' + coulomb * sign(q') (off by default). Each computation runs in the dtype and
 on the device of its inputs (float32 or float64).
 
-``step`` runs RK4 (default) or any integrator of ``INTEGRATORS``, always on tensors (about 1,300 small
-kernels per stage: at B = 1 a step costs milliseconds, and with 2 threads on a loaded machine each op can
-wait for the second thread; 1 thread is faster, as ``simulate``'s default). For one arm in a 1 kHz loop,
+``step`` runs RK4 (default) or any integrator of ``INTEGRATORS``, always on tensors: with one set of
+parameters the forward dynamics runs as straight-line ``out=`` tensor code generated from the kernels'
+trace into a reused workspace (``SerialArm.tensor_codegen``, ``_rbd_float.generate_batched_forward_dynamics``;
+about 1,030 operations per stage on a Panda, 17x a Pinocchio RK4 loop at B = 16,384 float32), else the
+kernels eagerly (about 1,300 small kernels per stage). At B = 1 a step costs milliseconds, and with 2
+threads on a loaded machine each op can wait for the second thread; 1 thread is faster, as
+``simulate``'s default. For one arm in a 1 kHz loop,
 :meth:`SerialArm.float_functions` returns an RK4 step on Python floats, which ``simulate`` uses for one
 arm (``float_backend``): by default, when Pinocchio is installed (``afnc-torch[pinocchio]``), each stage
 delegated to Pinocchio's ABA (``pin.aba``) on a model built from this arm's own placements and inertias
