@@ -696,7 +696,9 @@ class SerialArm(CompanionSystem):
     #: code generated from the ``_rbd`` kernels' trace (``_rbd_float.generate_batched_forward_dynamics``:
     #: one ``out=`` operation per recorded term into a reused workspace, ~2.3x faster per call on a Panda at
     #: B = 16,384) when the arm has one set of parameters and no input needs a gradient; False always runs
-    #: the kernels eagerly (the reference; per-arm payload or friction always does).
+    #: the kernels eagerly (the reference; per-arm payload or friction always does). The workspace
+    #: belongs to the arm: one arm stepped from two Python threads at once would share it, so give each
+    #: thread its own arm (``copy.deepcopy``) or set this False there.
     tensor_codegen: bool = True
 
     # ---- single-arm float path (generated code, or Pinocchio) -------------------------------------------
