@@ -142,13 +142,15 @@ def _literal(x: float) -> str:
     return repr(float(x))
 
 
-def _emit(outputs: Sequence, inputs: Sequence[str], prelude: Sequence[str], max_depth: int = 40) -> str:
-    """Python source of ``def acc(q, qd, r)`` computing ``outputs`` (Syms or floats)."""
+def _reachable(outputs: Sequence, *, count_outputs: bool) -> tuple[dict[int, Sym], dict[int, int]]:
+    """The terms ``outputs`` depend on ({index: Sym}) and how often each is used as an argument (plus once
+    per output where ``count_outputs``)."""
     reachable: dict[int, Sym] = {}
     uses: dict[int, int] = {}
     stack = [o for o in outputs if isinstance(o, Sym)]
-    for o in stack:
-        uses[o.index] = uses.get(o.index, 0) + 1
+    if count_outputs:
+        for o in stack:
+            uses[o.index] = uses.get(o.index, 0) + 1
     while stack:
         s = stack.pop()
         if s.index in reachable:
@@ -158,6 +160,12 @@ def _emit(outputs: Sequence, inputs: Sequence[str], prelude: Sequence[str], max_
             if isinstance(a, Sym):
                 uses[a.index] = uses.get(a.index, 0) + 1
                 stack.append(a)
+    return reachable, uses
+
+
+def _emit(outputs: Sequence, inputs: Sequence[str], prelude: Sequence[str], max_depth: int = 40) -> str:
+    """Python source of ``def acc(q, qd, r)`` computing ``outputs`` (Syms or floats)."""
+    reachable, uses = _reachable(outputs, count_outputs=True)
     text: dict[int, tuple[str, int]] = {}  # index -> (expression or name, inline depth)
     lines = list(prelude)
     funcs = {"rsqrt": "1.0 / sqrt", "cos": "cos", "sin": "sin"}
@@ -315,18 +323,7 @@ class BatchedDynamics:
 def _batched_source(outputs: Sequence, m: int) -> tuple[str, int, int]:
     """Source of ``def acc(q, v, r, c, s, W, out)`` computing ``outputs`` with out= tensor operations on a
     workspace, registers reused by liveness; (source, operations, registers)."""
-    reachable: dict[int, Sym] = {}
-    uses: dict[int, int] = {}
-    stack = [o for o in outputs if isinstance(o, Sym)]
-    while stack:
-        s = stack.pop()
-        if s.index in reachable:
-            continue
-        reachable[s.index] = s
-        for a in s.args:
-            if isinstance(a, Sym):
-                uses[a.index] = uses.get(a.index, 0) + 1
-                stack.append(a)
+    reachable, uses = _reachable(outputs, count_outputs=False)
     out_of = {}
     for k, o in enumerate(outputs):
         if isinstance(o, Sym) and o.op != "in" and o.index not in out_of:
