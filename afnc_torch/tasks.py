@@ -490,6 +490,23 @@ def _sigint_ignored():
         signal.signal(signal.SIGINT, old)
 
 
+@contextlib.contextmanager
+def _headless_children():
+    """``MUJOCO_GL=disable`` (unless set) in the environment that processes spawned in this block copy:
+    the workers never render, and with MuJoCo installed, pytorch-kinematics' import would otherwise load
+    MuJoCo's GL backend, whose glfw probe runs a Python subprocess of the worker's that outlives a
+    terminated worker and prints a BrokenPipeError traceback of its own. This process's environment is
+    restored on leaving."""
+    if "MUJOCO_GL" in os.environ:
+        yield
+        return
+    os.environ["MUJOCO_GL"] = "disable"
+    try:
+        yield
+    finally:
+        os.environ.pop("MUJOCO_GL", None)
+
+
 def run_tasks(config, tasks: Sequence[Task], *, init=None, controller: str | None = None,
               map: Callable[[Callable, Iterable], Iterable] | None = None, workers: int | None = None,
               callback: Callable[[dict], None] | None = None) -> list[dict[str, Any]]:
@@ -540,7 +557,7 @@ def run_tasks(config, tasks: Sequence[Task], *, init=None, controller: str | Non
             ctx = multiprocessing.get_context("spawn")
             pool = cf.ProcessPoolExecutor(max_workers=w, mp_context=ctx, initializer=_worker_init)
             try:
-                with _sigint_ignored():  # (the workers start at the submits)
+                with _sigint_ignored(), _headless_children():  # (the workers start at the submits)
                     futures = [pool.submit(_run_packed, x) for x in items]
                 collect(f.result() for f in cf.as_completed(futures))
             except BaseException:  # Ctrl-C or a task's error: end the workers now, not after every task

@@ -118,6 +118,47 @@ def test_workers_spawned_for_tasks_ignore_sigint():
         pool.shutdown()
 
 
+def test_workers_spawned_for_tasks_load_no_gl_backend(monkeypatch):
+    # With MuJoCo installed, importing pytorch-kinematics loads MuJoCo's GL backend, whose glfw probe is a
+    # Python subprocess that outlives a terminated worker and prints a BrokenPipeError traceback on a
+    # Ctrl-C (seen in CI): the workers are spawned with MUJOCO_GL=disable, this process's env restored.
+    import concurrent.futures as cf
+    import multiprocessing
+    import os
+
+    from afnc_torch.tasks import _headless_children
+
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    pool = cf.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        with _headless_children():
+            future = pool.submit(os.getenv, "MUJOCO_GL")  # (a builtin: nothing to import)
+        assert "MUJOCO_GL" not in os.environ  # restored here
+        assert future.result(timeout=120) == "disable"
+    finally:
+        pool.shutdown()
+    monkeypatch.setenv("MUJOCO_GL", "egl")  # a user's own choice is kept
+    with _headless_children():
+        assert os.environ["MUJOCO_GL"] == "egl"
+
+
+def test_the_cli_process_loads_no_gl_backend():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    env["PYTHONPATH"] = str(root)
+    code = ("import os, sys; from afnc_torch.cli import main; main(['robots']); "
+            "print(os.environ.get('MUJOCO_GL'), 'glfw' in sys.modules, file=sys.stderr)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=root,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stderr.strip().splitlines()[-1] == "disable False"
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not hasattr(__import__("os"), "killpg"), reason="process groups (POSIX)")
 def test_ctrl_c_of_a_tasks_run_with_workers_is_one_line(tmp_path):

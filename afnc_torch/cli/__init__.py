@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # module names (in this package) of the subcommands, in the order `afnc --help` lists them
@@ -45,6 +46,10 @@ def main(argv: list[str] | None = None) -> int:
     setting or file is one line ``afnc CMD: error: ...``; Ctrl-C is one line ``afnc CMD: interrupted``
     (a run directory being written is removed first, ``_common.removing_on_failure``).
     """
+    # The CLI never renders: with MuJoCo installed, pytorch-kinematics' import loads MuJoCo's GL backend,
+    # whose glfw probe runs a Python subprocess that a Ctrl-C (or a worker's end) turns into a traceback
+    # of its own on the terminal. A value the user set is kept.
+    os.environ.setdefault("MUJOCO_GL", "disable")
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     if extra:  # argparse would report them with the top-level usage: report them as the subcommand's
