@@ -4,20 +4,20 @@ The public API. Everything else in the package is an implementation detail.
 """
 
 from ._version import __version__
-from .adaptive import AdaptiveLaw, adaptive_law_step, projected_step, projected_step_factored
+from .adaptive.law import AdaptiveLaw, adaptive_law_step, projected_step, projected_step_factored
+from .adaptive.lyapunov import lyap
 from .checkpoints import CheckpointError, export_model, load_checkpoint, load_model, resume, save_checkpoint
-from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
-from .evaluate import PopulationConfig, RobotPopulationConfig, evaluate_population
-from .experiment import ReproduceConfig
-from .gfnn import GFNN, RuleTable
-from .learning import GFNNConfig, GFNNLearner, RuleChurnWarning, StepRecord
-from .lyapunov import lyap
-from .offline import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
+from .control.afnc import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
+from .learning.learner import GFNNConfig, GFNNLearner, RuleChurnWarning, StepRecord
+from .network.gfnn import GFNN, RuleTable
+from .offline.refinement import RefineConfig, RefineResult, refine
+from .offline.training import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
 from .plants import INTEGRATORS, CompanionSystem, SerialArm, TwoLinkArm
-from .refinement import RefineConfig, RefineResult, refine
 from .sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, sensing_preset
-from .simulate import SimulationRecord, StopSimulation, simulate
-from .tasks import Task, TaskFamily, draw_tasks, run_task, run_tasks, summarize_tasks
+from .sim.evaluate import PopulationConfig, RobotPopulationConfig, evaluate_population
+from .sim.experiment import ReproduceConfig
+from .sim.simulate import SimulationRecord, StopSimulation, simulate
+from .studies.tasks import Task, TaskFamily, draw_tasks, run_task, run_tasks, summarize_tasks
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 __all__ = [

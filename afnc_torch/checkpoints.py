@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from . import jsonio
-from .gfnn import GFNN
+from .network.gfnn import GFNN
 
 __all__ = [
     "FORMAT_VERSION",
@@ -244,7 +244,7 @@ def resume(path: str | os.PathLike, *, dtype: torch.dtype | None = None, device=
         raise CheckpointError(f"{path}: invalid model description {spec!r}: {exc}") from None
     learner = None
     if payload.get("learner") is not None:
-        from .learning import GFNNConfig, GFNNLearner
+        from .learning.learner import GFNNConfig, GFNNLearner
 
         cfg = payload.get("learner_config")
         if not isinstance(cfg, dict):

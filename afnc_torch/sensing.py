@@ -22,7 +22,7 @@ record's torque is the applied one, and so is what the controller's learner is g
 step adds kg to the plant's ``me`` (link 2 plus payload, the family's payload parameter) at exactly the
 given time (an integration step that straddles it is split there).
 
-Configs (sections of :class:`~afnc_torch.experiment.ReproduceConfig`): :class:`SensingConfig`,
+Configs (sections of :class:`~afnc_torch.sim.experiment.ReproduceConfig`): :class:`SensingConfig`,
 :class:`ActuationConfig`, :class:`EventsConfig`; presets :data:`SENSING_PRESETS` ("ideal": the true
 state, today's runs bit for bit; "realistic": 17-bit encoders, sigma_q 1e-4 rad, a velocity sensor with
 0.01 rad/s white noise, readings farther than 0.05 rad from the prediction rejected).

@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-from .adaptive import CASE_NAMES  # noqa: E402
+from .adaptive.law import CASE_NAMES  # noqa: E402
 
 __all__ = [
     "progress",
@@ -165,7 +165,7 @@ def figure_tracking(rec, every: int = 5):
 
 def figure_task_bands(summary: dict, others: dict | None = None):
     """``afnc tasks``: per-trial RMSE of the worse joint over a family of tasks (the median and the
-    q10-q90 band of :func:`~afnc_torch.tasks.summarize_tasks`' ``trial_rmse_worse_joint``, the max
+    q10-q90 band of :func:`~afnc_torch.studies.tasks.summarize_tasks`' ``trial_rmse_worse_joint``, the max
     dotted), log scale, with the claims' 0.05 and 0.01 rad lines. ``others``: more summaries by label
     (e.g. the exact-model row) drawn alike."""
     fig, ax = plt.subplots(figsize=(6.5, 3.6))
@@ -505,7 +505,7 @@ def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict, snapshots=None)
     """
     from torch.utils.tensorboard import SummaryWriter
 
-    from .experiment import input_range
+    from .sim.experiment import input_range
 
     out = Path(out)
     writer = SummaryWriter(log_dir=str(out))

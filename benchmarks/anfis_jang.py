@@ -18,7 +18,7 @@ samples train, its last 100 validate; every epoch is scored on the validation sa
 the lowest validation RMSE is kept (the test part is touched only to score it). Jang's own protocol (all
 500 training samples, 500 epochs, the last epoch) is reported beside it (``jang_protocol``).
 
-The data are ``afnc_torch.datasets.mackey_glass_delay()``: min-max scaled with training statistics, so an
+The data are ``afnc_torch.offline.mackey_glass_delay()``: min-max scaled with training statistics, so an
 RMSE here is the unscaled RMSE divided by the training target's range (about 0.88): Jang's checking RMSE
 0.0015 on unscaled data is about 0.0017 here.
 """
@@ -38,7 +38,7 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from afnc_torch import jsonio  # noqa: E402
-from afnc_torch.datasets import mackey_glass_delay  # noqa: E402
+from afnc_torch.offline.datasets import mackey_glass_delay  # noqa: E402
 
 torch.set_num_threads(1)
 F64 = torch.float64

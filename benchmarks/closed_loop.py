@@ -34,9 +34,16 @@ import torch
 
 from afnc_torch import jsonio
 from afnc_torch.checkpoints import load_model
-from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override, build, robot_config, run_models
 from afnc_torch.sensing import sensing_preset
-from afnc_torch.simulate import simulate
+from afnc_torch.sim.experiment import (
+    WARM_START,
+    ReproduceConfig,
+    apply_override,
+    build,
+    robot_config,
+    run_models,
+)
+from afnc_torch.sim.simulate import simulate
 
 
 def _plant_only(duration: float, dt: float) -> float:

@@ -41,9 +41,12 @@ def _load_package(name: str, root: Path):
 
 
 def _load_as(name: str, root: Path):
-    """:func:`_load_package`'s experiment and simulate modules."""
+    """:func:`_load_package`'s experiment and simulate modules (``sim/`` in the subpackage layout of issue
+    23, top-level modules before it: a checkout of either layout can be the baseline)."""
     _load_package(name, root)
-    return importlib.import_module(f"{name}.experiment"), importlib.import_module(f"{name}.simulate")
+    sub = "sim." if (root / "afnc_torch" / "sim" / "__init__.py").is_file() else ""
+    return (importlib.import_module(f"{name}.{sub}experiment"),
+            importlib.import_module(f"{name}.{sub}simulate"))
 
 
 def main(argv=None) -> int:
@@ -58,7 +61,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     from afnc_torch import jsonio
 
-    this = (importlib.import_module("afnc_torch.experiment"), importlib.import_module("afnc_torch.simulate"))
+    this = (importlib.import_module("afnc_torch.sim.experiment"),
+            importlib.import_module("afnc_torch.sim.simulate"))
     versions = {"baseline": _load_as("afnc_baseline", args.baseline.resolve()), "this": this}
     runs: dict[str, list[dict]] = {"baseline": [], "this": []}
     for i in range(args.pairs):

@@ -21,8 +21,8 @@ import time
 import torch
 
 from afnc_torch import jsonio
-from afnc_torch.experiment import ReproduceConfig, apply_override, build
-from afnc_torch.simulate import simulate
+from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
+from afnc_torch.sim.simulate import simulate
 
 
 def _skip_after(ctrl, name: str, calls: int = 20) -> None:

@@ -59,7 +59,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     from afnc_torch import jsonio
 
-    this = (importlib.import_module("afnc_torch.experiment"), importlib.import_module("afnc_torch.simulate"))
+    this = (importlib.import_module("afnc_torch.sim.experiment"),
+            importlib.import_module("afnc_torch.sim.simulate"))
     base = _load_as("afnc_baseline", args.baseline.resolve())
     ref, cpu_base = _run(*base, args.duration, args.tensor_path)
     got, cpu_this = _run(*this, args.duration, args.tensor_path)

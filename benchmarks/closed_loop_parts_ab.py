@@ -96,8 +96,8 @@ def main(argv=None) -> int:
     from afnc_torch import jsonio
 
     this_pkg = importlib.import_module("afnc_torch")
-    this = (this_pkg, importlib.import_module("afnc_torch.experiment"),
-            importlib.import_module("afnc_torch.simulate"))
+    this = (this_pkg, importlib.import_module("afnc_torch.sim.experiment"),
+            importlib.import_module("afnc_torch.sim.simulate"))
     base_exp, base_sim = _load_as("afnc_baseline", args.baseline.resolve())
     base = (sys.modules["afnc_baseline"], base_exp, base_sim)
     samples = _stream(this[1], this[2])

@@ -45,10 +45,15 @@ def main(argv=None) -> int:
     import torch
 
     from afnc_torch.checkpoints import load_model
-    from afnc_torch.control import AFNC, pd_gain_matrix
-    from afnc_torch.evaluate import PopulationConfig, evaluate_population, population_plant, sample_population
-    from afnc_torch.experiment import ReproduceConfig, _input_range, build
-    from afnc_torch.simulate import simulate
+    from afnc_torch.control.afnc import AFNC, pd_gain_matrix
+    from afnc_torch.sim.evaluate import (
+        PopulationConfig,
+        evaluate_population,
+        population_plant,
+        sample_population,
+    )
+    from afnc_torch.sim.experiment import ReproduceConfig, _input_range, build
+    from afnc_torch.sim.simulate import simulate
     from afnc_torch.trajectories import EllipseTrajectory
 
     if args.threads:

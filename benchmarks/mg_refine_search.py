@@ -40,8 +40,8 @@ import torch  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner  # noqa: E402
-from afnc_torch.datasets import mackey_glass_delay  # noqa: E402
-from afnc_torch.refinement import RefineConfig, refine  # noqa: E402
+from afnc_torch.offline.datasets import mackey_glass_delay  # noqa: E402
+from afnc_torch.offline.refinement import RefineConfig, refine  # noqa: E402
 
 torch.set_num_threads(1)
 F64 = torch.float64

@@ -87,7 +87,7 @@ elif mode == "edit":
             "tracked Adam (state remapped)" if tracked else "no optimiser tracked")
         res[label] = timeit(edit, n=500)
 elif mode == "law":
-    from afnc_torch.adaptive import AdaptiveLaw
+    from afnc_torch.adaptive.law import AdaptiveLaw
     a = net()
     law = AdaptiveLaw(a, kappa=100.0, PB=torch.ones(4, 2, dtype=F), margin=2.0)
     law.reset_bounds()

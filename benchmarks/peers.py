@@ -15,7 +15,7 @@ part scores them. Methods without settings (linear least squares, exTS and ANFIS
 the whole training part. The refined G-FNN is the validated model itself (400 samples, early stopping on
 the 100; settings by benchmarks/mg_refine_search.py, benchmarks/configs/mackey_glass.json).
 
-Data (afnc_torch.datasets):
+Data (afnc_torch.offline.datasets):
 * Mackey-Glass from the delay equation (RK4, h = 0.01), inputs x(t-18), x(t-12), x(t-6), x(t) -> x(t+6),
   t = 118..1117, first 500 train, last 500 test, min-max scaled with training statistics;
 * the plant of spec §4.1 from y(0) = y(1) = 0: 200 training samples from t = 1, 200 test samples after.
@@ -43,7 +43,7 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner, jsonio  # noqa: E402
-from afnc_torch.datasets import dsi_plant, mackey_glass_delay  # noqa: E402
+from afnc_torch.offline.datasets import dsi_plant, mackey_glass_delay  # noqa: E402
 
 torch.set_num_threads(1)
 F64 = torch.float64
@@ -198,7 +198,7 @@ def peers(ds, name, tuned=False):
 
 
 def _split(ds, n_val=100):
-    from afnc_torch.datasets import Dataset
+    from afnc_torch.offline.datasets import Dataset
 
     return Dataset(ds.x_train[:-n_val], ds.t_train[:-n_val], ds.x_train[-n_val:], ds.t_train[-n_val:])
 
@@ -209,7 +209,7 @@ def run_gfnn_refined(ds, n_val=100):
     import dataclasses
 
     from afnc_torch.cli.fit import split_config
-    from afnc_torch.refinement import RefineConfig, refine
+    from afnc_torch.offline.refinement import RefineConfig, refine
 
     split = _split(ds, n_val)
     cfg = jsonio.loads((Path(__file__).resolve().parent / "configs" / "mackey_glass.json").read_text())

@@ -3,7 +3,7 @@
     python benchmarks/sensing_targets.py ROW [ROW ...] [--n 64] [--seed 1] [--workers 1] [--out DIR]
 
 Each ROW runs one controller configuration on ``--n`` tasks of the default family (``afnc tasks``' draw of
-``--seed``) and writes ``DIR/ROW_seedS.json`` (the family summary of ``afnc_torch.tasks.summarize_tasks``
+``--seed``) and writes ``DIR/ROW_seedS.json`` (the family summary of ``afnc_torch.summarize_tasks``
 and one result per task) and prints one line. Rows (``_exact``: the exact-model controller, pd_exact_ff,
 under the same sensing, events and limits):
 
@@ -34,8 +34,8 @@ import time
 from pathlib import Path
 
 from afnc_torch import jsonio
-from afnc_torch.experiment import PRESETS, ReproduceConfig, apply_override
-from afnc_torch.tasks import TaskFamily, _run_packed, _worker_init, draw_tasks, summarize_tasks
+from afnc_torch.sim.experiment import PRESETS, ReproduceConfig, apply_override
+from afnc_torch.studies.tasks import TaskFamily, _run_packed, _worker_init, draw_tasks, summarize_tasks
 
 REALISTIC = ["sensing.counts_per_rev=131072", "sensing.q_noise=1e-4", "sensing.qd_noise=0.01",
              "sensing.max_jump=0.05"]
@@ -74,8 +74,8 @@ def config(sets: list[str]) -> ReproduceConfig:
 
 def torque_limits(cfg: ReproduceConfig, tasks, pool_map) -> list[list[float]]:
     """1.2 x the exact-model controller's peak |torque| per joint after trial 1, per task (same config)."""
-    from afnc_torch.experiment import run
-    from afnc_torch.tasks import task_config
+    from afnc_torch.sim.experiment import run
+    from afnc_torch.studies.tasks import task_config
 
     out = []
     for t in tasks:

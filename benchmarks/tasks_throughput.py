@@ -18,9 +18,9 @@ import os
 import sys
 import time
 
-from afnc_torch.experiment import ReproduceConfig
 from afnc_torch.jsonio import write_json
-from afnc_torch.tasks import TaskFamily, _worker_init, draw_tasks, run_tasks
+from afnc_torch.sim.experiment import ReproduceConfig
+from afnc_torch.studies.tasks import TaskFamily, _worker_init, draw_tasks, run_tasks
 
 
 def _strip(results):
@@ -58,7 +58,7 @@ def main(argv=None) -> int:
 
     from distributed import Client, LocalCluster
 
-    from afnc_torch.cluster import dask_map
+    from afnc_torch.studies.cluster import dask_map
 
     t0 = time.perf_counter()
     with LocalCluster(n_workers=a.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
@@ -88,7 +88,7 @@ def _worker_init_and_return(x):
     """Start-up of one worker: one torch thread, and a short closed loop, whose first run in a process
     costs seconds more than the next (measured: about 7 s then 2.5-2.9 s for the same 10-s task)."""
     _worker_init()
-    from afnc_torch.experiment import run
+    from afnc_torch.sim.experiment import run
 
     cfg = ReproduceConfig()
     cfg.duration = 0.5

@@ -31,8 +31,8 @@ import sys, time, json, resource, torch
 sys.path.insert(0, {root!r})
 torch.set_num_threads({threads})
 from afnc_torch.checkpoints import load_model
-from afnc_torch.offline import ExcitationConfig, excitation_chunks, fit_consequents
-from afnc_torch.refinement import refine
+from afnc_torch.offline.training import ExcitationConfig, excitation_chunks, fit_consequents
+from afnc_torch.offline.refinement import refine
 exc = ExcitationConfig(arms={arms}, duration={duration}, arm_chunk={arm_chunk})
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 t0 = time.perf_counter(); n = 0

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from afnc_torch.cli import main as afnc
 from afnc_torch.jsonio import write_json
-from afnc_torch.tune import rank_correlation
+from afnc_torch.studies.tune import rank_correlation
 
 
 def main(argv=None) -> int:

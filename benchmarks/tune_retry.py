@@ -1,6 +1,6 @@
 """A killed ``afnc tune`` worker: how long until its trial is retried, and Optuna's cost per trial.
 
-Worker A (a separate process running ``afnc_torch.tune.optimize_worker`` on an SQLite study) is killed
+Worker A (a separate process running ``afnc_torch.studies.tune.optimize_worker`` on an SQLite study) is killed
 with SIGKILL in the middle of a trial; worker B is then started on the same study. With the heartbeat
 (``--heartbeat`` s, grace period 4x), B marks A's trial FAIL once its last heartbeat is older than the
 grace period (checked when B starts a trial) and Optuna's retry callback queues the same settings, which B
@@ -23,9 +23,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from afnc_torch.experiment import ReproduceConfig
 from afnc_torch.jsonio import write_json
-from afnc_torch.tune import TuneSettings, load_or_create_study, require_optuna
+from afnc_torch.sim.experiment import ReproduceConfig
+from afnc_torch.studies.tune import TuneSettings, load_or_create_study, require_optuna
 
 SPACE = {"afnc.kappa": {"scale": "log", "low": 5, "high": 60},
          "afnc.gfnn.k_err": {"scale": "log", "low": 0.001, "high": 0.006}}
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
                          base=base.to_dict(), trials=a.trials, pruner="none",
                          heartbeat_interval=a.heartbeat, grace_period=4 * a.heartbeat)
         study = load_or_create_study(s)
-        code = ("import sys, json; from afnc_torch.tune import optimize_worker; "
+        code = ("import sys, json; from afnc_torch.studies.tune import optimize_worker; "
                 "optimize_worker(json.loads(sys.argv[1]), int(sys.argv[2]))")
         env = dict(os.environ, PYTHONWARNINGS="ignore")
         worker_a = subprocess.Popen([sys.executable, "-c", code, json.dumps(s.to_dict()), "0"], env=env)

@@ -16,7 +16,7 @@ from afnc_torch.checkpoints import (
     read_model_card,
     save_checkpoint,
 )
-from afnc_torch.gfnn import GFNN
+from afnc_torch.network.gfnn import GFNN
 
 
 def make_model(u=3, r=4, s=2, dtype=torch.float64, seed=0, order=1, normalize=False):
@@ -375,7 +375,7 @@ def _stream(n, seed=0, dtype=torch.float64):
 
 
 def _learner(consequents, dtype=torch.float64):
-    from afnc_torch.learning import GFNNConfig, GFNNLearner
+    from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
 
     cfg = GFNNConfig(schedule="exponential", e_max=0.5, e_min=0.05, k_mf=0.3, k_overlap=1.5, k_err=0.002,
                      consequents=consequents, window=60, forgetting=0.999, input_range=((-2, -2), (2, 2)),

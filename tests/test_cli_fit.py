@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from afnc_torch.cli import main
-from afnc_torch.datasets import dsi_reference
+from afnc_torch.offline.datasets import dsi_reference
 
 
 def _write_dsi_csv(path):

@@ -9,7 +9,7 @@ import pytest
 
 from afnc_torch import jsonio
 from afnc_torch.cli import main
-from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override
+from afnc_torch.sim.experiment import WARM_START, ReproduceConfig, apply_override
 
 
 def _refuse(token):
@@ -145,8 +145,8 @@ def test_init_from_a_resume_file(tmp_path, capsys):
 
     from afnc_torch.checkpoints import load_model, save_checkpoint
     from afnc_torch.cli.reproduce import load_init
-    from afnc_torch.experiment import DEFAULT_GFNN, _input_range
-    from afnc_torch.learning import GFNNConfig, GFNNLearner
+    from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
+    from afnc_torch.sim.experiment import DEFAULT_GFNN, _input_range
 
     model = load_model(SHIPPED, dtype=torch.float64)[0]
     learner = GFNNLearner(model, GFNNConfig.from_dict(dict(DEFAULT_GFNN, input_range=_input_range(

@@ -105,7 +105,7 @@ def test_workers_spawned_for_tasks_ignore_sigint():
     import multiprocessing
     import signal
 
-    from afnc_torch.tasks import _sigint_ignored
+    from afnc_torch.studies.tasks import _sigint_ignored
 
     before = signal.getsignal(signal.SIGINT)
     pool = cf.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
@@ -126,7 +126,7 @@ def test_workers_spawned_for_tasks_load_no_gl_backend(monkeypatch):
     import multiprocessing
     import os
 
-    from afnc_torch.tasks import _headless_children
+    from afnc_torch.studies.tasks import _headless_children
 
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     pool = cf.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from afnc_torch.control import (
+from afnc_torch.control.afnc import (
     AFNC,
     AFNCConfig,
     InverseDynamicsController,
@@ -15,7 +15,7 @@ from afnc_torch.control import (
     RBFController,
     pd_gain_matrix,
 )
-from afnc_torch.experiment import (
+from afnc_torch.sim.experiment import (
     DEFAULT_GFNN,
     WARM_START,
     ReproduceConfig,
@@ -205,7 +205,7 @@ def test_model_reading_is_computed_torque():
     error obeys e'' + K1 e' + K2 e = 0, so trial 3 is at the ZOH floor."""
     cfg = ReproduceConfig(duration=3.0)
     cfg.afnc.pd = "model"
-    from afnc_torch.experiment import run
+    from afnc_torch.sim.experiment import run
 
     rec, _ = run(cfg, "pd_exact_ff")
     assert float(rec.trial_rmse[2, 0].max()) < 0.01
@@ -250,7 +250,7 @@ def test_warm_start_keeps_and_refines_the_loaded_model(shipped):
     max(max_rules, loaded rules), the learner refines W from every sample and the controller follows it,
     and the arm tracks far better than under the PD-like term alone (measured, trial 2: 0.073 / 0.050 rad
     against 0.64 / 0.57; trial 3 0.0041 / 0.0029 over the 10 s run)."""
-    from afnc_torch.experiment import run
+    from afnc_torch.sim.experiment import run
 
     cfg = _warm_config(duration=2.0)
     assert cfg.afnc.prior is None and cfg.afnc.sample_at == ReproduceConfig().afnc.sample_at
@@ -269,7 +269,7 @@ def test_warm_start_keeps_and_refines_the_loaded_model(shipped):
 def test_warm_start_from_a_learner_state(shipped):
     """A saved learner state (a .pt resume file) continues: its covariance and sample count as saved, the
     most recent samples of its window (in order) re-packed into this learner's window."""
-    from afnc_torch.learning import GFNNConfig, GFNNLearner
+    from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
 
     g = torch.Generator().manual_seed(3)
     cfg = dict(DEFAULT_GFNN, input_range=RANGE, window=5)
@@ -315,7 +315,7 @@ def test_an_adopted_full_window_takes_the_next_sample_in_place_of_the_oldest(shi
     """A saved window re-packed into a smaller one fills it: the ring's next slot is then the oldest
     sample's (slot 0), so the next sample replaces it and the window holds the last ``window`` samples in
     arrival order (oldest at ``pos``, newest at ``pos - 1``)."""
-    from afnc_torch.learning import GFNNConfig, GFNNLearner
+    from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
 
     g = torch.Generator().manual_seed(4)
     net = shipped.__class__(6, 2, dtype=torch.float64)
@@ -341,7 +341,7 @@ def test_learn_gate_learns_only_below_the_gate():
     positions is below the gate (here 0.3 rad; an error of 0.1 rad on the first half of the steps, 0.5 rad
     on the second): the samples taken are those of the ungated controller's learning steps in the first
     half, and none after."""
-    from afnc_torch.simulate import desired_signals
+    from afnc_torch.sim.simulate import desired_signals
     from afnc_torch.trajectories import EllipseTrajectory
 
     steps = 200
@@ -494,7 +494,7 @@ def test_model_gate_follows_its_definition_at_every_sample():
     forward on the stored samples) and the window's squared target, averaged with weights lam^age;
     open iff E_model <= E_zero.
     A sabotaged refit (noise) must close it; while closed the torque is PD's alone."""
-    from afnc_torch.simulate import simulate
+    from afnc_torch.sim.simulate import simulate
 
     # (the plant's-acceleration reading, whose samples pass through _observe, spied below; the gate's
     # arithmetic after a sample, _after_sample, is the same for the "filtered" reading)

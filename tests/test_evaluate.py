@@ -7,8 +7,9 @@ import torch
 
 from afnc_torch.checkpoints import export_model
 from afnc_torch.cli import main
-from afnc_torch.control import AFNC, AFNCConfig, pd_gain_matrix
-from afnc_torch.evaluate import (
+from afnc_torch.control.afnc import AFNC, AFNCConfig, pd_gain_matrix
+from afnc_torch.network.gfnn import GFNN
+from afnc_torch.sim.evaluate import (
     EvaluationResult,
     FrozenAFNCBatch,
     PopulationConfig,
@@ -17,8 +18,7 @@ from afnc_torch.evaluate import (
     sample_population,
     summarize,
 )
-from afnc_torch.gfnn import GFNN
-from afnc_torch.simulate import simulate
+from afnc_torch.sim.simulate import simulate
 from afnc_torch.trajectories import EllipseTrajectory
 
 LO = (-2.0, -1.2, -10.0, -5.0, -65.0, -32.0)
@@ -100,7 +100,7 @@ def test_adaptation_off_keeps_w0_and_no_rules_is_pd():
     ctrl = FrozenAFNCBatch(model, 2, pd_gain_matrix((25.0, 25.0), (7.0, 7.0)), None,
                            AFNCConfig(learn=False, adapt=False))
     times = torch.arange(20, dtype=torch.float64) * 1e-3
-    from afnc_torch.simulate import desired_signals
+    from afnc_torch.sim.simulate import desired_signals
 
     ctrl.start(times, desired_signals(EllipseTrajectory(), times), 1e-3)
     x = torch.zeros(2, 4, dtype=torch.float64)
@@ -170,7 +170,7 @@ def test_bad_arguments():
         FrozenAFNCBatch(model, 2, K, None, AFNCConfig(pd="model"))
     ctrl = FrozenAFNCBatch(model, 2, K, None)
     times = torch.arange(5, dtype=torch.float64) * 1e-3
-    from afnc_torch.simulate import desired_signals
+    from afnc_torch.sim.simulate import desired_signals
 
     ctrl.start(times, desired_signals(EllipseTrajectory(), times), 1e-3)
     with pytest.raises(ValueError, match="batch"):
@@ -199,7 +199,7 @@ def test_carried_weight_norms_equal_exact_norms():
     model = make_model()
     cfg = AFNCConfig(learn=False, kappa=3000.0, margin=1.0)
     ctrl = FrozenAFNCBatch(model, 3, pd_gain_matrix((25.0, 25.0), (7.0, 7.0)), nominal_gain(), cfg)
-    from afnc_torch.simulate import desired_signals
+    from afnc_torch.sim.simulate import desired_signals
 
     T = 250
     times = torch.arange(T, dtype=torch.float64) * 1e-3
@@ -225,9 +225,9 @@ def test_robot_population_equals_each_arm_run_alone():
     """evaluate_population on a robot (per-arm tip payload and disturbance factor, from the robot's pose)
     with no rules (the PD term through G_hat) equals afnc reproduce's PD run of each arm alone, its payload
     and disturbance scale set in the config (an independent build: experiment.build, simulate)."""
-    from afnc_torch.evaluate import evaluate_population
-    from afnc_torch.experiment import apply_override, build, robot_config, run
-    from afnc_torch.gfnn import GFNN
+    from afnc_torch.network.gfnn import GFNN
+    from afnc_torch.sim.evaluate import evaluate_population
+    from afnc_torch.sim.experiment import apply_override, build, robot_config, run
 
     cfg = apply_override(robot_config(THREE_LINK_URDF), "duration=0.4")
     _, _, pd = build(cfg, "pd")

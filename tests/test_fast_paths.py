@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-import afnc_torch.gfnn as gfnn_module
+import afnc_torch.network.gfnn as gfnn_module
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 
 from afnc_torch.checkpoints import resume
-from afnc_torch.datasets import dsi_reference
+from afnc_torch.offline.datasets import dsi_reference
 
 DATA = Path(__file__).resolve().parent / "data"
 

@@ -13,10 +13,10 @@ import math
 import pytest
 import torch
 
-from afnc_torch.control import AFNC, AFNCConfig, Supervisor
-from afnc_torch.experiment import ReproduceConfig, _input_range, apply_override, build, nominal_references
-from afnc_torch.simulate import simulate
-from afnc_torch.tasks import Task, task_config
+from afnc_torch.control.afnc import AFNC, AFNCConfig, Supervisor
+from afnc_torch.sim.experiment import ReproduceConfig, _input_range, apply_override, build, nominal_references
+from afnc_torch.sim.simulate import simulate
+from afnc_torch.studies.tasks import Task, task_config
 
 DURATION = 3.0  # trial 3 is "after trial 2"; the transient of a trip in trials 1-2 ends there
 
@@ -179,7 +179,7 @@ def _saturation_and_trip_per_step(path, prior, grad):
     _, _, ctrl = build(cfg)
     T = 600
     times = torch.arange(T, dtype=torch.float64) * cfg.dt
-    from afnc_torch.simulate import desired_signals
+    from afnc_torch.sim.simulate import desired_signals
     from afnc_torch.trajectories import EllipseTrajectory
 
     desired = desired_signals(EllipseTrajectory(), times)
@@ -221,7 +221,7 @@ def _saturation_and_trip_per_step(path, prior, grad):
 
 
 def test_afnc_without_references_has_neither_mechanism():
-    from afnc_torch.control import pd_gain_matrix
+    from afnc_torch.control.afnc import pd_gain_matrix
 
     K = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])
     ctrl = AFNC(K, None, AFNCConfig(), input_range=_input_range(ReproduceConfig()))
@@ -237,7 +237,7 @@ def test_afnc_without_references_has_neither_mechanism():
 def test_start_of_a_new_run_resets_a_tripped_supervisor():
     """The trip is latched within a run only: ``start`` (a new run, as ``simulate`` calls it) clears it, so
     a reused controller puts the learned term back at its first step (alpha = 1)."""
-    from afnc_torch.simulate import desired_signals
+    from afnc_torch.sim.simulate import desired_signals
     from afnc_torch.trajectories import EllipseTrajectory
 
     cfg = ReproduceConfig()

@@ -2,7 +2,7 @@
 
 ``GFNNLearner.observe`` on CPU tensor samples in recursive mode takes a fast path (``_fast_common``):
 validation from the samples' floats, the sample written from those floats into its window row, the
-regressor in preallocated NumPy buffers (:class:`afnc_torch.learning._Fast`) and the RLS step in
+regressor in preallocated NumPy buffers (:class:`afnc_torch.learning.learner._Fast`) and the RLS step in
 :class:`afnc_torch.linalg._RLSWork`'s buffers, with the "exponential" schedule's d_max, d_min kept. Each
 piece is compared with the code it replaces (kept in the library: ``_evaluate``, ``rls_update_`` without
 work, ``thresholds``, ``_as_sample``) on random shapes and inputs, and whole streams and a recorded closed
@@ -17,10 +17,10 @@ import pytest
 import torch
 
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
-from afnc_torch.experiment import ReproduceConfig, apply_override, build
-from afnc_torch.learning import _Fast
+from afnc_torch.learning.learner import _Fast
 from afnc_torch.linalg import _RLSWork, rls_update_
-from afnc_torch.simulate import simulate
+from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
+from afnc_torch.sim.simulate import simulate
 
 F64, F32 = torch.float64, torch.float32
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
-from afnc_torch.learning import CHURN_EDITS, CHURN_SPAN, RuleChurnWarning
+from afnc_torch.learning.learner import CHURN_EDITS, CHURN_SPAN, RuleChurnWarning
 
 F64 = torch.float64
 RANGE = ((-2.0, -2.0), (2.0, 2.0))
@@ -58,7 +58,7 @@ def test_refusals_name_the_stream_preset():
 def test_churning_configuration_warns_once():
     """The defaults on the Mackey-Glass training set add 126 rules and prune 121 in 500 samples (5 rules
     at the end): the learner says so, once, with the counts."""
-    from afnc_torch.datasets import DATASETS
+    from afnc_torch.offline.datasets import DATASETS
 
     ds = DATASETS["mackey_glass"](dtype=F64)
     learner = GFNNLearner(GFNN(4, 1, dtype=F64), GFNNConfig())
@@ -96,7 +96,7 @@ def test_warn_churn_false_keeps_a_churning_learner_quiet_and_the_afnc_uses_it():
     """Churn past the threshold (as in the boundary test above) with ``warn_churn=False``: no warning;
     the AFNC's learner (rules that come and go with its short window by design) is built that way."""
     from afnc_torch import AFNC
-    from afnc_torch.experiment import ReproduceConfig, build
+    from afnc_torch.sim.experiment import ReproduceConfig, build
 
     learner = GFNNLearner(GFNN(2, 1, dtype=F64), GFNNConfig.stream(RANGE), warn_churn=False)
     with warnings.catch_warnings():

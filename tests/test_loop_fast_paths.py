@@ -12,11 +12,11 @@ import pytest
 import torch
 
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
-from afnc_torch.adaptive import AdaptiveLaw
-from afnc_torch.control import Supervisor, _desired_regressor
-from afnc_torch.experiment import ReproduceConfig, apply_override, build
+from afnc_torch.adaptive.law import AdaptiveLaw
+from afnc_torch.control.afnc import Supervisor, _desired_regressor
 from afnc_torch.linalg import _err_cholesky_of, err_cholesky
-from afnc_torch.simulate import simulate
+from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
+from afnc_torch.sim.simulate import simulate
 
 F64 = torch.float64
 
@@ -304,7 +304,7 @@ def test_float_inverse_dynamics_equals_the_tensor_method_bit_for_bit():
 
 def test_float_nominal_takes_only_an_arms_own_inverse_dynamics():
     from afnc_torch import TwoLinkArm
-    from afnc_torch.control import _float_nominal
+    from afnc_torch.control.afnc import _float_nominal
 
     class Other(TwoLinkArm):
         def inverse_dynamics(self, q, qd, qdd, tau_d=None):  # a changed model: its float form is unknown
@@ -462,7 +462,7 @@ def test_law_reset_norm_of_the_view_equals_the_flattened_norm():
 def test_desired_regressor_rows_do_not_depend_on_the_chunk():
     """Each row of the desired path's regressor is computed on its own: the controller's chunk (1000 rows
     at once, 12 rules: the default loop's largest) equals 50-row chunks and single rows, bit for bit."""
-    from afnc_torch.control import _AdaptiveNetworkController
+    from afnc_torch.control.afnc import _AdaptiveNetworkController
 
     n = _AdaptiveNetworkController.regressor_chunk
     assert n == 1000
@@ -497,7 +497,7 @@ def test_copy_from_copies_the_weight_into_its_storage_when_the_shape_is_kept():
 def test_controller_weight_views_follow_the_policy_weight():
     """The cached views behind ``weight_norms`` and the block's W: the reference expressions after a copy
     into the same storage, after a rule edit (a new tensor) and after a weight replaced through ``.data``."""
-    from afnc_torch.adaptive import _einsum
+    from afnc_torch.adaptive.law import _einsum
 
     ctrl = _warm_afnc(0.3)
     net = ctrl.policy
@@ -580,7 +580,7 @@ def test_update_float_equals_update_with_tensors(override):
     cfg = apply_override(cfg, "afnc.acceleration=plant")
     if override:
         cfg = apply_override(cfg, override)
-    from afnc_torch.control import Controller
+    from afnc_torch.control.afnc import Controller
 
     runs, kinds = [], []
     for fast in (True, False):
@@ -610,7 +610,7 @@ def test_update_float_equals_update_with_tensors(override):
 
 
 def test_float_update_pairs_with_update():
-    from afnc_torch.control import AFNC, Controller, RBFController
+    from afnc_torch.control.afnc import AFNC, Controller, RBFController
 
     class Own(AFNC):
         def update(self, k, state, tau, qdd):  # update alone overridden: its update_float is not this class's
@@ -765,7 +765,7 @@ def test_block_products_by_einsum_equal_torchs_products():
     and ``_adapt_block`` on the float path) equal torch's ``phi @ W`` and ``phi.t() @ R`` bit for bit, for
     the block shapes of 1-15 rules over 12 decades, or defer to them where an entry is zero (the sign of a
     zero sum differs); and the controller's block after a warm run holds exactly the tensor expressions."""
-    from afnc_torch.control import _block_product
+    from afnc_torch.control.afnc import _block_product
 
     rng = np.random.default_rng(70)
     zeros = 0
@@ -823,7 +823,7 @@ def test_weight_norms_from_the_reset_equal_the_norms_of_the_weight():
     """The record's ||w_i|| read from the law's last reset (while the weight keeps its bytes) equals the
     norms computed from the weight, after a sync, after the law's block step, after an edit of the weight
     through NumPy (no version bump) and after an edit of the bound in place (which it must not follow)."""
-    from afnc_torch.adaptive import _einsum
+    from afnc_torch.adaptive.law import _einsum
 
     ctrl = _warm_afnc(0.3)
 

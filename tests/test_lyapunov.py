@@ -5,7 +5,7 @@ import pytest
 import scipy.linalg
 import torch
 
-from afnc_torch.lyapunov import companion_matrix, input_matrix, is_hurwitz, lyap
+from afnc_torch.adaptive.lyapunov import companion_matrix, input_matrix, is_hurwitz, lyap
 
 
 def _stable(n, gen, dtype):

@@ -8,9 +8,9 @@ import torch
 
 from afnc_torch.checkpoints import load_model, read_model_card, resume
 from afnc_torch.cli import main
-from afnc_torch.gfnn import GFNN
 from afnc_torch.linalg import lstsq
-from afnc_torch.offline import (
+from afnc_torch.network.gfnn import GFNN
+from afnc_torch.offline.training import (
     ChunkedLeastSquares,
     ExcitationConfig,
     FineTuneConfig,
@@ -160,7 +160,7 @@ def test_arm_groups_give_the_stream_of_one_group(per_arm):
 def test_arm_groups_give_the_same_least_squares_and_structure_sample(monkeypatch):
     """The least-squares fold over a grouped stream equals the one-group fold (to rounding, measured
     ~1e-12 Nm on the residual), and the structure learning is handed the same pairs."""
-    import afnc_torch.offline as off
+    import afnc_torch.offline.training as off
 
     model, _ = load_model("two_link_inverse")
     one = tiny(arms=6, duration=0.5)
@@ -186,7 +186,7 @@ def test_structure_sample_above_the_exact_threshold_is_uniform_and_distinct():
     """Above EXACT_SELECTION_MAX the structure sample is drawn by Floyd's algorithm (memory O(keep)):
     ``keep`` distinct sorted indices in range, each index chosen with probability keep / total (here
     1/4 over 2000 draws: 500 expected, sd 19; bound 5 sd)."""
-    from afnc_torch.offline import _choose
+    from afnc_torch.offline.training import _choose
 
     g = torch.Generator().manual_seed(0)
     hits = torch.zeros(20)
@@ -220,7 +220,7 @@ def test_task_amplitude_scales_each_arms_ellipse_within_its_range():
     the default (1, 1) is the stream of a config without the field (older cards), bit for bit."""
     import math
 
-    from afnc_torch.offline import _excitation_signal
+    from afnc_torch.offline.training import _excitation_signal
 
     lo, hi = 0.6, 1.2
     cfg = tiny(arms=6, duration=1.0, task_arms=0.5, task_perturbation=1e-6, task_amplitude=(lo, hi))
@@ -256,7 +256,7 @@ def test_default_train_config_is_the_commands_default():
     import argparse
 
     from afnc_torch.cli.train_inverse import add_parser, build_config
-    from afnc_torch.offline import DEFAULT_EXCITATION, DEFAULT_REFINE, default_train_config
+    from afnc_torch.offline.training import DEFAULT_EXCITATION, DEFAULT_REFINE, default_train_config
 
     parser = argparse.ArgumentParser()
     add_parser(parser.add_subparsers())
@@ -442,7 +442,7 @@ def test_the_shipped_model_meets_its_card_and_the_two_percent_target():
     """The shipped model, re-evaluated on its card's held-out arms (re-simulated from the card's config)
     and on the paper's ellipse: the card's exported RMSE and percentages, and <= 2 % of the RMS torque
     per joint on both (issue 12, item 4)."""
-    from afnc_torch.offline import ellipse_data, torque_rms
+    from afnc_torch.offline.training import ellipse_data, torque_rms
 
     model, card = load_model("two_link_inverse")
     cfg = TrainConfig(**card["config"])
@@ -471,8 +471,8 @@ def test_robot_excitation_pairs_obey_the_forward_dynamics():
     pairs as the config says; q'' is the forward dynamics (SerialArm.acceleration, an independent
     computation: M(q)^-1 (tau - h)) at the torque, and the path stays within the family's reach
     (pose +- 1.2 A (1 + task_perturbation))."""
-    from afnc_torch.experiment import _load_arm, _pose, robot_config
-    from afnc_torch.offline import ExcitationConfig, robot_excitation_chunks
+    from afnc_torch.offline.training import ExcitationConfig, robot_excitation_chunks
+    from afnc_torch.sim.experiment import _load_arm, _pose, robot_config
 
     robot = robot_config(THREE_LINK_URDF)
     cfg = ExcitationConfig(arms=3, duration=0.5, chunk_steps=200, arm_chunk=2, task_amplitude=(0.6, 1.2))
@@ -504,8 +504,8 @@ def test_train_inverse_cli_robot_writes_a_model_of_the_arm(tmp_path, capsys):
 
     from afnc_torch.checkpoints import load_model
     from afnc_torch.cli import main
-    from afnc_torch.experiment import robot_config
-    from afnc_torch.offline import TrainConfig, robot_excitation_chunks, torque_rmse
+    from afnc_torch.offline.training import TrainConfig, robot_excitation_chunks, torque_rmse
+    from afnc_torch.sim.experiment import robot_config
 
     conf = tmp_path / "train.json"
     conf.write_text(json.dumps(SMALL_ROBOT_TRAINING))

@@ -193,7 +193,7 @@ def test_a_rejected_load_leaves_the_tracked_state_unchanged():
 def test_the_adaptive_law_follows_edits_itself_and_is_not_checked():
     """AdaptiveLaw (an Optimizer) resizes its own state on rule edits: its public step, hooks included,
     runs after an edit without track_optimizer."""
-    from afnc_torch.adaptive import AdaptiveLaw
+    from afnc_torch.adaptive.law import AdaptiveLaw
 
     net = _net()
     law = AdaptiveLaw(net, kappa=10.0, PB=torch.ones(2, 1, dtype=F64), margin=2.0)

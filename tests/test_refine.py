@@ -12,7 +12,7 @@ import torch
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner, refine
 from afnc_torch.cli import main
 from afnc_torch.cli.fit import split_config
-from afnc_torch.refinement import RefineConfig
+from afnc_torch.offline.refinement import RefineConfig
 
 F64 = torch.float64
 ROOT = Path(__file__).resolve().parents[1]
@@ -166,7 +166,7 @@ def _manual_refine(net, x, t, *, epochs, lr, batch, ridge, lr_end=1.0, decay=0.0
     """refine() with plain SGD written out: the cosine learning-rate schedule and the premise penalty
     from their formulas, the consequents from the ridge normal equations (Phi^T Phi + lambda I) W =
     Phi^T t (closed form, not the library's QR fold)."""
-    from afnc_torch.gfnn import gfnn_forward
+    from afnc_torch.network.gfnn import gfnn_forward
 
     m = copy.deepcopy(net)
     c, lw = m.centers.detach().clone(), m.log_widths.detach().clone()
@@ -235,7 +235,7 @@ def test_cli_fit_refine(tmp_path):
 
 
 def test_train_inverse_refine_streams_and_keeps_the_best_epoch():
-    from afnc_torch.offline import ExcitationConfig, TrainConfig, train_inverse
+    from afnc_torch.offline.training import ExcitationConfig, TrainConfig, train_inverse
 
     def exc(arms, seed, duration=0.5):
         return ExcitationConfig(arms=arms, duration=duration, chunk_steps=100, record_every=10, seed=seed)
@@ -247,7 +247,7 @@ def test_train_inverse_refine_streams_and_keeps_the_best_epoch():
     r = res.metrics["refine"]
     assert r["epochs"] == 2 and len(r["val_rmse"]) == 3 and r["pairs_per_second"] > 0
     # the exported model is the refined one (its held-out figure is the model's)
-    from afnc_torch.offline import excitation_chunks, torque_rmse
+    from afnc_torch.offline.training import excitation_chunks, torque_rmse
 
     assert torque_rmse(res.model, list(excitation_chunks(cfg.heldout))) == r["heldout_rmse"]
     with pytest.raises(ValueError):

@@ -9,7 +9,7 @@ import torch
 from afnc_torch import GFNNConfig
 from afnc_torch.cli import main
 from afnc_torch.cli.fit import split_config
-from afnc_torch.refinement import RefineConfig
+from afnc_torch.offline.refinement import RefineConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 

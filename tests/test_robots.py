@@ -9,17 +9,17 @@ from pathlib import Path
 import pytest
 import torch
 
-from afnc_torch.control import AFNC, InverseDynamicsController, PDController
-from afnc_torch.experiment import (
+from afnc_torch.control.afnc import AFNC, InverseDynamicsController, PDController
+from afnc_torch.plants import SerialArm, TwoLinkArm
+from afnc_torch.sim.experiment import (
     ReproduceConfig,
     apply_override,
     build,
     robot_config,
     run,
 )
-from afnc_torch.plants import SerialArm, TwoLinkArm
-from afnc_torch.simulate import simulate
-from afnc_torch.tasks import draw_tasks, robot_family, task_config, task_flags
+from afnc_torch.sim.simulate import simulate
+from afnc_torch.studies.tasks import draw_tasks, robot_family, task_config, task_flags
 
 ROOT = Path(__file__).resolve().parents[1]
 THREE_LINK = str(ROOT / "models" / "robots" / "three_link.urdf")
@@ -168,7 +168,7 @@ def test_two_link_arm_is_the_default():
 
 def test_robot_input_range_is_centred_on_the_pose():
     """The learner's range of a robot's angles is the path's: pose +- factor A (not +- factor A about 0)."""
-    from afnc_torch.experiment import input_range
+    from afnc_torch.sim.experiment import input_range
 
     cfg = robot_config("panda")
     lo, hi = input_range(cfg)
@@ -220,7 +220,7 @@ def test_mujoco_engine_needs_a_robot():
 @pytest.mark.slow
 def test_mujoco_tasks_workers_2_equal_workers_1():
     pytest.importorskip("mujoco")
-    from afnc_torch.tasks import run_tasks
+    from afnc_torch.studies.tasks import run_tasks
 
     cfg = apply_override(robot_config("panda"), "robot.engine=mujoco")
     fam = robot_family(cfg, trials=5)
@@ -249,7 +249,7 @@ def test_robot_nominal_has_a_float_form_equal_to_the_tensor_rnea():
 def test_frozen_afnc_batch_m7_equals_each_arm_alone():
     """FrozenAFNCBatch (one W per plant, the law per plant) on 3 Panda arms with different payloads equals
     three B = 1 runs, each arm alone (0.02 s: two law steps, from an AFNC's learned structure)."""
-    from afnc_torch.evaluate import FrozenAFNCBatch
+    from afnc_torch.sim.evaluate import FrozenAFNCBatch
 
     cfg = apply_override(robot_config("panda"), "duration=0.05")
     rec, afnc = run(cfg)
@@ -277,7 +277,7 @@ def test_warm_start_threshold_in_the_robots_units():
     import argparse
 
     from afnc_torch.cli.reproduce import load_config
-    from afnc_torch.experiment import DEFAULT_GFNN
+    from afnc_torch.sim.experiment import DEFAULT_GFNN
 
     def cfg(robot):
         return load_config(argparse.Namespace(config=None, robot=robot, base=None, tip=None, plant=None,

@@ -146,7 +146,7 @@ def test_every_command_writes_its_run_in_the_layout(tmp_path, capsys, argv):
 
 
 def test_train_inverse_run_layout(tmp_path, capsys):
-    from afnc_torch.offline import ExcitationConfig, FineTuneConfig, TrainConfig
+    from afnc_torch.offline.training import ExcitationConfig, FineTuneConfig, TrainConfig
 
     tiny = dict(arms=4, duration=0.5, chunk_steps=100, record_every=10)  # 200 pairs >= the parameters
     cfg = TrainConfig(excitation=ExcitationConfig(**tiny), heldout=ExcitationConfig(**{**tiny, "seed": 7}),

@@ -12,7 +12,7 @@ import torch
 from afnc_torch import GFNN
 from afnc_torch.checkpoints import PACKAGE_MODELS, find_model, load_model
 from afnc_torch.cli import main
-from afnc_torch.offline import (
+from afnc_torch.offline.training import (
     ExcitationConfig,
     TrainConfig,
     check_enough_pairs,

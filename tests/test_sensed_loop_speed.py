@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import torch
 
-from afnc_torch.control import _smoothing_kernels
-from afnc_torch.experiment import ReproduceConfig, apply_override, build, run_models
+from afnc_torch.control.afnc import _smoothing_kernels
 from afnc_torch.sensing import sensing_preset
-from afnc_torch.simulate import simulate
+from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build, run_models
+from afnc_torch.sim.simulate import simulate
 
 
 def _cfg(duration: float, sensing: str | None = "realistic", sets=()) -> ReproduceConfig:

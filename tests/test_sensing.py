@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from afnc_torch.control import AFNC, _smoothing_kernels
-from afnc_torch.experiment import ReproduceConfig, apply_override, build, run, run_models
+from afnc_torch.control.afnc import AFNC, _smoothing_kernels
 from afnc_torch.sensing import (
     ActuationConfig,
     Actuator,
@@ -19,8 +18,9 @@ from afnc_torch.sensing import (
     SensingConfig,
     sensing_preset,
 )
-from afnc_torch.simulate import simulate
-from afnc_torch.tasks import TaskFamily, draw_tasks, run_task
+from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build, run, run_models
+from afnc_torch.sim.simulate import simulate
+from afnc_torch.studies.tasks import TaskFamily, draw_tasks, run_task
 
 DT = 1e-3
 
@@ -182,7 +182,7 @@ def test_payload_step_changes_the_plant_at_exactly_the_given_time():
     # the hand-made loop
     _, _, ctrl2 = build(cfg, "pd")
     times = torch.arange(50, dtype=torch.float64) * cfg.dt
-    from afnc_torch.simulate import desired_signals
+    from afnc_torch.sim.simulate import desired_signals
 
     ctrl2.start(times, desired_signals(traj, times), cfg.dt)
     step, _ = plant.float_functions()
@@ -382,7 +382,7 @@ def test_filtered_residual_written_out_equals_the_nominal_models(monkeypatch):
     """The "filtered" reading's per-step residual through the two-link arm's coefficients written out
     (math.cos) against the nominal model's own float inverse dynamics (torch's cos): the same learner
     samples to 1e-9 relative over 0.4 s (cos differs in the last bit for a few arguments)."""
-    import afnc_torch.control as control
+    import afnc_torch.control.afnc as control
 
     runs = []
     for written in (True, False):
@@ -417,7 +417,7 @@ def test_cli_tasks_sensing(tmp_path, capsys):
     assert [t["sensing"]["rejected"] for t in s["tasks"]] == [0, 0] and s["meets_claims"]["count"] == 2
     capsys.readouterr()
     a, b = (ReproduceConfig.from_dict(cfg), ReproduceConfig.from_dict(cfg))
-    from afnc_torch.tasks import task_config
+    from afnc_torch.studies.tasks import task_config
 
     tasks = draw_tasks(TaskFamily(trials=5), 2, 0)
     assert task_config(a, tasks[0]).sensing.seed != task_config(b, tasks[1]).sensing.seed

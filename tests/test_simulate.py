@@ -6,11 +6,11 @@ import math
 import pytest
 import torch
 
-from afnc_torch.control import AFNC, AFNCConfig, InverseDynamicsController, PDController, pd_gain_matrix
-from afnc_torch.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, build
-from afnc_torch.gfnn import GFNN
+from afnc_torch.control.afnc import AFNC, AFNCConfig, InverseDynamicsController, PDController, pd_gain_matrix
+from afnc_torch.network.gfnn import GFNN
 from afnc_torch.plants import TwoLinkArm
-from afnc_torch.simulate import simulate, trial_metrics
+from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, build
+from afnc_torch.sim.simulate import simulate, trial_metrics
 from afnc_torch.trajectories import Disturbance, EllipseTrajectory
 
 K = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])
@@ -266,7 +266,7 @@ def test_default_reproduce_meets_the_papers_claims():
     """The paper's section 5 from rest with the defaults of `afnc reproduce`: per-trial RMSE <= 0.05 rad
     on both joints from trial 3, <= 0.01 rad in trial 10, 6 +- 3 rules at the end, the bound held. (A
     tuned point of a chaotic loop: this guards it against regressions of the learner, law or plant.)"""
-    from afnc_torch.experiment import run
+    from afnc_torch.sim.experiment import run
 
     rec, ctrl = run(ReproduceConfig())
     rmse = rec.trial_rmse[:, 0]

@@ -5,10 +5,10 @@ are reported after the loop; without a hook the run is unchanged."""
 import pytest
 import torch
 
-from afnc_torch.control import PDController, pd_gain_matrix
-from afnc_torch.experiment import ReproduceConfig, apply_override, build
+from afnc_torch.control.afnc import PDController, pd_gain_matrix
 from afnc_torch.plants import TwoLinkArm
-from afnc_torch.simulate import StopSimulation, simulate
+from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
+from afnc_torch.sim.simulate import StopSimulation, simulate
 from afnc_torch.trajectories import Disturbance, EllipseTrajectory
 
 K = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])

@@ -1,4 +1,4 @@
-"""The task family (afnc_torch.tasks) and `afnc tasks`: draws, claims, determinism across workers, files."""
+"""The task family (studies.tasks) and `afnc tasks`: draws, claims, determinism across workers, files."""
 
 import json
 import math
@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from afnc_torch.cli import main
-from afnc_torch.experiment import ReproduceConfig, build
-from afnc_torch.tasks import (
+from afnc_torch.sim.experiment import ReproduceConfig, build
+from afnc_torch.studies.tasks import (
     Task,
     TaskFamily,
     draw_tasks,
@@ -302,7 +302,7 @@ def test_a_divergence_keeps_the_whole_trials_before_it_at_any_frequency(monkeypa
     those never reached are None (here f = 2 Hz, t = 1.7 s: three whole trials of 0.5 s)."""
     from types import SimpleNamespace
 
-    from afnc_torch import experiment
+    from afnc_torch.sim import experiment
 
     reached = 4  # trials 1-3 whole, trial 4 cut at 1.7 s
     rmse = torch.arange(1, reached * 2 + 1, dtype=torch.float64).view(reached, 1, 2) / 100

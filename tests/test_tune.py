@@ -13,9 +13,9 @@ import torch
 optuna = pytest.importorskip("optuna")
 
 from afnc_torch import jsonio  # noqa: E402
-from afnc_torch import tune as T  # noqa: E402
 from afnc_torch.cli import main  # noqa: E402
-from afnc_torch.experiment import ReproduceConfig, apply_override, run  # noqa: E402
+from afnc_torch.sim.experiment import ReproduceConfig, apply_override, run  # noqa: E402
+from afnc_torch.studies import tune as T  # noqa: E402
 
 SPACE = {
     "afnc.kappa": {"scale": "log", "low": 5, "high": 60},
@@ -192,7 +192,7 @@ FAMILY = {"trials": 5, "me": [1.5, 2.5]}
 
 
 def test_family_objective_equals_the_tasks_it_runs(tmp_path):
-    from afnc_torch.tasks import TaskFamily, draw_tasks, run_task
+    from afnc_torch.studies.tasks import TaskFamily, draw_tasks, run_task
 
     s = _settings(tmp_path, objective="family", family=FAMILY, n=2, family_seed=3, trials=1,
                   space={"afnc.kappa": SPACE["afnc.kappa"]})
@@ -226,7 +226,7 @@ def test_tasks_on_a_dask_local_cluster_equal_the_local_pool(tmp_path):
 
 def test_scheduler_that_does_not_answer_is_a_clear_error(tmp_path, capsys, monkeypatch):
     pytest.importorskip("distributed")
-    from afnc_torch import cluster
+    from afnc_torch.studies import cluster
 
     monkeypatch.setattr(cluster, "CONNECT_TIMEOUT", "1s")
     assert main(["tasks", "--n", "1", "--scheduler", "tcp://127.0.0.1:1", "--logdir", str(tmp_path)]) == 2
@@ -237,7 +237,7 @@ def test_scheduler_that_does_not_answer_is_a_clear_error(tmp_path, capsys, monke
 def test_missing_optional_dependencies_say_how_to_install(monkeypatch, tmp_path, capsys):
     import sys
 
-    from afnc_torch import cluster
+    from afnc_torch.studies import cluster
 
     monkeypatch.setitem(sys.modules, "optuna", None)  # as if not installed
     monkeypatch.setitem(sys.modules, "distributed", None)
@@ -330,7 +330,7 @@ def test_core_and_cli_import_neither_optuna_nor_dask():
     import subprocess
     import sys
 
-    code = ("import sys, afnc_torch, afnc_torch.tune, afnc_torch.cluster; from afnc_torch.cli import "
+    code = ("import sys, afnc_torch.studies.tune, afnc_torch.studies.cluster; from afnc_torch.cli import "
             "build_parser; build_parser(); print('optuna' in sys.modules, 'distributed' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]
@@ -344,8 +344,8 @@ def test_tune_robot_base_config_and_family(tmp_path, capsys):
     """--robot: the study's base config is robot_config's (with --set after it) and the family objective's
     default family is the robot's (tasks.robot_family), not the two-link one; a bad name is one line."""
     from afnc_torch.cli import tune as cli_tune
-    from afnc_torch.experiment import robot_config
-    from afnc_torch.tasks import TaskFamily, robot_family
+    from afnc_torch.sim.experiment import robot_config
+    from afnc_torch.studies.tasks import TaskFamily, robot_family
 
     space = tmp_path / "space.json"
     space.write_text(json.dumps({"afnc.kappa": SPACE["afnc.kappa"]}))

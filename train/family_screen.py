@@ -13,8 +13,8 @@ import argparse
 import json
 import time
 
-from afnc_torch.experiment import ReproduceConfig, apply_override
-from afnc_torch.tasks import TaskFamily, draw_tasks, run_tasks, summarize_tasks
+from afnc_torch.sim.experiment import ReproduceConfig, apply_override
+from afnc_torch.studies.tasks import TaskFamily, draw_tasks, run_tasks, summarize_tasks
 
 
 def main() -> None:

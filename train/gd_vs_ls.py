@@ -25,7 +25,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from afnc_torch.checkpoints import load_model
-    from afnc_torch.offline import (
+    from afnc_torch.offline.training import (
         FineTuneConfig,
         TrainConfig,
         ellipse_data,

@@ -19,10 +19,10 @@ import json
 
 import torch
 
-from afnc_torch.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, apply_override, build
-from afnc_torch.gfnn import GFNN
-from afnc_torch.learning import GFNNConfig, GFNNLearner
-from afnc_torch.simulate import simulate
+from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
+from afnc_torch.network.gfnn import GFNN
+from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, apply_override, build
+from afnc_torch.sim.simulate import simulate
 
 
 def main(argv=None) -> int:

@@ -15,8 +15,8 @@ import sys
 
 import torch
 
-from afnc_torch.experiment import ReproduceConfig, apply_override, build
-from afnc_torch.simulate import simulate
+from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
+from afnc_torch.sim.simulate import simulate
 
 
 def model_error(overrides, every_s=0.1):

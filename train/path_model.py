@@ -18,9 +18,9 @@ import sys
 import torch
 
 from afnc_torch.checkpoints import export_model
-from afnc_torch.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, apply_override, build
-from afnc_torch.gfnn import GFNN
-from afnc_torch.learning import GFNNConfig, GFNNLearner
+from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
+from afnc_torch.network.gfnn import GFNN
+from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, apply_override, build
 
 
 def path_model(cfg, samples: int = 200):

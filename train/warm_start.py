@@ -53,9 +53,9 @@ def transient(model, base) -> dict:
     """Trial-1 and trial-2 RMSE (q1, q2) of the feed-forward forms of the start-up transient check."""
     import torch
 
-    from afnc_torch.control import Controller
-    from afnc_torch.experiment import apply_override, build
-    from afnc_torch.simulate import simulate
+    from afnc_torch.control.afnc import Controller
+    from afnc_torch.sim.experiment import apply_override, build
+    from afnc_torch.sim.simulate import simulate
 
     cfg = apply_override(base, "duration=2.0")
     plant, traj, pd = build(cfg, "pd")
@@ -107,7 +107,7 @@ def transient(model, base) -> dict:
 
 
 def run_variant(cfg, controller, model):
-    from afnc_torch.experiment import run
+    from afnc_torch.sim.experiment import run
 
     return run(cfg, controller, model=model)
 
@@ -128,7 +128,7 @@ def main(argv=None) -> int:
 
 
     from afnc_torch.cli.reproduce import load_init
-    from afnc_torch.experiment import WARM_START, ReproduceConfig, apply_override, run
+    from afnc_torch.sim.experiment import WARM_START, ReproduceConfig, apply_override, run
 
     if args.config:
         base = ReproduceConfig.from_dict(json.loads(Path(args.config).read_text()))

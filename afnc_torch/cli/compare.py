@@ -10,7 +10,7 @@ import argparse
 import time
 
 from .. import jsonio
-from ..experiment import build, run
+from ..sim.experiment import build, run
 from ._common import removing_on_failure, run_dir
 from .reproduce import add_common_arguments, load_config, summarize
 

@@ -67,8 +67,8 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ..checkpoints import load_model
-    from ..evaluate import PopulationConfig, evaluate_population, summarize
-    from ..gfnn import GFNN
+    from ..network.gfnn import GFNN
+    from ..sim.evaluate import PopulationConfig, evaluate_population, summarize
 
     if args.arms < 1 or args.duration <= 0 or args.dt <= 0 or args.from_trial < 1:
         raise ValueError("--arms, --duration, --dt and --from-trial must be positive")
@@ -99,8 +99,8 @@ def run(args: argparse.Namespace) -> int:
     if rcfg.robot.name is None:
         pop = PopulationConfig(arms=args.arms, seed=args.seed)
     else:
-        from ..evaluate import RobotPopulationConfig
-        from ..experiment import RATED_PAYLOAD
+        from ..sim.evaluate import RobotPopulationConfig
+        from ..sim.experiment import RATED_PAYLOAD
 
         pop = RobotPopulationConfig(
             arms=args.arms, seed=args.seed,
@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _controller_settings(args):
     """The reproduce config (default, ``--config``, ``--set``) and the nominal G_hat it builds."""
-    from ..experiment import build
+    from ..sim.experiment import build
     from .reproduce import load_config
 
     ns = argparse.Namespace(config=args.config, set=args.set, duration=None, dt=None, seed=None,

@@ -54,16 +54,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def load_table(path: str, inputs: str | None, targets: str | None, dtype) -> tuple[torch.Tensor, ...]:
     """Inputs (n, r) and targets (n, s) from a CSV (with header) or .npz file
-    (:func:`afnc_torch.datasets.load_table`, which names the line and column of a bad cell)."""
-    from ..datasets import load_table as _load_table
+    (:func:`afnc_torch.offline.datasets.load_table`, which names the line and column of a bad cell)."""
+    from ..offline.datasets import load_table as _load_table
 
     return _load_table(path, inputs, targets, dtype)[:2]
 
 
 def _load(name: str, args, dtype, *, test: bool = False):
     """(x, t, x_test, t_test, input_names) of a data file or built-in set; (x, t) with ``test``."""
-    from ..datasets import DATASETS
-    from ..datasets import load_table as _load_table
+    from ..offline.datasets import DATASETS
+    from ..offline.datasets import load_table as _load_table
 
     if not Path(name).exists() and name in DATASETS:
         ds = DATASETS[name](dtype=dtype)
@@ -101,7 +101,7 @@ def split_config(cfg_dict) -> tuple[dict, dict, dict]:
 
 def run(args: argparse.Namespace) -> int:
     from .. import GFNN, GFNNConfig, GFNNLearner
-    from ..learning import case_counts
+    from ..learning.learner import case_counts
 
     dtype = getattr(torch, args.dtype)
     cfg_dict = read_json(args.config) if args.config else {}
@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = GFNNConfig.from_dict(gfnn_dict)
     refine_cfg = None
     if args.refine is not None:
-        from ..refinement import RefineConfig
+        from ..offline.refinement import RefineConfig
 
         refine_cfg = RefineConfig(**{**refine_dict, "epochs": args.refine})
         if not args.validation and refine_cfg.val_fraction == 0:
@@ -152,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         elapsed = time.perf_counter() - t0
     refined = None
     if refine_cfg is not None:
-        from ..refinement import refine
+        from ..offline.refinement import refine
 
         online = {f"train_{k}": v for k, v in _metrics(model, x, t).items()}
         if x_te is not None:

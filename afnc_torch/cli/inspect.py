@@ -64,7 +64,7 @@ def _names_units(card: dict, r: int, s: int) -> tuple[list, list, list, list]:
 
 
 def rule_lines(table, units, out_names, out_units) -> list[str]:
-    """The rules of a :class:`~afnc_torch.gfnn.RuleTable` as IF-THEN lines (one rule per paragraph)."""
+    """The rules of a :class:`~afnc_torch.network.RuleTable` as IF-THEN lines (one rule per paragraph)."""
     lines = []
     r = len(table.names)
     for row, j in zip(table.rows(), range(table.num_rules)):
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     rng = card.get("input_range") if isinstance(card.get("input_range"), dict) else None
     kw = {"dtype": model.centers.dtype}
     if args.data is not None:
-        from ..datasets import load_table
+        from ..offline.datasets import load_table
 
         x, _, cols, _ = load_table(args.data, args.inputs, None, model.centers.dtype)
         if x.shape[1] != r:

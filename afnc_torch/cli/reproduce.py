@@ -15,8 +15,8 @@ import json
 import time
 
 from .. import jsonio
-from ..experiment import PRESETS, WARM_START, ReproduceConfig, apply_override, build, robot_config, run
 from ..sensing import sensing_preset
+from ..sim.experiment import PRESETS, WARM_START, ReproduceConfig, apply_override, build, robot_config, run
 from ._common import read_json, removing_on_failure, run_dir
 
 __all__ = ["add_parser", "run_command", "load_config", "load_init", "summarize"]
@@ -71,8 +71,8 @@ def add_robot_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_sensing_arguments(p: argparse.ArgumentParser) -> None:
     """--sensing and --preset (reproduce, tasks, compare, tune share them)."""
-    from ..experiment import PRESETS
     from ..sensing import SENSING_PRESETS
+    from ..sim.experiment import PRESETS
 
     p.add_argument("--sensing", default=None, choices=sorted(SENSING_PRESETS),
                    help="what the controller measures (afnc_torch.sensing): ideal (the true state, the "
@@ -86,7 +86,7 @@ def add_sensing_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_config(args) -> ReproduceConfig:
-    """The config from --config (or --robot: :func:`~afnc_torch.experiment.robot_config`), then
+    """The config from --config (or --robot: :func:`~afnc_torch.sim.experiment.robot_config`), then
     --plant, --duration/--dt/--seed, then (with --init and no --config) the warm-start settings
     ``experiment.WARM_START``, then --preset, then --sensing (the measurement model, its seed kept),
     then every --set (in order)."""
@@ -111,7 +111,7 @@ def load_config(args) -> ReproduceConfig:
         for s in WARM_START:
             cfg = apply_override(cfg, s)
         if cfg.robot.name is not None:  # WARM_START's e_min is in the two-link arm's N m: the robot's units
-            from ..experiment import DEFAULT_GFNN
+            from ..sim.experiment import DEFAULT_GFNN
 
             ratio = float(cfg.afnc.gfnn["e_max"]) / DEFAULT_GFNN["e_max"]
             cfg = apply_override(cfg, f"afnc.gfnn.e_min={float(cfg.afnc.gfnn['e_min']) * ratio!r}")
@@ -160,7 +160,7 @@ def summarize(rec, ctrl, wall: float) -> dict:
         "wall_time_s": wall,
     }
     if "law_cases" in rec.info:
-        from ..adaptive import CASE_NAMES
+        from ..adaptive.law import CASE_NAMES
 
         lc = rec.info["law_cases"]
         out["law_cases"] = {name: lc[i].tolist() for i, name in enumerate(CASE_NAMES)}

@@ -1,6 +1,6 @@
-"""``afnc tasks``: one configuration of a controller on N tasks of a family (see ``afnc_torch.tasks``).
+"""``afnc tasks``: one configuration of a controller on N tasks of a family (``afnc_torch.studies.tasks``).
 
-Draws ``--n`` tasks from ``--seed`` (a :class:`~afnc_torch.tasks.TaskFamily`, default the one near the
+Draws ``--n`` tasks from ``--seed`` (a :class:`~afnc_torch.studies.tasks.TaskFamily`, default the one near the
 paper's task, or ``--family F.json``), runs them on a local process pool of ``--workers`` processes and
 writes ``<logdir>/tasks/<timestamp>[_<tag>]/``: ``config.json`` (the controller's settings, reusable with
 ``--config``), ``family.json``, ``summary.json`` (the family's shares and quantiles and one row per task)
@@ -18,8 +18,8 @@ import time
 from pathlib import Path
 
 from .. import jsonio
-from ..experiment import CONTROLLERS
-from ..tasks import TaskFamily, draw_tasks, robot_family, run_tasks, summarize_tasks
+from ..sim.experiment import CONTROLLERS
+from ..studies.tasks import TaskFamily, draw_tasks, robot_family, run_tasks, summarize_tasks
 from ._common import read_json, removing_on_failure, run_dir
 from .reproduce import add_robot_arguments, add_sensing_arguments, load_config
 
@@ -36,7 +36,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--n", type=int, default=64, help="tasks to draw (default 64)")
     p.add_argument("--seed", type=int, default=0, help="the tasks' seed (default 0)")
     p.add_argument("--family", default=None, metavar="F.json",
-                   help="a task family (JSON file or inline JSON; see afnc_torch.tasks.TaskFamily); "
+                   help="a task family (JSON file or inline JSON; see afnc_torch.studies.tasks.TaskFamily); "
                    "default: the family near the paper's task")
     p.add_argument("--controller", default=None, choices=sorted(CONTROLLERS),
                    help="the controller (default the config's: afnc); pd_exact_ff is the exact-model "
@@ -210,14 +210,14 @@ def run_command(args) -> int:
     else:
         family = robot_family(cfg) if cfg.robot.name is not None else TaskFamily()
     if args.init:  # a bad file fails here, before any work or any run directory
-        from ..tasks import _load_init
+        from ..studies.tasks import _load_init
 
         _load_init(args.init)
     controller = args.controller or cfg.controller
     tasks = draw_tasks(family, args.n, args.seed)
     client = mapper = None
     if getattr(args, "scheduler", None):
-        from ..cluster import dask_client, dask_map
+        from ..studies.cluster import dask_client, dask_map
 
         client = dask_client(args.scheduler)
         mapper = dask_map(client)

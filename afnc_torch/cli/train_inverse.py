@@ -76,7 +76,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def build_config(args: argparse.Namespace):
     from ..checkpoints import MODEL_KIND
-    from ..offline import ExcitationConfig, FineTuneConfig, TrainConfig, default_train_config
+    from ..offline.training import ExcitationConfig, FineTuneConfig, TrainConfig, default_train_config
 
     base: dict = {}
     if args.config:
@@ -172,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ..checkpoints import export_model, save_checkpoint
-    from ..offline import train_inverse
+    from ..offline.training import train_inverse
 
     robot = _robot(args)
     if args.out is None:
@@ -214,7 +214,7 @@ def _robot(args):
     if args.plant not in (None, "torch"):
         raise ValueError("train-inverse --robot takes no --plant: the data are the nominal (URDF) arm's "
                          "inverse dynamics")
-    from ..experiment import robot_config
+    from ..sim.experiment import robot_config
 
     return robot_config(args.robot, args.base, args.tip)
 
@@ -329,7 +329,7 @@ def _train(args, cfg, run_path, train_inverse, save_checkpoint, export_model, tq
     else:
         links = "".join(f" --{k} {v}" for k, v in (("base", args.base), ("tip", args.tip)) if v)
         card = {"config": dataclasses.asdict(cfg), "data": _robot_data_description(cfg, robot), "metrics": m}
-        from ..offline import robot_gfnn_config
+        from ..offline.training import robot_gfnn_config
 
         extra = {"gfnn_config": dataclasses.asdict(robot_gfnn_config(cfg, robot)),
                  "reproduce": f"afnc train-inverse --robot {args.robot}{links} --config {args.out}.json "
@@ -347,7 +347,7 @@ def _figures(writer, result) -> None:
     import matplotlib.pyplot as plt
     import torch
 
-    from ..offline import ellipse_data
+    from ..offline.training import ellipse_data
 
     x, t = ellipse_data(disturbance=result.metrics.get("ellipse_disturbance", 0.0),
                         dtype=result.model.centers.dtype)

@@ -1,4 +1,4 @@
-"""``afnc tune``: an Optuna study over any settings of the reproduce config (``afnc_torch.tune``).
+"""``afnc tune``: an Optuna study over any settings of the reproduce config (``afnc_torch.studies.tune``).
 
     afnc tune --space space.json [--objective task] [--trials 40] [--config C] [--set k=v]
               [--storage URL] [--study NAME] [--workers W] [--scheduler ADDRESS] [--logdir DIR]
@@ -22,8 +22,8 @@ import threading
 import time
 from pathlib import Path
 
-from ..experiment import ReproduceConfig
 from ..jsonio import write_json
+from ..sim.experiment import ReproduceConfig
 from ._common import read_json, removing_on_failure, run_dir
 from .reproduce import add_robot_arguments
 
@@ -50,7 +50,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--objective", default="task", choices=["task", "family"],
                    help="task: the base config's task, max-joint RMSE of the last trial (pruned per "
                    "trial); family: --n tasks of --family drawn from --seed, the share meeting both "
-                   "claims with a tie-break on RMSE (afnc_torch.tune.family_value)")
+                   "claims with a tie-break on RMSE (afnc_torch.studies.tune.family_value)")
     p.add_argument("--family", default=None, metavar="F.json",
                    help="the family objective's task family (default: afnc tasks' default family; with "
                    "--robot, the robot's family, tasks.robot_family)")
@@ -132,9 +132,9 @@ def _check_args(args) -> None:
 
 def _family(family, base: ReproduceConfig) -> dict:
     """The family objective's task family as a dict: ``--family`` (file or inline JSON), else the base
-    config's robot family (:func:`~afnc_torch.tasks.robot_family`, with ``--robot`` or a robot's
+    config's robot family (:func:`~afnc_torch.studies.tasks.robot_family`, with ``--robot`` or a robot's
     ``--config``), else ``afnc tasks``' default family."""
-    from ..tasks import TaskFamily, robot_family
+    from ..studies.tasks import TaskFamily, robot_family
 
     if family is not None:
         return TaskFamily.from_dict(read_json(family, "--family")).to_dict()
@@ -158,7 +158,7 @@ def _find_study(logdir, name: str) -> str | None:
 
 def _stored_study_attrs(storage: str, name: str) -> dict | None:
     """The user attributes of an existing study (None if it does not exist)."""
-    from ..tune import require_optuna
+    from ..studies.tune import require_optuna
 
     optuna = require_optuna()
     try:
@@ -172,7 +172,7 @@ def _stored_study_attrs(storage: str, name: str) -> dict | None:
 
 
 def run_command(args) -> int:
-    from .. import tune as T
+    from ..studies import tune as T
 
     try:
         optuna = T.require_optuna()
@@ -207,7 +207,7 @@ def run_command(args) -> int:
         base = _base_config(args)
     space.check(base)  # every key path, range and value, before anything is written
     if args.init:  # a bad file fails here, before any run directory
-        from ..tasks import _load_init
+        from ..studies.tasks import _load_init
 
         _load_init(args.init)
     if args.sampler == "grid":
@@ -218,7 +218,7 @@ def run_command(args) -> int:
     family = _family(args.family, base) if args.objective == "family" else None
     client = None
     if args.scheduler:
-        from ..cluster import dask_client
+        from ..studies.cluster import dask_client
 
         client = dask_client(args.scheduler)
     out = run_dir(args.logdir, "tune", args.tag)
@@ -286,7 +286,7 @@ def _optimize(settings, study, workers, client) -> None:
     follows the study's finished trials in the storage."""
     from tqdm import tqdm
 
-    from .. import tune as T
+    from ..studies import tune as T
 
     target = settings.trials
     done0 = T._finished(study)
@@ -297,14 +297,14 @@ def _optimize(settings, study, workers, client) -> None:
         # the Dask cluster
         mapper = None
         if client is not None:
-            from ..cluster import dask_map
+            from ..studies.cluster import dask_map
 
             mapper = dask_map(client)
         elif (workers or os.cpu_count() or 1) > 1:
             import concurrent.futures as cf
             import multiprocessing as mp
 
-            from ..tasks import _worker_init
+            from ..studies.tasks import _worker_init
 
             pool = cf.ProcessPoolExecutor(workers or os.cpu_count(), mp_context=mp.get_context("spawn"),
                                           initializer=_worker_init)

@@ -262,12 +262,12 @@ def draw_tasks(family: TaskFamily, n: int, seed: int) -> list[Task]:
 
 
 def task_config(config, task: Task):
-    """The :class:`~afnc_torch.experiment.ReproduceConfig` of ``config`` on ``task``: the true plant
+    """The :class:`~afnc_torch.sim.experiment.ReproduceConfig` of ``config`` on ``task``: the true plant
     (me, delta_e, Ie), the ellipse, the disturbance scale and frequency, the initial state, and the run
     length (``trials`` periods, one trial per period), and, with a measurement model, the sensor noise's
     seed (drawn from the config's ``sensing.seed`` and the task's index: each task its own noise). Every
     other setting is ``config``'s."""
-    from .experiment import ReproduceConfig
+    from ..sim.experiment import ReproduceConfig
 
     cfg = ReproduceConfig.from_dict(config.to_dict() if isinstance(config, ReproduceConfig) else config)
     period = 1.0 / float(task.frequency)
@@ -311,7 +311,7 @@ def robot_family(config, *, trials: int = 10) -> TaskFamily:
     """The task family of a robot config (``afnc tasks --robot``; docs/robots.md): the payload from 0 to
     the robot's rated payload at the tip (``experiment.RATED_PAYLOAD``; 0 for an unrated URDF), each
     joint's amplitude x U[0.6, 1.2], the disturbance x U[0, 1.5], the frequency U[0.5, 1.5] Hz."""
-    from .experiment import RATED_PAYLOAD, ReproduceConfig
+    from ..sim.experiment import RATED_PAYLOAD, ReproduceConfig
 
     cfg = config if isinstance(config, ReproduceConfig) else ReproduceConfig.from_dict(config)
     if cfg.robot.name is None:
@@ -325,7 +325,7 @@ def robot_family(config, *, trials: int = 10) -> TaskFamily:
 
 def _load_init(path) -> tuple:
     """(model, learner state or None) of ``--init`` (:func:`~afnc_torch.checkpoints.load_init`)."""
-    from .checkpoints import load_init
+    from ..checkpoints import load_init
 
     return load_init(path)
 
@@ -360,7 +360,7 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
         measurement's record, rejected readings: None for the ideal sensor), ``actuation`` (the limits and
         the steps at which they clipped: None without limits), ``wall_time_s``.
     """
-    from .experiment import run
+    from ..sim.experiment import run
 
     task = Task.from_dict(task) if isinstance(task, dict) else task
     cfg = task_config(config, task)
@@ -527,7 +527,7 @@ def run_tasks(config, tasks: Sequence[Task], *, init=None, controller: str | Non
     Returns:
         the list of result dicts, sorted by task index.
     """
-    from .experiment import ReproduceConfig
+    from ..sim.experiment import ReproduceConfig
 
     cfg = config.to_dict() if isinstance(config, ReproduceConfig) else dict(config)
     ReproduceConfig.from_dict(cfg)  # validate before any work starts

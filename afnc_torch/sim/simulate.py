@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .control import Controller, _defined_in
+from ..control.afnc import Controller, _defined_in
 
 __all__ = ["SimulationRecord", "simulate", "trial_metrics", "desired_signals", "StopSimulation"]
 
@@ -150,7 +150,7 @@ def simulate(
     Args:
         plant: a :class:`~afnc_torch.plants.CompanionSystem` (e.g. ``TwoLinkArm(disturbance=...)``) with
             ``step(state, tau, t, dt)``, ``acceleration(q, qd, tau, tau_d)`` and ``disturbance_input``.
-        controller: a :class:`~afnc_torch.control.Controller`.
+        controller: a :class:`~afnc_torch.control.afnc.Controller`.
         trajectory: callable ``t (T,) -> (z_d, z_d', z_d'')``, each (T, m) (e.g. ``EllipseTrajectory``).
         duration, dt: seconds (> 0); T = round(duration / dt) control steps.
         initial_state: (B, m*n) (default zeros, B = 1), in the plant's dtype (float64).
@@ -241,7 +241,7 @@ def simulate(
 
 
 def _overridable(plant) -> tuple:
-    from .plants.two_link import OVERRIDABLE
+    from ..plants.two_link import OVERRIDABLE
 
     return OVERRIDABLE
 

@@ -1,7 +1,7 @@
 """The G-FNN learning algorithm: online structure and parameter learning (spec section 2).
 
 :class:`GFNNLearner` takes one sample (x_k, t_k) at a time (:meth:`GFNNLearner.observe`) and edits a
-:class:`~afnc_torch.gfnn.GFNN` in place: it adds rules (case A, §2.3), removes duplicate centres and
+:class:`~afnc_torch.network.gfnn.GFNN` in place: it adds rules (case A, §2.3), removes duplicate centres and
 insignificant rules (§2.5, by the error reduction ratio), shrinks widths (case C, §2.4) and updates the
 consequents after every sample (§2.6) by least squares over all samples seen (``consequents="batch"``,
 the reference semantics) or by recursive least squares with a forgetting factor and a sliding ERR
@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .gfnn import _MATMUL_PAIRS, GFNN, ResizeEvent, _regressor, _regressor_cpu
-from .linalg import ERR_METHODS, LSTSQ, _err_cholesky_of, _RLSWork, rls_grow, rls_shrink, rls_update_
+from ..linalg import ERR_METHODS, LSTSQ, _err_cholesky_of, _RLSWork, rls_grow, rls_shrink, rls_update_
+from ..network.gfnn import _MATMUL_PAIRS, GFNN, ResizeEvent, _regressor, _regressor_cpu
 
 __all__ = [
     "CASES",
@@ -285,7 +285,7 @@ class GFNNConfig:
         floats in standard JSON) are taken as those floats."""
         if not isinstance(d, dict):
             raise TypeError(f"a config must be a dict, got {type(d).__name__}")
-        from .jsonio import decode
+        from ..jsonio import decode
 
         d = decode(d)
         names = {f.name for f in dataclasses.fields(cls)}

@@ -19,7 +19,7 @@ bounded whatever the number of arms and the duration:
    on the paper's ellipse (desired z_bar_d and the torque the arm needs there, with the training data's
    disturbance).
 5. **Fine-tune** (:func:`finetune`): the same structure trained by gradient descent (a torch optimiser
-   through autograd, :func:`afnc_torch.gfnn.gfnn_forward`) on the same batched data, for comparison with
+   through autograd, :func:`afnc_torch.network.gfnn_forward`) on the same batched data, for comparison with
    least squares; either the consequents alone or centres, widths and consequents.
 
 Library code: returns records, logs nothing. A ``callback(stage, done, total, info)`` reports progress.
@@ -36,9 +36,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .gfnn import GFNN, gfnn_forward
-from .learning import GFNNConfig, GFNNLearner
-from .linalg import lstsq
+from ..learning.learner import GFNNConfig, GFNNLearner
+from ..linalg import lstsq
+from ..network.gfnn import GFNN, gfnn_forward
 
 __all__ = [
     "ExcitationConfig",
@@ -351,7 +351,7 @@ def _excitation_signal(cfg: ExcitationConfig, dtype, device, groups=None):
     arm and joint) plus a random sum of sines within ``task_perturbation`` times the bounds (the task's
     trajectory, perturbed).
     """
-    from .trajectories import EllipseTrajectory, SumOfSines
+    from ..trajectories import EllipseTrajectory, SumOfSines
 
     g = torch.Generator().manual_seed(cfg.seed)
     n_task = int(round(cfg.task_arms * cfg.arms))
@@ -404,13 +404,13 @@ def _excitation_signal(cfg: ExcitationConfig, dtype, device, groups=None):
 
 
 def _disturbance(scale, dtype, device):
-    from .trajectories import Disturbance
+    from ..trajectories import Disturbance
 
     return Disturbance(scale=scale, dtype=dtype, device=device)
 
 
 def _plant(device, plant=None):
-    from .plants import TwoLinkArm
+    from ..plants import TwoLinkArm
 
     return (TwoLinkArm() if plant is None else plant).to(device=device)
 
@@ -427,7 +427,7 @@ def _plant_groups(arm, groups):
         return [arm]
     import copy
 
-    from .plants.two_link import OVERRIDABLE
+    from ..plants.two_link import OVERRIDABLE
 
     per_arm = {k: v for k, v in arm.physical_parameters().items() if k in OVERRIDABLE and v.dim() == 1}
     out = []
@@ -521,7 +521,7 @@ def ellipse_data(
 ) -> tuple[Tensor, Tensor]:
     """The paper's ellipse as inverse-model data: z_bar_d (n, 6) and the torque (n, 2) the arm needs
     there (eq. 25), with ``disturbance`` times the paper's tau_d(t) (0: none); n = duration / dt."""
-    from .trajectories import EllipseTrajectory
+    from ..trajectories import EllipseTrajectory
 
     arm = _plant(device, plant)
     t = torch.arange(int(round(duration / dt)), dtype=dtype, device=device) * dt
@@ -550,8 +550,8 @@ def robot_excitation_chunks(
         (x, tau): x (n, 3m) = [q, q', q''], tau (n, m) N m, arm-major within a chunk; ``cfg.num_chunks``
         chunks, ``cfg.num_samples`` pairs in all.
     """
-    from .experiment import _load_arm, _pose
-    from .trajectories import SumOfSines
+    from ..sim.experiment import _load_arm, _pose
+    from ..trajectories import SumOfSines
 
     if robot.robot.name is None:
         raise ValueError("robot_excitation_chunks needs a robot config (experiment.robot_config)")
@@ -592,7 +592,7 @@ def robot_excitation_chunks(
 def robot_path_data(robot, *, dtype: torch.dtype = torch.float64, device=None) -> tuple[Tensor, Tensor]:
     """One period of a robot's nominal path (its config's trajectory, 1 ms steps) as inverse-model data:
     z_bar_d (n, 3m) and the nominal arm's torque (n, m) there (no payload, no disturbance)."""
-    from .experiment import _load_arm, _trajectory
+    from ..sim.experiment import _load_arm, _trajectory
 
     period = 1.0 / float(robot.trajectory.frequency)
     t = torch.arange(int(round(period / 1e-3)), dtype=dtype, device=device) * 1e-3
@@ -802,7 +802,7 @@ def finetune(
     """Gradient-descent training of a fixed structure on streamed data; edits ``model`` in place.
 
     The loss is the mean squared torque error (Nm^2) over a minibatch; the graph runs through
-    :func:`~afnc_torch.gfnn.gfnn_forward`, so with ``params="all"`` centres and widths (as log-widths, so
+    :func:`~afnc_torch.network.gfnn_forward`, so with ``params="all"`` centres and widths (as log-widths, so
     they stay positive) move too. ``chunks_fn()`` must return a fresh iterable of (x, tau) chunks (one
     epoch); each chunk is shuffled and cut into minibatches.
 
@@ -889,7 +889,7 @@ def robot_gfnn_config(config: TrainConfig, robot) -> GFNNConfig:
     range of the AFNC on that config (``experiment._input_range``: pose +- 1.2 A, +- 1.2 A w,
     +- 1.2 A w^2) and e_max, e_min times the robot config's threshold factor (its ``afnc.gfnn.e_max`` /
     the default's: |tau_bar| / |tau_bar| of the two-link arm)."""
-    from .experiment import DEFAULT_GFNN, _input_range
+    from ..sim.experiment import DEFAULT_GFNN, _input_range
 
     gcfg = config.gfnn_config()
     ratio = float(robot.afnc.gfnn["e_max"]) / DEFAULT_GFNN["e_max"]

@@ -1,6 +1,6 @@
 """Searches over the settings of ``afnc reproduce``: an Optuna study whose trials are closed-loop runs.
 
-A *space* names key paths of :class:`~afnc_torch.experiment.ReproduceConfig` (the ``--set a.b=v`` paths)
+A *space* names key paths of :class:`~afnc_torch.sim.experiment.ReproduceConfig` (the ``--set a.b=v`` paths)
 with a range and a scale; each Optuna trial draws a value for each, applies them to a base config and
 scores the result with an *objective*:
 
@@ -31,7 +31,7 @@ import math
 import time
 from typing import Any
 
-from .experiment import ReproduceConfig, apply_override
+from ..sim.experiment import ReproduceConfig, apply_override
 
 __all__ = [
     "DIVERGED_VALUE",
@@ -206,7 +206,7 @@ def task_objective(cfg: ReproduceConfig, trial=None, init: str | None = None) ->
 
     attrs: per-trial RMSE per joint (lists), rules (final, max), diverged_at, wall time. ``init``: the
     warm start's model (loaded afresh for each run: the run refines it in place)."""
-    from .experiment import run
+    from ..sim.experiment import run
 
     state = {"pruned": False}
 
@@ -399,8 +399,8 @@ def optimize_worker(settings: TuneSettings | dict, worker: int = 0, map=None) ->
     """Run trials of the study until it holds ``settings.trials`` finished ones; returns how many this
     worker ran. A top-level function of plain data, so a process pool or a Dask worker can run it.
 
-    ``map`` (``map(fn, items)``, as :func:`~afnc_torch.tasks.run_tasks` takes it: a local pool's or
-    :func:`~afnc_torch.cluster.dask_map`'s) spreads a ``family`` trial's tasks; None: in this process."""
+    ``map`` (``map(fn, items)``, as :func:`~afnc_torch.studies.tasks.run_tasks` takes it: a local pool's or
+    :func:`~afnc_torch.studies.dask_map`'s) spreads a ``family`` trial's tasks; None: in this process."""
     import torch
 
     optuna = require_optuna()
@@ -493,7 +493,7 @@ def family_objective(cfg: ReproduceConfig, family, n: int, seed: int, map=None,
     value: :func:`family_value` of the count meeting both claims and the median over the tasks of the
     worse joint's last-trial RMSE (a diverged task counts as infinite there). attrs: the shares (meets
     both claims, within 0.05 rad from trial 5, diverged), the last trial's RMSE quantiles and the peak
-    rule count's q90. ``map``/``workers``/``init``: as :func:`~afnc_torch.tasks.run_tasks`."""
+    rule count's q90. ``map``/``workers``/``init``: as :func:`~afnc_torch.studies.tasks.run_tasks`."""
     from .tasks import draw_tasks, run_tasks, summarize_tasks
 
     tasks = draw_tasks(family, int(n), int(seed))

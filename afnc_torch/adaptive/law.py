@@ -48,7 +48,7 @@ import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
 
-from .gfnn import _no_grad
+from ..network.gfnn import _no_grad
 
 __all__ = [
     "AdaptiveLaw",

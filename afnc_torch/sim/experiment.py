@@ -22,13 +22,20 @@ from typing import Any
 
 import torch
 
-from . import jsonio
-from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController, pd_gain_matrix
-from .lyapunov import lyap
-from .plants import TwoLinkArm
-from .sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, urdf_effort_limits
+from .. import jsonio
+from ..adaptive.lyapunov import lyap
+from ..control.afnc import (
+    AFNC,
+    AFNCConfig,
+    InverseDynamicsController,
+    PDController,
+    RBFController,
+    pd_gain_matrix,
+)
+from ..plants import TwoLinkArm
+from ..sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, urdf_effort_limits
+from ..trajectories import Disturbance, EllipseTrajectory, SumOfSines
 from .simulate import SimulationRecord, desired_signals, simulate
-from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 __all__ = [
     "CONTROLLERS",
@@ -440,8 +447,8 @@ def _load_arm(cfg: ReproduceConfig, *, payload: float = 0.0, disturbance=None, i
     point-mass payload (kg, a float or (B,) per arm) at the tip."""
     from pathlib import Path
 
-    from .plants import SerialArm
-    from .plants.serial import ROBOTS
+    from ..plants import SerialArm
+    from ..plants.serial import ROBOTS
 
     r = cfg.robot
     links = {k: v for k, v in (("base_link", r.base), ("tip_link", r.tip)) if v is not None}
@@ -524,7 +531,7 @@ def _robot_parts(cfg: ReproduceConfig, dist):
     plant = _load_arm(cfg, payload=cfg.robot.payload, disturbance=dist, integrator=cfg.plant.integrator)
     m = plant.dof
     if cfg.robot.engine == "mujoco":
-        from .plants.mujoco_arm import MujocoArm
+        from ..plants.mujoco_arm import MujocoArm
 
         plant = MujocoArm(_load_arm(cfg), payload=cfg.robot.payload, disturbance=dist)
     if len(cfg.trajectory.amplitude) != m:

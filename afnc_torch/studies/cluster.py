@@ -3,7 +3,7 @@
 ``afnc tasks --scheduler ADDRESS`` and ``afnc tune --scheduler ADDRESS`` connect with
 :func:`dask_client` (``dask.distributed.Client(ADDRESS)``) to a cluster started elsewhere (Slurm with
 dask-jobqueue, Kubernetes with the Dask operator, ``dask scheduler`` + ``dask worker`` by hand; see
-docs/sweeps.md) and hand :func:`dask_map`'s map to :func:`~afnc_torch.tasks.run_tasks` in place of the
+docs/sweeps.md) and hand :func:`dask_map`'s map to :func:`~afnc_torch.studies.tasks.run_tasks` in place of the
 local process pool. Each task's run is a pure function of its arguments, so the results are the local
 pool's, bit for bit. Dask is optional (``pip install 'afnc-torch[dask]'``).
 """

@@ -4,14 +4,14 @@ Each of B two-link arms (eq. 25) gets its own payload mass m_e, payload angle de
 amplitude (a fraction of the paper's tau_d), and its own copy of the G-FNN consequents W, adapted by the
 law (17) with the projection radius ||w_i(0)|| from the shared starting model. The structure (rules,
 centres, widths) is frozen: no structure learning, so every plant runs the same controller as
-:class:`~afnc_torch.control.AFNC` with ``learn=False`` would, and the desired trajectory (the paper's
+:class:`~afnc_torch.control.afnc.AFNC` with ``learn=False`` would, and the desired trajectory (the paper's
 ellipse) is shared, so the regressor Phi(z_bar_d) is computed once for all plants.
 
 The controller :class:`FrozenAFNCBatch` follows the AFNC's block scheme exactly (the feed-forward
 W^T Phi of a block of ``update_every`` steps in one matmul, the law integrated once per block with the
 block's mean rate), batched over the plants. The block's mean rate is Phi^T R with Phi (L, N) shared by
 all plants, so the law runs through the project's factored kernel
-:func:`afnc_torch.adaptive.projected_step_factored` (eq. 17 from the feed-forward Phi W, R and the small
+:func:`afnc_torch.adaptive.law.projected_step_factored` (eq. 17 from the feed-forward Phi W, R and the small
 Gram matrix Phi Phi^T; one in-place scale-and-add pass over W, tested equal to ``projected_step``).
 :func:`evaluate_population` runs the closed loop in groups of plants and streams the per-trial error
 sums, so memory is O(B) whatever the duration. Library code: returns records, logs nothing.
@@ -28,9 +28,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .adaptive import projected_step_factored
-from .control import AFNCConfig, _AdaptiveNetworkController, pd_gain_matrix
-from .gfnn import GFNN
+from ..adaptive.law import projected_step_factored
+from ..control.afnc import AFNCConfig, _AdaptiveNetworkController, pd_gain_matrix
+from ..network.gfnn import GFNN
 from .simulate import desired_signals
 
 __all__ = [
@@ -130,8 +130,8 @@ def sample_population(cfg: PopulationConfig | RobotPopulationConfig) -> dict[str
 
 def population_plant(params: dict[str, Tensor], *, dtype: torch.dtype = torch.float64, device=None):
     """A batched :class:`~afnc_torch.plants.TwoLinkArm` with per-arm m_e, delta_e and disturbance scale."""
-    from .plants import TwoLinkArm
-    from .trajectories import Disturbance
+    from ..plants import TwoLinkArm
+    from ..trajectories import Disturbance
 
     dist = Disturbance(scale=params["disturbance"], dtype=dtype, device=device)
     return TwoLinkArm(me=params["me"], delta_e=params["delta_e"], disturbance=dist).to(device=device)
@@ -141,8 +141,8 @@ def robot_population_plant(robot, params: dict[str, Tensor]):
     """A batched :class:`~afnc_torch.plants.SerialArm` of a robot config (``experiment.robot_config``):
     per-arm tip payload ``params["payload"]`` (kg) and the config's disturbance times
     ``params["disturbance"]``. Its buffers are float64; it computes in its inputs' dtype."""
+    from ..trajectories import Disturbance
     from .experiment import _load_arm
-    from .trajectories import Disturbance
 
     d = robot.disturbance
     dist = Disturbance(d.amplitude, d.frequency, scale=d.scale * params["disturbance"].to(torch.float64))
@@ -160,16 +160,16 @@ class FrozenAFNCBatch(_AdaptiveNetworkController):
     Args:
         model: the G-FNN whose rules and W(0) every plant starts from (not modified).
         batch: B.
-        K, G_hat: as :class:`~afnc_torch.control.AFNC`.
-        config: an :class:`~afnc_torch.control.AFNCConfig`; its pd, kappa, Q_scale, margin,
+        K, G_hat: as :class:`~afnc_torch.control.afnc.AFNC`.
+        config: an :class:`~afnc_torch.control.afnc.AFNCConfig`; its pd, kappa, Q_scale, margin,
             update_every and adapt are used (learning is off by construction).
         compile: run the law's per-column arithmetic through ``torch.compile`` (``compiled=True`` of
-            :func:`~afnc_torch.adaptive.projected_step_factored`; the passes over W are the same).
+            :func:`~afnc_torch.adaptive.law.projected_step_factored`; the passes over W are the same).
     State: ``weight`` (B, N, m) with N = u*p (rule-major, eq. 3), ``bound`` (B, m). The weights are stored
     as ``weight_nbm`` (N, B, m) (``weight`` is a permuted view), so the feed-forward of a block is one
     matrix product over all plants, (L, N) @ (N, B*m), and the law's step one rank-L in-place update
     of that (N, B*m) matrix, W <- W diag(alpha) + Phi^T R'
-    (:func:`~afnc_torch.adaptive.projected_step_factored`).
+    (:func:`~afnc_torch.adaptive.law.projected_step_factored`).
     ||w_i||^2 (the law's and :meth:`weight_norms`') is the kernel's own ``norm2`` of the new W, carried
     from block to block and computed exactly from W every ``NORM_REFRESH`` blocks and whenever
     ``weight_nbm`` is changed from outside (cached per tensor version).
@@ -336,7 +336,7 @@ class EvaluationResult:
 
 
 def _trial_bounds(T: int, per: int) -> list[tuple[int, int]]:
-    """Trial windows as :func:`afnc_torch.simulate.trial_metrics` cuts them."""
+    """Trial windows as :func:`afnc_torch.sim.simulate.trial_metrics` cuts them."""
     n_full, rest = divmod(T, per)
     bounds = [(i * per, (i + 1) * per) for i in range(n_full)]
     if rest and (rest >= per / 2 or n_full == 0):
@@ -369,9 +369,9 @@ def evaluate_population(
         model: the trained G-FNN (rules and W(0)).
         population: a :class:`PopulationConfig`, or the per-plant parameters themselves (dict of (B,)
             tensors "me", "delta_e" (rad), "disturbance").
-        config: the controller settings (:class:`~afnc_torch.control.AFNCConfig`; ``learn`` ignored).
+        config: the controller settings (:class:`~afnc_torch.control.afnc.AFNCConfig`; ``learn`` ignored).
         K2, K1: PD-like gains (the paper's diag(25, 25), diag(7, 7)). G_hat: nominal input gain (m, m)
-            in float64 (identity when None; see :class:`~afnc_torch.control.Controller`).
+            in float64 (identity when None; see :class:`~afnc_torch.control.afnc.Controller`).
         duration, dt: seconds, control and integration step. trajectory: callable t -> (q, qd, qdd)
             (default the paper's ellipse). dtype: of the closed loop (float32 for throughput).
         group: plants simulated at once (memory and cache; 16384 was the fastest on a 2-core machine with
@@ -385,7 +385,7 @@ def evaluate_population(
     Returns:
         :class:`EvaluationResult`.
     """
-    from .trajectories import EllipseTrajectory
+    from ..trajectories import EllipseTrajectory
 
     if robot is not None and robot.robot.name is None:
         raise ValueError("robot must be a robot config (experiment.robot_config), not the two-link default")
