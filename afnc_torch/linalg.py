@@ -298,7 +298,7 @@ def err_cholesky(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     return _err_cholesky_rest(H, T, Tm, G, L, info, tol, vec)
 
 
-def _err_cholesky_of(A: Tensor, M: int, Tm: Tensor, tol: float) -> Tensor:
+def err_cholesky_of(A: Tensor, M: int, Tm: Tensor, tol: float) -> Tensor:
     """:func:`err_cholesky` of H = A[:, :M] and T = Tm = A[:, M:] given A = [H T] (N, M + s) itself, a CPU
     float tensor with N >= M + s and 2-D targets (the learner builds A in place of the two copies of its
     term-major H and the concatenation; A must hold exactly the values of ``torch.cat([H, Tm], 1)``, laid
@@ -375,7 +375,7 @@ def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, 
         phi: (M,) regressor. t: (s,) target.
         error: optionally the a-priori error ``t - phi @ W`` (s,) as the caller computed it from the same
             arrays (the learner's common path has it): used instead of computing it again.
-        work: NumPy arrays only: an :class:`_RLSWork` for these shapes and dtype (its buffers take the
+        work: NumPy arrays only: an :class:`RLSWork` for these shapes and dtype (its buffers take the
             temporaries; the same operations on the same layouts, so the same bits as without it).
 
     Returns:
@@ -403,7 +403,7 @@ def rls_update_(W, P, phi, t, lam: float = 1.0, max_trace: float | None = None, 
 _add, _divide, _multiply, _subtract = np.add, np.divide, np.multiply, np.subtract
 
 
-class _RLSWork:
+class RLSWork:
     """Buffers for :func:`rls_update_` on NumPy arrays W (M, s), P (M, M) of one dtype: the step's
     temporaries written into them (``out=``) instead of new arrays, and P's diagonal view for its trace.
 
@@ -450,7 +450,7 @@ class _RLSWork:
         """The NumPy branch of :func:`rls_update_` in these buffers (see there)."""
         if W is not self._W or P is not self._P:
             if not self.fits(W, P):
-                raise ValueError(f"_RLSWork is for W ({self.M}, {self.s}), P ({self.M}, {self.M}) of "
+                raise ValueError(f"RLSWork is for W ({self.M}, {self.s}), P ({self.M}, {self.M}) of "
                                  f"{self.dtype}")
             self._bind(P)
             self._W = W

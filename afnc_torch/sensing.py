@@ -257,7 +257,7 @@ class Measurement:
             return self._measure2(k, x)
         return self._measure(k, x)
 
-    def _step_function(self) -> Callable[[int, list], list]:
+    def step_function(self) -> Callable[[int, list], list]:
         """The function :meth:`measure` calls for this configuration (the loop calls it directly: one call
         a control step less)."""
         if self.m == 2 and self.config.delay == 0 and self.config.velocity == "sensor":

@@ -389,17 +389,17 @@ def config_text(config) -> str:
     return "\n".join("    " + line for line in jsonio.dumps(config).splitlines())
 
 
-def _flat(d, prefix=""):
+def flatten_dict(d, prefix=""):
     """Nested dicts as dotted keys; lists as key[i]; None entries dropped (HParams take no None)."""
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
         if isinstance(v, dict):
-            out.update(_flat(v, f"{key}."))
+            out.update(flatten_dict(v, f"{key}."))
         elif isinstance(v, (list, tuple)):
             for i, item in enumerate(v):
                 if isinstance(item, (dict, list, tuple)):
-                    out.update(_flat({f"{k}[{i}]": item}, prefix))
+                    out.update(flatten_dict({f"{k}[{i}]": item}, prefix))
                 elif item is not None:
                     out[f"{key}[{i}]"] = item
         elif v is not None:
@@ -407,7 +407,7 @@ def _flat(d, prefix=""):
     return out
 
 
-def _hparam_value(v):
+def hparam_value(v):
     """bool, int, str and finite floats as they are; a non-finite float as float (HParams hold it)."""
     if isinstance(v, (bool, int, float, str)):
         return v
@@ -492,8 +492,8 @@ def reproduce_hparams(cfg, controller: str | None = None) -> dict:
         if v is None and hasattr(urdf, name):
             d["plant"][name] = float(getattr(urdf, name))
     keep = _APPLIES[controller or cfg.controller]
-    flat = _flat(d)
-    return {k: _hparam_value(v) for k, v in flat.items() if any(_applies(k, p) for p in keep)}
+    flat = flatten_dict(d)
+    return {k: hparam_value(v) for k, v in flat.items() if any(_applies(k, p) for p in keep)}
 
 
 def write_reproduction(out: Path, cfg, rec, ctrl, summary: dict, snapshots=None) -> list[Path]:
@@ -631,8 +631,8 @@ def write_fit_run(run, config: dict, history, model, input_min, input_max, summa
             snapshots.write(writer)
         writer.add_text("config", config_text(config), 0)
         writer.add_figure("figures/membership", plot_membership_functions(model, input_min, input_max, names))
-        hp = _flat(gfnn_applicable(config.get("gfnn", {}))) if hparams is None else hparams
-        add_hparams(writer, {k: _hparam_value(v) for k, v in hp.items()}, metrics)
+        hp = flatten_dict(gfnn_applicable(config.get("gfnn", {}))) if hparams is None else hparams
+        add_hparams(writer, {k: hparam_value(v) for k, v in hp.items()}, metrics)
     finally:
         writer.close()
     return run

@@ -52,7 +52,7 @@ def main(argv=None) -> int:
         population_plant,
         sample_population,
     )
-    from afnc_torch.sim.experiment import ReproduceConfig, _input_range, build
+    from afnc_torch.sim.experiment import ReproduceConfig, build, input_range_of
     from afnc_torch.sim.simulate import simulate
     from afnc_torch.trajectories import EllipseTrajectory
 
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     # baseline: a loop over single plants, the single-plant AFNC under simulate()
     params = sample_population(PopulationConfig(arms=args.loop_plants, seed=0))
     K = pd_gain_matrix((25.0, 25.0), (7.0, 7.0))
-    rng = _input_range(ReproduceConfig())
+    rng = input_range_of(ReproduceConfig())
     def loop(plants: int = args.loop_plants, steps: int = args.loop_steps) -> float:
         t0 = time.perf_counter()
         for b in range(plants):

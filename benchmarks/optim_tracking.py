@@ -9,7 +9,7 @@ Rows (one torch thread, float64, a 16-rule G-FNN with r = 6, s = 2), microsecond
   parameter);
 * ``Adam.step`` on an unrelated 16-parameter model while 3 edited G-FNNs exist;
 * ``add_rules`` + ``remove_rules`` of one rule with a tracked Adam (state remapped) and without;
-* the adaptive law's per-block step as the closed loop calls it (``AdaptiveLaw._step``: no hook wrapper,
+* the adaptive law's per-block step as the closed loop calls it (``AdaptiveLaw.step_block``: no hook wrapper,
   so the check never runs there).
 Run in a fresh process per row group, since the hook, once installed, stays.
 """
@@ -93,10 +93,11 @@ elif mode == "law":
     law.reset_bounds()
     phi = a.regressor(torch.rand(1, 6, dtype=F))[0]
     e = torch.rand(4, dtype=F) * 1e-3
-    res["AdaptiveLaw._step (closed loop), no edits"] = timeit(lambda: law._step(phi, e, 1e-3, None))
+    res["AdaptiveLaw.step_block (closed loop), no edits"] = timeit(lambda: law.step_block(phi, e, 1e-3, None))
     b = net()
     b.add_rules(torch.zeros(6, dtype=F), torch.ones(6, dtype=F))  # the hook is installed now
-    res["AdaptiveLaw._step (closed loop), hook installed"] = timeit(lambda: law._step(phi, e, 1e-3, None))
+    res["AdaptiveLaw.step_block (closed loop), hook installed"] = timeit(
+        lambda: law.step_block(phi, e, 1e-3, None))
 print(json.dumps(res))
 """
 

@@ -15,7 +15,7 @@ False``), beside a Pinocchio RK4 loop in the same process (``pin.aba`` per stage
 time, the loop over 256 arms: its arm-steps/s do not depend on B). Samples of ours and the loop alternate
 and the best sample is reported (the least disturbed by other load; the JSON keeps the medians and the load
 average). One-arm 1 kHz loop (also alone: ``--part one_arm``): the two float paths of
-``SerialArm.float_functions()`` (what ``simulate`` uses for one arm: the code generated from the ``_rbd``
+``SerialArm.float_functions()`` (what ``simulate`` uses for one arm: the code generated from the ``rbd``
 kernels, and RK4 with pin.aba per stage, the default when Pinocchio is installed) and the tensor ``step`` at
 B = 1, beside a plain Pinocchio RK4 step written in Python; and the size and generation time of each
 robot's generated code. Memory per arm: the peak resident-set growth of the largest batch divided by B.

@@ -35,7 +35,7 @@ from pathlib import Path
 
 from afnc_torch import jsonio
 from afnc_torch.sim.experiment import PRESETS, ReproduceConfig, apply_override
-from afnc_torch.studies.tasks import TaskFamily, _run_packed, _worker_init, draw_tasks, summarize_tasks
+from afnc_torch.studies.tasks import TaskFamily, _run_packed, draw_tasks, summarize_tasks, worker_init
 
 REALISTIC = ["sensing.counts_per_rev=131072", "sensing.q_noise=1e-4", "sensing.qd_noise=0.01",
              "sensing.max_jump=0.05"]
@@ -103,7 +103,7 @@ def run_row(name: str, n: int, seed: int, workers: int) -> dict:
         results = [_run_packed(x) for x in items]
     else:
         ctx = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init) as pool:
+        with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=worker_init) as pool:
             results = list(pool.map(_run_packed, items))
     results.sort(key=lambda r: r["index"])
     summary = summarize_tasks(results)

@@ -20,7 +20,7 @@ import time
 
 from afnc_torch.jsonio import write_json
 from afnc_torch.sim.experiment import ReproduceConfig
-from afnc_torch.studies.tasks import TaskFamily, _worker_init, draw_tasks, run_tasks
+from afnc_torch.studies.tasks import TaskFamily, draw_tasks, run_tasks, worker_init
 
 
 def _strip(results):
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     ctx = mp.get_context("spawn")
     with ctx.Manager() as manager, cf.ProcessPoolExecutor(a.workers, mp_context=ctx,
-                                                          initializer=_worker_init) as pool:
+                                                          initializer=worker_init) as pool:
         # one warm-up per process: each waits at a barrier until all W are warm, so no process takes two
         barrier = manager.Barrier(a.workers)
         list(pool.map(_warm_at_barrier, [barrier] * a.workers))
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
 def _worker_init_and_return(x):
     """Start-up of one worker: one torch thread, and a short closed loop, whose first run in a process
     costs seconds more than the next (measured: about 7 s then 2.5-2.9 s for the same 10-s task)."""
-    _worker_init()
+    worker_init()
     from afnc_torch.sim.experiment import run
 
     cfg = ReproduceConfig()

@@ -146,10 +146,10 @@ def test_init_from_a_resume_file(tmp_path, capsys):
     from afnc_torch.checkpoints import load_model, save_checkpoint
     from afnc_torch.cli.reproduce import load_init
     from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
-    from afnc_torch.sim.experiment import DEFAULT_GFNN, _input_range
+    from afnc_torch.sim.experiment import DEFAULT_GFNN, input_range_of
 
     model = load_model(SHIPPED, dtype=torch.float64)[0]
-    learner = GFNNLearner(model, GFNNConfig.from_dict(dict(DEFAULT_GFNN, input_range=_input_range(
+    learner = GFNNLearner(model, GFNNConfig.from_dict(dict(DEFAULT_GFNN, input_range=input_range_of(
         ReproduceConfig()))))
     learner.P = 0.5 * torch.eye(learner.P.shape[0], dtype=torch.float64)
     learner.num_seen = 1234

@@ -19,15 +19,15 @@ from afnc_torch.sim.experiment import (
     DEFAULT_GFNN,
     WARM_START,
     ReproduceConfig,
-    _input_range,
     apply_override,
     build,
+    input_range_of,
 )
 
 K = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])
 M_NOM = torch.tensor([[4.54, 1.57], [1.57, 0.97]], dtype=torch.float64)
 G_HAT = torch.linalg.inv(M_NOM)
-RANGE = _input_range(ReproduceConfig())
+RANGE = input_range_of(ReproduceConfig())
 
 
 def _start(ctrl, T=20, dt=1e-3):
@@ -520,7 +520,7 @@ def test_model_gate_follows_its_definition_at_every_sample():
 
     def spy(x, t):
         rec = observe(x, t)
-        X, T = learner._data()
+        X, T = learner.window_data()
         with torch.no_grad():
             res = T - learner.model(X)
         # arrival order of the ring's slots: the newest at pos - 1

@@ -95,7 +95,7 @@ def test_gradcheck_centres_and_log_widths_float64():
     assert torch.autograd.gradcheck(f, args)
     assert torch.autograd.gradgradcheck(f, args)
     # and the pure function in the widths themselves (the matmul distance branch too)
-    xn = torch.rand(11000, 2, dtype=F64)  # above _MATMUL_PAIRS (32768 pairs) with 3 rules
+    xn = torch.rand(11000, 2, dtype=F64)  # above MATMUL_PAIRS (32768 pairs) with 3 rules
 
     def g(c, w):
         return gfnn_forward(xn[:5], c, w, net.weight.detach(), order=1).sum() + \

@@ -14,7 +14,13 @@ import pytest
 import torch
 
 from afnc_torch.control.afnc import AFNC, AFNCConfig, Supervisor
-from afnc_torch.sim.experiment import ReproduceConfig, _input_range, apply_override, build, nominal_references
+from afnc_torch.sim.experiment import (
+    ReproduceConfig,
+    apply_override,
+    build,
+    input_range_of,
+    nominal_references,
+)
 from afnc_torch.sim.simulate import simulate
 from afnc_torch.studies.tasks import Task, task_config
 
@@ -224,12 +230,12 @@ def test_afnc_without_references_has_neither_mechanism():
     from afnc_torch.control.afnc import pd_gain_matrix
 
     K = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])
-    ctrl = AFNC(K, None, AFNCConfig(), input_range=_input_range(ReproduceConfig()))
+    ctrl = AFNC(K, None, AFNCConfig(), input_range=input_range_of(ReproduceConfig()))
     assert ctrl.guard is None and ctrl._ff_limit is None
     with pytest.raises(ValueError, match="torque_scale"):
-        AFNC(K, None, AFNCConfig(), input_range=_input_range(ReproduceConfig()), torque_scale=[1.0, -1.0])
+        AFNC(K, None, AFNCConfig(), input_range=input_range_of(ReproduceConfig()), torque_scale=[1.0, -1.0])
     with pytest.raises(ValueError, match="pd_envelope"):
-        AFNC(K, None, AFNCConfig(), input_range=_input_range(ReproduceConfig()), pd_envelope=[1.0, 1.0])
+        AFNC(K, None, AFNCConfig(), input_range=input_range_of(ReproduceConfig()), pd_envelope=[1.0, 1.0])
     with pytest.raises(ValueError, match="guard_ratio"):
         AFNCConfig(guard_ratio=0.0)
 

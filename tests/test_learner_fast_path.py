@@ -3,7 +3,7 @@
 ``GFNNLearner.observe`` on CPU tensor samples in recursive mode takes a fast path (``_fast_common``):
 validation from the samples' floats, the sample written from those floats into its window row, the
 regressor in preallocated NumPy buffers (:class:`afnc_torch.learning.learner._Fast`) and the RLS step in
-:class:`afnc_torch.linalg._RLSWork`'s buffers, with the "exponential" schedule's d_max, d_min kept. Each
+:class:`afnc_torch.linalg.RLSWork`'s buffers, with the "exponential" schedule's d_max, d_min kept. Each
 piece is compared with the code it replaces (kept in the library: ``_evaluate``, ``rls_update_`` without
 work, ``thresholds``, ``_as_sample``) on random shapes and inputs, and whole streams and a recorded closed
 loop with the fast path off and on: every record and the final state equal, sign bits included."""
@@ -18,7 +18,7 @@ import torch
 
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
 from afnc_torch.learning.learner import _Fast
-from afnc_torch.linalg import _RLSWork, rls_update_
+from afnc_torch.linalg import RLSWork, rls_update_
 from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
 from afnc_torch.sim.simulate import simulate
 
@@ -78,7 +78,7 @@ def _spd(g, M):
 
 @pytest.mark.parametrize("order", ["C", "F"])
 def test_rls_work_step_equals_rls_update(order):
-    """``rls_update_`` with an ``_RLSWork`` against the plain NumPy step, several steps in a row, for P in
+    """``rls_update_`` with an ``RLSWork`` against the plain NumPy step, several steps in a row, for P in
     both layouts (the refit leaves it column-major), with and without forgetting, the trace bound on
     either side, and the error given or computed."""
     g = np.random.default_rng(2)
@@ -88,7 +88,7 @@ def test_rls_work_step_equals_rls_update(order):
             P0 = np.asarray(_spd(g, M), order=order)
             W0 = g.normal(size=(M, s))
             P1, W1 = P0.copy(order="K"), W0.copy()
-            work = _RLSWork(M, s, np.float64)
+            work = RLSWork(M, s, np.float64)
             for _ in range(4):
                 phi, t = g.normal(size=M), g.normal(size=s)
                 err0 = t - phi @ W0 if given else None
@@ -104,19 +104,19 @@ def test_rls_work_trace_equals_numpys_trace():
     for M in list(range(1, 20)) + [35, 127, 128, 129, 300]:
         for order in "CF":
             P = np.asarray(g.normal(size=(M, M)) * 10.0 ** g.integers(-5, 5, size=(M, M)), order=order)
-            assert _RLSWork(M, 1, np.float64).trace(P) == float(P.trace())
+            assert RLSWork(M, 1, np.float64).trace(P) == float(P.trace())
 
 
 def test_rls_work_rejects_other_shapes_and_changes_nothing():
     g = np.random.default_rng(4)
     P, W = _spd(g, 6), g.normal(size=(6, 2))
     P0, W0 = P.copy(), W.copy()
-    work = _RLSWork(5, 2, np.float64)
-    with pytest.raises(ValueError, match="_RLSWork is for"):
+    work = RLSWork(5, 2, np.float64)
+    with pytest.raises(ValueError, match="RLSWork is for"):
         rls_update_(W, P, g.normal(size=6), g.normal(size=2), 0.9, None, work=work)
-    with pytest.raises(ValueError, match="_RLSWork is for"):
+    with pytest.raises(ValueError, match="RLSWork is for"):
         rls_update_(W.astype(np.float32), P.astype(np.float32), g.normal(size=6), g.normal(size=2),
-                    work=_RLSWork(6, 2, np.float64))
+                    work=RLSWork(6, 2, np.float64))
     assert _same(P, P0) and _same(W, W0)
 
 

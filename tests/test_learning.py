@@ -210,7 +210,7 @@ def test_case_c_uses_err_shares_when_determined():
     model, lrn = _learner(r=2, e_max=1e3, e_min=1e3, n_samples=40)
     lrn.fit(x, t)
     assert model.num_rules == 1
-    X, T = lrn._data()
+    X, T = lrn.window_data()
     w_before = model.widths.clone()
     lrn.config.e_max = lrn.config.e_min = 1e-9  # force case C on the next sample
     H = model.regressor(X)[:, GFNN.term_major_permutation(1, 3)]
@@ -680,9 +680,9 @@ def test_kept_window_regressor_follows_any_premise_change():
         learner.observe(X[i], T[i])
         if learner._window_valid():
             kept += 1
-            assert torch.equal(learner._window_regressor(), net.regressor(learner._data()[0]))
+            assert torch.equal(learner.window_regressor(), net.regressor(learner.window_data()[0]))
     assert kept > 60  # the kept Phi is used across samples
     assert learner._window_valid()
     net.centers.data[0, 0] += 0.125  # no version bump
     assert not learner._window_valid()
-    assert torch.equal(learner._window_regressor(), net.regressor(learner._data()[0]))
+    assert torch.equal(learner.window_regressor(), net.regressor(learner.window_data()[0]))

@@ -14,7 +14,7 @@ import torch
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
 from afnc_torch.adaptive.law import AdaptiveLaw
 from afnc_torch.control.afnc import Supervisor, _desired_regressor
-from afnc_torch.linalg import _err_cholesky_of, err_cholesky
+from afnc_torch.linalg import err_cholesky, err_cholesky_of
 from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
 from afnc_torch.sim.simulate import simulate
 
@@ -122,7 +122,7 @@ def test_law_step_with_a_numpy_rate_equals_the_tensor_rate():
         cases = []
         for i in range(12):
             rate = torch.randn(16, 2, generator=g, dtype=F64) * (10.0 ** (i % 4))  # up to far outside
-            cases.append(law._step(None, None, 0.01, rate.numpy() if as_numpy else rate).tolist())
+            cases.append(law.step_block(None, None, 0.01, rate.numpy() if as_numpy else rate).tolist())
         results.append((net.weight.detach().clone(), cases, law.state[net.weight]["case_counts"].clone()))
     (W0, c0, n0), (W1, c1, n1) = results
     assert _same(W0, W1) and c0 == c1 and torch.equal(n0, n1)
@@ -171,7 +171,7 @@ def test_adapt_block_equals_the_tensor_rate_step():
     n = 10
     R = torch.tensor(ctrl._R_rows[:n], dtype=F64)
     rate = (ctrl.kappa / n) * (ctrl._phi[:n].t() @ R)
-    ref_case = ctrl.law._step(None, None, n * ctrl.dt, rate)
+    ref_case = ctrl.law.step_block(None, None, n * ctrl.dt, rate)
     assert _same(fast, ctrl.policy.weight.detach()) and torch.equal(fast_case, ref_case)
     assert int((ctrl.law_cases - counts).sum()) == ctrl.m  # one case per output counted
 
@@ -186,7 +186,7 @@ def test_err_from_the_prebuilt_buffer_equals_err_cholesky():
             H[:, 7] = H[:, 3] + 1e-9 * H[:, 5]
         A = torch.empty(120, 32, dtype=F64)
         A[:, :30], A[:, 30:] = H, T
-        assert _same(_err_cholesky_of(A, 30, T, 0.0), err_cholesky(H, T))
+        assert _same(err_cholesky_of(A, 30, T, 0.0), err_cholesky(H, T))
 
 
 def _stream(n, r, seed):
@@ -342,7 +342,7 @@ def test_learner_target_and_gate_average_equal_the_tensor_expressions():
 
 
 def test_law_block_step_equals_the_general_step():
-    """``AdaptiveLaw._step_block_numpy`` against ``_step`` with the same NumPy rate: W, cases, case counts
+    """``AdaptiveLaw.step_block_numpy`` against ``step_block`` with the same NumPy rate: W, cases, case counts
     and step count, over interior, boundary and clipped steps, and across a weight replaced (set_) and a
     rule added; None (the general step) where it does not apply."""
     results = []
@@ -361,11 +361,11 @@ def test_law_block_step_equals_the_general_step():
             N = net.weight.shape[0] * net.weight.shape[1]
             rate = (torch.randn(N, 2, generator=g, dtype=F64) * (10.0 ** (i % 4))).numpy()
             if fast:
-                got = law._step_block_numpy(rate, 0.01)
+                got = law.step_block_numpy(rate, 0.01)
                 assert got is not None
                 cases.append(got)
             else:
-                cases.append(law._step(None, None, 0.01, rate).tolist())
+                cases.append(law.step_block(None, None, 0.01, rate).tolist())
         st = law.state[net.weight]
         results.append((net.weight.detach().clone(), cases, st["case_counts"].clone(), st["step"]))
     (W0, c0, n0, s0), (W1, c1, n1, s1) = results
@@ -374,9 +374,9 @@ def test_law_block_step_equals_the_general_step():
     net32 = _net(u=2, r=3, s=2, seed=17, dtype=torch.float32)
     law32 = AdaptiveLaw(net32, kappa=1.0, PB=torch.ones(4, 2, dtype=torch.float32))
     law32.reset_bounds()
-    assert law32._step_block_numpy(np.zeros((8, 2), dtype=np.float32), 0.01) is None
+    assert law32.step_block_numpy(np.zeros((8, 2), dtype=np.float32), 0.01) is None
     fresh = AdaptiveLaw(_net(seed=18), kappa=1.0, PB=torch.ones(4, 2, dtype=F64))  # no state yet
-    assert fresh._step_block_numpy(np.zeros((20, 2)), 0.01) is None
+    assert fresh.step_block_numpy(np.zeros((20, 2)), 0.01) is None
 
 
 def test_act_float_for_two_joints_equals_the_general_float_step():
@@ -462,9 +462,9 @@ def test_law_reset_norm_of_the_view_equals_the_flattened_norm():
 def test_desired_regressor_rows_do_not_depend_on_the_chunk():
     """Each row of the desired path's regressor is computed on its own: the controller's chunk (1000 rows
     at once, 12 rules: the default loop's largest) equals 50-row chunks and single rows, bit for bit."""
-    from afnc_torch.control.afnc import _AdaptiveNetworkController
+    from afnc_torch.control.afnc import AdaptiveNetworkController
 
-    n = _AdaptiveNetworkController.regressor_chunk
+    n = AdaptiveNetworkController.regressor_chunk
     assert n == 1000
     net = _net(u=12, r=6, seed=21)
     zd = torch.rand(n, 6, generator=torch.Generator().manual_seed(22), dtype=F64) * 5 - 2
@@ -497,14 +497,14 @@ def test_copy_from_copies_the_weight_into_its_storage_when_the_shape_is_kept():
 def test_controller_weight_views_follow_the_policy_weight():
     """The cached views behind ``weight_norms`` and the block's W: the reference expressions after a copy
     into the same storage, after a rule edit (a new tensor) and after a weight replaced through ``.data``."""
-    from afnc_torch.adaptive.law import _einsum
+    from afnc_torch.adaptive.law import fast_einsum
 
     ctrl = _warm_afnc(0.3)
     net = ctrl.policy
 
     def ref_norms():
         w = net.weight.detach().numpy().reshape(-1, ctrl.m)
-        return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
+        return torch.from_numpy(np.sqrt(fast_einsum("ns,ns->s", w, w)))
 
     for edit in ("none", "copy", "add", "data"):
         if edit == "copy":
@@ -692,7 +692,7 @@ def test_law_reset_in_numpy_equals_the_torch_norm(s, margin):
         ref = ref if margin == 1.0 else margin * ref
         assert _same(st["bound"], ref)
         assert _same(st["w0"], net.weight.detach()) and st["w0"].data_ptr() == ptr != net.weight.data_ptr()
-        assert law._bound_floats[0] is st["bound"] and law._bound_floats[2] == st["bound"].tolist()
+        assert law.bound_floats[0] is st["bound"] and law.bound_floats[2] == st["bound"].tolist()
     net = _net(u=3, r=3, s=1, seed=0)  # one column: torch's own reduction (NumPy's sums differ there)
     law = AdaptiveLaw(net, kappa=1.0, PB=torch.ones(4, 1, dtype=F64))
     assert not law._reset_numpy({"step": 0, "case_counts": None}, net.weight, 1.0)
@@ -718,7 +718,7 @@ def test_law_reset_sees_a_weight_transposed_in_its_own_memory():
 
 def test_law_block_step_reads_the_radii_as_edited():
     """The block step's cached radii (kept by the reset) give way to an edit of the bound in place or a new
-    bound tensor: the same W and cases as ``_step``, which reads the tensor."""
+    bound tensor: the same W and cases as ``step_block``, which reads the tensor."""
     out = []
     for fast in (False, True):
         net = _net(u=4, r=3, s=2, seed=50)
@@ -733,8 +733,8 @@ def test_law_block_step_reads_the_radii_as_edited():
             if i == 8:
                 st["bound"] = st["bound"] * 0.7  # a new tensor
             rate = (torch.randn(16, 2, generator=g, dtype=F64) * 100).numpy()
-            cases.append(law._step_block_numpy(rate, 0.01) if fast
-                         else law._step(None, None, 0.01, rate).tolist())
+            cases.append(law.step_block_numpy(rate, 0.01) if fast
+                         else law.step_block(None, None, 0.01, rate).tolist())
         out.append((net.weight.detach().clone(), cases))
     assert _same(out[0][0], out[1][0]) and out[0][1] == out[1][1]
     assert {c for cs in out[0][1] for c in cs} - {0}  # (the smaller radii made the boundary cases occur)
@@ -823,16 +823,16 @@ def test_weight_norms_from_the_reset_equal_the_norms_of_the_weight():
     """The record's ||w_i|| read from the law's last reset (while the weight keeps its bytes) equals the
     norms computed from the weight, after a sync, after the law's block step, after an edit of the weight
     through NumPy (no version bump) and after an edit of the bound in place (which it must not follow)."""
-    from afnc_torch.adaptive.law import _einsum
+    from afnc_torch.adaptive.law import fast_einsum
 
     ctrl = _warm_afnc(0.3)
 
     def ref():
         w = ctrl.policy.weight.detach().numpy().reshape(-1, ctrl.m)
-        return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
+        return torch.from_numpy(np.sqrt(fast_einsum("ns,ns->s", w, w)))
 
     ctrl._sync_policy()
-    assert ctrl.law._reset_norm[0] is ctrl.policy.weight
+    assert ctrl.law.reset_norm[0] is ctrl.policy.weight
     assert _same(ctrl.weight_norms(), ref())
     ctrl.law.state[ctrl.policy.weight]["bound"].mul_(0.5)  # the radii edited: the norms are not
     assert _same(ctrl.weight_norms(), ref())
@@ -840,7 +840,7 @@ def test_weight_norms_from_the_reset_equal_the_norms_of_the_weight():
     assert _same(ctrl.weight_norms(), ref())
     ctrl._sync_policy()
     rate = np.full((ctrl.policy.weight.shape[0] * ctrl.policy.weight.shape[1], ctrl.m), 3.0)
-    assert ctrl.law._step_block_numpy(rate, 0.01) is not None  # the law's block step moves W
+    assert ctrl.law.step_block_numpy(rate, 0.01) is not None  # the law's block step moves W
     assert _same(ctrl.weight_norms(), ref())
 
 

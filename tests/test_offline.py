@@ -472,7 +472,7 @@ def test_robot_excitation_pairs_obey_the_forward_dynamics():
     computation: M(q)^-1 (tau - h)) at the torque, and the path stays within the family's reach
     (pose +- 1.2 A (1 + task_perturbation))."""
     from afnc_torch.offline.training import ExcitationConfig, robot_excitation_chunks
-    from afnc_torch.sim.experiment import _load_arm, _pose, robot_config
+    from afnc_torch.sim.experiment import load_arm, nominal_pose_of, robot_config
 
     robot = robot_config(THREE_LINK_URDF)
     cfg = ExcitationConfig(arms=3, duration=0.5, chunk_steps=200, arm_chunk=2, task_amplitude=(0.6, 1.2))
@@ -480,11 +480,11 @@ def test_robot_excitation_pairs_obey_the_forward_dynamics():
     assert len(chunks) == cfg.num_chunks and sum(x.shape[0] for x, _ in chunks) == cfg.num_samples
     x, tau = (torch.cat(c) for c in zip(*chunks))
     assert x.shape[1] == 9 and tau.shape[1] == 3
-    arm = _load_arm(robot)
+    arm = load_arm(robot)
     qdd = arm.acceleration(x[:, :3], x[:, 3:6], tau)
     torch.testing.assert_close(qdd, x[:, 6:], rtol=1e-9, atol=1e-8)
     reach = 1.2 * torch.tensor(robot.trajectory.amplitude, dtype=torch.float64) * (1 + cfg.task_perturbation)
-    assert bool(((x[:, :3] - torch.tensor(_pose(robot))).abs() <= reach + 1e-12).all())
+    assert bool(((x[:, :3] - torch.tensor(nominal_pose_of(robot))).abs() <= reach + 1e-12).all())
     assert float(x[:, :3].std(0).min()) > 0.01  # (it moves every joint)
     # q' and q'' are q's time derivatives: central differences along arm 0's samples (10 ms apart; one
     # chunk of 20 samples), to the differences' truncation error

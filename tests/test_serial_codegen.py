@@ -1,5 +1,5 @@
-"""SerialArm's generated batched tensor path (``_rbd_float.generate_batched_forward_dynamics``, on by
-``SerialArm.tensor_codegen``): the ``_rbd`` kernels' trace emitted as straight-line ``out=`` tensor code on a
+"""SerialArm's generated batched tensor path (``rbd_codegen.generate_batched_forward_dynamics``, on by
+``SerialArm.tensor_codegen``): the ``rbd`` kernels' trace emitted as straight-line ``out=`` tensor code on a
 reused workspace, checked against the eager kernels (float64, 1e-12 relative) on every shipped robot and a
 random chain with prismatic joints, with payload and friction; batch equals loop; workspace reuse across
 batch sizes; the fallbacks (per-arm parameters, gradients)."""
@@ -7,7 +7,7 @@ batch sizes; the fallbacks (per-arm parameters, gradients)."""
 import pytest
 import torch
 
-from afnc_torch.plants import SerialArm, _rbd_float
+from afnc_torch.plants import SerialArm, rbd_codegen
 
 from .serial_helpers import ROBOT_NAMES, random_chain_urdf, random_states
 
@@ -29,7 +29,7 @@ def _pair(name, **kwargs):
 
 
 def _uses_codegen(arm, like) -> bool:
-    return isinstance(arm._params(like, like.shape[0]).batched, _rbd_float.BatchedDynamics)
+    return isinstance(arm._params(like, like.shape[0]).batched, rbd_codegen.BatchedDynamics)
 
 
 SETTINGS = {

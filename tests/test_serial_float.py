@@ -1,4 +1,4 @@
-"""SerialArm's generated single-arm float path (afnc_torch/plants/_rbd_float.py): the ``_rbd`` kernels traced
+"""SerialArm's generated single-arm float path (afnc_torch/plants/rbd_codegen.py): the ``rbd`` kernels traced
 into straight-line Python floats, checked against the tensor path (float64) on every shipped robot and a
 random chain with prismatic joints, with payload and friction; RK4 steps, ``simulate``, the cache, and the
 path chosen with Pinocchio absent."""
@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from afnc_torch import Disturbance
-from afnc_torch.plants import SerialArm, _rbd
+from afnc_torch.plants import SerialArm, rbd
 from afnc_torch.plants.serial import _Params
 
 from .serial_helpers import ROBOT_NAMES, random_chain_urdf, random_states
@@ -56,17 +56,17 @@ def test_generated_acceleration_equals_tensor_path(name, setting):
 
 
 def _kernels_on_floats(model, q, qd, r, viscous, coulomb):
-    """q'' by the _rbd kernels run on Python floats (they take floats as they take tensors)."""
+    """q'' by the rbd kernels run on Python floats (they take floats as they take tensors)."""
     r = [rk - (v * a + math.copysign(1.0, v) * b if v else v * a)
          for rk, v, a, b in zip(r, qd, viscous, coulomb)]  # fmt: skip
-    kin = _rbd.kinematics(model, q)
-    rhs = [_rbd.sub(a, b) for a, b in zip(r, _rbd.rnea(model, kin, qd, None))]
-    return [_rbd.force(x) for x in _rbd.cholesky_solve(_rbd.crba(model, kin), rhs)]
+    kin = rbd.kinematics(model, q)
+    rhs = [rbd.sub(a, b) for a, b in zip(r, rbd.rnea(model, kin, qd, None))]
+    return [rbd.force(x) for x in rbd.cholesky_solve(rbd.crba(model, kin), rhs)]
 
 
 @pytest.mark.parametrize("name", [*ROBOT_NAMES, "chain"])
 def test_generated_code_is_the_kernels_on_floats_bit_for_bit(name):
-    # the generated code performs the kernels' own float operations: equal bit for bit to _rbd on floats
+    # the generated code performs the kernels' own float operations: equal bit for bit to rbd on floats
     m = _arm(name).dof
     viscous, coulomb = [0.3 + 0.1 * j for j in range(m)], [0.5 + 0.2 * j for j in range(m)]
     arm = _arm(name, payload={"mass": 0.9, "com": [0.01, 0.02, -0.03]},

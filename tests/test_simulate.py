@@ -9,7 +9,7 @@ import torch
 from afnc_torch.control.afnc import AFNC, AFNCConfig, InverseDynamicsController, PDController, pd_gain_matrix
 from afnc_torch.network.gfnn import GFNN
 from afnc_torch.plants import TwoLinkArm
-from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, build
+from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, build, input_range_of
 from afnc_torch.sim.simulate import simulate, trial_metrics
 from afnc_torch.trajectories import Disturbance, EllipseTrajectory
 
@@ -45,7 +45,7 @@ def test_pd_alone_matches_the_numbers_of_the_issue():
 def _path_model(plant, traj, rules=6):
     """Six rules on the desired path holding the least-squares inverse model (the spec's idealised test)."""
     cfg = ReproduceConfig()
-    lo, hi = _input_range(cfg)
+    lo, hi = input_range_of(cfg)
     net = GFNN(6, 2, dtype=torch.float64)
     net.set_input_range(lo, hi)
     t = torch.arange(rules, dtype=torch.float64) / rules
@@ -72,7 +72,7 @@ def test_short_closed_loop_error_falls():
     G_hat = torch.linalg.inv(
         TwoLinkArm().mass_matrix(torch.tensor([[0.0, math.pi / 2]], dtype=torch.float64))[0]
     )
-    ctrl = AFNC(K, G_hat, cfg, input_range=_input_range(ReproduceConfig()), model=net)
+    ctrl = AFNC(K, G_hat, cfg, input_range=input_range_of(ReproduceConfig()), model=net)
     rec = simulate(plant, ctrl, traj, 2.0, 1e-3)
     r = rec.trial_rmse[:, 0]
     assert bool((r[1] < 0.5 * r[0]).all()), r

@@ -21,7 +21,7 @@ import torch
 
 from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
 from afnc_torch.network.gfnn import GFNN
-from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, apply_override, build
+from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, apply_override, build, input_range_of
 from afnc_torch.sim.simulate import simulate
 
 
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     plant, traj, teacher = build(cfg, args.teacher)
     g = dict(DEFAULT_GFNN)
     g.update(json.loads(args.gfnn))
-    lo, hi = _input_range(cfg)
+    lo, hi = input_range_of(cfg)
     g["input_range"] = (tuple(lo), tuple(hi))
     net = GFNN(6, 2, dtype=torch.float64)
     learner = GFNNLearner(net, GFNNConfig.from_dict(g))

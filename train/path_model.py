@@ -20,7 +20,7 @@ import torch
 from afnc_torch.checkpoints import export_model
 from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
 from afnc_torch.network.gfnn import GFNN
-from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, _input_range, apply_override, build
+from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, apply_override, build, input_range_of
 
 
 def path_model(cfg, samples: int = 200):
@@ -29,7 +29,7 @@ def path_model(cfg, samples: int = 200):
     q, qd, qdd = traj(t)
     X = torch.cat([q, qd, qdd], -1)
     T = plant.inverse_dynamics(q, qd, qdd, plant.disturbance(t))
-    lo, hi = _input_range(cfg)
+    lo, hi = input_range_of(cfg)
     g = dict(DEFAULT_GFNN)
     g.update(consequents="batch", schedule="three_phase", n_samples=samples,
              input_range=(tuple(lo), tuple(hi)), e_max=50.0, e_min=2.0, max_rules=None,

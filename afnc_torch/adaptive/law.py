@@ -48,7 +48,7 @@ import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
 
-from ..network.gfnn import _no_grad
+from ..network.gfnn import no_grad_fast
 
 __all__ = [
     "AdaptiveLaw",
@@ -179,8 +179,8 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray | list, G: np.ndarray
     n = W.shape[0]
     tol = max(64 * eps, 8 * _ball_gamma(n, eps))
     bound = bound if isinstance(bound, list) else bound.tolist()
-    wn2 = _einsum("ns,ns->s", W, W).tolist()
-    wg = _einsum("ns,ns->s", W, G).tolist()
+    wn2 = fast_einsum("ns,ns->s", W, W).tolist()
+    wg = fast_einsum("ns,ns->s", W, G).tolist()
     b2 = [b * b for b in bound]
     on = [x >= y * (1 - tol) for x, y in zip(wn2, b2)]
     outward = [o and g > 0 for o, g in zip(on, wg)]
@@ -190,7 +190,7 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray | list, G: np.ndarray
     np.subtract(G, W_new, out=W_new)
     np.multiply(dt, W_new, out=W_new)
     np.add(W, W_new, out=W_new)
-    nn2 = _einsum("ns,ns->s", W_new, W_new).tolist()
+    nn2 = fast_einsum("ns,ns->s", W_new, W_new).tolist()
     over = [x > y for x, y in zip(nn2, b2)]
     scale = [_ball_guard(x, b, y, n, eps, tiny)[1] for x, b, y in zip(nn2, bound, b2)]
     if any(c != 1.0 for c in scale):
@@ -210,8 +210,8 @@ def _projected_step_numpy_(W: np.ndarray, bound: list[float], G: np.ndarray, dt:
     n = W.shape[0]
     gam = (n + 8) * eps  # (_ball_gamma)
     tol = max(64 * eps, 8 * gam)
-    wn2 = _einsum("ns,ns->s", W, W).tolist()
-    wg = _einsum("ns,ns->s", W, G).tolist()
+    wn2 = fast_einsum("ns,ns->s", W, W).tolist()
+    wg = fast_einsum("ns,ns->s", W, G).tolist()
     b2, on, outward, coef = [], [], [], []
     for b, x, g in zip(bound, wn2, wg):  # (the columns' tests of _projected_step_numpy in one loop)
         y = b * b
@@ -226,7 +226,7 @@ def _projected_step_numpy_(W: np.ndarray, bound: list[float], G: np.ndarray, dt:
     np.subtract(G, buf, out=buf)
     np.multiply(dt, buf, out=buf)
     np.add(W, buf, out=W)
-    nn2 = _einsum("ns,ns->s", W, W).tolist()
+    nn2 = fast_einsum("ns,ns->s", W, W).tolist()
     case = []
     scale = []
     shrink = False
@@ -247,9 +247,9 @@ _NUMPY_DTYPES = (torch.float32, torch.float64)
 _NP_DTYPE = {torch.float32: np.dtype(np.float32), torch.float64: np.dtype(np.float64)}
 
 try:  # np.einsum without its Python wrapper (the same C routine: np.einsum calls it when optimize=False)
-    from numpy._core.multiarray import c_einsum as _einsum
+    from numpy._core.multiarray import c_einsum as fast_einsum
 except ImportError:  # pragma: no cover - other NumPy layouts
-    _einsum = np.einsum
+    fast_einsum = np.einsum
 
 
 def _numpy_ok(W: Tensor, G: Tensor, bound: Tensor, counts: Tensor) -> bool:
@@ -460,7 +460,7 @@ class AdaptiveLaw(Optimizer):
                 raise ValueError("AdaptiveLaw adapts G-FNN weights of shape (u, p, s)")
         PB = self._check_PB(PB, params)
         super().__init__(params, {"kappa": kappa, "PB": PB, "margin": margin})
-        self._block_views: tuple | None = None  # (weight, pointer, counts, NumPy views): _step_block_numpy
+        self._block_views: tuple | None = None  # (weight, pointer, counts, NumPy views): step_block_numpy
         self._inputs: tuple | None = None  # set_inputs' (regressor, error, dt, rate) for the next step()
         self._handles = []
         #: how many "load" events of attached networks reset the bounds (a controller that copies a network
@@ -489,7 +489,7 @@ class AdaptiveLaw(Optimizer):
             raise ValueError("the network's weight is not a parameter of this AdaptiveLaw")
         self._handles.append(network.register_resize_hook(self._on_resize))
 
-    @_no_grad
+    @no_grad_fast
     def _on_resize(self, network, event) -> None:
         p = network._parameters["weight"]
         st = self.state.get(p)
@@ -542,7 +542,7 @@ class AdaptiveLaw(Optimizer):
         column sums of squares in NumPy (``np.einsum("ns,ns->s")``: the same sums, row by row for each
         column, as torch's ``vector_norm(W, 2, 0)`` computes them on a reduction over the outer dimension;
         tests/test_loop_fast_paths.py checks them bit for bit), the bound's floats kept for
-        :meth:`_step_block_numpy`. Returns False (nothing done) where it does not apply. (``p`` itself is
+        :meth:`step_block_numpy`. Returns False (nothing done) where it does not apply. (``p`` itself is
         read, not a detached alias: the same dtype, layout and memory, one tensor fewer a block.)"""
         old = st.get("w0")
         cache = getattr(self, "_w0_views", None)
@@ -570,18 +570,18 @@ class AdaptiveLaw(Optimizer):
                 w0v = old.view(-1, s).numpy()
             self._w0_views = (old, old.data_ptr(), p, w.data_ptr(), w0v, wv)
         st["w0"] = old
-        norm = np.sqrt(_einsum("ns,ns->s", wv, wv))
+        norm = np.sqrt(fast_einsum("ns,ns->s", wv, wv))
         #: (the weight, its bytes and ||w_i|| at this reset: a controller's record of ||w_i|| reads it while
         #: the weight keeps these bytes, the same norms by the same sums)
-        self._reset_norm = (p, wv.tobytes(), norm.copy())  # (a copy: the bound may share norm's memory)
+        self.reset_norm = (p, wv.tobytes(), norm.copy())  # (a copy: the bound may share norm's memory)
         if margin != 1.0:
             norm = margin * norm
         bound = torch.from_numpy(norm)
         st["bound"] = bound
-        self._bound_floats = (bound, bound._version, norm.tolist())
+        self.bound_floats = (bound, bound._version, norm.tolist())
         return True
 
-    @_no_grad
+    @no_grad_fast
     def reset_bounds(self) -> None:
         """Record W(0) = the current weights and the radii ``margin * ||w_i(0)||`` (eq. 16).
 
@@ -652,7 +652,7 @@ class AdaptiveLaw(Optimizer):
             if dt is None:
                 raise TypeError("AdaptiveLaw.step(regressor, error, dt) needs dt")
         with torch.no_grad():
-            return self._step(regressor, error, dt, rate)
+            return self.step_block(regressor, error, dt, rate)
 
     @staticmethod
     def _closure_inputs(got) -> tuple:
@@ -668,7 +668,8 @@ class AdaptiveLaw(Optimizer):
         raise TypeError("a step closure must return (regressor, error, dt), (regressor, error, dt, rate) or "
                         f"a dict of those, got {type(got).__name__}")
 
-    def _step(self, regressor: Tensor | None, error: Tensor | None, dt: float, rate: Tensor | None) -> Tensor:
+    def step_block(self, regressor: Tensor | None, error: Tensor | None, dt: float,
+                   rate: Tensor | None) -> Tensor:
         """:meth:`step` without ``Optimizer.step``'s profiling and hook wrapper (about 30 us), for a
         controller that steps the law once per control block. Writes through ``p.detach()``, so it runs
         with or without grad mode."""
@@ -719,13 +720,14 @@ class AdaptiveLaw(Optimizer):
                 st["step"] += 1
         return case
 
-    def _step_block_numpy(self, rate: np.ndarray, dt: float) -> list[int] | None:
-        """:meth:`_step` with a NumPy ``rate`` for a law over one float64 CPU weight, for a controller's
+    def step_block_numpy(self, rate: np.ndarray, dt: float) -> list[int] | None:
+        """:meth:`step_block` with a NumPy ``rate`` for a law over one float64 CPU weight, for a controller's
         block step: the same kernel (:func:`_projected_step_numpy`) on the same arrays, the same writes
         (the weight, the case counts, the step count), without the per-call validation and conversions
         (the caller passes a finite rate of the weight's shape and dtype, and a dt > 0). Returns the
         cases (s ints), or None where it does not apply (no state yet, several parameters, another dtype,
-        device or layout, a law that does not follow the weight's shape): the caller then takes ``_step``."""
+        device or layout, a law that does not follow the weight's shape): the caller then takes
+        ``step_block``."""
         groups = self.param_groups
         if len(groups) != 1 or len(groups[0]["params"]) != 1:
             return None
@@ -746,7 +748,7 @@ class AdaptiveLaw(Optimizer):
             Wv = p.detach().view(u * pp, s).numpy()
             views = self._block_views = (p, p.data_ptr(), counts, Wv, counts.numpy(), np.empty_like(Wv))
         bound = st["bound"]
-        bf = getattr(self, "_bound_floats", None)  # (the radii as floats, kept by _reset_numpy)
+        bf = getattr(self, "bound_floats", None)  # (the radii as floats, kept by _reset_numpy)
         if bf is not None and bf[0] is bound and bf[1] == bound._version:
             bound = bf[2]
         elif bound.is_cpu and bound.dtype == torch.float64:

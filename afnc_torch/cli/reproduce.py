@@ -129,9 +129,9 @@ def load_config(args) -> ReproduceConfig:
 
 def load_init(path) -> tuple:
     """(model, learner_state) for ``--init`` (:func:`afnc_torch.checkpoints.load_init`)."""
-    from ..checkpoints import load_init as _load_init
+    from ..checkpoints import load_init as load_init
 
-    return _load_init(path)
+    return load_init(path)
 
 
 def summarize(rec, ctrl, wall: float) -> dict:

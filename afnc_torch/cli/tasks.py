@@ -146,7 +146,7 @@ def tasks_hparams(cfg, controller: str, family: dict, n: int, seed: int, init) -
     own = ("plant.", "trajectory.", "disturbance.")
     hp = {k: v for k, v in viz.reproduce_hparams(cfg, controller).items()
           if k != "duration" and not k.startswith(own)}
-    hp.update({f"family.{k}": viz._hparam_value(v) for k, v in viz._flat(family).items()})
+    hp.update({f"family.{k}": viz.hparam_value(v) for k, v in viz.flatten_dict(family).items()})
     hp.update({"tasks.n": int(n), "tasks.seed": int(seed), "tasks.init": str(init or "")})
     return hp
 
@@ -210,9 +210,9 @@ def run_command(args) -> int:
     else:
         family = robot_family(cfg) if cfg.robot.name is not None else TaskFamily()
     if args.init:  # a bad file fails here, before any work or any run directory
-        from ..studies.tasks import _load_init
+        from ..studies.tasks import load_init
 
-        _load_init(args.init)
+        load_init(args.init)
     controller = args.controller or cfg.controller
     tasks = draw_tasks(family, args.n, args.seed)
     client = mapper = None

@@ -207,9 +207,9 @@ def run_command(args) -> int:
         base = _base_config(args)
     space.check(base)  # every key path, range and value, before anything is written
     if args.init:  # a bad file fails here, before any run directory
-        from ..studies.tasks import _load_init
+        from ..studies.tasks import load_init
 
-        _load_init(args.init)
+        load_init(args.init)
     if args.sampler == "grid":
         grid_size = space.size()  # ValueError for a continuous entry
         args.trials = grid_size if args.trials is None else min(args.trials, grid_size)
@@ -289,7 +289,7 @@ def _optimize(settings, study, workers, client) -> None:
     from ..studies import tune as T
 
     target = settings.trials
-    done0 = T._finished(study)
+    done0 = T.finished_trials(study)
     futures, errors = [], []
     pool = None
     if settings.objective == "family":
@@ -304,10 +304,10 @@ def _optimize(settings, study, workers, client) -> None:
             import concurrent.futures as cf
             import multiprocessing as mp
 
-            from ..studies.tasks import _worker_init
+            from ..studies.tasks import worker_init
 
             pool = cf.ProcessPoolExecutor(workers or os.cpu_count(), mp_context=mp.get_context("spawn"),
-                                          initializer=_worker_init)
+                                          initializer=worker_init)
             mapper = pool.map
 
         alive = _in_thread(lambda: T.optimize_worker(settings.to_dict(), 0, map=mapper), errors)
@@ -353,14 +353,14 @@ def _optimize(settings, study, workers, client) -> None:
         seen = done0
         while alive():
             time.sleep(0.5)
-            n = T._finished(study)
+            n = T.finished_trials(study)
             if n > seen:
                 bar.update(min(n, target) - min(seen, target))
                 seen = n
                 best = _best_value(study)
                 if best is not None:
                     bar.set_postfix(best=f"{best:.4g}")
-        n = T._finished(study)
+        n = T.finished_trials(study)
         bar.update(max(0, min(n, target) - min(seen, target)))
     except KeyboardInterrupt:
         for f in futures:

@@ -44,10 +44,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..adaptive.law import AdaptiveLaw, _einsum
+from ..adaptive.law import AdaptiveLaw, fast_einsum
 from ..adaptive.lyapunov import companion_matrix, input_matrix, lyap
 from ..learning.learner import GFNNConfig, GFNNLearner
-from ..network.gfnn import _MATMUL_PAIRS, GFNN, _no_grad, _regressor_cpu
+from ..network.gfnn import GFNN, MATMUL_PAIRS, no_grad_fast, regressor_cpu
 
 __all__ = [
     "AFNC",
@@ -85,7 +85,7 @@ def pd_gain_matrix(K2, K1, dtype=torch.float64, device=None) -> Tensor:
     return torch.cat([K2m, K1m], dim=1)
 
 
-def _defined_in(cls: type, name: str) -> type | None:
+def defined_in(cls: type, name: str) -> type | None:
     """The class of ``cls``'s MRO whose body defines attribute ``name``."""
     for c in cls.__mro__:
         if name in vars(c):
@@ -206,8 +206,8 @@ class Controller(nn.Module):
             self.pd != "model"
             and self.K.dtype == torch.float64
             and self.K.device.type == "cpu"
-            and _defined_in(cls, "act") is _defined_in(cls, "act_float")
-            and _defined_in(cls, "update") is _defined_in(cls, "needs_update")
+            and defined_in(cls, "act") is defined_in(cls, "act_float")
+            and defined_in(cls, "update") is defined_in(cls, "needs_update")
         )
 
     def needs_update(self, k: int) -> bool:
@@ -250,7 +250,7 @@ class Controller(nn.Module):
         for a subclass that overrides ``update`` alone, or an instance whose ``update`` was replaced (a
         hook): its update is then called with tensors."""
         cls = type(self)
-        if "update" in vars(self) or _defined_in(cls, "update") is not _defined_in(cls, "update_float"):
+        if "update" in vars(self) or defined_in(cls, "update") is not defined_in(cls, "update_float"):
             return None
         return self.update_float
 
@@ -389,30 +389,30 @@ def _block_product(spec: str, a: np.ndarray, b: np.ndarray) -> np.ndarray | None
     these shapes sums each entry's terms in order from the first, einsum from 0.0 (measured bit for bit on
     both kernel sets, tests/test_loop_fast_paths.py): the sums agree except for the sign of a zero sum
     (einsum's 0.0 + -0.0), so a result without zeros is torch's, bit for bit."""
-    out = _einsum(spec, a, b)
+    out = fast_einsum(spec, a, b)
     return out if _count_nonzero(out) == out.size else None
 
 
 def _desired_regressor(net: GFNN, zd: Tensor, x: np.ndarray) -> Tensor | None:
     """Phi(z_bar_d) (n, N) of desired-trajectory rows zd (n, r) with subnormal entries (< 1e-150) zeroed,
     as ``net.regressor(zd).masked_fill(|.| < 1e-150, 0)`` computes it, through the NumPy variant of the
-    regressor (the same bits, :func:`~afnc_torch.network.gfnn._regressor_cpu`) for float CPU tensors below the
+    regressor (the same bits, :func:`~afnc_torch.network.gfnn.regressor_cpu`) for float CPU tensors below the
     matrix-product branch; None where that does not apply (the caller takes ``net.regressor``). ``x``: the
     rows as a NumPy array, known finite."""
     c = net._parameters["centers"]
     if (not (zd.is_cpu and zd.dtype in (torch.float32, torch.float64) and zd.dtype == c.dtype)
             or net.normalize or zd.ndim != 2 or zd.shape[1] != net.in_features
-            or zd.shape[0] * c.shape[0] >= _MATMUL_PAIRS or c.requires_grad and torch.is_grad_enabled()):
+            or zd.shape[0] * c.shape[0] >= MATMUL_PAIRS or c.requires_grad and torch.is_grad_enabled()):
         return None
     b = net._buffers
     xn = (x - b["input_offset"].numpy()) / b["input_scale"].numpy()
-    phi = _regressor_cpu(xn, c.detach().numpy(), net._sync_widths().numpy(), net.order)
+    phi = regressor_cpu(xn, c.detach().numpy(), net.sync_widths().numpy(), net.order)
     a = phi.numpy()
     a[np.abs(a) < 1e-150] = 0.0
     return phi
 
 
-class _AdaptiveNetworkController(Controller):
+class AdaptiveNetworkController(Controller):
     """Shared machinery: tau = W^T Phi(z_bar_d) + PD, W adapted by the law (17) once per block."""
 
     def __init__(self, K: Tensor, *, pd: str, G_hat: Tensor | None, kappa: float, Q: Tensor | None,
@@ -575,7 +575,7 @@ class _AdaptiveNetworkController(Controller):
     #: control steps of Phi(z_bar_d) computed at once (the regressor depends only on the desired
     #: trajectory and the rules; recomputed when the rules or the input scaling change). Each row is
     #: computed on its own (the same bits for any chunk), as long as the chunk stays below the regressor's
-    #: matrix-product branch (``gfnn._MATMUL_PAIRS`` sample-rule pairs): else as many steps as stay below
+    #: matrix-product branch (``gfnn.MATMUL_PAIRS`` sample-rule pairs): else as many steps as stay below
     #: it, at least ``regressor_chunk_small``. (1000 steps: a recomputation costs little more than one of
     #: 200, and the default loop's 50 a run become 10 plus one per rule change: ~1 us per step less.)
     regressor_chunk = 1000
@@ -586,7 +586,7 @@ class _AdaptiveNetworkController(Controller):
         the cache itself, whose rows ``k - self._phi_c0`` on are these)."""
         net = self._modules["policy"]
         b = net._buffers  # (direct access: Module.__getattr__ is slow once per block)
-        t0, t1, t2, t3 = net._parameters["centers"], net._sync_widths(), b["input_offset"], b["input_scale"]
+        t0, t1, t2, t3 = net._parameters["centers"], net.sync_widths(), b["input_offset"], b["input_scale"]
         old = self._phi_key
         c = self._phi_cache
         if (c is None or k < self._phi_c0 or k + n > self._phi_c0 + c.shape[0] or len(old) != 8
@@ -595,8 +595,8 @@ class _AdaptiveNetworkController(Controller):
                 or t3._version != old[7]):
             key = (t0, t1, t2, t3, t0._version, t1._version, t2._version, t3._version)
             chunk = self.regressor_chunk
-            if chunk * t0.shape[0] >= _MATMUL_PAIRS:
-                chunk = max(self.regressor_chunk_small, (_MATMUL_PAIRS - 1) // t0.shape[0])
+            if chunk * t0.shape[0] >= MATMUL_PAIRS:
+                chunk = max(self.regressor_chunk_small, (MATMUL_PAIRS - 1) // t0.shape[0])
             rows = slice(k, k + max(n, chunk))
             zd = self._zd[rows]
             zv = self._zd_view
@@ -744,7 +744,7 @@ class _AdaptiveNetworkController(Controller):
                 buf = self.__dict__["_rate_buf"] = (t, t.numpy())
             rate = buf[1]
             np.multiply(self.kappa / n, G, out=rate)
-            cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
+            cases = self.law.step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
         else:
             phi = self._phi
             phi = phi if phi.shape[0] == n else phi[:n]  # (the same view either way)
@@ -766,11 +766,11 @@ class _AdaptiveNetworkController(Controller):
                     buf = self.__dict__["_rate_buf"] = (t, t.numpy())
                 rate = buf[1]
                 np.multiply(self.kappa / n, G.numpy(), out=rate)
-                cases = self.law._step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
+                cases = self.law.step_block_numpy(rate, n * self.dt)  # (None: the law's general step)
             else:
                 rate = (self.kappa / n) * G  # (N, m): mean of kappa Phi e^T P b_i
         if cases is None:
-            case = self.law._step(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
+            case = self.law.step_block(None, None, n * self.dt, rate)  # (no Optimizer hook wrapper per block)
             cases = case.tolist()
         else:
             case = cases  # (ints: a tensor only where a record asks for one, see stats)
@@ -803,15 +803,15 @@ class _AdaptiveNetworkController(Controller):
         views = self._weight_views()
         if views is not None and views[1] is not None:  # (the same memory and strides as the reshape below)
             w = views[1]
-            rn = getattr(self.law, "_reset_norm", None)  # (the norms of the law's last reset, and its bytes)
+            rn = getattr(self.law, "reset_norm", None)  # (the norms of the law's last reset, and its bytes)
             if (rn is not None and rn[0] is self._modules["policy"]._parameters["weight"]
                     and rn[2].shape[0] == w.shape[1] and w.tobytes() == rn[1]):
                 return torch.from_numpy(rn[2].copy())  # (the same bytes: the same sums, computed once)
-            return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
+            return torch.from_numpy(np.sqrt(fast_einsum("ns,ns->s", w, w)))
         W = self._modules["policy"]._parameters["weight"].detach()
         if W.device.type == "cpu":  # once per block: NumPy's small-array call is ~4x cheaper than torch's
             w = W.numpy().reshape(-1, self.m)  # (np.einsum's C routine without its wrapper: the same sums)
-            return torch.from_numpy(np.sqrt(_einsum("ns,ns->s", w, w)))
+            return torch.from_numpy(np.sqrt(fast_einsum("ns,ns->s", w, w)))
         return W.flatten(0, 1).norm(dim=0)
 
     def stats(self) -> dict[str, Any]:
@@ -841,7 +841,7 @@ class _AdaptiveNetworkController(Controller):
         st = self.law.state.get(w)
         if st:
             bound = st["bound"]
-            bf = getattr(self.law, "_bound_floats", None)  # (the radii as floats, kept by the law's reset)
+            bf = getattr(self.law, "bound_floats", None)  # (the radii as floats, kept by the law's reset)
             if bf is not None and bf[0] is bound and bf[1] == bound._version:
                 bound = bf[2]
             else:
@@ -853,18 +853,18 @@ class _AdaptiveNetworkController(Controller):
             case = case.tolist()
         self.__dict__["_last_case"] = None
         v = views[1]
-        rn = getattr(self.law, "_reset_norm", None)  # (the norms of the law's last reset, and its bytes)
+        rn = getattr(self.law, "reset_norm", None)  # (the norms of the law's last reset, and its bytes)
         if rn is not None and rn[0] is w and rn[2].shape[0] == v.shape[1] and v.tobytes() == rn[1]:
             norms = rn[2].tolist()  # (the same bytes: the same sums, computed once)
         else:
-            norms = np.sqrt(_einsum("ns,ns->s", v, v)).tolist()
+            norms = np.sqrt(fast_einsum("ns,ns->s", v, v)).tolist()
         return net._parameters["centers"].shape[0], norms, bound, case, ""
 
     def num_parameters(self) -> int:
         return self.policy.weight.numel()
 
 
-class RBFController(_AdaptiveNetworkController):
+class RBFController(AdaptiveNetworkController):
     """Baseline: a fixed grid of Gaussian rules with the same adaptive law (14)-(17).
 
     The rules sit on a regular grid over chosen inputs of z_bar (default the joint angles) and are
@@ -1044,7 +1044,7 @@ class AFNCConfig:
         GFNNConfig.from_dict(dict(self.gfnn))  # validates the learner settings (unknown keys rejected)
 
 
-class AFNC(_AdaptiveNetworkController):
+class AFNC(AdaptiveNetworkController):
     """The adaptive fuzzy neural controller of eq. (11): tau = W^T Phi(z_bar_d) + K e (or G_hat^-1 K e).
 
     A G-FNN learner (:class:`~afnc_torch.GFNNLearner`, recursive least squares) learns the inverse map
@@ -1298,7 +1298,7 @@ class AFNC(_AdaptiveNetworkController):
 
     # defined here because act is (the B = 1 check): supports_float_path pairs the two by class (the base's
     # function itself, without a call through super() at every step)
-    act_float = _AdaptiveNetworkController.act_float
+    act_float = AdaptiveNetworkController.act_float
 
     def needs_update(self, k: int) -> bool:
         # the finite-difference reading keeps the previous step's state: every step then (_block_end inline:
@@ -1306,7 +1306,7 @@ class AFNC(_AdaptiveNetworkController):
         return (self.config.acceleration != "plant" or (k - self._k0 + 1) >= self.update_every
                 or k + 1 >= self._steps)
 
-    @_no_grad
+    @no_grad_fast
     def update(self, k: int, state: Tensor, tau: Tensor, qdd: Tensor | None) -> None:
         cfg = self.config
         if cfg.acceleration == "filtered":
@@ -1348,7 +1348,7 @@ class AFNC(_AdaptiveNetworkController):
             return self._update_filtered
         return fn
 
-    @_no_grad
+    @no_grad_fast
     def update_float(self, k: int, state: list[float], tau: list[float], t: float,
                      acceleration: Callable) -> None:
         """:meth:`update` on the float path without tensors for the sample (the default reading: the
@@ -1452,8 +1452,8 @@ class AFNC(_AdaptiveNetworkController):
                 # a new structure: the old model's record says nothing of it; judge it on the window, each
                 # sample weighted as the averages (and the refit) weigh it: lam^age
                 lrn = self.learner
-                _, T = lrn._data()
-                res = T - lrn._window_regressor() @ self.model.weight.detach().view(-1, m)
+                _, T = lrn.window_data()
+                res = T - lrn.window_regressor() @ self.model.weight.detach().view(-1, m)
                 w = lrn.window_weights()
                 w = w / w.sum()
                 self._e_model = float(w @ res.square().mean(1))
@@ -1523,9 +1523,9 @@ def _two_link_coefficients(nominal: Callable | None) -> tuple | None:
         return None
     owner = nominal.__self__
     co = getattr(owner, "coefficients", None)
-    if co is None or co.dim() != 1 or co.shape[0] < 4 or not hasattr(owner, "_coeffs"):
+    if co is None or co.dim() != 1 or co.shape[0] < 4 or not hasattr(owner, "coefficients_of"):
         return None
-    return tuple(float(v) for v in owner._coeffs(co, 1)[:4])
+    return tuple(float(v) for v in owner.coefficients_of(co, 1)[:4])
 
 
 def _float_nominal(nominal: Callable | None) -> Callable | None:
@@ -1536,8 +1536,8 @@ def _float_nominal(nominal: Callable | None) -> Callable | None:
     if owner is None or getattr(nominal, "__name__", None) != "inverse_dynamics":
         return None
     cls = type(owner)
-    home = _defined_in(cls, "inverse_dynamics")
-    if home is None or func is not vars(home)["inverse_dynamics"] or home is not _defined_in(
+    home = defined_in(cls, "inverse_dynamics")
+    if home is None or func is not vars(home)["inverse_dynamics"] or home is not defined_in(
             cls, "float_inverse_dynamics"):
         return None
     try:

@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..linalg import ERR_METHODS, LSTSQ, _err_cholesky_of, _RLSWork, rls_grow, rls_shrink, rls_update_
-from ..network.gfnn import _MATMUL_PAIRS, GFNN, ResizeEvent, _regressor, _regressor_cpu
+from ..linalg import ERR_METHODS, LSTSQ, RLSWork, err_cholesky_of, rls_grow, rls_shrink, rls_update_
+from ..network.gfnn import GFNN, MATMUL_PAIRS, ResizeEvent, regressor_cpu, regressor_terms
 
 __all__ = [
     "CASES",
@@ -436,7 +436,7 @@ class _Fast:
         self.Phi2 = np.empty((u, r + 1), dtype=dt)
         self.Phi = self.Phi2.reshape(-1)
         self.res = np.empty(s, dtype=dt)
-        self.rls = _RLSWork(u * (r + 1), s, dt)
+        self.rls = RLSWork(u * (r + 1), s, dt)
 
     def evaluate(self, x, A: _Arrays):
         """md_j^2 (u,) and Phi (u*p,) of one raw sample x (r,): :meth:`GFNNLearner._evaluate` (order 1,
@@ -493,7 +493,7 @@ class GFNNLearner:
         self._arrays_cache: _Arrays | None = None
         self._fast_cache: _Fast | None = None  # the common path's buffers, for the _Arrays they name
         self._d_cache: tuple | None = None  # (eps_min, eps_max, d_max, d_min): see _thresholds_now
-        self._phi_window: tuple | None = None  # (key, seen, Phi, premises): see _window_regressor
+        self._phi_window: tuple | None = None  # (key, seen, Phi, premises): see window_regressor
         self._use_numpy = True  # the CPU fast path; tests switch it off to compare with the torch path
         # the structure edits' NumPy steps (the ERR's [H T] buffer, the refit's and the width edit's
         # elementwise steps): the same bits as the torch steps; tests switch it off to compare
@@ -605,7 +605,7 @@ class GFNNLearner:
         self._t[self._count] = t
         self._count += 1
 
-    def _data(self) -> tuple[Tensor, Tensor]:
+    def window_data(self) -> tuple[Tensor, Tensor]:
         """The stored samples (all seen, or the window), (n, r) and (n, s)."""
         return self._x[: self._count], self._t[: self._count]
 
@@ -626,7 +626,7 @@ class GFNNLearner:
         if A is not None and A.key == key:
             return A
         b, c = m._buffers, m._parameters["centers"]
-        tensors = (b["input_offset"], b["input_scale"], c, m._sync_widths(),
+        tensors = (b["input_offset"], b["input_scale"], c, m.sync_widths(),
                    m._parameters["weight"].detach().view(-1, m.out_features), P, self._x, self._t)
         if c.device.type == "cpu" and self._use_numpy:
             views = [None if v is None else v.detach().numpy() for v in tensors]
@@ -732,7 +732,7 @@ class GFNNLearner:
             return False
         if self.config.consequents != "recursive" and c[2].shape[0] + stale != n:
             return False
-        return n * self.model.num_rules < _MATMUL_PAIRS  # (the full computation's branch, row by row)
+        return n * self.model.num_rules < MATMUL_PAIRS  # (the full computation's branch, row by row)
 
     def _part_regressor(self, rows: slice, rules: slice):
         """Phi of the stored samples ``rows`` (of the store ``_x``) for the rules ``rules``, as
@@ -740,7 +740,7 @@ class GFNNLearner:
         same bits), else a tensor."""
         m = self.model
         b = m._buffers
-        S = m._sync_widths()
+        S = m.sync_widths()
         X = self._x
         if X.is_cpu and X.dtype in (torch.float32, torch.float64) and not m.normalize:
             A = self._arrays() if self._use_numpy else None  # (its NumPy views: no conversions per call)
@@ -749,10 +749,10 @@ class GFNNLearner:
                             m._parameters["centers"].detach().numpy(), S.numpy(), None, None, X.numpy(), None,
                             None)
             xn = (A.Xw[rows] - A.off) / A.sc
-            return _regressor_cpu(xn, A.C[rules], A.S[rules], m.order, as_numpy=True)
+            return regressor_cpu(xn, A.C[rules], A.S[rules], m.order, as_numpy=True)
         off, sc = b["input_offset"], b["input_scale"]
-        return _regressor((X[rows] - off) / sc, m._parameters["centers"][rules].detach(), S[rules], m.order,
-                          m.normalize)
+        return regressor_terms((X[rows] - off) / sc, m._parameters["centers"][rules].detach(), S[rules],
+                               m.order, m.normalize)
 
     @staticmethod
     def _write(Phi: Tensor, index, value) -> None:
@@ -775,11 +775,11 @@ class GFNNLearner:
     def _window_keep(self, Phi: Tensor) -> None:
         self._window_set(self.num_seen, Phi)
 
-    def _window_regressor(self) -> Tensor:
+    def window_regressor(self) -> Tensor:
         """Phi (n, u*p) of the stored samples for the current rules, rule-major (see the comment above:
         kept across samples, bit-identical to a recomputation)."""
         m = self.model
-        X = self._data()[0]
+        X = self.window_data()[0]
         if not self._window_valid():
             Phi = m.regressor(X)
             self._window_keep(Phi)
@@ -825,7 +825,7 @@ class GFNNLearner:
         could be brought up to date before the edit)."""
         c = self._phi_window
         m = self.model
-        if not valid or c is None or m.normalize or c[2].shape[0] * m.num_rules >= _MATMUL_PAIRS:
+        if not valid or c is None or m.normalize or c[2].shape[0] * m.num_rules >= MATMUL_PAIRS:
             self._phi_window = None
             return
         Phi = c[2]
@@ -847,9 +847,9 @@ class GFNNLearner:
     def _err(self, *, underdetermined: bool) -> Tensor:
         """ERR (u, p, s) of every rule, term and output over the stored samples (spec §2.5)."""
         m = self.model
-        X, T = self._data()
+        X, T = self.window_data()
         u, p = m.num_rules, m.num_terms
-        Phi = self._window_regressor()
+        Phi = self.window_regressor()
         tol = self.config.err_tol
         if underdetermined:
             tol = max(tol, math.sqrt(torch.finfo(Phi.dtype).eps))
@@ -864,7 +864,7 @@ class GFNNLearner:
             Hv = An[:, : p * u].reshape(n, p, u)  # (a view: the column axis split into (term, rule))
             np.copyto(Hv, Phi.numpy().reshape(n, u, p).transpose(0, 2, 1))
             An[:, p * u:] = T.numpy()
-            err = _err_cholesky_of(A, p * u, T, tol)
+            err = err_cholesky_of(A, p * u, T, tol)
         else:
             # term-major columns t*u + j (GFNN.term_major_permutation), as a transposed copy of the cache
             H = Phi.view(-1, u, p).transpose(1, 2).reshape(-1, p * u)
@@ -912,7 +912,7 @@ class GFNNLearner:
             w = S.numpy()[J].copy()
             new = np.where(mask.numpy(), np.maximum(w * k_w, cfg.min_width), w)
             S[J] = torch.from_numpy(new)
-            m._sync_widths()  # (log_widths follows now, as the original's re-read of m.widths made it)
+            m.sync_widths()  # (log_widths follows now, as the original's re-read of m.widths made it)
             changed = bool((new != w).any())
         else:
             w = S[J].clone()
@@ -924,14 +924,14 @@ class GFNNLearner:
 
     def _fit_batch(self) -> None:
         m = self.model
-        X, T = self._data()
+        X, T = self.window_data()
         W = LSTSQ[self.config.lstsq](m.regressor(X), T)
         m.weight.data.copy_(W.view(m.num_rules, m.num_terms, m.out_features))
 
     def window_weights(self) -> Tensor:
         """forgetting^age (n,) of the stored samples in slot order (recursive mode: age 0 for the newest, at
         slot ``pos - 1`` of the ring; n = the stored count): how the recursion weighs each of them now."""
-        X, _ = self._data()
+        X, _ = self.window_data()
         n = X.shape[0]
         age = (self._pos - 1 - torch.arange(n, device=X.device)).remainder(self.config.window)
         lam = torch.full((n,), self.config.forgetting, dtype=X.dtype, device=X.device)
@@ -943,8 +943,8 @@ class GFNNLearner:
         "forgetting"; I for "uniform" or no forgetting): as RLS from W = 0, P = p0·I over the window gives
         (whose prior term would have decayed to forgetting^n / p0; kept at 1/p0, a fresh unknown's)."""
         m = self.model
-        X, T = self._data()
-        Phi = self._window_regressor()
+        X, T = self.window_data()
+        Phi = self.window_regressor()
         if self.config.forgetting < 1.0 and self.config.refit_weights == "forgetting":
             # the samples weighted as the RLS's forgetting weighs them, so a refit does not bring back what
             # the recursion had forgotten (issue 11)
@@ -1217,7 +1217,7 @@ class GFNNLearner:
     def _sync(self) -> None:
         """Follow the network to a new dtype or device (after ``model.to(...)``), and its widths to its
         ``log_widths`` after a gradient step on them (a no-op otherwise)."""
-        self.model._sync_widths()
+        self.model.sync_widths()
         c = self.model._parameters["centers"]
         x = self._x
         if x.dtype is c.dtype and (x.is_cpu and c.is_cpu or x.device == c.device):
@@ -1328,7 +1328,7 @@ class GFNNLearner:
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
         """The learner's state: config, samples seen, stored data or window, covariance (tensors cloned)."""
-        X, T = (self._x, self._t) if self.config.consequents == "recursive" else self._data()
+        X, T = (self._x, self._t) if self.config.consequents == "recursive" else self.window_data()
         return {
             "format_version": STATE_VERSION,
             "config": dataclasses.asdict(self.config),

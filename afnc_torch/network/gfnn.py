@@ -113,7 +113,7 @@ class RuleTable:
 _LOAD_EVENTS: dict[tuple[int, int], ResizeEvent] = {}  # copy_from's "load" events by (old, new) rule count
 
 
-def _no_grad(fn: Callable) -> Callable:
+def no_grad_fast(fn: Callable) -> Callable:
     """``@torch.no_grad()`` for a function called in a 1 kHz loop: a plain call when grad mode is already
     off (a simulation runs under no_grad), without creating and entering a context object (a few
     microseconds a call)."""
@@ -131,13 +131,13 @@ def _no_grad(fn: Callable) -> Callable:
 # Above this many (sample, rule) pairs the squared distances are computed by one matrix product
 # instead of the (..., u, r) difference tensor: ~10x faster for large batches, at a rounding error of
 # about eps * (|x| / sigma)^2 in md^2 (negligible for inputs scaled to [-1, 1] and in float64).
-_MATMUL_PAIRS = 1 << 15
+MATMUL_PAIRS = 1 << 15
 
 
 def _sq_distances(xn: Tensor, centers: Tensor, widths: Tensor) -> Tensor:
     """md_j(x)^2 (..., u) = sum_i ((x_i - c_ij) / sigma_ij)^2 (spec §1) from xn (..., r), (u, r)."""
     u = centers.shape[0]
-    if xn.numel() // max(xn.shape[-1], 1) * u < _MATMUL_PAIRS:
+    if xn.numel() // max(xn.shape[-1], 1) * u < MATMUL_PAIRS:
         d = (xn.unsqueeze(-2) - centers) / widths
         return (d * d).sum(-1)
     iw2 = widths.reciprocal().square()  # (u, r)
@@ -161,7 +161,7 @@ def _terms(xn: Tensor, order: int) -> Tensor:
     return torch.cat([one, xn], dim=-1) if order == 1 else one
 
 
-def _regressor(xn: Tensor, centers: Tensor, widths: Tensor, order: int, normalize: bool) -> Tensor:
+def regressor_terms(xn: Tensor, centers: Tensor, widths: Tensor, order: int, normalize: bool) -> Tensor:
     """Phi (..., u*p), rule-major, of scaled inputs xn (..., r): :meth:`GFNN.regressor` without its
     checks (for callers whose inputs are known finite: the learner's stored samples, a controller's
     desired trajectory). Each row depends on its own input only, so rows computed in any grouping agree
@@ -170,11 +170,11 @@ def _regressor(xn: Tensor, centers: Tensor, widths: Tensor, order: int, normaliz
     return (phi.unsqueeze(-1) * _terms(xn, order).unsqueeze(-2)).flatten(-2)
 
 
-def _regressor_cpu(xn, centers, widths, order: int, *, as_numpy: bool = False) -> Tensor:
-    """:func:`_regressor` (normalize=False) for float CPU arrays xn (n, r), centers and widths (u, r)
+def regressor_cpu(xn, centers, widths, order: int, *, as_numpy: bool = False) -> Tensor:
+    """:func:`regressor_terms` (normalize=False) for float CPU arrays xn (n, r), centers and widths (u, r)
     given as NumPy arrays, with the elementwise steps in NumPy and the two steps whose rounding is
     torch's own (the sum over the inputs and exp) in torch on the same layout: the same bits as
-    :func:`_regressor` (each elementwise step is one IEEE operation either way), at a fraction of the
+    :func:`regressor_terms` (each elementwise step is one IEEE operation either way), at a fraction of the
     per-operation cost on the few rows a learner updates at a time."""
     d = (xn[:, None, :] - centers) / widths
     sq = torch.from_numpy(d * d).sum(-1)  # (n, u)
@@ -325,7 +325,7 @@ class GFNN(nn.Module):
         """Mark ``widths`` and ``log_widths`` as agreeing (after every edit that sets both)."""
         self.__dict__["_wsync"] = self._widths_key()  # (not through Module.__setattr__: a plain attribute)
 
-    def _sync_widths(self) -> Tensor:
+    def sync_widths(self) -> Tensor:
         """Bring ``widths`` and ``log_widths`` into agreement and return the widths buffer.
 
         Whichever changed since the last agreement wins: ``log_widths`` (an optimiser step, an assignment
@@ -365,7 +365,7 @@ class GFNN(nn.Module):
         ``backward()`` and ``step()`` too) starts from the assigned widths: ``log_widths.grad`` is kept
         and applied to log(t). A rejected value leaves the network unchanged.
         """
-        return self._sync_widths()
+        return self.sync_widths()
 
     def __setattr__(self, name: str, value) -> None:
         if name == "widths" and "_wsync" in self.__dict__:
@@ -373,7 +373,7 @@ class GFNN(nn.Module):
         else:
             super().__setattr__(name, value)
 
-    @_no_grad
+    @no_grad_fast
     def _assign_widths(self, value) -> None:
         """``net.widths = value``: the buffer and log_widths together (see :attr:`widths`)."""
         if not isinstance(value, Tensor):
@@ -391,7 +391,7 @@ class GFNN(nn.Module):
         self._buffers["widths"] = value
         self._record_widths()
 
-    def _premise_widths(self) -> Tensor:
+    def premise_widths(self) -> Tensor:
         """The widths a forward pass uses: with autograd on ``log_widths``, exp(log_widths) as a
         differentiable tensor whose value is the ``widths`` buffer wherever the two agree to rounding (so
         the value is the learner's exact widths, the derivative that of exp); otherwise the buffer.
@@ -404,15 +404,15 @@ class GFNN(nn.Module):
         if len(old) == 6 and (buf is not old[3] or (raw is not old[0] and type(raw) is not nn.Parameter)):
             return _exact_exp(raw, buf)  # (functional_call substituted one of them: nothing is written)
         if not (raw.requires_grad and torch.is_grad_enabled()):
-            return self._sync_widths()
+            return self.sync_widths()
         return _exact_exp(raw, self._buffers["widths"])
 
     def _rule_tensors(self) -> tuple[Tensor, Tensor, Tensor]:
-        """(centers, widths, weight) for an evaluation: the Parameters and :meth:`_premise_widths`, or,
+        """(centers, widths, weight) for an evaluation: the Parameters and :meth:`premise_widths`, or,
         under ``torch.compile``, the same values from :meth:`_compile_inputs`."""
         if torch.compiler.is_compiling():
             return self._compile_inputs()
-        return self._parameters["centers"], self._premise_widths(), self._parameters["weight"]
+        return self._parameters["centers"], self.premise_widths(), self._parameters["weight"]
 
     @torch.compiler.disable
     def _compile_inputs(self) -> tuple[Tensor, Tensor, Tensor]:
@@ -423,7 +423,7 @@ class GFNN(nn.Module):
         first rule edit after compiling recompiles once (automatic dynamic shapes), later ones not at all
         (``torch.compile(net, dynamic=True)``: not even once). Gradients flow through the views."""
         c, a = self._parameters["centers"], self._parameters["weight"]
-        return c.view_as(c), self._premise_widths().view_as(c), a.view_as(a)
+        return c.view_as(c), self.premise_widths().view_as(c), a.view_as(a)
 
     def __setstate__(self, state) -> None:
         super().__setstate__(state)
@@ -432,16 +432,16 @@ class GFNN(nn.Module):
             _watch_widths(self)
 
     def _apply(self, fn, recurse: bool = True):
-        self._sync_widths()
+        self.sync_widths()
         out = super()._apply(fn, recurse)
         self._record_widths()
         return out
 
-    @_no_grad
+    @no_grad_fast
     def _set_premises(self, centers: Tensor, widths: Tensor, log_widths: Tensor | None = None) -> None:
         """Replace the premise tensors' data in place (Parameter objects kept); ``log_widths`` defaults
         to log(widths)."""
-        self._sync_widths()
+        self.sync_widths()
         _replace(self._parameters["centers"], centers)
         _replace(self._parameters["log_widths"], widths.log() if log_widths is None else log_widths)
         self._buffers["widths"] = widths
@@ -553,7 +553,7 @@ class GFNN(nn.Module):
         :meth:`term_major_permutation` for the spec's term-major order.
         """
         c, w, _ = self._checked_rule_tensors(x)
-        return _regressor(self.scale_input(x), c, w, self.order, self.normalize)
+        return regressor_terms(self.scale_input(x), c, w, self.order, self.normalize)
 
     def forward(self, x: Tensor) -> Tensor:
         """y = W^T Phi(x) (eq. 3): raw inputs x (..., r) -> outputs (..., s).
@@ -565,7 +565,7 @@ class GFNN(nn.Module):
         c, w, a = self._checked_rule_tensors(x)
         return gfnn_forward(self.scale_input(x), c, w, a, order=self.order, normalize=self.normalize)
 
-    @_no_grad
+    @no_grad_fast
     def rule_table(self, x: Tensor | None = None, names: Sequence[str] | None = None) -> RuleTable:
         """Every rule's centres, widths and consequents in raw input units, and its firing share on ``x``.
 
@@ -622,7 +622,7 @@ class GFNN(nn.Module):
             hook(self, event)
 
     def __getstate__(self):
-        self._sync_widths()  # a copy (deepcopy, pickle) starts from agreeing widths and log_widths
+        self.sync_widths()  # a copy (deepcopy, pickle) starts from agreeing widths and log_widths
         state = super().__getstate__()
         state = dict(state)
         state["_resize_hooks"] = collections.OrderedDict()
@@ -647,7 +647,7 @@ class GFNN(nn.Module):
             raise ValueError(f"{name} contains NaN or inf")
         return value.to(self.centers.device)
 
-    @_no_grad
+    @no_grad_fast
     def add_rules(self, centers: Tensor, widths: Tensor, weight: Tensor | None = None) -> Tensor:
         """Append k rules in place.
 
@@ -702,7 +702,7 @@ class GFNN(nn.Module):
         keep[idx % max(u, 1)] = False
         return keep
 
-    @_no_grad
+    @no_grad_fast
     def remove_rules(self, index_or_mask) -> int:
         """Remove rules in place, keeping the order of the rest.
 
@@ -728,7 +728,7 @@ class GFNN(nn.Module):
         self._emit(ev)
         return u - self.num_rules
 
-    @_no_grad
+    @no_grad_fast
     def copy_from(self, other: GFNN) -> None:
         """Make this network a copy of ``other`` in place: rules (centres, widths), weights and input
         scaling, in this network's dtype and device; the ``weight`` Parameter object is kept (and its
@@ -765,7 +765,7 @@ class GFNN(nn.Module):
                 _LOAD_EVENTS.clear()
             ev = _LOAD_EVENTS.setdefault((old_u, new_u), ResizeEvent("load", old_u, new_u))
         self._remap_optimizers(ev)
-        ow = other._sync_widths()  # synced with other's log_widths
+        ow = other.sync_widths()  # synced with other's log_widths
         if not self._same_premises(other, ow):
             self._set_premises(copy(op["centers"]), copy(ow), copy(op["log_widths"]))
             for name in ("input_offset", "input_scale"):
@@ -804,7 +804,7 @@ class GFNN(nn.Module):
         if memo is None or memo[0]() is not other:
             return False
         mp, op, mb, ob = self._parameters, other._parameters, self._buffers, other._buffers
-        mine = (mp["centers"], self._sync_widths(), mp["log_widths"], mb["input_offset"], mb["input_scale"])
+        mine = (mp["centers"], self.sync_widths(), mp["log_widths"], mb["input_offset"], mb["input_scale"])
         theirs = (op["centers"], other_widths, op["log_widths"], ob["input_offset"], ob["input_scale"])
         for (a, av, ak, b, bv, bk, data), x, y in zip(memo[1], mine, theirs):
             # (no version compare: the bytes are compared, and an in-place write of the same bytes leaves
@@ -878,7 +878,7 @@ class GFNN(nn.Module):
         self._optimizers[:] = [h for h in self._optimizers if h[1]() is not None]
         return [h[1]() for h in self._optimizers]
 
-    @_no_grad
+    @no_grad_fast
     def _remap_optimizers(self, event: ResizeEvent) -> None:
         """Before a structure edit: remap tracked optimisers' state rows (see :meth:`track_optimizer`) and
         note the edit for the untracked-optimiser check."""
@@ -964,7 +964,7 @@ class GFNN(nn.Module):
         return u
 
     def _save_to_state_dict(self, destination, prefix, keep_vars) -> None:
-        self._sync_widths()  # widths = exp(log_widths) after an optimiser step
+        self.sync_widths()  # widths = exp(log_widths) after an optimiser step
         super()._save_to_state_dict(destination, prefix, keep_vars)
 
     def _complete_widths(self, state_dict, prefix: str):
@@ -1030,7 +1030,7 @@ class GFNN(nn.Module):
                 ``order``/``normalize``.
             RuntimeError: missing or unexpected keys (with ``strict``), as ``nn.Module`` does.
         """
-        self._sync_widths()
+        self.sync_widths()
         snapshot = {k: v.detach().clone() for k, v in self.state_dict(keep_vars=True).items()
                     if isinstance(v, Tensor)}
         opt_snapshot = [(opt, {id(p): dict(opt.state[p]) for p in self._parameters.values()
@@ -1133,7 +1133,7 @@ def _watch_widths(net: GFNN) -> None:
 
 def _sync_stepped_widths(optimizer, args, kwargs) -> None:
     """Global optimizer step pre- and post-hook: every G-FNN whose ``log_widths`` the optimiser holds
-    has its widths and log_widths brought into agreement (see :meth:`GFNN._sync_widths`) before the step
+    has its widths and log_widths brought into agreement (see :meth:`GFNN.sync_widths`) before the step
     (an in-place write of ``net.widths`` after ``backward()`` is the value the step starts from) and
     after it (``net.widths`` is exp(log_widths) at once, not at its next read). Cost: one dict look-up
     per parameter of the optimiser; none for an optimiser that keeps its own state (the adaptive law)."""
@@ -1144,7 +1144,7 @@ def _sync_stepped_widths(optimizer, args, kwargs) -> None:
             ref = _WIDTH_NETS.get(id(p))
             net = ref() if ref is not None else None
             if net is not None and net._parameters.get("log_widths") is p:
-                net._sync_widths()
+                net.sync_widths()
 
 
 # Parameters of G-FNNs whose rule count changed, with the shapes they had before: id -> (weak reference,

@@ -285,7 +285,7 @@ def refine(
                 p.requires_grad_(True)
 
             def current():
-                return net.centers, net._premise_widths()
+                return net.centers, net.premise_widths()
         opt = OPTIMIZERS[cfg.optimizer](premises, lr=cfg.lr)
         anchors = [p.detach().clone() for p in premises] if cfg.premise_decay > 0 else None
         g = torch.Generator().manual_seed(cfg.seed)

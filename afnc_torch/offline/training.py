@@ -550,12 +550,12 @@ def robot_excitation_chunks(
         (x, tau): x (n, 3m) = [q, q', q''], tau (n, m) N m, arm-major within a chunk; ``cfg.num_chunks``
         chunks, ``cfg.num_samples`` pairs in all.
     """
-    from ..sim.experiment import _load_arm, _pose
+    from ..sim.experiment import load_arm, nominal_pose_of
     from ..trajectories import SumOfSines
 
     if robot.robot.name is None:
         raise ValueError("robot_excitation_chunks needs a robot config (experiment.robot_config)")
-    arm = _load_arm(robot)
+    arm = load_arm(robot)
     m = arm.dof
     amp = torch.tensor([float(a) for a in robot.trajectory.amplitude], dtype=torch.float64)
     m_phase = robot.robot.phase
@@ -567,7 +567,8 @@ def robot_excitation_chunks(
     factor = lo_a + (hi_a - lo_a) * torch.rand(B, 1, m, generator=g, dtype=torch.float64)
     freq = 0.5 + torch.rand(B, 1, 1, generator=g, dtype=torch.float64)
     base = SumOfSines(amp * factor, freq.expand(B, 1, m), torch.tensor(m_phase, dtype=torch.float64)
-                      .expand(B, 1, m), torch.tensor(_pose(robot), dtype=torch.float64).expand(B, m),
+                      .expand(B, 1, m),
+                      torch.tensor(nominal_pose_of(robot), dtype=torch.float64).expand(B, m),
                       dtype=dtype, device=device)
     w = 2 * math.pi * 1.5
     peak = 1.2 * amp * cfg.task_perturbation
@@ -592,12 +593,12 @@ def robot_excitation_chunks(
 def robot_path_data(robot, *, dtype: torch.dtype = torch.float64, device=None) -> tuple[Tensor, Tensor]:
     """One period of a robot's nominal path (its config's trajectory, 1 ms steps) as inverse-model data:
     z_bar_d (n, 3m) and the nominal arm's torque (n, m) there (no payload, no disturbance)."""
-    from ..sim.experiment import _load_arm, _trajectory
+    from ..sim.experiment import desired_trajectory, load_arm
 
     period = 1.0 / float(robot.trajectory.frequency)
     t = torch.arange(int(round(period / 1e-3)), dtype=dtype, device=device) * 1e-3
-    q, qd, qdd = (x.to(dtype) for x in _trajectory(robot).to(device=device)(t))
-    return torch.cat([q, qd, qdd], -1), _load_arm(robot).inverse_dynamics(q, qd, qdd)
+    q, qd, qdd = (x.to(dtype) for x in desired_trajectory(robot).to(device=device)(t))
+    return torch.cat([q, qd, qdd], -1), load_arm(robot).inverse_dynamics(q, qd, qdd)
 
 
 # ---------------------------------------------------------------------------------------------- least squares
@@ -886,14 +887,14 @@ class TrainResult:
 
 def robot_gfnn_config(config: TrainConfig, robot) -> GFNNConfig:
     """The G-FNN parameters of :func:`train_inverse` on a robot: ``config.gfnn_config()`` with the input
-    range of the AFNC on that config (``experiment._input_range``: pose +- 1.2 A, +- 1.2 A w,
+    range of the AFNC on that config (``experiment.input_range_of``: pose +- 1.2 A, +- 1.2 A w,
     +- 1.2 A w^2) and e_max, e_min times the robot config's threshold factor (its ``afnc.gfnn.e_max`` /
     the default's: |tau_bar| / |tau_bar| of the two-link arm)."""
-    from ..sim.experiment import DEFAULT_GFNN, _input_range
+    from ..sim.experiment import DEFAULT_GFNN, input_range_of
 
     gcfg = config.gfnn_config()
     ratio = float(robot.afnc.gfnn["e_max"]) / DEFAULT_GFNN["e_max"]
-    return dataclasses.replace(gcfg, input_range=tuple(tuple(v) for v in _input_range(robot)),
+    return dataclasses.replace(gcfg, input_range=tuple(tuple(v) for v in input_range_of(robot)),
                                e_max=gcfg.e_max * ratio, e_min=gcfg.e_min * ratio)
 
 

@@ -34,7 +34,7 @@ __all__ = ["CompanionSystem", "INTEGRATORS", "rk4_step", "semi_implicit_euler_st
 TimeLike = float | Tensor
 
 
-def _as_time(value: TimeLike, name: str, batch: int, like: Tensor, positive: bool = False) -> float | Tensor:
+def as_time(value: TimeLike, name: str, batch: int, like: Tensor, positive: bool = False) -> float | Tensor:
     """Validate a time or step: a finite float or a tensor of shape () or (B,); returns a float or (B, 1)."""
     if isinstance(value, bool) or not isinstance(value, (int, float, Tensor)):
         raise TypeError(f"{name} must be a float or a tensor of shape () or (B,), got {type(value).__name__}")
@@ -58,7 +58,7 @@ def _as_time(value: TimeLike, name: str, batch: int, like: Tensor, positive: boo
     return value
 
 
-def _check_finite(x: Tensor, name: str) -> None:
+def check_finite(x: Tensor, name: str) -> None:
     # one reduction; a non-finite sum of finite entries (overflow) is confirmed element-wise
     if not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or infinite values")
@@ -161,7 +161,7 @@ class CompanionSystem(nn.Module):
         if w is not None:
             w = self._check_input(w, wname, state, finite)
         if finite:
-            _check_finite(state, "state")
+            check_finite(state, "state")
         return batch, u, w
 
     def _check_input(self, x, name: str, state: Tensor, finite: bool = True) -> Tensor:
@@ -181,7 +181,7 @@ class CompanionSystem(nn.Module):
         elif x.shape[0] != batch:
             x = x.expand(batch, self.m)
         if finite:
-            _check_finite(x, name)
+            check_finite(x, name)
         return x
 
     def step(
@@ -206,8 +206,8 @@ class CompanionSystem(nn.Module):
         """
         fn = self._integrator(method)
         _, u, w = self._check_inputs(state, u, w)
-        t = _as_time(t, "t", state.shape[0], state)
-        dt = _as_time(dt, "dt", state.shape[0], state, positive=True)
+        t = as_time(t, "t", state.shape[0], state)
+        dt = as_time(dt, "dt", state.shape[0], state, positive=True)
         return fn(self, state, u, t, dt, w)
 
     def _integrator(self, method: str | None):

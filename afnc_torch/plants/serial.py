@@ -12,7 +12,7 @@ jaw) are held at zero with their links merged likewise. The base does not move; 
 base link's frame.
 
 Algorithms (Featherstone, *Rigid Body Dynamics Algorithms*, 2008), vectorised over the batch in
-``_rbd.py``: written elementwise on (B,) tensors (one value per arm), the model's constants (joint
+``rbd.py``: written elementwise on (B,) tensors (one value per arm), the model's constants (joint
 placements, axes, shared inertias) folded in as Python floats, so that products with 0 and +-1 vanish and
 each remaining operation is one contiguous kernel over the batch (about 1,300 for a Panda's forward
 dynamics). Body coordinates; body inertias as (mass, first moment h = mass * centre, rotational inertia
@@ -31,7 +31,8 @@ on the device of its inputs (float32 or float64).
 
 ``step`` runs RK4 (default) or any integrator of ``INTEGRATORS``, always on tensors: with one set of
 parameters the forward dynamics runs as straight-line ``out=`` tensor code generated from the kernels'
-trace into a reused workspace (``SerialArm.tensor_codegen``, ``_rbd_float.generate_batched_forward_dynamics``;
+trace into a reused workspace (``SerialArm.tensor_codegen``,
+``rbd_codegen.generate_batched_forward_dynamics``;
 about 1,030 operations per stage on a Panda, 17x a Pinocchio RK4 loop at B = 16,384 float32), else the
 kernels eagerly (about 1,300 small kernels per stage). At B = 1 a step costs milliseconds, and with 2
 threads on a loaded machine each op can wait for the second thread; 1 thread is faster, as
@@ -39,8 +40,8 @@ threads on a loaded machine each op can wait for the second thread; 1 thread is 
 :meth:`SerialArm.float_functions` returns an RK4 step on Python floats, which ``simulate`` uses for one
 arm (``float_backend``): by default, when Pinocchio is installed (``afnc-torch[pinocchio]``), each stage
 delegated to Pinocchio's ABA (``pin.aba``) on a model built from this arm's own placements and inertias
-(payload included), the faster; without Pinocchio the forward dynamics generated from the ``_rbd``
-kernels as straight-line Python on floats (``_rbd_float``, :meth:`SerialArm.generated_dynamics`; 3.3-4.5x
+(payload included), the faster; without Pinocchio the forward dynamics generated from the ``rbd``
+kernels as straight-line Python on floats (``rbd_codegen``, :meth:`SerialArm.generated_dynamics`; 3.3-4.5x
 a Pinocchio RK4 step on a Panda, 160x faster than the tensor step at B = 1; benchmarks/README.md).
 
 ``TwoLinkArm`` stays the reference of eq. (25) (closed form, fused kernels); ``SerialArm`` on
@@ -57,8 +58,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from . import _rbd, _rbd_float
-from .base import CompanionSystem, TimeLike, _as_time, _check_finite
+from . import rbd, rbd_codegen
+from .base import CompanionSystem, TimeLike, as_time, check_finite
 from .urdf import JointLimits, SerialChainModel, read_serial_chain
 
 __all__ = ["SerialArm", "ROBOTS", "robot_path"]
@@ -89,7 +90,7 @@ def robot_path(name: str) -> Path:
     raise FileNotFoundError(f"the URDF of {name!r} ({ROBOTS[name][0]}) is missing from {_REPO_ROBOTS}")
 
 
-# ---- (..., 3) vectors, (..., 3, 3) matrices (parameters only; the kernels are in _rbd) ------------------
+# ---- (..., 3) vectors, (..., 3, 3) matrices (parameters only; the kernels are in rbd) ------------------
 def _rot(r: Tensor, x: Tensor) -> Tensor:
     """R x: (..., 3, 3), (..., 3) -> (..., 3)."""
     return (r * x.unsqueeze(-2)).sum(-1)
@@ -101,7 +102,7 @@ def _dot(a: Tensor, b: Tensor) -> Tensor:
 
 class _Params:
     """The arm's constants for one dtype/device (a cache entry; rebuilt when a parameter changes): the
-    elementwise model of ``_rbd`` (floats; per-arm payload terms as (B,) tensors) and the friction."""
+    elementwise model of ``rbd`` (floats; per-arm payload terms as (B,) tensors) and the friction."""
 
     def __init__(self, arm: SerialArm, dtype: torch.dtype, device: torch.device) -> None:
         mass, first, inertia = arm._body_inertias()
@@ -130,7 +131,7 @@ class _Params:
                 bm.append(mk)
                 bh.append(tuple(hk.unbind(0)))
                 bi.append(tuple(tuple(ik[i].unbind(0)) for i in range(3)))
-        self.model = _rbd.Model(
+        self.model = rbd.Model(
             arm._prismatic,
             arm.joint_axes.tolist(),
             arm.joint_rotations.tolist(),
@@ -143,16 +144,16 @@ class _Params:
         self.viscous = arm.friction_viscous.to(dtype=dtype, device=device)
         self.coulomb = arm.friction_coulomb.to(dtype=dtype, device=device)
         self.friction = bool((arm.friction_viscous != 0).any() or (arm.friction_coulomb != 0).any())
-        self.batched: _rbd_float.BatchedDynamics | None | bool = False  # built on first use
+        self.batched: rbd_codegen.BatchedDynamics | None | bool = False  # built on first use
         self.workspace: tuple[int, list[Tensor]] | None = None  # (B, registers), the latest batch size
 
-    def batched_dynamics(self) -> _rbd_float.BatchedDynamics | None:
+    def batched_dynamics(self) -> rbd_codegen.BatchedDynamics | None:
         """The generated straight-line tensor forward dynamics (None: per-arm parameters, not traceable)."""
         if self.batched is False:
             self.batched = None
             if self.viscous.dim() == 1 and self.coulomb.dim() == 1:
                 try:
-                    self.batched = _rbd_float.generate_batched_forward_dynamics(
+                    self.batched = rbd_codegen.generate_batched_forward_dynamics(
                         self.model, self.viscous.double().tolist(), self.coulomb.double().tolist()
                     )
                 except ValueError:
@@ -174,7 +175,7 @@ def _columns(x: Tensor) -> list[Tensor]:
 def _stack(terms: list, like: Tensor, dim: int = -1) -> Tensor:
     """Stack terms (floats or (B,) tensors) into a tensor along ``dim``."""
     batch = like.shape[0]
-    terms = [_rbd.force(t) for t in terms]
+    terms = [rbd.force(t) for t in terms]
     return torch.stack(
         [t.expand(batch) if isinstance(t, Tensor) else like.new_full((batch,), t) for t in terms], dim
     )
@@ -506,26 +507,26 @@ class SerialArm(CompanionSystem):
                 raise TypeError(f"{name} has dtype {x.dtype} but q has {like.dtype}")
             if x.device != like.device:
                 raise ValueError(f"{name} is on {x.device} but q is on {like.device}")
-        _check_finite(x, name)
+        check_finite(x, name)
         return x
 
     # ---- kernels (no checks) ---------------------------------------------------------------------------
     def _kin(self, p: _Params, q: Tensor):
         # cos and sin of all joints in one call each (each call may open a parallel region)
         rows = q.t().contiguous()
-        return _rbd.kinematics(
+        return rbd.kinematics(
             p.model, list(rows.unbind(0)), torch.cos(rows).unbind(0), torch.sin(rows).unbind(0)
         )
 
     def _rnea(self, p: _Params, q: Tensor, qd: Tensor | None, qdd: Tensor | None) -> Tensor:
         kin = self._kin(p, q)
-        tau = _rbd.rnea(
+        tau = rbd.rnea(
             p.model, kin, None if qd is None else _columns(qd), None if qdd is None else _columns(qdd)
         )
         return _stack(tau, q)
 
     def _crba(self, p: _Params, q: Tensor) -> Tensor:
-        rows = _rbd.crba(p.model, self._kin(p, q))
+        rows = rbd.crba(p.model, self._kin(p, q))
         return torch.stack([_stack(row, q) for row in rows], -2)
 
     def _friction(self, p: _Params, qd: Tensor) -> Tensor | None:
@@ -549,9 +550,9 @@ class SerialArm(CompanionSystem):
             r = r - fr
         md = p.model
         kin = self._kin(p, q)
-        bias = _rbd.rnea(md, kin, _columns(qd), None)
-        rhs = [_rbd.sub(rk, bk) for rk, bk in zip(_columns(r), bias)]
-        return _stack(_rbd.cholesky_solve(_rbd.crba(md, kin), rhs), q)
+        bias = rbd.rnea(md, kin, _columns(qd), None)
+        rhs = [rbd.sub(rk, bk) for rk, bk in zip(_columns(r), bias)]
+        return _stack(rbd.cholesky_solve(rbd.crba(md, kin), rhs), q)
 
     # ---- public dynamics -------------------------------------------------------------------------------
     def mass_matrix(self, q: Tensor) -> Tensor:
@@ -612,7 +613,7 @@ class SerialArm(CompanionSystem):
         (B, m) -> (B,)."""
         self._check_joint("q", q)
         p = self._params(q, q.shape[0])
-        return _stack([_rbd.potential(p.model, self._kin(p, q))], q)[:, 0]
+        return _stack([rbd.potential(p.model, self._kin(p, q))], q)[:, 0]
 
     def energy(self, q: Tensor, qd: Tensor) -> Tensor:
         """T + V: (B, m), (B, m) -> (B,), conserved with tau = 0, no friction and no disturbance."""
@@ -673,8 +674,8 @@ class SerialArm(CompanionSystem):
         name = self.integrator if method is None else method
         fn = self._integrator(name)
         batch, u, tau_d = self._check_inputs(state, u, tau_d, "tau_d")
-        t = _as_time(t, "t", batch, state)
-        dt = _as_time(dt, "dt", batch, state, positive=True)
+        t = as_time(t, "t", batch, state)
+        dt = as_time(dt, "dt", batch, state, positive=True)
         p = self._params(state, batch)
         if name != "rk4":
             return fn(self, state, u, t, dt, tau_d)
@@ -693,7 +694,7 @@ class SerialArm(CompanionSystem):
         return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
     #: whether the batched forward dynamics (``acceleration``, ``F``, ``step``) runs as straight-line tensor
-    #: code generated from the ``_rbd`` kernels' trace (``_rbd_float.generate_batched_forward_dynamics``:
+    #: code generated from the ``rbd`` kernels' trace (``rbd_codegen.generate_batched_forward_dynamics``:
     #: one ``out=`` operation per recorded term into a reused workspace, ~2.3x faster per call on a Panda at
     #: B = 16,384) when the arm has one set of parameters and no input needs a gradient; False always runs
     #: the kernels eagerly (the reference; per-arm payload or friction always does). The workspace
@@ -704,7 +705,7 @@ class SerialArm(CompanionSystem):
     # ---- single-arm float path (generated code, or Pinocchio) -------------------------------------------
     #: which single-arm float path :meth:`float_functions` returns: ``"auto"`` (Pinocchio's ABA when
     #: Pinocchio is installed, being the faster: 3-4x the generated code's speed on a Panda; else the
-    #: generated code), ``"generated"`` (always the code generated from the ``_rbd`` kernels) or
+    #: generated code), ``"generated"`` (always the code generated from the ``rbd`` kernels) or
     #: ``"pinocchio"`` (always Pinocchio; without it ``supports_float_path()`` is False). Set it on an
     #: instance (``arm.float_backend = "generated"``) or pass ``float_backend=`` to :meth:`float_functions`.
     float_backend: str = "auto"
@@ -741,8 +742,8 @@ class SerialArm(CompanionSystem):
             )
         )
 
-    def generated_dynamics(self) -> _rbd_float.GeneratedDynamics:
-        """This arm's forward dynamics as generated Python on floats (see ``_rbd_float``): ``.acc(q, qd,
+    def generated_dynamics(self) -> rbd_codegen.GeneratedDynamics:
+        """This arm's forward dynamics as generated Python on floats (see ``rbd_codegen``): ``.acc(q, qd,
         r)`` -> q'' (m floats each; r = tau - tau_d), ``.source``, ``.operations``, ``.seconds`` (the time
         it took to generate). Built on the first call and cached (payload and friction included) until
         :meth:`set_parameters`, a state-dict load or a move. Needs one set of parameters (B in (None, 1))."""
@@ -751,7 +752,7 @@ class SerialArm(CompanionSystem):
             if self.batch_size not in (None, 1):
                 raise ValueError("the generated float path needs one set of parameters (B in (None, 1))")
             p = _Params(self, torch.float64, torch.device("cpu"))
-            hit = _rbd_float.generate_forward_dynamics(
+            hit = rbd_codegen.generate_forward_dynamics(
                 p.model, p.viscous.double().reshape(-1, self.m)[0].tolist(),
                 p.coulomb.double().reshape(-1, self.m)[0].tolist(),
             )  # fmt: skip
@@ -802,7 +803,7 @@ class SerialArm(CompanionSystem):
 
         ``float_backend`` (default the attribute ``float_backend``, "auto"): "pinocchio" runs Pinocchio's ABA
         per stage on :meth:`pinocchio_model` (the default when Pinocchio is installed: the faster),
-        "generated" the code :meth:`generated_dynamics` generates from the ``_rbd`` kernels (no dependency;
+        "generated" the code :meth:`generated_dynamics` generates from the ``rbd`` kernels (no dependency;
         within 3e-14 relative of the tensor path; the default without Pinocchio). The parameters and the
         disturbance model are read now; ``step`` raises ValueError on NaN or inf.
 
@@ -875,7 +876,7 @@ class SerialArm(CompanionSystem):
     def _generated_float_functions(self) -> tuple[Callable, Callable]:
         m = self.m
         acc = self.generated_dynamics().acc
-        rk4 = _rbd_float.rk4_floats(acc, m)
+        rk4 = rbd_codegen.rk4_floats(acc, m)
         terms = None if self.disturbance is None else list(self.disturbance.float_terms())
         if terms is not None and len(terms) != m:
             raise ValueError(f"the disturbance model has {len(terms)} outputs, the arm {m} joints")

@@ -52,7 +52,7 @@ from types import SimpleNamespace
 import torch
 from torch import Tensor
 
-from .base import CompanionSystem, TimeLike, _as_time, _check_finite
+from .base import CompanionSystem, TimeLike, as_time, check_finite
 
 __all__ = ["TwoLinkArm", "ArmParameters", "read_two_link_urdf", "arm_coefficients", "DEFAULT_URDF"]
 
@@ -425,7 +425,7 @@ class TwoLinkArm(CompanionSystem):
         )
         self._cache.clear()
 
-    def _coeffs(self, like: Tensor, batch: int):
+    def coefficients_of(self, like: Tensor, batch: int):
         """a1..a4 and derived constants in ``like``'s dtype/device: floats (shared) or (B,) tensors."""
         co = self.coefficients
         key = (like.dtype, like.device, co.data_ptr(), co._version, tuple(co.shape))
@@ -466,13 +466,13 @@ class TwoLinkArm(CompanionSystem):
                 raise TypeError(f"{name} has dtype {x.dtype} but q has {like.dtype}")
             if x.device != like.device:
                 raise ValueError(f"{name} is on {x.device} but q is on {like.device}")
-        _check_finite(x, name)
+        check_finite(x, name)
         return x
 
     def mass_matrix(self, q: Tensor) -> Tensor:
         """M(q) of eq. (25): (B, 2) -> (B, 2, 2), symmetric positive definite."""
         self._check_pair("q", q)
-        a1, a2, a3, a4 = self._coeffs(q, q.shape[0])[:4]
+        a1, a2, a3, a4 = self.coefficients_of(q, q.shape[0])[:4]
         c, s = torch.cos(q[:, 1]), torch.sin(q[:, 1])
         g = a3 * c + a4 * s
         m12 = a2 + g
@@ -484,7 +484,7 @@ class TwoLinkArm(CompanionSystem):
         """C(q, qd) (B, 2, 2) with Q = C qd (Slotine & Li's form); M' - 2C is skew-symmetric."""
         self._check_pair("q", q)
         self._check_pair("qd", qd, q)
-        a3, a4 = self._coeffs(q, q.shape[0])[2:4]
+        a3, a4 = self.coefficients_of(q, q.shape[0])[2:4]
         h = a3 * torch.sin(q[:, 1]) - a4 * torch.cos(q[:, 1])
         w1, w2 = qd[:, 0], qd[:, 1]
         zero = torch.zeros_like(h)
@@ -494,7 +494,7 @@ class TwoLinkArm(CompanionSystem):
         """Q(q, qd) of eq. (25), centrifugal and Coriolis torques: (B, 2), (B, 2) -> (B, 2)."""
         self._check_pair("q", q)
         self._check_pair("qd", qd, q)
-        a3, a4 = self._coeffs(q, q.shape[0])[2:4]
+        a3, a4 = self.coefficients_of(q, q.shape[0])[2:4]
         h = a3 * torch.sin(q[:, 1]) - a4 * torch.cos(q[:, 1])
         w1, w2 = qd[:, 0], qd[:, 1]
         return torch.stack([-h * w2 * (2.0 * w1 + w2), h * w1 * w1], -1)
@@ -513,7 +513,7 @@ class TwoLinkArm(CompanionSystem):
         if tau_d is not None:
             self._check_pair("tau_d", tau_d, q)
             r1, r2 = r1 - tau_d[:, 0], r2 - tau_d[:, 1]
-        co = self._coeffs(q, q.shape[0])
+        co = self.coefficients_of(q, q.shape[0])
         return torch.stack(self._accel(q[:, 1], qd[:, 0], qd[:, 1], r1, r2, co), -1)
 
     def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor, tau_d: Tensor | None = None) -> Tensor:
@@ -604,9 +604,9 @@ class TwoLinkArm(CompanionSystem):
         scalar = fused and isinstance(state, Tensor) and state.dim() == 2 and state.shape[0] == 1
         # the scalar path checks NaN/inf on its Python floats (tensor reductions cost more than its step)
         batch, u, tau_d = self._check_inputs(state, u, tau_d, "tau_d", finite=not scalar)
-        t = _as_time(t, "t", batch, state)
-        dt = _as_time(dt, "dt", batch, state, positive=True)
-        self._coeffs(state, batch)  # batch-size check before any work
+        t = as_time(t, "t", batch, state)
+        dt = as_time(dt, "dt", batch, state, positive=True)
+        self.coefficients_of(state, batch)  # batch-size check before any work
         if not fused:
             return fn(self, state, u, t, dt, tau_d)
         if scalar:
@@ -779,7 +779,7 @@ class TwoLinkArm(CompanionSystem):
         co = self.coefficients
         if co.dim() != 1 or co.dtype != torch.float64:
             raise ValueError("the float inverse dynamics needs one arm's float64 coefficients (unbatched)")
-        a1, a2, a3, a4 = self._coeffs(co, 1)[:4]
+        a1, a2, a3, a4 = self.coefficients_of(co, 1)[:4]
         buf = torch.empty(2, dtype=torch.float64)  # [cos q2, sin q2], computed in place (the same kernels)
         ct, st = buf[0:1], buf[1:2]
         view = buf.numpy()
@@ -812,7 +812,7 @@ class TwoLinkArm(CompanionSystem):
         the next step without copies.
         """
         batch = state.shape[0]
-        co = self._coeffs(state, batch)
+        co = self.coefficients_of(state, batch)
         dt = dt.reshape(batch) if isinstance(dt, Tensor) else dt
         t = t.reshape(batch) if isinstance(t, Tensor) else t
         # r = tau - tau_d at the stage times (one (2, B) block, or three for a time-varying model)
@@ -857,7 +857,7 @@ class TwoLinkArm(CompanionSystem):
         """One RK4 step of eq. (25) for a chunk, written into ``out`` (4, n).
 
         ``r`` holds 1 or 3 (2, n) blocks of tau - tau_d (at t, t + dt/2, t + dt); ``co`` the constants of
-        ``_coeffs`` (floats or (n,) tensors).
+        ``coefficients_of`` (floats or (n,) tensors).
         """
         if contiguous_columns:
             q1, q2, w1, w2 = state.unbind(1)

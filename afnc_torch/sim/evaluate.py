@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from ..adaptive.law import projected_step_factored
-from ..control.afnc import AFNCConfig, _AdaptiveNetworkController, pd_gain_matrix
+from ..control.afnc import AdaptiveNetworkController, AFNCConfig, pd_gain_matrix
 from ..network.gfnn import GFNN
 from .simulate import desired_signals
 
@@ -142,15 +142,15 @@ def robot_population_plant(robot, params: dict[str, Tensor]):
     per-arm tip payload ``params["payload"]`` (kg) and the config's disturbance times
     ``params["disturbance"]``. Its buffers are float64; it computes in its inputs' dtype."""
     from ..trajectories import Disturbance
-    from .experiment import _load_arm
+    from .experiment import load_arm
 
     d = robot.disturbance
     dist = Disturbance(d.amplitude, d.frequency, scale=d.scale * params["disturbance"].to(torch.float64))
-    return _load_arm(robot, payload=params["payload"].to(torch.float64), disturbance=dist,
+    return load_arm(robot, payload=params["payload"].to(torch.float64), disturbance=dist,
                      integrator=robot.plant.integrator)
 
 
-class FrozenAFNCBatch(_AdaptiveNetworkController):
+class FrozenAFNCBatch(AdaptiveNetworkController):
     """The AFNC (eq. 11) with frozen structure over B plants, one W per plant (eqs. 11, 14-17).
 
     tau_b = W_b^T Phi(z_bar_d) + PD term, and each W_b follows the law (17) with its own radii
@@ -410,9 +410,9 @@ def evaluate_population(
         if robot is None:
             trajectory = EllipseTrajectory(dtype=torch.float64)
         else:
-            from .experiment import _trajectory
+            from .experiment import desired_trajectory
 
-            trajectory = _trajectory(robot)
+            trajectory = desired_trajectory(robot)
     T = int(round(duration / dt))
     if T < 1:
         raise ValueError(f"duration {duration} is shorter than one step of {dt}")

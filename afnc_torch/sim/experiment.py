@@ -417,10 +417,10 @@ def input_range(cfg: ReproduceConfig, *, weighted: bool = False) -> tuple[list, 
     """(mins, maxs) of the G-FNN's inputs [q, q', q''] in rad, rad/s, rad/s^2: +-``input_range_factor``
     times the desired trajectory's peaks (times ``input_range_weights`` when ``weighted``, the range
     the AFNC's learner scales by)."""
-    return _input_range(cfg, weighted=weighted)
+    return input_range_of(cfg, weighted=weighted)
 
 
-def _input_range(cfg: ReproduceConfig, dtype=torch.float64, *, weighted: bool = False):
+def input_range_of(cfg: ReproduceConfig, dtype=torch.float64, *, weighted: bool = False):
     amp = torch.tensor([float(a) for a in cfg.trajectory.amplitude], dtype=dtype)
     w = 2 * math.pi * float(cfg.trajectory.frequency)
     peak = torch.cat([amp, amp * w, amp * w * w]) * cfg.input_range_factor
@@ -430,7 +430,7 @@ def _input_range(cfg: ReproduceConfig, dtype=torch.float64, *, weighted: bool = 
         return (-peak).tolist(), peak.tolist()
     # a robot's path is centred on its nominal pose: the angles' range is centred there too
     centre = torch.zeros_like(peak)
-    centre[: amp.shape[0]] = torch.tensor(_pose(cfg), dtype=dtype)
+    centre[: amp.shape[0]] = torch.tensor(nominal_pose_of(cfg), dtype=dtype)
     return (centre - peak).tolist(), (centre + peak).tolist()
 
 
@@ -442,7 +442,7 @@ DISTURBANCE_RATIO = 1.0 / 3.0
 TWO_LINK_TORQUE_NORM = math.hypot(337.5062916432065, 130.82003248151625)
 
 
-def _load_arm(cfg: ReproduceConfig, *, payload: float = 0.0, disturbance=None, integrator: str = "rk4"):
+def load_arm(cfg: ReproduceConfig, *, payload: float = 0.0, disturbance=None, integrator: str = "rk4"):
     """The :class:`~afnc_torch.plants.SerialArm` of ``cfg.robot`` (a shipped name or a URDF path), with a
     point-mass payload (kg, a float or (B,) per arm) at the tip."""
     from pathlib import Path
@@ -474,21 +474,21 @@ def _default_pose(name: str | None, arm) -> list[float]:
     return [0.5 * (a + b) if math.isfinite(a) and math.isfinite(b) else 0.0 for a, b in zip(lo, hi)]
 
 
-def _pose(cfg: ReproduceConfig) -> list[float]:
+def nominal_pose_of(cfg: ReproduceConfig) -> list[float]:
     r = cfg.robot
     if r.nominal_pose is not None:
         return [float(v) for v in r.nominal_pose]
-    return _default_pose(r.name, _load_arm(cfg))
+    return _default_pose(r.name, load_arm(cfg))
 
 
-def _trajectory(cfg: ReproduceConfig):
+def desired_trajectory(cfg: ReproduceConfig):
     """The desired path: the paper's ellipse, or a robot's per-joint sinusoids about its nominal pose."""
     if cfg.robot.name is None:
         return EllipseTrajectory(cfg.trajectory.amplitude, cfg.trajectory.frequency)
     m = len(cfg.trajectory.amplitude)
     phase = cfg.robot.phase if cfg.robot.phase is not None else [(j % 2) * math.pi / 2 for j in range(m)]
     return SumOfSines([[float(a) for a in cfg.trajectory.amplitude]], float(cfg.trajectory.frequency),
-                      [[float(p) for p in phase]], _pose(cfg))
+                      [[float(p) for p in phase]], nominal_pose_of(cfg))
 
 
 class _FloatNominal:
@@ -528,21 +528,21 @@ class _FloatNominal:
 def _robot_parts(cfg: ReproduceConfig, dist):
     """(true plant, nominal arm, G_hat) of a robot config: the true plant carries the payload and the
     disturbance; the nominal arm is the URDF's alone."""
-    plant = _load_arm(cfg, payload=cfg.robot.payload, disturbance=dist, integrator=cfg.plant.integrator)
+    plant = load_arm(cfg, payload=cfg.robot.payload, disturbance=dist, integrator=cfg.plant.integrator)
     m = plant.dof
     if cfg.robot.engine == "mujoco":
         from ..plants.mujoco_arm import MujocoArm
 
-        plant = MujocoArm(_load_arm(cfg), payload=cfg.robot.payload, disturbance=dist)
+        plant = MujocoArm(load_arm(cfg), payload=cfg.robot.payload, disturbance=dist)
     if len(cfg.trajectory.amplitude) != m:
         raise ValueError(f"trajectory.amplitude has {len(cfg.trajectory.amplitude)} entries, the robot "
                          f"{cfg.robot.name!r} has {m} joints (plant.initial_state needs {2 * m})")
-    nominal = _load_arm(cfg)
+    nominal = load_arm(cfg)
     dtype = torch.float64
     if cfg.gains.nominal_gain == "identity":
         G_hat = torch.eye(m, dtype=dtype)
     else:
-        G_hat = torch.linalg.inv(nominal.mass_matrix(torch.tensor([_pose(cfg)], dtype=dtype))[0])
+        G_hat = torch.linalg.inv(nominal.mass_matrix(torch.tensor([nominal_pose_of(cfg)], dtype=dtype))[0])
     return plant, nominal, G_hat
 
 
@@ -565,7 +565,7 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
         overrides = {k: getattr(p, k) for k in ("m1", "lc1", "I1", "me", "lce", "delta_e", "Ie")
                      if getattr(p, k) is not None}
         plant = TwoLinkArm(disturbance=dist, integrator=p.integrator, **overrides)
-    traj = _trajectory(cfg)
+    traj = desired_trajectory(cfg)
     m = plant.m
     K = pd_gain_matrix(cfg.gains.K2, cfg.gains.K1, dtype=dtype)
     if nominal_arm is not None:
@@ -586,7 +586,7 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
         ctrl = InverseDynamicsController(inverse_dynamics, K, pd=pd, G_hat=G_hat)
     elif name == "rbf_grid":
         r = cfg.rbf
-        ctrl = RBFController(K, _input_range(cfg), grid=r.grid, grid_inputs=tuple(r.grid_inputs),
+        ctrl = RBFController(K, input_range_of(cfg), grid=r.grid, grid_inputs=tuple(r.grid_inputs),
                              order=r.order, radius=r.radius, pd=pd, G_hat=G_hat, kappa=r.kappa,
                              Q=cfg.afnc.Q_scale * torch.eye(2 * m, dtype=dtype),
                              update_every=cfg.afnc.update_every)
@@ -595,7 +595,7 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
         # the URDF's arm, no disturbance: never the true plant
         nominal = (TwoLinkArm().inverse_dynamics if nominal_arm is None
                    else _FloatNominal(nominal_arm).inverse_dynamics)
-        ctrl = AFNC(K, G_hat, cfg.afnc, input_range=_input_range(cfg, weighted=True), model=model,
+        ctrl = AFNC(K, G_hat, cfg.afnc, input_range=input_range_of(cfg, weighted=True), model=model,
                     learner_state=learner_state, torque_scale=scale, pd_envelope=envelope,
                     period=cfg.trial_length, nominal=nominal)
     return plant, traj, ctrl
@@ -613,8 +613,8 @@ def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], lis
 
     dtype = torch.float64
     # the URDF's arm: no payload override, no disturbance
-    nominal = TwoLinkArm() if cfg.robot.name is None else _load_arm(cfg)
-    traj = _trajectory(cfg)
+    nominal = TwoLinkArm() if cfg.robot.name is None else load_arm(cfg)
+    traj = desired_trajectory(cfg)
     m = nominal.m
     period = float(cfg.trial_length)
     n = max(2, int(round(period / cfg.dt)))
@@ -666,7 +666,7 @@ def robot_config(robot: str, base: str | None = None, tip: str | None = None, *,
     """
     cfg = ReproduceConfig()
     cfg.robot = RobotConfig(name=str(robot), base=base, tip=tip)
-    arm = _load_arm(cfg)
+    arm = load_arm(cfg)
     m = arm.dof
     name = cfg.robot.name
     pose = _default_pose(name, arm)
@@ -680,7 +680,7 @@ def robot_config(robot: str, base: str | None = None, tip: str | None = None, *,
                              f"the limits [{lo[j]:.4g}, {hi[j]:.4g}]")
         amp.append(a)
     rated = RATED_PAYLOAD.get(name, 0.0)
-    heavy = _load_arm(cfg, payload=rated) if rated else arm
+    heavy = load_arm(cfg, payload=rated) if rated else arm
     phase = [(j % 2) * math.pi / 2 for j in range(m)]
     dtype = torch.float64
     times = torch.arange(1000, dtype=dtype) / 1000.0 / 1.5
@@ -717,7 +717,7 @@ def robot_config(robot: str, base: str | None = None, tip: str | None = None, *,
     cfg.disturbance.amplitude = [0.0] * m
     cfg.validate()
     times = torch.arange(1000, dtype=dtype) / 1000.0
-    d = desired_signals(_trajectory(cfg), times)
+    d = desired_signals(desired_trajectory(cfg), times)
     tau_bar = arm.inverse_dynamics(d[:, :m], d[:, m:2 * m], d[:, 2 * m:]).abs().amax(0)
     cfg.disturbance.amplitude = [DISTURBANCE_RATIO * float(t) for t in tau_bar]
     ratio = float(tau_bar.norm()) / TWO_LINK_TORQUE_NORM

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..control.afnc import Controller, _defined_in
+from ..control.afnc import Controller, defined_in
 
 __all__ = ["SimulationRecord", "simulate", "trial_metrics", "desired_signals", "StopSimulation"]
 
@@ -312,7 +312,7 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
 
     # (block_values only where the class that defines it also defines stats: a subclass's own stats wins)
     values = getattr(controller, "block_values", None) if use_float and wants_stats else None
-    if values is not None and _defined_in(type(controller), "stats") is not _defined_in(
+    if values is not None and defined_in(type(controller), "stats") is not defined_in(
             type(controller), "block_values"):
         values = None
     lists = values is not None  # (the float path's record as Python values: tensors once, at the end)
@@ -516,7 +516,7 @@ def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, w
     isfinite = math.isfinite
     ei = 0
     k_next = pending[0][0] if pending else T  # (the next event's step: the event checks only there)
-    measure = None if measurement is None else measurement._step_function()
+    measure = None if measurement is None else measurement.step_function()
 
     def true_acceleration(_s, u, tt):
         """The plant's acceleration at the true state of this step (the controller gets the measured)."""

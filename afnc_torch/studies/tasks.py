@@ -323,7 +323,7 @@ def robot_family(config, *, trials: int = 10) -> TaskFamily:
                       tip_payload=[0.0, rated], amplitude_scale=[0.6, 1.2])
 
 
-def _load_init(path) -> tuple:
+def load_init(path) -> tuple:
     """(model, learner state or None) of ``--init`` (:func:`~afnc_torch.checkpoints.load_init`)."""
     from ..checkpoints import load_init
 
@@ -366,7 +366,7 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
     cfg = task_config(config, task)
     model = learner_state = None
     if isinstance(init, (str, os.PathLike)):
-        model, learner_state = _load_init(init)
+        model, learner_state = load_init(init)
     elif init is not None:
         model, learner_state = init
     t0 = time.perf_counter()
@@ -465,7 +465,7 @@ def _run_packed(args: tuple) -> dict[str, Any]:
         torch.set_num_threads(threads)
 
 
-def _worker_init() -> None:
+def worker_init() -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -555,7 +555,7 @@ def run_tasks(config, tasks: Sequence[Task], *, init=None, controller: str | Non
             import multiprocessing
 
             ctx = multiprocessing.get_context("spawn")
-            pool = cf.ProcessPoolExecutor(max_workers=w, mp_context=ctx, initializer=_worker_init)
+            pool = cf.ProcessPoolExecutor(max_workers=w, mp_context=ctx, initializer=worker_init)
             try:
                 with _sigint_ignored(), _headless_children():  # (the workers start at the submits)
                     futures = [pool.submit(_run_packed, x) for x in items]

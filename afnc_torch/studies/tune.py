@@ -221,9 +221,9 @@ def task_objective(cfg: ReproduceConfig, trial=None, init: str | None = None) ->
 
     model = learner_state = None
     if init is not None:
-        from .tasks import _load_init
+        from .tasks import load_init
 
-        model, learner_state = _load_init(init)
+        model, learner_state = load_init(init)
     t0 = time.perf_counter()
     rec, _ = run(cfg, trial_callback=hook, model=model, learner_state=learner_state)
     r = rec.trial_rmse[:, 0]
@@ -389,7 +389,7 @@ def load_or_create_study(settings: TuneSettings, worker: int = 0, storage=None):
     return study
 
 
-def _finished(study) -> int:
+def finished_trials(study) -> int:
     optuna = require_optuna()
     states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
     return len(study.get_trials(deepcopy=False, states=states))
@@ -456,7 +456,7 @@ def _optimize(settings: TuneSettings, worker: int, map) -> int:
             study.stop()  # no queued grid point left for this worker
 
     for _ in range(settings.trials + 1):
-        if _finished(study) >= settings.trials or (grid and not study.get_trials(
+        if finished_trials(study) >= settings.trials or (grid and not study.get_trials(
                 deepcopy=False, states=(optuna.trial.TrialState.WAITING,))):
             break
         try:

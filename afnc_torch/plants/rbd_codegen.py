@@ -1,7 +1,7 @@
 """The single-arm float path of :class:`~afnc_torch.plants.SerialArm` without Pinocchio: the reference kernels
-of ``_rbd`` traced once into straight-line Python.
+of ``rbd`` traced once into straight-line Python.
 
-``_rbd``'s forward dynamics (RNEA at q'' = 0, CRBA, elementwise Cholesky solve) is run once on symbolic
+``rbd``'s forward dynamics (RNEA at q'' = 0, CRBA, elementwise Cholesky solve) is run once on symbolic
 terms (:class:`Sym`) that record each operation instead of computing it. The model's constants are Python
 floats, so the kernels fold them and skip the products with 0 and +-1 exactly as they do for tensors; the
 recorded operations are then emitted as one Python function of floats,
@@ -10,7 +10,7 @@ recorded operations are then emitted as one Python function of floats,
 
 (math.cos / math.sin, float arithmetic, one assignment per value used more than once, single-use values
 written inline, nothing computed that the outputs do not need), compiled with ``compile`` / ``exec``.
-It performs the kernels' own float operations: equal bit for bit to ``_rbd`` run on Python floats, and
+It performs the kernels' own float operations: equal bit for bit to ``rbd`` run on Python floats, and
 to the tensor path (float64) within 3e-14 relative, torch's CPU kernels rounding some operations
 differently (tests/test_serial_float.py: both, the latter held to 1e-12).
 
@@ -20,7 +20,7 @@ function per arm (cleared by ``set_parameters``, a state-dict load, or a move).
 
 :func:`generate_batched_forward_dynamics` emits the same trace as straight-line *tensor* code for B arms
 sharing one set of parameters: one ``torch`` operation with ``out=`` per recorded term (a single-use
-product fused into the ``addcmul`` / ``add(alpha=)`` that consumes it, as ``_rbd`` does), written into a
+product fused into the ``addcmul`` / ``add(alpha=)`` that consumes it, as ``rbd`` does), written into a
 workspace of (B,) registers reused by liveness (a register is freed after its value's last use, and the
 operation's result never shares a register with its operands), so a call allocates only its (m, B)
 result. ``SerialArm``'s batched forward dynamics uses it by default (``tensor_codegen``;
@@ -35,7 +35,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from . import _rbd
+from . import rbd
 
 __all__ = [
     "Sym", "GeneratedDynamics", "generate_forward_dynamics", "rk4_floats", "BatchedDynamics",
@@ -46,7 +46,7 @@ __all__ = [
 class Sym:
     """A symbolic scalar term: one recorded operation (``op`` on ``args``, floats or Syms) on a tape.
 
-    Supports the arithmetic the ``_rbd`` kernels apply to tensor terms (+, -, *, unary -) and, through
+    Supports the arithmetic the ``rbd`` kernels apply to tensor terms (+, -, *, unary -) and, through
     ``__torch_function__``, ``torch.add(c, a, alpha=)``, ``torch.addcmul(c, a, b, value=)``,
     ``torch.rsqrt``, ``torch.cos`` and ``torch.sin``.
     """
@@ -218,7 +218,7 @@ class GeneratedDynamics:
                 f"{1e3 * self.seconds:.1f} ms to generate)")  # fmt: skip
 
 
-def _trace(model: _rbd.Model, viscous: Sequence[float], coulomb: Sequence[float]):
+def _trace(model: rbd.Model, viscous: Sequence[float], coulomb: Sequence[float]):
     """Trace the forward dynamics: (outputs (Syms or floats), prelude lines, revolute joints)."""
     m = model.m
     for k in range(m):
@@ -246,17 +246,17 @@ def _trace(model: _rbd.Model, viscous: Sequence[float], coulomb: Sequence[float]
             sg = qd[k]._new("sign", qd[k]) * coulomb[k]
             fr = sg if isinstance(fr, float) else fr + sg
         rr.append(r[k] if isinstance(fr, float) else r[k] - fr)
-    kin = _rbd.kinematics(model, q, cos, sin)
-    bias = _rbd.rnea(model, kin, qd, None)
-    rhs = [_rbd.sub(rk, bk) for rk, bk in zip(rr, bias)]
-    out = [_rbd.force(x) for x in _rbd.cholesky_solve(_rbd.crba(model, kin), rhs)]
+    kin = rbd.kinematics(model, q, cos, sin)
+    bias = rbd.rnea(model, kin, qd, None)
+    rhs = [rbd.sub(rk, bk) for rk, bk in zip(rr, bias)]
+    out = [rbd.force(x) for x in rbd.cholesky_solve(rbd.crba(model, kin), rhs)]
     return out, prelude, revolute
 
 
 def generate_forward_dynamics(
-    model: _rbd.Model, viscous: Sequence[float] = (), coulomb: Sequence[float] = ()
+    model: rbd.Model, viscous: Sequence[float] = (), coulomb: Sequence[float] = ()
 ) -> GeneratedDynamics:
-    """Trace ``_rbd``'s forward dynamics of ``model`` (all its constants Python floats: one set of
+    """Trace ``rbd``'s forward dynamics of ``model`` (all its constants Python floats: one set of
     parameters) with joint friction tau_f = viscous * qd + coulomb * sign(qd) (floats per joint, zeros
     skipped) and compile it (see the module docstring)."""
     t0 = time.perf_counter()
@@ -417,9 +417,9 @@ def _batched_source(outputs: Sequence, m: int) -> tuple[str, int, int]:
 
 
 def generate_batched_forward_dynamics(
-    model: _rbd.Model, viscous: Sequence[float] = (), coulomb: Sequence[float] = ()
+    model: rbd.Model, viscous: Sequence[float] = (), coulomb: Sequence[float] = ()
 ) -> BatchedDynamics:
-    """Trace ``_rbd``'s forward dynamics of ``model`` (one set of parameters, as
+    """Trace ``rbd``'s forward dynamics of ``model`` (one set of parameters, as
     :func:`generate_forward_dynamics`) and emit it as straight-line tensor code: each recorded operation one
     ``torch`` call with ``out=`` into a workspace register (a register reused once its value is dead),
     a product used once fused into the following ``addcmul`` / ``add(alpha=)`` as the kernels do."""
