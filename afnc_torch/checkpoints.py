@@ -342,7 +342,7 @@ def export_model(
         "weights_bytes": len(blob),
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
-    from . import __version__
+    from ._version import __version__
 
     card["library_version"] = __version__
     card.update(dict(extra or {}))
