@@ -58,6 +58,22 @@ def test_compare_table(tmp_path, capsys):
     assert "pd_exact_ff" in capsys.readouterr().out
 
 
+def test_compare_table_shows_every_joint_of_a_robot():
+    from afnc_torch.cli.compare import _table
+
+    row = {"controller": "afnc", "parameters": 7, "loop_wall_time_s": 1.0,
+           "control_effort_rms": [1.0, 2.0, 3.0],
+           "trial_rmse": {"q1": [0.1, 0.2, 0.3], "q2": [0.4, 0.05, 0.06], "q3": [0.01, 0.02, 0.5]}}
+    head, _, line = _table([row]).splitlines()
+    assert head.split(" | ")[1:4] == ["worst t1", "worst t2", "worst t3"]
+    assert [c for c in head.split(" | ") if c.startswith("q")] == ["q1 t3", "q2 t3", "q3 t3"]
+    cells = line.strip("| ").split(" | ")
+    assert cells[1:4] == ["0.4000", "0.2000", "0.5000"]  # the worse joint in each trial
+    assert cells[4:7] == ["0.3000", "0.0600", "0.5000"] and cells[7] == "1.0 / 2.0 / 3.0"
+    two = dict(row, control_effort_rms=[1.0, 2.0], trial_rmse={k: row["trial_rmse"][k] for k in ("q1", "q2")})
+    assert _table([two]).splitlines()[0].split(" | ")[1:4] == ["q1 t1", "q1 t2", "q1 t3"]  # the paper's table
+
+
 def test_overrides_and_unknown_keys(tmp_path, capsys):
     cfg = apply_override(ReproduceConfig(), "plant.me=3.5")
     assert cfg.plant.me == 3.5

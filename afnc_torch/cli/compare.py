@@ -33,18 +33,40 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def _joints(rows: list[dict]) -> list[str]:
+    """The joint keys of ``trial_rmse`` (q1 ... qm), in joint order."""
+    keys = [k for k in rows[0]["trial_rmse"] if k[:1] == "q" and k[1:].isdigit()]
+    return sorted(keys, key=lambda k: int(k[1:]))
+
+
 def _table(rows: list[dict]) -> str:
-    n = max(len(r["trial_rmse"]["q1"]) for r in rows)
+    """The markdown table: per-trial RMSE at trials 1, 2, 3, 5 and the last. Up to two joints, each
+    joint's column at those trials (the paper's two-link table); more joints (a robot), the worse joint's
+    RMSE at those trials and every joint's in the last trial, so that no joint is left out."""
+    joints = _joints(rows)
+    n = max(len(r["trial_rmse"][joints[0]]) for r in rows)
     show = sorted({0, 1, 2, 4, n - 1} & set(range(n)))
-    head = ["controller"] + [f"q1 t{i + 1}" for i in show] + [f"q2 t{i + 1}" for i in show] + [
-        "effort rms (Nm)", "params", "wall (s)"]
+
+    def cell(v: list, i: int) -> str:
+        return f"{v[i]:.4f}" if i < len(v) else "-"
+
+    if len(joints) <= 2:
+        head = ["controller"] + [f"{j} t{i + 1}" for j in joints for i in show]
+    else:
+        head = (["controller"] + [f"worst t{i + 1}" for i in show] + [f"{j} t{n}" for j in joints])
+    head += ["effort rms (Nm)", "params", "wall (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        q1, q2 = r["trial_rmse"]["q1"], r["trial_rmse"]["q2"]
-        cells = [r["controller"]] + [f"{q1[i]:.4f}" if i < len(q1) else "-" for i in show] + [
-            f"{q2[i]:.4f}" if i < len(q2) else "-" for i in show]
+        rm = [r["trial_rmse"][j] for j in joints]
+        if len(joints) <= 2:
+            cells = [r["controller"]] + [cell(v, i) for v in rm for i in show]
+        else:
+            worst = [max(v[i] for v in rm) if all(i < len(v) for v in rm) else None
+                     for i in range(max(len(v) for v in rm))]
+            cells = ([r["controller"]] + ["-" if i >= len(worst) or worst[i] is None else f"{worst[i]:.4f}"
+                                          for i in show] + [cell(v, n - 1) for v in rm])
         eff = r["control_effort_rms"]
-        cells += [f"{eff[0]:.1f} / {eff[1]:.1f}", str(r["parameters"]), f"{r['loop_wall_time_s']:.2f}"]
+        cells += [" / ".join(f"{e:.1f}" for e in eff), str(r["parameters"]), f"{r['loop_wall_time_s']:.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
