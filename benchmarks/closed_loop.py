@@ -80,12 +80,17 @@ def _loop(name: str, sets: list[str], duration: float, model=None, float_path=No
     plant, traj, ctrl = build(cfg, name, model=model)
     meas, act, events = run_models(cfg, plant)
     c0 = time.process_time()
+    # the configured initial state, as experiment.run starts it (a robot starts at rest on its nominal pose;
+    # without it simulate starts at q = 0, far from a robot's path, and the supervisor trips at t = 0)
+    x0 = torch.tensor([cfg.plant.initial_state], dtype=torch.float64)
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, float_path=float_path, measurement=meas,
-                   actuator=act, plant_events=events)
+                   actuator=act, plant_events=events, initial_state=x0, trial_length=cfg.trial_length)
     cpu = time.process_time() - c0
     info = {"steps": rec.steps, "final_rules": int(rec.rules[-1]) if rec.rules.numel() else 0,
             "cpu_us_per_step": cpu / rec.steps * 1e6,
             "trial_rmse_last": rec.trial_rmse[-1, 0].tolist()}
+    guard = getattr(ctrl, "guard", None)
+    info["supervisor_trip_time"] = None if guard is None else guard.trip_time  # a tripped loop is PD alone
     if hasattr(ctrl, "learner"):
         info["learner_samples"] = ctrl.learner.num_seen
         info["learner_cases"] = dict(ctrl.learner_cases)
