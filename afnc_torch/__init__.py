@@ -8,7 +8,7 @@ from .adaptive.law import AdaptiveLaw, adaptive_law_step, projected_step, projec
 from .adaptive.lyapunov import lyap
 from .checkpoints import CheckpointError, export_model, load_checkpoint, load_model, resume, save_checkpoint
 from .control.afnc import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
-from .learning.learner import GFNNConfig, GFNNLearner, RuleChurnWarning, StepRecord
+from .learning import GFNNConfig, GFNNLearner, RuleChurnWarning, StepRecord
 from .network.gfnn import GFNN, RuleTable
 from .offline.refinement import RefineConfig, RefineResult, refine
 from .offline.training import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse

@@ -244,7 +244,7 @@ def resume(path: str | os.PathLike, *, dtype: torch.dtype | None = None, device=
         raise CheckpointError(f"{path}: invalid model description {spec!r}: {exc}") from None
     learner = None
     if payload.get("learner") is not None:
-        from .learning.learner import GFNNConfig, GFNNLearner
+        from .learning import GFNNConfig, GFNNLearner
 
         cfg = payload.get("learner_config")
         if not isinstance(cfg, dict):

@@ -45,7 +45,7 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner, jsonio  # noqa: E402
-from afnc_torch.learning.learner import case_counts  # noqa: E402
+from afnc_torch.learning import case_counts  # noqa: E402
 from afnc_torch.offline.datasets import dsi_reference  # noqa: E402
 
 torch.set_num_threads(1)

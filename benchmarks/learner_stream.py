@@ -33,7 +33,7 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner, jsonio  # noqa: E402
-from afnc_torch.learning.learner import RuleChurnWarning  # noqa: E402
+from afnc_torch.learning import RuleChurnWarning  # noqa: E402
 
 torch.set_num_threads(1)
 F64 = torch.float64

@@ -375,7 +375,7 @@ def _stream(n, seed=0, dtype=torch.float64):
 
 
 def _learner(consequents, dtype=torch.float64):
-    from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
+    from afnc_torch.learning import GFNNConfig, GFNNLearner
 
     cfg = GFNNConfig(schedule="exponential", e_max=0.5, e_min=0.05, k_mf=0.3, k_overlap=1.5, k_err=0.002,
                      consequents=consequents, window=60, forgetting=0.999, input_range=((-2, -2), (2, 2)),

@@ -145,7 +145,7 @@ def test_init_from_a_resume_file(tmp_path, capsys):
 
     from afnc_torch.checkpoints import load_model, save_checkpoint
     from afnc_torch.cli.reproduce import load_init
-    from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
+    from afnc_torch.learning import GFNNConfig, GFNNLearner
     from afnc_torch.sim.experiment import DEFAULT_GFNN, input_range_of
 
     model = load_model(SHIPPED, dtype=torch.float64)[0]

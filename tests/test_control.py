@@ -269,7 +269,7 @@ def test_warm_start_keeps_and_refines_the_loaded_model(shipped):
 def test_warm_start_from_a_learner_state(shipped):
     """A saved learner state (a .pt resume file) continues: its covariance and sample count as saved, the
     most recent samples of its window (in order) re-packed into this learner's window."""
-    from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
+    from afnc_torch.learning import GFNNConfig, GFNNLearner
 
     g = torch.Generator().manual_seed(3)
     cfg = dict(DEFAULT_GFNN, input_range=RANGE, window=5)
@@ -315,7 +315,7 @@ def test_an_adopted_full_window_takes_the_next_sample_in_place_of_the_oldest(shi
     """A saved window re-packed into a smaller one fills it: the ring's next slot is then the oldest
     sample's (slot 0), so the next sample replaces it and the window holds the last ``window`` samples in
     arrival order (oldest at ``pos``, newest at ``pos - 1``)."""
-    from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
+    from afnc_torch.learning import GFNNConfig, GFNNLearner
 
     g = torch.Generator().manual_seed(4)
     net = shipped.__class__(6, 2, dtype=torch.float64)

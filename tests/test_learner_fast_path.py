@@ -2,8 +2,8 @@
 
 ``GFNNLearner.observe`` on CPU tensor samples in recursive mode takes a fast path (``_fast_common``):
 validation from the samples' floats, the sample written from those floats into its window row, the
-regressor in preallocated NumPy buffers (:class:`afnc_torch.learning.learner._Fast`) and the RLS step in
-:class:`afnc_torch.linalg.RLSWork`'s buffers, with the "exponential" schedule's d_max, d_min kept. Each
+regressor in preallocated NumPy buffers (:class:`afnc_torch.learning.fast.SampleBuffers`) and the RLS
+step in :class:`afnc_torch.linalg.RLSWork`'s buffers, with the "exponential" schedule's d_max, d_min kept. Each
 piece is compared with the code it replaces (kept in the library: ``_evaluate``, ``rls_update_`` without
 work, ``thresholds``, ``_as_sample``) on random shapes and inputs, and whole streams and a recorded closed
 loop with the fast path off and on: every record and the final state equal, sign bits included."""
@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
-from afnc_torch.learning.learner import _Fast
+from afnc_torch.learning.fast import SampleBuffers
 from afnc_torch.linalg import RLSWork, rls_update_
 from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
 from afnc_torch.sim.simulate import simulate
@@ -61,7 +61,7 @@ def test_fast_evaluate_equals_evaluate_on_random_shapes(dtype):
         net, (lo, hi) = _net(u, r, 2, seed=u * 1000 + r, dtype=dtype, scale=(u + r) % 2 == 0)
         lrn = GFNNLearner(net, GFNNConfig(consequents="recursive", input_range=(lo, hi)))
         A = lrn._arrays()
-        F = _Fast(A, u, r, 2)
+        F = SampleBuffers(A, u, r, 2)
         for scale in (1e-3, 1.0, 40.0, 1e6):
             x = (g.normal(size=r) * scale).astype(A.C.dtype)
             md2, Phi = lrn._evaluate(x, A)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
-from afnc_torch.learning.learner import CHURN_EDITS, CHURN_SPAN, RuleChurnWarning
+from afnc_torch.learning.records import CHURN_EDITS, CHURN_SPAN, RuleChurnWarning
 
 F64 = torch.float64
 RANGE = ((-2.0, -2.0), (2.0, 2.0))

@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
-from afnc_torch.learning.learner import SCHEDULES, WIDTH_RULES, StepRecord, case_counts
+from afnc_torch.learning import SCHEDULES, WIDTH_RULES, StepRecord, case_counts
 from afnc_torch.offline.datasets import dsi_reference
 
 F64 = torch.float64

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
-from afnc_torch.learning.learner import case_counts
+from afnc_torch.learning import case_counts
 from afnc_torch.offline.datasets import dsi_reference, jang_grid
 
 

@@ -19,7 +19,7 @@ import json
 
 import torch
 
-from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
+from afnc_torch.learning import GFNNConfig, GFNNLearner
 from afnc_torch.network.gfnn import GFNN
 from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, apply_override, build, input_range_of
 from afnc_torch.sim.simulate import simulate

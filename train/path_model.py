@@ -18,7 +18,7 @@ import sys
 import torch
 
 from afnc_torch.checkpoints import export_model
-from afnc_torch.learning.learner import GFNNConfig, GFNNLearner
+from afnc_torch.learning import GFNNConfig, GFNNLearner
 from afnc_torch.network.gfnn import GFNN
 from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, apply_override, build, input_range_of
 

@@ -101,7 +101,7 @@ def split_config(cfg_dict) -> tuple[dict, dict, dict]:
 
 def run(args: argparse.Namespace) -> int:
     from .. import GFNN, GFNNConfig, GFNNLearner
-    from ..learning.learner import case_counts
+    from ..learning import case_counts
 
     dtype = getattr(torch, args.dtype)
     cfg_dict = read_json(args.config) if args.config else {}

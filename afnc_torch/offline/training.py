@@ -36,7 +36,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..learning.learner import GFNNConfig, GFNNLearner
+from ..learning import GFNNConfig, GFNNLearner
 from ..linalg import lstsq
 from ..network.gfnn import GFNN, gfnn_forward
 
