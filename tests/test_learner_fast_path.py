@@ -3,8 +3,8 @@
 ``GFNNLearner.observe`` on CPU tensor samples in recursive mode takes a fast path (``_fast_common``):
 validation from the samples' floats, the sample written from those floats into its window row, the
 regressor in preallocated NumPy buffers (:class:`afnc_torch.learning.fast.SampleBuffers`) and the RLS
-step in :class:`afnc_torch.linalg.RLSWork`'s buffers, with the "exponential" schedule's d_max, d_min kept. Each
-piece is compared with the code it replaces (kept in the library: ``_evaluate``, ``rls_update_`` without
+step in :class:`afnc_torch.linalg.RLSWork`'s buffers, with the "exponential" schedule's d_max, d_min kept.
+Each piece is compared with the code it replaces (kept in the library: ``_evaluate``, ``rls_update_`` without
 work, ``thresholds``, ``_as_sample``) on random shapes and inputs, and whole streams and a recorded closed
 loop with the fast path off and on: every record and the final state equal, sign bits included."""
 
@@ -19,6 +19,7 @@ import torch
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
 from afnc_torch.learning.fast import SampleBuffers
 from afnc_torch.linalg import RLSWork, rls_update_
+from afnc_torch.network.gfnn import regressor_terms
 from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
 from afnc_torch.sim.simulate import simulate
 
@@ -69,6 +70,35 @@ def test_fast_evaluate_equals_evaluate_on_random_shapes(dtype):
             assert _same(md2f, md2) and _same(Phif, Phi), (u, r, scale)
             checked += 1
     assert checked == 5 * 11 * 4
+
+
+@pytest.mark.parametrize("dtype", [F64, F32])
+@pytest.mark.parametrize("order", [1, 0])
+@pytest.mark.parametrize("normalize", [False, True])
+def test_torch_evaluate_equals_the_networks_regressor(normalize, order, dtype):
+    """The tensor form of ``_evaluate`` (``_use_numpy = False``: the learner's reference path) against the
+    network's ``regressor_terms`` of eq. (3) bit for bit, and md² against the network's own distances:
+    the learner's copy of the regressor is the network's arithmetic (it keeps md² beside Phi)."""
+    g = torch.Generator().manual_seed(7)
+    for u, r in itertools.product((1, 3, 12), (1, 2, 6)):
+        net = GFNN(r, 2, order=order, normalize=normalize, dtype=dtype)
+        net.set_input_range([-3.0] * r, [2.0] * r)
+        c = torch.rand(u, r, generator=g, dtype=F64).to(dtype) * 2 - 1
+        w = torch.rand(u, r, generator=g, dtype=F64).to(dtype) * 0.8 + 0.02
+        net.add_rules(c, w)
+        lrn = GFNNLearner(net, GFNNConfig(consequents="recursive", input_range=([-3.0] * r, [2.0] * r)))
+        lrn._use_numpy = False
+        A = lrn._arrays()
+        assert A.xp is torch
+        for _ in range(5):
+            x = (torch.rand(r, generator=g, dtype=F64) * 5 - 3).to(dtype)
+            with torch.no_grad():  # (as the learner runs it)
+                md2, Phi = lrn._evaluate(x, A)
+            xn = net.scale_input(x)
+            ref = regressor_terms(xn[None], net.centers.detach(), net.widths, order, normalize)[0]
+            assert _same(Phi, ref), (u, r)
+            d = (xn - net.centers.detach()) / net.widths
+            assert _same(md2, (d * d).sum(-1)), (u, r)
 
 
 def _spd(g, M):

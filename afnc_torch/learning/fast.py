@@ -17,17 +17,20 @@ The reference each must equal bit for bit: the learner's tensor path (``_use_num
 regressor the network's :func:`~afnc_torch.network.gfnn.regressor_terms` (torch) and
 :func:`~afnc_torch.network.gfnn.regressor_cpu` (its NumPy variant, which the window regressor calls).
 Tests: ``tests/test_learner_fast_path.py`` (``SampleBuffers.evaluate`` against ``_evaluate`` on random
-shapes, the RLS buffers, the inline schedule, whole streams and a recorded closed loop with the fast path
-off and on), ``tests/test_loop_fast_paths.py`` and ``tests/test_fast_paths.py`` (``_evaluate`` against
-the broadcast product and eq. (3) written out in floats), ``tests/test_learning.py``
+shapes, ``_evaluate``'s tensor form against ``regressor_terms``, the RLS buffers, the inline schedule,
+whole streams and a recorded closed loop with the fast path off and on, all bit for bit),
+``tests/test_loop_fast_paths.py`` and ``tests/test_fast_paths.py`` (``_evaluate`` against the broadcast
+product and eq. (3) written out in floats), ``tests/test_learning.py``
 (``test_numpy_fast_path_equals_torch_path``).
 
 Why ``_evaluate`` is its own copy of the regressor and does not call ``regressor_terms``/``regressor_cpu``:
 the learner needs md² (for J and md_min) from the same evaluation as Φ, and those return Φ only; and its
 NumPy form takes the sum over the inputs and exp in NumPy (one sample: a few NumPy calls, cheaper than
-torch's), whose rounding is not torch's, so ``regressor_cpu`` (torch's sum and exp) would change the bits
-of every recorded run. ``SampleBuffers.evaluate`` is the same operations as ``_evaluate``'s NumPy form in
-preallocated buffers (``out=``).
+torch's), whose rounding is not torch's (measured: about 0.5 % of exp values and half of 7-term sums
+differ in the last bit), so ``regressor_cpu`` (torch's sum and exp) would change the bits of every
+recorded run; the tensor form is the arithmetic of ``regressor_terms`` with md² kept (tested equal).
+``SampleBuffers.evaluate`` is the same operations as ``_evaluate``'s NumPy form in preallocated buffers
+(``out=``).
 
 ``FastPathMixin`` is a mixin of :class:`~afnc_torch.learning.learner.GFNNLearner` (the class is split
 to keep each file short; the methods read the learner's ``model``, ``config``, ``P``, ``_x``, ``_t``
@@ -57,8 +60,11 @@ def tensor_of(values: list[float]) -> Tensor:
     return torch.tensor(values, dtype=torch.float64)
 
 
-
 class SampleArrays(NamedTuple):
+    """The learner's per-sample state (``FastPathMixin._arrays``): ``key`` the tensors' pointers it was
+    made from, ``xp`` the array module, the network's input offset and scale, centres and widths (u, r),
+    the weight as (u*p, s), the covariance P, the sample store X, T and a terms buffer."""
+
     key: tuple
     xp: Any  # numpy (views of CPU tensors) or torch
     off: Any
