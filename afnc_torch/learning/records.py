@@ -18,12 +18,13 @@ CHURN_SPAN, CHURN_EDITS = 200, 20
 
 
 class RuleChurnWarning(UserWarning):
-    """The learner keeps adding and pruning rules (see :meth:`GFNNLearner.observe`)."""
+    """The learner keeps adding and pruning rules (see
+    :meth:`~afnc_torch.learning.learner.GFNNLearner.observe`)."""
 
 
 @dataclasses.dataclass
 class StepRecord:
-    """What one :meth:`GFNNLearner.observe` call saw and did (never NaN).
+    """What one :meth:`~afnc_torch.learning.learner.GFNNLearner.observe` call saw and did (never NaN).
 
     Attributes:
         k: 1-based index of the sample (N, samples seen including this one).
