@@ -94,7 +94,7 @@ MUTANTS = [
            "best[1] * (1 + cfg.min_delta)",
            ("tests/test_refine.py::test_min_delta_counts_only_relative_improvements_of_at_least_it",),
            "refinement's (1 - min_delta) as (1 + min_delta)"),
-    Mutant("rprop-step-key", "afnc_torch/network/gfnn.py",
+    Mutant("rprop-step-key", "afnc_torch/network/tracking.py",
            'isinstance(opt, torch.optim.Rprop) and key == "step_size"',
            'isinstance(opt, torch.optim.Rprop) and key == "step"',
            ("tests/test_optim_tracking.py",),

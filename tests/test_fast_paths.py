@@ -1,5 +1,5 @@
 """Fast paths against independent formulas written out here: the matrix-product branch of the squared
-distances (taken from ``gfnn.MATMUL_PAIRS`` sample x rule pairs on) and the learner's per-sample NumPy
+distances (taken from ``regressor.MATMUL_PAIRS`` sample x rule pairs on) and the learner's per-sample NumPy
 evaluation, normalised (``normalize=True``) and not."""
 
 import math
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-import afnc_torch.network.gfnn as gfnn_module
+import afnc_torch.network.regressor as regressor_module
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
 
 
@@ -31,7 +31,7 @@ def _direct_md2(x, c, w):
 @pytest.mark.parametrize("normalize", [False, True])
 def test_matmul_distance_branch_equals_the_definition(dtype, normalize):
     u, r, n = 24, 6, 2048  # 49,152 pairs: above the 32,768 threshold, so firing() takes the matmul branch
-    assert n * u >= gfnn_module.MATMUL_PAIRS
+    assert n * u >= regressor_module.MATMUL_PAIRS
     c, w, W = _rules(u, r, dtype, seed=1)
     net = GFNN(r, 2, normalize=normalize, dtype=dtype)
     net.add_rules(c, w, W)
@@ -107,7 +107,7 @@ def test_learner_fast_evaluation_equals_the_definition(normalize, order):
 @pytest.mark.parametrize("order", [1, 0])
 def test_partial_regressors_equal_the_full_regressor_bit_for_bit(dtype, order):
     """The learner keeps its window regressor across samples and updates it by rows (new samples) and by
-    columns (rules reshaped or added), through the NumPy variant ``gfnn.regressor_cpu``: every row
+    columns (rules reshaped or added), through the NumPy variant ``regressor.regressor_cpu``: every row
     block and every rule's columns equal GFNN.regressor over the whole window exactly (the kept Phi is
     then a recomputation's, bit for bit)."""
     c, w, _ = _rules(9, 4, dtype, seed=7)
@@ -118,7 +118,7 @@ def test_partial_regressors_equal_the_full_regressor_bit_for_bit(dtype, order):
     with torch.no_grad():
         full = net.regressor(X)
         C, S = net.centers.numpy(), net.widths.numpy()
-        part = gfnn_module.regressor_cpu
+        part = regressor_module.regressor_cpu
         rows = torch.cat([part(X[i:i + 7].numpy(), C, S, order) for i in range(0, 300, 7)])
         assert torch.equal(rows, full)
         p = net.num_terms

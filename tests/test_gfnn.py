@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from afnc_torch import GFNN
-from afnc_torch.network.gfnn import gfnn_forward
+from afnc_torch.network import gfnn_forward
 
 from .conftest import tol
 

@@ -10,7 +10,7 @@ from torch.func import functional_call
 
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
 from afnc_torch.checkpoints import load_model
-from afnc_torch.network.gfnn import gfnn_forward
+from afnc_torch.network import gfnn_forward
 
 F64 = torch.float64
 ROOT = Path(__file__).resolve().parents[1]

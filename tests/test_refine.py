@@ -166,7 +166,7 @@ def _manual_refine(net, x, t, *, epochs, lr, batch, ridge, lr_end=1.0, decay=0.0
     """refine() with plain SGD written out: the cosine learning-rate schedule and the premise penalty
     from their formulas, the consequents from the ridge normal equations (Phi^T Phi + lambda I) W =
     Phi^T t (closed form, not the library's QR fold)."""
-    from afnc_torch.network.gfnn import gfnn_forward
+    from afnc_torch.network import gfnn_forward
 
     m = copy.deepcopy(net)
     c, lw = m.centers.detach().clone(), m.log_widths.detach().clone()

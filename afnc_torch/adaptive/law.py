@@ -48,7 +48,7 @@ import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
 
-from ..network.gfnn import no_grad_fast
+from ..network import no_grad_fast
 
 __all__ = [
     "AdaptiveLaw",

@@ -47,7 +47,7 @@ from torch import Tensor, nn
 from ..adaptive.law import AdaptiveLaw, fast_einsum
 from ..adaptive.lyapunov import companion_matrix, input_matrix, lyap
 from ..learning.learner import GFNNConfig, GFNNLearner
-from ..network.gfnn import GFNN, MATMUL_PAIRS, no_grad_fast, regressor_cpu
+from ..network import GFNN, MATMUL_PAIRS, no_grad_fast, regressor_cpu
 
 __all__ = [
     "AFNC",

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from ..linalg import ERR_METHODS, LSTSQ, RLSWork, err_cholesky_of, rls_grow, rls_shrink, rls_update_
-from ..network.gfnn import GFNN, MATMUL_PAIRS, ResizeEvent, regressor_cpu, regressor_terms
+from ..network import GFNN, MATMUL_PAIRS, ResizeEvent, regressor_cpu, regressor_terms
 
 __all__ = [
     "CASES",

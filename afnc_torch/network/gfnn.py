@@ -1,17 +1,14 @@
-"""The G-FNN network: ellipsoidal Gaussian rules with TSK consequents (paper eq. 3, spec §1).
+"""The G-FNN module: ellipsoidal Gaussian rules with TSK consequents (paper eq. 3, spec §1).
 
-Rule ``j`` has a centre ``c_j`` and per-input widths ``sigma_j`` (both in the network's *scaled* input
-space, see :meth:`GFNN.set_input_range`)::
-
-    md_j(x)^2 = sum_i ((x_i - c_ij) / sigma_ij)^2          (no factor 1/2)
-    phi_j(x)  = exp(-md_j(x)^2)                            (firing strength)
-    y_o(x)    = sum_j phi_j(x) * (a_j0,o + sum_i a_ji,o x_i) = W^T Phi(x)      (eq. 3)
-
-The output is *not* normalised by default (GD-FNN); ``normalize=True`` divides the firing strengths by
-their sum (D-FNN). Rules are added and pruned at run time; all tensors are resized in place and the
-Parameters (``centers``, ``log_widths``, ``weight``) keep their identity. An optimiser holding them keeps
-working across rule edits once the network tracks it (:meth:`GFNN.track_optimizer` remaps its
-per-parameter state); the adaptive law follows edits by itself.
+:class:`GFNN` holds the rule base as an ``nn.Module`` (centres c_j, widths sigma_j in the network's
+*scaled* input space, see :meth:`GFNN.set_input_range`; consequents W) and evaluates eq. (3),
+y = W^T Phi(x), through the one regressor in :mod:`afnc_torch.network.regressor` (where eq. (3) is
+written out). The output is *not* normalised by default (GD-FNN); ``normalize=True`` divides the firing
+strengths by their sum (D-FNN). Rules are added and pruned at run time (:meth:`GFNN.add_rules`,
+:meth:`GFNN.remove_rules`, :meth:`GFNN.copy_from`, a ``load_state_dict`` of another rule count): all
+tensors are resized in place, the Parameters (``centers``, ``log_widths``, ``weight``) keep their identity
+and :class:`ResizeEvent` tells dependents what changed. Also here: :class:`RuleTable`, the rules in raw
+units.
 
 Every parameter is differentiable: ``centers`` and ``weight`` directly, the widths through
 ``log_widths`` (sigma = exp(log_widths), so any gradient step keeps them positive). ``widths`` is the
@@ -19,14 +16,18 @@ exact value the forward pass uses: a buffer that follows ``log_widths`` after an
 the online learner writes directly (then ``log_widths`` follows it), so the learner sees exactly the
 widths it sets.
 
-This module imports nothing else from the package.
+Two groups of GFNN's methods live in mixins in sibling modules, each a concern of its own that a reader
+can take in separately (and so this file stays under 800 lines): the optimiser tracking across rule edits
+(:class:`~afnc_torch.network.tracking.OptimizerTrackingMixin`, beside the global optimiser step hooks it
+uses) and the state-dict format (:class:`~afnc_torch.network.state_format.StateFormatMixin`: version,
+validation, format 1). Every method is GFNN's own; the mixins hold no state of their own. This module
+imports only its siblings in ``network/``.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
-import functools
 import weakref
 from collections.abc import Callable, Sequence
 
@@ -34,15 +35,15 @@ import numpy as _np
 import torch
 from torch import Tensor, nn
 from torch.nn.modules import module as _module_mod
-from torch.optim.optimizer import register_optimizer_step_post_hook, register_optimizer_step_pre_hook
 from torch.utils.hooks import RemovableHandle
 
-__all__ = ["GFNN", "ResizeEvent", "RuleTable", "gfnn_forward"]
+from .regressor import exact_exp, firing_strengths, gfnn_forward, no_grad_fast, regressor_terms, sq_distances
+from .state_format import FORMAT_VERSION, StateFormatMixin
+from .tracking import OptimizerTrackingMixin, replace_data, set_grads, watch_widths
+
+__all__ = ["GFNN", "ResizeEvent", "RuleTable"]
 
 _NUMPY_FLOATS = (torch.float16, torch.float32, torch.float64)
-
-# 2: log_widths (the widths' Parameter) beside widths; format 1 (widths alone) still loads
-FORMAT_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,94 +114,6 @@ class RuleTable:
 _LOAD_EVENTS: dict[tuple[int, int], ResizeEvent] = {}  # copy_from's "load" events by (old, new) rule count
 
 
-def no_grad_fast(fn: Callable) -> Callable:
-    """``@torch.no_grad()`` for a function called in a 1 kHz loop: a plain call when grad mode is already
-    off (a simulation runs under no_grad), without creating and entering a context object (a few
-    microseconds a call)."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        if not torch.is_grad_enabled():
-            return fn(*args, **kwargs)
-        with torch.no_grad():
-            return fn(*args, **kwargs)
-
-    return wrapper
-
-
-# Above this many (sample, rule) pairs the squared distances are computed by one matrix product
-# instead of the (..., u, r) difference tensor: ~10x faster for large batches, at a rounding error of
-# about eps * (|x| / sigma)^2 in md^2 (negligible for inputs scaled to [-1, 1] and in float64).
-MATMUL_PAIRS = 1 << 15
-
-
-def _sq_distances(xn: Tensor, centers: Tensor, widths: Tensor) -> Tensor:
-    """md_j(x)^2 (..., u) = sum_i ((x_i - c_ij) / sigma_ij)^2 (spec §1) from xn (..., r), (u, r)."""
-    u = centers.shape[0]
-    if xn.numel() // max(xn.shape[-1], 1) * u < MATMUL_PAIRS:
-        d = (xn.unsqueeze(-2) - centers) / widths
-        return (d * d).sum(-1)
-    iw2 = widths.reciprocal().square()  # (u, r)
-    # [x^2, x, 1] @ [1/sigma^2; -2 c/sigma^2; sum c^2/sigma^2] in one product
-    xa = torch.cat([xn * xn, xn, torch.ones_like(xn[..., :1])], dim=-1)
-    m = torch.cat([iw2, -2 * centers * iw2, (centers * centers * iw2).sum(-1, keepdim=True)], dim=-1)
-    return (xa @ m.t()).clamp_min(0)
-
-
-def _firing(xn: Tensor, centers: Tensor, widths: Tensor, normalize: bool) -> Tensor:
-    """phi (..., u) from scaled inputs xn (..., r), centers and widths (u, r)."""
-    phi = torch.exp(-_sq_distances(xn, centers, widths))
-    if normalize:
-        phi = phi / phi.sum(-1, keepdim=True).clamp_min(torch.finfo(phi.dtype).tiny)
-    return phi
-
-
-def _terms(xn: Tensor, order: int) -> Tensor:
-    """Consequent terms (..., p): [1, x_1..x_r] for order 1, [1] for order 0."""
-    one = torch.ones(xn.shape[:-1] + (1,), dtype=xn.dtype, device=xn.device)
-    return torch.cat([one, xn], dim=-1) if order == 1 else one
-
-
-def regressor_terms(xn: Tensor, centers: Tensor, widths: Tensor, order: int, normalize: bool) -> Tensor:
-    """Phi (..., u*p), rule-major, of scaled inputs xn (..., r): :meth:`GFNN.regressor` without its
-    checks (for callers whose inputs are known finite: the learner's stored samples, a controller's
-    desired trajectory). Each row depends on its own input only, so rows computed in any grouping agree
-    bit for bit (below the matmul branch of :func:`_sq_distances`)."""
-    phi = _firing(xn, centers, widths, normalize)
-    return (phi.unsqueeze(-1) * _terms(xn, order).unsqueeze(-2)).flatten(-2)
-
-
-def regressor_cpu(xn, centers, widths, order: int, *, as_numpy: bool = False) -> Tensor:
-    """:func:`regressor_terms` (normalize=False) for float CPU arrays xn (n, r), centers and widths (u, r)
-    given as NumPy arrays, with the elementwise steps in NumPy and the two steps whose rounding is
-    torch's own (the sum over the inputs and exp) in torch on the same layout: the same bits as
-    :func:`regressor_terms` (each elementwise step is one IEEE operation either way), at a fraction of the
-    per-operation cost on the few rows a learner updates at a time."""
-    d = (xn[:, None, :] - centers) / widths
-    sq = torch.from_numpy(d * d).sum(-1)  # (n, u)
-    phi = sq.neg_().exp_().numpy()
-    if order == 1:
-        terms = _np.empty((xn.shape[0], xn.shape[1] + 1), dtype=xn.dtype)
-        terms[:, 0] = 1.0
-        terms[:, 1:] = xn
-    else:
-        terms = _np.ones((xn.shape[0], 1), dtype=xn.dtype)
-    out = (phi[:, :, None] * terms[:, None, :]).reshape(xn.shape[0], -1 if xn.shape[0] else
-                                                         centers.shape[0] * terms.shape[1])
-    return out if as_numpy else torch.from_numpy(out)
-
-
-def _exact_exp(raw: Tensor, buf: Tensor) -> Tensor:
-    """exp(raw), differentiable in raw, whose value is ``buf`` bit for bit wherever the two agree to
-    rounding (4 eps relative), else exp(raw); exp(raw) itself when the shapes or dtypes differ."""
-    w = raw.exp()
-    if buf.shape != w.shape or buf.dtype != w.dtype:
-        return w
-    tol = 4 * torch.finfo(w.dtype).eps
-    exact = torch.where((w.detach() - buf).abs() <= tol * buf, buf, w.detach())
-    return w + (exact - w.detach())  # Sterbenz: buf - w is exact, so the sum is buf bit for bit
-
-
 def _unwrapped(x: Tensor) -> Tensor:
     """The plain tensor under torch.func wrappers (vmap: with its batch dimension; grad: the values)."""
     f = torch._C._functorch
@@ -209,28 +122,7 @@ def _unwrapped(x: Tensor) -> Tensor:
     return x
 
 
-def gfnn_forward(
-    xn: Tensor, centers: Tensor, widths: Tensor, weight: Tensor, *, order: int = 1, normalize: bool = False
-) -> Tensor:
-    """The network's output as a pure function of its tensors (eq. 3); differentiable in all of them.
-
-    Args:
-        xn: scaled inputs (..., r).
-        centers, widths: (u, r).
-        weight: (u, p, s) with p = r + 1 (order 1) or 1 (order 0).
-    Returns:
-        y: (..., s).
-    """
-    u, p, s = weight.shape
-    if u == 0:
-        return xn.new_zeros(xn.shape[:-1] + (s,))
-    phi = _firing(xn, centers, widths, normalize)  # (..., u)
-    terms = _terms(xn, order)  # (..., p)
-    rule_out = (terms @ weight.permute(1, 0, 2).reshape(p, u * s)).unflatten(-1, (u, s))  # (..., u, s)
-    return (phi.unsqueeze(-2) @ rule_out).squeeze(-2)
-
-
-class GFNN(nn.Module):
+class GFNN(OptimizerTrackingMixin, StateFormatMixin, nn.Module):
     """Generalised fuzzy neural network with a run-time rule base (paper eq. 3, spec §1).
 
     Args:
@@ -314,7 +206,7 @@ class GFNN(nn.Module):
         self._optimizers: list = []  # weak references to tracked optimisers (see track_optimizer)
         self._wsync: tuple = ()
         self._record_widths()
-        _watch_widths(self)
+        watch_widths(self)
 
     # ------------------------------------------------------------------ widths <-> log_widths
     def _widths_key(self) -> tuple:
@@ -351,7 +243,7 @@ class GFNN(nn.Module):
                 if new.shape == raw.shape and new.dtype == raw.dtype and new.device == raw.device:
                     raw.copy_(new)
                 else:
-                    _replace(raw, new)
+                    replace_data(raw, new)
         self._record_widths()
         return buf
 
@@ -402,10 +294,10 @@ class GFNN(nn.Module):
         raw = self._parameters["log_widths"]
         old, buf = self._wsync, self._buffers["widths"]
         if len(old) == 6 and (buf is not old[3] or (raw is not old[0] and type(raw) is not nn.Parameter)):
-            return _exact_exp(raw, buf)  # (functional_call substituted one of them: nothing is written)
+            return exact_exp(raw, buf)  # (functional_call substituted one of them: nothing is written)
         if not (raw.requires_grad and torch.is_grad_enabled()):
             return self.sync_widths()
-        return _exact_exp(raw, self._buffers["widths"])
+        return exact_exp(raw, self._buffers["widths"])
 
     def _rule_tensors(self) -> tuple[Tensor, Tensor, Tensor]:
         """(centers, widths, weight) for an evaluation: the Parameters and :meth:`premise_widths`, or,
@@ -429,7 +321,7 @@ class GFNN(nn.Module):
         super().__setstate__(state)
         if "_wsync" in self.__dict__:
             self._record_widths()  # a copy (deepcopy, pickle) agrees as the original did at the copy
-            _watch_widths(self)
+            watch_widths(self)
 
     def _apply(self, fn, recurse: bool = True):
         self.sync_widths()
@@ -442,8 +334,8 @@ class GFNN(nn.Module):
         """Replace the premise tensors' data in place (Parameter objects kept); ``log_widths`` defaults
         to log(widths)."""
         self.sync_widths()
-        _replace(self._parameters["centers"], centers)
-        _replace(self._parameters["log_widths"], widths.log() if log_widths is None else log_widths)
+        replace_data(self._parameters["centers"], centers)
+        replace_data(self._parameters["log_widths"], widths.log() if log_widths is None else log_widths)
         self._buffers["widths"] = widths
         self._record_widths()
 
@@ -539,12 +431,12 @@ class GFNN(nn.Module):
     def distances(self, x: Tensor) -> Tensor:
         """Mahalanobis-like distances md_j(x) (..., u) of raw inputs x (..., r) to every rule (spec §1)."""
         c, w, _ = self._checked_rule_tensors(x)
-        return _sq_distances(self.scale_input(x), c, w).sqrt()
+        return sq_distances(self.scale_input(x), c, w).sqrt()
 
     def firing(self, x: Tensor) -> Tensor:
         """Firing strengths phi_j(x) (..., u) of raw inputs x (..., r) (normalised if ``normalize``)."""
         c, w, _ = self._checked_rule_tensors(x)
-        return _firing(self.scale_input(x), c, w, self.normalize)
+        return firing_strengths(self.scale_input(x), c, w, self.normalize)
 
     def regressor(self, x: Tensor) -> Tensor:
         """Phi(x) of eq. (3), (..., u*p), rule-major: column ``j*p + t`` is ``phi_j * [1, x_1..x_r][t]``.
@@ -679,8 +571,8 @@ class GFNN(nn.Module):
         grads = self._remapped_grads(ev)
         self._set_premises(torch.cat([self.centers.data, c]), torch.cat([self.widths, w]),
                            torch.cat([self.log_widths.data, w.log()]))
-        _replace(self.weight, torch.cat([self.weight.detach(), a]))
-        _set_grads(grads)
+        replace_data(self.weight, torch.cat([self.weight.detach(), a]))
+        set_grads(grads)
         self._emit(ev)
         return torch.arange(u, u + k, device=self.centers.device)
 
@@ -723,8 +615,8 @@ class GFNN(nn.Module):
         self._remap_optimizers(ev)
         grads = self._remapped_grads(ev)
         self._set_premises(self.centers.detach()[keep], self.widths[keep], self.log_widths.detach()[keep])
-        _replace(self.weight, self.weight.detach()[keep])
-        _set_grads(grads)
+        replace_data(self.weight, self.weight.detach()[keep])
+        set_grads(grads)
         self._emit(ev)
         return u - self.num_rules
 
@@ -791,7 +683,7 @@ class GFNN(nn.Module):
                 self.__dict__["_weight_copy"] = (w, w.data_ptr(), ow_, ow_.data_ptr(), w.detach().numpy(),
                                                  ow_.detach().numpy())
         else:
-            _replace(w, copy(ow_))
+            replace_data(w, copy(ow_))
         self._emit(ev)
 
     def _same_premises(self, other: GFNN, other_widths: Tensor) -> bool:
@@ -835,165 +727,7 @@ class GFNN(nn.Module):
             entries.append((x, xv, x.data_ptr(), y, yv, y.data_ptr(), data))
         self.__dict__["_copy_memo"] = (weakref.ref(other), entries)
 
-    # ------------------------------------------------------------------ optimisers
-    def track_optimizer(self, optimizer: torch.optim.Optimizer) -> RemovableHandle:
-        """Keep ``optimizer``'s per-parameter state in step with this network's rule edits.
-
-        From this call on, every :meth:`add_rules`, :meth:`remove_rules`, :meth:`copy_from` and
-        shape-changing :meth:`load_state_dict` remaps the optimiser's state of ``centers``,
-        ``log_widths`` and ``weight``: every state tensor shaped like the parameter (Adam's and AdamW's
-        ``exp_avg``, ``exp_avg_sq``, ``max_exp_avg_sq``; SGD's ``momentum_buffer``; RMSprop's
-        ``square_avg``, ``grad_avg``, ``momentum_buffer``; Adagrad's ``sum``; ...) keeps the rows of the
-        surviving rules, and new rules get the optimiser's initial state: zeros, Adagrad's ``sum`` its
-        ``initial_accumulator_value``, Rprop's ``step_size`` its ``lr``. A load that changes the rule
-        count replaces every rule, so every row restarts. Scalars (``step``) are per tensor in torch
-        and are kept. The optimiser is held by a weak reference.
-
-        An optimiser that is *not* tracked and holds state of a parameter whose rule count changed
-        raises a RuntimeError naming this method at its next ``step()``, instead of a shape error deep
-        inside torch (an optimiser that steps through ``Optimizer.step``; edits that end at the old rule
-        count, one rule removed and one added, leave shapes that match and cannot be told apart).
-
-        Returns:
-            a handle whose ``remove()`` stops the tracking.
-        Raises:
-            TypeError: not a ``torch.optim.Optimizer``. ValueError: it holds none of this network's
-            parameters.
-        """
-        if not isinstance(optimizer, torch.optim.Optimizer):
-            raise TypeError(f"track_optimizer needs a torch.optim.Optimizer, got {type(optimizer).__name__}")
-        mine = {id(p) for p in self._parameters.values()}
-        if not any(id(p) in mine for g in optimizer.param_groups for p in g["params"]):
-            raise ValueError("the optimizer holds none of this network's parameters (centers, log_widths, "
-                             "weight)")
-        for ref in self._optimizers:
-            if ref[1]() is optimizer:
-                return ref[0]
-        handle = _ListHandle(self._optimizers)
-        self._optimizers.append((handle, weakref.ref(optimizer)))
-        _install_step_check()
-        return handle
-
-    def _tracked_optimizers(self) -> list:
-        self._optimizers[:] = [h for h in self._optimizers if h[1]() is not None]
-        return [h[1]() for h in self._optimizers]
-
-    @no_grad_fast
-    def _remap_optimizers(self, event: ResizeEvent) -> None:
-        """Before a structure edit: remap tracked optimisers' state rows (see :meth:`track_optimizer`) and
-        note the edit for the untracked-optimiser check."""
-        if event.kind == "load" and event.old_num_rules == event.new_num_rules:
-            return
-        for p in self._parameters.values():
-            _note_edit(p, tuple(p.shape))
-        for opt in self._tracked_optimizers():
-            for p in self._parameters.values():
-                st = opt.state.get(p)
-                if not st:
-                    continue
-                group = next((g for g in opt.param_groups if any(q is p for q in g["params"])), {})
-                for key, v in list(st.items()):
-                    if not isinstance(v, Tensor) or tuple(v.shape) != tuple(p.shape):
-                        continue
-                    st[key] = _remap_rows(v, event, _initial_value(opt, group, key))
-
-
-    def _remapped_grads(self, event: ResizeEvent) -> list:
-        """Before an add or remove: each parameter's pending gradient with the edit's rows (survivors'
-        rows kept, new rows zero), for :func:`_set_grads` after the edit."""
-        out = []
-        for p in self._parameters.values():
-            g = p.grad
-            if g is not None and not g.is_sparse and tuple(g.shape) == tuple(p.shape):
-                out.append((p, _remap_rows(g, event, 0.0)))
-        return out
-
-    # ------------------------------------------------------------------ checkpoints
-    def get_extra_state(self):
-        return {"format_version": FORMAT_VERSION, "order": self.order, "normalize": self.normalize}
-
-    def set_extra_state(self, state) -> None:
-        pass  # validated in _load_from_state_dict before anything is copied
-
-    def _validate_state(self, state_dict, prefix: str) -> int | None:
-        """Check a state dict's GFNN entries; return its rule count (None when its tensors are absent)."""
-        extra = state_dict.get(prefix + "_extra_state")
-        if extra is not None:
-            if not isinstance(extra, dict) or "format_version" not in extra:
-                raise ValueError("corrupt GFNN extra state in checkpoint")
-            if int(extra["format_version"]) > FORMAT_VERSION:
-                raise ValueError(
-                    f"checkpoint format version {extra['format_version']} is newer than this "
-                    f"library's ({FORMAT_VERSION})"
-                )
-            for key in ("order", "normalize"):
-                if key in extra and extra[key] != getattr(self, key):
-                    ours = getattr(self, key)
-                    raise ValueError(f"checkpoint has {key}={extra[key]!r}, the network has {ours!r}")
-        names = ("centers", "widths", "weight")
-        if not all(prefix + n in state_dict for n in names):
-            return None
-        c, w, a = (state_dict[prefix + n] for n in names)
-        r, p, s = self.in_features, self.num_terms, self.out_features
-        for name, t in zip(names, (c, w, a)):
-            if not isinstance(t, Tensor):
-                raise ValueError(f"checkpoint entry {prefix + name} is not a tensor")
-            if not t.dtype.is_floating_point:
-                raise ValueError(f"checkpoint entry {prefix + name} is not floating point")
-        if c.ndim != 2 or c.shape[1] != r:
-            raise ValueError(f"checkpoint centers have shape {tuple(c.shape)}, expected (u, {r})")
-        u = c.shape[0]
-        if tuple(w.shape) != (u, r):
-            raise ValueError(f"checkpoint widths have shape {tuple(w.shape)}, expected ({u}, {r})")
-        if tuple(a.shape) != (u, p, s):
-            raise ValueError(f"checkpoint weight has shape {tuple(a.shape)}, expected ({u}, {p}, {s})")
-        for name, t in zip(names, (c, w, a)):
-            if not bool(torch.isfinite(t).all()):
-                raise ValueError(f"checkpoint entry {prefix + name} contains NaN or inf")
-        if not bool((w > 0).all()):
-            raise ValueError("checkpoint widths must all be > 0")
-        for name in ("input_offset", "input_scale"):
-            t = state_dict.get(prefix + name)
-            if t is not None and (not isinstance(t, Tensor) or tuple(t.shape) != (r,)):
-                raise ValueError(f"checkpoint entry {prefix + name} must have shape ({r},)")
-            if t is not None and not bool(torch.isfinite(t).all()):
-                raise ValueError(f"checkpoint entry {prefix + name} contains NaN or inf")
-        scale = state_dict.get(prefix + "input_scale")
-        if scale is not None and not bool((scale != 0).all()):
-            raise ValueError("checkpoint input_scale must be non-zero")
-        return u
-
-    def _save_to_state_dict(self, destination, prefix, keep_vars) -> None:
-        self.sync_widths()  # widths = exp(log_widths) after an optimiser step
-        super()._save_to_state_dict(destination, prefix, keep_vars)
-
-    def _complete_widths(self, state_dict, prefix: str):
-        """The state dict with both ``widths`` and ``log_widths`` (format 1 holds widths alone, a dict
-        built from ``named_parameters`` log_widths alone); both given must agree to rounding."""
-        kw, klw = prefix + "widths", prefix + "log_widths"
-        w, lw = state_dict.get(kw), state_dict.get(klw)
-        if w is None and lw is None:
-            return state_dict
-        for name, t in ((kw, w), (klw, lw)):
-            if t is not None and not (isinstance(t, Tensor) and t.dtype.is_floating_point):
-                raise ValueError(f"checkpoint entry {name} is not a floating-point tensor")
-        sd = dict(state_dict)
-        with torch.no_grad():
-            if w is None:
-                sd[kw] = lw.detach().exp()
-            elif lw is None:
-                sd[klw] = w.detach().log()
-            else:
-                if tuple(w.shape) != tuple(lw.shape):
-                    raise ValueError(f"checkpoint widths {tuple(w.shape)} and log_widths {tuple(lw.shape)} "
-                                     "differ in shape")
-                e = lw.detach().to(w.dtype).exp()
-                tol = 16 * torch.finfo(torch.promote_types(w.dtype, lw.dtype)).eps
-                if not bool(((e - w.detach()).abs() <= tol * w.detach().abs()).all()):
-                    raise ValueError("checkpoint widths and exp(log_widths) disagree (one edited, not the "
-                                     "other?)")
-        return sd
-
+    # ------------------------------------------------------------------ loading (format: state_format.py)
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
                               unexpected_keys, error_msgs):
         state_dict = self._complete_widths(state_dict, prefix)
@@ -1005,7 +739,7 @@ class GFNN(nn.Module):
             kw = {"dtype": self.centers.dtype, "device": self.centers.device}
             self._remap_optimizers(ResizeEvent("load", old_u, u))
             self._set_premises(torch.empty(u, r, **kw), torch.ones(u, r, **kw), torch.zeros(u, r, **kw))
-            _replace(self.weight, torch.empty(u, p, s, **kw))
+            replace_data(self.weight, torch.empty(u, p, s, **kw))
         n_missing = len(missing_keys)
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
                                       unexpected_keys, error_msgs)
@@ -1051,143 +785,6 @@ class GFNN(nn.Module):
     @torch.no_grad()
     def _restore(self, snapshot: dict[str, Tensor]) -> None:
         self._set_premises(snapshot["centers"], snapshot["widths"], snapshot["log_widths"])
-        _replace(self.weight, snapshot["weight"])
+        replace_data(self.weight, snapshot["weight"])
         self.input_offset = snapshot["input_offset"]
         self.input_scale = snapshot["input_scale"]
-
-def _replace(p: Tensor, value: Tensor) -> None:
-    """Give Parameter ``p`` the tensor ``value`` in place (``set_``: the object, and so every optimiser's
-    and hook's reference to it, is kept). Unlike assigning ``p.data``, ``set_`` also renews autograd's
-    record of the shape, so a graph built before a rule edit cannot reduce the next gradient to the old
-    shape. A gradient of another shape is dropped (it belongs to the old rules)."""
-    if torch.is_grad_enabled():
-        with torch.no_grad():
-            p.set_(value)
-    else:
-        p.set_(value)
-    if p.grad is not None and p.grad.shape != p.shape:
-        p.grad = None
-
-
-def _set_grads(grads: list) -> None:
-    """Give each parameter its remapped gradient (see :meth:`GFNN._remapped_grads`)."""
-    for p, g in grads:
-        p.grad = g
-
-
-def _remap_rows(v: Tensor, event: ResizeEvent, init: float) -> Tensor:
-    """A state tensor (u, ...) after a rule edit: surviving rows kept, new rows ``init``."""
-    if event.kind == "add":
-        new = v.new_full((event.num_added,) + tuple(v.shape[1:]), init)
-        return torch.cat([v, new])
-    if event.kind == "remove":
-        return v[event.keep.to(v.device)]
-    return v.new_full((event.new_num_rules,) + tuple(v.shape[1:]), init)
-
-
-def _initial_value(opt, group, key: str) -> float:
-    """The value a fresh optimiser starts a state entry at (zeros unless torch says otherwise)."""
-    if isinstance(opt, torch.optim.Adagrad) and key == "sum":
-        return float(group.get("initial_accumulator_value", 0.0))
-    if isinstance(opt, torch.optim.Rprop) and key == "step_size":
-        lr = group.get("lr", 0.0)
-        return float(lr.item() if isinstance(lr, Tensor) else lr)
-    return 0.0
-
-
-class _ListHandle:
-    """``remove()`` drops this handle's entry from a list (the tracked optimisers)."""
-
-    def __init__(self, entries: list) -> None:
-        self._entries = entries
-
-    def remove(self) -> None:
-        self._entries[:] = [e for e in self._entries if e[0] is not self]
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.remove()
-
-
-# Every G-FNN by its log_widths Parameter: id -> weak reference (an entry goes with its network). The
-# optimiser step hooks below bring a stepped network's widths and log_widths into agreement.
-_WIDTH_NETS: dict[int, weakref.ref] = {}
-_WIDTH_HOOKS: tuple = ()
-
-
-def _watch_widths(net: GFNN) -> None:
-    key = id(net._parameters["log_widths"])
-
-    def gone(ref, key=key):
-        if _WIDTH_NETS.get(key) is ref:
-            del _WIDTH_NETS[key]
-
-    _WIDTH_NETS[key] = weakref.ref(net, gone)
-    global _WIDTH_HOOKS
-    if not _WIDTH_HOOKS:
-        _WIDTH_HOOKS = (register_optimizer_step_pre_hook(_sync_stepped_widths),
-                        register_optimizer_step_post_hook(_sync_stepped_widths))
-
-
-def _sync_stepped_widths(optimizer, args, kwargs) -> None:
-    """Global optimizer step pre- and post-hook: every G-FNN whose ``log_widths`` the optimiser holds
-    has its widths and log_widths brought into agreement (see :meth:`GFNN.sync_widths`) before the step
-    (an in-place write of ``net.widths`` after ``backward()`` is the value the step starts from) and
-    after it (``net.widths`` is exp(log_widths) at once, not at its next read). Cost: one dict look-up
-    per parameter of the optimiser; none for an optimiser that keeps its own state (the adaptive law)."""
-    if not _WIDTH_NETS or getattr(optimizer, "follows_rule_edits", False):
-        return
-    for group in optimizer.param_groups:
-        for p in group["params"]:
-            ref = _WIDTH_NETS.get(id(p))
-            net = ref() if ref is not None else None
-            if net is not None and net._parameters.get("log_widths") is p:
-                net.sync_widths()
-
-
-# Parameters of G-FNNs whose rule count changed, with the shapes they had before: id -> (weak reference,
-# shapes); an entry goes with its parameter. The step check below only looks at these.
-_EDITED: dict[int, tuple] = {}
-_STEP_CHECK: RemovableHandle | None = None
-
-
-def _note_edit(p: Tensor, old_shape: tuple) -> None:
-    entry = _EDITED.get(id(p))
-    if entry is None or entry[0]() is not p:
-        key = id(p)
-        _EDITED[key] = (weakref.ref(p, lambda _ref, key=key: _EDITED.pop(key, None)), {old_shape})
-    else:
-        entry[1].add(old_shape)
-    _install_step_check()
-
-
-def _install_step_check() -> None:
-    global _STEP_CHECK
-    if _STEP_CHECK is None:
-        _STEP_CHECK = register_optimizer_step_pre_hook(_check_optimizer_state)
-
-
-def _check_optimizer_state(optimizer, args, kwargs) -> None:
-    """Global optimizer step pre-hook: refuse a step whose state of a G-FNN parameter predates a rule
-    edit (the optimiser was not tracked). Cost: one look-up per edited G-FNN parameter. An optimiser
-    that resizes its own state (``follows_rule_edits = True``, the adaptive law) is not checked."""
-    if not _EDITED or getattr(optimizer, "follows_rule_edits", False):
-        return
-    state = optimizer.state
-    for ref, shapes in list(_EDITED.values()):
-        p = ref()
-        st = state.get(p) if p is not None and p in state else None
-        if not st:
-            continue
-        shape = tuple(p.shape)
-        for key, v in st.items():
-            if isinstance(v, Tensor) and v.ndim == len(shape) and tuple(v.shape) != shape \
-                    and tuple(v.shape) in shapes:
-                raise RuntimeError(
-                    f"{type(optimizer).__name__} holds state {key!r} of shape {tuple(v.shape)} for a G-FNN "
-                    f"parameter that is now {shape} after a rule edit: call net.track_optimizer(optimizer) "
-                    "right after building the optimizer, so that rule edits remap its state (or build a "
-                    "new optimizer after the edit)"
-                )
