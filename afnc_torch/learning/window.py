@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..network.gfnn import MATMUL_PAIRS, regressor_cpu, regressor_terms
+from ..network import MATMUL_PAIRS, regressor_cpu, regressor_terms
 from .fast import SampleArrays
 
 __all__ = ["WindowMixin"]
