@@ -631,7 +631,7 @@ def test_float_update_pairs_with_update():
 # ---------------------------------------------------------------------------------------------- fourth pass
 def _reference_float_step(arm, x, u, t, dt):
     """The float step as it was before it was written out: the stage inputs, then ``_rk4_floats``."""
-    from afnc_torch.plants.two_link import _rk4_floats
+    from afnc_torch.plants.two_link_kernels import rk4_floats as _rk4_floats
 
     terms = None if arm.disturbance is None else list(arm.disturbance.float_terms())
     u1, u2 = u

@@ -367,9 +367,9 @@ class _PlainModel:
 
 @pytest.mark.parametrize("batch", [1, 2500])
 def test_fused_step_in_chunks_and_generic_models(monkeypatch, dtype, batch):
-    import afnc_torch.plants.two_link as two_link
+    import afnc_torch.plants.two_link_kernels as kernels
 
-    monkeypatch.setattr(two_link, "_CHUNK_BYTES", 4096)  # chunks of 1024 arms: 3 chunks for B = 2500
+    monkeypatch.setattr(kernels, "CHUNK_BYTES", 4096)  # chunks of 1024 arms: 3 chunks for B = 2500
     params = per_arm(batch, seed=21)
     arm = TwoLinkArm(disturbance=_PlainModel(), **params)
     q, qd = random_state(batch, dtype, seed=22)

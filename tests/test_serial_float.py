@@ -105,6 +105,34 @@ def test_generated_rk4_step_equals_tensor_step(name):
         step(state[0].tolist(), [math.inf] * m, 0.0, 1e-3)
 
 
+@pytest.mark.parametrize("backend", ["generated", "pinocchio"])
+def test_float_paths_equal_rk4_step(backend):
+    """Each single-arm float path (plants/serial_float.py) against the reference RK4 of the same arm,
+    ``rk4_step`` over the eager ``rbd`` kernels (not ``SerialArm.step``, which shares the float paths'
+    stage layout): payload, friction and a time-varying disturbance model, several steps."""
+    from afnc_torch.plants import rk4_step
+
+    if backend == "pinocchio":
+        pytest.importorskip("pinocchio")
+    m = _arm("ur5").dof
+    arm = _arm(
+        "ur5",
+        payload={"mass": 0.8, "com": [0.0, 0.01, 0.03]},
+        friction={"viscous": [0.5] * m, "coulomb": [0.2] * m},
+        disturbance=Disturbance(amplitude=[1.0] * m, frequency=[0.5] * m, phase=[0.1] * m),
+    )
+    arm.tensor_codegen = False  # the eager kernels: the reference
+    step, _ = arm.float_functions(float_backend=backend)
+    q, qd, _, tau = random_states(arm, 1, seed=11)
+    x = torch.cat([q, qd], -1)
+    xs = x[0].tolist()
+    for k in range(5):
+        t = 0.2 + k * 1e-3
+        x = rk4_step(arm, x, tau, t, 1e-3)
+        xs = step(xs, tau[0].tolist(), t, 1e-3)
+        assert _rel(xs, x[0]) < 1e-12, (k, _rel(xs, x[0]))
+
+
 def test_blowing_up_stage_gives_nan_as_the_tensor_path():
     arm = SerialArm.from_name("ur5")
     step, acceleration = arm.float_functions(float_backend="generated")

@@ -19,6 +19,12 @@ Integrators live in the registry ``INTEGRATORS`` (name -> function ``fn(system, 
 then each lower derivative from the updated one above it; symplectic Euler for n = 2). The input ``u`` is
 held over the step (zero-order hold); a passed ``w`` is held too, a disturbance model is evaluated at each
 stage time. ``t`` and ``dt`` are floats or tensors of shape () or (B,) (per-system time and step).
+:func:`rk4` is the one tensor form of the RK4 tableau (``rk4_step`` and ``SerialArm.step`` run it); every
+faster RK4 of a plant (``two_link_kernels``, ``serial_float``, ``rbd_codegen``) is tested against
+``rk4_step`` of that plant.
+
+:class:`ArmSystem` is the base of the arms (n = 2, state [q, q']): the code ``TwoLinkArm`` and
+``SerialArm`` share (input checks, state split, q'' as the highest derivative, kinetic energy).
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
-__all__ = ["CompanionSystem", "INTEGRATORS", "rk4_step", "semi_implicit_euler_step"]
+__all__ = ["CompanionSystem", "ArmSystem", "INTEGRATORS", "rk4", "rk4_step", "semi_implicit_euler_step"]
 
 TimeLike = float | Tensor
 
@@ -205,10 +211,15 @@ class CompanionSystem(nn.Module):
             method: integrator name (default: ``self.integrator``).
         """
         fn = self._integrator(method)
-        _, u, w = self._check_inputs(state, u, w)
-        t = as_time(t, "t", state.shape[0], state)
-        dt = as_time(dt, "dt", state.shape[0], state, positive=True)
+        _, u, w, t, dt = self._step_inputs(state, u, w, t, dt)
         return fn(self, state, u, t, dt, w)
+
+    def _step_inputs(self, state: Tensor, u: Tensor, w: Tensor | None, t: TimeLike, dt: TimeLike,
+                     wname: str = "w", finite: bool = True):
+        """The checks of every ``step`` (this class's and the arms'): :meth:`_check_inputs`, then ``t`` and
+        ``dt`` through :func:`as_time`; returns (B, u, w, t, dt)."""
+        batch, u, w = self._check_inputs(state, u, w, wname, finite)
+        return batch, u, w, as_time(t, "t", batch, state), as_time(dt, "dt", batch, state, positive=True)
 
     def _integrator(self, method: str | None):
         name = self.integrator if method is None else method
@@ -218,17 +229,88 @@ class CompanionSystem(nn.Module):
             raise ValueError(f"unknown integrator {name!r}; choose from {sorted(INTEGRATORS)}") from None
 
 
-def rk4_step(system: CompanionSystem, state: Tensor, u: Tensor, t, dt, w: Tensor | None = None) -> Tensor:
-    """Classical fourth-order Runge-Kutta step of ``system.derivative`` (u and a given w held).
+class ArmSystem(CompanionSystem):
+    """A rigid arm as a system of eq. (1) with n = 2: state (B, 2m) = [q, q'], z^(n) = q'' from the arm's
+    forward dynamics ``acceleration(q, qd, tau, tau_d)`` (eq. 25 for ``TwoLinkArm``, the Newton-Euler
+    equations for ``SerialArm``). What every arm shares sits here: the joint-input check, the state
+    split, q'' as the highest derivative, the kinetic energy from ``mass_matrix``.
+
+    Subclasses set ``m`` and implement ``acceleration`` and ``mass_matrix``; ``state_layout`` names the
+    state's entries in error messages.
+    """
+
+    order: int = 2
+    state_layout: str = "[q, qd]"
+
+    def _check_joint(self, name: str, x, like: Tensor | None = None) -> Tensor:
+        """A joint-space input (B, m): a finite floating tensor, with ``like``'s batch, dtype and device."""
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{name} must be a tensor of shape (B, {self.m}), got {type(x).__name__}")
+        if not x.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor, got {x.dtype}")
+        if x.dim() != 2 or x.shape[1] != self.m:
+            raise ValueError(f"{name} must have shape (B, {self.m}), got {tuple(x.shape)}")
+        if like is not None:
+            if x.shape[0] != like.shape[0]:
+                raise ValueError(f"{name} has batch {x.shape[0]} but q has {like.shape[0]}")
+            if x.dtype != like.dtype:
+                raise TypeError(f"{name} has dtype {x.dtype} but q has {like.dtype}")
+            if x.device != like.device:
+                raise ValueError(f"{name} is on {x.device} but q is on {like.device}")
+        check_finite(x, name)
+        return x
+
+    def _split_state(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        m = self.m
+        if not isinstance(state, Tensor) or state.dim() != 2 or state.shape[1] != 2 * m:
+            shape = tuple(state.shape) if isinstance(state, Tensor) else type(state).__name__
+            raise ValueError(f"state must have shape (B, {2 * m}) = {self.state_layout}, got {shape}")
+        return state[:, :m], state[:, m:]
+
+    def acceleration(self, q: Tensor, qd: Tensor, tau: Tensor, tau_d: Tensor | None = None) -> Tensor:
+        """q'' = M(q)^-1 (tau - tau_d - bias): (B, m) each -> (B, m)."""
+        raise NotImplementedError
+
+    def mass_matrix(self, q: Tensor) -> Tensor:
+        """M(q): (B, m) -> (B, m, m), symmetric positive definite."""
+        raise NotImplementedError
+
+    def highest_derivative(self, state: Tensor, u: Tensor, w: Tensor | None = None) -> Tensor:
+        """q'' = F + G tau + D (eq. 1), fused: (B, 2m), (B, m), (B, m) or None -> (B, m)."""
+        q, qd = self._split_state(state)
+        return self.acceleration(q, qd, u, w)
+
+    def kinetic_energy(self, q: Tensor, qd: Tensor) -> Tensor:
+        """T = 1/2 qd^T M(q) qd: (B, m), (B, m) -> (B,)."""
+        self._check_joint("q", q)
+        self._check_joint("qd", qd, q)
+        return 0.5 * torch.einsum("bi,bij,bj->b", qd, self.mass_matrix(q), qd)
+
+
+def rk4(f: Callable, state: Tensor, t, dt) -> Tensor:
+    """The classical fourth-order Runge-Kutta tableau over ``f(x, t) -> dx/dt`` (the one place it is
+    written for tensors: :func:`rk4_step` and ``SerialArm.step`` run it):
+
+        k1 = f(x, t), k2 = f(x + dt/2 k1, t + dt/2), k3 = f(x + dt/2 k2, t + dt/2), k4 = f(x + dt k3, t + dt)
+        x' = x + dt/6 (k1 + 2 k2 + 2 k3 + k4)
 
     ``t`` and ``dt`` are floats or (B, 1) tensors. Differentiable (autograd) in all tensor inputs.
     """
     h = dt * 0.5
-    k1 = system.derivative(state, u, t, w)
-    k2 = system.derivative(state + h * k1, u, t + h, w)
-    k3 = system.derivative(state + h * k2, u, t + h, w)
-    k4 = system.derivative(state + dt * k3, u, t + dt, w)
+    k1 = f(state, t)
+    k2 = f(state + h * k1, t + h)
+    k3 = f(state + h * k2, t + h)
+    k4 = f(state + dt * k3, t + dt)
     return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def rk4_step(system: CompanionSystem, state: Tensor, u: Tensor, t, dt, w: Tensor | None = None) -> Tensor:
+    """Classical fourth-order Runge-Kutta step (:func:`rk4`) of ``system.derivative`` (u and a given w
+    held): the reference every fast RK4 path of a plant is tested against.
+
+    ``t`` and ``dt`` are floats or (B, 1) tensors. Differentiable (autograd) in all tensor inputs.
+    """
+    return rk4(lambda x, tt: system.derivative(x, u, tt, w), state, t, dt)
 
 
 def semi_implicit_euler_step(

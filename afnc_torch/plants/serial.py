@@ -42,7 +42,10 @@ arm (``float_backend``): by default, when Pinocchio is installed (``afnc-torch[p
 delegated to Pinocchio's ABA (``pin.aba``) on a model built from this arm's own placements and inertias
 (payload included), the faster; without Pinocchio the forward dynamics generated from the ``rbd``
 kernels as straight-line Python on floats (``rbd_codegen``, :meth:`SerialArm.generated_dynamics`; 3.3-4.5x
-a Pinocchio RK4 step on a Panda, 160x faster than the tensor step at B = 1; benchmarks/README.md).
+a Pinocchio RK4 step on a Panda, 160x faster than the tensor step at B = 1; benchmarks/README.md). Both
+float backends are in ``serial_float.py`` (this module gathers the arm's numbers and hands them over).
+The input checks, the state split, q'' as the highest derivative and the kinetic energy are
+``base.ArmSystem``'s (shared with ``TwoLinkArm``); the RK4 tableau is ``base.rk4``.
 
 ``TwoLinkArm`` stays the reference of eq. (25) (closed form, fused kernels); ``SerialArm`` on
 ``models/two_link.urdf`` equals it to 1e-12 (tests/test_serial_arm.py) and is the general path.
@@ -50,7 +53,6 @@ a Pinocchio RK4 step on a Panda, 160x faster than the tensor step at B = 1; benc
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -58,8 +60,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from . import rbd, rbd_codegen
-from .base import CompanionSystem, TimeLike, as_time, check_finite
+from . import rbd, rbd_codegen, serial_float
+from .base import ArmSystem, TimeLike, rk4
 from .urdf import JointLimits, SerialChainModel, read_serial_chain
 
 __all__ = ["SerialArm", "ROBOTS", "robot_path"]
@@ -181,7 +183,7 @@ def _stack(terms: list, like: Tensor, dim: int = -1) -> Tensor:
     )
 
 
-class SerialArm(CompanionSystem):
+class SerialArm(ArmSystem):
     """A serial arm built from a URDF: batched rigid-body dynamics (order n = 2, m = dof joints).
 
     Args:
@@ -492,24 +494,6 @@ class SerialArm(CompanionSystem):
         self._cache.clear()
         return super()._apply(fn, recurse)
 
-    # ---- input checks ----------------------------------------------------------------------------------
-    def _check_joint(self, name: str, x, like: Tensor | None = None) -> Tensor:
-        if not isinstance(x, Tensor):
-            raise TypeError(f"{name} must be a tensor of shape (B, {self.m}), got {type(x).__name__}")
-        if not x.is_floating_point():
-            raise TypeError(f"{name} must be a floating-point tensor, got {x.dtype}")
-        if x.dim() != 2 or x.shape[1] != self.m:
-            raise ValueError(f"{name} must have shape (B, {self.m}), got {tuple(x.shape)}")
-        if like is not None:
-            if x.shape[0] != like.shape[0]:
-                raise ValueError(f"{name} has batch {x.shape[0]} but q has {like.shape[0]}")
-            if x.dtype != like.dtype:
-                raise TypeError(f"{name} has dtype {x.dtype} but q has {like.dtype}")
-            if x.device != like.device:
-                raise ValueError(f"{name} is on {x.device} but q is on {like.device}")
-        check_finite(x, name)
-        return x
-
     # ---- kernels (no checks) ---------------------------------------------------------------------------
     def _kin(self, p: _Params, q: Tensor):
         # cos and sin of all joints in one call each (each call may open a parallel region)
@@ -603,11 +587,6 @@ class SerialArm(CompanionSystem):
             r = tau - self._check_joint("tau_d", tau_d, q)
         return self._forward(self._params(q, q.shape[0]), q, qd, r)
 
-    def kinetic_energy(self, q: Tensor, qd: Tensor) -> Tensor:
-        """T = 1/2 qd^T M(q) qd: (B, m), (B, m) -> (B,)."""
-        self._check_joint("qd", qd, self._check_joint("q", q))
-        return 0.5 * torch.einsum("bi,bij,bj->b", qd, self.mass_matrix(q), qd)
-
     def potential_energy(self, q: Tensor) -> Tensor:
         """V = -sum_k m_k gravity . c_k(q), the centres c_k in the base frame (zero at the base origin):
         (B, m) -> (B,)."""
@@ -620,12 +599,6 @@ class SerialArm(CompanionSystem):
         return self.kinetic_energy(q, qd) + self.potential_energy(q)
 
     # ---- companion form (eq. 1) ------------------------------------------------------------------------
-    def _split_state(self, state: Tensor) -> tuple[Tensor, Tensor]:
-        if not isinstance(state, Tensor) or state.dim() != 2 or state.shape[1] != 2 * self.m:
-            shape = tuple(state.shape) if isinstance(state, Tensor) else type(state).__name__
-            raise ValueError(f"state must have shape (B, {2 * self.m}) = [q, qd], got {shape}")
-        return state[:, : self.m], state[:, self.m :]
-
     def F(self, state: Tensor) -> Tensor:  # noqa: N802 - the paper's name
         """F(z) = -M^-1 (C qd + g + tau_f): (B, 2m) -> (B, m)."""
         q, qd = self._split_state(state)
@@ -641,11 +614,6 @@ class SerialArm(CompanionSystem):
         q, _ = self._split_state(state)
         chol = torch.linalg.cholesky(self.mass_matrix(q))
         return -torch.cholesky_solve(tau_d.unsqueeze(-1), chol).squeeze(-1)
-
-    def highest_derivative(self, state: Tensor, u: Tensor, w: Tensor | None = None) -> Tensor:
-        """q'' = F + G tau + D (eq. 1), fused: (B, 2m), (B, m), (B, m) or None -> (B, m)."""
-        q, qd = self._split_state(state)
-        return self.acceleration(q, qd, u, w)
 
     # ---- stepping --------------------------------------------------------------------------------------
     def step(
@@ -669,29 +637,23 @@ class SerialArm(CompanionSystem):
                 stage times (no model: none).
             method: integrator name (default ``self.integrator``).
 
-        RK4 runs here with the inputs checked once (the same arithmetic as ``rk4_step``, tested equal).
+        RK4 (``base.rk4``) runs here with the inputs checked once and the parameters looked up once (the
+        arithmetic of ``rk4_step``, tested equal).
         """
         name = self.integrator if method is None else method
         fn = self._integrator(name)
-        batch, u, tau_d = self._check_inputs(state, u, tau_d, "tau_d")
-        t = as_time(t, "t", batch, state)
-        dt = as_time(dt, "dt", batch, state, positive=True)
+        batch, u, tau_d, t, dt = self._step_inputs(state, u, tau_d, t, dt, "tau_d")
         p = self._params(state, batch)
         if name != "rk4":
             return fn(self, state, u, t, dt, tau_d)
         m = self.m
-        h = dt * 0.5
 
         def deriv(x: Tensor, tt) -> Tensor:
             w = tau_d if tau_d is not None else self.disturbance_input(tt, x)
             r = u if w is None else u - w
             return torch.cat([x[:, m:], self._forward(p, x[:, :m], x[:, m:], r)], dim=-1)
 
-        k1 = deriv(state, t)
-        k2 = deriv(state + h * k1, t + h)
-        k3 = deriv(state + h * k2, t + h)
-        k4 = deriv(state + dt * k3, t + dt)
-        return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return rk4(deriv, state, t, dt)
 
     #: whether the batched forward dynamics (``acceleration``, ``F``, ``step``) runs as straight-line tensor
     #: code generated from the ``rbd`` kernels' trace (``rbd_codegen.generate_batched_forward_dynamics``:
@@ -712,27 +674,15 @@ class SerialArm(CompanionSystem):
 
     def _float_backend(self, backend: str | None = None) -> str:
         """The float path chosen: "generated" or "pinocchio" (ValueError for an unknown name)."""
-        name = self.float_backend if backend is None else backend
-        if name not in ("auto", "generated", "pinocchio"):
-            raise ValueError(f"float_backend must be 'auto', 'generated' or 'pinocchio', got {name!r}")
-        if name != "auto":
-            return name
-        try:
-            import pinocchio  # noqa: F401
-        except ImportError:
-            return "generated"
-        return "pinocchio"
+        return serial_float.backend_name(self.float_backend if backend is None else backend)
 
     def supports_float_path(self) -> bool:
         """Whether :meth:`float_functions` applies: RK4, one set of parameters (unbatched or B = 1), no
         disturbance model or a state-independent one with ``float_terms``, and with ``float_backend =
         "pinocchio"`` Pinocchio installed (the generated path needs nothing beyond the core install)."""
         model = self.disturbance
-        if self.float_backend == "pinocchio":
-            try:
-                import pinocchio  # noqa: F401
-            except ImportError:
-                return False
+        if self.float_backend == "pinocchio" and not serial_float.has_pinocchio():
+            return False
         return (
             self.integrator == "rk4"
             and self.batch_size in (None, 1)
@@ -761,9 +711,9 @@ class SerialArm(CompanionSystem):
 
     def pinocchio_model(self):
         """A Pinocchio model (``pin.Model``) of this arm built from its own joint placements and body
-        inertias (payload included; one set of parameters), with ``gravity``. Needs Pinocchio."""
-        import numpy as np
-        import pinocchio as pin
+        inertias (payload included; one set of parameters), with ``gravity``
+        (:func:`~afnc_torch.plants.serial_float.pinocchio_model`). Needs Pinocchio."""
+        import pinocchio  # noqa: F401 - (ImportError first, then the batch check)
 
         if self.batch_size not in (None, 1):
             raise ValueError("a Pinocchio model needs one set of parameters (B in (None, 1))")
@@ -771,29 +721,16 @@ class SerialArm(CompanionSystem):
             x.detach().to(dtype=torch.float64, device="cpu") for x in self._body_inertias()
         )
         mass, first, inertia = (
-            mass.reshape(-1, self.m),
-            first.reshape(-1, self.m, 3),
-            inertia.reshape(-1, self.m, 3, 3),
+            mass.reshape(-1, self.m)[0].numpy(),
+            first.reshape(-1, self.m, 3)[0].numpy(),
+            inertia.reshape(-1, self.m, 3, 3)[0].numpy(),
         )
-        model = pin.Model()
-        parent = 0
-        axes = self.joint_axes.detach().double().cpu().numpy()
-        rots = self.joint_rotations.detach().double().cpu().numpy()
-        poss = self.joint_positions.detach().double().cpu().numpy()
-        for k in range(self.m):
-            axis = axes[k]
-            joint = (
-                pin.JointModelPrismaticUnaligned(axis)
-                if self._prismatic[k]
-                else pin.JointModelRevoluteUnaligned(axis)
-            )
-            parent = model.addJoint(parent, joint, pin.SE3(rots[k], poss[k]), self.joint_names[k])
-            mk = float(mass[0, k])
-            c = first[0, k].numpy() / mk
-            ic = inertia[0, k].numpy() - mk * (float(c @ c) * np.eye(3) - np.outer(c, c))
-            model.appendBodyToJoint(parent, pin.Inertia(mk, c, ic), pin.SE3.Identity())
-        model.gravity.linear = self.gravity.detach().double().cpu().numpy()
-        return model
+        return serial_float.pinocchio_model(
+            *(x.detach().double().cpu().numpy() for x in (self.joint_axes, self.joint_rotations,
+                                                          self.joint_positions)),
+            self._prismatic, self.joint_names, mass, first, inertia,
+            self.gravity.detach().double().cpu().numpy(),
+        )  # fmt: skip
 
     def float_functions(self, *, float_backend: str | None = None) -> tuple[Callable, Callable]:
         """``(step, acceleration)`` for one arm on Python floats (lists), float64 RK4:
@@ -819,90 +756,13 @@ class SerialArm(CompanionSystem):
                 "the float path needs RK4, unbatched parameters and no disturbance or a state-independent "
                 "Disturbance (float_backend 'pinocchio': Pinocchio installed, afnc-torch[pinocchio])"
             )
+        terms = None if self.disturbance is None else list(self.disturbance.float_terms())
         if backend == "generated":
-            return self._generated_float_functions()
-        import numpy as np
-        import pinocchio as pin
-
+            return serial_float.generated_functions(self.generated_dynamics().acc, self.m, terms)
         model = self.pinocchio_model()
-        data = model.createData()
-        m = self.m
-        viscous = self.friction_viscous.detach().double().cpu().reshape(-1, m)[0].numpy()
-        coulomb = self.friction_coulomb.detach().double().cpu().reshape(-1, m)[0].numpy()
-        friction = bool(viscous.any() or coulomb.any())
-        terms = None if self.disturbance is None else list(self.disturbance.float_terms())
-        if terms is not None and len(terms) != m:
-            raise ValueError(f"the disturbance model has {len(terms)} outputs, the arm {m} joints")
-        aba, isfinite, sin = pin.aba, math.isfinite, math.sin
-
-        def tau_at(u, t):
-            if terms is None:
-                return u
-            return u - np.array([a * sin(w * t + ph) for a, w, ph in terms])
-
-        def acc(q, v, r):
-            if friction:
-                r = r - viscous * v - coulomb * np.sign(v)
-            return aba(model, data, q, v, r)
-
-        def step(state, u, t, dt):
-            if not all(map(isfinite, state)):
-                raise ValueError("state contains NaN or infinite values")
-            if not all(map(isfinite, u)):
-                raise ValueError("u contains NaN or infinite values")
-            x = np.asarray(state, dtype=float)
-            u = np.asarray(u, dtype=float)
-            r0, r1, r2 = tau_at(u, t), tau_at(u, t + 0.5 * dt), tau_at(u, t + dt)
-            q, v = x[:m], x[m:]
-            h = 0.5 * dt
-            a1 = acc(q, v, r0)
-            v2 = v + h * a1
-            a2 = acc(q + h * v, v2, r1)
-            v3 = v + h * a2
-            a3 = acc(q + h * v2, v3, r1)
-            v4 = v + dt * a3
-            a4 = acc(q + dt * v3, v4, r2)
-            s6 = dt / 6.0
-            return np.concatenate(
-                [q + s6 * (v + 2.0 * v2 + 2.0 * v3 + v4), v + s6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)]
-            ).tolist()
-
-        def acceleration(state, u, t):
-            x = np.asarray(state, dtype=float)
-            return acc(x[:m], x[m:], tau_at(np.asarray(u, dtype=float), t)).tolist()
-
-        return step, acceleration
-
-    def _generated_float_functions(self) -> tuple[Callable, Callable]:
-        m = self.m
-        acc = self.generated_dynamics().acc
-        rk4 = rbd_codegen.rk4_floats(acc, m)
-        terms = None if self.disturbance is None else list(self.disturbance.float_terms())
-        if terms is not None and len(terms) != m:
-            raise ValueError(f"the disturbance model has {len(terms)} outputs, the arm {m} joints")
-        isfinite, sin = math.isfinite, math.sin
-
-        def tau_at(u, t):
-            return [x - a * sin(w * t + ph) for x, (a, w, ph) in zip(u, terms)]
-
-        def step(state, u, t, dt):
-            if not all(map(isfinite, state)):
-                raise ValueError("state contains NaN or infinite values")
-            if not all(map(isfinite, u)):
-                raise ValueError("u contains NaN or infinite values")
-            if terms is None:
-                return rk4(state, u, u, u, dt)
-            r1 = tau_at(u, t + 0.5 * dt)
-            return rk4(state, tau_at(u, t), r1, tau_at(u, t + dt), dt)
-
-        def acceleration(state, u, t):
-            r = u if terms is None else tau_at(u, t)
-            try:
-                return acc(state[:m], state[m:], r)
-            except (ValueError, ZeroDivisionError):  # a math error (cos of inf): NaN, as the tensors give
-                return [math.nan] * m
-
-        return step, acceleration
+        viscous, coulomb = (x.detach().double().cpu().reshape(-1, self.m)[0].numpy()
+                            for x in (self.friction_viscous, self.friction_coulomb))
+        return serial_float.pinocchio_functions(model, self.m, viscous, coulomb, terms)
 
     def extra_repr(self) -> str:
         return (

@@ -23,13 +23,15 @@ read from the parsed URDF object of the same parser. End-effector position and J
 pytorch-kinematics chain of the same file (built lazily; importing pytorch-kinematics costs about 1 s).
 
 ``step`` advances the arm with the integrator registry of ``base.py``. For ``"rk4"`` without autograd it
-runs a fused kernel: for one arm a scalar Python path (about 15-30 microseconds per step), for many arms
-in-place operations on preallocated contiguous buffers (the scratch space ``_workspace``, not state) in
-cache-sized chunks, with the closed-form 2x2 solve. Both compute the same RK4 as ``rk4_step`` (tested
-equal); with gradients enabled and a tensor requiring grad, or a state-dependent disturbance model,
-``step`` uses the generic, differentiable ``rk4_step``. ``float_functions()`` returns the same RK4 step
-and acceleration for one arm on Python floats (no tensors in or out, ~4 us per step), which
-``simulate``'s single-plant float path uses.
+runs a fused kernel of ``two_link_kernels.py``: for one arm a scalar Python path (``rk4_scalar``, about
+15-30 microseconds per step), for many arms in-place operations on preallocated contiguous buffers
+(``rk4_fused``; the scratch space ``_workspace``, not state) in cache-sized chunks, with the closed-form
+2x2 solve. Both compute the same RK4 as ``rk4_step`` (tested equal); with gradients enabled and a tensor
+requiring grad, or a state-dependent disturbance model, ``step`` uses the generic, differentiable
+``rk4_step``. ``float_functions()`` returns the same RK4 step and acceleration for one arm on Python
+floats (no tensors in or out, ~4 us per step), which ``simulate``'s single-plant float path uses. This
+module is the reference (eq. 25, its parameters, the tensor dynamics); the fast paths are the kernels
+module's functions, handed the arm's coefficients.
 
 Memory layout: for B > 1 the fused ``step`` returns the (B, 4) state as the transpose of a (4, B) block
 (column-major, ``state.stride() == (1, B)``): the shape and indexing are batch first as everywhere, but
@@ -47,12 +49,12 @@ import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from types import SimpleNamespace
 
 import torch
 from torch import Tensor
 
-from .base import CompanionSystem, TimeLike, as_time, check_finite
+from . import two_link_kernels as kernels
+from .base import ArmSystem, TimeLike
 
 __all__ = ["TwoLinkArm", "ArmParameters", "read_two_link_urdf", "arm_coefficients", "DEFAULT_URDF"]
 
@@ -210,92 +212,8 @@ def _read_urdf_cached(path: str, _mtime: int) -> ArmParameters:
     return ArmParameters(m1=m1, l1=l1, lc1=lc1, I1=I1, me=me, lce=lce, delta_e=delta_e, Ie=Ie, l2=l2)
 
 
-def _accel_trig(a1, a2, a3, a4, c, s, w1, w2, r1, r2):
-    """Closed-form q'' = M^-1 (r - Q) of eq. (25), r = tau - tau_d, from c = cos q2 and s = sin q2: the one
-    formula of the arm's acceleration, for Python floats and for tensors alike."""
-    g = a3 * c + a4 * s
-    h = a3 * s - a4 * c
-    m12 = a2 + g
-    m11 = a1 + 2.0 * g
-    b1 = r1 + h * w2 * (2.0 * w1 + w2)
-    b2 = r2 - h * w1 * w1
-    det = m11 * a2 - m12 * m12
-    return (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
 
-
-def _acc_floats(a1, a2, a3, a4, q2, w1, w2, r1, r2):
-    """:func:`_accel_trig` for one arm in Python floats (a non-finite q2, as in an RK4 stage of a state that
-    is blowing up, gives NaN as the tensor formula does, not math's ValueError)."""
-    try:
-        c, s = math.cos(q2), math.sin(q2)
-    except ValueError:  # cos(+-inf)
-        c = s = math.nan
-    return _accel_trig(a1, a2, a3, a4, c, s, w1, w2, r1, r2)
-
-
-def _rk4_floats(co, values, r, dt: float) -> list[float]:
-    """One RK4 step of eq. (25) for one arm in Python floats: coefficients a1..a4, state [q1, q2, qd1,
-    qd2], r = tau - tau_d at the stage times (t, t + dt/2, t + dt) as three pairs."""
-    a1, a2, a3, a4 = co
-    q1, q2, w1, w2 = values
-    h2 = 0.5 * dt
-    try:
-        acc, cos, sin = _accel_trig, math.cos, math.sin  # (_acc_floats, one call layer less per stage)
-        k1a, k1b = acc(a1, a2, a3, a4, cos(q2), sin(q2), w1, w2, *r[0])
-        v2a, v2b = w1 + h2 * k1a, w2 + h2 * k1b
-        qs = q2 + h2 * w2
-        k2a, k2b = acc(a1, a2, a3, a4, cos(qs), sin(qs), v2a, v2b, *r[1])
-        v3a, v3b = w1 + h2 * k2a, w2 + h2 * k2b
-        qs = q2 + h2 * v2b
-        k3a, k3b = acc(a1, a2, a3, a4, cos(qs), sin(qs), v3a, v3b, *r[1])
-        v4a, v4b = w1 + dt * k3a, w2 + dt * k3b
-        qs = q2 + dt * v3b
-        k4a, k4b = acc(a1, a2, a3, a4, cos(qs), sin(qs), v4a, v4b, *r[2])
-    except ValueError:  # cos(+-inf) in a stage: the state is blowing up; NaN, as the tensor formula gives
-        return [math.nan] * 4
-    s6 = dt / 6.0
-    return [
-        q1 + s6 * (w1 + 2.0 * v2a + 2.0 * v3a + v4a),
-        q2 + s6 * (w2 + 2.0 * v2b + 2.0 * v3b + v4b),
-        w1 + s6 * (k1a + 2.0 * k2a + 2.0 * k3a + k4a),
-        w2 + s6 * (k1b + 2.0 * k2b + 2.0 * k3b + k4b),
-    ]
-
-
-def _axpy_(y: Tensor, x: Tensor, a) -> Tensor:
-    """y += a * x in place, a a float or a tensor broadcastable to x."""
-    if isinstance(a, Tensor):
-        return y.addcmul_(x, a)
-    return y.add_(x, alpha=a)
-
-
-def _axpy(out: Tensor, y: Tensor, x: Tensor, a) -> Tensor:
-    """out = y + a * x, a a float or a tensor broadcastable to x."""
-    if isinstance(a, Tensor):
-        return torch.addcmul(y, x, a, out=out)
-    return torch.add(y, x, alpha=a, out=out)
-
-
-class _Workspace:
-    """Preallocated contiguous rows of ``size`` elements for the fused RK4 kernel (scratch, not state)."""
-
-    NAMES = ("q1", "q2", "w1", "w2", "psi", "psis", "w1s", "w2s", "g", "h", "m12", "tmp", "b1", "b2", "nd",
-             "ka", "kb", "sqa", "sqb", "swa", "swb")  # fmt: skip
-
-    def __init__(self, size: int, dtype: torch.dtype, device: torch.device) -> None:
-        self.key = (size, dtype, device)
-        self.block = torch.empty(len(self.NAMES), size, dtype=dtype, device=device)
-
-    def rows(self, n: int) -> SimpleNamespace:
-        """Views of the first n elements of each row."""
-        return SimpleNamespace(**{name: row[:n] for name, row in zip(self.NAMES, self.block.unbind(0))})
-
-
-#: elements per chunk of the fused kernel, by element size: its ~21 work rows stay in the L3 cache
-_CHUNK_BYTES = 256 * 1024
-
-
-class TwoLinkArm(CompanionSystem):
+class TwoLinkArm(ArmSystem):
     """Batched two-link planar manipulator of eq. (25) (order n = 2, m = 2 joints).
 
     Args:
@@ -314,6 +232,7 @@ class TwoLinkArm(CompanionSystem):
 
     order = 2
     m = 2
+    state_layout = "[q1, q2, qd1, qd2]"
 
     def __init__(
         self,
@@ -340,7 +259,7 @@ class TwoLinkArm(CompanionSystem):
             self.register_buffer(name, values[name])
         self.register_buffer("coefficients", self._compute_coefficients(values), persistent=False)
         self._cache: dict = {}
-        self._workspace: _Workspace | None = None
+        self._workspace: kernels.Workspace | None = None
         self._chains: dict = {}
 
     # ---- parameters -------------------------------------------------------------------------------------
@@ -452,26 +371,9 @@ class TwoLinkArm(CompanionSystem):
         return values
 
     # ---- dynamics of eq. (25) -----------------------------------------------------------------------------
-    def _check_pair(self, name: str, x, like: Tensor | None = None) -> Tensor:
-        if not isinstance(x, Tensor):
-            raise TypeError(f"{name} must be a tensor of shape (B, 2), got {type(x).__name__}")
-        if not x.is_floating_point():
-            raise TypeError(f"{name} must be a floating-point tensor, got {x.dtype}")
-        if x.dim() != 2 or x.shape[1] != 2:
-            raise ValueError(f"{name} must have shape (B, 2), got {tuple(x.shape)}")
-        if like is not None:
-            if x.shape[0] != like.shape[0]:
-                raise ValueError(f"{name} has batch {x.shape[0]} but q has {like.shape[0]}")
-            if x.dtype != like.dtype:
-                raise TypeError(f"{name} has dtype {x.dtype} but q has {like.dtype}")
-            if x.device != like.device:
-                raise ValueError(f"{name} is on {x.device} but q is on {like.device}")
-        check_finite(x, name)
-        return x
-
     def mass_matrix(self, q: Tensor) -> Tensor:
         """M(q) of eq. (25): (B, 2) -> (B, 2, 2), symmetric positive definite."""
-        self._check_pair("q", q)
+        self._check_joint("q", q)
         a1, a2, a3, a4 = self.coefficients_of(q, q.shape[0])[:4]
         c, s = torch.cos(q[:, 1]), torch.sin(q[:, 1])
         g = a3 * c + a4 * s
@@ -482,8 +384,8 @@ class TwoLinkArm(CompanionSystem):
 
     def coriolis_matrix(self, q: Tensor, qd: Tensor) -> Tensor:
         """C(q, qd) (B, 2, 2) with Q = C qd (Slotine & Li's form); M' - 2C is skew-symmetric."""
-        self._check_pair("q", q)
-        self._check_pair("qd", qd, q)
+        self._check_joint("q", q)
+        self._check_joint("qd", qd, q)
         a3, a4 = self.coefficients_of(q, q.shape[0])[2:4]
         h = a3 * torch.sin(q[:, 1]) - a4 * torch.cos(q[:, 1])
         w1, w2 = qd[:, 0], qd[:, 1]
@@ -492,8 +394,8 @@ class TwoLinkArm(CompanionSystem):
 
     def bias(self, q: Tensor, qd: Tensor) -> Tensor:
         """Q(q, qd) of eq. (25), centrifugal and Coriolis torques: (B, 2), (B, 2) -> (B, 2)."""
-        self._check_pair("q", q)
-        self._check_pair("qd", qd, q)
+        self._check_joint("q", q)
+        self._check_joint("qd", qd, q)
         a3, a4 = self.coefficients_of(q, q.shape[0])[2:4]
         h = a3 * torch.sin(q[:, 1]) - a4 * torch.cos(q[:, 1])
         w1, w2 = qd[:, 0], qd[:, 1]
@@ -502,43 +404,31 @@ class TwoLinkArm(CompanionSystem):
     def _accel(self, q2: Tensor, w1: Tensor, w2: Tensor, r1: Tensor, r2: Tensor, co) -> tuple[Tensor, Tensor]:
         """Closed-form q'' = M^-1 (r - Q) with r = tau - tau_d, columns (B,) (differentiable)."""
         a1, a2, a3, a4 = co[:4]
-        return _accel_trig(a1, a2, a3, a4, torch.cos(q2), torch.sin(q2), w1, w2, r1, r2)
+        return kernels.accel_trig(a1, a2, a3, a4, torch.cos(q2), torch.sin(q2), w1, w2, r1, r2)
 
     def acceleration(self, q: Tensor, qd: Tensor, tau: Tensor, tau_d: Tensor | None = None) -> Tensor:
         """q'' of eq. (25) = M^-1 (tau - Q - tau_d), closed-form 2x2 solve: (B, 2) each -> (B, 2)."""
-        self._check_pair("q", q)
-        self._check_pair("qd", qd, q)
-        self._check_pair("tau", tau, q)
+        self._check_joint("q", q)
+        self._check_joint("qd", qd, q)
+        self._check_joint("tau", tau, q)
         r1, r2 = tau[:, 0], tau[:, 1]
         if tau_d is not None:
-            self._check_pair("tau_d", tau_d, q)
+            self._check_joint("tau_d", tau_d, q)
             r1, r2 = r1 - tau_d[:, 0], r2 - tau_d[:, 1]
         co = self.coefficients_of(q, q.shape[0])
         return torch.stack(self._accel(q[:, 1], qd[:, 0], qd[:, 1], r1, r2, co), -1)
 
     def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor, tau_d: Tensor | None = None) -> Tensor:
         """tau = M(q) qdd + Q(q, qd) + tau_d, the inverse of ``acceleration``: (B, 2) each -> (B, 2)."""
-        self._check_pair("q", q)
-        self._check_pair("qdd", qdd, q)
+        self._check_joint("q", q)
+        self._check_joint("qdd", qdd, q)
         tau = (self.mass_matrix(q) @ qdd.unsqueeze(-1)).squeeze(-1) + self.bias(q, qd)
         if tau_d is not None:
-            self._check_pair("tau_d", tau_d, q)
+            self._check_joint("tau_d", tau_d, q)
             tau = tau + tau_d
         return tau
 
-    def kinetic_energy(self, q: Tensor, qd: Tensor) -> Tensor:
-        """T = 1/2 qd^T M(q) qd: (B, 2), (B, 2) -> (B,)."""
-        self._check_pair("q", q)
-        self._check_pair("qd", qd, q)
-        return 0.5 * torch.einsum("bi,bij,bj->b", qd, self.mass_matrix(q), qd)
-
-    # ---- companion form (eq. 1) -------------------------------------------------------------------------
-    def _split_state(self, state: Tensor) -> tuple[Tensor, Tensor]:
-        if not isinstance(state, Tensor) or state.dim() != 2 or state.shape[1] != 4:
-            shape = tuple(state.shape) if isinstance(state, Tensor) else type(state).__name__
-            raise ValueError(f"state must have shape (B, 4) = [q1, q2, qd1, qd2], got {shape}")
-        return state[:, :2], state[:, 2:]
-
+    # ---- companion form (eq. 1; highest_derivative, kinetic_energy and the checks: ArmSystem) ---------
     def _inverse_mass(self, q: Tensor) -> Tensor:
         m = self.mass_matrix(q)
         det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
@@ -561,11 +451,6 @@ class TwoLinkArm(CompanionSystem):
         """D = -M(q)^-1 tau_d: (B, 4), (B, 2) -> (B, 2)."""
         q, _ = self._split_state(state)
         return -(self._inverse_mass(q) @ tau_d.unsqueeze(-1)).squeeze(-1)
-
-    def highest_derivative(self, state: Tensor, u: Tensor, w: Tensor | None = None) -> Tensor:
-        """q'' = F + G tau + D (eq. 1 / 25), fused: (B, 4), (B, 2), (B, 2) or None -> (B, 2)."""
-        q, qd = self._split_state(state)
-        return self.acceleration(q, qd, u, w)
 
     # ---- stepping -----------------------------------------------------------------------------------------
     def step(
@@ -603,42 +488,13 @@ class TwoLinkArm(CompanionSystem):
         )
         scalar = fused and isinstance(state, Tensor) and state.dim() == 2 and state.shape[0] == 1
         # the scalar path checks NaN/inf on its Python floats (tensor reductions cost more than its step)
-        batch, u, tau_d = self._check_inputs(state, u, tau_d, "tau_d", finite=not scalar)
-        t = as_time(t, "t", batch, state)
-        dt = as_time(dt, "dt", batch, state, positive=True)
+        batch, u, tau_d, t, dt = self._step_inputs(state, u, tau_d, t, dt, "tau_d", finite=not scalar)
         self.coefficients_of(state, batch)  # batch-size check before any work
         if not fused:
             return fn(self, state, u, t, dt, tau_d)
         if scalar:
-            return self._rk4_scalar(state, u, t, dt, tau_d, model)
+            return kernels.rk4_scalar(self._float_coefficients(), state, u, t, dt, tau_d, model)
         return self._rk4_fused(state, u, t, dt, tau_d, model)
-
-    def _rk4_scalar(self, state, u, t, dt, tau_d, model) -> Tensor:
-        """RK4 for one arm in Python floats (the same arithmetic as ``rk4_step``, in float64)."""
-        t = float(t) if not isinstance(t, Tensor) else float(t.reshape(()))
-        dt = float(dt) if not isinstance(dt, Tensor) else float(dt.reshape(()))
-        values, (u1, u2) = state.tolist()[0], u.tolist()[0]
-        if not all(map(math.isfinite, values)):
-            raise ValueError("state contains NaN or infinite values")
-        if not (math.isfinite(u1) and math.isfinite(u2)):
-            raise ValueError("u contains NaN or infinite values")
-        if tau_d is not None:
-            d1, d2 = tau_d.tolist()[0]
-            if not (math.isfinite(d1) and math.isfinite(d2)):
-                raise ValueError("tau_d contains NaN or infinite values")
-            r = [(u1 - d1, u2 - d2)] * 3
-        elif model is not None:
-            times = (t, t + 0.5 * dt, t + dt)
-            if hasattr(model, "evaluate_float"):
-                dist = model.evaluate_float(*times)
-            else:
-                tt = torch.tensor(times, dtype=state.dtype, device=state.device)
-                dist = model(tt, state.expand(3, 4)).reshape(3, 2).tolist()
-            r = [(u1 - d1, u2 - d2) for d1, d2 in dist]
-        else:
-            r = [(u1, u2)] * 3
-        out = _rk4_floats(self._float_coefficients(), values, r, dt)
-        return torch.tensor([out], dtype=state.dtype, device=state.device)
 
     # ---- single-arm float path (used by ``simulate`` for one arm on the CPU) ------------------------------
     def supports_float_path(self) -> bool:
@@ -662,7 +518,8 @@ class TwoLinkArm(CompanionSystem):
 
     def float_functions(self) -> tuple[Callable, Callable]:
         """``(step, acceleration)`` for one arm in Python floats, the arithmetic of :meth:`step` (RK4)
-        and :meth:`acceleration` (with the ``disturbance`` model) in float64 without tensors:
+        and :meth:`acceleration` (with the ``disturbance`` model) in float64 without tensors
+        (:func:`~afnc_torch.plants.two_link_kernels.float_functions`):
 
             step(state, u, t, dt) -> state'      state [q1, q2, qd1, qd2], u [tau1, tau2] held over the step
             acceleration(state, u, t) -> [qdd1, qdd2]
@@ -678,100 +535,16 @@ class TwoLinkArm(CompanionSystem):
                              "state-independent Disturbance")
         co = self._float_coefficients()
         terms = None if self.disturbance is None else list(self.disturbance.float_terms())
-        sin, cos, isfinite = math.sin, math.cos, math.isfinite
-        a1, a2, a3, a4 = co
-        if terms is not None:  # (the disturbance's terms, read now: unpacked once, not at every step)
-            (ea, wa, pa), (eb, wb, pb) = terms
-
-        def step(state, u, t, dt):
-            # _rk4_floats with _accel_trig written out four times (the same operations in the same order,
-            # without five calls a step; tests/test_loop_fast_paths.py checks it bit for bit)
-            if not all(map(isfinite, state)):
-                raise ValueError("state contains NaN or infinite values")
-            u1, u2 = u
-            if not (isfinite(u1) and isfinite(u2)):
-                raise ValueError("u contains NaN or infinite values")
-            if terms is None:
-                ra1 = rb1 = rc1 = u1
-                ra2 = rb2 = rc2 = u2
-            else:  # (the three stage times written out: the same operations as a comprehension over them)
-                s1, s2 = t + 0.5 * dt, t + dt
-                ra1, ra2 = u1 - ea * sin(wa * t + pa), u2 - eb * sin(wb * t + pb)
-                rb1, rb2 = u1 - ea * sin(wa * s1 + pa), u2 - eb * sin(wb * s1 + pb)
-                rc1, rc2 = u1 - ea * sin(wa * s2 + pa), u2 - eb * sin(wb * s2 + pb)
-            q1, q2, w1, w2 = state
-            h2 = 0.5 * dt
-            try:
-                c, s = cos(q2), sin(q2)
-                g = a3 * c + a4 * s
-                h = a3 * s - a4 * c
-                m12 = a2 + g
-                m11 = a1 + 2.0 * g
-                b1 = ra1 + h * w2 * (2.0 * w1 + w2)
-                b2 = ra2 - h * w1 * w1
-                det = m11 * a2 - m12 * m12
-                k1a, k1b = (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
-                v2a, v2b = w1 + h2 * k1a, w2 + h2 * k1b
-                qs = q2 + h2 * w2
-                c, s = cos(qs), sin(qs)
-                g = a3 * c + a4 * s
-                h = a3 * s - a4 * c
-                m12 = a2 + g
-                m11 = a1 + 2.0 * g
-                b1 = rb1 + h * v2b * (2.0 * v2a + v2b)
-                b2 = rb2 - h * v2a * v2a
-                det = m11 * a2 - m12 * m12
-                k2a, k2b = (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
-                v3a, v3b = w1 + h2 * k2a, w2 + h2 * k2b
-                qs = q2 + h2 * v2b
-                c, s = cos(qs), sin(qs)
-                g = a3 * c + a4 * s
-                h = a3 * s - a4 * c
-                m12 = a2 + g
-                m11 = a1 + 2.0 * g
-                b1 = rb1 + h * v3b * (2.0 * v3a + v3b)
-                b2 = rb2 - h * v3a * v3a
-                det = m11 * a2 - m12 * m12
-                k3a, k3b = (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
-                v4a, v4b = w1 + dt * k3a, w2 + dt * k3b
-                qs = q2 + dt * v3b
-                c, s = cos(qs), sin(qs)
-                g = a3 * c + a4 * s
-                h = a3 * s - a4 * c
-                m12 = a2 + g
-                m11 = a1 + 2.0 * g
-                b1 = rc1 + h * v4b * (2.0 * v4a + v4b)
-                b2 = rc2 - h * v4a * v4a
-                det = m11 * a2 - m12 * m12
-                k4a, k4b = (a2 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det
-            except ValueError:  # cos(+-inf) in a stage: the state is blowing up; NaN, as the tensor formula
-                return [math.nan] * 4
-            s6 = dt / 6.0
-            return [
-                q1 + s6 * (w1 + 2.0 * v2a + 2.0 * v3a + v4a),
-                q2 + s6 * (w2 + 2.0 * v2b + 2.0 * v3b + v4b),
-                w1 + s6 * (k1a + 2.0 * k2a + 2.0 * k3a + k4a),
-                w2 + s6 * (k1b + 2.0 * k2b + 2.0 * k3b + k4b),
-            ]
-
-        def acceleration(state, u, t):
-            r1, r2 = u
-            if terms is not None:
-                r1, r2 = r1 - ea * sin(wa * t + pa), r2 - eb * sin(wb * t + pb)
-            return list(_acc_floats(a1, a2, a3, a4, state[1], state[2], state[3], r1, r2))
-
-        return step, acceleration
+        return kernels.float_functions(co, terms)
 
     def float_inverse_dynamics(self) -> Callable:
-        """:meth:`inverse_dynamics` (without ``tau_d``) for one arm in Python floats, bit for bit:
+        """:meth:`inverse_dynamics` (without ``tau_d``) for one arm in Python floats, bit for bit
+        (:func:`~afnc_torch.plants.two_link_kernels.float_inverse_dynamics`):
 
             inverse(z) -> [tau1, tau2]      z = [q1, q2, qd1, qd2, qdd1, qdd2], six float64 values
 
-        cos q2 and sin q2 come from torch (one-element tensors, the kernels ``inverse_dynamics`` calls:
-        torch's cos differs from the C library's ``math.cos`` in the last bit for about 0.2 % of
-        arguments); the rest is the tensor formula's float64 arithmetic in its order (M(q) qdd summed
-        from 0 as the small batched product does, then + Q(q, qd)). The arm's coefficients are read now.
-        A NaN or inf in z raises the ValueError of :meth:`inverse_dynamics` (through it).
+        The arm's coefficients are read now. A NaN or inf in z raises the ValueError of
+        :meth:`inverse_dynamics` (through it).
 
         Raises:
             ValueError: per-arm (batched) parameters, or coefficients that are not float64.
@@ -779,155 +552,15 @@ class TwoLinkArm(CompanionSystem):
         co = self.coefficients
         if co.dim() != 1 or co.dtype != torch.float64:
             raise ValueError("the float inverse dynamics needs one arm's float64 coefficients (unbatched)")
-        a1, a2, a3, a4 = self.coefficients_of(co, 1)[:4]
-        buf = torch.empty(2, dtype=torch.float64)  # [cos q2, sin q2], computed in place (the same kernels)
-        ct, st = buf[0:1], buf[1:2]
-        view = buf.numpy()
-        isfinite = math.isfinite
-        tensor_form = self.inverse_dynamics
-
-        def inverse(z):
-            q1, q2, w1, w2, d1, d2 = z
-            if not all(map(isfinite, z)):  # the tensor method's error
-                zt = torch.tensor([z], dtype=torch.float64)
-                return tensor_form(zt[:, :2], zt[:, 2:4], zt[:, 4:])[0].tolist()
-            view[0] = view[1] = q2
-            ct.cos_()
-            st.sin_()
-            c, s = view.tolist()  # (through the NumPy view of the same memory: no torch call)
-            g = a3 * c + a4 * s  # mass_matrix
-            m12 = a2 + g
-            m11 = a1 + 2.0 * g
-            h = a3 * s - a4 * c  # bias
-            return [0.0 + m11 * d1 + m12 * d2 + -h * w2 * (2.0 * w1 + w2),
-                    0.0 + m12 * d1 + a2 * d2 + h * w1 * w1]
-
-        return inverse
+        return kernels.float_inverse_dynamics(self.coefficients_of(co, 1)[:4], self.inverse_dynamics)
 
     def _rk4_fused(self, state, u, t, dt, tau_d, model) -> Tensor:
-        """RK4 for many arms: in-place operations on preallocated contiguous buffers, in cache-sized chunks.
+        """RK4 for many arms (:func:`~afnc_torch.plants.two_link_kernels.rk4_fused`), the arm's scratch
+        space kept for the next step."""
+        out, self._workspace = kernels.rk4_fused(self.coefficients_of(state, state.shape[0]), state, u, t, dt,
+                                                 tau_d, model, self._workspace)
+        return out
 
-        Returns the (B, 4) transpose of a fresh (4, B) block (column-major memory): interleaving the columns
-        into row-major memory costs more than a whole RK4 stage on CPU; a column-major state also enters
-        the next step without copies.
-        """
-        batch = state.shape[0]
-        co = self.coefficients_of(state, batch)
-        dt = dt.reshape(batch) if isinstance(dt, Tensor) else dt
-        t = t.reshape(batch) if isinstance(t, Tensor) else t
-        # r = tau - tau_d at the stage times (one (2, B) block, or three for a time-varying model)
-        if model is not None:
-            times = (t, t + dt * 0.5, t + dt)
-            r = torch.empty(3, 2, batch, dtype=state.dtype, device=state.device)
-            for i, tt in enumerate(times):
-                d = model(tt, state).to(state.dtype).expand(batch, 2)
-                torch.sub(u.t(), d.t(), out=r[i])
-        else:
-            r = torch.empty(1, 2, batch, dtype=state.dtype, device=state.device)
-            if tau_d is not None:
-                torch.sub(u.t(), tau_d.t(), out=r[0])
-            else:
-                r[0].copy_(u.t())
-        out = torch.empty(4, batch, dtype=state.dtype, device=state.device)
-        chunk = max(1024, _CHUNK_BYTES // state.element_size())
-        size = min(batch, chunk)
-        ws = self._workspace
-        if ws is None or ws.key != (size, state.dtype, state.device):
-            ws = self._workspace = _Workspace(size, state.dtype, state.device)
-        contiguous_columns = state.stride(0) == 1
-        for lo in range(0, batch, chunk):
-            hi = min(batch, lo + chunk)
-
-            def part(x, lo=lo, hi=hi):
-                return x[..., lo:hi] if isinstance(x, Tensor) and x.dim() > 0 else x
-
-            self._rk4_chunk(
-                ws.rows(hi - lo),
-                state[lo:hi],
-                contiguous_columns,
-                [part(ri) for ri in r],
-                tuple(part(c) for c in co),
-                part(dt),
-                out[:, lo:hi],
-            )
-        return out.t()
-
-    @staticmethod
-    def _rk4_chunk(ws, state, contiguous_columns, r, co, dt, out) -> None:
-        """One RK4 step of eq. (25) for a chunk, written into ``out`` (4, n).
-
-        ``r`` holds 1 or 3 (2, n) blocks of tau - tau_d (at t, t + dt/2, t + dt); ``co`` the constants of
-        ``coefficients_of`` (floats or (n,) tensors).
-        """
-        if contiguous_columns:
-            q1, q2, w1, w2 = state.unbind(1)
-        else:
-            q1, q2, w1, w2 = ws.q1, ws.q2, ws.w1, ws.w2
-            for src, dst in zip(state.unbind(1), (q1, q2, w1, w2)):
-                dst.copy_(src)
-        a2 = co[1]
-        radius, delta, kdet, na2, ia2 = co[4:]
-        h2 = dt * 0.5
-        r0, r_mid, r_end = (r[0], r[0], r[0]) if len(r) == 1 else r
-
-        def accel(psis, w1s, w2s, rr, out1, out2) -> None:
-            """(out1, out2) = M^-1 (r - Q) at q2 = psis + delta: 2 transcendental + 15 in-place ops."""
-            g, h, m12, tmp, b1, b2, nd = ws.g, ws.h, ws.m12, ws.tmp, ws.b1, ws.b2, ws.nd
-            torch.cos(psis, out=g)
-            g.mul_(radius)  # g = a3 cos q2 + a4 sin q2
-            torch.sin(psis, out=h)
-            h.mul_(radius)  # h = a3 sin q2 - a4 cos q2
-            torch.mul(g, g, out=nd)
-            nd.sub_(kdet)  # nd = g^2 - a2 (a1 - a2) = -det M
-            torch.add(g, a2, out=m12)  # M12 = a2 + g
-            torch.add(w2s, w1s, alpha=2.0, out=tmp)
-            tmp.mul_(w2s)
-            torch.addcmul(rr[0], h, tmp, out=b1)  # b1 = r1 - Q1 = r1 + h w2 (2 w1 + w2)
-            torch.mul(w1s, w1s, out=tmp)
-            torch.addcmul(rr[1], h, tmp, value=-1.0, out=b2)  # b2 = r2 - Q2 = r2 - h w1^2
-            torch.mul(m12, b2, out=out1)
-            _axpy_(out1, b1, na2)
-            out1.div_(nd)  # qdd1 = (a2 b1 - M12 b2) / det M
-            torch.addcmul(b2, m12, out1, value=-1.0, out=out2)
-            out2.mul_(ia2)  # qdd2 = (b2 - M12 qdd1) / a2 (second row of M qdd = b)
-
-        psi = ws.psi
-        torch.sub(q2, delta, out=psi)  # psi = q2 - delta; the stages advance psi like q2
-        # stage 1: k1 -> (sqa, sqb)
-        accel(psi, w1, w2, r0, ws.sqa, ws.sqb)
-        # stage 2: q2 + h w2, w + h k1 -> (ka, kb); sw = k1 + 2 k2; sq = k1 + k2
-        _axpy(ws.psis, psi, w2, h2)
-        _axpy(ws.w1s, w1, ws.sqa, h2)
-        _axpy(ws.w2s, w2, ws.sqb, h2)
-        accel(ws.psis, ws.w1s, ws.w2s, r_mid, ws.ka, ws.kb)
-        torch.add(ws.sqa, ws.ka, alpha=2.0, out=ws.swa)
-        torch.add(ws.sqb, ws.kb, alpha=2.0, out=ws.swb)
-        ws.sqa.add_(ws.ka)
-        ws.sqb.add_(ws.kb)
-        # stage 3: q2 + h w2_stage2, w + h k2
-        _axpy(ws.psis, psi, ws.w2s, h2)
-        _axpy(ws.w1s, w1, ws.ka, h2)
-        _axpy(ws.w2s, w2, ws.kb, h2)
-        accel(ws.psis, ws.w1s, ws.w2s, r_mid, ws.ka, ws.kb)
-        _axpy_(ws.swa, ws.ka, 2.0)
-        _axpy_(ws.swb, ws.kb, 2.0)
-        ws.sqa.add_(ws.ka)
-        ws.sqb.add_(ws.kb)
-        # stage 4: q2 + dt w2_stage3, w + dt k3
-        _axpy(ws.psis, psi, ws.w2s, dt)
-        _axpy(ws.w1s, w1, ws.ka, dt)
-        _axpy(ws.w2s, w2, ws.kb, dt)
-        accel(ws.psis, ws.w1s, ws.w2s, r_end, ws.ka, ws.kb)
-        ws.swa.add_(ws.ka)
-        ws.swb.add_(ws.kb)
-        # q+ = q + dt w + dt^2/6 (k1 + k2 + k3);  w+ = w + dt/6 (k1 + 2 k2 + 2 k3 + k4)
-        dt2_6 = dt * dt / 6.0
-        dt_6 = dt / 6.0
-        o1, o2, o3, o4 = out.unbind(0)
-        _axpy_(_axpy(o1, q1, w1, dt), ws.sqa, dt2_6)
-        _axpy_(_axpy(o2, q2, w2, dt), ws.sqb, dt2_6)
-        _axpy(o3, w1, ws.swa, dt_6)
-        _axpy(o4, w2, ws.swb, dt_6)
 
     # ---- kinematics (pytorch-kinematics chain of the same URDF) -------------------------------------------
     def chain(self, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"):
@@ -942,13 +575,13 @@ class TwoLinkArm(CompanionSystem):
 
     def end_effector(self, q: Tensor) -> Tensor:
         """End-effector position in the plane, from the URDF chain: (B, 2) -> (B, 2) [x, y]."""
-        self._check_pair("q", q)
+        self._check_joint("q", q)
         fk = self.chain(q.dtype, q.device).forward_kinematics(q, end_only=True)
         return fk.get_matrix()[:, :2, 3]
 
     def jacobian(self, q: Tensor) -> Tensor:
         """Planar linear Jacobian d[x, y]/dq of the end effector, from the URDF chain: (B, 2) -> (B, 2, 2)."""
-        self._check_pair("q", q)
+        self._check_joint("q", q)
         return self.chain(q.dtype, q.device).jacobian(q)[:, :2, :]
 
     def extra_repr(self) -> str:
