@@ -5,7 +5,9 @@
   that the reference results used), in the registry :data:`LSTSQ`;
 * the error reduction ratio (ERR) by classical Gram-Schmidt (spec section 2.5);
 * recursive least squares with a forgetting factor, and the covariance grow/shrink that structure edits
-  need (spec section 2.6, ``recursive``).
+  need (spec section 2.6, ``recursive``);
+* least squares over data that arrive in chunks (:class:`ChunkedLeastSquares`, a running QR factor solved
+  by :func:`lstsq`: the offline fit of the consequents and the hybrid refinement).
 
 Every function takes and returns tensors; dtype and device follow the inputs. Nothing here knows about
 rules: callers reorder columns (term-major for the ERR) and expand rule masks to column masks.
@@ -21,6 +23,7 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "ChunkedLeastSquares",
     "ERR_METHODS",
     "LSTSQ",
     "err_cholesky",
@@ -503,3 +506,60 @@ def rls_shrink(P: Tensor, keep: Tensor) -> Tensor:
             f"keep must be a bool mask of shape ({P.shape[0]},), got {keep.dtype} {tuple(keep.shape)}"
         )
     return P[keep][:, keep].contiguous()
+
+
+class ChunkedLeastSquares:
+    """Least squares over data that arrive in chunks, in bounded memory (a running QR factor).
+
+    For chunks (A_k, B_k) the problem min ||A X - B|| over the stacked rows is the same as
+    min ||R X - C|| with R (n, n) upper triangular and C (n, s) from the QR factorisation of the stack;
+    :meth:`add` folds each chunk into (R, C) by one QR of [R; A_k] (better conditioned than accumulating
+    the normal equations A^T A). :meth:`solve` hands (R, C) to :func:`lstsq`, whose
+    minimum-norm or basic solution of the small system equals that of the full one.
+
+    Args:
+        num_unknowns: n, columns of A. num_outputs: s, columns of B.
+        ridge: optional Tikhonov term lambda >= 0: minimises ||A X - B||^2 + lambda ||X||^2.
+    """
+
+    def __init__(self, num_unknowns: int, num_outputs: int, *, ridge: float = 0.0,
+                 dtype: torch.dtype = torch.float64, device=None) -> None:
+        if num_unknowns < 0 or num_outputs < 1:
+            raise ValueError("ChunkedLeastSquares needs num_unknowns >= 0 and num_outputs >= 1")
+        if not ridge >= 0:
+            raise ValueError(f"ridge must be >= 0, got {ridge}")
+        self.n, self.s, self.ridge = num_unknowns, num_outputs, float(ridge)
+        kw = {"dtype": dtype, "device": device}
+        self.R = torch.zeros(0, num_unknowns, **kw)
+        self.C = torch.zeros(0, num_outputs, **kw)
+        self.num_rows = 0
+        self.target_sq = torch.zeros(num_outputs, **kw)
+
+    def add(self, A: Tensor, B: Tensor) -> None:
+        """Fold rows A (m, n), B (m, s) in."""
+        if A.ndim != 2 or A.shape[1] != self.n or B.shape != (A.shape[0], self.s):
+            raise ValueError(f"chunk shapes {tuple(A.shape)}, {tuple(B.shape)}; expected (m, {self.n}), "
+                             f"(m, {self.s})")
+        if not (bool(torch.isfinite(A).all()) and bool(torch.isfinite(B).all())):
+            raise ValueError("chunk contains NaN or inf")
+        A = A.to(self.R.dtype)
+        B = B.to(self.R.dtype)
+        Q, R = torch.linalg.qr(torch.cat([self.R, A]), mode="reduced")
+        self.C = Q.mT @ torch.cat([self.C, B])
+        self.R = R
+        self.num_rows += A.shape[0]
+        self.target_sq += B.square().sum(0)
+
+    def solve(self, mode: str = "minnorm") -> Tensor:
+        """X (n, s), the least-squares solution over every row added (``mode`` as in ``linalg.lstsq``)."""
+        R, C = self.R, self.C
+        if self.ridge > 0:
+            R = torch.cat([R, math.sqrt(self.ridge) * torch.eye(self.n, dtype=R.dtype, device=R.device)])
+            C = torch.cat([C, C.new_zeros(self.n, self.s)])
+        return lstsq(R, C, mode)
+
+    def residual_rms(self, X: Tensor) -> Tensor:
+        """RMS (s,) of A X - B over the rows added, from the factor alone:
+        ||AX - B||^2 = ||RX - C||^2 + (||B||^2 - ||C||^2)."""
+        res = (self.R @ X - self.C).square().sum(0) + (self.target_sq - self.C.square().sum(0)).clamp_min(0)
+        return (res / max(self.num_rows, 1)).sqrt()

@@ -8,14 +8,12 @@ import torch
 
 from afnc_torch.checkpoints import load_model, read_model_card, resume
 from afnc_torch.cli import main
-from afnc_torch.linalg import lstsq
+from afnc_torch.linalg import ChunkedLeastSquares, lstsq
 from afnc_torch.network.gfnn import GFNN
+from afnc_torch.offline.excitation import ExcitationConfig, excitation_chunks
 from afnc_torch.offline.training import (
-    ChunkedLeastSquares,
-    ExcitationConfig,
     FineTuneConfig,
     TrainConfig,
-    excitation_chunks,
     finetune,
     fit_consequents,
     torque_rmse,
@@ -220,7 +218,7 @@ def test_task_amplitude_scales_each_arms_ellipse_within_its_range():
     the default (1, 1) is the stream of a config without the field (older cards), bit for bit."""
     import math
 
-    from afnc_torch.offline.training import _excitation_signal
+    from afnc_torch.offline.excitation import _excitation_signal
 
     lo, hi = 0.6, 1.2
     cfg = tiny(arms=6, duration=1.0, task_arms=0.5, task_perturbation=1e-6, task_amplitude=(lo, hi))
@@ -442,7 +440,8 @@ def test_the_shipped_model_meets_its_card_and_the_two_percent_target():
     """The shipped model, re-evaluated on its card's held-out arms (re-simulated from the card's config)
     and on the paper's ellipse: the card's exported RMSE and percentages, and <= 2 % of the RMS torque
     per joint on both (issue 12, item 4)."""
-    from afnc_torch.offline.training import ellipse_data, torque_rms
+    from afnc_torch.offline.excitation import ellipse_data
+    from afnc_torch.offline.training import torque_rms
 
     model, card = load_model("two_link_inverse")
     cfg = TrainConfig(**card["config"])
@@ -471,7 +470,7 @@ def test_robot_excitation_pairs_obey_the_forward_dynamics():
     pairs as the config says; q'' is the forward dynamics (SerialArm.acceleration, an independent
     computation: M(q)^-1 (tau - h)) at the torque, and the path stays within the family's reach
     (pose +- 1.2 A (1 + task_perturbation))."""
-    from afnc_torch.offline.training import ExcitationConfig, robot_excitation_chunks
+    from afnc_torch.offline.excitation import ExcitationConfig, robot_excitation_chunks
     from afnc_torch.sim.experiment import load_arm, nominal_pose_of, robot_config
 
     robot = robot_config(THREE_LINK_URDF)

@@ -1,5 +1,8 @@
-"""Offline inverse models: excitation data, batched training, refinement, datasets."""
+"""Offline inverse models: excitation data (``excitation``), batched training (``training``), refinement
+(``refinement``), datasets (``datasets``). Imports run excitation <- training -> refinement (no cycle); the
+chunked least squares both fit with is ``linalg.ChunkedLeastSquares`` (re-exported here)."""
 
+from ..linalg import ChunkedLeastSquares
 from .datasets import (
     DATASETS,
     Dataset,
@@ -11,27 +14,28 @@ from .datasets import (
     mackey_glass_discrete,
     mackey_glass_series,
 )
+from .excitation import (
+    ExcitationConfig,
+    ellipse_data,
+    excitation_chunks,
+    robot_excitation_chunks,
+    robot_path_data,
+)
 from .refinement import RefineConfig, RefineResult, refine
 from .training import (
     DEFAULT_EXCITATION,
     DEFAULT_REFINE,
-    ChunkedLeastSquares,
-    ExcitationConfig,
     FineTuneConfig,
     TrainConfig,
     TrainResult,
     check_enough_pairs,
     default_gfnn_config,
     default_train_config,
-    ellipse_data,
-    excitation_chunks,
     finetune,
     fit_consequents,
     learn_structure,
     num_parameters,
-    robot_excitation_chunks,
     robot_gfnn_config,
-    robot_path_data,
     torque_rms,
     torque_rmse,
     train_inverse,

@@ -7,7 +7,7 @@ network offline, epoch by epoch, as ANFIS's hybrid rule does (Jang 1993): each e
    with a torch optimiser, over shuffled minibatches, the consequents held fixed;
 2. solves the consequents W of eq. (3) by least squares over all the training data for the new premises
    (the regressor of each chunk folded into a running QR factor,
-   :class:`~afnc_torch.offline.training.ChunkedLeastSquares`), so W is optimal for the premises at the end of
+   :class:`~afnc_torch.linalg.ChunkedLeastSquares`), so W is optimal for the premises at the end of
    every epoch;
 3. measures the validation RMSE; the parameters of the best epoch so far are kept, and the run stops
    after ``patience`` epochs without an improvement of at least ``min_delta``.
@@ -33,8 +33,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..linalg import ChunkedLeastSquares
 from ..network.gfnn import GFNN, gfnn_forward
-from .training import ChunkedLeastSquares
 
 __all__ = ["RefineConfig", "RefineResult", "refine"]
 
