@@ -416,6 +416,41 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
     )
 
 
+def _float_loop_functions(plant, controller, npdtype):
+    """What both single-plant float loops call per step: ``(step, acceleration)`` of the plant's
+    ``float_functions()``, the controller's ``act_float`` and ``needs_update``, and its ``float_update()``
+    (None without one, or off float64: then :func:`_update_through_tensors`)."""
+    act, needs_update = controller.act_float, controller.needs_update
+    step, acceleration = plant.float_functions()
+    getter = getattr(controller, "float_update", None)  # (update_float paired with update, or None)
+    update_float = getter() if getter is not None and npdtype == np.float64 else None
+    return step, acceleration, act, needs_update, update_float
+
+
+def _update_through_tensors(controller, k, y, tau, t, x, acceleration, npdtype) -> None:
+    """``controller.update`` on (1, ...) tensors of the float loop's values: y the state it saw, tau the
+    torque, q'' = ``acceleration(x, tau, t)`` at the true state x (computed only where the controller
+    needs it). Tensors through NumPy: the same float64 values, a third of torch.tensor's cost on a list."""
+    qdd = None  # (tensors only where the controller learns or adapts)
+    if controller.needs_acceleration(k):
+        qdd = torch.from_numpy(np.array([acceleration(x, tau, t)], dtype=npdtype))
+    controller.update(k, torch.from_numpy(np.array([y], dtype=npdtype)),
+                      torch.from_numpy(np.array([tau], dtype=npdtype)), qdd)
+
+
+def _trial_window(xs: list, k1: int, per: int, mn: int, dtype) -> Tensor:
+    """The (per, 1, mn) states of the trial ending at step k1, from the float loop's flat list."""
+    return torch.tensor(xs[(k1 - per) * mn:], dtype=dtype).view(per, 1, mn)
+
+
+def _store(n: int, *pairs) -> None:
+    """The float loop's flat lists into the record: for each (flat, out) the first n steps of ``out``
+    (T, 1, width) from ``flat`` (n * width values)."""
+    if n:
+        for flat, out in pairs:
+            out[:n, 0] = torch.tensor(flat, dtype=out.dtype).view(n, -1)
+
+
 def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats, record_block, callback,
                callback_every, hook=None):
     """The loop of :func:`_run` for one plant in Python floats (see ``simulate(float_path=...)``): fills
@@ -427,10 +462,7 @@ def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
     k_end, diverged, stopped = T, None, None
     per = hook.per if hook is not None else 0
     mn = states.shape[-1]
-    act, needs_update = controller.act_float, controller.needs_update
-    step, acceleration = plant.float_functions()
-    getter = getattr(controller, "float_update", None)  # (update_float paired with update, or None)
-    update_float = getter() if getter is not None and npdtype == np.float64 else None
+    step, acceleration, act, needs_update, update_float = _float_loop_functions(plant, controller, npdtype)
     isfinite = math.isfinite
     for k in range(T):
         t = k * dt
@@ -439,12 +471,7 @@ def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
             if update_float is not None:
                 update_float(k, x, tau, t, acceleration)
             else:
-                qdd = None  # (tensors only where the controller learns or adapts)
-                # (tensors through NumPy: the same float64 values, a third of torch.tensor's cost on a list)
-                if controller.needs_acceleration(k):
-                    qdd = torch.from_numpy(np.array([acceleration(x, tau, t)], dtype=npdtype))
-                controller.update(k, torch.from_numpy(np.array([x], dtype=npdtype)),
-                                  torch.from_numpy(np.array([tau], dtype=npdtype)), qdd)
+                _update_through_tensors(controller, k, x, tau, t, x, acceleration, npdtype)
         xs.extend(x)  # flat lists: one object for the garbage collector to scan, not one per step
         us.extend(tau)
         try:
@@ -463,14 +490,10 @@ def _run_float(plant, controller, T, dt, L, state, states, torques, wants_stats,
         if callback is not None and (k + 1) % callback_every == 0:
             callback(k + 1, T)
         if hook is not None and (k + 1) % per == 0:
-            window = torch.tensor(xs[(k + 1 - per) * mn:], dtype=dtype).view(per, 1, mn)
-            if hook(k + 1, window) and k + 1 < T:
+            if hook(k + 1, _trial_window(xs, k + 1, per, mn, dtype)) and k + 1 < T:
                 stopped = k_end = k + 1
                 break
-    n = len(xs) // states.shape[-1]
-    if n:
-        states[:n, 0] = torch.tensor(xs, dtype=dtype).view(n, -1)
-        torques[:n, 0] = torch.tensor(us, dtype=dtype).view(n, -1)
+    _store(len(xs) // mn, (xs, states), (us, torques))
     return k_end, diverged, stopped
 
 
@@ -489,10 +512,8 @@ def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, w
     if measurement is not None:
         measurement.start(T)
     if use_float:
-        step, acceleration = plant.float_functions()
-        act, needs_update = controller.act_float, controller.needs_update
-        getter = getattr(controller, "float_update", None)
-        update_float = getter() if getter is not None and npdtype == np.float64 else None
+        step, acceleration, act, needs_update, update_float = _float_loop_functions(plant, controller,
+                                                                                    npdtype)
     else:
         update_float = None
 
@@ -546,11 +567,7 @@ def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, w
             if update_float is not None:
                 update_float(k, y, tau, t, true_acceleration)
             else:
-                qdd = None
-                if controller.needs_acceleration(k):
-                    qdd = torch.from_numpy(np.array([acceleration(x, tau, t)], dtype=npdtype))
-                controller.update(k, torch.from_numpy(np.array([y], dtype=npdtype)),
-                                  torch.from_numpy(np.array([tau], dtype=npdtype)), qdd)
+                _update_through_tensors(controller, k, y, tau, t, x, acceleration, npdtype)
         elif not use_float:
             qdd = None
             if controller.needs_acceleration(k):
@@ -587,13 +604,8 @@ def _run_sensed(plant, controller, T, dt, L, state, states, torques, measured, w
         if callback is not None and (k + 1) % callback_every == 0:
             callback(k + 1, T)
         if hook is not None and (k + 1) % per == 0:
-            window = torch.tensor(xs[(k + 1 - per) * mn:], dtype=dtype).view(per, 1, mn)
-            if hook(k + 1, window) and k + 1 < T:
+            if hook(k + 1, _trial_window(xs, k + 1, per, mn, dtype)) and k + 1 < T:
                 stopped = k_end = k + 1
                 break
-    n = len(xs) // mn
-    if n:
-        states[:n, 0] = torch.tensor(xs, dtype=dtype).view(n, -1)
-        measured[:n, 0] = torch.tensor(ms, dtype=dtype).view(n, -1)
-        torques[:n, 0] = torch.tensor(us, dtype=dtype).view(n, -1)
+    _store(len(xs) // mn, (xs, states), (ms, measured), (us, torques))
     return k_end, diverged, stopped
