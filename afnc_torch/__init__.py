@@ -4,10 +4,10 @@ The public API. Everything else in the package is an implementation detail.
 """
 
 from ._version import __version__
-from .adaptive.law import AdaptiveLaw, adaptive_law_step, projected_step, projected_step_factored
+from .adaptive import AdaptiveLaw, adaptive_law_step, projected_step, projected_step_factored
 from .adaptive.lyapunov import lyap
 from .checkpoints import CheckpointError, export_model, load_checkpoint, load_model, resume, save_checkpoint
-from .control.afnc import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
+from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
 from .learning.learner import GFNNConfig, GFNNLearner, RuleChurnWarning, StepRecord
 from .network.gfnn import GFNN, RuleTable
 from .offline.refinement import RefineConfig, RefineResult, refine

@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-from .adaptive.law import CASE_NAMES  # noqa: E402
+from .adaptive import CASE_NAMES  # noqa: E402
 
 __all__ = [
     "progress",

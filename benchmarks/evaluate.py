@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     import torch
 
     from afnc_torch.checkpoints import load_model
-    from afnc_torch.control.afnc import AFNC, pd_gain_matrix
+    from afnc_torch.control import AFNC, pd_gain_matrix
     from afnc_torch.sim.evaluate import (
         PopulationConfig,
         evaluate_population,

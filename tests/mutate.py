@@ -44,7 +44,7 @@ class Mutant:
 
 #: issue 24, section 1: the 14 survivors of the second round, each with the tests that now kill it
 MUTANTS = [
-    Mutant("start-keeps-trip", "afnc_torch/control/afnc.py",
+    Mutant("start-keeps-trip", "afnc_torch/control/network.py",
            "        if self.guard is not None:\n            self.guard.reset()",
            "        if self.guard is not None:\n            pass",
            ("tests/test_guard.py::test_start_of_a_new_run_resets_a_tripped_supervisor",),
@@ -54,7 +54,7 @@ MUTANTS = [
            "                w = lrn.window_weights()\n",
            ("tests/test_control.py::test_model_gate_follows_its_definition_at_every_sample",),
            "the model gate's window weights not normalised after an edit"),
-    Mutant("adopted-ring-pos", "afnc_torch/control/afnc.py",
+    Mutant("adopted-ring-pos", "afnc_torch/control/float_plan.py",
            'out["count"], out["pos"] = n, n % window',
            'out["count"], out["pos"] = n, n',
            ("tests/test_control.py::test_an_adopted_full_window_takes_the_next_sample_in_place_of_the_oldest",),
@@ -121,7 +121,7 @@ MUTANTS = [
 #: issue 24, section 1: bugs the weak tests (named for more than they checked) let through before they were
 #: made to check what their names say (run with --extra)
 EXTRA = [
-    Mutant("numpy-saturation-no-lower-clamp", "afnc_torch/control/afnc.py",
+    Mutant("numpy-saturation-no-lower-clamp", "afnc_torch/control/network.py",
            "np.minimum(a, lims[2], out=a)\n                    np.maximum(a, lims[3], out=a)",
            "np.minimum(a, lims[2], out=a)",
            ("tests/test_guard.py::test_saturation_and_trip_per_step",),

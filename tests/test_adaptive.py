@@ -11,17 +11,17 @@ import torch
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from afnc_torch.adaptive.law import (
+from afnc_torch.adaptive.kernels import (
     BOUNDARY_INWARD,
     BOUNDARY_PROJECTED,
     CLIPPED,
     INTERIOR,
-    AdaptiveLaw,
     adaptive_law_rate,
     adaptive_law_step,
     projected_step,
     projected_step_factored,
 )
+from afnc_torch.adaptive.law import AdaptiveLaw
 from afnc_torch.adaptive.lyapunov import companion_matrix, input_matrix, lyap
 from afnc_torch.network.gfnn import GFNN
 
@@ -472,7 +472,7 @@ def test_factored_step_holds_the_bound_exactly(n, s, L, seed, scale, dt, on_boun
 def test_numpy_kernel_equals_torch_kernel_and_holds_the_bound(n, s, seed, scale, dt, on_boundary, zero_bound,
                                                               f32):
     """AdaptiveLaw.step on CPU runs eq. (17) in NumPy: the same cases and weights as projected_step."""
-    from afnc_torch.adaptive.law import _projected_step_numpy
+    from afnc_torch.adaptive.kernels import _projected_step_numpy
 
     dtype = torch.float32 if f32 else torch.float64
     g = torch.Generator().manual_seed(seed)
@@ -501,7 +501,7 @@ def test_numpy_kernel_equals_torch_kernel_and_holds_the_bound(n, s, seed, scale,
 
 def test_law_takes_the_torch_kernel_off_numpy(monkeypatch):
     """Tensors NumPy cannot take (here: requires_grad rates) go through projected_step, same result."""
-    import afnc_torch.adaptive.law as adaptive
+    import afnc_torch.adaptive.kernels as adaptive
 
     nets = [_net(seed=4), _net(seed=4)]
     laws = [AdaptiveLaw(net, kappa=5.0, PB=_PB()) for net in nets]

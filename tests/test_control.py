@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from afnc_torch.control.afnc import (
+from afnc_torch.control import (
     AFNC,
     AFNCConfig,
     InverseDynamicsController,

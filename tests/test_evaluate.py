@@ -7,7 +7,7 @@ import torch
 
 from afnc_torch.checkpoints import export_model
 from afnc_torch.cli import main
-from afnc_torch.control.afnc import AFNC, AFNCConfig, pd_gain_matrix
+from afnc_torch.control import AFNC, AFNCConfig, pd_gain_matrix
 from afnc_torch.network.gfnn import GFNN
 from afnc_torch.sim.evaluate import (
     EvaluationResult,

@@ -13,7 +13,7 @@ import math
 import pytest
 import torch
 
-from afnc_torch.control.afnc import AFNC, AFNCConfig, Supervisor
+from afnc_torch.control import AFNC, AFNCConfig, Supervisor
 from afnc_torch.sim.experiment import (
     ReproduceConfig,
     apply_override,
@@ -227,7 +227,7 @@ def _saturation_and_trip_per_step(path, prior, grad):
 
 
 def test_afnc_without_references_has_neither_mechanism():
-    from afnc_torch.control.afnc import pd_gain_matrix
+    from afnc_torch.control import pd_gain_matrix
 
     K = pd_gain_matrix([25.0, 25.0], [7.0, 7.0])
     ctrl = AFNC(K, None, AFNCConfig(), input_range=input_range_of(ReproduceConfig()))

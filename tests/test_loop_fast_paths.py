@@ -13,7 +13,8 @@ import torch
 
 from afnc_torch import GFNN, GFNNConfig, GFNNLearner
 from afnc_torch.adaptive.law import AdaptiveLaw
-from afnc_torch.control.afnc import Supervisor, _desired_regressor
+from afnc_torch.control import Supervisor
+from afnc_torch.control.network import _desired_regressor
 from afnc_torch.linalg import err_cholesky, err_cholesky_of
 from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
 from afnc_torch.sim.simulate import simulate
@@ -304,18 +305,18 @@ def test_float_inverse_dynamics_equals_the_tensor_method_bit_for_bit():
 
 def test_float_nominal_takes_only_an_arms_own_inverse_dynamics():
     from afnc_torch import TwoLinkArm
-    from afnc_torch.control.afnc import _float_nominal
+    from afnc_torch.control.float_plan import float_nominal
 
     class Other(TwoLinkArm):
         def inverse_dynamics(self, q, qd, qdd, tau_d=None):  # a changed model: its float form is unknown
             return 2.0 * super().inverse_dynamics(q, qd, qdd, tau_d)
 
     arm = TwoLinkArm()
-    assert _float_nominal(arm.inverse_dynamics) is not None
-    assert _float_nominal(Other().inverse_dynamics) is None
-    assert _float_nominal(lambda q, qd, qdd: arm.inverse_dynamics(q, qd, qdd)) is None
-    assert _float_nominal(None) is None
-    assert _float_nominal(TwoLinkArm(me=torch.tensor([2.1, 2.2], dtype=F64)).inverse_dynamics) is None
+    assert float_nominal(arm.inverse_dynamics) is not None
+    assert float_nominal(Other().inverse_dynamics) is None
+    assert float_nominal(lambda q, qd, qdd: arm.inverse_dynamics(q, qd, qdd)) is None
+    assert float_nominal(None) is None
+    assert float_nominal(TwoLinkArm(me=torch.tensor([2.1, 2.2], dtype=F64)).inverse_dynamics) is None
 
 
 def test_nominal_row_equals_nominal_at():
@@ -462,7 +463,7 @@ def test_law_reset_norm_of_the_view_equals_the_flattened_norm():
 def test_desired_regressor_rows_do_not_depend_on_the_chunk():
     """Each row of the desired path's regressor is computed on its own: the controller's chunk (1000 rows
     at once, 12 rules: the default loop's largest) equals 50-row chunks and single rows, bit for bit."""
-    from afnc_torch.control.afnc import AdaptiveNetworkController
+    from afnc_torch.control import AdaptiveNetworkController
 
     n = AdaptiveNetworkController.regressor_chunk
     assert n == 1000
@@ -497,7 +498,7 @@ def test_copy_from_copies_the_weight_into_its_storage_when_the_shape_is_kept():
 def test_controller_weight_views_follow_the_policy_weight():
     """The cached views behind ``weight_norms`` and the block's W: the reference expressions after a copy
     into the same storage, after a rule edit (a new tensor) and after a weight replaced through ``.data``."""
-    from afnc_torch.adaptive.law import fast_einsum
+    from afnc_torch.adaptive.kernels import fast_einsum
 
     ctrl = _warm_afnc(0.3)
     net = ctrl.policy
@@ -580,7 +581,7 @@ def test_update_float_equals_update_with_tensors(override):
     cfg = apply_override(cfg, "afnc.acceleration=plant")
     if override:
         cfg = apply_override(cfg, override)
-    from afnc_torch.control.afnc import Controller
+    from afnc_torch.control import Controller
 
     runs, kinds = [], []
     for fast in (True, False):
@@ -610,7 +611,7 @@ def test_update_float_equals_update_with_tensors(override):
 
 
 def test_float_update_pairs_with_update():
-    from afnc_torch.control.afnc import AFNC, Controller, RBFController
+    from afnc_torch.control import AFNC, Controller, RBFController
 
     class Own(AFNC):
         def update(self, k, state, tau, qdd):  # update alone overridden: its update_float is not this class's
@@ -765,7 +766,7 @@ def test_block_products_by_einsum_equal_torchs_products():
     and ``_adapt_block`` on the float path) equal torch's ``phi @ W`` and ``phi.t() @ R`` bit for bit, for
     the block shapes of 1-15 rules over 12 decades, or defer to them where an entry is zero (the sign of a
     zero sum differs); and the controller's block after a warm run holds exactly the tensor expressions."""
-    from afnc_torch.control.afnc import _block_product
+    from afnc_torch.control.network import _block_product
 
     rng = np.random.default_rng(70)
     zeros = 0
@@ -823,7 +824,7 @@ def test_weight_norms_from_the_reset_equal_the_norms_of_the_weight():
     """The record's ||w_i|| read from the law's last reset (while the weight keeps its bytes) equals the
     norms computed from the weight, after a sync, after the law's block step, after an edit of the weight
     through NumPy (no version bump) and after an edit of the bound in place (which it must not follow)."""
-    from afnc_torch.adaptive.law import fast_einsum
+    from afnc_torch.adaptive.kernels import fast_einsum
 
     ctrl = _warm_afnc(0.3)
 

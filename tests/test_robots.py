@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from afnc_torch.control.afnc import AFNC, InverseDynamicsController, PDController
+from afnc_torch.control import AFNC, InverseDynamicsController, PDController
 from afnc_torch.plants import SerialArm, TwoLinkArm
 from afnc_torch.sim.experiment import (
     ReproduceConfig,

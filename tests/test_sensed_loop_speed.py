@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import torch
 
-from afnc_torch.control.afnc import _smoothing_kernels
+from afnc_torch.control.float_plan import smoothing_kernels
 from afnc_torch.sensing import sensing_preset
 from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build, run_models
 from afnc_torch.sim.simulate import simulate
@@ -26,7 +26,7 @@ def test_filtered_samples_are_the_kernel_on_the_recorded_residuals():
     sensing against the definition, from the record alone: at block end k the input is z_bar_d(c),
     c = k - N, and the target tau_nom(z_bar_d(c)) + sum_i w_i r_(k-2N+i), r_i = tau_i - tau_nom(y_i, a_i)
     with y the measured state, tau the applied torque, a_i = (y'_(i+1) - y'_i) / dt, tau_nom the nominal
-    model's tensor inverse dynamics (torch's cos: to 1e-9) and w of :func:`_smoothing_kernels`; one sample
+    model's tensor inverse dynamics (torch's cos: to 1e-9) and w of :func:`smoothing_kernels`; one sample
     at every learner step from the first with 2N residuals on (k = 49, 59, ..., 599), and the law at every
     block end (k = 9, 19, ..., 599 and the last step, 604, of a partial block)."""
     cfg = _cfg(0.605)
@@ -45,7 +45,7 @@ def test_filtered_samples_are_the_kernel_on_the_recorded_residuals():
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, measurement=meas, actuator=act,
                    plant_events=events)
     N, dt = ctrl.config.filter_steps, cfg.dt
-    _, w = _smoothing_kernels(N, dt, ctrl.config.filter_degree)
+    _, w = smoothing_kernels(N, dt, ctrl.config.filter_degree)
     y, tau = rec.measured[:, 0], rec.torque[:, 0]  # (T, 4), (T, 2)
     a = (y[1:, 2:] - y[:-1, 2:]) / dt  # a_i, i = 0..T-2
     r = tau[:-1] - ctrl.nominal(y[:-1, :2], y[:-1, 2:], a)  # r_i

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from afnc_torch.control.afnc import AFNC, _smoothing_kernels
+from afnc_torch.control import AFNC
+from afnc_torch.control.float_plan import smoothing_kernels
 from afnc_torch.sensing import (
     ActuationConfig,
     Actuator,
@@ -260,7 +261,7 @@ def test_smoothing_kernels_are_a_derivative_and_the_same_filter_on_both_sides(de
     """d: exact on polynomials up to its degree (the slope at the centre); w: sums to 1, and W applied to
     the step differences (v_(i+1) - v_i) / dt is d applied to v, for any v (one filter on both sides)."""
     n = 7
-    d, w = (np.array(a) for a in _smoothing_kernels(n, DT, degree))
+    d, w = (np.array(a) for a in smoothing_kernels(n, DT, degree))
     j = np.arange(-n, n + 1) * DT
     for p in range(degree + 1):
         assert abs(d @ j ** p - (p * 0.0 ** (p - 1) if p else 0.0)) < 1e-6 * max(1, p)
@@ -387,7 +388,7 @@ def test_filtered_residual_written_out_equals_the_nominal_models(monkeypatch):
     runs = []
     for written in (True, False):
         if not written:
-            monkeypatch.setattr(control, "_two_link_coefficients", lambda nominal: None)
+            monkeypatch.setattr(control, "two_link_coefficients", lambda nominal: None)
         cfg = _short(duration=0.4)
         plant, traj, ctrl = build(cfg)
         got = []

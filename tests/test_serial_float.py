@@ -178,7 +178,7 @@ def test_with_pinocchio_auto_is_pinocchio():
 def test_simulate_on_the_generated_float_path_equals_the_tensor_path(monkeypatch):
     # the closed loop of simulate, Pinocchio absent: float path (generated code) against tensors
     from afnc_torch import SumOfSines, simulate
-    from afnc_torch.control.afnc import InverseDynamicsController
+    from afnc_torch.control import InverseDynamicsController
 
     monkeypatch.setitem(sys.modules, "pinocchio", None)
     arm = SerialArm.from_name("ur5", payload={"mass": 0.5}, friction={"viscous": [0.2] * 6})

@@ -132,7 +132,7 @@ def test_float_path_equals_tensor_step():
 def test_simulate_drop_in_float_path_equals_tensor_path():
     # SerialArm in simulate's loop: the float path (pin.aba) and the tensor path give the same run
     from afnc_torch import SumOfSines, simulate
-    from afnc_torch.control.afnc import InverseDynamicsController
+    from afnc_torch.control import InverseDynamicsController
 
     arm = SerialArm.from_name("ur5")
     m = arm.dof

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from afnc_torch.control.afnc import AFNC, AFNCConfig, InverseDynamicsController, PDController, pd_gain_matrix
+from afnc_torch.control import AFNC, AFNCConfig, InverseDynamicsController, PDController, pd_gain_matrix
 from afnc_torch.network.gfnn import GFNN
 from afnc_torch.plants import TwoLinkArm
 from afnc_torch.sim.experiment import DEFAULT_GFNN, ReproduceConfig, build, input_range_of

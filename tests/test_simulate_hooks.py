@@ -5,7 +5,7 @@ are reported after the loop; without a hook the run is unchanged."""
 import pytest
 import torch
 
-from afnc_torch.control.afnc import PDController, pd_gain_matrix
+from afnc_torch.control import PDController, pd_gain_matrix
 from afnc_torch.plants import TwoLinkArm
 from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
 from afnc_torch.sim.simulate import StopSimulation, simulate

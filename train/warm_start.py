@@ -53,7 +53,7 @@ def transient(model, base) -> dict:
     """Trial-1 and trial-2 RMSE (q1, q2) of the feed-forward forms of the start-up transient check."""
     import torch
 
-    from afnc_torch.control.afnc import Controller
+    from afnc_torch.control import Controller
     from afnc_torch.sim.experiment import apply_override, build
     from afnc_torch.sim.simulate import simulate
 

@@ -160,7 +160,7 @@ def summarize(rec, ctrl, wall: float) -> dict:
         "wall_time_s": wall,
     }
     if "law_cases" in rec.info:
-        from ..adaptive.law import CASE_NAMES
+        from ..adaptive import CASE_NAMES
 
         lc = rec.info["law_cases"]
         out["law_cases"] = {name: lc[i].tolist() for i, name in enumerate(CASE_NAMES)}

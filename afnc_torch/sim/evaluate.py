@@ -28,8 +28,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..adaptive.law import projected_step_factored
-from ..control.afnc import AdaptiveNetworkController, AFNCConfig, pd_gain_matrix
+from ..adaptive import projected_step_factored
+from ..control import AdaptiveNetworkController, AFNCConfig, pd_gain_matrix
 from ..network.gfnn import GFNN
 from .simulate import desired_signals
 

@@ -24,7 +24,7 @@ import torch
 
 from .. import jsonio
 from ..adaptive.lyapunov import lyap
-from ..control.afnc import (
+from ..control import (
     AFNC,
     AFNCConfig,
     InverseDynamicsController,

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..control.afnc import Controller, defined_in
+from ..control import Controller, defined_in
 
 __all__ = ["SimulationRecord", "simulate", "trial_metrics", "desired_signals", "StopSimulation"]
 
