@@ -568,3 +568,23 @@ def test_model_gate_follows_its_definition_at_every_sample():
     ctrl._gate_open = True
     ctrl._block(500)
     assert not bool((ctrl._ff == 0).any())
+
+
+def test_recommended_config_is_the_reproduce_config_and_its_docstring_lists_the_fields_that_differ():
+    """``AFNCConfig.recommended()`` is ``ReproduceConfig().afnc`` (a fresh ``gfnn`` dict each call), and the
+    fields its docstring lists (``* ``name`` = ...``) are exactly those that differ from ``AFNCConfig()``."""
+    import dataclasses
+    import re
+
+    from afnc_torch.control import DEFAULT_GFNN as CONTROL_GFNN
+
+    rec = AFNCConfig.recommended()
+    assert rec == ReproduceConfig().afnc
+    assert CONTROL_GFNN is DEFAULT_GFNN and rec.gfnn == DEFAULT_GFNN and rec.gfnn is not DEFAULT_GFNN
+    assert AFNCConfig.recommended().gfnn is not rec.gfnn
+    plain = AFNCConfig()
+    differ = {f.name for f in dataclasses.fields(AFNCConfig)
+              if getattr(rec, f.name) != getattr(plain, f.name)}
+    listed = set(re.findall(r"^\s*\* ``(\w+)`` = ", AFNCConfig.recommended.__doc__, flags=re.M))
+    assert listed == differ
+    assert {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn"} == differ

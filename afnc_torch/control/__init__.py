@@ -7,7 +7,7 @@ beside its tensor reference), :mod:`.float_plan` (what the AFNC prepares once fo
 :mod:`.afnc` (``AFNCConfig``, its recommended preset, ``AFNC``).
 """
 
-from .afnc import AFNC, W0_POLICIES, AFNCConfig
+from .afnc import AFNC, DEFAULT_GFNN, W0_POLICIES, AFNCConfig
 from .base import PD_READINGS, Controller, InverseDynamicsController, PDController, defined_in, pd_gain_matrix
 from .network import AdaptiveNetworkController, RBFController
 from .supervisor import Supervisor
@@ -17,6 +17,7 @@ __all__ = [
     "AFNCConfig",
     "AdaptiveNetworkController",
     "Controller",
+    "DEFAULT_GFNN",
     "InverseDynamicsController",
     "PDController",
     "PD_READINGS",

@@ -28,12 +28,45 @@ from .float_plan import adopt_learner_state, float_nominal, smoothing_kernels, t
 from .network import AdaptiveNetworkController
 from .supervisor import EARLY_FACTOR, Supervisor
 
-__all__ = ["AFNC", "AFNCConfig", "W0_POLICIES"]
+__all__ = ["AFNC", "AFNCConfig", "DEFAULT_GFNN", "W0_POLICIES"]
 
 W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
 ACCELERATIONS = ("plant", "finite_difference", "filtered")
 PRIORS = (None, "nominal")
 SAMPLE_POINTS = ("actual", "desired")
+
+
+#: the G-FNN learner settings chosen for the closed loop (documented in docs/reproduce.md): the ``gfnn`` of
+#: :meth:`AFNCConfig.recommended` (``afnc_torch.sim.experiment.DEFAULT_GFNN`` is this dict)
+DEFAULT_GFNN: dict[str, Any] = {
+    "e_max": 110.0,
+    "e_min": 1.6,
+    "eps_min": 0.5,
+    "eps_max": 0.6,
+    "k_overlap": 2.0,
+    "k_mf": 0.3,
+    "k_err": 0.0015,
+    "schedule": "exponential",
+    "beta": 0.95,
+    "gamma": 0.99,
+    "k_w": 0.95,
+    "consequents": "recursive",
+    # RLS forgetting (issue 11): a sample placed on the desired path (afnc.sample_at) is shifted by the
+    # nominal model, whose error grows with the tracking error at the time; forgetting 0.95 per sample
+    # (a memory of about 0.2 s) discards the samples taken while the arm tracked worse (docs/reproduce.md)
+    "forgetting": 0.95,
+    "window": 350,
+    "scale_inputs": True,
+    "rls_p0": 1e4,
+    "rls_refit": True,
+    "max_rules": 12,
+    "prune_underdetermined": True,
+    "first_rule_regressor": "standard",
+    # the ERR from the Cholesky factor of the window's Gram matrix (Householder QR where that is
+    # ill-conditioned) instead of the reference's column-by-column Gram-Schmidt: the same pruning and
+    # width decisions on this task (identical per-trial RMSE) at a fraction of the cost per structure edit
+    "err_method": "cholesky",
+}
 
 
 @dataclasses.dataclass
@@ -120,6 +153,36 @@ class AFNCConfig:
 
     def __post_init__(self) -> None:
         self.validate()
+
+    @classmethod
+    def recommended(cls) -> AFNCConfig:
+        """The recommended configuration: the one ``afnc reproduce`` (``ReproduceConfig().afnc``) and the task
+        studies use, measured on the paper's task and on the family of tasks (docs/reproduce.md). The
+        class's own defaults, ``AFNCConfig()``, stay the paper's plain reading.
+
+        Differs from ``AFNCConfig()`` in these fields (every other field is the default):
+
+        * ``kappa`` = 14 (default 100): the adaptation gain tuned for the paper's payload and disturbance
+          (docs/reproduce.md, the kappa grid); with W(0) re-taken at every sample the law acts only
+          within the 10 ms between samples.
+        * ``w0_policy`` = "every_sample" (default "on_structure_change"): the controller's W is the
+          learner's latest estimate; with W(0) re-taken only at structure edits the law drifts W away
+          from the learner's fit, and on other tasks of the family that drift diverges.
+        * ``sample_at`` = "desired" (default "actual"): each learner sample placed on the desired path at
+          the time it was taken, its target shifted by the URDF's nominal arm, so the disturbance (a
+          function of time) lands where it acted (issue 11).
+        * ``model_gate`` = True (default False): the learned term used only while it explains the recent
+          samples better than none, else PD alone, the supervisor's reference (issue 11).
+        * ``acceleration`` = "filtered" (default "plant"): no z^(n) read from the plant (no real arm gives
+          it): a delayed, smoothed central difference of the measured velocity (issue 20,
+          docs/sensing.md).
+        * ``gfnn`` = :data:`DEFAULT_GFNN` (default {}: the GFNNConfig defaults): the learner's thresholds,
+          forgetting 0.95, window, RLS and pruning settings chosen for the closed loop.
+
+        Returns a new config (its ``gfnn`` a copy of :data:`DEFAULT_GFNN`) each call.
+        """
+        return cls(kappa=14.0, margin=1.0, w0_policy="every_sample", sample_at="desired", model_gate=True,
+                   acceleration="filtered", gfnn=dict(DEFAULT_GFNN))
 
     def validate(self) -> None:
         if self.pd not in PD_READINGS:

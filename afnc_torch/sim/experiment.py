@@ -26,6 +26,7 @@ from .. import jsonio
 from ..adaptive.lyapunov import lyap
 from ..control import (
     AFNC,
+    DEFAULT_GFNN,
     AFNCConfig,
     InverseDynamicsController,
     PDController,
@@ -52,38 +53,6 @@ __all__ = [
     "run",
     "run_models",
 ]
-
-#: the G-FNN learner settings chosen for the closed loop (documented in docs/reproduce.md)
-DEFAULT_GFNN: dict[str, Any] = {
-    "e_max": 110.0,
-    "e_min": 1.6,
-    "eps_min": 0.5,
-    "eps_max": 0.6,
-    "k_overlap": 2.0,
-    "k_mf": 0.3,
-    "k_err": 0.0015,
-    "schedule": "exponential",
-    "beta": 0.95,
-    "gamma": 0.99,
-    "k_w": 0.95,
-    "consequents": "recursive",
-    # RLS forgetting (issue 11): a sample placed on the desired path (afnc.sample_at) is shifted by the
-    # nominal model, whose error grows with the tracking error at the time; forgetting 0.95 per sample
-    # (a memory of about 0.2 s) discards the samples taken while the arm tracked worse (docs/reproduce.md)
-    "forgetting": 0.95,
-    "window": 350,
-    "scale_inputs": True,
-    "rls_p0": 1e4,
-    "rls_refit": True,
-    "max_rules": 12,
-    "prune_underdetermined": True,
-    "first_rule_regressor": "standard",
-    # the ERR from the Cholesky factor of the window's Gram matrix (Householder QR where that is
-    # ill-conditioned) instead of the reference's column-by-column Gram-Schmidt: the same pruning and
-    # width decisions on this task (identical per-trial RMSE) at a fraction of the cost per structure edit
-    "err_method": "cholesky",
-}
-
 
 #: what ``afnc reproduce --init MODEL`` adds to the config before the user's ``--set`` (which overrides
 #: it): a trained model is the whole inverse map (offline.py fits u, not a residual). The learner then
@@ -241,11 +210,7 @@ class ReproduceConfig:
     trajectory: TrajectoryConfig = dataclasses.field(default_factory=TrajectoryConfig)
     disturbance: DisturbanceConfig = dataclasses.field(default_factory=DisturbanceConfig)
     gains: GainsConfig = dataclasses.field(default_factory=GainsConfig)
-    afnc: AFNCConfig = dataclasses.field(
-        default_factory=lambda: AFNCConfig(kappa=14.0, margin=1.0, w0_policy="every_sample",
-                                           sample_at="desired", model_gate=True, acceleration="filtered",
-                                           gfnn=dict(DEFAULT_GFNN))
-    )
+    afnc: AFNCConfig = dataclasses.field(default_factory=AFNCConfig.recommended)
     rbf: RBFConfig = dataclasses.field(default_factory=RBFConfig)
     sensing: SensingConfig = dataclasses.field(default_factory=SensingConfig)
     actuation: ActuationConfig = dataclasses.field(default_factory=ActuationConfig)
