@@ -366,7 +366,16 @@ class AdaptiveNetworkController(Controller):
     def _act_float_22(self, k: int, k0: int, state: list[float], plan: tuple) -> list[float]:
         """:meth:`act_float` for m = n = 2 (the two-link arm), the same float arithmetic written out: every
         dot product of four terms summed from 0.0 left to right, as ``sum(map(mul, row, e))`` sums them
-        (CPython before 3.12; from 3.12 ``sum`` compensates its rounding, this does not)."""
+        (CPython before 3.12; from 3.12 ``sum`` compensates its rounding, this does not).
+
+        Its reference is the general float step below the plan check in :meth:`act_float` (itself the float
+        form of :meth:`act`); tests/test_loop_fast_paths.py
+        ``test_act_float_for_two_joints_equals_the_general_float_step`` compares the two, and both with
+        sums written out. Kept as a hand copy for its speed (issue 23, measured with
+        ``benchmarks/closed_loop_ab.py --baseline`` against main before the layout work, one set of 10
+        pairs on the shared 2-core machine): the general step alone (this copy removed) is bit-identical
+        (``closed_loop_identity.py`` exit 0) but runs the default loop at a median per-pair ratio of 0.92
+        (min 54.1 against 47.2 us per step), beyond the 5 % allowed; with this copy the ratio is 1.04."""
         guard, xd_rows, (a0, a1, a2, a3, b0, b1, b2, b3, g0, g1, g2, g3, h0, h1, h2, h3), P = plan
         d0, d1, d2, d3 = xd_rows[k]
         s0, s1, s2, s3 = state
