@@ -134,7 +134,8 @@ def adaptive_law_rate(phi: Tensor, error: Tensor, PB: Tensor, kappa: float | Ten
 
 
 def projected_step(W: Tensor, bound: Tensor, G: Tensor, dt: float | Tensor) -> LawStep:
-    """One discrete step of the projection algorithm (eq. 17) for a given unprojected rate G.
+    """One discrete step of the projection algorithm (eq. 17) for a given unprojected rate G: the reference
+    of eq. (17), the one every other kernel here is tested against.
 
     Args:
         W: current weights (..., N, s); each column w_i is projected separately.
@@ -175,7 +176,10 @@ def _projected_step_numpy(W: np.ndarray, bound: np.ndarray | list, G: np.ndarray
     same formulas and cases; the column sums may round differently by an ulp). Used by
     :meth:`AdaptiveLaw.step` for CPU tensors: a NumPy operation on a few hundred values costs ~1 us
     against ~4 us for a torch operation, and the law runs once per control block.
-    Returns (new W, cases as a list of s ints)."""
+    Returns (new W, cases as a list of s ints).
+
+    Reference: :func:`projected_step`; tested against it in tests/test_adaptive.py
+    ``test_numpy_kernel_equals_torch_kernel_and_holds_the_bound``."""
     finfo = _FINFO[W.dtype.type]
     eps, tiny = finfo
     n = W.shape[0]
@@ -207,7 +211,11 @@ def _projected_step_numpy_(W: np.ndarray, bound: list[float], G: np.ndarray, dt:
     """:func:`_projected_step_numpy` in place: the new W written into W (N, s) itself, ``buf`` (N, s,
     C-contiguous like W) as scratch; the same operations on the same values in the same order (the
     column sums by the same einsum on the same layout), so the same bits. For the law's block step.
-    Returns the cases (s ints)."""
+    Returns the cases (s ints).
+
+    Reference: :func:`_projected_step_numpy` (and through it :func:`projected_step`); tested bit for bit
+    in tests/test_loop_fast_paths.py ``test_law_block_step_equals_the_general_step`` and
+    ``test_law_block_step_reads_the_radii_as_edited``."""
     eps, tiny = _FINFO[W.dtype.type]
     n = W.shape[0]
     gam = (n + 8) * eps  # (_ball_gamma)
@@ -309,6 +317,9 @@ def projected_step_factored(
             call compiles (seconds).
     Returns:
         :class:`FactoredLawStep` (weight, case, norm2).
+
+    Reference: :func:`projected_step` with G = Phi^T R; tested against it in tests/test_adaptive.py
+    ``test_factored_step_equals_generic`` (and ``test_factored_step_holds_the_bound_exactly``).
     """
     if W.ndim < 2 or phi.ndim < 2 or R.ndim < 2:
         raise ValueError("W, phi and R must have at least two dimensions: (..., N, s), (..., L, N), "
@@ -356,6 +367,8 @@ def _factored_columns(ff: Tensor, R: Tensor, gram: Tensor, wn2: Tensor, bound: T
     the row count N of W (for the rounding bounds of :func:`_ball_guard`).
 
     Returns (alpha (..., s), R * scale dt (..., L, s), case (..., s), ||w_new||^2 (..., s) from the factors).
+    (Reference: the per-column part of :func:`projected_step`, through :func:`projected_step_factored`'s
+    tests.)
     """
     finfo = torch.finfo(wn2.dtype)
     tiny = finfo.tiny
@@ -382,7 +395,9 @@ _COMPILED: dict = {}
 
 
 def _compiled_factored_columns():
-    """``torch.compile`` of :func:`_factored_columns` (one fused loop over the columns), once per process."""
+    """``torch.compile`` of :func:`_factored_columns` (one fused loop over the columns), once per process.
+    Reference: the eager :func:`_factored_columns`; tested in tests/test_adaptive.py
+    ``test_factored_step_compiled_matches_eager``."""
     if "columns" not in _COMPILED:
         _COMPILED["columns"] = torch.compile(_factored_columns, dynamic=False)
     return _COMPILED["columns"]

@@ -19,8 +19,8 @@ Every form of eq. (11) is here, beside its reference:
   ``test_feedforward_saturation_in_numpy_equals_torch``; :func:`_desired_regressor`:
   ``test_desired_regressor_equals_the_network_regressor``);
 * :meth:`AdaptiveNetworkController.act_float`: the per-step part in Python floats for any m, n
-  (tests/test_simulate.py ``test_float_path_act_equals_the_tensor_act``-style per-step bounds and
-  ``closed_loop_identity``);
+  (tests/test_simulate.py ``test_act_float_equals_act_at_every_step``, to the rounding of the sums, and
+  ``test_float_path_equals_tensor_path`` for whole runs);
 * :meth:`AdaptiveNetworkController._act_float_22`: the same for m = n = 2 written out (kept for its
   speed, see its docstring; tests/test_loop_fast_paths.py
   ``test_act_float_for_two_joints_equals_the_general_float_step``);
