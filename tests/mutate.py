@@ -62,7 +62,7 @@ MUTANTS = [
     Mutant("learn-gate-inverted", "afnc_torch/control/afnc.py",
            ".abs().max()) < gate:",
            ".abs().max()) > gate:",
-           ("tests/test_control.py::test_learn_gate_learns_only_below_the_gate",),
+           ("tests/test_control.py::test_learn_gate_learns_only_below_the_gate",),  # (its plant case)
            "the learn gate's comparison inverted"),
     Mutant("prune-boundary", "afnc_torch/learning/learner.py",
            "under = u * p > self._count",

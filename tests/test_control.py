@@ -336,11 +336,13 @@ def test_an_adopted_full_window_takes_the_next_sample_in_place_of_the_oldest(shi
     torch.testing.assert_close(own["data_t"][order], T[6:9], rtol=0, atol=0)
 
 
-def test_learn_gate_learns_only_below_the_gate():
+@pytest.mark.parametrize("acceleration", ["filtered", "plant"])
+def test_learn_gate_learns_only_below_the_gate(acceleration):
     """``learn_gate``: the learner takes the sample of a learning step only while max |e| of the joint
     positions is below the gate (here 0.3 rad; an error of 0.1 rad on the first half of the steps, 0.5 rad
     on the second): the samples taken are those of the ungated controller's learning steps in the first
-    half, and none after."""
+    half, and none after. Both readings: the "filtered" one gates in ``_filtered_sample``, the plant's
+    acceleration in ``update``'s tensor step."""
     from afnc_torch.sim.simulate import desired_signals
     from afnc_torch.trajectories import EllipseTrajectory
 
@@ -348,6 +350,7 @@ def test_learn_gate_learns_only_below_the_gate():
     taken = {}
     for gate in ("inf", "0.3"):
         cfg = apply_override(ReproduceConfig(), f"afnc.learn_gate={gate}")
+        cfg = apply_override(cfg, f"afnc.acceleration={acceleration}")
         _, _, ctrl = build(cfg)
         times = torch.arange(steps, dtype=torch.float64) * cfg.dt
         desired = desired_signals(EllipseTrajectory(), times)
