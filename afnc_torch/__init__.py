@@ -4,20 +4,32 @@ The public API. Everything else in the package is an implementation detail.
 """
 
 from ._version import __version__
-from .adaptive.law import AdaptiveLaw, adaptive_law_step, projected_step, projected_step_factored
-from .adaptive.lyapunov import lyap
+from .adaptive import AdaptiveLaw, adaptive_law_step, lyap, projected_step, projected_step_factored
 from .checkpoints import CheckpointError, export_model, load_checkpoint, load_model, resume, save_checkpoint
-from .control.afnc import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
+from .control import AFNC, AFNCConfig, InverseDynamicsController, PDController, RBFController
 from .learning import GFNNConfig, GFNNLearner, RuleChurnWarning, StepRecord
-from .network.gfnn import GFNN, RuleTable
-from .offline.refinement import RefineConfig, RefineResult, refine
-from .offline.training import ExcitationConfig, FineTuneConfig, TrainConfig, train_inverse
+from .network import GFNN, RuleTable
+from .offline import (
+    ExcitationConfig,
+    FineTuneConfig,
+    RefineConfig,
+    RefineResult,
+    TrainConfig,
+    refine,
+    train_inverse,
+)
 from .plants import INTEGRATORS, CompanionSystem, SerialArm, TwoLinkArm
 from .sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, sensing_preset
-from .sim.evaluate import PopulationConfig, RobotPopulationConfig, evaluate_population
-from .sim.experiment import ReproduceConfig
-from .sim.simulate import SimulationRecord, StopSimulation, simulate
-from .studies.tasks import Task, TaskFamily, draw_tasks, run_task, run_tasks, summarize_tasks
+from .sim import (
+    PopulationConfig,
+    ReproduceConfig,
+    RobotPopulationConfig,
+    SimulationRecord,
+    StopSimulation,
+    evaluate_population,
+    simulate,
+)
+from .studies import Task, TaskFamily, draw_tasks, run_task, run_tasks, summarize_tasks
 from .trajectories import Disturbance, EllipseTrajectory, SumOfSines
 
 __all__ = [

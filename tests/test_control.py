@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from afnc_torch.control.afnc import (
+from afnc_torch.control import (
     AFNC,
     AFNCConfig,
     InverseDynamicsController,
@@ -336,11 +336,13 @@ def test_an_adopted_full_window_takes_the_next_sample_in_place_of_the_oldest(shi
     torch.testing.assert_close(own["data_t"][order], T[6:9], rtol=0, atol=0)
 
 
-def test_learn_gate_learns_only_below_the_gate():
+@pytest.mark.parametrize("acceleration", ["filtered", "plant"])
+def test_learn_gate_learns_only_below_the_gate(acceleration):
     """``learn_gate``: the learner takes the sample of a learning step only while max |e| of the joint
     positions is below the gate (here 0.3 rad; an error of 0.1 rad on the first half of the steps, 0.5 rad
     on the second): the samples taken are those of the ungated controller's learning steps in the first
-    half, and none after."""
+    half, and none after. Both readings: the "filtered" one gates in ``_filtered_sample``, the plant's
+    acceleration in ``update``'s tensor step."""
     from afnc_torch.sim.simulate import desired_signals
     from afnc_torch.trajectories import EllipseTrajectory
 
@@ -348,6 +350,7 @@ def test_learn_gate_learns_only_below_the_gate():
     taken = {}
     for gate in ("inf", "0.3"):
         cfg = apply_override(ReproduceConfig(), f"afnc.learn_gate={gate}")
+        cfg = apply_override(cfg, f"afnc.acceleration={acceleration}")
         _, _, ctrl = build(cfg)
         times = torch.arange(steps, dtype=torch.float64) * cfg.dt
         desired = desired_signals(EllipseTrajectory(), times)
@@ -568,3 +571,23 @@ def test_model_gate_follows_its_definition_at_every_sample():
     ctrl._gate_open = True
     ctrl._block(500)
     assert not bool((ctrl._ff == 0).any())
+
+
+def test_recommended_config_is_the_reproduce_config_and_its_docstring_lists_the_fields_that_differ():
+    """``AFNCConfig.recommended()`` is ``ReproduceConfig().afnc`` (a fresh ``gfnn`` dict each call), and the
+    fields its docstring lists (``* ``name`` = ...``) are exactly those that differ from ``AFNCConfig()``."""
+    import dataclasses
+    import re
+
+    from afnc_torch.control import DEFAULT_GFNN as CONTROL_GFNN
+
+    rec = AFNCConfig.recommended()
+    assert rec == ReproduceConfig().afnc
+    assert CONTROL_GFNN is DEFAULT_GFNN and rec.gfnn == DEFAULT_GFNN and rec.gfnn is not DEFAULT_GFNN
+    assert AFNCConfig.recommended().gfnn is not rec.gfnn
+    plain = AFNCConfig()
+    differ = {f.name for f in dataclasses.fields(AFNCConfig)
+              if getattr(rec, f.name) != getattr(plain, f.name)}
+    listed = set(re.findall(r"^\s*\* ``(\w+)`` = ", AFNCConfig.recommended.__doc__, flags=re.M))
+    assert listed == differ
+    assert {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn"} == differ

@@ -1,0 +1,188 @@
+"""The package's layout rules (docs/architecture.md, issue 23), checked on the source with ``ast``.
+
+- no library file over 800 lines;
+- no module imports another module's private (``_x``) name, nor a private module of another subpackage;
+- no import cycle between modules, imports inside functions included;
+- the core (everything but ``cli/`` and ``viz.py``) imports neither TensorBoard, matplotlib nor tqdm;
+- ``network/`` imports nothing else of the package; ``plants/`` knows no network, learner or controller.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PKG = Path(__file__).resolve().parents[1] / "afnc_torch"
+MAX_LINES = 800
+
+
+def _modname(path: Path) -> str:
+    parts = list(path.relative_to(PKG.parent).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _is_module(dotted: str) -> bool:
+    p = PKG.parent / dotted.replace(".", "/")
+    return p.with_suffix(".py").is_file() or (p / "__init__.py").is_file()
+
+
+def _imports(path: Path):
+    """(line, target module, imported name or None) for every ``from``/``import`` of the package."""
+    mod = _modname(path)
+    is_pkg = path.name == "__init__.py"
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = mod.split(".") if is_pkg else mod.split(".")[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if target.split(".")[0] != PKG.name:
+                continue
+            for alias in node.names:
+                full = f"{target}.{alias.name}"
+                if _is_module(full):
+                    yield node.lineno, full, None
+                else:
+                    yield node.lineno, target, alias.name
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] == PKG.name:
+                    yield node.lineno, alias.name, None
+
+
+def _external(path: Path):
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            yield node.module.split(".")[0]
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                yield alias.name.split(".")[0]
+
+
+FILES = sorted(PKG.rglob("*.py"))
+
+
+def _private_parts(dotted: str) -> list[str]:
+    return [p for p in dotted.split(".")[1:] if p.startswith("_") and not p.startswith("__")]
+
+
+def test_the_rule_checks_see_the_package():
+    assert len(FILES) > 40 and any(f.name == "gfnn.py" for f in FILES)
+
+
+@pytest.mark.parametrize("path", FILES, ids=lambda p: str(p.relative_to(PKG)))
+def test_no_library_file_over_800_lines(path):
+    n = len(path.read_text().splitlines())
+    assert n <= MAX_LINES, f"{path.relative_to(PKG.parent)}: {n} lines (split it: docs/architecture.md)"
+
+
+def test_no_module_imports_another_modules_private_name():
+    bad = []
+    for path in FILES:
+        mod = _modname(path)
+        for line, target, name in _imports(path):
+            if name is not None and name.startswith("_") and not name.startswith("__") and target != mod:
+                bad.append(f"{mod}:{line} imports {target}.{name}")
+            private = _private_parts(target)
+            if private and target != "afnc_torch._version":
+                # a private module may be imported only from inside its own (sub)package
+                owner = target.rsplit(".", 1)[0]
+                if not (mod == owner or mod.startswith(owner + ".")):
+                    bad.append(f"{mod}:{line} imports private module {target}")
+    assert not bad, "\n".join(bad)
+
+
+def _graph() -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {}
+    for path in FILES:
+        mod = _modname(path)
+        graph.setdefault(mod, set())
+        for _, target, _name in _imports(path):
+            if target != mod:
+                graph[mod].add(target)
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+    counter = [0]
+
+    def visit(v: str) -> None:  # Tarjan's strongly connected components
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in list(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_no_import_cycles_even_inside_functions():
+    # A package's __init__ re-exporting its modules is an edge package -> module; a module importing
+    # from its own package's __init__ would close a cycle, so modules import from sibling modules or
+    # from other subpackages (whose __init__ does not import back).
+    cycles = _cycles(_graph())
+    assert not cycles, cycles
+
+
+def test_network_imports_nothing_else_of_the_package():
+    bad = [(_modname(p), t) for p in FILES if _modname(p).startswith("afnc_torch.network")
+           for _, t, _n in _imports(p) if not t.startswith("afnc_torch.network")]
+    assert not bad, bad
+
+
+def test_plants_know_no_network_learner_or_controller():
+    forbidden = ("afnc_torch.network", "afnc_torch.learning", "afnc_torch.adaptive", "afnc_torch.control",
+                 "afnc_torch.sim", "afnc_torch.studies", "afnc_torch.offline")
+    bad = [(_modname(p), t) for p in FILES if _modname(p).startswith("afnc_torch.plants")
+           for _, t, _n in _imports(p) if t.startswith(forbidden)]
+    assert not bad, bad
+
+
+def test_the_core_imports_no_logging_or_plotting_library():
+    core = [p for p in FILES if "cli" not in p.relative_to(PKG).parts and p.name != "viz.py"]
+    bad = [(str(p.relative_to(PKG)), m) for p in core for m in _external(p)
+           if m in ("tensorboard", "matplotlib", "tqdm")]
+    assert not bad, bad
+
+
+def test_version_comes_from_its_own_module():
+    from afnc_torch import __version__
+    from afnc_torch._version import __version__ as v
+
+    assert __version__ == v
+    bad = [(_modname(p), line) for p in FILES for line, t, n in _imports(p)
+           if n == "__version__" and t != "afnc_torch._version"]
+    assert not bad, bad
