@@ -186,3 +186,52 @@ def test_version_comes_from_its_own_module():
     bad = [(_modname(p), line) for p in FILES for line, t, n in _imports(p)
            if n == "__version__" and t != "afnc_torch._version"]
     assert not bad, bad
+
+
+def _dotted_references() -> dict[str, set[str]]:
+    import re
+
+    root = PKG.parent
+    files = [*FILES, *sorted((root / "docs").glob("*.md")), root / "README.md",
+             root / "benchmarks" / "README.md"]
+    refs: dict[str, set[str]] = {}
+    for path in files:
+        for m in re.finditer(r"\bafnc_torch(?:\.[A-Za-z_]\w*)+", path.read_text()):
+            refs.setdefault(m.group(0), set()).add(str(path.relative_to(root)))
+    return refs
+
+
+def _stale(ref: str) -> str | None:
+    """Why ``ref`` (``afnc_torch.a.b.Name``) does not name what it says, or None."""
+    import importlib
+
+    parts = ref.split(".")
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+            break
+        except ImportError:
+            continue
+    container = obj
+    for name in parts[i:]:
+        if not hasattr(obj, name):
+            return f"{'.'.join(parts[:i])} has no {'.'.join(parts[i:])}"
+        container, obj = obj, getattr(obj, name)
+    home = getattr(obj, "__module__", None)
+    if (len(parts) - i == 1 and not hasattr(container, "__path__")
+            and (isinstance(obj, type) or callable(obj))
+            and home and home.startswith("afnc_torch") and home != container.__name__):
+        return f"defined in {home}"  # a module that only imports it (name the package or the home)
+    return None
+
+
+def test_the_reference_check_catches_a_moved_name():
+    assert _stale("afnc_torch.network.GFNN") is None and _stale("afnc_torch.network.gfnn.GFNN") is None
+    assert _stale("afnc_torch.control.afnc.Controller") == "defined in afnc_torch.control.base"
+    assert "has no" in _stale("afnc_torch.gfnn_old.GFNN")
+
+
+def test_every_dotted_name_in_the_docs_and_docstrings_resolves():
+    bad = [f"{ref} ({', '.join(sorted(where))}): {why}" for ref, where in sorted(_dotted_references().items())
+           if (why := _stale(ref)) is not None]
+    assert not bad, "\n".join(bad)

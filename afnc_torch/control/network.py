@@ -64,7 +64,7 @@ def _block_product(spec: str, a: np.ndarray, b: np.ndarray) -> np.ndarray | None
 def _desired_regressor(net: GFNN, zd: Tensor, x: np.ndarray) -> Tensor | None:
     """Phi(z_bar_d) (n, N) of desired-trajectory rows zd (n, r) with subnormal entries (< 1e-150) zeroed,
     as ``net.regressor(zd).masked_fill(|.| < 1e-150, 0)`` computes it, through the NumPy variant of the
-    regressor (the same bits, :func:`~afnc_torch.network.gfnn.regressor_cpu`) for float CPU tensors below the
+    regressor (the same bits, :func:`~afnc_torch.network.regressor_cpu`) for float CPU tensors below the
     matrix-product branch; None where that does not apply (the caller takes ``net.regressor``). ``x``: the
     rows as a NumPy array, known finite."""
     c = net._parameters["centers"]

@@ -14,8 +14,8 @@ What it holds:
 
 The reference each must equal bit for bit: the learner's tensor path (``_use_numpy = False``,
 ``_fast_common = False``: ``_as_sample``, :meth:`GFNNLearner.thresholds`, ``rls_update_``), and for the
-regressor the network's :func:`~afnc_torch.network.gfnn.regressor_terms` (torch) and
-:func:`~afnc_torch.network.gfnn.regressor_cpu` (its NumPy variant, which the window regressor calls).
+regressor the network's :func:`~afnc_torch.network.regressor_terms` (torch) and
+:func:`~afnc_torch.network.regressor_cpu` (its NumPy variant, which the window regressor calls).
 Tests: ``tests/test_learner_fast_path.py`` (``SampleBuffers.evaluate`` against ``_evaluate`` on random
 shapes, ``_evaluate``'s tensor form against ``regressor_terms``, the RLS buffers, the inline schedule,
 whole streams and a recorded closed loop with the fast path off and on, all bit for bit),

@@ -4,8 +4,8 @@ samples seen in batch mode, a ring window of ``window`` samples in recursive mod
 forgetting weights of the window and the refit of W and P after a structure edit (``rls_refit``).
 
 The window regressor's reference is the network's :meth:`~afnc_torch.network.gfnn.GFNN.regressor`: every
-row and column is computed by :func:`~afnc_torch.network.gfnn.regressor_terms` or its NumPy variant
-:func:`~afnc_torch.network.gfnn.regressor_cpu` (the same bits), so the kept Φ equals a recomputation bit
+row and column is computed by :func:`~afnc_torch.network.regressor_terms` or its NumPy variant
+:func:`~afnc_torch.network.regressor_cpu` (the same bits), so the kept Φ equals a recomputation bit
 for bit (``tests/test_fast_paths.py::test_partial_regressors_equal_the_full_regressor_bit_for_bit``,
 ``tests/test_loop_fast_paths.py``). The refit's NumPy steps (``_fast_edits``) equal its torch steps
 (``tests/test_loop_fast_paths.py``).

@@ -139,7 +139,7 @@ class TrainConfig:
         lstsq: "minnorm" or "basic" for the final least squares. ridge: Tikhonov term (>= 0) on the
             consequents, in the units of Phi^T Phi.
         finetune: None for no gradient fine-tune.
-        refine: None, or :class:`~afnc_torch.refine.RefineConfig` fields as a dict: after the least squares,
+        refine: None, or :class:`~afnc_torch.offline.RefineConfig` fields as a dict: after the least squares,
             the hybrid refinement (:func:`afnc_torch.refine`) of the exported model, streamed over the
             training data, with early stopping on ``validation``.
         validation: the refinement's validation data (a seed of its own; not the held-out data, which

@@ -11,7 +11,7 @@ The controller :class:`FrozenAFNCBatch` follows the AFNC's block scheme exactly 
 W^T Phi of a block of ``update_every`` steps in one matmul, the law integrated once per block with the
 block's mean rate), batched over the plants. The block's mean rate is Phi^T R with Phi (L, N) shared by
 all plants, so the law runs through the project's factored kernel
-:func:`afnc_torch.adaptive.law.projected_step_factored` (eq. 17 from the feed-forward Phi W, R and the small
+:func:`afnc_torch.adaptive.projected_step_factored` (eq. 17 from the feed-forward Phi W, R and the small
 Gram matrix Phi Phi^T; one in-place scale-and-add pass over W, tested equal to ``projected_step``).
 :func:`evaluate_population` runs the closed loop in groups of plants and streams the per-trial error
 sums, so memory is O(B) whatever the duration. Library code: returns records, logs nothing.
@@ -164,12 +164,12 @@ class FrozenAFNCBatch(AdaptiveNetworkController):
         config: an :class:`~afnc_torch.control.afnc.AFNCConfig`; its pd, kappa, Q_scale, margin,
             update_every and adapt are used (learning is off by construction).
         compile: run the law's per-column arithmetic through ``torch.compile`` (``compiled=True`` of
-            :func:`~afnc_torch.adaptive.law.projected_step_factored`; the passes over W are the same).
+            :func:`~afnc_torch.adaptive.projected_step_factored`; the passes over W are the same).
     State: ``weight`` (B, N, m) with N = u*p (rule-major, eq. 3), ``bound`` (B, m). The weights are stored
     as ``weight_nbm`` (N, B, m) (``weight`` is a permuted view), so the feed-forward of a block is one
     matrix product over all plants, (L, N) @ (N, B*m), and the law's step one rank-L in-place update
     of that (N, B*m) matrix, W <- W diag(alpha) + Phi^T R'
-    (:func:`~afnc_torch.adaptive.law.projected_step_factored`).
+    (:func:`~afnc_torch.adaptive.projected_step_factored`).
     ||w_i||^2 (the law's and :meth:`weight_norms`') is the kernel's own ``norm2`` of the new W, carried
     from block to block and computed exactly from W every ``NORM_REFRESH`` blocks and whenever
     ``weight_nbm`` is changed from outside (cached per tensor version).
@@ -371,7 +371,7 @@ def evaluate_population(
             tensors "me", "delta_e" (rad), "disturbance").
         config: the controller settings (:class:`~afnc_torch.control.afnc.AFNCConfig`; ``learn`` ignored).
         K2, K1: PD-like gains (the paper's diag(25, 25), diag(7, 7)). G_hat: nominal input gain (m, m)
-            in float64 (identity when None; see :class:`~afnc_torch.control.afnc.Controller`).
+            in float64 (identity when None; see :class:`~afnc_torch.control.Controller`).
         duration, dt: seconds, control and integration step. trajectory: callable t -> (q, qd, qdd)
             (default the paper's ellipse). dtype: of the closed loop (float32 for throughput).
         group: plants simulated at once (memory and cache; 16384 was the fastest on a 2-core machine with

@@ -150,7 +150,7 @@ def simulate(
     Args:
         plant: a :class:`~afnc_torch.plants.CompanionSystem` (e.g. ``TwoLinkArm(disturbance=...)``) with
             ``step(state, tau, t, dt)``, ``acceleration(q, qd, tau, tau_d)`` and ``disturbance_input``.
-        controller: a :class:`~afnc_torch.control.afnc.Controller`.
+        controller: a :class:`~afnc_torch.control.Controller`.
         trajectory: callable ``t (T,) -> (z_d, z_d', z_d'')``, each (T, m) (e.g. ``EllipseTrajectory``).
         duration, dt: seconds (> 0); T = round(duration / dt) control steps.
         initial_state: (B, m*n) (default zeros, B = 1), in the plant's dtype (float64).
