@@ -952,3 +952,34 @@ def test_learner_list_samples_equal_tensor_samples_and_keep_the_checks():
         with pytest.raises(ValueError):
             lrn.observe(x, t)
     assert lrn.num_seen == before[0] == 2 and _same(net.state_dict()["weight"], before[1])
+
+
+def test_desired_regressor_cache_starts_short_after_an_edit_and_doubles_under_the_same_rules():
+    """The cache of Phi(z_bar_d) refills ``regressor_chunk_first`` rows after the rules change (an edit
+    makes a full chunk mostly wasted), doubling at each refill under the same rules up to
+    ``regressor_chunk``; every fill's rows are the network's regressor of the path, bit for bit."""
+    from afnc_torch import ReproduceConfig
+    from afnc_torch.sim.experiment import apply_override, run
+
+    _, ctrl = run(apply_override(ReproduceConfig(), "duration=3"), "afnc")
+    first, full = ctrl.regressor_chunk_first, ctrl.regressor_chunk
+    assert 0 < first < full
+    net = ctrl.policy
+    sizes = []
+    for _ in range(7):  # refills under the same rules (k = 0 lies before the cache: a refill)
+        ctrl._phi_c0 = 1
+        ctrl._regressor_rows(0, 10)
+        sizes.append(ctrl._phi_cache.shape[0])
+    last = sizes[0]
+    for s in sizes[1:]:
+        assert s == min(full, 2 * last)
+        last = s
+    assert sizes[-1] == full
+    with torch.no_grad():
+        net.add_rules(torch.zeros(1, net.in_features, dtype=F64), torch.ones(1, net.in_features, dtype=F64))
+    rows = ctrl._regressor_rows(5, 10)
+    assert ctrl._phi_cache.shape[0] == first  # the edit: a short fill again
+    zd = ctrl._zd[5:15]
+    with torch.no_grad():
+        expect = _desired_regressor(net, zd, zd.numpy())
+    assert expect.shape[1] == net.num_rules * (net.in_features + 1) and _same(rows, expect)

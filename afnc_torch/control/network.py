@@ -114,6 +114,7 @@ class AdaptiveNetworkController(Controller):
         self._phi_cache_np: tuple | None = None  # (the cache, its NumPy view: float64 on the CPU, else None)
         self._phi_np: np.ndarray | None = None  # (the block's rows of it, or None)
         self._phi_c0 = 0
+        self._phi_chunk = 0  # rows of the last fill (regressor_chunk_first, doubled per refill)
         self._phi_key: tuple = ()
         self._ff_rows: list | None = None
         self._PB_cols: list | None = None
@@ -256,6 +257,12 @@ class AdaptiveNetworkController(Controller):
     #: 200, and the default loop's 50 a run become 10 plus one per rule change: ~1 us per step less.)
     regressor_chunk = 1000
     regressor_chunk_small = 50
+    #: rows computed at the first fill after the rules or the scaling changed; each refill under the same
+    #: rules doubles it, up to ``regressor_chunk``. While the learner edits the structure (every few blocks
+    #: early in a run, on a robot all run long), a full chunk is mostly thrown away at the next edit: on the
+    #: Panda's default run this computes 7,600 rows instead of 83,000 (25 -> 6 us per step), on the paper's
+    #: arm (a few edits, then none) as many refills as before plus a handful. The rows are the same bits.
+    regressor_chunk_first = 40
 
     def _regressor_rows(self, k: int, n: int, tensor: bool = True) -> Tensor:
         """Phi(z_bar_d) (n, N) of steps k..k+n-1, from a cache of ``regressor_chunk`` steps (``tensor=False``:
@@ -270,7 +277,12 @@ class AdaptiveNetworkController(Controller):
                 or t0._version != old[4] or t1._version != old[5] or t2._version != old[6]
                 or t3._version != old[7]):
             key = (t0, t1, t2, t3, t0._version, t1._version, t2._version, t3._version)
-            chunk = self.regressor_chunk
+            same = (len(old) == 8 and t0 is old[0] and t1 is old[1] and t2 is old[2] and t3 is old[3]
+                    and key[4:] == old[4:])  # a refill under the same rules: the chunk grows
+            last = self._phi_chunk
+            chunk = (min(self.regressor_chunk, 2 * last) if same and last
+                     else min(self.regressor_chunk, self.regressor_chunk_first))
+            self._phi_chunk = chunk
             if chunk * t0.shape[0] >= MATMUL_PAIRS:
                 chunk = max(self.regressor_chunk_small, (MATMUL_PAIRS - 1) // t0.shape[0])
             rows = slice(k, k + max(n, chunk))
