@@ -5,33 +5,13 @@ NumPy and factored forms behind one dispatch), :mod:`.law` (``AdaptiveLaw``, the
 weight that calls them), :mod:`.lyapunov` (eq. 15's P and the matrices of eqs. 12-13).
 """
 
-from .kernels import (
-    CASE_NAMES,
-    FactoredLawStep,
-    LawStep,
-    adaptive_law_rate,
-    adaptive_law_step,
-    fast_einsum,
-    projected_step,
-    projected_step_,
-    projected_step_factored,
-)
-from .law import AdaptiveLaw
-from .lyapunov import companion_matrix, input_matrix, is_hurwitz, lyap
+from importlib import import_module as _import_module
 
+from .kernels import *  # noqa: F403
+from .law import *  # noqa: F403
+from .lyapunov import *  # noqa: F403
+
+# the public names of each module (its __all__), so a name made public there is exported here too
 __all__ = [
-    "lyap",
-    "is_hurwitz",
-    "companion_matrix",
-    "input_matrix",
-    "AdaptiveLaw",
-    "LawStep",
-    "adaptive_law_rate",
-    "adaptive_law_step",
-    "fast_einsum",
-    "projected_step",
-    "projected_step_",
-    "projected_step_factored",
-    "FactoredLawStep",
-    "CASE_NAMES",
+    name for _m in ("kernels", "law", "lyapunov") for name in _import_module(f"{__name__}.{_m}").__all__
 ]

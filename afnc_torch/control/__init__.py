@@ -7,23 +7,16 @@ beside its tensor reference), :mod:`.float_plan` (what the AFNC prepares once fo
 :mod:`.afnc` (``AFNCConfig``, its recommended preset, ``AFNC``).
 """
 
-from .afnc import AFNC, DEFAULT_GFNN, W0_POLICIES, AFNCConfig
-from .base import PD_READINGS, Controller, InverseDynamicsController, PDController, defined_in, pd_gain_matrix
-from .network import AdaptiveNetworkController, RBFController
-from .supervisor import Supervisor
+from importlib import import_module as _import_module
 
+from .afnc import *  # noqa: F403
+from .base import *  # noqa: F403
+from .network import *  # noqa: F403
+from .supervisor import *  # noqa: F403
+
+# the public names of each module (its __all__), so a name made public there is exported here too
 __all__ = [
-    "AFNC",
-    "AFNCConfig",
-    "AdaptiveNetworkController",
-    "Controller",
-    "DEFAULT_GFNN",
-    "InverseDynamicsController",
-    "PDController",
-    "PD_READINGS",
-    "RBFController",
-    "Supervisor",
-    "W0_POLICIES",
-    "defined_in",
-    "pd_gain_matrix",
+    name
+    for _m in ("afnc", "base", "network", "supervisor")
+    for name in _import_module(f"{__name__}.{_m}").__all__
 ]

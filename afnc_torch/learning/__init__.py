@@ -7,17 +7,13 @@ Modules: :mod:`.config` (:class:`GFNNConfig`, the schedules and width rules), :m
 ``window`` and ``fast`` are the learner's own parts.
 """
 
-from .config import CASES, SCHEDULES, WIDTH_RULES, GFNNConfig
-from .learner import GFNNLearner
-from .records import RuleChurnWarning, StepRecord, case_counts
+from importlib import import_module as _import_module
 
+from .config import *  # noqa: F403
+from .learner import *  # noqa: F403
+from .records import *  # noqa: F403
+
+# the public names of each module (its __all__), so a name made public there is exported here too
 __all__ = [
-    "CASES",
-    "GFNNConfig",
-    "GFNNLearner",
-    "RuleChurnWarning",
-    "SCHEDULES",
-    "StepRecord",
-    "WIDTH_RULES",
-    "case_counts",
+    name for _m in ("config", "learner", "records") for name in _import_module(f"{__name__}.{_m}").__all__
 ]

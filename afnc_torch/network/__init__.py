@@ -14,30 +14,10 @@ Imports run regressor <- tracking <- gfnn and state_format <- gfnn; nothing here
 package. The mixins are GFNN's parts, not re-exported (import them from their modules).
 """
 
-from .gfnn import GFNN, ResizeEvent, RuleTable
-from .regressor import (
-    MATMUL_PAIRS,
-    exact_exp,
-    firing_strengths,
-    gfnn_forward,
-    no_grad_fast,
-    regressor_cpu,
-    regressor_terms,
-    sq_distances,
-    tsk_terms,
-)
+from importlib import import_module as _import_module
 
-__all__ = [
-    "GFNN",
-    "ResizeEvent",
-    "RuleTable",
-    "MATMUL_PAIRS",
-    "exact_exp",
-    "firing_strengths",
-    "gfnn_forward",
-    "no_grad_fast",
-    "regressor_cpu",
-    "regressor_terms",
-    "sq_distances",
-    "tsk_terms",
-]
+from .gfnn import *  # noqa: F403
+from .regressor import *  # noqa: F403
+
+# the public names of each module (its __all__), so a name made public there is exported here too
+__all__ = [name for _m in ("gfnn", "regressor") for name in _import_module(f"{__name__}.{_m}").__all__]

@@ -1,61 +1,14 @@
 """The closed loop: simulate (records, logs nothing), the paper's experiment, population evaluation."""
 
-from .evaluate import (
-    QUANTILES,
-    EvaluationResult,
-    FrozenAFNCBatch,
-    PopulationConfig,
-    RobotPopulationConfig,
-    evaluate_population,
-    population_plant,
-    robot_population_plant,
-    sample_population,
-    summarize,
-)
-from .experiment import (
-    CONTROLLERS,
-    DEFAULT_GFNN,
-    PRESETS,
-    RATED_PAYLOAD,
-    WARM_START,
-    ReproduceConfig,
-    RobotConfig,
-    apply_override,
-    build,
-    nominal_references,
-    robot_config,
-    run,
-    run_models,
-)
-from .simulate import SimulationRecord, StopSimulation, desired_signals, simulate, trial_metrics
+from importlib import import_module as _import_module
 
+from .evaluate import *  # noqa: F403
+from .experiment import *  # noqa: F403
+from .simulate import *  # noqa: F403
+
+# the public names of each module (its __all__), so a name made public there is exported here too
 __all__ = [
-    "SimulationRecord",
-    "simulate",
-    "trial_metrics",
-    "desired_signals",
-    "StopSimulation",
-    "CONTROLLERS",
-    "DEFAULT_GFNN",
-    "PRESETS",
-    "WARM_START",
-    "ReproduceConfig",
-    "apply_override",
-    "build",
-    "RATED_PAYLOAD",
-    "RobotConfig",
-    "nominal_references",
-    "robot_config",
-    "run",
-    "run_models",
-    "PopulationConfig",
-    "RobotPopulationConfig",
-    "robot_population_plant",
-    "FrozenAFNCBatch",
-    "EvaluationResult",
-    "sample_population",
-    "population_plant",
-    "evaluate_population",
-    "summarize",
-    "QUANTILES",
+    name
+    for _m in ("evaluate", "experiment", "simulate")
+    for name in _import_module(f"{__name__}.{_m}").__all__
 ]

@@ -1,72 +1,10 @@
 """Studies over many runs: task families, tuning (Optuna), spreading work (Dask)."""
 
-from .cluster import CONNECT_TIMEOUT, dask_client, dask_map, require_distributed
-from .tasks import (
-    CLAIM_FINAL,
-    CLAIM_FROM_TRIAL,
-    CLAIM_TRACK,
-    DIVERGED_RAD,
-    Task,
-    TaskFamily,
-    draw_tasks,
-    robot_family,
-    run_task,
-    run_tasks,
-    summarize_tasks,
-    task_config,
-    task_flags,
-)
-from .tune import (
-    DIVERGED_VALUE,
-    SCALES,
-    SearchSpace,
-    TuneSettings,
-    apply_params,
-    best_config,
-    family_objective,
-    family_value,
-    importances,
-    load_or_create_study,
-    make_storage,
-    optimize_worker,
-    rank_correlation,
-    require_optuna,
-    task_objective,
-    top_trials,
-)
+from importlib import import_module as _import_module
 
-__all__ = [
-    "CLAIM_FROM_TRIAL",
-    "CLAIM_FINAL",
-    "CLAIM_TRACK",
-    "DIVERGED_RAD",
-    "Task",
-    "TaskFamily",
-    "draw_tasks",
-    "robot_family",
-    "run_task",
-    "run_tasks",
-    "summarize_tasks",
-    "task_config",
-    "task_flags",
-    "DIVERGED_VALUE",
-    "SCALES",
-    "SearchSpace",
-    "TuneSettings",
-    "apply_params",
-    "best_config",
-    "family_objective",
-    "family_value",
-    "importances",
-    "load_or_create_study",
-    "make_storage",
-    "optimize_worker",
-    "rank_correlation",
-    "require_optuna",
-    "task_objective",
-    "top_trials",
-    "CONNECT_TIMEOUT",
-    "dask_client",
-    "dask_map",
-    "require_distributed",
-]
+from .cluster import *  # noqa: F403
+from .tasks import *  # noqa: F403
+from .tune import *  # noqa: F403
+
+# the public names of each module (its __all__), so a name made public there is exported here too
+__all__ = [name for _m in ("cluster", "tasks", "tune") for name in _import_module(f"{__name__}.{_m}").__all__]
