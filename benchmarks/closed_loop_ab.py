@@ -40,13 +40,25 @@ def _load_package(name: str, root: Path):
     return mod
 
 
+#: where a module of the flat layout (before issue 23) lives in the subpackage layout
+_NEW_HOME = {"experiment": "sim.experiment", "simulate": "sim.simulate", "evaluate": "sim.evaluate",
+             "gfnn": "network.gfnn", "learning": "learning", "control": "control", "adaptive": "adaptive",
+             "tasks": "studies.tasks", "offline": "offline"}
+
+
+def layout_module(pkg: str, name: str):
+    """Module ``name`` (a flat-layout name such as "experiment") of package ``pkg`` in either layout."""
+    try:
+        return importlib.import_module(f"{pkg}.{_NEW_HOME.get(name, name)}")
+    except ModuleNotFoundError:
+        return importlib.import_module(f"{pkg}.{name}")
+
+
 def _load_as(name: str, root: Path):
     """:func:`_load_package`'s experiment and simulate modules (``sim/`` in the subpackage layout of issue
     23, top-level modules before it: a checkout of either layout can be the baseline)."""
     _load_package(name, root)
-    sub = "sim." if (root / "afnc_torch" / "sim" / "__init__.py").is_file() else ""
-    return (importlib.import_module(f"{name}.{sub}experiment"),
-            importlib.import_module(f"{name}.{sub}simulate"))
+    return layout_module(name, "experiment"), layout_module(name, "simulate")
 
 
 def main(argv=None) -> int:
@@ -72,7 +84,7 @@ def main(argv=None) -> int:
             for s in args.set + [f"duration={args.duration}"]:
                 cfg = exp.apply_override(cfg, s)
             if args.sensing is not None:
-                pkg = exp.__name__.rsplit(".", 1)[0]  # (this version's own sensing module)
+                pkg = exp.__name__.split(".")[0]  # (this version's own package: its sensing module)
                 cfg.sensing = importlib.import_module(f"{pkg}.sensing").sensing_preset(args.sensing)
             plant, traj, ctrl = exp.build(cfg, "afnc")
             meas, act, events = exp.run_models(cfg, plant)

@@ -14,7 +14,6 @@ eager network. Writes benchmarks/results/compile_edits.json.
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import sys
 import time
@@ -83,10 +82,10 @@ def main(argv=None) -> int:
 
     versions = {}
     if args.baseline is not None:
-        from closed_loop_ab import _load_package
+        from closed_loop_ab import _load_package, layout_module
 
         _load_package("afnc_baseline", args.baseline.resolve())
-        versions["baseline"] = importlib.import_module("afnc_baseline.gfnn").GFNN
+        versions["baseline"] = layout_module("afnc_baseline", "gfnn").GFNN
     versions["this"] = GFNN
     dtype = getattr(torch, args.dtype)
     out = {"settings": vars(args) | {"baseline": str(args.baseline) if args.baseline else None}}

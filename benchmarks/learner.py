@@ -437,8 +437,10 @@ def _load_as(name: str, root: Path):
 def _loop_run(pkg: str, record: bool = False):
     """One closed-loop run of the paper's task (10 s) with the learner's ``observe`` timed (and its inputs
     recorded: x, t, the weight before the call, the record)."""
-    exp = importlib.import_module(f"{pkg}.experiment")
-    sim = importlib.import_module(f"{pkg}.simulate")
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from closed_loop_ab import layout_module
+
+    exp, sim = layout_module(pkg, "experiment"), layout_module(pkg, "simulate")
     cfg = exp.apply_override(exp.ReproduceConfig(), "duration=10")
     plant, traj, ctrl = exp.build(cfg, "afnc")
     lrn = ctrl.learner
