@@ -103,6 +103,27 @@ def test_robot_config_rules():
     assert two.gains.K2 == [25.0, 25.0] and two.gains.K1 == [7.0, 7.0]
 
 
+def test_robot_gains_cover_the_path_gravity():
+    """The PD stiffness exceeds the gravity's negative stiffness by OMEGA^2 everywhere on the family's
+    largest path with the rated payload (the SO-101's 0.5 rad path met 843 s^-2 against K2 = 204 at the
+    pose's rule and PD plus the exact model diverged); the Panda's and UR5's gains stay the pose's rule."""
+    from afnc_torch.sim.experiment import OMEGA, RATED_PAYLOAD, desired_signals, gravity_stiffness, load_arm
+    from afnc_torch.trajectories import SumOfSines
+
+    pose_rule = {"panda": 93.5610201535563, "ur5": 206.82787239115584}
+    for name in ("so101", "panda", "ur5"):
+        cfg = robot_config(name)
+        m = len(cfg.trajectory.amplitude)
+        heavy = load_arm(cfg, payload=RATED_PAYLOAD[name])
+        M0 = load_arm(cfg).mass_matrix(torch.tensor([cfg.robot.nominal_pose], dtype=torch.float64))[0]
+        wide = SumOfSines([[1.2 * a for a in cfg.trajectory.amplitude]], 1.0, [cfg.robot.phase],
+                          cfg.robot.nominal_pose)
+        q = desired_signals(wide, torch.arange(200, dtype=torch.float64) / 200)[:, :m]
+        assert cfg.gains.K2[0] - gravity_stiffness(heavy, M0, q) >= OMEGA ** 2 - 1e-9
+        if name in pose_rule:
+            assert cfg.gains.K2 == [pytest.approx(pose_rule[name], rel=1e-12)] * m
+
+
 def test_bad_robot_and_mismatched_config_refused():
     with pytest.raises(ValueError, match="unknown robot 'nope'") as e:
         robot_config("nope")

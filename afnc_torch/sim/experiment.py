@@ -606,6 +606,17 @@ MAX_AMPLITUDE = 0.5
 VELOCITY_SHARE = 0.5
 
 
+def gravity_stiffness(arm, M_pd, q) -> float:
+    """The gravity's largest negative stiffness at the poses ``q`` ((T, m)) as the PD sees it (in
+    acceleration units through ``M_pd``, the PD's mass matrix): max over the poses of the largest
+    eigenvalue of -M_pd^-1 dg/dq of ``arm`` (0 where gravity stiffens every pose)."""
+    jac = torch.autograd.functional.jacobian(lambda x: arm.gravity_torque(x).sum(0), q)  # (m, T, m)
+    hess = jac.permute(1, 0, 2)
+    hess = 0.5 * (hess + hess.transpose(1, 2))  # dg/dq is the potential's Hessian: symmetric
+    lam = torch.linalg.eigvals(-torch.linalg.solve(M_pd.expand_as(hess), hess)).real.amax()
+    return max(0.0, float(lam))
+
+
 def robot_config(robot: str, base: str | None = None, tip: str | None = None, *,
                  payload: float | None = None) -> ReproduceConfig:
     """The paper's experiment on another arm (``afnc reproduce --robot``): the defaults of
@@ -613,8 +624,10 @@ def robot_config(robot: str, base: str | None = None, tip: str | None = None, *,
     robot (docs/robots.md):
 
     - nominal pose: the robot's home pose or the midpoint of its position limits; the arm starts there at
-      rest; G_hat = M(pose)^-1 of the nominal (URDF) arm, K2 = 25 I, K1 = 7 I (the paper's omega = 5 rad/s,
-      zeta = 0.7, in acceleration units: the PD torque is M(pose) (K2 e + K1 e'));
+      rest; G_hat = M(pose)^-1 of the nominal (URDF) arm, K2 = omega^2 I, K1 = 2 zeta omega I (zeta = 0.7,
+      in acceleration units: the PD torque is M(pose) (K2 e + K1 e')), omega^2 = OMEGA^2 + max(2 lambda_g,
+      lambda_path): lambda_g the gravity's negative stiffness at the pose (nominal arm), lambda_path its
+      largest on the family's largest path with the rated payload (:func:`gravity_stiffness`);
     - the path q_d,j = pose_j + A_j sin(2 pi t + phase_j) at 1 Hz, phases 0, pi/2, 0, ... (the paper's
       sin / cos), A_j = min(MAX_AMPLITUDE, 0.8 of the room to the nearer position limit / 1.2,
       VELOCITY_SHARE of the velocity limit / 2 pi), all shrunk by 0.9 until the nominal arm with the rated
@@ -672,10 +685,16 @@ def robot_config(robot: str, base: str | None = None, tip: str | None = None, *,
     # of -M^-1 dg/dq of the nominal arm (0 for the paper's horizontal arm); omega^2 = OMEGA^2 + 2 lambda_g
     # keeps the linearised PD loop at the pose as stiff as the paper's (with a margin for the payload)
     q0 = torch.tensor(pose, dtype=dtype)
+    M0 = arm.mass_matrix(q0[None])[0]
     jac = torch.autograd.functional.jacobian(lambda q: arm.gravity_torque(q[None])[0], q0)
-    lam_g = max(0.0, float(torch.linalg.eigvals(-torch.linalg.solve(arm.mass_matrix(q0[None])[0], jac))
-                           .real.max()))
-    omega = math.sqrt(OMEGA ** 2 + 2.0 * lam_g)
+    lam_g = max(0.0, float(torch.linalg.eigvals(-torch.linalg.solve(M0, jac)).real.max()))
+    # ... and at every point of the family's largest path (x 1.2 A) with the rated payload, through the PD's
+    # M(pose): lambda_path = max_t of the largest eigenvalue of -M(pose)^-1 dg_rated/dq (q_d(t)); the loop
+    # linearised there keeps at least the paper's stiffness, omega^2 - lambda_path >= OMEGA^2 (a path far
+    # from the pose, or a payload heavy for the arm, meets a stiffer gravity than the pose's)
+    wide = SumOfSines([[1.2 * a for a in amp]], 1.0, [phase], pose)
+    lam_path = gravity_stiffness(heavy, M0, desired_signals(wide, torch.arange(200, dtype=dtype) / 200)[:, :m])
+    omega = math.sqrt(OMEGA ** 2 + max(2.0 * lam_g, lam_path))
     cfg.gains.K2, cfg.gains.K1 = [omega ** 2] * m, [2 * ZETA * omega] * m
     cfg.input_range_weights = [1.0] + [10.0] * (m - 1) + [1.0] + [10.0] * (m - 1) + [10.0] * m
     cfg.disturbance.frequency = 1.0
