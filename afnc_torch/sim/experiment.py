@@ -693,7 +693,8 @@ def robot_config(robot: str, base: str | None = None, tip: str | None = None, *,
     # linearised there keeps at least the paper's stiffness, omega^2 - lambda_path >= OMEGA^2 (a path far
     # from the pose, or a payload heavy for the arm, meets a stiffer gravity than the pose's)
     wide = SumOfSines([[1.2 * a for a in amp]], 1.0, [phase], pose)
-    lam_path = gravity_stiffness(heavy, M0, desired_signals(wide, torch.arange(200, dtype=dtype) / 200)[:, :m])
+    on_path = desired_signals(wide, torch.arange(200, dtype=dtype) / 200)[:, :m]
+    lam_path = gravity_stiffness(heavy, M0, on_path)
     omega = math.sqrt(OMEGA ** 2 + max(2.0 * lam_g, lam_path))
     cfg.gains.K2, cfg.gains.K1 = [omega ** 2] * m, [2 * ZETA * omega] * m
     cfg.input_range_weights = [1.0] + [10.0] * (m - 1) + [1.0] + [10.0] * (m - 1) + [10.0] * m
