@@ -192,8 +192,9 @@ def _dotted_references() -> dict[str, set[str]]:
     import re
 
     root = PKG.parent
-    files = [*FILES, *sorted((root / "docs").glob("*.md")), root / "README.md",
-             root / "benchmarks" / "README.md"]
+    aliases = {PKG / f"{old}.py" for old in ALIASES}  # (they name their old path on purpose)
+    files = [*(f for f in FILES if f not in aliases), *sorted((root / "docs").glob("*.md")),
+             root / "README.md", root / "benchmarks" / "README.md"]
     refs: dict[str, set[str]] = {}
     for path in files:
         for m in re.finditer(r"\bafnc_torch(?:\.[A-Za-z_]\w*)+", path.read_text()):
@@ -206,6 +207,9 @@ def _stale(ref: str) -> str | None:
     import importlib
 
     parts = ref.split(".")
+    for i in range(1, len(parts) + 1):  # (a name that is a deprecated alias: stale, and never imported)
+        if ".".join(parts[:i]) in {f"afnc_torch.{old}" for old in ALIASES}:
+            return f"names the deprecated alias {'.'.join(parts[:i])}"
     for i in range(len(parts), 0, -1):
         try:
             obj = importlib.import_module(".".join(parts[:i]))
@@ -229,9 +233,36 @@ def test_the_reference_check_catches_a_moved_name():
     assert _stale("afnc_torch.network.GFNN") is None and _stale("afnc_torch.network.gfnn.GFNN") is None
     assert _stale("afnc_torch.control.afnc.Controller") == "defined in afnc_torch.control.base"
     assert "has no" in _stale("afnc_torch.gfnn_old.GFNN")
+    assert "deprecated alias" in _stale("afnc_torch.gfnn.GFNN")
 
 
 def test_every_dotted_name_in_the_docs_and_docstrings_resolves():
     bad = [f"{ref} ({', '.join(sorted(where))}): {why}" for ref, where in sorted(_dotted_references().items())
            if (why := _stale(ref)) is not None]
     assert not bad, "\n".join(bad)
+
+
+#: the flat layout's module paths kept as deprecated aliases (issue 23), and where each moved
+ALIASES = {"gfnn": "network.gfnn", "lyapunov": "adaptive.lyapunov", "experiment": "sim.experiment",
+           "evaluate": "sim.evaluate", "refinement": "offline.refinement", "datasets": "offline.datasets",
+           "tasks": "studies.tasks", "tune": "studies.tune", "cluster": "studies.cluster"}
+
+
+@pytest.mark.parametrize("old", sorted(ALIASES))
+def test_an_old_module_path_still_imports_with_a_deprecation_warning(old):
+    import importlib
+    import sys
+
+    new = importlib.import_module(f"afnc_torch.{ALIASES[old]}")
+    sys.modules.pop(f"afnc_torch.{old}", None)
+    with pytest.warns(DeprecationWarning, match=f"afnc_torch.{old} moved to afnc_torch.{ALIASES[old]}"):
+        alias = importlib.import_module(f"afnc_torch.{old}")
+    assert alias.__all__ == new.__all__ and len(new.__all__) > 0
+    assert all(getattr(alias, name) is getattr(new, name) for name in new.__all__)
+
+
+def test_the_library_never_imports_a_deprecated_alias():
+    aliases = {f"afnc_torch.{old}" for old in ALIASES}
+    bad = [(_modname(p), line, t) for p in FILES if _modname(p) not in aliases
+           for line, t, _n in _imports(p) if t in aliases]
+    assert not bad, bad
