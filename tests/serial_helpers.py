@@ -8,6 +8,50 @@ import torch
 
 ROBOT_NAMES = ["panda", "ur5", "so101", "two_link"]
 
+#: the parameter settings the fast paths are checked under (the friction per joint: see arm_setting)
+ARM_SETTINGS = {
+    "plain": {},
+    "payload": {"payload": {"mass": 1.3, "com": [0.02, -0.01, 0.05],
+                            "inertia": [0.01, 0.02, 0.015, 0.001, 0.0, -0.002]}},
+    "friction": {"friction": {"viscous": 0.4, "coulomb": 0.7}},
+}  # fmt: skip
+
+
+def serial_arm(name: str, **kwargs):
+    """A shipped robot by name, or "chain": the random 3-joint chain of :func:`random_chain_urdf`."""
+    from afnc_torch.plants import SerialArm
+
+    if name == "chain":
+        return SerialArm(random_chain_urdf(3), tip_link="tool", **kwargs)
+    return SerialArm.from_name(name, **kwargs)
+
+
+def arm_setting(name: str, setting: str) -> dict:
+    """The keyword arguments of ARM_SETTINGS[setting] for arm ``name``, friction different per joint."""
+    kwargs = dict(ARM_SETTINGS[setting])
+    if "friction" in kwargs:
+        m = serial_arm(name).dof
+        kwargs["friction"] = {k: [v * (1 + 0.1 * j) for j in range(m)] for k, v in kwargs["friction"].items()}
+    return kwargs
+
+
+def float_and_tensor_runs(arm, duration: float) -> list:
+    """simulate's records of PD + the arm's exact inverse dynamics on a 0.3 rad, 0.5 Hz path: the float
+    path first, then the tensor path (duration one trial, dt = 1 ms)."""
+    from afnc_torch import SumOfSines, simulate
+    from afnc_torch.control import InverseDynamicsController
+
+    m = arm.dof
+    gains = torch.cat([torch.eye(m) * 100.0, torch.eye(m) * 20.0], 1).double()
+    trajectory = SumOfSines(amplitude=0.3 * torch.ones(1, m, dtype=torch.float64), frequency=0.5, phase=0.0)
+    records = []
+    for float_path in (True, False):
+        controller = InverseDynamicsController(lambda q, qd, qdd, t: arm.inverse_dynamics(q, qd, qdd),
+                                               gains, pd="torque")  # fmt: skip
+        records.append(simulate(arm, controller, trajectory, duration, 1e-3, trial_length=duration,
+                                float_path=float_path))  # fmt: skip
+    return records
+
 
 def random_states(arm, batch: int, seed: int = 0, dtype=torch.float64, speed: float = 2.0):
     """(q, qd, qdd, tau) (B, m) each: q inside the joint limits (within +-pi where unlimited)."""

@@ -7,19 +7,22 @@ batch sizes; the fallbacks (per-arm parameters, gradients)."""
 import pytest
 import torch
 
-from afnc_torch.plants import SerialArm, rbd_codegen
+from afnc_torch.plants import rbd_codegen
 
-from .serial_helpers import ROBOT_NAMES, random_chain_urdf, random_states
+from .serial_helpers import (
+    ARM_SETTINGS,
+    ROBOT_NAMES,
+    arm_setting,
+    random_states,
+    serial_arm,
+)
 
 
 def _rel(got, ref) -> float:
     return float((got - ref).abs().max() / ref.abs().max().clamp_min(1e-300))
 
 
-def _arm(name, **kwargs):
-    if name == "chain":
-        return SerialArm(random_chain_urdf(3), tip_link="tool", **kwargs)
-    return SerialArm.from_name(name, **kwargs)
+_arm = serial_arm
 
 
 def _pair(name, **kwargs):
@@ -32,21 +35,13 @@ def _uses_codegen(arm, like) -> bool:
     return isinstance(arm._params(like, like.shape[0]).batched, rbd_codegen.BatchedDynamics)
 
 
-SETTINGS = {
-    "plain": {},
-    "payload": {"payload": {"mass": 1.3, "com": [0.02, -0.01, 0.05],
-                            "inertia": [0.01, 0.02, 0.015, 0.001, 0.0, -0.002]}},
-    "friction": {"friction": {"viscous": 0.4, "coulomb": 0.7}},
-}  # fmt: skip
+SETTINGS = ARM_SETTINGS
 
 
 @pytest.mark.parametrize("setting", sorted(SETTINGS))
 @pytest.mark.parametrize("name", [*ROBOT_NAMES, "chain"])
 def test_codegen_acceleration_and_step_equal_eager_kernels(name, setting):
-    kwargs = dict(SETTINGS[setting])
-    if "friction" in kwargs:
-        m = _arm(name).dof
-        kwargs["friction"] = {k: [v * (1 + 0.1 * j) for j in range(m)] for k, v in kwargs["friction"].items()}
+    kwargs = arm_setting(name, setting)
     fast, eager = _pair(name, **kwargs)
     q, qd, _, tau = random_states(fast, 33, seed=41)
     tau_d = 0.2 * tau.flip(0)

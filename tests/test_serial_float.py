@@ -13,7 +13,14 @@ from afnc_torch import Disturbance
 from afnc_torch.plants import SerialArm, rbd
 from afnc_torch.plants.serial import _Params
 
-from .serial_helpers import ROBOT_NAMES, random_chain_urdf, random_states
+from .serial_helpers import (
+    ARM_SETTINGS,
+    ROBOT_NAMES,
+    arm_setting,
+    float_and_tensor_runs,
+    random_states,
+    serial_arm,
+)
 
 
 def _rel(got, ref) -> float:
@@ -21,27 +28,14 @@ def _rel(got, ref) -> float:
     return float((got - ref).abs().max() / ref.abs().max().clamp_min(1e-300))
 
 
-def _arm(name, **kwargs):
-    if name == "chain":
-        return SerialArm(random_chain_urdf(3), tip_link="tool", **kwargs)
-    return SerialArm.from_name(name, **kwargs)
-
-
-SETTINGS = {
-    "plain": {},
-    "payload": {"payload": {"mass": 1.3, "com": [0.02, -0.01, 0.05], "inertia": [0.01, 0.02, 0.015, 0.001,
-                                                                                0.0, -0.002]}},
-    "friction": {"friction": {"viscous": 0.4, "coulomb": 0.7}},
-}
+_arm = serial_arm
+SETTINGS = ARM_SETTINGS
 
 
 @pytest.mark.parametrize("setting", sorted(SETTINGS))
 @pytest.mark.parametrize("name", [*ROBOT_NAMES, "chain"])
 def test_generated_acceleration_equals_tensor_path(name, setting):
-    kwargs = dict(SETTINGS[setting])
-    if "friction" in kwargs:
-        m = _arm(name).dof
-        kwargs["friction"] = {k: [v * (1 + 0.1 * j) for j in range(m)] for k, v in kwargs["friction"].items()}
+    kwargs = arm_setting(name, setting)
     arm = _arm(name, **kwargs)
     gen = arm.generated_dynamics()
     q, qd, _, tau = random_states(arm, 20, seed=31)
@@ -205,20 +199,9 @@ def test_with_pinocchio_auto_is_pinocchio():
 
 def test_simulate_on_the_generated_float_path_equals_the_tensor_path(monkeypatch):
     # the closed loop of simulate, Pinocchio absent: float path (generated code) against tensors
-    from afnc_torch import SumOfSines, simulate
-    from afnc_torch.control import InverseDynamicsController
-
     monkeypatch.setitem(sys.modules, "pinocchio", None)
     arm = SerialArm.from_name("ur5", payload={"mass": 0.5}, friction={"viscous": [0.2] * 6})
-    m = arm.dof
-    gains = torch.cat([torch.eye(m) * 100.0, torch.eye(m) * 20.0], 1).double()
-    trajectory = SumOfSines(amplitude=0.3 * torch.ones(1, m, dtype=torch.float64), frequency=0.5, phase=0.0)
-    records = []
-    for float_path in (True, False):
-        controller = InverseDynamicsController(lambda q, qd, qdd, t: arm.inverse_dynamics(q, qd, qdd),
-                                               gains, pd="torque")  # fmt: skip
-        records.append(simulate(arm, controller, trajectory, 0.05, 1e-3, trial_length=0.05,
-                                float_path=float_path))  # fmt: skip
+    records = float_and_tensor_runs(arm, 0.05)
     assert records[0].diverged_at is None and records[0].state.shape[0] == 50
     # measured: states agree to 4e-16 relative over the 50 steps (trial RMSE to 2e-18)
     assert _rel(records[0].state, records[1].state) < 1e-12

@@ -11,7 +11,7 @@ from afnc_torch import SerialArm
 from afnc_torch.plants import robot_path
 from afnc_torch.trajectories import Disturbance
 
-from .serial_helpers import ROBOT_NAMES, random_chain_urdf, random_states
+from .serial_helpers import ROBOT_NAMES, float_and_tensor_runs, random_chain_urdf, random_states
 
 pin = pytest.importorskip("pinocchio")
 
@@ -131,18 +131,6 @@ def test_float_path_equals_tensor_step():
 
 def test_simulate_drop_in_float_path_equals_tensor_path():
     # SerialArm in simulate's loop: the float path (pin.aba) and the tensor path give the same run
-    from afnc_torch import SumOfSines, simulate
-    from afnc_torch.control import InverseDynamicsController
-
-    arm = SerialArm.from_name("ur5")
-    m = arm.dof
-    gains = torch.cat([torch.eye(m) * 100.0, torch.eye(m) * 20.0], 1).double()
-    trajectory = SumOfSines(amplitude=0.3 * torch.ones(1, m, dtype=torch.float64), frequency=0.5, phase=0.0)
-    records = []
-    for float_path in (True, False):
-        controller = InverseDynamicsController(lambda q, qd, qdd, t: arm.inverse_dynamics(q, qd, qdd),
-                                               gains, pd="torque")  # fmt: skip
-        records.append(simulate(arm, controller, trajectory, 0.02, 1e-3, trial_length=0.02,
-                                float_path=float_path))  # fmt: skip
+    records = float_and_tensor_runs(SerialArm.from_name("ur5"), 0.02)
     assert records[0].diverged_at is None
     torch.testing.assert_close(records[0].trial_rmse, records[1].trial_rmse, rtol=1e-9, atol=1e-12)
