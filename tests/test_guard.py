@@ -264,3 +264,43 @@ def test_start_of_a_new_run_resets_a_tripped_supervisor():
         ctrl.act(1, on_path - 10.0)  # V far above the limit: the trip
         assert ctrl.guard.tripped and ctrl.guard.trip_time == pytest.approx(cfg.dt)
         torch.testing.assert_close(ctrl.act(2, desired[2:3, :4])[0], torch.zeros(2, dtype=torch.float64))
+
+
+def test_pd_alone_on_the_rated_arm_never_trips_the_supervisor():
+    """The supervisor's limits cover what its own fallback, PD alone, does on the heaviest arm the datasheet
+    allows (the URDF's with the rated payload at the tip, no disturbance): V of that run stays within
+    v_late over trial 2 and within v_early before. Without the rated arm in ``nominal_references`` (the
+    limits from the payload-free URDF alone) the same run exceeds v_late (SO-101: 6.5x), so a payload within
+    the rating tripped the supervisor on an AFNC still learning and already better than PD on that arm."""
+    from afnc_torch.control import PDController
+    from afnc_torch.adaptive.lyapunov import lyap
+    from afnc_torch.sim.experiment import RATED_PAYLOAD, desired_trajectory, load_arm, rated_payload_of, \
+        robot_config
+
+    cfg = robot_config("so101")
+    assert rated_payload_of(cfg) == RATED_PAYLOAD["so101"] > 0
+    _, _, ctrl = build(cfg)
+    heavy = load_arm(cfg, payload=RATED_PAYLOAD["so101"])  # independent of nominal_references' own run
+    pd = PDController(ctrl.K, pd=cfg.afnc.pd, G_hat=ctrl.G_hat)
+    n = int(round(cfg.trial_length / cfg.dt))
+    rec = simulate(heavy, pd, desired_trajectory(cfg), 2 * n * cfg.dt, cfg.dt,
+                   initial_state=torch.tensor([cfg.plant.initial_state], dtype=torch.float64))
+    e = rec.error[:, 0]
+    P = lyap(pd.A, cfg.afnc.Q_scale * torch.eye(ctrl.K.shape[1], dtype=torch.float64))
+    V = torch.einsum("ti,ij,tj->t", e, P, e)
+    assert float(V[n:].max()) <= ctrl.guard.v_late * (1 + 1e-9)
+    assert float(V.max()) <= ctrl.guard.v_early * (1 + 1e-9)
+    # the limits from the URDF alone (rated payload 0) do not cover it: the mechanism is what holds it
+    _, _, light = build(apply_override(cfg, "robot.rated_payload=0"))
+    assert float(V[n:].max()) > 2 * light.guard.v_late
+    # and the paper's two-link arm (no robot name) keeps its limits: no rated payload beyond its URDF's
+    assert rated_payload_of(ReproduceConfig()) == 0.0
+
+
+def test_rated_payload_refused_when_not_a_mass():
+    from afnc_torch.sim.experiment import robot_config
+
+    for bad in ("-1", "nan", "true", "\"x\""):
+        with pytest.raises(ValueError, match="robot.rated_payload must be null or a finite number") as e:
+            apply_override(robot_config("so101"), f"robot.rated_payload={bad}")
+        assert "\n" not in str(e.value)

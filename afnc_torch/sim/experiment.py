@@ -49,6 +49,7 @@ __all__ = [
     "RATED_PAYLOAD",
     "RobotConfig",
     "nominal_references",
+    "rated_payload_of",
     "robot_config",
     "run",
     "run_models",
@@ -141,6 +142,9 @@ class RobotConfig:
             leaf).
         payload: kg, a point mass at the tip link's origin on the true plant (the controller's nominal arm
             is the URDF's, without it).
+        rated_payload: kg, the payload the arm is rated for (what the controller may know: a datasheet
+            figure; it sizes the supervisor's envelope, :func:`nominal_references`); None: the shipped
+            robot's :data:`RATED_PAYLOAD`, 0 for another URDF.
         nominal_pose: (m,) rad, the centre of the desired path and the initial pose; G_hat = M(pose)^-1 of
             the nominal arm (None: the midpoint of the position limits, 0 where unbounded).
         phase: (m,) rad, the phase of each joint's sinusoid q_d,j = pose_j + A_j sin(2 pi f t + phase_j)
@@ -154,6 +158,7 @@ class RobotConfig:
     base: str | None = None
     tip: str | None = None
     payload: float = 0.0
+    rated_payload: float | None = None
     nominal_pose: list | None = None
     phase: list | None = None
     engine: str = "torch"
@@ -255,6 +260,10 @@ class ReproduceConfig:
         if isinstance(r.payload, bool) or not isinstance(r.payload, (int, float)) or not (
                 math.isfinite(r.payload) and r.payload >= 0):
             raise ValueError(f"robot.payload must be a finite number >= 0 (kg), got {r.payload!r}")
+        rp = r.rated_payload
+        if rp is not None and (isinstance(rp, bool) or not isinstance(rp, (int, float)) or not (
+                math.isfinite(rp) and rp >= 0)):
+            raise ValueError(f"robot.rated_payload must be null or a finite number >= 0 (kg), got {rp!r}")
         if self.gains.nominal_gain not in ("nominal", "identity"):
             raise ValueError(f"gains.nominal_gain must be nominal or identity, got {self.gains.nominal_gain}")
         wts = self.input_range_weights
@@ -572,9 +581,13 @@ def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], lis
 
     tau_bar_j: the peak |torque_j| of the nominal inverse dynamics along one period of the desired path
     (the AFNC's ``ff_limit`` unit). PD alone (the same PD-like term) runs on the nominal
-    arm without disturbance over the second period from the configured initial state; V_12, V_2: the
-    peaks of V = e_vec^T P e_vec (P of eq. 15 for the AFNC's Q) of that run over trials 1-2 and over trial
-    2 (the AFNC's supervisor limits)."""
+    arm without disturbance over two periods from the configured initial state, and for a robot with a
+    rated payload (:func:`rated_payload_of`) once more with that payload at the tip; V_12, V_2: the
+    peaks of V = e_vec^T P e_vec (P of eq. 15 for the AFNC's Q) of those runs over trials 1-2 and over
+    trial 2 (the larger of the two runs'; the AFNC's supervisor limits). The payload run is what PD alone
+    does on the heaviest arm the user's datasheet allows: without it a payload within the rating tripped
+    the supervisor on an AFNC that was still learning and already better than PD alone on that arm
+    (docs/robots.md, "The supervisor's envelope")."""
 
     dtype = torch.float64
     # the URDF's arm: no payload override, no disturbance
@@ -589,12 +602,31 @@ def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], lis
     scale = tau.abs().amax(0).clamp_min(1e-6).tolist()
     x0 = torch.tensor([cfg.plant.initial_state], dtype=dtype)
     pd = PDController(K, pd=cfg.afnc.pd if cfg.afnc.pd != "model" else "inverse_gain", G_hat=G_hat)
-    rec = simulate(nominal, pd, traj, 2 * n * cfg.dt, cfg.dt, initial_state=x0)
     P = lyap(pd.A, cfg.afnc.Q_scale * torch.eye(K.shape[1], dtype=dtype))
-    e = rec.error[:, 0]
-    V = torch.einsum("ti,ij,tj->t", e, P, e)
-    envelope = [float(V.max()), float(V[n:].max()) if V.shape[0] > n else float(V.max())]
+    arms = [nominal]
+    rated = rated_payload_of(cfg)
+    if rated > 0:  # the arm the datasheet allows at its worst: the URDF's with the rated payload at the tip
+        arms.append(load_arm(cfg, payload=rated))
+    envelope = [0.0, 0.0]
+    for arm in arms:
+        rec = simulate(arm, pd, traj, 2 * n * cfg.dt, cfg.dt, initial_state=x0)
+        e = rec.error[:, 0]
+        V = torch.einsum("ti,ij,tj->t", e, P, e)
+        env = [float(V.max()), float(V[n:].max()) if V.shape[0] > n else float(V.max())]
+        envelope = [max(a, b) for a, b in zip(envelope, env)]
     return scale, envelope
+
+
+def rated_payload_of(cfg: ReproduceConfig) -> float:
+    """The payload (kg, at the tip) the controller is told the arm may carry: ``cfg.robot.rated_payload``,
+    else the shipped robot's :data:`RATED_PAYLOAD` (0 for a URDF that is not shipped, and for the paper's
+    two-link arm, whose URDF already holds its 2 kg payload)."""
+    r = cfg.robot
+    if r.name is None:
+        return 0.0
+    if r.rated_payload is not None:
+        return float(r.rated_payload)
+    return float(RATED_PAYLOAD.get(r.name, 0.0))
 
 
 
