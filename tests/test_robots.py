@@ -312,3 +312,28 @@ def test_warm_start_threshold_in_the_robots_units():
     assert warm.afnc.gfnn["e_min"] == pytest.approx(4.0 * ratio, rel=1e-12)
     assert warm.afnc.prior is None and warm.afnc.gfnn["e_max"] == base.afnc.gfnn["e_max"]
     assert cfg(None).afnc.gfnn["e_min"] == 4.0
+
+
+def test_a_payload_within_the_rating_does_not_trip_the_supervisor():
+    """Regression guard (issue 22): UR5 family task 16 of seed 0 (3.9 kg of its rated 5 kg, 0.5 Hz) under
+    the defaults. With the supervisor's limits from the payload-free URDF alone (``robot.rated_payload=0``)
+    it tripped at 4.1 s, in trial 3, into PD alone (0.18 rad on joint 3 for the rest of the run, while the
+    AFNC untripped reaches 0.002 rad by trial 10); with the rated arm in the envelope its V stays below a
+    quarter of the limit (0.24 measured; asserted <= 0.5)."""
+    from afnc_torch.sim.experiment import run
+
+    base = robot_config("ur5")
+    task = draw_tasks(robot_family(base), 64, 0)[16]
+    assert 3.5 < task.tip_payload < 5.0 and task.frequency < 0.55
+    for rated in (None, 0):
+        cfg = base if rated is None else apply_override(base, f"robot.rated_payload={rated}")
+        cfg = apply_override(task_config(cfg, task), "duration=4.5")
+        rec, ctrl = run(cfg)
+        g = ctrl.guard
+        e = rec.error[:, 0]
+        V = torch.einsum("ti,ij,tj->t", e, torch.tensor(g.P, dtype=e.dtype), e)
+        armed = V[int(round(g.armed_from / cfg.dt)):]
+        if rated is None:
+            assert g.trip_time is None and float(armed.max()) <= 0.5 * g.v_late
+        else:
+            assert g.trip_time is not None and 4.0 < g.trip_time < 4.5
