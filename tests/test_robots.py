@@ -320,8 +320,6 @@ def test_a_payload_within_the_rating_does_not_trip_the_supervisor():
     it tripped at 4.1 s, in trial 3, into PD alone (0.18 rad on joint 3 for the rest of the run, while the
     AFNC untripped reaches 0.002 rad by trial 10); with the rated arm in the envelope its V stays below a
     quarter of the limit (0.24 measured; asserted <= 0.5)."""
-    from afnc_torch.sim.experiment import run
-
     base = robot_config("ur5")
     task = draw_tasks(robot_family(base), 64, 0)[16]
     assert 3.5 < task.tip_payload < 5.0 and task.frequency < 0.55
