@@ -272,10 +272,15 @@ def test_pd_alone_on_the_rated_arm_never_trips_the_supervisor():
     v_late over trial 2 and within v_early before. Without the rated arm in ``nominal_references`` (the
     limits from the payload-free URDF alone) the same run exceeds v_late (SO-101: 6.5x), so a payload within
     the rating tripped the supervisor on an AFNC still learning and already better than PD on that arm."""
-    from afnc_torch.control import PDController
     from afnc_torch.adaptive.lyapunov import lyap
-    from afnc_torch.sim.experiment import RATED_PAYLOAD, desired_trajectory, load_arm, rated_payload_of, \
-        robot_config
+    from afnc_torch.control import PDController
+    from afnc_torch.sim.experiment import (
+        RATED_PAYLOAD,
+        desired_trajectory,
+        load_arm,
+        rated_payload_of,
+        robot_config,
+    )
 
     cfg = robot_config("so101")
     assert rated_payload_of(cfg) == RATED_PAYLOAD["so101"] > 0

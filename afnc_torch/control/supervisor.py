@@ -30,8 +30,9 @@ class Supervisor:
 
     The limits come from what the controller can compute (``experiment.nominal_references``): PD alone on
     the controller's *nominal* arm (the URDF's, without disturbance) along the desired path from the
-    initial state, and for a robot with a rated payload also on that arm carrying it (the larger peaks); ``v_early`` (until ``armed_from``, the end of trial 2) = :data:`EARLY_FACTOR` times the
-    peak of its V over trials 1-2, ``v_late`` = ``guard_ratio**2`` times its peak over trial 2
+    initial state, and for a robot with a rated payload also on that arm carrying it (the larger
+    peaks); ``v_early`` (until ``armed_from``, the end of trial 2) = :data:`EARLY_FACTOR` times the peak
+    of its V over trials 1-2, ``v_late`` = ``guard_ratio**2`` times its peak over trial 2
     (docs/reproduce.md, "Never a runaway arm"). ``trip_time``: None or the time of the trip.
 
     Args:

@@ -584,10 +584,8 @@ def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], lis
     arm without disturbance over two periods from the configured initial state, and for a robot with a
     rated payload (:func:`rated_payload_of`) once more with that payload at the tip; V_12, V_2: the
     peaks of V = e_vec^T P e_vec (P of eq. 15 for the AFNC's Q) of those runs over trials 1-2 and over
-    trial 2 (the larger of the two runs'; the AFNC's supervisor limits). The payload run is what PD alone
-    does on the heaviest arm the user's datasheet allows: without it a payload within the rating tripped
-    the supervisor on an AFNC that was still learning and already better than PD alone on that arm
-    (docs/robots.md, "The supervisor's envelope")."""
+    trial 2 (the larger of the two runs'; the AFNC's supervisor limits: docs/robots.md, "The supervisor's
+    envelope")."""
 
     dtype = torch.float64
     # the URDF's arm: no payload override, no disturbance
@@ -618,15 +616,12 @@ def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], lis
 
 
 def rated_payload_of(cfg: ReproduceConfig) -> float:
-    """The payload (kg, at the tip) the controller is told the arm may carry: ``cfg.robot.rated_payload``,
-    else the shipped robot's :data:`RATED_PAYLOAD` (0 for a URDF that is not shipped, and for the paper's
-    two-link arm, whose URDF already holds its 2 kg payload)."""
+    """The payload (kg, at the tip) the arm is rated for: ``cfg.robot.rated_payload``, else the shipped
+    robot's :data:`RATED_PAYLOAD` (0 for another URDF; 0 for the paper's arm, its URDF holds its 2 kg)."""
     r = cfg.robot
     if r.name is None:
         return 0.0
-    if r.rated_payload is not None:
-        return float(r.rated_payload)
-    return float(RATED_PAYLOAD.get(r.name, 0.0))
+    return float(r.rated_payload if r.rated_payload is not None else RATED_PAYLOAD.get(r.name, 0.0))
 
 
 
