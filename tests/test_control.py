@@ -590,4 +590,28 @@ def test_recommended_config_is_the_reproduce_config_and_its_docstring_lists_the_
               if getattr(rec, f.name) != getattr(plain, f.name)}
     listed = set(re.findall(r"^\s*\* ``(\w+)`` = ", AFNCConfig.recommended.__doc__, flags=re.M))
     assert listed == differ
-    assert {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn"} == differ
+    assert {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn", "memory_period"} == differ
+
+
+def test_memory_period_scales_the_learners_forgetting_with_the_path():
+    """memory_period T_ref: the learner forgets lambda^(T_ref / T) per sample on a path of period T (the
+    same share of the path in memory), exactly lambda at T = T_ref, lambda whatever T without it."""
+    lam = DEFAULT_GFNN["forgetting"]
+    for mp, period, want in ((1.0, 1.0, lam), (1.0, 2.0, lam ** 0.5), (1.0, 0.5, lam ** 2.0),
+                             (2.0, 1.0, lam ** 2.0), (None, 2.0, lam)):
+        cfg = AFNCConfig(gfnn=dict(DEFAULT_GFNN), memory_period=mp)
+        ctrl = AFNC(K, G_HAT, cfg, input_range=RANGE, period=period)
+        assert ctrl.learner.config.forgetting == want
+        # a sample of age a weighs lam^a: after one period's samples the weight is the same for any period
+        samples = round(period / (cfg.learn_every * 1e-3))
+        if mp is not None:
+            assert ctrl.learner.config.forgetting ** samples == pytest.approx(lam ** round(mp / 0.01), rel=1e-9)
+    assert AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN), memory_period=1.0),
+                input_range=RANGE).learner.config.forgetting == lam  # no period: no scaling
+    assert AFNCConfig.recommended().memory_period == 1.0
+    for bad in (0.0, -1.0, math.inf, math.nan, True, "1"):
+        with pytest.raises(ValueError, match="memory_period must be null or a positive finite") as e:
+            AFNCConfig(memory_period=bad)
+        assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="period must be a positive finite number"):
+        AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN)), input_range=RANGE, period=0.0)

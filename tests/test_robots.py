@@ -335,3 +335,20 @@ def test_a_payload_within_the_rating_does_not_trip_the_supervisor():
             assert g.trip_time is None and float(armed.max()) <= 0.5 * g.v_late
         else:
             assert g.trip_time is not None and 4.0 < g.trip_time < 4.5
+
+
+def test_the_learners_memory_follows_the_paths_period():
+    """Regression guard (issue 22): UR5 family task 44 of seed 0 (4.0 kg, 0.55 Hz: a 1.8 s trial) under the
+    defaults, 3 trials. With the forgetting per sample of the 1 Hz paper task (``afnc.memory_period=null``:
+    a memory of 0.2 s, a ninth of this trial) rules are pruned and re-added and the error grows (trial 3:
+    0.087 rad measured); with the memory a fifth of the trial (the default ``memory_period=1``) trial 3 is
+    0.0031 rad. Asserted: <= 0.01 against > 0.05."""
+    base = robot_config("ur5")
+    task = draw_tasks(robot_family(base), 64, 0)[44]
+    assert task.frequency < 0.6 and task.tip_payload > 3.5
+    worse = {}
+    for mp in ("1.0", "null"):
+        cfg = apply_override(task_config(base, task), f"afnc.memory_period={mp}")
+        rec, _ = run(apply_override(cfg, f"duration={3 / task.frequency!r}"))
+        worse[mp] = float(rec.trial_rmse[2, 0].max())
+    assert worse["1.0"] <= 0.01 < 0.05 < worse["null"]

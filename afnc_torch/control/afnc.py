@@ -126,6 +126,11 @@ class AFNCConfig:
             closed the feed-forward is off, the prior's too: PD alone, the reference of the supervisor's
             guarantee (the prior alone can be worse than PD on an arm far from the nominal one). Not
             latched; no threshold to set. ``gated_samples`` counts the samples at which it was closed.
+        memory_period: None (``gfnn["forgetting"]`` is the learner's forgetting per sample on any path) or
+            the trial length T_ref (s) at which that forgetting holds: on a path of period T (``period``
+            given to :class:`AFNC`) the learner forgets lambda^(T_ref / T) per sample, so its memory is
+            the same share of the path (a fifth of a trial at the recommended 0.95 and T_ref = 1 s) on a
+            slow path as on the paper's 1 Hz one. Exactly ``forgetting`` when T = T_ref.
     """
 
     pd: str = "inverse_gain"
@@ -150,6 +155,7 @@ class AFNCConfig:
     prior: str | None = None
     sample_at: str = "actual"
     model_gate: bool = False
+    memory_period: float | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -178,11 +184,15 @@ class AFNCConfig:
           docs/sensing.md).
         * ``gfnn`` = :data:`DEFAULT_GFNN` (default {}: the GFNNConfig defaults): the learner's thresholds,
           forgetting 0.95, window, RLS and pruning settings chosen for the closed loop.
+        * ``memory_period`` = 1.0 (default None): that forgetting is per sample on the paper's 1-s trial and
+          scales with the path's period (a memory of a fifth of a trial on any path; issue 22,
+          docs/robots.md "The learner's memory in periods"); on the paper's task and the two-link family
+          (1 Hz) it is exactly 0.95.
 
         Returns a new config (its ``gfnn`` a copy of :data:`DEFAULT_GFNN`) each call.
         """
         return cls(kappa=14.0, margin=1.0, w0_policy="every_sample", sample_at="desired", model_gate=True,
-                   acceleration="filtered", gfnn=dict(DEFAULT_GFNN))
+                   acceleration="filtered", gfnn=dict(DEFAULT_GFNN), memory_period=1.0)
 
     def validate(self) -> None:
         if self.pd not in PD_READINGS:
@@ -204,6 +214,10 @@ class AFNCConfig:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or v <= 0:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        mp = self.memory_period
+        if mp is not None and (isinstance(mp, bool) or not isinstance(mp, (int, float)) or not (
+                math.isfinite(mp) and mp > 0)):
+            raise ValueError(f"memory_period must be null or a positive finite number of seconds, got {mp!r}")
         if self.margin < 1:
             raise ValueError(f"margin must be >= 1, got {self.margin}")
         ue = self.update_every
@@ -252,6 +266,7 @@ class AFNC(AdaptiveNetworkController):
         pd_envelope: (V_12, V_2), the peaks of V = e_vec^T P e_vec of PD alone on the nominal arm along the
             desired path over trials 1-2 and over trial 2, and ``period`` (s) the trial length: with
             ``config.guard_ratio``, the :class:`Supervisor` (``self.guard``). None: no supervisor.
+            ``period`` also scales the learner's forgetting with ``config.memory_period``.
 
     Only one plant (B = 1) per controller: the learner is sequential.
     """
@@ -276,6 +291,13 @@ class AFNC(AdaptiveNetworkController):
             lo, hi = input_range
             gcfg["input_range"] = (tuple(float(v) for v in lo), tuple(float(v) for v in hi))
         gcfg.setdefault("consequents", "recursive")
+        if period is not None and (isinstance(period, bool) or not isinstance(period, (int, float))
+                                   or not (math.isfinite(period) and period > 0)):
+            raise ValueError(f"period must be a positive finite number of seconds, got {period!r}")
+        if config.memory_period is not None and period is not None:
+            # the memory a fixed share of the path: lambda^(T_ref / T) per sample (exactly lambda at T_ref)
+            lam = float(gcfg.get("forgetting", GFNNConfig.forgetting))
+            gcfg["forgetting"] = lam ** (float(config.memory_period) / float(period))
         self.gfnn_config = GFNNConfig.from_dict(gcfg)
         if self.gfnn_config.input_range is None:
             raise ValueError("the AFNC's learner needs an input_range (gfnn.input_range or input_range=)")
