@@ -590,7 +590,8 @@ def test_recommended_config_is_the_reproduce_config_and_its_docstring_lists_the_
               if getattr(rec, f.name) != getattr(plain, f.name)}
     listed = set(re.findall(r"^\s*\* ``(\w+)`` = ", AFNCConfig.recommended.__doc__, flags=re.M))
     assert listed == differ
-    assert {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn", "memory_period"} == differ
+    assert differ == {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn",
+                      "memory_period"}
 
 
 def test_memory_period_scales_the_learners_forgetting_with_the_path():
@@ -605,7 +606,8 @@ def test_memory_period_scales_the_learners_forgetting_with_the_path():
         # a sample of age a weighs lam^a: after one period's samples the weight is the same for any period
         samples = round(period / (cfg.learn_every * 1e-3))
         if mp is not None:
-            assert ctrl.learner.config.forgetting ** samples == pytest.approx(lam ** round(mp / 0.01), rel=1e-9)
+            per_period = ctrl.learner.config.forgetting ** samples
+            assert per_period == pytest.approx(lam ** round(mp / 0.01), rel=1e-9)
     assert AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN), memory_period=1.0),
                 input_range=RANGE).learner.config.forgetting == lam  # no period: no scaling
     assert AFNCConfig.recommended().memory_period == 1.0
