@@ -315,18 +315,18 @@ def test_warm_start_threshold_in_the_robots_units():
 
 
 def test_a_payload_within_the_rating_does_not_trip_the_supervisor():
-    """Regression guard (issue 22): UR5 family task 16 of seed 0 (3.9 kg of its rated 5 kg, 0.5 Hz) under
-    the defaults. With the supervisor's limits from the payload-free URDF alone (``robot.rated_payload=0``)
-    it tripped at 4.1 s, in trial 3, into PD alone (0.18 rad on joint 3 for the rest of the run, while the
-    AFNC untripped reaches 0.002 rad by trial 10); with the rated arm in the envelope its V stays below a
-    quarter of the limit (0.24 measured; asserted <= 0.5)."""
-    base = robot_config("ur5")
-    task = draw_tasks(robot_family(base), 64, 0)[16]
-    assert 3.5 < task.tip_payload < 5.0 and task.frequency < 0.55
+    """Regression guard (issue 22): SO-101 family task 28 of seed 0 (0.248 kg of its rated 0.25 kg, 0.76 Hz)
+    under the defaults, 3.5 s. With the supervisor's limits from the payload-free URDF alone
+    (``robot.rated_payload=0``) it trips at 2.71 s, just after arming (2.64 s), into PD alone, which sags
+    under the wrist's gravity (the family's "diverged" tasks); with the rated arm in the envelope its V
+    stays below an eighth of the limit (0.124 measured; asserted <= 0.5). (Before the memory in periods,
+    UR5 task 16 tripped likewise at 4.1 s; with it, the UR5's tasks no longer reach the old limit.)"""
+    base = robot_config("so101")
+    task = draw_tasks(robot_family(base), 64, 0)[28]
+    assert 0.24 < task.tip_payload <= 0.25 and 0.7 < task.frequency < 0.8
     for rated in (None, 0):
         cfg = base if rated is None else apply_override(base, f"robot.rated_payload={rated}")
-        cfg = apply_override(task_config(cfg, task), "duration=4.5")
-        rec, ctrl = run(cfg)
+        rec, ctrl = run(apply_override(task_config(cfg, task), "duration=3.5"))
         g = ctrl.guard
         e = rec.error[:, 0]
         V = torch.einsum("ti,ij,tj->t", e, torch.tensor(g.P, dtype=e.dtype), e)
@@ -334,7 +334,7 @@ def test_a_payload_within_the_rating_does_not_trip_the_supervisor():
         if rated is None:
             assert g.trip_time is None and float(armed.max()) <= 0.5 * g.v_late
         else:
-            assert g.trip_time is not None and 4.0 < g.trip_time < 4.5
+            assert g.trip_time is not None and g.armed_from <= g.trip_time < 3.0
 
 
 def test_the_learners_memory_follows_the_paths_period():
