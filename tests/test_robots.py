@@ -352,3 +352,13 @@ def test_the_learners_memory_follows_the_paths_period():
         rec, _ = run(apply_override(cfg, f"duration={3 / task.frequency!r}"))
         worse[mp] = float(rec.trial_rmse[2, 0].max())
     assert worse["1.0"] <= 0.01 < 0.05 < worse["null"]
+
+
+def test_the_family_draws_payloads_up_to_the_configured_rating():
+    """robot.rated_payload is the one rating: the family's payload range follows it (default the shipped
+    robot's RATED_PAYLOAD), as the supervisor's envelope does."""
+    from afnc_torch.sim.experiment import RATED_PAYLOAD
+
+    base = robot_config("so101")
+    assert robot_family(base).tip_payload == [0.0, RATED_PAYLOAD["so101"]]
+    assert robot_family(apply_override(base, "robot.rated_payload=0.5")).tip_payload == [0.0, 0.5]

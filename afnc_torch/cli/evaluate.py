@@ -100,11 +100,11 @@ def run(args: argparse.Namespace) -> int:
         pop = PopulationConfig(arms=args.arms, seed=args.seed)
     else:
         from ..sim.evaluate import RobotPopulationConfig
-        from ..sim.experiment import RATED_PAYLOAD
+        from ..sim.experiment import rated_payload_of
 
         pop = RobotPopulationConfig(
             arms=args.arms, seed=args.seed,
-            payload_range=tuple(args.payload or (0.0, RATED_PAYLOAD.get(rcfg.robot.name, 0.0))),
+            payload_range=tuple(args.payload or (0.0, rated_payload_of(rcfg))),
             disturbance_range=tuple(args.disturbance or (0.0, 1.5)))
     config = {"model": str(args.model), "population": dataclasses.asdict(pop),
               "controller": dataclasses.asdict(ctrl_cfg), "gains": dataclasses.asdict(rcfg.gains),

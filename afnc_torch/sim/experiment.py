@@ -257,13 +257,11 @@ class ReproduceConfig:
             raise ValueError(f"robot.engine must be torch or mujoco, got {r.engine!r}")
         if r.engine == "mujoco" and r.name is None:
             raise ValueError("robot.engine mujoco (--plant mujoco) needs a robot (--robot NAME|PATH.urdf)")
-        if isinstance(r.payload, bool) or not isinstance(r.payload, (int, float)) or not (
-                math.isfinite(r.payload) and r.payload >= 0):
-            raise ValueError(f"robot.payload must be a finite number >= 0 (kg), got {r.payload!r}")
-        rp = r.rated_payload
-        if rp is not None and (isinstance(rp, bool) or not isinstance(rp, (int, float)) or not (
-                math.isfinite(rp) and rp >= 0)):
-            raise ValueError(f"robot.rated_payload must be null or a finite number >= 0 (kg), got {rp!r}")
+        for name, v in (("payload", r.payload), ("rated_payload", r.rated_payload)):
+            if (v is not None or name == "payload") and (isinstance(v, bool) or not isinstance(
+                    v, (int, float)) or not (math.isfinite(v) and v >= 0)):
+                null = " null or" if name == "rated_payload" else ""
+                raise ValueError(f"robot.{name} must be{null} a finite number >= 0 (kg), got {v!r}")
         if self.gains.nominal_gain not in ("nominal", "identity"):
             raise ValueError(f"gains.nominal_gain must be nominal or identity, got {self.gains.nominal_gain}")
         wts = self.input_range_weights

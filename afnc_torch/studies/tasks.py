@@ -309,14 +309,15 @@ def task_config(config, task: Task):
 
 def robot_family(config, *, trials: int = 10) -> TaskFamily:
     """The task family of a robot config (``afnc tasks --robot``; docs/robots.md): the payload from 0 to
-    the robot's rated payload at the tip (``experiment.RATED_PAYLOAD``; 0 for an unrated URDF), each
+    the robot's rated payload at the tip (``experiment.rated_payload_of``: ``robot.rated_payload``, else
+    ``experiment.RATED_PAYLOAD``; 0 for an unrated URDF), each
     joint's amplitude x U[0.6, 1.2], the disturbance x U[0, 1.5], the frequency U[0.5, 1.5] Hz."""
-    from ..sim.experiment import RATED_PAYLOAD, ReproduceConfig
+    from ..sim.experiment import ReproduceConfig, rated_payload_of
 
     cfg = config if isinstance(config, ReproduceConfig) else ReproduceConfig.from_dict(config)
     if cfg.robot.name is None:
         raise ValueError("robot_family needs a robot config (experiment.robot_config)")
-    rated = RATED_PAYLOAD.get(cfg.robot.name, 0.0)
+    rated = rated_payload_of(cfg)
     return TaskFamily(disturbance_scale=[0.0, 1.5], frequency=[0.5, 1.5], trials=trials,
                       name=f"{cfg.robot.name}: payload 0-{rated:g} kg, amplitudes x 0.6-1.2, disturbance "
                       "x 0-1.5, 0.5-1.5 Hz (issue 22)", joints=len(cfg.trajectory.amplitude),
