@@ -23,6 +23,11 @@ from afnc_torch.studies.tasks import draw_tasks, robot_family, task_config, task
 
 ROOT = Path(__file__).resolve().parents[1]
 THREE_LINK = str(ROOT / "models" / "robots" / "three_link.urdf")
+try:
+    import pinocchio  # noqa: F401
+    HAVE_PIN = True
+except ImportError:
+    HAVE_PIN = False
 
 
 def test_two_link_urdf_through_serial_arm_equals_the_two_link_path():
@@ -335,6 +340,52 @@ def test_a_payload_within_the_rating_does_not_trip_the_supervisor():
             assert g.trip_time is None and float(armed.max()) <= 0.5 * g.v_late
         else:
             assert g.trip_time is not None and g.armed_from <= g.trip_time < 3.0
+
+
+def test_the_nominal_arm_carries_half_the_rated_payload():
+    """The AFNC's nominal model (the shift of its learner's samples to the path, and its prior) is the URDF's
+    arm with ``nominal_payload_of`` at the tip: half the rated payload by default, ``robot.nominal_payload``
+    when set, the URDF alone for the paper's arm; the supervisor's envelope and G_hat stay the URDF's."""
+    from afnc_torch.sim.experiment import load_arm, nominal_payload_of
+
+    cfg = robot_config("so101")
+    z = torch.tensor([cfg.robot.nominal_pose], dtype=torch.float64)
+    qd, qdd = torch.full_like(z, 0.3), torch.full_like(z, -2.0)
+    for setting, kg in ((None, 0.125), ("0.2", 0.2), ("0", 0.0)):
+        c = cfg if setting is None else apply_override(cfg, f"robot.nominal_payload={setting}")
+        assert nominal_payload_of(c) == kg
+        _, _, ctrl = build(c)
+        want = load_arm(c, payload=kg).inverse_dynamics(z, qd, qdd)
+        got = torch.as_tensor(ctrl.nominal(z, qd, qdd), dtype=torch.float64).reshape(want.shape)
+        assert torch.allclose(got, want, rtol=0, atol=1e-12), (setting, got, want)
+        if HAVE_PIN:  # the float form the loop takes (Pinocchio's RNEA) carries the same payload
+            x = z[0].tolist() + qd[0].tolist() + qdd[0].tolist()
+            fl = torch.tensor(ctrl.nominal.__self__.float_inverse_dynamics()(x), dtype=torch.float64)
+            assert torch.allclose(fl, want[0], rtol=0, atol=1e-10)
+        assert torch.equal(ctrl.G_hat, build(cfg)[2].G_hat)
+    assert nominal_payload_of(ReproduceConfig()) == 0.0
+    with pytest.raises(ValueError, match="robot.nominal_payload must be null or a finite number >= 0") as e:
+        apply_override(cfg, "robot.nominal_payload=-0.1")
+    assert "\n" not in str(e.value)
+
+
+def test_the_shift_with_the_expected_payload_converges_where_the_urdf_alone_stalls():
+    """Regression guard (issue 22): SO-101 family task 39 of seed 0 (0.187 kg of its rated 0.25 kg, 0.73 Hz)
+    under the defaults, 4 trials. The learner's samples are moved to the desired path by the nominal arm
+    (``afnc.sample_at="desired"``); with the URDF's payload-free arm (``robot.nominal_payload=0``) the
+    shift's error, the payload's torque change across the tracking error, is larger than the PD loop can
+    contract and the error stalls (trial 4: 0.099 rad measured, 0.066 in trial 10); with half the rated
+    payload in the nominal arm (a mismatch of 0.062 kg) trial 4 is 0.0004 rad. Asserted: <= 0.01 against
+    > 0.05."""
+    base = robot_config("so101")
+    task = draw_tasks(robot_family(base), 64, 0)[39]
+    assert 0.18 < task.tip_payload < 0.19 and 0.7 < task.frequency < 0.75
+    worse = {}
+    for kg in ("null", "0"):
+        cfg = apply_override(task_config(base, task), f"robot.nominal_payload={kg}")
+        rec, _ = run(apply_override(cfg, f"duration={4 / task.frequency!r}"))
+        worse[kg] = float(rec.trial_rmse[3, 0].max())
+    assert worse["null"] <= 0.01 < 0.05 < worse["0"], worse
 
 
 def test_the_learners_memory_follows_the_paths_period():

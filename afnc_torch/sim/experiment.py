@@ -39,20 +39,9 @@ from ..trajectories import Disturbance, EllipseTrajectory, SumOfSines
 from .simulate import SimulationRecord, desired_signals, simulate
 
 __all__ = [
-    "CONTROLLERS",
-    "DEFAULT_GFNN",
-    "PRESETS",
-    "WARM_START",
-    "ReproduceConfig",
-    "apply_override",
-    "build",
-    "RATED_PAYLOAD",
-    "RobotConfig",
-    "nominal_references",
-    "rated_payload_of",
-    "robot_config",
-    "run",
-    "run_models",
+    "CONTROLLERS", "DEFAULT_GFNN", "PRESETS", "WARM_START", "ReproduceConfig", "apply_override", "build",
+    "RATED_PAYLOAD", "RobotConfig", "nominal_references", "rated_payload_of", "nominal_payload_of",
+    "robot_config", "run", "run_models",
 ]
 
 #: what ``afnc reproduce --init MODEL`` adds to the config before the user's ``--set`` (which overrides
@@ -140,11 +129,14 @@ class RobotConfig:
             it by the rules of docs/robots.md.
         base, tip: the chain's base and tip links (None: the shipped robot's, or the URDF's root and only
             leaf).
-        payload: kg, a point mass at the tip link's origin on the true plant (the controller's nominal arm
-            is the URDF's, without it).
+        payload: kg, a point mass at the tip link's origin on the true plant (the controller never knows
+            it; its nominal arm is the URDF's, with ``nominal_payload``).
         rated_payload: kg, the payload the arm is rated for (what the controller may know: a datasheet
             figure; it sizes the supervisor's envelope, :func:`nominal_references`); None: the shipped
             robot's :data:`RATED_PAYLOAD`, 0 for another URDF.
+        nominal_payload: kg at the tip of the nominal arm that moves the AFNC's learner samples to the
+            desired path (``afnc.sample_at="desired"``) and is its prior; None: half the rated payload,
+            the midpoint of what the arm may carry (:func:`nominal_payload_of`; docs/robots.md).
         nominal_pose: (m,) rad, the centre of the desired path and the initial pose; G_hat = M(pose)^-1 of
             the nominal arm (None: the midpoint of the position limits, 0 where unbounded).
         phase: (m,) rad, the phase of each joint's sinusoid q_d,j = pose_j + A_j sin(2 pi f t + phase_j)
@@ -159,6 +151,7 @@ class RobotConfig:
     tip: str | None = None
     payload: float = 0.0
     rated_payload: float | None = None
+    nominal_payload: float | None = None
     nominal_pose: list | None = None
     phase: list | None = None
     engine: str = "torch"
@@ -257,10 +250,11 @@ class ReproduceConfig:
             raise ValueError(f"robot.engine must be torch or mujoco, got {r.engine!r}")
         if r.engine == "mujoco" and r.name is None:
             raise ValueError("robot.engine mujoco (--plant mujoco) needs a robot (--robot NAME|PATH.urdf)")
-        for name, v in (("payload", r.payload), ("rated_payload", r.rated_payload)):
+        for name in ("payload", "rated_payload", "nominal_payload"):
+            v = getattr(r, name)
             if (v is not None or name == "payload") and (isinstance(v, bool) or not isinstance(
                     v, (int, float)) or not (math.isfinite(v) and v >= 0)):
-                null = " null or" if name == "rated_payload" else ""
+                null = " null or" if name != "payload" else ""
                 raise ValueError(f"robot.{name} must be{null} a finite number >= 0 (kg), got {v!r}")
         if self.gains.nominal_gain not in ("nominal", "identity"):
             raise ValueError(f"gains.nominal_gain must be nominal or identity, got {self.gains.nominal_gain}")
@@ -540,11 +534,9 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
     traj = desired_trajectory(cfg)
     m = plant.m
     K = pd_gain_matrix(cfg.gains.K2, cfg.gains.K1, dtype=dtype)
-    if nominal_arm is not None:
-        pass
-    elif cfg.gains.nominal_gain == "identity":
+    if nominal_arm is None and cfg.gains.nominal_gain == "identity":
         G_hat = torch.eye(2, dtype=dtype)
-    else:
+    elif nominal_arm is None:
         # the nominal arm is the URDF's (no payload override): the controller does not know the true plant
         nominal = TwoLinkArm()
         qn = torch.tensor([[0.0, float(cfg.gains.nominal_q2)]], dtype=dtype)
@@ -564,7 +556,9 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
                              update_every=cfg.afnc.update_every)
     else:
         scale, envelope = nominal_references(cfg, K, G_hat)
-        # the URDF's arm, no disturbance: never the true plant
+        # the URDF's arm (a robot's with its nominal payload at the tip), no disturbance: never the true plant
+        if nominal_arm is not None and nominal_payload_of(cfg):
+            nominal_arm = load_arm(cfg, payload=nominal_payload_of(cfg))
         nominal = (TwoLinkArm().inverse_dynamics if nominal_arm is None
                    else _FloatNominal(nominal_arm).inverse_dynamics)
         ctrl = AFNC(K, G_hat, cfg.afnc, input_range=input_range_of(cfg, weighted=True), model=model,
@@ -621,6 +615,13 @@ def rated_payload_of(cfg: ReproduceConfig) -> float:
         return 0.0
     return float(r.rated_payload if r.rated_payload is not None else RATED_PAYLOAD.get(r.name, 0.0))
 
+
+def nominal_payload_of(cfg: ReproduceConfig) -> float:
+    """The payload (kg) at the tip of the AFNC's nominal arm: ``robot.nominal_payload``, else half of
+    :func:`rated_payload_of` (the payload that halves the worst mismatch over the rating); 0 for the
+    paper's arm, whose URDF holds its own."""
+    p = cfg.robot.nominal_payload
+    return float(p) if p is not None and cfg.robot.name is not None else 0.5 * rated_payload_of(cfg)
 
 
 #: the peak nominal path torque a robot's default path may need, as a share of each joint's effort limit
