@@ -36,6 +36,7 @@ from ..control import (
 from ..plants import TwoLinkArm
 from ..sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, urdf_effort_limits
 from ..trajectories import Disturbance, EllipseTrajectory, SumOfSines
+from .nominal import balanced_payload
 from .simulate import SimulationRecord, desired_signals, simulate
 
 __all__ = [
@@ -135,8 +136,8 @@ class RobotConfig:
             figure; it sizes the supervisor's envelope, :func:`nominal_references`); None: the shipped
             robot's :data:`RATED_PAYLOAD`, 0 for another URDF.
         nominal_payload: kg at the tip of the nominal arm that moves the AFNC's learner samples to the
-            desired path (``afnc.sample_at="desired"``) and is its prior; None: half the rated payload,
-            the midpoint of what the arm may carry (:func:`nominal_payload_of`; docs/robots.md).
+            desired path (``afnc.sample_at="desired"``) and is its prior; None: derived from the rating
+            (:func:`nominal_payload_of`; docs/robots.md, "The nominal arm's payload").
         nominal_pose: (m,) rad, the centre of the desired path and the initial pose; G_hat = M(pose)^-1 of
             the nominal arm (None: the midpoint of the position limits, 0 where unbounded).
         phase: (m,) rad, the phase of each joint's sinusoid q_d,j = pose_j + A_j sin(2 pi f t + phase_j)
@@ -557,8 +558,8 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
     else:
         scale, envelope = nominal_references(cfg, K, G_hat)
         # the URDF's arm (a robot's with its nominal payload at the tip), no disturbance: never the true plant
-        if nominal_arm is not None and nominal_payload_of(cfg):
-            nominal_arm = load_arm(cfg, payload=nominal_payload_of(cfg))
+        if nominal_arm is not None and (p_nom := nominal_payload_of(cfg)):
+            nominal_arm = load_arm(cfg, payload=p_nom)
         nominal = (TwoLinkArm().inverse_dynamics if nominal_arm is None
                    else _FloatNominal(nominal_arm).inverse_dynamics)
         ctrl = AFNC(K, G_hat, cfg.afnc, input_range=input_range_of(cfg, weighted=True), model=model,
@@ -572,16 +573,15 @@ def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], lis
     never the disturbance) and the desired path: (tau_bar (m floats), [V_12, V_2]).
 
     tau_bar_j: the peak |torque_j| of the nominal inverse dynamics along one period of the desired path
-    (the AFNC's ``ff_limit`` unit). PD alone (the same PD-like term) runs on the nominal
-    arm without disturbance over two periods from the configured initial state, and for a robot with a
-    rated payload (:func:`rated_payload_of`) once more with that payload at the tip; V_12, V_2: the
+    (the AFNC's ``ff_limit`` unit). PD alone (the same PD-like term) runs on the nominal arm without
+    disturbance over two periods from the initial state, and for a robot with a rated payload
+    (:func:`rated_payload_of`) once more with that payload at the tip; V_12, V_2: the
     peaks of V = e_vec^T P e_vec (P of eq. 15 for the AFNC's Q) of those runs over trials 1-2 and over
     trial 2 (the larger of the two runs'; the AFNC's supervisor limits: docs/robots.md, "The supervisor's
     envelope")."""
 
     dtype = torch.float64
-    # the URDF's arm: no payload override, no disturbance
-    nominal = TwoLinkArm() if cfg.robot.name is None else load_arm(cfg)
+    nominal = TwoLinkArm() if cfg.robot.name is None else load_arm(cfg)  # the URDF's: no payload, disturbance
     traj = desired_trajectory(cfg)
     m = nominal.m
     period = float(cfg.trial_length)
@@ -617,11 +617,15 @@ def rated_payload_of(cfg: ReproduceConfig) -> float:
 
 
 def nominal_payload_of(cfg: ReproduceConfig) -> float:
-    """The payload (kg) at the tip of the AFNC's nominal arm: ``robot.nominal_payload``, else half of
-    :func:`rated_payload_of` (the payload that halves the worst mismatch over the rating); 0 for the
-    paper's arm, whose URDF holds its own."""
-    p = cfg.robot.nominal_payload
-    return float(p) if p is not None and cfg.robot.name is not None else 0.5 * rated_payload_of(cfg)
+    """The payload (kg) at the tip of the AFNC's nominal arm: ``robot.nominal_payload``, else the one that
+    balances its inertia error over the rating at the nominal pose
+    (:func:`~afnc_torch.sim.nominal.balanced_payload`); 0 for the paper's arm or an unrated one."""
+    r, rated = cfg.robot, rated_payload_of(cfg)
+    if r.name is None or r.nominal_payload is not None or rated == 0:
+        return float(r.nominal_payload or 0.0) if r.name is not None else 0.0
+    q = torch.tensor([nominal_pose_of(cfg)], dtype=torch.float64)
+    M0, MR = (load_arm(cfg, payload=p).mass_matrix(q)[0] for p in (0.0, rated))
+    return balanced_payload(M0, MR, rated)
 
 
 #: the peak nominal path torque a robot's default path may need, as a share of each joint's effort limit
