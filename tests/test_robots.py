@@ -342,16 +342,44 @@ def test_a_payload_within_the_rating_does_not_trip_the_supervisor():
             assert g.trip_time is not None and g.armed_from <= g.trip_time < 3.0
 
 
-def test_the_nominal_arm_carries_half_the_rated_payload():
+def test_the_balanced_payload_equalises_the_inertia_error_at_both_ends_of_the_rating():
+    """balanced_payload against its definition: a scalar joint (M(p) = a + p u) has the closed form
+    p = R a / (2 a + R u); on the shipped arms, with mass matrices of arms loaded with the payload itself
+    (not the affine form the function assumes), rho(I - M(p) M(0)^-1) = rho(I - M(p) M(R)^-1) to 1e-6,
+    and p is in (0, R / 2] (R / 2 only where the payload is light against the arm)."""
+    from afnc_torch.sim.experiment import RATED_PAYLOAD, load_arm, nominal_payload_of
+    from afnc_torch.sim.nominal import balanced_payload
+
+    for a, u, R in ((2.0, 0.5, 3.0), (0.01, 0.04, 0.25), (1.0, 1e-6, 5.0)):
+        got = balanced_payload(torch.tensor([[a]]), torch.tensor([[a + R * u]]), R)
+        assert got == pytest.approx(R * a / (2 * a + R * u), rel=1e-6)
+    assert balanced_payload(torch.eye(2), torch.eye(2), 0.0) == 0.0
+
+    def rho(A):
+        return float(torch.linalg.eigvals(A).abs().max())
+
+    for name in ("panda", "ur5", "so101"):
+        cfg = robot_config(name)
+        R, p = RATED_PAYLOAD[name], nominal_payload_of(cfg)
+        q = torch.tensor([cfg.robot.nominal_pose], dtype=torch.float64)
+        M = {kg: load_arm(cfg, payload=kg).mass_matrix(q)[0] for kg in (0.0, p, R)}
+        eye = torch.eye(M[0.0].shape[0], dtype=torch.float64)
+        lo, hi = rho(eye - M[p] @ torch.linalg.inv(M[0.0])), rho(eye - M[p] @ torch.linalg.inv(M[R]))
+        assert lo == pytest.approx(hi, abs=1e-6) and 0 < p <= R / 2, (name, p, lo, hi)
+
+
+def test_the_nominal_arm_carries_the_nominal_payload():
     """The AFNC's nominal model (the shift of its learner's samples to the path, and its prior) is the URDF's
-    arm with ``nominal_payload_of`` at the tip: half the rated payload by default, ``robot.nominal_payload``
-    when set, the URDF alone for the paper's arm; the supervisor's envelope and G_hat stay the URDF's."""
+    arm with ``nominal_payload_of`` at the tip: the balanced payload by default, ``robot.nominal_payload``
+    when set, the URDF alone for the paper's arm; G_hat stays the URDF arm's."""
     from afnc_torch.sim.experiment import load_arm, nominal_payload_of
 
     cfg = robot_config("so101")
     z = torch.tensor([cfg.robot.nominal_pose], dtype=torch.float64)
     qd, qdd = torch.full_like(z, 0.3), torch.full_like(z, -2.0)
-    for setting, kg in ((None, 0.125), ("0.2", 0.2), ("0", 0.0)):
+    balanced = nominal_payload_of(cfg)
+    assert 0.07 < balanced < 0.09  # (0.0801 kg of the rated 0.25)
+    for setting, kg in ((None, balanced), ("0.2", 0.2), ("0", 0.0)):
         c = cfg if setting is None else apply_override(cfg, f"robot.nominal_payload={setting}")
         assert nominal_payload_of(c) == kg
         _, _, ctrl = build(c)
@@ -364,19 +392,19 @@ def test_the_nominal_arm_carries_half_the_rated_payload():
             assert torch.allclose(fl, want[0], rtol=0, atol=1e-10)
         assert torch.equal(ctrl.G_hat, build(cfg)[2].G_hat)
     assert nominal_payload_of(ReproduceConfig()) == 0.0
+    assert nominal_payload_of(apply_override(cfg, "robot.rated_payload=0")) == 0.0
     with pytest.raises(ValueError, match="robot.nominal_payload must be null or a finite number >= 0") as e:
         apply_override(cfg, "robot.nominal_payload=-0.1")
     assert "\n" not in str(e.value)
 
 
-def test_the_shift_with_the_expected_payload_converges_where_the_urdf_alone_stalls():
+def test_the_shift_with_the_balanced_payload_converges_where_the_urdf_alone_stalls():
     """Regression guard (issue 22): SO-101 family task 39 of seed 0 (0.187 kg of its rated 0.25 kg, 0.73 Hz)
     under the defaults, 4 trials. The learner's samples are moved to the desired path by the nominal arm
     (``afnc.sample_at="desired"``); with the URDF's payload-free arm (``robot.nominal_payload=0``) the
-    shift's error, the payload's torque change across the tracking error, is larger than the PD loop can
-    contract and the error stalls (trial 4: 0.099 rad measured, 0.066 in trial 10); with half the rated
-    payload in the nominal arm (a mismatch of 0.062 kg) trial 4 is 0.0004 rad. Asserted: <= 0.01 against
-    > 0.05."""
+    shift's error, the payload's torque change across the tracking error, keeps the error from falling
+    (trial 4: 0.099 rad measured, 0.066 in trial 10); with the balanced nominal payload (0.080 kg, a
+    mismatch of 0.107 kg) trial 4 is 0.0005 rad. Asserted: <= 0.01 against > 0.05."""
     base = robot_config("so101")
     task = draw_tasks(robot_family(base), 64, 0)[39]
     assert 0.18 < task.tip_payload < 0.19 and 0.7 < task.frequency < 0.75
@@ -388,13 +416,15 @@ def test_the_shift_with_the_expected_payload_converges_where_the_urdf_alone_stal
     assert worse["null"] <= 0.01 < 0.05 < worse["0"], worse
 
 
-def test_the_learners_memory_follows_the_paths_period():
-    """Regression guard (issue 22): UR5 family task 44 of seed 0 (4.0 kg, 0.55 Hz: a 1.8 s trial) under the
-    defaults, 3 trials. With the forgetting per sample of the 1 Hz paper task (``afnc.memory_period=null``:
-    a memory of 0.2 s, a ninth of this trial) rules are pruned and re-added and the error grows (trial 3:
-    0.087 rad measured); with the memory a fifth of the trial (the default ``memory_period=1``) trial 3 is
-    0.0031 rad. Asserted: <= 0.01 against > 0.05."""
-    base = robot_config("ur5")
+def test_the_learners_memory_in_periods_where_it_was_needed():
+    """The option ``afnc.memory_period`` in the case it was made for (issue 22, second pass; no longer a
+    default since the balanced nominal payload, docs/robots.md): UR5 family task 44 of seed 0 (4.0 kg,
+    0.55 Hz: a 1.8 s trial), 3 trials, with the URDF's payload-free nominal arm (``robot.nominal_payload=0``,
+    the defaults of that pass). With the forgetting per sample of the 1 Hz paper task (a memory of 0.2 s, a
+    ninth of this trial) rules are pruned and re-added and the error grows (trial 3: 0.087 rad measured);
+    with ``memory_period=1`` (a fifth of the trial) trial 3 is 0.0031 rad. Asserted: <= 0.01 against > 0.05.
+    Under the defaults (the balanced nominal payload) the task needs neither: 0.0006 rad without it."""
+    base = apply_override(robot_config("ur5"), "robot.nominal_payload=0")
     task = draw_tasks(robot_family(base), 64, 0)[44]
     assert task.frequency < 0.6 and task.tip_payload > 3.5
     worse = {}
@@ -402,7 +432,7 @@ def test_the_learners_memory_follows_the_paths_period():
         cfg = apply_override(task_config(base, task), f"afnc.memory_period={mp}")
         rec, _ = run(apply_override(cfg, f"duration={3 / task.frequency!r}"))
         worse[mp] = float(rec.trial_rmse[2, 0].max())
-    assert worse["1.0"] <= 0.01 < 0.05 < worse["null"]
+    assert worse["1.0"] <= 0.01 < 0.05 < worse["null"], worse
 
 
 def test_the_family_draws_payloads_up_to_the_configured_rating():
