@@ -36,23 +36,13 @@ from ..control import (
 from ..plants import TwoLinkArm
 from ..sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, urdf_effort_limits
 from ..trajectories import Disturbance, EllipseTrajectory, SumOfSines
+from .nominal import balanced_payload
 from .simulate import SimulationRecord, desired_signals, simulate
 
 __all__ = [
-    "CONTROLLERS",
-    "DEFAULT_GFNN",
-    "PRESETS",
-    "WARM_START",
-    "ReproduceConfig",
-    "apply_override",
-    "build",
-    "RATED_PAYLOAD",
-    "RobotConfig",
-    "nominal_references",
-    "rated_payload_of",
-    "robot_config",
-    "run",
-    "run_models",
+    "CONTROLLERS", "DEFAULT_GFNN", "PRESETS", "WARM_START", "ReproduceConfig", "apply_override", "build",
+    "RATED_PAYLOAD", "RobotConfig", "nominal_references", "rated_payload_of", "nominal_payload_of",
+    "robot_config", "run", "run_models",
 ]
 
 #: what ``afnc reproduce --init MODEL`` adds to the config before the user's ``--set`` (which overrides
@@ -140,11 +130,14 @@ class RobotConfig:
             it by the rules of docs/robots.md.
         base, tip: the chain's base and tip links (None: the shipped robot's, or the URDF's root and only
             leaf).
-        payload: kg, a point mass at the tip link's origin on the true plant (the controller's nominal arm
-            is the URDF's, without it).
+        payload: kg, a point mass at the tip link's origin on the true plant (the controller never knows
+            it; its nominal arm is the URDF's, with ``nominal_payload``).
         rated_payload: kg, the payload the arm is rated for (what the controller may know: a datasheet
             figure; it sizes the supervisor's envelope, :func:`nominal_references`); None: the shipped
             robot's :data:`RATED_PAYLOAD`, 0 for another URDF.
+        nominal_payload: kg at the tip of the nominal arm that moves the AFNC's learner samples to the
+            desired path (``afnc.sample_at="desired"``) and is its prior; None: derived from the rating
+            (:func:`nominal_payload_of`; docs/robots.md, "The nominal arm's payload").
         nominal_pose: (m,) rad, the centre of the desired path and the initial pose; G_hat = M(pose)^-1 of
             the nominal arm (None: the midpoint of the position limits, 0 where unbounded).
         phase: (m,) rad, the phase of each joint's sinusoid q_d,j = pose_j + A_j sin(2 pi f t + phase_j)
@@ -159,6 +152,7 @@ class RobotConfig:
     tip: str | None = None
     payload: float = 0.0
     rated_payload: float | None = None
+    nominal_payload: float | None = None
     nominal_pose: list | None = None
     phase: list | None = None
     engine: str = "torch"
@@ -257,10 +251,11 @@ class ReproduceConfig:
             raise ValueError(f"robot.engine must be torch or mujoco, got {r.engine!r}")
         if r.engine == "mujoco" and r.name is None:
             raise ValueError("robot.engine mujoco (--plant mujoco) needs a robot (--robot NAME|PATH.urdf)")
-        for name, v in (("payload", r.payload), ("rated_payload", r.rated_payload)):
+        for name in ("payload", "rated_payload", "nominal_payload"):
+            v = getattr(r, name)
             if (v is not None or name == "payload") and (isinstance(v, bool) or not isinstance(
                     v, (int, float)) or not (math.isfinite(v) and v >= 0)):
-                null = " null or" if name == "rated_payload" else ""
+                null = " null or" if name != "payload" else ""
                 raise ValueError(f"robot.{name} must be{null} a finite number >= 0 (kg), got {v!r}")
         if self.gains.nominal_gain not in ("nominal", "identity"):
             raise ValueError(f"gains.nominal_gain must be nominal or identity, got {self.gains.nominal_gain}")
@@ -540,11 +535,9 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
     traj = desired_trajectory(cfg)
     m = plant.m
     K = pd_gain_matrix(cfg.gains.K2, cfg.gains.K1, dtype=dtype)
-    if nominal_arm is not None:
-        pass
-    elif cfg.gains.nominal_gain == "identity":
+    if nominal_arm is None and cfg.gains.nominal_gain == "identity":
         G_hat = torch.eye(2, dtype=dtype)
-    else:
+    elif nominal_arm is None:
         # the nominal arm is the URDF's (no payload override): the controller does not know the true plant
         nominal = TwoLinkArm()
         qn = torch.tensor([[0.0, float(cfg.gains.nominal_q2)]], dtype=dtype)
@@ -564,7 +557,9 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
                              update_every=cfg.afnc.update_every)
     else:
         scale, envelope = nominal_references(cfg, K, G_hat)
-        # the URDF's arm, no disturbance: never the true plant
+        # the URDF's arm (a robot's with its nominal payload at the tip), no disturbance: never the true plant
+        if nominal_arm is not None and (p_nom := nominal_payload_of(cfg)):
+            nominal_arm = load_arm(cfg, payload=p_nom)
         nominal = (TwoLinkArm().inverse_dynamics if nominal_arm is None
                    else _FloatNominal(nominal_arm).inverse_dynamics)
         ctrl = AFNC(K, G_hat, cfg.afnc, input_range=input_range_of(cfg, weighted=True), model=model,
@@ -578,16 +573,15 @@ def nominal_references(cfg: ReproduceConfig, K, G_hat) -> tuple[list[float], lis
     never the disturbance) and the desired path: (tau_bar (m floats), [V_12, V_2]).
 
     tau_bar_j: the peak |torque_j| of the nominal inverse dynamics along one period of the desired path
-    (the AFNC's ``ff_limit`` unit). PD alone (the same PD-like term) runs on the nominal
-    arm without disturbance over two periods from the configured initial state, and for a robot with a
-    rated payload (:func:`rated_payload_of`) once more with that payload at the tip; V_12, V_2: the
+    (the AFNC's ``ff_limit`` unit). PD alone (the same PD-like term) runs on the nominal arm without
+    disturbance over two periods from the initial state, and for a robot with a rated payload
+    (:func:`rated_payload_of`) once more with that payload at the tip; V_12, V_2: the
     peaks of V = e_vec^T P e_vec (P of eq. 15 for the AFNC's Q) of those runs over trials 1-2 and over
     trial 2 (the larger of the two runs'; the AFNC's supervisor limits: docs/robots.md, "The supervisor's
     envelope")."""
 
     dtype = torch.float64
-    # the URDF's arm: no payload override, no disturbance
-    nominal = TwoLinkArm() if cfg.robot.name is None else load_arm(cfg)
+    nominal = TwoLinkArm() if cfg.robot.name is None else load_arm(cfg)  # the URDF's: no payload, disturbance
     traj = desired_trajectory(cfg)
     m = nominal.m
     period = float(cfg.trial_length)
@@ -621,6 +615,17 @@ def rated_payload_of(cfg: ReproduceConfig) -> float:
         return 0.0
     return float(r.rated_payload if r.rated_payload is not None else RATED_PAYLOAD.get(r.name, 0.0))
 
+
+def nominal_payload_of(cfg: ReproduceConfig) -> float:
+    """The payload (kg) at the tip of the AFNC's nominal arm: ``robot.nominal_payload``, else the one that
+    balances its inertia error over the rating at the nominal pose
+    (:func:`~afnc_torch.sim.nominal.balanced_payload`); 0 for the paper's arm or an unrated one."""
+    r, rated = cfg.robot, rated_payload_of(cfg)
+    if r.name is None or r.nominal_payload is not None or rated == 0:
+        return float(r.nominal_payload or 0.0) if r.name is not None else 0.0
+    q = torch.tensor([nominal_pose_of(cfg)], dtype=torch.float64)
+    M0, MR = (load_arm(cfg, payload=p).mass_matrix(q)[0] for p in (0.0, rated))
+    return balanced_payload(M0, MR, rated)
 
 
 #: the peak nominal path torque a robot's default path may need, as a share of each joint's effort limit
