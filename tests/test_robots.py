@@ -398,6 +398,16 @@ def test_the_nominal_arm_carries_the_nominal_payload():
     assert "\n" not in str(e.value)
 
 
+def _worse_joint_by_setting(base, task, key, values, *, trials):
+    """{value: the worse joint's RMSE in the last of ``trials`` trials} of a family task, per value."""
+    worse = {}
+    for v in values:
+        cfg = apply_override(task_config(base, task), f"{key}={v}")
+        rec, _ = run(apply_override(cfg, f"duration={trials / task.frequency!r}"))
+        worse[v] = float(rec.trial_rmse[trials - 1, 0].max())
+    return worse
+
+
 def test_the_shift_with_the_balanced_payload_converges_where_the_urdf_alone_stalls():
     """Regression guard (issue 22): SO-101 family task 39 of seed 0 (0.187 kg of its rated 0.25 kg, 0.73 Hz)
     under the defaults, 4 trials. The learner's samples are moved to the desired path by the nominal arm
@@ -408,11 +418,7 @@ def test_the_shift_with_the_balanced_payload_converges_where_the_urdf_alone_stal
     base = robot_config("so101")
     task = draw_tasks(robot_family(base), 64, 0)[39]
     assert 0.18 < task.tip_payload < 0.19 and 0.7 < task.frequency < 0.75
-    worse = {}
-    for kg in ("null", "0"):
-        cfg = apply_override(task_config(base, task), f"robot.nominal_payload={kg}")
-        rec, _ = run(apply_override(cfg, f"duration={4 / task.frequency!r}"))
-        worse[kg] = float(rec.trial_rmse[3, 0].max())
+    worse = _worse_joint_by_setting(base, task, "robot.nominal_payload", ("null", "0"), trials=4)
     assert worse["null"] <= 0.01 < 0.05 < worse["0"], worse
 
 
@@ -427,11 +433,7 @@ def test_the_learners_memory_in_periods_where_it_was_needed():
     base = apply_override(robot_config("ur5"), "robot.nominal_payload=0")
     task = draw_tasks(robot_family(base), 64, 0)[44]
     assert task.frequency < 0.6 and task.tip_payload > 3.5
-    worse = {}
-    for mp in ("1.0", "null"):
-        cfg = apply_override(task_config(base, task), f"afnc.memory_period={mp}")
-        rec, _ = run(apply_override(cfg, f"duration={3 / task.frequency!r}"))
-        worse[mp] = float(rec.trial_rmse[2, 0].max())
+    worse = _worse_joint_by_setting(base, task, "afnc.memory_period", ("1.0", "null"), trials=3)
     assert worse["1.0"] <= 0.01 < 0.05 < worse["null"], worse
 
 
