@@ -1,14 +1,16 @@
 """The default AFNC closed loop of this checkout beside another checkout's, alternated in one process.
 
     python benchmarks/closed_loop_ab.py --baseline DIR [--pairs 10] [--duration 10] [--sensing NAME]
-        [--set KEY=VALUE ...] [--out FILE.json]
+        [--robot NAME] [--set KEY=VALUE ...] [--out FILE.json]
 
 ``DIR`` is the root of another checkout of the project (e.g. ``git worktree add /tmp/main main``); its
 ``afnc_torch`` is imported under another name, so both versions run in the same process, pair by pair
 in alternating order (baseline first in even pairs, this checkout first in odd ones), each run the
 paper's task of ``afnc reproduce`` (``ReproduceConfig()``, ``--duration`` seconds) from a fresh
 ``build`` (``--sensing``: under that preset of ``afnc reproduce --sensing``, the measurement model of
-``run_models`` at every step; ``--set``: config overrides, e.g. ``afnc.acceleration=plant``). Per run:
+``run_models`` at every step; ``--robot``: that robot's config, ``robot_config(NAME)``, started at rest
+on its pose as ``afnc reproduce --robot`` starts it; ``--set``: config overrides, e.g.
+``afnc.acceleration=plant``). Per run:
 the thread's CPU time per control step (steadier than wall time on a shared machine) and the last
 trial's RMSE of q1 (which must agree: the two are meant to compute the same loop). Prints min / median
 per version and the median of the per-pair ratios baseline / this.
@@ -67,6 +69,8 @@ def main(argv=None) -> int:
     p.add_argument("--pairs", type=int, default=10)
     p.add_argument("--duration", type=float, default=10.0)
     p.add_argument("--sensing", default=None, help="a sensing preset (afnc_torch.sensing.SENSING_PRESETS)")
+    p.add_argument("--robot", default=None,
+                   help="a robot name (experiment.robot_config) instead of the paper's arm")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override")
     p.add_argument("--out", default="benchmarks/results/closed_loop_ab.json")
     args = p.parse_args(argv)
@@ -80,7 +84,7 @@ def main(argv=None) -> int:
     for i in range(args.pairs):
         for name in ("baseline", "this") if i % 2 == 0 else ("this", "baseline"):
             exp, sim = versions[name]
-            cfg = exp.ReproduceConfig()
+            cfg = exp.ReproduceConfig() if args.robot is None else exp.robot_config(args.robot)
             for s in args.set + [f"duration={args.duration}"]:
                 cfg = exp.apply_override(cfg, s)
             if args.sensing is not None:
@@ -88,9 +92,12 @@ def main(argv=None) -> int:
                 cfg.sensing = importlib.import_module(f"{pkg}.sensing").sensing_preset(args.sensing)
             plant, traj, ctrl = exp.build(cfg, "afnc")
             meas, act, events = exp.run_models(cfg, plant)
+            kw = {} if args.robot is None else {  # (a robot at rest on its pose, as experiment.run starts it)
+                "initial_state": torch.tensor([cfg.plant.initial_state], dtype=torch.float64),
+                "trial_length": cfg.trial_length}
             c0 = time.thread_time()
             rec = sim.simulate(plant, ctrl, traj, cfg.duration, cfg.dt, measurement=meas, actuator=act,
-                               plant_events=events)
+                               plant_events=events, **kw)
             cpu = (time.thread_time() - c0) / rec.steps * 1e6
             runs[name].append({"cpu_us_per_step": cpu, "wall_us_per_step": rec.wall_time / rec.steps * 1e6,
                                "rmse_q1_last": float(rec.trial_rmse[-1, 0, 0])})
@@ -109,7 +116,8 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     jsonio.write_json(out, {"meta": {"baseline": str(args.baseline), "pairs": args.pairs,
                                      "duration": args.duration, "load": os.getloadavg(),
-                                     "sensing": args.sensing, "set": args.set, "torch": torch.__version__},
+                                     "sensing": args.sensing, "robot": args.robot, "set": args.set,
+                                     "torch": torch.__version__},
                             "runs": runs, "summary": summary})
     return 0
 

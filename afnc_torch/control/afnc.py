@@ -11,16 +11,17 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
-from operator import mul
+from operator import mul, sub
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from ..adaptive import AdaptiveLaw
+from ..adaptive import AdaptiveLaw, fast_einsum
 from ..learning import GFNNConfig, GFNNLearner
 from ..network import GFNN, no_grad_fast
 from .base import PD_READINGS, Controller
@@ -29,6 +30,14 @@ from .network import AdaptiveNetworkController
 from .supervisor import EARLY_FACTOR, Supervisor
 
 __all__ = ["AFNC", "AFNCConfig", "DEFAULT_GFNN", "W0_POLICIES"]
+
+
+@functools.lru_cache(maxsize=16)
+def _kernel_array(w: tuple) -> np.ndarray:
+    """A smoothing kernel's floats as a read-only float64 array (one per kernel)."""
+    a = np.array(w, dtype=np.float64)
+    a.flags.writeable = False
+    return a
 
 W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
 ACCELERATIONS = ("plant", "finite_difference", "filtered")
@@ -396,11 +405,21 @@ class AFNC(AdaptiveNetworkController):
         if buf is None:
             N = self.config.filter_steps
             co = two_link_coefficients(self.nominal) if self.m == self.n == 2 else None
-            # the residuals as m columns (the kernel's dot products run along them), the states, the
-            # previous step's (state, tau), the two-link coefficients, dt
-            buf = self._filt = [[collections.deque(maxlen=2 * N) for _ in range(self.m)],
-                                collections.deque(maxlen=2 * N), None, co, self.dt]
-        cols, xs, prev, co, dt = buf
+            wide = self.m >= self.wide_from and co is None
+            # the residuals as m columns (the kernel's dot products run along them; for m >= wide_from
+            # one deque of m-float rows, whose stack the kernel's einsum reads), the states, the previous
+            # step's (state, tau), the two-link coefficients, dt, wide, the nominal model's float form
+            res = collections.deque(maxlen=2 * N) if wide else [
+                collections.deque(maxlen=2 * N) for _ in range(self.m)]
+            fn = self._nominal_function() if wide and self.nominal is not None else None
+            # (with the nominal model's array form, the residual in arrays: the previous state as an array
+            # and whether it was finite)
+            buf = self._filt = [res, collections.deque(maxlen=2 * N), None, co, self.dt, wide, fn,
+                                getattr(fn, "arrays", None), None]
+        cols, xs, prev, co, dt = buf[:5]
+        fa = buf[7]
+        if fa is not None:
+            S = (np.array(state, dtype=np.float64), all(map(math.isfinite, state)))
         if prev is not None:  # the residual of step k - 1, now that its velocity difference is known
             px, pt = prev
             if co is not None:  # the two-link arm's nominal inverse dynamics written out (floats)
@@ -413,14 +432,28 @@ class AFNC(AdaptiveNetworkController):
                 m12 = a2 + g
                 cols[0].append(pt[0] - (a1 + 2.0 * g) * d1 - m12 * d2 + h * w2 * (2.0 * w1 + w2))
                 cols[1].append(pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1)
+            elif fa is not None:  # (the lines below in arrays: the same elementwise operations and RNEA)
+                m, mn = self.m, self.m * self.n
+                P_, ok = buf[8]
+                if not (ok and S[1]):
+                    raise ValueError("the nominal model's sample contains NaN or inf")
+                acc = (S[0][m:mn] - P_[m:mn]) / dt
+                cols.append(np.array(pt, dtype=np.float64) - fa(P_[:m], P_[m:mn], acc))
             else:
                 m, mn = self.m, self.m * self.n
                 acc = [(a_ - b_) / dt for a_, b_ in zip(state[mn - m:mn], px[mn - m:mn])]
-                nom = self._nominal_filter_row(px + acc)
-                for col, r in zip(cols, [a_ - b_ for a_, b_ in zip(pt, nom)] if nom is not None else pt):
-                    col.append(r)
+                fn = buf[6]
+                nom = fn(px + acc) if fn is not None else self._nominal_filter_row(px + acc)
+                r = list(map(sub, pt, nom)) if nom is not None else pt
+                if buf[5]:
+                    cols.append(r)
+                else:
+                    for col, v in zip(cols, r):
+                        col.append(v)
             xs.append(px)
         buf[2] = (state, tau)
+        if fa is not None:
+            buf[8] = S
         if (k - self._k0 + 1) < self.update_every and k + 1 < self._steps:  # (not _block_end: every step)
             return
         self._filtered_sample(k, state)
@@ -439,9 +472,14 @@ class AFNC(AdaptiveNetworkController):
             return
         d, w = smoothing_kernels(N, self.dt, cfg.filter_degree)
         c = k - N  # cols/xs hold steps k - 2N..k - 1; the state at step c is xs[N]
-        t = [sum(map(mul, w, col)) for col in cols]  # (sum_i w_i r_i, summed in order)
+        if self._filt[5]:  # (the rows' stack: einsum sums each column in order, as the sums below)
+            t = fast_einsum("i,ij->j", _kernel_array(w), np.array(cols, dtype=np.float64)).tolist()
+        else:
+            t = [sum(map(mul, w, col)) for col in cols]  # (sum_i w_i r_i, summed in order)
         if cfg.sample_at == "desired":
-            x = self._zd[c].tolist()
+            zv = self._zd_view  # (the desired trajectory's NumPy view where the regressor cache made one)
+            x = zv[1][c].tolist() if zv is not None and zv[0] is self._zd and zv[1] is not None \
+                else self._zd[c].tolist()
             if self.prior is None and self.nominal is not None:
                 nd = self._nominal_d_np
                 if nd is None or nd[0] is not self._nominal_d:
@@ -659,8 +697,10 @@ class AFNC(AdaptiveNetworkController):
                 if tl is not None and m == 2:  # torch's mean of two squares: (a a + b b) / 2, bit for bit
                     a, b = tl
                     sq = (a * a + b * b) / 2
-                elif t is None:
-                    sq = float(torch.tensor(tl, dtype=torch.float64).square().mean())
+                elif t is None:  # (m floats: their mean square in order; torch's mean sums 5 or more
+                    # terms in another order, so past 4 joints the average may differ from it in the last
+                    # bits: the gate compares two such averages, not bits)
+                    sq = sum([v * v for v in tl]) / m
                 else:
                     sq = float(t.square().mean())
                 d = self.__dict__  # (plain attributes written directly, once per sample)

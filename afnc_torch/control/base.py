@@ -101,7 +101,7 @@ class Controller(nn.Module):
         "_k0", "_phi", "_ff", "_phi_t", "_phi_lazy", "_ff_t", "_ff_np", "_R", "_R_rows", "_ff_rows",
         "_last_case", "_last_record", "_phi_cache",
         "_phi_c0", "_phi_key", "_phi_cache_np", "_phi_np", "_prev_state", "_prev_tau", "_xd_rows",
-        "_gain_rows", "_PB_cols", "_plan22",
+        "_gain_rows", "_PB_cols", "_plan22", "_plan_wide",
         "_w_views", "_rate_buf", "_ff_limit_np", "_nominal_d_np",
         "_counts_view", "_zd_view", "syncs", "_nominal_float", "_e_model", "_e_zero", "_gate_open",
         "gated_samples", "_steps", "_filt",

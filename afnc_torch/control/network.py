@@ -119,6 +119,7 @@ class AdaptiveNetworkController(Controller):
         self._ff_rows: list | None = None
         self._PB_cols: list | None = None
         self._plan22: tuple | None = None
+        self._plan_wide: tuple | bool | None = None
         self._w_views: tuple | None = None  # the policy weight's views (_weight_views)
         self._rate_buf: tuple | None = None  # (the law's block rate buffer, its NumPy view)
         self._ff_limit_np: tuple | None = None  # (_ff_limit, its version, its NumPy view, the negated)
@@ -245,6 +246,7 @@ class AdaptiveNetworkController(Controller):
         self._phi_cache = None  # a new desired trajectory
         self._PB_cols = None
         self._plan22 = None  # (act_float's constants, built at the first step; False: not m = n = 2)
+        self._plan_wide = None  # (the same for m >= wide_from; False: fewer joints)
         self._k0 = -1
         if self.guard is not None:
             self.guard.reset()
@@ -341,6 +343,11 @@ class AdaptiveNetworkController(Controller):
             plan = self._plan22 = self._make_plan22() if self.m == 2 and self.n == 2 else False
         if plan is not False:
             return self._act_float_22(k, k0, state, plan)
+        wide = self._plan_wide
+        if wide is None or (wide is not False and wide[0] is not self.guard):
+            wide = self._plan_wide = self._make_plan_wide()
+        if wide is not False:
+            return self._act_float_wide(k, k0, state, wide)
         xd = self._xd_rows
         e = self._float_error(k, state) if xd is None else list(map(sub, xd[k], state))
         if self.adapt and (self._phi_lazy is not None or self._phi_t is not None):  # (rules: _phi, unmade)
@@ -361,6 +368,56 @@ class AdaptiveNetworkController(Controller):
             if alpha != 1.0:
                 ff = [f * alpha for f in ff]
         return list(map(add, ff, [sum(map(mul, row, e)) for row in self._gain_rows]))
+
+    #: the fewest joints for which :meth:`act_float` runs :meth:`_act_float_wide` (below: the general
+    #: float step, whose Python sums are cheaper for short vectors)
+    wide_from = 3
+
+    def _make_plan_wide(self) -> tuple | bool:
+        """The per-run constants of :meth:`_act_float_wide` (m >= ``wide_from``; else False): (the supervisor,
+        the desired states (T, m*n), C = [P B | K_pd^T | P^T] (m*n, 2m (+ m*n with a supervisor)), m), as
+        float64 NumPy arrays."""
+        if self.m < self.wide_from:
+            return False
+        guard = self.guard
+        f64 = np.float64
+        parts = [np.array(self.PB.tolist(), dtype=f64), np.array(self.pd_gain_T.tolist(), dtype=f64)]
+        if guard is not None:
+            parts.append(np.array(guard.P, dtype=f64).T)
+        return (guard, np.array(self._xd.tolist(), dtype=f64), np.ascontiguousarray(np.concatenate(parts, 1)),
+                self.m)
+
+    def _act_float_wide(self, k: int, k0: int, state: list[float], plan: tuple) -> list[float]:
+        """:meth:`act_float` for m >= ``wide_from`` joints: the general float step's arithmetic on NumPy
+        vectors, bit for bit. e = x_d - x elementwise; the dot products e^T P b_i (the law's rows), K_pd e
+        and P e (the supervisor's V = e^T P e) as one ``einsum("i,ij->j", e, C)``, which sums each column's
+        terms in order from the first row, as ``sum(map(mul, col, e))`` does (NumPy's kernel runs along j;
+        a single column would take its dot-product kernel instead, whose order differs: C has at least 2m
+        columns); V's last sum over the m*n terms in Python. The reference is the general float step
+        (tests/test_loop_fast_paths.py ``test_act_float_wide_equals_the_general_float_step``), ~3x faster
+        on the Panda (m = 7)."""
+        guard, xd, C, m = plan
+        e = xd[k] - np.array(state, dtype=np.float64)
+        out = fast_einsum("i,ij->j", e, C)
+        if self.adapt and (self._phi_lazy is not None or self._phi_t is not None):  # (rules: _phi, unmade)
+            rows = self._R_rows
+            if rows is None:
+                rows = self.__dict__["_R_rows"] = []
+            rows.append(out[:m].tolist())
+        ffr = self._ff_rows
+        if ffr is None:
+            fa = self._ff_np  # (the block's NumPy product where the float path made one)
+            ffr = self.__dict__["_ff_rows"] = (fa if fa is not None
+                                               else np.array(self._ff.tolist(), dtype=np.float64))
+        ff = ffr[k - k0]
+        if guard is not None:
+            if guard.trip_time is None:  # Supervisor.alpha's V = e^T (P e), the same sums
+                alpha = guard.alpha_of_value(k * self.dt, sum(map(mul, e.tolist(), out[2 * m:].tolist())))
+            else:
+                alpha = 0.0
+            if alpha != 1.0:
+                ff = ff * alpha
+        return (ff + out[m:2 * m]).tolist()
 
     def _make_plan22(self) -> tuple:
         """The per-run constants of :meth:`_act_float_22` (m = n = 2): (the supervisor, the desired

@@ -20,6 +20,7 @@ numbers (the arm's methods gather them), not the arm.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
@@ -87,45 +88,62 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
     import pinocchio as pin
 
     data = model.createData()
-    friction = bool(viscous.any() or coulomb.any())
+    # (each friction term only where it is not zero: subtracting 0 * v changes no finite value)
+    vis = viscous if viscous.any() else None
+    cou = coulomb if coulomb.any() else None
     _check_terms(terms, m)
-    aba, isfinite, sin = pin.aba, math.isfinite, math.sin
+    aba, isfinite, sin, sign, cat = pin.aba, math.isfinite, math.sin, np.sign, np.concatenate
 
     def tau_at(u, t):
         if terms is None:
-            return u
-        return u - np.array([a * sin(w * t + ph) for a, w, ph in terms])
+            return np.array(u, dtype=float)
+        return np.array([x - a * sin(w * t + ph) for x, (a, w, ph) in zip(u, terms)], dtype=float)
 
-    def acc(q, v, r):
-        if friction:
-            r = r - viscous * v - coulomb * np.sign(v)
-        return aba(model, data, q, v, r)
+    def taus(u, t, dt):  # (tau_at at t, t + dt / 2 and t + dt: the rows of one array)
+        if terms is None:
+            r = np.array(u, dtype=float)
+            return r, r, r
+        t1, t2 = t + 0.5 * dt, t + dt
+        return np.array([[x - a * sin(w * t + ph) for x, (a, w, ph) in zip(u, terms)],
+                         [x - a * sin(w * t1 + ph) for x, (a, w, ph) in zip(u, terms)],
+                         [x - a * sin(w * t2 + ph) for x, (a, w, ph) in zip(u, terms)]], dtype=float)
+
+    if vis is None and cou is None:
+        acc = functools.partial(aba, model, data)
+    else:
+        def acc(q, v, r):
+            if vis is not None:
+                r = r - vis * v
+            if cou is not None:
+                r = r - cou * sign(v)
+            return aba(model, data, q, v, r)
 
     def step(state, u, t, dt):
+        # RK4 on the whole state X = [q, v] (stage slopes K = [v_stage, a_stage]): elementwise the same
+        # operations as the q and v halves stepped apart
         if not all(map(isfinite, state)):
             raise ValueError("state contains NaN or infinite values")
         if not all(map(isfinite, u)):
             raise ValueError("u contains NaN or infinite values")
-        x = np.asarray(state, dtype=float)
-        u = np.asarray(u, dtype=float)
-        r0, r1, r2 = tau_at(u, t), tau_at(u, t + 0.5 * dt), tau_at(u, t + dt)
-        q, v = x[:m], x[m:]
+        X = np.array(state, dtype=float)
+        r0, r1, r2 = taus(u, t, dt)
         h = 0.5 * dt
-        a1 = acc(q, v, r0)
-        v2 = v + h * a1
-        a2 = acc(q + h * v, v2, r1)
-        v3 = v + h * a2
-        a3 = acc(q + h * v2, v3, r1)
-        v4 = v + dt * a3
-        a4 = acc(q + dt * v3, v4, r2)
-        s6 = dt / 6.0
-        return np.concatenate(
-            [q + s6 * (v + 2.0 * v2 + 2.0 * v3 + v4), v + s6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)]
-        ).tolist()
+        q, v = X[:m], X[m:]
+        K1 = cat((v, acc(q, v, r0)))
+        X2 = X + h * K1
+        v2 = X2[m:]
+        K2 = cat((v2, acc(X2[:m], v2, r1)))
+        X3 = X + h * K2
+        v3 = X3[m:]
+        K3 = cat((v3, acc(X3[:m], v3, r1)))
+        X4 = X + dt * K3
+        v4 = X4[m:]
+        K4 = cat((v4, acc(X4[:m], v4, r2)))
+        return (X + (dt / 6.0) * (K1 + 2.0 * K2 + 2.0 * K3 + K4)).tolist()
 
     def acceleration(state, u, t):
         x = np.asarray(state, dtype=float)
-        return acc(x[:m], x[m:], tau_at(np.asarray(u, dtype=float), t)).tolist()
+        return acc(x[:m], x[m:], tau_at(u, t)).tolist()
 
     return step, acceleration
 

@@ -36,7 +36,7 @@ from ..control import (
 from ..plants import TwoLinkArm
 from ..sensing import ActuationConfig, Actuator, EventsConfig, Measurement, SensingConfig, urdf_effort_limits
 from ..trajectories import Disturbance, EllipseTrajectory, SumOfSines
-from .nominal import balanced_payload
+from .nominal import FloatNominal, balanced_payload
 from .simulate import SimulationRecord, desired_signals, simulate
 
 __all__ = [
@@ -458,40 +458,6 @@ def desired_trajectory(cfg: ReproduceConfig):
                       [[float(p) for p in phase]], nominal_pose_of(cfg))
 
 
-class _FloatNominal:
-    """A robot's nominal inverse dynamics with a float form for the AFNC's learner samples (the AFNC finds
-    ``float_inverse_dynamics`` beside ``inverse_dynamics``): the SerialArm's RNEA on tensors, Pinocchio's
-    ``pin.rnea`` on one sample's floats (about 10 us instead of a few ms of small tensor operations). The
-    two agree to ~1e-15 relative (tests/test_serial_pinocchio.py checks SerialArm's RNEA against
-    Pinocchio's to 1e-10); both of the loop's paths take the float form, so they stay equal."""
-
-    def __init__(self, arm) -> None:
-        self.arm = arm
-
-    def inverse_dynamics(self, q, qd, qdd, tau_d=None):
-        return self.arm.inverse_dynamics(q, qd, qdd, tau_d)
-
-    def float_inverse_dynamics(self):
-        import numpy as np
-
-        try:
-            import pinocchio as pin
-        except ImportError:
-            raise ValueError("no float form without Pinocchio") from None
-        model = self.arm.pinocchio_model()
-        data = model.createData()
-        m = self.arm.dof
-        rnea, isfinite = pin.rnea, math.isfinite
-
-        def inverse(z):
-            if not all(map(isfinite, z)):
-                raise ValueError("the nominal model's sample contains NaN or inf")
-            x = np.asarray(z, dtype=float)
-            return rnea(model, data, x[:m], x[m:2 * m], x[2 * m:]).tolist()
-
-        return inverse
-
-
 def _robot_parts(cfg: ReproduceConfig, dist):
     """(true plant, nominal arm, G_hat) of a robot config: the true plant carries the payload and the
     disturbance; the nominal arm is the URDF's alone."""
@@ -561,7 +527,7 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
         if nominal_arm is not None and (p_nom := nominal_payload_of(cfg)):
             nominal_arm = load_arm(cfg, payload=p_nom)
         nominal = (TwoLinkArm().inverse_dynamics if nominal_arm is None
-                   else _FloatNominal(nominal_arm).inverse_dynamics)
+                   else FloatNominal(nominal_arm).inverse_dynamics)
         ctrl = AFNC(K, G_hat, cfg.afnc, input_range=input_range_of(cfg, weighted=True), model=model,
                     learner_state=learner_state, torque_scale=scale, pd_envelope=envelope,
                     period=cfg.trial_length, nominal=nominal)

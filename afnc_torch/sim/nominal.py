@@ -1,12 +1,55 @@
-"""The payload the controller's nominal arm carries when the true one is not known (docs/robots.md, "The
-nominal arm's payload")."""
+"""The controller's nominal arm: the payload it carries when the true one is not known (docs/robots.md,
+"The nominal arm's payload"), and its inverse dynamics in the float forms the AFNC's loop reads."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
 
-__all__ = ["balanced_payload"]
+__all__ = ["FloatNominal", "balanced_payload"]
+
+
+class FloatNominal:
+    """A robot's nominal inverse dynamics with a float form for the AFNC's learner samples (the AFNC finds
+    ``float_inverse_dynamics`` beside ``inverse_dynamics``): the SerialArm's RNEA on tensors, Pinocchio's
+    ``pin.rnea`` on one sample's floats (about 10 us instead of a few ms of small tensor operations). The
+    two agree to ~1e-15 relative (tests/test_serial_pinocchio.py checks SerialArm's RNEA against
+    Pinocchio's to 1e-10); both of the loop's paths take the float form, so they stay equal."""
+
+    def __init__(self, arm) -> None:
+        self.arm = arm
+
+    def inverse_dynamics(self, q, qd, qdd, tau_d=None):
+        return self.arm.inverse_dynamics(q, qd, qdd, tau_d)
+
+    def float_inverse_dynamics(self):
+        """``inverse(z)``: z the 3m floats [q, q', q''] -> tau (m floats), ValueError for NaN or inf in z.
+        Its attribute ``arrays(q, qd, qdd)`` is the same RNEA on three float64 (m,) arrays (the caller
+        checks them finite) -> an (m,) array, for a loop that holds its vectors as arrays."""
+        import numpy as np
+
+        try:
+            import pinocchio as pin
+        except ImportError:
+            raise ValueError("no float form without Pinocchio") from None
+        model = self.arm.pinocchio_model()
+        data = model.createData()
+        m = self.arm.dof
+        rnea, isfinite = pin.rnea, math.isfinite
+
+        def inverse(z):
+            if not all(map(isfinite, z)):
+                raise ValueError("the nominal model's sample contains NaN or inf")
+            x = np.asarray(z, dtype=float)
+            return rnea(model, data, x[:m], x[m:2 * m], x[2 * m:]).tolist()
+
+        def arrays(q, qd, qdd):
+            return rnea(model, data, q, qd, qdd)
+
+        inverse.arrays = arrays
+        return inverse
 
 
 def balanced_payload(M_empty: Tensor, M_rated: Tensor, rated: float, *, iters: int = 60) -> float:
