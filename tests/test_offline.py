@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 
 import pytest
 import torch
@@ -529,3 +530,64 @@ def test_train_inverse_cli_robot_writes_a_model_of_the_arm(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert msg in err and "\n" not in err, err
     assert not (tmp_path / "runs2").exists() and not (tmp_path / "bad.json").exists()
+
+
+def _three_link_training(scaling: str):
+    import dataclasses
+
+    from afnc_torch.offline.training import default_train_config, train_inverse
+    from afnc_torch.sim.experiment import robot_config
+
+    cfg = default_train_config()
+    cfg = dataclasses.replace(
+        cfg, excitation=dataclasses.replace(cfg.excitation, arms=16),
+        heldout=dataclasses.replace(cfg.heldout, arms=16),
+        validation=dataclasses.replace(cfg.validation, arms=8),
+        refine={**cfg.refine, "epochs": 5}, joint_scaling=scaling)
+    return cfg, train_inverse(cfg, robot=robot_config(THREE_LINK_URDF))
+
+
+def test_joint_scaling_evens_the_joints_relative_errors():
+    """``joint_scaling``: each stage learns each joint's torque over its RMS on the nominal path, so the
+    error criterion and the refinement's loss weigh every joint's relative error alike; on the three-link
+    arm (16 arms, 5 refinement epochs) the worst joint's held-out error (% of its RMS torque) falls from
+    16.5 % unscaled to 11.5 % (measured; asserted: below 0.85 of the unscaled run's). The scaled model is
+    exported in N m (its held-out metric is that of the exported model on the unscaled pairs), and the
+    learner's window holds the nominal arm's torques in N m at its inputs."""
+    from afnc_torch.offline.excitation import robot_excitation_chunks
+    from afnc_torch.offline.training import torque_rmse
+    from afnc_torch.sim.experiment import load_arm, robot_config
+
+    (_, plain), (cfg, scaled) = _three_link_training("none"), _three_link_training("auto")  # (auto: scaled)
+    worst = {k: max(r.metrics["exported"]["heldout_percent"]) for k, r in (("none", plain), ("rms", scaled))}
+    assert worst["rms"] < 0.85 * worst["none"], worst
+    assert "joint_scale" in scaled.metrics and "joint_scale" not in plain.metrics
+    robot = robot_config(THREE_LINK_URDF)
+    held = list(robot_excitation_chunks(robot, cfg.heldout))
+    heldout_rmse = scaled.metrics["refine"]["heldout_rmse"]
+    assert torque_rmse(scaled.model, held) == pytest.approx(heldout_rmse, rel=1e-9)
+    st = scaled.learner.state_dict()
+    X, T = st["data_x"][: st["count"]], st["data_t"][: st["count"]]
+    tau = load_arm(robot).inverse_dynamics(X[:, :3], X[:, 3:6], X[:, 6:])
+    torch.testing.assert_close(T, tau, rtol=1e-12, atol=1e-9)
+
+
+def test_joint_scale_is_the_path_rms_and_bad_values_are_refused():
+    """:func:`joint_scale`: the RMS of the nominal path's torque per joint for a robot ("auto" or
+    "path_rms"), None for the paper's arm or "none"; the two-link unit is its own path's RMS torque; an
+    unknown value, or "path_rms" without a robot, is refused with one line."""
+    from afnc_torch.offline.excitation import ellipse_data, robot_path_data
+    from afnc_torch.offline.training import TWO_LINK_PATH_RMS, TrainConfig, joint_scale, torque_rms
+    from afnc_torch.sim.experiment import robot_config
+
+    robot = robot_config(THREE_LINK_URDF)
+    _, tau = robot_path_data(robot)
+    assert joint_scale(TrainConfig(), robot).tolist() == pytest.approx(torque_rms((_, tau)), rel=1e-12)
+    assert joint_scale(TrainConfig(joint_scaling="none"), robot) is None
+    assert joint_scale(TrainConfig(), None) is None
+    r = torque_rms(ellipse_data())
+    assert TWO_LINK_PATH_RMS == pytest.approx(math.sqrt((r[0] ** 2 + r[1] ** 2) / 2), rel=1e-12)
+    with pytest.raises(ValueError, match="joint_scaling must be one of"):
+        TrainConfig(joint_scaling="per_joint")
+    with pytest.raises(ValueError, match="needs a robot"):
+        joint_scale(TrainConfig(joint_scaling="path_rms"), None)

@@ -146,6 +146,14 @@ class TrainConfig:
             stays unseen by every choice).
         normalize: the G-FNN's output normalisation (spec §1; must match the network it warm-starts).
         dtype: "float32" or "float64" for learning (the export keeps it).
+        joint_scaling: "auto" (a robot: "path_rms"; the paper's arm: "none", its recipe as it was),
+            "none", or "path_rms": every stage (structure, least squares, refinement, fine-tune) learns
+            each joint's torque divided by its RMS on the robot's nominal path (one period), so that the
+            learner's error criterion and the refinement's loss weigh each joint's relative error alike
+            (the held-out target is per joint, % of each joint's RMS torque); e_max, e_min are then in
+            those units (the two-link defaults over the two-link arm's RMS torque norm,
+            :data:`TWO_LINK_PATH_RMS`). The exported model and the learner's window are in N m again
+            (the consequents times the scale: the same model).
     """
 
     excitation: ExcitationConfig = dataclasses.field(default_factory=ExcitationConfig)
@@ -163,6 +171,7 @@ class TrainConfig:
     )
     normalize: bool = False
     dtype: str = "float64"
+    joint_scaling: str = "auto"
 
     def __post_init__(self) -> None:
         if isinstance(self.excitation, dict):
@@ -184,6 +193,8 @@ class TrainConfig:
             raise ValueError(f"ridge must be >= 0, got {self.ridge!r}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.joint_scaling not in JOINT_SCALINGS:
+            raise ValueError(f"joint_scaling must be one of {JOINT_SCALINGS}, got {self.joint_scaling!r}")
         self.gfnn_config()  # validates
 
     def gfnn_config(self) -> GFNNConfig:
@@ -201,6 +212,13 @@ class TrainConfig:
 #: per joint, ``afnc tasks``) plus a random sum of sines within 10 % of the bounds, on the URDF's nominal
 #: arm, without disturbance: the pairs are then exactly the arm's inverse dynamics, a function of z_bar
 #: (the disturbance of a task is not, and is left to the online learner)
+#: the values of ``TrainConfig.joint_scaling``
+JOINT_SCALINGS = ("auto", "none", "path_rms")
+#: the paper's arm's torque on its nominal path (the ellipse, no disturbance), RMS over time and over its two
+#: joints (N m): ``torque_rms(ellipse_data())`` = (217.96, 87.68) N m; the unit that maps its thresholds
+#: e_max, e_min onto a robot's scaled torques (tests/test_offline_robot.py checks it)
+TWO_LINK_PATH_RMS = 166.1246219328062
+
 DEFAULT_EXCITATION: dict[str, Any] = {"task_arms": 1.0, "task_amplitude": (0.6, 1.2), "disturbance": 0.0}
 #: the hybrid refinement of the default ``afnc train-inverse`` (least squares alone reaches about 7 % of
 #: the RMS torque with the G-FNN's 11 rules; 60 refinement epochs about 1-2 %, docs/offline.md)
@@ -448,6 +466,31 @@ class TrainResult:
     finetune_history: dict[str, Any] | None
 
 
+def joint_scale(config: TrainConfig, robot, dtype=torch.float64) -> Tensor | None:
+    """The per-joint scale of ``config.joint_scaling`` (see :class:`TrainConfig`): each joint's RMS torque
+    on the robot's nominal path (m,), or None (no scaling: "none", or "auto" for the paper's arm)."""
+    mode = config.joint_scaling
+    if mode == "none" or (mode == "auto" and robot is None):
+        return None
+    if robot is None:
+        raise ValueError('joint_scaling="path_rms" needs a robot (the paper\'s arm trains unscaled)')
+    from .excitation import robot_path_data
+
+    _, tau = robot_path_data(robot, dtype=dtype)
+    scale = tau.square().mean(0).sqrt()
+    if not bool((scale > 0).all()):
+        raise ValueError(f"a joint has no torque on the nominal path (RMS {scale.tolist()}): it cannot be "
+                         "scaled; use joint_scaling='none'")
+    return scale
+
+
+@torch.no_grad()
+def _unscale(model: GFNN, scale: Tensor) -> None:
+    """A network learnt on torques / scale made the network of the torques: its consequents (u, p, s) times
+    the scale per output (the output is linear in them, with or without normalisation)."""
+    model.weight.mul_(scale.to(model.weight.dtype))
+
+
 def robot_gfnn_config(config: TrainConfig, robot) -> GFNNConfig:
     """The G-FNN parameters of :func:`train_inverse` on a robot: ``config.gfnn_config()`` with the input
     range of the AFNC on that config (``experiment.input_range_of``: pose +- 1.2 A, +- 1.2 A w,
@@ -456,7 +499,10 @@ def robot_gfnn_config(config: TrainConfig, robot) -> GFNNConfig:
     from ..sim.experiment import DEFAULT_GFNN, input_range_of
 
     gcfg = config.gfnn_config()
-    ratio = float(robot.afnc.gfnn["e_max"]) / DEFAULT_GFNN["e_max"]
+    if joint_scale(config, robot) is not None:  # (thresholds in units of each joint's path RMS torque)
+        ratio = 1.0 / TWO_LINK_PATH_RMS
+    else:
+        ratio = float(robot.afnc.gfnn["e_max"]) / DEFAULT_GFNN["e_max"]
     return dataclasses.replace(gcfg, input_range=tuple(tuple(v) for v in input_range_of(robot)),
                                e_max=gcfg.e_max * ratio, e_min=gcfg.e_min * ratio)
 
@@ -480,11 +526,17 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
         if plant is not None:
             raise ValueError("train_inverse takes plant or robot, not both")
         gcfg = robot_gfnn_config(config, robot)
+    scale = joint_scale(config, robot, dtype)  # (m,) or None: the torques each stage learns are tau / scale
 
     def source(cfg):
         if robot is not None:
-            return robot_excitation_chunks(robot, cfg, dtype=dtype)
+            it = robot_excitation_chunks(robot, cfg, dtype=dtype)
+            return it if scale is None else ((x, t / scale.to(t.dtype)) for x, t in it)
         return excitation_chunks(cfg, plant=plant, dtype=dtype)
+
+    def rmse(net, data):  # the torque RMSE per joint in N m (of the scaled model on scaled data: times scale)
+        e = torque_rmse(net, data)
+        return e if scale is None else [v * float(c) for v, c in zip(e, scale)]
 
     def chunks(cfg=exc, name=None):
         """A fresh pass over the simulated data; with ``name``, reported as callback("data", pairs done,
@@ -506,6 +558,8 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
     held_data = list(source(held) if robot is not None else excitation_chunks(held, plant=None, dtype=dtype))
     ellipse = (robot_path_data(robot, dtype=dtype) if robot is not None
                else ellipse_data(disturbance=exc.disturbance, dtype=dtype))
+    if scale is not None:
+        ellipse = (ellipse[0], ellipse[1] / scale.to(ellipse[1].dtype))
     metrics: dict[str, Any] = {
         "rules": model.num_rules,
         "train_samples": ls["rows"],
@@ -513,8 +567,8 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
         "ellipse_disturbance": exc.disturbance,
         "least_squares": {
             "train_rmse": ls["train_rmse"],
-            "heldout_rmse": torque_rmse(model, held_data),
-            "ellipse_rmse": torque_rmse(model, ellipse),
+            "heldout_rmse": rmse(model, held_data),
+            "ellipse_rmse": rmse(model, ellipse),
         },
     }
     if config.refine is not None:
@@ -533,9 +587,9 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
             "epochs": res.epochs, "best_epoch": res.best_epoch, "stopped_early": res.stopped_early,
             "val_rmse": res.val_rmse, "pairs_per_second": res.pairs_per_second,
             "seconds_per_epoch": res.seconds / max(res.epochs, 1),
-            "train_rmse": torque_rmse(model, chunks(name="refined: train RMSE")),
-            "heldout_rmse": torque_rmse(model, held_data),
-            "ellipse_rmse": torque_rmse(model, ellipse),
+            "train_rmse": rmse(model, chunks(name="refined: train RMSE")),
+            "heldout_rmse": rmse(model, held_data),
+            "ellipse_rmse": rmse(model, ellipse),
         }
     finetuned, ft_hist = None, None
     if config.finetune is not None:
@@ -549,13 +603,22 @@ def train_inverse(config: TrainConfig, *, plant=None, callback: Callback | None 
             "params": config.finetune.params,
             "init": config.finetune.init,
             "steps": ft_hist["steps"],
-            "train_rmse": torque_rmse(finetuned, chunks(name="finetuned: train RMSE")),
-            "heldout_rmse": torque_rmse(finetuned, held_data),
-            "ellipse_rmse": torque_rmse(finetuned, ellipse),
+            "train_rmse": rmse(finetuned, chunks(name="finetuned: train RMSE")),
+            "heldout_rmse": rmse(finetuned, held_data),
+            "ellipse_rmse": rmse(finetuned, ellipse),
         }
     # the exported model (refined when refine ran) against the torque's scale: issue 12's 2 % target
     final = metrics["refine"] if "refine" in metrics else metrics["least_squares"]
     rms = {"heldout": torque_rms(held_data), "ellipse": torque_rms(ellipse)}
+    if scale is not None:  # the models and the learner's window back in N m; the scales of the metrics too
+        for net in (model, finetuned):
+            if net is not None:
+                _unscale(net, scale)
+        st = learner.state_dict()
+        st["data_t"] = st["data_t"] * scale.to(st["data_t"].dtype)
+        learner.load_state_dict(st)
+        rms = {k: [v * float(c) for v, c in zip(r, scale)] for k, r in rms.items()}
+        metrics["joint_scale"] = scale.tolist()
     metrics["exported"] = {
         "stage": "refine" if "refine" in metrics else "least_squares",
         "heldout_rms_torque": rms["heldout"], "ellipse_rms_torque": rms["ellipse"],
