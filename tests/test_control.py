@@ -616,3 +616,52 @@ def test_memory_period_scales_the_learners_forgetting_with_the_path():
         assert "\n" not in str(e.value)
     with pytest.raises(ValueError, match="period must be a positive finite number"):
         AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN)), input_range=RANGE, period=0.0)
+
+
+def test_every_sample_skips_only_the_law_steps_its_samples_overwrite():
+    """Under ``w0_policy="every_sample"`` a block whose learner sample follows takes no law step: the
+    sample re-takes W(0) from the learner before any torque reads the policy, so the step would be
+    overwritten unread. Checked three ways: (1) at a sampled block end, a law step taken first leaves the
+    policy's weights after the sample bit for bit as without it (though the step itself moved them); (2)
+    the default run equals the law-off run bit for bit and records no law case; (3) with a sample every
+    other block (``learn_every=20``) the law steps in the blocks without one, and the run differs from the
+    law-off run (the skip is not a law switched off)."""
+    cfg = ReproduceConfig()
+    runs = []
+    for extra in (False, True):
+        plant, traj, ctrl = build(cfg)
+        steps = 300
+        times = torch.arange(steps, dtype=torch.float64) * 1e-3
+        q, qd, qdd = traj(times)
+        ctrl.start(times, torch.cat([q, qd, qdd], -1), 1e-3)
+        state = torch.zeros(1, 4, dtype=torch.float64)
+        for k in range(steps):
+            tau = ctrl.act(k, state)
+            if extra and k == steps - 1:  # a sampled block end (samples at 49, 59, ...): step the law first
+                before = ctrl.policy.weight.detach().clone()
+                counts = ctrl.law_cases.clone()
+                ctrl._adapt_block(k)
+                assert not torch.equal(before, ctrl.policy.weight.detach())  # the step moved W
+                assert int((ctrl.law_cases - counts).sum()) == ctrl.m
+            n_seen = ctrl.learner.num_seen
+            ctrl.update(k, state, tau, None)
+            state = plant.step(state, tau, k * 1e-3, 1e-3)
+        assert ctrl.learner.num_seen == n_seen + 1  # (the last block end took a sample)
+        runs.append((ctrl.policy.weight.detach().clone(), int(ctrl.law_cases.sum()), state))
+    assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][2], runs[1][2])
+    assert runs[0][1] == 0 and runs[1][1] == ctrl.m
+
+    from afnc_torch.sim.simulate import simulate
+
+    def run(*sets):
+        c = ReproduceConfig()
+        for s in ("duration=1.0",) + sets:
+            c = apply_override(c, s)
+        plant, traj, ctrl = build(c)
+        return simulate(plant, ctrl, traj, c.duration, c.dt), ctrl
+
+    (on, c_on), (off, _) = run(), run("afnc.adapt=false")
+    assert torch.equal(on.state, off.state) and int(c_on.law_cases.sum()) == 0
+    assert bool((on.law_case == -1).all())
+    (on20, c20), (off20, _) = run("afnc.learn_every=20"), run("afnc.learn_every=20", "afnc.adapt=false")
+    assert int(c20.law_cases.sum()) > 0 and not torch.equal(on20.state, off20.state)

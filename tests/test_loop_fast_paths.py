@@ -845,7 +845,7 @@ def test_weight_norms_from_the_reset_equal_the_norms_of_the_weight():
     assert _same(ctrl.weight_norms(), ref())
 
 
-@pytest.mark.parametrize("override", ["", "afnc.learn=false"])
+@pytest.mark.parametrize("override", ["", "afnc.w0_policy=on_structure_change", "afnc.learn=false"])
 def test_block_record_from_values_equals_the_record_from_stats(override):
     """The float path's block record from ``block_values()`` (Python values, tensors once at the end)
     equals the record from ``stats()`` (a tensor per block) bit for bit, and a subclass's own ``stats``
@@ -878,10 +878,12 @@ def test_block_record_from_values_equals_the_record_from_stats(override):
             assert x.dtype == y.dtype and x.shape == y.shape and _same(x, y), key
         assert a.learner_case == b.learner_case
     assert a.rules.shape[0] == 120
-    if override:  # no rules, no law step: every block's cases are the -1 of "none yet"
+    if override == "afnc.learn=false":  # no rules, no law step: every block's cases are the -1 of "none yet"
         assert bool((a.law_case == -1).all()) and a.learner_case == [""] * 120
-    else:
+    elif override:  # the law acts between structure edits: its cases recorded
         assert bool((a.law_case >= 0).any()) and "D" in a.learner_case
+    else:  # the default: every block with a sample takes no law step (its W(0) is re-taken at once)
+        assert bool((a.law_case == -1).all()) and "D" in a.learner_case
 
 
 def test_learner_samples_as_floats_equal_the_samples_as_tensors():

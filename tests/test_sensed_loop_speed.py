@@ -28,7 +28,7 @@ def test_filtered_samples_are_the_kernel_on_the_recorded_residuals():
     with y the measured state, tau the applied torque, a_i = (y'_(i+1) - y'_i) / dt, tau_nom the nominal
     model's tensor inverse dynamics (torch's cos: to 1e-9) and w of :func:`smoothing_kernels`; one sample
     at every learner step from the first with 2N residuals on (k = 49, 59, ..., 599), and the law at every
-    block end (k = 9, 19, ..., 599 and the last step, 604, of a partial block)."""
+    block end without a sample (k = 9, 19, 29, 39 and the last step, 604, of a partial block)."""
     cfg = _cfg(0.605)
     plant, traj, ctrl = build(cfg)
     got, law = [], []
@@ -59,7 +59,10 @@ def test_filtered_samples_are_the_kernel_on_the_recorded_residuals():
             x[None, :2], x[None, 2:4], x[None, 4:])[0]
         assert torch.allclose(t, want, rtol=1e-9, atol=1e-9), (k, t, want)
     assert steps == list(range(2 * N + 9, rec.steps, 10)), steps
-    assert law == list(range(9, rec.steps, 10)) + [rec.steps - 1], law
+    # the law at every block end without a sample (a sampled block's step would be overwritten unread by
+    # the W(0) the sample re-takes: AFNC._filtered_sample)
+    assert law == [k for k in range(9, rec.steps, 10) if k not in steps] + [rec.steps - 1], law
+    assert law[:4] == [9, 19, 29, 39] and len(law) == 5
 
 
 def test_float_update_hands_the_loop_the_filtered_step_and_the_loops_agree():

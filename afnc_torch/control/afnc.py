@@ -419,7 +419,10 @@ class AFNC(AdaptiveNetworkController):
         cols, xs, prev, co, dt = buf[:5]
         fa = buf[7]
         if fa is not None:
-            S = (np.array(state, dtype=np.float64), all(map(math.isfinite, state)))
+            sa = self.__dict__.get("_state_array")  # (this step's array of the state, made by act_float)
+            x = sa[2] if sa is not None and sa[0] == k and sa[1] is state else np.array(state,
+                                                                                        dtype=np.float64)
+            S = (x, all(map(math.isfinite, state)))
         if prev is not None:  # the residual of step k - 1, now that its velocity difference is known
             px, pt = prev
             if co is not None:  # the two-link arm's nominal inverse dynamics written out (floats)
@@ -464,11 +467,16 @@ class AFNC(AdaptiveNetworkController):
         cfg = self.config
         N = cfg.filter_steps
         m, mn = self.m, self.m * self.n
-        self._adapt_block(k)  # the law on the structure the block used
-        if not (self._learning(k) and self._learn_now(k)) or len(xs) < 2 * N:
-            return
-        if cfg.learn_gate != math.inf and max(
-                abs(a_ - b_) for a_, b_ in zip(self._xd_float(k), state[: self.m])) >= cfg.learn_gate:
+        sample = (self._learning(k) and self._learn_now(k) and len(xs) >= 2 * N
+                  and (cfg.learn_gate == math.inf or max(abs(a_ - b_) for a_, b_ in zip(
+                      self._xd_float(k), state[: self.m])) < cfg.learn_gate))
+        if not (sample and cfg.w0_policy == "every_sample"):
+            # the law on the structure the block used; under "every_sample" a block whose sample follows
+            # takes no law step: that sample re-takes W(0) from the learner before any torque reads the
+            # policy's weights, so the step's result would be overwritten unread (the run is the same bit
+            # for bit; the block's recorded law case is -1, no step)
+            self._adapt_block(k)
+        if not sample:
             return
         d, w = smoothing_kernels(N, self.dt, cfg.filter_degree)
         c = k - N  # cols/xs hold steps k - 2N..k - 1; the state at step c is xs[N]

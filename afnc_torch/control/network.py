@@ -397,13 +397,16 @@ class AdaptiveNetworkController(Controller):
         (tests/test_loop_fast_paths.py ``test_act_float_wide_equals_the_general_float_step``), ~3x faster
         on the Panda (m = 7)."""
         guard, xd, C, m = plan
-        e = xd[k] - np.array(state, dtype=np.float64)
+        x = np.array(state, dtype=np.float64)
+        self.__dict__["_state_array"] = (k, state, x)  # (the same array for this step's update: see there)
+        e = xd[k] - x
         out = fast_einsum("i,ij->j", e, C)
+        o = out.tolist()  # (once: the law's row and the supervisor's P e read its floats)
         if self.adapt and (self._phi_lazy is not None or self._phi_t is not None):  # (rules: _phi, unmade)
             rows = self._R_rows
             if rows is None:
                 rows = self.__dict__["_R_rows"] = []
-            rows.append(out[:m].tolist())
+            rows.append(o[:m])
         ffr = self._ff_rows
         if ffr is None:
             fa = self._ff_np  # (the block's NumPy product where the float path made one)
@@ -412,7 +415,7 @@ class AdaptiveNetworkController(Controller):
         ff = ffr[k - k0]
         if guard is not None:
             if guard.trip_time is None:  # Supervisor.alpha's V = e^T (P e), the same sums
-                alpha = guard.alpha_of_value(k * self.dt, sum(map(mul, e.tolist(), out[2 * m:].tolist())))
+                alpha = guard.alpha_of_value(k * self.dt, sum(map(mul, e.tolist(), o[2 * m:])))
             else:
                 alpha = 0.0
             if alpha != 1.0:

@@ -92,18 +92,30 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
     vis = viscous if viscous.any() else None
     cou = coulomb if coulomb.any() else None
     _check_terms(terms, m)
-    aba, isfinite, sin, sign, cat = pin.aba, math.isfinite, math.sin, np.sign, np.concatenate
+    aba, isfinite, sin, sign = pin.aba, math.isfinite, math.sin, np.sign
 
     def tau_at(u, t):
         if terms is None:
             return np.array(u, dtype=float)
         return np.array([x - a * sin(w * t + ph) for x, (a, w, ph) in zip(u, terms)], dtype=float)
 
+    # the disturbance's joints share one (omega, phase) (the robot configs' tau_d: one frequency, no
+    # phase): one sine per time, times each amplitude (the same argument, so the same sine; x - a s in NumPy
+    # the same two IEEE operations as in floats)
+    shared = terms is not None and len({(w, ph) for _, w, ph in terms}) == 1
+    if shared:
+        amp = np.array([a for a, _, _ in terms], dtype=float)
+        w_, ph_ = terms[0][1], terms[0][2]
+        outer = np.multiply.outer
+
     def taus(u, t, dt):  # (tau_at at t, t + dt / 2 and t + dt: the rows of one array)
         if terms is None:
             r = np.array(u, dtype=float)
             return r, r, r
         t1, t2 = t + 0.5 * dt, t + dt
+        if shared:
+            return np.array(u, dtype=float) - outer(
+                np.array([sin(w_ * t + ph_), sin(w_ * t1 + ph_), sin(w_ * t2 + ph_)]), amp)
         return np.array([[x - a * sin(w * t + ph) for x, (a, w, ph) in zip(u, terms)],
                          [x - a * sin(w * t1 + ph) for x, (a, w, ph) in zip(u, terms)],
                          [x - a * sin(w * t2 + ph) for x, (a, w, ph) in zip(u, terms)]], dtype=float)
@@ -118,6 +130,18 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
                 r = r - cou * sign(v)
             return aba(model, data, q, v, r)
 
+    try:  # (NumPy's C einsum without the Python wrapper's argument parsing: the same kernel)
+        from numpy._core.multiarray import c_einsum as einsum
+    except ImportError:  # pragma: no cover - NumPy < 2
+        einsum = np.einsum
+    # the four stage slopes K_i = [v_i, a_i] as the rows of one array (written in place each step), and the
+    # RK4 weights: einsum("i,ij->j") sums the rows in order, K1 + 2 K2 + 2 K3 + K4 as written out (each
+    # product by 1 or 2 is exact), in one call instead of six
+    K = np.empty((4, 2 * m))
+    Kv, Ka = [K[i, :m] for i in range(4)], [K[i, m:] for i in range(4)]
+    K1, K2, K3 = K[0], K[1], K[2]
+    weights = np.array([1.0, 2.0, 2.0, 1.0])
+
     def step(state, u, t, dt):
         # RK4 on the whole state X = [q, v] (stage slopes K = [v_stage, a_stage]): elementwise the same
         # operations as the q and v halves stepped apart
@@ -129,17 +153,21 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
         r0, r1, r2 = taus(u, t, dt)
         h = 0.5 * dt
         q, v = X[:m], X[m:]
-        K1 = cat((v, acc(q, v, r0)))
+        Kv[0][:] = v
+        Ka[0][:] = acc(q, v, r0)
         X2 = X + h * K1
         v2 = X2[m:]
-        K2 = cat((v2, acc(X2[:m], v2, r1)))
+        Kv[1][:] = v2
+        Ka[1][:] = acc(X2[:m], v2, r1)
         X3 = X + h * K2
         v3 = X3[m:]
-        K3 = cat((v3, acc(X3[:m], v3, r1)))
+        Kv[2][:] = v3
+        Ka[2][:] = acc(X3[:m], v3, r1)
         X4 = X + dt * K3
         v4 = X4[m:]
-        K4 = cat((v4, acc(X4[:m], v4, r2)))
-        return (X + (dt / 6.0) * (K1 + 2.0 * K2 + 2.0 * K3 + K4)).tolist()
+        Kv[3][:] = v4
+        Ka[3][:] = acc(X4[:m], v4, r2)
+        return (X + (dt / 6.0) * einsum("i,ij->j", weights, K)).tolist()
 
     def acceleration(state, u, t):
         x = np.asarray(state, dtype=float)
