@@ -31,8 +31,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "law (17) is inert: W(0) is re-taken from the learner at every learner sample, which would overwrite "
         "each law step, so a block with a sample skips it (afnc.adapt=false gives the same run); what "
         "holds then is the projection bound (trivially) and the PD envelope of the model gate and the "
-        "supervisor. --preset paper is the reading in which the law acts (docs/sensing.md). The learner reads no acceleration from the plant "
-        "(afnc.acceleration=filtered; 'plant' is the paper's idealisation).",
+        "supervisor. --preset paper is the reading in which the law acts (docs/sensing.md). The learner "
+        "reads no acceleration from the plant (afnc.acceleration=filtered; 'plant' is the paper's "
+        "idealisation).",
     )
     add_common_arguments(p)
     p.add_argument("--init", default=None, metavar="MODEL",
