@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import math
+import re
 
 import pytest
 import torch
@@ -512,6 +513,18 @@ def test_train_inverse_cli_robot_writes_a_model_of_the_arm(tmp_path, capsys):
     out = tmp_path / "tl"
     assert main(["train-inverse", "--robot", THREE_LINK_URDF, "--config", str(conf), "--out", str(out),
                  "--logdir", str(tmp_path / "runs")]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    table = printed[printed.index(next(x for x in printed if x.startswith("model"))):][:3]
+    for line in table[1:]:  # each row's columns at least two spaces apart: label and three columns of m
+        fields = [c for c in re.split(r"\s{2,}", line.strip()) if c]
+        assert len(fields) == 4 and all(len(c.split(" / ")) == 3 for c in fields[1:]), line
+    # the same for 7 joints of two-digit torques (the Panda's table ran its columns together before)
+    from afnc_torch.cli.train_inverse import rmse_table
+
+    seven = {k: [12.345] * 7 for k in ("train_rmse", "heldout_rmse", "ellipse_rmse")}
+    for line in rmse_table([("least squares", seven), ("refined (60 ep)", seven)])[1:]:
+        fields = [c for c in re.split(r"\s{2,}", line.strip()) if c]
+        assert len(fields) == 4 and all(c.split(" / ") == ["12.35"] * 7 for c in fields[1:]), line
     model, card = load_model(str(out))
     assert (model.in_features, model.out_features) == (9, 3) and model.num_rules >= 1
     assert card["data"]["inputs"] == ["q1", "q2", "q3", "qd1", "qd2", "qd3", "qdd1", "qdd2", "qdd3"]

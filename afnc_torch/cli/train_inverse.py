@@ -168,6 +168,18 @@ def _fixed_mmap_threshold(threshold: int = 128 * 1024) -> bool:
         return False
 
 
+def rmse_table(rows) -> list[str]:
+    """The printed table of the stages' RMSE: ``rows`` of (label, metrics with ``train_rmse``,
+    ``heldout_rmse``, ``ellipse_rmse``, m floats each); every column as wide as its widest entry and two
+    spaces from the next, so that m joints' values never run together."""
+    f = lambda v: " / ".join(f"{x:.2f}" for x in v)  # noqa: E731
+    cells = [[label] + [f(d[k]) for k in ("train_rmse", "heldout_rmse", "ellipse_rmse")] for label, d in rows]
+    head = ["model", "train RMSE (Nm)", "held-out RMSE", "ellipse RMSE"]
+    width = [max(len(r[i]) for r in cells + [head]) for i in range(4)]
+    return [f"{r[0]:<{width[0]}}" + "".join(f"  {c:>{w}}" for c, w in zip(r[1:], width[1:]))
+            for r in [head] + cells]
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -186,17 +198,13 @@ def run(args: argparse.Namespace) -> int:
                                         tqdm, robot)
     ls = m["least_squares"]
     print(f"rules {m['rules']}, {m['train_samples']} training pairs")
-    print(f"{'model':<16}{'train RMSE (Nm)':>20}{'held-out RMSE':>20}{'ellipse RMSE':>20}")
-
-    def row(label, d):
-        f = lambda v: " / ".join(f"{x:.2f}" for x in v)  # noqa: E731
-        print(f"{label:<16}{f(d['train_rmse']):>20}{f(d['heldout_rmse']):>20}{f(d['ellipse_rmse']):>20}")
-
-    row("least squares", ls)
+    rows = [("least squares", ls)]
     if "refine" in m:
-        row(f"refined ({m['refine']['best_epoch']} ep)", m["refine"])
+        rows.append((f"refined ({m['refine']['best_epoch']} ep)", m["refine"]))
     if "finetune" in m:
-        row(f"GD ({m['finetune']['params']})", m["finetune"])
+        rows.append((f"GD ({m['finetune']['params']})", m["finetune"]))
+    for line in rmse_table(rows):
+        print(line)
     ex = m["exported"]
     pct = lambda v: " / ".join(f"{x:.2f}" for x in v)  # noqa: E731
     print(f"exported ({ex['stage']}): held-out {pct(ex['heldout_percent'])} %, ellipse "
