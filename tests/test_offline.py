@@ -604,3 +604,31 @@ def test_joint_scale_is_the_path_rms_and_bad_values_are_refused():
         TrainConfig(joint_scaling="per_joint")
     with pytest.raises(ValueError, match="needs a robot"):
         joint_scale(TrainConfig(joint_scaling="path_rms"), None)
+
+
+def test_a_robots_offline_pairs_are_of_the_afncs_nominal_arm():
+    """``afnc train-inverse --robot``: the torques are the AFNC's nominal arm's (the URDF's with the
+    robot's nominal payload at the tip, as ``experiment.build`` gives the controller), not the empty
+    arm's: for the Panda (rated 3 kg, nominal 0.56 kg) the path torques differ from the empty arm's, equal
+    the nominal arm's, and the excitation's pairs too."""
+    from afnc_torch.offline.excitation import (
+        ExcitationConfig,
+        robot_excitation_chunks,
+        robot_nominal_arm,
+        robot_path_data,
+    )
+    from afnc_torch.sim.experiment import load_arm, nominal_payload_of, robot_config
+
+    robot = robot_config("panda")
+    p = nominal_payload_of(robot)
+    assert 0.0 < p < 3.0
+    z, tau = robot_path_data(robot)
+    m = 7
+    want = load_arm(robot, payload=p).inverse_dynamics(z[:, :m], z[:, m:2 * m], z[:, 2 * m:])
+    empty = load_arm(robot).inverse_dynamics(z[:, :m], z[:, m:2 * m], z[:, 2 * m:])
+    torch.testing.assert_close(tau, want, rtol=0, atol=0)
+    assert float((tau - empty).abs().max()) > 1.0  # N m: the payload's gravity and inertia
+    x, t = next(iter(robot_excitation_chunks(robot, ExcitationConfig(arms=2, duration=0.2))))
+    nominal = robot_nominal_arm(robot)
+    got = nominal.inverse_dynamics(x[:, :m], x[:, m:2 * m], x[:, 2 * m:])
+    torch.testing.assert_close(t, got, rtol=0, atol=0)

@@ -232,12 +232,16 @@ def _robot_stem(robot) -> str:
 
 
 def _robot_data_description(cfg, robot) -> dict:
+    from ..sim.experiment import nominal_payload_of
+
     exc = cfg.excitation
     m = len(robot.trajectory.amplitude)
     names = [f"{k}{j + 1}" for k in ("q", "qd", "qdd") for j in range(m)]
     return {
         "plant": f"SerialArm {robot.robot.name} (base {robot.robot.base}, tip {robot.robot.tip}), the "
-                 "nominal URDF arm: no payload, no disturbance",
+                 f"AFNC's nominal arm: the URDF's with {nominal_payload_of(robot)!r} kg at the tip (its "
+                 "nominal payload), no disturbance",
+        "payload": nominal_payload_of(robot),
         "robot": dataclasses.asdict(robot.robot),
         "inputs": names,
         "outputs": [f"tau{j + 1}" for j in range(m)],

@@ -30,6 +30,7 @@ __all__ = [
     "excitation_chunks",
     "ellipse_data",
     "robot_excitation_chunks",
+    "robot_nominal_arm",
     "robot_path_data",
 ]
 
@@ -349,8 +350,9 @@ def robot_excitation_chunks(
     q_j = pose_j + f_a,j A_j sin(2 pi f t + phase_j), f_a,j ~ U[``cfg.task_amplitude``] per arm and
     joint, f ~ U[0.5, 1.5] Hz per arm) plus a random sum of ``cfg.num_sines`` sines per joint within
     ``cfg.task_perturbation`` times the path's peaks (1.2 A, 1.2 A w_max, 1.2 A w_max^2 at 1.5 Hz;
-    frequencies U[f_min, f_max]); the torque is the nominal (URDF) arm's inverse dynamics there
-    (SerialArm's RNEA, batched; no payload, no disturbance: the pairs are exactly a function of z_bar).
+    frequencies U[f_min, f_max]); the torque is the AFNC's nominal arm's inverse dynamics there
+    (:func:`robot_nominal_arm`: the URDF's with the config's nominal payload at the tip; SerialArm's RNEA,
+    batched; no disturbance: the pairs are exactly a function of z_bar).
     ``cfg``'s q_max, qd_max, qdd_max, kp, kd, feedforward, disturbance are not used.
 
     Args:
@@ -361,12 +363,12 @@ def robot_excitation_chunks(
         (x, tau): x (n, 3m) = [q, q', q''], tau (n, m) N m, arm-major within a chunk; ``cfg.num_chunks``
         chunks, ``cfg.num_samples`` pairs in all.
     """
-    from ..sim.experiment import load_arm, nominal_pose_of
+    from ..sim.experiment import nominal_pose_of
     from ..trajectories import SumOfSines
 
     if robot.robot.name is None:
         raise ValueError("robot_excitation_chunks needs a robot config (experiment.robot_config)")
-    arm = load_arm(robot)
+    arm = robot_nominal_arm(robot)
     m = arm.dof
     amp = torch.tensor([float(a) for a in robot.trajectory.amplitude], dtype=torch.float64)
     m_phase = robot.robot.phase
@@ -401,12 +403,23 @@ def robot_excitation_chunks(
             yield torch.cat([q, qd, qdd], -1), arm.inverse_dynamics(q, qd, qdd)
 
 
+def robot_nominal_arm(robot):
+    """The arm an offline model of a robot learns: the AFNC's nominal arm (``experiment.build``), i.e. the
+    URDF's with ``experiment.nominal_payload_of(robot)`` kg at the tip (the balanced nominal payload of a
+    rated robot, 0 for an unrated URDF), no disturbance. So a warm start (``afnc reproduce --init``)
+    begins from the dynamics the cold start's learner shifts its samples with, not from the empty arm."""
+    from ..sim.experiment import load_arm, nominal_payload_of
+
+    return load_arm(robot, payload=nominal_payload_of(robot))
+
+
 def robot_path_data(robot, *, dtype: torch.dtype = torch.float64, device=None) -> tuple[Tensor, Tensor]:
     """One period of a robot's nominal path (its config's trajectory, 1 ms steps) as inverse-model data:
-    z_bar_d (n, 3m) and the nominal arm's torque (n, m) there (no payload, no disturbance)."""
-    from ..sim.experiment import desired_trajectory, load_arm
+    z_bar_d (n, 3m) and the nominal arm's torque (n, m) there (:func:`robot_nominal_arm`: its nominal
+    payload, no disturbance)."""
+    from ..sim.experiment import desired_trajectory
 
     period = 1.0 / float(robot.trajectory.frequency)
     t = torch.arange(int(round(period / 1e-3)), dtype=dtype, device=device) * 1e-3
     q, qd, qdd = (x.to(dtype) for x in desired_trajectory(robot).to(device=device)(t))
-    return torch.cat([q, qd, qdd], -1), load_arm(robot).inverse_dynamics(q, qd, qdd)
+    return torch.cat([q, qd, qdd], -1), robot_nominal_arm(robot).inverse_dynamics(q, qd, qdd)
