@@ -90,8 +90,9 @@ class AFNCConfig:
         Q_scale: Q = Q_scale * I in eq. (15).
         w0_policy: when the controller's W takes the learner's estimate as a new W(0) (and the radius is
             re-recorded): "on_structure_change" (a rule added, removed or reshaped), "every_sample" (at
-            every learner sample: the law has no room to act, and a block whose sample follows skips its
-            law step, which that sample would overwrite unread; docs/sensing.md) or "learning_phase" (as
+            every learner sample: the law has no room to act; under the "filtered" reading, the default, a
+            block whose sample follows skips its law step, which that sample would overwrite unread;
+            docs/sensing.md) or "learning_phase" (as
             on_structure_change for the first ``learning_phase_s`` seconds, then the learner stops and the
             law alone adapts).
         learning_phase_s: length of the learning phase (only for "learning_phase").

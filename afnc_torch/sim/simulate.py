@@ -49,7 +49,8 @@ class SimulationRecord:
             bound (K, m) are the controller's rule count, ||w_i|| and radii there (empty for fixed
             controllers); law_case (K, m) the case of eq. (17) of each output's law step in the block
             (0 interior, 1 boundary inward, 2 boundary projected, 3 clipped, -1 no step: no rules yet, the
-            law off, or, under the AFNC's "every_sample" W(0) policy, a block whose sample re-takes W(0));
+            law off, or, under the AFNC's "every_sample" W(0) policy and "filtered" reading, a block whose
+            sample re-takes W(0));
             learner_case (K,) the learner's case (A-D, "first") of the block's sample ("" for none).
         trial_rmse, trial_max: (trials, B, m) per-trial RMSE and max |e| of the joint positions.
         trial_length: seconds per trial. wall_time: seconds. diverged_at: time of a non-finite state
