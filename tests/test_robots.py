@@ -445,3 +445,33 @@ def test_the_family_draws_payloads_up_to_the_configured_rating():
     base = robot_config("so101")
     assert robot_family(base).tip_payload == [0.0, RATED_PAYLOAD["so101"]]
     assert robot_family(apply_override(base, "robot.rated_payload=0.5")).tip_payload == [0.0, 0.5]
+
+
+def test_warm_start_benchmark_builds_the_configs_of_afnc_reproduce(tmp_path):
+    """benchmarks/warm_start.py's cold and warm configs are those of ``afnc reproduce --robot R --set
+    plant.initial_state=[q_d(0), q_d'(0)]`` without and with ``--init MODEL`` (the CLI's
+    ``load_config``: WARM_START and its e_min in the robot's units), and the initial state is the desired
+    path's at t = 0."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    import torch
+
+    from afnc_torch.cli import build_parser
+    from afnc_torch.cli.reproduce import load_config
+    from afnc_torch.sim.experiment import desired_trajectory
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "warm_start.py"
+    spec = importlib.util.spec_from_file_location("warm_start_bench", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    robot = THREE_LINK
+    cold = bench.config_for(robot, "cold", [])
+    q, qd, _ = desired_trajectory(cold)(torch.zeros(1, dtype=torch.float64))
+    assert cold.plant.initial_state == q[0].tolist() + qd[0].tolist()
+    x0 = json.dumps(cold.plant.initial_state)
+    for mode, extra in (("cold", []), ("warm", ["--init", str(tmp_path / "m")])):
+        args = build_parser().parse_args(["reproduce", "--robot", robot, "--set", f"plant.initial_state={x0}"]
+                                         + extra)
+        assert bench.config_for(robot, mode, []).to_dict() == load_config(args).to_dict(), mode
