@@ -632,3 +632,25 @@ def test_a_robots_offline_pairs_are_of_the_afncs_nominal_arm():
     nominal = robot_nominal_arm(robot)
     got = nominal.inverse_dynamics(x[:, :m], x[:, m:2 * m], x[:, 2 * m:])
     torch.testing.assert_close(t, got, rtol=0, atol=0)
+
+
+PANDA_MODEL = __import__("pathlib").Path(__file__).resolve().parents[1] / "models" / "panda_inverse"
+
+
+def test_the_shipped_panda_model_is_the_cards_and_meets_the_target():
+    """models/panda_inverse (``afnc train-inverse --robot panda``, the CLI's defaults): 21 inputs, 7
+    outputs; its card's held-out error within 3 % of each joint's RMS torque (issue 22, item 5); and the
+    card's nominal-path figures are the model's on the nominal path recomputed now (the AFNC's nominal
+    arm, ``robot_path_data``): the export, its card and this code agree."""
+    from afnc_torch.offline.excitation import robot_path_data
+    from afnc_torch.offline.training import torque_rms
+    from afnc_torch.sim.experiment import robot_config
+
+    model, card = load_model(str(PANDA_MODEL))
+    assert (model.in_features, model.out_features) == (21, 7)
+    ex = card["metrics"]["exported"]
+    assert max(ex["heldout_percent"]) <= 3.0, ex["heldout_percent"]
+    path = [robot_path_data(robot_config("panda"))]
+    rmse = torque_rmse(model.double(), path)
+    assert rmse == pytest.approx(card["metrics"]["refine"]["ellipse_rmse"], rel=1e-6)
+    assert torque_rms(path) == pytest.approx(ex["ellipse_rms_torque"], rel=1e-9)
