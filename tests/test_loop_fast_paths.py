@@ -19,6 +19,9 @@ from afnc_torch.linalg import err_cholesky, err_cholesky_of
 from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build
 from afnc_torch.sim.simulate import simulate
 
+from .control_helpers import act_under_plans
+from .control_helpers import dot as _dot
+
 F64 = torch.float64
 
 
@@ -266,12 +269,6 @@ def test_symmetrised_covariance_keeps_torchs_layout():
 
 
 # ---------------------------------------------------------------------------------- issue 13, third pass
-def _dot(row, e) -> float:
-    """A dot product summed from 0.0 left to right (what ``sum(map(mul, row, e))`` does before 3.12)."""
-    acc = 0.0
-    for a, b in zip(row, e):
-        acc = acc + a * b
-    return acc
 
 
 def _arm_samples(n=4000, seed=12):
@@ -389,22 +386,10 @@ def test_act_float_for_two_joints_equals_the_general_float_step():
     ctrl = _warm_afnc(0.6)
     k0 = 400
     for scale in (1e-3, 1e-1, 3.0):
-        out = {}
-        for plan in ("22", "general"):
-            ctrl.guard.reset()
-            ctrl._k0 = -1
-            ctrl._plan22 = None if plan == "22" else False
-            rng = np.random.default_rng(20)
-            taus, rows = [], []
-            for k in range(k0, k0 + 20):
-                x = (np.array(ctrl._xd_rows[k]) + rng.normal(size=4) * scale).tolist()
-                taus.append(ctrl.act_float(k, x))
-                if (k - k0) % 10 == 9:
-                    rows.append(list(ctrl._R_rows))
-            out[plan] = (taus, rows, ctrl.guard.trip_time)
+        out = act_under_plans(ctrl, "_plan22", ctrl._xd_rows, k0, scale, seed=20)
         assert ctrl._plan22 is False
         if sys.version_info < (3, 12):  # (from 3.12 sum() compensates its rounding)
-            assert out["22"] == out["general"]
+            assert out["special"] == out["general"]
         # the reference in sums written out: error, rows, V, torque
         ctrl.guard.reset()
         ctrl._k0, ctrl._plan22 = -1, None
@@ -423,9 +408,9 @@ def test_act_float_for_two_joints_equals_the_general_float_step():
             if trip is not None:  # alpha = 0 from the trip on
                 ff = [f * 0.0 for f in ff]
             ref = [f + _dot(row, e) for f, row in zip(ff, gains)]
-            assert out["22"][0][i] == ref
-            assert out["22"][1][i // 10][(k - k0) % 10] == [_dot(c, e) for c in cols]
-        assert out["22"][2] == trip
+            assert out["special"][0][i] == ref
+            assert out["special"][1][i // 10][(k - k0) % 10] == [_dot(c, e) for c in cols]
+        assert out["special"][2] == trip
         assert (trip is not None) == (scale == 3.0)  # (the supervisor tripped in the large-error case only)
 
 

@@ -18,17 +18,14 @@ import torch
 from afnc_torch.sim.experiment import apply_override, build, robot_config
 from afnc_torch.sim.simulate import simulate
 
+from .control_helpers import act_under_plans
+from .control_helpers import dot as _dot
+
 pytest.importorskip("pinocchio")
 
 SEQUENTIAL_SUM = sys.version_info < (3, 12)
 
 
-def _dot(row, e) -> float:
-    """A dot product summed from 0.0 left to right."""
-    acc = 0.0
-    for a, b in zip(row, e):
-        acc = acc + a * b
-    return acc
 
 
 def _panda(duration: float, **attrs):
@@ -57,26 +54,14 @@ def test_act_float_wide_equals_the_general_float_step(warm_panda):
     mn = 2 * ctrl.m
     xd = ctrl._xd.tolist()
     for scale in (1e-4, 1e-2, 2.0):
-        out = {}
-        for plan in ("wide", "general"):
-            ctrl.guard.reset()
-            ctrl._k0 = -1
-            ctrl._plan_wide = None if plan == "wide" else False
-            rng = np.random.default_rng(7)
-            taus, rows = [], []
-            for k in range(k0, k0 + 20):
-                x = (np.array(xd[k]) + rng.normal(size=mn) * scale).tolist()
-                taus.append(ctrl.act_float(k, x))
-                if (k - k0) % 10 == 9:
-                    rows.append([list(r) for r in ctrl._R_rows])
-            out[plan] = (taus, rows, ctrl.guard.trip_time)
+        out = act_under_plans(ctrl, "_plan_wide", xd, k0, scale, seed=7)
         assert ctrl._plan_wide is False
-        np.testing.assert_allclose(np.array(out["wide"][0]), np.array(out["general"][0]),
+        np.testing.assert_allclose(np.array(out["special"][0]), np.array(out["general"][0]),
                                    rtol=1e-12, atol=1e-12)
-        assert (out["wide"][2] is None) == (out["general"][2] is None)
+        assert (out["special"][2] is None) == (out["general"][2] is None)
         if not SEQUENTIAL_SUM:
             continue
-        assert out["wide"] == out["general"]
+        assert out["special"] == out["general"]
         # the reference in sums written out: error, rows, V, torque
         ctrl.guard.reset()
         ctrl._k0, ctrl._plan_wide = -1, None
@@ -94,10 +79,10 @@ def test_act_float_wide_equals_the_general_float_step(warm_panda):
                 trip = k * ctrl.dt
             if trip is not None:
                 ff = [f * 0.0 for f in ff]
-            assert out["wide"][0][i] == [f + _dot(row, e) for f, row in zip(ff, gains)]
-            assert out["wide"][1][i // 10][(k - k0) % 10] == [_dot(c, e) for c in cols]
-        assert out["wide"][2] == trip
-    assert out["wide"][2] is not None, "the largest errors trip the supervisor"
+            assert out["special"][0][i] == [f + _dot(row, e) for f, row in zip(ff, gains)]
+            assert out["special"][1][i // 10][(k - k0) % 10] == [_dot(c, e) for c in cols]
+        assert out["special"][2] == trip
+    assert out["special"][2] is not None, "the largest errors trip the supervisor"
 
 
 def test_the_wide_paths_run_the_general_loop_bit_for_bit():
