@@ -123,6 +123,28 @@ def test_the_wide_residual_refuses_a_non_finite_reading():
         ctrl._update_filtered(k, state, [0.0] * ctrl.m)
 
 
+def test_the_residual_reads_the_control_steps_array_only_for_its_own_step_and_state():
+    """The residual rows take the state's array that ``act_float`` made only when it is of the same step
+    and the same list; a cached array of another list or another step is not read (a poisoned cache of
+    99s leaves the row as without any cache)."""
+    rows = []
+    for poison in (None, "other list", "other step"):
+        ctrl, _ = _panda(0.02)
+        buf = ctrl._filt
+        k = 20
+        state = [v + 1e-4 for v in buf[2][0]]
+        bad = np.full(len(state), 99.0)
+        d = ctrl.__dict__
+        d.pop("_state_array", None)
+        if poison == "other list":
+            d["_state_array"] = (k, list(state), bad)
+        elif poison == "other step":
+            d["_state_array"] = (k - 1, state, bad)
+        ctrl._update_filtered(k, state, [0.0] * ctrl.m)
+        rows.append(np.array(buf[0][-1]).tolist())
+    assert rows[0] == rows[1] == rows[2] and all(math.isfinite(v) for v in rows[0])
+
+
 def _rk4_halves(aba, model, data, terms, x, u, t, dt, m):
     """The reference: RK4 with the q and v halves stepped apart (the arm's float step before issue 22's
     speed pass), the disturbance's torque subtracted at each stage's time."""
