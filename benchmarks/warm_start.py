@@ -21,6 +21,7 @@ import torch
 
 from afnc_torch.checkpoints import load_init
 from afnc_torch.jsonio import write_json
+from afnc_torch.sensing import SENSING_PRESETS, sensing_preset
 from afnc_torch.sim.experiment import (
     DEFAULT_GFNN,
     WARM_START,
@@ -31,9 +32,12 @@ from afnc_torch.sim.experiment import (
 )
 
 
-def config_for(robot: str, mode: str, sets: list[str]):
-    """The config of one run: ``mode`` "cold", "warm" or "exact" (the controller is chosen by the caller)."""
+def config_for(robot: str, mode: str, sets: list[str], sensing: str | None = None):
+    """The config of one run: ``mode`` "cold", "warm" or "exact" (the controller is chosen by the caller);
+    ``sensing`` a preset of :func:`~afnc_torch.sensing.sensing_preset` (None: the config's, ideal)."""
     cfg = robot_config(robot)
+    if sensing is not None:
+        cfg.sensing = sensing_preset(sensing)
     q, qd, _ = desired_trajectory(cfg)(torch.zeros(1, dtype=torch.float64))
     cfg = apply_override(cfg, "plant.initial_state=" + json.dumps(q[0].tolist() + qd[0].tolist()))
     if mode == "warm":  # as afnc reproduce --init on a robot (cli/reproduce.py)
@@ -51,12 +55,14 @@ def main(argv=None) -> int:
     p.add_argument("--robot", required=True)
     p.add_argument("--init", required=True, metavar="MODEL", help="an export of afnc train-inverse")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--sensing", default=None, choices=sorted(SENSING_PRESETS),
+                   help="the measurement model of all three runs (default: ideal, the true state)")
     p.add_argument("--out", default=None, help="JSON file (default benchmarks/results/warm_start_ROBOT.json)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     rows = {}
     for mode in ("cold", "warm", "exact"):
-        cfg = config_for(args.robot, mode, args.set)
+        cfg = config_for(args.robot, mode, args.set, args.sensing)
         model = state = None
         if mode == "warm":
             model, state = load_init(args.init)
@@ -70,7 +76,8 @@ def main(argv=None) -> int:
     print(f"trial-1 warm / cold = {ratio:.3f} (target <= 1/3: {'met' if ratio <= 1 / 3 else 'not met'}); "
           f"warm within exact + 0.005 rad in trials {[i + 1 for i, ok in enumerate(within) if ok]}")
     out = Path(args.out or f"benchmarks/results/warm_start_{Path(args.robot).stem}.json")
-    write_json(out, {"robot": args.robot, "init": args.init, "set": args.set, "runs": rows,
+    write_json(out, {"robot": args.robot, "init": args.init, "set": args.set, "sensing": args.sensing,
+                     "runs": rows,
                             "trial1_ratio": ratio, "within_exact_plus_0.005": within})
     print(f"wrote {out}")
     return 0

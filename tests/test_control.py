@@ -15,6 +15,7 @@ from afnc_torch.control import (
     RBFController,
     pd_gain_matrix,
 )
+from afnc_torch.control.afnc import FILTER_STEPS_IDEAL, FILTER_STEPS_NOISY
 from afnc_torch.sim.experiment import (
     DEFAULT_GFNN,
     WARM_START,
@@ -69,6 +70,14 @@ def test_law_in_controller_is_lyapunov_design():
     torch.testing.assert_close(ctrl.PB, ctrl.P @ torch.cat([torch.zeros(2, 2, dtype=torch.float64), G_HAT]))
 
 
+def _filtered_samples(steps: int, N: int, every: int = 10, until: int | None = None) -> int:
+    """Learner samples of the "filtered" reading in ``steps`` control steps: one per ``every``-step block
+    (ending at steps 9, 19, ...), the first once the reading holds its 2N residuals (block end k >= 2N),
+    none from step ``until`` on."""
+    end = steps if until is None else min(steps, until)
+    return sum(1 for k in range(every - 1, end, every) if k >= 2 * N)
+
+
 def _drive(ctrl, plant, traj, steps, dt=1e-3):
     times = torch.arange(steps, dtype=torch.float64) * dt
     q, qd, qdd = traj(times)
@@ -101,9 +110,13 @@ def test_w0_policies_and_structure_following(policy):
     w = ctrl.policy.weight.detach().flatten(0, 1).norm(dim=0)
     assert bool((w <= law_state["bound"]).all())
     # one learner sample per 10-step block, the first once the "filtered" reading (the default since
-    # issue 20) holds its 2N = 40 residuals (steps 49, 59, ...); learning_phase stops after 0.1 s
-    assert ctrl.config.acceleration == "filtered" and ctrl.config.filter_steps == 20
-    assert ctrl.learner.num_seen == (6 if policy == "learning_phase" else 16)
+    # issue 20) holds its 2N residuals (N = 10 under the ideal sensor: steps 29, 39, ...); learning_phase
+    # stops after 0.1 s
+    assert ctrl.config.acceleration == "filtered" and ctrl.config.filter_steps is None
+    assert ctrl.filter_steps == FILTER_STEPS_IDEAL == 10
+    N = ctrl.filter_steps
+    assert ctrl.learner.num_seen == _filtered_samples(200, N, until=100 if policy == "learning_phase" else None)
+    assert ctrl.learner.num_seen == (8 if policy == "learning_phase" else 18)
     if policy == "every_sample":
         assert ctrl.syncs == ctrl.learner.num_seen
 
@@ -127,7 +140,8 @@ def test_learning_and_adaptation_switches():
     cfg.afnc.adapt = False
     plant, traj, ctrl = build(cfg)
     _drive(ctrl, plant, traj, 100)
-    assert int(ctrl.law_cases.sum()) == 0 and ctrl.learner.num_seen == 6  # (steps 49..99: "filtered")
+    # (steps 29..99: "filtered", N = 10)
+    assert int(ctrl.law_cases.sum()) == 0 and ctrl.learner.num_seen == _filtered_samples(100, ctrl.filter_steps) == 8
 
 
 def test_rbf_grid():
@@ -259,8 +273,9 @@ def test_warm_start_keeps_and_refines_the_loaded_model(shipped):
     u = shipped.num_rules
     budget = max(cfg.afnc.gfnn["max_rules"], u)
     assert int(warm.rules[0]) == u and int(warm.rules.max()) <= budget
-    # every sample re-taken; none in the first 2N = 40 steps of the "filtered" reading (issue 20)
-    assert ctrl.learner.num_seen == 196 and ctrl.syncs == ctrl.learner.num_seen
+    # every sample re-taken; none in the first 2N = 20 steps of the "filtered" reading (issue 20)
+    assert ctrl.learner.num_seen == _filtered_samples(2000, ctrl.filter_steps) == 198
+    assert ctrl.syncs == ctrl.learner.num_seen
     assert not torch.equal(ctrl.model.weight, shipped.weight)  # refined
     assert bool((warm.trial_rmse[1, 0] < 0.3 * pd_alone.trial_rmse[1, 0]).all())
     assert float(warm.trial_rmse[1, 0].max()) < 0.15

@@ -876,7 +876,8 @@ def test_learner_samples_as_floats_equal_the_samples_as_tensors():
     where the learner's own ``observe`` runs, and as tensors where ``observe`` is hooked on the instance:
     the whole run is the same bit for bit, and a hook sees tensors, as before (in the plant's-acceleration
     reading, the default before issue 20, and in the "filtered" reading, its default now)."""
-    for reading, samples in (("plant", 150), ("filtered", 146)):  # (filtered: none in the first 2N steps)
+    # (filtered: none in the first 2N steps, N = 10 under the ideal sensor: blocks ending at 29..1499)
+    for reading, samples in (("plant", 150), ("filtered", 148)):
         _samples_as_floats_equal_tensors(reading, samples)
 
 

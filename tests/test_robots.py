@@ -205,6 +205,34 @@ def test_robot_input_range_is_centred_on_the_pose():
         assert lo[m + j] == -hi[m + j]
 
 
+def test_limit_based_input_range_is_the_urdfs_limits_and_reaches_the_learner():
+    """input_range_source="limits" (the measured alternative of issue 22 item 1): the angles' range is the
+    URDF's position limits, the velocities' its velocity limits, the accelerations' the path's, each
+    times the weights about its centre; the AFNC's learner scales by that range. The paper's arm (no
+    limits) and an unknown source are refused."""
+    from afnc_torch.sim.experiment import input_range, load_arm
+
+    cfg = apply_override(robot_config("ur5"), "input_range_source=limits")
+    lim = load_arm(cfg).limits
+    lo, hi = input_range(cfg)
+    path_lo, path_hi = input_range(robot_config("ur5"))
+    m = 6
+    for j in range(m):
+        assert lo[j] == pytest.approx(float(lim.lower[j])) and hi[j] == pytest.approx(float(lim.upper[j]))
+        assert hi[m + j] == pytest.approx(float(lim.velocity[j])) and lo[m + j] == -hi[m + j]
+        assert (lo[2 * m + j], hi[2 * m + j]) == (path_lo[2 * m + j], path_hi[2 * m + j])
+    wlo, whi = input_range(cfg, weighted=True)
+    w = cfg.input_range_weights
+    for j in range(3 * m):
+        assert whi[j] - wlo[j] == pytest.approx(w[j] * (hi[j] - lo[j]))
+    _, _, ctrl = build(cfg)
+    assert ctrl.learner.input_max.tolist() == pytest.approx(whi)
+    with pytest.raises(ValueError, match="needs a robot"):
+        apply_override(ReproduceConfig(), "input_range_source=limits")
+    with pytest.raises(ValueError, match="input_range_source must be one of"):
+        apply_override(robot_config("ur5"), "input_range_source=joints")
+
+
 def test_mujoco_plant_steps_as_serial_arm():
     """MuJoCo's RK4 on the same URDF (fingers fixed, the payload a fused point mass): forward dynamics to
     1e-12 relative of SerialArm's, one step without disturbance equal to SerialArm's RK4 (Pinocchio's
@@ -325,8 +353,11 @@ def test_a_payload_within_the_rating_does_not_trip_the_supervisor():
     (``robot.rated_payload=0``) it trips at 2.71 s, just after arming (2.64 s), into PD alone, which sags
     under the wrist's gravity (the family's "diverged" tasks); with the rated arm in the envelope its V
     stays below an eighth of the limit (0.124 measured; asserted <= 0.5). (Before the memory in periods,
-    UR5 task 16 tripped likewise at 4.1 s; with it, the UR5's tasks no longer reach the old limit.)"""
-    base = robot_config("so101")
+    UR5 task 16 tripped likewise at 4.1 s; with it, the UR5's tasks no longer reach the old limit.)
+    Run with the noisy sensors' window N = 20 (``afnc.filter_steps=20``), the case it was measured in:
+    under the ideal sensor's N = 10 (the default there since the sixth session) the payload-free envelope
+    no longer trips on this task."""
+    base = apply_override(robot_config("so101"), "afnc.filter_steps=20")
     task = draw_tasks(robot_family(base), 64, 0)[28]
     assert 0.24 < task.tip_payload <= 0.25 and 0.7 < task.frequency < 0.8
     for rated in (None, 0):
@@ -414,8 +445,10 @@ def test_the_shift_with_the_balanced_payload_converges_where_the_urdf_alone_stal
     (``afnc.sample_at="desired"``); with the URDF's payload-free arm (``robot.nominal_payload=0``) the
     shift's error, the payload's torque change across the tracking error, keeps the error from falling
     (trial 4: 0.099 rad measured, 0.066 in trial 10); with the balanced nominal payload (0.080 kg, a
-    mismatch of 0.107 kg) trial 4 is 0.0005 rad. Asserted: <= 0.01 against > 0.05."""
-    base = robot_config("so101")
+    mismatch of 0.107 kg) trial 4 is 0.0005 rad. Asserted: <= 0.01 against > 0.05. With the noisy sensors'
+    window N = 20 (``afnc.filter_steps=20``), the case it was measured in; under the ideal sensor's N = 10
+    the payload-free arm stalls less (trial 4: 0.023 rad), the balanced payload still better."""
+    base = apply_override(robot_config("so101"), "afnc.filter_steps=20")
     task = draw_tasks(robot_family(base), 64, 0)[39]
     assert 0.18 < task.tip_payload < 0.19 and 0.7 < task.frequency < 0.75
     worse = _worse_joint_by_setting(base, task, "robot.nominal_payload", ("null", "0"), trials=4)
@@ -429,8 +462,11 @@ def test_the_learners_memory_in_periods_where_it_was_needed():
     the defaults of that pass). With the forgetting per sample of the 1 Hz paper task (a memory of 0.2 s, a
     ninth of this trial) rules are pruned and re-added and the error grows (trial 3: 0.087 rad measured);
     with ``memory_period=1`` (a fifth of the trial) trial 3 is 0.0031 rad. Asserted: <= 0.01 against > 0.05.
-    Under the defaults (the balanced nominal payload) the task needs neither: 0.0006 rad without it."""
+    Under the defaults (the balanced nominal payload) the task needs neither: 0.0006 rad without it.
+    With the noisy sensors' window N = 20 (``afnc.filter_steps=20``), the case it was made in (under the
+    ideal sensor's N = 10: 0.0015 against 0.046 rad)."""
     base = apply_override(robot_config("ur5"), "robot.nominal_payload=0")
+    base = apply_override(base, "afnc.filter_steps=20")
     task = draw_tasks(robot_family(base), 64, 0)[44]
     assert task.frequency < 0.6 and task.tip_payload > 3.5
     worse = _worse_joint_by_setting(base, task, "afnc.memory_period", ("1.0", "null"), trials=3)
@@ -475,3 +511,29 @@ def test_warm_start_benchmark_builds_the_configs_of_afnc_reproduce(tmp_path):
         args = build_parser().parse_args(["reproduce", "--robot", robot, "--set", f"plant.initial_state={x0}"]
                                          + extra)
         assert bench.config_for(robot, mode, []).to_dict() == load_config(args).to_dict(), mode
+
+
+def test_learner_dimension_replay_is_the_closed_loops_learner():
+    """benchmarks/learner_dimension.py replays the closed loop's learner samples (three_link, 2 s):
+    the default variant's replay ends in the loop's own model bit for bit (else the benchmark raises),
+    and every variant's path error is finite."""
+    import importlib.util
+
+    path = ROOT / "benchmarks" / "learner_dimension.py"
+    spec = importlib.util.spec_from_file_location("learner_dimension_bench", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    cfg = robot_config(THREE_LINK)
+    cfg = apply_override(cfg, "duration=2.0")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # (as the benchmark runs: with 2 threads the loop's and the replay's
+    try:  # reductions may split differently, ~1e-12 relative apart)
+        out = bench.measure_task(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    assert out["m"] == 3 and out["samples"] > 100
+    for name in bench.VARIANTS:
+        assert math.isfinite(out[name]["worse_joint_pct"]) and out[name]["rules"] >= 1
+    # the recorded stream is every sample the learner saw
+    xs, ts, ctrl = bench.record_samples(cfg)
+    assert len(xs) == ctrl.learner.num_seen

@@ -44,7 +44,7 @@ def test_filtered_samples_are_the_kernel_on_the_recorded_residuals():
     meas, act, events = run_models(cfg, plant)
     rec = simulate(plant, ctrl, traj, cfg.duration, cfg.dt, measurement=meas, actuator=act,
                    plant_events=events)
-    N, dt = ctrl.config.filter_steps, cfg.dt
+    N, dt = ctrl.filter_steps, cfg.dt
     _, w = smoothing_kernels(N, dt, ctrl.config.filter_degree)
     y, tau = rec.measured[:, 0], rec.torque[:, 0]  # (T, 4), (T, 2)
     a = (y[1:, 2:] - y[:-1, 2:]) / dt  # a_i, i = 0..T-2

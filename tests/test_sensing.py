@@ -422,3 +422,53 @@ def test_cli_tasks_sensing(tmp_path, capsys):
 
     tasks = draw_tasks(TaskFamily(trials=5), 2, 0)
     assert task_config(a, tasks[0]).sensing.seed != task_config(b, tasks[1]).sensing.seed
+
+
+def test_the_filters_length_follows_the_sensor():
+    """``afnc.filter_steps`` None (the default): the "filtered" reading's half-width N is 10 where the
+    controller reads the true state (``experiment.build`` under the ideal sensor) and 20 under any noisy
+    sensor or for an AFNC built without being told (a real arm's sensor); a number in the config wins
+    under every sensor. The learner's sample is the desired signals of step k - N at the block end k
+    (its input matched exactly against the desired path), first once 2N residuals are held."""
+    from afnc_torch.control.afnc import FILTER_STEPS_IDEAL, FILTER_STEPS_NOISY
+    from afnc_torch.sim.experiment import desired_trajectory
+    from afnc_torch.sim.simulate import desired_signals
+
+    assert (FILTER_STEPS_IDEAL, FILTER_STEPS_NOISY) == (10, 20)
+    base = ReproduceConfig(duration=0.3)
+    assert base.afnc.filter_steps is None
+    for sensing, want in (("ideal", 10), ("realistic", 20), ("noisy10", 20)):
+        cfg = ReproduceConfig.from_dict(base.to_dict())
+        cfg.sensing = sensing_preset(sensing)
+        assert build(cfg)[2].filter_steps == want, sensing
+        assert build(apply_override(cfg, "afnc.filter_steps=15"))[2].filter_steps == 15, sensing
+    _, _, built = build(base)
+    kw = dict(input_range=(built.learner.input_min.tolist(), built.learner.input_max.tolist()),
+              nominal=built.nominal)
+    assert AFNC(built.K, built.G_hat, built.config, **kw).filter_steps == FILTER_STEPS_NOISY
+    assert AFNC(built.K, built.G_hat, built.config, ideal_sensor=True, **kw).filter_steps == FILTER_STEPS_IDEAL
+    with pytest.raises(TypeError, match="ideal_sensor"):
+        AFNC(built.K, built.G_hat, built.config, ideal_sensor=1, **kw)
+    for sensing, N in (("ideal", 10), ("realistic", 20)):
+        cfg = ReproduceConfig.from_dict(base.to_dict())
+        cfg.sensing = sensing_preset(sensing)
+        seen = []
+
+        def hook(ctrl, seen=seen):
+            own = ctrl.learner.observe
+
+            def observe(x, t, own=own):
+                seen.append([float(v) for v in x])
+                return own(x, t)
+
+            ctrl.learner.observe = observe
+
+        _, ctrl = run(cfg, on_build=hook)
+        assert ctrl.filter_steps == N
+        T = int(round(cfg.duration / cfg.dt))
+        zd = desired_signals(desired_trajectory(cfg), torch.arange(T, dtype=torch.float64) * cfg.dt).tolist()
+        blocks = [k for k in range(9, T, 10) if k >= 2 * N]
+        assert len(seen) == len(blocks) > 0
+        for x, k in zip(seen, blocks):
+            assert x == zd[k - N], (sensing, k)
+

@@ -109,8 +109,10 @@ def test_projection_bound_along_the_default_run():
         assert (rec.law_case == c).sum(0).tolist() == rec.info["law_cases"][c].tolist()
     learner = rec.info["learner_cases"]
     assert sum(rec.learner_case.count(c) for c in "ABCD") == sum(learner[c] for c in "ABCD")
-    # the "filtered" reading's first sample once it holds 2N = 40 residuals: the block ending at step 49
-    assert rec.learner_case[:4] == [""] * 4 and rec.learner_case[4] == "first"
+    # the "filtered" reading's first sample once it holds 2N residuals (N = 10 under the ideal sensor):
+    # the block ending at step 29
+    assert ctrl.filter_steps == 10
+    assert rec.learner_case[:2] == [""] * 2 and rec.learner_case[2] == "first"
 
 
 def test_bad_input():

@@ -29,7 +29,7 @@ from .float_plan import adopt_learner_state, float_nominal, smoothing_kernels, t
 from .network import AdaptiveNetworkController
 from .supervisor import EARLY_FACTOR, Supervisor
 
-__all__ = ["AFNC", "AFNCConfig", "DEFAULT_GFNN", "W0_POLICIES"]
+__all__ = ["AFNC", "AFNCConfig", "DEFAULT_GFNN", "FILTER_STEPS_IDEAL", "FILTER_STEPS_NOISY", "W0_POLICIES"]
 
 
 @functools.lru_cache(maxsize=16)
@@ -43,6 +43,13 @@ W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
 ACCELERATIONS = ("plant", "finite_difference", "filtered")
 PRIORS = (None, "nominal")
 SAMPLE_POINTS = ("actual", "desired")
+#: the "filtered" reading's half-width N (control steps) by sensor, where ``AFNCConfig.filter_steps`` is
+#: None: under noise (issue 20's realistic sensor: N = 12 met the claims on 8 / 16 tasks, N = 20 on 16 / 16;
+#: N = 40 fails on tasks that N = 20 meets even without noise) and for the true state (no noise to average:
+#: the shorter delay learns faster; on every family N = 10 meets at least as many tasks as N = 20, N = 5
+#: fewer on the two-link arm; docs/sensing.md, "The filter's length follows the sensor")
+FILTER_STEPS_NOISY = 20
+FILTER_STEPS_IDEAL = 10
 
 
 #: the G-FNN learner settings chosen for the closed loop (documented in docs/reproduce.md): the ``gfnn`` of
@@ -106,7 +113,12 @@ class AFNCConfig:
             difference, one filter applied to both sides of the dynamics, the measured velocity and the
             torque applied, the sample placed ``filter_steps`` steps back with the desired signals of
             that step; see ``AFNC._update_filtered`` and docs/sensing.md).
-        filter_steps: N, the half-width (control steps) of the "filtered" reading's window (2N + 1 steps).
+        filter_steps: N, the half-width (control steps) of the "filtered" reading's window (2N + 1 steps);
+            None (the default): from the sensor, :data:`FILTER_STEPS_IDEAL` (10) where the controller is
+            told it reads the true state (``AFNC(..., ideal_sensor=True)``, as ``experiment.build`` does
+            under the ideal sensor), else :data:`FILTER_STEPS_NOISY` (20). The window averages the
+            measurement noise and delays the sample by N steps: without noise only the delay is left
+            (docs/sensing.md, "The filter's length follows the sensor").
         filter_degree: the degree (2 or 4) of the least-squares polynomial whose slope is that reading's
             acceleration (4: flatter in the band, more noise).
         learn_gate: learn only while max |e| (rad) is below this (inf: always).
@@ -157,7 +169,7 @@ class AFNCConfig:
     learn: bool = True
     adapt: bool = True
     acceleration: str = "plant"
-    filter_steps: int = 20
+    filter_steps: int | None = None
     filter_degree: int = 2
     learn_gate: float = math.inf
     order: int = 1
@@ -236,8 +248,8 @@ class AFNCConfig:
         if isinstance(le, bool) or not isinstance(le, int) or le < 1 or le % ue:
             raise ValueError(f"learn_every must be a positive multiple of update_every ({ue}), got {le!r}")
         fs = self.filter_steps
-        if isinstance(fs, bool) or not isinstance(fs, int) or not 1 <= fs <= 500:
-            raise ValueError(f"filter_steps must be an int in 1..500, got {fs!r}")
+        if fs is not None and (isinstance(fs, bool) or not isinstance(fs, int) or not 1 <= fs <= 500):
+            raise ValueError(f"filter_steps must be null or an int in 1..500, got {fs!r}")
         if self.filter_degree not in (2, 4):
             raise ValueError(f"filter_degree must be 2 or 4, got {self.filter_degree!r}")
         for name in ("learn", "adapt", "model_gate"):
@@ -285,15 +297,20 @@ class AFNC(AdaptiveNetworkController):
     def __init__(self, K: Tensor, G_hat: Tensor | None, config: AFNCConfig | None = None, *,
                  input_range=None, model: GFNN | None = None, learner_state: dict | None = None,
                  torque_scale=None, pd_envelope=None, period: float | None = None,
-                 nominal: Callable | None = None) -> None:
+                 nominal: Callable | None = None, ideal_sensor: bool = False) -> None:
         config = AFNCConfig() if config is None else config
         if not isinstance(config, AFNCConfig):
             raise TypeError(f"config must be an AFNCConfig, got {type(config).__name__}")
         config.validate()
+        if not isinstance(ideal_sensor, bool):
+            raise TypeError(f"ideal_sensor must be a bool, got {type(ideal_sensor).__name__}")
         super().__init__(K, pd=config.pd, G_hat=G_hat, kappa=config.kappa,
                          Q=config.Q_scale * torch.eye(K.shape[1], dtype=K.dtype, device=K.device),
                          margin=config.margin, update_every=config.update_every, adapt=config.adapt)
         self.config = config
+        #: N of the "filtered" reading: the config's, else the sensor's (see AFNCConfig.filter_steps)
+        self.filter_steps = config.filter_steps if config.filter_steps is not None else (
+            FILTER_STEPS_IDEAL if ideal_sensor else FILTER_STEPS_NOISY)
         r = (self.n + 1) * self.m
         gcfg = dict(config.gfnn)
         if input_range is not None:
@@ -405,7 +422,7 @@ class AFNC(AdaptiveNetworkController):
         target tau_nom(input) + W r (the prior: W r)."""
         buf = self._filt
         if buf is None:
-            N = self.config.filter_steps
+            N = self.filter_steps
             co = two_link_coefficients(self.nominal) if self.m == self.n == 2 else None
             wide = self.m >= self.wide_from and co is None
             # the residuals as m columns (the kernel's dot products run along them; for m >= wide_from
@@ -467,7 +484,7 @@ class AFNC(AdaptiveNetworkController):
         """The block end of :meth:`_update_filtered`: the law, then the learner's sample (see there)."""
         cols, xs = self._filt[0], self._filt[1]
         cfg = self.config
-        N = cfg.filter_steps
+        N = self.filter_steps
         m, mn = self.m, self.m * self.n
         sample = (self._learning(k) and self._learn_now(k) and len(xs) >= 2 * N
                   and (cfg.learn_gate == math.inf or max(abs(a_ - b_) for a_, b_ in zip(

@@ -139,8 +139,14 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
     # product by 1 or 2 is exact), in one call instead of six
     K = np.empty((4, 2 * m))
     Kv, Ka = [K[i, :m] for i in range(4)], [K[i, m:] for i in range(4)]
-    K1, K2, K3 = K[0], K[1], K[2]
     weights = np.array([1.0, 2.0, 2.0, 1.0])
+    # the stage states X_2..X_4 in buffers of their own, written in place (np.multiply / np.add with out=:
+    # the same two IEEE operations per element as X + h * K_i), with their q and v halves as fixed views:
+    # no array made, no view taken per stage
+    Xs = np.empty((3, 2 * m))
+    Xq, Xv = [Xs[i, :m] for i in range(3)], [Xs[i, m:] for i in range(3)]
+    hK = np.empty(2 * m)
+    mul, add = np.multiply, np.add
 
     def step(state, u, t, dt):
         # RK4 on the whole state X = [q, v] (stage slopes K = [v_stage, a_stage]): elementwise the same
@@ -152,21 +158,18 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
         X = np.array(state, dtype=float)
         r0, r1, r2 = taus(u, t, dt)
         h = 0.5 * dt
-        q, v = X[:m], X[m:]
+        v = X[m:]
         Kv[0][:] = v
-        Ka[0][:] = acc(q, v, r0)
-        X2 = X + h * K1
-        v2 = X2[m:]
-        Kv[1][:] = v2
-        Ka[1][:] = acc(X2[:m], v2, r1)
-        X3 = X + h * K2
-        v3 = X3[m:]
-        Kv[2][:] = v3
-        Ka[2][:] = acc(X3[:m], v3, r1)
-        X4 = X + dt * K3
-        v4 = X4[m:]
-        Kv[3][:] = v4
-        Ka[3][:] = acc(X4[:m], v4, r2)
+        Ka[0][:] = acc(X[:m], v, r0)
+        add(X, mul(K[0], h, out=hK), out=Xs[0])  # X_2 = X + h K_1
+        Kv[1][:] = Xv[0]
+        Ka[1][:] = acc(Xq[0], Xv[0], r1)
+        add(X, mul(K[1], h, out=hK), out=Xs[1])  # X_3 = X + h K_2
+        Kv[2][:] = Xv[1]
+        Ka[2][:] = acc(Xq[1], Xv[1], r1)
+        add(X, mul(K[2], dt, out=hK), out=Xs[2])  # X_4 = X + dt K_3
+        Kv[3][:] = Xv[2]
+        Ka[3][:] = acc(Xq[2], Xv[2], r2)
         return (X + (dt / 6.0) * einsum("i,ij->j", weights, K)).tolist()
 
     def acceleration(state, u, t):

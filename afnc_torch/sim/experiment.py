@@ -190,6 +190,11 @@ class ReproduceConfig:
             (q1, q1') rather than to q2, whose learning iteration does not contract (a single-frequency
             fixed-point analysis gives |lambda| 0.61 with all weights 1, 0.31 with joint 2 at 1/1;
             docs/reproduce.md, "Input metric"). The RBF baseline's grid does not use them.
+        input_range_source: "path" (the default): the ranges above, from the desired path's peaks;
+            "limits" (a robot only): the angles' range the URDF's position limits, the velocities' its
+            velocity limits, the accelerations' the path's (a URDF has no acceleration limits), each times
+            ``input_range_weights`` about its centre (issue 22 item 1: measured against "path" in
+            docs/robots.md, "Choices the dimension forces").
         controller: "afnc", "pd", "pd_exact_ff" or "rbf_grid".
         sensing, actuation, events: the measurement model, the torque limits and the run's events
             (payload steps, sensor glitches) of :mod:`afnc_torch.sensing`; the defaults are the ideal
@@ -204,6 +209,7 @@ class ReproduceConfig:
     input_range_weights: list | None = dataclasses.field(
         default_factory=lambda: [1.0, 10.0, 1.0, 10.0, 10.0, 10.0]
     )
+    input_range_source: str = "path"
     controller: str = "afnc"
     plant: PlantConfig = dataclasses.field(default_factory=PlantConfig)
     trajectory: TrajectoryConfig = dataclasses.field(default_factory=TrajectoryConfig)
@@ -228,6 +234,12 @@ class ReproduceConfig:
             raise ValueError(f"duration {self.duration} is shorter than one step of dt = {self.dt}")
         if int(round(self.trial_length / self.dt)) < 1:
             raise ValueError(f"trial_length {self.trial_length} is shorter than one step of dt = {self.dt}")
+        if self.input_range_source not in INPUT_RANGE_SOURCES:
+            raise ValueError(f"input_range_source must be one of {list(INPUT_RANGE_SOURCES)}, got "
+                             f"{self.input_range_source!r}")
+        if self.input_range_source == "limits" and self.robot.name is None:
+            raise ValueError('input_range_source "limits" needs a robot\'s joint limits (--robot); the '
+                             "paper's arm has none")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {self.controller!r}; choose one of {sorted(CONTROLLERS)}")
         m = len(self.trajectory.amplitude)
@@ -368,6 +380,8 @@ def apply_override(config: ReproduceConfig, assignment: str) -> ReproduceConfig:
 
 
 CONTROLLERS = ("afnc", "pd", "pd_exact_ff", "rbf_grid")
+#: where the learner's input ranges come from (``ReproduceConfig.input_range_source``)
+INPUT_RANGE_SOURCES = ("path", "limits")
 
 #: named controller settings (``--preset NAME``, applied before ``--set``). "paper": the paper's reading
 #: of the AFNC, in which the adaptive law (17) acts: the learner's samples at the measured state (z_bar,
@@ -391,13 +405,21 @@ def input_range_of(cfg: ReproduceConfig, dtype=torch.float64, *, weighted: bool 
     amp = torch.tensor([float(a) for a in cfg.trajectory.amplitude], dtype=dtype)
     w = 2 * math.pi * float(cfg.trajectory.frequency)
     peak = torch.cat([amp, amp * w, amp * w * w]) * cfg.input_range_factor
+    m = amp.shape[0]
+    centre = torch.zeros_like(peak)
+    if cfg.robot.name is not None:
+        # a robot's path is centred on its nominal pose: the angles' range is centred there too
+        centre[:m] = torch.tensor(nominal_pose_of(cfg), dtype=dtype)
+    if cfg.input_range_source == "limits":  # the URDF's position and velocity limits (validate: a robot)
+        lim = load_arm(cfg).limits
+        lo, hi = (torch.tensor([float(v) for v in x], dtype=dtype) for x in (lim.lower, lim.upper))
+        centre[:m] = (lo + hi) / 2
+        peak[:m] = (hi - lo) / 2
+        peak[m:2 * m] = torch.tensor([float(v) for v in lim.velocity], dtype=dtype)
     if weighted and cfg.input_range_weights is not None:
         peak = peak * torch.as_tensor([float(v) for v in cfg.input_range_weights], dtype=dtype)
     if cfg.robot.name is None:
         return (-peak).tolist(), peak.tolist()
-    # a robot's path is centred on its nominal pose: the angles' range is centred there too
-    centre = torch.zeros_like(peak)
-    centre[: amp.shape[0]] = torch.tensor(nominal_pose_of(cfg), dtype=dtype)
     return (centre - peak).tolist(), (centre + peak).tolist()
 
 
@@ -530,7 +552,7 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
                    else FloatNominal(nominal_arm).inverse_dynamics)
         ctrl = AFNC(K, G_hat, cfg.afnc, input_range=input_range_of(cfg, weighted=True), model=model,
                     learner_state=learner_state, torque_scale=scale, pd_envelope=envelope,
-                    period=cfg.trial_length, nominal=nominal)
+                    period=cfg.trial_length, nominal=nominal, ideal_sensor=cfg.sensing.is_ideal())
     return plant, traj, ctrl
 
 
