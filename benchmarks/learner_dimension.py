@@ -126,7 +126,7 @@ def measure_task(cfg) -> dict:
                     and torch.equal(net.weight.detach(), ctrl.model.weight.detach())
                     and torch.equal(net.centers.detach(), ctrl.model.centers.detach()))
             if not same:
-                raise RuntimeError("the replay of the default learner does not end in the closed loop's model")
+                raise RuntimeError("the default learner's replay does not end in the closed loop's model")
             parts, rules = [(net, s, list(range(m)))], net.num_rules
         elif name == "one network, per-joint units":
             net, sec, s = replay(base, r, xs, ts, unit, list(range(m)))

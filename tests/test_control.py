@@ -15,7 +15,7 @@ from afnc_torch.control import (
     RBFController,
     pd_gain_matrix,
 )
-from afnc_torch.control.afnc import FILTER_STEPS_IDEAL, FILTER_STEPS_NOISY
+from afnc_torch.control.afnc import FILTER_STEPS_IDEAL
 from afnc_torch.sim.experiment import (
     DEFAULT_GFNN,
     WARM_START,
@@ -115,7 +115,8 @@ def test_w0_policies_and_structure_following(policy):
     assert ctrl.config.acceleration == "filtered" and ctrl.config.filter_steps is None
     assert ctrl.filter_steps == FILTER_STEPS_IDEAL == 10
     N = ctrl.filter_steps
-    assert ctrl.learner.num_seen == _filtered_samples(200, N, until=100 if policy == "learning_phase" else None)
+    until = 100 if policy == "learning_phase" else None
+    assert ctrl.learner.num_seen == _filtered_samples(200, N, until=until)
     assert ctrl.learner.num_seen == (8 if policy == "learning_phase" else 18)
     if policy == "every_sample":
         assert ctrl.syncs == ctrl.learner.num_seen
@@ -141,7 +142,8 @@ def test_learning_and_adaptation_switches():
     plant, traj, ctrl = build(cfg)
     _drive(ctrl, plant, traj, 100)
     # (steps 29..99: "filtered", N = 10)
-    assert int(ctrl.law_cases.sum()) == 0 and ctrl.learner.num_seen == _filtered_samples(100, ctrl.filter_steps) == 8
+    assert int(ctrl.law_cases.sum()) == 0
+    assert ctrl.learner.num_seen == _filtered_samples(100, ctrl.filter_steps) == 8
 
 
 def test_rbf_grid():

@@ -446,7 +446,8 @@ def test_the_filters_length_follows_the_sensor():
     kw = dict(input_range=(built.learner.input_min.tolist(), built.learner.input_max.tolist()),
               nominal=built.nominal)
     assert AFNC(built.K, built.G_hat, built.config, **kw).filter_steps == FILTER_STEPS_NOISY
-    assert AFNC(built.K, built.G_hat, built.config, ideal_sensor=True, **kw).filter_steps == FILTER_STEPS_IDEAL
+    ideal = AFNC(built.K, built.G_hat, built.config, ideal_sensor=True, **kw)
+    assert ideal.filter_steps == FILTER_STEPS_IDEAL
     with pytest.raises(TypeError, match="ideal_sensor"):
         AFNC(built.K, built.G_hat, built.config, ideal_sensor=1, **kw)
     for sensing, N in (("ideal", 10), ("realistic", 20)):
@@ -457,9 +458,9 @@ def test_the_filters_length_follows_the_sensor():
         def hook(ctrl, seen=seen):
             own = ctrl.learner.observe
 
-            def observe(x, t, own=own):
-                seen.append([float(v) for v in x])
-                return own(x, t)
+            def observe(inputs, targets, own=own):
+                seen.append([float(v) for v in inputs])
+                return own(inputs, targets)
 
             ctrl.learner.observe = observe
 
@@ -469,6 +470,6 @@ def test_the_filters_length_follows_the_sensor():
         zd = desired_signals(desired_trajectory(cfg), torch.arange(T, dtype=torch.float64) * cfg.dt).tolist()
         blocks = [k for k in range(9, T, 10) if k >= 2 * N]
         assert len(seen) == len(blocks) > 0
-        for x, k in zip(seen, blocks):
-            assert x == zd[k - N], (sensing, k)
+        for i, k in enumerate(blocks):
+            assert seen[i] == zd[k - N], (sensing, k)
 
