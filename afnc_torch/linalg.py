@@ -261,6 +261,19 @@ def err_householder(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     N, M = H.shape
     # R of [H T] only: its block R[:K, M:] is Q_Hᵀ T (Q not formed), K = min(N, M)
     R = torch.linalg.qr(torch.cat([H, Tm.to(H.dtype)], dim=1), mode="r").R
+    err = _err_from_r(R, H, M, Tm, tol)
+    return err.squeeze(1) if vec else err
+
+
+def _err_from_r(R: Tensor, H: Tensor | None, M: int, Tm: Tensor, tol: float,
+                A: Tensor | None = None) -> Tensor:
+    """:func:`err_householder`'s ratios from R of [H T] (M columns of H; ``H`` None: H = A[:, :M]). On a
+    CPU float tensor the elementwise steps run in NumPy (:func:`_err_from_r_numpy`, the same bits)."""
+    if R.is_cpu and R.dtype in (torch.float32, torch.float64) and not R.requires_grad:
+        return _err_from_r_numpy(R, H, M, Tm, tol, A)
+    if H is None:
+        H = A[:, :M]
+    N = H.shape[0]
     K = min(N, M)
     tt = Tm.square().sum(dim=0)
     err = torch.full((M, Tm.shape[1]), float("nan"), dtype=H.dtype, device=H.device)
@@ -269,7 +282,32 @@ def err_householder(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
     dead = (rkk <= (tol * tol) * H[:, :K].square().sum(0)) | (rkk == 0)
     err[:K][dead] = float("nan")
     err[:, tt == 0] = float("nan")
-    return err.squeeze(1) if vec else err
+    return err
+
+
+def _err_from_r_numpy(R: Tensor, H: Tensor | None, M: int, Tm: Tensor, tol: float,
+                      A: Tensor | None) -> Tensor:
+    """The elementwise rest of :func:`_err_from_r` in NumPy, each operation the IEEE operation torch's
+    does (square, divide, compare), so the same bits at a fraction of the small-tensor overhead (the QR's
+    cost is ~40 % of the torch form's for a window of a few hundred samples). The reductions stay in torch:
+    T_oᵀT_o, and h_kᵀh_k only where tol > 0 (with tol = 0 the test R_kk² <= 0 h_kᵀh_k is R_kk² <= 0 for the
+    finite h_kᵀh_k of a checked H, so it is not computed)."""
+    N = (H if H is not None else A).shape[0]
+    K = min(N, M)
+    Rn = R.numpy()
+    tt = Tm.square().sum(dim=0).numpy()
+    err = np.full((M, Tm.shape[1]), np.nan, dtype=Rn.dtype)
+    with np.errstate(divide="ignore", invalid="ignore"):  # (a zero target column: NaN below, as torch's)
+        err[:K] = np.square(Rn[:K, M:]) / tt[None, :]
+    rkk = np.square(np.diagonal(Rn)[:K])
+    if tol == 0:
+        dead = rkk <= 0
+    else:
+        Hk = (H if H is not None else A[:, :M].contiguous())[:, :K]
+        dead = (rkk <= (tol * tol) * Hk.square().sum(0).numpy()) | (rkk == 0)
+    err[:K][dead] = np.nan
+    err[:, tt == 0] = np.nan
+    return torch.from_numpy(err)
 
 
 def err_cholesky(H: Tensor, T: Tensor, *, tol: float = 0.0) -> Tensor:
@@ -332,8 +370,10 @@ def _err_cholesky_numpy(H: Tensor | None, Tm: Tensor, G: Tensor, L: Tensor, info
     IEEE operation as torch's, so the same bits; the one reduction, T_oᵀT_o, stays in torch). H None:
     H = A[:, :M] (a contiguous copy where the Householder fallback needs it)."""
     if H is None:
-        def fallback():
-            return err_householder(A[:, :M].contiguous(), Tm, tol=tol)
+        def fallback():  # (err_householder of H = A[:, :M] and Tm: the QR of A itself, which holds the
+            # values and layout of their concatenation, as err_cholesky_of requires: the same R)
+            R = torch.linalg.qr(A, mode="r").R
+            return _err_from_r(R, None, M, Tm, tol, A)
     else:
         M = H.shape[1]
 
