@@ -110,6 +110,17 @@ class SensingConfig:
         if not _int(self.hold_limit) or self.hold_limit < 1:
             raise ValueError(f"sensing.hold_limit must be an int >= 1, got {self.hold_limit!r}")
 
+    def velocity_noise(self, dt: float) -> float:
+        """The standard deviation (rad/s) of the noise on each joint's measured velocity: ``qd_noise`` from
+        the velocity sensor; for the backward difference of the measured positions, sqrt(2 (q_noise^2 +
+        step^2 / 12)) / dt, step = 2 pi / counts_per_rev the encoder's quantum (its rounding error uniform
+        over one step, independent of the noise: the usual model). The AFNC's learner sets its error floor
+        from it (``AFNC(..., velocity_noise=)``)."""
+        if self.velocity == "sensor":
+            return float(self.qd_noise)
+        step = 0.0 if self.counts_per_rev is None else 2 * math.pi / self.counts_per_rev
+        return math.sqrt(2.0 * (self.q_noise ** 2 + step ** 2 / 12.0)) / float(dt)
+
     def is_ideal(self) -> bool:
         """True for the ideal sensor (the true state, no check): the loop then measures nothing."""
         return (self.counts_per_rev is None and self.q_noise == 0 and self.velocity == "sensor"

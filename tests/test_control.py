@@ -15,7 +15,7 @@ from afnc_torch.control import (
     RBFController,
     pd_gain_matrix,
 )
-from afnc_torch.control.afnc import FILTER_STEPS_IDEAL
+from afnc_torch.control.sensor_rules import FILTER_STEPS_IDEAL
 from afnc_torch.sim.experiment import (
     DEFAULT_GFNN,
     WARM_START,

@@ -430,7 +430,7 @@ def test_the_filters_length_follows_the_sensor():
     sensor or for an AFNC built without being told (a real arm's sensor); a number in the config wins
     under every sensor. The learner's sample is the desired signals of step k - N at the block end k
     (its input matched exactly against the desired path), first once 2N residuals are held."""
-    from afnc_torch.control.afnc import FILTER_STEPS_IDEAL, FILTER_STEPS_NOISY
+    from afnc_torch.control.sensor_rules import FILTER_STEPS_IDEAL, FILTER_STEPS_NOISY
     from afnc_torch.sim.experiment import desired_trajectory
     from afnc_torch.sim.simulate import desired_signals
 
@@ -473,3 +473,112 @@ def test_the_filters_length_follows_the_sensor():
         for i, k in enumerate(blocks):
             assert seen[i] == zd[k - N], (sensing, k)
 
+
+
+def test_velocity_noise_is_the_measured_velocitys_sigma():
+    """SensingConfig.velocity_noise(dt): the sensor's qd_noise; for the backward difference of 17-bit
+    noisy positions sqrt(2 (sigma_q^2 + Delta^2 / 12)) / dt, against the sample standard deviation of the
+    measured velocity minus the backward difference of the true positions over 40000 steps (within 4 %;
+    the noise, without the difference's own lag q'' dt / 2). The ideal sensor's is 0."""
+    assert SensingConfig().velocity_noise(DT) == 0.0
+    assert sensing_preset("realistic").velocity_noise(DT) == 0.01
+    assert sensing_preset("noisy10").velocity_noise(DT) == 0.1
+    cfg = SensingConfig(counts_per_rev=2 ** 17, q_noise=2e-5, velocity="difference", seed=4)
+    delta = 2 * math.pi / 2 ** 17
+    want = math.sqrt(2 * (2e-5 ** 2 + delta ** 2 / 12)) / DT
+    assert cfg.velocity_noise(DT) == pytest.approx(want, rel=1e-12)
+    xs = _true_states(40000)
+    y, _ = _measure_all(cfg, xs)
+    x = np.array(xs)
+    e = y[1:, 2:] - (x[1:, :2] - x[:-1, :2]) / DT
+    for c in (0, 1):
+        assert abs(e[:, c].std() / want - 1) < 0.04, e[:, c].std() / want
+
+
+def test_target_noise_is_the_filtered_targets_noise():
+    """target_noise against a Monte Carlo of its definition: white velocity noise (sigma 0.1 rad/s, 2
+    joints) through the "filtered" reading's derivative kernel d and an inertia M (the two-link arm's at
+    q2 = 0.3), the RMS over the joints of M sum_j d_j v_j, over 20000 draws (within 3 %); a batch of
+    inertias gives the root of their mean square norm."""
+    from afnc_torch.control.sensor_rules import target_noise
+    from afnc_torch.plants import TwoLinkArm
+
+    N, degree, sigma = 20, 2, 0.1
+    d = np.array(smoothing_kernels(N, DT, degree)[0])
+    M = TwoLinkArm().mass_matrix(torch.tensor([[0.0, 0.3]], dtype=torch.float64))[0]
+    rng = np.random.default_rng(7)
+    v = rng.normal(0.0, sigma, size=(20000, 2 * N + 1, 2))
+    a = np.einsum("j,bji->bi", d, v)  # the reading's acceleration noise per draw and joint
+    tau = a @ M.numpy().T
+    mc = math.sqrt(float((tau ** 2).mean()))  # RMS over draws and joints
+    got = target_noise(sigma, N, degree, DT, M)
+    assert abs(got / mc - 1) < 0.03, (got, mc)
+    M2 = torch.stack([M, 2 * M])
+    assert target_noise(sigma, N, degree, DT, M2) == pytest.approx(got * math.sqrt(2.5), rel=1e-12)
+
+
+def test_the_learners_error_floor_follows_the_velocity_noise():
+    """Under a noisy velocity reading the AFNC's learner e_min is max(the config's e_min, NOISE_MULTIPLE
+    target_noise(sigma_v, N, degree, dt, M on the desired path)), checked against the plant's own mass
+    matrix at the same path points (not the AFNC's inverse-dynamics columns): the two-link arm under
+    noisy10 (the floor ~11 N m above e_min 1.6), under realistic (~1.1 N m: e_min kept, the run the
+    same), ideal (no floor), an explicit e_min above the floor kept, the plant's q'' (no floor), and
+    never above e_max."""
+    from afnc_torch.control.sensor_rules import NOISE_MULTIPLE, NOISE_PATH_POINTS, target_noise
+    from afnc_torch.plants import TwoLinkArm
+    from afnc_torch.sim.simulate import desired_signals
+
+    def built(sensing, *sets):
+        cfg = ReproduceConfig(duration=0.05)
+        cfg.sensing = sensing_preset(sensing)
+        for s in sets:
+            cfg = apply_override(cfg, s)
+        plant, traj, ctrl = build(cfg)
+        T = int(round(cfg.trial_length / cfg.dt))
+        desired = desired_signals(traj, torch.arange(T, dtype=torch.float64) * cfg.dt)
+        ctrl.start(torch.arange(T, dtype=torch.float64) * cfg.dt, desired, cfg.dt)
+        return cfg, ctrl, desired
+
+    cfg, ctrl, desired = built("noisy10")
+    idx = torch.linspace(0, desired.shape[0] - 1, NOISE_PATH_POINTS).round().long()
+    M = TwoLinkArm().mass_matrix(desired[idx, :2])
+    want = NOISE_MULTIPLE * target_noise(0.1, 20, cfg.afnc.filter_degree, cfg.dt, M)
+    assert 8.0 < want < 16.0
+    assert ctrl.noise_floor == pytest.approx(want, rel=1e-9)
+    assert ctrl.learner.config.e_min == ctrl.gfnn_config.e_min == pytest.approx(want, rel=1e-9)
+    _, ctrl, _ = built("realistic")
+    assert 0.5 < ctrl.noise_floor < 1.6 and ctrl.learner.config.e_min == 1.6
+    _, ctrl, _ = built("ideal")
+    assert ctrl.noise_floor == 0.0 and ctrl.learner.config.e_min == 1.6
+    _, ctrl, _ = built("noisy10", "afnc.gfnn.e_min=30.0")
+    assert ctrl.learner.config.e_min == 30.0
+    _, ctrl, _ = built("noisy10", "afnc.acceleration=plant")
+    assert ctrl.noise_floor == 0.0 and ctrl.learner.config.e_min == 1.6
+    _, ctrl, _ = built("noisy10", "afnc.gfnn.e_max=5.0")
+    assert ctrl.learner.config.e_min == 5.0
+    with pytest.raises(ValueError, match="velocity_noise"):
+        AFNC(ctrl.K, ctrl.G_hat, ctrl.config, input_range=(ctrl.learner.input_min.tolist(),
+                                                           ctrl.learner.input_max.tolist()),
+             nominal=ctrl.nominal, velocity_noise=-1.0)
+
+
+def test_the_noise_floor_is_what_makes_a_x10_noise_task_converge(monkeypatch):
+    """Regression guard and ablation (sixth session): family task 19 of seed 2 under x10 noise (noisy10:
+    sigma_q 1e-3 rad, sigma_v 0.1 rad/s). With the learner's error floor (e_min ~11 N m, 2 sigma of the
+    target's noise) trial 10's worse joint is 0.0027 rad (measured); with the floor removed
+    (NOISE_MULTIPLE = 0, e_min 1.6 N m: the learner fits the noise, adding rules and reshaping widths)
+    0.036 rad. Asserted: <= 0.006 against > 0.015 (each a 10 s run, ~1 s)."""
+    import afnc_torch.control.sensor_rules as rules
+
+    cfg = ReproduceConfig()
+    cfg.sensing = sensing_preset("noisy10")
+    task = draw_tasks(TaskFamily(), 64, 2)[19]
+
+    def worse(r):
+        return max(v[-1] for v in r["trial_rmse"].values())
+
+    with_floor = run_task(cfg, task)
+    monkeypatch.setattr(rules, "NOISE_MULTIPLE", 0.0)
+    without = run_task(cfg, task)
+    assert with_floor["diverged_at"] is None and without["diverged_at"] is None
+    assert worse(with_floor) <= 0.006 < 0.015 < worse(without), (worse(with_floor), worse(without))

@@ -4,7 +4,8 @@ Modules (imports run downwards): :mod:`.base` (the interface ``simulate`` drives
 fixed baselines), :mod:`.supervisor` (the envelope supervisor), :mod:`.network` (eq. 11: the learned
 feed-forward and the law's block step, shared by the RBF baseline and the AFNC; every fast form of eq. 11
 beside its tensor reference), :mod:`.float_plan` (what the AFNC prepares once for its float path),
-:mod:`.afnc` (``AFNCConfig``, its recommended preset, ``AFNC``).
+:mod:`.sensor_rules` (what the AFNC takes from its sensor: the filter's window, the learner's error
+floor), :mod:`.afnc` (``AFNCConfig``, its recommended preset, ``AFNC``).
 """
 
 from importlib import import_module as _import_module
@@ -12,11 +13,12 @@ from importlib import import_module as _import_module
 from .afnc import *  # noqa: F403
 from .base import *  # noqa: F403
 from .network import *  # noqa: F403
+from .sensor_rules import *  # noqa: F403
 from .supervisor import *  # noqa: F403
 
 # the public names of each module (its __all__), so a name made public there is exported here too
 __all__ = [
     name
-    for _m in ("afnc", "base", "network", "supervisor")
+    for _m in ("afnc", "base", "network", "sensor_rules", "supervisor")
     for name in _import_module(f"{__name__}.{_m}").__all__
 ]

@@ -24,12 +24,13 @@ from torch import Tensor
 from ..adaptive import AdaptiveLaw, fast_einsum
 from ..learning import GFNNConfig, GFNNLearner
 from ..network import GFNN, no_grad_fast
+from . import sensor_rules
 from .base import PD_READINGS, Controller
 from .float_plan import adopt_learner_state, float_nominal, smoothing_kernels, two_link_coefficients
 from .network import AdaptiveNetworkController
 from .supervisor import EARLY_FACTOR, Supervisor
 
-__all__ = ["AFNC", "AFNCConfig", "DEFAULT_GFNN", "FILTER_STEPS_IDEAL", "FILTER_STEPS_NOISY", "W0_POLICIES"]
+__all__ = ["AFNC", "AFNCConfig", "DEFAULT_GFNN", "W0_POLICIES"]
 
 
 @functools.lru_cache(maxsize=16)
@@ -43,13 +44,6 @@ W0_POLICIES = ("on_structure_change", "every_sample", "learning_phase")
 ACCELERATIONS = ("plant", "finite_difference", "filtered")
 PRIORS = (None, "nominal")
 SAMPLE_POINTS = ("actual", "desired")
-#: the "filtered" reading's half-width N (control steps) by sensor, where ``AFNCConfig.filter_steps`` is
-#: None: under noise (issue 20's realistic sensor: N = 12 met the claims on 8 / 16 tasks, N = 20 on 16 / 16;
-#: N = 40 fails on tasks that N = 20 meets even without noise) and for the true state (no noise to average:
-#: the shorter delay learns faster; on every family N = 10 meets at least as many tasks as N = 20, N = 5
-#: fewer on the two-link arm; docs/sensing.md, "The filter's length follows the sensor")
-FILTER_STEPS_NOISY = 20
-FILTER_STEPS_IDEAL = 10
 
 
 #: the G-FNN learner settings chosen for the closed loop (documented in docs/reproduce.md): the ``gfnn`` of
@@ -114,10 +108,11 @@ class AFNCConfig:
             torque applied, the sample placed ``filter_steps`` steps back with the desired signals of
             that step; see ``AFNC._update_filtered`` and docs/sensing.md).
         filter_steps: N, the half-width (control steps) of the "filtered" reading's window (2N + 1 steps);
-            None (the default): from the sensor, :data:`FILTER_STEPS_IDEAL` (10) where the controller is
-            told it reads the true state (``AFNC(..., ideal_sensor=True)``, as ``experiment.build`` does
-            under the ideal sensor), else :data:`FILTER_STEPS_NOISY` (20). The window averages the
-            measurement noise and delays the sample by N steps: without noise only the delay is left
+            None (the default): from the sensor, :data:`.sensor_rules.FILTER_STEPS_IDEAL` (10) where the
+            controller is told it reads the true state (``AFNC(..., ideal_sensor=True)``, as
+            ``experiment.build`` does under the ideal sensor), else :data:`.sensor_rules.FILTER_STEPS_NOISY`
+            (20). The window averages the measurement noise and delays the sample by N steps: without
+            noise only the delay is left
             (docs/sensing.md, "The filter's length follows the sensor").
         filter_degree: the degree (2 or 4) of the least-squares polynomial whose slope is that reading's
             acceleration (4: flatter in the band, more noise).
@@ -297,26 +292,36 @@ class AFNC(AdaptiveNetworkController):
     def __init__(self, K: Tensor, G_hat: Tensor | None, config: AFNCConfig | None = None, *,
                  input_range=None, model: GFNN | None = None, learner_state: dict | None = None,
                  torque_scale=None, pd_envelope=None, period: float | None = None,
-                 nominal: Callable | None = None, ideal_sensor: bool = False) -> None:
+                 nominal: Callable | None = None, ideal_sensor: bool = False,
+                 velocity_noise: float = 0.0) -> None:
         config = AFNCConfig() if config is None else config
         if not isinstance(config, AFNCConfig):
             raise TypeError(f"config must be an AFNCConfig, got {type(config).__name__}")
         config.validate()
         if not isinstance(ideal_sensor, bool):
             raise TypeError(f"ideal_sensor must be a bool, got {type(ideal_sensor).__name__}")
+        if isinstance(velocity_noise, bool) or not isinstance(velocity_noise, (int, float)) or not (
+                math.isfinite(velocity_noise) and velocity_noise >= 0):
+            raise ValueError(f"velocity_noise must be a finite number >= 0 (rad/s), got {velocity_noise!r}")
         super().__init__(K, pd=config.pd, G_hat=G_hat, kappa=config.kappa,
                          Q=config.Q_scale * torch.eye(K.shape[1], dtype=K.dtype, device=K.device),
                          margin=config.margin, update_every=config.update_every, adapt=config.adapt)
         self.config = config
         #: N of the "filtered" reading: the config's, else the sensor's (see AFNCConfig.filter_steps)
         self.filter_steps = config.filter_steps if config.filter_steps is not None else (
-            FILTER_STEPS_IDEAL if ideal_sensor else FILTER_STEPS_NOISY)
+            sensor_rules.FILTER_STEPS_IDEAL if ideal_sensor else sensor_rules.FILTER_STEPS_NOISY)
         r = (self.n + 1) * self.m
         gcfg = dict(config.gfnn)
         if input_range is not None:
             lo, hi = input_range
             gcfg["input_range"] = (tuple(float(v) for v in lo), tuple(float(v) for v in hi))
         gcfg.setdefault("consequents", "recursive")
+        #: the velocity reading's noise sigma (rad/s) and the learner's error floor (N m) it sets at
+        #: :meth:`start`, once dt is known: NOISE_MULTIPLE times target_noise (0: an exact velocity, or a
+        #: reading other than "filtered"); the learner's e_min is then max(the config's e_min, the floor),
+        #: not past e_max
+        self.velocity_noise = float(velocity_noise)
+        self.noise_floor = 0.0
         if period is not None and (isinstance(period, bool) or not isinstance(period, (int, float))
                                    or not (math.isfinite(period) and period > 0)):
             raise ValueError(f"period must be a positive finite number of seconds, got {period!r}")
@@ -325,6 +330,7 @@ class AFNC(AdaptiveNetworkController):
             lam = float(gcfg.get("forgetting", GFNNConfig.forgetting))
             gcfg["forgetting"] = lam ** (float(config.memory_period) / float(period))
         self.gfnn_config = GFNNConfig.from_dict(gcfg)
+        self._e_min_config = self.gfnn_config.e_min  # (the e_min the noise floor raises: see start)
         if self.gfnn_config.input_range is None:
             raise ValueError("the AFNC's learner needs an input_range (gfnn.input_range or input_range=)")
         dtype, device = K.dtype, K.device
@@ -396,6 +402,7 @@ class AFNC(AdaptiveNetworkController):
 
     def start(self, times: Tensor, desired: Tensor, dt: float) -> None:
         super().start(times, desired, dt)
+        self._set_noise_floor(float(dt), desired)
         self._e_model = self._e_zero = 0.0
         self._gate_open = True
         self._nominal_d = None
@@ -404,6 +411,21 @@ class AFNC(AdaptiveNetworkController):
             self._nominal_d = self._nominal_at(desired)  # tau_nom(z_bar_d) along the whole path, once a run
         self._prior_ff = self._nominal_d if self.prior is not None else None
         self._filt = None
+
+    def _set_noise_floor(self, dt: float, desired: Tensor) -> None:
+        """The learner's e_min from the velocity noise at control step ``dt`` (see ``noise_floor``): the
+        learner's and ``gfnn_config``'s e_min = max(the config's, :func:`.sensor_rules.noise_floor`) with the
+        nominal inertia on the desired path (:func:`.sensor_rules.path_inertia`), at most e_max; with no
+        noise, or a reading other than "filtered", the config's e_min (unchanged)."""
+        floor = 0.0
+        if self.velocity_noise > 0 and self.config.acceleration == "filtered":
+            M = sensor_rules.path_inertia(self.nominal, self.G_hat, desired, self.m)
+            floor = sensor_rules.noise_floor(self.velocity_noise, self.filter_steps,
+                                             self.config.filter_degree, dt, M)
+        self.noise_floor = floor
+        e_min = max(self._e_min_config, min(floor, self.gfnn_config.e_max))
+        self.gfnn_config.e_min = e_min
+        self.learner.config.e_min = e_min
 
     def _update_filtered(self, k: int, state: list[float], tau: list[float], t: float | None = None,
                          acceleration: Callable | None = None) -> None:

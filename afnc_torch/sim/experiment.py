@@ -552,7 +552,8 @@ def build(cfg: ReproduceConfig, controller: str | None = None, *, model=None, le
                    else FloatNominal(nominal_arm).inverse_dynamics)
         ctrl = AFNC(K, G_hat, cfg.afnc, input_range=input_range_of(cfg, weighted=True), model=model,
                     learner_state=learner_state, torque_scale=scale, pd_envelope=envelope,
-                    period=cfg.trial_length, nominal=nominal, ideal_sensor=cfg.sensing.is_ideal())
+                    period=cfg.trial_length, nominal=nominal, ideal_sensor=cfg.sensing.is_ideal(),
+                    velocity_noise=cfg.sensing.velocity_noise(cfg.dt))
     return plant, traj, ctrl
 
 
