@@ -283,6 +283,13 @@ class AFNC(AdaptiveNetworkController):
             desired path over trials 1-2 and over trial 2, and ``period`` (s) the trial length: with
             ``config.guard_ratio``, the :class:`Supervisor` (``self.guard``). None: no supervisor.
             ``period`` also scales the learner's forgetting with ``config.memory_period``.
+        ideal_sensor: the controller reads the true state (``experiment.build`` passes
+            ``sensing.is_ideal()``): the "filtered" reading's window is then N = 10, else 20, where
+            ``config.filter_steps`` is None (:mod:`.sensor_rules`).
+        velocity_noise: sigma (rad/s) of the noise on each measured joint velocity
+            (``SensingConfig.velocity_noise(dt)``; 0: exact). Under the "filtered" reading the learner's
+            e_min is raised at :meth:`start` to :func:`.sensor_rules.noise_floor` (twice the error the
+            noise alone gives the target; ``self.noise_floor``), at most e_max.
 
     Only one plant (B = 1) per controller: the learner is sequential.
     """
