@@ -271,8 +271,11 @@ def _err_from_r(R: Tensor, H: Tensor | None, M: int, Tm: Tensor, tol: float,
     CPU float tensor the elementwise steps run in NumPy (:func:`_err_from_r_numpy`, the same bits)."""
     if R.is_cpu and R.dtype in (torch.float32, torch.float64) and not R.requires_grad:
         return _err_from_r_numpy(R, H, M, Tm, tol, A)
-    if H is None:
-        H = A[:, :M]
+    return _err_from_r_torch(R, H if H is not None else A[:, :M], M, Tm, tol)
+
+
+def _err_from_r_torch(R: Tensor, H: Tensor, M: int, Tm: Tensor, tol: float) -> Tensor:
+    """:func:`_err_from_r` in torch (any device; the reference of the NumPy form)."""
     N = H.shape[0]
     K = min(N, M)
     tt = Tm.square().sum(dim=0)

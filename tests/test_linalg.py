@@ -206,25 +206,12 @@ def test_rls_grow_and_shrink():
         rls_shrink(P, torch.tensor([0, 1, 2]))
 
 
-def _err_from_r_torch(R, H, M, Tm, tol):
-    """The torch form of err_householder's rest after the QR (the code before its NumPy path)."""
-    K = min(H.shape[0], M)
-    tt = Tm.square().sum(dim=0)
-    err = torch.full((M, Tm.shape[1]), float("nan"), dtype=H.dtype)
-    err[:K] = R[:K, M:].square() / tt.unsqueeze(0)
-    rkk = R.diagonal()[:K].square()
-    dead = (rkk <= (tol * tol) * H[:, :K].square().sum(0)) | (rkk == 0)
-    err[:K][dead] = float("nan")
-    err[:, tt == 0] = float("nan")
-    return err
-
-
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_err_householders_numpy_rest_is_the_torch_forms_bit_for_bit(dtype):
     """err_householder on CPU runs its elementwise steps after the QR in NumPy, and err_cholesky_of's
     fallback takes the QR of [H T] itself: both equal the torch form bit for bit (NaN where it has NaN),
     with dependent and zero columns, a zero target column, tol 0 and > 0, and fewer samples than columns."""
-    from afnc_torch.linalg import err_cholesky_of, err_householder
+    from afnc_torch.linalg import _err_from_r_torch, err_cholesky_of, err_householder
 
     g = torch.Generator().manual_seed(5)
     for N, M, s in ((350, 42, 2), (120, 30, 3), (20, 35, 2), (64, 8, 1)):
