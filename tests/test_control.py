@@ -607,7 +607,7 @@ def test_recommended_config_is_the_reproduce_config_and_its_docstring_lists_the_
               if getattr(rec, f.name) != getattr(plain, f.name)}
     listed = set(re.findall(r"^\s*\* ``(\w+)`` = ", AFNCConfig.recommended.__doc__, flags=re.M))
     assert listed == differ
-    assert differ == {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn"}
+    assert differ == {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn", "memory_period"}
 
 
 def test_memory_period_scales_the_learners_forgetting_with_the_path():
@@ -626,7 +626,7 @@ def test_memory_period_scales_the_learners_forgetting_with_the_path():
             assert per_period == pytest.approx(lam ** round(mp / 0.01), rel=1e-9)
     assert AFNC(K, G_HAT, AFNCConfig(gfnn=dict(DEFAULT_GFNN), memory_period=1.0),
                 input_range=RANGE).learner.config.forgetting == lam  # no period: no scaling
-    assert AFNCConfig.recommended().memory_period is None  # (an option: docs/robots.md, third pass)
+    assert AFNCConfig.recommended().memory_period == 1.0  # (the default again: docs/robots.md, sixth session)
     for bad in (0.0, -1.0, math.inf, math.nan, True, "1"):
         with pytest.raises(ValueError, match="memory_period must be null or a positive finite") as e:
             AFNCConfig(memory_period=bad)

@@ -456,8 +456,8 @@ def test_the_shift_with_the_balanced_payload_converges_where_the_urdf_alone_stal
 
 
 def test_the_learners_memory_in_periods_where_it_was_needed():
-    """The option ``afnc.memory_period`` in the case it was made for (issue 22, second pass; no longer a
-    default since the balanced nominal payload, docs/robots.md): UR5 family task 44 of seed 0 (4.0 kg,
+    """``afnc.memory_period`` in the case it was made for (issue 22, second pass; an option in the third,
+    the default again since the sixth session, docs/robots.md): UR5 family task 44 of seed 0 (4.0 kg,
     0.55 Hz: a 1.8 s trial), 3 trials, with the URDF's payload-free nominal arm (``robot.nominal_payload=0``,
     the defaults of that pass). With the forgetting per sample of the 1 Hz paper task (a memory of 0.2 s, a
     ninth of this trial) rules are pruned and re-added and the error grows (trial 3: 0.087 rad measured);

@@ -145,9 +145,9 @@ class AFNCConfig:
             guarantee (the prior alone can be worse than PD on an arm far from the nominal one). Not
             latched; no threshold to set. ``gated_samples`` counts the samples at which it was closed.
         memory_period: None (``gfnn["forgetting"]`` is the learner's forgetting per sample on any path) or
-            the trial length T_ref (s) at which that forgetting holds (an option since issue 22's third
-            pass: with the balanced nominal payload the per-sample forgetting did as well or better on
-            the robot families, docs/robots.md): on a path of period T (``period``
+            the trial length T_ref (s) at which that forgetting holds (recommended: 1.0; an option in
+            issue 22's third pass, the default again since the sixth session, docs/robots.md): on a path
+            of period T (``period``
             given to :class:`AFNC`) the learner forgets lambda^(T_ref / T) per sample, so its memory is
             the same share of the path (a fifth of a trial at the recommended 0.95 and T_ref = 1 s) on a
             slow path as on the paper's 1 Hz one. Exactly ``forgetting`` when T = T_ref.
@@ -204,11 +204,15 @@ class AFNCConfig:
           docs/sensing.md).
         * ``gfnn`` = :data:`DEFAULT_GFNN` (default {}: the GFNNConfig defaults): the learner's thresholds,
           forgetting 0.95, window, RLS and pruning settings chosen for the closed loop.
+        * ``memory_period`` = 1.0 (default None): the learner's memory a fixed share of the trial (at 1 Hz
+          the per-sample forgetting itself, bit for bit); again since the sixth session, with the error
+          floor under noise (:mod:`.sensor_rules`): no fewer robot family tasks meet the claims under
+          either sensing, none diverged (docs/robots.md, "The memory in periods, again").
 
         Returns a new config (its ``gfnn`` a copy of :data:`DEFAULT_GFNN`) each call.
         """
         return cls(kappa=14.0, margin=1.0, w0_policy="every_sample", sample_at="desired", model_gate=True,
-                   acceleration="filtered", gfnn=dict(DEFAULT_GFNN))
+                   acceleration="filtered", gfnn=dict(DEFAULT_GFNN), memory_period=1.0)
 
     def validate(self) -> None:
         if self.pd not in PD_READINGS:
