@@ -607,7 +607,8 @@ def test_recommended_config_is_the_reproduce_config_and_its_docstring_lists_the_
               if getattr(rec, f.name) != getattr(plain, f.name)}
     listed = set(re.findall(r"^\s*\* ``(\w+)`` = ", AFNCConfig.recommended.__doc__, flags=re.M))
     assert listed == differ
-    assert differ == {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn", "memory_period"}
+    assert differ == {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn",
+                      "memory_period"}
 
 
 def test_memory_period_scales_the_learners_forgetting_with_the_path():
