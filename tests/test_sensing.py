@@ -369,6 +369,10 @@ def test_cli_reproduce_sensing_writes_measured_and_true_signals(tmp_path, capsys
     cfg = json.loads((run_dir / "config.json").read_text())
     assert cfg["sensing"] == {**sensing_preset("realistic").__dict__, "seed": 4}
     assert cfg["afnc"]["sample_at"] == "actual" and cfg["afnc"]["w0_policy"] == "on_structure_change"
+    # what the AFNC took from the sensor: the noisy window, the floor (below the two-link e_min 1.6)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["filter_steps"] == 20 and 0.5 < summary["noise_floor"] < 1.6
+    assert summary["learner_e_min"] == 1.6
     tags = set(EventAccumulator(str(run_dir), size_guidance={"scalars": 0}).Reload().Tags()["scalars"])
     for i in (1, 2):
         assert {f"sensing/q{i}_true", f"sensing/q{i}_measured", f"sensing/qd{i}_measured",

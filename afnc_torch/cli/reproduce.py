@@ -136,7 +136,8 @@ def load_init(path) -> tuple:
 
 
 def summarize(rec, ctrl, wall: float) -> dict:
-    """summary.json content: per-trial RMSE per joint, final rule count, max ||w_i||/bound, wall time."""
+    """summary.json content: per-trial RMSE per joint, final rule count, max ||w_i||/bound, wall time; for
+    the AFNC also the filtered reading's window, the learner's error floor and the e_min it ran with."""
     rmse = rec.trial_rmse[:, 0]
     # q2 starts 100 % off (e2(0) = q_d2(0) = 0.7 rad): overshoot = how far q2 passes q_d2 in trial 1,
     # i.e. the largest error of the opposite sign to e2(0) before the end of the first trial
@@ -168,6 +169,10 @@ def summarize(rec, ctrl, wall: float) -> dict:
     if "learner_cases" in rec.info:
         out["learner_cases"] = rec.info["learner_cases"]
         out["w0_syncs"] = rec.info["syncs"]
+    if hasattr(ctrl, "noise_floor"):  # what the AFNC took from its sensor (control/sensor_rules.py)
+        out["filter_steps"] = ctrl.filter_steps
+        out["noise_floor"] = ctrl.noise_floor
+        out["learner_e_min"] = ctrl.learner.config.e_min
     return out
 
 
