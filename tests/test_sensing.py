@@ -586,3 +586,24 @@ def test_the_noise_floor_is_what_makes_a_x10_noise_task_converge(monkeypatch):
     without = run_task(cfg, task)
     assert with_floor["diverged_at"] is None and without["diverged_at"] is None
     assert worse(with_floor) <= 0.006 < 0.015 < worse(without), (worse(with_floor), worse(without))
+
+
+def test_path_inertia_is_the_nominal_arms_mass_matrix_under_gravity():
+    """sensor_rules.path_inertia on a robot (the Panda's nominal arm, gravity on, so tau_nom(q, 0, 0) is
+    not zero): M(q) at NOISE_PATH_POINTS points of the desired path equals SerialArm.mass_matrix there
+    (to 1e-9 relative: the RNEA's columns against the CRBA); without a nominal model, G_hat^-1."""
+    from afnc_torch.control.sensor_rules import NOISE_PATH_POINTS, path_inertia
+    from afnc_torch.sim.experiment import desired_trajectory, robot_config
+    from afnc_torch.sim.simulate import desired_signals
+
+    cfg = robot_config("panda")
+    _, _, ctrl = build(cfg)
+    desired = desired_signals(desired_trajectory(cfg), torch.arange(1000, dtype=torch.float64) * cfg.dt)
+    M = path_inertia(ctrl.nominal, ctrl.G_hat, desired, 7)
+    idx = torch.linspace(0, 999, NOISE_PATH_POINTS).round().long()
+    want = ctrl.nominal.__self__.arm.mass_matrix(desired[idx, :7])  # (FloatNominal.inverse_dynamics)
+    assert M.shape == (NOISE_PATH_POINTS, 7, 7)
+    torch.testing.assert_close(M, want, rtol=1e-9, atol=1e-12)
+    G = torch.diag(torch.tensor([0.5, 0.25], dtype=torch.float64))
+    torch.testing.assert_close(path_inertia(None, G, desired, 2)[0], torch.diag(torch.tensor(
+        [2.0, 4.0], dtype=torch.float64)))
