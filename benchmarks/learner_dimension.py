@@ -42,7 +42,7 @@ import torch
 from afnc_torch import jsonio
 from afnc_torch.learning import GFNNLearner
 from afnc_torch.network import GFNN
-from afnc_torch.sim.experiment import load_arm, robot_config, run
+from afnc_torch.sim.experiment import desired_trajectory, load_arm, robot_config, run
 from afnc_torch.sim.simulate import desired_signals
 from afnc_torch.studies.tasks import draw_tasks, robot_family, task_config
 from afnc_torch.trajectories import Disturbance
@@ -73,7 +73,8 @@ def record_samples(cfg) -> tuple[list, list, object]:
 
 def replay(config, r: int, xs: list, ts: list, scale: list[float] | None, outputs: list[int]) -> tuple:
     """A fresh learner of ``config`` with one output per entry of ``outputs`` (the target columns it
-    learns), fed the stream (targets divided by ``scale``); returns (model, learner seconds)."""
+    learns), fed the stream (targets divided by ``scale``); returns (model, learner seconds, the scales
+    of its outputs)."""
     net = GFNN(r, len(outputs), dtype=torch.float64)
     lrn = GFNNLearner(net, config, warn_churn=False)
     s = [1.0] * len(outputs) if scale is None else [scale[j] for j in outputs]
@@ -104,11 +105,9 @@ def measure_task(cfg) -> dict:
     period = float(cfg.trial_length)
     n = int(round(period / cfg.dt))
     times = cfg.duration - period + torch.arange(n, dtype=torch.float64) * cfg.dt
-    from afnc_torch.sim.experiment import desired_trajectory
-
     d = desired_signals(desired_trajectory(cfg), times)
     true_arm = load_arm(cfg, payload=float(cfg.robot.payload))
-    dist = ctrl_disturbance(cfg, times)
+    dist = task_disturbance(cfg, times)
     truth = true_arm.inverse_dynamics(d[:, :m], d[:, m:2 * m], d[:, 2 * m:], dist)
     rms = truth.square().mean(0).sqrt()
     # tau_bar: the nominal arm's peak path torque (the AFNC's torque_scale)
@@ -118,7 +117,6 @@ def measure_task(cfg) -> dict:
     norm = float(tau_bar.norm())
     unit = [float(t) * math.sqrt(m) / norm for t in tau_bar]
     out = {"samples": len(xs), "m": m}
-    z = d
     for name in VARIANTS:
         if name == "one network":
             net, sec, s = replay(base, r, xs, ts, None, list(range(m)))
@@ -140,14 +138,14 @@ def measure_task(cfg) -> dict:
                 parts.append((net, s, [j]))
                 rules += net.num_rules
                 sec += sj
-        err = _predict(parts, z) - truth
+        err = _predict(parts, d) - truth
         pct = (err.square().mean(0).sqrt() / rms * 100.0).tolist()
         out[name] = {"worse_joint_pct": max(pct), "median_joint_pct": statistics.median(pct),
                      "joint_pct": pct, "rules": rules, "us_per_sample": sec / max(1, len(xs)) * 1e6}
     return out
 
 
-def ctrl_disturbance(cfg, times: torch.Tensor) -> torch.Tensor:
+def task_disturbance(cfg, times: torch.Tensor) -> torch.Tensor:
     """The task's tau_d(t) (T, m), as ``experiment.build`` gives it to the plant."""
     d = cfg.disturbance
     return Disturbance(d.amplitude, d.frequency, scale=d.scale)(times)
