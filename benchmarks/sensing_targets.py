@@ -86,8 +86,9 @@ def torque_limits(cfg: ReproduceConfig, tasks, pool_map) -> list[list[float]]:
     return out
 
 
-def run_row(name: str, n: int, seed: int, workers: int) -> dict:
+def run_row(name: str, n: int, seed: int, workers: int, extra: list[str] | None = None) -> dict:
     sets, controller = ROWS[name]
+    sets = list(sets) + list(extra or [])
     cfg = config(sets)
     tasks = draw_tasks(TaskFamily(), n, seed)
     cfgs = [cfg.to_dict()] * n
@@ -114,6 +115,22 @@ def run_row(name: str, n: int, seed: int, workers: int) -> dict:
             "summary": summary, "tasks": results}
 
 
+def payload_line(tasks: list[dict], trial: int = 7, bound: float = 0.05) -> dict:
+    """The payload target (issue 20): the worse joint's RMSE in trial ``trial`` (the one after the step's,
+    at t = 5 s) against ``bound``: how many tasks meet it, and its median and q90."""
+    import numpy as np
+
+    def worse(t):
+        r = t["trial_rmse"]
+        vals = [r[q][trial - 1] if len(r[q]) >= trial else None for q in r]
+        return max(np.inf if x is None else float(x) for x in vals)
+
+    v = np.array([worse(t) for t in tasks], dtype=float)
+    v = np.where(np.isfinite(v), v, np.inf)
+    return {f"t{trial}_within_{bound}": int((v <= bound).sum()), f"t{trial}_q50": float(np.median(v)),
+            f"t{trial}_q90": float(np.quantile(v, 0.9))}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("rows", nargs="+", choices=sorted(ROWS))
@@ -121,19 +138,24 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", default="runs/sensing_targets")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="an override added to every row's (as afnc reproduce --set)")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for name in args.rows:
         t0 = time.perf_counter()
-        res = run_row(name, args.n, args.seed, args.workers)
+        res = run_row(name, args.n, args.seed, args.workers, args.set)
         res["wall_s"] = time.perf_counter() - t0
         jsonio.write_json(out / f"{name}_seed{args.seed}.json", res)
         s = res["summary"]
         q = s["trial_rmse_worse_joint"][-1]
-        print(json.dumps({"row": name, "seed": args.seed, "n": s["n"], "meets": s["meets_claims"]["count"],
-                          "diverged": s["diverged"]["count"], "t10_q50": q["q50"], "t10_q90": q["q90"],
-                          "t10_max": q["max"], "wall_s": round(res["wall_s"], 1)}), flush=True)
+        line = {"row": name, "seed": args.seed, "n": s["n"], "meets": s["meets_claims"]["count"],
+                "diverged": s["diverged"]["count"], "t10_q50": q["q50"], "t10_q90": q["q90"],
+                "t10_max": q["max"], "wall_s": round(res["wall_s"], 1)}
+        if name.startswith("payload"):
+            line.update(payload_line(res["tasks"]))
+        print(json.dumps(line), flush=True)
     return 0
 
 
