@@ -138,6 +138,11 @@ class GFNNConfig:
             ratios up to rounding, faster for wide windows) or "cholesky" (from the Gram matrix of
             [H T]; about half the QR's cost, Householder where the Gram matrix is ill-conditioned).
         min_width: floor on every width (safety for long streams; never reached in the references).
+        width_every: a rule's widths shrink (case C, §2.4) at most once in this many samples: 1 (the
+            spec's, the default) at any sample. More where successive samples are not independent
+            evidence: the AFNC's "filtered" reading makes each target from 2N + 1 control steps, so
+            consecutive samples share most of theirs, and one error seen through the same window would
+            otherwise narrow the same rule several times (docs/sensing.md, "After a change").
     """
 
     e_max: float = 1.0
@@ -170,6 +175,7 @@ class GFNNConfig:
     err_tol: float = 0.0
     err_method: str = "gram_schmidt"
     min_width: float = 1e-12
+    width_every: int = 1
 
     def __post_init__(self) -> None:
         self.validate()
@@ -210,13 +216,13 @@ class GFNNConfig:
             value = getattr(self, name)
             if not isinstance(value, str) or value not in choices:
                 raise ValueError(f"unknown {name} {value!r}; choose one of {sorted(choices)}")
-        for name in ("n_samples", "max_rules", "window"):
+        for name in ("n_samples", "max_rules", "window", "width_every"):
             value = getattr(self, name)
-            if value is None and name != "window":
+            if value is None and name not in ("window", "width_every"):
                 continue
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int{' or None' if name != 'window' else ''}, "
-                                 f"got {value!r}")
+                none = " or None" if name not in ("window", "width_every") else ""
+                raise ValueError(f"{name} must be a positive int{none}, got {value!r}")
         if self.rls_trace_max is not None:
             self.rls_trace_max = _pos("rls_trace_max", self.rls_trace_max)
         for name in ("scale_inputs", "prune_underdetermined", "rls_refit"):

@@ -45,6 +45,9 @@ from .window import WindowMixin
 
 __all__ = ["GFNNLearner"]
 
+#: the sample index recorded for a rule whose widths never shrank (``GFNNConfig.width_every``)
+_NEVER = -(1 << 62)
+
 _subtract = np.subtract
 
 
@@ -105,6 +108,7 @@ class GFNNLearner(FastPathMixin, WindowMixin):
         if config.input_range is not None:
             lo, hi = config.input_range
             self._set_range(torch.tensor(lo, **kw), torch.tensor(hi, **kw))
+        self._shrunk_at = [_NEVER] * model.num_rules  # see _on_resize and _adjust_widths
         self._hook = model.register_resize_hook(self._on_resize)
         self._churn: list = []  # (k, added, removed) of the recent samples that edited rules: _note_churn
         self.churn_warned = False
@@ -123,6 +127,13 @@ class GFNNLearner(FastPathMixin, WindowMixin):
         return P
 
     def _on_resize(self, model: GFNN, event: ResizeEvent) -> None:
+        # the sample of each rule's last width shrink (``width_every``), aligned with the rules
+        if event.kind == "add":
+            self._shrunk_at.extend([_NEVER] * event.num_added)
+        elif event.kind == "remove":
+            self._shrunk_at = [s for s, keep in zip(self._shrunk_at, event.keep.tolist()) if keep]
+        else:
+            self._shrunk_at = [_NEVER] * event.new_num_rules
         if self.P is None:
             return
         p = model.num_terms
@@ -278,6 +289,8 @@ class GFNNLearner(FastPathMixin, WindowMixin):
         """Spec §2.4: shrink rule J's widths where the ERR share B_iJ <= 1/r (all of them when u(r+1) > N,
         or for zero-order consequents, which have no per-input terms)."""
         cfg, m = self.config, self.model
+        if self.num_seen - self._shrunk_at[J] < cfg.width_every:  # (``width_every``; 1: never holds)
+            return False
         u, p, r = m.num_rules, m.num_terms, m.in_features
         if u * p <= self._count and m.order == 1:
             E = self._err(underdetermined=False)[J].abs().sum(1)  # (p,) E_t, t = 0..r
@@ -301,8 +314,10 @@ class GFNNLearner(FastPathMixin, WindowMixin):
             w = S[J].clone()
             S[J] = torch.where(mask, (w * k_w).clamp_min(cfg.min_width), w)
             changed = bool((S[J] != w).any())
-        if changed and valid:
-            self._update_window_rule(J)
+        if changed:
+            self._shrunk_at[J] = self.num_seen
+            if valid:
+                self._update_window_rule(J)
         return changed
 
     def _fit_batch(self) -> None:
@@ -604,6 +619,7 @@ class GFNNLearner(FastPathMixin, WindowMixin):
             "count": self._count,
             "pos": self._pos,
             "P": None if self.P is None else self.P.clone(),
+            "shrunk_at": list(self._shrunk_at),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -646,7 +662,13 @@ class GFNNLearner(FastPathMixin, WindowMixin):
                 raise ValueError(f"covariance has shape {None if P is None else tuple(P.shape)}, the network "
                                  f"needs ({M}, {M}); load the network's state first")
             P = P.to(**kw).clone()
+        shrunk = state.get("shrunk_at")  # (absent in states written before width_every: none recorded)
+        shrunk = [_NEVER] * m.num_rules if shrunk is None else [int(v) for v in shrunk]
+        if len(shrunk) != m.num_rules:
+            raise ValueError(f"the learner state records {len(shrunk)} rules' width edits, the network has "
+                             f"{m.num_rules} rules")
         lo, hi = state["input_min"], state["input_max"]
+        self._shrunk_at = shrunk
         self.num_seen = int(state["num_seen"])
         self.n_samples = state["n_samples"]
         self._range_from_data = bool(state.get("range_from_data", False))
