@@ -51,6 +51,7 @@ class TrackingMemory:
 
     def reset(self) -> None:
         self.mean_square: float | None = None
+        self.armed = False
 
     def forgetting(self, error: float) -> float:
         """lambda for the sample at which the worse joint's tracking error is ``error`` (rad, >= 0)."""
@@ -60,5 +61,8 @@ class TrackingMemory:
         ms = self.mean_square = e2 if ms is None else ms + a * (e2 - ms)
         p = math.sqrt(ms) / self.error_ref
         if not p > 1.0:  # (NaN: as configured)
+            self.armed = self.armed or p <= 1.0
+            return self.base
+        if not self.armed:
             return self.base
         return self.base ** min(p, SHORTEST)

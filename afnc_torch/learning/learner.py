@@ -289,8 +289,8 @@ class GFNNLearner(FastPathMixin, WindowMixin):
         """Spec §2.4: shrink rule J's widths where the ERR share B_iJ <= 1/r (all of them when u(r+1) > N,
         or for zero-order consequents, which have no per-input terms)."""
         cfg, m = self.config, self.model
-        if self.num_seen - self._shrunk_at[J] < cfg.width_every:  # (``width_every``; 1: never holds)
-            return False
+        if cfg.width_every > 1 and self.num_seen - self._shrunk_at[J] < cfg.width_every:
+            return False  # (``width_every``: this rule's widths shrank fewer samples ago)
         u, p, r = m.num_rules, m.num_terms, m.in_features
         if u * p <= self._count and m.order == 1:
             E = self._err(underdetermined=False)[J].abs().sum(1)  # (p,) E_t, t = 0..r

@@ -1,0 +1,164 @@
+"""What the AFNC's learner takes from the closed loop (seventh session, issue 20's payload step): the memory
+that shortens while the arm tracks badly (``AFNCConfig.memory_error``, ``learning_rules.TrackingMemory``)
+and one width shrink per rule and filter window (``GFNNConfig.width_every``)."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from afnc_torch import GFNN, GFNNConfig, GFNNLearner
+from afnc_torch.control import AFNC, AFNCConfig, TrackingMemory, learning_rules
+from afnc_torch.sensing import sensing_preset
+from afnc_torch.sim.experiment import ReproduceConfig, apply_override, build, run
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+
+# ---- the memory ---------------------------------------------------------------------------------------
+
+def test_tracking_memory_is_the_configured_forgetting_up_to_the_reference_error():
+    mem = TrackingMemory(0.95, 0.02)
+    assert mem.forgetting(0.0) == 0.95  # the first sample starts the mean square
+    for _ in range(50):
+        assert mem.forgetting(0.019) == 0.95
+    # a constant error: the mean square is its square; lambda = base ** (e / ref), at most base ** 2
+    mem = TrackingMemory(0.95, 0.02)
+    lam = mem.forgetting(0.03)
+    assert lam == pytest.approx(0.95 ** 1.5, rel=1e-12)
+    mem = TrackingMemory(0.95, 0.02)
+    assert mem.forgetting(1.0) == 0.95 ** learning_rules.SHORTEST
+    # the average has the configured memory's weights: after one large error, (1 - base) of it remains
+    mem = TrackingMemory(0.95, 0.02)
+    mem.forgetting(0.0)
+    lam = mem.forgetting(1.0)
+    assert mem.mean_square == pytest.approx(0.05, rel=1e-12)
+    assert lam == pytest.approx(0.95 ** min(math.sqrt(0.05) / 0.02, 2.0))
+    mem.reset()
+    assert mem.mean_square is None and mem.forgetting(float("nan")) == 0.95
+    assert TrackingMemory(1.0, 0.02).forgetting(1.0) == 1.0  # no forgetting: nothing to shorten
+    with pytest.raises(ValueError):
+        TrackingMemory(0.95, 0.0)
+
+
+def test_the_learners_forgetting_at_each_sample_follows_the_tracking_error(monkeypatch):
+    """In the closed loop (the paper's task, realistic sensing): the forgetting the learner uses at each
+    sample is TrackingMemory's for the worse joint's |q_d - q_measured| at that step, recomputed here
+    from the run's own measured states; it is shorter than configured early (the cold start), as
+    configured once the arm tracks."""
+    cfg = ReproduceConfig()
+    cfg.duration = 3.0
+    cfg.sensing = sensing_preset("realistic")
+    seen = []
+    orig = GFNNLearner.observe
+
+    def observe(self, x, t):
+        seen.append(self.config.forgetting)
+        return orig(self, x, t)
+
+    monkeypatch.setattr(GFNNLearner, "observe", observe)
+    rec, ctrl = run(cfg)
+    assert isinstance(ctrl, AFNC) and ctrl.memory is not None and ctrl.memory.error_ref == 0.02
+    m = ctrl.m
+    mem = TrackingMemory(ctrl.memory.base, 0.02)
+    xd = rec.desired[:, :m].double()
+    y = rec.measured[:, 0, :m].double()
+    N, L = ctrl.filter_steps, ctrl.config.learn_every
+    ks = [k for k in range(rec.desired.shape[0]) if (k + 1) % L == 0 and k + 1 >= 2 * N + L]
+    want = [mem.forgetting(float((xd[k] - y[k]).abs().max())) for k in ks]
+    assert len(seen) == len(want)
+    assert seen == pytest.approx(want, rel=1e-12, abs=0)
+    assert min(seen[:20]) < ctrl.memory.base and seen[-1] == ctrl.memory.base
+
+
+def test_the_memory_is_what_recovers_the_trial_after_a_payload_step():
+    """Ablation (seventh session): the paper's task under realistic sensing with +2 kg at t = 5 s. The
+    trial after the step's (trial 7), worse joint: 0.038 rad with the default (measured), 0.172 with
+    ``memory_error`` off. Asserted: <= 0.05 (the issue's target) against > 0.1."""
+    import sensing_targets as st
+
+    cfg = st.config(list(st.ROWS["payload"][0]))
+    rec, _ = run(cfg)
+    on = float(rec.trial_rmse[6, 0].max())
+    rec, _ = run(apply_override(cfg, "afnc.memory_error=null"))
+    off = float(rec.trial_rmse[6, 0].max())
+    assert on <= 0.05 < 0.1 < off, (on, off)
+
+
+# ---- one width shrink per filter window ----------------------------------------------------------------
+
+def _learner(width_every: int) -> GFNNLearner:
+    torch.manual_seed(0)
+    cfg = GFNNConfig.stream(([-1.0, -1.0], [1.0, 1.0]), consequents="recursive", width_every=width_every,
+                            e_min=1e-6, e_max=1e-6)
+    lrn = GFNNLearner(GFNN(2, 1, dtype=torch.float64), cfg)
+    for x in torch.rand(40, 2, dtype=torch.float64) * 2 - 1:
+        lrn.observe(x, torch.sin(3 * x[:1]))
+    return lrn
+
+
+def test_width_every_spaces_one_rules_width_shrinks():
+    lrn = _learner(1)
+    assert lrn.model.num_rules >= 2
+    J = 0
+    w0 = lrn.model.widths[J].clone()
+    assert lrn._adjust_widths(J, 0.5) and lrn._adjust_widths(J, 0.5)  # the spec's: at any sample
+    assert bool((lrn.model.widths[J] < w0).any())
+    lrn = _learner(1)
+    lrn.config.width_every = 3
+    lrn.num_seen += 3  # (past any shrink of the 40 samples)
+    w0 = lrn.model.widths[J].clone()
+    assert lrn._adjust_widths(J, 0.5)
+    w1 = lrn.model.widths[J].clone()
+    assert bool((w1 < w0).any())
+    for _ in range(3):  # within 3 samples of that shrink: held
+        assert not lrn._adjust_widths(J, 0.5)
+        lrn.num_seen += 1
+        assert torch.equal(lrn.model.widths[J], w1)
+    assert lrn._adjust_widths(J, 0.5)  # 3 samples on
+    assert lrn._adjust_widths(1, 0.5)  # another rule is free
+
+
+def test_width_every_follows_rule_edits_and_the_state_dict():
+    lrn = _learner(1)
+    lrn.config.width_every = 4
+    lrn.num_seen += 4
+    u = lrn.model.num_rules
+    lrn._adjust_widths(1, 0.5)
+    assert lrn._shrunk_at[1] == lrn.num_seen and len(lrn._shrunk_at) == u
+    keep = torch.ones(u, dtype=torch.bool)
+    keep[0] = False
+    lrn.model.remove_rules(keep.logical_not())  # rule 1 becomes rule 0: its record moves with it
+    assert len(lrn._shrunk_at) == u - 1 and lrn._shrunk_at[0] == lrn.num_seen
+    assert not lrn._adjust_widths(0, 0.5)
+    state = lrn.state_dict()
+    other = GFNNLearner(GFNN(2, 1, dtype=torch.float64), lrn.config)
+    other.model.load_state_dict(lrn.model.state_dict())
+    other.load_state_dict(state)
+    assert other._shrunk_at == lrn._shrunk_at
+    bad = dict(state, shrunk_at=state["shrunk_at"] + [0])
+    with pytest.raises(ValueError, match="width edits"):
+        other.load_state_dict(bad)
+    with pytest.raises(ValueError, match="width_every"):
+        GFNNConfig(width_every=0)
+
+
+def test_the_filtered_reading_spaces_width_shrinks_by_its_window():
+    cfg = ReproduceConfig()
+    _, _, ctrl = build(cfg)
+    N, L = ctrl.filter_steps, ctrl.config.learn_every
+    assert ctrl.learner.config.width_every == math.ceil((2 * N + 1) / L) == learning_rules.width_every(N, L)
+    noisy = ReproduceConfig()
+    noisy.sensing = sensing_preset("realistic")
+    _, _, ctrl = build(noisy)
+    assert ctrl.filter_steps == 20 and ctrl.learner.config.width_every == 5
+    _, _, ctrl = build(apply_override(cfg, "afnc.gfnn.width_every=1"))
+    assert ctrl.learner.config.width_every == 1  # an explicit value wins
+    _, _, ctrl = build(apply_override(cfg, "afnc.acceleration=plant"))
+    assert ctrl.learner.config.width_every == 1  # only the filtered reading's samples overlap
+    with pytest.raises(ValueError, match="memory_error"):
+        AFNCConfig(memory_error=-0.1)
