@@ -3,6 +3,8 @@ shipped robot, the two-link arm and a random chain with prismatic joints, at 100
 1e-10 relative in float64. Pinocchio builds its model from the same URDF file; joints off the chain are
 locked at zero with ``pin.buildReducedModel``. Payloads are added to Pinocchio's model independently."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -134,3 +136,65 @@ def test_simulate_drop_in_float_path_equals_tensor_path():
     records = float_and_tensor_runs(SerialArm.from_name("ur5"), 0.02)
     assert records[0].diverged_at is None
     torch.testing.assert_close(records[0].trial_rmse, records[1].trial_rmse, rtol=1e-9, atol=1e-12)
+
+
+def _per_stage_rk4(arm, state, u, t, dt):
+    """The Pinocchio float step's reference: RK4 written stage by stage on fresh NumPy arrays (the q and v
+    halves, the torque rows u - a sin(w t + phase) in floats, friction subtracted where not zero), the
+    slopes summed K1 + 2 K2 + 2 K3 + K4 left to right."""
+    import pinocchio as pin
+
+    m = arm.dof
+    model = arm.pinocchio_model()
+    data = model.createData()
+    vis, cou = (x.detach().double().reshape(-1, m)[0].numpy() for x in (arm.friction_viscous,
+                                                                      arm.friction_coulomb))
+    terms = None if arm.disturbance is None else list(arm.disturbance.float_terms())
+
+    def tau(tt):
+        if terms is None:
+            return np.array(u, dtype=float)
+        return np.array([x - a * math.sin(w * tt + ph) for x, (a, w, ph) in zip(u, terms)], dtype=float)
+
+    def acc(q, v, r):
+        if vis.any():
+            r = r - vis * v
+        if cou.any():
+            r = r - cou * np.sign(v)
+        return pin.aba(model, data, q, v, r)
+
+    X = np.array(state, dtype=float)
+    r0, r1, r2 = tau(t), tau(t + 0.5 * dt), tau(t + dt)
+    h = 0.5 * dt
+    K1 = np.concatenate([X[m:], acc(X[:m], X[m:], r0)])
+    X2 = X + h * K1
+    K2 = np.concatenate([X2[m:], acc(X2[:m], X2[m:], r1)])
+    X3 = X + h * K2
+    K3 = np.concatenate([X3[m:], acc(X3[:m], X3[m:], r1)])
+    X4 = X + dt * K3
+    K4 = np.concatenate([X4[m:], acc(X4[:m], X4[m:], r2)])
+    return (X + (dt / 6.0) * (K1 + 2.0 * K2 + 2.0 * K3 + K4)).tolist()
+
+
+@pytest.mark.parametrize("kind", ["plain", "friction", "shared", "per_joint"])
+def test_float_step_in_its_buffers_equals_the_per_stage_form_bit_for_bit(kind):
+    # the float step writes its stages into one (4, 3m) buffer and its torque rows into another (no arrays
+    # made per stage): the same IEEE operations as the per-stage form, so the same bits, step after step
+    m = 7
+    kw = {"friction": {"viscous": [0.5] * m, "coulomb": [0.2] * m}} if kind == "friction" else {}
+    if kind == "shared":  # (one frequency and phase: the one-sine-per-time branch)
+        kw["disturbance"] = Disturbance(amplitude=[1.0 + i for i in range(m)], frequency=[0.5] * m,
+                                        phase=[0.3] * m)
+    elif kind == "per_joint":
+        kw["disturbance"] = Disturbance(amplitude=[1.0] * m, frequency=[0.5 + 0.1 * i for i in range(m)],
+                                        phase=[0.1] * m)
+    arm = SerialArm.from_name("panda", **kw)
+    step, _ = arm.float_functions(float_backend="pinocchio")
+    rng = np.random.default_rng(3)
+    for i in range(300):
+        x = (rng.standard_normal(2 * m) * rng.choice([0.1, 1.0, 3.0])).tolist()
+        u = (rng.standard_normal(m) * rng.choice([1.0, 10.0, 50.0])).tolist()
+        t, dt = float(rng.integers(0, 10000)) * 1e-3, (1e-3, 2e-3, 3.7e-4)[i % 3]
+        got, ref = step(x, u, t, dt), _per_stage_rk4(arm, x, u, t, dt)
+        assert np.array_equal(np.array(got), np.array(ref)), (kind, i)
+        assert np.array_equal(np.signbit(got), np.signbit(ref))

@@ -106,7 +106,14 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
     if shared:
         amp = np.array([a for a, _, _ in terms], dtype=float)
         w_, ph_ = terms[0][1], terms[0][2]
-        outer = np.multiply.outer
+
+    # the three stage torques (at t, t + dt / 2 and t + dt) as the rows of one buffer R, written in place each
+    # step (np.multiply / np.subtract with out=: the same IEEE operations per element as u - s_i * amp, the
+    # outer product and the subtraction written before), with fixed row views: no array made per step
+    R = np.empty((3, m))
+    Rrows = (R[0], R[1], R[2])
+    if shared:
+        Sc = np.empty((3, 1))  # (the three sines as a column: Sc * amp is np.multiply.outer(sines, amp))
 
     def taus(u, t, dt):  # (tau_at at t, t + dt / 2 and t + dt: the rows of one array)
         if terms is None:
@@ -114,8 +121,9 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
             return r, r, r
         t1, t2 = t + 0.5 * dt, t + dt
         if shared:
-            return np.array(u, dtype=float) - outer(
-                np.array([sin(w_ * t + ph_), sin(w_ * t1 + ph_), sin(w_ * t2 + ph_)]), amp)
+            Sc[0, 0], Sc[1, 0], Sc[2, 0] = sin(w_ * t + ph_), sin(w_ * t1 + ph_), sin(w_ * t2 + ph_)
+            sub(np.array(u, dtype=float), mul(Sc, amp, out=R), out=R)
+            return Rrows
         return np.array([[x - a * sin(w * t + ph) for x, (a, w, ph) in zip(u, terms)],
                          [x - a * sin(w * t1 + ph) for x, (a, w, ph) in zip(u, terms)],
                          [x - a * sin(w * t2 + ph) for x, (a, w, ph) in zip(u, terms)]], dtype=float)
@@ -134,19 +142,22 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
         from numpy._core.multiarray import c_einsum as einsum
     except ImportError:  # pragma: no cover - NumPy < 2
         einsum = np.einsum
-    # the four stage slopes K_i = [v_i, a_i] as the rows of one array (written in place each step), and the
-    # RK4 weights: einsum("i,ij->j") sums the rows in order, K1 + 2 K2 + 2 K3 + K4 as written out (each
-    # product by 1 or 2 is exact), in one call instead of six
-    K = np.empty((4, 2 * m))
-    Kv, Ka = [K[i, :m] for i in range(4)], [K[i, m:] for i in range(4)]
+    # one buffer B (4, 3m) whose row i is [q_i, v_i, a_i]: the stage state X_i = [q_i, v_i] is B[i, :2m] and
+    # its slope K_i = [v_i, a_i] is B[i, m:], so writing X_i also writes K_i's velocity half (no copy per
+    # stage) and ABA's result goes straight into K_i's second half. X_1 = B[0, :2m] holds the state itself.
+    # The RK4 weights: einsum("i,ij->j") sums K's rows in order, K1 + 2 K2 + 2 K3 + K4 as written out (each
+    # product by 1 or 2 is exact), in one call instead of six (K a strided view of B: the same sums,
+    # tests/test_serial_pinocchio.py checks the step against the per-stage form bit for bit)
+    B = np.empty((4, 3 * m))
+    X, K = B[0, :2 * m], B[:, m:]
+    Xn = [B[i, :2 * m] for i in range(4)]  # (X_1..X_4)
+    Kr = [B[i, m:] for i in range(4)]  # (K_1..K_4)
+    Q = [B[i, :m] for i in range(4)]
+    V = [B[i, m:2 * m] for i in range(4)]
+    A = [B[i, 2 * m:] for i in range(4)]
     weights = np.array([1.0, 2.0, 2.0, 1.0])
-    # the stage states X_2..X_4 in buffers of their own, written in place (np.multiply / np.add with out=:
-    # the same two IEEE operations per element as X + h * K_i), with their q and v halves as fixed views:
-    # no array made, no view taken per stage
-    Xs = np.empty((3, 2 * m))
-    Xq, Xv = [Xs[i, :m] for i in range(3)], [Xs[i, m:] for i in range(3)]
     hK = np.empty(2 * m)
-    mul, add = np.multiply, np.add
+    mul, add, sub = np.multiply, np.add, np.subtract
 
     def step(state, u, t, dt):
         # RK4 on the whole state X = [q, v] (stage slopes K = [v_stage, a_stage]): elementwise the same
@@ -155,21 +166,16 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
             raise ValueError("state contains NaN or infinite values")
         if not all(map(isfinite, u)):
             raise ValueError("u contains NaN or infinite values")
-        X = np.array(state, dtype=float)
+        X[:] = state  # (the same float64 values as np.array(state))
         r0, r1, r2 = taus(u, t, dt)
         h = 0.5 * dt
-        v = X[m:]
-        Kv[0][:] = v
-        Ka[0][:] = acc(X[:m], v, r0)
-        add(X, mul(K[0], h, out=hK), out=Xs[0])  # X_2 = X + h K_1
-        Kv[1][:] = Xv[0]
-        Ka[1][:] = acc(Xq[0], Xv[0], r1)
-        add(X, mul(K[1], h, out=hK), out=Xs[1])  # X_3 = X + h K_2
-        Kv[2][:] = Xv[1]
-        Ka[2][:] = acc(Xq[1], Xv[1], r1)
-        add(X, mul(K[2], dt, out=hK), out=Xs[2])  # X_4 = X + dt K_3
-        Kv[3][:] = Xv[2]
-        Ka[3][:] = acc(Xq[2], Xv[2], r2)
+        A[0][:] = acc(Q[0], V[0], r0)
+        add(X, mul(Kr[0], h, out=hK), out=Xn[1])  # X_2 = X + h K_1
+        A[1][:] = acc(Q[1], V[1], r1)
+        add(X, mul(Kr[1], h, out=hK), out=Xn[2])  # X_3 = X + h K_2
+        A[2][:] = acc(Q[2], V[2], r1)
+        add(X, mul(Kr[2], dt, out=hK), out=Xn[3])  # X_4 = X + dt K_3
+        A[3][:] = acc(Q[3], V[3], r2)
         return (X + (dt / 6.0) * einsum("i,ij->j", weights, K)).tolist()
 
     def acceleration(state, u, t):
