@@ -354,3 +354,30 @@ def test_fast_sample_check_takes_only_finite_samples():
     assert dataclasses.astuple(a) == dataclasses.astuple(b)
     for u, v in zip(_final(lrn), _final(ref)):
         assert _same(u, v)
+
+
+def test_window_weights_kept_for_their_key_equal_a_fresh_computation():
+    """window_weights keeps its last result for (pos, n, window, forgetting, dtype, device): a second call
+    at the same sample returns a new tensor with the bits of a fresh computation (a write into one
+    returned tensor changes no later one), and every sample, window fill and forgetting factor its own."""
+
+    def fresh(lrn):
+        X, _ = lrn.window_data()
+        n = X.shape[0]
+        age = (lrn._pos - 1 - torch.arange(n)).remainder(lrn.config.window)
+        return torch.pow(torch.full((n,), lrn.config.forgetting, dtype=X.dtype), age.to(X.dtype))
+
+    g = torch.Generator().manual_seed(4)
+    net = GFNN(2, 2, dtype=F64)
+    cfg = GFNNConfig(consequents="recursive", window=7, forgetting=0.97, schedule="exponential",
+                     input_range=([-1.0, -1.0], [1.0, 1.0]))
+    lrn = GFNNLearner(net, cfg)
+    for i in range(20):
+        lrn.observe(torch.rand(2, generator=g, dtype=F64) * 2 - 1, torch.randn(2, generator=g, dtype=F64))
+        if i == 12:
+            lrn.config.forgetting = 0.9  # (a new factor: a new key)
+        a = lrn.window_weights()
+        assert _same(a, fresh(lrn))
+        a.fill_(-1.0)  # (the caller's tensor: the kept one is another)
+        b = lrn.window_weights()
+        assert b is not a and _same(b, fresh(lrn))

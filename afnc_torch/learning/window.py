@@ -252,9 +252,18 @@ class WindowMixin:
         Part of the model gate's interface (see :meth:`window_data`), aligned with its rows."""
         X, _ = self.window_data()
         n = X.shape[0]
+        # the weights are a function of these values alone: the last result is kept for them, and a copy of
+        # it returned (a structure edit's refit and the AFNC's model gate read them at the same sample; the
+        # same operations on the same values would give the same bits)
+        key = (self._pos, n, self.config.window, self.config.forgetting, X.dtype, X.device)
+        kept = self.__dict__.get("_weights_kept")
+        if kept is not None and kept[0] == key:
+            return kept[1].clone()
         age = (self._pos - 1 - torch.arange(n, device=X.device)).remainder(self.config.window)
         lam = torch.full((n,), self.config.forgetting, dtype=X.dtype, device=X.device)
-        return torch.pow(lam, age.to(X.dtype))
+        out = torch.pow(lam, age.to(X.dtype))
+        self.__dict__["_weights_kept"] = (key, out.clone())
+        return out
 
     def _refit_window(self) -> None:
         """After a structure edit (``rls_refit``): W and P from the regularised least squares over the window,
