@@ -393,9 +393,10 @@ class AdaptiveNetworkController(Controller):
         and P e (the supervisor's V = e^T P e) as one ``einsum("i,ij->j", e, C)``, which sums each column's
         terms in order from the first row, as ``sum(map(mul, col, e))`` does (NumPy's kernel runs along j;
         a single column would take its dot-product kernel instead, whose order differs: C has at least 2m
-        columns); V's last sum over the m*n terms in Python. The reference is the general float step
-        (tests/test_loop_fast_paths.py ``test_act_float_wide_equals_the_general_float_step``), ~3x faster
-        on the Panda (m = 7)."""
+        columns); V's last sum over the m*n terms in Python, and the torque ff + K_pd e on the floats (the
+        block's feed-forward rows as lists, one IEEE addition per joint as NumPy's). The reference is the
+        general float step (tests/test_wide_paths.py ``test_act_float_wide_equals_the_general_float_step``,
+        with and without a trip of the supervisor), ~3x faster on the Panda (m = 7)."""
         guard, xd, C, m = plan
         x = np.array(state, dtype=np.float64)
         self.__dict__["_state_array"] = (k, state, x)  # (the same array for this step's update: see there)
@@ -408,19 +409,22 @@ class AdaptiveNetworkController(Controller):
                 rows = self.__dict__["_R_rows"] = []
             rows.append(o[:m])
         ffr = self._ff_rows
-        if ffr is None:
+        if ffr is None:  # (the block's rows as floats: the sums below are float64's, as NumPy's would be)
             fa = self._ff_np  # (the block's NumPy product where the float path made one)
-            ffr = self.__dict__["_ff_rows"] = (fa if fa is not None
-                                               else np.array(self._ff.tolist(), dtype=np.float64))
+            ffr = self.__dict__["_ff_rows"] = fa.tolist() if fa is not None else self._ff.tolist()
         ff = ffr[k - k0]
         if guard is not None:
-            if guard.trip_time is None:  # Supervisor.alpha's V = e^T (P e), the same sums
-                alpha = guard.alpha_of_value(k * self.dt, sum(map(mul, e.tolist(), o[2 * m:])))
-            else:
-                alpha = 0.0
+            alpha = 0.0
+            if guard.trip_time is None:  # Supervisor.alpha_of_value inline: V = e^T (P e), the same sums
+                t = k * self.dt
+                if sum(map(mul, e.tolist(), o[2 * m:])) <= (guard.v_early if t < guard.armed_from
+                                                             else guard.v_late):
+                    alpha = 1.0
+                else:
+                    guard.trip_time = t
             if alpha != 1.0:
-                ff = ff * alpha
-        return (ff + out[m:2 * m]).tolist()
+                ff = [f * alpha for f in ff]
+        return list(map(add, ff, o[m:2 * m]))  # (ff + K_pd e elementwise: one IEEE addition each)
 
     def _make_plan22(self) -> tuple:
         """The per-run constants of :meth:`_act_float_22` (m = n = 2): (the supervisor, the desired
