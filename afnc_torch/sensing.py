@@ -269,11 +269,69 @@ class Measurement:
         return self._measure(k, x)
 
     def step_function(self) -> Callable[[int, list], list]:
-        """The function :meth:`measure` calls for this configuration (the loop calls it directly: one call
-        a control step less)."""
+        """The function :meth:`measure` calls for this configuration, for the run :meth:`start` began (the
+        loop calls it directly: one call a control step less)."""
         if self.m == 2 and self.config.delay == 0 and self.config.velocity == "sensor":
-            return self._measure2
+            return self._measure2_function()
         return self._measure
+
+    def _measure2_function(self) -> Callable[[int, list], list]:
+        """:meth:`_measure2` as a function of this run (:meth:`start` first): its operations in the same
+        order, with the config's values, the run's noise, step and glitches read once (the measurement's
+        state, the last reading and the rejections, stays on the instance, read and written at every call;
+        tests/test_sensing.py checks the function against :meth:`_measure2` and :meth:`_measure`)."""
+        nq, nv, d, glitch = self._nq, self._nv, self._delta, self._glitch
+        mj, hold, dt = self.config.max_jump, self.config.hold_limit, self.dt
+        isfinite, floor = math.isfinite, math.floor
+
+        def measure2(k: int, x: list) -> list:
+            q1, q2, w1, w2 = x
+            if nq is not None:
+                n1, n2 = nq[k]
+                q1 += n1
+                q2 += n2
+            if d is not None:
+                try:
+                    q1 = d * floor(q1 / d + 0.5)
+                except (ValueError, OverflowError):
+                    pass
+                try:
+                    q2 = d * floor(q2 / d + 0.5)
+                except (ValueError, OverflowError):
+                    pass
+            if k in glitch:
+                q = [q1, q2]
+                for e in glitch[k]:
+                    j = e["joint"]
+                    q[j] = math.nan if e["kind"] == "nan" else q[j] + float(e["value"])
+                q1, q2 = q
+            if nv is not None:
+                n1, n2 = nv[k]
+                w1 += n1
+                w2 += n2
+            last = self._last
+            ok = isfinite(q1) and isfinite(q2) and isfinite(w1) and isfinite(w2)
+            if last is None or not ok or mj is not None:
+                if last is None:
+                    return self._measure_general(k, [q1, q2], [w1, w2], ok)
+                p1, p2 = last[0] + last[2] * dt, last[1] + last[3] * dt
+                if ok and mj is not None:
+                    ok = abs(q1 - p1) <= mj and abs(q2 - p2) <= mj
+                if not ok:
+                    finite = isfinite(q1) and isfinite(q2) and isfinite(w1) and isfinite(w2)
+                    self._run += 1
+                    self.rejected += 1
+                    self.rejected_steps.append(k)
+                    if self._run > hold and finite:
+                        ok = True
+                    else:
+                        q1, q2, w1, w2 = p1, p2, last[2], last[3]
+                if ok:
+                    self._run = 0
+            out = self._last = [q1, q2, w1, w2]
+            return out
+
+        return measure2
 
     def _measure2(self, k: int, x: list) -> list:
         """:meth:`_measure` for m = 2, velocity "sensor", no delay: the same operations written out (this

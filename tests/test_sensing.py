@@ -99,6 +99,35 @@ def test_written_out_measurement_equals_the_general_one_and_is_seeded():
     assert np.array_equal(again, fast) and not np.array_equal(other, fast)
 
 
+def test_the_loops_step_function_equals_the_written_out_and_the_general_measurement():
+    """``step_function()`` (the function of the run the loop calls: two joints, velocity sensor, no delay)
+    against :meth:`Measurement._measure2` and the general :meth:`Measurement._measure`, bit for bit with
+    the same rejections: noise, quantisation, glitches, a lasting jump that outlasts ``hold_limit``, a NaN
+    first reading, and without max_jump."""
+    xs = _true_states(1500)
+    xs[0] = [math.nan, 0.7, 0.0, 0.0]
+    for k in range(900, 1500):  # (a lasting offset of joint 2: held, then accepted again)
+        xs[k] = [xs[k][0], xs[k][1] + 0.2] + xs[k][2:]
+    glitches = [{"time": 0.5, "joint": 0, "kind": "nan"}, {"time": 0.7, "joint": 1, "kind": "outlier",
+                                                           "value": 0.5}]
+    for cfg in (sensing_preset("realistic", seed=3), sensing_preset("noisy10", seed=4),
+                SensingConfig(q_noise=1e-4, qd_noise=0.01, velocity="sensor", seed=5),
+                SensingConfig(counts_per_rev=2 ** 12, velocity="sensor", max_jump=0.05, hold_limit=3)):
+        out = {}
+        for name in ("step", "written", "general"):
+            m = Measurement(cfg, 2, DT, glitches=glitches)
+            m.start(len(xs))
+            f = m.step_function() if name == "step" else m._measure2 if name == "written" else m._measure
+            y = [f(k, x) for k, x in enumerate(xs)]
+            out[name] = (np.array(y), m.rejected, list(m.rejected_steps))
+        assert out["step"][1] == out["written"][1] == out["general"][1]
+        assert out["step"][2] == out["written"][2] == out["general"][2]
+        for name in ("written", "general"):
+            a, b = out["step"][0], out[name][0]
+            assert np.array_equal(a, b, equal_nan=True) and np.array_equal(np.signbit(a), np.signbit(b))
+    assert out["step"][1] > 3  # (the last config rejected the NaN, the glitches and the held offset)
+
+
 def test_a_glitch_is_replaced_by_the_prediction_and_counted():
     xs = _true_states(2000)
     glitches = [{"time": 0.5, "joint": 0, "kind": "nan"}, {"time": 1.2, "joint": 1, "kind": "outlier",
