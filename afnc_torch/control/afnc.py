@@ -468,8 +468,7 @@ class AFNC(AdaptiveNetworkController):
             # and whether it was finite)
             buf = self._filt = [res, collections.deque(maxlen=2 * N), None, co, self.dt, wide, fn,
                                 getattr(fn, "arrays", None), None]
-        cols, xs, prev, co, dt = buf[:5]
-        fa = buf[7]
+        cols, xs, prev, co, dt, wide, fn, fa, last = buf  # (one unpacking: no slice made per step)
         if fa is not None:
             sa = self.__dict__.get("_state_array")  # (this step's array of the state, made by act_float)
             x = sa[2] if sa is not None and sa[0] == k and sa[1] is state else np.array(state,
@@ -489,7 +488,7 @@ class AFNC(AdaptiveNetworkController):
                 cols[1].append(pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1)
             elif fa is not None:  # (the lines below in arrays: the same elementwise operations and RNEA)
                 m, mn = self.m, self.m * self.n
-                P_, ok = buf[8]
+                P_, ok = last
                 if not (ok and S[1]):
                     raise ValueError("the nominal model's sample contains NaN or inf")
                 acc = (S[0][m:mn] - P_[m:mn]) / dt
@@ -497,10 +496,9 @@ class AFNC(AdaptiveNetworkController):
             else:
                 m, mn = self.m, self.m * self.n
                 acc = [(a_ - b_) / dt for a_, b_ in zip(state[mn - m:mn], px[mn - m:mn])]
-                fn = buf[6]
                 nom = fn(px + acc) if fn is not None else self._nominal_filter_row(px + acc)
                 r = list(map(sub, pt, nom)) if nom is not None else pt
-                if buf[5]:
+                if wide:
                     cols.append(r)
                 else:
                     for col, v in zip(cols, r):
