@@ -342,7 +342,7 @@ class AdaptiveNetworkController(Controller):
         if plan is None or (plan is not False and plan[0] is not self.guard):
             plan = self._plan22 = self._make_plan22() if self.m == 2 and self.n == 2 else False
         if plan is not False:
-            return self._act_float_22(k, k0, state, plan)
+            return plan[4](k, k0, state)  # (_act_float_22's step)
         wide = self._plan_wide
         if wide is None or (wide is not False and wide[0] is not self.guard):
             wide = self._plan_wide = self._make_plan_wide()
@@ -428,7 +428,8 @@ class AdaptiveNetworkController(Controller):
 
     def _make_plan22(self) -> tuple:
         """The per-run constants of :meth:`_act_float_22` (m = n = 2): (the supervisor, the desired
-        states' float rows, the columns of P B, the PD gain rows, the supervisor's P rows, flat)."""
+        states' float rows, the columns of P B, the PD gain rows, the supervisor's P rows, flat, and the
+        step itself as a function of (k, k0, state) over these constants, which :meth:`act_float` calls)."""
         if self._xd_rows is None:
             self._xd_rows = self._xd.tolist()
             self._gain_rows = self.pd_gain_T.t().tolist()
@@ -437,12 +438,49 @@ class AdaptiveNetworkController(Controller):
         guard = self.guard
         flat = [v for rows in (self._PB_cols, self._gain_rows) for row in rows for v in row]
         P = None if guard is None else tuple(v for row in guard.P for v in row)
-        return (guard, self._xd_rows, tuple(flat), P)
+        xd_rows, dt, d = self._xd_rows, self.dt, self.__dict__
+        a0, a1, a2, a3, b0, b1, b2, b3, g0, g1, g2, g3, h0, h1, h2, h3 = flat
+        p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15 = [0.0] * 16 if P is None else P
+
+        def act22(k: int, k0: int, state: list[float]) -> list[float]:
+            # (the body of _act_float_22 with the plan's constants as the function's own: no tuple unpacked
+            # and no entry of P indexed per step; the same operations in the same order)
+            d0, d1, d2, d3 = xd_rows[k]
+            s0, s1, s2, s3 = state
+            e0, e1, e2, e3 = d0 - s0, d1 - s1, d2 - s2, d3 - s3
+            if self.adapt and (self._phi_lazy is not None or self._phi_t is not None):  # (rules: _phi)
+                rows = self._R_rows
+                if rows is None:
+                    rows = d["_R_rows"] = []
+                rows.append([0.0 + a0 * e0 + a1 * e1 + a2 * e2 + a3 * e3,
+                             0.0 + b0 * e0 + b1 * e1 + b2 * e2 + b3 * e3])
+            ffr = self._ff_rows
+            if ffr is None:
+                fa = self._ff_np  # (the block's NumPy product where the float path made one: no torch call)
+                ffr = d["_ff_rows"] = fa.tolist() if fa is not None else self._ff.tolist()
+            f0, f1 = ffr[k - k0]
+            if guard is not None:
+                if guard.trip_time is None:  # Supervisor.alpha's V = e^T P e, the same sums
+                    v = (0.0 + e0 * (0.0 + p0 * e0 + p1 * e1 + p2 * e2 + p3 * e3)
+                         + e1 * (0.0 + p4 * e0 + p5 * e1 + p6 * e2 + p7 * e3)
+                         + e2 * (0.0 + p8 * e0 + p9 * e1 + p10 * e2 + p11 * e3)
+                         + e3 * (0.0 + p12 * e0 + p13 * e1 + p14 * e2 + p15 * e3))
+                    t = k * dt  # (Supervisor.alpha_of_value inline)
+                    if not v <= (guard.v_early if t < guard.armed_from else guard.v_late):
+                        guard.trip_time = t
+                        f0, f1 = f0 * 0.0, f1 * 0.0
+                else:
+                    f0, f1 = f0 * 0.0, f1 * 0.0
+            return [f0 + (0.0 + g0 * e0 + g1 * e1 + g2 * e2 + g3 * e3),
+                    f1 + (0.0 + h0 * e0 + h1 * e1 + h2 * e2 + h3 * e3)]
+
+        return (guard, self._xd_rows, tuple(flat), P, act22)
 
     def _act_float_22(self, k: int, k0: int, state: list[float], plan: tuple) -> list[float]:
         """:meth:`act_float` for m = n = 2 (the two-link arm), the same float arithmetic written out: every
         dot product of four terms summed from 0.0 left to right, as ``sum(map(mul, row, e))`` sums them
-        (CPython before 3.12; from 3.12 ``sum`` compensates its rounding, this does not).
+        (CPython before 3.12; from 3.12 ``sum`` compensates its rounding, this does not). The step is the
+        plan's function (:meth:`_make_plan22`), which :meth:`act_float` calls directly.
 
         Its reference is the general float step below the plan check in :meth:`act_float` (itself the float
         form of :meth:`act`); tests/test_loop_fast_paths.py
@@ -452,36 +490,7 @@ class AdaptiveNetworkController(Controller):
         pairs on the shared 2-core machine): the general step alone (this copy removed) is bit-identical
         (``closed_loop_identity.py`` exit 0) but runs the default loop at a median per-pair ratio of 0.92
         (min 54.1 against 47.2 us per step), beyond the 5 % allowed; with this copy the ratio is 1.04."""
-        guard, xd_rows, (a0, a1, a2, a3, b0, b1, b2, b3, g0, g1, g2, g3, h0, h1, h2, h3), P = plan
-        d0, d1, d2, d3 = xd_rows[k]
-        s0, s1, s2, s3 = state
-        e0, e1, e2, e3 = d0 - s0, d1 - s1, d2 - s2, d3 - s3
-        if self.adapt and (self._phi_lazy is not None or self._phi_t is not None):  # (rules: _phi, unmade)
-            rows = self._R_rows
-            if rows is None:
-                rows = self.__dict__["_R_rows"] = []
-            rows.append([0.0 + a0 * e0 + a1 * e1 + a2 * e2 + a3 * e3,
-                         0.0 + b0 * e0 + b1 * e1 + b2 * e2 + b3 * e3])
-        ffr = self._ff_rows
-        if ffr is None:
-            fa = self._ff_np  # (the block's NumPy product where the float path made one: no torch call)
-            ffr = self.__dict__["_ff_rows"] = fa.tolist() if fa is not None else self._ff.tolist()
-        f0, f1 = ffr[k - k0]
-        if guard is not None:
-            if guard.trip_time is None:  # Supervisor.alpha's V = e^T P e, the same sums
-                p = P
-                v = (0.0 + e0 * (0.0 + p[0] * e0 + p[1] * e1 + p[2] * e2 + p[3] * e3)
-                     + e1 * (0.0 + p[4] * e0 + p[5] * e1 + p[6] * e2 + p[7] * e3)
-                     + e2 * (0.0 + p[8] * e0 + p[9] * e1 + p[10] * e2 + p[11] * e3)
-                     + e3 * (0.0 + p[12] * e0 + p[13] * e1 + p[14] * e2 + p[15] * e3))
-                t = k * self.dt  # (Supervisor.alpha_of_value inline)
-                if not v <= (guard.v_early if t < guard.armed_from else guard.v_late):
-                    guard.trip_time = t
-                    f0, f1 = f0 * 0.0, f1 * 0.0
-            else:
-                f0, f1 = f0 * 0.0, f1 * 0.0
-        return [f0 + (0.0 + g0 * e0 + g1 * e1 + g2 * e2 + g3 * e3),
-                f1 + (0.0 + h0 * e0 + h1 * e1 + h2 * e2 + h3 * e3)]
+        return plan[4](k, k0, state)
 
     def _adapt_block(self, k: int) -> None:
         """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
