@@ -473,7 +473,8 @@ class AFNC(AdaptiveNetworkController):
             sa = self.__dict__.get("_state_array")  # (this step's array of the state, made by act_float)
             x = sa[2] if sa is not None and sa[0] == k and sa[1] is state else np.array(state,
                                                                                         dtype=np.float64)
-            S = (x, all(map(math.isfinite, state)))
+            f = sum(state)  # (all finite if the sum is, as the learner's sample check; else the exact test)
+            S = (x, f - f == 0.0 or all(map(math.isfinite, state)))
         if prev is not None:  # the residual of step k - 1, now that its velocity difference is known
             px, pt = prev
             if co is not None:  # the two-link arm's nominal inverse dynamics written out (floats)

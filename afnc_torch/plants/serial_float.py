@@ -162,9 +162,11 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
     def step(state, u, t, dt):
         # RK4 on the whole state X = [q, v] (stage slopes K = [v_stage, a_stage]): elementwise the same
         # operations as the q and v halves stepped apart
-        if not all(map(isfinite, state)):
+        total = sum(state)  # (all finite if the sum is: a NaN or inf makes it NaN or inf; else exact tests)
+        if total - total != 0.0 and not all(map(isfinite, state)):
             raise ValueError("state contains NaN or infinite values")
-        if not all(map(isfinite, u)):
+        total = sum(u)
+        if total - total != 0.0 and not all(map(isfinite, u)):
             raise ValueError("u contains NaN or infinite values")
         X[:] = state  # (the same float64 values as np.array(state))
         r0, r1, r2 = taus(u, t, dt)

@@ -137,7 +137,8 @@ def float_functions(co, terms) -> tuple[Callable, Callable]:
     def step(state, u, t, dt):
         # rk4_floats with accel_trig written out four times (the same operations in the same order,
         # without five calls a step; tests/test_loop_fast_paths.py checks it bit for bit)
-        if not all(map(isfinite, state)):
+        total = sum(state)  # (all finite if the sum is: a NaN or inf makes it NaN or inf; else exact tests)
+        if total - total != 0.0 and not all(map(isfinite, state)):
             raise ValueError("state contains NaN or infinite values")
         u1, u2 = u
         if not (isfinite(u1) and isfinite(u2)):

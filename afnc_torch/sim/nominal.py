@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -45,10 +46,8 @@ class FloatNominal:
             x = np.asarray(z, dtype=float)
             return rnea(model, data, x[:m], x[m:2 * m], x[2 * m:]).tolist()
 
-        def arrays(q, qd, qdd):
-            return rnea(model, data, q, qd, qdd)
-
-        inverse.arrays = arrays
+        # (arrays(q, qd, qdd): rnea on the model and its data, as a partial: no Python frame per call)
+        inverse.arrays = functools.partial(rnea, model, data)
         return inverse
 
 
