@@ -14,7 +14,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable
-from operator import mul, sub
+from operator import add, mul, sub
 from typing import Any
 
 import numpy as np
@@ -544,7 +544,7 @@ class AFNC(AdaptiveNetworkController):
                 if nd is None or nd[0] is not self._nominal_d:
                     dd = self._nominal_d
                     nd = self._nominal_d_np = (dd, dd.numpy(), dd.tolist())
-                t = [a_ + b_ for a_, b_ in zip(t, nd[2][c])]
+                t = list(map(add, t, nd[2][c]))  # (the same additions, without a comprehension frame)
         else:
             vs = [row[mn - m:mn] for row in xs] + [state[mn - m:mn]]  # q' of steps c - N..c + N
             acc = [sum(dj * v[i] for dj, v in zip(d, vs)) for i in range(m)]
