@@ -474,7 +474,8 @@ class AFNC(AdaptiveNetworkController):
             x = sa[2] if sa is not None and sa[0] == k and sa[1] is state else np.array(state,
                                                                                         dtype=np.float64)
             f = sum(state)  # (all finite if the sum is, as the learner's sample check; else the exact test)
-            S = (x, f - f == 0.0 or all(map(math.isfinite, state)))
+            m, mn = self.m, self.m * self.n
+            S = (x, f - f == 0.0 or all(map(math.isfinite, state)), x[:m], x[m:mn])  # (q, q' views: kept)
         if prev is not None:  # the residual of step k - 1, now that its velocity difference is known
             px, pt = prev
             if co is not None:  # the two-link arm's nominal inverse dynamics written out (floats)
@@ -488,12 +489,11 @@ class AFNC(AdaptiveNetworkController):
                 cols[0].append(pt[0] - (a1 + 2.0 * g) * d1 - m12 * d2 + h * w2 * (2.0 * w1 + w2))
                 cols[1].append(pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1)
             elif fa is not None:  # (the lines below in arrays: the same elementwise operations and RNEA)
-                m, mn = self.m, self.m * self.n
-                P_, ok = last
+                _, ok, pq, pv = last  # (the previous state's finiteness and its q, q' views)
                 if not (ok and S[1]):
                     raise ValueError("the nominal model's sample contains NaN or inf")
-                acc = (S[0][m:mn] - P_[m:mn]) / dt
-                cols.append(np.array(pt, dtype=np.float64) - fa(P_[:m], P_[m:mn], acc))
+                acc = (S[3] - pv) / dt
+                cols.append(np.subtract(pt, fa(pq, pv, acc)))  # (pt as float64: as np.array(pt) converts it)
             else:
                 m, mn = self.m, self.m * self.n
                 acc = [(a_ - b_) / dt for a_, b_ in zip(state[mn - m:mn], px[mn - m:mn])]

@@ -122,7 +122,7 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
         t1, t2 = t + 0.5 * dt, t + dt
         if shared:
             Sc[0, 0], Sc[1, 0], Sc[2, 0] = sin(w_ * t + ph_), sin(w_ * t1 + ph_), sin(w_ * t2 + ph_)
-            sub(np.array(u, dtype=float), mul(Sc, amp, out=R), out=R)
+            sub(u, mul(Sc, amp, out=R), out=R)  # (u as float64: np.subtract converts the list as np.array)
             return Rrows
         return np.array([[x - a * sin(w * t + ph) for x, (a, w, ph) in zip(u, terms)],
                          [x - a * sin(w * t1 + ph) for x, (a, w, ph) in zip(u, terms)],
@@ -178,7 +178,9 @@ def pinocchio_functions(model, m: int, viscous, coulomb, terms) -> tuple[Callabl
         A[2][:] = acc(Q[2], V[2], r1)
         add(X, mul(Kr[2], dt, out=hK), out=Xn[3])  # X_4 = X + dt K_3
         A[3][:] = acc(Q[3], V[3], r2)
-        return (X + (dt / 6.0) * einsum("i,ij->j", weights, K)).tolist()
+        E = einsum("i,ij->j", weights, K)
+        add(X, mul(E, dt / 6.0, out=E), out=E)  # (X + (dt / 6) * E in place: the same two operations)
+        return E.tolist()
 
     def acceleration(state, u, t):
         x = np.asarray(state, dtype=float)
