@@ -144,7 +144,7 @@ class AdaptiveLaw(Optimizer):
         elif event.kind == "remove":
             st["w0"] = st["w0"][event.keep.to(st["w0"].device)]
         else:  # "load": every rule replaced
-            self._reset(p, margin)
+            self._reset(p, margin, st)  # (its state, looked up above)
             self.load_resets = getattr(self, "load_resets", 0) + 1
 
     def _group_of(self, p: Tensor) -> dict:
@@ -154,9 +154,11 @@ class AdaptiveLaw(Optimizer):
                     return g
         raise ValueError("tensor is not a parameter of this AdaptiveLaw")  # pragma: no cover
 
-    def _reset(self, p: Tensor, margin: float) -> None:
-        # (no no_grad of its own: its callers, _on_resize and reset_bounds, run under it)
-        st = self.state[p]
+    def _reset(self, p: Tensor, margin: float, st: dict | None = None) -> None:
+        # (no no_grad of its own: its callers, _on_resize and reset_bounds, run under it; ``st``: the state
+        # of p where the caller has it, ``self.state[p]``)
+        if st is None:
+            st = self.state[p]
         if self._reset_numpy(st, p, margin):
             return
         w = p.detach()
