@@ -32,6 +32,7 @@ from .supervisor import EARLY_FACTOR, Supervisor
 
 __all__ = ["AFNC", "AFNCConfig", "DEFAULT_GFNN", "W0_POLICIES"]
 
+_cos, _sin = math.cos, math.sin  # (one global look-up each in the per-step residual)
 
 @functools.lru_cache(maxsize=16)
 def _kernel_array(w: tuple) -> np.ndarray:
@@ -464,11 +465,12 @@ class AFNC(AdaptiveNetworkController):
             res = collections.deque(maxlen=2 * N) if wide else [
                 collections.deque(maxlen=2 * N) for _ in range(self.m)]
             fn = self._nominal_function() if wide and self.nominal is not None else None
-            # (with the nominal model's array form, the residual in arrays: the previous state as an array
-            # and whether it was finite)
+            # (with the nominal model's array form, the residual in arrays: the previous state as an array,
+            # its finiteness and views; for the two-link arm its coefficients and the columns' appends)
+            two = None if co is None else (*co, res[0].append, res[1].append)
             buf = self._filt = [res, collections.deque(maxlen=2 * N), None, co, self.dt, wide, fn,
-                                getattr(fn, "arrays", None), None]
-        cols, xs, prev, co, dt, wide, fn, fa, last = buf  # (one unpacking: no slice made per step)
+                                getattr(fn, "arrays", None), None, two]
+        cols, xs, prev, co, dt, wide, fn, fa, last, two = buf  # (one unpacking: no slice made per step)
         if fa is not None:
             sa = self.__dict__.get("_state_array")  # (this step's array of the state, made by act_float)
             x = sa[2] if sa is not None and sa[0] == k and sa[1] is state else np.array(state,
@@ -479,15 +481,15 @@ class AFNC(AdaptiveNetworkController):
         if prev is not None:  # the residual of step k - 1, now that its velocity difference is known
             px, pt = prev
             if co is not None:  # the two-link arm's nominal inverse dynamics written out (floats)
-                a1, a2, a3, a4 = co
+                a1, a2, a3, a4, append0, append1 = two
                 _, q2, w1, w2 = px
                 d1, d2 = (state[2] - w1) / dt, (state[3] - w2) / dt
-                c, s = math.cos(q2), math.sin(q2)
+                c, s = _cos(q2), _sin(q2)
                 g = a3 * c + a4 * s
                 h = a3 * s - a4 * c
                 m12 = a2 + g
-                cols[0].append(pt[0] - (a1 + 2.0 * g) * d1 - m12 * d2 + h * w2 * (2.0 * w1 + w2))
-                cols[1].append(pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1)
+                append0(pt[0] - (a1 + 2.0 * g) * d1 - m12 * d2 + h * w2 * (2.0 * w1 + w2))
+                append1(pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1)
             elif fa is not None:  # (the lines below in arrays: the same elementwise operations and RNEA)
                 _, ok, pq, pv = last  # (the previous state's finiteness and its q, q' views)
                 if not (ok and S[1]):
