@@ -13,7 +13,7 @@ import collections
 import functools
 import math
 from collections.abc import Callable
-from operator import mul, sub
+from operator import add, mul, sub
 from typing import Any
 
 import numpy as np
@@ -32,6 +32,7 @@ from .supervisor import EARLY_FACTOR, Supervisor
 
 __all__ = ["AFNC", "AFNCConfig", "DEFAULT_GFNN", "W0_POLICIES"]
 
+_cos, _sin = math.cos, math.sin  # (one global look-up each in the per-step residual)
 
 @functools.lru_cache(maxsize=16)
 def _kernel_array(w: tuple) -> np.ndarray:
@@ -251,43 +252,43 @@ class AFNC(AdaptiveNetworkController):
             res = collections.deque(maxlen=2 * N) if wide else [
                 collections.deque(maxlen=2 * N) for _ in range(self.m)]
             fn = self._nominal_function() if wide and self.nominal is not None else None
-            # (with the nominal model's array form, the residual in arrays: the previous state as an array
-            # and whether it was finite)
+            # (with the nominal model's array form, the residual in arrays: the previous state as an array,
+            # its finiteness and views; for the two-link arm its coefficients and the columns' appends)
+            two = None if co is None else (*co, res[0].append, res[1].append)
             buf = self._filt = [res, collections.deque(maxlen=2 * N), None, co, self.dt, wide, fn,
-                                getattr(fn, "arrays", None), None]
-        cols, xs, prev, co, dt = buf[:5]
-        fa = buf[7]
+                                getattr(fn, "arrays", None), None, two]
+        cols, xs, prev, co, dt, wide, fn, fa, last, two = buf  # (one unpacking: no slice made per step)
         if fa is not None:
             sa = self.__dict__.get("_state_array")  # (this step's array of the state, made by act_float)
             x = sa[2] if sa is not None and sa[0] == k and sa[1] is state else np.array(state,
                                                                                         dtype=np.float64)
-            S = (x, all(map(math.isfinite, state)))
+            f = sum(state)  # (all finite if the sum is, as the learner's sample check; else the exact test)
+            m, mn = self.m, self.m * self.n
+            S = (x, f - f == 0.0 or all(map(math.isfinite, state)), x[:m], x[m:mn])  # (q, q' views: kept)
         if prev is not None:  # the residual of step k - 1, now that its velocity difference is known
             px, pt = prev
             if co is not None:  # the two-link arm's nominal inverse dynamics written out (floats)
-                a1, a2, a3, a4 = co
+                a1, a2, a3, a4, append0, append1 = two
                 _, q2, w1, w2 = px
                 d1, d2 = (state[2] - w1) / dt, (state[3] - w2) / dt
-                c, s = math.cos(q2), math.sin(q2)
+                c, s = _cos(q2), _sin(q2)
                 g = a3 * c + a4 * s
                 h = a3 * s - a4 * c
                 m12 = a2 + g
-                cols[0].append(pt[0] - (a1 + 2.0 * g) * d1 - m12 * d2 + h * w2 * (2.0 * w1 + w2))
-                cols[1].append(pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1)
+                append0(pt[0] - (a1 + 2.0 * g) * d1 - m12 * d2 + h * w2 * (2.0 * w1 + w2))
+                append1(pt[1] - m12 * d1 - a2 * d2 - h * w1 * w1)
             elif fa is not None:  # (the lines below in arrays: the same elementwise operations and RNEA)
-                m, mn = self.m, self.m * self.n
-                P_, ok = buf[8]
+                _, ok, pq, pv = last  # (the previous state's finiteness and its q, q' views)
                 if not (ok and S[1]):
                     raise ValueError("the nominal model's sample contains NaN or inf")
-                acc = (S[0][m:mn] - P_[m:mn]) / dt
-                cols.append(np.array(pt, dtype=np.float64) - fa(P_[:m], P_[m:mn], acc))
+                acc = (S[3] - pv) / dt
+                cols.append(np.subtract(pt, fa(pq, pv, acc)))  # (pt as float64: as np.array(pt) converts it)
             else:
                 m, mn = self.m, self.m * self.n
                 acc = [(a_ - b_) / dt for a_, b_ in zip(state[mn - m:mn], px[mn - m:mn])]
-                fn = buf[6]
                 nom = fn(px + acc) if fn is not None else self._nominal_filter_row(px + acc)
                 r = list(map(sub, pt, nom)) if nom is not None else pt
-                if buf[5]:
+                if wide:
                     cols.append(r)
                 else:
                     for col, v in zip(cols, r):
@@ -332,7 +333,7 @@ class AFNC(AdaptiveNetworkController):
                 if nd is None or nd[0] is not self._nominal_d:
                     dd = self._nominal_d
                     nd = self._nominal_d_np = (dd, dd.numpy(), dd.tolist())
-                t = [a_ + b_ for a_, b_ in zip(t, nd[2][c])]
+                t = list(map(add, t, nd[2][c]))  # (the same additions, without a comprehension frame)
         else:
             vs = [row[mn - m:mn] for row in xs] + [state[mn - m:mn]]  # q' of steps c - N..c + N
             acc = [sum(dj * v[i] for dj, v in zip(d, vs)) for i in range(m)]
