@@ -23,14 +23,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 def test_tracking_memory_is_the_configured_forgetting_up_to_the_reference_error():
     mem = TrackingMemory(0.95, 0.02)
-    assert mem.forgetting(0.0) == 0.95  # the first sample starts the mean square
+    assert mem.forgetting(1.0) == 0.95  # not armed: the arm has not tracked yet (a cold start)
+    mem.reset()
+    assert mem.forgetting(0.0) == 0.95 and mem.armed  # the first sample starts the mean square
     for _ in range(50):
         assert mem.forgetting(0.019) == 0.95
     # a constant error: the mean square is its square; lambda = base ** (e / ref), at most base ** 2
     mem = TrackingMemory(0.95, 0.02)
+    mem.armed = True
     lam = mem.forgetting(0.03)
     assert lam == pytest.approx(0.95 ** 1.5, rel=1e-12)
     mem = TrackingMemory(0.95, 0.02)
+    mem.armed = True
     assert mem.forgetting(1.0) == 0.95 ** learning_rules.SHORTEST
     # the average has the configured memory's weights: after one large error, (1 - base) of it remains
     mem = TrackingMemory(0.95, 0.02)
@@ -39,20 +43,21 @@ def test_tracking_memory_is_the_configured_forgetting_up_to_the_reference_error(
     assert mem.mean_square == pytest.approx(0.05, rel=1e-12)
     assert lam == pytest.approx(0.95 ** min(math.sqrt(0.05) / 0.02, 2.0))
     mem.reset()
-    assert mem.mean_square is None and mem.forgetting(float("nan")) == 0.95
+    assert mem.mean_square is None and not mem.armed and mem.forgetting(float("nan")) == 0.95
     assert TrackingMemory(1.0, 0.02).forgetting(1.0) == 1.0  # no forgetting: nothing to shorten
     with pytest.raises(ValueError):
         TrackingMemory(0.95, 0.0)
 
 
 def test_the_learners_forgetting_at_each_sample_follows_the_tracking_error(monkeypatch):
-    """In the closed loop (the paper's task, realistic sensing): the forgetting the learner uses at each
-    sample is TrackingMemory's for the worse joint's |q_d - q_measured| at that step, recomputed here
-    from the run's own measured states; it is shorter than configured early (the cold start), as
-    configured once the arm tracks."""
+    """In the closed loop (the paper's task, realistic sensing, +2 kg at t = 3 s): the forgetting the
+    learner uses at each sample is TrackingMemory's for the worse joint's |q_d - q_measured| at that
+    step, recomputed here from the run's own measured states; as configured through the cold start and
+    until the step, shorter after it."""
     cfg = ReproduceConfig()
-    cfg.duration = 3.0
+    cfg.duration = 4.5
     cfg.sensing = sensing_preset("realistic")
+    cfg = apply_override(cfg, 'events.payload=[{"time": 3.0, "kg": 2.0}]')
     seen = []
     orig = GFNNLearner.observe
 
@@ -72,7 +77,8 @@ def test_the_learners_forgetting_at_each_sample_follows_the_tracking_error(monke
     want = [mem.forgetting(float((xd[k] - y[k]).abs().max())) for k in ks]
     assert len(seen) == len(want)
     assert seen == pytest.approx(want, rel=1e-12, abs=0)
-    assert min(seen[:20]) < ctrl.memory.base and seen[-1] == ctrl.memory.base
+    step = ks.index(next(k for k in ks if k * cfg.dt >= 3.0))
+    assert set(seen[:step]) == {ctrl.memory.base} and min(seen[step:]) == ctrl.memory.base ** 2
 
 
 def test_the_memory_is_what_recovers_the_trial_after_a_payload_step():
