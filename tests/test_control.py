@@ -608,7 +608,7 @@ def test_recommended_config_is_the_reproduce_config_and_its_docstring_lists_the_
     listed = set(re.findall(r"^\s*\* ``(\w+)`` = ", AFNCConfig.recommended.__doc__, flags=re.M))
     assert listed == differ
     assert differ == {"kappa", "w0_policy", "sample_at", "model_gate", "acceleration", "gfnn",
-                      "memory_period"}
+                      "memory_period", "memory_error"}
 
 
 def test_memory_period_scales_the_learners_forgetting_with_the_path():

@@ -89,16 +89,20 @@ def test_sabotaged_learner_stays_in_pds_envelope_after_trial_2(mode):
     edit on (PD alone while it is closed; the supervisor trips at 2.52 s on a switch's transient): max |e|
     after trial 2 1.0263 / 1.2978 rad against PD's 1.0247 / 1.2985 (0.15 % above on joint 1);
     garbage_data trips the supervisor at 0.048 s: 1.0306 / 1.2981 (0.6 %, the decay of PD's own start-up
-    transient from the state of the trip). The bound allows 2 %; a runaway is 3-100 x PD's."""
-    cfg = task_config(ReproduceConfig(), PAPER)
+    transient from the state of the trip). The bound allows 2 %; a runaway is 3-100 x PD's. Each sabotage
+    with the spec's width rule (``afnc.gfnn.width_every=1``: a reshape, and so a refit, at any sample):
+    under the seventh session's one shrink per filter window a refit is rarer, and flipped_refit without
+    the mechanisms reaches only 1.7 / 1.9 x PD's (5.1 / 7.5 x with the spec's rule); the guarded runs
+    are the same either way (measured: 1.0006 / 0.9995 x PD's)."""
+    cfg = apply_override(task_config(ReproduceConfig(), PAPER), "afnc.gfnn.width_every=1")
     pd = _pd_envelope("paper")
     ctrl, guarded = _run(cfg, mode=mode)
     assert ctrl.gated_samples > 0 or (ctrl.guard.tripped and ctrl.guard.trip_time < 2.0)
     assert (guarded <= 1.02 * pd).all(), (guarded, pd)
     ctrl, unguarded = _run(_without(cfg, *MECHANISMS_OFF), mode=mode)
     assert ctrl.guard is None and ctrl.gated_samples == 0
-    # the sabotage is real: a runaway arm without the mechanisms (measured: 5.6 / 16.4, 2.9 / 7.2 and 5.0 /
-    # 7.6 x PD's for noise_refit, garbage_data, flipped_refit)
+    # the sabotage is real: a runaway arm without the mechanisms (measured: 9.0 / 19.7, 2.9 / 7.4 and 5.1 /
+    # 7.5 x PD's for noise_refit, garbage_data, flipped_refit)
     assert (unguarded > 3 * pd).any(), (unguarded, pd)
 
 

@@ -356,8 +356,11 @@ def test_a_payload_within_the_rating_does_not_trip_the_supervisor():
     UR5 task 16 tripped likewise at 4.1 s; with it, the UR5's tasks no longer reach the old limit.)
     Run with the noisy sensors' window N = 20 (``afnc.filter_steps=20``), the case it was measured in:
     under the ideal sensor's N = 10 (the default there since the sixth session) the payload-free envelope
-    no longer trips on this task."""
+    no longer trips on this task. And with one width shrink per sample (``afnc.gfnn.width_every=1``), the
+    learner of that case: with the seventh session's one shrink per filter window the payload-free
+    envelope does not trip here either (docs/sensing.md, "After a change")."""
     base = apply_override(robot_config("so101"), "afnc.filter_steps=20")
+    base = apply_override(base, "afnc.gfnn.width_every=1")
     task = draw_tasks(robot_family(base), 64, 0)[28]
     assert 0.24 < task.tip_payload <= 0.25 and 0.7 < task.frequency < 0.8
     for rated in (None, 0):
@@ -447,8 +450,12 @@ def test_the_shift_with_the_balanced_payload_converges_where_the_urdf_alone_stal
     (trial 4: 0.099 rad measured, 0.066 in trial 10); with the balanced nominal payload (0.080 kg, a
     mismatch of 0.107 kg) trial 4 is 0.0005 rad. Asserted: <= 0.01 against > 0.05. With the noisy sensors'
     window N = 20 (``afnc.filter_steps=20``), the case it was measured in; under the ideal sensor's N = 10
-    the payload-free arm stalls less (trial 4: 0.023 rad), the balanced payload still better."""
+    the payload-free arm stalls less (trial 4: 0.023 rad), the balanced payload still better. And with one
+    width shrink per sample (``afnc.gfnn.width_every=1``), the learner of that case: under the seventh
+    session's one shrink per filter window the payload-free arm no longer stalls here (trial 4: 0.0026
+    rad, the balanced payload 0.0006; docs/sensing.md, "After a change")."""
     base = apply_override(robot_config("so101"), "afnc.filter_steps=20")
+    base = apply_override(base, "afnc.gfnn.width_every=1")
     task = draw_tasks(robot_family(base), 64, 0)[39]
     assert 0.18 < task.tip_payload < 0.19 and 0.7 < task.frequency < 0.75
     worse = _worse_joint_by_setting(base, task, "robot.nominal_payload", ("null", "0"), trials=4)

@@ -600,10 +600,13 @@ def test_the_noise_floor_is_what_makes_a_x10_noise_task_converge(monkeypatch):
     sigma_q 1e-3 rad, sigma_v 0.1 rad/s). With the learner's error floor (e_min ~11 N m, 2 sigma of the
     target's noise) trial 10's worse joint is 0.0027 rad (measured); with the floor removed
     (NOISE_MULTIPLE = 0, e_min 1.6 N m: the learner fits the noise, adding rules and reshaping widths)
-    0.036 rad. Asserted: <= 0.006 against > 0.015 (each a 10 s run, ~1 s)."""
+    0.036 rad. Asserted: <= 0.006 against > 0.015 (each a 10 s run, ~1 s). With one width shrink per
+    sample (``afnc.gfnn.width_every=1``), the learner it was measured with: the seventh session's one
+    shrink per filter window also keeps this task from fitting the noise (0.0025 rad without the floor;
+    the floor still halves the learner's work under noise, docs/sensing.md, "After a change")."""
     import afnc_torch.control.sensor_rules as rules
 
-    cfg = ReproduceConfig()
+    cfg = apply_override(ReproduceConfig(), "afnc.gfnn.width_every=1")
     cfg.sensing = sensing_preset("noisy10")
     task = draw_tasks(TaskFamily(), 64, 2)[19]
 

@@ -161,7 +161,7 @@ class FrozenAFNCBatch(AdaptiveNetworkController):
         model: the G-FNN whose rules and W(0) every plant starts from (not modified).
         batch: B.
         K, G_hat: as :class:`~afnc_torch.control.afnc.AFNC`.
-        config: an :class:`~afnc_torch.control.afnc.AFNCConfig`; its pd, kappa, Q_scale, margin,
+        config: an :class:`~afnc_torch.control.afnc_config.AFNCConfig`; its pd, kappa, Q_scale, margin,
             update_every and adapt are used (learning is off by construction).
         compile: run the law's per-column arithmetic through ``torch.compile`` (``compiled=True`` of
             :func:`~afnc_torch.adaptive.projected_step_factored`; the passes over W are the same).
@@ -369,7 +369,7 @@ def evaluate_population(
         model: the trained G-FNN (rules and W(0)).
         population: a :class:`PopulationConfig`, or the per-plant parameters themselves (dict of (B,)
             tensors "me", "delta_e" (rad), "disturbance").
-        config: the controller settings (:class:`~afnc_torch.control.afnc.AFNCConfig`; ``learn`` ignored).
+        config: the controller settings (:class:`~afnc_torch.control.afnc_config.AFNCConfig`; ``learn`` ignored).
         K2, K1: PD-like gains (the paper's diag(25, 25), diag(7, 7)). G_hat: nominal input gain (m, m)
             in float64 (identity when None; see :class:`~afnc_torch.control.Controller`).
         duration, dt: seconds, control and integration step. trajectory: callable t -> (q, qd, qdd)
