@@ -241,6 +241,7 @@ class Measurement:
         self._queue: list = []
         self.rejected = 0
         self.rejected_steps = []
+        self._fn2 = None  # (measure's function of this run for m = 2: made at its first call)
 
     def read(self, k: int, x: list) -> list:
         """The raw position reading q_r (m floats) of the true state x at step k: noise, quantisation,
@@ -265,7 +266,10 @@ class Measurement:
     def measure(self, k: int, x: list) -> list:
         """What the controller sees at step k (m*n floats) of the true state x (m*n floats)."""
         if self.m == 2 and self.config.delay == 0 and self.config.velocity == "sensor":
-            return self._measure2(k, x)
+            fn = self._fn2
+            if fn is None:
+                fn = self._fn2 = self._measure2_function()
+            return fn(k, x)
         return self._measure(k, x)
 
     def step_function(self) -> Callable[[int, list], list]:
@@ -276,10 +280,11 @@ class Measurement:
         return self._measure
 
     def _measure2_function(self) -> Callable[[int, list], list]:
-        """:meth:`_measure2` as a function of this run (:meth:`start` first): its operations in the same
-        order, with the config's values, the run's noise, step and glitches read once (the measurement's
-        state, the last reading and the rejections, stays on the instance, read and written at every call;
-        tests/test_sensing.py checks the function against :meth:`_measure2` and :meth:`_measure`)."""
+        """:meth:`_measure` for m = 2, velocity "sensor", no delay, written out as a function of this run
+        (:meth:`start` first; this runs at every control step): the same operations, with the config's
+        values, the run's noise, step and glitches read once (the measurement's state, the last reading
+        and the rejections, stays on the instance, read and written at every call; tests/test_sensing.py
+        checks it against :meth:`_measure`)."""
         nq, nv, d, glitch = self._nq, self._nv, self._delta, self._glitch
         mj, hold, dt = self.config.max_jump, self.config.hold_limit, self.dt
         isfinite, floor = math.isfinite, math.floor
@@ -333,61 +338,6 @@ class Measurement:
 
         return measure2
 
-    def _measure2(self, k: int, x: list) -> list:
-        """:meth:`_measure` for m = 2, velocity "sensor", no delay: the same operations written out (this
-        runs at every control step; tests/test_sensing.py checks it against the general one)."""
-        q1, q2, w1, w2 = x
-        nq = self._nq
-        if nq is not None:
-            n1, n2 = nq[k]
-            q1 += n1
-            q2 += n2
-        d = self._delta
-        if d is not None:
-            try:
-                q1 = d * math.floor(q1 / d + 0.5)
-            except (ValueError, OverflowError):
-                pass
-            try:
-                q2 = d * math.floor(q2 / d + 0.5)
-            except (ValueError, OverflowError):
-                pass
-        if k in self._glitch:
-            q = [q1, q2]
-            for e in self._glitch[k]:
-                j = e["joint"]
-                q[j] = math.nan if e["kind"] == "nan" else q[j] + float(e["value"])
-            q1, q2 = q
-        nv = self._nv
-        if nv is not None:
-            n1, n2 = nv[k]
-            w1 += n1
-            w2 += n2
-        last = self._last
-        isfinite = math.isfinite
-        ok = isfinite(q1) and isfinite(q2) and isfinite(w1) and isfinite(w2)
-        if last is None or not ok or self.config.max_jump is not None:
-            if last is None:
-                return self._measure_general(k, [q1, q2], [w1, w2], ok)
-            dt = self.dt
-            p1, p2 = last[0] + last[2] * dt, last[1] + last[3] * dt
-            mj = self.config.max_jump
-            if ok and mj is not None:
-                ok = abs(q1 - p1) <= mj and abs(q2 - p2) <= mj
-            if not ok:
-                finite = isfinite(q1) and isfinite(q2) and isfinite(w1) and isfinite(w2)
-                self._run += 1
-                self.rejected += 1
-                self.rejected_steps.append(k)
-                if self._run > self.config.hold_limit and finite:
-                    ok = True
-                else:
-                    q1, q2, w1, w2 = p1, p2, last[2], last[3]
-            if ok:
-                self._run = 0
-        out = self._last = [q1, q2, w1, w2]
-        return out
-
     def _measure(self, k: int, x: list) -> list:
         c, m = self.config, self.m
         q = self.read(k, x)
@@ -434,7 +384,8 @@ class Measurement:
         return out
 
     def _measure_general(self, k: int, q: list, v: list, ok: bool) -> list:
-        """The first reading of :meth:`_measure2` (nothing to hold: non-finite values become 0, counted)."""
+        """The first reading of :meth:`_measure2_function`'s function (nothing to hold: non-finite values
+        become 0, counted)."""
         if not ok:
             self.rejected += 1
             self.rejected_steps.append(k)

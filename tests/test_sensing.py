@@ -101,7 +101,8 @@ def test_written_out_measurement_equals_the_general_one_and_is_seeded():
 
 def test_the_loops_step_function_equals_the_written_out_and_the_general_measurement():
     """``step_function()`` (the function of the run the loop calls: two joints, velocity sensor, no delay)
-    against :meth:`Measurement._measure2` and the general :meth:`Measurement._measure`, bit for bit with
+    and ``measure`` (its own copy of that function) against the general :meth:`Measurement._measure`,
+    bit for bit with
     the same rejections: noise, quantisation, glitches, a lasting jump that outlasts ``hold_limit``, a NaN
     first reading, and without max_jump."""
     xs = _true_states(1500)
@@ -117,7 +118,7 @@ def test_the_loops_step_function_equals_the_written_out_and_the_general_measurem
         for name in ("step", "written", "general"):
             m = Measurement(cfg, 2, DT, glitches=glitches)
             m.start(len(xs))
-            f = m.step_function() if name == "step" else m._measure2 if name == "written" else m._measure
+            f = m.step_function() if name == "step" else m.measure if name == "written" else m._measure
             y = [f(k, x) for k, x in enumerate(xs)]
             out[name] = (np.array(y), m.rejected, list(m.rejected_steps))
         assert out["step"][1] == out["written"][1] == out["general"][1]

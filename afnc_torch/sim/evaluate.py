@@ -369,7 +369,7 @@ def evaluate_population(
         model: the trained G-FNN (rules and W(0)).
         population: a :class:`PopulationConfig`, or the per-plant parameters themselves (dict of (B,)
             tensors "me", "delta_e" (rad), "disturbance").
-        config: the controller settings (:class:`~afnc_torch.control.afnc_config.AFNCConfig`; ``learn`` ignored).
+        config: the controller settings (:class:`~afnc_torch.AFNCConfig`; ``learn`` ignored).
         K2, K1: PD-like gains (the paper's diag(25, 25), diag(7, 7)). G_hat: nominal input gain (m, m)
             in float64 (identity when None; see :class:`~afnc_torch.control.Controller`).
         duration, dt: seconds, control and integration step. trajectory: callable t -> (q, qd, qdd)
