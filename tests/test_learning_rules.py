@@ -79,6 +79,7 @@ def test_the_learners_forgetting_at_each_sample_follows_the_tracking_error(monke
     assert seen == pytest.approx(want, rel=1e-12, abs=0)
     step = ks.index(next(k for k in ks if k * cfg.dt >= 3.0))
     assert set(seen[:step]) == {ctrl.memory.base} and min(seen[step:]) == ctrl.memory.base ** 2
+    assert rec.info["memory_shortened"] == sum(v < ctrl.memory.base for v in seen) > 0  # (the diagnostic)
 
 
 def test_the_memory_is_what_recovers_the_trial_after_a_payload_step():

@@ -173,6 +173,8 @@ def summarize(rec, ctrl, wall: float) -> dict:
         out["filter_steps"] = ctrl.filter_steps
         out["noise_floor"] = ctrl.noise_floor
         out["learner_e_min"] = ctrl.learner.config.e_min
+    if "memory_shortened" in rec.info:  # samples with the learner's memory shortened (learning_rules.py)
+        out["memory_shortened_samples"] = rec.info["memory_shortened"]
     return out
 
 

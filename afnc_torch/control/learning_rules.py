@@ -39,7 +39,9 @@ class TrackingMemory:
 
     :meth:`forgetting` takes the worse joint's |e| at the sample and returns the sample's lambda; the
     average it keeps is a mean square with the weights of the configured memory, (1 - lambda_0) on the
-    newest, started from the first sample's square. :meth:`reset` forgets it (a new run).
+    newest, started from the first sample's square. :meth:`reset` forgets it (a new run). ``shortened``
+    counts the samples of the run with a shortened memory (a diagnostic: ``afnc reproduce``'s
+    summary.json and ``afnc tasks``' results report it).
     """
 
     def __init__(self, base: float, error_ref: float) -> None:
@@ -52,6 +54,7 @@ class TrackingMemory:
     def reset(self) -> None:
         self.mean_square: float | None = None
         self.armed = False
+        self.shortened = 0
 
     def forgetting(self, error: float) -> float:
         """lambda for the sample at which the worse joint's tracking error is ``error`` (rad, >= 0)."""
@@ -65,4 +68,5 @@ class TrackingMemory:
             return self.base
         if not self.armed:
             return self.base
+        self.shortened += 1
         return self.base ** min(p, SHORTEST)

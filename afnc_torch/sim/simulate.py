@@ -395,6 +395,9 @@ def _run(plant, controller, trajectory, T, dt, initial_state, trial_length, call
     if hasattr(controller, "learner_cases"):
         info["learner_cases"] = dict(controller.learner_cases)
         info["syncs"] = controller.syncs
+    memory = getattr(controller, "memory", None)
+    if memory is not None and hasattr(memory, "shortened"):  # (the AFNC's tracking memory: a diagnostic)
+        info["memory_shortened"] = int(memory.shortened)
     return SimulationRecord(
         times=times,
         state=states,

@@ -357,7 +357,8 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
         ``track_from_trial5`` (<= 0.05 rad from trial 5), ``guard_trip_time`` (s: when the AFNC's
         supervisor switched the learned term off, None if it did not or there is none), ``gated_samples``
         (learner samples at which the AFNC's model gate held the learned term off; None for other
-        controllers), ``max_abs_torque`` (the peak |torque| applied per joint), ``sensing`` (the
+        controllers), ``memory_shortened`` (learner samples with the AFNC's memory shortened,
+        ``afnc.memory_error``; None without it), ``max_abs_torque`` (the peak |torque| applied per joint), ``sensing`` (the
         measurement's record, rejected readings: None for the ideal sensor), ``actuation`` (the limits and
         the steps at which they clipped: None without limits), ``wall_time_s``.
     """
@@ -406,6 +407,7 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
         "guard_trip_time": getattr(getattr(ctrl, "guard", None), "trip_time", None),
         "gated_samples": getattr(ctrl, "gated_samples", None),
         "max_abs_torque": [_finite_or_none(float(v)) for v in rec.torque[:, 0].abs().amax(0).tolist()],
+        "memory_shortened": rec.info.get("memory_shortened"),
         "sensing": rec.info.get("sensing"),
         "actuation": rec.info.get("actuation"),
         "wall_time_s": wall,
