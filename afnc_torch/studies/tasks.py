@@ -358,8 +358,9 @@ def run_task(config, task: Task | dict, init=None, controller: str | None = None
         supervisor switched the learned term off, None if it did not or there is none), ``gated_samples``
         (learner samples at which the AFNC's model gate held the learned term off; None for other
         controllers), ``memory_shortened`` (learner samples with the AFNC's memory shortened,
-        ``afnc.memory_error``; None without it), ``max_abs_torque`` (the peak |torque| applied per joint), ``sensing`` (the
-        measurement's record, rejected readings: None for the ideal sensor), ``actuation`` (the limits and
+        ``afnc.memory_error``; None without it), ``max_abs_torque`` (the peak |torque| applied per
+        joint), ``sensing`` (the measurement's record, rejected readings: None for the ideal sensor),
+        ``actuation`` (the limits and
         the steps at which they clipped: None without limits), ``wall_time_s``.
     """
     from ..sim.experiment import run
