@@ -378,7 +378,7 @@ def test_law_block_step_equals_the_general_step():
 
 
 def test_act_float_for_two_joints_equals_the_general_float_step():
-    """``_act_float_22`` (m = n = 2 written out) against the general float step on the same controller
+    """``_make_plan22`'s step` (m = n = 2 written out) against the general float step on the same controller
     state: the torque, the block's rows e^T P b_i and the supervisor's trip, at every step of two blocks
     and for errors that trip it; both against sums written out left to right."""
     import sys

@@ -21,7 +21,7 @@ Every form of eq. (11) is here, beside its reference:
 * :meth:`AdaptiveNetworkController.act_float`: the per-step part in Python floats for any m, n
   (tests/test_simulate.py ``test_act_float_equals_act_at_every_step``, to the rounding of the sums, and
   ``test_float_path_equals_tensor_path`` for whole runs);
-* :meth:`AdaptiveNetworkController._act_float_22`: the same for m = n = 2 written out (kept for its
+* :meth:`AdaptiveNetworkController._make_plan22`: the same for m = n = 2 written out (kept for its
   speed, see its docstring; tests/test_loop_fast_paths.py
   ``test_act_float_for_two_joints_equals_the_general_float_step``);
 * :meth:`AdaptiveNetworkController._adapt_block`: the block's mean rate of eq. (14) handed to the law's
@@ -342,7 +342,7 @@ class AdaptiveNetworkController(Controller):
         if plan is None or (plan is not False and plan[0] is not self.guard):
             plan = self._plan22 = self._make_plan22() if self.m == 2 and self.n == 2 else False
         if plan is not False:
-            return plan[4](k, k0, state)  # (_act_float_22's step)
+            return plan[4](k, k0, state)  # (the written-out step: see _make_plan22)
         wide = self._plan_wide
         if wide is None or (wide is not False and wide[0] is not self.guard):
             wide = self._plan_wide = self._make_plan_wide()
@@ -427,9 +427,22 @@ class AdaptiveNetworkController(Controller):
         return list(map(add, ff, o[m:2 * m]))  # (ff + K_pd e elementwise: one IEEE addition each)
 
     def _make_plan22(self) -> tuple:
-        """The per-run constants of :meth:`_act_float_22` (m = n = 2): (the supervisor, the desired
-        states' float rows, the columns of P B, the PD gain rows, the supervisor's P rows, flat, and the
-        step itself as a function of (k, k0, state) over these constants, which :meth:`act_float` calls)."""
+        """The per-run plan of :meth:`act_float` for m = n = 2 (the two-link arm): (the supervisor, the
+        desired states' float rows, the columns of P B, the PD gain rows, the supervisor's P rows, flat, and
+        the step itself, ``act22(k, k0, state)``, a function over these constants, which :meth:`act_float`
+        calls).
+
+        The step is the same float arithmetic as the general one, written out: every dot product of four
+        terms summed from 0.0 left to right, as ``sum(map(mul, row, e))`` sums them (CPython before 3.12;
+        from 3.12 ``sum`` compensates its rounding, this does not). Its reference is the general float step
+        below the plan check in :meth:`act_float` (itself the float form of :meth:`act`);
+        tests/test_loop_fast_paths.py ``test_act_float_for_two_joints_equals_the_general_float_step``
+        compares the two, and both with sums written out. Kept as a hand copy for its speed (issue 23,
+        measured with ``benchmarks/closed_loop_ab.py --baseline`` against main before the layout work, one
+        set of 10 pairs on the shared 2-core machine): the general step alone (this copy removed) is
+        bit-identical (``closed_loop_identity.py`` exit 0) but runs the default loop at a median per-pair
+        ratio of 0.92 (min 54.1 against 47.2 us per step), beyond the 5 % allowed; with this copy the ratio
+        is 1.04."""
         if self._xd_rows is None:
             self._xd_rows = self._xd.tolist()
             self._gain_rows = self.pd_gain_T.t().tolist()
@@ -443,8 +456,8 @@ class AdaptiveNetworkController(Controller):
         p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15 = [0.0] * 16 if P is None else P
 
         def act22(k: int, k0: int, state: list[float]) -> list[float]:
-            # (the body of _act_float_22 with the plan's constants as the function's own: no tuple unpacked
-            # and no entry of P indexed per step; the same operations in the same order)
+            # (the plan's constants as the function's own: no tuple unpacked and no entry of P indexed per
+            # step; the same operations in the same order as the general step's sums)
             d0, d1, d2, d3 = xd_rows[k]
             s0, s1, s2, s3 = state
             e0, e1, e2, e3 = d0 - s0, d1 - s1, d2 - s2, d3 - s3
@@ -475,22 +488,6 @@ class AdaptiveNetworkController(Controller):
                     f1 + (0.0 + h0 * e0 + h1 * e1 + h2 * e2 + h3 * e3)]
 
         return (guard, self._xd_rows, tuple(flat), P, act22)
-
-    def _act_float_22(self, k: int, k0: int, state: list[float], plan: tuple) -> list[float]:
-        """:meth:`act_float` for m = n = 2 (the two-link arm), the same float arithmetic written out: every
-        dot product of four terms summed from 0.0 left to right, as ``sum(map(mul, row, e))`` sums them
-        (CPython before 3.12; from 3.12 ``sum`` compensates its rounding, this does not). The step is the
-        plan's function (:meth:`_make_plan22`), which :meth:`act_float` calls directly.
-
-        Its reference is the general float step below the plan check in :meth:`act_float` (itself the float
-        form of :meth:`act`); tests/test_loop_fast_paths.py
-        ``test_act_float_for_two_joints_equals_the_general_float_step`` compares the two, and both with
-        sums written out. Kept as a hand copy for its speed (issue 23, measured with
-        ``benchmarks/closed_loop_ab.py --baseline`` against main before the layout work, one set of 10
-        pairs on the shared 2-core machine): the general step alone (this copy removed) is bit-identical
-        (``closed_loop_identity.py`` exit 0) but runs the default loop at a median per-pair ratio of 0.92
-        (min 54.1 against 47.2 us per step), beyond the 5 % allowed; with this copy the ratio is 1.04."""
-        return plan[4](k, k0, state)
 
     def _adapt_block(self, k: int) -> None:
         """Integrate the law over the block just finished (steps k0..k): the mean rate times its length."""
