@@ -1,6 +1,7 @@
 """Whether this checkout's default AFNC run equals another checkout's bit for bit (``torch.equal``).
 
-    python benchmarks/closed_loop_identity.py --baseline DIR [--duration 10] [--tensor-path] [--out FILE.json]
+    python benchmarks/closed_loop_identity.py --baseline DIR [--duration 10] [--sensing NAME] [--tensor-path]
+        [--out FILE.json]
 
 ``DIR`` is the root of another checkout's ``afnc_torch`` (with ``models/``), imported under another name
 as in ``closed_loop_ab.py``. Both versions run the paper's task (``ReproduceConfig()``, ``--duration``
@@ -8,7 +9,9 @@ seconds) in this process; compared: the states, torques, per-block weight norms,
 law cases, the learner's case per block and its case counts, the law's case counts, the final W of the
 controller and of the learner, the learner's covariance, centres, widths and the per-trial RMSE. Prints
 one line per quantity and writes JSON; the exit status is 1 if any differs (a speed change that keeps
-the arithmetic must keep all of them: acceptance (a) of issue 13). ``--tensor-path``: both runs through
+the arithmetic must keep all of them: acceptance (a) of issue 13). ``--sensing``: both under that preset of ``afnc reproduce --sensing`` (the measurement model of
+``run_models`` at every step, as ``closed_loop_ab.py --sensing``; the measured states compared too).
+``--tensor-path``: both runs through
 ``simulate(float_path=False)`` (the reference path) instead of the float path.
 """
 
@@ -26,11 +29,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from closed_loop_ab import _load_as  # noqa: E402
 
 
-def _run(exp, sim, duration: float, tensor_path: bool = False) -> tuple[dict, float]:
+def _run(exp, sim, duration: float, tensor_path: bool = False, sensing: str | None = None) -> tuple[dict, float]:
     cfg = exp.apply_override(exp.ReproduceConfig(), f"duration={duration}")
+    if sensing is not None:
+        pkg = exp.__name__.split(".")[0]  # (this version's own package: its sensing module)
+        cfg.sensing = importlib.import_module(f"{pkg}.sensing").sensing_preset(sensing)
     plant, traj, ctrl = exp.build(cfg, "afnc")
+    meas, act, events = exp.run_models(cfg, plant) if sensing is not None else (None, None, ())
     c0 = time.thread_time()
-    rec = sim.simulate(plant, ctrl, traj, cfg.duration, cfg.dt, float_path=False if tensor_path else None)
+    rec = sim.simulate(plant, ctrl, traj, cfg.duration, cfg.dt, float_path=False if tensor_path else None,
+                       measurement=meas, actuator=act, plant_events=events)
     cpu = (time.thread_time() - c0) / rec.steps * 1e6
     lrn = ctrl.learner
     out = {"state": rec.state, "torque": rec.torque, "w_norm": rec.w_norm, "bound": rec.bound,
@@ -39,6 +47,8 @@ def _run(exp, sim, duration: float, tensor_path: bool = False) -> tuple[dict, fl
            "law case counts": ctrl.law_cases.clone(), "controller W": ctrl.policy.weight.detach().clone(),
            "learner W": ctrl.model.weight.detach().clone(), "learner covariance": lrn.P.clone(),
            "centres": ctrl.model.centers.detach().clone(), "widths": ctrl.model.widths.clone()}
+    if sensing is not None:
+        out["measured state"] = rec.measured
     return out, cpu
 
 
@@ -53,6 +63,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--baseline", required=True, type=Path, help="root of the other checkout")
     p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--sensing", default=None, help="a sensing preset (afnc_torch.sensing.SENSING_PRESETS)")
     p.add_argument("--tensor-path", action="store_true", help="both runs through simulate(float_path=False)")
     p.add_argument("--out", default="benchmarks/results/closed_loop_identity.json")
     args = p.parse_args(argv)
@@ -62,8 +73,8 @@ def main(argv=None) -> int:
     this = (importlib.import_module("afnc_torch.sim.experiment"),
             importlib.import_module("afnc_torch.sim.simulate"))
     base = _load_as("afnc_baseline", args.baseline.resolve())
-    ref, cpu_base = _run(*base, args.duration, args.tensor_path)
-    got, cpu_this = _run(*this, args.duration, args.tensor_path)
+    ref, cpu_base = _run(*base, args.duration, args.tensor_path, args.sensing)
+    got, cpu_this = _run(*this, args.duration, args.tensor_path, args.sensing)
     result = {}
     for key, value in ref.items():
         result[key] = _same(value, got[key])
@@ -74,7 +85,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     jsonio.write_json(out, {"meta": {"baseline": str(args.baseline), "duration": args.duration,
-                                     "tensor_path": args.tensor_path, "torch": torch.__version__},
+                                     "tensor_path": args.tensor_path, "sensing": args.sensing, "torch": torch.__version__},
                             "identical": result, "all_identical": ok})
     return 0 if ok else 1
 

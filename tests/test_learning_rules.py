@@ -69,7 +69,8 @@ def test_the_learners_forgetting_at_each_sample_follows_the_tracking_error(monke
     rec, ctrl = run(cfg)
     assert isinstance(ctrl, AFNC) and ctrl.memory is not None and ctrl.memory.error_ref == 0.02
     m = ctrl.m
-    mem = TrackingMemory(ctrl.memory.base, 0.02)
+    mem = TrackingMemory(ctrl.memory.base, 0.02, ctrl.gfnn_config.rls_p0)
+    assert ctrl.memory.max_run == mem.max_run == 180
     xd = rec.desired[:, :m].double()
     y = rec.measured[:, 0, :m].double()
     N, L = ctrl.filter_steps, ctrl.config.learn_every
@@ -94,6 +95,66 @@ def test_the_memory_is_what_recovers_the_trial_after_a_payload_step():
     rec, _ = run(apply_override(cfg, "afnc.memory_error=null"))
     off = float(rec.trial_rmse[6, 0].max())
     assert on <= 0.05 < 0.1 < off, (on, off)
+
+
+def test_flush_samples_is_where_the_configured_memory_weighs_old_samples_below_the_prior():
+    for base, p0 in ((0.95, 1e4), (0.99, 1e4), (0.9, 10.0), (0.95 ** 0.25, 1e6), (0.5, 2.0)):
+        n = learning_rules.flush_samples(base, p0)
+        assert base ** n < 1.0 / p0 * (1 + 1e-12) and base ** (n - 1) > 1.0 / p0 * (1 - 1e-12), (base, p0, n)
+    assert learning_rules.flush_samples(0.95, 1e4) == 180
+    assert learning_rules.flush_samples(1.0, 1e4) is None and learning_rules.flush_samples(0.95, 1.0) is None
+    for bad in ((0.0, 1e4), (1.5, 1e4), (0.95, 0.0), (0.95, math.inf), (0.95, math.nan)):
+        with pytest.raises(ValueError):
+            learning_rules.flush_samples(*bad)
+
+
+def test_one_shortening_lasts_at_most_flush_samples_then_waits_for_tracking_within_the_reference():
+    mem = TrackingMemory(0.95, 0.02, 1e4)
+    assert mem.max_run == 180
+    mem.forgetting(0.0)  # armed
+    lams = [mem.forgetting(1.0) for _ in range(400)]  # an arm that never tracks again
+    assert lams[:180] == [0.95 ** learning_rules.SHORTEST] * 180  # (the average is far above 0.02 at once)
+    assert lams[180:] == [0.95] * 220 and mem.shortened == 180 and not mem.armed
+    # back within the reference: armed again, and the next change shortens the memory again
+    for _ in range(300):
+        assert mem.forgetting(0.0) == 0.95
+    assert mem.armed and mem.run == 0
+    assert mem.forgetting(1.0) < 0.95 and mem.shortened == 181
+    # a shortening interrupted by tracking within the reference starts a new count
+    mem = TrackingMemory(0.95, 0.02, 1e4)
+    mem.forgetting(0.0)
+    for _ in range(100):
+        mem.forgetting(0.5)
+    for _ in range(200):
+        mem.forgetting(0.0)
+    assert mem.run == 0 and all(mem.forgetting(0.5) < 0.95 for _ in range(180))
+    assert mem.forgetting(0.5) == 0.95
+    assert TrackingMemory(0.95, 0.02).max_run is None  # (without p0: the rule without the bound)
+    mem.reset()
+    assert mem.run == 0 and mem.shortened == 0
+
+
+def test_the_bounded_shortening_keeps_a_heavy_arm_from_tripping_after_the_payload_step(monkeypatch):
+    """Ablation (eighth session): family task 15 of seed 1 (m_e 2.91 kg, +2 kg at t = 5 s, realistic), an
+    arm that settles above 0.02 rad after the step. Measured: with the bound (180 samples) trial 10's
+    worse joint 0.011 rad, no supervisor trip; without it the memory stays halved from the step on (495
+    samples), the learner degrades, the supervisor trips at 7.5 s and PD alone leaves trial 10 at 1.07 rad
+    (so on every such task of the family: 3 of 64 of seed 1, 4 of seed 2, diverged without the bound, none
+    with it; docs/sensing.md). Asserted: <= 0.05 without a trip against > 0.3 or a trip."""
+    import sensing_targets as st
+
+    from afnc_torch.studies.tasks import TaskFamily, draw_tasks, task_config
+
+    cfg = task_config(st.config(list(st.ROWS["payload"][0])), draw_tasks(TaskFamily(), 64, 1)[15])
+    rec, ctrl = run(cfg)
+    on = float(rec.trial_rmse[9, 0].max())
+    assert ctrl.memory.max_run == 180 and 0 < ctrl.memory.shortened
+    assert ctrl.guard.trip_time is None and on <= 0.05, (on, ctrl.guard.trip_time)
+    monkeypatch.setattr(learning_rules, "flush_samples", lambda base, p0: None)
+    rec, ctrl = run(cfg)
+    off = float(rec.trial_rmse[9, 0].max())
+    assert ctrl.memory.max_run is None and ctrl.memory.shortened > 180
+    assert ctrl.guard.trip_time is not None or off > 0.3, (off, ctrl.guard.trip_time)
 
 
 # ---- one width shrink per filter window ----------------------------------------------------------------

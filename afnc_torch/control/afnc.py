@@ -126,7 +126,8 @@ class AFNC(AdaptiveNetworkController):
         self.gfnn_config = GFNNConfig.from_dict(gcfg)
         self._e_min_config = self.gfnn_config.e_min  # (the e_min the noise floor raises: see start)
         self.memory = None if config.memory_error is None else learning_rules.TrackingMemory(
-            self.gfnn_config.forgetting, config.memory_error)  # (the learner's forgetting: _sample_memory)
+            self.gfnn_config.forgetting, config.memory_error,  # (the learner's forgetting: _sample_memory)
+            self.gfnn_config.rls_p0)
         if self.gfnn_config.input_range is None:
             raise ValueError("the AFNC's learner needs an input_range (gfnn.input_range or input_range=)")
         dtype, device = K.dtype, K.device
