@@ -9,8 +9,9 @@ seconds) in this process; compared: the states, torques, per-block weight norms,
 law cases, the learner's case per block and its case counts, the law's case counts, the final W of the
 controller and of the learner, the learner's covariance, centres, widths and the per-trial RMSE. Prints
 one line per quantity and writes JSON; the exit status is 1 if any differs (a speed change that keeps
-the arithmetic must keep all of them: acceptance (a) of issue 13). ``--sensing``: both under that preset of ``afnc reproduce --sensing`` (the measurement model of
-``run_models`` at every step, as ``closed_loop_ab.py --sensing``; the measured states compared too).
+the arithmetic must keep all of them: acceptance (a) of issue 13). ``--sensing``: both under that
+preset of ``afnc reproduce --sensing`` (the measurement model of ``run_models`` at every step, as
+``closed_loop_ab.py --sensing``; the measured states compared too).
 ``--tensor-path``: both runs through
 ``simulate(float_path=False)`` (the reference path) instead of the float path.
 """
@@ -29,7 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from closed_loop_ab import _load_as  # noqa: E402
 
 
-def _run(exp, sim, duration: float, tensor_path: bool = False, sensing: str | None = None) -> tuple[dict, float]:
+def _run(exp, sim, duration: float, tensor_path: bool = False,
+         sensing: str | None = None) -> tuple[dict, float]:
     cfg = exp.apply_override(exp.ReproduceConfig(), f"duration={duration}")
     if sensing is not None:
         pkg = exp.__name__.split(".")[0]  # (this version's own package: its sensing module)
@@ -85,7 +87,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     jsonio.write_json(out, {"meta": {"baseline": str(args.baseline), "duration": args.duration,
-                                     "tensor_path": args.tensor_path, "sensing": args.sensing, "torch": torch.__version__},
+                                     "tensor_path": args.tensor_path, "sensing": args.sensing,
+                                     "torch": torch.__version__},
                             "identical": result, "all_identical": ok})
     return 0 if ok else 1
 
