@@ -125,7 +125,9 @@ class AFNCConfig:
             the same share of the path (a fifth of a trial at the recommended 0.95 and T_ref = 1 s) on a
             slow path as on the paper's 1 Hz one. Exactly ``forgetting`` when T = T_ref.
         memory_error: None, or the tracking error (rad, worse joint, averaged over the learner's memory)
-            beyond which the learner's memory shortens, to half at twice it (recommended: 0.02;
+            beyond which the learner's memory shortens, to half at twice it, for at most
+            :func:`.learning_rules.flush_samples` samples in a row (180 at forgetting 0.95 and rls_p0
+            1e4; then as configured until the arm tracks within it again) (recommended: 0.02;
             :class:`.learning_rules.TrackingMemory`, docs/sensing.md "After a change").
     """
 
