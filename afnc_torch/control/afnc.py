@@ -108,8 +108,10 @@ class AFNC(AdaptiveNetworkController):
             lo, hi = input_range
             gcfg["input_range"] = (tuple(float(v) for v in lo), tuple(float(v) for v in hi))
         gcfg.setdefault("consequents", "recursive")
-        if config.acceleration == "filtered":  # one width shrink per rule and filter window
+        if config.acceleration == "filtered":  # one width shrink per rule and filter window, on an error
+            # sustained over the learner's memory (learning_rules, docs/sensing.md)
             gcfg.setdefault("width_every", learning_rules.width_every(self.filter_steps, config.learn_every))
+            gcfg.setdefault("width_evidence", "memory")
         #: the velocity reading's noise sigma (rad/s) and the learner's error floor (N m) it sets at
         #: :meth:`start`, once dt is known: NOISE_MULTIPLE times target_noise (0: an exact velocity, or a
         #: reading other than "filtered"); the learner's e_min is then max(the config's e_min, the floor),

@@ -24,12 +24,14 @@ __all__ = [
     "GFNNConfig",
     "REFIT_WEIGHTS",
     "SCHEDULES",
+    "WIDTH_EVIDENCE",
     "WIDTH_RULES",
 ]
 
 CASES = ("A", "B", "C", "D")
 CONSEQUENTS = ("batch", "recursive")
 REFIT_WEIGHTS = ("forgetting", "uniform")
+WIDTH_EVIDENCE = ("sample", "memory")
 FIRST_RULE_REGRESSORS = ("reference", "standard")
 
 
@@ -143,6 +145,12 @@ class GFNNConfig:
             evidence: the AFNC's "filtered" reading makes each target from 2N + 1 control steps, so
             consecutive samples share most of theirs, and one error seen through the same window would
             otherwise narrow the same rule several times (docs/sensing.md, "After a change").
+        width_evidence: what case C's error test reads before a width shrink: "sample" (the spec's, the
+            default): the sample's a-priori error e_k > k_e; "memory": also the mean square of the
+            a-priori errors over the learner's memory (weights (1 - forgetting) on the newest, the
+            forgetting of each sample; a running mean without forgetting) above k_e², so that a sustained
+            error narrows a rule and a noise excursion of one sample does not (the AFNC's "filtered"
+            reading: docs/sensing.md, "A stationary learner under noise").
     """
 
     e_max: float = 1.0
@@ -176,6 +184,7 @@ class GFNNConfig:
     err_method: str = "gram_schmidt"
     min_width: float = 1e-12
     width_every: int = 1
+    width_evidence: str = "sample"
 
     def __post_init__(self) -> None:
         self.validate()
@@ -212,6 +221,7 @@ class GFNNConfig:
             ("first_rule_regressor", FIRST_RULE_REGRESSORS),
             ("err_method", ERR_METHODS),
             ("refit_weights", REFIT_WEIGHTS),
+            ("width_evidence", WIDTH_EVIDENCE),
         ):
             value = getattr(self, name)
             if not isinstance(value, str) or value not in choices:

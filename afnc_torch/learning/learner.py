@@ -109,6 +109,9 @@ class GFNNLearner(FastPathMixin, WindowMixin):
             lo, hi = config.input_range
             self._set_range(torch.tensor(lo, **kw), torch.tensor(hi, **kw))
         self._shrunk_at = [_NEVER] * model.num_rules  # see _on_resize and _adjust_widths
+        #: the mean square of the a-priori errors over the learner's memory (``width_evidence``; None
+        #: before the first sample with rules)
+        self.error_ms: float | None = None
         self._hook = model.register_resize_hook(self._on_resize)
         self._churn: list = []  # (k, added, removed) of the recent samples that edited rules: _note_churn
         self.churn_warned = False
@@ -420,6 +423,9 @@ class GFNNLearner(FastPathMixin, WindowMixin):
         res = ta - Phi @ A.W if F is None else _subtract(ta, Phi @ A.W, F.res)
         e = math.sqrt(float(res @ res) / m.out_features)
         far, big = md_min > k_d, e > k_e
+        ms = self.error_ms  # (the errors' mean square over the memory: width_evidence)
+        lam = cfg.forgetting
+        self.error_ms = e * e if ms is None else ms + ((1.0 - lam) if lam < 1.0 else 1.0 / k) * (e * e - ms)
         added = removed = 0
         reshaped = budget_full = False
         if far and big:
@@ -448,7 +454,8 @@ class GFNNLearner(FastPathMixin, WindowMixin):
             case = "B"
         elif big:
             case = "C"
-            reshaped = self._adjust_widths(J, k_w)
+            if cfg.width_evidence == "sample" or self.error_ms > k_e * k_e:
+                reshaped = self._adjust_widths(J, k_w)
             Phi = None if reshaped else Phi
         else:
             case = "D"
@@ -620,6 +627,7 @@ class GFNNLearner(FastPathMixin, WindowMixin):
             "pos": self._pos,
             "P": None if self.P is None else self.P.clone(),
             "shrunk_at": list(self._shrunk_at),
+            "error_ms": self.error_ms,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -668,7 +676,12 @@ class GFNNLearner(FastPathMixin, WindowMixin):
             raise ValueError(f"the learner state records {len(shrunk)} rules' width edits, the network has "
                              f"{m.num_rules} rules")
         lo, hi = state["input_min"], state["input_max"]
+        ems = state.get("error_ms")  # (absent in states written before width_evidence: none recorded)
+        if ems is not None and not (isinstance(ems, (int, float)) and not isinstance(ems, bool)
+                                    and math.isfinite(ems) and ems >= 0):
+            raise ValueError(f"the learner state's error_ms must be a finite float >= 0 or None, got {ems!r}")
         self._shrunk_at = shrunk
+        self.error_ms = None if ems is None else float(ems)
         self.num_seen = int(state["num_seen"])
         self.n_samples = state["n_samples"]
         self._range_from_data = bool(state.get("range_from_data", False))
