@@ -230,3 +230,91 @@ def test_the_filtered_reading_spaces_width_shrinks_by_its_window():
     assert ctrl.learner.config.width_every == 1  # only the filtered reading's samples overlap
     with pytest.raises(ValueError, match="memory_error"):
         AFNCConfig(memory_error=-0.1)
+
+
+# ---- width shrinks on a sustained error (eighth session) ----------------------------------------------
+
+def _stream_learner(evidence: str, forgetting: float = 0.9, noise: float = 0.1) -> tuple[GFNNLearner, list]:
+    torch.manual_seed(3)
+    cfg = GFNNConfig.stream(([-1.0, -1.0], [1.0, 1.0]), consequents="recursive", width_evidence=evidence,
+                            e_min=0.2, e_max=0.2, forgetting=forgetting)
+    lrn = GFNNLearner(GFNN(2, 1, dtype=torch.float64), cfg)
+    recs = []
+    for x in torch.rand(120, 2, dtype=torch.float64) * 2 - 1:
+        recs.append(lrn.observe(x, torch.sin(3 * x[:1]) + noise * torch.randn(1, dtype=torch.float64)))
+    return lrn, recs
+
+
+def test_width_evidence_is_the_mean_square_of_the_a_priori_errors_over_the_memory():
+    for lam in (0.9, 1.0):
+        lrn, recs = _stream_learner("memory", lam)
+        ms = None
+        for r in recs[1:]:  # (the first sample made the first rule: no a-priori error of a rule base)
+            a = (1.0 - lam) if lam < 1.0 else 1.0 / r.k
+            ms = r.error ** 2 if ms is None else ms + a * (r.error ** 2 - ms)
+        assert lrn.error_ms == pytest.approx(ms, rel=1e-12)
+        # case C shrinks widths only where that mean square exceeds k_e^2 (the spec's test is per sample)
+        ms, held = None, 0
+        for r in recs[1:]:
+            a = (1.0 - lam) if lam < 1.0 else 1.0 / r.k
+            ms = r.error ** 2 if ms is None else ms + a * (r.error ** 2 - ms)
+            if r.widths_changed:
+                assert r.case == "C" and ms > r.k_e ** 2
+            held += r.case == "C" and ms <= r.k_e ** 2 and not r.widths_changed
+        if lam < 1.0:  # (this stream: 10 case-C samples, 2 of them excursions the memory holds)
+            assert held > 0
+    assert sum(r.widths_changed for r in _stream_learner("sample")[1]) > sum(
+        r.widths_changed for r in _stream_learner("memory")[1])
+    with pytest.raises(ValueError, match="width_evidence"):
+        GFNNConfig(width_evidence="window")
+
+
+def test_width_evidence_survives_the_state_dict_and_bad_values_are_refused():
+    lrn, _ = _stream_learner("memory")
+    state = lrn.state_dict()
+    assert state["error_ms"] == lrn.error_ms > 0
+    other = GFNNLearner(GFNN(2, 1, dtype=torch.float64), lrn.config)
+    other.model.load_state_dict(lrn.model.state_dict())
+    other.load_state_dict(state)
+    assert other.error_ms == lrn.error_ms
+    x, t = torch.tensor([0.1, -0.2], dtype=torch.float64), torch.tensor([0.5], dtype=torch.float64)
+    a, b = lrn.observe(x, t), other.observe(x, t)  # the identical next step
+    assert a == b and torch.equal(lrn.model.widths, other.model.widths) and other.error_ms == lrn.error_ms
+    old = dict(state)
+    del old["error_ms"]  # (a state written before width_evidence: no mean square recorded)
+    other.load_state_dict(old)
+    assert other.error_ms is None
+    before = other.state_dict()
+    for bad in (-1.0, math.nan, math.inf, "x", True):
+        with pytest.raises(ValueError, match="error_ms"):
+            other.load_state_dict(dict(state, error_ms=bad))
+        assert other.error_ms is None and other.num_seen == before["num_seen"]  # (nothing changed)
+
+
+def test_the_filtered_reading_shrinks_widths_on_a_sustained_error():
+    _, _, ctrl = build(ReproduceConfig())
+    assert ctrl.learner.config.width_evidence == "memory"
+    _, _, ctrl = build(apply_override(ReproduceConfig(), "afnc.acceleration=plant"))
+    assert ctrl.learner.config.width_evidence == "sample"  # (the spec's, for the other readings)
+    _, _, ctrl = build(apply_override(ReproduceConfig(), "afnc.gfnn.width_evidence=sample"))
+    assert ctrl.learner.config.width_evidence == "sample"  # an explicit value wins
+
+
+def test_width_evidence_keeps_the_learner_stationary_under_noise():
+    """Ablation (eighth session): the paper's task under x10 sensor noise for 40 trials. Measured: with
+    the default (``width_evidence="memory"``) 5 rules, median width 1.27 from trial 2 on, trial 40's
+    worse joint 0.0035 rad; with the spec's per-sample test the noise's excursions keep narrowing rules
+    (median width 0.24 at 50 s), rules are added into the gaps (11), and trial 40 is at 0.012 rad, trial
+    60 0.13 (on 16 family tasks of 40 trials: 16 / 16 against 7 / 16 meet the claims, docs/sensing.md).
+    Asserted: at most 7 rules and trial 40 <= 0.008 rad, against more rules or widths narrowed by a
+    third or more and trial 40 above the default's."""
+    import sensing_targets as st
+
+    cfg = st.config(list(st.ROWS["noisy10"][0]) + ["duration=40"])
+    out = {}
+    for ev in ("memory", "sample"):
+        rec, ctrl = run(apply_override(cfg, f"afnc.gfnn.width_evidence={ev}"))
+        out[ev] = (float(rec.trial_rmse[-1, 0].max()), ctrl.model.num_rules, float(ctrl.model.widths.median()))
+    (e_on, u_on, w_on), (e_off, u_off, w_off) = out["memory"], out["sample"]
+    assert e_on <= 0.008 and u_on <= 7, out
+    assert (u_off > u_on or w_off < 0.67 * w_on) and e_off > e_on, out
