@@ -158,7 +158,8 @@ MUTANTS = [
            ("tests/test_learning_rules.py",),
            "case C shrinking widths on a one-sample error under width_evidence='memory'"),
     Mutant("width-evidence-no-average", "afnc_torch/learning/learner.py",
-           "self.error_ms = e * e if ms is None else ms + ((1.0 - lam) if lam < 1.0 else 1.0 / k) * (e * e - ms)",
+           "self.error_ms = e * e if ms is None else ms + ((1.0 - lam) if lam < 1.0 else 1.0 / k) * "
+           "(e * e - ms)",
            "self.error_ms = e * e",
            ("tests/test_learning_rules.py",),
            "the width evidence on the sample's error instead of its mean square over the memory"),

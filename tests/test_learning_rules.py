@@ -314,7 +314,8 @@ def test_width_evidence_keeps_the_learner_stationary_under_noise():
     out = {}
     for ev in ("memory", "sample"):
         rec, ctrl = run(apply_override(cfg, f"afnc.gfnn.width_evidence={ev}"))
-        out[ev] = (float(rec.trial_rmse[-1, 0].max()), ctrl.model.num_rules, float(ctrl.model.widths.median()))
+        out[ev] = (float(rec.trial_rmse[-1, 0].max()), ctrl.model.num_rules,
+                   float(ctrl.model.widths.median()))
     (e_on, u_on, w_on), (e_off, u_off, w_off) = out["memory"], out["sample"]
     assert e_on <= 0.008 and u_on <= 7, out
     assert (u_off > u_on or w_off < 0.67 * w_on) and e_off > e_on, out

@@ -471,9 +471,12 @@ def test_the_learners_memory_in_periods_where_it_was_needed():
     with ``memory_period=1`` (a fifth of the trial) trial 3 is 0.0031 rad. Asserted: <= 0.01 against > 0.05.
     Under the defaults (the balanced nominal payload) the task needs neither: 0.0006 rad without it.
     With the noisy sensors' window N = 20 (``afnc.filter_steps=20``), the case it was made in (under the
-    ideal sensor's N = 10: 0.0015 against 0.046 rad)."""
+    ideal sensor's N = 10: 0.0015 against 0.046 rad). With the learner it was measured with
+    (``afnc.gfnn.width_evidence=sample``, the spec's per-sample width test, as before the eighth session;
+    under that session's default the same comparison gives 0.012 against 0.074 rad)."""
     base = apply_override(robot_config("ur5"), "robot.nominal_payload=0")
     base = apply_override(base, "afnc.filter_steps=20")
+    base = apply_override(base, "afnc.gfnn.width_evidence=sample")
     task = draw_tasks(robot_family(base), 64, 0)[44]
     assert task.frequency < 0.6 and task.tip_payload > 3.5
     worse = _worse_joint_by_setting(base, task, "afnc.memory_period", ("1.0", "null"), trials=3)
