@@ -331,3 +331,25 @@ def test_meets_claims_needs_the_final_claim_too():
     assert f["claim_track"] and not f["claim_final"] and not f["meets_claims"]
     done = {"q1": track["q1"][:-1] + [0.01], "q2": track["q2"][:-1] + [0.009]}
     assert task_flags(done, small)["meets_claims"]
+
+
+def test_a_partial_family_replaces_only_its_keys_of_the_robots_family(tmp_path):
+    """``afnc tasks --robot R --family '{"trials": 5}'``: the robot's family with 5 trials per task (before,
+    the keys replaced the two-link family, whose 2-joint amplitudes the robot refused)."""
+    from afnc_torch.sim.experiment import robot_config
+    from afnc_torch.studies.tasks import robot_family
+
+    logdir = tmp_path / "runs"
+    assert main(["tasks", "--robot", "so101", "--n", "1", "--workers", "1", "--family",
+                 json.dumps({"trials": 5}), "--logdir", str(logdir)]) == 0
+    (fam,) = list(logdir.glob("tasks/*/family.json"))
+    got = json.loads(fam.read_text())
+    want = robot_family(robot_config("so101")).to_dict()
+    assert got == dict(want, trials=5) and want["trials"] != 5
+    summary = json.loads(next(logdir.glob("tasks/*/summary.json")).read_text())
+    assert summary["trials"] == 5
+    # the two-link default the same way, and a key the family does not know refused as before
+    assert main(["tasks", "--n", "1", "--workers", "1", "--family", json.dumps({"trials": 5}),
+                 "--logdir", str(tmp_path / "two")]) == 0
+    got = json.loads(next((tmp_path / "two").glob("tasks/*/family.json")).read_text())
+    assert got == dict(TaskFamily().to_dict(), trials=5)

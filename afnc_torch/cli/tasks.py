@@ -36,8 +36,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--n", type=int, default=64, help="tasks to draw (default 64)")
     p.add_argument("--seed", type=int, default=0, help="the tasks' seed (default 0)")
     p.add_argument("--family", default=None, metavar="F.json",
-                   help="a task family (JSON file or inline JSON; see afnc_torch.studies.tasks.TaskFamily); "
-                   "default: the family near the paper's task")
+                   help="a task family (JSON file or inline JSON; see afnc_torch.studies.tasks.TaskFamily): "
+                   "its keys replace those of the default family, the one near the paper's task or, with "
+                   "--robot, the robot's (e.g. '{\"trials\": 40}')")
     p.add_argument("--controller", default=None, choices=sorted(CONTROLLERS),
                    help="the controller (default the config's: afnc); pd_exact_ff is the exact-model "
                    "row (PD + exact inverse dynamics, it knows the true plant: the limit)")
@@ -205,10 +206,13 @@ def run_command(args) -> int:
                             robot=getattr(args, "robot", None), base=getattr(args, "base", None),
                             tip=getattr(args, "tip", None), plant=getattr(args, "plant", None))
     cfg = load_config(ns)
-    if args.family is not None:
-        family = TaskFamily.from_dict(read_json(args.family, "--family"))
-    else:
-        family = robot_family(cfg) if cfg.robot.name is not None else TaskFamily()
+    family = robot_family(cfg) if cfg.robot.name is not None else TaskFamily()
+    if args.family is not None:  # its keys over the default family (the robot's, with --robot)
+        given = read_json(args.family, "--family")
+        if not isinstance(given, dict):
+            raise ValueError(f"--family: a task family must be a JSON object, got {type(given).__name__}")
+        TaskFamily.from_dict(given)  # (unknown keys named as the family names them)
+        family = TaskFamily.from_dict({**family.to_dict(), **given})
     if args.init:  # a bad file fails here, before any work or any run directory
         from ..studies.tasks import load_init
 
