@@ -317,6 +317,6 @@ def test_width_evidence_keeps_the_learner_stationary_under_noise():
         rec, ctrl = run(apply_override(cfg, f"afnc.gfnn.width_evidence={ev}"))
         out[ev] = (float(rec.trial_rmse[-1, 0].max()), ctrl.model.num_rules,
                    float(ctrl.model.widths.median()))
-    (e_on, u_on, w_on), (e_off, u_off, w_off) = out["memory"], out["sample"]
+    (e_on, u_on, w_on), (_e_off, u_off, w_off) = out["memory"], out["sample"]
     assert e_on <= 0.008 and u_on <= 7, out
     assert u_off > u_on or w_off < 0.67 * w_on, out
