@@ -211,8 +211,7 @@ def run_command(args) -> int:
         given = read_json(args.family, "--family")
         if not isinstance(given, dict):
             raise ValueError(f"--family: a task family must be a JSON object, got {type(given).__name__}")
-        TaskFamily.from_dict(given)  # (unknown keys named as the family names them)
-        family = TaskFamily.from_dict({**family.to_dict(), **given})
+        family = TaskFamily.from_dict({**family.to_dict(), **given})  # (unknown keys of given named there)
     if args.init:  # a bad file fails here, before any work or any run directory
         from ..studies.tasks import load_init
 

@@ -37,7 +37,7 @@ def flush_samples(base: float, p0: float) -> int | None:
         raise ValueError(f"need 0 < base <= 1 and a finite p0 > 0, got {base!r}, {p0!r}")
     if base == 1.0 or p0 <= 1.0:
         return None
-    return max(1, math.ceil(math.log(p0) / -math.log(base)))
+    return math.ceil(math.log(p0) / -math.log(base))  # (>= 1: both logs positive here)
 
 
 def width_every(filter_steps: int, learn_every: int) -> int:
